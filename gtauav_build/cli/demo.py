@@ -1,0 +1,30 @@
+"""`gtauav demo`: the whole pipeline on an embedded default."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .options import handle_errors
+
+
+@click.command()
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("demo-run"), show_default=True,
+              help="Folder for the demo's mosaic and dataset.")
+@click.option("--quick", is_flag=True, help="A smaller world, for a fast look.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--overwrite", is_flag=True, help="Rebuild from scratch instead of resuming.")
+@handle_errors
+def demo(out, quick, seed, overwrite):
+    """Build a small synthetic world and run the pipeline on it.
+
+    \b
+    Example:
+      gtauav demo --out demo-run --quick
+    """
+    from ..synth.demo import run_demo
+
+    summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite)
+    for line in summary["lines"]:
+        click.echo(line)

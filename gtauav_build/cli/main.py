@@ -1,0 +1,37 @@
+"""The `gtauav` command group."""
+
+from __future__ import annotations
+
+import click
+
+from .. import __version__
+from ..log import configure
+
+EPILOG = """\b
+Typical session:
+  gtauav tile mosaic.tif DATASET --zooms 4-7
+  gtauav pair DATASET --poses poses.csv --pos 0.39 --semi 0.14
+  gtauav demo --out demo-run
+"""
+
+
+@click.group(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="gtauav")
+@click.option("-v", "--verbose", count=True, help="More log output on stderr (repeatable).")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors on stderr; no progress bars.")
+def cli(verbose: int, quiet: bool) -> None:
+    """Build and score UAV visual geo-localization benchmarks (GTA-UAV / Game4Loc style).
+
+    Every command works on one DATASET directory; see docs/formats.md.
+    """
+    configure(-1 if quiet else verbose)
+
+
+def _register() -> None:
+    from . import demo, tile
+
+    cli.add_command(tile.tile)
+    cli.add_command(demo.demo)
+
+
+_register()

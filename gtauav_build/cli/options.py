@@ -1,0 +1,62 @@
+"""Shared click options and value parsers with validating callbacks."""
+
+from __future__ import annotations
+
+import functools
+
+import click
+
+
+def parse_int_list(text: str, what: str) -> list[int]:
+    """'4-7' -> [4, 5, 6, 7]; '2,4,6' -> [2, 4, 6]; '3' -> [3]. Raises click.BadParameter."""
+    out: list[int] = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part[1:]:
+                lo, hi = part.split("-", 1) if not part.startswith("-") else (part, "")
+                lo_i, hi_i = int(lo), int(hi)
+                if hi_i < lo_i:
+                    raise click.BadParameter(f"{what} range {part!r} is empty (high end below low end)")
+                out.extend(range(lo_i, hi_i + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise click.BadParameter(f"{part!r} is not an integer or a range like 4-7") from None
+    if not out:
+        raise click.BadParameter(f"{what} {text!r} selects nothing; give e.g. 4-7 or 2,3")
+    return sorted(set(out))
+
+
+def zooms_callback(ctx, param, value):
+    if value is None:
+        return None
+    return parse_int_list(value, "zoom")
+
+
+def overwrite_option(f):
+    return click.option("--overwrite", is_flag=True, help="Replace existing outputs instead of refusing.")(f)
+
+
+def workers_option(f):
+    return click.option(
+        "--workers", type=click.IntRange(1, 64), default=2, show_default=True, help="Threads for encoding and writing."
+    )(f)
+
+
+def handle_errors(fn):
+    """Turn GtauavError into a one-line click error with the right exit code."""
+    from ..errors import GtauavError
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except GtauavError as exc:
+            if exc.exit_code == 2:
+                raise click.UsageError(str(exc)) from None
+            raise click.ClickException(str(exc)) from None
+
+    return wrapper

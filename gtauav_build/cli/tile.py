@@ -1,0 +1,63 @@
+"""`gtauav tile`: cut a georeferenced mosaic into a tile pyramid."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .options import handle_errors, overwrite_option, parse_int_list, workers_option, zooms_callback
+
+EXAMPLES = """\b
+Examples:
+  gtauav tile mosaic.tif DATASET --zooms 4-7
+  gtauav tile map.png DATASET --bounds 0 0 11059 11059 --zooms 4-7 --offset 0 --offset 128
+  gtauav tile ortho.tif DATASET --zooms 2,3,4 --format jpg --min-valid 0.5
+"""
+
+
+@click.command(epilog=EXAMPLES)
+@click.argument("mosaic", type=click.Path(path_type=Path))
+@click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--zooms", callback=zooms_callback, default="4-7", show_default=True,
+              help="Levels to cut: a range 4-7 or a list 2,3,5. Level z splits the longer side into 2^z tiles.")
+@click.option("--tile-size", type=int, default=256, show_default=True, help="Tile side in pixels.")
+@click.option("--offset", "offsets", type=int, multiple=True,
+              help="Shift the grid by PX level pixels east and south (repeatable; default 0).")
+@click.option("--format", "fmt", type=click.Choice(["png", "jpg", "webp"]), default="png", show_default=True)
+@click.option("--min-valid", type=float, default=0.0, show_default=True,
+              help="Skip tiles whose valid-pixel fraction is below this (tiles with none are never written).")
+@click.option("--bounds", type=float, nargs=4, default=None, metavar="MINX MINY MAXX MAXY",
+              help="Ground bounds (metres) for a plain image without georeferencing.")
+@click.option("--crs", default=None, help="CRS of --bounds (EPSG:32633, WKT...). Omit for a local metric frame.")
+@workers_option
+@overwrite_option
+@handle_errors
+def tile(mosaic, dataset, zooms, tile_size, offsets, fmt, min_valid, bounds, crs, workers, overwrite):
+    """Cut MOSAIC (GeoTIFF, or PNG/JPEG with --bounds) into DATASET/satellite/ and tiles.parquet.
+
+    Tiles are named {zoom}_{offset}_{x}_{y}.{ext} (x column from west, y row from
+    north). Rerunning with the same arguments resumes an interrupted run and does
+    nothing after a finished one.
+    """
+    from ..log import get_logger
+    from ..tiles.pyramid import TileOptions, build_pyramid
+    from ..tiles.source import open_mosaic
+
+    log = get_logger("tile")
+    options = TileOptions(zooms=zooms, tile_size=tile_size, offsets=list(offsets) or [0], fmt=fmt,
+                          min_valid=min_valid, workers=workers)
+    args = {"mosaic": str(mosaic), "zooms": zooms, "tile_size": tile_size, "offsets": options.offsets,
+            "format": fmt, "min_valid": min_valid, "bounds": list(bounds) if bounds else None, "crs": crs}
+    with open_mosaic(mosaic, bounds=tuple(bounds) if bounds else None, crs=crs) as src:
+        summary = build_pyramid(src, dataset, options, overwrite=overwrite, command_args=args)
+    if summary.up_to_date:
+        log.info(f"{dataset}: tiles are up to date ({summary.total} tiles); nothing to do")
+    else:
+        per = ", ".join(f"z{z}: {c}" for z, c in summary.tiles_per_zoom.items())
+        log.info(
+            f"{summary.total} tiles ({per}); wrote {summary.written}, kept {summary.reused} from an earlier run, "
+            f"skipped {summary.skipped_empty} empty and {summary.skipped_low_valid} below --min-valid; "
+            f"{summary.seconds:.1f} s"
+        )
+    click.echo(str(Path(dataset) / "tiles.parquet"))

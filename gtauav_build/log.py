@@ -1,0 +1,27 @@
+"""Logging to stderr: stdout carries only results."""
+
+import logging
+import sys
+
+LOGGER_NAME = "gtauav"
+
+
+def get_logger(name: str | None = None) -> logging.Logger:
+    return logging.getLogger(LOGGER_NAME if name is None else f"{LOGGER_NAME}.{name}")
+
+
+def configure(verbosity: int) -> None:
+    """verbosity: -1 quiet (warnings only), 0 info, 1+ debug."""
+    level = logging.WARNING if verbosity < 0 else logging.INFO if verbosity == 0 else logging.DEBUG
+    logger = logging.getLogger(LOGGER_NAME)
+    logger.handlers.clear()
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s" if verbosity <= 0 else "%(levelname)s %(name)s: %(message)s"))
+    logger.addHandler(handler)
+    logger.setLevel(level)
+    logger.propagate = False
+
+
+def progress_enabled() -> bool:
+    """Progress bars only when info-level logging is on."""
+    return logging.getLogger(LOGGER_NAME).getEffectiveLevel() <= logging.INFO

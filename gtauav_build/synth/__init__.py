@@ -1,0 +1,1 @@
+"""Synthetic data: procedural orthomosaics (and, later, poses and drone views)."""

@@ -1,0 +1,1 @@
+"""Arrow tables on disk: atomic writes, GeoParquet metadata, the dataset manifest."""

@@ -1,0 +1,60 @@
+"""Atomic file writes: write a temporary file beside the target, then rename.
+
+An interrupted run therefore never leaves a half-written file under the final
+name; leftovers carry the TMP_SUFFIX marker and are removed by
+:func:`remove_stale_temporaries`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import uuid
+from pathlib import Path
+from typing import Iterator
+
+TMP_MARK = ".part-"
+
+
+def temporary_path(target: Path) -> Path:
+    """A unique temporary name in the target's folder, keeping the suffix (encoders look at it)."""
+    target = Path(target)
+    return target.with_name(f"{target.stem}{TMP_MARK}{uuid.uuid4().hex[:8]}{target.suffix}")
+
+
+@contextlib.contextmanager
+def atomic_path(target: Path) -> Iterator[Path]:
+    """Yield a temporary path; on success it is renamed onto ``target``, on error removed."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_path(target)
+    try:
+        yield tmp
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+
+
+def write_bytes_atomic(target: Path, data: bytes) -> None:
+    with atomic_path(target) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+
+
+def write_text_atomic(target: Path, text: str) -> None:
+    write_bytes_atomic(target, text.encode("utf-8"))
+
+
+def remove_stale_temporaries(folder: Path) -> int:
+    """Delete temporaries an interrupted run left behind; return how many."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    count = 0
+    for entry in os.scandir(folder):
+        if TMP_MARK in entry.name and entry.is_file():
+            os.unlink(entry.path)
+            count += 1
+    return count

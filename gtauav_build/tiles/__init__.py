@@ -1,0 +1,1 @@
+"""The tile grid (pure arithmetic) and the pyramid writer."""

@@ -1,0 +1,143 @@
+"""Tile grid arithmetic: tile <-> ground bounds, in the dataset CRS (metres).
+
+Conventions (GTA-UAV's):
+- Level z splits the level-0 extent (the mosaic's longer side, metres) into
+  2**z tiles of ``tile_size`` pixels, so ``gsd(z) = extent / (tile_size * 2**z)``
+  and adjacent levels differ by exactly 2x in ground resolution.
+- The grid origin is the mosaic's north-west corner. Column x counts east,
+  row y counts south.
+- An offset grid is shifted by ``offset`` level pixels east and south: tile
+  (x, y) covers level pixels [x*T + offset, (x+1)*T + offset) in both axes.
+  Indices start at 0, so the strip west/north of the first offset tile is
+  covered only by the offset-0 grid.
+
+Edge rule: a tile owns its west and north edges, not its east and south
+edges (pixel-index intervals are half-open). So ``tile_for_point`` of a
+tile's (minx, maxy) corner is that tile, and of its (maxx, miny) corner the
+next tile south-east.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TileBounds:
+    """Ground bounds of one tile in the dataset CRS, metres."""
+
+    minx: float
+    miny: float
+    maxx: float
+    maxy: float
+
+    @property
+    def center(self) -> tuple[float, float]:
+        return ((self.minx + self.maxx) / 2, (self.miny + self.maxy) / 2)
+
+
+@dataclass(frozen=True)
+class TileGrid:
+    """The pyramid's grid.
+
+    origin_x, origin_y: north-west corner of the mosaic (metres).
+    width_m, height_m: ground extent of the mosaic (metres).
+    tile_size: tile side in pixels.
+    """
+
+    origin_x: float
+    origin_y: float
+    width_m: float
+    height_m: float
+    tile_size: int = 256
+
+    @property
+    def extent(self) -> float:
+        """Level-0 extent: the longer side of the mosaic, metres."""
+        return max(self.width_m, self.height_m)
+
+    def gsd(self, zoom: int) -> float:
+        """Ground size of one tile pixel at ``zoom``, metres."""
+        return self.extent / (self.tile_size * 2**zoom)
+
+    def tile_span(self, zoom: int) -> float:
+        """Ground side of one tile at ``zoom``, metres."""
+        return self.extent / 2**zoom
+
+    def level_shape(self, zoom: int) -> tuple[int, int]:
+        """(rows, cols) of the level raster that covers the mosaic."""
+        g = self.gsd(zoom)
+        # a hair of tolerance so an exact multiple does not round up to one more pixel
+        rows = math.ceil(self.height_m / g - 1e-9)
+        cols = math.ceil(self.width_m / g - 1e-9)
+        return rows, cols
+
+    def tile_counts(self, zoom: int, offset: int = 0) -> tuple[int, int]:
+        """(columns, rows) of tiles at ``zoom`` and ``offset`` that touch the mosaic."""
+        rows, cols = self.level_shape(zoom)
+        t = self.tile_size
+        return max(0, math.ceil((cols - offset) / t)), max(0, math.ceil((rows - offset) / t))
+
+    def tile_bounds(self, zoom: int, offset: int, x: int, y: int) -> TileBounds:
+        minx, miny, maxx, maxy = self.tile_bounds_array(zoom, offset, np.asarray(x), np.asarray(y))
+        return TileBounds(float(minx), float(miny), float(maxx), float(maxy))
+
+    def tile_bounds_array(self, zoom: int, offset: int, x, y):
+        """Vectorised bounds: arrays (minx, miny, maxx, maxy)."""
+        g = self.gsd(zoom)
+        t = self.tile_size
+        x = np.asarray(x, dtype=np.int64)
+        y = np.asarray(y, dtype=np.int64)
+        minx = self.origin_x + (x * t + offset) * g
+        maxx = self.origin_x + ((x + 1) * t + offset) * g
+        maxy = self.origin_y - (y * t + offset) * g
+        miny = self.origin_y - ((y + 1) * t + offset) * g
+        return minx, miny, maxx, maxy
+
+    def tile_for_point(self, zoom: int, offset: int, px: float, py: float) -> tuple[int, int]:
+        """The (x, y) of the tile at ``zoom``/``offset`` that contains the point (edge rule above).
+
+        Indices may be negative or past the last tile for points off the mosaic.
+        """
+        xs, ys = self.tiles_for_points(zoom, offset, np.asarray([px]), np.asarray([py]))
+        return int(xs[0]), int(ys[0])
+
+    def tiles_for_points(self, zoom: int, offset: int, px, py):
+        """Vectorised tile_for_point, exactly consistent with ``tile_bounds_array``."""
+        g = self.gsd(zoom)
+        t = self.tile_size
+        px = np.asarray(px, dtype=np.float64)
+        py = np.asarray(py, dtype=np.float64)
+        x = np.floor(((px - self.origin_x) / g - offset) / t).astype(np.int64)
+        y = np.floor(((self.origin_y - py) / g - offset) / t).astype(np.int64)
+        # repair floating-point rounding at exact edges so both directions agree
+        minx, _, maxx, _ = self.tile_bounds_array(zoom, offset, x, 0)
+        x = x - (px < minx) + (px >= maxx)
+        _, miny, _, maxy = self.tile_bounds_array(zoom, offset, 0, y)
+        y = y - (py > maxy) + (py <= miny)
+        return x, y
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TileGrid":
+        return cls(**{k: d[k] for k in ("origin_x", "origin_y", "width_m", "height_m", "tile_size")})
+
+
+def tile_name(zoom: int, offset: int, x: int, y: int, ext: str) -> str:
+    """GTA-UAV naming: {zoom}_{offset}_{x}_{y}.{ext}."""
+    return f"{zoom}_{offset}_{x}_{y}.{ext}"
+
+
+def parse_tile_name(name: str) -> tuple[int, int, int, int]:
+    """Inverse of :func:`tile_name` (the extension is ignored)."""
+    stem = name.rsplit("/", 1)[-1].split(".", 1)[0]
+    parts = stem.split("_")
+    if len(parts) != 4 or not all(p.lstrip("-").isdigit() for p in parts):
+        raise ValueError(f"tile name {name!r} is not {{zoom}}_{{offset}}_{{x}}_{{y}}.ext")
+    z, o, x, y = (int(p) for p in parts)
+    return z, o, x, y

@@ -1,0 +1,165 @@
+"""Streaming the levels of a pyramid band by band, in bounded memory.
+
+A *chain* is a root level resampled from the source plus the coarser levels
+derived from it by exact 2x2 area averaging (levels differ by exactly 2x, so
+averaging a finer level equals averaging the source, up to uint8 rounding).
+Levels finer than the source are roots of their own (interpolated from the
+source, never derived). Roots are produced in bands of full-width rows; each
+level keeps a rolling buffer of rows and cuts a row of tiles, for every
+offset, as soon as the buffer holds it. So the source is read once per chain
+and memory is a few bands per level, whatever the mosaic's size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Iterator
+
+import numpy as np
+
+from .grid import TileGrid
+from .resample import halve, resample_window, source_span
+from .source import Mosaic
+
+# level columns resampled at once in the general (float) path
+COLUMN_CHUNK = 2048
+
+# (zoom, offset, x, y, rgb uint8 (T, T, 3), alpha float32 (T, T) or None = all valid)
+TileSink = Callable[[int, int, int, int, np.ndarray, np.ndarray | None], None]
+
+
+def plan_chains(grid: TileGrid, mosaic: Mosaic, zooms: list[int]) -> list[list[int]]:
+    """Group zooms into chains, finest first: [[root, root-1, ..., lowest], [upsampled root], ...]."""
+    finer, coarser = [], []
+    for z in sorted(set(zooms), reverse=True):
+        g = grid.gsd(z)
+        (coarser if min(g / mosaic.res_x, g / mosaic.res_y) >= 1 - 1e-9 else finer).append(z)
+    chains = [[z] for z in finer]
+    if coarser:
+        chains.append(list(range(coarser[0], coarser[-1] - 1, -1)))
+    return chains
+
+
+@dataclass
+class LevelBuffer:
+    """Rows of one level as they arrive, cut into tile rows for each offset."""
+
+    zoom: int
+    grid: TileGrid
+    offsets: list[int]
+    sink: TileSink | None
+    rows: int = 0
+    cols: int = 0
+    start: int = 0  # level row of the buffer's first row
+    rgb: np.ndarray | None = None
+    alpha: np.ndarray | None = None
+    next_y: dict[int, int] = field(default_factory=dict)
+    counts: dict[int, tuple[int, int]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.rows, self.cols = self.grid.level_shape(self.zoom)
+        self.next_y = {o: 0 for o in self.offsets}
+        self.counts = {o: self.grid.tile_counts(self.zoom, o) for o in self.offsets}
+
+    @property
+    def end(self) -> int:
+        return self.start + (0 if self.rgb is None else self.rgb.shape[0])
+
+    def push(self, rgb: np.ndarray, alpha: np.ndarray | None) -> None:
+        if self.sink is None:
+            return
+        rgb = rgb[:, : self.cols]
+        alpha = None if alpha is None else alpha[:, : self.cols]
+        if self.rgb is None or not len(self.rgb):
+            self.rgb, self.alpha = rgb, alpha
+        else:
+            if alpha is not None or self.alpha is not None:
+                old = self.alpha if self.alpha is not None else np.ones(self.rgb.shape[:2], np.float32)
+                new = alpha if alpha is not None else np.ones(rgb.shape[:2], np.float32)
+                self.alpha = np.concatenate([old, new])
+            self.rgb = np.concatenate([self.rgb, rgb])
+        self._cut()
+
+    def _cut(self) -> None:
+        t = self.grid.tile_size
+        finished = self.end >= self.rows
+        for o in self.offsets:
+            nx, ny = self.counts[o]
+            while self.next_y[o] < ny and (o + (self.next_y[o] + 1) * t <= self.end or finished):
+                self._emit_row(o, self.next_y[o], nx)
+                self.next_y[o] += 1
+        keep_from = min(
+            (o + self.next_y[o] * t for o in self.offsets if self.next_y[o] < self.counts[o][1]),
+            default=self.end,
+        )
+        drop = max(0, keep_from - self.start)
+        if drop:
+            self.rgb = self.rgb[drop:]
+            if self.alpha is not None:
+                self.alpha = self.alpha[drop:]
+            self.start += drop
+
+    def _emit_row(self, o: int, y: int, nx: int) -> None:
+        t = self.grid.tile_size
+        r0 = o + y * t - self.start
+        r1 = min(r0 + t, self.rgb.shape[0])
+        c1 = min(o + nx * t, self.cols)
+        rgb = np.zeros((t, nx * t, 3), np.uint8)
+        rgb[: r1 - r0, : c1 - o] = self.rgb[r0:r1, o:c1]
+        if self.alpha is None and r1 - r0 == t and c1 - o == nx * t:
+            alpha = None
+        else:
+            alpha = np.zeros((t, nx * t), np.float32)
+            alpha[: r1 - r0, : c1 - o] = 1.0 if self.alpha is None else self.alpha[r0:r1, o:c1]
+        for x in range(nx):
+            sl = slice(x * t, (x + 1) * t)
+            self.sink(self.zoom, o, x, y, rgb[:, sl], None if alpha is None else alpha[:, sl])
+
+
+def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Iterator[tuple]:
+    """Full-width bands of a level resampled from the source: (rgb, alpha or None)."""
+    rows, cols = grid.level_shape(zoom)
+    g = grid.gsd(zoom)
+    sx, sy = g / mosaic.res_x, g / mosaic.res_y
+    margin = 1 if min(sx, sy) < 1 else 0
+    for r in range(0, rows, band_rows):
+        n = min(band_rows, rows - r)
+        s0, s1, start_y = source_span(r, n, sy, margin)
+        whole = start_y == 0 and sx == sy and float(sx).is_integer() and margin == 0
+        chunk = cols if whole else COLUMN_CHUNK
+        parts = []
+        for c in range(0, cols, chunk):
+            m = min(chunk, cols - c)
+            c0, c1, start_x = source_span(c, m, sx, margin)
+            src, valid = mosaic.read(s0, s1, c0, c1)
+            parts.append(resample_window(src, valid, start_y, start_x, sy, sx, n, m))
+        rgb = np.concatenate([p[0] for p in parts], axis=1) if len(parts) > 1 else parts[0][0]
+        if all(p[1] is None for p in parts):
+            alpha = None
+        else:
+            alpha = np.concatenate(
+                [p[1] if p[1] is not None else np.ones(p[0].shape[:2], np.float32) for p in parts], axis=1
+            )
+        yield rgb, alpha
+
+
+def stream_levels(
+    mosaic: Mosaic,
+    grid: TileGrid,
+    zooms: list[int],
+    offsets: list[int],
+    sink: TileSink,
+    on_band: Callable[[], None] | None = None,
+) -> None:
+    """Produce every tile of ``zooms`` x ``offsets`` (with padding) through ``sink``."""
+    wanted = set(zooms)
+    for chain in plan_chains(grid, mosaic, zooms):
+        buffers = [LevelBuffer(z, grid, offsets, sink if z in wanted else None) for z in chain]
+        band_rows = max(grid.tile_size, 2 ** (len(chain) - 1))
+        for rgb, alpha in root_bands(mosaic, grid, chain[0], band_rows):
+            buffers[0].push(rgb, alpha)
+            for buf in buffers[1:]:
+                rgb, alpha = halve(rgb, alpha)
+                buf.push(rgb, alpha)
+            if on_band is not None:
+                on_band()

@@ -1,0 +1,297 @@
+"""Cut a mosaic into a zoom-level tile pyramid, in bounded memory, resumably.
+
+Work goes level by level, offset by offset, one row of tiles at a time, in
+blocks of columns sized so a block's source window stays under a pixel budget:
+memory is bounded whatever the mosaic's size. Encoding and writing run in a
+thread pool (OpenCV releases the GIL); each tile is written to a temporary
+name and renamed, so a tile under its final name is always complete.
+
+Resume: dataset.json's "tiles" section records the arguments and a status.
+- same arguments, status "complete", tiles.parquet present: nothing to do;
+- same arguments, interrupted: recompute the grid, skip tiles whose file
+  exists (complete by the rename rule), write the rest and the table;
+- other arguments: refused unless overwrite=True, which deletes satellite/
+  and tiles.parquet first.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import shapely
+
+from ..errors import DatasetError, UsageError
+from ..log import get_logger, progress_enabled
+from ..tables.atomic import atomic_path, remove_stale_temporaries
+from ..tables.geoparquet import write_table
+from ..tables.manifest import read_manifest, update_section
+from .grid import TileGrid, tile_name
+from .levels import stream_levels
+from .source import Mosaic
+
+log = get_logger("tile")
+
+FORMATS = {"png": ".png", "jpg": ".jpg", "webp": ".webp"}
+SATELLITE_DIR = "satellite"
+TILES_TABLE = "tiles.parquet"
+
+
+@dataclass
+class TileOptions:
+    zooms: list[int]
+    tile_size: int = 256
+    offsets: list[int] = field(default_factory=lambda: [0])
+    fmt: str = "png"
+    min_valid: float = 0.0
+    workers: int = 2
+    png_compression: int = 1
+    jpeg_quality: int = 92
+
+    def validate(self) -> None:
+        if not self.zooms:
+            raise UsageError("--zooms selects no level; give e.g. --zooms 4-7 or --zooms 2,3")
+        if any(z < 0 or z > 24 for z in self.zooms):
+            raise UsageError(f"--zooms {self.zooms}: levels must lie in 0..24")
+        if self.tile_size < 16 or self.tile_size > 4096:
+            raise UsageError(f"--tile-size {self.tile_size}: must lie in 16..4096")
+        bad = [o for o in self.offsets if not 0 <= o < self.tile_size]
+        if bad:
+            raise UsageError(f"--offset {bad[0]}: must lie in 0..{self.tile_size - 1} (pixels at each level)")
+        if self.fmt not in FORMATS:
+            raise UsageError(f"--format {self.fmt!r}: choose one of {', '.join(FORMATS)}")
+        if not 0.0 <= self.min_valid <= 1.0:
+            raise UsageError(f"--min-valid {self.min_valid}: must lie in 0..1")
+        if self.workers < 1:
+            raise UsageError(f"--workers {self.workers}: must be at least 1")
+
+    def record(self) -> dict:
+        """The arguments that decide the output (workers do not)."""
+        return {
+            "zooms": sorted(set(self.zooms)),
+            "tile_size": self.tile_size,
+            "offsets": sorted(set(self.offsets)),
+            "format": self.fmt,
+            "min_valid": self.min_valid,
+        }
+
+
+@dataclass
+class TileSummary:
+    tiles_per_zoom: dict[int, int]
+    written: int
+    reused: int
+    skipped_empty: int
+    skipped_low_valid: int
+    seconds: float
+    up_to_date: bool = False
+
+    @property
+    def total(self) -> int:
+        return sum(self.tiles_per_zoom.values())
+
+
+def grid_for(mosaic: Mosaic, tile_size: int) -> TileGrid:
+    return TileGrid(mosaic.x0, mosaic.y0, mosaic.width_m, mosaic.height_m, tile_size)
+
+
+def _mosaic_record(mosaic: Mosaic) -> dict:
+    return {
+        "path": str(mosaic.path),
+        "width": mosaic.width,
+        "height": mosaic.height,
+        "bounds": list(mosaic.bounds),
+        "res": [mosaic.res_x, mosaic.res_y],
+    }
+
+
+def _prepare(dataset: Path, mosaic: Mosaic, options: TileOptions, overwrite: bool) -> bool:
+    """Check the dataset against these arguments; return True when it is already complete."""
+    manifest = read_manifest(dataset)
+    section = manifest.get("tiles")
+    wanted = {"mosaic": _mosaic_record(mosaic), "arguments": options.record(), "crs_wkt": mosaic.crs_wkt}
+    sat = dataset / SATELLITE_DIR
+    table = dataset / TILES_TABLE
+    existing = section is not None or table.exists() or (sat.is_dir() and any(sat.iterdir()))
+    if existing and not overwrite:
+        if section is None:
+            raise DatasetError(
+                f"{dataset}: has satellite tiles or tiles.parquet but no record of how they were made; "
+                "use --overwrite to rebuild, or another dataset directory"
+            )
+        same = all(section.get(k) == v for k, v in wanted.items())
+        if not same:
+            diff = [k for k, v in wanted["arguments"].items() if section.get("arguments", {}).get(k) != v]
+            what = ", ".join(diff) if diff else "the mosaic or CRS"
+            raise DatasetError(
+                f"{dataset}: was tiled with other arguments ({what} differ); "
+                "pass --overwrite to replace its tiles, or choose another dataset directory"
+            )
+        if section.get("status") == "complete" and table.exists():
+            return True
+    if overwrite and existing:
+        log.info(f"--overwrite: removing {sat} and {table}")
+        shutil.rmtree(sat, ignore_errors=True)
+        table.unlink(missing_ok=True)
+        if (dataset / "pairs.parquet").exists():
+            log.warning(f"{dataset}/pairs.parquet was built on the old tiles: rerun `gtauav pair`")
+    sat.mkdir(parents=True, exist_ok=True)
+    removed = remove_stale_temporaries(sat)
+    if removed:
+        log.info(f"removed {removed} partial tile file(s) left by an interrupted run")
+    update_section(dataset, "tiles", {**wanted, "status": "in-progress"}, crs_wkt=mosaic.crs_wkt)
+    return False
+
+
+def _encode(path: Path, rgb: np.ndarray, alpha: np.ndarray, options: TileOptions) -> None:
+    bgr = rgb[..., ::-1]
+    full = alpha is None or bool(alpha.min() >= 1.0 - 1e-6)
+    if options.fmt != "jpg" and not full:
+        a = np.clip(alpha * 255 + 0.5, 0, 255).astype(np.uint8)
+        img = np.dstack([bgr, a])
+    else:
+        img = np.ascontiguousarray(bgr)
+    if options.fmt == "png":
+        # zlib level 1 with the SUB filter: ~40% faster than OpenCV's adaptive
+        # filters at about the same size on aerial imagery (benchmarks/bench_tile.py)
+        params = [cv2.IMWRITE_PNG_COMPRESSION, options.png_compression, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+    elif options.fmt == "jpg":
+        params = [cv2.IMWRITE_JPEG_QUALITY, options.jpeg_quality]
+    else:
+        params = [cv2.IMWRITE_WEBP_QUALITY, 101]  # > 100: lossless
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), img, params):
+            raise DatasetError(f"{path}: OpenCV could not encode the tile")
+
+
+def build_pyramid(
+    mosaic: Mosaic,
+    dataset: Path,
+    options: TileOptions,
+    overwrite: bool = False,
+    command_args: dict | None = None,
+) -> TileSummary:
+    """Tile ``mosaic`` into ``dataset``; see the module doc for resume rules."""
+    options.validate()
+    dataset = Path(dataset)
+    dataset.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    grid = grid_for(mosaic, options.tile_size)
+    if _prepare(dataset, mosaic, options, overwrite):
+        section = read_manifest(dataset)["tiles"]
+        counts = {int(k): v for k, v in section.get("tiles_per_zoom", {}).items()}
+        return TileSummary(counts, 0, sum(counts.values()), 0, 0, time.perf_counter() - t_start, up_to_date=True)
+
+    ext = FORMATS[options.fmt]
+    sat = dataset / SATELLITE_DIR
+    existing = {p.name for p in sat.iterdir()}
+    rows: list[tuple] = []
+    counts = {z: 0 for z in sorted(set(options.zooms))}
+    written = reused = empty = low = 0
+    jobs = [(z, o) for z in sorted(set(options.zooms)) for o in sorted(set(options.offsets))]
+    total_tiles = sum(math.prod(grid.tile_counts(z, o)) for z, o in jobs)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_tiles, unit="tile", desc="tiling", disable=not progress_enabled(), leave=False)
+    pending = threading.BoundedSemaphore(8 * options.workers + 8)
+    errors: list[BaseException] = []
+
+    def done(fut):
+        pending.release()
+        if fut.exception() is not None:
+            errors.append(fut.exception())
+
+    def on_tile(zoom, offset, x, y, rgb, alpha):
+        nonlocal written, reused, empty, low
+        if errors:
+            raise errors[0]
+        bar.update(1)
+        frac = 1.0 if alpha is None else float(alpha.mean())
+        if frac <= 0.0:
+            empty += 1
+            return
+        if frac < options.min_valid:
+            low += 1
+            return
+        name = tile_name(zoom, offset, x, y, ext.lstrip("."))
+        rows.append((zoom, offset, x, y, f"{SATELLITE_DIR}/{name}", frac))
+        counts[zoom] += 1
+        if name in existing:
+            reused += 1
+            return
+        pending.acquire()
+        pool.submit(_encode, sat / name, rgb, alpha, options).add_done_callback(done)
+        written += 1
+
+    with ThreadPoolExecutor(max_workers=options.workers) as pool:
+        stream_levels(mosaic, grid, sorted(set(options.zooms)), sorted(set(options.offsets)), on_tile)
+    bar.close()
+    if errors:
+        raise errors[0]
+
+    if not rows:
+        raise DatasetError(
+            f"{mosaic.path}: no tile at zooms {options.zooms} has valid pixels"
+            + (f" above --min-valid {options.min_valid}" if options.min_valid > 0 else "")
+            + "; check the mosaic's alpha band or nodata value"
+        )
+    _write_tiles_table(dataset / TILES_TABLE, grid, rows, mosaic.crs_wkt)
+    seconds = time.perf_counter() - t_start
+    section = read_manifest(dataset)["tiles"]
+    section.update(
+        status="complete",
+        grid=grid.to_dict() | {"level0_extent": grid.extent, "gsd": {str(z): grid.gsd(z) for z in counts}},
+        tiles_per_zoom={str(z): c for z, c in counts.items()},
+        tile_count=len(rows),
+        command=command_args or {},
+    )
+    update_section(dataset, "tiles", section)
+    return TileSummary(counts, written, reused, empty, low, seconds)
+
+
+def _write_tiles_table(path: Path, grid: TileGrid, rows: list[tuple], crs_wkt: str | None) -> None:
+    zoom, offset, x, y, rel, frac = (np.array(c) for c in zip(*rows))
+    zoom = zoom.astype(np.int16)
+    offset = offset.astype(np.int16)
+    x = x.astype(np.int32)
+    y = y.astype(np.int32)
+    minx = np.empty(len(rows))
+    miny, maxx, maxy = np.empty_like(minx), np.empty_like(minx), np.empty_like(minx)
+    gsd = np.empty_like(minx)
+    for z in np.unique(zoom):
+        for o in np.unique(offset[zoom == z]):
+            sel = (zoom == z) & (offset == o)
+            b = grid.tile_bounds_array(int(z), int(o), x[sel], y[sel])
+            minx[sel], miny[sel], maxx[sel], maxy[sel] = b
+            gsd[sel] = grid.gsd(int(z))
+    tile_id = np.array([p.rsplit("/", 1)[-1].rsplit(".", 1)[0] for p in rel], dtype=object)
+    geometry = shapely.box(minx, miny, maxx, maxy)
+    write_table(
+        path,
+        {
+            "tile_id": tile_id.astype(str),
+            "zoom": zoom,
+            "offset": offset,
+            "x": x,
+            "y": y,
+            "path": rel.astype(str),
+            "minx": minx,
+            "miny": miny,
+            "maxx": maxx,
+            "maxy": maxy,
+            "center_x": (minx + maxx) / 2,
+            "center_y": (miny + maxy) / 2,
+            "gsd": gsd,
+            "valid_fraction": np.asarray(frac, dtype=np.float32),
+        },
+        geometry=geometry,
+        crs_wkt=crs_wkt,
+    )

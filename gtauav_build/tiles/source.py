@@ -1,0 +1,272 @@
+"""The satellite mosaic: a GeoTIFF or plain image read in windows with rasterio.
+
+Geographic CRSs (degrees) are refused: tiles are cut on a metric grid, and a
+silent reprojection would resample the imagery twice. The message names the
+UTM zone to warp to. Rotated or sheared geotransforms are refused likewise.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CRSError, InputError, UsageError
+
+# GDAL's block cache holds decoded strips shared by neighbouring windows; a
+# fixed size keeps peak memory bounded whatever the mosaic's size.
+GDAL_CACHE_MB = 192
+
+
+@dataclass
+class Mosaic:
+    """An open mosaic: pixel grid, georeferencing and windowed reads.
+
+    x0, y0: ground coordinates of the north-west corner of pixel (0, 0), metres.
+    res_x, res_y: pixel size east and south, metres (both > 0).
+    crs_wkt: the CRS as WKT, or None for a local metric frame (a game map).
+    """
+
+    path: Path
+    width: int
+    height: int
+    x0: float
+    y0: float
+    res_x: float
+    res_y: float
+    crs_wkt: str | None
+    color_bands: list[int]
+    alpha_band: int | None
+    nodata: float | None
+    use_dataset_mask: bool
+    _ds: object = field(default=None, repr=False)
+    _env: object = field(default=None, repr=False)
+
+    @property
+    def has_mask(self) -> bool:
+        return self.alpha_band is not None or self.nodata is not None or self.use_dataset_mask
+
+    @property
+    def width_m(self) -> float:
+        return self.width * self.res_x
+
+    @property
+    def height_m(self) -> float:
+        return self.height * self.res_y
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        return (self.x0, self.y0 - self.height_m, self.x0 + self.width_m, self.y0)
+
+    def read(self, row0: int, row1: int, col0: int, col1: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Pixels [row0, row1) x [col0, col1), zero-padded outside the mosaic.
+
+        Returns (rgb uint8 (h, w, 3), valid uint8 (h, w) with 1 = valid, or None
+        when every pixel of the window lies on the mosaic and the mosaic has no mask).
+        """
+        from rasterio.windows import Window
+
+        h, w = row1 - row0, col1 - col0
+        r0, r1 = max(row0, 0), min(row1, self.height)
+        c0, c1 = max(col0, 0), min(col1, self.width)
+        inside = row0 >= 0 and col0 >= 0 and row1 <= self.height and col1 <= self.width
+        rgb = np.zeros((h, w, 3), dtype=np.uint8)
+        valid = None if (inside and not self.has_mask) else np.zeros((h, w), dtype=np.uint8)
+        if r1 <= r0 or c1 <= c0:
+            return rgb, valid
+        win = Window(c0, r0, c1 - c0, r1 - r0)
+        try:
+            data = self._ds.read(self.color_bands, window=win)
+        except Exception as exc:
+            raise InputError(f"{self.path}: cannot read pixels {r0}:{r1}, {c0}:{c1} ({exc})") from exc
+        sub = np.moveaxis(data, 0, -1)
+        if sub.shape[-1] == 1:
+            sub = np.repeat(sub, 3, axis=-1)
+        rgb[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = sub
+        if valid is not None:
+            valid[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = self._valid(win, data)
+        return rgb, valid
+
+    def _valid(self, win, data: np.ndarray) -> np.ndarray:
+        if self.alpha_band is not None:
+            return (self._ds.read(self.alpha_band, window=win) > 0).astype(np.uint8)
+        if self.nodata is not None:
+            return (~np.all(data == self.nodata, axis=0)).astype(np.uint8)
+        if self.use_dataset_mask:
+            return (self._ds.read_masks(1, window=win) > 0).astype(np.uint8)
+        return np.ones(data.shape[1:], dtype=np.uint8)
+
+    def close(self) -> None:
+        if self._ds is not None:
+            self._ds.close()
+            self._ds = None
+        if self._env is not None:
+            self._env.__exit__(None, None, None)
+            self._env = None
+
+    def __enter__(self) -> "Mosaic":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _utm_hint(crs, bounds) -> str:
+    try:
+        from pyproj.aoi import AreaOfInterest
+        from pyproj.database import query_utm_crs_info
+
+        west, south, east, north = bounds
+        info = query_utm_crs_info(
+            datum_name="WGS 84", area_of_interest=AreaOfInterest(west, south, east, north)
+        )
+        if info:
+            return f"EPSG:{info[0].code}"
+    except Exception:
+        pass
+    return "a UTM zone (EPSG:326xx north, EPSG:327xx south)"
+
+
+def parse_crs(text: str | None) -> str | None:
+    """A user's CRS string (EPSG:32633, WKT, PROJ) as WKT, checked to be projected."""
+    if text is None:
+        return None
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError as PyprojCRSError
+
+    try:
+        crs = CRS.from_user_input(text)
+    except PyprojCRSError as exc:
+        raise UsageError(f"--crs {text!r} is not a CRS pyproj understands ({exc}); try EPSG:32633") from exc
+    if not crs.is_projected:
+        raise UsageError(f"--crs {text!r} is not a projected CRS in metres; use e.g. a UTM zone (EPSG:326xx)")
+    return crs.to_wkt()
+
+
+def open_mosaic(
+    path: Path,
+    bounds: tuple[float, float, float, float] | None = None,
+    crs: str | None = None,
+) -> Mosaic:
+    """Open a mosaic for windowed reading; refuse what cannot be tiled on a metric grid.
+
+    bounds (minx, miny, maxx, maxy) and crs georeference a plain image; for a
+    GeoTIFF they must agree with the file (bounds override with a warning).
+    """
+    import rasterio
+    from rasterio.enums import ColorInterp
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: mosaic not found")
+    env = rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB, GDAL_PAM_ENABLED="NO", GDAL_NUM_THREADS="ALL_CPUS")
+    env.__enter__()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            ds = rasterio.open(path)
+    except RasterioIOError as exc:
+        env.__exit__(None, None, None)
+        raise InputError(f"{path}: not a readable image or GeoTIFF ({exc})") from exc
+    try:
+        mosaic = _describe(ds, path, bounds, crs, ColorInterp)
+    except BaseException:
+        ds.close()
+        env.__exit__(None, None, None)
+        raise
+    mosaic._ds = ds
+    mosaic._env = env
+    return mosaic
+
+
+def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
+    if ds.dtypes[0] != "uint8":
+        raise InputError(
+            f"{path}: pixel type {ds.dtypes[0]} is not supported; convert to 8-bit first "
+            f"(gdal_translate -ot Byte -scale {path} out.tif)"
+        )
+    interp = list(ds.colorinterp)
+    alpha = [i + 1 for i, c in enumerate(interp) if c == ColorInterp.alpha]
+    others = [i + 1 for i, c in enumerate(interp) if c != ColorInterp.alpha]
+    if ds.count == 2 and not alpha:
+        alpha = [2]
+        others = [1]
+    if ds.count == 4 and not alpha:
+        alpha = [4]
+        others = [1, 2, 3]
+    color = others[:3] if len(others) >= 3 else others[:1]
+    if not color:
+        raise InputError(f"{path}: no colour band found (bands: {[c.name for c in interp]})")
+
+    user_crs = parse_crs(crs_text)
+    t = ds.transform
+    georeferenced = not t.is_identity or ds.crs is not None
+    if t.b != 0 or t.d != 0:
+        raise InputError(
+            f"{path}: the geotransform is rotated or sheared ({tuple(t)[:6]}); "
+            f"warp it north-up first (gdalwarp {path} northup.tif)"
+        )
+    if bounds is not None:
+        minx, miny, maxx, maxy = bounds
+        if not (maxx > minx and maxy > miny):
+            raise UsageError(f"--bounds {bounds}: need MINX < MAXX and MINY < MAXY")
+        if georeferenced and not t.is_identity:
+            from ..log import get_logger
+
+            get_logger("tile").warning(f"{path}: --bounds overrides the file's own georeferencing")
+        x0, y0 = minx, maxy
+        res_x, res_y = (maxx - minx) / ds.width, (maxy - miny) / ds.height
+    elif t.is_identity:
+        raise InputError(
+            f"{path}: has no georeferencing; give --bounds MINX MINY MAXX MAXY "
+            "(metres; add --crs EPSG:xxxx, or leave it out for a local frame)"
+        )
+    else:
+        if t.e >= 0:
+            raise InputError(f"{path}: the image is stored south-up (pixel height {t.e} >= 0); warp it north-up first")
+        x0, y0, res_x, res_y = t.c, t.f, t.a, -t.e
+
+    crs_wkt = None
+    if ds.crs is not None and bounds is None:
+        from pyproj import CRS
+
+        file_crs = CRS.from_wkt(ds.crs.to_wkt())
+        if file_crs.is_geographic:
+            hint = _utm_hint(file_crs, (x0, y0 - ds.height * res_y, x0 + ds.width * res_x, y0))
+            raise CRSError(
+                f"{path}: the CRS is geographic ({file_crs.name}, degrees); tiles need metres. "
+                f"Warp it first: gdalwarp -t_srs {hint} -r bilinear {path} projected.tif"
+            )
+        if user_crs is not None and not CRS.from_wkt(user_crs).equals(file_crs, ignore_axis_order=True):
+            raise CRSError(
+                f"{path}: its CRS ({file_crs.name}) does not match --crs ({CRS.from_wkt(user_crs).name}); "
+                "drop --crs or warp the file to that CRS"
+            )
+        crs_wkt = file_crs.to_wkt()
+    else:
+        crs_wkt = user_crs
+
+    nodata = ds.nodata if not alpha else None
+    mask_flags = ds.mask_flag_enums[0] if ds.count else []
+    from rasterio.enums import MaskFlags
+
+    per_dataset = MaskFlags.per_dataset in mask_flags and not alpha and nodata is None
+    return Mosaic(
+        path=path,
+        width=ds.width,
+        height=ds.height,
+        x0=float(x0),
+        y0=float(y0),
+        res_x=float(res_x),
+        res_y=float(res_y),
+        crs_wkt=crs_wkt,
+        color_bands=color,
+        alpha_band=alpha[0] if alpha else None,
+        nodata=nodata,
+        use_dataset_mask=per_dataset,
+    )
+
+
