@@ -143,6 +143,44 @@ def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Ite
         yield rgb, alpha
 
 
+def prefetch(iterator: Iterator, depth: int = 1) -> Iterator:
+    """Run ``iterator`` one step ahead in a thread (rasterio and numpy release the GIL)."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    sentinel = object()
+
+    def worker():
+        try:
+            for item in iterator:
+                if stop.is_set():
+                    return
+                q.put((True, item))
+            q.put((True, sentinel))
+        except BaseException as exc:  # handed to the consumer
+            q.put((False, exc))
+
+    thread = threading.Thread(target=worker, daemon=True)
+    thread.start()
+    try:
+        while True:
+            ok, item = q.get()
+            if not ok:
+                raise item
+            if item is sentinel:
+                return
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                thread.join(0.01)
+
+
 def stream_levels(
     mosaic: Mosaic,
     grid: TileGrid,
@@ -156,7 +194,7 @@ def stream_levels(
     for chain in plan_chains(grid, mosaic, zooms):
         buffers = [LevelBuffer(z, grid, offsets, sink if z in wanted else None) for z in chain]
         band_rows = max(grid.tile_size, 2 ** (len(chain) - 1))
-        for rgb, alpha in root_bands(mosaic, grid, chain[0], band_rows):
+        for rgb, alpha in prefetch(root_bands(mosaic, grid, chain[0], band_rows)):
             buffers[0].push(rgb, alpha)
             for buf in buffers[1:]:
                 rgb, alpha = halve(rgb, alpha)

@@ -201,7 +201,7 @@ def build_pyramid(
     from tqdm import tqdm
 
     bar = tqdm(total=total_tiles, unit="tile", desc="tiling", disable=not progress_enabled(), leave=False)
-    pending = threading.BoundedSemaphore(8 * options.workers + 8)
+    pending = threading.BoundedSemaphore(32 * options.workers)
     errors: list[BaseException] = []
 
     def done(fut):

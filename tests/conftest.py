@@ -1,0 +1,49 @@
+"""Shared fixtures: tiny seeded mosaics written in tmp_path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def write_geotiff(path: Path, rgb: np.ndarray, x0=1000.0, y0=5000.0, res=(1.0, 1.0), crs="EPSG:32633",
+                  nodata=None, alpha=None) -> Path:
+    import rasterio
+    from rasterio.transform import from_origin
+
+    h, w = rgb.shape[:2]
+    bands = [rgb[..., i] for i in range(3)]
+    if alpha is not None:
+        bands.append(alpha)
+    profile = dict(driver="GTiff", width=w, height=h, count=len(bands), dtype="uint8",
+                   transform=from_origin(x0, y0, res[0], res[1]))
+    if crs:
+        profile["crs"] = crs
+    if nodata is not None:
+        profile["nodata"] = nodata
+    if alpha is not None:
+        profile["photometric"] = "RGB"
+        profile["alpha"] = "YES"
+    with rasterio.open(path, "w", **profile) as dst:
+        for i, band in enumerate(bands, 1):
+            dst.write(band, i)
+    return path
+
+
+def smooth_rgb(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """Random but spatially varied content (so misplaced pixels show up)."""
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 256, size=(h, w, 3)).astype(np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    grad = np.stack([xx * 200.0 / w, yy * 200.0 / h, (xx + yy) * 100.0 / (w + h)], -1)
+    return np.clip(0.5 * base + grad * 0.5, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture
+def make_mosaic(tmp_path):
+    def make(h=512, w=512, seed=0, name="mosaic.tif", **kw):
+        return write_geotiff(tmp_path / name, smooth_rgb(h, w, seed), **kw)
+
+    return make
