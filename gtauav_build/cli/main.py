@@ -28,9 +28,10 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import demo, tile
+    from . import demo, pair, tile
 
     cli.add_command(tile.tile)
+    cli.add_command(pair.pair)
     cli.add_command(demo.demo)
 
 

@@ -1,0 +1,1 @@
+"""Geometry on the ground: CRS handling, the camera model, footprints."""

@@ -1,0 +1,62 @@
+"""Ground footprints: where the rays through the image corners meet z = 0."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import image_corners, pixel_rays, rotation
+
+# a ray that descends less steeply than this never meets the ground in practice
+MIN_DESCENT = 1e-9
+
+
+@dataclass
+class Footprints:
+    """Vectorised result for N poses.
+
+    corners: (N, 4, 2) ground points of the image corners TL, TR, BR, BL (metres);
+    ok: (N,) bool; reason: (N,) object, None where ok.
+    """
+
+    corners: np.ndarray
+    ok: np.ndarray
+    reason: np.ndarray
+
+    @property
+    def location(self) -> np.ndarray:
+        """Mean of the 4 corners (GTA-UAV's drone_loc_x_y), (N, 2)."""
+        return self.corners.mean(axis=1)
+
+
+def project_pixels(cam_xyz, rot, fx, fy, cx, cy, u, v):
+    """Ground points (N, K, 2) of pixels (N, K) and the ray descent (N, K) (< 0 means it falls)."""
+    rays = pixel_rays(u, v, fx[:, None], fy[:, None], cx[:, None], cy[:, None])  # (N, K, 3)
+    world = np.einsum("nij,nkj->nki", rot, rays)
+    dz = world[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -cam_xyz[:, None, 2] / dz
+    ground = cam_xyz[:, None, :2] + t[..., None] * world[..., :2]
+    return ground, dz
+
+
+def footprints(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height, max_range: float) -> Footprints:
+    """Footprints of N poses; a pose whose corner ray misses the ground or lands
+    farther than ``max_range`` metres (horizontally) from the camera is refused."""
+    x, y, alt = (np.asarray(a, np.float64) for a in (x, y, alt))
+    fx, fy, cx, cy = (np.asarray(a, np.float64) * np.ones_like(x) for a in (fx, fy, cx, cy))
+    rot = rotation(roll, pitch, yaw)
+    u, v = image_corners(width * np.ones_like(x), height * np.ones_like(x))
+    cam = np.stack([x, y, alt], -1)
+    ground, dz = project_pixels(cam, rot, fx, fy, cx, cy, u, v)
+    reason = np.full(len(x), None, dtype=object)
+    misses = ~(dz < -MIN_DESCENT).all(axis=1)
+    reason[misses] = "a corner ray points at or above the horizon (pitch too high for the field of view)"
+    dist = np.hypot(ground[..., 0] - x[:, None], ground[..., 1] - y[:, None])
+    far = ~misses & (dist.max(axis=1) > max_range)
+    for i in np.flatnonzero(far):
+        reason[i] = f"a corner lands {dist[i].max():.0f} m from the camera, beyond --max-range {max_range:g} m"
+    ok = ~(misses | far)
+    ground[~ok] = np.nan
+    return Footprints(ground, ok, reason)

@@ -1,0 +1,1 @@
+"""Pairing drone footprints with tiles: poses in, IoU, splits, tables out."""

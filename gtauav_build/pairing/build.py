@@ -1,0 +1,332 @@
+"""`gtauav pair`: poses -> footprints -> pairs -> split -> tables.
+
+Outputs (docs/formats.md): queries.parquet, pairs.parquet, rejects.parquet
+and the "pairing" section of dataset.json. The section is marked
+"in-progress" before the tables are replaced and "complete" after, so a
+reader can tell a finished set from an interrupted one; each table is itself
+written atomically.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+from ..errors import DatasetError, InputError, UsageError
+from ..geo.camera import intrinsics_from_fov
+from ..geo.crs import lonlat_to_dataset
+from ..geo.footprint import footprints
+from ..log import get_logger
+from ..tables.geoparquet import read_table, write_table
+from ..tables.manifest import read_manifest, update_section
+from ..tiles.grid import TileGrid
+from . import splits
+from .iou import polygon_area
+from .pairs import TileIndex, pair_footprints
+from .poses import CameraDefaults, Poses, load_poses
+
+log = get_logger("pair")
+
+QUERIES, PAIRS, REJECTS = "queries.parquet", "pairs.parquet", "rejects.parquet"
+
+
+@dataclass
+class PairOptions:
+    pos: float = 0.39
+    semi: float = 0.14
+    zooms: list[int] | None = None
+    split: str = "same-area"
+    test_fraction: float = 0.2
+    test_region: Path | None = None
+    seed: int = 0
+    max_range: float = 10000.0
+    strict: bool = False
+    camera: CameraDefaults = field(default_factory=CameraDefaults)
+
+    def validate(self) -> None:
+        if not 0.0 <= self.semi < self.pos <= 1.0:
+            raise UsageError(f"--semi {self.semi} and --pos {self.pos}: need 0 <= semi < pos <= 1")
+        if self.split not in ("same-area", "cross-area"):
+            raise UsageError(f"--split {self.split!r}: choose same-area or cross-area")
+        if self.test_region is not None and self.split != "cross-area":
+            raise UsageError("--test-region needs --split cross-area")
+        if self.max_range <= 0:
+            raise UsageError(f"--max-range {self.max_range}: must be positive (metres)")
+
+    def record(self, poses: Path) -> dict:
+        return {
+            "poses": str(poses),
+            "pos": self.pos,
+            "semi": self.semi,
+            "zooms": self.zooms,
+            "split": self.split,
+            "test_fraction": self.test_fraction if self.split == "same-area" else None,
+            "test_region": str(self.test_region) if self.test_region else None,
+            "seed": self.seed,
+            "max_range": self.max_range,
+            "camera_defaults": vars(self.camera),
+        }
+
+
+@dataclass
+class PairSummary:
+    queries_in: int
+    accepted: int
+    refused: Counter
+    pairs_by_label_zoom: Counter
+    without_positive: dict[str, int]
+    per_split: dict[str, int]
+    dropped_cross_boundary: int
+    seconds: float
+    stage_seconds: dict[str, float]
+
+    def lines(self) -> list[str]:
+        out = [f"{self.queries_in} poses in, {self.accepted} accepted, {sum(self.refused.values())} refused"]
+        for reason, n in self.refused.most_common():
+            out.append(f"  refused {n}: {reason}")
+        zooms = sorted({z for _, z in self.pairs_by_label_zoom})
+        for label in ("positive", "semipositive"):
+            per = ", ".join(f"z{z}: {self.pairs_by_label_zoom[(label, z)]}" for z in zooms)
+            total = sum(self.pairs_by_label_zoom[(label, z)] for z in zooms)
+            out.append(f"{label} pairs: {total} ({per})")
+        for split, n in self.per_split.items():
+            out.append(f"{split}: {n} queries, {self.without_positive.get(split, 0)} without any positive")
+        if self.dropped_cross_boundary:
+            out.append(f"cross-area: dropped {self.dropped_cross_boundary} train pairs with test-area tiles")
+        out.append(f"{self.seconds:.2f} s")
+        return out
+
+
+def load_tile_index(dataset: Path) -> tuple[TileIndex, dict, object]:
+    manifest = read_manifest(dataset, required=True)
+    section = manifest.get("tiles")
+    if not section or section.get("status") != "complete":
+        raise DatasetError(f"{dataset}: tiling is missing or unfinished; run `gtauav tile MOSAIC {dataset}` first")
+    table = read_table(
+        dataset / "tiles.parquet", ["tile_id", "zoom", "offset", "x", "y", "minx", "miny", "maxx", "maxy"], "tile index"
+    )
+    grid = TileGrid.from_dict(section["grid"])
+    cols = {c: table.column(c).to_numpy() for c in ("zoom", "offset", "x", "y", "minx", "miny", "maxx", "maxy")}
+    index = TileIndex(
+        grid,
+        cols["zoom"].astype(np.int64),
+        cols["offset"].astype(np.int64),
+        cols["x"].astype(np.int64),
+        cols["y"].astype(np.int64),
+        np.stack([cols[c] for c in ("minx", "miny", "maxx", "maxy")], -1),
+    )
+    return index, manifest, table
+
+
+def _positions(poses: Poses, crs_wkt: str | None, grid: TileGrid) -> None:
+    if poses.lat is not None:
+        ok = poses.ok
+        x, y = lonlat_to_dataset(np.where(ok, poses.lon, 0.0), np.where(ok, poses.lat, 0.0), crs_wkt, str(poses.source))
+        poses.x, poses.y = np.where(ok, x, np.nan), np.where(ok, y, np.nan)
+    minx, maxy = grid.origin_x, grid.origin_y
+    maxx, miny = minx + grid.width_m, maxy - grid.height_m
+    outside = ~((poses.x >= minx) & (poses.x <= maxx) & (poses.y >= miny) & (poses.y <= maxy))
+    poses.refuse(
+        outside,
+        lambda i: f"position ({poses.x[i]:.1f}, {poses.y[i]:.1f}) lies outside the mosaic "
+        f"[{minx:.1f}, {miny:.1f}, {maxx:.1f}, {maxy:.1f}]",
+    )
+
+
+def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite: bool = False) -> PairSummary:
+    options.validate()
+    dataset = Path(dataset)
+    t0 = time.perf_counter()
+    stages: dict[str, float] = {}
+
+    def stage(name, since):
+        stages[name] = time.perf_counter() - since
+        return time.perf_counter()
+
+    tiles, manifest, tile_table = load_tile_index(dataset)
+    crs_wkt = manifest["tiles"].get("crs_wkt")
+    record = options.record(poses_path)
+    old = manifest.get("pairing")
+    if old and not overwrite and old.get("arguments") != record:
+        raise DatasetError(
+            f"{dataset}: already paired with other arguments; pass --overwrite to replace "
+            f"{QUERIES}, {PAIRS} and {REJECTS}"
+        )
+    if options.zooms is not None:
+        have = sorted(set(tiles.zoom.tolist()))
+        missing = [z for z in options.zooms if z not in have]
+        if missing:
+            raise UsageError(f"--zooms {options.zooms}: level(s) {missing} were not tiled (tiled: {have})")
+    t = stage("load tiles", t0)
+
+    poses = load_poses(poses_path, options.camera)
+    _positions(poses, crs_wkt, tiles.grid)
+    t = stage("read poses", t)
+
+    fx, fy, cx, cy = poses.fx.copy(), poses.fy.copy(), poses.cx.copy(), poses.cy.copy()
+    from_fov = np.isnan(fx)
+    ffx, ffy, fcx, fcy = intrinsics_from_fov(poses.hfov, poses.vfov, poses.width, poses.height)
+    fx, fy, cx, cy = (np.where(from_fov, a, b) for a, b in ((ffx, fx), (ffy, fy), (fcx, cx), (fcy, cy)))
+    ok = poses.ok
+    safe = lambda a, fill: np.where(ok, a, fill)  # noqa: E731 (keep refused rows finite)
+    fp = footprints(
+        safe(poses.x, 0.0), safe(poses.y, 0.0), safe(poses.alt, 1.0), safe(poses.roll, 0.0),
+        safe(poses.pitch, -90.0), safe(poses.yaw, 0.0), safe(fx, 1.0), safe(fy, 1.0), safe(cx, 0.5), safe(cy, 0.5),
+        safe(poses.width, 1.0), safe(poses.height, 1.0), options.max_range,
+    )
+    poses.refuse(ok & ~fp.ok, lambda i: fp.reason[i])
+    t = stage("footprints", t)
+
+    keep = np.flatnonzero(poses.ok)
+    if options.strict and len(keep) < len(poses):
+        first = np.flatnonzero(~poses.ok)[:5]
+        detail = "; ".join(f"row {i + 1} ({poses.image[i] or '?'}): {poses.reason[i]}" for i in first)
+        raise InputError(f"{poses_path}: --strict and {len(poses) - len(keep)} row(s) refused: {detail}")
+    if not len(keep):
+        raise InputError(f"{poses_path}: every row was refused; first reason: {poses.reason[0]}")
+    corners = fp.corners[keep]
+    areas = np.abs(polygon_area(corners))
+    pairs = pair_footprints(corners, areas, tiles, options.semi, options.zooms)
+    t = stage("pairing", t)
+
+    location = corners.mean(axis=1)
+    if options.split == "same-area":
+        test = splits.same_area(len(keep), options.test_fraction, options.seed)
+        region_desc, region = None, None
+        dropped = 0
+    else:
+        if options.test_region is not None:
+            region = splits.read_test_region(options.test_region, crs_wkt)
+            region_desc = f"polygons from {options.test_region}"
+        else:
+            b = tiles.bounds
+            region, region_desc = splits.default_test_region((b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max()))
+        shapely.prepare(region)
+        test = splits.in_region(region, location)
+        tile_test = splits.in_region(region, tiles.centers)
+        leak = ~test[pairs.query] & tile_test[pairs.tile]
+        dropped = int(leak.sum())
+        pairs.query, pairs.tile, pairs.iou = pairs.query[~leak], pairs.tile[~leak], pairs.iou[~leak]
+    if not len(pairs.query):
+        raise DatasetError(
+            f"{dataset}: no footprint overlaps any tile with IoU > {options.semi}; check the poses' "
+            "positions, the camera, and --zooms (footprints far larger or smaller than every tile level never pair)"
+        )
+    t = stage("split", t)
+
+    update_section(dataset, "pairing", {"arguments": record, "status": "in-progress"})
+    summary = _write_outputs(dataset, poses, keep, fp, corners, areas, location, test, pairs, tiles, tile_table,
+                             options, crs_wkt)
+    section = {
+        "arguments": record,
+        "status": "complete",
+        "thresholds": {"positive": f"iou > {options.pos}", "semipositive": f"{options.semi} < iou <= {options.pos}"},
+        "split": {"kind": options.split, "test_region": region_desc,
+                  "test_region_wkt": None if region is None else region.wkt, "seed": options.seed},
+        "counts": summary,
+        "dropped_cross_boundary_pairs": dropped,
+    }
+    update_section(dataset, "pairing", section)
+    stage("write", t)
+
+    labels = np.where(pairs.iou > options.pos, "positive", "semipositive")
+    by = Counter(zip(labels.tolist(), tiles.zoom[pairs.tile].tolist()))
+    return PairSummary(
+        queries_in=len(poses),
+        accepted=len(keep),
+        refused=Counter(_reason_kind(r) for r in poses.reason[~poses.ok]),
+        pairs_by_label_zoom=by,
+        without_positive=summary["without_positive"],
+        per_split=summary["queries_per_split"],
+        dropped_cross_boundary=dropped,
+        seconds=time.perf_counter() - t0,
+        stage_seconds=stages,
+    )
+
+
+def _reason_kind(reason: str) -> str:
+    """Group reasons for the summary: drop the row-specific numbers."""
+    import re
+
+    return re.sub(r"-?\d+(\.\d+)?", "#", reason)
+
+
+def _write_outputs(dataset, poses, keep, fp, corners, areas, location, test, pairs, tiles, tile_table, options, crs_wkt):
+    n = len(keep)
+    query_id = np.array([Path(poses.image[i]).stem for i in keep], dtype=object)
+    split = np.where(test, "test", "train")
+    label = np.where(pairs.iou > options.pos, "positive", "semipositive")
+    n_pos = np.bincount(pairs.query[label == "positive"], minlength=n)
+    n_semi = np.bincount(pairs.query[label == "semipositive"], minlength=n)
+    poly = shapely.polygons(np.concatenate([corners, corners[:, :1]], axis=1))
+    cols = {
+        "query_id": query_id.astype(str),
+        "image": poses.image[keep].astype(str),
+        "row": (keep + 1).astype(np.int64),
+        "cam_x": poses.x[keep],
+        "cam_y": poses.y[keep],
+        "alt": poses.alt[keep],
+        "roll": poses.roll[keep],
+        "pitch": poses.pitch[keep],
+        "yaw": poses.yaw[keep],
+        "hfov": poses.hfov[keep],
+        "vfov": poses.vfov[keep],
+    }
+    fx, fy, cx, cy = intrinsics_from_fov(poses.hfov[keep], poses.vfov[keep], poses.width[keep], poses.height[keep])
+    given = ~np.isnan(poses.fx[keep])
+    cols.update(
+        fx=np.where(given, poses.fx[keep], fx), fy=np.where(given, poses.fy[keep], fy),
+        cx=np.where(given, poses.cx[keep], cx), cy=np.where(given, poses.cy[keep], cy),
+        width=poses.width[keep].astype(np.int32), height=poses.height[keep].astype(np.int32),
+        loc_x=location[:, 0], loc_y=location[:, 1], footprint_area=areas, split=split,
+        n_positive=n_pos.astype(np.int32), n_semipositive=n_semi.astype(np.int32),
+    )
+    if poses.lat is not None:
+        cols["lat"], cols["lon"] = poses.lat[keep], poses.lon[keep]
+    for k, name in enumerate(("tl", "tr", "br", "bl")):
+        cols[f"corner_{name}_x"] = corners[:, k, 0]
+        cols[f"corner_{name}_y"] = corners[:, k, 1]
+    write_table(dataset / QUERIES, cols, geometry=poly, geometry_column="footprint", crs_wkt=crs_wkt)
+
+    tile_ids = np.asarray(tile_table.column("tile_id").to_pylist(), dtype=object)
+    centers = tiles.centers[pairs.tile]
+    dist = np.hypot(location[pairs.query, 0] - centers[:, 0], location[pairs.query, 1] - centers[:, 1])
+    write_table(
+        dataset / PAIRS,
+        {
+            "query_id": query_id[pairs.query].astype(str),
+            "tile_id": tile_ids[pairs.tile].astype(str),
+            "zoom": tiles.zoom[pairs.tile].astype(np.int16),
+            "offset": tiles.offset[pairs.tile].astype(np.int16),
+            "iou": pairs.iou,
+            "label": label.astype(str),
+            "distance": dist,
+            "split": split[pairs.query].astype(str),
+        },
+    )
+    refused = np.flatnonzero(~poses.ok)
+    write_table(
+        dataset / REJECTS,
+        {
+            "row": (refused + 1).astype(np.int64),
+            "image": poses.image[refused].astype(str) if len(refused) else np.array([], dtype=str),
+            "reason": np.array([str(r) for r in poses.reason[refused]], dtype=str) if len(refused) else np.array([], dtype=str),
+            "source": np.full(len(refused), str(poses.source), dtype=object).astype(str) if len(refused) else np.array([], dtype=str),
+        },
+    )
+    has_pos = n_pos > 0
+    return {
+        "queries_in": len(poses),
+        "queries": n,
+        "refused": int(len(refused)),
+        "pairs": int(len(pairs.query)),
+        "positive_pairs": int((label == "positive").sum()),
+        "semipositive_pairs": int((label == "semipositive").sum()),
+        "queries_per_split": {s: int((split == s).sum()) for s in ("train", "test")},
+        "without_positive": {s: int(((split == s) & ~has_pos).sum()) for s in ("train", "test")},
+    }

@@ -1,0 +1,216 @@
+"""Reading and checking drone poses (CSV, Parquet or JSON Lines).
+
+Columns (docs/poses.md): image; x, y (dataset CRS) or lat, lon (WGS84); alt
+(height above ground, m); roll, pitch, yaw (degrees, docs/conventions.md);
+the camera as hfov, vfov or fx, fy, cx, cy, plus width, height. Camera columns
+may be absent when CLI defaults are given; a NaN cell takes the default too.
+
+A missing column is fatal (it concerns every row). A bad value refuses that
+row only, with a reason that names the row, the column and the value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from ..errors import InputError
+
+ANGLE_RANGES = {"roll": (-90.0, 90.0), "pitch": (-180.0, 90.0), "yaw": (-360.0, 360.0)}
+
+
+@dataclass
+class CameraDefaults:
+    hfov: float | None = None
+    vfov: float | None = None
+    width: int | None = None
+    height: int | None = None
+
+
+@dataclass
+class Poses:
+    """Per-row arrays of length N (all rows of the file, refused ones included)."""
+
+    source: Path
+    image: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    alt: np.ndarray
+    roll: np.ndarray
+    pitch: np.ndarray
+    yaw: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    cx: np.ndarray
+    cy: np.ndarray
+    hfov: np.ndarray
+    vfov: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    lat: np.ndarray | None
+    lon: np.ndarray | None
+    reason: np.ndarray  # None where the row is usable so far
+
+    def __len__(self) -> int:
+        return len(self.image)
+
+    def refuse(self, mask: np.ndarray, reason) -> None:
+        """Record a reason on rows not refused yet; ``reason`` is a string or a function of the row."""
+        for i in np.flatnonzero(mask & (self.reason == None)):  # noqa: E711 (object array)
+            self.reason[i] = reason(i) if callable(reason) else reason
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.reason == None  # noqa: E711
+
+
+def read_pose_table(path: Path) -> pa.Table:
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: poses file not found")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".csv":
+            from pyarrow import csv
+
+            return csv.read_csv(path)
+        if suffix in (".parquet", ".pq"):
+            import pyarrow.parquet as pq
+
+            return pq.read_table(path)
+        if suffix in (".jsonl", ".ndjson", ".json"):
+            from pyarrow import json as pajson
+
+            return pajson.read_json(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise InputError(f"{path}: cannot parse as {suffix.lstrip('.')} ({exc})") from exc
+    raise InputError(f"{path}: unknown poses format {suffix!r}; use .csv, .parquet or .jsonl")
+
+
+def _float_column(table: pa.Table, name: str, path: Path) -> np.ndarray:
+    col = table.column(name)
+    try:
+        return np.asarray(col.cast(pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        # report the first value that is not a number
+        for i, v in enumerate(col.to_pylist()):
+            try:
+                float(v) if v is not None else None
+            except (TypeError, ValueError):
+                raise InputError(f"{path}: row {i + 1}, column {name!r}: {v!r} is not a number") from None
+        raise
+
+
+def load_poses(path: Path, defaults: CameraDefaults | None = None) -> Poses:
+    """Read the file, check the columns, and return per-row arrays (rows not yet judged)."""
+    path = Path(path)
+    defaults = defaults or CameraDefaults()
+    table = read_pose_table(path)
+    names = set(table.column_names)
+    n = table.num_rows
+
+    def need(cols, hint=""):
+        missing = [c for c in cols if c not in names]
+        if missing:
+            raise InputError(
+                f"{path}: missing column(s) {', '.join(missing)}{hint}; the file has {', '.join(table.column_names)}"
+            )
+
+    need(["image", "alt", "roll", "pitch", "yaw"])
+    if {"x", "y"} <= names:
+        x, y = _float_column(table, "x", path), _float_column(table, "y", path)
+        lat = lon = None
+    elif {"lat", "lon"} <= names:
+        lat, lon = _float_column(table, "lat", path), _float_column(table, "lon", path)
+        x = y = None
+    else:
+        need(["x", "y"], " (or lat, lon)")
+
+    def camera(name, default):
+        values = _float_column(table, name, path) if name in names else np.full(n, np.nan)
+        if default is not None:
+            values = np.where(np.isnan(values), float(default), values)
+        return values
+
+    use_intrinsics = {"fx", "fy", "cx", "cy"} <= names
+    if use_intrinsics:
+        fx, fy, cx, cy = (camera(c, None) for c in ("fx", "fy", "cx", "cy"))
+        hfov = vfov = np.full(n, np.nan)
+    else:
+        for c, d in (("hfov", defaults.hfov), ("vfov", defaults.vfov)):
+            if c not in names and d is None:
+                raise InputError(
+                    f"{path}: missing column {c} (or fx, fy, cx, cy); add it or give --{c} for every row"
+                )
+        hfov, vfov = camera("hfov", defaults.hfov), camera("vfov", defaults.vfov)
+        fx = fy = cx = cy = np.full(n, np.nan)
+    for c, d in (("width", defaults.width), ("height", defaults.height)):
+        if c not in names and d is None:
+            raise InputError(f"{path}: missing column {c}; add it or give --{c} (image size in pixels)")
+    width, height = camera("width", defaults.width), camera("height", defaults.height)
+
+    images = np.asarray(["" if v is None else str(v) for v in table.column("image").to_pylist()], dtype=object)
+    poses = Poses(
+        source=path,
+        image=images,
+        x=x if x is not None else np.full(n, np.nan),
+        y=y if y is not None else np.full(n, np.nan),
+        alt=_float_column(table, "alt", path),
+        roll=_float_column(table, "roll", path),
+        pitch=_float_column(table, "pitch", path),
+        yaw=_float_column(table, "yaw", path),
+        fx=fx, fy=fy, cx=cx, cy=cy, hfov=hfov, vfov=vfov, width=width, height=height,
+        lat=lat, lon=lon,
+        reason=np.full(n, None, dtype=object),
+    )
+    check_rows(poses, use_intrinsics)
+    return poses
+
+
+def _fmt(v) -> str:
+    return "NaN" if isinstance(v, float) and np.isnan(v) else f"{v:g}"
+
+
+def check_rows(p: Poses, use_intrinsics: bool) -> None:
+    """Refuse rows with unusable values (position checks come later, in the dataset CRS)."""
+    p.refuse(p.image == "", "image name is empty")
+    first: dict[str, int] = {}
+    dup: dict[int, int] = {}
+    for i, name in enumerate(p.image):
+        stem = Path(name).stem  # the query id
+        if name and stem in first:
+            dup[i] = first[stem]
+        else:
+            first.setdefault(stem, i)
+    mask = np.zeros(len(p), bool)
+    mask[list(dup)] = True
+    p.refuse(mask, lambda i: f"duplicate image name {p.image[i]!r} (first at row {dup[i] + 1})")
+    pos = (p.lat, p.lon) if p.lat is not None else (p.x, p.y)
+    labels = ("lat", "lon") if p.lat is not None else ("x", "y")
+    for arr, label in zip(pos, labels):
+        p.refuse(~np.isfinite(arr), lambda i, a=arr, c=label: f"{c} is {_fmt(a[i])}")
+    if p.lat is not None:
+        p.refuse(np.abs(p.lat) > 90, lambda i: f"lat {p.lat[i]:g} is outside [-90, 90]")
+        p.refuse(np.abs(p.lon) > 180, lambda i: f"lon {p.lon[i]:g} is outside [-180, 180]")
+    p.refuse(~(p.alt > 0), lambda i: f"alt {_fmt(p.alt[i])} is not a positive height above ground (m)")
+    for name, (lo, hi) in ANGLE_RANGES.items():
+        arr = getattr(p, name)
+        p.refuse(~((arr >= lo) & (arr <= hi)), lambda i, a=arr, c=name, lo=lo, hi=hi: f"{c} {_fmt(a[i])} is outside [{lo:g}, {hi:g}] degrees")
+    if use_intrinsics:
+        for name in ("fx", "fy"):
+            arr = getattr(p, name)
+            p.refuse(~(arr > 0), lambda i, a=arr, c=name: f"{c} {_fmt(a[i])} is not a positive focal length (px)")
+        for name in ("cx", "cy"):
+            arr = getattr(p, name)
+            p.refuse(~np.isfinite(arr), lambda i, a=arr, c=name: f"{c} is {_fmt(a[i])}")
+    else:
+        for name in ("hfov", "vfov"):
+            arr = getattr(p, name)
+            p.refuse(~((arr > 0) & (arr < 180)), lambda i, a=arr, c=name: f"{c} {_fmt(a[i])} is outside (0, 180) degrees")
+    for name in ("width", "height"):
+        arr = getattr(p, name)
+        good = (arr >= 1) & (np.mod(arr, 1) == 0)
+        p.refuse(~good, lambda i, a=arr, c=name: f"{c} {_fmt(a[i])} is not a positive whole number of pixels")

@@ -1,0 +1,81 @@
+"""Train/test splits: same-area (seeded random) and cross-area (spatially disjoint).
+
+Cross-area: the test area is a polygon, by default the half of the tile
+coverage beyond the midline of its longer axis (east half when wider than
+tall, south half otherwise), or polygons from a GeoJSON file. A query belongs
+to the side of its location (mean of its footprint corners), a tile to the
+side of its centre. Train queries keep only pairs with train-side tiles, so no
+train pair references a tile centred in the test area; test queries keep all
+their pairs (the gallery is all tiles). A tile that straddles the line thus
+serves the side of its centre.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+from ..errors import InputError, UsageError
+
+
+def same_area(n: int, test_fraction: float, seed: int) -> np.ndarray:
+    """Boolean (n,) test mask with round(test_fraction * n) seeded random members."""
+    if not 0.0 < test_fraction < 1.0:
+        raise UsageError(f"--test-fraction {test_fraction}: must lie strictly between 0 and 1")
+    rng = np.random.default_rng(seed)
+    test = np.zeros(n, bool)
+    test[rng.permutation(n)[: int(round(test_fraction * n))]] = True
+    return test
+
+
+def default_test_region(coverage: tuple[float, float, float, float]):
+    minx, miny, maxx, maxy = coverage
+    if maxx - minx >= maxy - miny:
+        mid = (minx + maxx) / 2
+        return shapely.box(mid, miny, maxx, maxy), f"east half (x >= {mid:.2f})"
+    mid = (miny + maxy) / 2
+    return shapely.box(minx, miny, maxx, mid), f"south half (y < {mid:.2f})"
+
+
+def read_test_region(path: Path, crs_wkt: str | None):
+    """Polygons from GeoJSON. RFC 7946 coordinates are WGS84 lon/lat; a legacy
+    "crs" member names another CRS; a dataset without CRS takes them as its own frame."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: cannot read as GeoJSON ({exc})") from exc
+    feats = data.get("features", [data]) if isinstance(data, dict) else []
+    geoms = []
+    for i, f in enumerate(feats):
+        g = f.get("geometry", f) if isinstance(f, dict) else None
+        try:
+            geom = shapely.geometry.shape(g)
+        except Exception as exc:
+            raise InputError(f"{path}: feature {i}: not a GeoJSON geometry ({exc})") from exc
+        if geom.geom_type not in ("Polygon", "MultiPolygon"):
+            raise InputError(f"{path}: feature {i} is a {geom.geom_type}; the test region must be polygons")
+        geoms.append(geom)
+    if not geoms:
+        raise InputError(f"{path}: no polygon found")
+    region = shapely.union_all(geoms)
+    if crs_wkt:
+        from pyproj import CRS, Transformer
+        from shapely.ops import transform
+
+        named = data.get("crs", {}).get("properties", {}).get("name") if isinstance(data, dict) else None
+        src = CRS.from_user_input(named) if named else CRS.from_epsg(4326)
+        dst = CRS.from_wkt(crs_wkt)
+        if not src.equals(dst):
+            tr = Transformer.from_crs(src, dst, always_xy=True)
+            region = transform(tr.transform, region)
+    if region.is_empty or region.area <= 0:
+        raise InputError(f"{path}: the test region has no area")
+    return region
+
+
+def in_region(region, xy: np.ndarray) -> np.ndarray:
+    return shapely.contains_xy(region, xy[:, 0], xy[:, 1])

@@ -1,0 +1,80 @@
+"""Seeded drone poses whose footprints lie inside a mosaic (the paper's ranges by default)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geo.camera import intrinsics_from_fov
+from ..geo.footprint import footprints
+from ..errors import UsageError
+
+
+@dataclass
+class PoseRanges:
+    alt: tuple[float, float] = (80.0, 650.0)
+    pitch: tuple[float, float] = (-100.0, -80.0)
+    roll: tuple[float, float] = (-10.0, 10.0)
+    yaw: tuple[float, float] = (-180.0, 180.0)
+    hfov: float = 60.0
+    vfov: float = 46.8  # 4:3 image with hfov 60 (tan(vfov/2) = 0.75 tan(hfov/2))
+    width: int = 512
+    height: int = 384
+
+
+def sample_poses(
+    bounds: tuple[float, float, float, float], n: int, seed: int = 0, ranges: PoseRanges | None = None,
+    max_tries: int = 200,
+) -> dict[str, np.ndarray]:
+    """n poses uniformly over ``bounds`` (minx, miny, maxx, maxy) with the whole footprint inside."""
+    r = ranges or PoseRanges()
+    rng = np.random.default_rng(seed)
+    minx, miny, maxx, maxy = bounds
+    out: dict[str, list] = {k: [] for k in ("x", "y", "alt", "roll", "pitch", "yaw")}
+    have = 0
+    for _ in range(max_tries):
+        m = max(64, 2 * (n - have))
+        s = {
+            "x": rng.uniform(minx, maxx, m),
+            "y": rng.uniform(miny, maxy, m),
+            "alt": rng.uniform(*r.alt, m),
+            "roll": rng.uniform(*r.roll, m),
+            "pitch": rng.uniform(*r.pitch, m),
+            "yaw": rng.uniform(*r.yaw, m),
+        }
+        fx, fy, cx, cy = intrinsics_from_fov(r.hfov, r.vfov, r.width, r.height)
+        fp = footprints(s["x"], s["y"], s["alt"], s["roll"], s["pitch"], s["yaw"], fx, fy, cx, cy,
+                        r.width, r.height, max_range=1e7)
+        c = fp.corners
+        inside = fp.ok & (c[..., 0].min(1) >= minx) & (c[..., 0].max(1) <= maxx) & \
+            (c[..., 1].min(1) >= miny) & (c[..., 1].max(1) <= maxy)
+        for k in out:
+            out[k].append(s[k][inside])
+        have += int(inside.sum())
+        if have >= n:
+            break
+    if have < n:
+        raise UsageError(
+            f"could place only {have} of {n} poses with the footprint inside the mosaic; "
+            "lower the altitude range or use a larger mosaic"
+        )
+    res = {k: np.concatenate(v)[:n] for k, v in out.items()}
+    res["image"] = np.array([f"{i:06d}.png" for i in range(n)])
+    res["hfov"] = np.full(n, r.hfov)
+    res["vfov"] = np.full(n, r.vfov)
+    res["width"] = np.full(n, r.width, dtype=np.int64)
+    res["height"] = np.full(n, r.height, dtype=np.int64)
+    return res
+
+
+def write_poses_csv(path, poses: dict[str, np.ndarray]) -> None:
+    import pyarrow as pa
+    from pyarrow import csv
+
+    from ..tables.atomic import atomic_path
+
+    order = ["image", "x", "y", "alt", "roll", "pitch", "yaw", "hfov", "vfov", "width", "height"]
+    table = pa.table({k: poses[k] for k in order if k in poses})
+    with atomic_path(path) as tmp:
+        csv.write_csv(table, tmp)
