@@ -204,8 +204,9 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
             region = splits.read_test_region(options.test_region, crs_wkt)
             region_desc = f"polygons from {options.test_region}"
         else:
-            b = tiles.bounds
-            region, region_desc = splits.default_test_region((b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max()))
+            g = tiles.grid
+            mosaic = (g.origin_x, g.origin_y - g.height_m, g.origin_x + g.width_m, g.origin_y)
+            region, region_desc = splits.default_test_region(mosaic)
         shapely.prepare(region)
         test = splits.in_region(region, location)
         tile_test = splits.in_region(region, tiles.centers)

@@ -1,7 +1,7 @@
 """Train/test splits: same-area (seeded random) and cross-area (spatially disjoint).
 
-Cross-area: the test area is a polygon, by default the half of the tile
-coverage beyond the midline of its longer axis (east half when wider than
+Cross-area: the test area is a polygon, by default the half of the mosaic
+beyond the midline of its longer axis (east half when wider than
 tall, south half otherwise), or polygons from a GeoJSON file. A query belongs
 to the side of its location (mean of its footprint corners), a tile to the
 side of its centre. Train queries keep only pairs with train-side tiles, so no

@@ -1,0 +1,285 @@
+"""IoU and pairing against brute-force shapely references; poses, rejects, splits, tables."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import shapely
+from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gtauav_build.cli.main import cli
+from gtauav_build.geo.camera import intrinsics_from_fov
+from gtauav_build.geo.footprint import footprints
+from gtauav_build.pairing.iou import polygon_area, quad_box_intersection_area, quad_box_iou
+from gtauav_build.pairing.pairs import pair_footprints
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
+from gtauav_build.tiles.source import open_mosaic
+
+from .conftest import smooth_rgb, write_geotiff
+
+
+def random_footprints(n, seed, extent=1000.0, alt=(30, 300)):
+    rng = np.random.default_rng(seed)
+    fx, fy, cx, cy = intrinsics_from_fov(60.0, 46.8, 512, 384)
+    f = footprints(rng.uniform(0, extent, n), rng.uniform(0, extent, n), rng.uniform(*alt, n),
+                   rng.uniform(-10, 10, n), rng.uniform(-100, -80, n), rng.uniform(-180, 180, n),
+                   fx, fy, cx, cy, 512, 384, 1e6)
+    return f.corners
+
+
+def test_iou_matches_shapely_on_random_footprints():
+    quads = random_footprints(3000, seed=1)
+    rng = np.random.default_rng(2)
+    lo = rng.uniform(-100, 1000, (3000, 2))
+    side = rng.uniform(10, 400, (3000, 1))
+    boxes = np.concatenate([lo, lo + side], 1)
+    # make sure many pairs overlap: centre a third of the boxes on the footprints
+    c = quads[:1000].mean(1)
+    boxes[:1000] = np.concatenate([c - side[:1000] / 2, c + side[:1000] / 2], 1)
+    polys = shapely.polygons(np.concatenate([quads, quads[:, :1]], 1))
+    bx = shapely.box(*boxes.T)
+    inter = shapely.area(shapely.intersection(polys, bx))
+    ref = inter / (shapely.area(polys) + shapely.area(bx) - inter)
+    got = quad_box_iou(quads, np.abs(polygon_area(quads)), boxes)
+    assert (ref > 0).sum() > 1000
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+
+
+def test_intersection_hand_worked_cases():
+    square = np.array([[[0, 0], [2, 0], [2, 2], [0, 2]]], float)
+    assert quad_box_intersection_area(square, np.array([[1, 1, 3, 3.0]]))[0] == pytest.approx(1.0)
+    assert quad_box_intersection_area(square[:, ::-1], np.array([[1, 1, 3, 3.0]]))[0] == pytest.approx(1.0)  # clockwise
+    assert quad_box_intersection_area(square, np.array([[2, 0, 3, 2.0]]))[0] == 0.0  # touching edge
+    assert quad_box_intersection_area(square, np.array([[-1, -1, 3, 3.0]]))[0] == pytest.approx(4.0)  # contained
+    diamond = np.array([[[1, 0], [2, 1], [1, 2], [0, 1]]], float)  # area 2
+    assert quad_box_intersection_area(diamond, np.array([[0, 0, 2, 2.0]]))[0] == pytest.approx(2.0)
+    assert quad_box_intersection_area(diamond, np.array([[0, 0, 1, 1.0]]))[0] == pytest.approx(0.5)
+
+
+@settings(max_examples=200, deadline=None)
+@given(a=st.floats(1, 50), b=st.floats(1, 50), h=st.floats(1, 50), th=st.floats(0, 6.3),
+       cx=st.floats(-50, 50), cy=st.floats(-50, 50), x0=st.floats(-60, 60), y0=st.floats(-60, 60), s=st.floats(0.5, 120))
+def test_iou_property_against_shapely(a, b, h, th, cx, cy, x0, y0, s):
+    pts = np.array([[-a, -h], [a, -h], [b, h], [-b, h]])
+    r = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    quad = (pts @ r.T + [cx, cy])[None]
+    box = np.array([[x0, y0, x0 + s, y0 + s]])
+    ref = shapely.Polygon(quad[0]).intersection(shapely.box(*box[0])).area
+    assert quad_box_intersection_area(quad, box)[0] == pytest.approx(ref, rel=1e-9, abs=1e-9)
+
+
+@pytest.fixture
+def tiled(tmp_path):
+    src = write_geotiff(tmp_path / "m.tif", smooth_rgb(512, 512), x0=1000.0, y0=5000.0, res=(2.0, 2.0))
+    ds = tmp_path / "ds"
+    with open_mosaic(src) as m:
+        build_pyramid(m, ds, TileOptions(zooms=[1, 2, 3, 4], tile_size=64, offsets=[0, 32]))
+    return ds
+
+
+def brute_force_pairs(ds, corners, semi):
+    tiles = pq.read_table(ds / "tiles.parquet").to_pylist()
+    out = {}
+    for qi, c in enumerate(corners):
+        poly = shapely.Polygon(c)
+        for t in tiles:
+            box = shapely.box(t["minx"], t["miny"], t["maxx"], t["maxy"])
+            inter = poly.intersection(box).area
+            iou = inter / (poly.area + box.area - inter)
+            if iou > semi:
+                out[(qi, t["tile_id"])] = iou
+    return out
+
+
+def test_pairs_equal_brute_force_reference(tiled):
+    from gtauav_build.pairing.build import load_tile_index
+
+    index, _, table = load_tile_index(tiled)
+    rng = np.random.default_rng(7)
+    n = 120
+    fx, fy, cx, cy = intrinsics_from_fov(60.0, 46.8, 512, 384)
+    f = footprints(rng.uniform(900, 2100, n), rng.uniform(3900, 5100, n), rng.uniform(40, 500, n),
+                   rng.uniform(-10, 10, n), rng.uniform(-100, -80, n), rng.uniform(-180, 180, n),
+                   fx, fy, cx, cy, 512, 384, 1e6)
+    corners = f.corners
+    areas = np.abs(polygon_area(corners))
+    got = pair_footprints(corners, areas, index, 0.14)
+    ids = table.column("tile_id").to_pylist()
+    got_map = {(int(q), ids[t]): v for q, t, v in zip(got.query, got.tile, got.iou)}
+    ref = brute_force_pairs(tiled, corners, 0.14)
+    assert len(ref) > 100
+    assert set(got_map) == set(ref)
+    for k, v in ref.items():
+        assert got_map[k] == pytest.approx(v, abs=1e-9)
+
+
+def poses_file(tmp_path, rows, name="poses.csv"):
+    import pyarrow as pa
+    from pyarrow import csv
+
+    cols = {k: [r.get(k) for r in rows] for k in rows[0]}
+    path = tmp_path / name
+    csv.write_csv(pa.table(cols), path)
+    return path
+
+
+def good_row(i, **kw):
+    row = {"image": f"img{i:03d}.png", "x": 1400.0 + 20 * (i % 10), "y": 4500.0 + 20 * (i // 10), "alt": 150.0,
+           "roll": 0.0, "pitch": -90.0, "yaw": 10.0 * i, "hfov": 60.0, "vfov": 46.8, "width": 512, "height": 384}
+    row.update(kw)
+    return row
+
+
+def invoke(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+def test_bad_rows_are_refused_with_reasons(tiled, tmp_path):
+    rows = [good_row(i) for i in range(30)]
+    rows[1]["alt"] = float("nan")
+    rows[2]["alt"] = -5.0
+    rows[3]["pitch"] = 120.0
+    rows[4]["x"] = 99999.0
+    rows[5]["image"] = "img000.png"
+    rows[6]["pitch"] = -5.0  # the top edge looks above the horizon
+    rows[7]["roll"] = float("nan")
+    path = poses_file(tmp_path, rows)
+    r = invoke("-q", "pair", tiled, "--poses", path)
+    assert r.exit_code == 0, r.output
+    rej = {row["row"]: row for row in pq.read_table(tiled / "rejects.parquet").to_pylist()}
+    assert sorted(rej) == [2, 3, 4, 5, 6, 7, 8]
+    assert "alt NaN" in rej[2]["reason"]
+    assert "alt -5" in rej[3]["reason"]
+    assert "pitch 120 is outside" in rej[4]["reason"]
+    assert "outside the mosaic" in rej[5]["reason"]
+    assert "duplicate image name 'img000.png' (first at row 1)" in rej[6]["reason"]
+    assert "horizon" in rej[7]["reason"]
+    assert "roll NaN" in rej[8]["reason"]
+    q = pq.read_table(tiled / "queries.parquet")
+    assert q.num_rows == 23
+    assert set(q.column("row").to_pylist()).isdisjoint(rej)
+
+
+def test_strict_fails_and_writes_nothing(tiled, tmp_path):
+    rows = [good_row(i) for i in range(10)]
+    rows[3]["alt"] = float("nan")
+    r = invoke("-q", "pair", tiled, "--poses", poses_file(tmp_path, rows), "--strict")
+    assert r.exit_code == 1
+    assert "row 4" in r.output and "alt NaN" in r.output
+    assert not (tiled / "pairs.parquet").exists() and not (tiled / "queries.parquet").exists()
+
+
+@pytest.mark.parametrize("drop,needle", [("alt", "alt"), ("hfov", "--hfov"), ("x", "x, y"), ("width", "--width")])
+def test_missing_column_is_fatal_and_named(tiled, tmp_path, drop, needle):
+    rows = [{k: v for k, v in good_row(i).items() if k != drop and not (drop == "x" and k == "y")} for i in range(5)]
+    path = poses_file(tmp_path, rows)
+    r = invoke("-q", "pair", tiled, "--poses", path)
+    assert r.exit_code == 1
+    assert needle in r.output and str(path) in r.output
+    assert not (tiled / "pairs.parquet").exists()
+
+
+def test_cli_defaults_fill_the_camera(tiled, tmp_path):
+    rows = [{k: v for k, v in good_row(i).items() if k not in ("hfov", "vfov", "width", "height")} for i in range(10)]
+    path = poses_file(tmp_path, rows)
+    r = invoke("-q", "pair", tiled, "--poses", path, "--hfov", 60, "--vfov", 46.8, "--width", 512, "--height", 384)
+    assert r.exit_code == 0, r.output
+    q = pq.read_table(tiled / "queries.parquet").to_pylist()
+    assert q[0]["hfov"] == 60 and q[0]["width"] == 512
+    # nadir at 150 m: 2 * 150 * tan(30) by 2 * 150 * tan(23.4)
+    assert q[0]["footprint_area"] == pytest.approx(4 * 150**2 * np.tan(np.radians(30)) * np.tan(np.radians(23.4)))
+
+
+def test_no_pair_at_all_is_an_error(tiled, tmp_path):
+    rows = [good_row(i, alt=3000.0) for i in range(5)]  # footprints far larger than any tile
+    r = invoke("-q", "pair", tiled, "--poses", poses_file(tmp_path, rows))
+    assert r.exit_code == 1 and "no footprint overlaps" in r.output
+
+
+def sampled(tiled, tmp_path, n=300, seed=0):
+    man = json.loads((tiled / "dataset.json").read_text())
+    p = sample_poses(man["tiles"]["mosaic"]["bounds"], n, seed=seed, ranges=PoseRanges(alt=(60, 300)))
+    path = tmp_path / f"poses{seed}.csv"
+    write_poses_csv(path, p)
+    return path
+
+
+def test_labels_thresholds_and_distance(tiled, tmp_path):
+    assert invoke("-q", "pair", tiled, "--poses", sampled(tiled, tmp_path)).exit_code == 0
+    pairs = pq.read_table(tiled / "pairs.parquet").to_pylist()
+    q = {r["query_id"]: r for r in pq.read_table(tiled / "queries.parquet").to_pylist()}
+    t = {r["tile_id"]: r for r in pq.read_table(tiled / "tiles.parquet").to_pylist()}
+    assert {p["label"] for p in pairs} == {"positive", "semipositive"}
+    for p in pairs:
+        assert p["iou"] > 0.14
+        assert (p["label"] == "positive") == (p["iou"] > 0.39)
+        qq, tt = q[p["query_id"]], t[p["tile_id"]]
+        assert p["distance"] == pytest.approx(np.hypot(qq["loc_x"] - tt["center_x"], qq["loc_y"] - tt["center_y"]))
+        assert p["zoom"] == tt["zoom"]
+    # the location is the mean of the four projected corners
+    r = next(iter(q.values()))
+    xs = [r[f"corner_{c}_x"] for c in ("tl", "tr", "br", "bl")]
+    assert r["loc_x"] == pytest.approx(sum(xs) / 4)
+    meta = json.loads(pq.read_schema(tiled / "queries.parquet").metadata[b"geo"])
+    assert meta["primary_column"] == "footprint"
+
+
+def test_same_area_split_is_seeded(tiled, tmp_path):
+    poses = sampled(tiled, tmp_path)
+    assert invoke("-q", "pair", tiled, "--poses", poses, "--seed", 3).exit_code == 0
+    a = pq.read_table(tiled / "queries.parquet")
+    pairs_a = pq.read_table(tiled / "pairs.parquet")
+    split = a.column("split").to_pylist()
+    assert split.count("test") == round(0.2 * len(split))
+    assert invoke("-q", "pair", tiled, "--poses", poses, "--seed", 3).exit_code == 0
+    assert pq.read_table(tiled / "queries.parquet").equals(a)
+    assert pq.read_table(tiled / "pairs.parquet").equals(pairs_a)
+    r = invoke("-q", "pair", tiled, "--poses", poses, "--seed", 4)
+    assert r.exit_code == 1 and "--overwrite" in r.output
+    assert invoke("-q", "pair", tiled, "--poses", poses, "--seed", 4, "--overwrite").exit_code == 0
+    assert pq.read_table(tiled / "queries.parquet").column("split").to_pylist() != split
+
+
+def test_cross_area_split_never_leaks_test_tiles_into_train(tiled, tmp_path):
+    assert invoke("-q", "pair", tiled, "--poses", sampled(tiled, tmp_path), "--split", "cross-area").exit_code == 0
+    q = {r["query_id"]: r for r in pq.read_table(tiled / "queries.parquet").to_pylist()}
+    t = {r["tile_id"]: r for r in pq.read_table(tiled / "tiles.parquet").to_pylist()}
+    mid = 1000.0 + 1024.0 / 2  # the mosaic is square: the east half is the test area
+    for r in q.values():
+        assert (r["split"] == "test") == (r["loc_x"] > mid)
+    train_pairs = [p for p in pq.read_table(tiled / "pairs.parquet").to_pylist() if q[p["query_id"]]["split"] == "train"]
+    assert train_pairs and all(t[p["tile_id"]]["center_x"] <= mid for p in train_pairs)
+    man = json.loads((tiled / "dataset.json").read_text())
+    assert man["pairing"]["dropped_cross_boundary_pairs"] > 0
+
+
+def test_cross_area_with_geojson_region(tiled, tmp_path):
+    region = {"type": "FeatureCollection",
+              "crs": {"type": "name", "properties": {"name": "EPSG:32633"}},
+              "features": [{"type": "Feature", "properties": {},
+                            "geometry": {"type": "Polygon", "coordinates": [[[1000, 4000], [1500, 4000], [1500, 4500], [1000, 4500], [1000, 4000]]]}}]}
+    path = tmp_path / "test.geojson"
+    path.write_text(json.dumps(region))
+    r = invoke("-q", "pair", tiled, "--poses", sampled(tiled, tmp_path), "--split", "cross-area", "--test-region", path)
+    assert r.exit_code == 0, r.output
+    for row in pq.read_table(tiled / "queries.parquet").to_pylist():
+        inside = 1000 < row["loc_x"] < 1500 and 4000 < row["loc_y"] < 4500
+        assert (row["split"] == "test") == inside
+
+
+def test_lat_lon_positions_are_projected(tiled, tmp_path):
+    from pyproj import Transformer
+
+    tr = Transformer.from_crs("EPSG:32633", "EPSG:4326", always_xy=True)
+    rows = []
+    for i in range(10):
+        r = good_row(i)
+        lon, lat = tr.transform(r.pop("x"), r.pop("y"))
+        rows.append({**r, "lat": lat, "lon": lon})
+    assert invoke("-q", "pair", tiled, "--poses", poses_file(tmp_path, rows)).exit_code == 0
+    q = pq.read_table(tiled / "queries.parquet").to_pylist()
+    assert q[0]["cam_x"] == pytest.approx(1400.0, abs=1e-6) and q[0]["cam_y"] == pytest.approx(4500.0, abs=1e-6)
