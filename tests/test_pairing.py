@@ -283,3 +283,28 @@ def test_lat_lon_positions_are_projected(tiled, tmp_path):
     assert invoke("-q", "pair", tiled, "--poses", poses_file(tmp_path, rows)).exit_code == 0
     q = pq.read_table(tiled / "queries.parquet").to_pylist()
     assert q[0]["cam_x"] == pytest.approx(1400.0, abs=1e-6) and q[0]["cam_y"] == pytest.approx(4500.0, abs=1e-6)
+
+
+def test_export_game4loc_entries(tiled, tmp_path):
+    assert invoke("-q", "pair", tiled, "--poses", sampled(tiled, tmp_path), "--split", "cross-area").exit_code == 0
+    r = invoke("-q", "export", "game4loc", tiled)
+    assert r.exit_code == 0, r.output
+    train = json.loads((tiled / "cross-area-drone2sate-train.json").read_text())
+    test = json.loads((tiled / "cross-area-drone2sate-test.json").read_text())
+    q = {r["image"]: r for r in pq.read_table(tiled / "queries.parquet").to_pylist()}
+    pairs = pq.read_table(tiled / "pairs.parquet").to_pylist()
+    with_pairs = {p["query_id"] for p in pairs}
+    assert len(train) + len(test) == len(with_pairs)
+    e = train[0]
+    row = q[e["drone_img_name"]]
+    # GTA-UAV map convention: metres east of the west edge, south of the north edge (mosaic NW = 1000, 5000)
+    assert e["drone_loc_x_y"] == pytest.approx([row["loc_x"] - 1000.0, 5000.0 - row["loc_y"]])
+    mine = sorted((p for p in pairs if p["query_id"] == row["query_id"]), key=lambda p: -p["iou"])
+    assert e["pair_pos_semipos_sate_img_list"] == [p["tile_id"] + ".png" for p in mine]
+    assert e["pair_pos_semipos_sate_weight_list"] == pytest.approx([p["iou"] for p in mine])
+    assert e["pair_pos_sate_img_list"] == [p["tile_id"] + ".png" for p in mine if p["iou"] > 0.39]
+    z, o, x, y = (int(v) for v in e["pair_pos_semipos_sate_img_list"][0][:-4].split("_"))
+    gsd = 1024.0 / (64 * 2**z)
+    assert e["pair_pos_semipos_sate_loc_x_y_list"][0] == pytest.approx([((x + 0.5) * 64 + o) * gsd, ((y + 0.5) * 64 + o) * gsd])
+    assert e["drone_metadata"]["height"] == pytest.approx(row["alt"])
+    assert invoke("-q", "export", "game4loc", tiled).exit_code == 1  # exists: needs --overwrite

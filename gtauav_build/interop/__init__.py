@@ -1,0 +1,1 @@
+"""Interoperability with other datasets' formats (GTA-UAV / Game4Loc, ...)."""

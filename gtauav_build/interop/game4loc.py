@@ -1,0 +1,99 @@
+"""Export a dataset as the official GTA-UAV / Game4Loc meta files.
+
+Files: ``{same|cross}-area-drone2sate-{train|test}.json`` (the prefix from the
+dataset's split kind), each a JSON list with one entry per query that has at
+least one pair, as in the GTA-UAV README:
+
+    drone_img_dir, drone_img_name, drone_loc_x_y, sate_img_dir,
+    pair_pos_sate_img_list / _weight_list / _loc_x_y_list         (IoU > pos)
+    pair_pos_semipos_sate_img_list / _weight_list / _loc_x_y_list (IoU > semi, positives included)
+    drone_metadata: height, drone_roll/pitch/yaw, cam_roll/pitch/yaw
+
+Locations follow GTA-UAV's map convention: x metres east of the mosaic's west
+edge, y metres *south* of its north edge (image row direction). Our angles are
+the camera's, in docs/conventions.md; they fill both the drone_* and cam_*
+fields (GTA-UAV's own cam_* angles use the game's axes and differ).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatasetError
+from ..tables.atomic import write_text_atomic
+from ..tables.geoparquet import read_table
+from ..tables.manifest import read_manifest
+
+
+def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = False) -> list[Path]:
+    dataset = Path(dataset)
+    out = Path(out) if out else dataset
+    manifest = read_manifest(dataset, required=True)
+    pairing = manifest.get("pairing")
+    if not pairing or pairing.get("status") != "complete":
+        raise DatasetError(f"{dataset}: not paired yet; run `gtauav pair {dataset} --poses FILE` first")
+    kind = pairing["split"]["kind"]
+    grid = manifest["tiles"]["grid"]
+    x0, y0 = grid["origin_x"], grid["origin_y"]
+    queries = read_table(dataset / "queries.parquet", ["query_id", "image", "loc_x", "loc_y", "alt", "split"]).to_pylist()
+    pairs = read_table(dataset / "pairs.parquet", ["query_id", "tile_id", "iou", "label"]).to_pylist()
+    tiles = read_table(dataset / "tiles.parquet", ["tile_id", "path", "zoom", "offset", "x", "y", "gsd"]).to_pylist()
+    size = grid["tile_size"]
+    tile_by_id = {t["tile_id"]: t for t in tiles}
+    by_query: dict[str, list] = {}
+    for p in pairs:
+        by_query.setdefault(p["query_id"], []).append(p)
+
+    def loc(x, y):
+        return [float(x - x0), float(y0 - y)]
+
+    files = {s: out / f"{kind}-drone2sate-{s}.json" for s in ("train", "test")}
+    existing = [str(p) for p in files.values() if p.exists()]
+    if existing and not overwrite:
+        raise DatasetError(f"{existing[0]} exists; pass --overwrite to replace it")
+    entries: dict[str, list] = {"train": [], "test": []}
+    for q in queries:
+        ps = by_query.get(q["query_id"])
+        if not ps:
+            continue
+        pos = [p for p in ps if p["label"] == "positive"]
+
+        def names(lst):
+            return [Path(tile_by_id[p["tile_id"]]["path"]).name for p in lst]
+
+        def locs(lst):
+            # from the grid indices, exactly as GTA-UAV: tile_px * (x + 1/2 + offset/T) * gsd0
+            out = []
+            for p in lst:
+                t = tile_by_id[p["tile_id"]]
+                out.append([((t["x"] + 0.5) * size + t["offset"]) * t["gsd"], ((t["y"] + 0.5) * size + t["offset"]) * t["gsd"]])
+            return out
+
+        entries[q["split"]].append({
+            "drone_img_dir": "drone/images",
+            "drone_img_name": q["image"],
+            "drone_loc_x_y": loc(q["loc_x"], q["loc_y"]),
+            "sate_img_dir": "satellite",
+            "pair_pos_sate_img_list": names(pos),
+            "pair_pos_sate_weight_list": [float(p["iou"]) for p in pos],
+            "pair_pos_sate_loc_x_y_list": locs(pos),
+            "pair_pos_semipos_sate_img_list": names(ps),
+            "pair_pos_semipos_sate_weight_list": [float(p["iou"]) for p in ps],
+            "pair_pos_semipos_sate_loc_x_y_list": locs(ps),
+            "drone_metadata": {
+                "height": float(q["alt"]),
+                "drone_roll": float(q.get("roll", np.nan)),
+                "drone_pitch": float(q.get("pitch", np.nan)),
+                "drone_yaw": float(q.get("yaw", np.nan)),
+                "cam_roll": float(q.get("roll", np.nan)),
+                "cam_pitch": float(q.get("pitch", np.nan)),
+                "cam_yaw": float(q.get("yaw", np.nan)),
+            },
+        })
+    out.mkdir(parents=True, exist_ok=True)
+    for split, path in files.items():
+        write_text_atomic(path, json.dumps(entries[split], indent=1) + "\n")
+    return list(files.values())
