@@ -17,7 +17,7 @@ from ..errors import CRSError, InputError, UsageError
 
 # GDAL's block cache holds decoded strips shared by neighbouring windows; a
 # fixed size keeps peak memory bounded whatever the mosaic's size.
-GDAL_CACHE_MB = 192
+GDAL_CACHE_MB = 64
 
 
 @dataclass

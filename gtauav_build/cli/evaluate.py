@@ -1,0 +1,52 @@
+"""`gtauav eval`: score a model or precomputed embeddings on a dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .options import handle_errors, overwrite_option, zooms_callback
+
+EXAMPLES = """\b
+Examples:
+  gtauav eval DATASET --checkpoint RUN/best.pt --out report/
+  gtauav eval DATASET --embeddings emb/ --out report/ --positives positive+semipositive
+  gtauav eval DATASET --checkpoint RUN/best.pt --out r/ --gallery test-area --gallery-zooms 5-7
+"""
+
+
+@click.command("eval", epilog=EXAMPLES)
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--checkpoint", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="A checkpoint written by `gtauav train` (carries its model config).")
+@click.option("--embeddings", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
+              help="Folder with queries/gallery embeddings (.parquet with id + embedding, or .npy in table order).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
+@click.option("--split", default="test", show_default=True, help="Queries of this split are scored.")
+@click.option("--positives", type=click.Choice(["positive", "positive+semipositive"]), default="positive",
+              show_default=True, help="Which pairs count as correct retrievals.")
+@click.option("--gallery", type=click.Choice(["all", "test-area"]), default="all", show_default=True)
+@click.option("--gallery-zooms", callback=zooms_callback, default=None, help="Only tiles of these levels.")
+@click.option("--query-location", type=click.Choice(["footprint", "camera"]), default="footprint", show_default=True,
+              help="Measure distances from the footprint centre (GTA-UAV) or the point under the camera.")
+@click.option("--sdm-scale", type=float, default=0.001, show_default=True, help="s in exp(-s d), per metre.")
+@click.option("--batch-size", type=int, default=64, show_default=True, help="Images per batch when embedding.")
+@click.option("--device", default=None, help="torch device (default: cuda when available, else cpu).")
+@overwrite_option
+@handle_errors
+def evaluate(dataset, checkpoint, embeddings, out, split, positives, gallery, gallery_zooms, query_location,
+             sdm_scale, batch_size, device, overwrite):
+    """Recall@K, AP, SDM@K, Dis@K and metre-level accuracy of retrieval on DATASET."""
+    from ..evaluate.run import EvalOptions, evaluate as run
+    from ..log import get_logger
+
+    opts = EvalOptions(split=split, positives=positives, gallery=gallery, gallery_zooms=gallery_zooms,
+                       query_location=query_location, sdm_scale=sdm_scale, batch_size=batch_size, device=device)
+    result = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, overwrite=overwrite)
+    m = result["metrics"]
+    get_logger("eval").info(
+        f"{m['queries']} queries, {m['gallery']} tiles: R@1 {100 * m['recall@1']:.2f}%  R@5 {100 * m['recall@5']:.2f}%  "
+        f"AP {100 * m['ap']:.2f}%  SDM@3 {100 * m['sdm@3']:.2f}%  Dis@1 {m['dis@1']:.1f} m"
+    )
+    click.echo(str(Path(out) / "report.md"))

@@ -1,0 +1,1 @@
+"""Evaluation: retrieval and metre-level localization metrics, reports and plots."""

@@ -1,0 +1,159 @@
+"""report.md and plots for `gtauav eval`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..tables.atomic import atomic_path, write_text_atomic
+
+HEADLINE = ["recall@1", "recall@5", "recall@10", "recall@1%", "ap", "sdm@1", "sdm@3", "sdm@5", "dis@1", "dis@3", "dis@5"]
+
+
+def fmt(key: str, v) -> str:
+    if v is None:
+        return "-"
+    if key.startswith("dis@"):
+        return f"{v:.1f} m"
+    if key in ("queries", "gallery", "zoom"):
+        return str(v)
+    return f"{100 * v:.2f}%"
+
+
+def _table(rows: list[dict], first: str, keys: list[str]) -> str:
+    head = f"| {first} | queries | " + " | ".join(keys) + " |"
+    sep = "|" + "---|" * (len(keys) + 2)
+    lines = [head, sep]
+    for r in rows:
+        label = r["label"]
+        lines.append(f"| {label} | {r.get('queries', 0)} | " + " | ".join(fmt(k, r.get(k)) for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def _save(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def write_report(out: Path, result: dict, es, per, opts) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plots = out / "plots"
+    plots.mkdir(parents=True, exist_ok=True)
+    m = result["metrics"]
+
+    # accuracy vs distance
+    fig, ax = plt.subplots(figsize=(6, 4))
+    c = result["accuracy_curve"]
+    ax.plot(c["metres"], np.array(c["accuracy"]) * 100)
+    ax.set_xlabel("distance of the top-1 tile centre (m)")
+    ax.set_ylabel("queries within distance (%)")
+    ax.set_title("metre-level accuracy")
+    ax.grid(alpha=0.3)
+    _save(fig, plots / "accuracy_vs_distance.png")
+
+    # metrics by altitude
+    bands = result["by_altitude"]
+    if bands:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        labels = [f"{int(b['altitude_m'][0])}-{int(b['altitude_m'][1])}" for b in bands]
+        x = np.arange(len(bands))
+        for i, key in enumerate(["recall@1", "recall@5", "ap"]):
+            ax.bar(x + (i - 1) * 0.27, [100 * b.get(key, 0) for b in bands], 0.27, label=key)
+        ax.set_xticks(x, labels)
+        ax.set_xlabel("altitude band (m)")
+        ax.set_ylabel("%")
+        ax.legend()
+        ax.set_title("retrieval by altitude")
+        _save(fig, plots / "by_altitude.png")
+
+    example_note = _examples(plots / "examples.png", es, per, opts.examples)
+
+    rows = [{"label": "all", **m}]
+    alt_rows = [{"label": f"{int(b['altitude_m'][0])}-{int(b['altitude_m'][1])} m", **b} for b in bands]
+    zoom_rows = [{"label": f"z{z['zoom']}", **z} for z in result["by_top1_zoom"]]
+    s = result["settings"]
+    acc_keys = [k for k in m if k.startswith("accuracy@")]
+    text = f"""# Evaluation report
+
+- dataset: `{result['dataset']}` (manifest sha1 {result['dataset_manifest_sha1'][:12]})
+- model: {', '.join(f'{k} `{v}`' for k, v in result['model'].items() if not isinstance(v, dict))}
+- split `{s['split']}`, positives `{s['positives']}`, gallery `{s['gallery']}`{'' if s['gallery_zooms'] is None else f" zooms {s['gallery_zooms']}"},
+  distances from the query's {s['query_location']} location; SDM scale {s['sdm_scale_per_m']} per m;
+  Recall@1% uses K = {s['recall@1%_k']}; ties ranked pessimistically.
+- {m['queries']} queries against {m['gallery']} tiles; left out: {', '.join(f'{v} ({k})' for k, v in result['queries_left_out'].items())}
+
+## Headline
+
+{_table(rows, 'set', HEADLINE)}
+
+## Metre-level accuracy (top-1 tile centre within d)
+
+| {' | '.join(k.split('@')[1] for k in acc_keys)} |
+|{'---|' * len(acc_keys)}
+| {' | '.join(fmt(k, m[k]) for k in acc_keys)} |
+
+![accuracy](plots/accuracy_vs_distance.png)
+
+## By altitude
+
+{_table(alt_rows, 'altitude', ['recall@1', 'recall@5', 'ap', 'sdm@3', 'dis@1'])}
+
+![by altitude](plots/by_altitude.png)
+
+## By zoom level of the top-1 tile
+
+{_table(zoom_rows, 'top-1 zoom', ['recall@1', 'recall@5', 'ap', 'sdm@3', 'dis@1'])}
+
+## Examples
+
+{example_note}
+
+Definitions: docs/metrics.md. All numbers: metrics.json; per query: per_query.parquet.
+"""
+    write_text_atomic(out / "report.md", text)
+
+
+def _examples(path: Path, es, per, n: int) -> str:
+    """A few queries with their top-5 tiles, framed green (positive) or red."""
+    import cv2
+    import matplotlib.pyplot as plt
+
+    root = Path(es.dataset)
+    images = root / "drone" / "images"
+    if n <= 0 or not len(es.query_ids):
+        return "No examples requested."
+    rng = np.random.default_rng(0)
+    pick = np.sort(rng.choice(len(es.query_ids), size=min(n, len(es.query_ids)), replace=False))
+    have = [i for i in pick if (images / es.query_images[i]).exists()]
+    if not have:
+        return f"No example figure: drone images are not in {images} (scored from embeddings)."
+    k = min(5, per.top.shape[1])
+    fig, axes = plt.subplots(len(have), k + 1, figsize=(2.2 * (k + 1), 2.2 * len(have)), squeeze=False)
+    for r, i in enumerate(have):
+        img = cv2.imread(str(images / es.query_images[i]))
+        axes[r, 0].imshow(img[..., ::-1] if img is not None else np.zeros((8, 8, 3)))
+        axes[r, 0].set_title(f"{es.query_ids[i]}\n{es.query_alt[i]:.0f} m", fontsize=7)
+        for j in range(k):
+            g = per.top[i, j]
+            tile = cv2.imread(str(root / es.tile_paths[g]), cv2.IMREAD_COLOR)
+            ax = axes[r, j + 1]
+            ax.imshow(tile[..., ::-1] if tile is not None else np.zeros((8, 8, 3)))
+            ok = bool(per.top_positive[i, j])
+            for sp in ax.spines.values():
+                sp.set_edgecolor("limegreen" if ok else "red")
+                sp.set_linewidth(4)
+            ax.set_title(f"#{j + 1} {es.tile_ids[g]}\n{per.top_dist[i, j]:.0f} m", fontsize=7,
+                         color="green" if ok else "red")
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    _save(fig, path)
+    return "Green frame: a positive tile; red: not. ![examples](plots/examples.png)"

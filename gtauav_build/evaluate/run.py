@@ -1,0 +1,232 @@
+"""`gtauav eval`: choose queries and gallery, embed or load embeddings, score, report."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+from ..errors import DatasetError, UsageError
+from ..log import get_logger
+from ..tables.geoparquet import read_table, write_table
+from ..tables.manifest import read_manifest
+from . import metrics as M
+
+log = get_logger("eval")
+
+
+@dataclass
+class EvalOptions:
+    split: str = "test"
+    positives: str = "positive"  # or "positive+semipositive"
+    gallery: str = "all"  # or "test-area"
+    gallery_zooms: list[int] | None = None
+    query_location: str = "footprint"  # or "camera"
+    sdm_scale: float = 0.001
+    accuracy_m: tuple = M.DEFAULT_ACCURACY_M
+    examples: int = 6
+    batch_size: int = 64
+    device: str | None = None
+
+    def validate(self):
+        if self.positives not in ("positive", "positive+semipositive"):
+            raise UsageError(f"--positives {self.positives!r}: choose positive or positive+semipositive")
+        if self.gallery not in ("all", "test-area"):
+            raise UsageError(f"--gallery {self.gallery!r}: choose all or test-area")
+        if self.query_location not in ("footprint", "camera"):
+            raise UsageError(f"--query-location {self.query_location!r}: choose footprint or camera")
+
+
+@dataclass
+class EvalSet:
+    dataset: Path
+    query_ids: np.ndarray
+    query_rows: np.ndarray  # rows in queries.parquet
+    query_xy: np.ndarray
+    query_alt: np.ndarray
+    query_images: np.ndarray
+    tile_ids: np.ndarray
+    tile_rows: np.ndarray
+    tile_xy: np.ndarray
+    tile_zoom: np.ndarray
+    tile_paths: np.ndarray
+    positives: list
+    left_out: dict = field(default_factory=dict)
+    all_query_ids: np.ndarray | None = None
+    all_tile_ids: np.ndarray | None = None
+
+
+def select(dataset: Path, opts: EvalOptions) -> EvalSet:
+    dataset = Path(dataset)
+    man = read_manifest(dataset, required=True)
+    pairing = man.get("pairing")
+    if not pairing or pairing.get("status") != "complete":
+        raise DatasetError(f"{dataset}: not paired; run `gtauav pair {dataset} --poses FILE` first")
+    q = read_table(dataset / "queries.parquet", ["query_id", "image", "split", "loc_x", "loc_y", "cam_x", "cam_y", "alt"])
+    t = read_table(dataset / "tiles.parquet", ["tile_id", "zoom", "center_x", "center_y", "path"])
+    p = read_table(dataset / "pairs.parquet", ["query_id", "tile_id", "label"])
+    qid = np.asarray(q.column("query_id").to_pylist(), dtype=object).astype(str)
+    tid = np.asarray(t.column("tile_id").to_pylist(), dtype=object).astype(str)
+    split = np.asarray(q.column("split").to_pylist())
+    zoom = t.column("zoom").to_numpy().astype(int)
+    gxy = np.stack([t.column("center_x").to_numpy(), t.column("center_y").to_numpy()], -1)
+
+    gal = np.ones(len(tid), bool)
+    if opts.gallery_zooms is not None:
+        gal &= np.isin(zoom, opts.gallery_zooms)
+    if opts.gallery == "test-area":
+        wkt = pairing.get("split", {}).get("test_region_wkt")
+        if not wkt:
+            raise UsageError("--gallery test-area needs a dataset paired with --split cross-area")
+        region = shapely.from_wkt(wkt)
+        gal &= shapely.contains_xy(region, gxy[:, 0], gxy[:, 1])
+    if not gal.any():
+        raise UsageError("the gallery is empty with these --gallery/--gallery-zooms options")
+    tile_rows = np.flatnonzero(gal)
+    tile_pos = np.full(len(tid), -1)
+    tile_pos[tile_rows] = np.arange(len(tile_rows))
+    tile_index = {k: i for i, k in enumerate(tid)}
+
+    labels = {"positive"} if opts.positives == "positive" else {"positive", "semipositive"}
+    pos: dict[str, list] = {}
+    for qq, tt, lab in zip(p.column("query_id").to_pylist(), p.column("tile_id").to_pylist(), p.column("label").to_pylist()):
+        if lab in labels:
+            g = tile_pos[tile_index[tt]]
+            if g >= 0:
+                pos.setdefault(qq, []).append(g)
+    in_split = np.flatnonzero(split == opts.split)
+    if not len(in_split):
+        raise DatasetError(f"{dataset}: the {opts.split!r} split has no query (splits: {sorted(set(split.tolist()))})")
+    keep = np.array([i for i in in_split if qid[i] in pos], dtype=np.int64)
+    left = {"no positive in the gallery": int(len(in_split) - len(keep))}
+    if not len(keep):
+        raise DatasetError(f"{dataset}: no {opts.split} query has a {opts.positives} pair in this gallery")
+    loc = ("loc_x", "loc_y") if opts.query_location == "footprint" else ("cam_x", "cam_y")
+    qxy = np.stack([q.column(loc[0]).to_numpy(), q.column(loc[1]).to_numpy()], -1)[keep]
+    return EvalSet(
+        dataset=dataset,
+        query_ids=qid[keep],
+        query_rows=keep,
+        query_xy=qxy,
+        query_alt=q.column("alt").to_numpy()[keep],
+        query_images=np.asarray(q.column("image").to_pylist())[keep],
+        tile_ids=tid[tile_rows],
+        tile_rows=tile_rows,
+        tile_xy=gxy[tile_rows],
+        tile_zoom=zoom[tile_rows],
+        tile_paths=np.asarray(t.column("path").to_pylist())[tile_rows],
+        positives=[np.asarray(pos[k]) for k in qid[keep]],
+        left_out=left,
+        all_query_ids=qid,
+        all_tile_ids=tid,
+    )
+
+
+def altitude_bands(alt: np.ndarray, width: float = 100.0) -> list[tuple[float, float]]:
+    lo = np.floor(alt.min() / width) * width
+    hi = np.ceil(alt.max() / width + 1e-9) * width
+    edges = np.arange(lo, hi + width / 2, width)
+    return [(float(a), float(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def evaluate(
+    dataset: Path,
+    out: Path,
+    opts: EvalOptions,
+    embeddings: Path | None = None,
+    checkpoint: Path | None = None,
+    overwrite: bool = False,
+) -> dict:
+    opts.validate()
+    if (embeddings is None) == (checkpoint is None):
+        raise UsageError("give exactly one of --checkpoint and --embeddings")
+    out = Path(out)
+    if (out / "metrics.json").exists() and not overwrite:
+        raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the report")
+    t0 = time.perf_counter()
+    es = select(dataset, opts)
+    if embeddings is not None:
+        from .embeddings import load_embeddings
+
+        qe = load_embeddings(embeddings, "queries", es.all_query_ids)[es.query_rows]
+        ge = load_embeddings(embeddings, "gallery", es.all_tile_ids)[es.tile_rows]
+        if qe.shape[1] != ge.shape[1]:
+            raise DatasetError(f"{embeddings}: query embeddings are {qe.shape[1]}-d but gallery ones {ge.shape[1]}-d")
+        source = {"embeddings": str(embeddings)}
+    else:
+        from ..learn.embed import embed_dataset
+
+        qe, ge, info = embed_dataset(checkpoint, es, batch_size=opts.batch_size, device=opts.device)
+        source = {"checkpoint": str(checkpoint), **info}
+    t_embed = time.perf_counter() - t0
+
+    from tqdm import tqdm
+
+    from ..log import progress_enabled
+
+    bar = tqdm(total=len(qe), desc="scoring", unit="query", disable=not progress_enabled(), leave=False)
+    top_n = max(M.TOP_N, *M.DEFAULT_SDM_KS, *M.DEFAULT_DIS_KS)
+    per = M.rank_queries(None, es.positives, es.query_xy, es.tile_xy, query_emb=qe, gallery_emb=ge,
+                         top_n=top_n, progress=bar.update)
+    bar.close()
+    kw = dict(sdm_scale=opts.sdm_scale, accuracy_m=opts.accuracy_m)
+    overall = M.summarize(per, len(ge), **kw)
+    bands = []
+    for lo, hi in altitude_bands(es.query_alt):
+        sel = (es.query_alt >= lo) & (es.query_alt < hi)
+        if sel.any():
+            bands.append({"altitude_m": [lo, hi], **M.summarize(per, len(ge), mask=sel, **kw)})
+    top1_zoom = es.tile_zoom[per.top[:, 0]]
+    by_zoom = [{"zoom": int(z), **M.summarize(per, len(ge), mask=top1_zoom == z, **kw)} for z in np.unique(top1_zoom)]
+    curve_m = np.linspace(0, max(1.0, float(np.percentile(per.top_dist[:, 0], 95)) * 1.2), 101)
+    curve = [float(np.mean(per.top_dist[:, 0] <= m)) for m in curve_m]
+
+    result = {
+        "dataset": str(dataset),
+        "dataset_manifest_sha1": hashlib.sha1((Path(dataset) / "dataset.json").read_bytes()).hexdigest(),
+        "model": source,
+        "settings": {
+            "split": opts.split, "positives": opts.positives, "gallery": opts.gallery,
+            "gallery_zooms": opts.gallery_zooms, "query_location": opts.query_location,
+            "sdm_scale_per_m": opts.sdm_scale, "tie_rule": "pessimistic (non-positives first)",
+            "recall@1%_k": M.one_percent_k(len(ge)),
+        },
+        "queries_left_out": es.left_out,
+        "metrics": overall,
+        "by_altitude": bands,
+        "by_top1_zoom": by_zoom,
+        "accuracy_curve": {"metres": curve_m.tolist(), "accuracy": curve},
+        "seconds": {"embed": t_embed, "total": time.perf_counter() - t0},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    _write_per_query(out / "per_query.parquet", es, per)
+    from .report import write_report
+
+    write_report(out, result, es, per, opts)
+    from ..tables.atomic import write_text_atomic
+
+    write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _write_per_query(path: Path, es: EvalSet, per) -> None:
+    import pyarrow as pa
+
+    n = per.top.shape[1]
+    top10 = min(10, n)
+    write_table(path, {
+        "query_id": es.query_ids,
+        "alt": es.query_alt,
+        "first_positive_rank": per.first_rank + 1,  # 1-based for people
+        "ap": per.ap,
+        "top_tile_ids": pa.array([list(es.tile_ids[r[:top10]]) for r in per.top], type=pa.list_(pa.string())),
+        "top_scores": pa.array([r[:top10].tolist() for r in per.top_scores], type=pa.list_(pa.float32())),
+        "top_distances_m": pa.array([r[:top10].tolist() for r in per.top_dist], type=pa.list_(pa.float64())),
+        "top_is_positive": pa.array([r[:top10].tolist() for r in per.top_positive], type=pa.list_(pa.bool_())),
+        "top1_distance_m": per.top_dist[:, 0],
+    })
