@@ -1,0 +1,112 @@
+"""`gtauav synth` (procedural mosaics and poses) and `gtauav render` (drone views)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .options import handle_errors, overwrite_option, workers_option
+
+
+@click.group()
+def synth() -> None:
+    """Synthetic inputs: a procedural orthomosaic, drone poses."""
+
+
+@synth.command("map", epilog="""\b
+Example:
+  gtauav synth map world.tif --size 8192 --gsd 0.5 --seed 0
+""")
+@click.argument("out", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--size", type=click.IntRange(64, 200_000), default=8192, show_default=True, help="Side in pixels.")
+@click.option("--gsd", type=click.FloatRange(min=0.01), default=0.5, show_default=True, help="Metres per pixel.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Different seeds give different worlds.")
+@click.option("--crs", default="EPSG:32633", show_default=True, help="CRS of the GeoTIFF ('none' for a local frame).")
+@click.option("--origin", type=float, nargs=2, default=(500000.0, 4500000.0), show_default=True,
+              metavar="X Y", help="North-west corner, metres.")
+@overwrite_option
+@handle_errors
+def synth_map(out, size, gsd, seed, crs, origin, overwrite):
+    """A georeferenced procedural orthomosaic (roads, blocks, fields, forest, water)."""
+    from ..errors import DatasetError
+    from ..synth.mosaic import write_mosaic
+
+    if out.exists() and not overwrite:
+        raise DatasetError(f"{out} exists; pass --overwrite to replace it")
+    write_mosaic(out, size=size, gsd=gsd, seed=seed, crs=None if crs.lower() == "none" else crs, origin=tuple(origin))
+    click.echo(str(out))
+
+
+@synth.command("poses", epilog="""\b
+Example:
+  gtauav synth poses --mosaic world.tif --n 2000 --seed 0 --out poses.csv
+""")
+@click.option("--mosaic", type=click.Path(dir_okay=False, exists=True, path_type=Path), required=True)
+@click.option("--n", type=click.IntRange(1), default=2000, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@click.option("--alt", type=float, nargs=2, default=(80.0, 650.0), show_default=True, metavar="MIN MAX")
+@click.option("--pitch", type=float, nargs=2, default=(-100.0, -80.0), show_default=True, metavar="MIN MAX")
+@click.option("--roll", type=float, nargs=2, default=(-10.0, 10.0), show_default=True, metavar="MIN MAX")
+@click.option("--yaw", type=float, nargs=2, default=(-180.0, 180.0), show_default=True, metavar="MIN MAX")
+@click.option("--hfov", type=float, default=60.0, show_default=True)
+@click.option("--vfov", type=float, default=46.8, show_default=True)
+@click.option("--width", type=int, default=512, show_default=True)
+@click.option("--height", type=int, default=384, show_default=True)
+@overwrite_option
+@handle_errors
+def synth_poses(mosaic, n, seed, out, alt, pitch, roll, yaw, hfov, vfov, width, height, overwrite):
+    """Seeded poses (uniform positions) whose whole footprint lies inside MOSAIC."""
+    from ..errors import DatasetError
+    from ..synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from ..tiles.source import open_mosaic
+
+    if out.exists() and not overwrite:
+        raise DatasetError(f"{out} exists; pass --overwrite to replace it")
+    with open_mosaic(mosaic) as m:
+        bounds = m.bounds
+    ranges = PoseRanges(alt=alt, pitch=pitch, roll=roll, yaw=yaw, hfov=hfov, vfov=vfov, width=width, height=height)
+    write_poses_csv(out, sample_poses(bounds, n, seed=seed, ranges=ranges))
+    click.echo(str(out))
+
+
+def _size(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: give WIDTHxHEIGHT, e.g. 512x384") from None
+    if w < 1 or h < 1:
+        raise click.BadParameter(f"{value!r}: both sides must be at least 1 pixel")
+    return w, h
+
+
+@click.command(epilog="""\b
+Examples:
+  gtauav render DATASET --mosaic world.tif --poses poses.csv
+  gtauav render DATASET --mosaic world.tif --poses poses.csv --size 256x192 --style mild --seed 1
+""")
+@click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--mosaic", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@click.option("--poses", "poses_path", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@click.option("--size", callback=_size, default=None, help="Output WIDTHxHEIGHT (default: the poses' width, height).")
+@click.option("--style", type=click.Choice(["none", "mild", "strong"]), default="none", show_default=True,
+              help="Domain gap: exposure/colour shift, blur, noise, haze, shadows (seeded per image).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@workers_option
+@overwrite_option
+@handle_errors
+def render(dataset, mosaic, poses_path, size, style, seed, workers, overwrite):
+    """Render drone views of MOSAIC for the poses into DATASET/drone/images/ (skips finished images)."""
+    from ..log import get_logger
+    from ..synth.render_run import render_poses
+
+    r = render_poses(dataset, mosaic, poses_path, size=size, style=style, seed=seed, workers=workers,
+                     overwrite=overwrite)
+    get_logger("render").info(
+        f"rendered {r['rendered']}, kept {r['kept']} from an earlier run, {r['refused_rows']} pose rows refused, "
+        f"{r['failed']} failed; {r['seconds']:.1f} s"
+    )
+    click.echo(r["out"])

@@ -1,0 +1,121 @@
+"""Drone views rendered from an orthomosaic with the camera model of `pair`.
+
+Inverse mapping: every output pixel centre (u + 1/2, v + 1/2) is cast as a ray
+(geo/camera.py), met with the ground, and the mosaic is sampled there
+bilinearly. To avoid aliasing when the view is coarser than the mosaic, the
+sample comes from a level of an in-memory 2x area pyramid of the mosaic whose
+pixels are no larger than the view's (median) ground pixel, so bilinear
+sampling never skips source pixels by more than 2x.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import InputError, UsageError
+from ..geo.camera import pixel_rays, rotation
+from ..tiles.source import Mosaic
+
+# the in-memory copy of the mosaic is at most this many bytes (a larger mosaic is read decimated)
+TEXTURE_BUDGET = 1 << 30
+
+
+@dataclass
+class Texture:
+    """The mosaic as an image pyramid in memory. levels[k] has pixels 2**k x base_res."""
+
+    levels: list[np.ndarray]
+    x0: float
+    y0: float
+    res_x: float
+    res_y: float
+    bounds: tuple[float, float, float, float]
+
+    @classmethod
+    def from_mosaic(cls, mosaic: Mosaic, budget: int = TEXTURE_BUDGET) -> "Texture":
+        scale = max(1, math.ceil(math.sqrt(mosaic.width * mosaic.height * 3 / budget)))
+        if scale == 1:
+            rgb, _ = mosaic.read(0, mosaic.height, 0, mosaic.width)
+        else:
+            from rasterio.enums import Resampling
+
+            data = mosaic._ds.read(mosaic.color_bands, out_shape=(len(mosaic.color_bands), mosaic.height // scale,
+                                   mosaic.width // scale), resampling=Resampling.average)
+            rgb = np.moveaxis(data, 0, -1)
+            if rgb.shape[-1] == 1:
+                rgb = np.repeat(rgb, 3, -1)
+        res_x = mosaic.width_m / rgb.shape[1]
+        res_y = mosaic.height_m / rgb.shape[0]
+        levels = [np.ascontiguousarray(rgb)]
+        while min(levels[-1].shape[:2]) >= 64:
+            h, w = levels[-1].shape[:2]
+            levels.append(cv2.resize(levels[-1][: h // 2 * 2, : w // 2 * 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA))
+        return cls(levels, mosaic.x0, mosaic.y0, res_x, res_y, mosaic.bounds)
+
+
+def ground_points(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height) -> np.ndarray:
+    """Ground (x, y) of every pixel centre of one view: (height, width, 2). NaN where the ray misses."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    rays = pixel_rays(u, v, fx, fy, cx, cy)
+    r = rotation([roll], [pitch], [yaw])[0]
+    d = rays @ r.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d[..., 2] < 0, -alt / d[..., 2], np.nan)
+    return np.stack([x + t * d[..., 0], y + t * d[..., 1]], -1)
+
+
+def render_view(tex: Texture, pose: dict, width: int, height: int) -> np.ndarray:
+    """RGB uint8 (height, width, 3). pose: x, y, alt, roll, pitch, yaw, fx, fy, cx, cy (for this size)."""
+    if width < 1 or height < 1:
+        raise UsageError(f"image size {width}x{height}: both sides must be at least 1 pixel")
+    g = ground_points(pose["x"], pose["y"], pose["alt"], pose["roll"], pose["pitch"], pose["yaw"],
+                      pose["fx"], pose["fy"], pose["cx"], pose["cy"], width, height)
+    if not np.isfinite(g).all():
+        raise InputError(f"pose of {pose.get('image', '?')}: part of the view looks above the horizon")
+    minx, miny, maxx, maxy = tex.bounds
+    if g[..., 0].min() < minx or g[..., 0].max() > maxx or g[..., 1].min() < miny or g[..., 1].max() > maxy:
+        raise InputError(f"pose of {pose.get('image', '?')}: the view reaches outside the mosaic {tex.bounds}")
+    # the view's ground pixel size: median spacing of neighbouring pixel centres
+    du = np.linalg.norm(np.diff(g, axis=1), axis=-1)
+    dv = np.linalg.norm(np.diff(g, axis=0), axis=-1)
+    view_gsd = float(np.median(np.concatenate([du.ravel(), dv.ravel()]))) if du.size and dv.size else tex.res_x
+    level = int(np.clip(math.floor(math.log2(max(view_gsd / max(tex.res_x, tex.res_y), 1.0))), 0, len(tex.levels) - 1))
+    k = 2**level
+    map_x = ((g[..., 0] - tex.x0) / (tex.res_x * k) - 0.5).astype(np.float32)
+    map_y = ((tex.y0 - g[..., 1]) / (tex.res_y * k) - 0.5).astype(np.float32)
+    return cv2.remap(tex.levels[level], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+STYLES = {
+    "none": {},
+    "mild": {"exposure": 0.15, "colour": 0.06, "blur": 0.6, "noise": 3.0, "haze": 0.08, "shadows": 0.15},
+    "strong": {"exposure": 0.3, "colour": 0.12, "blur": 1.2, "noise": 6.0, "haze": 0.2, "shadows": 0.3},
+}
+
+
+def apply_style(img: np.ndarray, style: str, seed: int) -> np.ndarray:
+    """A controllable domain gap between drone and satellite views, seeded per image."""
+    p = STYLES.get(style)
+    if p is None:
+        raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")
+    if not p:
+        return img
+    rng = np.random.default_rng(seed)
+    out = img.astype(np.float32)
+    out *= 1.0 + rng.uniform(-p["exposure"], p["exposure"])
+    out *= 1.0 + rng.uniform(-p["colour"], p["colour"], size=3)
+    h, w = out.shape[:2]
+    # soft cloud-like shadows: a smooth random field, darkening up to `shadows`
+    field = cv2.resize(rng.uniform(0, 1, (4, 4)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    out *= (1.0 - p["shadows"] * np.clip(field, 0, 1))[..., None]
+    haze = rng.uniform(0, p["haze"])
+    out = out * (1 - haze) + 210.0 * haze
+    sigma = rng.uniform(0, p["blur"])
+    if sigma > 0.05:
+        out = cv2.GaussianBlur(out, (0, 0), sigma)
+    out += rng.normal(0, p["noise"], out.shape)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)

@@ -1,0 +1,82 @@
+"""`gtauav render`: drone views for the poses of a file, written into DATASET/drone/images/."""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..geo.camera import intrinsics_from_fov
+from ..log import get_logger, progress_enabled
+from ..pairing.poses import CameraDefaults, load_poses
+from ..tables.atomic import atomic_path, remove_stale_temporaries
+from ..tiles.source import open_mosaic
+from .render import Texture, apply_style, render_view
+
+log = get_logger("render")
+
+
+def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple[int, int] | None = None,
+                 style: str = "none", seed: int = 0, workers: int = 2, overwrite: bool = False,
+                 camera: CameraDefaults | None = None) -> dict:
+    """Render every usable pose; skip images already on disk unless overwrite. Returns counts."""
+    from ..synth.render import STYLES
+
+    if style not in STYLES:
+        from ..errors import UsageError
+
+        raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")
+    if size is not None and (size[0] < 1 or size[1] < 1):
+        from ..errors import UsageError
+
+        raise UsageError(f"--size {size[0]}x{size[1]}: both sides must be at least 1 pixel")
+    t0 = time.perf_counter()
+    poses = load_poses(poses_path, camera)
+    if poses.lat is not None:
+        raise InputError(f"{poses_path}: render needs x, y positions in the mosaic's CRS (lat/lon given)")
+    out_dir = Path(dataset) / "drone" / "images"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out_dir)
+    ok = np.flatnonzero(poses.ok)
+    with open_mosaic(mosaic_path) as mosaic:
+        tex = Texture.from_mosaic(mosaic)
+    jobs = []
+    for i in ok:
+        w, h = size if size is not None else (int(poses.width[i]), int(poses.height[i]))
+        if np.isnan(poses.fx[i]):
+            fx, fy, cx, cy = intrinsics_from_fov(poses.hfov[i], poses.vfov[i], w, h)
+        else:  # intrinsics scale with the image
+            sx, sy = w / poses.width[i], h / poses.height[i]
+            fx, fy, cx, cy = poses.fx[i] * sx, poses.fy[i] * sy, poses.cx[i] * sx, poses.cy[i] * sy
+        pose = dict(image=poses.image[i], x=poses.x[i], y=poses.y[i], alt=poses.alt[i], roll=poses.roll[i],
+                    pitch=poses.pitch[i], yaw=poses.yaw[i], fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy))
+        jobs.append((pose, w, h, int(i)))
+    todo = [j for j in jobs if overwrite or not (out_dir / j[0]["image"]).exists()]
+
+    def work(job):
+        pose, w, h, row = job
+        img = apply_style(render_view(tex, pose, w, h), style, seed * 1_000_003 + row)
+        with atomic_path(out_dir / pose["image"]) as tmp:
+            if not cv2.imwrite(str(tmp), img[..., ::-1]):
+                raise InputError(f"{out_dir / pose['image']}: OpenCV could not write this image type")
+
+    from tqdm import tqdm
+
+    failed = []
+    with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(total=len(todo), unit="view", desc="rendering",
+                                                               disable=not progress_enabled(), leave=False) as bar:
+        for job, fut in [(j, pool.submit(work, j)) for j in todo]:
+            try:
+                fut.result()
+            except InputError as exc:
+                failed.append((job[0]["image"], str(exc)))
+            bar.update(1)
+    seconds = time.perf_counter() - t0
+    for name, why in failed[:5]:
+        log.warning(f"not rendered: {why}")
+    return {"rendered": len(todo) - len(failed), "kept": len(jobs) - len(todo), "refused_rows": int((~poses.ok).sum()),
+            "failed": len(failed), "seconds": seconds, "out": str(out_dir)}

@@ -1,0 +1,130 @@
+"""Renderer geometry against an independent camera implementation (scipy rotations) and the footprint."""
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+from click.testing import CliRunner
+from scipy.ndimage import map_coordinates
+from scipy.spatial.transform import Rotation
+
+from gtauav_build.cli.main import cli
+from gtauav_build.geo.camera import intrinsics_from_fov
+from gtauav_build.geo.footprint import footprints
+from gtauav_build.synth.render import Texture, render_view
+
+from .conftest import smooth_rgb, write_geotiff
+
+RES = 0.5
+X0, Y0 = 1000.0, 5000.0
+
+
+def independent_ground(pose, u, v):
+    """Ray/ground intersection written separately: R = Rz(-yaw) Ry(roll) Rx(pitch) R0 with scipy."""
+    r0 = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    r = (Rotation.from_euler("z", -pose["yaw"], degrees=True) * Rotation.from_euler("y", pose["roll"], degrees=True)
+         * Rotation.from_euler("x", pose["pitch"], degrees=True)).as_matrix() @ r0
+    ray = np.stack([(u - pose["cx"]) / pose["fx"], (v - pose["cy"]) / pose["fy"], np.ones_like(u)], -1) @ r.T
+    t = -pose["alt"] / ray[..., 2]
+    return pose["x"] + t * ray[..., 0], pose["y"] + t * ray[..., 1]
+
+
+def coordinate_texture(w=2000, h=2000):
+    """A float texture whose pixel holds its own (col, row): rendering it reveals where each pixel sampled."""
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
+    img = np.dstack([cols, rows, np.zeros_like(cols)])
+    return Texture([img], X0, Y0, RES, RES, (X0, Y0 - h * RES, X0 + w * RES, Y0))
+
+
+def make_pose(x, y, alt, roll, pitch, yaw, w=160, h=120, hfov=60.0, vfov=46.8):
+    fx, fy, cx, cy = intrinsics_from_fov(hfov, vfov, w, h)
+    return dict(x=x, y=y, alt=alt, roll=roll, pitch=pitch, yaw=yaw, fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_rendered_pixels_sample_where_the_camera_looks(seed):
+    rng = np.random.default_rng(seed)
+    pose = make_pose(X0 + 500, Y0 - 500, rng.uniform(30, 60), rng.uniform(-10, 10), rng.uniform(-100, -80),
+                     rng.uniform(-180, 180))
+    img = render_view(coordinate_texture(), pose, 160, 120)
+    v, u = np.mgrid[0:120, 0:160] + 0.5
+    gx, gy = independent_ground(pose, u, v)
+    col = (gx - X0) / RES - 0.5
+    row = (Y0 - gy) / RES - 0.5
+    # OpenCV remaps with 1/32-pixel weights: sub-pixel agreement
+    assert np.abs(img[..., 0] - col).max() < 1 / 16
+    assert np.abs(img[..., 1] - row).max() < 1 / 16
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_view_corners_land_on_the_pair_footprint(seed):
+    rng = np.random.default_rng(10 + seed)
+    w, h = 160, 120
+    pose = make_pose(X0 + 500, Y0 - 500, rng.uniform(30, 60), rng.uniform(-10, 10), rng.uniform(-100, -80),
+                     rng.uniform(-180, 180), w, h)
+    img = render_view(coordinate_texture(), pose, w, h)
+    fp = footprints([pose["x"]], [pose["y"]], [pose["alt"]], [pose["roll"]], [pose["pitch"]], [pose["yaw"]],
+                    pose["fx"], pose["fy"], pose["cx"], pose["cy"], w, h, 1e6).corners[0]
+    poly = shapely.Polygon(fp)
+    corner_px = [(0, 0), (0, w - 1), (h - 1, w - 1), (h - 1, 0)]  # TL, TR, BR, BL pixels
+    for k, (r, c) in enumerate(corner_px):
+        gx = X0 + (img[r, c, 0] + 0.5) * RES
+        gy = Y0 - (img[r, c, 1] + 0.5) * RES
+        assert poly.buffer(1e-6).contains(shapely.Point(gx, gy))
+        # the pixel centre is half a view pixel in from the footprint corner
+        near = max(np.linalg.norm(fp[(k + 1) % 4] - fp[k]) / w, np.linalg.norm(fp[(k + 3) % 4] - fp[k]) / h)
+        assert math.dist((gx, gy), fp[k]) < 1.5 * near
+
+
+def test_nadir_view_at_mosaic_resolution_is_the_rotated_window():
+    rgb = smooth_rgb(600, 600, seed=8)
+    tex = Texture([rgb], X0, Y0, RES, RES, (X0, Y0 - 300, X0 + 300, Y0))
+    w, h, hfov = 200, 150, 60.0
+    alt = RES * w / (2 * math.tan(math.radians(hfov / 2)))  # one view pixel = one mosaic pixel
+    vfov = math.degrees(2 * math.atan(h * RES / (2 * alt)))
+    yaw = 30.0
+    pose = make_pose(X0 + 150, Y0 - 150, alt, 0.0, -90.0, yaw, w, h, hfov, vfov)
+    got = render_view(tex, pose, w, h).astype(np.float64)
+    # independent: view pixel (u, v) is (u - W/2, H/2 - v) metres east/north of the camera, turned clockwise by yaw
+    v, u = np.mgrid[0:h, 0:w] + 0.5
+    e, n = (u - w / 2) * RES, (h / 2 - v) * RES
+    a = math.radians(yaw)
+    gx = pose["x"] + e * math.cos(a) + n * math.sin(a)
+    gy = pose["y"] - e * math.sin(a) + n * math.cos(a)
+    col, row = (gx - X0) / RES - 0.5, (Y0 - gy) / RES - 0.5
+    ref = np.stack([map_coordinates(rgb[..., c].astype(np.float64), [row, col], order=1) for c in range(3)], -1)
+    diff = np.abs(got - ref)
+    assert diff.mean() < 0.3 and diff.max() <= 3.0  # OpenCV's 1/32-pixel weights and uint8 rounding
+
+
+def test_render_cli_writes_skips_and_refuses(tmp_path):
+    src = write_geotiff(tmp_path / "m.tif", smooth_rgb(400, 400), x0=X0, y0=Y0, res=(1.0, 1.0))
+    poses = tmp_path / "p.csv"
+    poses.write_text(
+        "image,x,y,alt,roll,pitch,yaw,hfov,vfov,width,height\n"
+        "a.png,1200,4800,60,0,-90,0,60,46.8,64,48\n"
+        "b.png,1200,4800,80,3,-85,45,60,46.8,64,48\n"
+        "c.png,1390,4800,80,0,-90,0,60,46.8,64,48\n"  # reaches past the east edge
+    )
+    ds = tmp_path / "ds"
+    r = CliRunner().invoke(cli, ["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--style", "mild"])
+    assert r.exit_code == 0, r.output
+    imgs = ds / "drone" / "images"
+    assert sorted(p.name for p in imgs.iterdir()) == ["a.png", "b.png"]
+    before = (imgs / "a.png").stat().st_mtime_ns
+    r = CliRunner().invoke(cli, ["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses)])
+    assert (imgs / "a.png").stat().st_mtime_ns == before  # finished images are skipped
+    r = CliRunner().invoke(cli, ["render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--size", "0x10"])
+    assert r.exit_code == 2 and "at least 1 pixel" in r.output
+    r = CliRunner().invoke(cli, ["render", str(ds), "--mosaic", str(tmp_path / "nope.tif"), "--poses", str(poses)])
+    assert r.exit_code == 1 and "not found" in r.output
+
+
+def test_styles_are_seeded():
+    from gtauav_build.synth.render import apply_style
+
+    img = smooth_rgb(48, 64)
+    a, b, c = apply_style(img, "mild", 1), apply_style(img, "mild", 1), apply_style(img, "mild", 2)
+    assert (a == b).all() and not (a == c).all()
+    assert (apply_style(img, "none", 1) == img).all()
