@@ -28,12 +28,13 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import demo, evaluate, export, pair, synth, tile
+    from . import demo, evaluate, export, pair, synth, tile, train
 
     cli.add_command(tile.tile)
     cli.add_command(pair.pair)
     cli.add_command(synth.synth)
     cli.add_command(synth.render)
+    cli.add_command(train.train)
     cli.add_command(evaluate.evaluate)
     cli.add_command(export.export)
     cli.add_command(demo.demo)

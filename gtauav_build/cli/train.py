@@ -1,0 +1,59 @@
+"""`gtauav train`: weighted-InfoNCE with mutually exclusive sampling on a timm encoder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .options import handle_errors
+
+EXAMPLES = """\b
+Examples:
+  gtauav train DATASET --out RUN
+  gtauav train DATASET --out RUN --backbone convnext_atto --img-size 128 --epochs 10 --batch-size 64
+  gtauav train DATASET --out RUN --loss infonce --sampling random
+  gtauav train DATASET --out RUN --resume
+  torchrun --nproc-per-node 2 -m gtauav_build.cli train DATASET --out RUN
+"""
+
+
+@click.command(epilog=EXAMPLES)
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Run folder.")
+@click.option("--backbone", default="mobilenetv3_small_100", show_default=True, help="Any timm model name.")
+@click.option("--img-size", type=click.IntRange(16, 2048), default=128, show_default=True)
+@click.option("--separate-weights", is_flag=True, help="One backbone per view instead of shared weights.")
+@click.option("--pretrained", is_flag=True, help="timm hub weights (needs a network).")
+@click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Local backbone weights (.safetensors / .pth); missing and unexpected keys are reported.")
+@click.option("--loss", type=click.Choice(["weighted-infonce", "infonce", "triplet"]), default="weighted-infonce",
+              show_default=True)
+@click.option("--k", type=float, default=5.0, show_default=True, help="alpha = sigmoid(k * IoU).")
+@click.option("--temperature", type=float, default=1.0, show_default=True, help="Initial (learnable) temperature.")
+@click.option("--train-pairs", type=click.Choice(["positive", "positive+semipositive"]),
+              default="positive+semipositive", show_default=True)
+@click.option("--sampling", type=click.Choice(["mutually-exclusive", "random"]), default="mutually-exclusive",
+              show_default=True)
+@click.option("--epochs", type=click.IntRange(1), default=5, show_default=True)
+@click.option("--batch-size", type=click.IntRange(2), default=64, show_default=True, help="Global batch size.")
+@click.option("--lr", type=float, default=1e-4, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--eval-every", type=click.IntRange(0), default=1, show_default=True,
+              help="Evaluate on the test split every N epochs (0: never).")
+@click.option("--no-augment", is_flag=True, help="Turn off flips, rotations and colour jitter.")
+@click.option("--device", default=None, help="torch device (default: cuda when available).")
+@click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
+@click.option("--overwrite", is_flag=True, help="Start over in an --out that holds a run.")
+@handle_errors
+def train(dataset, out, backbone, img_size, separate_weights, pretrained, weights, loss, k, temperature, train_pairs,
+          sampling, epochs, batch_size, lr, seed, eval_every, no_augment, device, resume, overwrite):
+    """Train a retrieval encoder on DATASET's train pairs; checkpoints in --out (last.pt, best.pt)."""
+    from ..learn.train import TrainOptions, train as run
+
+    opts = TrainOptions(backbone=backbone, img_size=img_size, separate_weights=separate_weights, pretrained=pretrained,
+                        weights=str(weights) if weights else None, loss=loss, k=k, temperature=temperature,
+                        train_pairs=train_pairs, sampling=sampling, epochs=epochs, batch_size=batch_size, lr=lr,
+                        seed=seed, eval_every=eval_every, augment=not no_augment, device=device)
+    result = run(dataset, out, opts, resume=resume, overwrite=overwrite)
+    click.echo(str(Path(result["out"]) / "best.pt"))

@@ -1,0 +1,1 @@
+"""Learning: the weighted-InfoNCE loss, mutually exclusive sampling, encoder, training loop."""

@@ -1,0 +1,95 @@
+"""Pair images for training and image batches for embedding.
+
+Images are decoded with OpenCV, resized to the model's square input and kept
+in a bounded in-memory cache (uint8), so epochs after the first cost only the
+augmentation. Augmentations keep a pair consistent and are seeded per
+(seed, epoch, pair): the same run resumes with the same samples.
+- both views flipped left-right together;
+- the tile turned by a random multiple of 90 degrees (drone yaw is arbitrary);
+- colour jitter (brightness, contrast) on the drone view.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ..errors import InputError
+
+CACHE_BYTES = 1 << 30
+
+
+class ImageCache:
+    def __init__(self, size: int, budget: int = CACHE_BYTES):
+        self.size = size
+        self.budget = budget
+        self.store: dict[str, np.ndarray] = {}
+        self.used = 0
+
+    def get(self, path: Path) -> np.ndarray:
+        key = str(path)
+        img = self.store.get(key)
+        if img is None:
+            raw = cv2.imread(key, cv2.IMREAD_COLOR)
+            if raw is None:
+                raise InputError(f"{path}: cannot read the image (missing or not an image)")
+            img = cv2.resize(raw, (self.size, self.size), interpolation=cv2.INTER_AREA)[..., ::-1].copy()
+            if self.used + img.nbytes <= self.budget:
+                self.store[key] = img
+                self.used += img.nbytes
+        return img
+
+
+def to_tensor(batch: list[np.ndarray], mean, std) -> torch.Tensor:
+    x = torch.from_numpy(np.stack(batch)).permute(0, 3, 1, 2).float().div_(255.0)
+    m = torch.tensor(mean).view(1, 3, 1, 1)
+    s = torch.tensor(std).view(1, 3, 1, 1)
+    return (x - m) / s
+
+
+class PairBatches:
+    """Build (drone, tile, iou) tensors for a list of pair indices."""
+
+    def __init__(self, drone_paths, tile_paths, iou, config: dict, augment: bool, seed: int):
+        self.drone_paths = list(drone_paths)
+        self.tile_paths = list(tile_paths)
+        self.iou = np.asarray(iou, np.float32)
+        self.cfg = config
+        self.augment = augment
+        self.seed = seed
+        self.cache = ImageCache(config["img_size"])
+
+    def __call__(self, idx: list[int], epoch: int):
+        drones, tiles = [], []
+        for i in idx:
+            d = self.cache.get(self.drone_paths[i])
+            t = self.cache.get(self.tile_paths[i])
+            if self.augment:
+                rng = np.random.default_rng([self.seed, epoch, i])
+                if rng.random() < 0.5:
+                    d, t = d[:, ::-1], t[:, ::-1]
+                t = np.rot90(t, int(rng.integers(4)))
+                d = np.clip(d.astype(np.float32) * rng.uniform(0.8, 1.2) + rng.uniform(-20, 20), 0, 255).astype(np.uint8)
+            drones.append(np.ascontiguousarray(d))
+            tiles.append(np.ascontiguousarray(t))
+        mean, std = self.cfg["mean"], self.cfg["std"]
+        return to_tensor(drones, mean, std), to_tensor(tiles, mean, std), torch.from_numpy(self.iou[idx])
+
+
+def embed_images(model, paths, view: str, batch_size: int, device, progress=None) -> np.ndarray:
+    """L2-normalised embeddings (N, D) of image files, in batches."""
+    cache = ImageCache(model.config["img_size"], budget=0)
+    out = []
+    model.eval()
+    with torch.no_grad():
+        for s in range(0, len(paths), batch_size):
+            imgs = [cache.get(p) for p in paths[s : s + batch_size]]
+            x = to_tensor(imgs, model.config["mean"], model.config["std"]).to(device)
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+                out.append(model.encode(x, view).float().cpu().numpy())
+            if progress is not None:
+                progress(len(imgs))
+    return np.concatenate(out) if out else np.zeros((0, model.config.get("embedding_dim", 1)), np.float32)

@@ -1,0 +1,43 @@
+"""Embeddings of an evaluation set from a checkpoint (used by `gtauav eval --checkpoint`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..log import progress_enabled
+
+
+def pick_device(device: str | None) -> torch.device:
+    if device:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None = None, model=None):
+    from tqdm import tqdm
+
+    from .data import embed_images
+    from .model import load_checkpoint
+
+    dev = pick_device(device)
+    if model is None:
+        model, ckpt = load_checkpoint(checkpoint)
+        info = {"backbone": model.config["backbone"], "img_size": model.config["img_size"],
+                "epoch": ckpt.get("epoch"), "step": ckpt.get("step")}
+    else:
+        info = {"backbone": model.config["backbone"], "img_size": model.config["img_size"]}
+    model.to(dev)
+    root = Path(es.dataset)
+    drone = [root / "drone" / "images" / n for n in es.query_images]
+    missing = [str(p) for p in drone if not p.exists()]
+    if missing:
+        raise InputError(f"{len(missing)} drone image(s) missing, e.g. {', '.join(missing[:3])}; run `gtauav render` first")
+    tiles = [root / p for p in es.tile_paths]
+    with tqdm(total=len(drone) + len(tiles), desc="embedding", unit="img", disable=not progress_enabled(), leave=False) as bar:
+        qe = embed_images(model, drone, "drone", batch_size, dev, bar.update)
+        ge = embed_images(model, tiles, "satellite", batch_size, dev, bar.update)
+    return qe.astype(np.float32), ge.astype(np.float32), info

@@ -1,0 +1,80 @@
+"""Weighted-InfoNCE (Game4Loc, AAAI'25), symmetric, as one vectorised expression.
+
+For N pairs with IoU w_i: alpha_i = sigmoid(k * w_i). Row i's target puts
+alpha_i on its own pair and spreads (1 - alpha_i) uniformly over the N
+references (so the own pair gets alpha_i + (1 - alpha_i)/N):
+
+    L_i = -alpha_i log p_ii - (1 - alpha_i) (1/N) sum_j log p_ij,
+    p_ij = softmax_j(s * q_i . r_j),  s = logit_scale (1 / temperature)
+
+computed drone->satellite (rows) and satellite->drone (columns), averaged.
+k -> inf gives plain symmetric InfoNCE.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def soft_targets(iou: torch.Tensor, k: float) -> torch.Tensor:
+    n = iou.shape[0]
+    alpha = torch.sigmoid(k * iou) if k != float("inf") else torch.ones_like(iou)
+    return torch.diag(alpha) + ((1 - alpha) / n)[:, None].expand(n, n)
+
+
+class WeightedInfoNCE(nn.Module):
+    """``WeightedInfoNCE(k=5.0)(query_emb, ref_emb, iou, logit_scale) -> scalar``.
+
+    query_emb, ref_emb: (N, D) embeddings of the N pairs in batch order (L2-normalised
+    by the caller); iou: (N,); logit_scale: scalar tensor (1/temperature), owned by the model.
+    """
+
+    def __init__(self, k: float = 5.0):
+        super().__init__()
+        self.k = float(k)
+
+    def logits(self, query_emb, ref_emb, logit_scale):
+        return logit_scale * query_emb @ ref_emb.T
+
+    def forward(self, query_emb, ref_emb, iou, logit_scale):
+        logits = self.logits(query_emb, ref_emb, logit_scale)
+        targets = soft_targets(iou.to(logits.dtype), self.k)
+        rows = -(targets * torch.log_softmax(logits, dim=1)).sum(1).mean()
+        cols = -(targets * torch.log_softmax(logits.T, dim=1)).sum(1).mean()
+        return (rows + cols) / 2
+
+
+class InfoNCE(WeightedInfoNCE):
+    """Plain symmetric InfoNCE (every pair a full positive)."""
+
+    def __init__(self):
+        super().__init__(k=float("inf"))
+
+
+class TripletLoss(nn.Module):
+    """Soft-margin triplet loss with the hardest in-batch negative, both directions."""
+
+    def __init__(self, margin: float = 0.3):
+        super().__init__()
+        self.margin = margin
+
+    def forward(self, query_emb, ref_emb, iou, logit_scale=None):
+        sim = query_emb @ ref_emb.T
+        pos = sim.diag()
+        mask = torch.eye(len(sim), dtype=torch.bool, device=sim.device)
+        neg_r = sim.masked_fill(mask, -4.0).max(1).values
+        neg_c = sim.masked_fill(mask, -4.0).max(0).values
+        return (torch.relu(self.margin + neg_r - pos).mean() + torch.relu(self.margin + neg_c - pos).mean()) / 2
+
+
+def make_loss(name: str, k: float):
+    from ..errors import UsageError
+
+    if name == "weighted-infonce":
+        return WeightedInfoNCE(k)
+    if name == "infonce":
+        return InfoNCE()
+    if name == "triplet":
+        return TripletLoss()
+    raise UsageError(f"--loss {name!r}: choose weighted-infonce, infonce or triplet")

@@ -1,0 +1,92 @@
+"""Mutually exclusive batch sampling (Game4Loc's Algorithm 1).
+
+Drone images and tiles are nodes of a bipartite graph whose edges are the
+pairs (positive and semi-positive). A batch takes pairs (q, t) such that no
+drone image and no tile appears twice and no member's drone is paired with
+another member's tile: after placing (q, t), q, t and all their neighbours
+are closed for that batch. Each epoch shuffles the pairs (seed + epoch) and
+fills batches greedily, one after another, from the pairs still unused; every
+pair is used at most once an epoch, and what cannot fill a last batch is
+reported as unplaced.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class MutuallyExclusiveBatchSampler:
+    """Batches of indices into the pair list.
+
+    queries, tiles: per pair, integer (or hashable) ids of its drone image and tile.
+    edges: optional (query, tile) id pairs that count as related (default: the pairs themselves).
+    """
+
+    def __init__(self, queries, tiles, batch_size: int, seed: int = 0, edges=None, drop_last: bool = True):
+        q = np.asarray(queries)
+        t = np.asarray(tiles)
+        if len(q) != len(t):
+            raise ValueError("queries and tiles must have one entry per pair")
+        if batch_size < 2:
+            raise ValueError("batch_size must be at least 2 for contrastive batches")
+        self.q_codes, q_uni = self._codes(q)
+        self.t_codes, t_uni = self._codes(t)
+        self.batch_size = batch_size
+        self.seed = seed
+        self.drop_last = drop_last
+        self.epoch = 0
+        eq, et = (q, t) if edges is None else (np.asarray([e[0] for e in edges]), np.asarray([e[1] for e in edges]))
+        qi = np.searchsorted(q_uni, eq)
+        ti = np.searchsorted(t_uni, et)
+        ok = (qi < len(q_uni)) & (ti < len(t_uni))
+        ok[ok] &= (q_uni[qi[ok]] == eq[ok]) & (t_uni[ti[ok]] == et[ok])
+        self.q_nbrs = [[] for _ in range(len(q_uni))]  # tiles related to each query
+        self.t_nbrs = [[] for _ in range(len(t_uni))]
+        for a, b in zip(qi[ok], ti[ok]):
+            self.q_nbrs[a].append(b)
+            self.t_nbrs[b].append(a)
+        self.unplaced_share = 0.0
+
+    @staticmethod
+    def _codes(a):
+        uni, inv = np.unique(a, return_inverse=True)
+        return inv, uni
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def batches(self, epoch: int | None = None) -> list[list[int]]:
+        epoch = self.epoch if epoch is None else epoch
+        rng = np.random.default_rng([self.seed, epoch])
+        remaining = list(rng.permutation(len(self.q_codes)))
+        out: list[list[int]] = []
+        while len(remaining) >= self.batch_size or (remaining and not self.drop_last):
+            closed_q, closed_t = set(), set()
+            batch, rest = [], []
+            for i, p in enumerate(remaining):
+                qc, tc = self.q_codes[p], self.t_codes[p]
+                if qc not in closed_q and tc not in closed_t:
+                    batch.append(int(p))
+                    closed_q.add(qc)
+                    closed_q.update(self.t_nbrs[tc])
+                    closed_t.add(tc)
+                    closed_t.update(self.q_nbrs[qc])
+                    if len(batch) == self.batch_size:
+                        rest.extend(remaining[i + 1 :])
+                        break
+                else:
+                    rest.append(p)
+            if len(batch) < self.batch_size and self.drop_last:
+                break
+            if not batch:
+                break
+            out.append(batch)
+            remaining = rest
+        self.unplaced_share = len(remaining) / max(1, len(self.q_codes))
+        return out
+
+    def __iter__(self):
+        return iter(self.batches())
+
+    def __len__(self) -> int:
+        return len(self.batches())
