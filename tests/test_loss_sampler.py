@@ -1,0 +1,148 @@
+"""Loss against a naive per-row implementation of the paper's formula; sampler exclusivity properties."""
+
+import math
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gtauav_build import MutuallyExclusiveBatchSampler, WeightedInfoNCE
+
+
+def naive_loss(q, r, iou, scale, k):
+    """Per row, literally: -a log p(own) - (1-a) (1/N) sum_i log p(i), both directions, averaged."""
+    n = len(q)
+
+    def direction(a_emb, b_emb):
+        total = 0.0
+        for i in range(n):
+            logits = [scale * torch.dot(a_emb[i], b_emb[j]) for j in range(n)]
+            lse = torch.logsumexp(torch.stack(logits), 0)
+            alpha = 1 / (1 + torch.exp(-k * iou[i])) if k != math.inf else torch.tensor(1.0)
+            own = -(logits[i] - lse)
+            uniform = -sum(logits[j] - lse for j in range(n)) / n
+            total = total + alpha * own + (1 - alpha) * uniform
+        return total / n
+
+    return (direction(q, r) + direction(r, q)) / 2
+
+
+def emb(n, d, seed):
+    g = torch.Generator().manual_seed(seed)
+    return torch.nn.functional.normalize(torch.randn(n, d, generator=g, dtype=torch.float64), dim=1)
+
+
+@pytest.mark.parametrize("k", [0.0, 5.0, 20.0, math.inf])
+def test_loss_and_gradient_equal_naive_formula(k):
+    q, r = emb(9, 6, 0).requires_grad_(), emb(9, 6, 1).requires_grad_()
+    iou = torch.rand(9, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    scale = torch.tensor(3.0, dtype=torch.float64, requires_grad=True)
+    got = WeightedInfoNCE(k)(q, r, iou, scale)
+    gq, gr, gs = torch.autograd.grad(got, (q, r, scale))
+    ref = naive_loss(q, r, iou, scale, k)
+    rq, rr, rs = torch.autograd.grad(ref, (q, r, scale))
+    assert float(got) == pytest.approx(float(ref), rel=1e-12)
+    for a, b in ((gq, rq), (gr, rr), (gs, rs)):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_large_k_is_plain_symmetric_infonce():
+    q, r = emb(16, 8, 3), emb(16, 8, 4)
+    scale = torch.tensor(10.0, dtype=torch.float64)
+    logits = scale * q @ r.T
+    labels = torch.arange(16)
+    infonce = (torch.nn.functional.cross_entropy(logits, labels) + torch.nn.functional.cross_entropy(logits.T, labels)) / 2
+    iou = torch.ones(16, dtype=torch.float64)
+    assert float(WeightedInfoNCE(math.inf)(q, r, torch.rand(16, dtype=torch.float64), scale)) == pytest.approx(float(infonce))
+    assert float(WeightedInfoNCE(60.0)(q, r, iou, scale)) == pytest.approx(float(infonce), rel=1e-9)
+    assert abs(float(WeightedInfoNCE(2.0)(q, r, iou, scale)) - float(infonce)) > 1e-3
+
+
+def test_temperature_learns():
+    q, r = emb(32, 8, 5), emb(32, 8, 5) + 0.05 * emb(32, 8, 6)  # aligned pairs: a sharper softmax is better
+    log_scale = torch.nn.Parameter(torch.tensor(0.0, dtype=torch.float64))
+    opt = torch.optim.SGD([log_scale], lr=0.5)
+    loss_fn = WeightedInfoNCE(5.0)
+    iou = torch.full((32,), 0.6, dtype=torch.float64)
+    for _ in range(20):
+        opt.zero_grad()
+        loss_fn(q, r, iou, log_scale.exp()).backward()
+        opt.step()
+    assert float(log_scale) > 0.5
+
+
+def check_batches(sampler, edges, batches):
+    nbr_q, nbr_t = {}, {}
+    for a, b in edges:
+        nbr_q.setdefault(a, set()).add(b)
+        nbr_t.setdefault(b, set()).add(a)
+    used = []
+    for batch in batches:
+        qs = [sampler_q[i] for i in batch]
+        ts = [sampler_t[i] for i in batch]
+        assert len(set(qs)) == len(qs) and len(set(ts)) == len(ts)
+        for i, qq in enumerate(qs):
+            for j, tt in enumerate(ts):
+                if i != j:
+                    assert tt not in nbr_q.get(qq, set()), (qq, tt)
+        used += batch
+    assert len(used) == len(set(used))  # each pair at most once an epoch
+    return len(used)
+
+
+sampler_q: list = []
+sampler_t: list = []
+
+
+def gta_like_graph(seed, n_q=1500, n_t=900):
+    """Each drone image pairs with 2-8 tiles of a local neighbourhood (like GTA-UAV's pair graph)."""
+    rng = np.random.default_rng(seed)
+    pos_t = rng.uniform(0, 30, (n_t, 2))
+    q, t = [], []
+    for i in range(n_q):
+        c = rng.uniform(0, 30, 2)
+        near = np.argsort(np.linalg.norm(pos_t - c, axis=1))[: rng.integers(2, 9)]
+        q += [i] * len(near)
+        t += near.tolist()
+    return q, t
+
+
+@settings(max_examples=5, deadline=None)
+@given(seed=st.integers(0, 1000), batch=st.sampled_from([16, 64]))
+def test_sampler_exclusive_and_covers_gta_like_graph(seed, batch):
+    global sampler_q, sampler_t
+    sampler_q, sampler_t = gta_like_graph(seed)
+    s = MutuallyExclusiveBatchSampler(sampler_q, sampler_t, batch_size=batch, seed=seed)
+    b0 = s.batches(0)
+    n = check_batches(s, list(zip(sampler_q, sampler_t)), b0)
+    assert all(len(b) == batch for b in b0)
+    assert n / len(sampler_q) >= 0.95
+    assert s.unplaced_share == pytest.approx(1 - n / len(sampler_q))
+    assert s.batches(1) != b0 and s.batches(0) == b0  # differs between epochs, reproducible
+
+
+def test_sampler_on_a_real_pair_table(tmp_path):
+    from click.testing import CliRunner
+
+    from gtauav_build.cli.main import cli
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
+    from gtauav_build.tiles.source import open_mosaic
+
+    from .conftest import smooth_rgb, write_geotiff
+
+    src = write_geotiff(tmp_path / "m.tif", smooth_rgb(512, 512), x0=1000.0, y0=5000.0, res=(2.0, 2.0))
+    ds = tmp_path / "ds"
+    with open_mosaic(src) as m:
+        build_pyramid(m, ds, TileOptions(zooms=[2, 3, 4], tile_size=64, offsets=[0, 32]))
+    write_poses_csv(tmp_path / "p.csv", sample_poses((1000, 3976, 2024, 5000), 400, seed=3, ranges=PoseRanges(alt=(60, 250))))
+    assert CliRunner().invoke(cli, ["-q", "pair", str(ds), "--poses", str(tmp_path / "p.csv")]).exit_code == 0
+    p = pq.read_table(ds / "pairs.parquet").to_pylist()
+    global sampler_q, sampler_t
+    sampler_q, sampler_t = [r["query_id"] for r in p], [r["tile_id"] for r in p]
+    for seed in range(3):
+        s = MutuallyExclusiveBatchSampler(sampler_q, sampler_t, batch_size=16, seed=seed)
+        assert check_batches(s, list(zip(sampler_q, sampler_t)), s.batches(0)) > 0

@@ -1,0 +1,96 @@
+"""A short seeded training run lowers the loss and beats the untrained model on train-set recall."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from gtauav_build.cli.main import cli
+from gtauav_build.evaluate import metrics as M
+from gtauav_build.evaluate.run import EvalOptions, select
+from gtauav_build.learn.embed import embed_dataset
+from gtauav_build.learn.model import build_model, load_checkpoint
+from gtauav_build.learn.train import TrainOptions, train
+from gtauav_build.synth.mosaic import write_mosaic
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+
+
+def invoke(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("train")
+    world = write_mosaic(tmp / "world.tif", size=1024, gsd=0.5, seed=3)
+    ds = tmp / "ds"
+    assert invoke("-q", "tile", world, ds, "--zooms", "2-3", "--tile-size", "128", "--offset", "0", "--offset", "64").exit_code == 0
+    poses = tmp / "poses.csv"
+    write_poses_csv(poses, sample_poses((500000, 4499488, 500512, 4500000), 160, seed=1,
+                                        ranges=PoseRanges(alt=(45, 110), width=96, height=72)))
+    assert invoke("-q", "render", ds, "--mosaic", world, "--poses", poses).exit_code == 0
+    assert invoke("-q", "pair", ds, "--poses", poses).exit_code == 0
+    return ds
+
+
+def recall_on_train(model, ds):
+    es = select(ds, EvalOptions(split="train", positives="positive+semipositive"))
+    qe, ge, _ = embed_dataset(None, es, model=model, device="cpu")
+    per = M.rank_queries(None, es.positives, es.query_xy, es.tile_xy, query_emb=qe, gallery_emb=ge)
+    return M.summarize(per, len(ge))
+
+
+@pytest.mark.slow
+def test_training_lowers_loss_and_beats_untrained(small_dataset, tmp_path):
+    opts = TrainOptions(img_size=64, epochs=6, batch_size=16, lr=2e-3, temperature=0.1, eval_every=0, seed=0)
+    torch.manual_seed(0)
+    untrained = build_model(opts.backbone, opts.img_size, temperature=opts.temperature)
+    before = recall_on_train(untrained, small_dataset)
+    result = train(small_dataset, tmp_path / "run", opts)
+    losses = [h["loss"] for h in result["history"]]
+    assert losses[-1] < losses[0] - 0.05
+    model, ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
+    after = recall_on_train(model, small_dataset)
+    assert after["recall@5"] > before["recall@5"] and after["ap"] > before["ap"]
+    assert ckpt["config"]["backbone"] == "mobilenetv3_small_100" and ckpt["config"]["img_size"] == 64
+    # eval --checkpoint needs nothing else
+    r = invoke("-q", "eval", small_dataset, "--checkpoint", tmp_path / "run" / "last.pt", "--out", tmp_path / "rep",
+               "--split", "train")
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    assert m["model"]["backbone"] == "mobilenetv3_small_100"
+
+
+@pytest.mark.slow
+def test_resume_continues_with_the_same_batches(small_dataset, tmp_path):
+    base = dict(img_size=48, batch_size=16, lr=1e-3, eval_every=0, seed=1, augment=True)
+    full = train(small_dataset, tmp_path / "full", TrainOptions(epochs=2, **base))
+    train(small_dataset, tmp_path / "part", TrainOptions(epochs=1, **base))
+    # an interrupted two-epoch run: its last.pt says epoch 0 finished
+    resumed = train(small_dataset, tmp_path / "part", TrainOptions(epochs=2, **base), resume=True)
+    assert resumed["history"][-1]["step"] == full["history"][-1]["step"]
+    a, _ = load_checkpoint(tmp_path / "full" / "last.pt")
+    b, _ = load_checkpoint(tmp_path / "part" / "last.pt")
+    # the cosine schedule differs in the first epoch (1 vs 2 epochs planned), so compare the second-epoch loss loosely
+    assert resumed["history"][-1]["loss"] == pytest.approx(full["history"][-1]["loss"], rel=0.2)
+    assert a.config["train"]["epochs"] == b.config["train"]["epochs"] == 2
+
+
+def test_bad_training_input(small_dataset, tmp_path):
+    r = invoke("train", small_dataset, "--out", tmp_path / "r", "--backbone", "resnet19")
+    assert r.exit_code == 2 and "did you mean" in r.output and "resnet18" in r.output
+    images = small_dataset / "drone" / "images"
+    hidden = images.with_name("hidden")
+    images.rename(hidden)
+    try:
+        r = invoke("train", small_dataset, "--out", tmp_path / "r")
+    finally:
+        hidden.rename(images)
+    assert r.exit_code == 1 and "drone image(s) missing, e.g." in r.output and "000000.png" in r.output
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = invoke("train", empty, "--out", tmp_path / "r")
+    assert r.exit_code == 1 and "not found" in r.output
+    assert not (tmp_path / "r").exists()
