@@ -172,7 +172,7 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         secs = time.perf_counter() - t0
         record = {"epoch": epoch, "step": step, "loss": float(np.mean(losses)) if losses else None,
                   "images_per_s": 2 * seen / secs if secs else None, "lr": sched.get_last_lr()[0],
-                  "temperature": float(1 / model.scale()), "unplaced_pair_share": unplaced}
+                  "temperature": float(1 / model.scale().detach()), "unplaced_pair_share": unplaced}
         if opts.eval_every and (epoch + 1) % opts.eval_every == 0 and rank == 0:
             record["eval"] = _quick_eval(model, dataset, device)
         score = (record.get("eval") or {}).get("recall@1", -record["loss"] if record["loss"] is not None else -1)
