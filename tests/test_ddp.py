@@ -56,5 +56,5 @@ def test_two_gloo_processes_match_one(tmp_path):
     model = make_model()
     loss = step(model, *data(), gather=False)
     loss.backward()
-    assert float(got["loss"]) == pytest.approx(float(loss), rel=1e-12)
+    assert float(got["loss"]) == pytest.approx(float(loss.detach()), rel=1e-12)
     torch.testing.assert_close(got["grad"], model.weight.grad, rtol=1e-10, atol=1e-12)

@@ -52,10 +52,10 @@ def quad_box_intersection_area(quads: np.ndarray, boxes: np.ndarray) -> np.ndarr
     xl, xr = np.maximum(left, x0), np.minimum(right, x1)
     span = xr - xl
     dx = xb - xa
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):  # vertical edges: masked out below
         slope = (yb - ya) / dx
-    fl = np.where(dx != 0, ya + (xl - xa) * slope, ya)
-    fr = np.where(dx != 0, ya + (xr - xa) * slope, yb)
+        fl = np.where(dx != 0, ya + (xl - xa) * slope, ya)
+        fr = np.where(dx != 0, ya + (xr - xa) * slope, yb)
     contrib = np.where(span > 0, span * _mean_clamped(fl, fr, y0, y1), 0.0)
     return np.abs((-np.sign(dx) * contrib).sum(axis=1))
 
