@@ -250,11 +250,12 @@ def test_cross_area_split_never_leaks_test_tiles_into_train(tiled, tmp_path):
     t = {r["tile_id"]: r for r in pq.read_table(tiled / "tiles.parquet").to_pylist()}
     mid = 1000.0 + 1024.0 / 2  # the mosaic is square: the east half is the test area
     for r in q.values():
-        assert (r["split"] == "test") == (r["loc_x"] > mid)
+        xs = [r[f"corner_{c}_x"] for c in ("tl", "tr", "br", "bl")]
+        assert (min(xs) > mid) if r["split"] == "test" else (max(xs) < mid)
+    rej = pq.read_table(tiled / "rejects.parquet").to_pylist()
+    assert rej and all("straddles the cross-area boundary" in r["reason"] for r in rej)
     train_pairs = [p for p in pq.read_table(tiled / "pairs.parquet").to_pylist() if q[p["query_id"]]["split"] == "train"]
     assert train_pairs and all(t[p["tile_id"]]["center_x"] <= mid for p in train_pairs)
-    man = json.loads((tiled / "dataset.json").read_text())
-    assert man["pairing"]["dropped_cross_boundary_pairs"] > 0
 
 
 def test_cross_area_with_geojson_region(tiled, tmp_path):
@@ -266,9 +267,10 @@ def test_cross_area_with_geojson_region(tiled, tmp_path):
     path.write_text(json.dumps(region))
     r = invoke("-q", "pair", tiled, "--poses", sampled(tiled, tmp_path), "--split", "cross-area", "--test-region", path)
     assert r.exit_code == 0, r.output
+    region = shapely.box(1000, 4000, 1500, 4500)
     for row in pq.read_table(tiled / "queries.parquet").to_pylist():
-        inside = 1000 < row["loc_x"] < 1500 and 4000 < row["loc_y"] < 4500
-        assert (row["split"] == "test") == inside
+        fp = shapely.Polygon([(row[f"corner_{c}_x"], row[f"corner_{c}_y"]) for c in ("tl", "tr", "br", "bl")])
+        assert region.contains(fp) if row["split"] == "test" else not region.intersects(fp)
 
 
 def test_lat_lon_positions_are_projected(tiled, tmp_path):

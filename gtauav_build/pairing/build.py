@@ -182,6 +182,22 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     poses.refuse(ok & ~fp.ok, lambda i: fp.reason[i])
     t = stage("footprints", t)
 
+    region, region_desc = None, None
+    if options.split == "cross-area":
+        if options.test_region is not None:
+            region = splits.read_test_region(options.test_region, crs_wkt)
+            region_desc = f"polygons from {options.test_region}"
+        else:
+            g = tiles.grid
+            mosaic = (g.origin_x, g.origin_y - g.height_m, g.origin_x + g.width_m, g.origin_y)
+            region, region_desc = splits.default_test_region(mosaic)
+        shapely.prepare(region)
+        ok = np.flatnonzero(poses.ok)
+        side = splits.footprint_sides(region, fp.corners[ok])
+        straddle = np.zeros(len(poses), bool)
+        straddle[ok[side == 0]] = True
+        poses.refuse(straddle, "footprint straddles the cross-area boundary (it would overlap both splits)")
+
     keep = np.flatnonzero(poses.ok)
     if options.strict and len(keep) < len(poses):
         first = np.flatnonzero(~poses.ok)[:5]
@@ -195,20 +211,11 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     t = stage("pairing", t)
 
     location = corners.mean(axis=1)
-    if options.split == "same-area":
+    dropped = 0
+    if region is None:
         test = splits.same_area(len(keep), options.test_fraction, options.seed)
-        region_desc, region = None, None
-        dropped = 0
     else:
-        if options.test_region is not None:
-            region = splits.read_test_region(options.test_region, crs_wkt)
-            region_desc = f"polygons from {options.test_region}"
-        else:
-            g = tiles.grid
-            mosaic = (g.origin_x, g.origin_y - g.height_m, g.origin_x + g.width_m, g.origin_y)
-            region, region_desc = splits.default_test_region(mosaic)
-        shapely.prepare(region)
-        test = splits.in_region(region, location)
+        test = splits.footprint_sides(region, corners) > 0
         tile_test = splits.in_region(region, tiles.centers)
         leak = ~test[pairs.query] & tile_test[pairs.tile]
         dropped = int(leak.sum())

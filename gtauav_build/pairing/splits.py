@@ -7,7 +7,9 @@ to the side of its location (mean of its footprint corners), a tile to the
 side of its centre. Train queries keep only pairs with train-side tiles, so no
 train pair references a tile centred in the test area; test queries keep all
 their pairs (the gallery is all tiles). A tile that straddles the line thus
-serves the side of its centre.
+serves the side of its centre. A query whose footprint straddles (or touches)
+the boundary is refused, so no test footprint overlaps a train footprint; a
+query is test when its whole footprint lies in the test area.
 """
 
 from __future__ import annotations
@@ -75,6 +77,14 @@ def read_test_region(path: Path, crs_wkt: str | None):
     if region.is_empty or region.area <= 0:
         raise InputError(f"{path}: the test region has no area")
     return region
+
+
+def footprint_sides(region, corners: np.ndarray) -> np.ndarray:
+    """+1 footprint inside the test region, -1 outside it, 0 straddling (or touching) its boundary."""
+    polys = shapely.polygons(np.concatenate([corners, corners[:, :1]], axis=1))
+    inside = shapely.contains(region, polys)
+    touches = shapely.intersects(region, polys)
+    return np.where(inside, 1, np.where(touches, 0, -1))
 
 
 def in_region(region, xy: np.ndarray) -> np.ndarray:
