@@ -28,7 +28,7 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import demo, evaluate, export, pair, synth, tile, train
+    from . import demo, evaluate, export, pair, show, synth, tile, train
 
     cli.add_command(tile.tile)
     cli.add_command(pair.pair)
@@ -37,6 +37,7 @@ def _register() -> None:
     cli.add_command(train.train)
     cli.add_command(evaluate.evaluate)
     cli.add_command(export.export)
+    cli.add_command(show.show)
     cli.add_command(demo.demo)
 
 

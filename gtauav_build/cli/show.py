@@ -1,0 +1,52 @@
+"""`gtauav show`: pictures of a built dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .options import handle_errors
+
+DS = click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
+
+
+@click.group()
+def show() -> None:
+    """Pictures of a dataset: the map with footprints, one query, statistics."""
+
+
+@show.command("map", epilog="\b\nExample:\n  gtauav show map DATASET --out map.png")
+@DS
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@click.option("--max-side", type=click.IntRange(64, 20000), default=1600, show_default=True,
+              help="Longest side of the picture, pixels (the tile level is chosen to fit).")
+@handle_errors
+def show_map(dataset, out, max_side):
+    """The mosaic with every footprint (blue train, orange test), the test area, a legend and a scale bar."""
+    from ..viz.show import show_map as run
+
+    click.echo(run(dataset, out, max_side)["out"])
+
+
+@show.command("query", epilog="\b\nExample:\n  gtauav show query DATASET 000042 --out q.png")
+@DS
+@click.argument("query_id")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@handle_errors
+def show_query(dataset, query_id, out):
+    """The drone image beside the mosaic around its footprint (yellow), positive (green) and semi-positive (orange) tiles."""
+    from ..viz.show import show_query as run
+
+    click.echo(run(dataset, query_id, out)["out"])
+
+
+@show.command("stats", epilog="\b\nExample:\n  gtauav show stats DATASET --out stats/")
+@DS
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@handle_errors
+def show_stats(dataset, out):
+    """Histograms (altitude, angles, IoU, positives per query, pairs per zoom) as PNG, with the numbers."""
+    from ..viz.show import show_stats as run
+
+    click.echo(run(dataset, out)["out"])

@@ -1,0 +1,144 @@
+"""`gtauav show map|query|stats`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import shapely
+
+from ..errors import DatasetError, UsageError
+from ..tables.geoparquet import read_geometry, read_table
+from ..tables.manifest import read_manifest
+from .canvas import legend, save_png, scale_bar, stitch
+
+# BGR colours of the pictures (docs/show.md)
+TRAIN, TEST, BOUNDARY = (255, 140, 0), (0, 140, 255), (255, 0, 255)
+FOOTPRINT, POSITIVE, SEMI = (0, 255, 255), (0, 200, 0), (0, 165, 255)
+
+
+def _queries(dataset: Path):
+    q = read_table(dataset / "queries.parquet", ["query_id", "image", "split", "footprint"])
+    return q.to_pylist(), read_geometry(q, "footprint")
+
+
+def show_map(dataset: Path, out: Path, max_side: int = 1600) -> dict:
+    dataset = Path(dataset)
+    canvas = stitch(dataset, max_side=max_side)
+    rows, geoms = _queries(dataset)
+    # train first, then test on top: a test outline is never hidden by a train one
+    for split, colour in (("train", TRAIN), ("test", TEST)):
+        for r, g in zip(rows, geoms):
+            if r["split"] == split and g is not None:
+                canvas.polyline(np.asarray(g.exterior.coords)[:-1], colour)
+    wkt = read_manifest(dataset).get("pairing", {}).get("split", {}).get("test_region_wkt")
+    entries = [("train footprint", TRAIN), ("test footprint", TEST)]
+    if wkt:
+        region = shapely.from_wkt(wkt)
+        for poly in getattr(region, "geoms", [region]):
+            canvas.polyline(np.asarray(poly.exterior.coords)[:-1], BOUNDARY, thickness=3)
+        entries.append(("test area", BOUNDARY))
+    legend(canvas, entries)
+    bar = scale_bar(canvas)
+    save_png(out, canvas.image)
+    return {"out": str(out), "gsd": canvas.gsd, "scale_bar_m": bar, "footprints": len(rows)}
+
+
+def show_query(dataset: Path, query_id: str, out: Path, height: int = 480) -> dict:
+    dataset = Path(dataset)
+    rows, geoms = _queries(dataset)
+    idx = next((i for i, r in enumerate(rows) if r["query_id"] == query_id), None)
+    if idx is None:
+        raise UsageError(f"{dataset}: no query {query_id!r} (e.g. {', '.join(r['query_id'] for r in rows[:3])})")
+    fp = geoms[idx]
+    pairs = [p for p in read_table(dataset / "pairs.parquet", ["query_id", "tile_id", "iou", "label", "zoom"]).to_pylist()
+             if p["query_id"] == query_id]
+    tiles = {t["tile_id"]: t for t in read_table(dataset / "tiles.parquet", ["tile_id", "minx", "miny", "maxx", "maxy"]).to_pylist()}
+    boxes = [shapely.box(tiles[p["tile_id"]]["minx"], tiles[p["tile_id"]]["miny"], tiles[p["tile_id"]]["maxx"],
+                         tiles[p["tile_id"]]["maxy"]) for p in pairs]
+    area = shapely.union_all([fp, *boxes]).bounds
+    pad = 0.1 * max(area[2] - area[0], area[3] - area[1])
+    bounds = (area[0] - pad, area[1] - pad, area[2] + pad, area[3] + pad)
+    canvas = stitch(dataset, bounds=bounds, max_side=height * 2)
+    scale = height / canvas.image.shape[0]
+    for p, box in sorted(zip(pairs, boxes), key=lambda pb: pb[0]["iou"]):  # best drawn last, on top
+        colour = POSITIVE if p["label"] == "positive" else SEMI
+        xy = np.asarray(box.exterior.coords)[:-1]
+        canvas.polyline(xy, colour, 2)
+        c, r = canvas.to_px(xy[:, 0].min(), xy[:, 1].max())
+        cv2.putText(canvas.image, f"z{p['zoom']} {p['iou']:.2f}", (int(c) + 4, int(r) + 14), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, colour, 1, cv2.LINE_AA)
+    canvas.polyline(np.asarray(fp.exterior.coords)[:-1], FOOTPRINT, 2)
+    right = cv2.resize(canvas.image, (int(round(canvas.image.shape[1] * scale)), height), interpolation=cv2.INTER_AREA)
+    img_path = dataset / "drone" / "images" / rows[idx]["image"]
+    drone = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
+    if drone is None:
+        drone = np.full((height, height * 4 // 3, 3), 60, np.uint8)
+        cv2.putText(drone, "no drone image", (20, height // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2)
+    left = cv2.resize(drone, (int(round(drone.shape[1] * height / drone.shape[0])), height), interpolation=cv2.INTER_AREA)
+    gap = np.full((height, 8, 3), 255, np.uint8)
+    picture = np.hstack([left, gap, right])
+    save_png(out, picture)
+    return {"out": str(out), "pairs": len(pairs), "left_width": left.shape[1], "crop_origin": (canvas.x0, canvas.y0),
+            "crop_gsd": canvas.gsd / scale}
+
+
+def show_stats(dataset: Path, out: Path) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..tables.atomic import atomic_path, write_text_atomic
+
+    dataset, out = Path(dataset), Path(out)
+    q = read_table(dataset / "queries.parquet", ["alt", "pitch", "roll", "yaw", "n_positive"]).to_pydict()
+    p = read_table(dataset / "pairs.parquet", ["iou", "zoom", "label"]).to_pydict()
+    if not q["alt"]:
+        raise DatasetError(f"{dataset}: queries.parquet is empty")
+    panels = {
+        "altitude (m)": np.asarray(q["alt"], float),
+        "pitch (deg)": np.asarray(q["pitch"], float),
+        "roll (deg)": np.asarray(q["roll"], float),
+        "yaw (deg)": np.asarray(q["yaw"], float),
+        "IoU of pairs": np.asarray(p["iou"], float),
+        "positives per query": np.asarray(q["n_positive"], float),
+    }
+    stats = {}
+    fig, axes = plt.subplots(2, 4, figsize=(16, 7))
+    for ax, (name, values) in zip(axes.flat, panels.items()):
+        if name == "positives per query":
+            bins = np.arange(values.max() + 2) - 0.5
+        else:
+            bins = 20
+        counts, edges, _ = ax.hist(values, bins=bins, color="#3a7ebf")
+        ax.set_title(name)
+        stats[name] = {"count": int(len(values)), "mean": float(values.mean()), "min": float(values.min()),
+                       "max": float(values.max()), "bins": edges.tolist(), "counts": counts.astype(int).tolist()}
+    zooms = np.asarray(p["zoom"], int)
+    labels = np.asarray(p["label"])
+    uz = np.unique(zooms)
+    ax = axes.flat[6]
+    per = {lab: [int(((zooms == z) & (labels == lab)).sum()) for z in uz] for lab in ("positive", "semipositive")}
+    ax.bar(uz - 0.2, per["positive"], 0.4, label="positive")
+    ax.bar(uz + 0.2, per["semipositive"], 0.4, label="semi-positive")
+    ax.set_title("pairs per zoom level")
+    ax.legend()
+    axes.flat[7].axis("off")
+    stats["pairs per zoom"] = {"zooms": uz.tolist(), **per}
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out / "stats.png") as tmp:
+        fig.savefig(tmp, dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    write_text_atomic(out / "stats.json", json.dumps(stats, indent=1) + "\n")
+    lines = ["| quantity | count | mean | min | max |", "|---|---|---|---|---|"]
+    for name, s in stats.items():
+        if "mean" in s:
+            lines.append(f"| {name} | {s['count']} | {s['mean']:.3f} | {s['min']:.3f} | {s['max']:.3f} |")
+    lines += ["", "| zoom | positive | semi-positive |", "|---|---|---|"]
+    for z, a, b in zip(uz, per["positive"], per["semipositive"]):
+        lines.append(f"| {z} | {a} | {b} |")
+    write_text_atomic(out / "stats.md", "\n".join(lines) + "\n")
+    return {"out": str(out), **{k: v.get("count") for k, v in stats.items() if "count" in v}}
