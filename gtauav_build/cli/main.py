@@ -28,7 +28,7 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import demo, evaluate, export, pair, show, synth, tile, train
+    from . import demo, evaluate, export, pair, show, synth, tile, train, validate
 
     cli.add_command(tile.tile)
     cli.add_command(pair.pair)
@@ -38,6 +38,7 @@ def _register() -> None:
     cli.add_command(evaluate.evaluate)
     cli.add_command(export.export)
     cli.add_command(show.show)
+    cli.add_command(validate.validate)
     cli.add_command(demo.demo)
 
 

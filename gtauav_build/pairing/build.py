@@ -46,6 +46,7 @@ class PairOptions:
     seed: int = 0
     max_range: float = 10000.0
     strict: bool = False
+    drop_flagged: bool = False
     camera: CameraDefaults = field(default_factory=CameraDefaults)
 
     def validate(self) -> None:
@@ -69,6 +70,7 @@ class PairOptions:
             "test_region": str(self.test_region) if self.test_region else None,
             "seed": self.seed,
             "max_range": self.max_range,
+            "drop_flagged": self.drop_flagged,
             "camera_defaults": vars(self.camera),
         }
 
@@ -102,7 +104,7 @@ class PairSummary:
         return out
 
 
-def load_tile_index(dataset: Path) -> tuple[TileIndex, dict, object]:
+def load_tile_index(dataset: Path, exclude: set | None = None) -> tuple[TileIndex, dict, object]:
     manifest = read_manifest(dataset, required=True)
     section = manifest.get("tiles")
     if not section or section.get("status") != "complete":
@@ -110,6 +112,11 @@ def load_tile_index(dataset: Path) -> tuple[TileIndex, dict, object]:
     table = read_table(
         dataset / "tiles.parquet", ["tile_id", "zoom", "offset", "x", "y", "minx", "miny", "maxx", "maxy"], "tile index"
     )
+    if exclude:
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        table = table.filter(pc.invert(pc.is_in(table.column("tile_id"), value_set=pa.array(sorted(exclude)))))
     grid = TileGrid.from_dict(section["grid"])
     cols = {c: table.column(c).to_numpy() for c in ("zoom", "offset", "x", "y", "minx", "miny", "maxx", "maxy")}
     index = TileIndex(
@@ -148,7 +155,12 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
         stages[name] = time.perf_counter() - since
         return time.perf_counter()
 
-    tiles, manifest, tile_table = load_tile_index(dataset)
+    flags = None
+    if options.drop_flagged:
+        from ..quality.validate import read_flags
+
+        flags = read_flags(dataset)
+    tiles, manifest, tile_table = load_tile_index(dataset, exclude=flags["tile"] if flags else None)
     crs_wkt = manifest["tiles"].get("crs_wkt")
     record = options.record(poses_path)
     old = manifest.get("pairing")
@@ -166,6 +178,9 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
 
     poses = load_poses(poses_path, options.camera)
     _positions(poses, crs_wkt, tiles.grid)
+    if flags:
+        stems = np.array([Path(n).stem in flags["query"] for n in poses.image])
+        poses.refuse(stems, "flagged by `gtauav validate` (low texture); --drop-flagged leaves it out")
     t = stage("read poses", t)
 
     fx, fy, cx, cy = poses.fx.copy(), poses.fy.copy(), poses.cx.copy(), poses.cy.copy()

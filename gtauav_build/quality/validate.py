@@ -1,0 +1,339 @@
+"""`gtauav validate`: files, geometry, labels, content and splits of a dataset.
+
+Each check adds findings at level "error" (the dataset is wrong: exit 1),
+"warning" (worth a look) or "info". Content flags (low-texture or mostly
+invalid images) also go to DATASET/flags.parquet, which `gtauav pair
+--drop-flagged` reads to leave those views and tiles out.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import shapely
+
+from ..errors import DatasetError
+from ..tables.geoparquet import read_geometry, write_table
+from ..tables.manifest import read_manifest
+from ..tiles.grid import TileGrid
+
+TILE_NAME = re.compile(r"^\d+_\d+_\d+_\d+\.(png|jpg|jpeg|webp)$", re.I)
+OLD_TILE_NAME = re.compile(r"^\d+_\d+_\d+\.(png|jpg|jpeg|webp)$", re.I)
+REQUIRED = {
+    "tiles.parquet": ["tile_id", "zoom", "offset", "x", "y", "path", "minx", "miny", "maxx", "maxy", "valid_fraction", "geometry"],
+    "queries.parquet": ["query_id", "image", "split", "loc_x", "loc_y", "footprint"],
+    "pairs.parquet": ["query_id", "tile_id", "iou", "label"],
+}
+FLAGS = "flags.parquet"
+
+
+@dataclass
+class Finding:
+    level: str
+    check: str
+    message: str
+    ids: list = field(default_factory=list)
+
+
+@dataclass
+class Report:
+    dataset: str
+    findings: list = field(default_factory=list)
+    flags: list = field(default_factory=list)  # (kind, id, score, reason) for flags.parquet
+
+    def add(self, level, check, message, ids=()):
+        ids = [str(i) for i in ids]
+        self.findings.append(Finding(level, check, message, ids[:50]))
+
+    @property
+    def errors(self):
+        return [f for f in self.findings if f.level == "error"]
+
+    def to_json(self) -> dict:
+        counts = {lvl: sum(f.level == lvl for f in self.findings) for lvl in ("error", "warning", "info")}
+        return {"dataset": self.dataset, "counts": counts, "findings": [asdict(f) for f in self.findings]}
+
+    def lines(self) -> list[str]:
+        out = []
+        for f in self.findings:
+            ids = f" ({', '.join(f.ids[:5])}{', ...' if len(f.ids) > 5 else ''})" if f.ids else ""
+            out.append(f"{f.level.upper():7s} {f.check}: {f.message}{ids}")
+        c = self.to_json()["counts"]
+        out.append(f"{c['error']} error(s), {c['warning']} warning(s)")
+        return out
+
+
+def _grey_std(img: np.ndarray) -> float:
+    small = cv2.resize(img, (64, 64), interpolation=cv2.INTER_AREA)
+    return float(cv2.cvtColor(small, cv2.COLOR_BGR2GRAY).std())
+
+
+def _dhash(img: np.ndarray) -> int:
+    g = cv2.cvtColor(cv2.resize(img, (9, 8), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2GRAY)
+    bits = (g[:, 1:] > g[:, :-1]).ravel()
+    return int(np.packbits(bits).view(">u8")[0])
+
+
+def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0, min_valid: float = 0.5) -> Report:
+    dataset = Path(dataset)
+    rep = Report(str(dataset))
+    man = read_manifest(dataset, required=True)
+    tables = {}
+    for name, cols in REQUIRED.items():
+        path = dataset / name
+        if not path.exists():
+            if name == "tiles.parquet" or man.get("pairing"):
+                rep.add("error", "files", f"{name} is missing")
+            continue
+        try:
+            t = pq.read_table(path)
+        except Exception as exc:
+            rep.add("error", "schema", f"{name} does not read as Parquet ({exc})")
+            continue
+        missing = [c for c in cols if c not in t.column_names]
+        if missing:
+            rep.add("error", "schema", f"{name} lacks column(s) {', '.join(missing)}")
+            continue
+        tables[name] = t
+    if "tiles.parquet" not in tables:
+        return rep
+    tiles = tables["tiles.parquet"].to_pydict()
+    crs_wkt = man.get("crs_wkt")
+    _check_crs(rep, dataset, tables, crs_wkt)
+    _check_tiles(rep, dataset, man, tiles, decode, texture_threshold, min_valid)
+    if "queries.parquet" in tables:
+        _check_queries(rep, dataset, man, tables, tiles, decode, texture_threshold)
+    return rep
+
+
+def _check_crs(rep, dataset, tables, crs_wkt):
+    from pyproj import CRS
+
+    want = CRS.from_wkt(crs_wkt) if crs_wkt else None
+    for name, t in tables.items():
+        meta = (t.schema.metadata or {}).get(b"geo")
+        if meta is None:
+            if name != "pairs.parquet":
+                rep.add("error", "crs", f"{name} has no GeoParquet metadata")
+            continue
+        geo = json.loads(meta)
+        crs = geo["columns"][geo["primary_column"]].get("crs")
+        got = CRS.from_json_dict(crs) if crs else None
+        same = (got is None and want is None) or (got is not None and want is not None and got.equals(want))
+        if not same:
+            rep.add("error", "crs", f"{name}: CRS {got.name if got else None} differs from the manifest's "
+                    f"{want.name if want else None}")
+
+
+def _check_tiles(rep, dataset, man, tiles, decode, threshold, min_valid):
+    ids = tiles["tile_id"]
+    dup = sorted({i for i in ids if ids.count(i) > 1}) if len(set(ids)) != len(ids) else []
+    if dup:
+        rep.add("error", "ids", f"{len(dup)} tile id(s) appear more than once", dup)
+    section = man.get("tiles", {})
+    if section.get("tile_count") is not None and section["tile_count"] != len(ids):
+        rep.add("error", "manifest", f"tiles.parquet has {len(ids)} rows, dataset.json says {section['tile_count']}")
+    if "grid" in section:
+        grid = TileGrid.from_dict(section["grid"])
+        z, o, x, y = (np.asarray(tiles[c]) for c in ("zoom", "offset", "x", "y"))
+        want = np.zeros((len(ids), 4))
+        for zz in np.unique(z):
+            for oo in np.unique(o[z == zz]):
+                sel = (z == zz) & (o == oo)
+                want[sel] = np.stack(grid.tile_bounds_array(int(zz), int(oo), x[sel], y[sel]), -1)
+        got = np.stack([np.asarray(tiles[c]) for c in ("minx", "miny", "maxx", "maxy")], -1)
+        bad = np.flatnonzero(np.abs(got - want).max(1) > 1e-6 * max(1.0, grid.extent))
+        if len(bad):
+            rep.add("error", "geometry", f"{len(bad)} tile(s) whose bounds disagree with the grid", [ids[i] for i in bad])
+    sat = dataset / "satellite"
+    on_disk = {p.name for p in sat.iterdir()} if sat.is_dir() else set()
+    names = [Path(p).name for p in tiles["path"]]
+    schemes = {"zoom_offset_x_y": [n for n in on_disk if TILE_NAME.match(n)],
+               "zoom_x_y": [n for n in on_disk if OLD_TILE_NAME.match(n)]}
+    other = sorted(on_disk - set(schemes["zoom_offset_x_y"]) - set(schemes["zoom_x_y"]))
+    if schemes["zoom_offset_x_y"] and schemes["zoom_x_y"]:
+        rep.add("error", "naming", f"satellite/ mixes two naming schemes: {len(schemes['zoom_offset_x_y'])} "
+                "{zoom}_{offset}_{x}_{y} and " f"{len(schemes['zoom_x_y'])} " "{zoom}_{x}_{y}", schemes["zoom_x_y"][:10])
+    if other:
+        rep.add("warning", "naming", f"{len(other)} file(s) in satellite/ follow no tile naming scheme", other)
+    missing = [n for n in names if n not in on_disk]
+    if missing:
+        rep.add("error", "files", f"{len(missing)} tile file(s) in tiles.parquet are missing", missing)
+    orphans = sorted(on_disk - set(names) - set(other))
+    if orphans:
+        rep.add("warning", "files", f"{len(orphans)} tile file(s) are not in tiles.parquet", orphans)
+    flags = rep.flags
+    low_valid = [i for i, v in zip(ids, tiles["valid_fraction"]) if v < min_valid]
+    if low_valid:
+        rep.add("warning", "content", f"{len(low_valid)} tile(s) mostly nodata (valid fraction < {min_valid})", low_valid)
+        flags += [("tile", i, float(v), "mostly nodata") for i, v in zip(ids, tiles["valid_fraction"]) if v < min_valid]
+    if decode:
+        broken, flat = [], []
+        for tid, path in zip(ids, tiles["path"]):
+            if Path(path).name not in on_disk:
+                continue
+            img = cv2.imread(str(dataset / path), cv2.IMREAD_COLOR)
+            if img is None:
+                broken.append(tid)
+                continue
+            s = _grey_std(img)
+            if s < threshold:
+                flat.append(tid)
+                flags.append(("tile", tid, s, "low texture"))
+        if broken:
+            rep.add("error", "files", f"{len(broken)} tile file(s) do not decode", broken)
+        if flat:
+            rep.add("warning", "content", f"{len(flat)} near-uniform tile(s) (grey std < {threshold})", flat)
+
+
+def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
+    q = tables["queries.parquet"]
+    qd = q.to_pydict()
+    qids = qd["query_id"]
+    if len(set(qids)) != len(qids):
+        seen, dup = set(), []
+        for i in qids:
+            (dup.append(i) if i in seen else seen.add(i))
+        rep.add("error", "ids", f"{len(dup)} query id(s) appear more than once", dup)
+    pairing = man.get("pairing", {})
+    counts = pairing.get("counts", {})
+    if counts.get("queries") is not None and counts["queries"] != len(qids):
+        rep.add("error", "manifest", f"queries.parquet has {len(qids)} rows, dataset.json says {counts['queries']}")
+    fps = read_geometry(q, "footprint")
+    invalid = [qids[i] for i, g in enumerate(fps) if g is None or not g.is_valid or g.area <= 0]
+    if invalid:
+        rep.add("error", "geometry", f"{len(invalid)} invalid footprint(s)", invalid)
+    grid = TileGrid.from_dict(man["tiles"]["grid"]) if "grid" in man.get("tiles", {}) else None
+    if grid is not None:
+        mosaic = shapely.box(grid.origin_x, grid.origin_y - grid.height_m, grid.origin_x + grid.width_m, grid.origin_y)
+        outside = [qids[i] for i, g in enumerate(fps) if g is not None and g.is_valid and not mosaic.buffer(1e-6).contains(g)]
+        if outside:
+            rep.add("error", "geometry", f"{len(outside)} footprint(s) reach outside the mosaic", outside)
+
+    pairs = tables.get("pairs.parquet")
+    if pairs is not None:
+        p = pairs.to_pydict()
+        tix = {t: i for i, t in enumerate(tiles["tile_id"])}
+        qix = {k: i for i, k in enumerate(qids)}
+        unknown = sorted({a for a in p["tile_id"] if a not in tix} | {a for a in p["query_id"] if a not in qix})
+        if unknown:
+            rep.add("error", "ids", f"{len(unknown)} id(s) in pairs.parquet match no tile or query", unknown)
+        else:
+            _check_labels(rep, p, qids, qix, tix, fps, tiles, pairing)
+        has_pos = {a for a, lab in zip(p["query_id"], p["label"]) if lab == "positive"}
+        none = [k for k in qids if k not in has_pos]
+        if none:
+            rep.add("warning", "labels", f"{len(none)} of {len(qids)} queries have no positive tile", none)
+    _check_images(rep, dataset, qd, decode, threshold)
+    if pairing.get("split", {}).get("kind") == "cross-area":
+        split = np.asarray(qd["split"])
+        test, train = np.flatnonzero(split == "test"), np.flatnonzero(split == "train")
+        tree = shapely.STRtree(fps[train])
+        a, b = tree.query(fps[test], predicate="intersects")
+        overl = [g for g in (shapely.intersection(fps[test][a], fps[train][b])) if g.area > 1e-6]
+        if len(overl):
+            rep.add("error", "splits", f"{len(overl)} test/train footprint pair(s) overlap in a cross-area split",
+                    sorted({qids[test[i]] for i in a})[:50])
+
+
+def _check_labels(rep, p, qids, qix, tix, fps, tiles, pairing):
+    from ..pairing.iou import polygon_area, quad_box_iou
+
+    qi = np.array([qix[k] for k in p["query_id"]])
+    ti = np.array([tix[k] for k in p["tile_id"]])
+    corners = np.stack([np.asarray(g.exterior.coords)[:4] if g is not None and len(g.exterior.coords) == 5
+                        else np.full((4, 2), np.nan) for g in fps])
+    boxes = np.stack([np.asarray(tiles[c]) for c in ("minx", "miny", "maxx", "maxy")], -1)
+    iou = quad_box_iou(corners[qi], np.abs(polygon_area(corners[qi])), boxes[ti])
+    stored = np.asarray(p["iou"])
+    bad = np.flatnonzero(~(np.abs(iou - stored) <= 1e-6))
+    if len(bad):
+        rep.add("error", "labels", f"{len(bad)} pair(s) whose IoU recomputed from the tables differs from the stored value",
+                [f"{p['query_id'][i]}/{p['tile_id'][i]}" for i in bad])
+    args = pairing.get("arguments", {})
+    pos, semi = args.get("pos"), args.get("semi")
+    if pos is not None and semi is not None:
+        want = np.where(stored > pos, "positive", np.where(stored > semi, "semipositive", "none"))
+        wrong = np.flatnonzero(want != np.asarray(p["label"]))
+        if len(wrong):
+            rep.add("error", "labels", f"{len(wrong)} pair label(s) disagree with the recorded thresholds "
+                    f"(pos {pos}, semi {semi})", [f"{p['query_id'][i]}/{p['tile_id'][i]}" for i in wrong])
+
+
+def _check_images(rep, dataset, qd, decode, threshold):
+    folder = dataset / "drone" / "images"
+    if not folder.is_dir():
+        rep.add("info", "files", "no drone/images/ yet (render them or copy them in)")
+        return
+    on_disk = {p.name for p in folder.iterdir()}
+    names = qd["image"]
+    missing = [n for n in names if n not in on_disk]
+    if missing:
+        rep.add("error", "files", f"{len(missing)} drone image(s) in queries.parquet are missing", missing)
+    refused = set()
+    if (dataset / "rejects.parquet").exists():
+        refused = set(pq.read_table(dataset / "rejects.parquet").column("image").to_pylist())
+    orphans = sorted(on_disk - set(names) - refused)
+    if orphans:
+        rep.add("warning", "files", f"{len(orphans)} drone image(s) are not in queries.parquet", orphans)
+    of_refused = sorted((on_disk - set(names)) & refused)
+    if of_refused:
+        rep.add("info", "files", f"{len(of_refused)} drone image(s) belong to refused pose rows (rejects.parquet)",
+                of_refused)
+    if not decode:
+        return
+    broken, flat, hashes = [], [], {}
+    flags = rep.flags
+    for qid, name in zip(qd["query_id"], names):
+        if name not in on_disk:
+            continue
+        img = cv2.imread(str(folder / name), cv2.IMREAD_COLOR)
+        if img is None:
+            broken.append(qid)
+            continue
+        s = _grey_std(img)
+        if s < threshold:
+            flat.append(qid)
+            flags.append(("query", qid, s, "low texture"))
+        hashes.setdefault(_dhash(img), []).append(qid)
+    if broken:
+        rep.add("error", "files", f"{len(broken)} drone image(s) do not decode", broken)
+    if flat:
+        rep.add("warning", "content", f"{len(flat)} near-uniform drone view(s) (grey std < {threshold})", flat)
+    dups = [ids for ids in hashes.values() if len(ids) > 1]
+    if dups:
+        rep.add("warning", "content", f"{len(dups)} group(s) of duplicate drone images (equal 64-bit dHash)",
+                ["=".join(d) for d in dups])
+
+
+def write_outputs(dataset: Path, rep: Report, report_path: Path | None = None) -> Path:
+    from ..tables.atomic import write_text_atomic
+
+    dataset = Path(dataset)
+    flags = rep.flags
+    write_table(dataset / FLAGS, {
+        "kind": np.array([f[0] for f in flags], dtype=str) if flags else np.array([], dtype=str),
+        "id": np.array([f[1] for f in flags], dtype=str) if flags else np.array([], dtype=str),
+        "score": np.array([f[2] for f in flags], dtype=np.float64),
+        "reason": np.array([f[3] for f in flags], dtype=str) if flags else np.array([], dtype=str),
+    })
+    out = Path(report_path) if report_path else dataset / "validation.json"
+    write_text_atomic(out, json.dumps(rep.to_json(), indent=1) + "\n")
+    return out
+
+
+def read_flags(dataset: Path) -> dict[str, set]:
+    path = Path(dataset) / FLAGS
+    if not path.exists():
+        raise DatasetError(f"{path} not found: run `gtauav validate {dataset}` first (it writes the flags)")
+    t = pq.read_table(path).to_pydict()
+    out = {"query": set(), "tile": set()}
+    for k, i in zip(t["kind"], t["id"]):
+        out.setdefault(k, set()).add(i)
+    return out
