@@ -28,7 +28,7 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import demo, evaluate, export, pair, show, synth, tile, train, validate
+    from . import demo, evaluate, export, interop, pair, show, synth, tile, train, validate
 
     cli.add_command(tile.tile)
     cli.add_command(pair.pair)
@@ -37,6 +37,8 @@ def _register() -> None:
     cli.add_command(train.train)
     cli.add_command(evaluate.evaluate)
     cli.add_command(export.export)
+    cli.add_command(interop.import_)
+    cli.add_command(interop.poses)
     cli.add_command(show.show)
     cli.add_command(validate.validate)
     cli.add_command(demo.demo)

@@ -39,6 +39,7 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
     grid = manifest["tiles"]["grid"]
     x0, y0 = grid["origin_x"], grid["origin_y"]
     queries = read_table(dataset / "queries.parquet", ["query_id", "image", "loc_x", "loc_y", "alt", "split"]).to_pylist()
+    # an imported GTA-UAV dataset keeps its original drone_metadata verbatim
     pairs = read_table(dataset / "pairs.parquet", ["query_id", "tile_id", "iou", "label"]).to_pylist()
     tiles = read_table(dataset / "tiles.parquet", ["tile_id", "path", "zoom", "offset", "x", "y", "gsd"]).to_pylist()
     size = grid["tile_size"]
@@ -83,7 +84,7 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
             "pair_pos_semipos_sate_img_list": names(ps),
             "pair_pos_semipos_sate_weight_list": [float(p["iou"]) for p in ps],
             "pair_pos_semipos_sate_loc_x_y_list": locs(ps),
-            "drone_metadata": {
+            "drone_metadata": json.loads(q["source_metadata"]) if q.get("source_metadata") else {
                 "height": float(q["alt"]),
                 "drone_roll": float(q.get("roll", np.nan)),
                 "drone_pitch": float(q.get("pitch", np.nan)),

@@ -206,7 +206,11 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
     if counts.get("queries") is not None and counts["queries"] != len(qids):
         rep.add("error", "manifest", f"queries.parquet has {len(qids)} rows, dataset.json says {counts['queries']}")
     fps = read_geometry(q, "footprint")
-    invalid = [qids[i] for i, g in enumerate(fps) if g is None or not g.is_valid or g.area <= 0]
+    imported = "imported_from" in pairing.get("arguments", {})
+    if imported:
+        rep.add("info", "geometry", "imported dataset without footprints: footprint and IoU checks skipped")
+        fps = np.array([None] * len(qids), dtype=object)
+    invalid = [] if imported else [qids[i] for i, g in enumerate(fps) if g is None or not g.is_valid or g.area <= 0]
     if invalid:
         rep.add("error", "geometry", f"{len(invalid)} invalid footprint(s)", invalid)
     grid = TileGrid.from_dict(man["tiles"]["grid"]) if "grid" in man.get("tiles", {}) else None
@@ -224,14 +228,14 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
         unknown = sorted({a for a in p["tile_id"] if a not in tix} | {a for a in p["query_id"] if a not in qix})
         if unknown:
             rep.add("error", "ids", f"{len(unknown)} id(s) in pairs.parquet match no tile or query", unknown)
-        else:
+        elif not imported:
             _check_labels(rep, p, qids, qix, tix, fps, tiles, pairing)
         has_pos = {a for a, lab in zip(p["query_id"], p["label"]) if lab == "positive"}
         none = [k for k in qids if k not in has_pos]
         if none:
             rep.add("warning", "labels", f"{len(none)} of {len(qids)} queries have no positive tile", none)
     _check_images(rep, dataset, qd, decode, threshold)
-    if pairing.get("split", {}).get("kind") == "cross-area":
+    if pairing.get("split", {}).get("kind") == "cross-area" and not imported:
         split = np.asarray(qd["split"])
         test, train = np.flatnonzero(split == "test"), np.flatnonzero(split == "train")
         tree = shapely.STRtree(fps[train])

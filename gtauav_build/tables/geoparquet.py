@@ -31,6 +31,7 @@ def crs_projjson(crs_wkt: str | None) -> dict | None:
 
 
 def geo_metadata(geometries: np.ndarray, column: str, crs_wkt: str | None) -> dict:
+    geometries = geometries[~shapely.is_missing(geometries)]  # nulls (e.g. imported queries) carry no shape
     types = sorted({t for t in shapely.get_type_id(geometries).tolist()})
     names = {0: "Point", 1: "LineString", 3: "Polygon", 6: "MultiPolygon"}
     if len(geometries):

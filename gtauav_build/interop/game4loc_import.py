@@ -1,0 +1,165 @@
+"""Import the official GTA-UAV release into our tables (`gtauav import game4loc ROOT DATASET`).
+
+GTA-UAV's map is 24576 px at 0.45 location units per pixel (11,059.2 units
+square); a tile at zoom z spans tile_px = 24576 / 2**z map pixels and its centre
+is tile_px * (x + 1/2 + offset/256) * 0.45 east and likewise south of the map's
+north-west corner. In our dataset that corner is the origin, x grows east and
+y north, so a GTA location (gx, gy) becomes (gx, -gy) and `export game4loc`
+maps it back exactly.
+
+What the release does not give is left empty: no camera position or field of
+view, so queries carry no footprint (NaN corners, null geometry); the pairs
+and IoU weights are taken as given, not recomputed. The original
+drone_metadata is kept verbatim (queries.source_metadata, JSON) so an export
+reproduces it. Tiles are linked, not copied: DATASET/satellite and
+DATASET/drone point at ROOT's folders.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatasetError, InputError, UsageError
+from ..tables.geoparquet import write_table
+from ..tables.manifest import read_manifest, update_section
+from ..tiles.grid import TileGrid
+from ..tiles.pyramid import _write_tiles_table
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp")
+
+
+def parse_gta_tile(name: str, path: Path) -> tuple[int, int, int, int]:
+    stem = Path(name).stem
+    parts = stem.split("_")
+    if not all(p.isdigit() for p in parts) or len(parts) not in (3, 4):
+        raise InputError(f"{path}: tile name {name!r} is neither {{zoom}}_{{offset}}_{{x}}_{{y}} nor {{zoom}}_{{x}}_{{y}}")
+    if len(parts) == 3:
+        z, x, y = map(int, parts)
+        return z, 0, x, y
+    z, o, x, y = map(int, parts)
+    return z, o, x, y
+
+
+def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: int = 24576, map_gsd: float = 0.45,
+                    tile_size: int = 256, overwrite: bool = False) -> dict:
+    root, dataset = Path(root), Path(dataset)
+    if kind not in ("same-area", "cross-area"):
+        raise UsageError(f"--split {kind!r}: choose same-area or cross-area")
+    metas = {s: root / f"{kind}-drone2sate-{s}.json" for s in ("train", "test")}
+    for p in metas.values():
+        if not p.exists():
+            raise InputError(f"{p} not found: ROOT must hold the GTA-UAV meta files ({kind}-drone2sate-train/test.json)")
+    sat = root / "satellite"
+    if not sat.is_dir():
+        raise InputError(f"{sat} not found: ROOT must hold the satellite/ tiles")
+    if read_manifest(dataset) and not overwrite:
+        raise DatasetError(f"{dataset} already holds a dataset; pass --overwrite to replace it")
+    extent = map_px * map_gsd
+    grid = TileGrid(0.0, 0.0, extent, extent, tile_size)
+
+    rows, seen = [], {}
+    for name in sorted(os.listdir(sat)):
+        if not name.lower().endswith(IMAGE_SUFFIXES):
+            continue
+        z, o, x, y = parse_gta_tile(name, sat / name)
+        seen[Path(name).stem] = len(rows)
+        rows.append((z, o, x, y, f"satellite/{name}", 1.0))
+    if not rows:
+        raise InputError(f"{sat}: no tile images")
+
+    queries, pairs = [], []
+    for split, path in metas.items():
+        try:
+            entries = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{path}: not valid JSON ({exc})") from exc
+        for i, e in enumerate(entries):
+            where = f"{path}, entry {i + 1}"
+            try:
+                name = e["drone_img_name"]
+                gx, gy = e["drone_loc_x_y"]
+                semi = e["pair_pos_semipos_sate_img_list"]
+                weights = e["pair_pos_semipos_sate_weight_list"]
+                pos = set(e["pair_pos_sate_img_list"])
+                meta = e.get("drone_metadata", {})
+            except (KeyError, TypeError, ValueError) as exc:
+                raise InputError(f"{where}: missing or malformed field ({exc})") from exc
+            img_dir = root / e.get("drone_img_dir", "drone/images")
+            if not (img_dir / name).exists():
+                raise InputError(f"{where}: drone image {img_dir / name} does not exist")
+            if len(semi) != len(weights):
+                raise InputError(f"{where}: {len(semi)} tiles but {len(weights)} weights")
+            qid = Path(name).stem
+            queries.append({"query_id": qid, "image": name, "split": split, "loc_x": float(gx), "loc_y": -float(gy),
+                            "alt": float(meta.get("height", np.nan)), "meta": meta})
+            for tname, w in zip(semi, weights):
+                stem = Path(tname).stem
+                if stem not in seen:
+                    parse_gta_tile(tname, path)  # a name that does not parse says so first
+                    raise InputError(f"{where}: tile {tname} is not in {sat}")
+                pairs.append((qid, stem, float(w), "positive" if tname in pos else "semipositive", split))
+
+    dataset.mkdir(parents=True, exist_ok=True)
+    for sub, target in (("satellite", sat), ("drone", root / "drone")):
+        link = dataset / sub
+        if dataset.resolve() == root.resolve():
+            break
+        if link.is_symlink() or link.exists():
+            if not overwrite:
+                raise DatasetError(f"{link} exists; pass --overwrite")
+            link.unlink() if link.is_symlink() else None
+        if not link.exists():
+            link.symlink_to(target.resolve(), target_is_directory=True)
+    _write_tiles_table(dataset / "tiles.parquet", grid, rows, None)
+    counts = {}
+    for z, *_ in rows:
+        counts[str(z)] = counts.get(str(z), 0) + 1
+    update_section(dataset, "tiles", {"status": "complete", "crs_wkt": None, "grid": grid.to_dict() | {"level0_extent": extent},
+                                      "arguments": {"imported_from": str(root), "map_px": map_px, "map_gsd": map_gsd},
+                                      "tiles_per_zoom": counts, "tile_count": len(rows)}, crs_wkt=None)
+
+    n = len(queries)
+    nan = np.full(n, np.nan)
+    qcols = {
+        "query_id": np.array([q["query_id"] for q in queries], dtype=str),
+        "image": np.array([q["image"] for q in queries], dtype=str),
+        "row": np.arange(1, n + 1),
+        "cam_x": nan, "cam_y": nan,
+        "alt": np.array([q["alt"] for q in queries]),
+        "roll": nan, "pitch": nan, "yaw": nan,
+        "loc_x": np.array([q["loc_x"] for q in queries]),
+        "loc_y": np.array([q["loc_y"] for q in queries]),
+        "split": np.array([q["split"] for q in queries], dtype=str),
+        "source_metadata": np.array([json.dumps(q["meta"]) for q in queries], dtype=str),
+    }
+    write_table(dataset / "queries.parquet", qcols, geometry=np.array([None] * n, dtype=object),
+                geometry_column="footprint", crs_wkt=None)
+    centers = {Path(r[4]).stem: grid.tile_bounds(r[0], r[1], r[2], r[3]).center for r in rows}
+    loc = {q["query_id"]: (q["loc_x"], q["loc_y"]) for q in queries}
+    tz = {Path(r[4]).stem: (r[0], r[1]) for r in rows}
+    write_table(dataset / "pairs.parquet", {
+        "query_id": np.array([p[0] for p in pairs], dtype=str),
+        "tile_id": np.array([p[1] for p in pairs], dtype=str),
+        "zoom": np.array([tz[p[1]][0] for p in pairs], dtype=np.int16),
+        "offset": np.array([tz[p[1]][1] for p in pairs], dtype=np.int16),
+        "iou": np.array([p[2] for p in pairs]),
+        "label": np.array([p[3] for p in pairs], dtype=str),
+        "distance": np.array([np.hypot(loc[p[0]][0] - centers[p[1]][0], loc[p[0]][1] - centers[p[1]][1]) for p in pairs]),
+        "split": np.array([p[4] for p in pairs], dtype=str),
+    })
+    write_table(dataset / "rejects.parquet", {"row": np.zeros(0, np.int64), "image": np.array([], dtype=str),
+                                              "reason": np.array([], dtype=str), "source": np.array([], dtype=str)})
+    n_pos = sum(p[3] == "positive" for p in pairs)
+    update_section(dataset, "pairing", {
+        "arguments": {"imported_from": str(root), "kind": kind},
+        "status": "complete",
+        "thresholds": {"positive": "as given by GTA-UAV", "semipositive": "as given by GTA-UAV"},
+        "split": {"kind": kind, "test_region": "from the GTA-UAV meta files", "test_region_wkt": None, "seed": None},
+        "counts": {"queries": n, "pairs": len(pairs), "positive_pairs": n_pos, "semipositive_pairs": len(pairs) - n_pos,
+                   "queries_per_split": {s: sum(q["split"] == s for q in queries) for s in ("train", "test")}},
+    })
+    return {"tiles": len(rows), "queries": n, "pairs": len(pairs)}

@@ -1,0 +1,170 @@
+"""Importers on fixtures written in the real formats, with hand-checked values; export roundtrip."""
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from gtauav_build.cli.main import cli
+
+# structure copied from the example entry in the GTA-UAV README
+ENTRY = {
+    "drone_img_dir": "drone/images",
+    "drone_img_name": "500_0001_0000024847.png",
+    "drone_loc_x_y": [3633.472345321685, 7140.565493165591],
+    "sate_img_dir": "satellite",
+    "pair_pos_sate_img_list": ["5_10_20.png"],
+    "pair_pos_sate_weight_list": [0.5786491782179856],
+    "pair_pos_sate_loc_x_y_list": [[3628.8, 7084.8]],
+    "pair_pos_semipos_sate_img_list": ["4_5_10.png", "5_10_20.png", "6_20_41.png", "6_21_40.png", "6_21_41.png"],
+    "pair_pos_semipos_sate_weight_list": [0.25622919559581886, 0.5786491782179856, 0.2188736257558427,
+                                          0.19654190179816708, 0.19387413912296475],
+    "pair_pos_semipos_sate_loc_x_y_list": [[3801.6, 7257.6], [3628.8, 7084.8], [3542.4, 7171.2],
+                                           [3715.2000000000003, 6998.400000000001], [3715.2000000000003, 7171.2]],
+    "drone_metadata": {"height": 501.8125, "drone_roll": 4.607879638671875, "drone_pitch": 2.0246360301971436,
+                       "drone_yaw": 40.999996185302734, "cam_roll": -85.39212036132812,
+                       "cam_pitch": 2.0246360301971436, "cam_yaw": 40.999996185302734},
+}
+
+
+def invoke(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+def gta_root(tmp_path, broken_image=False, extra_tile=None):
+    root = tmp_path / "GTA-UAV"
+    (root / "drone" / "images").mkdir(parents=True)
+    (root / "satellite").mkdir()
+    img = np.full((48, 64, 3), 120, np.uint8)
+    test_entry = dict(ENTRY, drone_img_name="300_0002_0000000007.png", drone_loc_x_y=[3700.0, 7000.0],
+                      pair_pos_sate_img_list=["6_21_40.png"], pair_pos_sate_weight_list=[0.45],
+                      pair_pos_sate_loc_x_y_list=[[3715.2000000000003, 6998.400000000001]],
+                      pair_pos_semipos_sate_img_list=["6_21_40.png", "5_10_20.png"],
+                      pair_pos_semipos_sate_weight_list=[0.45, 0.2],
+                      pair_pos_semipos_sate_loc_x_y_list=[[3715.2000000000003, 6998.400000000001], [3628.8, 7084.8]])
+    for e in (ENTRY, test_entry):
+        if not broken_image:
+            cv2.imwrite(str(root / "drone" / "images" / e["drone_img_name"]), img)
+    for name in ENTRY["pair_pos_semipos_sate_img_list"] + ([extra_tile] if extra_tile else []):
+        cv2.imwrite(str(root / "satellite" / name), np.full((16, 16, 3), 80, np.uint8))
+    for kind in ("same-area", "cross-area"):
+        (root / f"{kind}-drone2sate-train.json").write_text(json.dumps([ENTRY]))
+        (root / f"{kind}-drone2sate-test.json").write_text(json.dumps([test_entry]))
+    return root, test_entry
+
+
+def test_import_game4loc_hand_checked(tmp_path):
+    root, _ = gta_root(tmp_path)
+    ds = tmp_path / "ds"
+    r = invoke("-q", "import", "game4loc", root, ds)
+    assert r.exit_code == 0, r.output
+    tiles = {t["tile_id"]: t for t in pq.read_table(ds / "tiles.parquet").to_pylist()}
+    # zoom 5: tile_px = 24576 / 32 = 768 map px = 345.6 units; centre = 768 * 10.5 * 0.45 = 3628.8, y south
+    t = tiles["5_10_20"]
+    assert (t["zoom"], t["offset"], t["x"], t["y"]) == (5, 0, 10, 20)
+    assert t["center_x"] == pytest.approx(3628.8) and t["center_y"] == pytest.approx(-7084.8)
+    assert t["maxx"] - t["minx"] == pytest.approx(345.6)
+    assert tiles["4_5_10"]["center_x"] == pytest.approx(3801.6) and tiles["4_5_10"]["center_y"] == pytest.approx(-7257.6)
+    q = {r["query_id"]: r for r in pq.read_table(ds / "queries.parquet").to_pylist()}
+    a = q["500_0001_0000024847"]
+    assert (a["loc_x"], a["loc_y"], a["alt"], a["split"]) == (3633.472345321685, -7140.565493165591, 501.8125, "train")
+    assert q["300_0002_0000000007"]["split"] == "test"
+    pairs = pq.read_table(ds / "pairs.parquet").to_pylist()
+    mine = [p for p in pairs if p["query_id"] == "500_0001_0000024847"]
+    assert [p["tile_id"] for p in mine] == ["4_5_10", "5_10_20", "6_20_41", "6_21_40", "6_21_41"]
+    assert [p["label"] for p in mine] == ["semipositive", "positive", "semipositive", "semipositive", "semipositive"]
+    assert mine[1]["iou"] == 0.5786491782179856
+    assert mine[1]["distance"] == pytest.approx(math.hypot(3633.472345321685 - 3628.8, 7140.565493165591 - 7084.8))
+    # validate knows there are no footprints and finds no error
+    r = invoke("validate", ds)
+    assert r.exit_code == 0, r.output
+
+
+def test_export_of_an_import_reproduces_the_meta_files(tmp_path):
+    root, test_entry = gta_root(tmp_path)
+    ds = tmp_path / "ds"
+    assert invoke("-q", "import", "game4loc", root, ds, "--split", "cross-area").exit_code == 0
+    out = tmp_path / "meta"
+    assert invoke("-q", "export", "game4loc", ds, "--out", out).exit_code == 0
+    for split, want in (("train", [ENTRY]), ("test", [test_entry])):
+        got = json.loads((out / f"cross-area-drone2sate-{split}.json").read_text())
+        assert len(got) == len(want)
+        for g, w in zip(got, want):
+            assert g.keys() == w.keys()
+            for k, v in w.items():
+                if k.endswith("loc_x_y_list"):
+                    np.testing.assert_allclose(g[k], v, rtol=1e-12)
+                elif k == "drone_loc_x_y" or k.endswith("weight_list"):
+                    assert g[k] == pytest.approx(v, rel=1e-15)
+                else:
+                    assert g[k] == v, k
+
+
+def test_eval_runs_on_an_imported_dataset(tmp_path):
+    root, _ = gta_root(tmp_path)
+    ds = tmp_path / "ds"
+    assert invoke("-q", "import", "game4loc", root, ds).exit_code == 0
+    emb = tmp_path / "emb"
+    emb.mkdir()
+    tiles = pq.read_table(ds / "tiles.parquet").column("tile_id").to_pylist()
+    g = np.eye(len(tiles), dtype=np.float32)
+    np.save(emb / "gallery.npy", g)
+    q = np.stack([g[tiles.index("5_10_20")], g[tiles.index("6_21_40")]])
+    np.save(emb / "queries.npy", q)
+    r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", tmp_path / "rep")
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "rep" / "metrics.json").read_text())["metrics"]["recall@1"] == 1.0
+
+
+def test_import_refuses_missing_images_and_bad_tile_names(tmp_path):
+    root, _ = gta_root(tmp_path, broken_image=True)
+    r = invoke("import", "game4loc", root, tmp_path / "ds")
+    assert r.exit_code == 1 and "same-area-drone2sate-train.json, entry 1" in r.output and "does not exist" in r.output
+    root2, _ = gta_root(tmp_path / "b", extra_tile="5_x_3.png")
+    r = invoke("import", "game4loc", root2, tmp_path / "ds2")
+    assert r.exit_code == 1 and "5_x_3.png" in r.output and "{zoom}_{x}_{y}" in r.output
+
+
+def dji_jpeg(path, xmp_fields, f35=24, size=(400, 300)):
+    from PIL import Image
+
+    im = Image.fromarray(np.full((size[1], size[0], 3), 128, np.uint8))
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[41989] = f35
+    im.save(path, "JPEG", exif=exif.tobytes())
+    attrs = " ".join(f'drone-dji:{k}="{v}"' for k, v in xmp_fields.items())
+    xmp = (f'<x:xmpmeta xmlns:x="adobe:ns:meta/"><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
+           f'<rdf:Description xmlns:drone-dji="http://www.dji.com/drone-dji/1.0/" {attrs}/></rdf:RDF></x:xmpmeta>').encode()
+    payload = b"http://ns.adobe.com/xap/1.0/\x00" + xmp
+    data = path.read_bytes()
+    seg = b"\xff\xe1" + (len(payload) + 2).to_bytes(2, "big") + payload
+    path.write_bytes(data[:2] + seg + data[2:])
+
+
+def test_dji_photos_to_poses(tmp_path):
+    folder = tmp_path / "flight"
+    folder.mkdir()
+    dji_jpeg(folder / "DJI_0001.JPG", {"GpsLatitude": "+22.5431", "GpsLongtitude": "+113.9468",  # DJI's spelling
+                                      "RelativeAltitude": "+120.50", "GimbalPitchDegree": "-89.9",
+                                      "GimbalYawDegree": "+45.3", "GimbalRollDegree": "+0.00",
+                                      "FlightYawDegree": "+40.1"})
+    out = tmp_path / "poses.csv"
+    r = invoke("poses", "from-images", folder, "--out", out, "--ground-elevation", "20.5")
+    assert r.exit_code == 0, r.output
+    from pyarrow import csv
+
+    row = csv.read_csv(out).to_pylist()[0]
+    assert (row["lat"], row["lon"], row["alt"]) == (22.5431, 113.9468, 100.0)
+    assert (row["pitch"], row["yaw"], row["roll"], row["flight_yaw"]) == (-89.9, 45.3, 0.0, 40.1)
+    # 24 mm equivalent: diagonal fov 2 atan(43.27 / 48) = 84.1 deg; on 4:3 the width takes 4/5 of the diagonal
+    assert row["hfov"] == pytest.approx(2 * math.degrees(math.atan(0.8 * 43.2666 / 48)), abs=0.01)
+    assert row["hfov"] == pytest.approx(71.6, abs=0.1)
+    assert (row["width"], row["height"]) == (400, 300)
+    assert "ground elevation 20.5" in row["alt_reference"]
+    dji_jpeg(folder / "DJI_0002.JPG", {"GpsLatitude": "22.5"})
+    r = invoke("poses", "from-images", folder, "--out", tmp_path / "p2.csv")
+    assert r.exit_code == 1 and "DJI_0002.JPG" in r.output and "lacks" in r.output
