@@ -80,3 +80,27 @@ def test_halve_is_area_average_with_odd_padding(h, w):
         np.testing.assert_allclose(alpha, n / 4)
     else:
         assert alpha is None
+
+
+@pytest.mark.parametrize("scale", [1.5, 0.75, 2.5, 0.5])
+def test_opencv_block_equals_exact_resampling(tmp_path, scale):
+    """The OpenCV path for rational scales gives the exact (numpy) resampling, to rounding."""
+    from gtauav_build.tiles.levels import _opencv_block, rational_scale
+    from gtauav_build.tiles.resample import resample_window, source_span
+    from gtauav_build.tiles.source import open_mosaic
+
+    from .conftest import smooth_rgb, write_geotiff
+
+    src = write_geotiff(tmp_path / "m.tif", smooth_rgb(240, 240, seed=9))
+    pq = rational_scale(scale)
+    with open_mosaic(src) as m:
+        r, c, n, w = 8 * pq[1], 12 * pq[1], 8 * pq[1], 16 * pq[1]
+        fast, alpha = _opencv_block(m, r, n, c, w, pq)
+        assert alpha is None
+        margin = 1 if scale < 1 else 0
+        s0, s1, sy = source_span(r, n, scale, margin)
+        c0, c1, sx = source_span(c, w, scale, margin)
+        rgb, valid = m.read(s0, s1, c0, c1)
+        ref, _ = resample_window(rgb, np.ones(rgb.shape[:2], np.uint8), sy, sx, scale, scale, n, w)
+        assert np.abs(fast.astype(int) - ref.astype(int)).max() <= 1
+        assert rational_scale(1 / 3 + 1e-6) is None

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
+import cv2
 import numpy as np
 
 from .grid import TileGrid
@@ -116,12 +117,40 @@ class LevelBuffer:
             self.sink(self.zoom, o, x, y, rgb[:, sl], None if alpha is None else alpha[:, sl])
 
 
+def rational_scale(s: float, max_den: int = 64) -> tuple[int, int] | None:
+    """(p, q) with s == p / q exactly (to 1e-12), or None."""
+    from fractions import Fraction
+
+    f = Fraction(s).limit_denominator(max_den)
+    return (f.numerator, f.denominator) if abs(float(f) - s) <= 1e-12 * max(1.0, s) else None
+
+
+def _opencv_block(mosaic: Mosaic, r: int, n: int, c: int, m: int, pq: tuple[int, int]):
+    """Level block [r, r+n) x [c, c+m) through cv2.resize when the scale p/q lines the block up with
+    whole source pixels; None when it does not, or the window touches invalid pixels."""
+    p, q = pq
+    if r % q or c % q or n % q or m % q:
+        return None
+    if p >= q:  # area: output pixel j covers exactly [j*s, (j+1)*s) of the window
+        src, valid = mosaic.read(r * p // q, (r + n) * p // q, c * p // q, (c + m) * p // q)
+        if valid is not None:
+            return None
+        return cv2.resize(src, (m, n), interpolation=cv2.INTER_AREA), None
+    # linear: a margin of p source pixels (q level pixels) keeps OpenCV's border handling out of the block
+    src, valid = mosaic.read(r * p // q - p, (r + n) * p // q + p, c * p // q - p, (c + m) * p // q + p)
+    if valid is not None:
+        return None
+    out = cv2.resize(src, (m + 2 * q, n + 2 * q), interpolation=cv2.INTER_LINEAR)
+    return out[q : q + n, q : q + m], None
+
+
 def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Iterator[tuple]:
     """Full-width bands of a level resampled from the source: (rgb, alpha or None)."""
     rows, cols = grid.level_shape(zoom)
     g = grid.gsd(zoom)
     sx, sy = g / mosaic.res_x, g / mosaic.res_y
     margin = 1 if min(sx, sy) < 1 else 0
+    pq = rational_scale(sx) if abs(sx - sy) <= 1e-12 * sx else None
     for r in range(0, rows, band_rows):
         n = min(band_rows, rows - r)
         s0, s1, start_y = source_span(r, n, sy, margin)
@@ -130,6 +159,10 @@ def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Ite
         parts = []
         for c in range(0, cols, chunk):
             m = min(chunk, cols - c)
+            fast = _opencv_block(mosaic, r, n, c, m, pq) if pq is not None and not whole else None
+            if fast is not None:
+                parts.append(fast)
+                continue
             c0, c1, start_x = source_span(c, m, sx, margin)
             src, valid = mosaic.read(s0, s1, c0, c1)
             parts.append(resample_window(src, valid, start_y, start_x, sy, sx, n, m))
