@@ -62,10 +62,14 @@ def _fbm(rows, cols, cell, octaves, seed, salt):
 
 
 def _cells(rows, cols, size, seed, salt):
-    """Per-pixel random value of the square cell of ``size`` pixels it falls in, and the position in it."""
+    """Per-pixel random value of the cell of ``size`` pixels it falls in, and the position in it.
+
+    rows, cols: 1-D (a square lattice) or 2-D arrays of the same shape (a warped lattice)."""
+    if np.ndim(rows) == 1:
+        rows, cols = rows[:, None], cols[None, :]
     iy, ix = np.floor(rows / size).astype(np.int64), np.floor(cols / size).astype(np.int64)
-    value = _hash(ix[None, :], iy[:, None], seed, salt)
-    return value, (rows / size - iy)[:, None], (cols / size - ix)[None, :]
+    value = _hash(ix, iy, seed, salt)
+    return value, rows / size - iy, cols / size - ix
 
 
 PALETTE = {
@@ -98,10 +102,14 @@ def render_window(row0: int, col0: int, height: int, width: int, seed: int = 0, 
     field = crop * (0.9 + 0.08 * stripes[..., None])
     hedge = (np.minimum(np.minimum(py, 1 - py), np.minimum(px, 1 - px)) < 0.03)[..., None]
     field = np.where(hedge, np.array(PALETTE["forest"], np.float32), field)
-    # town: 80 m blocks with 12 m streets and buildings of varied roofs
-    block, by, bx = _cells(rows, cols, 80 * m, seed, 60)
+    # town: ~80 m blocks on a lattice bent by smooth noise (no two districts alike), 12 m streets,
+    # buildings of varied roofs
+    bend_r = (_fbm(rows, cols, 700 * m, 2, seed, 90) - 0.5) * 160 * m
+    bend_c = (_fbm(rows, cols, 700 * m, 2, seed, 91) - 0.5) * 160 * m
+    wr, wc = rows[:, None] + bend_r, cols[None, :] + bend_c
+    block, by, bx = _cells(wr, wc, 80 * m, seed, 60)
     street = (np.minimum(np.minimum(by, 1 - by), np.minimum(bx, 1 - bx)) < 0.075)
-    lot, ly, lx = _cells(rows, cols, 20 * m, seed, 70)
+    lot, ly, lx = _cells(wr, wc, 20 * m, seed, 70)
     roof = ROOFS[(lot * len(ROOFS)).astype(int) % len(ROOFS)]
     inset = (np.minimum(np.minimum(ly, 1 - ly), np.minimum(lx, 1 - lx)) > 0.12)
     built = inset & (lot > 0.25)
