@@ -44,7 +44,7 @@ def test_loss_and_gradient_equal_naive_formula(k):
     gq, gr, gs = torch.autograd.grad(got, (q, r, scale))
     ref = naive_loss(q, r, iou, scale, k)
     rq, rr, rs = torch.autograd.grad(ref, (q, r, scale))
-    assert float(got) == pytest.approx(float(ref), rel=1e-12)
+    assert float(got.detach()) == pytest.approx(float(ref.detach()), rel=1e-12)
     for a, b in ((gq, rq), (gr, rr), (gs, rs)):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
 

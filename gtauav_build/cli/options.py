@@ -8,23 +8,21 @@ import click
 
 
 def parse_int_list(text: str, what: str) -> list[int]:
-    """'4-7' -> [4, 5, 6, 7]; '2,4,6' -> [2, 4, 6]; '3' -> [3]. Raises click.BadParameter."""
+    """'4-7' -> [4, 5, 6, 7]; '2,4,6' -> [2, 4, 6]; '3' -> [3] (non-negative). Raises click.BadParameter."""
     out: list[int] = []
     for part in str(text).split(","):
         part = part.strip()
         if not part:
             continue
+        lo, _, hi = part.partition("-")
         try:
-            if "-" in part[1:]:
-                lo, hi = part.split("-", 1) if not part.startswith("-") else (part, "")
-                lo_i, hi_i = int(lo), int(hi)
-                if hi_i < lo_i:
-                    raise click.BadParameter(f"{what} range {part!r} is empty (high end below low end)")
-                out.extend(range(lo_i, hi_i + 1))
-            else:
-                out.append(int(part))
+            lo_i = int(lo)
+            hi_i = int(hi) if hi else lo_i
         except ValueError:
-            raise click.BadParameter(f"{part!r} is not an integer or a range like 4-7") from None
+            raise click.BadParameter(f"{part!r} is not a whole number or a range like 4-7") from None
+        if hi_i < lo_i:
+            raise click.BadParameter(f"{what} range {part!r} is empty (high end below low end)")
+        out.extend(range(lo_i, hi_i + 1))
     if not out:
         raise click.BadParameter(f"{what} {text!r} selects nothing; give e.g. 4-7 or 2,3")
     return sorted(set(out))
