@@ -104,15 +104,13 @@ def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: 
                 pairs.append((qid, stem, float(w), "positive" if tname in pos else "semipositive", split))
 
     dataset.mkdir(parents=True, exist_ok=True)
-    for sub, target in (("satellite", sat), ("drone", root / "drone")):
-        link = dataset / sub
-        if dataset.resolve() == root.resolve():
-            break
-        if link.is_symlink() or link.exists():
-            if not overwrite:
-                raise DatasetError(f"{link} exists; pass --overwrite")
-            link.unlink() if link.is_symlink() else None
-        if not link.exists():
+    if dataset.resolve() != root.resolve():  # link the images, never copy them
+        for sub, target in (("satellite", sat), ("drone", root / "drone")):
+            link = dataset / sub
+            if link.is_symlink() and overwrite:
+                link.unlink()
+            if link.is_symlink() or link.exists():
+                raise DatasetError(f"{link} exists; pass --overwrite (a real folder there is never deleted)")
             link.symlink_to(target.resolve(), target_is_directory=True)
     _write_tiles_table(dataset / "tiles.parquet", grid, rows, None)
     counts = {}

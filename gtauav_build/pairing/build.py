@@ -337,9 +337,9 @@ def _write_outputs(dataset, poses, keep, fp, corners, areas, location, test, pai
         dataset / REJECTS,
         {
             "row": (refused + 1).astype(np.int64),
-            "image": poses.image[refused].astype(str) if len(refused) else np.array([], dtype=str),
-            "reason": np.array([str(r) for r in poses.reason[refused]], dtype=str) if len(refused) else np.array([], dtype=str),
-            "source": np.full(len(refused), str(poses.source), dtype=object).astype(str) if len(refused) else np.array([], dtype=str),
+            "image": poses.image[refused].astype(str),
+            "reason": np.array([str(r) for r in poses.reason[refused]], dtype=str),
+            "source": np.full(len(refused), str(poses.source)),
         },
     )
     has_pos = n_pos > 0

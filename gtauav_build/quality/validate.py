@@ -174,22 +174,8 @@ def _check_tiles(rep, dataset, man, tiles, decode, threshold, min_valid):
         rep.add("warning", "content", f"{len(low_valid)} tile(s) mostly nodata (valid fraction < {min_valid})", low_valid)
         flags += [("tile", i, float(v), "mostly nodata") for i, v in zip(ids, tiles["valid_fraction"]) if v < min_valid]
     if decode:
-        broken, flat = [], []
-        for tid, path in zip(ids, tiles["path"]):
-            if Path(path).name not in on_disk:
-                continue
-            img = cv2.imread(str(dataset / path), cv2.IMREAD_COLOR)
-            if img is None:
-                broken.append(tid)
-                continue
-            s = _grey_std(img)
-            if s < threshold:
-                flat.append(tid)
-                flags.append(("tile", tid, s, "low texture"))
-        if broken:
-            rep.add("error", "files", f"{len(broken)} tile file(s) do not decode", broken)
-        if flat:
-            rep.add("warning", "content", f"{len(flat)} near-uniform tile(s) (grey std < {threshold})", flat)
+        items = [(tid, dataset / path) for tid, path in zip(ids, tiles["path"]) if Path(path).name in on_disk]
+        _scan_images(rep, "tile", items, threshold)
 
 
 def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
@@ -292,28 +278,35 @@ def _check_images(rep, dataset, qd, decode, threshold):
                 of_refused)
     if not decode:
         return
-    broken, flat, hashes = [], [], {}
-    flags = rep.flags
-    for qid, name in zip(qd["query_id"], names):
-        if name not in on_disk:
-            continue
-        img = cv2.imread(str(folder / name), cv2.IMREAD_COLOR)
-        if img is None:
-            broken.append(qid)
-            continue
-        s = _grey_std(img)
-        if s < threshold:
-            flat.append(qid)
-            flags.append(("query", qid, s, "low texture"))
-        hashes.setdefault(_dhash(img), []).append(qid)
-    if broken:
-        rep.add("error", "files", f"{len(broken)} drone image(s) do not decode", broken)
-    if flat:
-        rep.add("warning", "content", f"{len(flat)} near-uniform drone view(s) (grey std < {threshold})", flat)
+    items = [(qid, folder / name) for qid, name in zip(qd["query_id"], names) if name in on_disk]
+    hashes = _scan_images(rep, "query", items, threshold)
     dups = [ids for ids in hashes.values() if len(ids) > 1]
     if dups:
         rep.add("warning", "content", f"{len(dups)} group(s) of duplicate drone images (equal 64-bit dHash)",
                 ["=".join(d) for d in dups])
+
+
+def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, list]:
+    """Decode each (id, path): report undecodable and near-uniform images, flag the latter;
+    return {dHash: [ids]} for the duplicate check."""
+    what = {"tile": "tile file(s)", "query": "drone image(s)"}[kind]
+    looks = {"tile": "tile(s)", "query": "drone view(s)"}[kind]
+    broken, flat, hashes = [], [], {}
+    for item_id, path in items:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            broken.append(item_id)
+            continue
+        score = _grey_std(img)
+        if score < threshold:
+            flat.append(item_id)
+            rep.flags.append((kind, item_id, score, "low texture"))
+        hashes.setdefault(_dhash(img), []).append(item_id)
+    if broken:
+        rep.add("error", "files", f"{len(broken)} {what} do not decode", broken)
+    if flat:
+        rep.add("warning", "content", f"{len(flat)} near-uniform {looks} (grey std < {threshold})", flat)
+    return hashes
 
 
 def write_outputs(dataset: Path, rep: Report, report_path: Path | None = None) -> Path:
@@ -322,10 +315,10 @@ def write_outputs(dataset: Path, rep: Report, report_path: Path | None = None) -
     dataset = Path(dataset)
     flags = rep.flags
     write_table(dataset / FLAGS, {
-        "kind": np.array([f[0] for f in flags], dtype=str) if flags else np.array([], dtype=str),
-        "id": np.array([f[1] for f in flags], dtype=str) if flags else np.array([], dtype=str),
+        "kind": np.array([f[0] for f in flags], dtype=str),
+        "id": np.array([f[1] for f in flags], dtype=str),
         "score": np.array([f[2] for f in flags], dtype=np.float64),
-        "reason": np.array([f[3] for f in flags], dtype=str) if flags else np.array([], dtype=str),
+        "reason": np.array([f[3] for f in flags], dtype=str),
     })
     out = Path(report_path) if report_path else dataset / "validation.json"
     write_text_atomic(out, json.dumps(rep.to_json(), indent=1) + "\n")
