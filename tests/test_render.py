@@ -128,3 +128,30 @@ def test_styles_are_seeded():
     a, b, c = apply_style(img, "mild", 1), apply_style(img, "mild", 1), apply_style(img, "mild", 2)
     assert (a == b).all() and not (a == c).all()
     assert (apply_style(img, "none", 1) == img).all()
+
+
+def test_synth_poses_layouts_keep_footprints_inside(tmp_path):
+    from gtauav_build.synth.poses import PoseRanges, sample_flight_lines, sample_poses
+
+    bounds = (0.0, 0.0, 3000.0, 2000.0)
+    ranges = PoseRanges(alt=(80, 300))
+    fx, fy, cx, cy = intrinsics_from_fov(ranges.hfov, ranges.vfov, ranges.width, ranges.height)
+    for p in (sample_poses(bounds, 300, seed=1, ranges=ranges), sample_flight_lines(bounds, 300, seed=1, ranges=ranges)):
+        assert len(p["x"]) == 300
+        c = footprints(p["x"], p["y"], p["alt"], p["roll"], p["pitch"], p["yaw"], fx, fy, cx, cy,
+                       ranges.width, ranges.height, 1e7).corners
+        assert c[..., 0].min() >= 0 and c[..., 0].max() <= 3000 and c[..., 1].min() >= 0 and c[..., 1].max() <= 2000
+        assert p["alt"].min() >= 80 * 0.95 and p["alt"].max() <= 300 * 1.05  # lines jitter altitude by 1%
+        assert -100 <= p["pitch"].min() and p["pitch"].max() <= -80
+    lines = sample_flight_lines(bounds, 300, seed=1, ranges=ranges)
+    # along a line consecutive views step forward by 40% of the footprint length at 60% overlap
+    step = np.hypot(np.diff(lines["x"]), np.diff(lines["y"]))
+    expected = 0.4 * 2 * lines["alt"][:-1] * np.tan(np.radians(ranges.vfov / 2))
+    same_line = np.abs(step - expected) < 0.05 * expected
+    assert same_line.mean() > 0.7
+    a = sample_flight_lines(bounds, 50, seed=3, ranges=ranges)
+    b = sample_flight_lines(bounds, 50, seed=3, ranges=ranges)
+    assert all((a[k] == b[k]).all() for k in ("x", "y", "yaw"))
+    r = CliRunner().invoke(cli, ["synth", "poses", "--mosaic", str(tmp_path / "none.tif"), "--n", "5", "--out",
+                                 str(tmp_path / "p.csv"), "--layout", "lines"])
+    assert r.exit_code == 2  # the mosaic does not exist

@@ -54,12 +54,16 @@ Example:
 @click.option("--vfov", type=float, default=46.8, show_default=True)
 @click.option("--width", type=int, default=512, show_default=True)
 @click.option("--height", type=int, default=384, show_default=True)
+@click.option("--layout", type=click.Choice(["uniform", "lines"]), default="uniform", show_default=True,
+              help="Uniform positions, or straight survey lines (one altitude and heading per line).")
+@click.option("--overlap", type=float, default=0.6, show_default=True,
+              help="lines: overlap of consecutive views along the line (share of the footprint length).")
 @overwrite_option
 @handle_errors
-def synth_poses(mosaic, n, seed, out, alt, pitch, roll, yaw, hfov, vfov, width, height, overwrite):
-    """Seeded poses (uniform positions) whose whole footprint lies inside MOSAIC."""
+def synth_poses(mosaic, n, seed, out, alt, pitch, roll, yaw, hfov, vfov, width, height, layout, overlap, overwrite):
+    """Seeded poses whose whole footprint lies inside MOSAIC (uniform, or along flight lines)."""
     from ..errors import DatasetError
-    from ..synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from ..synth.poses import PoseRanges, sample_flight_lines, sample_poses, write_poses_csv
     from ..tiles.source import open_mosaic
 
     if out.exists() and not overwrite:
@@ -67,7 +71,11 @@ def synth_poses(mosaic, n, seed, out, alt, pitch, roll, yaw, hfov, vfov, width, 
     with open_mosaic(mosaic) as m:
         bounds = m.bounds
     ranges = PoseRanges(alt=alt, pitch=pitch, roll=roll, yaw=yaw, hfov=hfov, vfov=vfov, width=width, height=height)
-    write_poses_csv(out, sample_poses(bounds, n, seed=seed, ranges=ranges))
+    if layout == "lines":
+        poses = sample_flight_lines(bounds, n, seed=seed, ranges=ranges, overlap=overlap)
+    else:
+        poses = sample_poses(bounds, n, seed=seed, ranges=ranges)
+    write_poses_csv(out, poses)
     click.echo(str(out))
 
 

@@ -68,6 +68,54 @@ def sample_poses(
     return res
 
 
+def sample_flight_lines(
+    bounds: tuple[float, float, float, float], n: int, seed: int = 0, ranges: PoseRanges | None = None,
+    overlap: float = 0.6, max_lines: int = 100_000,
+) -> dict[str, np.ndarray]:
+    """n poses along straight survey lines: each line has one altitude and heading (yaw follows
+    the line, +-5 degrees), consecutive views overlap by ``overlap`` of the footprint length,
+    and only poses whose whole footprint lies inside ``bounds`` are kept."""
+    r = ranges or PoseRanges()
+    if not 0.0 <= overlap < 1.0:
+        raise UsageError(f"overlap {overlap}: must lie in [0, 1)")
+    rng = np.random.default_rng(seed)
+    minx, miny, maxx, maxy = bounds
+    fx, fy, cx, cy = intrinsics_from_fov(r.hfov, r.vfov, r.width, r.height)
+    out: dict[str, list] = {k: [] for k in ("x", "y", "alt", "roll", "pitch", "yaw")}
+    have = 0
+    for _ in range(max_lines):
+        alt = rng.uniform(*r.alt)
+        heading = rng.uniform(*r.yaw)
+        step = max(1.0, (1 - overlap) * 2 * alt * np.tan(np.radians(r.vfov / 2)))
+        length = rng.uniform(0.3, 1.0) * max(maxx - minx, maxy - miny)
+        k = max(1, int(length // step))
+        x0, y0 = rng.uniform(minx, maxx), rng.uniform(miny, maxy)
+        t = np.arange(k) * step
+        h = np.radians(heading)
+        s = {
+            "x": x0 + t * np.sin(h), "y": y0 + t * np.cos(h), "alt": alt + rng.normal(0, 0.01 * alt, k),
+            "roll": rng.uniform(*r.roll, k), "pitch": rng.uniform(*r.pitch, k),
+            "yaw": np.clip(heading + rng.uniform(-5, 5, k), -360, 360),
+        }
+        fp = footprints(s["x"], s["y"], s["alt"], s["roll"], s["pitch"], s["yaw"], fx, fy, cx, cy,
+                        r.width, r.height, max_range=1e7)
+        c = fp.corners
+        inside = fp.ok & (c[..., 0].min(1) >= minx) & (c[..., 0].max(1) <= maxx) & \
+            (c[..., 1].min(1) >= miny) & (c[..., 1].max(1) <= maxy)
+        for key in out:
+            out[key].append(s[key][inside])
+        have += int(inside.sum())
+        if have >= n:
+            break
+    if have < n:
+        raise UsageError(f"could place only {have} of {n} poses on flight lines inside the mosaic")
+    res = {k: np.concatenate(v)[:n] for k, v in out.items()}
+    res["image"] = np.array([f"{i:06d}.png" for i in range(n)])
+    res["hfov"], res["vfov"] = np.full(n, r.hfov), np.full(n, r.vfov)
+    res["width"], res["height"] = np.full(n, r.width, dtype=np.int64), np.full(n, r.height, dtype=np.int64)
+    return res
+
+
 def write_poses_csv(path, poses: dict[str, np.ndarray]) -> None:
     import pyarrow as pa
     from pyarrow import csv
