@@ -71,7 +71,7 @@ def test_temperature_learns():
         opt.zero_grad()
         loss_fn(q, r, iou, log_scale.exp()).backward()
         opt.step()
-    assert float(log_scale) > 0.5
+    assert float(log_scale.detach()) > 0.5
 
 
 def check_batches(sampler, edges, batches):
