@@ -23,6 +23,26 @@ class PoseRanges:
     height: int = 384
 
 
+def _inside(bounds, s: dict, r: PoseRanges) -> np.ndarray:
+    """Which candidate poses see ground only, all of it inside ``bounds``."""
+    minx, miny, maxx, maxy = bounds
+    fx, fy, cx, cy = intrinsics_from_fov(r.hfov, r.vfov, r.width, r.height)
+    fp = footprints(s["x"], s["y"], s["alt"], s["roll"], s["pitch"], s["yaw"], fx, fy, cx, cy,
+                    r.width, r.height, max_range=1e7)
+    c = fp.corners
+    return fp.ok & (c[..., 0].min(1) >= minx) & (c[..., 0].max(1) <= maxx) & \
+        (c[..., 1].min(1) >= miny) & (c[..., 1].max(1) <= maxy)
+
+
+def _finish(out: dict[str, list], n: int, r: PoseRanges) -> dict[str, np.ndarray]:
+    """The first n kept poses with image names and the camera columns."""
+    res = {k: np.concatenate(v)[:n] for k, v in out.items()}
+    res["image"] = np.array([f"{i:06d}.png" for i in range(n)])
+    res["hfov"], res["vfov"] = np.full(n, r.hfov), np.full(n, r.vfov)
+    res["width"], res["height"] = np.full(n, r.width, dtype=np.int64), np.full(n, r.height, dtype=np.int64)
+    return res
+
+
 def sample_poses(
     bounds: tuple[float, float, float, float], n: int, seed: int = 0, ranges: PoseRanges | None = None,
     max_tries: int = 200,
@@ -43,12 +63,7 @@ def sample_poses(
             "pitch": rng.uniform(*r.pitch, m),
             "yaw": rng.uniform(*r.yaw, m),
         }
-        fx, fy, cx, cy = intrinsics_from_fov(r.hfov, r.vfov, r.width, r.height)
-        fp = footprints(s["x"], s["y"], s["alt"], s["roll"], s["pitch"], s["yaw"], fx, fy, cx, cy,
-                        r.width, r.height, max_range=1e7)
-        c = fp.corners
-        inside = fp.ok & (c[..., 0].min(1) >= minx) & (c[..., 0].max(1) <= maxx) & \
-            (c[..., 1].min(1) >= miny) & (c[..., 1].max(1) <= maxy)
+        inside = _inside(bounds, s, r)
         for k in out:
             out[k].append(s[k][inside])
         have += int(inside.sum())
@@ -59,13 +74,7 @@ def sample_poses(
             f"could place only {have} of {n} poses with the footprint inside the mosaic; "
             "lower the altitude range or use a larger mosaic"
         )
-    res = {k: np.concatenate(v)[:n] for k, v in out.items()}
-    res["image"] = np.array([f"{i:06d}.png" for i in range(n)])
-    res["hfov"] = np.full(n, r.hfov)
-    res["vfov"] = np.full(n, r.vfov)
-    res["width"] = np.full(n, r.width, dtype=np.int64)
-    res["height"] = np.full(n, r.height, dtype=np.int64)
-    return res
+    return _finish(out, n, r)
 
 
 def sample_flight_lines(
@@ -80,7 +89,6 @@ def sample_flight_lines(
         raise UsageError(f"overlap {overlap}: must lie in [0, 1)")
     rng = np.random.default_rng(seed)
     minx, miny, maxx, maxy = bounds
-    fx, fy, cx, cy = intrinsics_from_fov(r.hfov, r.vfov, r.width, r.height)
     out: dict[str, list] = {k: [] for k in ("x", "y", "alt", "roll", "pitch", "yaw")}
     have = 0
     for _ in range(max_lines):
@@ -97,11 +105,7 @@ def sample_flight_lines(
             "roll": rng.uniform(*r.roll, k), "pitch": rng.uniform(*r.pitch, k),
             "yaw": np.clip(heading + rng.uniform(-5, 5, k), -360, 360),
         }
-        fp = footprints(s["x"], s["y"], s["alt"], s["roll"], s["pitch"], s["yaw"], fx, fy, cx, cy,
-                        r.width, r.height, max_range=1e7)
-        c = fp.corners
-        inside = fp.ok & (c[..., 0].min(1) >= minx) & (c[..., 0].max(1) <= maxx) & \
-            (c[..., 1].min(1) >= miny) & (c[..., 1].max(1) <= maxy)
+        inside = _inside(bounds, s, r)
         for key in out:
             out[key].append(s[key][inside])
         have += int(inside.sum())
@@ -109,11 +113,7 @@ def sample_flight_lines(
             break
     if have < n:
         raise UsageError(f"could place only {have} of {n} poses on flight lines inside the mosaic")
-    res = {k: np.concatenate(v)[:n] for k, v in out.items()}
-    res["image"] = np.array([f"{i:06d}.png" for i in range(n)])
-    res["hfov"], res["vfov"] = np.full(n, r.hfov), np.full(n, r.vfov)
-    res["width"], res["height"] = np.full(n, r.width, dtype=np.int64), np.full(n, r.height, dtype=np.int64)
-    return res
+    return _finish(out, n, r)
 
 
 def write_poses_csv(path, poses: dict[str, np.ndarray]) -> None:
