@@ -6,6 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
+
+
+def invoke(*args):
+    """Run the gtauav CLI in-process; arguments may be paths or numbers."""
+    from gtauav_build.cli.main import cli
+
+    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 def write_geotiff(path: Path, rgb: np.ndarray, x0=1000.0, y0=5000.0, res=(1.0, 1.0), crs="EPSG:32633",

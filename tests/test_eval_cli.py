@@ -6,18 +6,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from click.testing import CliRunner
 
-from gtauav_build.cli.main import cli
 from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
 from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
 from gtauav_build.tiles.source import open_mosaic
 
-from .conftest import smooth_rgb, write_geotiff
-
-
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
+from .conftest import invoke, smooth_rgb, write_geotiff
 
 
 @pytest.fixture(scope="module")

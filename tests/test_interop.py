@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from click.testing import CliRunner
 
-from gtauav_build.cli.main import cli
+
+from .conftest import invoke
 
 # structure copied from the example entry in the GTA-UAV README
 ENTRY = {
@@ -29,10 +29,6 @@ ENTRY = {
                        "drone_yaw": 40.999996185302734, "cam_roll": -85.39212036132812,
                        "cam_pitch": 2.0246360301971436, "cam_yaw": 40.999996185302734},
 }
-
-
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 def gta_root(tmp_path, broken_image=False, extra_tile=None):

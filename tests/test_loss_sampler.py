@@ -74,15 +74,16 @@ def test_temperature_learns():
     assert float(log_scale.detach()) > 0.5
 
 
-def check_batches(sampler, edges, batches):
-    nbr_q, nbr_t = {}, {}
+def check_batches(queries, tiles, batches):
+    """Exclusivity of every batch, checked against the pair list itself; returns pairs used."""
+    edges = list(zip(queries, tiles))
+    nbr_q = {}
     for a, b in edges:
         nbr_q.setdefault(a, set()).add(b)
-        nbr_t.setdefault(b, set()).add(a)
     used = []
     for batch in batches:
-        qs = [sampler_q[i] for i in batch]
-        ts = [sampler_t[i] for i in batch]
+        qs = [queries[i] for i in batch]
+        ts = [tiles[i] for i in batch]
         assert len(set(qs)) == len(qs) and len(set(ts)) == len(ts)
         for i, qq in enumerate(qs):
             for j, tt in enumerate(ts):
@@ -91,10 +92,6 @@ def check_batches(sampler, edges, batches):
         used += batch
     assert len(used) == len(set(used))  # each pair at most once an epoch
     return len(used)
-
-
-sampler_q: list = []
-sampler_t: list = []
 
 
 def gta_like_graph(seed, n_q=1500, n_t=900):
@@ -113,14 +110,13 @@ def gta_like_graph(seed, n_q=1500, n_t=900):
 @settings(max_examples=5, deadline=None)
 @given(seed=st.integers(0, 1000), batch=st.sampled_from([16, 64]))
 def test_sampler_exclusive_and_covers_gta_like_graph(seed, batch):
-    global sampler_q, sampler_t
-    sampler_q, sampler_t = gta_like_graph(seed)
-    s = MutuallyExclusiveBatchSampler(sampler_q, sampler_t, batch_size=batch, seed=seed)
+    queries, tiles = gta_like_graph(seed)
+    s = MutuallyExclusiveBatchSampler(queries, tiles, batch_size=batch, seed=seed)
     b0 = s.batches(0)
-    n = check_batches(s, list(zip(sampler_q, sampler_t)), b0)
+    n = check_batches(queries, tiles, b0)
     assert all(len(b) == batch for b in b0)
-    assert n / len(sampler_q) >= 0.95
-    assert s.unplaced_share == pytest.approx(1 - n / len(sampler_q))
+    assert n / len(queries) >= 0.95
+    assert s.unplaced_share == pytest.approx(1 - n / len(queries))
     assert s.batches(1) != b0 and s.batches(0) == b0  # differs between epochs, reproducible
 
 
@@ -141,8 +137,7 @@ def test_sampler_on_a_real_pair_table(tmp_path):
     write_poses_csv(tmp_path / "p.csv", sample_poses((1000, 3976, 2024, 5000), 400, seed=3, ranges=PoseRanges(alt=(60, 250))))
     assert CliRunner().invoke(cli, ["-q", "pair", str(ds), "--poses", str(tmp_path / "p.csv")]).exit_code == 0
     p = pq.read_table(ds / "pairs.parquet").to_pylist()
-    global sampler_q, sampler_t
-    sampler_q, sampler_t = [r["query_id"] for r in p], [r["tile_id"] for r in p]
+    queries, tiles = [r["query_id"] for r in p], [r["tile_id"] for r in p]
     for seed in range(3):
-        s = MutuallyExclusiveBatchSampler(sampler_q, sampler_t, batch_size=16, seed=seed)
-        assert check_batches(s, list(zip(sampler_q, sampler_t)), s.batches(0)) > 0
+        s = MutuallyExclusiveBatchSampler(queries, tiles, batch_size=16, seed=seed)
+        assert check_batches(queries, tiles, s.batches(0)) > 0

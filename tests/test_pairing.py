@@ -6,11 +6,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import shapely
-from click.testing import CliRunner
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gtauav_build.cli.main import cli
 from gtauav_build.geo.camera import intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
 from gtauav_build.pairing.iou import polygon_area, quad_box_intersection_area, quad_box_iou
@@ -19,7 +17,7 @@ from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
 from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
 from gtauav_build.tiles.source import open_mosaic
 
-from .conftest import smooth_rgb, write_geotiff
+from .conftest import invoke, smooth_rgb, write_geotiff
 
 
 def random_footprints(n, seed, extent=1000.0, alt=(30, 300)):
@@ -132,10 +130,6 @@ def good_row(i, **kw):
            "roll": 0.0, "pitch": -90.0, "yaw": 10.0 * i, "hfov": 60.0, "vfov": 46.8, "width": 512, "height": 384}
     row.update(kw)
     return row
-
-
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 def test_bad_rows_are_refused_with_reasons(tiled, tmp_path):

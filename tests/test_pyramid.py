@@ -7,13 +7,11 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from click.testing import CliRunner
 
-from gtauav_build.cli.main import cli
 from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
 from gtauav_build.tiles.source import open_mosaic
 
-from .conftest import smooth_rgb, write_geotiff
+from .conftest import invoke, smooth_rgb, write_geotiff
 
 T = 64
 
@@ -193,10 +191,6 @@ def test_resume_after_interruption(tmp_path):
 
 
 # ---- the command line -------------------------------------------------------------------------
-
-
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 def test_cli_version_and_help():

@@ -9,17 +9,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import shapely
-from click.testing import CliRunner
 
-from gtauav_build.cli.main import cli
+
+from .conftest import invoke
 from gtauav_build.quality.validate import validate
 from gtauav_build.synth.mosaic import write_mosaic
 from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
 from gtauav_build.viz.show import TEST, TRAIN, show_map, show_query
-
-
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 @pytest.fixture(scope="module")

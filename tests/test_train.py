@@ -2,12 +2,11 @@
 
 import json
 
-import numpy as np
 import pytest
 import torch
-from click.testing import CliRunner
 
-from gtauav_build.cli.main import cli
+
+from .conftest import invoke
 from gtauav_build.evaluate import metrics as M
 from gtauav_build.evaluate.run import EvalOptions, select
 from gtauav_build.learn.embed import embed_dataset
@@ -15,10 +14,6 @@ from gtauav_build.learn.model import build_model, load_checkpoint
 from gtauav_build.learn.train import TrainOptions, train
 from gtauav_build.synth.mosaic import write_mosaic
 from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
-
-
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 @pytest.fixture(scope="module")

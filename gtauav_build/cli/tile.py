@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, overwrite_option, parse_int_list, workers_option, zooms_callback
+from .options import handle_errors, overwrite_option, workers_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
