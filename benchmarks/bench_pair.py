@@ -33,7 +33,7 @@ from gtauav_build.pairing.build import PairOptions, build_pairs  # noqa: E402
 from gtauav_build.synth.poses import sample_poses, write_poses_csv  # noqa: E402
 from gtauav_build.tables.manifest import update_section  # noqa: E402
 from gtauav_build.tiles.grid import TileGrid  # noqa: E402
-from gtauav_build.tiles.pyramid import _write_tiles_table  # noqa: E402
+from gtauav_build.tiles.pyramid import write_tiles_table  # noqa: E402
 
 SIZE_M = 24576 * 0.45
 ZOOMS = [4, 5, 6, 7]
@@ -48,7 +48,7 @@ def make_index(ds: Path) -> TileGrid:
             for x in range(n):
                 rows.append((z, 0, x, y, f"satellite/{z}_0_{x}_{y}.png", 1.0))
     ds.mkdir(parents=True, exist_ok=True)
-    _write_tiles_table(ds / "tiles.parquet", grid, rows, None)
+    write_tiles_table(ds / "tiles.parquet", grid, rows, None)
     update_section(ds, "tiles", {"status": "complete", "crs_wkt": None, "grid": grid.to_dict()}, crs_wkt=None)
     return grid
 

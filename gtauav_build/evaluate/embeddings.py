@@ -17,8 +17,6 @@ from ..errors import InputError
 
 
 def _from_parquet(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    import pyarrow.parquet as pq
-
     from ..tables.geoparquet import read_table
 
     table = read_table(path, ["id", "embedding"], "embeddings")
@@ -29,7 +27,6 @@ def _from_parquet(path: Path) -> tuple[np.ndarray, np.ndarray]:
         bad = int(np.flatnonzero(lengths != lengths[0])[0])
         raise InputError(f"{path}: row {bad + 1} ({ids[bad]}) has a {lengths[bad]}-d embedding, others {lengths[0]}-d")
     emb = np.asarray(col.flatten().to_numpy(zero_copy_only=False), dtype=np.float32).reshape(len(ids), -1)
-    del pq
     return ids, emb
 
 

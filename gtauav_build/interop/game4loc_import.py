@@ -27,7 +27,7 @@ from ..errors import DatasetError, InputError, UsageError
 from ..tables.geoparquet import write_table
 from ..tables.manifest import read_manifest, update_section
 from ..tiles.grid import TileGrid
-from ..tiles.pyramid import _write_tiles_table
+from ..tiles.pyramid import write_tiles_table
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp")
 
@@ -112,7 +112,7 @@ def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: 
             if link.is_symlink() or link.exists():
                 raise DatasetError(f"{link} exists; pass --overwrite (a real folder there is never deleted)")
             link.symlink_to(target.resolve(), target_is_directory=True)
-    _write_tiles_table(dataset / "tiles.parquet", grid, rows, None)
+    write_tiles_table(dataset / "tiles.parquet", grid, rows, None)
     counts = {}
     for z, *_ in rows:
         counts[str(z)] = counts.get(str(z), 0) + 1

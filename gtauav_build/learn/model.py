@@ -77,16 +77,13 @@ def build_model(backbone: str, img_size: int, separate_weights: bool = False, pr
                 weights: Path | None = None, temperature: float = 1.0) -> Encoder:
     config = {"backbone": backbone, "img_size": img_size, "separate_weights": separate_weights,
               "temperature": temperature}
-    probe = create_backbone(backbone, pretrained=False)
     if "vit" in backbone or "deit" in backbone or "swin" in backbone:
         config["pass_img_size"] = True
-    config.update(data_config(probe, img_size))
-    del probe
     model = Encoder(config, pretrained=pretrained)
+    model.config.update(data_config(model.drone, img_size))  # the backbone's own mean/std
     if weights is not None:
         report = load_backbone_weights(model, Path(weights))
-        config["weights"] = str(weights)
-        model.config.update(config)
+        model.config["weights"] = str(weights)
         model.weights_report = report
     model.eval()
     try:

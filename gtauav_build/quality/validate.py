@@ -133,7 +133,9 @@ def _check_crs(rep, dataset, tables, crs_wkt):
 
 def _check_tiles(rep, dataset, man, tiles, decode, threshold, min_valid):
     ids = tiles["tile_id"]
-    dup = sorted({i for i in ids if ids.count(i) > 1}) if len(set(ids)) != len(ids) else []
+    from collections import Counter
+
+    dup = sorted(i for i, k in Counter(ids).items() if k > 1)
     if dup:
         rep.add("error", "ids", f"{len(dup)} tile id(s) appear more than once", dup)
     section = man.get("tiles", {})

@@ -9,13 +9,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..log import get_logger, progress_enabled
 from ..pairing.poses import CameraDefaults, load_poses
 from ..tables.atomic import atomic_path, remove_stale_temporaries
 from ..tiles.source import open_mosaic
-from .render import Texture, apply_style, render_view
+from .render import STYLES, Texture, apply_style, render_view
 
 log = get_logger("render")
 
@@ -24,15 +24,9 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
                  style: str = "none", seed: int = 0, workers: int = 2, overwrite: bool = False,
                  camera: CameraDefaults | None = None) -> dict:
     """Render every usable pose; skip images already on disk unless overwrite. Returns counts."""
-    from ..synth.render import STYLES
-
     if style not in STYLES:
-        from ..errors import UsageError
-
         raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")
     if size is not None and (size[0] < 1 or size[1] < 1):
-        from ..errors import UsageError
-
         raise UsageError(f"--size {size[0]}x{size[1]}: both sides must be at least 1 pixel")
     t0 = time.perf_counter()
     poses = load_poses(poses_path, camera)

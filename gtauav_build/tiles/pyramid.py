@@ -243,7 +243,7 @@ def build_pyramid(
             + (f" above --min-valid {options.min_valid}" if options.min_valid > 0 else "")
             + "; check the mosaic's alpha band or nodata value"
         )
-    _write_tiles_table(dataset / TILES_TABLE, grid, rows, mosaic.crs_wkt)
+    write_tiles_table(dataset / TILES_TABLE, grid, rows, mosaic.crs_wkt)
     seconds = time.perf_counter() - t_start
     section = read_manifest(dataset)["tiles"]
     section.update(
@@ -257,7 +257,8 @@ def build_pyramid(
     return TileSummary(counts, written, reused, empty, low, seconds)
 
 
-def _write_tiles_table(path: Path, grid: TileGrid, rows: list[tuple], crs_wkt: str | None) -> None:
+def write_tiles_table(path: Path, grid: TileGrid, rows: list[tuple], crs_wkt: str | None) -> None:
+    """tiles.parquet from rows (zoom, offset, x, y, relative path, valid fraction); bounds from the grid."""
     zoom, offset, x, y, rel, frac = (np.array(c) for c in zip(*rows))
     zoom = zoom.astype(np.int16)
     offset = offset.astype(np.int16)
