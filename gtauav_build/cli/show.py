@@ -13,7 +13,7 @@ DS = click.argument("dataset", type=click.Path(file_okay=False, exists=True, pat
 
 @click.group()
 def show() -> None:
-    """Pictures of a dataset: the map with footprints, one query, statistics."""
+    """Pictures of a dataset: the map with footprints, one query, statistics, one localization."""
 
 
 @show.command("map", epilog="\b\nExample:\n  gtauav show map DATASET --out map.png")
@@ -51,3 +51,17 @@ def show_stats(dataset, out):
     from ..viz.show import show_stats as run
 
     click.echo(run(dataset, out)["out"])
+
+
+@show.command("localization", epilog="\b\nExample:\n  gtauav show localization DATASET 000042 --localized loc/ --out q.png")
+@DS
+@click.argument("query_id")
+@click.option("--localized", type=click.Path(file_okay=False, exists=True, path_type=Path), required=True,
+              help="The report folder of `gtauav localize`.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@handle_errors
+def show_localization(dataset, query_id, localized, out):
+    """The drone view beside its chosen tile: inlier matches, the view's outline, true (green) and estimated (red) position."""
+    from ..viz.localization import show_localization as run
+
+    click.echo(run(dataset, query_id, localized, out)["out"])

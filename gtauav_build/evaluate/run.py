@@ -181,24 +181,28 @@ def altitude_bands(alt: np.ndarray, width: float = 100.0) -> list[tuple[float, f
     return [(float(a), float(b)) for a, b in zip(edges[:-1], edges[1:])]
 
 
-@locked("out")
-def evaluate(
-    dataset: Path,
-    out: Path,
-    opts: EvalOptions,
-    embeddings: Path | None = None,
-    checkpoint: Path | None = None,
-    overwrite: bool = False,
-    model=None,
-) -> dict:
-    """Score one source: ``embeddings`` (a folder), ``checkpoint`` (a file) or ``model`` (an Encoder
-    built in memory, e.g. a pretrained backbone scored zero-shot)."""
-    opts.validate()
+@dataclass
+class Ranked:
+    """An evaluation set ranked by one model: what eval scores and localize refines."""
+
+    es: EvalSet
+    per: M.PerQuery
+    source: dict  # what produced the embeddings (report's "model" section)
+    seconds_embed: float
+
+    @property
+    def gallery_size(self) -> int:
+        return len(self.es.tile_ids)
+
+
+def rank(dataset: Path, opts: EvalOptions, embeddings: Path | None = None, checkpoint: Path | None = None,
+         model=None, top_n: int | None = None) -> Ranked:
+    """Select queries and gallery, embed (or load embeddings) and rank the gallery for every query.
+
+    Keeps the best ``top_n`` tiles per query (at least what the report's metrics read).
+    """
     if sum(x is not None for x in (embeddings, checkpoint, model)) != 1:
         raise UsageError("give exactly one of --checkpoint, --embeddings and --backbone")
-    out = Path(out)
-    if (out / "metrics.json").exists() and not overwrite:
-        raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the report")
     t0 = time.perf_counter()
     es = select(dataset, opts)
     if embeddings is not None:
@@ -221,19 +225,41 @@ def evaluate(
     from ..log import progress_enabled
 
     bar = tqdm(total=len(qe), desc="scoring", unit="query", disable=not progress_enabled(), leave=False)
-    top_n = max(M.TOP_N, *M.DEFAULT_SDM_KS, *M.DEFAULT_DIS_KS)
+    n = max(M.TOP_N, *M.DEFAULT_SDM_KS, *M.DEFAULT_DIS_KS, top_n or 0)
     per = M.rank_queries(None, es.positives, es.query_xy, es.tile_xy, query_emb=qe, gallery_emb=ge,
-                         top_n=top_n, progress=bar.update, distance=es.distance)
+                         top_n=n, progress=bar.update, distance=es.distance)
     bar.close()
+    return Ranked(es, per, source, t_embed)
+
+
+@locked("out")
+def evaluate(
+    dataset: Path,
+    out: Path,
+    opts: EvalOptions,
+    embeddings: Path | None = None,
+    checkpoint: Path | None = None,
+    overwrite: bool = False,
+    model=None,
+) -> dict:
+    """Score one source: ``embeddings`` (a folder), ``checkpoint`` (a file) or ``model`` (an Encoder
+    built in memory, e.g. a pretrained backbone scored zero-shot)."""
+    opts.validate()
+    out = Path(out)
+    if (out / "metrics.json").exists() and not overwrite:
+        raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the report")
+    t0 = time.perf_counter()
+    ranked = rank(dataset, opts, embeddings=embeddings, checkpoint=checkpoint, model=model)
+    es, per, ge_count, source, t_embed = ranked.es, ranked.per, ranked.gallery_size, ranked.source, ranked.seconds_embed
     kw = dict(sdm_scale=opts.sdm_scale, accuracy_m=opts.accuracy_m)
-    overall = M.summarize(per, len(ge), **kw)
+    overall = M.summarize(per, ge_count, **kw)
     bands = []
     for lo, hi in altitude_bands(es.query_alt):
         sel = (es.query_alt >= lo) & (es.query_alt < hi)
         if sel.any():
-            bands.append({"altitude_m": [lo, hi], **M.summarize(per, len(ge), mask=sel, **kw)})
+            bands.append({"altitude_m": [lo, hi], **M.summarize(per, ge_count, mask=sel, **kw)})
     top1_zoom = es.tile_zoom[per.top[:, 0]]
-    by_zoom = [{"zoom": int(z), **M.summarize(per, len(ge), mask=top1_zoom == z, **kw)} for z in np.unique(top1_zoom)]
+    by_zoom = [{"zoom": int(z), **M.summarize(per, ge_count, mask=top1_zoom == z, **kw)} for z in np.unique(top1_zoom)]
     curve_m = np.linspace(0, max(1.0, float(np.percentile(per.top_dist[:, 0], 95)) * 1.2), 101)
     curve = [float(np.mean(per.top_dist[:, 0] <= m)) for m in curve_m]
 
@@ -245,7 +271,7 @@ def evaluate(
             "split": opts.split, "positives": opts.positives, "gallery": opts.gallery,
             "gallery_zooms": opts.gallery_zooms, "query_location": opts.query_location,
             "sdm_scale_per_m": opts.sdm_scale, "tie_rule": "pessimistic (non-positives first)",
-            "recall@1%_k": M.one_percent_k(len(ge)),
+            "recall@1%_k": M.one_percent_k(ge_count),
         },
         "queries_left_out": es.left_out,
         "metrics": overall,

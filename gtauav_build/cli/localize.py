@@ -1,0 +1,86 @@
+"""`gtauav localize`: positions in metres from retrieval plus feature matching."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .options import handle_errors, overwrite_option, zooms_callback
+
+EXAMPLES = """\b
+Examples:
+  gtauav localize DATASET --checkpoint RUN/best.pt --out loc/
+  gtauav localize DATASET --embeddings emb/ --out loc/ --top-k 10 --matcher akaze
+  gtauav localize DATASET --checkpoint RUN/best.pt --out loc/ --query-location camera
+  gtauav show localization DATASET 000042 --localized loc/ --out q.png
+"""
+
+
+@click.command("localize", epilog=EXAMPLES)
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--checkpoint", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="A checkpoint written by `gtauav train`: its ranking is refined.")
+@click.option("--embeddings", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
+              help="Precomputed embeddings (as `gtauav eval --embeddings` reads them).")
+@click.option("--backbone", default=None, help="Rank with an untrained timm backbone (with --pretrained: zero-shot).")
+@click.option("--pretrained", is_flag=True, help="With --backbone: its packaged ImageNet weights (no network).")
+@click.option("--img-size", type=click.IntRange(16, 2048), default=128, show_default=True,
+              help="With --backbone: the square input size.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
+@click.option("--top-k", type=click.IntRange(1, 1000), default=5, show_default=True,
+              help="Retrieved tiles matched per query (the whole gallery when it has fewer).")
+@click.option("--matcher", type=click.Choice(["sift", "orb", "akaze"]), default="sift", show_default=True,
+              help="OpenCV local features.")
+@click.option("--transform", type=click.Choice(["homography", "affine", "similarity"]), default="homography",
+              show_default=True, help="Model fitted to the matches (docs/localization.md has the measured choice).")
+@click.option("--min-inliers", type=click.IntRange(4, None), default=12, show_default=True,
+              help="Fewer inliers than this: the tile does not localize the query.")
+@click.option("--ratio", type=click.FloatRange(0.01, 1.0), default=0.8, show_default=True, help="Lowe's ratio test.")
+@click.option("--reproj-px", type=click.FloatRange(0.1, 50), default=3.0, show_default=True,
+              help="Robust-fit inlier threshold, tile pixels.")
+@click.option("--scale-tolerance", type=click.FloatRange(1.0, 100, min_open=True), default=2.0, show_default=True,
+              help="Refuse matches whose ground area differs from the pose's footprint by more than this factor.")
+@click.option("--split", default="test", show_default=True, help="Queries of this split are localized.")
+@click.option("--gallery", type=click.Choice(["all", "test-area"]), default="all", show_default=True)
+@click.option("--gallery-zooms", callback=zooms_callback, default=None, help="Only tiles of these levels.")
+@click.option("--query-location", type=click.Choice(["footprint", "camera"]), default="footprint", show_default=True,
+              help="Estimate the footprint centre (as eval measures it) or the point under the camera.")
+@click.option("--workers", type=click.IntRange(1, 64), default=None,
+              help="Processes matching queries (default: one per core, at most 8).")
+@click.option("--batch-size", type=int, default=64, show_default=True, help="Images per batch when embedding.")
+@click.option("--device", default=None, help="torch device for embedding (default: cuda when available).")
+@overwrite_option
+@handle_errors
+def localize(dataset, checkpoint, embeddings, backbone, pretrained, img_size, out, top_k, matcher, transform,
+             min_inliers, ratio, reproj_px, scale_tolerance, split, gallery, gallery_zooms, query_location, workers,
+             batch_size, device, overwrite):
+    """Refine each query's retrieval to a position in metres by matching it against its top-K tiles."""
+    from ..evaluate.run import EvalOptions
+    from ..localize.match import MatchOptions
+    from ..localize.run import LocalizeOptions, localize as run
+    from ..log import get_logger
+
+    model = None
+    if backbone is not None:
+        from ..learn.model import build_model
+
+        model = build_model(backbone, img_size, pretrained=pretrained)
+    elif pretrained:
+        raise click.UsageError("--pretrained goes with --backbone NAME")
+    opts = LocalizeOptions(
+        top_k=top_k, workers=workers,
+        ranking=EvalOptions(split=split, gallery=gallery, gallery_zooms=gallery_zooms, query_location=query_location,
+                            batch_size=batch_size, device=device),
+        match=MatchOptions(matcher=matcher, transform=transform, ratio=ratio, min_inliers=min_inliers,
+                           reproj_px=reproj_px, scale_tolerance=scale_tolerance),
+    )
+    r = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, model=model, overwrite=overwrite)
+    f, t1 = r["refined"], r["top1_positive"]["refined"]
+    get_logger("localize").info(
+        f"{r['localized']} of {r['queries']} queries localized; median error {f['median_m']:.1f} m, "
+        f"within 10 m {100 * f['within_10m']:.1f}%; Dis@1 {r['dis@1_m']['refined']:.1f} m refined vs "
+        f"{r['dis@1_m']['retrieval']:.1f} m retrieval only"
+        + (f"; top-1 positive: median {t1['median_m']:.1f} m" if t1.get("queries") else "")
+    )
+    click.echo(str(Path(out) / "report.md"))

@@ -1,0 +1,1 @@
+"""Metre-level localization: retrieval refined by matching drone views against their top tiles."""

@@ -1,0 +1,172 @@
+"""Feature matching of a drone view against one satellite tile (OpenCV).
+
+A match is local features (SIFT, ORB or AKAZE), Lowe's ratio test and a
+robust fit of the drone-pixel -> tile-pixel transform (MAGSAC++ for a
+homography, RANSAC for the affine and similarity models). What a match is
+worth as a position is decided by localize/estimate.py.
+
+Pixel coordinates here are OpenCV's: the centre of pixel (0, 0) is (0, 0).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import UsageError
+
+MATCHERS = ("sift", "orb", "akaze")
+TRANSFORMS = ("homography", "affine", "similarity")
+
+
+@dataclass(frozen=True)
+class MatchOptions:
+    matcher: str = "sift"
+    transform: str = "homography"
+    ratio: float = 0.8  # Lowe's ratio test: best / second-best descriptor distance
+    min_inliers: int = 12
+    reproj_px: float = 3.0  # robust-fit threshold, tile pixels
+    max_features: int = 4000  # per image
+    scale_tolerance: float = 2.0  # matched footprint area vs the pose's, either way (estimate.py)
+    contrast: float = 0.01  # SIFT's contrast threshold (OpenCV's 0.04 finds too few keypoints in hazy views)
+    equalize: bool = True  # CLAHE on both images before detection (evens out haze and exposure)
+
+    def validate(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise UsageError(f"--matcher {self.matcher!r}: choose one of {', '.join(MATCHERS)}")
+        if self.transform not in TRANSFORMS:
+            raise UsageError(f"--transform {self.transform!r}: choose one of {', '.join(TRANSFORMS)}")
+        if not 0 < self.ratio <= 1:
+            raise UsageError(f"--ratio {self.ratio}: must lie in (0, 1]")
+        if self.min_inliers < 4:
+            raise UsageError(f"--min-inliers {self.min_inliers}: a transform needs at least 4 matches")
+        if self.matcher == "akaze" and _akaze() is None:
+            raise UsageError(f"--matcher akaze: this OpenCV ({cv2.__version__}) has no AKAZE (OpenCV 5 moved it out of "
+                             "the main modules); use sift or orb, or install an OpenCV build that has it")
+        if self.scale_tolerance <= 1:
+            raise UsageError(f"--scale-tolerance {self.scale_tolerance}: must be above 1 (a factor either way)")
+
+
+@dataclass
+class Features:
+    points: np.ndarray  # (N, 2) float32, OpenCV pixel coordinates
+    descriptors: np.ndarray | None  # (N, D); None when no keypoint was found
+    shape: tuple[int, int]  # (height, width) of the image
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+class Detector:
+    """One OpenCV feature detector with its descriptor matcher."""
+
+    def __init__(self, opts: MatchOptions):
+        self.opts = opts
+        if opts.matcher == "sift":
+            self._det = cv2.SIFT_create(nfeatures=opts.max_features, contrastThreshold=opts.contrast)
+            norm = cv2.NORM_L2
+        elif opts.matcher == "orb":
+            # small tiles: a low FAST threshold and a small border keep enough keypoints
+            self._det = cv2.ORB_create(nfeatures=opts.max_features, fastThreshold=7, edgeThreshold=15, patchSize=15)
+            norm = cv2.NORM_HAMMING
+        else:
+            self._det = _akaze()(threshold=1e-4)
+            norm = cv2.NORM_HAMMING
+        self._bf = cv2.BFMatcher(norm)
+        self._clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(4, 4)) if opts.equalize else None
+
+    def detect(self, gray: np.ndarray) -> Features:
+        if self._clahe is not None:
+            gray = self._clahe.apply(gray)
+        kp, desc = self._det.detectAndCompute(gray, None)
+        pts = np.array([k.pt for k in kp], np.float32).reshape(-1, 2)
+        return Features(pts, desc if len(kp) else None, gray.shape[:2])
+
+    def ratio_matches(self, a: Features, b: Features) -> tuple[np.ndarray, np.ndarray]:
+        """Index pairs (ia, ib) that pass the ratio test."""
+        if a.descriptors is None or b.descriptors is None or len(a) < 2 or len(b) < 2:
+            return np.empty(0, int), np.empty(0, int)
+        knn = self._bf.knnMatch(a.descriptors, b.descriptors, k=2)
+        ia, ib = [], []
+        for pair in knn:
+            if len(pair) == 2 and pair[0].distance < self.opts.ratio * pair[1].distance:
+                ia.append(pair[0].queryIdx)
+                ib.append(pair[0].trainIdx)
+        return np.asarray(ia, int), np.asarray(ib, int)
+
+
+def _akaze():
+    """OpenCV's AKAZE constructor where this build has one (4.x main modules, or contrib), else None."""
+    return getattr(cv2, "AKAZE_create", None) or getattr(getattr(cv2, "xfeatures2d", None), "AKAZE_create", None)
+
+
+def read_gray(path: Path) -> np.ndarray | None:
+    """The image as 8-bit grey, or None when it cannot be read."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    return img
+
+
+class FeatureCache:
+    """Tile features computed once and kept for the ``capacity`` most recently used tiles."""
+
+    def __init__(self, detector: Detector, capacity: int = 4096):
+        self.detector, self.capacity = detector, capacity
+        self._items: OrderedDict[str, Features | None] = OrderedDict()
+        self.hits = self.misses = 0
+
+    def get(self, path: Path) -> Features | None:
+        key = str(path)
+        if key in self._items:
+            self.hits += 1
+            self._items.move_to_end(key)
+            return self._items[key]
+        self.misses += 1
+        gray = read_gray(path)
+        feats = None if gray is None else self.detector.detect(gray)
+        self._items[key] = feats
+        if len(self._items) > self.capacity:
+            self._items.popitem(last=False)
+        return feats
+
+
+@dataclass
+class Match:
+    """A fitted drone-pixel -> tile-pixel transform, or why there is none."""
+
+    matches: int  # correspondences after the ratio test
+    inliers: int
+    transform: np.ndarray | None  # 3 x 3
+    src: np.ndarray  # (inliers, 2) drone pixels
+    dst: np.ndarray  # (inliers, 2) tile pixels
+    reason: str | None = None
+
+
+def fit(detector: Detector, drone: Features, tile: Features) -> Match:
+    opts = detector.opts
+    empty = np.empty((0, 2), np.float32)
+    if len(drone) < opts.min_inliers or len(tile) < opts.min_inliers:
+        return Match(0, 0, None, empty, empty,
+                     f"too few features to match (drone {len(drone)}, tile {len(tile)}): too little texture")
+    ia, ib = detector.ratio_matches(drone, tile)
+    if len(ia) < opts.min_inliers:
+        return Match(len(ia), 0, None, empty, empty,
+                     f"{len(ia)} matches pass the ratio test, fewer than --min-inliers {opts.min_inliers}")
+    src, dst = drone.points[ia], tile.points[ib]
+    if opts.transform == "homography":
+        h, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, opts.reproj_px, maxIters=10000, confidence=0.9999)
+    else:
+        estimate = cv2.estimateAffine2D if opts.transform == "affine" else cv2.estimateAffinePartial2D
+        a, mask = estimate(src, dst, method=cv2.RANSAC, ransacReprojThreshold=opts.reproj_px, maxIters=10000,
+                           confidence=0.9999, refineIters=10)
+        h = None if a is None else np.vstack([a, [0.0, 0.0, 1.0]])
+    if h is None or mask is None:
+        return Match(len(ia), 0, None, empty, empty, f"no {opts.transform} fits the {len(ia)} matches")
+    keep = mask.ravel().astype(bool)
+    n = int(keep.sum())
+    if n < opts.min_inliers:
+        return Match(len(ia), n, None, empty, empty, f"{n} inliers, fewer than --min-inliers {opts.min_inliers}")
+    return Match(len(ia), n, h.astype(np.float64), src[keep], dst[keep])

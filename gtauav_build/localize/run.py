@@ -1,0 +1,373 @@
+"""`gtauav localize`: refine retrieval to a position in metres by matching each drone view
+against its top-K retrieved tiles.
+
+The ranking is eval's own (evaluate.run.rank). Per query, every one of the
+top-K tiles is matched (localize/match.py) and turned into a position through
+the tile's georeferencing (localize/estimate.py); the accepted match with the
+most inliers wins. A query with no accepted match is reported as not
+localized, its position falling back to the top-1 tile centre, flagged.
+Tile features are computed once per tile and cached (LRU) in each worker;
+queries go to a process pool in chunks sorted by their top-1 tile so that a
+worker meets the same tiles again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatasetError, UsageError
+from ..evaluate.run import EvalOptions, altitude_bands, rank
+from ..log import get_logger, progress_enabled
+from ..tables.atomic import write_text_atomic
+from ..tables.geoparquet import read_table, write_table
+from ..tables.lock import locked
+from ..tables.manifest import read_manifest
+from ..tiles.maps import dataset_maps
+from .estimate import QueryCamera, locate
+from .match import Detector, FeatureCache, MatchOptions, fit, read_gray
+
+log = get_logger("localize")
+
+ACCURACY_M = (1, 5, 10, 25, 50)
+CHUNK = 16  # queries per pool task
+
+
+@dataclass
+class LocalizeOptions:
+    top_k: int = 5
+    ranking: EvalOptions = field(default_factory=EvalOptions)  # split, gallery, query location, embedding batch
+    match: MatchOptions = field(default_factory=MatchOptions)
+    workers: int | None = None  # None: one per free core (at most 8)
+    cache_tiles: int = 4096  # tile feature sets kept per worker
+
+    def validate(self) -> None:
+        self.ranking.validate()
+        self.match.validate()
+        if self.top_k < 1:
+            raise UsageError(f"--top-k {self.top_k}: must be at least 1")
+        if self.workers is not None and self.workers < 1:
+            raise UsageError(f"--workers {self.workers}: must be at least 1")
+
+
+@dataclass
+class Candidate:
+    rank: int  # 1-based retrieval rank
+    path: str
+    bounds: tuple[float, float, float, float]
+
+
+@dataclass
+class QueryJob:
+    index: int
+    image: str
+    camera: QueryCamera
+    candidates: list[Candidate]
+
+
+@dataclass
+class QueryResult:
+    index: int
+    localized: bool
+    xy: tuple[float, float] | None
+    chosen: int  # index into the candidates; -1 when not localized
+    inliers: int
+    matches: int
+    reason: str | None
+    kind: str | None  # short reason class for the report's counts
+    seconds: float
+    image_to_ground: list[float] | None
+
+
+# one detector and tile cache per worker process
+_worker: dict = {}
+
+
+def _init_worker(match: MatchOptions, cache_tiles: int, threads: int | None) -> None:
+    import cv2
+
+    if threads is not None:
+        cv2.setNumThreads(threads)
+    det = Detector(match)
+    _worker.update(detector=det, cache=FeatureCache(det, cache_tiles), where=None)
+
+
+def _run_chunk(jobs: list[QueryJob], where: str) -> tuple[list[QueryResult], tuple[int, int, int]]:
+    """Results of a chunk and the worker's (pid, cumulative cache hits, misses)."""
+    det, cache = _worker["detector"], _worker["cache"]
+    out = [localize_one(job, det, cache, where) for job in jobs]
+    return out, (os.getpid(), cache.hits, cache.misses)
+
+
+def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) -> QueryResult:
+    """Match one query against its candidates and keep the accepted match with the most inliers."""
+    t0 = time.perf_counter()
+
+    def refused(reason: str, kind: str) -> QueryResult:
+        return QueryResult(job.index, False, None, -1, 0, 0, reason, kind, time.perf_counter() - t0, None)
+
+    if not Path(job.image).exists():
+        return refused(f"drone image {job.image} does not exist", "drone image missing")
+    gray = read_gray(Path(job.image))
+    if gray is None:
+        return refused(f"drone image {job.image} cannot be read as an image", "drone image unreadable")
+    cam = job.camera
+    if not (cam.width > 0 and cam.height > 0):  # imported queries may not record the image size
+        cam = QueryCamera(**{**asdict(cam), "width": gray.shape[1], "height": gray.shape[0]})
+    if where == "camera" and not np.isfinite([cam.fx, cam.fy, cam.cx, cam.cy, cam.roll, cam.pitch, cam.yaw]).all():
+        return refused("--query-location camera needs the query's attitude and intrinsics, which the dataset "
+                       "does not record; use --query-location footprint", "no attitude")
+    feats = det.detect(gray)
+    if len(feats) < det.opts.min_inliers:
+        return refused(f"the drone image has {len(feats)} features, fewer than --min-inliers "
+                       f"{det.opts.min_inliers}: too little texture", "too little texture")
+    best = None
+    reasons = []
+    for i, c in enumerate(job.candidates):
+        tf = cache.get(Path(c.path))
+        if tf is None:
+            reasons.append(f"rank {c.rank}: tile image {c.path} is missing or unreadable")
+            continue
+        m = fit(det, feats, tf)
+        if m.transform is None:
+            reasons.append(f"rank {c.rank}: {m.reason}")
+            continue
+        est = locate(m.transform, c.bounds, tf.shape, gray.shape[:2], cam, where, det.opts.scale_tolerance)
+        if est.xy is None:
+            reasons.append(f"rank {c.rank}: {est.reason}")
+            continue
+        if best is None or m.inliers > best[1].inliers:
+            best = (i, m, est)
+    if best is None:
+        return refused("no top-K tile matched: " + "; ".join(reasons), "no tile matched")
+    i, m, est = best
+    return QueryResult(job.index, True, (float(est.xy[0]), float(est.xy[1])), i, m.inliers, m.matches, None, None,
+                       time.perf_counter() - t0, est.image_to_ground.ravel().tolist())
+
+
+def _column(q, name, rows, default=np.nan):
+    if name not in q.column_names:
+        return np.full(len(rows), default, dtype=np.float64)
+    return np.asarray(q.column(name).to_numpy(zero_copy_only=False), dtype=np.float64)[rows]
+
+
+def _jobs(dataset: Path, ranked, k: int) -> list[QueryJob]:
+    es, per = ranked.es, ranked.per
+    q = read_table(dataset / "queries.parquet")
+    rows = es.query_rows
+    cols = {n: _column(q, n, rows) for n in ("width", "height", "fx", "fy", "cx", "cy", "roll", "pitch", "yaw",
+                                              "footprint_area")}
+    t = read_table(dataset / "tiles.parquet", ["minx", "miny", "maxx", "maxy"])
+    b = np.stack([t.column(c).to_numpy() for c in ("minx", "miny", "maxx", "maxy")], -1)[es.tile_rows]
+    jobs = []
+    for i in range(len(rows)):
+        cam = QueryCamera(**{n: float(v[i]) for n, v in cols.items() if n not in ("width", "height")},
+                          width=int(cols["width"][i]) if np.isfinite(cols["width"][i]) else 0,
+                          height=int(cols["height"][i]) if np.isfinite(cols["height"][i]) else 0)
+        cands = [Candidate(r + 1, str(dataset / es.tile_paths[g]), tuple(float(v) for v in b[g]))
+                 for r, g in enumerate(per.top[i, :k])]
+        jobs.append(QueryJob(i, str(dataset / "drone" / "images" / es.query_images[i]), cam, cands))
+    return jobs
+
+
+def _workers(requested: int | None, n_queries: int) -> int:
+    if requested is not None:
+        return requested
+    free = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(8, free, n_queries // CHUNK or 1))
+
+
+def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str) -> tuple[list[QueryResult], dict]:
+    """Localize every job, in process or with a pool; results in job order and cache counts."""
+    from tqdm import tqdm
+
+    workers = _workers(opts.workers, len(jobs))
+    # chunks of queries that share a top-1 tile go to the same worker, whose cache then holds its tiles
+    order = sorted(range(len(jobs)), key=lambda i: (jobs[i].candidates[0].path, i))
+    chunks = [[jobs[i] for i in order[s:s + CHUNK]] for s in range(0, len(order), CHUNK)]
+    results: list[QueryResult | None] = [None] * len(jobs)
+    totals: dict[int, tuple[int, int]] = {}  # worker pid -> its cumulative (hits, misses)
+    bar = tqdm(total=len(jobs), desc="localizing", unit="query", disable=not progress_enabled(), leave=False)
+
+    def collect(res, counts):
+        pid, h, m = counts
+        totals[pid] = max(totals.get(pid, (0, 0)), (h, m), key=sum)
+        for r in res:
+            results[r.index] = r
+        bar.update(len(res))
+
+    if workers == 1:
+        _init_worker(opts.match, opts.cache_tiles, None)
+        for chunk in chunks:
+            collect(*_run_chunk(chunk, where))
+    else:
+        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(opts.match, opts.cache_tiles, 1)) as pool:
+            for f in [pool.submit(_run_chunk, chunk, where) for chunk in chunks]:
+                collect(*f.result())
+    bar.close()
+    hits = sum(h for h, _ in totals.values())
+    misses = sum(m for _, m in totals.values())
+    return results, {"workers": workers, "tile_feature_hits": hits, "tile_feature_misses": misses}
+
+
+def error_stats(err: np.ndarray, accuracy_m=ACCURACY_M) -> dict:
+    """Median, percentiles, mean (= Dis@1 when these are top-1 errors) and accuracy within d metres."""
+    err = np.asarray(err, np.float64)
+    if not len(err):
+        return {"queries": 0}
+    p = np.percentile(err, [25, 50, 75, 90, 95])
+    out = {"queries": int(len(err)), "mean_m": float(err.mean()), "median_m": float(p[1]), "p25_m": float(p[0]),
+           "p75_m": float(p[2]), "p90_m": float(p[3]), "p95_m": float(p[4])}
+    for d in accuracy_m:
+        out[f"within_{d:g}m"] = float(np.mean(err <= d))
+    return out
+
+
+def _to_lonlat(xy: np.ndarray, maps: np.ndarray, crs_of: dict) -> tuple[np.ndarray, np.ndarray]:
+    from ..geo.crs import dataset_to_lonlat
+
+    lon, lat = np.full(len(xy), np.nan), np.full(len(xy), np.nan)
+    for name in set(maps.tolist()):
+        sel = maps == name
+        lo, la = dataset_to_lonlat(xy[sel, 0], xy[sel, 1], crs_of[name])
+        if lo is not None:
+            lon[sel], lat[sel] = lo, la
+    return lon, lat
+
+
+def _errors(est_xy, est_map, true_xy, true_map, crs_of) -> np.ndarray:
+    """Metres from each estimate to its truth: planar within a map, geodesic (WGS 84) across maps."""
+    err = np.hypot(est_xy[:, 0] - true_xy[:, 0], est_xy[:, 1] - true_xy[:, 1])
+    other = est_map != true_map
+    if other.any():
+        from pyproj import Geod
+
+        lon1, lat1 = _to_lonlat(est_xy[other], est_map[other], crs_of)
+        lon2, lat2 = _to_lonlat(true_xy[other], true_map[other], crs_of)
+        err[other] = Geod(ellps="WGS84").inv(lon1, lat1, lon2, lat2)[2]
+    return err
+
+
+@locked("out")
+def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path | None = None,
+             checkpoint: Path | None = None, model=None, overwrite: bool = False) -> dict:
+    """Localize every scored query of ``dataset`` and write localized.parquet, metrics.json, report.md."""
+    opts.validate()
+    dataset, out = Path(dataset), Path(out)
+    if (out / "metrics.json").exists() and not overwrite:
+        raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the localization report")
+    t0 = time.perf_counter()
+    ranked = rank(dataset, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k)
+    es, per = ranked.es, ranked.per
+    k = min(opts.top_k, ranked.gallery_size)
+    notes = []
+    if k < opts.top_k:
+        notes.append(f"--top-k {opts.top_k} is larger than the gallery ({ranked.gallery_size} tiles): all of them were tried")
+        log.warning(notes[-1])
+    jobs = _jobs(dataset, ranked, k)
+    t1 = time.perf_counter()
+    results, pool_info = match_all(jobs, opts, opts.ranking.query_location)
+    t_match = time.perf_counter() - t1
+
+    man = read_manifest(dataset, required=True)
+    maps = dataset_maps(man)
+    crs_of = {m.name: m.crs_wkt for m in maps}
+    multi = maps[0].name is not None
+    t = read_table(dataset / "tiles.parquet", ["map"]) if multi else None
+    tile_map = (np.asarray(t.column("map").to_pylist(), dtype=object)[es.tile_rows] if multi
+                else np.full(len(es.tile_ids), None, dtype=object))
+    q_map = (np.asarray(read_table(dataset / "queries.parquet", ["map"]).column("map").to_pylist(), dtype=object)[es.query_rows]
+             if multi else np.full(len(es.query_ids), None, dtype=object))
+
+    n = len(results)
+    ok = np.array([r.localized for r in results])
+    chosen_g = np.array([per.top[i, r.chosen if r.localized else 0] for i, r in enumerate(results)])
+    est = es.tile_xy[chosen_g].copy()  # the fallback: the top-1 tile centre
+    for i, r in enumerate(results):
+        if r.localized:
+            est[i] = r.xy
+    est_map = tile_map[chosen_g]
+    err = _errors(est, est_map, es.query_xy, q_map, crs_of)
+    retrieval_err = per.top_dist[:, 0]
+    lon, lat = _to_lonlat(est, est_map, crs_of)
+    top1_pos = per.top_positive[:, 0]
+
+    import pyarrow as pa
+
+    cols = {
+        "query_id": es.query_ids,
+        **({"map": np.asarray(est_map, dtype=str)} if multi else {}),
+        "localized": ok,
+        "fallback": ~ok,
+        "x": est[:, 0], "y": est[:, 1], "lon": lon, "lat": lat,
+        "tile_id": es.tile_ids[chosen_g],
+        "tile_rank": np.array([r.chosen + 1 if r.localized else 1 for r in results], dtype=np.int32),
+        "inliers": np.array([r.inliers for r in results], dtype=np.int32),
+        "matches": np.array([r.matches for r in results], dtype=np.int32),
+        "true_x": es.query_xy[:, 0], "true_y": es.query_xy[:, 1],
+        "error_m": err,
+        "retrieval_error_m": retrieval_err,
+        "top1_positive": top1_pos,
+        "alt": es.query_alt,
+        "reason": pa.array([r.reason for r in results], type=pa.string()),
+        "seconds": np.array([r.seconds for r in results]),
+        "image_to_ground": pa.array([r.image_to_ground for r in results], type=pa.list_(pa.float64())),
+    }
+    kinds: dict[str, int] = {}
+    for r in results:
+        if r.kind:
+            kinds[r.kind] = kinds.get(r.kind, 0) + 1
+    by_alt = []
+    for lo, hi in altitude_bands(es.query_alt):
+        sel = (es.query_alt >= lo) & (es.query_alt < hi)
+        if sel.any():
+            by_alt.append({"altitude_m": [lo, hi], "localized_share": float(ok[sel].mean()),
+                           "refined": error_stats(err[sel]), "retrieval": error_stats(retrieval_err[sel])})
+    refined_dis1, retrieval_dis1 = float(err.mean()), float(retrieval_err.mean())
+    per_query_s = np.array([r.seconds for r in results])
+    result = {
+        "dataset": str(dataset),
+        "model": ranked.source,
+        "settings": {"top_k": k, "split": opts.ranking.split, "gallery": opts.ranking.gallery,
+                     "gallery_zooms": opts.ranking.gallery_zooms, "query_location": opts.ranking.query_location,
+                     **asdict(opts.match)},
+        "queries": n,
+        "localized": int(ok.sum()),
+        "localized_share": float(ok.mean()),
+        "not_localized_reasons": kinds,
+        "refined": error_stats(err),
+        "refined_localized_only": error_stats(err[ok]),
+        "retrieval": error_stats(retrieval_err),
+        "top1_positive": {"queries": int(top1_pos.sum()), "localized_share": float(ok[top1_pos].mean()) if top1_pos.any() else None,
+                          "refined": error_stats(err[top1_pos]), "retrieval": error_stats(retrieval_err[top1_pos])},
+        "dis@1_m": {"refined": refined_dis1, "retrieval": retrieval_dis1,
+                    "ratio": retrieval_dis1 / refined_dis1 if refined_dis1 > 0 else None},
+        "by_altitude": by_alt,
+        "seconds": {"rank": t1 - t0, "match": t_match, "per_query_wall": t_match / max(n, 1),
+                    "per_query_median_in_worker": float(np.median(per_query_s)) if n else None,
+                    "total": time.perf_counter() - t0},
+        "matching": pool_info,
+        "notes": notes,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").unlink(missing_ok=True)  # the commit marker goes first and comes back last
+    import shapely
+
+    if multi:  # one CRS per geometry column: lon/lat places every map's estimates
+        from ..tiles.maps import lonlat_wkt
+
+        points, points_crs = shapely.points(np.c_[lon, lat]), lonlat_wkt()
+    else:
+        points, points_crs = shapely.points(est), maps[0].crs_wkt
+    write_table(out / "localized.parquet", cols, geometry=points, geometry_column="position", crs_wkt=points_crs)
+    from .report import write_report
+
+    write_report(out, result, err, retrieval_err, ok)
+    write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
+    return result

@@ -1,0 +1,84 @@
+"""`gtauav show localization`: one query's match with its chosen tile, as `gtauav localize` made it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import DatasetError, UsageError
+from ..localize.estimate import apply, tile_to_ground
+from ..localize.match import Detector, MatchOptions, fit, read_gray
+from ..tables.geoparquet import read_table
+from .canvas import save_png
+
+INLIER, OUTLINE, TRUTH, ESTIMATE, TEXT = (0, 200, 0), (0, 255, 255), (0, 220, 0), (0, 0, 255), (255, 255, 255)
+
+
+def _row(localized: Path, query_id: str) -> dict:
+    path = Path(localized) / "localized.parquet"
+    if not (Path(localized) / "metrics.json").exists() or not path.exists():
+        raise DatasetError(f"{localized}: no finished `gtauav localize` report there (metrics.json, localized.parquet)")
+    rows = read_table(path).to_pylist()
+    row = next((r for r in rows if r["query_id"] == query_id), None)
+    if row is None:
+        raise UsageError(f"{path}: no query {query_id!r} (e.g. {', '.join(r['query_id'] for r in rows[:3])})")
+    return row
+
+
+def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, height: int = 480) -> dict:
+    """Drone view (left) and chosen tile (right) with the inlier matches, the view's outline on the tile,
+    the true position (green circle) and the estimate (red cross); a refused query shows its top-1 tile
+    and the reason."""
+    dataset = Path(dataset)
+    row = _row(localized, query_id)
+    settings = json.loads((Path(localized) / "metrics.json").read_text())["settings"]
+    opts = MatchOptions(**{k: settings[k] for k in MatchOptions.__dataclass_fields__ if k in settings})
+    q = next(r for r in read_table(dataset / "queries.parquet", ["query_id", "image"]).to_pylist()
+             if r["query_id"] == query_id)
+    t = next(r for r in read_table(dataset / "tiles.parquet", ["tile_id", "path", "minx", "miny", "maxx", "maxy"]).to_pylist()
+             if r["tile_id"] == row["tile_id"])
+    drone_path, tile_path = dataset / "drone" / "images" / q["image"], dataset / t["path"]
+    drone, tile = cv2.imread(str(drone_path), cv2.IMREAD_COLOR), cv2.imread(str(tile_path), cv2.IMREAD_COLOR)
+    if drone is None or tile is None:
+        raise DatasetError(f"cannot read {drone_path if drone is None else tile_path}")
+    pad = tile.shape[0] // 3  # a grey margin: the view's outline and the true position may lie past the tile
+    framed = cv2.copyMakeBorder(tile, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=(90, 90, 90))
+    ks, kt = height / drone.shape[0], height / framed.shape[0]
+    left = cv2.resize(drone, (int(round(drone.shape[1] * ks)), height), interpolation=cv2.INTER_AREA)
+    right = cv2.resize(framed, (int(round(framed.shape[1] * kt)), height), interpolation=cv2.INTER_AREA)
+    gap = 8
+    picture = np.hstack([left, np.full((height, gap, 3), 255, np.uint8), right])
+    dx = left.shape[1] + gap
+    inliers = 0
+    if row["localized"]:
+        det = Detector(opts)
+        m = fit(det, det.detect(read_gray(drone_path)), det.detect(read_gray(tile_path)))
+        if m.transform is not None:
+            inliers = m.inliers
+            for (u, v), (s, r) in zip(m.src, m.dst):
+                cv2.line(picture, (int(u * ks), int(v * ks)), (int((s + pad) * kt) + dx, int((r + pad) * kt)), INLIER, 1, cv2.LINE_AA)
+            h, w = drone.shape[:2]
+            corners, _ = apply(m.transform, np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]]))
+            ring = np.round((corners + pad) * kt + [dx, 0]).astype(np.int32)
+            cv2.polylines(picture, [ring], True, OUTLINE, 2, cv2.LINE_AA)
+    to_tile = np.linalg.inv(tile_to_ground((t["minx"], t["miny"], t["maxx"], t["maxy"]), tile.shape[:2]))
+    (tx, ty), (ex, ey) = (apply(to_tile, np.array([[row["true_x"], row["true_y"]], [row["x"], row["y"]]]))[0] + pad) * kt
+    cv2.circle(picture, (int(tx) + dx, int(ty)), 9, TRUTH, 2, cv2.LINE_AA)
+    cv2.drawMarker(picture, (int(ex) + dx, int(ey)), ESTIMATE, cv2.MARKER_CROSS, 18, 2, cv2.LINE_AA)
+    if row["localized"]:
+        caption = f"{query_id}: {row['inliers']} inliers on {row['tile_id']} (rank {row['tile_rank']}), error {row['error_m']:.1f} m"
+    else:
+        caption = f"{query_id}: NOT LOCALIZED, fallback top-1 tile centre ({row['error_m']:.0f} m off)"
+    band = np.zeros((28, picture.shape[1], 3), np.uint8)
+    cv2.putText(band, caption, (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, TEXT, 1, cv2.LINE_AA)
+    picture = np.vstack([picture, band])
+    if not row["localized"]:
+        why = np.zeros((24, picture.shape[1], 3), np.uint8)
+        cv2.putText(why, (row["reason"] or "")[:int(picture.shape[1] / 7)], (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    TEXT, 1, cv2.LINE_AA)
+        picture = np.vstack([picture, why])
+    save_png(out, picture)
+    return {"out": str(out), "localized": bool(row["localized"]), "inliers_drawn": inliers, "tile_id": row["tile_id"]}
