@@ -28,7 +28,7 @@ Examples:
 @click.option("--img-size", type=click.IntRange(16, 2048), default=128, show_default=True,
               help="With --backbone: the square input size.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
-@click.option("--top-k", type=click.IntRange(1, 1000), default=5, show_default=True,
+@click.option("--top-k", type=click.IntRange(1, None), default=5, show_default=True,
               help="Retrieved tiles matched per query (the whole gallery when it has fewer).")
 @click.option("--matcher", type=click.Choice(["sift", "orb", "akaze"]), default="sift", show_default=True,
               help="OpenCV local features.")

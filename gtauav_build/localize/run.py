@@ -207,7 +207,12 @@ def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str) -> tuple[
         for chunk in chunks:
             collect(*_run_chunk(chunk, where))
     else:
-        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(opts.match, opts.cache_tiles, 1)) as pool:
+        import multiprocessing
+
+        # spawn, not fork: a forked child of a process with OpenMP / OpenCV threads can hang on their locks
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(opts.match, opts.cache_tiles, 1)) as pool:
             for f in [pool.submit(_run_chunk, chunk, where) for chunk in chunks]:
                 collect(*f.result())
     bar.close()
