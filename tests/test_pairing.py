@@ -59,6 +59,45 @@ def test_intersection_hand_worked_cases():
     assert quad_box_intersection_area(diamond, np.array([[0, 0, 1, 1.0]]))[0] == pytest.approx(0.5)
 
 
+def _exact_clip_area(quad, box):
+    """Exact area of a convex polygon clipped to a box: Sutherland-Hodgman and the shoelace in rationals."""
+    from fractions import Fraction as F
+
+    pts = [(F(x), F(y)) for x, y in quad]
+    x0, y0, x1, y1 = (F(v) for v in box)
+    for axis, bound, keep_above in ((0, x0, True), (0, x1, False), (1, y0, True), (1, y1, False)):
+        inside = (lambda p: p[axis] >= bound) if keep_above else (lambda p: p[axis] <= bound)
+        out = []
+        for i, cur in enumerate(pts):
+            prev = pts[i - 1]
+            if inside(cur) != inside(prev):  # the edge crosses the line: add the crossing point
+                t = (bound - prev[axis]) / (cur[axis] - prev[axis])
+                out.append((prev[0] + t * (cur[0] - prev[0]), prev[1] + t * (cur[1] - prev[1])))
+            if inside(cur):
+                out.append(cur)
+        pts = out
+        if not pts:
+            return F(0)
+    return abs(sum(a[0] * b[1] - b[0] * a[1] for a, b in zip(pts, pts[1:] + pts[:1]))) / 2
+
+
+def test_iou_is_exact_at_utm_magnitudes():
+    from fractions import Fraction as F
+
+    quads = random_footprints(150, seed=7, extent=2000.0) + [612345.678, 2712345.678]
+    rng = np.random.default_rng(8)
+    c = quads.mean(1) + rng.uniform(-80, 80, (150, 2))
+    side = rng.uniform(50, 300, (150, 1))
+    boxes = np.concatenate([c - side / 2, c + side / 2], 1)
+    got = quad_box_iou(quads, np.abs(polygon_area(quads)), boxes)
+    for q, b, g in zip(quads, boxes, got):
+        inter = _exact_clip_area(q, b)
+        area = abs(sum(F(x0) * F(y1) - F(x1) * F(y0) for (x0, y0), (x1, y1) in zip(q, np.roll(q, -1, 0)))) / 2
+        exact = inter / (area + (F(b[2]) - F(b[0])) * (F(b[3]) - F(b[1])) - inter)
+        assert abs(g - float(exact)) < 1e-12, (g, float(exact))
+    assert (got > 0.1).sum() > 50
+
+
 @settings(max_examples=200, deadline=None)
 @given(a=st.floats(1, 50), b=st.floats(1, 50), h=st.floats(1, 50), th=st.floats(0, 6.3),
        cx=st.floats(-50, 50), cy=st.floats(-50, 50), x0=st.floats(-60, 60), y0=st.floats(-60, 60), s=st.floats(0.5, 120))

@@ -11,7 +11,13 @@ At any x the edges above and below P's interior contribute clamp(hi) - y0 and
 -(clamp(lo) - y0): together the length of [lo, hi] n [y0, y1]. The integral of
 a clamped linear function has a closed form, so each pair costs a few dozen
 flops over 4 edges, with no per-pair branching or vertex lists. Exact up to
-floating point (checked against shapely in the tests).
+floating point (checked against shapely and an exact rational reference in
+the tests).
+
+Both the shoelace area and the clamp integral work relative to each polygon's
+first vertex: at UTM magnitudes (x ~ 6e5, y ~ 2.7e6 m) products of absolute
+coordinates lose about 1e-8 of a footprint's area to cancellation, relative
+ones about 1e-15.
 """
 
 from __future__ import annotations
@@ -21,6 +27,8 @@ import numpy as np
 
 def polygon_area(pts: np.ndarray) -> np.ndarray:
     """Signed shoelace area of (M, K, 2) polygons (positive counter-clockwise)."""
+    pts = np.asarray(pts, np.float64)
+    pts = pts - pts[:, :1]  # relative to the first vertex: no cancellation of large products
     nxt = np.roll(pts, -1, axis=1)
     return 0.5 * (pts[..., 0] * nxt[..., 1] - nxt[..., 0] * pts[..., 1]).sum(axis=1)
 
@@ -43,7 +51,9 @@ def _mean_clamped(a, b, y0, y1):
 def quad_box_intersection_area(quads: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Areas of simple polygons (M, K, 2) (any orientation) intersected with boxes (M, 4) = minx, miny, maxx, maxy."""
     p = np.asarray(quads, np.float64)
-    boxes = np.asarray(boxes, np.float64)
+    origin = p[:, 0]  # per-polygon origin: the integral then works with small numbers
+    p = p - origin[:, None]
+    boxes = np.asarray(boxes, np.float64) - np.tile(origin, 2)
     x0, y0, x1, y1 = (boxes[:, i : i + 1] for i in range(4))
     xa, ya = p[..., 0], p[..., 1]
     q = np.roll(p, -1, axis=1)
