@@ -66,7 +66,7 @@ def main():
     ap.add_argument("--skip-choice", action="store_true", help="Skip the matcher / transform comparison.")
     a = ap.parse_args()
     configure(-1)
-    ckpt, ds = a.demo / "run" / "best.pt", a.demo / "dataset"
+    ckpt, ds = a.demo / "run" / "last.pt", a.demo / "dataset"  # the model the demo scores
     if not ckpt.exists():
         print(f"no {ckpt}: running `gtauav demo --quick --out {a.demo}` first (about 3 min on 2 cores)", flush=True)
         subprocess.run([sys.executable, "-m", "gtauav_build.cli", "-q", "demo", "--quick", "--out", str(a.demo)], check=True)

@@ -30,4 +30,11 @@ def test_quick_demo_runs_the_pipeline_and_fine_tuning_helps(tmp_path):
     # seeded and tolerant: ImageNet features beat random ones, fine-tuning beats both (R@1 and AP)
     for metric in ("recall@1", "ap"):
         assert models["fine_tuned"][metric] > models["zero_shot"][metric] > models["random_init"][metric]
-    assert all(h in r.output for h in ("R@1", "random init", "zero-shot", "fine-tuned"))
+    assert all(h in r.output for h in ("R@1", "random init", "zero-shot", "fine-tuned", "localization"))
+    # localization refines the fine-tuned ranking: metres where the top-1 tile is right, a lower Dis@1 overall
+    loc = s["localization"]
+    rows = pq.read_table(out / "localization" / "localized.parquet").to_pylist()
+    assert loc["queries"] == len(rows) == models["fine_tuned"]["queries"]
+    assert loc["top1_positive_median_m"] < 5.0
+    assert loc["dis@1_retrieval_m"] == pytest.approx(models["fine_tuned"]["dis@1"])
+    assert loc["dis@1_refined_m"] < loc["dis@1_retrieval_m"] / 2

@@ -171,3 +171,23 @@ def test_malformed_meta_files_are_one_line(tmp_path, content, needle):
     r = invoke("import", "game4loc", root, tmp_path / "ds")
     assert r.exit_code == 1 and needle in r.output and "same-area-drone2sate-train.json" in r.output, r.output
     assert "Traceback" not in r.output and not (tmp_path / "ds" / "dataset.json").exists()
+
+
+def test_localize_on_an_imported_dataset_gives_reasons(tmp_path):
+    """GTA-UAV queries record no image size, attitude or footprint: footprint localization reads the size from
+    the image, camera localization says what is missing; the flat test images have no texture to match."""
+    root, _ = gta_root(tmp_path)
+    ds = tmp_path / "ds"
+    assert invoke("-q", "import", "game4loc", root, ds).exit_code == 0
+    emb = tmp_path / "emb"
+    emb.mkdir()
+    tiles = pq.read_table(ds / "tiles.parquet").column("tile_id").to_pylist()
+    g = np.eye(len(tiles), dtype=np.float32)
+    np.save(emb / "gallery.npy", g)
+    np.save(emb / "queries.npy", np.stack([g[tiles.index("5_10_20")], g[tiles.index("6_21_40")]]))
+    for where, needle in (("footprint", "too little texture"), ("camera", "attitude and intrinsics")):
+        out = tmp_path / where
+        r = invoke("-q", "localize", ds, "--embeddings", emb, "--out", out, "--query-location", where)
+        assert r.exit_code == 0, r.output
+        rows = pq.read_table(out / "localized.parquet").to_pylist()
+        assert len(rows) == 1 and rows[0]["fallback"] and needle in rows[0]["reason"]

@@ -413,3 +413,40 @@ def test_pairing_a_multi_map_dataset_needs_each_rows_map(imported, tmp_path):
     assert r.exit_code == 2 and "every map" in r.output
     r = invoke("pair", work, "--poses", bad, "--overwrite", "--split", "cross-area", "--test-maps", "7")
     assert r.exit_code == 2 and "not maps of" in r.output
+
+
+def test_localize_on_several_maps_reports_each_estimate_in_its_map(imported, tmp_path):
+    """Photos of random content never match: every query falls back to its top-1 tile, in that tile's map,
+    and the error to a tile of another map is the geodesic distance."""
+    from pyproj import CRS, Geod, Transformer
+
+    import json
+
+    _, ds = imported
+    q = pq.read_table(ds / "queries.parquet").to_pydict()
+    t = pq.read_table(ds / "tiles.parquet").to_pydict()
+    man = json.loads((ds / "dataset.json").read_text())
+    other = [i for i, m in enumerate(t["map"]) if m == "01"][0]
+    gal = np.eye(len(t["tile_id"]), dtype=np.float32)
+    qe = np.zeros((len(q["query_id"]), len(t["tile_id"])), np.float32)
+    qe[:, other] = 1.0
+    np.save(tmp_path / "queries.npy", qe)
+    np.save(tmp_path / "gallery.npy", gal)
+    for where in ("footprint", "camera"):
+        out = tmp_path / where
+        r = invoke("-q", "localize", ds, "--embeddings", tmp_path, "--out", out, "--top-k", "1",
+                   "--query-location", where, "--workers", "1")
+        assert r.exit_code == 0, r.output
+        rows = pq.read_table(out / "localized.parquet").to_pylist()
+        assert len(rows) == 5 and all(r["fallback"] and r["reason"] for r in rows)
+        tr = Transformer.from_crs(CRS.from_wkt(man["tiles"]["maps"]["01"]["crs_wkt"]), 4326, always_xy=True)
+        lon, lat = tr.transform(t["center_x"][other], t["center_y"][other])
+        geod = Geod(ellps="WGS84")
+        for row in rows:
+            assert row["map"] == "01" and row["tile_id"] == t["tile_id"][other]
+            assert row["lon"] == pytest.approx(lon) and row["lat"] == pytest.approx(lat)
+            i = q["query_id"].index(row["query_id"])
+            qtr = Transformer.from_crs(CRS.from_wkt(man["tiles"]["maps"][q["map"][i]]["crs_wkt"]), 4326, always_xy=True)
+            qlon, qlat = qtr.transform(row["true_x"], row["true_y"])
+            assert row["error_m"] == pytest.approx(geod.inv(qlon, qlat, lon, lat)[2], rel=1e-9)
+            assert row["error_m"] == pytest.approx(row["retrieval_error_m"], rel=1e-9)

@@ -4,7 +4,8 @@ world (procedural GeoTIFF) -> tile -> poses -> render (mild domain gap) -> pair
 -> fine-tune an ImageNet EfficientNet-Lite0 (packaged weights, no network;
 weighted-InfoNCE, mutually exclusive batches, stem and early stages frozen)
 -> eval of three models with eval's own code: the same network with random
-weights, the ImageNet network with no training (zero-shot), and the fine-tuned one.
+weights, the ImageNet network with no training (zero-shot), and the fine-tuned one
+-> localization of the fine-tuned model's top tiles to metres (`gtauav localize`).
 Every stage resumes: a rerun skips what is done (tiles, images, a finished run).
 """
 
@@ -44,6 +45,7 @@ FULL = DemoConfig(size=4096, gsd=0.5, zooms=(3, 4, 5), poses=2000, alt=(80.0, 30
 QUICK = DemoConfig(size=2048, gsd=0.5, zooms=(2, 3, 4), poses=600, alt=(80.0, 200.0), view=(192, 144),
                    img_size=96, epochs=20, batch_size=32, lr=1e-3, freeze=2, train_pairs="positive")
 HEADLINE = ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")
+LOCALIZE_TOP_K = 20  # docs/localization.md: K = 20 localizes 80% of the quick demo's queries at 0.23 s each
 MODELS = {"random_init": "random init", "zero_shot": "zero-shot", "fine_tuned": "fine-tuned"}
 
 
@@ -53,6 +55,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     from ..evaluate.run import EvalOptions, evaluate
     from ..learn.model import build_model
     from ..learn.train import TrainOptions, read_history, train
+    from ..localize.run import LocalizeOptions, localize
     from ..pairing.build import PairOptions, build_pairs
     from ..tiles.pyramid import TileOptions, build_pyramid
     from ..tiles.source import open_mosaic
@@ -65,10 +68,10 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     out.mkdir(parents=True, exist_ok=True)
     mosaic_path = out / f"world-seed{seed}-{cfg.size}px.tif"
     if overwrite or not mosaic_path.exists():
-        log.info(f"[1/6] generating a {cfg.size} x {cfg.size} px synthetic world (seed {seed})")
+        log.info(f"[1/7] generating a {cfg.size} x {cfg.size} px synthetic world (seed {seed})")
         write_mosaic(mosaic_path, size=cfg.size, gsd=cfg.gsd, seed=seed)
     dataset = out / "dataset"
-    log.info("[2/6] tiling")
+    log.info("[2/7] tiling")
     with open_mosaic(mosaic_path) as src:
         tiles = build_pyramid(src, dataset, TileOptions(zooms=list(cfg.zooms), offsets=[0, 128]), overwrite=overwrite)
         bounds = src.bounds
@@ -76,9 +79,9 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     if overwrite or not poses_path.exists():
         ranges = PoseRanges(alt=cfg.alt, width=cfg.view[0], height=cfg.view[1])
         write_poses_csv(poses_path, sample_poses(bounds, cfg.poses, seed=seed, ranges=ranges))
-    log.info("[3/6] rendering drone views")
+    log.info("[3/7] rendering drone views")
     render_poses(dataset, mosaic_path, poses_path, style="mild", seed=seed, overwrite=overwrite)
-    log.info("[4/6] pairing")
+    log.info("[4/7] pairing")
     build_pairs(dataset, poses_path, PairOptions(seed=seed), overwrite=True)
     counts = json.loads((dataset / "dataset.json").read_text())["pairing"]["counts"]
 
@@ -92,9 +95,9 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     if last is not None and not same and not overwrite:
         log.info(f"{run} was trained with other settings; training anew")
     if not (same and last["epoch"] == cfg.epochs - 1):
-        log.info(f"[5/6] fine-tuning ImageNet {BACKBONE} for {cfg.epochs} epochs")
+        log.info(f"[5/7] fine-tuning ImageNet {BACKBONE} for {cfg.epochs} epochs")
         train(dataset, run, opts, resume=same, overwrite=not same)
-    log.info("[6/6] evaluating: random init, zero-shot, fine-tuned")
+    log.info("[6/7] evaluating: random init, zero-shot, fine-tuned")
     results = {}
     for name in MODELS:
         model = None
@@ -104,6 +107,9 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         res = evaluate(dataset, out / f"report-{name}", EvalOptions(), overwrite=True, model=model,
                        checkpoint=run / "last.pt" if model is None else None)
         results[name] = {k: res["metrics"][k] for k in ("queries", "gallery", *HEADLINE)}
+    log.info(f"[7/7] localizing: the fine-tuned model's top {LOCALIZE_TOP_K} tiles matched against each view")
+    loc = localize(dataset, out / "localization", LocalizeOptions(top_k=LOCALIZE_TOP_K), checkpoint=run / "last.pt",
+                   overwrite=True)
     summary = {
         "models": results,
         "backbone": BACKBONE,
@@ -111,6 +117,11 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         "dataset": {"path": str(dataset), "tiles": tiles.total, "queries": counts["queries"], "pairs": counts["pairs"],
                     "positive_pairs": counts["positive_pairs"], "semipositive_pairs": counts["semipositive_pairs"],
                     "queries_per_split": counts["queries_per_split"]},
+        "localization": {"top_k": LOCALIZE_TOP_K, "queries": loc["queries"], "localized_share": loc["localized_share"],
+                         "top1_positive_median_m": loc["top1_positive"]["refined"].get("median_m"),
+                         "median_m": loc["refined"]["median_m"], "dis@1_refined_m": loc["dis@1_m"]["refined"],
+                         "dis@1_retrieval_m": loc["dis@1_m"]["retrieval"],
+                         "report": str(out / "localization" / "report.md")},
         "reports": {k: str(out / f"report-{k}" / "report.md") for k in results},
         "config": asdict(cfg),
         "seed": seed,
@@ -126,8 +137,13 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     for name, m in results.items():
         lines.append(f"{MODELS[name]:<12} {m['queries']:>7} {100 * m['recall@1']:>6.2f}% {100 * m['recall@5']:>6.2f}% "
                      f"{100 * m['ap']:>6.2f}% {100 * m['sdm@3']:>6.2f}% {m['dis@1']:>7.1f} m")
+    lo = summary["localization"]
+    lines += ["", f"localization (fine-tuned, top {LOCALIZE_TOP_K} tiles matched): {100 * lo['localized_share']:.1f}% of "
+                  f"queries localized; median error {lo['median_m']:.1f} m (top-1 positive: "
+                  f"{lo['top1_positive_median_m'] or float('nan'):.2f} m); Dis@1 {lo['dis@1_refined_m']:.1f} m "
+                  f"refined vs {lo['dis@1_retrieval_m']:.1f} m retrieval only"]
     lines += ["", f"{BACKBONE}, ImageNet weights packaged with the project; fine-tuned {cfg.epochs} epochs "
                   f"in {summary['train_seconds'] / 60:.1f} min",
-              f"reports: {out}/report-*/report.md; numbers: {out / 'summary.json'}"]
+              f"reports: {out}/report-*/report.md, {out}/localization/report.md; numbers: {out / 'summary.json'}"]
     return {**summary, "lines": lines}
 
