@@ -100,7 +100,9 @@ def test_export_of_an_import_reproduces_the_meta_files(tmp_path):
                     assert g[k] == v, k
 
 
-def test_eval_runs_on_an_imported_dataset(tmp_path):
+def _imported_with_embeddings(tmp_path):
+    """The GTA-UAV layout imported, and embeddings that rank 5_10_20 first for the train query and
+    6_21_40 (its positive) first for the test query."""
     root, _ = gta_root(tmp_path)
     ds = tmp_path / "ds"
     assert invoke("-q", "import", "game4loc", root, ds).exit_code == 0
@@ -109,8 +111,12 @@ def test_eval_runs_on_an_imported_dataset(tmp_path):
     tiles = pq.read_table(ds / "tiles.parquet").column("tile_id").to_pylist()
     g = np.eye(len(tiles), dtype=np.float32)
     np.save(emb / "gallery.npy", g)
-    q = np.stack([g[tiles.index("5_10_20")], g[tiles.index("6_21_40")]])
-    np.save(emb / "queries.npy", q)
+    np.save(emb / "queries.npy", np.stack([g[tiles.index("5_10_20")], g[tiles.index("6_21_40")]]))
+    return ds, emb
+
+
+def test_eval_runs_on_an_imported_dataset(tmp_path):
+    ds, emb = _imported_with_embeddings(tmp_path)
     r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", tmp_path / "rep")
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "rep" / "metrics.json").read_text())["metrics"]["recall@1"] == 1.0
@@ -176,15 +182,7 @@ def test_malformed_meta_files_are_one_line(tmp_path, content, needle):
 def test_localize_on_an_imported_dataset_gives_reasons(tmp_path):
     """GTA-UAV queries record no image size, attitude or footprint: footprint localization reads the size from
     the image, camera localization says what is missing; the flat test images have no texture to match."""
-    root, _ = gta_root(tmp_path)
-    ds = tmp_path / "ds"
-    assert invoke("-q", "import", "game4loc", root, ds).exit_code == 0
-    emb = tmp_path / "emb"
-    emb.mkdir()
-    tiles = pq.read_table(ds / "tiles.parquet").column("tile_id").to_pylist()
-    g = np.eye(len(tiles), dtype=np.float32)
-    np.save(emb / "gallery.npy", g)
-    np.save(emb / "queries.npy", np.stack([g[tiles.index("5_10_20")], g[tiles.index("6_21_40")]]))
+    ds, emb = _imported_with_embeddings(tmp_path)
     for where, needle in (("footprint", "too little texture"), ("camera", "attitude and intrinsics")):
         out = tmp_path / where
         r = invoke("-q", "localize", ds, "--embeddings", emb, "--out", out, "--query-location", where)
