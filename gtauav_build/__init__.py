@@ -1,21 +1,23 @@
-__version__ = "0.1.0"
+"""gtauav: build and score UAV visual geo-localization benchmarks (GTA-UAV / Game4Loc style).
 
-from .evaluate.metrics import retrieval_metrics  # noqa: E402
+The public Python API loads on first use, so ``import gtauav_build`` (and every
+submodule import, which imports this package first) stays light.
+"""
 
-__all__ = ["retrieval_metrics"]
+from .version import __version__
+
+_API = {
+    "retrieval_metrics": ("evaluate.metrics", "retrieval_metrics"),
+    "WeightedInfoNCE": ("learn.loss", "WeightedInfoNCE"),
+    "MutuallyExclusiveBatchSampler": ("learn.sampler", "MutuallyExclusiveBatchSampler"),
+}
+__all__ = ["__version__", *_API]
 
 
 def __getattr__(name):
-    # torch-backed parts load on first use, so `import gtauav_build` stays light
-    if name == "WeightedInfoNCE":
-        from .learn.loss import WeightedInfoNCE
+    if name in _API:
+        import importlib
 
-        return WeightedInfoNCE
-    if name == "MutuallyExclusiveBatchSampler":
-        from .learn.sampler import MutuallyExclusiveBatchSampler
-
-        return MutuallyExclusiveBatchSampler
-    raise AttributeError(name)
-
-
-__all__ += ["WeightedInfoNCE", "MutuallyExclusiveBatchSampler"]
+        module, attr = _API[name]
+        return getattr(importlib.import_module(f".{module}", __name__), attr)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

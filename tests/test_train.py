@@ -9,7 +9,7 @@ import torch
 from .conftest import invoke
 from gtauav_build.evaluate import metrics as M
 from gtauav_build.evaluate.run import EvalOptions, select
-from gtauav_build.learn.embed import embed_dataset
+from gtauav_build.evaluate.embed import embed_dataset
 from gtauav_build.learn.model import build_model, load_checkpoint
 from gtauav_build.learn.train import TrainOptions, train
 

@@ -55,11 +55,15 @@ Examples:
 def train(dataset, out, backbone, img_size, separate_weights, pretrained, hub, weights, freeze, loss, k, temperature, train_pairs,
           sampling, epochs, batch_size, lr, seed, eval_every, no_augment, device, resume, overwrite):
     """Train a retrieval encoder on DATASET's train pairs; checkpoints in --out (last.pt, best.pt)."""
+    import functools
+
+    from ..evaluate.run import quick_metrics
     from ..learn.train import TrainOptions, train as run
 
     opts = TrainOptions(backbone=backbone, img_size=img_size, separate_weights=separate_weights, pretrained=pretrained,
                         hub=hub, weights=str(weights) if weights else None, freeze=freeze, loss=loss, k=k, temperature=temperature,
                         train_pairs=train_pairs, sampling=sampling, epochs=epochs, batch_size=batch_size, lr=lr,
                         seed=seed, eval_every=eval_every, augment=not no_augment, device=device)
-    result = run(dataset, out, opts, resume=resume, overwrite=overwrite)
+    result = run(dataset, out, opts, resume=resume, overwrite=overwrite,
+                 evaluator=functools.partial(quick_metrics, dataset))
     click.echo(str(Path(result["out"]) / "best.pt"))

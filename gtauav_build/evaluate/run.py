@@ -214,7 +214,7 @@ def rank(dataset: Path, opts: EvalOptions, embeddings: Path | None = None, check
             raise DatasetError(f"{embeddings}: query embeddings are {qe.shape[1]}-d but gallery ones {ge.shape[1]}-d")
         source = {"embeddings": str(embeddings)}
     else:
-        from ..learn.embed import embed_dataset
+        from .embed import embed_dataset  # torch: only when a model is scored
 
         qe, ge, info = embed_dataset(checkpoint, es, batch_size=opts.batch_size, device=opts.device, model=model)
         source = {"checkpoint": str(checkpoint), **info} if checkpoint is not None else {"untrained": True, **info}
@@ -312,3 +312,19 @@ def _write_per_query(path: Path, es: EvalSet, per) -> None:
         "top_is_positive": pa.array([r[:top10].tolist() for r in per.top_positive], type=pa.list_(pa.bool_())),
         "top1_distance_m": per.top_dist[:, 0],
     })
+
+
+def quick_metrics(dataset: Path, model, device) -> dict | None:
+    """Test-split headline metrics of an in-memory model, for training's per-epoch log (None when the
+    split has no scorable query). Leaves the model in eval mode."""
+    from ..errors import GtauavError
+    from .embed import embed_dataset
+
+    try:
+        es = select(dataset, EvalOptions())
+    except GtauavError:
+        return None
+    qe, ge, _ = embed_dataset(None, es, model=model, device=str(device))
+    per = M.rank_queries(None, es.positives, es.query_xy, es.tile_xy, query_emb=qe, gallery_emb=ge,
+                         distance=es.distance)
+    return {k: v for k, v in M.summarize(per, len(ge)).items() if k in ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")}

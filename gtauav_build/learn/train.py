@@ -12,6 +12,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -90,7 +91,14 @@ def _random_batches(n: int, batch: int, seed: int, epoch: int) -> list[list[int]
 
 
 @locked("out")
-def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, overwrite: bool = False) -> dict:
+def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, overwrite: bool = False,
+          evaluator: Callable | None = None) -> dict:
+    """Train on DATASET's train pairs into ``out``.
+
+    ``evaluator(model, device) -> dict | None`` scores the model every ``opts.eval_every`` epochs
+    (`gtauav train` passes eval's :func:`~gtauav_build.evaluate.run.quick_metrics`; learn never
+    imports evaluate); without one, best.pt follows the training loss.
+    """
     dataset, out = Path(dataset), Path(out)
     rank, size, device = D.init_from_env()
     if opts.device:
@@ -188,8 +196,9 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         record = {"epoch": epoch, "step": step, "seconds": secs, "loss": float(np.mean(losses)) if losses else None,
                   "images_per_s": 2 * seen / secs if secs else None, "lr": sched.get_last_lr()[0],
                   "temperature": float(1 / model.scale().detach()), "unplaced_pair_share": unplaced}
-        if opts.eval_every and (epoch + 1) % opts.eval_every == 0 and rank == 0:
-            record["eval"] = _quick_eval(model, dataset, device)
+        if evaluator is not None and opts.eval_every and (epoch + 1) % opts.eval_every == 0 and rank == 0:
+            record["eval"] = evaluator(model, device)
+            model.train()
         score = (record.get("eval") or {}).get("recall@1", -record["loss"] if record["loss"] is not None else -1)
         if rank == 0:
             extra = {"epoch": epoch, "step": step, "optimizer": optim.state_dict(), "scheduler": sched.state_dict(),
@@ -217,21 +226,3 @@ def read_history(run: Path) -> list[dict]:
         rec = json.loads(line)
         records[rec["epoch"]] = rec
     return [records[e] for e in sorted(records)]
-
-
-def _quick_eval(model, dataset: Path, device) -> dict | None:
-    """Test-split metrics with eval's own code (None when the split has no scorable query)."""
-    from ..errors import GtauavError
-    from ..evaluate import metrics as M
-    from ..evaluate.run import EvalOptions, select
-    from .embed import embed_dataset
-
-    try:
-        es = select(dataset, EvalOptions())
-    except GtauavError:
-        return None
-    qe, ge, _ = embed_dataset(None, es, model=model, device=str(device))
-    per = M.rank_queries(None, es.positives, es.query_xy, es.tile_xy, query_emb=qe, gallery_emb=ge,
-                         distance=es.distance)
-    model.train()
-    return {k: v for k, v in M.summarize(per, len(ge)).items() if k in ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")}

@@ -24,6 +24,7 @@ from ..geo.footprint import CORNER_NAMES, corner_polygons, footprints
 from ..log import get_logger
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
+from ..tables.flags import read_flags
 from ..tables.manifest import file_fingerprint, read_manifest, update_section
 from ..tiles.maps import MapInfo, dataset_maps, is_multi_map, lonlat_wkt
 from . import splits
@@ -239,8 +240,6 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
 
     flags = None
     if options.drop_flagged:
-        from ..quality.validate import read_flags
-
         flags = read_flags(dataset)
     groups, manifest, tile_table = load_tile_groups(dataset, exclude=flags["tile"] if flags else None)
     multi = is_multi_map(manifest)

@@ -19,7 +19,8 @@ import pyarrow.parquet as pq
 import shapely
 
 from ..errors import DatasetError
-from ..tables.geoparquet import read_geometry, write_table
+from ..tables.geoparquet import read_geometry
+from ..tables.flags import write_flags
 from ..tables.manifest import read_manifest, require_paired
 from ..tiles.grid import TileGrid
 
@@ -30,7 +31,6 @@ REQUIRED = {
     "queries.parquet": ["query_id", "image", "split", "loc_x", "loc_y", "footprint"],
     "pairs.parquet": ["query_id", "tile_id", "iou", "label"],
 }
-FLAGS = "flags.parquet"
 
 
 @dataclass
@@ -352,24 +352,7 @@ def write_outputs(dataset: Path, rep: Report, report_path: Path | None = None) -
     from ..tables.atomic import write_text_atomic
 
     dataset = Path(dataset)
-    flags = rep.flags
-    write_table(dataset / FLAGS, {
-        "kind": np.array([f[0] for f in flags], dtype=str),
-        "id": np.array([f[1] for f in flags], dtype=str),
-        "score": np.array([f[2] for f in flags], dtype=np.float64),
-        "reason": np.array([f[3] for f in flags], dtype=str),
-    })
+    write_flags(dataset, rep.flags)
     out = Path(report_path) if report_path else dataset / "validation.json"
     write_text_atomic(out, json.dumps(rep.to_json(), indent=1) + "\n")
-    return out
-
-
-def read_flags(dataset: Path) -> dict[str, set]:
-    path = Path(dataset) / FLAGS
-    if not path.exists():
-        raise DatasetError(f"{path} not found: run `gtauav validate {dataset}` first (it writes the flags)")
-    t = pq.read_table(path).to_pydict()
-    out = {"query": set(), "tile": set()}
-    for k, i in zip(t["kind"], t["id"]):
-        out.setdefault(k, set()).add(i)
     return out

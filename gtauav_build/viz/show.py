@@ -10,7 +10,7 @@ import numpy as np
 import shapely
 
 from ..errors import DatasetError, UsageError
-from ..tables.geoparquet import read_geometry, read_table
+from ..tables.geoparquet import read_table
 from ..tables.manifest import read_manifest, require_paired
 from .canvas import legend, save_png, scale_bar, stitch
 

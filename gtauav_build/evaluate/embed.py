@@ -1,4 +1,5 @@
-"""Embeddings of an evaluation set from a checkpoint (used by `gtauav eval --checkpoint`)."""
+"""Embeddings of an evaluation set from a checkpoint or an in-memory model (eval, localize, training's
+per-epoch scores). Imported lazily by evaluate/run.py: scoring precomputed embeddings needs no torch."""
 
 from __future__ import annotations
 
@@ -6,8 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ..errors import InputError
+from ..learn.data import embed_images
+from ..learn.model import load_checkpoint
 from ..log import progress_enabled
 
 
@@ -18,11 +22,6 @@ def pick_device(device: str | None) -> torch.device:
 
 
 def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None = None, model=None):
-    from tqdm import tqdm
-
-    from .data import embed_images
-    from .model import load_checkpoint
-
     dev = pick_device(device)
     if model is None:
         model, ckpt = load_checkpoint(checkpoint)

@@ -1,0 +1,70 @@
+"""The package's layering (docs/api.md): imports only point down or sideways, and never in a circle.
+
+Every relative import counts, those inside functions too: a cycle hidden in a
+function is still a cycle.
+"""
+
+import ast
+from pathlib import Path
+
+import gtauav_build
+
+ROOT = Path(gtauav_build.__file__).parent
+LAYERS = [
+    {"errors", "log", "version"},
+    {"tables", "geo"},
+    {"tiles"},
+    {"pairing", "learn"},
+    {"evaluate"},
+    {"localize", "synth", "interop", "quality", "viz"},
+    {"bench"},
+    {"cli"},
+]
+LAYER = {name: i for i, names in enumerate(LAYERS) for name in names}
+
+
+def package_imports() -> dict[str, set[str]]:
+    """Top-level part -> the top-level parts it imports (relative imports only)."""
+    edges: dict[str, set[str]] = {}
+    for f in ROOT.rglob("*.py"):
+        parts = f.relative_to(ROOT).with_suffix("").parts
+        if parts == ("__init__",):
+            continue  # the package root exposes the API lazily; it is nobody's dependency
+        src = parts[0]
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                base = list(parts[:-1])[: len(parts) - node.level]
+                target = base + [m for m in (node.module or "").split(".") if m]
+                for name in ([target[0]] if target else [a.name for a in node.names]):
+                    if name != src:
+                        edges.setdefault(src, set()).add(name)
+    return edges
+
+
+def test_every_part_has_a_layer():
+    parts = {p.stem if p.is_file() else p.name for p in ROOT.iterdir()
+             if (p.suffix == ".py" and p.stem != "__init__") or (p.is_dir() and (p / "__init__.py").exists())}
+    assert parts == set(LAYER), parts ^ set(LAYER)
+
+
+def test_imports_point_down_or_sideways():
+    wrong = [(a, b) for a, bs in package_imports().items() for b in bs if LAYER[b] > LAYER[a]]
+    assert not wrong, wrong
+
+
+def test_no_import_cycle():
+    edges = package_imports()
+    state: dict[str, int] = {}
+
+    def visit(node, path):
+        state[node] = 1
+        for nxt in sorted(edges.get(node, ())):
+            if state.get(nxt) == 1:
+                raise AssertionError(" -> ".join(path + [node, nxt]))
+            if nxt not in state:
+                visit(nxt, path + [node])
+        state[node] = 2
+
+    for node in sorted(edges):
+        if node not in state:
+            visit(node, [])
