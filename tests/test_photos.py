@@ -29,11 +29,12 @@ def dms(deg: float):
     return (R(d), R(m), R(round(s * 10000), 10000))
 
 
-def write_photo(path, size, *, gps=None, camera=None, xmp=None, model="FC300S"):
+def write_photo(path, size, *, gps=None, camera=None, xmp=None, model="FC300S", pixels=None):
     """A JPEG with EXIF written by Pillow and a DJI-style XMP packet in its own APP1 segment.
 
-    gps: (lat, lon, msl altitude) -> GPS IFD; camera: EXIF tag -> value; xmp: drone-dji field -> text."""
-    im = Image.fromarray(np.full((size[1], size[0], 3), 110, np.uint8))
+    gps: (lat, lon, msl altitude) -> GPS IFD; camera: EXIF tag -> value; xmp: drone-dji field -> text;
+    pixels: RGB content (a flat grey image by default)."""
+    im = Image.fromarray(np.full((size[1], size[0], 3), 110, np.uint8) if pixels is None else pixels)
     exif = Image.Exif()
     exif[0x010F], exif[0x0110] = "DJI", model  # Make, Model
     if camera:
