@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo demo-quick test test-fast bench clean
+.PHONY: install demo demo-quick test test-fast lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,7 +21,11 @@ demo-quick: $(STAMP)
 	$(BIN)/gtauav demo --out demo-run --quick
 
 test: $(STAMP)
+	$(BIN)/ruff check gtauav_build tests benchmarks examples
 	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check gtauav_build tests benchmarks examples
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"

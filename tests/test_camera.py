@@ -35,9 +35,9 @@ def test_rotation_is_orthonormal():
 def test_nadir_footprint_is_w_by_l_rectangle_top_edge_toward_heading():
     f = fp(alt=100.0)
     c = f.corners[0]
-    w, l = 2 * 100 * math.tan(math.radians(30)), 2 * 100 * math.tan(math.radians(22.5))
+    w, ln = 2 * 100 * math.tan(math.radians(30)), 2 * 100 * math.tan(math.radians(22.5))
     # corners TL, TR, BR, BL: image right = east, image top = north at yaw 0
-    np.testing.assert_allclose(c, [[-w / 2, l / 2], [w / 2, l / 2], [w / 2, -l / 2], [-w / 2, -l / 2]], atol=1e-9)
+    np.testing.assert_allclose(c, [[-w / 2, ln / 2], [w / 2, ln / 2], [w / 2, -ln / 2], [-w / 2, -ln / 2]], atol=1e-9)
     assert f.location[0] == pytest.approx([0, 0], abs=1e-9)
 
 

@@ -8,7 +8,6 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-
 from .conftest import invoke
 
 # structure copied from the example entry in the GTA-UAV README

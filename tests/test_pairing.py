@@ -296,7 +296,9 @@ def test_cross_area_with_geojson_region(tiled, tmp_path):
     region = {"type": "FeatureCollection",
               "crs": {"type": "name", "properties": {"name": "EPSG:32633"}},
               "features": [{"type": "Feature", "properties": {},
-                            "geometry": {"type": "Polygon", "coordinates": [[[1000, 4000], [1500, 4000], [1500, 4500], [1000, 4500], [1000, 4000]]]}}]}
+                            "geometry": {"type": "Polygon",
+                                         "coordinates": [[[1000, 4000], [1500, 4000], [1500, 4500], [1000, 4500],
+                                                          [1000, 4000]]]}}]}
     path = tmp_path / "test.geojson"
     path.write_text(json.dumps(region))
     r = invoke("-q", "pair", tiled, "--poses", sampled(tiled, tmp_path), "--split", "cross-area", "--test-region", path)

@@ -10,12 +10,12 @@ import pyarrow.parquet as pq
 import pytest
 import shapely
 
-
-from .conftest import invoke
 from gtauav_build.quality.validate import validate
 from gtauav_build.synth.mosaic import write_mosaic
 from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
 from gtauav_build.viz.show import TEST, TOP_EDGE, TRAIN, show_map, show_query
+
+from .conftest import invoke
 
 
 @pytest.fixture(scope="module")

@@ -5,13 +5,13 @@ import json
 import pytest
 import torch
 
-
-from .conftest import invoke
 from gtauav_build.evaluate import metrics as M
-from gtauav_build.evaluate.run import EvalOptions, select
 from gtauav_build.evaluate.embed import embed_dataset
+from gtauav_build.evaluate.run import EvalOptions, select
 from gtauav_build.learn.model import build_model, load_checkpoint
 from gtauav_build.learn.train import TrainOptions, train
+
+from .conftest import invoke
 
 
 def recall_on_train(model, ds):

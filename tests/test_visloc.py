@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
 from .conftest import invoke, smooth_rgb, write_geotiff
 
 HEADER = "num,filename,date,lat,lon,height,Omega,Kappa,Phi1,Phi2"
@@ -129,8 +130,8 @@ def test_positions_heading_and_camera_match_independent_values(imported):
             # nadir: the footprint centre is under the camera
             assert row["loc_x"] == pytest.approx(x, abs=1e-6) and row["loc_y"] == pytest.approx(y, abs=1e-6)
             assert row["yaw"] == phi1 and row["pitch"] == -90 and row["alt"] == h
-            w, l = 2 * h * math.tan(hfov / 2), 2 * h * math.tan(vfov / 2)
-            assert row["footprint_area"] == pytest.approx(w * l, rel=1e-7)  # UTM-sized coordinates
+            w, ln = 2 * h * math.tan(hfov / 2), 2 * h * math.tan(vfov / 2)
+            assert row["footprint_area"] == pytest.approx(w * ln, rel=1e-7)  # UTM-sized coordinates
             # the top edge (tl -> tr) points to the right of the heading, and is w long
             top = np.array([row["corner_tr_x"] - row["corner_tl_x"], row["corner_tr_y"] - row["corner_tl_y"]])
             right = math.radians(phi1 + 90)
@@ -161,9 +162,9 @@ def test_cross_area_splits_by_flight_and_pairs_stay_on_their_map(imported):
 
 def test_eval_distances_across_maps_are_ground_distances(imported, tmp_path):
     """Each query's top-1 is forced to a chosen tile: Dis@1 must equal the geodesic distance (pyproj.Geod)."""
-    from pyproj import CRS, Geod, Transformer
-
     import json
+
+    from pyproj import CRS, Geod, Transformer
 
     _, ds = imported
     q = pq.read_table(ds / "queries.parquet").to_pydict()
@@ -418,9 +419,9 @@ def test_pairing_a_multi_map_dataset_needs_each_rows_map(imported, tmp_path):
 def test_localize_on_several_maps_reports_each_estimate_in_its_map(imported, tmp_path):
     """Photos of random content never match: every query falls back to its top-1 tile, in that tile's map,
     and the error to a tile of another map is the geodesic distance."""
-    from pyproj import CRS, Geod, Transformer
-
     import json
+
+    from pyproj import CRS, Geod, Transformer
 
     _, ds = imported
     q = pq.read_table(ds / "queries.parquet").to_pydict()

@@ -45,10 +45,12 @@ Examples:
 @click.option("--device", default=None, help="torch device (default: cuda when available, else cpu).")
 @overwrite_option
 @handle_errors
-def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, split, positives, gallery, gallery_zooms, query_location,
+def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, split, positives,
+             gallery, gallery_zooms, query_location,
              sdm_scale, batch_size, device, overwrite):
     """Recall@K, AP, SDM@K, Dis@K and metre-level accuracy of retrieval on DATASET."""
-    from ..evaluate.run import EvalOptions, evaluate as run
+    from ..evaluate.run import EvalOptions
+    from ..evaluate.run import evaluate as run
     from ..log import get_logger
 
     opts = EvalOptions(split=split, positives=positives, gallery=gallery, gallery_zooms=gallery_zooms,

@@ -58,7 +58,8 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, img_size, ou
     """Refine each query's retrieval to a position in metres by matching it against its top-K tiles."""
     from ..evaluate.run import EvalOptions
     from ..localize.match import MatchOptions
-    from ..localize.run import LocalizeOptions, localize as run
+    from ..localize.run import LocalizeOptions
+    from ..localize.run import localize as run
     from ..log import get_logger
 
     model = None

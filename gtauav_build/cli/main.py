@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import click
 
-from ..version import __version__
 from ..log import configure
+from ..version import __version__
 
 EPILOG = """\b
 Typical session:

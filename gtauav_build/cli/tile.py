@@ -46,9 +46,9 @@ def tile(mosaic, dataset, zooms, tile_size, offsets, fmt, min_valid, bounds, crs
     north). Rerunning with the same arguments resumes an interrupted run and does
     nothing after a finished one.
     """
+    from ..errors import UsageError
     from ..log import get_logger
     from ..tiles.pyramid import TileOptions, build_pyramid
-    from ..errors import UsageError
     from ..tiles.source import open_mosaic, open_warped_mosaic
 
     log = get_logger("tile")

@@ -58,7 +58,8 @@ def train(dataset, out, backbone, img_size, separate_weights, pretrained, hub, w
     import functools
 
     from ..evaluate.run import quick_metrics
-    from ..learn.train import TrainOptions, train as run
+    from ..learn.train import TrainOptions
+    from ..learn.train import train as run
 
     opts = TrainOptions(backbone=backbone, img_size=img_size, separate_weights=separate_weights, pretrained=pretrained,
                         hub=hub, weights=str(weights) if weights else None, freeze=freeze, loss=loss, k=k, temperature=temperature,

@@ -25,7 +25,8 @@ Examples:
 @handle_errors
 def validate(dataset, report, no_decode, texture_threshold):
     """Files, geometry, labels, content and splits of DATASET; exit 1 when an error-level finding exists."""
-    from ..quality.validate import validate as run, write_outputs
+    from ..quality.validate import validate as run
+    from ..quality.validate import write_outputs
 
     rep = run(dataset, decode=not no_decode, texture_threshold=texture_threshold)
     path = write_outputs(dataset, rep, report)

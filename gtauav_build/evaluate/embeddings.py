@@ -17,9 +17,9 @@ from ..errors import InputError
 
 
 def _from_parquet(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    from ..tables.geoparquet import read_table
-
     import pyarrow as pa
+
+    from ..tables.geoparquet import read_table
 
     table = read_table(path, ["id", "embedding"], "embeddings")
     ids = np.asarray(table.column("id").to_pylist(), dtype=object).astype(str)

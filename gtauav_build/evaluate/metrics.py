@@ -21,7 +21,7 @@ Scores are computed chunk by chunk: memory is chunk x gallery, not Q x G.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -46,7 +46,6 @@ class PerQuery:
     top_scores: np.ndarray
     top_dist: np.ndarray  # (Q, n) metres
     top_positive: np.ndarray  # (Q, n) bool
-    extra: dict = field(default_factory=dict)
 
 
 def _chunks(n: int, size: int):

@@ -93,11 +93,13 @@ def write_report(out: Path, result: dict, es, per, opts) -> None:
     zoom_rows = [{"label": f"z{z['zoom']}", **z} for z in result["by_top1_zoom"]]
     s = result["settings"]
     acc_keys = [k for k in m if k.startswith("accuracy@")]
+    model = ", ".join(f"{k} `{v}`" for k, v in result["model"].items() if not isinstance(v, dict))
+    zooms = "" if s["gallery_zooms"] is None else f" zooms {s['gallery_zooms']}"
     text = f"""# Evaluation report
 
 - dataset: `{result['dataset']}` (manifest sha1 {result['dataset_manifest_sha1'][:12]})
-- model: {', '.join(f'{k} `{v}`' for k, v in result['model'].items() if not isinstance(v, dict))}; started from {describe_init(result['model'].get('init'))}
-- split `{s['split']}`, positives `{s['positives']}`, gallery `{s['gallery']}`{'' if s['gallery_zooms'] is None else f" zooms {s['gallery_zooms']}"},
+- model: {model}; started from {describe_init(result['model'].get('init'))}
+- split `{s['split']}`, positives `{s['positives']}`, gallery `{s['gallery']}`{zooms},
   distances from the query's {s['query_location']} location; SDM scale {s['sdm_scale_per_m']} per m;
   Recall@1% uses K = {s['recall@1%_k']}; ties ranked pessimistically.
 - {m['queries']} queries against {m['gallery']} tiles; left out: {', '.join(f'{v} ({k})' for k, v in result['queries_left_out'].items())}

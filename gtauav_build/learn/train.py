@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -56,7 +56,6 @@ class TrainOptions:
     augment: bool = True
     device: str | None = None
     max_steps: int | None = None  # stop early (tests, smoke runs)
-    extra: dict = field(default_factory=dict)
 
 
 def _load_pairs(dataset: Path, opts: TrainOptions):
@@ -130,7 +129,7 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         model = build_model(opts.backbone, opts.img_size, opts.separate_weights, opts.pretrained,
                             Path(opts.weights) if opts.weights else None, opts.temperature, hub=opts.hub)
         ckpt = None
-    model.config["train"] = {k: v for k, v in asdict(opts).items() if k != "extra"}
+    model.config["train"] = asdict(opts)
     model.freeze(opts.freeze)
     model.to(device, memory_format=torch.channels_last)  # 1.3-1.6x faster convolutions on CPU (bench_train.py)
     net = model

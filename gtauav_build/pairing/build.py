@@ -22,9 +22,9 @@ from ..geo.camera import intrinsics_from_fov
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, corner_polygons, footprints
 from ..log import get_logger
+from ..tables.flags import read_flags
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
-from ..tables.flags import read_flags
 from ..tables.manifest import file_fingerprint, read_manifest, update_section
 from ..tiles.maps import MapInfo, dataset_maps, is_multi_map, lonlat_wkt
 from . import splits

@@ -41,9 +41,6 @@ class TileIndex:
             table[self.y[sel], self.x[sel]] = sel
             self.lookup[(z, o)] = table
 
-    @property
-    def centers(self) -> np.ndarray:
-        return np.stack([(self.bounds[:, 0] + self.bounds[:, 2]) / 2, (self.bounds[:, 1] + self.bounds[:, 3]) / 2], -1)
 
 
 @dataclass

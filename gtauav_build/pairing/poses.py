@@ -218,7 +218,8 @@ def check_rows(p: Poses, use_intrinsics: bool) -> None:
     p.refuse(~(p.alt > 0), lambda i: f"alt {_fmt(p.alt[i])} is not a positive height above ground (m)")
     for name, (lo, hi) in ANGLE_RANGES.items():
         arr = getattr(p, name)
-        p.refuse(~((arr >= lo) & (arr <= hi)), lambda i, a=arr, c=name, lo=lo, hi=hi: f"{c} {_fmt(a[i])} is outside [{lo:g}, {hi:g}] degrees")
+        p.refuse(~((arr >= lo) & (arr <= hi)),
+                 lambda i, a=arr, c=name, lo=lo, hi=hi: f"{c} {_fmt(a[i])} is outside [{lo:g}, {hi:g}] degrees")
     if use_intrinsics:
         for name in ("fx", "fy"):
             arr = getattr(p, name)

@@ -19,8 +19,8 @@ import pyarrow.parquet as pq
 import shapely
 
 from ..errors import DatasetError
-from ..tables.geoparquet import read_geometry
 from ..tables.flags import write_flags
+from ..tables.geoparquet import read_geometry
 from ..tables.manifest import read_manifest, require_paired
 from ..tiles.grid import TileGrid
 

@@ -1,1 +1,1 @@
-"""Synthetic data: procedural orthomosaics (and, later, poses and drone views)."""
+"""Synthetic data: procedural orthomosaics, seeded poses, drone views rendered from any orthomosaic, the demo."""

@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..geo.footprint import footprints
-from ..errors import UsageError
 
 
 @dataclass

@@ -9,8 +9,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..version import __version__
 from ..errors import DatasetError
+from ..version import __version__
 from .atomic import write_text_atomic
 
 MANIFEST_NAME = "dataset.json"

@@ -1,10 +1,12 @@
 """Cut a mosaic into a zoom-level tile pyramid, in bounded memory, resumably.
 
-Work goes level by level, offset by offset, one row of tiles at a time, in
-blocks of columns sized so a block's source window stays under a pixel budget:
-memory is bounded whatever the mosaic's size. Encoding and writing run in a
-thread pool (OpenCV releases the GIL); each tile is written to a temporary
-name and renamed, so a tile under its final name is always complete.
+The levels stream band by band (tiles/levels.py): each chain of levels reads
+the source once, in full-width bands, and every level keeps only a rolling
+buffer of rows, cutting a row of tiles for every offset as soon as it holds
+one; memory is a few bands per level whatever the mosaic's size. Encoding
+and writing run in a thread pool (OpenCV releases the GIL); each tile is
+written to a temporary name and renamed, so a tile under its final name is
+always complete.
 
 Resume: dataset.json's "tiles" section records the arguments and a status.
 - same arguments, status "complete", tiles.parquet present: nothing to do;

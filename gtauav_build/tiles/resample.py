@@ -3,8 +3,9 @@
 Per axis, output pixel j covers source coordinates [start + j*s, start + (j+1)*s)
 (coordinates in source pixels, 0 = the window's first pixel edge):
 - s >= 1 (level coarser): exact area averaging, i.e. the integral of the
-  piecewise-constant source over that interval divided by s. Computed from a
-  cumulative sum, so any fractional start and scale are exact.
+  piecewise-constant source over that interval divided by s, as a weighted
+  gather of the few source pixels each interval meets, so any fractional
+  start and scale are exact.
 - s < 1 (level finer): linear interpolation at the output pixel centre.
 Pixels outside the window count as invalid (zero weight). Colour is averaged
 premultiplied by validity, so invalid pixels never bleed into valid ones; the

@@ -206,11 +206,11 @@ def open_warped_mosaic(
     defaults to the UTM zone of the map's centre. A file already in a
     projected CRS opens unwarped.
     """
+    from pyproj import CRS
     from rasterio.enums import ColorInterp, Resampling
     from rasterio.transform import array_bounds, from_bounds
     from rasterio.vrt import WarpedVRT
     from rasterio.warp import calculate_default_transform
-    from pyproj import CRS
 
     path = Path(path)
     ds, env = _open_file(path)

@@ -14,7 +14,7 @@ from ..tables.geoparquet import read_table
 from ..tables.manifest import read_manifest, require_paired
 from .canvas import legend, save_png, scale_bar, stitch
 
-# BGR colours of the pictures (docs/show.md)
+# BGR colours of the pictures (docs/inspect.md)
 TRAIN, TEST, BOUNDARY = (255, 140, 0), (0, 140, 255), (255, 0, 255)
 FOOTPRINT, POSITIVE, SEMI, TOP_EDGE = (0, 255, 255), (0, 200, 0), (0, 165, 255), (0, 0, 255)
 
