@@ -14,6 +14,7 @@ LAYERS = [
     {"errors", "log", "version"},
     {"tables", "geo"},
     {"tiles"},
+    {"dataset"},
     {"pairing", "learn"},
     {"evaluate"},
     {"localize", "synth", "interop", "quality", "viz"},

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..log import get_logger
 from ..tables.atomic import atomic_path, write_text_atomic
@@ -118,9 +119,7 @@ def config_settings(config: str) -> dict:
 
 
 def train_pair_counts(dataset: Path) -> dict[str, int]:
-    from ..tables.geoparquet import read_table
-
-    pairs = read_table(Path(dataset) / "pairs.parquet", ["label", "split"])
+    pairs = Dataset(dataset).read("pairs", ["label", "split"])
     labels = np.asarray(pairs.column("label").to_pylist(), dtype=object)
     train = np.asarray(pairs.column("split").to_pylist(), dtype=object) == "train"
     pos = int(np.sum(train & (labels == "positive")))
@@ -129,10 +128,8 @@ def train_pair_counts(dataset: Path) -> dict[str, int]:
 
 def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int], recipe: Recipe,
                  jobs: int = 1, overwrite: bool = False) -> dict:
-    from ..tables.manifest import require_paired
-
     dataset, out = Path(dataset), Path(out)
-    require_paired(dataset)
+    Dataset(dataset).require("pairing")
     counts = train_pair_counts(dataset)
     if counts["positive"] < recipe.batch_size:
         raise DatasetError(f"{dataset}: {counts['positive']} positive train pairs cannot fill one batch of "

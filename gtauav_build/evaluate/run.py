@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import shapely
 
+from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..log import get_logger
-from ..tables.geoparquet import read_table, write_table
+from ..tables.geoparquet import write_table
 from ..tables.lock import locked
-from ..tables.manifest import require_paired
 from . import metrics as M
 
 log = get_logger("eval")
@@ -63,18 +63,16 @@ class EvalSet:
     distance: object = None  # MapDistance for datasets of several maps
 
 
-def select(dataset: Path, opts: EvalOptions) -> EvalSet:
-    dataset = Path(dataset)
-    man = require_paired(dataset)
+def select(dataset: Path | Dataset, opts: EvalOptions) -> EvalSet:
+    ds = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
+    dataset = ds.path
+    man = ds.require("pairing")
     pairing = man["pairing"]
-    from ..tiles.maps import is_multi_map
-
-    multi = is_multi_map(man)
+    multi = ds.is_multi_map
     extra = ["map"] if multi else []
-    q = read_table(dataset / "queries.parquet",
-                   ["query_id", "image", "split", "loc_x", "loc_y", "cam_x", "cam_y", "alt"] + extra)
-    t = read_table(dataset / "tiles.parquet", ["tile_id", "zoom", "center_x", "center_y", "path"] + extra)
-    p = read_table(dataset / "pairs.parquet", ["query_id", "tile_id", "label"])
+    q = ds.read("queries", ["query_id", "image", "split", "loc_x", "loc_y", "cam_x", "cam_y", "alt"] + extra)
+    t = ds.read("tiles", ["tile_id", "zoom", "center_x", "center_y", "path"] + extra)
+    p = ds.read("pairs", ["query_id", "tile_id", "label"])
     qid = np.asarray(q.column("query_id").to_pylist(), dtype=object).astype(str)
     tid = np.asarray(t.column("tile_id").to_pylist(), dtype=object).astype(str)
     split = np.asarray(q.column("split").to_pylist())

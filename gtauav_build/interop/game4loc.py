@@ -22,17 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset import Dataset
 from ..errors import DatasetError
-from ..tables.geoparquet import read_table
 from ..tables.lock import locked
-from ..tables.manifest import require_paired
 
 
 @locked("out", "dataset")
 def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = False) -> list[Path]:
     dataset = Path(dataset)
     out = Path(out) if out else dataset
-    manifest = require_paired(dataset)
+    ds = Dataset(dataset)
+    manifest = ds.require("pairing")
     pairing = manifest["pairing"]
     kind = pairing["split"]["kind"]
     sate_dir = "satellite"
@@ -49,10 +49,10 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
     else:
         grid = manifest["tiles"]["grid"]
     x0, y0 = grid["origin_x"], grid["origin_y"]
-    queries = read_table(dataset / "queries.parquet", ["query_id", "image", "loc_x", "loc_y", "alt", "split"]).to_pylist()
+    queries = ds.read("queries", ["query_id", "image", "loc_x", "loc_y", "alt", "split"]).to_pylist()
     # an imported GTA-UAV dataset keeps its original drone_metadata verbatim
-    pairs = read_table(dataset / "pairs.parquet", ["query_id", "tile_id", "iou", "label"]).to_pylist()
-    tiles = read_table(dataset / "tiles.parquet", ["tile_id", "path", "zoom", "offset", "x", "y", "gsd"]).to_pylist()
+    pairs = ds.read("pairs", ["query_id", "tile_id", "iou", "label"]).to_pylist()
+    tiles = ds.read("tiles", ["tile_id", "path", "zoom", "offset", "x", "y", "gsd"]).to_pylist()
     size = grid["tile_size"]
     tile_by_id = {t["tile_id"]: t for t in tiles}
     by_query: dict[str, list] = {}

@@ -17,11 +17,10 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger, progress_enabled
-from ..tables.geoparquet import read_table
 from ..tables.lock import locked
-from ..tables.manifest import require_paired
 from . import distributed as D
 from .data import PairBatches
 from .loss import make_loss
@@ -59,10 +58,11 @@ class TrainOptions:
 
 
 def _load_pairs(dataset: Path, opts: TrainOptions):
-    require_paired(dataset)
-    pairs = read_table(dataset / "pairs.parquet", ["query_id", "tile_id", "iou", "label", "split"]).to_pylist()
-    q = {r["query_id"]: r["image"] for r in read_table(dataset / "queries.parquet", ["query_id", "image"]).to_pylist()}
-    t = {r["tile_id"]: r["path"] for r in read_table(dataset / "tiles.parquet", ["tile_id", "path"]).to_pylist()}
+    ds = Dataset(dataset)
+    ds.require("pairing")
+    pairs = ds.read("pairs", ["query_id", "tile_id", "iou", "label", "split"]).to_pylist()
+    q = {r["query_id"]: r["image"] for r in ds.read("queries", ["query_id", "image"]).to_pylist()}
+    t = {r["tile_id"]: r["path"] for r in ds.read("tiles", ["tile_id", "path"]).to_pylist()}
     labels = {"positive"} if opts.train_pairs == "positive" else {"positive", "semipositive"}
     if opts.train_pairs not in ("positive", "positive+semipositive"):
         raise UsageError(f"--train-pairs {opts.train_pairs!r}: choose positive or positive+semipositive")

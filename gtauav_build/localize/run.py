@@ -22,14 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..evaluate.run import EvalOptions, altitude_bands, rank
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
-from ..tables.geoparquet import read_table, write_table
+from ..tables.geoparquet import write_table
 from ..tables.lock import locked
-from ..tables.manifest import read_manifest
-from ..tiles.maps import dataset_maps
 from .estimate import QueryCamera, locate
 from .match import Detector, FeatureCache, MatchOptions, fit, read_gray
 
@@ -157,22 +156,22 @@ def _column(q, name, rows, default=np.nan):
     return np.asarray(q.column(name).to_numpy(zero_copy_only=False), dtype=np.float64)[rows]
 
 
-def _jobs(dataset: Path, ranked, k: int) -> list[QueryJob]:
+def _jobs(ds: Dataset, ranked, k: int) -> list[QueryJob]:
     es, per = ranked.es, ranked.per
-    q = read_table(dataset / "queries.parquet")
+    q = ds.read("queries")
     rows = es.query_rows
     cols = {n: _column(q, n, rows) for n in ("width", "height", "fx", "fy", "cx", "cy", "roll", "pitch", "yaw",
                                               "footprint_area")}
-    t = read_table(dataset / "tiles.parquet", ["minx", "miny", "maxx", "maxy"])
+    t = ds.read("tiles", ["minx", "miny", "maxx", "maxy"])
     b = np.stack([t.column(c).to_numpy() for c in ("minx", "miny", "maxx", "maxy")], -1)[es.tile_rows]
     jobs = []
     for i in range(len(rows)):
         cam = QueryCamera(**{n: float(v[i]) for n, v in cols.items() if n not in ("width", "height")},
                           width=int(cols["width"][i]) if np.isfinite(cols["width"][i]) else 0,
                           height=int(cols["height"][i]) if np.isfinite(cols["height"][i]) else 0)
-        cands = [Candidate(r + 1, str(dataset / es.tile_paths[g]), tuple(float(v) for v in b[g]))
+        cands = [Candidate(r + 1, str(ds.tile_image(es.tile_paths[g])), tuple(float(v) for v in b[g]))
                  for r, g in enumerate(per.top[i, :k])]
-        jobs.append(QueryJob(i, str(dataset / "drone" / "images" / es.query_images[i]), cam, cands))
+        jobs.append(QueryJob(i, str(ds.image(es.query_images[i])), cam, cands))
     return jobs
 
 
@@ -264,30 +263,30 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
              checkpoint: Path | None = None, model=None, overwrite: bool = False) -> dict:
     """Localize every scored query of ``dataset`` and write localized.parquet, metrics.json, report.md."""
     opts.validate()
-    dataset, out = Path(dataset), Path(out)
+    ds = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
+    dataset, out = ds.path, Path(out)
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the localization report")
     t0 = time.perf_counter()
-    ranked = rank(dataset, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k)
+    ranked = rank(ds, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k)
     es, per = ranked.es, ranked.per
     k = min(opts.top_k, ranked.gallery_size)
     notes = []
     if k < opts.top_k:
         notes.append(f"--top-k {opts.top_k} is larger than the gallery ({ranked.gallery_size} tiles): all of them were tried")
         log.warning(notes[-1])
-    jobs = _jobs(dataset, ranked, k)
+    jobs = _jobs(ds, ranked, k)
     t1 = time.perf_counter()
     results, pool_info = match_all(jobs, opts, opts.ranking.query_location)
     t_match = time.perf_counter() - t1
 
-    man = read_manifest(dataset, required=True)
-    maps = dataset_maps(man)
+    maps = ds.maps()
     crs_of = {m.name: m.crs_wkt for m in maps}
-    multi = maps[0].name is not None
-    t = read_table(dataset / "tiles.parquet", ["map"]) if multi else None
+    multi = ds.is_multi_map
+    t = ds.read("tiles", ["map"]) if multi else None
     tile_map = (np.asarray(t.column("map").to_pylist(), dtype=object)[es.tile_rows] if multi
                 else np.full(len(es.tile_ids), None, dtype=object))
-    q_map = (np.asarray(read_table(dataset / "queries.parquet", ["map"]).column("map").to_pylist(), dtype=object)[es.query_rows]
+    q_map = (np.asarray(ds.read("queries", ["map"]).column("map").to_pylist(), dtype=object)[es.query_rows]
              if multi else np.full(len(es.query_ids), None, dtype=object))
 
     n = len(results)

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..localize.estimate import apply, tile_to_ground
 from ..localize.match import Detector, MatchOptions, fit, read_gray
@@ -32,15 +33,15 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
     """Drone view (left) and chosen tile (right) with the inlier matches, the view's outline on the tile,
     the true position (green circle) and the estimate (red cross); a refused query shows its top-1 tile
     and the reason."""
-    dataset = Path(dataset)
+    ds = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
     row = _row(localized, query_id)
     settings = json.loads((Path(localized) / "metrics.json").read_text())["settings"]
     opts = MatchOptions(**{k: settings[k] for k in MatchOptions.__dataclass_fields__ if k in settings})
-    q = next(r for r in read_table(dataset / "queries.parquet", ["query_id", "image"]).to_pylist()
+    q = next(r for r in ds.read("queries", ["query_id", "image"]).to_pylist()
              if r["query_id"] == query_id)
-    t = next(r for r in read_table(dataset / "tiles.parquet", ["tile_id", "path", "minx", "miny", "maxx", "maxy"]).to_pylist()
+    t = next(r for r in ds.read("tiles", ["tile_id", "path", "minx", "miny", "maxx", "maxy"]).to_pylist()
              if r["tile_id"] == row["tile_id"])
-    drone_path, tile_path = dataset / "drone" / "images" / q["image"], dataset / t["path"]
+    drone_path, tile_path = ds.image(q["image"]), ds.tile_image(t["path"])
     drone, tile = cv2.imread(str(drone_path), cv2.IMREAD_COLOR), cv2.imread(str(tile_path), cv2.IMREAD_COLOR)
     if drone is None or tile is None:
         raise DatasetError(f"cannot read {drone_path if drone is None else tile_path}")

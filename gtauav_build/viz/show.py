@@ -9,9 +9,8 @@ import cv2
 import numpy as np
 import shapely
 
+from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
-from ..tables.geoparquet import read_table
-from ..tables.manifest import read_manifest, require_paired
 from .canvas import legend, save_png, scale_bar, stitch
 
 # BGR colours of the pictures (docs/inspect.md)
@@ -23,11 +22,10 @@ def _queries(dataset: Path):
     """Query rows and footprints in metres of their map, rings in image-corner order (tl, tr, br, bl), so the
     first edge is the image's top edge; None where a query has no footprint (e.g. imported GTA-UAV queries)."""
     from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
-    from ..tiles.maps import is_multi_map
 
-    extra = ["map"] if is_multi_map(read_manifest(dataset, required=True)) else []
+    extra = ["map"] if Dataset(dataset).is_multi_map else []
     corners = [f"corner_{c}_{a}" for c in CORNER_NAMES for a in "xy"]
-    q = read_table(dataset / "queries.parquet", ["query_id", "image", "split"] + extra)
+    q = Dataset(dataset).read("queries", ["query_id", "image", "split"] + extra)
     geoms = np.full(q.num_rows, None, dtype=object)
     if set(corners) <= set(q.column_names):  # imported GTA-UAV queries have none
         xy = corners_from_columns(q)
@@ -49,7 +47,7 @@ def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | Non
         for r, g in zip(rows, geoms):
             if r["split"] == split and g is not None:
                 canvas.polyline(np.asarray(g.exterior.coords)[:-1], colour)
-    wkt = read_manifest(dataset).get("pairing", {}).get("split", {}).get("test_region_wkt")
+    wkt = Dataset(dataset).section("pairing").get("split", {}).get("test_region_wkt")
     entries = [("train footprint", TRAIN), ("test footprint", TEST)]
     if wkt:
         region = shapely.from_wkt(wkt)
@@ -64,15 +62,16 @@ def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | Non
 
 def show_query(dataset: Path, query_id: str, out: Path, height: int = 480) -> dict:
     dataset = Path(dataset)
-    require_paired(dataset)  # a stale or half-written pairing would draw tiles that are no longer there
+    ds = Dataset(dataset)
+    ds.require("pairing")  # a stale or half-written pairing would draw tiles that are no longer there
     rows, geoms = _queries(dataset)
     idx = next((i for i, r in enumerate(rows) if r["query_id"] == query_id), None)
     if idx is None:
         raise UsageError(f"{dataset}: no query {query_id!r} (e.g. {', '.join(r['query_id'] for r in rows[:3])})")
     fp = geoms[idx]
-    pairs = [p for p in read_table(dataset / "pairs.parquet", ["query_id", "tile_id", "iou", "label", "zoom"]).to_pylist()
+    pairs = [p for p in ds.read("pairs", ["query_id", "tile_id", "iou", "label", "zoom"]).to_pylist()
              if p["query_id"] == query_id]
-    tiles = {t["tile_id"]: t for t in read_table(dataset / "tiles.parquet", ["tile_id", "minx", "miny", "maxx", "maxy"]).to_pylist()}
+    tiles = {t["tile_id"]: t for t in ds.read("tiles", ["tile_id", "minx", "miny", "maxx", "maxy"]).to_pylist()}
     boxes = [shapely.box(tiles[p["tile_id"]]["minx"], tiles[p["tile_id"]]["miny"], tiles[p["tile_id"]]["maxx"],
                          tiles[p["tile_id"]]["maxy"]) for p in pairs]
     if fp is None and not boxes:
@@ -117,9 +116,10 @@ def show_stats(dataset: Path, out: Path) -> dict:
     from ..tables.atomic import atomic_path, write_text_atomic
 
     dataset, out = Path(dataset), Path(out)
-    require_paired(dataset)
-    q = read_table(dataset / "queries.parquet", ["alt", "pitch", "roll", "yaw", "n_positive"]).to_pydict()
-    p = read_table(dataset / "pairs.parquet", ["iou", "zoom", "label"]).to_pydict()
+    ds = Dataset(dataset)
+    ds.require("pairing")
+    q = ds.read("queries", ["alt", "pitch", "roll", "yaw", "n_positive"]).to_pydict()
+    p = ds.read("pairs", ["iou", "zoom", "label"]).to_pydict()
     if not q["alt"]:
         raise DatasetError(f"{dataset}: queries.parquet is empty")
     panels = {

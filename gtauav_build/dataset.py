@@ -1,0 +1,133 @@
+"""A dataset directory as one object: its paths, its manifest (read once), its maps and grids, and
+the state of its stages (docs/formats.md).
+
+    ds = Dataset("DATASET")
+    ds.require("pairing")                 # one line saying what is unfinished, stale or mixed, and the fix
+    q = ds.read("queries", ["query_id", "split"])   # the table; these columns must be in it
+    ds.maps(), ds.grid("03"), ds.is_multi_map, ds.image("000042.png")
+
+A Dataset is path-like (``os.fspath``), so functions that take a path take it too.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .errors import DatasetError, UsageError
+from .tables.flags import FLAGS, read_flags
+from .tables.geoparquet import read_table
+from .tables.manifest import MANIFEST_NAME, read_manifest, require_paired
+from .tiles.grid import TileGrid
+from .tiles.maps import MapInfo, dataset_maps, is_multi_map
+
+TABLES = {"tiles": "tiles.parquet", "queries": "queries.parquet", "pairs": "pairs.parquet",
+          "rejects": "rejects.parquet", "flags": FLAGS}
+STAGES = ("tiles", "pairing")
+
+
+class Dataset:
+    """One dataset directory. The manifest is read on first use and kept; :meth:`reload` rereads it."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._manifest: dict | None = None
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.path)!r})"
+
+    # paths
+    def table_path(self, name: str) -> Path:
+        """DATASET/<name>.parquet for one of tiles, queries, pairs, rejects, flags."""
+        if name not in TABLES:
+            raise UsageError(f"no table {name!r} in a dataset (tables: {', '.join(TABLES)})")
+        return self.path / TABLES[name]
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.path / MANIFEST_NAME
+
+    @property
+    def drone_images(self) -> Path:
+        return self.path / "drone" / "images"
+
+    def image(self, name: str) -> Path:
+        """A drone image by its queries.image name."""
+        return self.drone_images / name
+
+    def tile_image(self, path: str) -> Path:
+        """A tile image by its tiles.path (relative to the dataset, maps/NN/... in multi-map datasets)."""
+        return self.path / path
+
+    # tables
+    def read(self, name: str, required: list[str] | tuple = ()):
+        """One table as a pyarrow Table; ``required`` columns missing from it are a one-line error."""
+        path = self.table_path(name)
+        if not path.exists():
+            raise DatasetError(f"{path} not found; {_builder(name, self.path)}")
+        return read_table(path, required, what=f"{name} table")
+
+    # manifest
+    @property
+    def manifest(self) -> dict:
+        if self._manifest is None:
+            self._manifest = read_manifest(self.path, required=True)
+        return self._manifest
+
+    def reload(self) -> dict:
+        self._manifest = None
+        return self.manifest
+
+    def section(self, name: str) -> dict:
+        """One manifest section ("tiles", "pairing", "import", ...); {} when absent."""
+        return self.manifest.get(name) or {}
+
+    @property
+    def is_multi_map(self) -> bool:
+        return is_multi_map(self.manifest)
+
+    def maps(self) -> list[MapInfo]:
+        """The maps in manifest order; a single-map dataset has one, named None."""
+        return dataset_maps(self.manifest)
+
+    def map(self, name: str | None = None) -> MapInfo:
+        maps = self.maps()
+        for m in maps:
+            if m.name == name:
+                return m
+        if name is None and len(maps) == 1:
+            return maps[0]
+        raise UsageError(f"{self.path}: no map {name!r} (maps: {', '.join(str(m.name) for m in maps)})")
+
+    def grid(self, map_name: str | None = None) -> TileGrid:
+        return self.map(map_name).grid
+
+    def crs_wkt(self, map_name: str | None = None) -> str | None:
+        return self.map(map_name).crs_wkt
+
+    # stages
+    def require(self, stage: str) -> dict:
+        """The manifest when ``stage`` is complete and consistent with the stages below it; else the
+        one-line error naming what is wrong and the command that mends it."""
+        if stage == "pairing":
+            return require_paired(self.path, self.manifest)
+        if stage == "tiles":
+            if self.section("tiles").get("status") != "complete":
+                raise DatasetError(f"{self.path}: tiling is unfinished (interrupted or running); "
+                                   "rerun `gtauav tile` to finish it")
+            return self.manifest
+        raise UsageError(f"no stage {stage!r} (stages: {', '.join(STAGES)})")
+
+    def read_flags(self) -> dict[str, set]:
+        """Ids `gtauav validate` flagged, by kind ('query', 'tile')."""
+        return read_flags(self.path)
+
+
+def _builder(table: str, path: Path) -> str:
+    return {"tiles": f"run `gtauav tile MOSAIC {path}` first",
+            "queries": f"run `gtauav pair {path} --poses FILE` first",
+            "pairs": f"run `gtauav pair {path} --poses FILE` first",
+            "rejects": f"run `gtauav pair {path} --poses FILE` first",
+            "flags": f"run `gtauav validate {path}` first"}[table]
