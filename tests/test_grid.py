@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -65,3 +66,14 @@ def test_name_roundtrip():
             assert bad in str(exc)
         else:
             raise AssertionError(f"{bad} parsed")
+
+
+def test_one_parser_for_both_gta_namings():
+    from gtauav_build.tiles.grid import tile_name_scheme
+
+    assert parse_tile_name("6_21_40.png", allow_short=True) == (6, 0, 21, 40)  # GTA-UAV's older naming
+    assert parse_tile_name("maps/03/satellite/5_128_3_17.jpg", allow_short=True) == (5, 128, 3, 17)
+    with pytest.raises(ValueError, match="5_1_2_3_4.png"):
+        parse_tile_name("5_1_2_3_4.png", allow_short=True)
+    assert [tile_name_scheme(n) for n in ("5_0_3_7.png", "6_21_40.JPG", "5_0_3_7.txt", "a_b_c.png", "5_3.png")] == \
+        ["zoom_offset_x_y", "zoom_x_y", None, None, None]

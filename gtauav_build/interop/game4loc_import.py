@@ -27,22 +27,16 @@ from ..errors import DatasetError, InputError, UsageError
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
 from ..tables.manifest import read_manifest, update_section
-from ..tiles.grid import TileGrid
+from ..tiles.grid import TILE_SUFFIXES, TileGrid, parse_tile_name
 from ..tiles.pyramid import write_tiles_table
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp")
 
 
 def parse_gta_tile(name: str, path: Path) -> tuple[int, int, int, int]:
-    stem = Path(name).stem
-    parts = stem.split("_")
-    if not all(p.isdigit() for p in parts) or len(parts) not in (3, 4):
-        raise InputError(f"{path}: tile name {name!r} is neither {{zoom}}_{{offset}}_{{x}}_{{y}} nor {{zoom}}_{{x}}_{{y}}")
-    if len(parts) == 3:
-        z, x, y = map(int, parts)
-        return z, 0, x, y
-    z, o, x, y = map(int, parts)
-    return z, o, x, y
+    """(zoom, offset, x, y) of a GTA-UAV tile name (either naming), or an InputError naming ``path``."""
+    try:
+        return parse_tile_name(name, allow_short=True)
+    except ValueError as exc:
+        raise InputError(f"{path}: {exc}") from None
 
 
 @locked("dataset")
@@ -70,7 +64,7 @@ def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: 
 
     rows, seen = [], {}
     for name in sorted(os.listdir(sat)):
-        if not name.lower().endswith(IMAGE_SUFFIXES):
+        if not name.lower().endswith(TILE_SUFFIXES):
             continue
         z, o, x, y = parse_gta_tile(name, sat / name)
         seen[Path(name).stem] = len(rows)

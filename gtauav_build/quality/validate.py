@@ -9,7 +9,6 @@ invalid images) also go to DATASET/flags.parquet, which `gtauav pair
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -22,10 +21,8 @@ from ..errors import DatasetError
 from ..tables.flags import write_flags
 from ..tables.geoparquet import read_geometry
 from ..tables.manifest import read_manifest, require_paired
-from ..tiles.grid import TileGrid
+from ..tiles.grid import TileGrid, tile_name_scheme
 
-TILE_NAME = re.compile(r"^\d+_\d+_\d+_\d+\.(png|jpg|jpeg|webp)$", re.I)
-OLD_TILE_NAME = re.compile(r"^\d+_\d+_\d+\.(png|jpg|jpeg|webp)$", re.I)
 REQUIRED = {
     "tiles.parquet": ["tile_id", "zoom", "offset", "x", "y", "path", "minx", "miny", "maxx", "maxy", "valid_fraction", "geometry"],
     "queries.parquet": ["query_id", "image", "split", "loc_x", "loc_y", "footprint"],
@@ -169,8 +166,7 @@ def _check_tiles(rep, dataset, man, tiles, decode, threshold, min_valid):
     folders = [f"maps/{m}/satellite" for m in grids] if multi else ["satellite"]
     on_disk = {f"{f}/{p.name}" for f in folders if (dataset / f).is_dir() for p in (dataset / f).iterdir()}
     names = list(tiles["path"])
-    schemes = {"zoom_offset_x_y": [n for n in on_disk if TILE_NAME.match(Path(n).name)],
-               "zoom_x_y": [n for n in on_disk if OLD_TILE_NAME.match(Path(n).name)]}
+    schemes = {s: [n for n in on_disk if tile_name_scheme(n) == s] for s in ("zoom_offset_x_y", "zoom_x_y")}
     other = sorted(on_disk - set(schemes["zoom_offset_x_y"]) - set(schemes["zoom_x_y"]))
     if schemes["zoom_offset_x_y"] and schemes["zoom_x_y"]:
         rep.add("error", "naming", f"satellite/ mixes two naming schemes: {len(schemes['zoom_offset_x_y'])} "

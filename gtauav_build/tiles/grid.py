@@ -133,11 +133,32 @@ def tile_name(zoom: int, offset: int, x: int, y: int, ext: str) -> str:
     return f"{zoom}_{offset}_{x}_{y}.{ext}"
 
 
-def parse_tile_name(name: str) -> tuple[int, int, int, int]:
-    """Inverse of :func:`tile_name` (the extension is ignored)."""
+TILE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp")
+
+
+def tile_name_scheme(name: str) -> str | None:
+    """'zoom_offset_x_y' for {zoom}_{offset}_{x}_{y}.ext, 'zoom_x_y' for GTA-UAV's older {zoom}_{x}_{y}.ext
+    (offset 0), None for anything else (the extension must be an image's)."""
+    base = name.rsplit("/", 1)[-1]
+    stem, dot, ext = base.partition(".")
+    parts = stem.split("_")
+    if not dot or f".{ext.lower()}" not in TILE_SUFFIXES or not all(p.isdigit() for p in parts):
+        return None
+    return {4: "zoom_offset_x_y", 3: "zoom_x_y"}.get(len(parts))
+
+
+def parse_tile_name(name: str, allow_short: bool = False) -> tuple[int, int, int, int]:
+    """Inverse of :func:`tile_name` (the extension is ignored): (zoom, offset, x, y).
+
+    ``allow_short`` also reads GTA-UAV's older {zoom}_{x}_{y} names, as offset 0.
+    """
     stem = name.rsplit("/", 1)[-1].split(".", 1)[0]
     parts = stem.split("_")
-    if len(parts) != 4 or not all(p.lstrip("-").isdigit() for p in parts):
-        raise ValueError(f"tile name {name!r} is not {{zoom}}_{{offset}}_{{x}}_{{y}}.ext")
+    if not all(p.lstrip("-").isdigit() for p in parts) or len(parts) not in ((3, 4) if allow_short else (4,)):
+        want = "{zoom}_{offset}_{x}_{y} or {zoom}_{x}_{y}" if allow_short else "{zoom}_{offset}_{x}_{y}.ext"
+        raise ValueError(f"tile name {name!r} is not {want}")
+    if len(parts) == 3:
+        z, x, y = (int(p) for p in parts)
+        return z, 0, x, y
     z, o, x, y = (int(p) for p in parts)
     return z, o, x, y
