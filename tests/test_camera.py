@@ -105,3 +105,14 @@ def test_horizon_and_range_are_refused():
     f = fp(pitch=-30.0, vfov=45.0, max_range=500.0)  # top edge 7.5 deg below: lands ~760 m out
     assert not f.ok[0] and "--max-range 500" in f.reason[0]
     assert fp(pitch=-30.0, vfov=45.0, max_range=5000.0).ok[0]
+
+
+def test_resolve_intrinsics_hand_worked():
+    from gtauav_build.geo.camera import resolve_intrinsics
+
+    # row 0: given for 4000 x 3000, wanted at 400 x 300: a tenth; row 1: only a 90-degree hfov
+    fx, fy, cx, cy = resolve_intrinsics([3000.0, np.nan], [3000.0, np.nan], [2000.0, np.nan], [1500.0, np.nan],
+                                        [np.nan, 90.0], [np.nan, 2 * math.degrees(math.atan(0.75))],
+                                        [4000, 400], [3000, 300], [400, 400], [300, 300])
+    np.testing.assert_allclose([fx[0], fy[0], cx[0], cy[0]], [300, 300, 200, 150])
+    np.testing.assert_allclose([fx[1], fy[1], cx[1], cy[1]], [200, 200, 200, 150])  # (W / 2) / tan(45 deg)

@@ -55,6 +55,20 @@ def intrinsics_from_fov(hfov, vfov, width, height):
     return fx, fy, width / 2, height / 2
 
 
+def resolve_intrinsics(fx, fy, cx, cy, hfov, vfov, width, height, out_width=None, out_height=None):
+    """(fx, fy, cx, cy) in pixels of an image ``out_width`` x ``out_height`` (default: width x height):
+    the given intrinsics where fx is finite (scaled with the image), else derived from the field of view.
+    Vectorised; the one rule pair, render and the importers share."""
+    fx, fy, cx, cy, width, height = (np.asarray(a, np.float64) for a in (fx, fy, cx, cy, width, height))
+    ow = width if out_width is None else np.asarray(out_width, np.float64)
+    oh = height if out_height is None else np.asarray(out_height, np.float64)
+    sx, sy = ow / width, oh / height
+    ffx, ffy, fcx, fcy = intrinsics_from_fov(hfov, vfov, ow, oh)
+    given = np.isfinite(fx)
+    return (np.where(given, fx * sx, ffx), np.where(given, fy * sy, ffy),
+            np.where(given, cx * sx, fcx), np.where(given, cy * sy, fcy))
+
+
 def pixel_rays(u, v, fx, fy, cx, cy) -> np.ndarray:
     """Camera-frame rays (..., 3) through pixel coordinates u (right), v (down)."""
     u, v = np.broadcast_arrays(np.asarray(u, np.float64), np.asarray(v, np.float64))

@@ -18,7 +18,7 @@ import numpy as np
 import shapely
 
 from ..errors import DatasetError, InputError, UsageError
-from ..geo.camera import intrinsics_from_fov
+from ..geo.camera import resolve_intrinsics
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, corner_polygons, footprints
 from ..log import get_logger
@@ -275,10 +275,8 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
         poses.refuse(stems, "flagged by `gtauav validate` (low texture); --drop-flagged leaves it out")
     t = stage("read poses", t)
 
-    fx, fy, cx, cy = poses.fx.copy(), poses.fy.copy(), poses.cx.copy(), poses.cy.copy()
-    from_fov = np.isnan(fx)
-    ffx, ffy, fcx, fcy = intrinsics_from_fov(poses.hfov, poses.vfov, poses.width, poses.height)
-    fx, fy, cx, cy = (np.where(from_fov, a, b) for a, b in ((ffx, fx), (ffy, fy), (fcx, cx), (fcy, cy)))
+    fx, fy, cx, cy = resolve_intrinsics(poses.fx, poses.fy, poses.cx, poses.cy, poses.hfov, poses.vfov,
+                                        poses.width, poses.height)
     ok = poses.ok
     safe = lambda a, fill: np.where(ok, a, fill)  # noqa: E731 (keep refused rows finite)
     fp = footprints(
@@ -445,11 +443,10 @@ def _write_outputs(dataset, poses, keep, fp, corners, areas, in_map, location, t
         "hfov": poses.hfov[keep],
         "vfov": poses.vfov[keep],
     }
-    fx, fy, cx, cy = intrinsics_from_fov(poses.hfov[keep], poses.vfov[keep], poses.width[keep], poses.height[keep])
-    given = ~np.isnan(poses.fx[keep])
+    fx, fy, cx, cy = resolve_intrinsics(poses.fx[keep], poses.fy[keep], poses.cx[keep], poses.cy[keep],
+                                        poses.hfov[keep], poses.vfov[keep], poses.width[keep], poses.height[keep])
     cols.update(
-        fx=np.where(given, poses.fx[keep], fx), fy=np.where(given, poses.fy[keep], fy),
-        cx=np.where(given, poses.cx[keep], cx), cy=np.where(given, poses.cy[keep], cy),
+        fx=fx, fy=fy, cx=cx, cy=cy,
         width=poses.width[keep].astype(np.int32), height=poses.height[keep].astype(np.int32),
         loc_x=location[:, 0], loc_y=location[:, 1], footprint_area=areas,
         in_map_share=in_map, split=split,

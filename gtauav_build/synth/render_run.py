@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, UsageError
-from ..geo.camera import intrinsics_from_fov
+from ..geo.camera import resolve_intrinsics
 from ..geo.crs import lonlat_to_dataset
 from ..log import get_logger, progress_enabled
 from ..pairing.poses import CameraDefaults, load_poses
@@ -45,11 +45,8 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     jobs = []
     for i in ok:
         w, h = size if size is not None else (int(poses.width[i]), int(poses.height[i]))
-        if np.isnan(poses.fx[i]):
-            fx, fy, cx, cy = intrinsics_from_fov(poses.hfov[i], poses.vfov[i], w, h)
-        else:  # intrinsics scale with the image
-            sx, sy = w / poses.width[i], h / poses.height[i]
-            fx, fy, cx, cy = poses.fx[i] * sx, poses.fy[i] * sy, poses.cx[i] * sx, poses.cy[i] * sy
+        fx, fy, cx, cy = resolve_intrinsics(poses.fx[i], poses.fy[i], poses.cx[i], poses.cy[i], poses.hfov[i],
+                                            poses.vfov[i], poses.width[i], poses.height[i], w, h)
         pose = dict(image=poses.image[i], x=poses.x[i], y=poses.y[i], alt=poses.alt[i], roll=poses.roll[i],
                     pitch=poses.pitch[i], yaw=poses.yaw[i], fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy))
         jobs.append((pose, w, h, int(i)))
