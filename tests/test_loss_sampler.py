@@ -141,3 +141,18 @@ def test_sampler_on_a_real_pair_table(tmp_path):
     for seed in range(3):
         s = MutuallyExclusiveBatchSampler(queries, tiles, batch_size=16, seed=seed)
         assert check_batches(queries, tiles, s.batches(0)) > 0
+
+
+def test_sampler_len_and_iteration_build_an_epoch_once(monkeypatch):
+    queries, tiles = gta_like_graph(0)
+    s = MutuallyExclusiveBatchSampler(queries, tiles, batch_size=16, seed=0)
+    calls = []
+    build = s._build
+    monkeypatch.setattr(s, "_build", lambda epoch: calls.append(epoch) or build(epoch))
+    n = len(s)
+    assert len(s) == n == len(list(iter(s))) and calls == [0]  # one build for len, len and iteration
+    s.set_epoch(1)
+    first = list(iter(s))
+    assert len(s) == len(first) and calls == [0, 1]
+    first[0].append(-1)  # a caller changing its copy does not change the epoch's batches
+    assert -1 not in list(iter(s))[0]

@@ -46,6 +46,7 @@ class MutuallyExclusiveBatchSampler:
             self.q_nbrs[a].append(b)
             self.t_nbrs[b].append(a)
         self.unplaced_share = 0.0
+        self._cached: tuple | None = None  # (epoch, batches, unplaced share)
 
     @staticmethod
     def _codes(a):
@@ -56,7 +57,16 @@ class MutuallyExclusiveBatchSampler:
         self.epoch = epoch
 
     def batches(self, epoch: int | None = None) -> list[list[int]]:
+        """The batches of ``epoch`` (default: ``self.epoch``), built once per epoch and kept: they are a
+        function of (seed, epoch), so ``len()`` and iteration never rebuild them."""
         epoch = self.epoch if epoch is None else epoch
+        if self._cached is None or self._cached[0] != epoch:
+            built = self._build(epoch)  # sets unplaced_share
+            self._cached = (epoch, built, self.unplaced_share)
+        self.unplaced_share = self._cached[2]
+        return [list(b) for b in self._cached[1]]
+
+    def _build(self, epoch: int) -> list[list[int]]:
         rng = np.random.default_rng([self.seed, epoch])
         remaining = list(rng.permutation(len(self.q_codes)))
         out: list[list[int]] = []
@@ -89,4 +99,4 @@ class MutuallyExclusiveBatchSampler:
         return iter(self.batches())
 
     def __len__(self) -> int:
-        return len(self.batches())
+        return len(self.batches())  # cached per epoch
