@@ -91,6 +91,7 @@ def test_oblique_view_localizes_within_three_metres(world, pitch, roll, yaw):
     assert math.hypot(est.xy[0] - x, est.xy[1] - y) < 3.0, (est.xy, (x, y), m.inliers)
     # the footprint centre against the camera model's own corners (tests/test_camera.py checks that model)
     m, est = _match(world, gray, cam, tile, "footprint")
+    assert est is not None and est.xy is not None, m.reason or est.reason
     assert math.hypot(est.xy[0] - loc[0], est.xy[1] - loc[1]) < 3.0
 
 
@@ -213,8 +214,6 @@ def test_localize_cli_refines_an_oracle_ranking(paired, tmp_path):
 
 
 def test_a_ranking_of_far_tiles_is_not_localized(paired, tmp_path):
-    tiles = pq.read_table(paired / "tiles.parquet").to_pylist()
-
     def farthest(q, t):  # a tile of the finest level whose bounds stay 150 m clear of the footprint
         d = [math.hypot(x["center_x"] - q["loc_x"], x["center_y"] - q["loc_y"]) if x["zoom"] == 2 else -1 for x in t]
         return int(np.argmax(d))
@@ -229,7 +228,6 @@ def test_a_ranking_of_far_tiles_is_not_localized(paired, tmp_path):
     res = json.loads((out / "metrics.json").read_text())
     assert res["not_localized_reasons"] == {"no tile matched": len(rows)}
     assert f"{len(rows)} queries: no tile matched" in (out / "report.md").read_text()
-    del tiles
 
 
 def test_bad_input_is_a_reason_per_query(paired, tmp_path):
