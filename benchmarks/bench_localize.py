@@ -23,6 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from gtauav_build.dataset import Dataset  # noqa: E402
 from gtauav_build.evaluate.run import EvalOptions, rank  # noqa: E402
 from gtauav_build.localize import run as L  # noqa: E402
 from gtauav_build.localize.match import MatchOptions  # noqa: E402
@@ -47,8 +48,9 @@ def warm_time(ds, ckpt, k, match):
     import cv2
 
     cv2.setNumThreads(1)
-    ranked = rank(ds, EvalOptions(), checkpoint=ckpt, top_n=k)
-    jobs = L._jobs(ds, ranked, k)
+    dataset = Dataset(ds)
+    ranked = rank(dataset, EvalOptions(), checkpoint=ckpt, top_n=k)
+    jobs = L._jobs(dataset, dataset.read("queries"), dataset.read("tiles"), ranked, k)
     L._init_worker(match, 100000, 1)
     det, cache = L._worker["detector"], L._worker["cache"]
     for j in jobs:

@@ -32,6 +32,11 @@ class Dataset:
         self.path = Path(path)
         self._manifest: dict | None = None
 
+    @classmethod
+    def of(cls, dataset) -> "Dataset":
+        """``dataset`` itself when it is a Dataset (its manifest already read), else one for that path."""
+        return dataset if isinstance(dataset, cls) else cls(dataset)
+
     def __fspath__(self) -> str:
         return str(self.path)
 

@@ -122,7 +122,7 @@ def test_geometry_hand_worked():
 def test_errors_across_maps_are_geodesic():
     from pyproj import CRS, Transformer
 
-    from gtauav_build.localize.run import _errors
+    from gtauav_build.geo.crs import ground_distance
 
     z49, z50 = CRS.from_epsg(32649).to_wkt(), CRS.from_epsg(32650).to_wkt()
     lon, lat = 114.0, 30.0  # on the zone boundary: both zones are valid there
@@ -131,7 +131,7 @@ def test_errors_across_maps_are_geodesic():
     crs = {"a": z49, "b": z50}
     est = np.array([p49, p49])
     true = np.array([p50, [p50[0], p50[1] + 100.0]])
-    err = _errors(est, np.array(["a", "a"], dtype=object), true, np.array(["b", "b"], dtype=object), crs)
+    err = ground_distance(est, np.array(["a", "a"], dtype=object), true, np.array(["b", "b"], dtype=object), crs)
     assert err[0] < 0.01 and err[1] == pytest.approx(100.0, abs=0.5)
 
 

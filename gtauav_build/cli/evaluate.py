@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, overwrite_option, zooms_callback
+from .options import handle_errors, model_from_options, model_source_options, overwrite_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -19,19 +19,7 @@ Examples:
 
 @click.command("eval", epilog=EXAMPLES)
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
-@click.option("--checkpoint", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
-              help="A checkpoint written by `gtauav train` (carries its model config).")
-@click.option("--embeddings", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
-              help="Folder with queries/gallery embeddings (.parquet with id + embedding, or .npy in table order).")
-@click.option("--backbone", default=None,
-              help="Score a timm backbone with no training: random init, or with --pretrained / --weights.")
-@click.option("--pretrained", is_flag=True, help="With --backbone: its packaged ImageNet weights (no network).")
-@click.option("--hub", is_flag=True, help="With --pretrained: timm's hub weights for other names (needs a network).")
-@click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="With --backbone: a local state dict (.pth / .safetensors, timm key names).")
-@click.option("--img-size", type=click.IntRange(16, 2048), default=128, show_default=True,
-              help="With --backbone: the square input size.")
-@click.option("--seed", type=int, default=0, show_default=True, help="With --backbone and no weights: the random init.")
+@model_source_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
 @click.option("--split", default="test", show_default=True, help="Queries of this split are scored.")
 @click.option("--positives", type=click.Choice(["positive", "positive+semipositive"]), default="positive",
@@ -55,16 +43,7 @@ def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
 
     opts = EvalOptions(split=split, positives=positives, gallery=gallery, gallery_zooms=gallery_zooms,
                        query_location=query_location, sdm_scale=sdm_scale, batch_size=batch_size, device=device)
-    model = None
-    if backbone is not None:
-        import torch
-
-        from ..learn.model import build_model
-
-        torch.manual_seed(seed)
-        model = build_model(backbone, img_size, pretrained=pretrained, weights=weights, hub=hub)
-    elif pretrained or weights or hub:
-        raise click.UsageError("--pretrained, --hub and --weights go with --backbone NAME")
+    model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     result = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, overwrite=overwrite, model=model)
     m = result["metrics"]
     get_logger("eval").info(

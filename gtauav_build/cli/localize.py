@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, overwrite_option, zooms_callback
+from .options import handle_errors, model_from_options, model_source_options, overwrite_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -19,14 +19,7 @@ Examples:
 
 @click.command("localize", epilog=EXAMPLES)
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
-@click.option("--checkpoint", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
-              help="A checkpoint written by `gtauav train`: its ranking is refined.")
-@click.option("--embeddings", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
-              help="Precomputed embeddings (as `gtauav eval --embeddings` reads them).")
-@click.option("--backbone", default=None, help="Rank with an untrained timm backbone (with --pretrained: zero-shot).")
-@click.option("--pretrained", is_flag=True, help="With --backbone: its packaged ImageNet weights (no network).")
-@click.option("--img-size", type=click.IntRange(16, 2048), default=128, show_default=True,
-              help="With --backbone: the square input size.")
+@model_source_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
 @click.option("--top-k", type=click.IntRange(1, None), default=5, show_default=True,
               help="Retrieved tiles matched per query (the whole gallery when it has fewer).")
@@ -52,7 +45,7 @@ Examples:
 @click.option("--device", default=None, help="torch device for embedding (default: cuda when available).")
 @overwrite_option
 @handle_errors
-def localize(dataset, checkpoint, embeddings, backbone, pretrained, img_size, out, top_k, matcher, transform,
+def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,
              min_inliers, ratio, reproj_px, scale_tolerance, split, gallery, gallery_zooms, query_location, workers,
              batch_size, device, overwrite):
     """Refine each query's retrieval to a position in metres by matching it against its top-K tiles."""
@@ -62,13 +55,7 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, img_size, ou
     from ..localize.run import localize as run
     from ..log import get_logger
 
-    model = None
-    if backbone is not None:
-        from ..learn.model import build_model
-
-        model = build_model(backbone, img_size, pretrained=pretrained)
-    elif pretrained:
-        raise click.UsageError("--pretrained goes with --backbone NAME")
+    model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     opts = LocalizeOptions(
         top_k=top_k, workers=workers,
         ranking=EvalOptions(split=split, gallery=gallery, gallery_zooms=gallery_zooms, query_location=query_location,

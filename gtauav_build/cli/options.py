@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import functools
+from pathlib import Path
 
 import click
 
@@ -79,3 +80,41 @@ def handle_errors(fn):
             raise click.ClickException(f"{exc.filename}: {exc.strerror}; {OS_HINTS[exc.errno]}") from None
 
     return wrapper
+
+
+MODEL_SOURCE = [
+    click.option("--checkpoint", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+                 help="A checkpoint written by `gtauav train` (carries its model config)."),
+    click.option("--embeddings", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
+                 help="Folder with queries/gallery embeddings (.parquet with id + embedding, or .npy in table order)."),
+    click.option("--backbone", default=None,
+                 help="A timm backbone with no training: random init, or with --pretrained / --weights."),
+    click.option("--pretrained", is_flag=True, help="With --backbone: its packaged ImageNet weights (no network)."),
+    click.option("--hub", is_flag=True, help="With --pretrained: timm's hub weights for other names (needs a network)."),
+    click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                 help="With --backbone: a local state dict (.pth / .safetensors, timm key names)."),
+    click.option("--img-size", type=click.IntRange(16, 2048), default=128, show_default=True,
+                 help="With --backbone: the square input size."),
+    click.option("--seed", type=int, default=0, show_default=True, help="With --backbone and no weights: the random init."),
+]
+
+
+def model_source_options(f):
+    """Where a command's embeddings come from: --checkpoint, --embeddings, or --backbone and its weights."""
+    for option in reversed(MODEL_SOURCE):
+        f = option(f)
+    return f
+
+
+def model_from_options(backbone, pretrained, hub, weights, img_size, seed):
+    """The untrained Encoder --backbone asks for (seeded), or None without --backbone."""
+    if backbone is None:
+        if pretrained or weights or hub:
+            raise click.UsageError("--pretrained, --hub and --weights go with --backbone NAME")
+        return None
+    import torch
+
+    from ..learn.model import build_model
+
+    torch.manual_seed(seed)
+    return build_model(backbone, img_size, pretrained=pretrained, weights=weights, hub=hub)

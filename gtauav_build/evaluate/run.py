@@ -64,7 +64,7 @@ class EvalSet:
 
 
 def select(dataset: Path | Dataset, opts: EvalOptions) -> EvalSet:
-    ds = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
+    ds = Dataset.of(dataset)
     dataset = ds.path
     man = ds.require("pairing")
     pairing = man["pairing"]
@@ -146,19 +146,16 @@ class MapDistance:
     def __init__(self, qxy, qmap, gxy, gmap, manifest: dict):
         from pyproj import Geod
 
-        from ..geo.crs import dataset_to_lonlat
+        from ..geo.crs import lonlat_by_map
 
         self.qxy, self.gxy = qxy, gxy
         maps = manifest["tiles"]["maps"]
         number = {name: k for k, name in enumerate(maps)}
         self.qm = np.array([number[m] for m in qmap])
         self.gm = np.array([number[m] for m in gmap])
-        self.qll, self.gll = np.empty_like(qxy), np.empty_like(gxy)
-        for k, m in enumerate(maps.values()):
-            for xy, ll, ids in ((qxy, self.qll, self.qm), (gxy, self.gll, self.gm)):
-                sel = ids == k
-                if sel.any():
-                    ll[sel] = np.stack(dataset_to_lonlat(xy[sel, 0], xy[sel, 1], m["crs_wkt"]), -1)
+        crs_of = {name: m["crs_wkt"] for name, m in maps.items()}
+        # every point's lon/lat once: the top lists only need the geodesic between maps
+        self.qll, self.gll = lonlat_by_map(qxy, qmap, crs_of), lonlat_by_map(gxy, gmap, crs_of)
         self.geod = Geod(ellps="WGS84")
 
     def __call__(self, top: np.ndarray) -> np.ndarray:
@@ -201,8 +198,13 @@ def rank(dataset: Path, opts: EvalOptions, embeddings: Path | None = None, check
     """
     if sum(x is not None for x in (embeddings, checkpoint, model)) != 1:
         raise UsageError("give exactly one of --checkpoint, --embeddings and --backbone")
+    return rank_set(select(dataset, opts), opts, embeddings, checkpoint, model, top_n)
+
+
+def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, checkpoint: Path | None = None,
+             model=None, top_n: int | None = None) -> Ranked:
+    """:func:`rank` of an evaluation set already selected (one source of embeddings)."""
     t0 = time.perf_counter()
-    es = select(dataset, opts)
     if embeddings is not None:
         from .embeddings import load_embeddings
 
@@ -316,13 +318,11 @@ def quick_metrics(dataset: Path, model, device) -> dict | None:
     """Test-split headline metrics of an in-memory model, for training's per-epoch log (None when the
     split has no scorable query). Leaves the model in eval mode."""
     from ..errors import GtauavError
-    from .embed import embed_dataset
 
+    opts = EvalOptions(device=str(device))
     try:
-        es = select(dataset, EvalOptions())
+        es = select(dataset, opts)
     except GtauavError:
         return None
-    qe, ge, _ = embed_dataset(None, es, model=model, device=str(device))
-    per = M.rank_queries(None, es.positives, es.query_xy, es.tile_xy, query_emb=qe, gallery_emb=ge,
-                         distance=es.distance)
-    return {k: v for k, v in M.summarize(per, len(ge)).items() if k in ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")}
+    r = rank_set(es, opts, model=model)
+    return {k: v for k, v in M.summarize(r.per, r.gallery_size).items() if k in ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")}

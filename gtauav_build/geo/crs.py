@@ -29,3 +29,33 @@ def dataset_to_lonlat(x, y, crs_wkt: str | None):
     tr = Transformer.from_crs(CRS.from_wkt(crs_wkt), CRS.from_epsg(4326), always_xy=True)
     lon, lat = tr.transform(np.asarray(x, np.float64), np.asarray(y, np.float64))
     return np.asarray(lon), np.asarray(lat)
+
+
+def lonlat_by_map(xy, maps, crs_of: dict) -> np.ndarray:
+    """(N, 2) lon/lat of points ``xy`` (N, 2), each in the CRS of its map (``crs_of[maps[i]]``);
+    NaN for a map in a local metric frame (no CRS)."""
+    xy = np.asarray(xy, np.float64)
+    maps = np.asarray(maps, dtype=object)
+    out = np.full(xy.shape, np.nan)
+    for name in set(maps.tolist()):
+        sel = maps == name
+        lon, lat = dataset_to_lonlat(xy[sel, 0], xy[sel, 1], crs_of[name])
+        if lon is not None:
+            out[sel] = np.stack([lon, lat], -1)
+    return out
+
+
+def ground_distance(a_xy, a_map, b_xy, b_map, crs_of: dict) -> np.ndarray:
+    """Metres between paired points a[i] and b[i], each in its map's CRS: planar within a map (as
+    pairs.distance), geodesic on the WGS 84 ellipsoid between maps."""
+    a_xy, b_xy = np.asarray(a_xy, np.float64), np.asarray(b_xy, np.float64)
+    a_map, b_map = np.asarray(a_map, dtype=object), np.asarray(b_map, dtype=object)
+    d = np.hypot(a_xy[:, 0] - b_xy[:, 0], a_xy[:, 1] - b_xy[:, 1])
+    other = a_map != b_map
+    if other.any():
+        from pyproj import Geod
+
+        a = lonlat_by_map(a_xy[other], a_map[other], crs_of)
+        b = lonlat_by_map(b_xy[other], b_map[other], crs_of)
+        d[other] = Geod(ellps="WGS84").inv(a[:, 0], a[:, 1], b[:, 0], b[:, 1])[2]
+    return d

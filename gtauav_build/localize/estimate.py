@@ -84,7 +84,6 @@ class QueryCamera:
 @dataclass
 class Estimate:
     xy: np.ndarray | None  # (2,) ground metres
-    outline: np.ndarray | None  # (4, 2) the image corners on the ground
     image_to_ground: np.ndarray | None  # 3 x 3, pixel-edge coordinates -> metres
     reason: str | None = None
 
@@ -106,25 +105,25 @@ def locate(h: np.ndarray, tile_bounds, tile_shape, drone_shape, cam: QueryCamera
     g = tile_to_ground(tile_bounds, tile_shape) @ h @ edges_to_file((cam.width, cam.height), drone_shape)
     ring, w = apply(g, cam.corners())
     if not (np.all(w > 0) or np.all(w < 0)) or not np.isfinite(ring).all():
-        return Estimate(None, None, None, "the fitted transform puts part of the view beyond the horizon")
+        return Estimate(None, None, "the fitted transform puts part of the view beyond the horizon")
     turns = _cross_z(ring)
     # a view from above keeps the image's clockwise corner order (tl, tr, br, bl) on the x-east, y-north ground
     if not np.all(turns < 0):
-        return Estimate(None, None, None, "the fitted transform folds or mirrors the view (not a camera looking down)")
+        return Estimate(None, None, "the fitted transform folds or mirrors the view (not a camera looking down)")
     area = -_signed_area(ring)
     if np.isfinite(cam.footprint_area) and cam.footprint_area > 0:
         k = area / cam.footprint_area
         if not 1 / scale_tolerance <= k <= scale_tolerance:
-            return Estimate(None, ring, None, f"the matched view covers {k:.2f}x the footprint area the pose's "
+            return Estimate(None, None, f"the matched view covers {k:.2f}x the footprint area the pose's "
                             f"altitude predicts (outside 1/{scale_tolerance:g}..{scale_tolerance:g})")
     if where == "footprint":
         xy = ring.mean(axis=0)
     else:
         p = nadir_pixel(cam.roll, cam.pitch, cam.yaw, cam.fx, cam.fy, cam.cx, cam.cy)
         if p is None:
-            return Estimate(None, ring, g, "the point under the camera is not in front of it (pitch at or above 0)")
+            return Estimate(None, g, "the point under the camera is not in front of it (pitch at or above 0)")
         pt, pw = apply(g, p[None])
         if not np.sign(pw[0]) == np.sign(w[0]):
-            return Estimate(None, ring, g, "the point under the camera maps beyond the horizon")
+            return Estimate(None, g, "the point under the camera maps beyond the horizon")
         xy = pt[0]
-    return Estimate(np.asarray(xy, np.float64), ring, g)
+    return Estimate(np.asarray(xy, np.float64), g)

@@ -106,8 +106,7 @@ def _akaze():
 
 def read_gray(path: Path) -> np.ndarray | None:
     """The image as 8-bit grey, or None when it cannot be read."""
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    return img
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
 
 
 class FeatureCache:

@@ -25,6 +25,7 @@ import numpy as np
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..evaluate.run import EvalOptions, altitude_bands, rank
+from ..geo.crs import ground_distance, lonlat_by_map
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
 from ..tables.geoparquet import write_table
@@ -94,7 +95,7 @@ def _init_worker(match: MatchOptions, cache_tiles: int, threads: int | None) -> 
     if threads is not None:
         cv2.setNumThreads(threads)
     det = Detector(match)
-    _worker.update(detector=det, cache=FeatureCache(det, cache_tiles), where=None)
+    _worker.update(detector=det, cache=FeatureCache(det, cache_tiles))
 
 
 def _run_chunk(jobs: list[QueryJob], where: str) -> tuple[list[QueryResult], tuple[int, int, int]]:
@@ -156,13 +157,12 @@ def _column(q, name, rows, default=np.nan):
     return np.asarray(q.column(name).to_numpy(zero_copy_only=False), dtype=np.float64)[rows]
 
 
-def _jobs(ds: Dataset, ranked, k: int) -> list[QueryJob]:
+def _jobs(ds: Dataset, q, t, ranked, k: int) -> list[QueryJob]:
+    """One job per scored query: its image, camera (from queries table ``q``) and top-``k`` tiles (``t``)."""
     es, per = ranked.es, ranked.per
-    q = ds.read("queries")
     rows = es.query_rows
     cols = {n: _column(q, n, rows) for n in ("width", "height", "fx", "fy", "cx", "cy", "roll", "pitch", "yaw",
                                               "footprint_area")}
-    t = ds.read("tiles", ["minx", "miny", "maxx", "maxy"])
     b = np.stack([t.column(c).to_numpy() for c in ("minx", "miny", "maxx", "maxy")], -1)[es.tile_rows]
     jobs = []
     for i in range(len(rows)):
@@ -233,37 +233,12 @@ def error_stats(err: np.ndarray, accuracy_m=ACCURACY_M) -> dict:
     return out
 
 
-def _to_lonlat(xy: np.ndarray, maps: np.ndarray, crs_of: dict) -> tuple[np.ndarray, np.ndarray]:
-    from ..geo.crs import dataset_to_lonlat
-
-    lon, lat = np.full(len(xy), np.nan), np.full(len(xy), np.nan)
-    for name in set(maps.tolist()):
-        sel = maps == name
-        lo, la = dataset_to_lonlat(xy[sel, 0], xy[sel, 1], crs_of[name])
-        if lo is not None:
-            lon[sel], lat[sel] = lo, la
-    return lon, lat
-
-
-def _errors(est_xy, est_map, true_xy, true_map, crs_of) -> np.ndarray:
-    """Metres from each estimate to its truth: planar within a map, geodesic (WGS 84) across maps."""
-    err = np.hypot(est_xy[:, 0] - true_xy[:, 0], est_xy[:, 1] - true_xy[:, 1])
-    other = est_map != true_map
-    if other.any():
-        from pyproj import Geod
-
-        lon1, lat1 = _to_lonlat(est_xy[other], est_map[other], crs_of)
-        lon2, lat2 = _to_lonlat(true_xy[other], true_map[other], crs_of)
-        err[other] = Geod(ellps="WGS84").inv(lon1, lat1, lon2, lat2)[2]
-    return err
-
-
 @locked("out")
 def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path | None = None,
              checkpoint: Path | None = None, model=None, overwrite: bool = False) -> dict:
     """Localize every scored query of ``dataset`` and write localized.parquet, metrics.json, report.md."""
     opts.validate()
-    ds = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
+    ds = Dataset.of(dataset)
     dataset, out = ds.path, Path(out)
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the localization report")
@@ -275,7 +250,9 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     if k < opts.top_k:
         notes.append(f"--top-k {opts.top_k} is larger than the gallery ({ranked.gallery_size} tiles): all of them were tried")
         log.warning(notes[-1])
-    jobs = _jobs(ds, ranked, k)
+    q_table = ds.read("queries")
+    t_table = ds.read("tiles", ["minx", "miny", "maxx", "maxy"])
+    jobs = _jobs(ds, q_table, t_table, ranked, k)
     t1 = time.perf_counter()
     results, pool_info = match_all(jobs, opts, opts.ranking.query_location)
     t_match = time.perf_counter() - t1
@@ -283,11 +260,10 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     maps = ds.maps()
     crs_of = {m.name: m.crs_wkt for m in maps}
     multi = ds.is_multi_map
-    t = ds.read("tiles", ["map"]) if multi else None
-    tile_map = (np.asarray(t.column("map").to_pylist(), dtype=object)[es.tile_rows] if multi
+    tile_map = (np.asarray(t_table.column("map").to_pylist(), dtype=object)[es.tile_rows] if multi
                 else np.full(len(es.tile_ids), None, dtype=object))
-    q_map = (np.asarray(ds.read("queries", ["map"]).column("map").to_pylist(), dtype=object)[es.query_rows]
-             if multi else np.full(len(es.query_ids), None, dtype=object))
+    q_map = (np.asarray(q_table.column("map").to_pylist(), dtype=object)[es.query_rows] if multi
+             else np.full(len(es.query_ids), None, dtype=object))
 
     n = len(results)
     ok = np.array([r.localized for r in results])
@@ -297,9 +273,9 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
         if r.localized:
             est[i] = r.xy
     est_map = tile_map[chosen_g]
-    err = _errors(est, est_map, es.query_xy, q_map, crs_of)
+    err = ground_distance(est, est_map, es.query_xy, q_map, crs_of)
     retrieval_err = per.top_dist[:, 0]
-    lon, lat = _to_lonlat(est, est_map, crs_of)
+    lon, lat = lonlat_by_map(est, est_map, crs_of).T
     top1_pos = per.top_positive[:, 0]
 
     import pyarrow as pa

@@ -33,7 +33,7 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
     """Drone view (left) and chosen tile (right) with the inlier matches, the view's outline on the tile,
     the true position (green circle) and the estimate (red cross); a refused query shows its top-1 tile
     and the reason."""
-    ds = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
+    ds = Dataset.of(dataset)
     row = _row(localized, query_id)
     settings = json.loads((Path(localized) / "metrics.json").read_text())["settings"]
     opts = MatchOptions(**{k: settings[k] for k in MatchOptions.__dataclass_fields__ if k in settings})

@@ -18,14 +18,14 @@ TRAIN, TEST, BOUNDARY = (255, 140, 0), (0, 140, 255), (255, 0, 255)
 FOOTPRINT, POSITIVE, SEMI, TOP_EDGE = (0, 255, 255), (0, 200, 0), (0, 165, 255), (0, 0, 255)
 
 
-def _queries(dataset: Path):
+def _queries(ds: Dataset):
     """Query rows and footprints in metres of their map, rings in image-corner order (tl, tr, br, bl), so the
     first edge is the image's top edge; None where a query has no footprint (e.g. imported GTA-UAV queries)."""
     from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
 
-    extra = ["map"] if Dataset(dataset).is_multi_map else []
+    extra = ["map"] if ds.is_multi_map else []
     corners = [f"corner_{c}_{a}" for c in CORNER_NAMES for a in "xy"]
-    q = Dataset(dataset).read("queries", ["query_id", "image", "split"] + extra)
+    q = ds.read("queries", ["query_id", "image", "split"] + extra)
     geoms = np.full(q.num_rows, None, dtype=object)
     if set(corners) <= set(q.column_names):  # imported GTA-UAV queries have none
         xy = corners_from_columns(q)
@@ -36,9 +36,9 @@ def _queries(dataset: Path):
 
 
 def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | None = None) -> dict:
-    dataset = Path(dataset)
-    canvas = stitch(dataset, max_side=max_side, map_name=map_name)
-    rows, geoms = _queries(dataset)
+    ds = Dataset.of(dataset)
+    canvas = stitch(ds.path, max_side=max_side, map_name=map_name)
+    rows, geoms = _queries(ds)
     if map_name is not None:
         mine = [i for i, r in enumerate(rows) if r["map"] == map_name]
         rows, geoms = [rows[i] for i in mine], geoms[mine]
@@ -47,7 +47,7 @@ def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | Non
         for r, g in zip(rows, geoms):
             if r["split"] == split and g is not None:
                 canvas.polyline(np.asarray(g.exterior.coords)[:-1], colour)
-    wkt = Dataset(dataset).section("pairing").get("split", {}).get("test_region_wkt")
+    wkt = ds.section("pairing").get("split", {}).get("test_region_wkt")
     entries = [("train footprint", TRAIN), ("test footprint", TEST)]
     if wkt:
         region = shapely.from_wkt(wkt)
@@ -61,10 +61,10 @@ def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | Non
 
 
 def show_query(dataset: Path, query_id: str, out: Path, height: int = 480) -> dict:
-    dataset = Path(dataset)
-    ds = Dataset(dataset)
+    ds = Dataset.of(dataset)
+    dataset = ds.path
     ds.require("pairing")  # a stale or half-written pairing would draw tiles that are no longer there
-    rows, geoms = _queries(dataset)
+    rows, geoms = _queries(ds)
     idx = next((i for i, r in enumerate(rows) if r["query_id"] == query_id), None)
     if idx is None:
         raise UsageError(f"{dataset}: no query {query_id!r} (e.g. {', '.join(r['query_id'] for r in rows[:3])})")
