@@ -26,6 +26,11 @@ def test_bounds_hand_worked():
     assert math.isclose(b.miny, b.maxy - 2764.8)
 
 
+def test_mosaic_bounds_hand_worked():
+    # north-west origin (-1234.5, 987.25), 11059.2 m east, 8000 m south
+    assert all(math.isclose(a, b) for a, b in zip(GRID.bounds, (-1234.5, -7012.75, 9824.7, 987.25)))
+
+
 def test_tile_counts_cover_mosaic():
     # longer side: exactly 2^z tiles at offset 0; shorter side 8000 / 2764.8 -> 3 tiles at z2
     assert GRID.tile_counts(2, 0) == (4, 3)

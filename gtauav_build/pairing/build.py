@@ -9,24 +9,27 @@ written atomically.
 
 from __future__ import annotations
 
+import re
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import shapely
 
+from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, corner_polygons, footprints
 from ..log import get_logger
-from ..tables.flags import read_flags
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
-from ..tables.manifest import file_fingerprint, read_manifest, update_section
-from ..tiles.maps import MapInfo, dataset_maps, is_multi_map, lonlat_wkt
+from ..tables.manifest import file_fingerprint, update_section
+from ..tiles.maps import MapInfo, lonlat_wkt
 from . import splits
 from .iou import polygon_area
 from .pairs import PairArrays, TileIndex, pair_footprints
@@ -125,24 +128,21 @@ class TileGroup:
     rows: np.ndarray
 
 
-def load_tile_groups(dataset: Path, exclude: set | None = None) -> tuple[list[TileGroup], dict, object]:
+def load_tile_groups(dataset, exclude: set | None = None) -> tuple[list[TileGroup], dict, object]:
     """One TileGroup per map (one for a single-map dataset), the manifest, and the tile table."""
-    manifest = read_manifest(dataset, required=True)
-    section = manifest.get("tiles")
-    if not section or section.get("status") != "complete":
-        raise DatasetError(f"{dataset}: tiling is missing or unfinished; run `gtauav tile MOSAIC {dataset}` first")
-    multi = is_multi_map(manifest)
+    ds = Dataset.of(dataset)
+    manifest = ds.manifest
+    if ds.section("tiles").get("status") != "complete":
+        raise DatasetError(f"{ds.path}: tiling is missing or unfinished; run `gtauav tile MOSAIC {ds.path}` first")
+    multi = ds.is_multi_map
     needed = ["tile_id", "zoom", "offset", "x", "y", "minx", "miny", "maxx", "maxy"] + (["map"] if multi else [])
-    table = read_table(dataset / "tiles.parquet", needed, "tile index")
+    table = read_table(ds.table_path("tiles"), needed, "tile index")
     if exclude:
-        import pyarrow as pa
-        import pyarrow.compute as pc
-
         table = table.filter(pc.invert(pc.is_in(table.column("tile_id"), value_set=pa.array(sorted(exclude)))))
     cols = {c: table.column(c).to_numpy() for c in ("zoom", "offset", "x", "y", "minx", "miny", "maxx", "maxy")}
     names = np.asarray(table.column("map").to_pylist(), dtype=object) if multi else None
     groups = []
-    for info in dataset_maps(manifest):
+    for info in ds.maps():
         rows = np.flatnonzero(names == info.name) if multi else np.arange(table.num_rows)
         index = TileIndex(
             info.grid,
@@ -180,9 +180,7 @@ def _positions(poses: Poses, groups: list[TileGroup], multi: bool) -> None:
         if poses.lat is not None:
             x, y = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], g.info.crs_wkt, str(poses.source))
             poses.x[ok], poses.y[ok] = x, y
-        grid = g.info.grid
-        minx, maxy = grid.origin_x, grid.origin_y
-        maxx, miny = minx + grid.width_m, maxy - grid.height_m
+        minx, miny, maxx, maxy = g.info.grid.bounds
         inside = (poses.x >= minx) & (poses.x <= maxx) & (poses.y >= miny) & (poses.y <= maxy)
         where = f" of map {g.info.name}" if multi else ""
         poses.refuse(
@@ -199,8 +197,7 @@ def in_map_share(corners: np.ndarray, qmap, groups: list[TileGroup]) -> np.ndarr
         sel = np.ones(len(corners), bool) if qmap is None else (qmap == g.info.name)
         if not sel.any():
             continue
-        grid = g.info.grid
-        box = shapely.box(grid.origin_x, grid.origin_y - grid.height_m, grid.origin_x + grid.width_m, grid.origin_y)
+        box = shapely.box(*g.info.grid.bounds)
         polys = corner_polygons(corners[sel])
         part = shapely.area(shapely.intersection(polys, box)) / np.abs(polygon_area(corners[sel]))
         share[sel] = np.where(shapely.covers(box, polys), 1.0, np.clip(part, 0.0, 1.0))
@@ -227,36 +224,126 @@ def _pair_groups(corners, areas, qmap, groups, semi, zooms) -> PairArrays:
     return PairArrays(query[order], tile[order], iou[order], candidates)
 
 
+@dataclass
+class Accepted:
+    """The accepted poses: their rows in the pose file and their footprints on the ground."""
+
+    rows: np.ndarray  # indices into the pose file's rows
+    corners: np.ndarray  # (n, 4, 2) footprint corners, map CRS
+    areas: np.ndarray
+    in_map: np.ndarray  # share of each footprint on its map
+    qmap: np.ndarray | None  # each query's map (multi-map datasets)
+
+    @property
+    def location(self) -> np.ndarray:
+        """Footprint centres: the mean of the corners (queries.loc_x, loc_y)."""
+        return self.corners.mean(axis=1)
+
+
+@dataclass
+class Split:
+    """How queries divide into train and test: the rule (a test region or test maps) and, once the
+    queries are paired, each query's side and the train pairs dropped for reaching into the test area."""
+
+    kind: str
+    region: object | None = None  # shapely geometry of the test area (cross-area, single map)
+    description: str | None = None
+    test_maps: list[str] | None = None
+    test: np.ndarray | None = None  # per accepted query
+    dropped: int = 0
+
+    def record(self, seed: int) -> dict:
+        return {"kind": self.kind, "test_region": self.description,
+                "test_region_wkt": None if self.region is None else self.region.wkt, "test_maps": self.test_maps,
+                "seed": seed}
+
+
+class _Stages:
+    """Seconds per stage, for the summary."""
+
+    def __init__(self):
+        self.t0 = self.t = time.perf_counter()
+        self.seconds: dict[str, float] = {}
+
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.seconds[name], self.t = now - self.t, now
+
+
 @locked("dataset")
 def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite: bool = False) -> PairSummary:
+    """Pair the poses in ``poses_path`` with the tiles of ``dataset`` (docs/formats.md for the tables)."""
     options.validate()
-    dataset = Path(dataset)
-    t0 = time.perf_counter()
-    stages: dict[str, float] = {}
-
-    def stage(name, since):
-        stages[name] = time.perf_counter() - since
-        return time.perf_counter()
-
-    flags = None
-    if options.drop_flagged:
-        flags = read_flags(dataset)
-    groups, manifest, tile_table = load_tile_groups(dataset, exclude=flags["tile"] if flags else None)
-    multi = is_multi_map(manifest)
+    ds = Dataset.of(dataset)
+    stages = _Stages()
+    flags = ds.read_flags() if options.drop_flagged else None
+    groups, manifest, tile_table = load_tile_groups(ds, exclude=flags["tile"] if flags else None)
+    multi = ds.is_multi_map
     tiles = _TileColumns(tile_table)
-    map_names = [g.info.name for g in groups]
+    record = options.record(poses_path)
+    _check_arguments(ds, manifest, options, groups, multi, tiles, record, overwrite)
+    stages("load tiles")
+
+    poses = _read_poses(poses_path, options, groups, multi, flags)
+    stages("read poses")
+    fp, in_map = _footprints(poses, options, groups, multi)
+    stages("footprints")
+
+    split = _split_rule(ds, options, groups, multi)
+    _refuse_straddlers(poses, fp, split)
+    accepted = _accept(poses, fp, in_map, options, poses_path, multi)
+    pairs = _pair_groups(accepted.corners, accepted.areas, accepted.qmap, groups, options.semi, options.zooms)
+    stages("pairing")
+    _assign_sides(split, accepted, pairs, tiles, options)
+    if not len(pairs.query):
+        raise DatasetError(
+            f"{ds.path}: no footprint overlaps any tile with IoU > {options.semi}; check the poses' "
+            "positions, the camera, and --zooms (footprints far larger or smaller than every tile level never pair)"
+        )
+    stages("split")
+
+    tiles_version = manifest["tiles"].get("version")  # readers refuse these pairs once the tiles change
+    provenance = {"arguments": record, "tiles_version": tiles_version, "poses_fingerprint": file_fingerprint(poses_path)}
+    update_section(ds.path, "pairing", {**provenance, "status": "in-progress"})
+    counts = _write_tables(ds, poses, accepted, split, pairs, tiles, tile_table, options, groups)
+    update_section(ds.path, "pairing", {
+        **provenance,
+        "status": "complete",
+        "thresholds": {"positive": f"iou > {options.pos}", "semipositive": f"{options.semi} < iou <= {options.pos}"},
+        "split": split.record(options.seed),
+        "counts": counts,
+        "dropped_cross_boundary_pairs": split.dropped,
+    })
+    ds.reload()  # a Dataset the caller passed in sees the new section
+    stages("write")
+
+    labels = np.where(pairs.iou > options.pos, "positive", "semipositive")
+    return PairSummary(
+        queries_in=len(poses),
+        accepted=len(accepted.rows),
+        refused=Counter(_reason_kind(r) for r in poses.reason[~poses.ok]),
+        pairs_by_label_zoom=Counter(zip(labels.tolist(), tiles.zoom[pairs.tile].tolist())),
+        without_positive=counts["without_positive"],
+        per_split=counts["queries_per_split"],
+        dropped_cross_boundary=split.dropped,
+        seconds=time.perf_counter() - stages.t0,
+        stage_seconds=stages.seconds,
+    )
+
+
+def _check_arguments(ds, manifest, options, groups, multi, tiles, record, overwrite) -> None:
+    """Refuse options the dataset cannot honour, and a rerun with other arguments without --overwrite."""
     if not multi and options.test_maps is not None:
         raise UsageError("--test-maps needs a multi-map dataset (one tiled per flight, e.g. by `gtauav import visloc`)")
     if multi and options.test_region is not None:
-        raise UsageError(f"{dataset} holds {len(groups)} maps: split it by map with --test-maps, not --test-region")
-    record = options.record(poses_path)
+        raise UsageError(f"{ds.path} holds {len(groups)} maps: split it by map with --test-maps, not --test-region")
     old = manifest.get("pairing")
     if old and old.get("status") in ("in-progress", "stale"):
-        log.info(f"{dataset}: the previous pairing was {'interrupted' if old['status'] == 'in-progress' else 'stale'}; "
+        log.info(f"{ds.path}: the previous pairing was {'interrupted' if old['status'] == 'in-progress' else 'stale'}; "
                  "pairing anew")
     if old and not overwrite and old.get("arguments") != record:
         raise DatasetError(
-            f"{dataset}: already paired with other arguments; pass --overwrite to replace "
+            f"{ds.path}: already paired with other arguments; pass --overwrite to replace "
             f"{QUERIES}, {PAIRS} and {REJECTS}"
         )
     if options.zooms is not None:
@@ -264,8 +351,10 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
         missing = [z for z in options.zooms if z not in have]
         if missing:
             raise UsageError(f"--zooms {options.zooms}: level(s) {missing} were not tiled (tiled: {have})")
-    t = stage("load tiles", t0)
 
+
+def _read_poses(poses_path, options, groups, multi, flags) -> Poses:
+    """The pose file with positions in each row's map CRS; rows off their map or flagged are refused."""
     poses = load_poses(poses_path, options.camera)
     if multi:
         _check_maps(poses, groups)
@@ -273,8 +362,11 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     if flags:
         stems = np.array([Path(n).stem in flags["query"] for n in poses.image])
         poses.refuse(stems, "flagged by `gtauav validate` (low texture); --drop-flagged leaves it out")
-    t = stage("read poses", t)
+    return poses
 
+
+def _footprints(poses: Poses, options: PairOptions, groups, multi):
+    """Every pose's ground footprint and the share of it on its map; refuses the poses without one."""
     fx, fy, cx, cy = resolve_intrinsics(poses.fx, poses.fy, poses.cx, poses.cy, poses.hfov, poses.vfov,
                                         poses.width, poses.height)
     ok = poses.ok
@@ -291,34 +383,46 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     poses.refuse(in_map < options.min_in_map,
                  lambda i: f"only {100 * in_map[i]:.0f}% of the footprint lies on the mosaic (--min-in-map "
                            f"{options.min_in_map:g})")
-    t = stage("footprints", t)
+    return fp, in_map
 
-    region, region_desc, test_maps = None, None, None
-    if options.split == "cross-area" and multi:
-        test_maps = options.test_maps or splits.default_test_maps(map_names, options.test_fraction, options.seed)
-        unknown = sorted(set(test_maps) - set(map_names))
+
+def _split_rule(ds, options: PairOptions, groups, multi) -> Split:
+    """The split's rule: same-area, cross-area by test maps (multi-map), or by a test region."""
+    split = Split(options.split)
+    if options.split != "cross-area":
+        return split
+    if multi:
+        names = [g.info.name for g in groups]
+        test_maps = options.test_maps or splits.default_test_maps(names, options.test_fraction, options.seed)
+        unknown = sorted(set(test_maps) - set(names))
         if unknown:
-            raise UsageError(f"--test-maps {unknown}: not maps of {dataset} (maps: {', '.join(map_names)})")
-        if set(test_maps) == set(map_names):
-            raise UsageError(f"--test-maps names every map ({', '.join(map_names)}); leave at least one for training")
-        region_desc = f"maps {', '.join(test_maps)}"
-        # no footprint straddles: each pairs with its own map's tiles only
-    elif options.split == "cross-area":
-        crs_wkt = groups[0].info.crs_wkt
-        if options.test_region is not None:
-            region = splits.read_test_region(options.test_region, crs_wkt)
-            region_desc = f"polygons from {options.test_region}"
-        else:
-            g = groups[0].info.grid
-            mosaic = (g.origin_x, g.origin_y - g.height_m, g.origin_x + g.width_m, g.origin_y)
-            region, region_desc = splits.default_test_region(mosaic)
-        shapely.prepare(region)
-        ok = np.flatnonzero(poses.ok)
-        side = splits.footprint_sides(region, fp.corners[ok])
-        straddle = np.zeros(len(poses), bool)
-        straddle[ok[side == 0]] = True
-        poses.refuse(straddle, "footprint straddles the cross-area boundary (it would overlap both splits)")
+            raise UsageError(f"--test-maps {unknown}: not maps of {ds.path} (maps: {', '.join(names)})")
+        if set(test_maps) == set(names):
+            raise UsageError(f"--test-maps names every map ({', '.join(names)}); leave at least one for training")
+        split.test_maps, split.description = test_maps, f"maps {', '.join(test_maps)}"
+        return split  # no footprint straddles: each pairs with its own map's tiles only
+    if options.test_region is not None:
+        split.region = splits.read_test_region(options.test_region, groups[0].info.crs_wkt)
+        split.description = f"polygons from {options.test_region}"
+    else:
+        split.region, split.description = splits.default_test_region(groups[0].info.grid.bounds)
+    shapely.prepare(split.region)
+    return split
 
+
+def _refuse_straddlers(poses: Poses, fp, split: Split) -> None:
+    """A footprint on both sides of the test region's boundary would overlap both splits."""
+    if split.region is None:
+        return
+    ok = np.flatnonzero(poses.ok)
+    side = splits.footprint_sides(split.region, fp.corners[ok])
+    straddle = np.zeros(len(poses), bool)
+    straddle[ok[side == 0]] = True
+    poses.refuse(straddle, "footprint straddles the cross-area boundary (it would overlap both splits)")
+
+
+def _accept(poses: Poses, fp, in_map, options: PairOptions, poses_path, multi) -> Accepted:
+    """The poses not refused (with --strict, any refusal is an error)."""
     keep = np.flatnonzero(poses.ok)
     if options.strict and len(keep) < len(poses):
         first = np.flatnonzero(~poses.ok)[:5]
@@ -329,70 +433,25 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     if not len(keep):
         raise InputError(f"{poses_path}: every row was refused; first reason: {poses.reason[0]}")
     corners = fp.corners[keep]
-    areas = np.abs(polygon_area(corners))
-    qmap = poses.map[keep] if multi else None
-    pairs = _pair_groups(corners, areas, qmap, groups, options.semi, options.zooms)
-    t = stage("pairing", t)
+    return Accepted(keep, corners, np.abs(polygon_area(corners)), in_map[keep], poses.map[keep] if multi else None)
 
-    location = corners.mean(axis=1)
-    dropped = 0
-    if test_maps is not None:
-        test = np.isin(qmap, test_maps)
-    elif region is None:
-        test = splits.same_area(len(keep), options.test_fraction, options.seed)
+
+def _assign_sides(split: Split, accepted: Accepted, pairs: PairArrays, tiles, options: PairOptions) -> None:
+    """Each query's side; cross-area by region drops the train pairs whose tile is centred in the test area."""
+    if split.test_maps is not None:
+        split.test = np.isin(accepted.qmap, split.test_maps)
+    elif split.region is None:
+        split.test = splits.same_area(len(accepted.rows), options.test_fraction, options.seed)
     else:
-        test = splits.footprint_sides(region, corners) > 0
-        tile_test = splits.in_region(region, tiles.centers)
-        leak = ~test[pairs.query] & tile_test[pairs.tile]
-        dropped = int(leak.sum())
+        split.test = splits.footprint_sides(split.region, accepted.corners) > 0
+        tile_test = splits.in_region(split.region, tiles.centers)
+        leak = ~split.test[pairs.query] & tile_test[pairs.tile]
+        split.dropped = int(leak.sum())
         pairs.query, pairs.tile, pairs.iou = pairs.query[~leak], pairs.tile[~leak], pairs.iou[~leak]
-    if not len(pairs.query):
-        raise DatasetError(
-            f"{dataset}: no footprint overlaps any tile with IoU > {options.semi}; check the poses' "
-            "positions, the camera, and --zooms (footprints far larger or smaller than every tile level never pair)"
-        )
-    t = stage("split", t)
-
-    tiles_version = manifest["tiles"].get("version")  # readers refuse these pairs once the tiles change
-    poses_fingerprint = file_fingerprint(poses_path)
-    update_section(dataset, "pairing", {"arguments": record, "status": "in-progress", "tiles_version": tiles_version,
-                                        "poses_fingerprint": poses_fingerprint})
-    summary = _write_outputs(dataset, poses, keep, fp, corners, areas, in_map[keep], location, test, pairs, tiles,
-                             tile_table, options, groups, multi)
-    section = {
-        "arguments": record,
-        "status": "complete",
-        "tiles_version": tiles_version,
-        "poses_fingerprint": poses_fingerprint,
-        "thresholds": {"positive": f"iou > {options.pos}", "semipositive": f"{options.semi} < iou <= {options.pos}"},
-        "split": {"kind": options.split, "test_region": region_desc,
-                  "test_region_wkt": None if region is None else region.wkt, "test_maps": test_maps,
-                  "seed": options.seed},
-        "counts": summary,
-        "dropped_cross_boundary_pairs": dropped,
-    }
-    update_section(dataset, "pairing", section)
-    stage("write", t)
-
-    labels = np.where(pairs.iou > options.pos, "positive", "semipositive")
-    by = Counter(zip(labels.tolist(), tiles.zoom[pairs.tile].tolist()))
-    return PairSummary(
-        queries_in=len(poses),
-        accepted=len(keep),
-        refused=Counter(_reason_kind(r) for r in poses.reason[~poses.ok]),
-        pairs_by_label_zoom=by,
-        without_positive=summary["without_positive"],
-        per_split=summary["queries_per_split"],
-        dropped_cross_boundary=dropped,
-        seconds=time.perf_counter() - t0,
-        stage_seconds=stages,
-    )
 
 
 def _reason_kind(reason: str) -> str:
     """Group reasons for the summary: drop the row-specific numbers."""
-    import re
-
     return re.sub(r"-?\d+(\.\d+)?", "#", reason)
 
 
@@ -419,16 +478,17 @@ def _footprint_geometry(corners, qmap, groups, multi):
     return corner_polygons(lonlat), lonlat_wkt()
 
 
-def _write_outputs(dataset, poses, keep, fp, corners, areas, in_map, location, test, pairs, tiles, tile_table,
-                   options, groups, multi):
+def _write_tables(ds, poses, accepted: Accepted, split: Split, pairs, tiles, tile_table, options, groups) -> dict:
+    """queries, pairs and rejects (each atomically); returns the counts for the manifest."""
+    keep, location, qmap = accepted.rows, accepted.location, accepted.qmap
+    multi = qmap is not None
     n = len(keep)
     query_id = np.array([Path(poses.image[i]).stem for i in keep], dtype=object)
-    split = np.where(test, "test", "train")
+    side = np.where(split.test, "test", "train")
     label = np.where(pairs.iou > options.pos, "positive", "semipositive")
     n_pos = np.bincount(pairs.query[label == "positive"], minlength=n)
     n_semi = np.bincount(pairs.query[label == "semipositive"], minlength=n)
-    qmap = poses.map[keep] if multi else None
-    poly, crs_wkt = _footprint_geometry(corners, qmap, groups, multi)
+    poly, crs_wkt = _footprint_geometry(accepted.corners, qmap, groups, multi)
     cols = {
         "query_id": query_id.astype(str),
         "image": poses.image[keep].astype(str),
@@ -448,22 +508,22 @@ def _write_outputs(dataset, poses, keep, fp, corners, areas, in_map, location, t
     cols.update(
         fx=fx, fy=fy, cx=cx, cy=cy,
         width=poses.width[keep].astype(np.int32), height=poses.height[keep].astype(np.int32),
-        loc_x=location[:, 0], loc_y=location[:, 1], footprint_area=areas,
-        in_map_share=in_map, split=split,
+        loc_x=location[:, 0], loc_y=location[:, 1], footprint_area=accepted.areas,
+        in_map_share=accepted.in_map, split=side,
         n_positive=n_pos.astype(np.int32), n_semipositive=n_semi.astype(np.int32),
     )
     if poses.lat is not None:
         cols["lat"], cols["lon"] = poses.lat[keep], poses.lon[keep]
     for k, name in enumerate(CORNER_NAMES):
-        cols[f"corner_{name}_x"] = corners[:, k, 0]
-        cols[f"corner_{name}_y"] = corners[:, k, 1]
-    write_table(dataset / QUERIES, cols, geometry=poly, geometry_column="footprint", crs_wkt=crs_wkt)
+        cols[f"corner_{name}_x"] = accepted.corners[:, k, 0]
+        cols[f"corner_{name}_y"] = accepted.corners[:, k, 1]
+    write_table(ds.path / QUERIES, cols, geometry=poly, geometry_column="footprint", crs_wkt=crs_wkt)
 
     tile_ids = np.asarray(tile_table.column("tile_id").to_pylist(), dtype=object)
     centers = tiles.centers[pairs.tile]
     dist = np.hypot(location[pairs.query, 0] - centers[:, 0], location[pairs.query, 1] - centers[:, 1])
     write_table(
-        dataset / PAIRS,
+        ds.path / PAIRS,
         {
             "query_id": query_id[pairs.query].astype(str),
             "tile_id": tile_ids[pairs.tile].astype(str),
@@ -472,12 +532,12 @@ def _write_outputs(dataset, poses, keep, fp, corners, areas, in_map, location, t
             "iou": pairs.iou,
             "label": label.astype(str),
             "distance": dist,
-            "split": split[pairs.query].astype(str),
+            "split": side[pairs.query].astype(str),
         },
     )
     refused = np.flatnonzero(~poses.ok)
     write_table(
-        dataset / REJECTS,
+        ds.path / REJECTS,
         {
             "row": (refused + 1).astype(np.int64),
             "image": poses.image[refused].astype(str),
@@ -493,6 +553,6 @@ def _write_outputs(dataset, poses, keep, fp, corners, areas, in_map, location, t
         "pairs": int(len(pairs.query)),
         "positive_pairs": int((label == "positive").sum()),
         "semipositive_pairs": int((label == "semipositive").sum()),
-        "queries_per_split": {s: int((split == s).sum()) for s in ("train", "test")},
-        "without_positive": {s: int(((split == s) & ~has_pos).sum()) for s in ("train", "test")},
+        "queries_per_split": {s: int((side == s).sum()) for s in ("train", "test")},
+        "without_positive": {s: int(((side == s) & ~has_pos).sum()) for s in ("train", "test")},
     }

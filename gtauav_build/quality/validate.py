@@ -227,7 +227,7 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
     min_in_map = pairing.get("arguments", {}).get("min_in_map", 1.0)  # datasets paired before the rule: inside
     partly, too_far = [], []
     for name, grid in grids.items():
-        mosaic = shapely.box(grid.origin_x, grid.origin_y - grid.height_m, grid.origin_x + grid.width_m, grid.origin_y)
+        mosaic = shapely.box(*grid.bounds)
         for i, g in enumerate(fps):
             if qmap[i] == name and g is not None and g.is_valid and g.area > 0 and not mosaic.buffer(1e-6).contains(g):
                 share = g.intersection(mosaic).area / g.area

@@ -55,6 +55,11 @@ class TileGrid:
     tile_size: int = 256
 
     @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(minx, miny, maxx, maxy) of the mosaic, metres."""
+        return (self.origin_x, self.origin_y - self.height_m, self.origin_x + self.width_m, self.origin_y)
+
+    @property
     def extent(self) -> float:
         """Level-0 extent: the longer side of the mosaic, metres."""
         return max(self.width_m, self.height_m)

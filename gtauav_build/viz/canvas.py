@@ -63,7 +63,7 @@ def stitch(dataset: Path, zoom: int | None = None, bounds=None, max_side: int = 
     if not zooms:
         raise DatasetError(f"{dataset}: no offset-0 tiles to draw the map from")
     if bounds is None:
-        bounds = (grid.origin_x, grid.origin_y - grid.height_m, grid.origin_x + grid.width_m, grid.origin_y)
+        bounds = grid.bounds
     minx, miny, maxx, maxy = bounds
     if zoom is None:  # the finest level that keeps the picture within max_side
         side = max(maxx - minx, maxy - miny)
