@@ -133,6 +133,9 @@ def test_import_refuses_missing_images_and_bad_tile_names(tmp_path):
     root2, _ = gta_root(tmp_path / "b", extra_tile="5_x_3.png")
     r = invoke("import", "game4loc", root2, tmp_path / "ds2")
     assert r.exit_code == 1 and "5_x_3.png" in r.output and "{zoom}_{x}_{y}" in r.output
+    root3, _ = gta_root(tmp_path / "c", extra_tile="5_10_20.jpg")  # beside 5_10_20.png: one id, two files
+    r = invoke("import", "game4loc", root3, tmp_path / "ds3")
+    assert r.exit_code == 1 and "5_10_20.png and 5_10_20.jpg are one tile id" in r.output
 
 
 def test_an_interrupted_import_overwrite_is_not_taken_for_a_dataset(tmp_path, monkeypatch):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,16 +43,9 @@ def parse_gta_tile(name: str, path: Path) -> tuple[int, int, int, int]:
 @locked("dataset")
 def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: int = 24576, map_gsd: float = 0.45,
                     tile_size: int = 256, overwrite: bool = False) -> dict:
+    """GTA-UAV's release at ``root`` as our dataset at ``dataset``; returns the counts of tiles, queries, pairs."""
     root, dataset = Path(root), Path(dataset)
-    if kind not in ("same-area", "cross-area"):
-        raise UsageError(f"--split {kind!r}: choose same-area or cross-area")
-    metas = {s: root / f"{kind}-drone2sate-{s}.json" for s in ("train", "test")}
-    for p in metas.values():
-        if not p.exists():
-            raise InputError(f"{p} not found: ROOT must hold the GTA-UAV meta files ({kind}-drone2sate-train/test.json)")
-    sat = root / "satellite"
-    if not sat.is_dir():
-        raise InputError(f"{sat} not found: ROOT must hold the satellite/ tiles")
+    metas, sat = _release_files(root, kind)
     before = read_manifest(dataset)
     if before and not overwrite:
         raise DatasetError(f"{dataset} already holds a dataset; pass --overwrite to replace it")
@@ -61,113 +55,186 @@ def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: 
                 update_section(dataset, name, {**before[name], "status": "in-progress"})
     extent = map_px * map_gsd
     grid = TileGrid(0.0, 0.0, extent, extent, tile_size)
-
-    rows, seen = [], {}
-    for name in sorted(os.listdir(sat)):
-        if not name.lower().endswith(TILE_SUFFIXES):
-            continue
-        z, o, x, y = parse_gta_tile(name, sat / name)
-        seen[Path(name).stem] = len(rows)
-        rows.append((z, o, x, y, f"satellite/{name}", 1.0))
-    if not rows:
-        raise InputError(f"{sat}: no tile images")
-
+    tiles = _scan_tiles(sat)
     queries, pairs = [], []
     for split, path in metas.items():
-        try:
-            entries = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(f"{path}: not valid JSON ({exc})") from exc
-        if not isinstance(entries, list):
-            raise InputError(f"{path}: holds a {type(entries).__name__}, not the list of entries GTA-UAV meta files are")
-        for i, e in enumerate(entries):
-            where = f"{path}, entry {i + 1}"
-            try:
-                name = e["drone_img_name"]
-                gx, gy = (float(v) for v in e["drone_loc_x_y"])
-                semi = [str(t) for t in e["pair_pos_semipos_sate_img_list"]]
-                weights = [float(w) for w in e["pair_pos_semipos_sate_weight_list"]]
-                pos = set(e["pair_pos_sate_img_list"])
-                meta = e.get("drone_metadata") or {}
-                if not isinstance(name, str) or not isinstance(meta, dict):
-                    raise TypeError("drone_img_name must be text and drone_metadata an object")
-                alt = float(meta.get("height", np.nan))
-            except (KeyError, TypeError, ValueError) as exc:
-                raise InputError(f"{where}: missing or malformed field ({type(exc).__name__}: {exc}); "
-                                 "each entry needs drone_img_name, drone_loc_x_y [x, y] and the pair_* lists of "
-                                 "tile names and numeric weights") from exc
-            if not (np.isfinite([gx, gy]).all() and all(np.isfinite(weights))):
-                raise InputError(f"{where}: drone_loc_x_y {[gx, gy]} or a weight is not a finite number")
-            img_dir = root / e.get("drone_img_dir", "drone/images")
-            if not (img_dir / name).exists():
-                raise InputError(f"{where}: drone image {img_dir / name} does not exist")
-            if len(semi) != len(weights):
-                raise InputError(f"{where}: {len(semi)} tiles but {len(weights)} weights")
-            qid = Path(name).stem
-            queries.append({"query_id": qid, "image": name, "split": split, "loc_x": gx, "loc_y": -gy,
-                            "alt": alt, "meta": meta})
-            for tname, w in zip(semi, weights):
-                stem = Path(tname).stem
-                if stem not in seen:
-                    parse_gta_tile(tname, path)  # a name that does not parse says so first
-                    raise InputError(f"{where}: tile {tname} is not in {sat}")
-                pairs.append((qid, stem, float(w), "positive" if tname in pos else "semipositive", split))
+        q, p = _read_meta(path, split, root, sat, tiles)
+        queries += q
+        pairs += p
 
     dataset.mkdir(parents=True, exist_ok=True)
     if dataset.resolve() != root.resolve():  # link the images, never copy them
-        for sub, target in (("satellite", sat), ("drone", root / "drone")):
-            link = dataset / sub
-            if link.is_symlink() and overwrite:
-                link.unlink()
-            if link.is_symlink() or link.exists():
-                raise DatasetError(f"{link} exists; pass --overwrite (a real folder there is never deleted)")
-            link.symlink_to(target.resolve(), target_is_directory=True)
-    write_tiles_table(dataset / "tiles.parquet", grid, rows, None)
-    counts = {}
-    for z, *_ in rows:
-        counts[str(z)] = counts.get(str(z), 0) + 1
-    update_section(dataset, "tiles", {"status": "complete", "crs_wkt": None, "grid": grid.to_dict() | {"level0_extent": extent},
-                                      "arguments": {"imported_from": str(root), "map_px": map_px, "map_gsd": map_gsd},
-                                      "tiles_per_zoom": counts, "tile_count": len(rows)}, crs_wkt=None)
-
-    n = len(queries)
-    nan = np.full(n, np.nan)
-    qcols = {
-        "query_id": np.array([q["query_id"] for q in queries], dtype=str),
-        "image": np.array([q["image"] for q in queries], dtype=str),
-        "row": np.arange(1, n + 1),
-        "cam_x": nan, "cam_y": nan,
-        "alt": np.array([q["alt"] for q in queries]),
-        "roll": nan, "pitch": nan, "yaw": nan,
-        "loc_x": np.array([q["loc_x"] for q in queries]),
-        "loc_y": np.array([q["loc_y"] for q in queries]),
-        "split": np.array([q["split"] for q in queries], dtype=str),
-        "source_metadata": np.array([json.dumps(q["meta"]) for q in queries], dtype=str),
-    }
-    write_table(dataset / "queries.parquet", qcols, geometry=np.array([None] * n, dtype=object),
-                geometry_column="footprint", crs_wkt=None)
-    centers = {Path(r[4]).stem: grid.tile_bounds(r[0], r[1], r[2], r[3]).center for r in rows}
-    loc = {q["query_id"]: (q["loc_x"], q["loc_y"]) for q in queries}
-    tz = {Path(r[4]).stem: (r[0], r[1]) for r in rows}
-    write_table(dataset / "pairs.parquet", {
-        "query_id": np.array([p[0] for p in pairs], dtype=str),
-        "tile_id": np.array([p[1] for p in pairs], dtype=str),
-        "zoom": np.array([tz[p[1]][0] for p in pairs], dtype=np.int16),
-        "offset": np.array([tz[p[1]][1] for p in pairs], dtype=np.int16),
-        "iou": np.array([p[2] for p in pairs]),
-        "label": np.array([p[3] for p in pairs], dtype=str),
-        "distance": np.array([np.hypot(loc[p[0]][0] - centers[p[1]][0], loc[p[0]][1] - centers[p[1]][1]) for p in pairs]),
-        "split": np.array([p[4] for p in pairs], dtype=str),
-    })
-    write_table(dataset / "rejects.parquet", {"row": np.zeros(0, np.int64), "image": np.array([], dtype=str),
-                                              "reason": np.array([], dtype=str), "source": np.array([], dtype=str)})
-    n_pos = sum(p[3] == "positive" for p in pairs)
+        _link(dataset / "satellite", sat, overwrite)
+        _link(dataset / "drone", root / "drone", overwrite)
+    _write_tiles(dataset, grid, tiles, {"imported_from": str(root), "map_px": map_px, "map_gsd": map_gsd})
+    _write_queries_and_pairs(dataset, grid, tiles, queries, pairs)
+    n_pos = sum(p.label == "positive" for p in pairs)
     update_section(dataset, "pairing", {
         "arguments": {"imported_from": str(root), "kind": kind},
         "status": "complete",
         "thresholds": {"positive": "as given by GTA-UAV", "semipositive": "as given by GTA-UAV"},
         "split": {"kind": kind, "test_region": "from the GTA-UAV meta files", "test_region_wkt": None, "seed": None},
-        "counts": {"queries": n, "pairs": len(pairs), "positive_pairs": n_pos, "semipositive_pairs": len(pairs) - n_pos,
-                   "queries_per_split": {s: sum(q["split"] == s for q in queries) for s in ("train", "test")}},
+        "counts": {"queries": len(queries), "pairs": len(pairs), "positive_pairs": n_pos,
+                   "semipositive_pairs": len(pairs) - n_pos,
+                   "queries_per_split": {s: sum(q.split == s for q in queries) for s in ("train", "test")}},
     })
-    return {"tiles": len(rows), "queries": n, "pairs": len(pairs)}
+    return {"tiles": len(tiles), "queries": len(queries), "pairs": len(pairs)}
+
+
+@dataclass
+class _Tile:
+    zoom: int
+    offset: int
+    x: int
+    y: int
+    path: str  # relative to the dataset: satellite/NAME
+
+
+@dataclass
+class _Query:
+    query_id: str
+    image: str
+    split: str
+    loc_x: float
+    loc_y: float
+    alt: float
+    meta: dict
+
+
+@dataclass
+class _Pair:
+    query_id: str
+    tile_id: str
+    iou: float
+    label: str
+    split: str
+
+
+def _release_files(root: Path, kind: str) -> tuple[dict[str, Path], Path]:
+    """The split's train/test meta files and the satellite folder, or the error naming what is missing."""
+    if kind not in ("same-area", "cross-area"):
+        raise UsageError(f"--split {kind!r}: choose same-area or cross-area")
+    metas = {s: root / f"{kind}-drone2sate-{s}.json" for s in ("train", "test")}
+    for p in metas.values():
+        if not p.exists():
+            raise InputError(f"{p} not found: ROOT must hold the GTA-UAV meta files ({kind}-drone2sate-train/test.json)")
+    sat = root / "satellite"
+    if not sat.is_dir():
+        raise InputError(f"{sat} not found: ROOT must hold the satellite/ tiles")
+    return metas, sat
+
+
+def _scan_tiles(sat: Path) -> dict[str, _Tile]:
+    """Every tile image in ``sat`` by its id (the file name's stem), in name order."""
+    tiles = {}
+    for name in sorted(os.listdir(sat)):
+        if not name.lower().endswith(TILE_SUFFIXES):
+            continue
+        stem = Path(name).stem
+        if stem in tiles:
+            raise InputError(f"{sat}: {name} and {Path(tiles[stem].path).name} are one tile id ({stem}); keep one")
+        tiles[stem] = _Tile(*parse_gta_tile(name, sat / name), f"satellite/{name}")
+    if not tiles:
+        raise InputError(f"{sat}: no tile images")
+    return tiles
+
+
+def _read_meta(path: Path, split: str, root: Path, sat: Path, tiles: dict) -> tuple[list[_Query], list[_Pair]]:
+    """The queries and pairs of one GTA-UAV meta file; a malformed entry is an error naming its number."""
+    try:
+        entries = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(entries, list):
+        raise InputError(f"{path}: holds a {type(entries).__name__}, not the list of entries GTA-UAV meta files are")
+    queries, pairs = [], []
+    for i, e in enumerate(entries):
+        where = f"{path}, entry {i + 1}"
+        try:
+            name = e["drone_img_name"]
+            gx, gy = (float(v) for v in e["drone_loc_x_y"])
+            semi = [str(t) for t in e["pair_pos_semipos_sate_img_list"]]
+            weights = [float(w) for w in e["pair_pos_semipos_sate_weight_list"]]
+            pos = set(e["pair_pos_sate_img_list"])
+            meta = e.get("drone_metadata") or {}
+            if not isinstance(name, str) or not isinstance(meta, dict):
+                raise TypeError("drone_img_name must be text and drone_metadata an object")
+            alt = float(meta.get("height", np.nan))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{where}: missing or malformed field ({type(exc).__name__}: {exc}); "
+                             "each entry needs drone_img_name, drone_loc_x_y [x, y] and the pair_* lists of "
+                             "tile names and numeric weights") from exc
+        if not (np.isfinite([gx, gy]).all() and all(np.isfinite(weights))):
+            raise InputError(f"{where}: drone_loc_x_y {[gx, gy]} or a weight is not a finite number")
+        img_dir = root / e.get("drone_img_dir", "drone/images")
+        if not (img_dir / name).exists():
+            raise InputError(f"{where}: drone image {img_dir / name} does not exist")
+        if len(semi) != len(weights):
+            raise InputError(f"{where}: {len(semi)} tiles but {len(weights)} weights")
+        qid = Path(name).stem
+        queries.append(_Query(qid, name, split, gx, -gy, alt, meta))  # GTA's y grows south, ours north
+        for tname, w in zip(semi, weights):
+            stem = Path(tname).stem
+            if stem not in tiles:
+                parse_gta_tile(tname, path)  # a name that does not parse says so first
+                raise InputError(f"{where}: tile {tname} is not in {sat}")
+            pairs.append(_Pair(qid, stem, float(w), "positive" if tname in pos else "semipositive", split))
+    return queries, pairs
+
+
+def _link(link: Path, target: Path, overwrite: bool) -> None:
+    """DATASET/satellite or DATASET/drone as a link to the release's folder (a real folder there is kept)."""
+    if link.is_symlink() and overwrite:
+        link.unlink()
+    if link.is_symlink() or link.exists():
+        raise DatasetError(f"{link} exists; pass --overwrite (a real folder there is never deleted)")
+    link.symlink_to(target.resolve(), target_is_directory=True)
+
+
+def _write_tiles(dataset: Path, grid: TileGrid, tiles: dict, arguments: dict) -> None:
+    rows = [(t.zoom, t.offset, t.x, t.y, t.path, 1.0) for t in tiles.values()]
+    write_tiles_table(dataset / "tiles.parquet", grid, rows, None)
+    counts = {}
+    for t in tiles.values():
+        counts[str(t.zoom)] = counts.get(str(t.zoom), 0) + 1
+    update_section(dataset, "tiles", {"status": "complete", "crs_wkt": None,
+                                      "grid": grid.to_dict() | {"level0_extent": grid.extent},
+                                      "arguments": arguments, "tiles_per_zoom": counts, "tile_count": len(rows)},
+                   crs_wkt=None)
+
+
+def _write_queries_and_pairs(dataset: Path, grid: TileGrid, tiles: dict, queries: list[_Query],
+                             pairs: list[_Pair]) -> None:
+    """queries (no camera, so no footprint), pairs as given, and an empty rejects table."""
+    n = len(queries)
+    nan = np.full(n, np.nan)
+    qcols = {
+        "query_id": np.array([q.query_id for q in queries], dtype=str),
+        "image": np.array([q.image for q in queries], dtype=str),
+        "row": np.arange(1, n + 1),
+        "cam_x": nan, "cam_y": nan,
+        "alt": np.array([q.alt for q in queries]),
+        "roll": nan, "pitch": nan, "yaw": nan,
+        "loc_x": np.array([q.loc_x for q in queries]),
+        "loc_y": np.array([q.loc_y for q in queries]),
+        "split": np.array([q.split for q in queries], dtype=str),
+        "source_metadata": np.array([json.dumps(q.meta) for q in queries], dtype=str),
+    }
+    write_table(dataset / "queries.parquet", qcols, geometry=np.array([None] * n, dtype=object),
+                geometry_column="footprint", crs_wkt=None)
+    loc = {q.query_id: (q.loc_x, q.loc_y) for q in queries}
+    tile = [tiles[p.tile_id] for p in pairs]
+    centers = np.array([grid.tile_bounds(t.zoom, t.offset, t.x, t.y).center for t in tile]).reshape(-1, 2)
+    where = np.array([loc[p.query_id] for p in pairs]).reshape(-1, 2)
+    write_table(dataset / "pairs.parquet", {
+        "query_id": np.array([p.query_id for p in pairs], dtype=str),
+        "tile_id": np.array([p.tile_id for p in pairs], dtype=str),
+        "zoom": np.array([t.zoom for t in tile], dtype=np.int16),
+        "offset": np.array([t.offset for t in tile], dtype=np.int16),
+        "iou": np.array([p.iou for p in pairs]),
+        "label": np.array([p.label for p in pairs], dtype=str),
+        "distance": np.hypot(where[:, 0] - centers[:, 0], where[:, 1] - centers[:, 1]),
+        "split": np.array([p.split for p in pairs], dtype=str),
+    })
+    write_table(dataset / "rejects.parquet", {"row": np.zeros(0, np.int64), "image": np.array([], dtype=str),
+                                              "reason": np.array([], dtype=str), "source": np.array([], dtype=str)})
