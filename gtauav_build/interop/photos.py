@@ -188,16 +188,6 @@ def _aspect_name(a: float) -> str:
     return f"{a:.3f}:1"
 
 
-def camera_from_exif(path: Path, hfov: float | None = None):
-    """(hfov, vfov, width, height, source) of an image file; hfov, vfov and source are None without a focal length."""
-    photo = read_photo(path)
-    try:
-        h_fov, v_fov, source = camera(photo, hfov)
-    except InputError:
-        return None, None, photo.width, photo.height, None
-    return h_fov, v_fov, photo.width, photo.height, source
-
-
 def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_aspect) -> dict:
     """One pose row, or InputError naming the photo and everything it lacks."""
     xmp, problems = photo.xmp, []

@@ -39,6 +39,7 @@ from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger
 from ..tables.lock import locked
 from ..tables.manifest import read_manifest, update_section
+from .photos import camera, read_photo
 
 log = get_logger("import")
 
@@ -215,15 +216,10 @@ def read_flight(flight: Flight, opts: VisLocOptions) -> tuple[list[dict], list[d
 
 
 def _camera(image: Path, hfov: float | None):
-    from .photos import camera_from_exif
-
-    h_fov, v_fov, w, h, source = camera_from_exif(image)
-    if source is not None:
-        return h_fov, v_fov, w, h, source
-    if hfov is None:
-        raise InputError(f"{image}: no focal length in EXIF; give --hfov (degrees)")
-    v = math.degrees(2 * math.atan(math.tan(math.radians(hfov) / 2) * h / w))
-    return hfov, v, w, h, "--hfov"
+    """(hfov, vfov, width, height, source) by photos.camera's rules (EXIF/XMP focal length, else --hfov)."""
+    photo = read_photo(image)
+    h_fov, v_fov, source = camera(photo, hfov)
+    return h_fov, v_fov, photo.width, photo.height, source
 
 
 def auto_zooms(long_side_m: float, footprint_side_m: float) -> list[int]:
