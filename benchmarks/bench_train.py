@@ -2,6 +2,11 @@
 
     python benchmarks/bench_train.py                 # CPU: loss at batch 128, backbones' img/s
     python benchmarks/bench_train.py --vit           # also ViT-B/16 at 384 px (bf16 on a GPU)
+    python benchmarks/bench_train.py --loader DIR/dataset   # batches in this process vs DataLoader workers
+
+--loader: `gtauav train`'s whole loop (decode, augment, forward, backward, step) on a real dataset
+(DIR from `gtauav demo --quick`) with the demo's recipe, for --workers 0 (this process, one image
+cache) and worker processes; epoch 1 decodes every image, later epochs hit the caches.
 
 The loss: our vectorised weighted-InfoNCE (forward + backward) against a
 per-row Python loop of the same formula, in the style of the official code.
@@ -86,10 +91,37 @@ def throughput(backbone, img, batch, device, steps=6, bf16=False, freeze=-1, cha
     return rate, mem
 
 
+def loader_comparison(dataset: Path, workers: list[int], epochs: int) -> None:
+    import tempfile
+
+    from gtauav_build.learn.train import TrainOptions, train
+    from gtauav_build.synth.demo import BACKBONE, QUICK
+
+    print(f"device: cpu, {torch.get_num_threads()} threads; {dataset}; {BACKBONE} (ImageNet), --freeze {QUICK.freeze}, "
+          f"{QUICK.img_size} px, batch {QUICK.batch_size}, {QUICK.train_pairs} pairs, {epochs} epochs")
+    for n in workers:
+        opts = TrainOptions(backbone=BACKBONE, pretrained=True, freeze=QUICK.freeze, img_size=QUICK.img_size,
+                            epochs=epochs, batch_size=QUICK.batch_size, lr=QUICK.lr, temperature=0.1,
+                            train_pairs=QUICK.train_pairs, eval_every=0, workers=n)
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            h = train(dataset, Path(tmp) / "run", opts).history
+            wall = time.perf_counter() - t0
+        later = [r["images_per_s"] for r in h[1:]]
+        print(f"--workers {n}: epoch 1 {h[0]['images_per_s']:.0f} images/s, later epochs "
+              f"{sum(later) / len(later):.0f} images/s; {wall:.1f} s for the run (model build and checkpoints included)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vit", action="store_true")
+    ap.add_argument("--loader", type=Path, default=None, metavar="DATASET")
+    ap.add_argument("--workers", default="0,1,2", help="--loader: the worker counts to compare")
+    ap.add_argument("--epochs", type=int, default=4)
     args = ap.parse_args()
+    if args.loader is not None:
+        loader_comparison(args.loader, [int(w) for w in args.workers.split(",")], args.epochs)
+        return
     from gtauav_build.learn.loss import WeightedInfoNCE
 
     ours = time_loss(WeightedInfoNCE(5.0))

@@ -28,7 +28,7 @@ def test_training_lowers_loss_and_beats_untrained(small_dataset, tmp_path):
     untrained = build_model(opts.backbone, opts.img_size, temperature=opts.temperature)
     before = recall_on_train(untrained, small_dataset)
     result = train(small_dataset, tmp_path / "run", opts)
-    losses = [h["loss"] for h in result["history"]]
+    losses = [h["loss"] for h in result.history]
     assert losses[-1] < losses[0] - 0.05
     model, ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
     after = recall_on_train(model, small_dataset)
@@ -49,11 +49,11 @@ def test_resume_continues_with_the_same_batches(small_dataset, tmp_path):
     train(small_dataset, tmp_path / "part", TrainOptions(epochs=1, **base))
     # an interrupted two-epoch run: its last.pt says epoch 0 finished
     resumed = train(small_dataset, tmp_path / "part", TrainOptions(epochs=2, **base), resume=True)
-    assert resumed["history"][-1]["step"] == full["history"][-1]["step"]
+    assert resumed.history[-1]["step"] == full.history[-1]["step"]
     a, _ = load_checkpoint(tmp_path / "full" / "last.pt")
     b, _ = load_checkpoint(tmp_path / "part" / "last.pt")
     # the cosine schedule differs in the first epoch (1 vs 2 epochs planned), so compare the second-epoch loss loosely
-    assert resumed["history"][-1]["loss"] == pytest.approx(full["history"][-1]["loss"], rel=0.2)
+    assert resumed.history[-1]["loss"] == pytest.approx(full.history[-1]["loss"], rel=0.2)
     assert a.config["train"]["epochs"] == b.config["train"]["epochs"] == 2
 
 
@@ -128,3 +128,25 @@ def test_best_pt_exists_without_eval_and_resume_keeps_the_log_consistent(small_d
     train(small_dataset, run, TrainOptions(epochs=1, **base), overwrite=True)
     assert load_checkpoint(run / "best.pt")[1]["epoch"] == 0
     assert len((run / "log.jsonl").read_text().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_worker_processes_train_exactly_as_in_process(small_dataset, tmp_path):
+    # the same batches and the same per-(epoch, pair) augmentation, whoever builds them: epoch 2
+    # proves the epoch reaches persistent workers (its augmentation differs from epoch 1's)
+    base = dict(img_size=48, batch_size=16, lr=1e-3, eval_every=0, seed=3, epochs=2, augment=True)
+    a = train(small_dataset, tmp_path / "inproc", TrainOptions(workers=0, **base))
+    b = train(small_dataset, tmp_path / "workers", TrainOptions(workers=2, **base))
+    assert [h["loss"] for h in a.history] == [h["loss"] for h in b.history]
+    wa, wb = load_checkpoint(tmp_path / "inproc" / "last.pt")[0], load_checkpoint(tmp_path / "workers" / "last.pt")[0]
+    for (name, x), (_, y) in zip(wa.state_dict().items(), wb.state_dict().items()):
+        assert torch.equal(x, y), name
+
+
+def test_epoch_batches_key_each_index_with_its_epoch_and_keep_the_local_share():
+    from gtauav_build.learn.data import EpochBatches
+
+    plan = lambda e: [[e, e + 1, e + 2, e + 3], [10 + e, 11 + e, 12 + e, 13 + e]]  # noqa: E731
+    s = EpochBatches(plan, local=lambda b: b[2:])  # as rank 1 of 2
+    s.set_epoch(5)
+    assert list(s) == [[(5, 7), (5, 8)], [(5, 17), (5, 18)]] and len(s) == 2

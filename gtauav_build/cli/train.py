@@ -49,11 +49,14 @@ Examples:
               help="Evaluate on the test split every N epochs (0: never).")
 @click.option("--no-augment", is_flag=True, help="Turn off flips, rotations and colour jitter.")
 @click.option("--device", default=None, help="torch device (default: cuda when available).")
+@click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
+              help="DataLoader processes that decode and augment batches (0: in this process, with one image "
+                   "cache; the faster on 2 CPU cores, see docs/training.md). More help where cores are free.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
 @click.option("--overwrite", is_flag=True, help="Start over in an --out that holds a run.")
 @handle_errors
 def train(dataset, out, backbone, img_size, separate_weights, pretrained, hub, weights, freeze, loss, k, temperature, train_pairs,
-          sampling, epochs, batch_size, lr, seed, eval_every, no_augment, device, resume, overwrite):
+          sampling, epochs, batch_size, lr, seed, eval_every, no_augment, device, workers, resume, overwrite):
     """Train a retrieval encoder on DATASET's train pairs; checkpoints in --out (last.pt, best.pt)."""
     import functools
 
@@ -64,7 +67,8 @@ def train(dataset, out, backbone, img_size, separate_weights, pretrained, hub, w
     opts = TrainOptions(backbone=backbone, img_size=img_size, separate_weights=separate_weights, pretrained=pretrained,
                         hub=hub, weights=str(weights) if weights else None, freeze=freeze, loss=loss, k=k, temperature=temperature,
                         train_pairs=train_pairs, sampling=sampling, epochs=epochs, batch_size=batch_size, lr=lr,
-                        seed=seed, eval_every=eval_every, augment=not no_augment, device=device)
+                        seed=seed, eval_every=eval_every, augment=not no_augment, device=device,
+                        workers=workers)
     result = run(dataset, out, opts, resume=resume, overwrite=overwrite,
                  evaluator=functools.partial(quick_metrics, dataset))
-    click.echo(str(Path(result["out"]) / "best.pt"))
+    click.echo(str(Path(result.out) / "best.pt"))

@@ -79,6 +79,70 @@ class PairBatches:
         return to_tensor(drones, mean, std), to_tensor(tiles, mean, std), torch.from_numpy(self.iou[idx])
 
 
+class PairDataset(torch.utils.data.Dataset):
+    """Training pairs for torch's DataLoader. A key is (epoch, pair index): the epoch rides with each
+    index because persistent workers never see the main process's epoch, and the augmentation is
+    seeded by it. ``__getitems__`` builds a whole batch at once (the DataLoader calls it with the
+    batch sampler's list), so each worker keeps one :class:`PairBatches` and its image cache."""
+
+    def __init__(self, batches: PairBatches):
+        self.batches = batches
+
+    def __len__(self) -> int:
+        return len(self.batches.iou)
+
+    def __getitems__(self, keys: list[tuple[int, int]]):
+        return self.batches([i for _, i in keys], keys[0][0] if keys else 0)
+
+    def __getitem__(self, key: tuple[int, int]):
+        d, t, iou = self.batches([key[1]], key[0])
+        return d[0], t[0], iou[0]
+
+
+class EpochBatches:
+    """A batch sampler over ``batches_of(epoch)`` (the mutually exclusive sampler's batches, or random
+    ones) that keys each index with its epoch and keeps this process's share of every batch
+    (``local(batch)``: all of it in a single process, the rank's slice under DDP)."""
+
+    def __init__(self, batches_of, local=None):
+        self.batches_of = batches_of
+        self.local = local or (lambda b: b)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __iter__(self):
+        e = self.epoch
+        for batch in self.batches_of(e):
+            yield [(e, i) for i in self.local(batch)]
+
+    def __len__(self) -> int:
+        return len(self.batches_of(self.epoch))
+
+
+def pair_loader(batches: PairBatches, sampler: EpochBatches, workers: int, pin: bool = False):
+    """A DataLoader of (drone, tile, iou) batches. ``workers`` = 0 builds them in this process (one
+    image cache for the run); more decode and augment in persistent worker processes, each with its
+    own cache, while this one trains (they start once per run, a few seconds each)."""
+    return torch.utils.data.DataLoader(
+        PairDataset(batches), batch_sampler=sampler, num_workers=workers, collate_fn=_as_built,
+        persistent_workers=workers > 0, pin_memory=pin, worker_init_fn=_quiet_worker if workers else None,
+        # spawned, not forked: a fork after OpenMP/OpenCV threads have started can hang the child
+        multiprocessing_context="spawn" if workers else None,
+    )
+
+
+def _as_built(batch):
+    return batch  # __getitems__ already stacked the tensors
+
+
+def _quiet_worker(_):
+    # one thread per worker: the workers share the cores with the training process
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
 def embed_images(model, paths, view: str, batch_size: int, device, progress=None) -> np.ndarray:
     """L2-normalised embeddings (N, D) of image files, in batches."""
     cache = ImageCache(model.config["img_size"], budget=0)

@@ -16,13 +16,15 @@ from typing import Callable
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger, progress_enabled
+from ..tables.atomic import write_text_atomic
 from ..tables.lock import locked
 from . import distributed as D
-from .data import PairBatches
+from .data import EpochBatches, PairBatches, pair_loader
 from .loss import make_loss
 from .model import DEFAULT_BACKBONE, build_model, check_init, load_checkpoint, save_checkpoint
 from .sampler import MutuallyExclusiveBatchSampler
@@ -54,6 +56,7 @@ class TrainOptions:
     eval_every: int = 1
     augment: bool = True
     device: str | None = None
+    workers: int = 0  # DataLoader worker processes; 0 loads in this process (benchmarks/bench_train.py --loader)
     max_steps: int | None = None  # stop early (tests, smoke runs)
 
 
@@ -89,9 +92,37 @@ def _random_batches(n: int, batch: int, seed: int, epoch: int) -> list[list[int]
     return [perm[i : i + batch].tolist() for i in range(0, n - batch + 1, batch)]
 
 
+@dataclass
+class TrainSummary:
+    """What a run did: one record per epoch (as in RUN/log.jsonl), the optimizer steps, the pairs."""
+
+    history: list[dict]
+    steps: int
+    out: Path
+    train_pairs: int
+
+    def lines(self) -> list[str]:
+        last = self.history[-1] if self.history else {}
+        out = [f"{self.train_pairs} training pairs, {self.steps} steps, {len(self.history)} epoch(s) this run"]
+        if last.get("loss") is not None:
+            out.append(f"last epoch: loss {last['loss']:.4f}, {last['images_per_s']:.0f} img/s")
+        return out
+
+
+@dataclass
+class _State:
+    """What a resume restores: the model, the optimizer state, where the run stands."""
+
+    model: object
+    ckpt: dict | None
+    start_epoch: int = 0
+    step: int = 0
+    best: float = -math.inf
+
+
 @locked("out")
 def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, overwrite: bool = False,
-          evaluator: Callable | None = None) -> dict:
+          evaluator: Callable | None = None) -> TrainSummary:
     """Train on DATASET's train pairs into ``out``.
 
     ``evaluator(model, device) -> dict | None`` scores the model every ``opts.eval_every`` epochs
@@ -104,117 +135,155 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         device = torch.device(opts.device)
     if opts.batch_size % size:
         raise UsageError(f"--batch-size {opts.batch_size} must divide among {size} processes")
+    if opts.workers < 0:
+        raise UsageError(f"--workers {opts.workers}: must be 0 (load in this process) or more")
     if (out / "last.pt").exists() and not (resume or overwrite):
         raise DatasetError(f"{out} holds a run; pass --resume to continue it or --overwrite to start over")
     if not resume:
         check_init(opts.backbone, opts.pretrained, opts.weights, opts.hub)
     torch.manual_seed(opts.seed)
     pairs, drone, tiles = _load_pairs(dataset, opts)
-    if opts.sampling == "mutually-exclusive":
-        sampler = MutuallyExclusiveBatchSampler([p["query_id"] for p in pairs], [p["tile_id"] for p in pairs],
-                                                opts.batch_size, seed=opts.seed)
-        batches_of = sampler.batches
-    elif opts.sampling == "random":
-        sampler = None
-        batches_of = lambda e: _random_batches(len(pairs), opts.batch_size, opts.seed, e)  # noqa: E731
-    else:
-        raise UsageError(f"--sampling {opts.sampling!r}: choose mutually-exclusive or random")
+    sampler, batches_of = _batch_plan(pairs, opts)
+    steps_per_epoch = len(batches_of(0))
+    if steps_per_epoch == 0:
+        raise DatasetError(f"{dataset}: {len(pairs)} training pairs cannot fill one batch of {opts.batch_size}")
 
-    start_epoch, step, best, history = 0, 0, -math.inf, []
-    if resume and (out / "last.pt").exists():
-        model, ckpt = load_checkpoint(out / "last.pt")
-        start_epoch, step, best = ckpt["epoch"] + 1, ckpt["step"], ckpt.get("best", -math.inf)
-        log.info(f"resuming {out} after epoch {ckpt['epoch']} (step {step})")
-    else:
-        model = build_model(opts.backbone, opts.img_size, opts.separate_weights, opts.pretrained,
-                            Path(opts.weights) if opts.weights else None, opts.temperature, hub=opts.hub)
-        ckpt = None
+    state = _start(out, opts, resume)
+    model = state.model
     model.config["train"] = asdict(opts)
     model.freeze(opts.freeze)
     model.to(device, memory_format=torch.channels_last)  # 1.3-1.6x faster convolutions on CPU (bench_train.py)
     net = model
     if size > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    optim, sched = _optimizer(model, opts, steps_per_epoch, state.ckpt)
+    epochs = EpochBatches(batches_of, D.local_slice if size > 1 else None)
+    loader = pair_loader(PairBatches(drone, tiles, [p["iou"] for p in pairs], model.config, opts.augment, opts.seed),
+                         epochs, opts.workers, pin=device.type == "cuda")
+    out.mkdir(parents=True, exist_ok=True)
+    if rank == 0:
+        _prepare_log(out, state)
     loss_fn = make_loss(opts.loss, opts.k)
+
+    history, step, best = [], state.step, state.best
+    for epoch in range(state.start_epoch, opts.epochs):
+        epochs.set_epoch(epoch)
+        record, step = _train_epoch(net, model, loader, loss_fn, optim, sched, opts, epoch, step, device, rank, size)
+        record["unplaced_pair_share"] = _unplaced(sampler, epoch)
+        if evaluator is not None and opts.eval_every and (epoch + 1) % opts.eval_every == 0 and rank == 0:
+            record["eval"] = evaluator(model, device)
+            model.train()
+        if rank == 0:
+            best = _commit_epoch(out, model, optim, sched, record, best)
+        history.append(record)
+        if opts.max_steps and step >= opts.max_steps:
+            break
+    return TrainSummary(history, step, out, len(pairs))
+
+
+def _batch_plan(pairs: list[dict], opts: TrainOptions):
+    """(the mutually exclusive sampler or None, batches_of(epoch) -> lists of pair indices)."""
+    if opts.sampling == "mutually-exclusive":
+        sampler = MutuallyExclusiveBatchSampler([p["query_id"] for p in pairs], [p["tile_id"] for p in pairs],
+                                                opts.batch_size, seed=opts.seed)
+        return sampler, sampler.batches
+    if opts.sampling == "random":
+        return None, lambda e: _random_batches(len(pairs), opts.batch_size, opts.seed, e)
+    raise UsageError(f"--sampling {opts.sampling!r}: choose mutually-exclusive or random")
+
+
+def _unplaced(sampler, epoch: int) -> float:
+    """Share of the epoch's pairs the mutually exclusive sampler could not place in a batch."""
+    if sampler is None:
+        return 0.0
+    sampler.batches(epoch)  # cached: the batches the loader drew
+    return sampler.unplaced_share
+
+
+def _start(out: Path, opts: TrainOptions, resume: bool) -> _State:
+    """The model of RUN/last.pt and where it stopped (``resume``), else a new model."""
+    if resume and (out / "last.pt").exists():
+        model, ckpt = load_checkpoint(out / "last.pt")
+        log.info(f"resuming {out} after epoch {ckpt['epoch']} (step {ckpt['step']})")
+        return _State(model, ckpt, ckpt["epoch"] + 1, ckpt["step"], ckpt.get("best", -math.inf))
+    model = build_model(opts.backbone, opts.img_size, opts.separate_weights, opts.pretrained,
+                        Path(opts.weights) if opts.weights else None, opts.temperature, hub=opts.hub)
+    return _State(model, None)
+
+
+def _optimizer(model, opts: TrainOptions, steps_per_epoch: int, ckpt: dict | None):
+    """AdamW with linear warm-up then cosine decay, restored from ``ckpt`` on a resume."""
     optim = torch.optim.AdamW(model.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
-    steps_per_epoch = len(batches_of(0))
-    if steps_per_epoch == 0:
-        raise DatasetError(f"{dataset}: {len(pairs)} training pairs cannot fill one batch of {opts.batch_size}")
     total = steps_per_epoch * opts.epochs
     warm = int(opts.warmup_epochs * steps_per_epoch)
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: _schedule(s, total, warm))
     if ckpt is not None:
         optim.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
-    batch_maker = PairBatches(drone, tiles, [p["iou"] for p in pairs], model.config, opts.augment, opts.seed)
-    out.mkdir(parents=True, exist_ok=True)
-    amp = device.type == "cuda"
+    return optim, sched
+
+
+def _prepare_log(out: Path, state: _State) -> None:
+    """A fresh start leaves nothing of an earlier run; a resume keeps the log lines of the epochs
+    last.pt holds, not those of an epoch cut short."""
     log_path = out / "log.jsonl"
-    if ckpt is None and rank == 0:  # a fresh start: nothing of an earlier run may stay beside the new one
+    if state.ckpt is None:
         for old in (log_path, out / "best.pt", out / "last.pt"):
             old.unlink(missing_ok=True)
-    elif rank == 0:  # resuming: the log keeps the epochs last.pt holds, not those of an epoch cut short
-        from ..tables.atomic import write_text_atomic
+        return
+    kept = [r for r in read_history(out) if r["epoch"] < state.start_epoch]
+    write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in kept))
 
-        kept = [r for r in read_history(out) if r["epoch"] < start_epoch]
-        write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in kept))
 
-    from tqdm import tqdm
-
-    for epoch in range(start_epoch, opts.epochs):
-        batches = batches_of(epoch)
-        unplaced = sampler.unplaced_share if sampler is not None else 0.0
-        net.train()
-        t0, seen, losses = time.perf_counter(), 0, []
-        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{opts.epochs}", unit="batch",
-                   disable=not progress_enabled() or rank != 0, leave=False)
-        for batch in bar:
-            local = D.local_slice(batch)
-            d, t, iou = batch_maker(local, epoch)
-            d = d.to(device, memory_format=torch.channels_last)
-            t = t.to(device, memory_format=torch.channels_last)
-            iou = iou.to(device)
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
-                qe, re = net(d, t)
-            qe, re = D.gather_with_grad(qe.float()), D.gather_with_grad(re.float())
-            iou_all = D.gather_with_grad(iou.float()) if size > 1 else iou.float()
-            loss = loss_fn(qe, re, iou_all, model.scale())
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), opts.clip)
-            optim.step()
-            sched.step()
-            step += 1
-            seen += len(batch)
-            losses.append(float(loss.detach()))
-            bar.set_postfix(loss=f"{losses[-1]:.3f}", img_s=f"{2 * seen / (time.perf_counter() - t0):.0f}")
-            if opts.max_steps and step >= opts.max_steps:
-                break
-        bar.close()
-        secs = time.perf_counter() - t0
-        record = {"epoch": epoch, "step": step, "seconds": secs, "loss": float(np.mean(losses)) if losses else None,
-                  "images_per_s": 2 * seen / secs if secs else None, "lr": sched.get_last_lr()[0],
-                  "temperature": float(1 / model.scale().detach()), "unplaced_pair_share": unplaced}
-        if evaluator is not None and opts.eval_every and (epoch + 1) % opts.eval_every == 0 and rank == 0:
-            record["eval"] = evaluator(model, device)
-            model.train()
-        score = (record.get("eval") or {}).get("recall@1", -record["loss"] if record["loss"] is not None else -1)
-        if rank == 0:
-            extra = {"epoch": epoch, "step": step, "optimizer": optim.state_dict(), "scheduler": sched.state_dict(),
-                     "best": max(best, score)}
-            # best.pt and the log line first, last.pt last: last.pt is the commit point a resume starts from
-            if score > best:
-                best = score
-                save_checkpoint(out / "best.pt", model, extra)
-            with open(log_path, "a") as fh:
-                fh.write(json.dumps(record) + "\n")
-            save_checkpoint(out / "last.pt", model, extra)
-            log.info(f"epoch {epoch + 1}: loss {record['loss']:.4f}, {record['images_per_s']:.0f} img/s"
-                     + (f", test R@1 {100 * record['eval']['recall@1']:.1f}%" if record.get("eval") else ""))
-        history.append(record)
+def _train_epoch(net, model, loader, loss_fn, optim, sched, opts, epoch, step, device, rank, size):
+    """One epoch of steps; returns its log record and the step count after it."""
+    net.train()
+    t0, seen, losses = time.perf_counter(), 0, []
+    bar = tqdm(loader, desc=f"epoch {epoch + 1}/{opts.epochs}", unit="batch",
+               disable=not progress_enabled() or rank != 0, leave=False)
+    amp = device.type == "cuda"
+    for d, t, iou in bar:
+        d = d.to(device, memory_format=torch.channels_last, non_blocking=True)
+        t = t.to(device, memory_format=torch.channels_last, non_blocking=True)
+        iou = iou.to(device, non_blocking=True)
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
+            qe, re = net(d, t)
+        qe, re = D.gather_with_grad(qe.float()), D.gather_with_grad(re.float())
+        iou_all = D.gather_with_grad(iou.float()) if size > 1 else iou.float()
+        loss = loss_fn(qe, re, iou_all, model.scale())
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), opts.clip)
+        optim.step()
+        sched.step()
+        step += 1
+        seen += len(iou_all)
+        losses.append(float(loss.detach()))
+        bar.set_postfix(loss=f"{losses[-1]:.3f}", img_s=f"{2 * seen / (time.perf_counter() - t0):.0f}")
         if opts.max_steps and step >= opts.max_steps:
             break
-    return {"history": history, "steps": step, "out": str(out), "train_pairs": len(pairs)}
+    bar.close()
+    secs = time.perf_counter() - t0
+    return {"epoch": epoch, "step": step, "seconds": secs, "loss": float(np.mean(losses)) if losses else None,
+            "images_per_s": 2 * seen / secs if secs else None, "lr": sched.get_last_lr()[0],
+            "temperature": float(1 / model.scale().detach())}, step
+
+
+def _commit_epoch(out: Path, model, optim, sched, record: dict, best: float) -> float:
+    """best.pt (when the score beats ``best``) and the log line first, last.pt last: last.pt is the
+    commit point a resume starts from. The score: test R@1 when evaluated, else minus the loss."""
+    score = (record.get("eval") or {}).get("recall@1", -record["loss"] if record["loss"] is not None else -1)
+    extra = {"epoch": record["epoch"], "step": record["step"], "optimizer": optim.state_dict(),
+             "scheduler": sched.state_dict(), "best": max(best, score)}
+    if score > best:
+        best = score
+        save_checkpoint(out / "best.pt", model, extra)
+    with open(out / "log.jsonl", "a") as fh:
+        fh.write(json.dumps(record) + "\n")
+    save_checkpoint(out / "last.pt", model, extra)
+    log.info(f"epoch {record['epoch'] + 1}: loss {record['loss']:.4f}, {record['images_per_s']:.0f} img/s"
+             + (f", test R@1 {100 * record['eval']['recall@1']:.1f}%" if record.get("eval") else ""))
+    return best
 
 
 def read_history(run: Path) -> list[dict]:
