@@ -64,10 +64,10 @@ class EvalSet:
 
 
 def select(dataset: Path | Dataset, opts: EvalOptions) -> EvalSet:
+    """The gallery (``opts.gallery``, ``opts.gallery_zooms``) and the queries of ``opts.split`` with at
+    least one ``opts.positives`` tile in it; the others are counted in ``left_out``."""
     ds = Dataset.of(dataset)
-    dataset = ds.path
     man = ds.require("pairing")
-    pairing = man["pairing"]
     multi = ds.is_multi_map
     extra = ["map"] if multi else []
     q = ds.read("queries", ["query_id", "image", "split", "loc_x", "loc_y", "cam_x", "cam_y", "alt"] + extra)
@@ -75,44 +75,13 @@ def select(dataset: Path | Dataset, opts: EvalOptions) -> EvalSet:
     p = ds.read("pairs", ["query_id", "tile_id", "label"])
     qid = np.asarray(q.column("query_id").to_pylist(), dtype=object).astype(str)
     tid = np.asarray(t.column("tile_id").to_pylist(), dtype=object).astype(str)
-    split = np.asarray(q.column("split").to_pylist())
     zoom = t.column("zoom").to_numpy().astype(int)
     gxy = np.stack([t.column("center_x").to_numpy(), t.column("center_y").to_numpy()], -1)
     tmap = np.asarray(t.column("map").to_pylist(), dtype=object) if multi else None
 
-    gal = np.ones(len(tid), bool)
-    if opts.gallery_zooms is not None:
-        gal &= np.isin(zoom, opts.gallery_zooms)
-    test_maps = pairing.get("split", {}).get("test_maps")
-    if opts.gallery == "test-area" and test_maps:
-        gal &= np.isin(tmap, test_maps)
-    elif opts.gallery == "test-area":
-        wkt = pairing.get("split", {}).get("test_region_wkt")
-        if not wkt:
-            raise UsageError("--gallery test-area needs a dataset paired with --split cross-area")
-        region = shapely.from_wkt(wkt)
-        gal &= shapely.contains_xy(region, gxy[:, 0], gxy[:, 1])
-    if not gal.any():
-        raise UsageError("the gallery is empty with these --gallery/--gallery-zooms options")
-    tile_rows = np.flatnonzero(gal)
-    tile_pos = np.full(len(tid), -1)
-    tile_pos[tile_rows] = np.arange(len(tile_rows))
-    tile_index = {k: i for i, k in enumerate(tid)}
-
-    labels = {"positive"} if opts.positives == "positive" else {"positive", "semipositive"}
-    pos: dict[str, list] = {}
-    for qq, tt, lab in zip(p.column("query_id").to_pylist(), p.column("tile_id").to_pylist(), p.column("label").to_pylist()):
-        if lab in labels:
-            g = tile_pos[tile_index[tt]]
-            if g >= 0:
-                pos.setdefault(qq, []).append(g)
-    in_split = np.flatnonzero(split == opts.split)
-    if not len(in_split):
-        raise DatasetError(f"{dataset}: the {opts.split!r} split has no query (splits: {sorted(set(split.tolist()))})")
-    keep = np.array([i for i in in_split if qid[i] in pos], dtype=np.int64)
-    left = {"no positive in the gallery": int(len(in_split) - len(keep))}
-    if not len(keep):
-        raise DatasetError(f"{dataset}: no {opts.split} query has a {opts.positives} pair in this gallery")
+    tile_rows = _gallery_rows(opts, man["pairing"].get("split", {}), zoom, gxy, tmap)
+    pos = _gallery_positives(p, opts.positives, tid, tile_rows)
+    keep, left = _queries_with_positive(ds.path, qid, np.asarray(q.column("split").to_pylist()), pos, opts)
     loc = ("loc_x", "loc_y") if opts.query_location == "footprint" else ("cam_x", "cam_y")
     qxy = np.stack([q.column(loc[0]).to_numpy(), q.column(loc[1]).to_numpy()], -1)[keep]
     distance = None
@@ -120,7 +89,7 @@ def select(dataset: Path | Dataset, opts: EvalOptions) -> EvalSet:
         qmap = np.asarray(q.column("map").to_pylist(), dtype=object)[keep]
         distance = MapDistance(qxy, qmap, gxy[tile_rows], tmap[tile_rows], man)
     return EvalSet(
-        dataset=dataset,
+        dataset=ds.path,
         query_ids=qid[keep],
         query_rows=keep,
         query_xy=qxy,
@@ -137,6 +106,51 @@ def select(dataset: Path | Dataset, opts: EvalOptions) -> EvalSet:
         all_tile_ids=tid,
         distance=distance,
     )
+
+
+def _gallery_rows(opts: EvalOptions, split: dict, zoom, gxy, tmap) -> np.ndarray:
+    """Rows of the tile table in the gallery: every tile, or those of the chosen levels, or (test-area)
+    those of the test maps or centred in the test region."""
+    gal = np.ones(len(zoom), bool)
+    if opts.gallery_zooms is not None:
+        gal &= np.isin(zoom, opts.gallery_zooms)
+    if opts.gallery == "test-area" and split.get("test_maps"):
+        gal &= np.isin(tmap, split["test_maps"])
+    elif opts.gallery == "test-area":
+        if not split.get("test_region_wkt"):
+            raise UsageError("--gallery test-area needs a dataset paired with --split cross-area")
+        region = shapely.from_wkt(split["test_region_wkt"])
+        gal &= shapely.contains_xy(region, gxy[:, 0], gxy[:, 1])
+    if not gal.any():
+        raise UsageError("the gallery is empty with these --gallery/--gallery-zooms options")
+    return np.flatnonzero(gal)
+
+
+def _gallery_positives(pairs, positives: str, tile_ids, tile_rows) -> dict[str, list[int]]:
+    """Each query's positives (``positives``: positive, or positive+semipositive) as gallery positions."""
+    labels = {"positive"} if positives == "positive" else {"positive", "semipositive"}
+    tile_pos = np.full(len(tile_ids), -1)
+    tile_pos[tile_rows] = np.arange(len(tile_rows))
+    tile_index = {k: i for i, k in enumerate(tile_ids)}
+    pos: dict[str, list] = {}
+    for qq, tt, lab in zip(pairs.column("query_id").to_pylist(), pairs.column("tile_id").to_pylist(),
+                           pairs.column("label").to_pylist()):
+        if lab in labels:
+            g = tile_pos[tile_index[tt]]
+            if g >= 0:
+                pos.setdefault(qq, []).append(g)
+    return pos
+
+
+def _queries_with_positive(dataset: Path, qid, split, pos: dict, opts: EvalOptions) -> tuple[np.ndarray, dict]:
+    """Rows of the split's queries that have a positive in the gallery, and how many were left out."""
+    in_split = np.flatnonzero(split == opts.split)
+    if not len(in_split):
+        raise DatasetError(f"{dataset}: the {opts.split!r} split has no query (splits: {sorted(set(split.tolist()))})")
+    keep = np.array([i for i in in_split if qid[i] in pos], dtype=np.int64)
+    if not len(keep):
+        raise DatasetError(f"{dataset}: no {opts.split} query has a {opts.positives} pair in this gallery")
+    return keep, {"no positive in the gallery": int(len(in_split) - len(keep))}
 
 
 class MapDistance:
@@ -251,21 +265,10 @@ def evaluate(
     t0 = time.perf_counter()
     ranked = rank(dataset, opts, embeddings=embeddings, checkpoint=checkpoint, model=model)
     es, per, ge_count, source, t_embed = ranked.es, ranked.per, ranked.gallery_size, ranked.source, ranked.seconds_embed
-    kw = dict(sdm_scale=opts.sdm_scale, accuracy_m=opts.accuracy_m)
-    overall = M.summarize(per, ge_count, **kw)
-    bands = []
-    for lo, hi in altitude_bands(es.query_alt):
-        sel = (es.query_alt >= lo) & (es.query_alt < hi)
-        if sel.any():
-            bands.append({"altitude_m": [lo, hi], **M.summarize(per, ge_count, mask=sel, **kw)})
-    top1_zoom = es.tile_zoom[per.top[:, 0]]
-    by_zoom = [{"zoom": int(z), **M.summarize(per, ge_count, mask=top1_zoom == z, **kw)} for z in np.unique(top1_zoom)]
-    curve_m = np.linspace(0, max(1.0, float(np.percentile(per.top_dist[:, 0], 95)) * 1.2), 101)
-    curve = [float(np.mean(per.top_dist[:, 0] <= m)) for m in curve_m]
-
+    overall, bands, by_zoom, (curve_m, curve) = _breakdowns(es, per, ge_count, opts)
     result = {
         "dataset": str(dataset),
-        "dataset_manifest_sha1": hashlib.sha1((Path(dataset) / "dataset.json").read_bytes()).hexdigest(),
+        "dataset_manifest_sha1": hashlib.sha1(Dataset.of(dataset).manifest_path.read_bytes()).hexdigest(),
         "model": source,
         "settings": {
             "split": opts.split, "positives": opts.positives, "gallery": opts.gallery,
@@ -294,6 +297,24 @@ def evaluate(
 
     write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
     return result
+
+
+def _breakdowns(es: EvalSet, per, gallery_size: int, opts: EvalOptions):
+    """The metrics overall, by altitude band (100 m), by the top-1 tile's level, and the accuracy curve
+    (share of queries whose top-1 tile lies within m metres)."""
+    kw = dict(sdm_scale=opts.sdm_scale, accuracy_m=opts.accuracy_m)
+    overall = M.summarize(per, gallery_size, **kw)
+    bands = []
+    for lo, hi in altitude_bands(es.query_alt):
+        sel = (es.query_alt >= lo) & (es.query_alt < hi)
+        if sel.any():
+            bands.append({"altitude_m": [lo, hi], **M.summarize(per, gallery_size, mask=sel, **kw)})
+    top1_zoom = es.tile_zoom[per.top[:, 0]]
+    by_zoom = [{"zoom": int(z), **M.summarize(per, gallery_size, mask=top1_zoom == z, **kw)}
+               for z in np.unique(top1_zoom)]
+    curve_m = np.linspace(0, max(1.0, float(np.percentile(per.top_dist[:, 0], 95)) * 1.2), 101)
+    curve = [float(np.mean(per.top_dist[:, 0] <= m)) for m in curve_m]
+    return overall, bands, by_zoom, (curve_m, curve)
 
 
 def _write_per_query(path: Path, es: EvalSet, per) -> None:
