@@ -43,8 +43,8 @@ def main():
         write_poses_csv(poses, sample_poses(bounds, args.n, seed=0))
         r = render_poses(Path(tmp) / "ds", mosaic, poses, style="mild", workers=2)
     render_s = r["seconds"] - load
-    print(f"{r['rendered']} views 512x384 from 8192 px: {render_s:.2f} s after a {load:.2f} s mosaic load "
-          f"-> {r['rendered'] / render_s:.0f} views/s (style mild, PNG written)")
+    print(f"{r.rendered} views 512x384 from 8192 px: {render_s:.2f} s after a {load:.2f} s mosaic load "
+          f"-> {r.rendered / render_s:.0f} views/s (style mild, PNG written)")
 
 
 if __name__ == "__main__":

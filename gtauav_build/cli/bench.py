@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, overwrite_option
+from .options import overwrite_option
 
 EXAMPLES = """\b
 Examples:
@@ -38,7 +38,6 @@ def bench():
 @click.option("--jobs", type=click.IntRange(1, 64), default=1, show_default=True,
               help="Runs side by side: one per GPU where there are GPUs, else CPU processes sharing the cores.")
 @overwrite_option
-@handle_errors
 def ablation(dataset, out, grid, seeds, quick, steps, jobs, overwrite):
     """Train and score a grid of configs on DATASET; print the verdict per claim of the paper."""
     from dataclasses import replace

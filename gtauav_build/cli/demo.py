@@ -6,8 +6,6 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors
-
 
 @click.command()
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("demo-run"), show_default=True,
@@ -15,7 +13,6 @@ from .options import handle_errors
 @click.option("--quick", is_flag=True, help="A smaller world, for a fast look.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--overwrite", is_flag=True, help="Rebuild from scratch instead of resuming.")
-@handle_errors
 def demo(out, quick, seed, overwrite):
     """Build a small synthetic world and run the pipeline on it.
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, model_from_options, model_source_options, overwrite_option, zooms_callback
+from .options import model_from_options, model_source_options, overwrite_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -32,7 +32,6 @@ Examples:
 @click.option("--batch-size", type=int, default=64, show_default=True, help="Images per batch when embedding.")
 @click.option("--device", default=None, help="torch device (default: cuda when available, else cpu).")
 @overwrite_option
-@handle_errors
 def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, split, positives,
              gallery, gallery_zooms, query_location,
              sdm_scale, batch_size, device, overwrite):

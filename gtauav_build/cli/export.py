@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, overwrite_option
+from .options import overwrite_option
 
 
 @click.group()
@@ -23,7 +23,6 @@ Example:
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder for the meta files (default: DATASET, beside drone/ and satellite/ as GTA-UAV has them).")
 @overwrite_option
-@handle_errors
 def game4loc(dataset, out, overwrite):
     """The official GTA-UAV meta files ({same|cross}-area-drone2sate-{train|test}.json)."""
     from ..interop.game4loc import export_game4loc

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, overwrite_option, parse_name_list, workers_option, zooms_callback
+from .options import overwrite_option, parse_name_list, workers_option, zooms_callback
 
 
 @click.group("import")
@@ -26,7 +26,6 @@ Example:
 @click.option("--map-px", type=int, default=24576, show_default=True, help="Side of the GTA-UAV map in pixels.")
 @click.option("--map-gsd", type=float, default=0.45, show_default=True, help="Location units per map pixel.")
 @overwrite_option
-@handle_errors
 def import_game4loc(root, dataset, kind, map_px, map_gsd, overwrite):
     """The official GTA-UAV layout (drone/images, satellite/, *-drone2sate-*.json) as a DATASET."""
     from ..interop.game4loc_import import import_game4loc as run
@@ -65,7 +64,6 @@ Examples:
 @click.option("--semi", type=float, default=0.14, show_default=True)
 @workers_option
 @overwrite_option
-@handle_errors
 def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_column, ground_elevation, split,
                   test_flights, test_fraction, seed, pos, semi, workers, overwrite):
     """UAV-VisLoc (NN/NN.csv, NN/satelliteNN.tif, NN/drone/) as a DATASET with one map per flight.
@@ -114,7 +112,6 @@ the others are written, and the exit code is 1 when any was refused.
               help="The camera's native sensor aspect, for 35 mm equivalents of cropped (e.g. 16:9) photos.")
 @click.option("--recursive", is_flag=True, help="Look for photos in subfolders too.")
 @overwrite_option
-@handle_errors
 def from_images(folder, out, ground_elevation, hfov, vfov, sensor_aspect, recursive, overwrite):
     """Poses from drone photos: EXIF or DJI XMP position, DJI gimbal attitude, camera from XMP/EXIF."""
     from ..interop.photos import write_poses_from_images

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, model_from_options, model_source_options, overwrite_option, zooms_callback
+from .options import model_from_options, model_source_options, overwrite_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -44,7 +44,6 @@ Examples:
 @click.option("--batch-size", type=int, default=64, show_default=True, help="Images per batch when embedding.")
 @click.option("--device", default=None, help="torch device for embedding (default: cuda when available).")
 @overwrite_option
-@handle_errors
 def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,
              min_inliers, ratio, reproj_px, scale_tolerance, split, gallery, gallery_zooms, query_location, workers,
              batch_size, device, overwrite):

@@ -6,6 +6,7 @@ import click
 
 from ..log import configure
 from ..version import __version__
+from .options import Group
 
 EPILOG = """\b
 Typical session:
@@ -15,7 +16,7 @@ Typical session:
 """
 
 
-@click.group(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.group(cls=Group, epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="gtauav")
 @click.option("-v", "--verbose", count=True, help="More log output on stderr (repeatable).")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors on stderr; no progress bars.")

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
-import functools
 from pathlib import Path
 
 import click
@@ -62,24 +62,31 @@ OS_HINTS = {
 }
 
 
-def handle_errors(fn):
-    """Turn GtauavError into a one-line click error with the right exit code."""
+@contextlib.contextmanager
+def errors_as_click():
+    """GtauavError as a one-line click error with its exit code (2: usage, 1: data); an OSError with
+    a path (read-only or full disk, permissions) as one line that says which path and what to do."""
     from ..errors import GtauavError
 
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except GtauavError as exc:
-            if exc.exit_code == 2:
-                raise click.UsageError(str(exc)) from None
-            raise click.ClickException(str(exc)) from None
-        except OSError as exc:  # read-only or full disks, permissions: say which path and what to do
-            if exc.filename is None or exc.errno not in OS_HINTS:
-                raise
-            raise click.ClickException(f"{exc.filename}: {exc.strerror}; {OS_HINTS[exc.errno]}") from None
+    try:
+        yield
+    except GtauavError as exc:
+        if exc.exit_code == 2:
+            raise click.UsageError(str(exc)) from None
+        raise click.ClickException(str(exc)) from None
+    except OSError as exc:
+        if exc.filename is None or exc.errno not in OS_HINTS:
+            raise
+        raise click.ClickException(f"{exc.filename}: {exc.strerror}; {OS_HINTS[exc.errno]}") from None
 
-    return wrapper
+
+class Group(click.Group):
+    """A command group whose commands' errors all go through :func:`errors_as_click` (one handler
+    for every command, nested groups included: their errors pass through the top group)."""
+
+    def invoke(self, ctx):
+        with errors_as_click():
+            return super().invoke(ctx)
 
 
 MODEL_SOURCE = [

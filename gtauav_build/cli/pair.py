@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, overwrite_option, parse_name_list, zooms_callback
+from .options import overwrite_option, parse_name_list, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -45,7 +45,6 @@ Examples:
               help="Leave out the views and tiles DATASET/flags.parquet flags (written by `gtauav validate`).")
 @click.option("--strict", is_flag=True, help="Fail on any refused row instead of writing it to rejects.parquet.")
 @overwrite_option
-@handle_errors
 def pair(dataset, poses_path, pos, semi, zooms, split, test_fraction, test_region, test_maps, seed, hfov, vfov, width,
          height, max_range, min_in_map, drop_flagged, strict, overwrite):
     """Pair each drone pose in --poses with the tiles of DATASET its footprint overlaps.

@@ -6,8 +6,6 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors
-
 DS = click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 
 
@@ -22,7 +20,6 @@ def show() -> None:
 @click.option("--max-side", type=click.IntRange(64, 20000), default=1600, show_default=True,
               help="Longest side of the picture, pixels (the tile level is chosen to fit).")
 @click.option("--map", "map_name", default=None, help="The map to draw, in a dataset of several (e.g. UAV-VisLoc's 03).")
-@handle_errors
 def show_map(dataset, out, max_side, map_name):
     """The mosaic with every footprint (blue train, orange test), the test area, a legend and a scale bar."""
     from ..viz.show import show_map as run
@@ -34,7 +31,6 @@ def show_map(dataset, out, max_side, map_name):
 @DS
 @click.argument("query_id")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
-@handle_errors
 def show_query(dataset, query_id, out):
     """The drone image beside the mosaic around its footprint (yellow), positive (green) and semi-positive (orange) tiles."""
     from ..viz.show import show_query as run
@@ -45,7 +41,6 @@ def show_query(dataset, query_id, out):
 @show.command("stats", epilog="\b\nExample:\n  gtauav show stats DATASET --out stats/")
 @DS
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
-@handle_errors
 def show_stats(dataset, out):
     """Histograms (altitude, angles, IoU, positives per query, pairs per zoom) as PNG, with the numbers."""
     from ..viz.show import show_stats as run
@@ -59,7 +54,6 @@ def show_stats(dataset, out):
 @click.option("--localized", type=click.Path(file_okay=False, exists=True, path_type=Path), required=True,
               help="The report folder of `gtauav localize`.")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
-@handle_errors
 def show_localization(dataset, query_id, localized, out):
     """The drone view beside its chosen tile: inlier matches, the view's outline, true (green) and estimated (red) position."""
     from ..viz.localization import show_localization as run

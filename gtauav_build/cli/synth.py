@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, overwrite_option, workers_option
+from .options import overwrite_option, workers_option
 
 
 @click.group()
@@ -26,15 +26,12 @@ Example:
 @click.option("--origin", type=float, nargs=2, default=(500000.0, 4500000.0), show_default=True,
               metavar="X Y", help="North-west corner, metres.")
 @overwrite_option
-@handle_errors
 def synth_map(out, size, gsd, seed, crs, origin, overwrite):
     """A georeferenced procedural orthomosaic (roads, blocks, fields, forest, water)."""
-    from ..errors import DatasetError
     from ..synth.mosaic import write_mosaic
 
-    if out.exists() and not overwrite:
-        raise DatasetError(f"{out} exists; pass --overwrite to replace it")
-    write_mosaic(out, size=size, gsd=gsd, seed=seed, crs=None if crs.lower() == "none" else crs, origin=tuple(origin))
+    write_mosaic(out, size=size, gsd=gsd, seed=seed, crs=None if crs.lower() == "none" else crs, origin=tuple(origin),
+                 overwrite=overwrite)
     click.echo(str(out))
 
 
@@ -59,15 +56,13 @@ Example:
 @click.option("--overlap", type=float, default=0.6, show_default=True,
               help="lines: overlap of consecutive views along the line (share of the footprint length).")
 @overwrite_option
-@handle_errors
 def synth_poses(mosaic, n, seed, out, alt, pitch, roll, yaw, hfov, vfov, width, height, layout, overlap, overwrite):
     """Seeded poses whose whole footprint lies inside MOSAIC (uniform, or along flight lines)."""
-    from ..errors import DatasetError
     from ..synth.poses import PoseRanges, sample_flight_lines, sample_poses, write_poses_csv
+    from ..tables.atomic import refuse_existing
     from ..tiles.source import open_mosaic
 
-    if out.exists() and not overwrite:
-        raise DatasetError(f"{out} exists; pass --overwrite to replace it")
+    refuse_existing(out, overwrite)  # before sampling: say so at once
     with open_mosaic(mosaic) as m:
         bounds = m.bounds
     ranges = PoseRanges(alt=alt, pitch=pitch, roll=roll, yaw=yaw, hfov=hfov, vfov=vfov, width=width, height=height)
@@ -75,7 +70,7 @@ def synth_poses(mosaic, n, seed, out, alt, pitch, roll, yaw, hfov, vfov, width, 
         poses = sample_flight_lines(bounds, n, seed=seed, ranges=ranges, overlap=overlap)
     else:
         poses = sample_poses(bounds, n, seed=seed, ranges=ranges)
-    write_poses_csv(out, poses)
+    write_poses_csv(out, poses, overwrite=overwrite)
     click.echo(str(out))
 
 
@@ -105,7 +100,6 @@ Examples:
 @click.option("--seed", type=int, default=0, show_default=True)
 @workers_option
 @overwrite_option
-@handle_errors
 def render(dataset, mosaic, poses_path, size, style, seed, workers, overwrite):
     """Render drone views of MOSAIC for the poses into DATASET/drone/images/ (skips finished images)."""
     from ..log import get_logger
@@ -113,12 +107,6 @@ def render(dataset, mosaic, poses_path, size, style, seed, workers, overwrite):
 
     r = render_poses(dataset, mosaic, poses_path, size=size, style=style, seed=seed, workers=workers,
                      overwrite=overwrite)
-    get_logger("render").info(
-        f"rendered {r['rendered']}, kept {r['kept']} from an earlier run, {r['refused_rows']} pose rows refused, "
-        f"{r['failed']} failed; {r['seconds']:.1f} s"
-    )
-    if r["rendered"] + r["kept"] == 0:
-        raise click.ClickException(f"no view rendered: {r['refused_rows']} pose rows refused, {r['failed']} views "
-                                   f"failed, e.g. {r['reasons'][0][1] if r['reasons'] else 'no poses'}; "
-                                   f"every reason in {r['rejects']}")
-    click.echo(r["out"])
+    for line in r.lines():
+        get_logger("render").info(line)
+    click.echo(str(r.out))

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors, overwrite_option, workers_option, zooms_callback
+from .options import overwrite_option, workers_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -38,7 +38,6 @@ Examples:
               help="Cut zooms more than 4 levels past the mosaic's resolution, or over 2 million tiles.")
 @workers_option
 @overwrite_option
-@handle_errors
 def tile(mosaic, dataset, zooms, tile_size, offsets, fmt, min_valid, bounds, crs, warp, force, workers, overwrite):
     """Cut MOSAIC (GeoTIFF, or PNG/JPEG with --bounds) into DATASET/satellite/ and tiles.parquet.
 
@@ -46,30 +45,12 @@ def tile(mosaic, dataset, zooms, tile_size, offsets, fmt, min_valid, bounds, crs
     north). Rerunning with the same arguments resumes an interrupted run and does
     nothing after a finished one.
     """
-    from ..errors import UsageError
     from ..log import get_logger
-    from ..tiles.pyramid import TileOptions, build_pyramid
-    from ..tiles.source import open_mosaic, open_warped_mosaic
+    from ..tiles.pyramid import TileOptions, tile_mosaic
 
-    log = get_logger("tile")
     options = TileOptions(zooms=zooms, tile_size=tile_size, offsets=list(offsets) or [0], fmt=fmt,
                           min_valid=min_valid, workers=workers, force=force)
-    args = {"mosaic": str(mosaic), "zooms": zooms, "tile_size": tile_size, "offsets": options.offsets,
-            "format": fmt, "min_valid": min_valid, "bounds": list(bounds) if bounds else None, "crs": crs,
-            "warp": warp}
-    if warp and bounds:
-        raise UsageError("--warp reads the file's own georeferencing; leave out --bounds")
-    opened = open_warped_mosaic(mosaic, dst_crs=crs) if warp else open_mosaic(
-        mosaic, bounds=tuple(bounds) if bounds else None, crs=crs)
-    with opened as src:
-        summary = build_pyramid(src, dataset, options, overwrite=overwrite, command_args=args)
-    if summary.up_to_date:
-        log.info(f"{dataset}: tiles are up to date ({summary.total} tiles); nothing to do")
-    else:
-        per = ", ".join(f"z{z}: {c}" for z, c in summary.tiles_per_zoom.items())
-        log.info(
-            f"{summary.total} tiles ({per}); wrote {summary.written}, kept {summary.reused} from an earlier run, "
-            f"skipped {summary.skipped_empty} empty and {summary.skipped_low_valid} below --min-valid; "
-            f"{summary.seconds:.1f} s"
-        )
+    summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite)
+    for line in summary.lines(dataset):
+        get_logger("tile").info(line)
     click.echo(str(Path(dataset) / "tiles.parquet"))

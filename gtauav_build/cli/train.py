@@ -6,8 +6,6 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors
-
 EXAMPLES = """\b
 Examples:
   gtauav train DATASET --out RUN
@@ -54,7 +52,6 @@ Examples:
                    "cache; the faster on 2 CPU cores, see docs/training.md). More help where cores are free.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
 @click.option("--overwrite", is_flag=True, help="Start over in an --out that holds a run.")
-@handle_errors
 def train(dataset, out, backbone, img_size, separate_weights, pretrained, hub, weights, freeze, loss, k, temperature, train_pairs,
           sampling, epochs, batch_size, lr, seed, eval_every, no_augment, device, workers, resume, overwrite):
     """Train a retrieval encoder on DATASET's train pairs; checkpoints in --out (last.pt, best.pt)."""

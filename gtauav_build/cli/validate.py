@@ -7,8 +7,6 @@ from pathlib import Path
 
 import click
 
-from .options import handle_errors
-
 
 @click.command(epilog="""\b
 Examples:
@@ -22,7 +20,6 @@ Examples:
 @click.option("--no-decode", is_flag=True, help="Check that images exist without decoding them (faster).")
 @click.option("--texture-threshold", type=float, default=6.0, show_default=True,
               help="Flag views and tiles whose grey-level std (64 x 64 copy) is below this.")
-@handle_errors
 def validate(dataset, report, no_decode, texture_threshold):
     """Files, geometry, labels, content and splits of DATASET; exit 1 when an error-level finding exists."""
     from ..quality.validate import validate as run

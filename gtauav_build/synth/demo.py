@@ -69,7 +69,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     mosaic_path = out / f"world-seed{seed}-{cfg.size}px.tif"
     if overwrite or not mosaic_path.exists():
         log.info(f"[1/7] generating a {cfg.size} x {cfg.size} px synthetic world (seed {seed})")
-        write_mosaic(mosaic_path, size=cfg.size, gsd=cfg.gsd, seed=seed)
+        write_mosaic(mosaic_path, size=cfg.size, gsd=cfg.gsd, seed=seed, overwrite=True)
     dataset = out / "dataset"
     log.info("[2/7] tiling")
     with open_mosaic(mosaic_path) as src:
@@ -78,7 +78,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     poses_path = out / "poses.csv"
     if overwrite or not poses_path.exists():
         ranges = PoseRanges(alt=cfg.alt, width=cfg.view[0], height=cfg.view[1])
-        write_poses_csv(poses_path, sample_poses(bounds, cfg.poses, seed=seed, ranges=ranges))
+        write_poses_csv(poses_path, sample_poses(bounds, cfg.poses, seed=seed, ranges=ranges), overwrite=True)
     log.info("[3/7] rendering drone views")
     render_poses(dataset, mosaic_path, poses_path, style="mild", seed=seed, overwrite=overwrite)
     log.info("[4/7] pairing")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..tables.atomic import atomic_path
+from ..tables.atomic import atomic_path, refuse_existing
 
 _M1 = np.uint32(0x9E3779B1)
 _M2 = np.uint32(0x85EBCA77)
@@ -147,16 +147,19 @@ def write_mosaic(
     height: int | None = None,
     strip: int = 512,
     compress: str | None = "deflate",
+    overwrite: bool = False,
 ) -> Path:
     """Write a (height or size) x size RGB GeoTIFF strip by strip; return its path.
 
     origin: ground coordinates of the north-west corner, metres. crs None writes
-    a GeoTIFF in a local metric frame (no CRS), as for a game map.
+    a GeoTIFF in a local metric frame (no CRS), as for a game map. An existing
+    file is replaced only with ``overwrite``.
     """
     import rasterio
     from rasterio.transform import from_origin
 
     path = Path(path)
+    refuse_existing(path, overwrite)
     height = size if height is None else height
     profile = {
         "driver": "GTiff",

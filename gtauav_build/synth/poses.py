@@ -116,11 +116,14 @@ def sample_flight_lines(
     return _finish(out, n, r)
 
 
-def write_poses_csv(path, poses: dict[str, np.ndarray]) -> None:
+def write_poses_csv(path, poses: dict[str, np.ndarray], overwrite: bool = False) -> None:
+    """The poses as CSV in docs/poses.md's columns (atomically; an existing file only with ``overwrite``)."""
     import pyarrow as pa
     from pyarrow import csv
 
-    from ..tables.atomic import atomic_path
+    from ..tables.atomic import atomic_path, refuse_existing
+
+    refuse_existing(path, overwrite)
 
     order = ["image", "x", "y", "alt", "roll", "pitch", "yaw", "hfov", "vfov", "width", "height"]
     table = pa.table({k: poses[k] for k in order if k in poses})

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -25,8 +26,9 @@ log = get_logger("render")
 @locked("dataset")
 def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple[int, int] | None = None,
                  style: str = "none", seed: int = 0, workers: int = 2, overwrite: bool = False,
-                 camera: CameraDefaults | None = None) -> dict:
-    """Render every usable pose; skip images already on disk unless overwrite. Returns counts."""
+                 camera: CameraDefaults | None = None) -> RenderSummary:
+    """Render every usable pose; skip images already on disk unless overwrite. An error when no view
+    is rendered or kept; otherwise the refused rows and failed views are in the summary and rejects."""
     if style not in STYLES:
         raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")
     if size is not None and (size[0] < 1 or size[1] < 1):
@@ -88,6 +90,27 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         both = refused + failed
         with atomic_path(rejects) as tmp:
             csv.write_csv(pa.table({"image": [b[0] for b in both], "reason": [b[1] for b in both]}), tmp)
-    return {"rendered": len(todo) - len(failed) + len(escaping), "kept": len(jobs) - len(todo), "refused_rows": len(refused),
-            "failed": len(failed), "reasons": refused + failed, "rejects": str(rejects), "seconds": seconds,
-            "out": str(out_dir)}
+    summary = RenderSummary(len(todo) - len(failed) + len(escaping), len(jobs) - len(todo), len(refused), len(failed),
+                            refused + failed, rejects, seconds, out_dir)
+    if summary.rendered + summary.kept == 0:
+        raise InputError(f"no view rendered: {summary.refused_rows} pose rows refused, {summary.failed} views failed, "
+                         f"e.g. {summary.reasons[0][1] if summary.reasons else 'no poses'}; every reason in {rejects}")
+    return summary
+
+
+@dataclass
+class RenderSummary:
+    """Views rendered and kept from an earlier run, pose rows refused, views that failed (with reasons)."""
+
+    rendered: int
+    kept: int
+    refused_rows: int
+    failed: int
+    reasons: list[tuple[str, str]]  # (image, reason), also in ``rejects``
+    rejects: Path
+    seconds: float
+    out: Path
+
+    def lines(self) -> list[str]:
+        return [f"rendered {self.rendered}, kept {self.kept} from an earlier run, {self.refused_rows} pose rows "
+                f"refused, {self.failed} failed; {self.seconds:.1f} s"]

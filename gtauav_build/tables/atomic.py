@@ -58,3 +58,11 @@ def remove_stale_temporaries(folder: Path) -> int:
             os.unlink(entry.path)
             count += 1
     return count
+
+
+def refuse_existing(path, overwrite: bool) -> None:
+    """The one-line error for an output that exists, unless ``overwrite``."""
+    from ..errors import DatasetError
+
+    if not overwrite and os.path.exists(path):
+        raise DatasetError(f"{path} exists; pass --overwrite to replace it")

@@ -102,6 +102,14 @@ class TileSummary:
     def total(self) -> int:
         return sum(self.tiles_per_zoom.values())
 
+    def lines(self, dataset) -> list[str]:
+        if self.up_to_date:
+            return [f"{dataset}: tiles are up to date ({self.total} tiles); nothing to do"]
+        per = ", ".join(f"z{z}: {c}" for z, c in self.tiles_per_zoom.items())
+        return [f"{self.total} tiles ({per}); wrote {self.written}, kept {self.reused} from an earlier run, "
+                f"skipped {self.skipped_empty} empty and {self.skipped_low_valid} below --min-valid; "
+                f"{self.seconds:.1f} s"]
+
 
 MAX_LEVELS_PAST_NATIVE = 4  # 16x upsampling: beyond that a level shows nothing the mosaic has
 MAX_TILES = 2_000_000
@@ -305,6 +313,23 @@ def build_pyramid(
     )
     update_section(dataset, "tiles", section)
     return TileSummary(counts, written, reused, empty, low, seconds)
+
+
+def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple | None = None,
+                crs: str | None = None, warp: bool = False, overwrite: bool = False) -> TileSummary:
+    """`gtauav tile`: open ``mosaic`` (a GeoTIFF; a plain image with ``bounds`` in ``crs``; with ``warp``,
+    a mosaic in degrees warped to ``crs``, default its centre's UTM zone) and tile it into ``dataset``."""
+    from .source import open_mosaic, open_warped_mosaic
+
+    if warp and bounds:
+        raise UsageError("--warp reads the file's own georeferencing; leave out --bounds")
+    record = {"mosaic": str(mosaic), "zooms": options.zooms, "tile_size": options.tile_size,
+              "offsets": options.offsets, "format": options.fmt, "min_valid": options.min_valid,
+              "bounds": list(bounds) if bounds else None, "crs": crs, "warp": warp}
+    opened = open_warped_mosaic(mosaic, dst_crs=crs) if warp else open_mosaic(
+        mosaic, bounds=tuple(bounds) if bounds else None, crs=crs)
+    with opened as src:
+        return build_pyramid(src, dataset, options, overwrite=overwrite, command_args=record)
 
 
 def write_tiles_table(path: Path, grid: TileGrid, rows: list[tuple], crs_wkt: str | None) -> None:
