@@ -52,10 +52,12 @@ class Dataset:
 
     @property
     def manifest_path(self) -> Path:
+        """DATASET/dataset.json."""
         return self.path / MANIFEST_NAME
 
     @property
     def drone_images(self) -> Path:
+        """DATASET/drone/images/, the drone views."""
         return self.path / "drone" / "images"
 
     def image(self, name: str) -> Path:
@@ -77,11 +79,13 @@ class Dataset:
     # manifest
     @property
     def manifest(self) -> dict:
+        """dataset.json as a dict, read on first use (a missing manifest is a one-line error)."""
         if self._manifest is None:
             self._manifest = read_manifest(self.path, required=True)
         return self._manifest
 
     def reload(self) -> dict:
+        """Reread dataset.json (after a writer changed it) and return it."""
         self._manifest = None
         return self.manifest
 
@@ -91,6 +95,7 @@ class Dataset:
 
     @property
     def is_multi_map(self) -> bool:
+        """True when the dataset holds several maps (one per flight, e.g. UAV-VisLoc)."""
         return is_multi_map(self.manifest)
 
     def maps(self) -> list[MapInfo]:
@@ -98,6 +103,7 @@ class Dataset:
         return dataset_maps(self.manifest)
 
     def map(self, name: str | None = None) -> MapInfo:
+        """One map by name; None picks the only map of a single-map dataset."""
         maps = self.maps()
         for m in maps:
             if m.name == name:
@@ -107,9 +113,11 @@ class Dataset:
         raise UsageError(f"{self.path}: no map {name!r} (maps: {', '.join(str(m.name) for m in maps)})")
 
     def grid(self, map_name: str | None = None) -> TileGrid:
+        """The tile grid of a map (see :meth:`map`)."""
         return self.map(map_name).grid
 
     def crs_wkt(self, map_name: str | None = None) -> str | None:
+        """The CRS of a map as WKT; None for a local metric frame."""
         return self.map(map_name).crs_wkt
 
     # stages

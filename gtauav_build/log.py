@@ -7,6 +7,7 @@ LOGGER_NAME = "gtauav"
 
 
 def get_logger(name: str | None = None) -> logging.Logger:
+    """The package's logger (gtauav, or gtauav.<name>)."""
     return logging.getLogger(LOGGER_NAME if name is None else f"{LOGGER_NAME}.{name}")
 
 

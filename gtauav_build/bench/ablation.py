@@ -67,6 +67,7 @@ LOWER_IS_BETTER = {"dis@1"}
 
 @dataclass
 class Recipe:
+    """The training recipe every run of an ablation shares (one factor varies per config)."""
     backbone: str = "tf_efficientnet_lite0"
     pretrained: bool = True
     freeze: int = 2
@@ -97,6 +98,7 @@ def parse_grid(text: str | None, quick: bool) -> list[str]:
 
 
 def parse_seeds(text: str) -> list[int]:
+    """'0,1,2' -> [0, 1, 2]: the seeds each config runs with (distinct whole numbers)."""
     try:
         seeds = [int(t) for t in str(text).split(",") if t.strip()]
     except ValueError:
@@ -119,6 +121,7 @@ def config_settings(config: str) -> dict:
 
 
 def train_pair_counts(dataset: Path) -> dict[str, int]:
+    """Training pairs in the train split: positives only, and positives plus semi-positives."""
     pairs = Dataset(dataset).read("pairs", ["label", "split"])
     labels = np.asarray(pairs.column("label").to_pylist(), dtype=object)
     train = np.asarray(pairs.column("split").to_pylist(), dtype=object) == "train"
@@ -128,6 +131,7 @@ def train_pair_counts(dataset: Path) -> dict[str, int]:
 
 def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int], recipe: Recipe,
                  jobs: int = 1, overwrite: bool = False) -> dict:
+    """Train and score every (config, seed) run; write runs.parquet, summary.json and summary.md."""
     dataset, out = Path(dataset), Path(out)
     Dataset(dataset).require("pairing")
     counts = train_pair_counts(dataset)
@@ -171,6 +175,7 @@ def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int],
 
 
 def run_dir(out: Path, config: str, seed: int) -> Path:
+    """The folder of one run: OUT/runs/<config>-s<seed>."""
     return Path(out) / "runs" / f"{config.replace('=', '-')}-s{seed}"
 
 
@@ -243,6 +248,7 @@ def effect(base: np.ndarray, other: np.ndarray, metric: str) -> dict:
 
 
 def summarize(out: Path, rows: list[dict], configs: list[str], seeds: list[int], recipe: Recipe) -> dict:
+    """Per-config means, paired effects against the baseline with their verdicts, and the summary files."""
     from ..tables.geoparquet import write_table
 
     keys = list(dict.fromkeys(k for r in rows for k in r))

@@ -37,16 +37,19 @@ def parse_name_list(text: str | None) -> list[str] | None:
 
 
 def zooms_callback(ctx, param, value):
+    """click callback: --zooms '4-7' or '2,3' as a sorted list of levels."""
     if value is None:
         return None
     return parse_int_list(value, "zoom")
 
 
 def overwrite_option(f):
+    """The --overwrite flag every writing command takes."""
     return click.option("--overwrite", is_flag=True, help="Replace existing outputs instead of refusing.")(f)
 
 
 def workers_option(f):
+    """The --workers option (threads) of the tiler, the renderer and the importers."""
     return click.option(
         "--workers", type=click.IntRange(1, 64), default=2, show_default=True, help="Threads for encoding and writing."
     )(f)
@@ -85,6 +88,7 @@ class Group(click.Group):
     for every command, nested groups included: their errors pass through the top group)."""
 
     def invoke(self, ctx):
+        """Run the chosen command with its errors translated."""
         with errors_as_click():
             return super().invoke(ctx)
 

@@ -16,12 +16,14 @@ from ..log import progress_enabled
 
 
 def pick_device(device: str | None) -> torch.device:
+    """The torch device: the one asked for, else CUDA when available, else the CPU."""
     if device:
         return torch.device(device)
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None = None, model=None):
+    """Embeddings of an evaluation set's queries and gallery tiles, and what produced them."""
     dev = pick_device(device)
     if model is None:
         model, ckpt = load_checkpoint(checkpoint)

@@ -33,6 +33,7 @@ TOP_N = 10  # per-query top list kept for reports
 
 
 def one_percent_k(n_gallery: int) -> int:
+    """K of Recall@1%: one percent of the gallery, at least 1."""
     return max(1, int(round(n_gallery * 0.01)))
 
 

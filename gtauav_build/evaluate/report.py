@@ -24,6 +24,7 @@ def describe_init(init: dict | None) -> str:
 
 
 def fmt(key: str, v) -> str:
+    """A metric value as report.md prints it (metres, counts or percentages)."""
     if v is None:
         return "-"
     if key.startswith("dis@"):
@@ -52,6 +53,7 @@ def _save(fig, path: Path) -> None:
 
 
 def write_report(out: Path, result: dict, es, per, opts) -> None:
+    """report.md and the plots of one evaluation into ``out``."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -23,6 +23,7 @@ log = get_logger("eval")
 
 @dataclass
 class EvalOptions:
+    """What eval scores: the split, which pairs count, the gallery, where a query lies, SDM's scale."""
     split: str = "test"
     positives: str = "positive"  # or "positive+semipositive"
     gallery: str = "all"  # or "test-area"
@@ -35,6 +36,7 @@ class EvalOptions:
     device: str | None = None
 
     def validate(self):
+        """Refuse option values eval cannot use, with the flag named."""
         if self.positives not in ("positive", "positive+semipositive"):
             raise UsageError(f"--positives {self.positives!r}: choose positive or positive+semipositive")
         if self.gallery not in ("all", "test-area"):
@@ -45,6 +47,7 @@ class EvalOptions:
 
 @dataclass
 class EvalSet:
+    """The queries and gallery tiles eval scores, with positives as gallery positions."""
     dataset: Path
     query_ids: np.ndarray
     query_rows: np.ndarray  # rows in queries.parquet
@@ -173,6 +176,7 @@ class MapDistance:
         self.geod = Geod(ellps="WGS84")
 
     def __call__(self, top: np.ndarray) -> np.ndarray:
+        """Query-to-tile distances (metres) for each query's ranked tiles ``top`` (n, k)."""
         g = self.gxy[top]
         d = np.hypot(g[..., 0] - self.qxy[:, None, 0], g[..., 1] - self.qxy[:, None, 1])
         other = self.gm[top] != self.qm[:, None]
@@ -184,6 +188,7 @@ class MapDistance:
 
 
 def altitude_bands(alt: np.ndarray, width: float = 100.0) -> list[tuple[float, float]]:
+    """Bands of ``width`` metres that cover the queries' altitudes (report's by-altitude table)."""
     lo = np.floor(alt.min() / width) * width
     hi = np.ceil(alt.max() / width + 1e-9) * width
     edges = np.arange(lo, hi + width / 2, width)
@@ -201,6 +206,7 @@ class Ranked:
 
     @property
     def gallery_size(self) -> int:
+        """The number of gallery tiles."""
         return len(self.es.tile_ids)
 
 

@@ -22,6 +22,7 @@ def lonlat_to_dataset(lon, lat, crs_wkt: str | None, source: str = "poses"):
 
 
 def dataset_to_lonlat(x, y, crs_wkt: str | None):
+    """Dataset coordinates to (lon, lat) in degrees; (None, None) for a dataset without CRS."""
     if not crs_wkt:
         return None, None
     from pyproj import CRS, Transformer

@@ -29,6 +29,7 @@ from ..tables.lock import locked
 
 @locked("out", "dataset")
 def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = False) -> list[Path]:
+    """Write the official GTA-UAV meta files of a dataset into ``out`` (default: the dataset); returns them."""
     dataset = Path(dataset)
     out = Path(out) if out else dataset
     ds = Dataset(dataset)

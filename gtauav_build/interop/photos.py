@@ -106,6 +106,7 @@ def pix4d_attitude(xmp: str) -> dict | None:
 
 
 def read_photo(path: Path) -> Photo:
+    """A photo's size, EXIF (main and GPS IFDs) and XMP packet; an unreadable file is an InputError."""
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
@@ -237,6 +238,7 @@ COLUMNS = ("image", "lat", "lon", "alt", "roll", "pitch", "yaw", "flight_yaw", "
 
 
 def find_photos(folder: Path, recursive: bool = False) -> list[Path]:
+    """The photos in ``folder`` (their subfolders too with ``recursive``), sorted; none is an InputError."""
     folder = Path(folder)
     found = folder.rglob("*") if recursive else folder.iterdir()
     files = sorted(p for p in found if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES)

@@ -52,6 +52,7 @@ POSES_FILE = "visloc_poses.csv"
 
 @dataclass
 class VisLocOptions:
+    """How to import UAV-VisLoc: levels, camera fallbacks, altitude reference, split, thresholds."""
     zooms: list[int] | None = None  # None: per map, the three levels around the footprint size
     tile_size: int = 256
     fmt: str = "jpg"
@@ -69,6 +70,7 @@ class VisLocOptions:
     offsets: list[int] = field(default_factory=lambda: [0])
 
     def validate(self) -> None:
+        """Refuse option values the import cannot use, with the flag named."""
         if self.yaw_column not in YAW_COLUMNS:
             raise UsageError(f"--yaw-column {self.yaw_column!r}: choose one of {', '.join(YAW_COLUMNS)}")
         if self.hfov is not None and not 0 < self.hfov < 180:
@@ -77,6 +79,7 @@ class VisLocOptions:
             raise UsageError("--test-flights needs --split cross-area")
 
     def record(self, root: Path) -> dict:
+        """The options as dataset.json records them (with the release's resolved path)."""
         return {"root": str(Path(root).resolve())} | {k: v for k, v in vars(self).items() if k != "workers"}
 
 
@@ -135,6 +138,7 @@ def read_range_file(path: Path) -> dict[str, tuple[float, float, float, float]]:
 
 @dataclass
 class Flight:
+    """One UAV-VisLoc flight: its name, folder, pose table and satellite mosaic."""
     name: str
     folder: Path
     table: Path
@@ -142,6 +146,7 @@ class Flight:
 
 
 def find_flights(root: Path, only: list[str] | None) -> list[Flight]:
+    """The flights under ``root`` (NN/NN.csv beside NN/satelliteNN.tif), or those named in ``only``."""
     flights = []
     for d in sorted(p for p in Path(root).iterdir() if p.is_dir()):
         table, sat = d / f"{d.name}.csv", d / f"satellite{d.name}.tif"
@@ -230,6 +235,7 @@ def auto_zooms(long_side_m: float, footprint_side_m: float) -> list[int]:
 
 @locked("dataset")
 def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: bool = False) -> dict:
+    """UAV-VisLoc at ``root`` as a multi-map dataset: tile each flight's map, poses, links, pairs."""
     from ..pairing.build import PairOptions, build_pairs
     from ..tiles.maps import combine_maps, map_dir
     from ..tiles.pyramid import TileOptions, build_pyramid

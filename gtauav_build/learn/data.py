@@ -23,6 +23,7 @@ CACHE_BYTES = 1 << 30
 
 
 class ImageCache:
+    """Decoded images resized to the model's input, kept up to ``budget`` bytes."""
     def __init__(self, size: int, budget: int = CACHE_BYTES):
         self.size = size
         self.budget = budget
@@ -30,6 +31,7 @@ class ImageCache:
         self.used = 0
 
     def get(self, path: Path) -> np.ndarray:
+        """The image at ``path`` as RGB uint8 at the cache's size; an unreadable file is an InputError."""
         key = str(path)
         img = self.store.get(key)
         if img is None:
@@ -44,6 +46,7 @@ class ImageCache:
 
 
 def to_tensor(batch: list[np.ndarray], mean, std) -> torch.Tensor:
+    """uint8 RGB images (H, W, 3) as one normalised float batch (N, 3, H, W)."""
     x = torch.from_numpy(np.stack(batch)).permute(0, 3, 1, 2).float().div_(255.0)
     m = torch.tensor(mean).view(1, 3, 1, 1)
     s = torch.tensor(std).view(1, 3, 1, 1)
@@ -63,6 +66,7 @@ class PairBatches:
         self.cache = ImageCache(config["img_size"])
 
     def __call__(self, idx: list[int], epoch: int):
+        """(drone, tile, iou) tensors of the pairs ``idx``, augmented as epoch ``epoch`` draws them."""
         drones, tiles = [], []
         for i in idx:
             d = self.cache.get(self.drone_paths[i])
@@ -110,6 +114,7 @@ class EpochBatches:
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
+        """The epoch whose batches the next iteration yields."""
         self.epoch = epoch
 
     def __iter__(self):

@@ -18,6 +18,7 @@ from torch import nn
 
 
 def soft_targets(iou: torch.Tensor, k: float) -> torch.Tensor:
+    """The weighted-InfoNCE target weight alpha = sigmoid(k * IoU) of each pair."""
     n = iou.shape[0]
     alpha = torch.sigmoid(k * iou) if k != float("inf") else torch.ones_like(iou)
     return torch.diag(alpha) + ((1 - alpha) / n)[:, None].expand(n, n)
@@ -35,9 +36,11 @@ class WeightedInfoNCE(nn.Module):
         self.k = float(k)
 
     def logits(self, query_emb, ref_emb, logit_scale):
+        """Scaled cosine similarities of every query with every reference (n, n)."""
         return logit_scale * query_emb @ ref_emb.T
 
     def forward(self, query_emb, ref_emb, iou, logit_scale):
+        """Weighted-InfoNCE over both directions (drone to satellite and back), averaged."""
         logits = self.logits(query_emb, ref_emb, logit_scale)
         targets = soft_targets(iou.to(logits.dtype), self.k)
         rows = -(targets * torch.log_softmax(logits, dim=1)).sum(1).mean()
@@ -60,6 +63,7 @@ class TripletLoss(nn.Module):
         self.margin = margin
 
     def forward(self, query_emb, ref_emb, iou, logit_scale=None):
+        """Triplet margin loss with the hardest in-batch negative, both directions."""
         sim = query_emb @ ref_emb.T
         pos = sim.diag()
         mask = torch.eye(len(sim), dtype=torch.bool, device=sim.device)
@@ -69,6 +73,7 @@ class TripletLoss(nn.Module):
 
 
 def make_loss(name: str, k: float):
+    """The loss by --loss name: weighted-infonce (with ``k``), infonce or triplet."""
     from ..errors import UsageError
 
     if name == "weighted-infonce":

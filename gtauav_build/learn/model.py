@@ -23,6 +23,7 @@ DEFAULT_BACKBONE = "mobilenetv3_small_100"
 
 
 def check_backbone(name: str) -> None:
+    """Refuse a name timm does not know, suggesting the closest ones."""
     import timm
 
     if name in timm.list_models() or timm.is_model(name):
@@ -54,6 +55,8 @@ def create_backbone(name: str, hub: bool = False, **kwargs) -> nn.Module:
 
 
 class Encoder(nn.Module):
+    """The retrieval encoder: one timm backbone for both views (or one per view), L2-normalised output, a
+    learnable temperature."""
     def __init__(self, config: dict, hub: bool = False):
         super().__init__()
         self.config = dict(config)
@@ -64,6 +67,7 @@ class Encoder(nn.Module):
         self.frozen: list[nn.Module] = []
 
     def backbones(self) -> list[nn.Module]:
+        """The drone backbone, and the satellite one with separate weights."""
         return [self.drone] + ([self.satellite] if self.satellite is not None else [])
 
     def freeze(self, stages: int) -> None:
@@ -76,19 +80,23 @@ class Encoder(nn.Module):
         self.train(self.training)
 
     def train(self, mode: bool = True):
+        """Set train/eval mode; frozen layers stay in eval mode (their BatchNorm statistics kept)."""
         super().train(mode)
         for m in self.frozen:
             m.eval()
         return self
 
     def encode(self, x: torch.Tensor, view: str = "drone") -> torch.Tensor:
+        """L2-normalised embeddings of a batch of images of ``view`` (drone or satellite)."""
         net = self.satellite if (view == "satellite" and self.satellite is not None) else self.drone
         return nn.functional.normalize(net(x).float(), dim=-1)
 
     def forward(self, drone: torch.Tensor, satellite: torch.Tensor):
+        """Embeddings of both views."""
         return self.encode(drone, "drone"), self.encode(satellite, "satellite")
 
     def scale(self) -> torch.Tensor:
+        """The logit scale 1 / temperature, capped at 100."""
         return self.logit_scale.exp().clamp(max=100.0)
 
 
@@ -115,6 +123,7 @@ def early_modules(net: nn.Module, stages: int) -> list[nn.Module]:
 
 
 def data_config(backbone: nn.Module, img_size: int) -> dict:
+    """The backbone's input normalisation (mean, std) and the square input size."""
     import timm
 
     cfg = timm.data.resolve_data_config({}, model=backbone)
@@ -179,6 +188,7 @@ def build_model(backbone: str, img_size: int, separate_weights: bool = False, pr
 
 
 def save_checkpoint(path: Path, model: Encoder, extra: dict) -> None:
+    """The model's config and weights with ``extra`` (optimizer, epoch...) into ``path``, atomically."""
     from ..tables.atomic import atomic_path
 
     with atomic_path(Path(path)) as tmp:
@@ -186,6 +196,7 @@ def save_checkpoint(path: Path, model: Encoder, extra: dict) -> None:
 
 
 def load_checkpoint(path: Path, map_location="cpu") -> tuple[Encoder, dict]:
+    """The model a checkpoint describes (its own config) and the checkpoint dict."""
     path = Path(path)
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=False)

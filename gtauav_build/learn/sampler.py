@@ -54,6 +54,7 @@ class MutuallyExclusiveBatchSampler:
         return inv, uni
 
     def set_epoch(self, epoch: int) -> None:
+        """The epoch whose batches iteration yields (torch's batch_sampler protocol)."""
         self.epoch = epoch
 
     def batches(self, epoch: int | None = None) -> list[list[int]]:

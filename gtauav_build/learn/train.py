@@ -34,6 +34,7 @@ log = get_logger("train")
 
 @dataclass
 class TrainOptions:
+    """`gtauav train`'s settings (docs/training.md); they are recorded in every checkpoint."""
     backbone: str = DEFAULT_BACKBONE
     img_size: int = 128
     separate_weights: bool = False
@@ -102,6 +103,7 @@ class TrainSummary:
     train_pairs: int
 
     def lines(self) -> list[str]:
+        """The summary gtauav train logs."""
         last = self.history[-1] if self.history else {}
         out = [f"{self.train_pairs} training pairs, {self.steps} steps, {len(self.history)} epoch(s) this run"]
         if last.get("loss") is not None:

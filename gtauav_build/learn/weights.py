@@ -33,6 +33,7 @@ from ..errors import InputError, UsageError
 
 @dataclass(frozen=True)
 class PackagedWeights:
+    """ImageNet weights installed with a PyPI package (no download at run time), mapped onto a timm model."""
     model: str  # timm model name
     distribution: str  # PyPI name (what `pip install` takes)
     package: str  # import name of the package that holds the file
@@ -62,10 +63,12 @@ PACKAGED: dict[str, PackagedWeights] = {w.model: w for w in (
 
 
 def packaged_names() -> list[str]:
+    """The timm names that have packaged weights."""
     return sorted(PACKAGED)
 
 
 def no_source_message(name: str) -> str:
+    """The one-line error for --pretrained on a name without packaged weights."""
     return (f"--pretrained: no packaged weights for {name!r} (packaged: {', '.join(packaged_names())}); "
             "pass --weights FILE for any local .pth/.safetensors, or add --hub to fetch timm's hub weights "
             "(needs a network)")

@@ -77,12 +77,14 @@ class QueryCamera:
     footprint_area: float  # m^2 the pose predicts (NaN when unknown)
 
     def corners(self) -> np.ndarray:
+        """The image corners in pixel-edge coordinates (top-left, top-right, bottom-right, bottom-left)."""
         w, h = self.width, self.height
         return np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
 
 
 @dataclass
 class Estimate:
+    """A position on the ground and the image-to-ground transform, or the reason there is none."""
     xy: np.ndarray | None  # (2,) ground metres
     image_to_ground: np.ndarray | None  # 3 x 3, pixel-edge coordinates -> metres
     reason: str | None = None

@@ -25,6 +25,7 @@ TRANSFORMS = ("homography", "affine", "similarity")
 
 @dataclass(frozen=True)
 class MatchOptions:
+    """Feature matching settings: detector, Lowe ratio, transform, inliers needed, reprojection and scale tolerances."""
     matcher: str = "sift"
     transform: str = "homography"
     ratio: float = 0.8  # Lowe's ratio test: best / second-best descriptor distance
@@ -36,6 +37,7 @@ class MatchOptions:
     equalize: bool = True  # CLAHE on both images before detection (evens out haze and exposure)
 
     def validate(self) -> None:
+        """Refuse option values matching cannot use, with the flag named."""
         if self.matcher not in MATCHERS:
             raise UsageError(f"--matcher {self.matcher!r}: choose one of {', '.join(MATCHERS)}")
         if self.transform not in TRANSFORMS:
@@ -53,6 +55,7 @@ class MatchOptions:
 
 @dataclass
 class Features:
+    """Keypoints (pixel-edge coordinates) and their descriptors of one image."""
     points: np.ndarray  # (N, 2) float32, OpenCV pixel coordinates
     descriptors: np.ndarray | None  # (N, D); None when no keypoint was found
     shape: tuple[int, int]  # (height, width) of the image
@@ -80,6 +83,7 @@ class Detector:
         self._clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(4, 4)) if opts.equalize else None
 
     def detect(self, gray: np.ndarray) -> Features:
+        """Keypoints and descriptors of a grey image (after CLAHE)."""
         if self._clahe is not None:
             gray = self._clahe.apply(gray)
         kp, desc = self._det.detectAndCompute(gray, None)
@@ -118,6 +122,7 @@ class FeatureCache:
         self.hits = self.misses = 0
 
     def get(self, path: Path) -> Features | None:
+        """The features of a tile image (computed once, then from the cache); None when unreadable."""
         key = str(path)
         if key in self._items:
             self.hits += 1
@@ -145,6 +150,7 @@ class Match:
 
 
 def fit(detector: Detector, drone: Features, tile: Features) -> Match:
+    """Match drone features to tile features and fit the transform; the reason when it fails."""
     opts = detector.opts
     empty = np.empty((0, 2), np.float32)
     if len(drone) < opts.min_inliers or len(tile) < opts.min_inliers:

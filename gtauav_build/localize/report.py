@@ -53,6 +53,7 @@ def _cdf_plot(path: Path, err: np.ndarray, retrieval_err: np.ndarray, ok: np.nda
 
 
 def write_report(out: Path, result: dict, err: np.ndarray, retrieval_err: np.ndarray, ok: np.ndarray) -> None:
+    """report.md and the error CDF plot of a localization run into ``out``."""
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
     _cdf_plot(plots / "error_cdf.png", err, retrieval_err, ok)

@@ -41,6 +41,7 @@ CHUNK = 16  # queries per pool task
 
 @dataclass
 class LocalizeOptions:
+    """`gtauav localize`'s settings: top-K, the ranking (eval's options), matching, workers."""
     top_k: int = 5
     ranking: EvalOptions = field(default_factory=EvalOptions)  # split, gallery, query location, embedding batch
     match: MatchOptions = field(default_factory=MatchOptions)
@@ -48,6 +49,7 @@ class LocalizeOptions:
     cache_tiles: int = 4096  # tile feature sets kept per worker
 
     def validate(self) -> None:
+        """Refuse option values localize cannot use, with the flag named."""
         self.ranking.validate()
         self.match.validate()
         if self.top_k < 1:
@@ -58,6 +60,7 @@ class LocalizeOptions:
 
 @dataclass
 class Candidate:
+    """One retrieved tile of a query: its rank, image and ground bounds."""
     rank: int  # 1-based retrieval rank
     path: str
     bounds: tuple[float, float, float, float]
@@ -65,6 +68,7 @@ class Candidate:
 
 @dataclass
 class QueryJob:
+    """One query's work for a worker: its image, camera and retrieved tiles."""
     index: int
     image: str
     camera: QueryCamera
@@ -73,6 +77,7 @@ class QueryJob:
 
 @dataclass
 class QueryResult:
+    """One query's outcome: the position, the chosen tile and its inliers, or the reason it was not localized."""
     index: int
     localized: bool
     xy: tuple[float, float] | None

@@ -42,6 +42,7 @@ QUERIES, PAIRS, REJECTS = "queries.parquet", "pairs.parquet", "rejects.parquet"
 
 @dataclass
 class PairOptions:
+    """`gtauav pair`'s settings (docs/formats.md); the manifest records them."""
     pos: float = 0.39
     semi: float = 0.14
     zooms: list[int] | None = None
@@ -57,6 +58,7 @@ class PairOptions:
     camera: CameraDefaults = field(default_factory=CameraDefaults)
 
     def validate(self) -> None:
+        """Refuse option values pairing cannot use, with the flag named."""
         if not 0.0 <= self.semi < self.pos <= 1.0:
             raise UsageError(f"--semi {self.semi} and --pos {self.pos}: need 0 <= semi < pos <= 1")
         if self.split not in ("same-area", "cross-area"):
@@ -73,6 +75,7 @@ class PairOptions:
             raise UsageError(f"--max-range {self.max_range}: must be positive (metres)")
 
     def record(self, poses: Path) -> dict:
+        """The options as dataset.json records them; a rerun with other values needs --overwrite."""
         return {
             "poses": str(poses),
             "pos": self.pos,
@@ -92,6 +95,7 @@ class PairOptions:
 
 @dataclass
 class PairSummary:
+    """What a pairing run did: rows in and refused (by reason), pairs by label and level, queries per split."""
     queries_in: int
     accepted: int
     refused: Counter
@@ -103,6 +107,7 @@ class PairSummary:
     stage_seconds: dict[str, float]
 
     def lines(self) -> list[str]:
+        """The summary gtauav pair logs."""
         out = [f"{self.queries_in} poses in, {self.accepted} accepted, {sum(self.refused.values())} refused"]
         for reason, n in self.refused.most_common():
             out.append(f"  refused {n}: {reason}")
@@ -253,6 +258,7 @@ class Split:
     dropped: int = 0
 
     def record(self, seed: int) -> dict:
+        """The split as dataset.json records it."""
         return {"kind": self.kind, "test_region": self.description,
                 "test_region_wkt": None if self.region is None else self.region.wkt, "test_maps": self.test_maps,
                 "seed": seed}

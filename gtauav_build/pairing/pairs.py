@@ -45,6 +45,7 @@ class TileIndex:
 
 @dataclass
 class PairArrays:
+    """Pairs as parallel arrays: query row, tile row, IoU (sorted by query, then IoU descending)."""
     query: np.ndarray  # index into the footprints
     tile: np.ndarray  # index into the TileIndex
     iou: np.ndarray

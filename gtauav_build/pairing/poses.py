@@ -25,6 +25,7 @@ ANGLE_RANGES = {"roll": (-90.0, 90.0), "pitch": (-180.0, 90.0), "yaw": (-360.0, 
 
 @dataclass
 class CameraDefaults:
+    """Camera values for poses that leave them out (the pair and render flags --hfov, --vfov, --width, --height)."""
     hfov: float | None = None
     vfov: float | None = None
     width: int | None = None
@@ -66,10 +67,12 @@ class Poses:
 
     @property
     def ok(self) -> np.ndarray:
+        """Rows not refused."""
         return self.reason == None  # noqa: E711
 
 
 def read_pose_table(path: Path) -> pa.Table:
+    """A pose file (CSV, Parquet or JSON Lines) as a pyarrow Table; an unreadable file is an InputError."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: poses file not found")

@@ -50,6 +50,7 @@ def default_test_maps(names: list[str], test_fraction: float, seed: int) -> list
 
 
 def default_test_region(coverage: tuple[float, float, float, float]):
+    """The default cross-area test region: the half beyond the midline of the longer axis, and its description."""
     minx, miny, maxx, maxy = coverage
     if maxx - minx >= maxy - miny:
         mid = (minx + maxx) / 2
@@ -104,4 +105,5 @@ def footprint_sides(region, corners: np.ndarray) -> np.ndarray:
 
 
 def in_region(region, xy: np.ndarray) -> np.ndarray:
+    """Which points ``xy`` (n, 2) lie strictly inside ``region`` (shapely's contains)."""
     return shapely.contains_xy(region, xy[:, 0], xy[:, 1])

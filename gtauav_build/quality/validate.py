@@ -32,6 +32,7 @@ REQUIRED = {
 
 @dataclass
 class Finding:
+    """One finding of `gtauav validate`: its level, the check, a message and the ids concerned."""
     level: str
     check: str
     message: str
@@ -40,23 +41,28 @@ class Finding:
 
 @dataclass
 class Report:
+    """The findings of one validation."""
     dataset: str
     findings: list = field(default_factory=list)
     flags: list = field(default_factory=list)  # (kind, id, score, reason) for flags.parquet
 
     def add(self, level, check, message, ids=()):
+        """Record a finding (level: error, warning or info)."""
         ids = [str(i) for i in ids]
         self.findings.append(Finding(level, check, message, ids[:50]))
 
     @property
     def errors(self):
+        """The error-level findings."""
         return [f for f in self.findings if f.level == "error"]
 
     def to_json(self) -> dict:
+        """The report as validation.json holds it."""
         counts = {lvl: sum(f.level == lvl for f in self.findings) for lvl in ("error", "warning", "info")}
         return {"dataset": self.dataset, "counts": counts, "findings": [asdict(f) for f in self.findings]}
 
     def lines(self) -> list[str]:
+        """The findings as printed lines, errors first."""
         out = []
         for f in self.findings:
             ids = f" ({', '.join(f.ids[:5])}{', ...' if len(f.ids) > 5 else ''})" if f.ids else ""
@@ -78,6 +84,7 @@ def _dhash(img: np.ndarray) -> int:
 
 
 def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0, min_valid: float = 0.5) -> Report:
+    """Check a dataset's files, geometry, labels, image content and splits."""
     dataset = Path(dataset)
     rep = Report(str(dataset))
     man = read_manifest(dataset, required=True)
@@ -345,6 +352,7 @@ def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, l
 
 
 def write_outputs(dataset: Path, rep: Report, report_path: Path | None = None) -> Path:
+    """validation.json (at ``report_path``, default in the dataset) and flags.parquet; returns the report's path."""
     from ..tables.atomic import write_text_atomic
 
     dataset = Path(dataset)

@@ -23,6 +23,7 @@ log = get_logger("demo")
 
 @dataclass(frozen=True)
 class DemoConfig:
+    """The demo's world, poses and training recipe (QUICK for --quick, FULL otherwise)."""
     size: int  # mosaic side, pixels
     gsd: float  # metres per pixel
     zooms: tuple[int, ...]
@@ -50,6 +51,7 @@ MODELS = {"random_init": "random init", "zero_shot": "zero-shot", "fine_tuned": 
 
 
 def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = False) -> dict:
+    """The whole pipeline on a synthetic world in ``out``; returns summary.json's content."""
     import torch
 
     from ..evaluate.run import EvalOptions, evaluate

@@ -13,6 +13,7 @@ from ..geo.footprint import footprints
 
 @dataclass
 class PoseRanges:
+    """Ranges the synthetic poses are drawn from (altitude, angles, field of view, image size)."""
     alt: tuple[float, float] = (80.0, 650.0)
     pitch: tuple[float, float] = (-100.0, -80.0)
     roll: tuple[float, float] = (-10.0, 10.0)

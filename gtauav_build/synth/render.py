@@ -37,6 +37,7 @@ class Texture:
 
     @classmethod
     def from_mosaic(cls, mosaic: Mosaic, budget: int = TEXTURE_BUDGET) -> "Texture":
+        """The mosaic's pixels, downsampled to fit ``budget`` bytes, as a texture to render from."""
         scale = max(1, math.ceil(math.sqrt(mosaic.width * mosaic.height * 3 / budget)))
         if scale == 1:
             rgb, _ = mosaic.read(0, mosaic.height, 0, mosaic.width)

@@ -112,5 +112,6 @@ class RenderSummary:
     out: Path
 
     def lines(self) -> list[str]:
+        """The summary gtauav render logs."""
         return [f"rendered {self.rendered}, kept {self.kept} from an earlier run, {self.refused_rows} pose rows "
                 f"refused, {self.failed} failed; {self.seconds:.1f} s"]

@@ -23,6 +23,7 @@ GEOPARQUET_VERSION = "1.1.0"
 
 
 def crs_projjson(crs_wkt: str | None) -> dict | None:
+    """The CRS as PROJJSON for GeoParquet's metadata; None for a local frame."""
     if not crs_wkt:
         return None
     from pyproj import CRS
@@ -31,6 +32,7 @@ def crs_projjson(crs_wkt: str | None) -> dict | None:
 
 
 def geo_metadata(geometries: np.ndarray, column: str, crs_wkt: str | None) -> dict:
+    """GeoParquet 1.1 "geo" metadata for a WKB geometry column."""
     geometries = geometries[~shapely.is_missing(geometries)]  # nulls (e.g. imported queries) carry no shape
     types = sorted({t for t in shapely.get_type_id(geometries).tolist()})
     names = {0: "Point", 1: "LineString", 3: "Polygon", 6: "MultiPolygon"}
@@ -91,4 +93,5 @@ def read_table(path: Path, required: Sequence[str] = (), what: str = "table") ->
 
 
 def read_geometry(table: pa.Table, column: str = "geometry") -> np.ndarray:
+    """A WKB geometry column as shapely geometries (None where null)."""
     return shapely.from_wkb(np.asarray(table.column(column).to_pylist(), dtype=object))

@@ -28,6 +28,7 @@ _held: dict[str, list] = {}  # resolved folder -> [open file, depth]
 
 @contextlib.contextmanager
 def writer_lock(folder: Path, command: str | None = None) -> Iterator[None]:
+    """Hold the writer lock of ``folder`` for the block (see the module docstring)."""
     folder = Path(folder)
     created = not folder.exists()
     try:

@@ -17,10 +17,12 @@ MANIFEST_NAME = "dataset.json"
 
 
 def manifest_path(dataset: Path) -> Path:
+    """DATASET/dataset.json."""
     return Path(dataset) / MANIFEST_NAME
 
 
 def read_manifest(dataset: Path, required: bool = False) -> dict:
+    """dataset.json as a dict; {} when absent, unless ``required`` (then a one-line error)."""
     path = manifest_path(dataset)
     if not path.exists():
         if required:
@@ -33,6 +35,7 @@ def read_manifest(dataset: Path, required: bool = False) -> dict:
 
 
 def write_manifest(dataset: Path, manifest: dict) -> None:
+    """Write dataset.json atomically."""
     manifest = dict(manifest)
     manifest["format"] = "gtauav-dataset"
     manifest["tool_version"] = __version__

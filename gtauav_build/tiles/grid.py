@@ -36,6 +36,7 @@ class TileBounds:
 
     @property
     def center(self) -> tuple[float, float]:
+        """The tile's centre (x, y), metres."""
         return ((self.minx + self.maxx) / 2, (self.miny + self.maxy) / 2)
 
 
@@ -87,6 +88,7 @@ class TileGrid:
         return max(0, math.ceil((cols - offset) / t)), max(0, math.ceil((rows - offset) / t))
 
     def tile_bounds(self, zoom: int, offset: int, x: int, y: int) -> TileBounds:
+        """Ground bounds of tile (x, y) of level ``zoom`` in the grid shifted by ``offset`` level pixels."""
         minx, miny, maxx, maxy = self.tile_bounds_array(zoom, offset, np.asarray(x), np.asarray(y))
         return TileBounds(float(minx), float(miny), float(maxx), float(maxy))
 
@@ -126,10 +128,12 @@ class TileGrid:
         return x, y
 
     def to_dict(self) -> dict:
+        """The grid as dataset.json records it."""
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "TileGrid":
+        """A grid from its dataset.json record."""
         return cls(**{k: d[k] for k in ("origin_x", "origin_y", "width_m", "height_m", "tile_size")})
 
 

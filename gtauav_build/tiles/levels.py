@@ -64,9 +64,11 @@ class LevelBuffer:
 
     @property
     def end(self) -> int:
+        """The level row after the last one buffered."""
         return self.start + (0 if self.rgb is None else self.rgb.shape[0])
 
     def push(self, rgb: np.ndarray, alpha: np.ndarray | None) -> None:
+        """Buffer level rows and cut every tile row they complete."""
         if self.sink is None:
             return
         rgb = rgb[:, : self.cols]

@@ -32,6 +32,7 @@ MAP_NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ012345
 
 
 def lonlat_wkt() -> str:
+    """WGS 84 longitude/latitude (OGC:CRS84, lon first) as WKT."""
     from pyproj import CRS
 
     return CRS.from_user_input("OGC:CRS84").to_wkt()
@@ -47,6 +48,7 @@ class MapInfo:
 
 
 def is_multi_map(manifest: dict) -> bool:
+    """True when the manifest describes several maps."""
     return manifest.get("tiles", {}).get("kind") == "multi-map"
 
 
@@ -61,12 +63,14 @@ def dataset_maps(manifest: dict) -> list[MapInfo]:
 
 
 def check_map_name(name: str) -> str:
+    """``name`` when it is a valid map name (letters, digits, '-', '_'); else a UsageError."""
     if not name or set(name) - MAP_NAME_CHARS:
         raise UsageError(f"map name {name!r}: use letters, digits, '-' and '_' only")
     return name
 
 
 def map_dir(dataset: Path, name: str) -> Path:
+    """DATASET/maps/NAME/, where one map is tiled."""
     return Path(dataset) / MAPS_DIR / check_map_name(name)
 
 

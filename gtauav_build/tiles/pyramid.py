@@ -50,6 +50,7 @@ TILES_TABLE = "tiles.parquet"
 
 @dataclass
 class TileOptions:
+    """`gtauav tile`'s settings: levels, tile size, grid offsets, format, valid-pixel floor, threads."""
     zooms: list[int]
     tile_size: int = 256
     offsets: list[int] = field(default_factory=lambda: [0])
@@ -61,6 +62,7 @@ class TileOptions:
     force: bool = False  # cut levels far past the mosaic's resolution, or a huge number of tiles
 
     def validate(self) -> None:
+        """Refuse option values the tiler cannot use, with the flag named."""
         if not self.zooms:
             raise UsageError("--zooms selects no level; give e.g. --zooms 4-7 or --zooms 2,3")
         if any(z < 0 or z > 24 for z in self.zooms):
@@ -90,6 +92,7 @@ class TileOptions:
 
 @dataclass
 class TileSummary:
+    """What a tiling run did: tiles per level, written, reused, skipped."""
     tiles_per_zoom: dict[int, int]
     written: int
     reused: int
@@ -100,9 +103,11 @@ class TileSummary:
 
     @property
     def total(self) -> int:
+        """Tiles in the pyramid."""
         return sum(self.tiles_per_zoom.values())
 
     def lines(self, dataset) -> list[str]:
+        """The summary gtauav tile logs."""
         if self.up_to_date:
             return [f"{dataset}: tiles are up to date ({self.total} tiles); nothing to do"]
         per = ", ".join(f"z{z}: {c}" for z, c in self.tiles_per_zoom.items())
@@ -137,6 +142,7 @@ def check_levels(mosaic: Mosaic, grid: TileGrid, options: TileOptions) -> None:
 
 
 def grid_for(mosaic: Mosaic, tile_size: int) -> TileGrid:
+    """The pyramid's grid: the mosaic's north-west corner and extent, tiles of ``tile_size`` pixels."""
     return TileGrid(mosaic.x0, mosaic.y0, mosaic.width_m, mosaic.height_m, tile_size)
 
 

@@ -64,6 +64,7 @@ def linear_axis(a: np.ndarray, axis: int, start: float, scale: float, n_out: int
 
 
 def resample_axis(a, axis, start, scale, n_out):
+    """Resample ``a`` along ``axis``: area averaging when shrinking (scale >= 1), linear when enlarging."""
     fn = area_axis if scale >= 1 else linear_axis
     return fn(a, axis, start, scale, n_out)
 

@@ -47,18 +47,22 @@ class Mosaic:
 
     @property
     def has_mask(self) -> bool:
+        """True when the mosaic marks invalid pixels (an alpha band, nodata or a dataset mask)."""
         return self.alpha_band is not None or self.nodata is not None or self.use_dataset_mask
 
     @property
     def width_m(self) -> float:
+        """Ground width of the mosaic, metres."""
         return self.width * self.res_x
 
     @property
     def height_m(self) -> float:
+        """Ground height of the mosaic, metres."""
         return self.height * self.res_y
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
+        """(minx, miny, maxx, maxy) of the mosaic, metres."""
         return (self.x0, self.y0 - self.height_m, self.x0 + self.width_m, self.y0)
 
     def read(self, row0: int, row1: int, col0: int, col1: int) -> tuple[np.ndarray, np.ndarray | None]:
@@ -100,6 +104,7 @@ class Mosaic:
         return np.ones(data.shape[1:], dtype=np.uint8)
 
     def close(self) -> None:
+        """Close the underlying raster."""
         if self._ds is not None:
             self._ds.close()
             self._ds = None

@@ -21,15 +21,18 @@ from ..tiles.grid import TileGrid
 
 @dataclass
 class Canvas:
+    """A picture of a ground window: the BGR image, its north-west corner (x0, y0) and ground size per pixel."""
     image: np.ndarray  # BGR uint8
     x0: float
     y0: float
     gsd: float
 
     def to_px(self, x, y):
+        """Ground coordinates to pixel coordinates of the picture."""
         return (np.asarray(x) - self.x0) / self.gsd, (self.y0 - np.asarray(y)) / self.gsd
 
     def polyline(self, xy: np.ndarray, colour, thickness: int = 2, closed: bool = True) -> None:
+        """Draw a ground polyline (n, 2) on the picture."""
         c, r = self.to_px(xy[:, 0], xy[:, 1])
         pts = np.round(np.stack([c, r], -1) * 16).astype(np.int32)  # 4 bits of sub-pixel precision
         cv2.polylines(self.image, [pts], closed, colour, thickness, cv2.LINE_8, shift=4)
@@ -101,6 +104,7 @@ def nice_length(metres: float) -> float:
 
 
 def scale_bar(canvas: Canvas) -> float:
+    """Draw a scale bar of a round length; returns that length in metres."""
     h, w = canvas.image.shape[:2]
     length = nice_length(w * canvas.gsd / 5)
     px = int(round(length / canvas.gsd))
@@ -115,6 +119,7 @@ def scale_bar(canvas: Canvas) -> float:
 
 
 def legend(canvas: Canvas, entries: list[tuple[str, tuple]]) -> None:
+    """Draw a legend of (label, colour) entries in the top-left corner."""
     x, y = 10, 10
     w = 16 + 9 * max(len(t) for t, _ in entries)
     cv2.rectangle(canvas.image, (x, y), (x + w + 24, y + 8 + 20 * len(entries)), (255, 255, 255), -1)
@@ -125,6 +130,7 @@ def legend(canvas: Canvas, entries: list[tuple[str, tuple]]) -> None:
 
 
 def save_png(path: Path, image: np.ndarray) -> None:
+    """Write an RGB image as PNG, atomically."""
     from ..tables.atomic import atomic_path
 
     path = Path(path)

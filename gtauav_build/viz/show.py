@@ -36,6 +36,7 @@ def _queries(ds: Dataset):
 
 
 def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | None = None) -> dict:
+    """The mosaic (or one map) with every footprint and the test area, as a PNG."""
     ds = Dataset.of(dataset)
     canvas = stitch(ds.path, max_side=max_side, map_name=map_name)
     rows, geoms = _queries(ds)
@@ -61,6 +62,7 @@ def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | Non
 
 
 def show_query(dataset: Path, query_id: str, out: Path, height: int = 480) -> dict:
+    """One query's drone image beside the mosaic around its footprint and its pair tiles, as a PNG."""
     ds = Dataset.of(dataset)
     dataset = ds.path
     ds.require("pairing")  # a stale or half-written pairing would draw tiles that are no longer there
@@ -108,6 +110,7 @@ def show_query(dataset: Path, query_id: str, out: Path, height: int = 480) -> di
 
 
 def show_stats(dataset: Path, out: Path) -> dict:
+    """Histograms of the dataset (altitude, angles, IoU, positives per query, pairs per level) as PNGs."""
     import matplotlib
 
     matplotlib.use("Agg")
