@@ -110,6 +110,9 @@ class Dataset:
                 return m
         if name is None and len(maps) == 1:
             return maps[0]
+        if name is None:  # exit 1, as `gtauav show map` always gave
+            raise DatasetError(f"{self.path}: holds {len(maps)} maps; pick one with --map "
+                             f"({', '.join(str(m.name) for m in maps)})")
         raise UsageError(f"{self.path}: no map {name!r} (maps: {', '.join(str(m.name) for m in maps)})")
 
     def grid(self, map_name: str | None = None) -> TileGrid:

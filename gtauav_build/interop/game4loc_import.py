@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
@@ -193,7 +194,7 @@ def _link(link: Path, target: Path, overwrite: bool) -> None:
 
 def _write_tiles(dataset: Path, grid: TileGrid, tiles: dict, arguments: dict) -> None:
     rows = [(t.zoom, t.offset, t.x, t.y, t.path, 1.0) for t in tiles.values()]
-    write_tiles_table(dataset / "tiles.parquet", grid, rows, None)
+    write_tiles_table(Dataset(dataset).table_path("tiles"), grid, rows, None)
     counts = {}
     for t in tiles.values():
         counts[str(t.zoom)] = counts.get(str(t.zoom), 0) + 1
@@ -220,13 +221,14 @@ def _write_queries_and_pairs(dataset: Path, grid: TileGrid, tiles: dict, queries
         "split": np.array([q.split for q in queries], dtype=str),
         "source_metadata": np.array([json.dumps(q.meta) for q in queries], dtype=str),
     }
-    write_table(dataset / "queries.parquet", qcols, geometry=np.array([None] * n, dtype=object),
+    ds = Dataset(dataset)
+    write_table(ds.table_path("queries"), qcols, geometry=np.array([None] * n, dtype=object),
                 geometry_column="footprint", crs_wkt=None)
     loc = {q.query_id: (q.loc_x, q.loc_y) for q in queries}
     tile = [tiles[p.tile_id] for p in pairs]
     centers = np.array([grid.tile_bounds(t.zoom, t.offset, t.x, t.y).center for t in tile]).reshape(-1, 2)
     where = np.array([loc[p.query_id] for p in pairs]).reshape(-1, 2)
-    write_table(dataset / "pairs.parquet", {
+    write_table(ds.table_path("pairs"), {
         "query_id": np.array([p.query_id for p in pairs], dtype=str),
         "tile_id": np.array([p.tile_id for p in pairs], dtype=str),
         "zoom": np.array([t.zoom for t in tile], dtype=np.int16),
@@ -236,5 +238,5 @@ def _write_queries_and_pairs(dataset: Path, grid: TileGrid, tiles: dict, queries
         "distance": np.hypot(where[:, 0] - centers[:, 0], where[:, 1] - centers[:, 1]),
         "split": np.array([p.split for p in pairs], dtype=str),
     })
-    write_table(dataset / "rejects.parquet", {"row": np.zeros(0, np.int64), "image": np.array([], dtype=str),
+    write_table(ds.table_path("rejects"), {"row": np.zeros(0, np.int64), "image": np.array([], dtype=str),
                                               "reason": np.array([], dtype=str), "source": np.array([], dtype=str)})

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger
 from ..tables.lock import locked
@@ -326,7 +327,7 @@ def _prepare(dataset: Path, record: dict, overwrite: bool) -> None:
 def _link_photos(dataset: Path, flights: list[Flight], poses: list[dict], overwrite: bool) -> None:
     """DATASET/drone/images/NAME -> ROOT/NN/drone/NAME, one link per photo (never a copy)."""
     folders = {f.name: f.folder for f in flights}
-    images = dataset / "drone" / "images"
+    images = Dataset(dataset).drone_images
     images.mkdir(parents=True, exist_ok=True)
     for p in poses:
         target = (folders[p["map"]] / "drone" / p["image"]).resolve()
@@ -359,10 +360,11 @@ def _append_rejects(dataset: Path, refused: list[dict]) -> None:
 
     from ..tables.geoparquet import read_table, write_table
 
-    old = read_table(dataset / "rejects.parquet", ("row", "image", "reason", "source")).select(
+    path = Dataset(dataset).table_path("rejects")
+    old = read_table(path, ("row", "image", "reason", "source")).select(
         ["row", "image", "reason", "source"])
     new = pa.table({"row": pa.array([r["row"] for r in refused], pa.int64()),
                     "image": [r["image"] for r in refused], "reason": [r["reason"] for r in refused],
                     "source": [r["source"] for r in refused]})
     merged = pa.concat_tables([new, old.cast(new.schema)])
-    write_table(dataset / "rejects.parquet", {c: merged.column(c) for c in merged.column_names})
+    write_table(path, {c: merged.column(c) for c in merged.column_names})

@@ -73,12 +73,12 @@ def _load_pairs(dataset: Path, opts: TrainOptions):
     train = [p for p in pairs if p["split"] == "train" and p["label"] in labels]
     if not train:
         raise DatasetError(f"{dataset}: no training pair ({opts.train_pairs}) in the train split")
-    drone = [dataset / "drone" / "images" / q[p["query_id"]] for p in train]
+    drone = [ds.image(q[p["query_id"]]) for p in train]
     missing = sorted({str(p) for p in drone if not p.exists()})
     if missing:
         raise InputError(f"{len(missing)} drone image(s) missing, e.g. {', '.join(missing[:3])}; "
                          "render them with `gtauav render` or copy them into drone/images/")
-    tiles = [dataset / t[p["tile_id"]] for p in train]
+    tiles = [ds.tile_image(t[p["tile_id"]]) for p in train]
     return train, drone, tiles
 
 

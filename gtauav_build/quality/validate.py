@@ -17,16 +17,17 @@ import numpy as np
 import pyarrow.parquet as pq
 import shapely
 
+from ..dataset import Dataset
 from ..errors import DatasetError
 from ..tables.flags import write_flags
 from ..tables.geoparquet import read_geometry
-from ..tables.manifest import read_manifest, require_paired
+from ..tables.manifest import require_paired
 from ..tiles.grid import TileGrid, tile_name_scheme
 
 REQUIRED = {
-    "tiles.parquet": ["tile_id", "zoom", "offset", "x", "y", "path", "minx", "miny", "maxx", "maxy", "valid_fraction", "geometry"],
-    "queries.parquet": ["query_id", "image", "split", "loc_x", "loc_y", "footprint"],
-    "pairs.parquet": ["query_id", "tile_id", "iou", "label"],
+    "tiles": ["tile_id", "zoom", "offset", "x", "y", "path", "minx", "miny", "maxx", "maxy", "valid_fraction", "geometry"],
+    "queries": ["query_id", "image", "split", "loc_x", "loc_y", "footprint"],
+    "pairs": ["query_id", "tile_id", "iou", "label"],
 }
 
 
@@ -85,12 +86,14 @@ def _dhash(img: np.ndarray) -> int:
 
 def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0, min_valid: float = 0.5) -> Report:
     """Check a dataset's files, geometry, labels, image content and splits."""
-    dataset = Path(dataset)
+    ds = Dataset.of(dataset)
+    dataset = ds.path
     rep = Report(str(dataset))
-    man = read_manifest(dataset, required=True)
-    tables = {}
-    for name, cols in REQUIRED.items():
-        path = dataset / name
+    man = ds.manifest
+    tables = {}  # by file name: validate reads what is there, broken tables included
+    for table, cols in REQUIRED.items():
+        path = ds.table_path(table)
+        name = path.name
         if not path.exists():
             if name == "tiles.parquet" or man.get("pairing"):
                 rep.add("error", "files", f"{name} is missing")
@@ -299,7 +302,7 @@ def _check_labels(rep, p, qids, qix, tix, fps, tiles, pairing):
 
 
 def _check_images(rep, dataset, qd, decode, threshold):
-    folder = dataset / "drone" / "images"
+    folder = Dataset(dataset).drone_images
     if not folder.is_dir():
         rep.add("info", "files", "no drone/images/ yet (render them or copy them in)")
         return
@@ -309,8 +312,9 @@ def _check_images(rep, dataset, qd, decode, threshold):
     if missing:
         rep.add("error", "files", f"{len(missing)} drone image(s) in queries.parquet are missing", missing)
     refused = set()
-    if (dataset / "rejects.parquet").exists():
-        refused = set(pq.read_table(dataset / "rejects.parquet").column("image").to_pylist())
+    rejects = Dataset(dataset).table_path("rejects")
+    if rejects.exists():
+        refused = set(pq.read_table(rejects).column("image").to_pylist())
     orphans = sorted(on_disk - set(names) - refused)
     if orphans:
         rep.add("warning", "files", f"{len(orphans)} drone image(s) are not in queries.parquet", orphans)

@@ -15,6 +15,7 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from ..dataset import Dataset
 from ..log import get_logger
 from ..tables.atomic import write_text_atomic
 
@@ -85,7 +86,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     render_poses(dataset, mosaic_path, poses_path, style="mild", seed=seed, overwrite=overwrite)
     log.info("[4/7] pairing")
     build_pairs(dataset, poses_path, PairOptions(seed=seed), overwrite=True)
-    counts = json.loads((dataset / "dataset.json").read_text())["pairing"]["counts"]
+    counts = Dataset(dataset).section("pairing")["counts"]
 
     run = out / "run"
     opts = TrainOptions(backbone=BACKBONE, pretrained=True, freeze=cfg.freeze, img_size=cfg.img_size,

@@ -13,10 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..dataset import Dataset
 from ..errors import DatasetError
-from ..tables.geoparquet import read_table
-from ..tables.manifest import read_manifest
-from ..tiles.grid import TileGrid
 
 
 @dataclass
@@ -38,33 +36,18 @@ class Canvas:
         cv2.polylines(self.image, [pts], closed, colour, thickness, cv2.LINE_8, shift=4)
 
 
-def dataset_grid(dataset: Path, map_name: str | None = None) -> TileGrid:
-    """The tile grid of a dataset, or of one of its maps (datasets of several maps need ``map_name``)."""
-    from ..tiles.maps import is_multi_map
-
-    man = read_manifest(dataset, required=True)
-    if is_multi_map(man):
-        maps = man["tiles"]["maps"]
-        if map_name not in maps:
-            raise DatasetError(f"{dataset}: holds {len(maps)} maps; pick one with --map ({', '.join(maps)})")
-        return TileGrid.from_dict(maps[map_name]["grid"])
-    if "tiles" not in man or "grid" not in man["tiles"]:
-        raise DatasetError(f"{dataset}: has no tile grid; run `gtauav tile` first")
-    return TileGrid.from_dict(man["tiles"]["grid"])
-
-
 def stitch(dataset: Path, zoom: int | None = None, bounds=None, max_side: int = 1600,
            map_name: str | None = None) -> Canvas:
     """The level raster of ``zoom`` (offset-0 tiles) over ``bounds`` (default: the whole mosaic or map)."""
-    dataset = Path(dataset)
-    grid = dataset_grid(dataset, map_name)
+    ds = Dataset.of(dataset)
+    grid = ds.grid(map_name)
     cols = ["zoom", "offset", "x", "y", "path"] + (["map"] if map_name is not None else [])
-    t = read_table(dataset / "tiles.parquet", cols).to_pylist()
+    t = ds.read("tiles", cols).to_pylist()
     if map_name is not None:
         t = [r for r in t if r["map"] == map_name]
     zooms = sorted({r["zoom"] for r in t if r["offset"] == 0})
     if not zooms:
-        raise DatasetError(f"{dataset}: no offset-0 tiles to draw the map from")
+        raise DatasetError(f"{ds.path}: no offset-0 tiles to draw the map from")
     if bounds is None:
         bounds = grid.bounds
     minx, miny, maxx, maxy = bounds
@@ -83,7 +66,7 @@ def stitch(dataset: Path, zoom: int | None = None, bounds=None, max_side: int = 
         tr0, tc0 = row["y"] * ts, row["x"] * ts
         if tr0 >= r1 or tr0 + ts <= r0 or tc0 >= c1 or tc0 + ts <= c0:
             continue
-        tile = cv2.imread(str(dataset / row["path"]), cv2.IMREAD_COLOR)
+        tile = cv2.imread(str(ds.tile_image(row["path"])), cv2.IMREAD_COLOR)
         if tile is None:
             continue
         if tile.shape[:2] != (ts, ts):  # an imported tile stored at another size than the grid's

@@ -38,7 +38,7 @@ def _queries(ds: Dataset):
 def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | None = None) -> dict:
     """The mosaic (or one map) with every footprint and the test area, as a PNG."""
     ds = Dataset.of(dataset)
-    canvas = stitch(ds.path, max_side=max_side, map_name=map_name)
+    canvas = stitch(ds, max_side=max_side, map_name=map_name)
     rows, geoms = _queries(ds)
     if map_name is not None:
         mine = [i for i, r in enumerate(rows) if r["map"] == map_name]
@@ -81,7 +81,7 @@ def show_query(dataset: Path, query_id: str, out: Path, height: int = 480) -> di
     area = shapely.union_all([g for g in (fp, *boxes) if g is not None]).bounds
     pad = 0.1 * max(area[2] - area[0], area[3] - area[1])
     bounds = (area[0] - pad, area[1] - pad, area[2] + pad, area[3] + pad)
-    canvas = stitch(dataset, bounds=bounds, max_side=height * 2, map_name=rows[idx].get("map"))
+    canvas = stitch(ds, bounds=bounds, max_side=height * 2, map_name=rows[idx].get("map"))
     scale = height / canvas.image.shape[0]
     for p, box in sorted(zip(pairs, boxes), key=lambda pb: pb[0]["iou"]):  # best drawn last, on top
         colour = POSITIVE if p["label"] == "positive" else SEMI
@@ -95,7 +95,7 @@ def show_query(dataset: Path, query_id: str, out: Path, height: int = 480) -> di
         canvas.polyline(ring, FOOTPRINT, 2)
         canvas.polyline(ring[:2], TOP_EDGE, 4, closed=False)  # the image's top edge: a turned view shows at once
     right = cv2.resize(canvas.image, (int(round(canvas.image.shape[1] * scale)), height), interpolation=cv2.INTER_AREA)
-    img_path = dataset / "drone" / "images" / rows[idx]["image"]
+    img_path = ds.image(rows[idx]["image"])
     drone = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
     if drone is None:
         drone = np.full((height, height * 4 // 3, 3), 60, np.uint8)
