@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 from pyarrow import csv
 
+from gtauav_build.errors import GtauavError
 from gtauav_build.interop.photos import write_poses_from_images
 from gtauav_build.pairing.build import PairOptions, build_pairs
 from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
@@ -59,4 +61,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except GtauavError as exc:  # bad input: the one-line message, not a traceback
+        sys.exit(f"error: {exc}")

@@ -11,11 +11,13 @@ histogram, a stand-in for your network.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from gtauav_build.errors import GtauavError
 from gtauav_build.evaluate.metrics import rank_queries, summarize
 from gtauav_build.evaluate.run import EvalOptions, select
 from gtauav_build.pairing.build import PairOptions, build_pairs
@@ -47,4 +49,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except GtauavError as exc:  # bad input: the one-line message, not a traceback
+        sys.exit(f"error: {exc}")

@@ -91,3 +91,54 @@ def test_score_embeddings_with_the_python_api(tmp_path):
     assert int(m.group(2)) == pq.read_table(ds / "tiles.parquet").num_rows
     assert 0.0 <= float(m.group(3)) <= 100.0
     np.testing.assert_equal(len(list((ds / "drone" / "images").iterdir())), len(qs))
+
+
+@pytest.mark.slow
+def test_train_and_score_on_a_gta_uav_layout(small_dataset, tmp_path):
+    """A folder in the release's layout (meta files from `export game4loc`, satellite/ and drone/ beside them)
+    is imported, scored zero-shot, fine-tuned and scored again; the counts are the meta files' own."""
+    import json
+
+    root = tmp_path / "GTA-UAV"
+    assert invoke("-q", "export", "game4loc", small_dataset, "--out", root).exit_code == 0
+    (root / "satellite").symlink_to(small_dataset / "satellite", target_is_directory=True)
+    (root / "drone").symlink_to(small_dataset / "drone", target_is_directory=True)
+    out = run_example("train_on_gta_uav.py", root, tmp_path / "work", "--img-size", 64, "--batch-size", 16,
+                      "--steps", 20)
+    meta = {s: json.loads((root / f"same-area-drone2sate-{s}.json").read_text()) for s in ("train", "test")}
+    n_tiles = len(list((small_dataset / "satellite").iterdir()))
+    n_pairs = sum(len(e["pair_pos_semipos_sate_img_list"]) for s in meta.values() for e in s)
+    assert f"imported {n_tiles} tiles, {len(meta['train']) + len(meta['test'])} drone images, {n_pairs} pairs" in out
+    scored = sum(bool(e["pair_pos_sate_img_list"]) for e in meta["test"])  # test queries with a positive
+    for name in ("zero-shot", "fine-tuned"):
+        m = re.search(rf"{name}: (\d+) queries, (\d+) tiles: R@1 ([\d.]+)%", out)
+        assert m and int(m.group(1)) == scored and int(m.group(2)) == n_tiles, out
+    steps = int(re.search(r"fine-tuned (\d+) steps", out).group(1))
+    report = json.loads((tmp_path / "work" / "fine-tuned" / "metrics.json").read_text())
+    assert steps > 0 and report["model"]["checkpoint"].endswith("last.pt")
+    assert report["model"]["init"]["kind"] == "packaged"  # the fine-tune started from the ImageNet weights
+
+
+@pytest.mark.slow
+def test_a_multi_map_visloc_benchmark(tmp_path):
+    """The release's layout (tests/test_visloc.py writes it the way UAV-VisLoc ships it); test flight 03:
+    its queries are the test split, its tiles the gallery, each map in its own UTM zone."""
+    from .test_visloc import make_release
+
+    root = make_release(tmp_path / "UAV-VisLoc")
+    out = run_example("visloc_benchmark.py", root, tmp_path / "work", "--test-flights", "03", "--img-size", 64)
+    ds = tmp_path / "work" / "dataset"
+    q = pq.read_table(ds / "queries.parquet").to_pylist()
+    tiles = pq.read_table(ds / "tiles.parquet").to_pylist()
+    assert {r["map"] for r in q if r["split"] == "test"} == {"03"}
+    for name in sorted({r["map"] for r in tiles}):
+        n_test = sum(r["map"] == name and r["split"] == "test" for r in q)
+        n_train = sum(r["map"] == name and r["split"] == "train" for r in q)
+        n_tiles = sum(r["map"] == name for r in tiles)
+        assert re.search(rf"map {name}: {n_tiles} tiles, {n_train} train and {n_test} test queries, "
+                         r"tiled in WGS 84 / UTM zone \d+N", out), out
+    pos = {p["query_id"] for p in pq.read_table(ds / "pairs.parquet").to_pylist() if p["label"] == "positive"}
+    m = re.search(r"zero-shot: (\d+) queries, (\d+) tiles: R@1 ([\d.]+)%.*Dis@1 ([\d.]+) m", out)
+    assert m, out
+    assert int(m.group(1)) == sum(r["split"] == "test" and r["query_id"] in pos for r in q)
+    assert int(m.group(2)) == sum(r["map"] == "03" for r in tiles)
