@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
 
     dataset = a.work / "dataset"
     counts = import_game4loc(a.root, dataset, kind=a.split, overwrite=True)
-    print(f"imported {counts['tiles']} tiles, {counts['queries']} drone images, {counts['pairs']} pairs")
+    print(f"imported {counts.tiles} tiles, {counts.queries} drone images, {counts.pairs} pairs")
 
     scoring = EvalOptions(split="test")  # GTA-UAV's protocol: test queries against every tile
     torch.manual_seed(a.seed)

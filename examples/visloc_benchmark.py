@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> None:
     dataset = a.work / "dataset"
     r = import_visloc(a.root, dataset, VisLocOptions(split="cross-area", test_flights=split(a.test_flights),
                                                      flights=split(a.flights)), overwrite=True)
-    for text in r["pairing"].lines():
+    for text in r.lines():
         print(text)
 
     ds = Dataset(dataset)

@@ -30,8 +30,8 @@ def import_game4loc(root, dataset, kind, map_px, map_gsd, overwrite):
     """The official GTA-UAV layout (drone/images, satellite/, *-drone2sate-*.json) as a DATASET."""
     from ..interop.game4loc_import import import_game4loc as run
 
-    r = run(root, dataset, kind=kind, map_px=map_px, map_gsd=map_gsd, overwrite=overwrite)
-    click.echo(f"{dataset}: {r['tiles']} tiles, {r['queries']} queries, {r['pairs']} pairs")
+    for line in run(root, dataset, kind=kind, map_px=map_px, map_gsd=map_gsd, overwrite=overwrite).lines():
+        click.echo(line)
 
 
 @import_.command("visloc", epilog="""\b
@@ -79,12 +79,8 @@ def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_colum
                          ground_elevation=ground_elevation, flights=parse_name_list(flights), split=split,
                          test_flights=parse_name_list(test_flights), test_fraction=test_fraction, seed=seed, pos=pos,
                          semi=semi, workers=workers)
-    r = run(root, dataset, opts, overwrite=overwrite)
-    log = get_logger("import")
-    log.info(f"{len(r['maps'])} maps ({', '.join(r['maps'])}); {r['refused_by_import']} of {r['poses']} rows "
-             "refused while reading (see rejects.parquet)")
-    for line in r["pairing"].lines():
-        log.info(line)
+    for line in run(root, dataset, opts, overwrite=overwrite).lines():
+        get_logger("import").info(line)
     click.echo(str(Path(dataset) / "pairs.parquet"))
 
 

@@ -43,8 +43,8 @@ def parse_gta_tile(name: str, path: Path) -> tuple[int, int, int, int]:
 
 @locked("dataset")
 def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: int = 24576, map_gsd: float = 0.45,
-                    tile_size: int = 256, overwrite: bool = False) -> dict:
-    """GTA-UAV's release at ``root`` as our dataset at ``dataset``; returns the counts of tiles, queries, pairs."""
+                    tile_size: int = 256, overwrite: bool = False) -> ImportSummary:
+    """GTA-UAV's release at ``root`` as our dataset at ``dataset``."""
     root, dataset = Path(root), Path(dataset)
     metas, sat = _release_files(root, kind)
     before = read_manifest(dataset)
@@ -79,7 +79,21 @@ def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: 
                    "semipositive_pairs": len(pairs) - n_pos,
                    "queries_per_split": {s: sum(q.split == s for q in queries) for s in ("train", "test")}},
     })
-    return {"tiles": len(tiles), "queries": len(queries), "pairs": len(pairs)}
+    return ImportSummary(dataset, len(tiles), len(queries), len(pairs))
+
+
+@dataclass
+class ImportSummary:
+    """What an import of GTA-UAV wrote: tiles, queries (drone images) and pairs."""
+
+    dataset: Path
+    tiles: int
+    queries: int
+    pairs: int
+
+    def lines(self) -> list[str]:
+        """The summary `gtauav import game4loc` prints."""
+        return [f"{self.dataset}: {self.tiles} tiles, {self.queries} queries, {self.pairs} pairs"]
 
 
 @dataclass

@@ -235,7 +235,7 @@ def auto_zooms(long_side_m: float, footprint_side_m: float) -> list[int]:
 
 
 @locked("dataset")
-def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: bool = False) -> dict:
+def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: bool = False) -> "VisLocSummary":
     """UAV-VisLoc at ``root`` as a multi-map dataset: tile each flight's map, poses, links, pairs."""
     from ..pairing.build import PairOptions, build_pairs
     from ..tiles.maps import combine_maps, map_dir
@@ -304,8 +304,22 @@ def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: boo
         "range_file": str(range_file) if range_file else None,
         "refused_by_import": len(refused),
     })
-    return {"maps": names, "poses": len(poses) + len(refused), "refused_by_import": len(refused),
-            "pairing": summary}
+    return VisLocSummary(names, len(poses) + len(refused), len(refused), summary)
+
+
+@dataclass
+class VisLocSummary:
+    """What an import of UAV-VisLoc did: the maps tiled, pose rows read and refused, the pairing."""
+
+    maps: list[str]
+    poses: int
+    refused_by_import: int
+    pairing: object  # pairing.build.PairSummary
+
+    def lines(self) -> list[str]:
+        """The summary `gtauav import visloc` logs."""
+        return [f"{len(self.maps)} maps ({', '.join(self.maps)}); {self.refused_by_import} of {self.poses} rows "
+                "refused while reading (see rejects.parquet)", *self.pairing.lines()]
 
 
 def _prepare(dataset: Path, record: dict, overwrite: bool) -> None:
