@@ -241,15 +241,15 @@ def error_stats(err: np.ndarray, accuracy_m=ACCURACY_M) -> dict:
 @locked("out")
 def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path | None = None,
              checkpoint: Path | None = None, model=None, overwrite: bool = False) -> dict:
-    """Localize every scored query of ``dataset`` and write localized.parquet, metrics.json, report.md."""
+    """Localize every scored query of ``dataset`` and write localized.parquet, metrics.json, report.md;
+    returns metrics.json's content."""
     opts.validate()
     ds = Dataset.of(dataset)
-    dataset, out = ds.path, Path(out)
+    out = Path(out)
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the localization report")
     t0 = time.perf_counter()
     ranked = rank(ds, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k)
-    es, per = ranked.es, ranked.per
     k = min(opts.top_k, ranked.gallery_size)
     notes = []
     if k < opts.top_k:
@@ -262,48 +262,60 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     results, pool_info = match_all(jobs, opts, opts.ranking.query_location)
     t_match = time.perf_counter() - t1
 
-    maps = ds.maps()
-    crs_of = {m.name: m.crs_wkt for m in maps}
-    multi = ds.is_multi_map
-    tile_map = (np.asarray(t_table.column("map").to_pylist(), dtype=object)[es.tile_rows] if multi
-                else np.full(len(es.tile_ids), None, dtype=object))
-    q_map = (np.asarray(q_table.column("map").to_pylist(), dtype=object)[es.query_rows] if multi
-             else np.full(len(es.query_ids), None, dtype=object))
+    e = _estimates(ds, ranked, results, q_table, t_table)
+    result = _metrics(ds, ranked, results, e, opts, k, notes, pool_info)
+    result["seconds"] = {"rank": t1 - t0, "match": t_match, "per_query_wall": t_match / max(len(results), 1),
+                         "per_query_median_in_worker": float(np.median([r.seconds for r in results])) if results else None,
+                         "total": time.perf_counter() - t0}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").unlink(missing_ok=True)  # the commit marker goes first and comes back last
+    _write_localized(out / "localized.parquet", ds, ranked, results, e)
+    from .report import write_report
 
-    n = len(results)
+    write_report(out, result, e.err, e.retrieval_err, e.ok)
+    write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
+    return result
+
+
+@dataclass
+class _Estimates:
+    """Each query's estimate (its chosen tile's map CRS, or the top-1 tile centre when not localized)
+    and its errors, refined and retrieval-only."""
+
+    ok: np.ndarray  # localized
+    chosen: np.ndarray  # gallery position of the tile the estimate came from
+    xy: np.ndarray
+    map: np.ndarray  # the estimate's map (None in a single-map dataset)
+    lonlat: np.ndarray
+    err: np.ndarray  # metres; geodesic between maps
+    retrieval_err: np.ndarray  # the top-1 tile centre's distance
+    top1_positive: np.ndarray
+
+
+def _estimates(ds: Dataset, ranked, results: list[QueryResult], q_table, t_table) -> _Estimates:
+    es, per = ranked.es, ranked.per
+    crs_of = {m.name: m.crs_wkt for m in ds.maps()}
+    if ds.is_multi_map:
+        tile_map = np.asarray(t_table.column("map").to_pylist(), dtype=object)[es.tile_rows]
+        q_map = np.asarray(q_table.column("map").to_pylist(), dtype=object)[es.query_rows]
+    else:
+        tile_map = np.full(len(es.tile_ids), None, dtype=object)
+        q_map = np.full(len(es.query_ids), None, dtype=object)
     ok = np.array([r.localized for r in results])
-    chosen_g = np.array([per.top[i, r.chosen if r.localized else 0] for i, r in enumerate(results)])
-    est = es.tile_xy[chosen_g].copy()  # the fallback: the top-1 tile centre
+    chosen = np.array([per.top[i, r.chosen if r.localized else 0] for i, r in enumerate(results)])
+    xy = es.tile_xy[chosen].copy()  # the fallback: the top-1 tile centre
     for i, r in enumerate(results):
         if r.localized:
-            est[i] = r.xy
-    est_map = tile_map[chosen_g]
-    err = ground_distance(est, est_map, es.query_xy, q_map, crs_of)
-    retrieval_err = per.top_dist[:, 0]
-    lon, lat = lonlat_by_map(est, est_map, crs_of).T
-    top1_pos = per.top_positive[:, 0]
+            xy[i] = r.xy
+    est_map = tile_map[chosen]
+    return _Estimates(ok, chosen, xy, est_map, lonlat_by_map(xy, est_map, crs_of),
+                      ground_distance(xy, est_map, es.query_xy, q_map, crs_of), per.top_dist[:, 0],
+                      per.top_positive[:, 0])
 
-    import pyarrow as pa
 
-    cols = {
-        "query_id": es.query_ids,
-        **({"map": np.asarray(est_map, dtype=str)} if multi else {}),
-        "localized": ok,
-        "fallback": ~ok,
-        "x": est[:, 0], "y": est[:, 1], "lon": lon, "lat": lat,
-        "tile_id": es.tile_ids[chosen_g],
-        "tile_rank": np.array([r.chosen + 1 if r.localized else 1 for r in results], dtype=np.int32),
-        "inliers": np.array([r.inliers for r in results], dtype=np.int32),
-        "matches": np.array([r.matches for r in results], dtype=np.int32),
-        "true_x": es.query_xy[:, 0], "true_y": es.query_xy[:, 1],
-        "error_m": err,
-        "retrieval_error_m": retrieval_err,
-        "top1_positive": top1_pos,
-        "alt": es.query_alt,
-        "reason": pa.array([r.reason for r in results], type=pa.string()),
-        "seconds": np.array([r.seconds for r in results]),
-        "image_to_ground": pa.array([r.image_to_ground for r in results], type=pa.list_(pa.float64())),
-    }
+def _metrics(ds: Dataset, ranked, results, e: _Estimates, opts: LocalizeOptions, k: int, notes, pool_info) -> dict:
+    """metrics.json (docs/localization.md), less the timings."""
+    es, ok, err, r_err, top1 = ranked.es, e.ok, e.err, e.retrieval_err, e.top1_positive
     kinds: dict[str, int] = {}
     for r in results:
         if r.kind:
@@ -313,46 +325,60 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
         sel = (es.query_alt >= lo) & (es.query_alt < hi)
         if sel.any():
             by_alt.append({"altitude_m": [lo, hi], "localized_share": float(ok[sel].mean()),
-                           "refined": error_stats(err[sel]), "retrieval": error_stats(retrieval_err[sel])})
-    refined_dis1, retrieval_dis1 = float(err.mean()), float(retrieval_err.mean())
-    per_query_s = np.array([r.seconds for r in results])
-    result = {
-        "dataset": str(dataset),
+                           "refined": error_stats(err[sel]), "retrieval": error_stats(r_err[sel])})
+    refined_dis1, retrieval_dis1 = float(err.mean()), float(r_err.mean())
+    return {
+        "dataset": str(ds.path),
         "model": ranked.source,
         "settings": {"top_k": k, "split": opts.ranking.split, "gallery": opts.ranking.gallery,
                      "gallery_zooms": opts.ranking.gallery_zooms, "query_location": opts.ranking.query_location,
                      **asdict(opts.match)},
-        "queries": n,
+        "queries": len(results),
         "localized": int(ok.sum()),
         "localized_share": float(ok.mean()),
         "not_localized_reasons": kinds,
         "refined": error_stats(err),
         "refined_localized_only": error_stats(err[ok]),
-        "retrieval": error_stats(retrieval_err),
-        "top1_positive": {"queries": int(top1_pos.sum()), "localized_share": float(ok[top1_pos].mean()) if top1_pos.any() else None,
-                          "refined": error_stats(err[top1_pos]), "retrieval": error_stats(retrieval_err[top1_pos])},
+        "retrieval": error_stats(r_err),
+        "top1_positive": {"queries": int(top1.sum()), "localized_share": float(ok[top1].mean()) if top1.any() else None,
+                          "refined": error_stats(err[top1]), "retrieval": error_stats(r_err[top1])},
         "dis@1_m": {"refined": refined_dis1, "retrieval": retrieval_dis1,
                     "ratio": retrieval_dis1 / refined_dis1 if refined_dis1 > 0 else None},
         "by_altitude": by_alt,
-        "seconds": {"rank": t1 - t0, "match": t_match, "per_query_wall": t_match / max(n, 1),
-                    "per_query_median_in_worker": float(np.median(per_query_s)) if n else None,
-                    "total": time.perf_counter() - t0},
         "matching": pool_info,
         "notes": notes,
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").unlink(missing_ok=True)  # the commit marker goes first and comes back last
+
+
+def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates) -> None:
+    """localized.parquet: one row per query, a GeoParquet point (lon/lat when there are several maps)."""
+    import pyarrow as pa
     import shapely
 
+    es, multi = ranked.es, ds.is_multi_map
+    cols = {
+        "query_id": es.query_ids,
+        **({"map": np.asarray(e.map, dtype=str)} if multi else {}),
+        "localized": e.ok,
+        "fallback": ~e.ok,
+        "x": e.xy[:, 0], "y": e.xy[:, 1], "lon": e.lonlat[:, 0], "lat": e.lonlat[:, 1],
+        "tile_id": es.tile_ids[e.chosen],
+        "tile_rank": np.array([r.chosen + 1 if r.localized else 1 for r in results], dtype=np.int32),
+        "inliers": np.array([r.inliers for r in results], dtype=np.int32),
+        "matches": np.array([r.matches for r in results], dtype=np.int32),
+        "true_x": es.query_xy[:, 0], "true_y": es.query_xy[:, 1],
+        "error_m": e.err,
+        "retrieval_error_m": e.retrieval_err,
+        "top1_positive": e.top1_positive,
+        "alt": es.query_alt,
+        "reason": pa.array([r.reason for r in results], type=pa.string()),
+        "seconds": np.array([r.seconds for r in results]),
+        "image_to_ground": pa.array([r.image_to_ground for r in results], type=pa.list_(pa.float64())),
+    }
     if multi:  # one CRS per geometry column: lon/lat places every map's estimates
         from ..tiles.maps import lonlat_wkt
 
-        points, points_crs = shapely.points(np.c_[lon, lat]), lonlat_wkt()
+        points, crs = shapely.points(e.lonlat), lonlat_wkt()
     else:
-        points, points_crs = shapely.points(est), maps[0].crs_wkt
-    write_table(out / "localized.parquet", cols, geometry=points, geometry_column="position", crs_wkt=points_crs)
-    from .report import write_report
-
-    write_report(out, result, err, retrieval_err, ok)
-    write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
-    return result
+        points, crs = shapely.points(e.xy), ds.maps()[0].crs_wkt
+    write_table(path, cols, geometry=points, geometry_column="position", crs_wkt=crs)
