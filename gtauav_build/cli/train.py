@@ -60,6 +60,7 @@ def train(dataset, out, backbone, img_size, separate_weights, pretrained, hub, w
     from ..evaluate.run import quick_metrics
     from ..learn.train import TrainOptions
     from ..learn.train import train as run
+    from ..log import get_logger
 
     opts = TrainOptions(backbone=backbone, img_size=img_size, separate_weights=separate_weights, pretrained=pretrained,
                         hub=hub, weights=str(weights) if weights else None, freeze=freeze, loss=loss, k=k, temperature=temperature,
@@ -68,4 +69,6 @@ def train(dataset, out, backbone, img_size, separate_weights, pretrained, hub, w
                         workers=workers)
     result = run(dataset, out, opts, resume=resume, overwrite=overwrite,
                  evaluator=functools.partial(quick_metrics, dataset))
+    for line in result.lines():
+        get_logger("train").info(line)
     click.echo(str(Path(result.out) / "best.pt"))

@@ -281,6 +281,7 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     """Pair the poses in ``poses_path`` with the tiles of ``dataset`` (docs/formats.md for the tables)."""
     options.validate()
     ds = Dataset.of(dataset)
+    ds.reload()  # under the writer lock now: what is on disk, not what a caller's Dataset read before
     stages = _Stages()
     flags = ds.read_flags() if options.drop_flagged else None
     groups, manifest, tile_table = load_tile_groups(ds, exclude=flags["tile"] if flags else None)
