@@ -5,6 +5,8 @@ function is still a cycle.
 """
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import gtauav_build
@@ -69,3 +71,32 @@ def test_no_import_cycle():
     for node in sorted(edges):
         if node not in state:
             visit(node, [])
+
+
+def test_imports_inside_functions_are_only_the_heavy_ones():
+    """Imports sit at the top of a module; only torch, timm, rasterio, pyproj, OpenCV, Pillow and
+    matplotlib (and the package's modules that load one of them on import) wait for the function that
+    needs them, so `gtauav pair` or `gtauav tile` never loads torch. A module that is not one of those
+    is imported in a fresh interpreter to see what it loads."""
+    heavy = ("torch", "timm", "rasterio", "pyproj", "cv2", "PIL", "matplotlib", "safetensors", "sklearn")
+    lazy = set()
+    for f in ROOT.rglob("*.py"):
+        parts = f.relative_to(ROOT).with_suffix("").parts
+        if parts[0] == "cli" or parts == ("__init__",):
+            continue  # the CLI and the package root load everything lazily, on purpose: a fast --help
+        tree = ast.parse(f.read_text())
+        for fn in [n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))]:
+            for node in ast.walk(fn):
+                if isinstance(node, ast.Import):
+                    lazy.update((a.name, f.name) for a in node.names)
+                elif isinstance(node, ast.ImportFrom):
+                    base = ["gtauav_build", *parts[:-1]][: len(parts) + 1 - node.level] if node.level else []
+                    lazy.add((".".join(base + ([node.module] if node.module else [])), f.name))
+    probe = ("import importlib, sys; importlib.import_module(sys.argv[1]); "
+             f"print(any(k in sys.modules for k in {heavy!r}))")
+    loads = {}
+    for m in sorted({m for m, _ in lazy if m.split(".")[0] not in heavy}):
+        r = subprocess.run([sys.executable, "-c", probe, m], capture_output=True, text=True, check=True)
+        loads[m] = r.stdout.strip() == "True"
+    light = sorted((f, m) for m, f in lazy if m in loads and not loads[m])
+    assert not light, f"imports inside functions that load nothing heavy (move them to the top): {light}"

@@ -132,7 +132,7 @@ def test_an_interrupted_eval_overwrite_leaves_no_mixed_report(paired, tmp_path, 
     r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", out, "--overwrite", "--split", "nope")
     assert r.exit_code == 1 and (out / "metrics.json").exists()
     # killed while writing the new report: no metrics.json stands beside the half-written tables
-    monkeypatch.setattr("gtauav_build.evaluate.report.write_report", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    monkeypatch.setattr("gtauav_build.evaluate.run.write_report", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
     r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", out, "--overwrite")
     assert r.exit_code != 0 and not (out / "metrics.json").exists()
     monkeypatch.undo()

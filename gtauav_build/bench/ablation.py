@@ -25,8 +25,11 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 import os
+import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -34,8 +37,10 @@ import numpy as np
 
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
-from ..log import get_logger
+from ..evaluate.run import EvalOptions, evaluate
+from ..log import configure, get_logger
 from ..tables.atomic import atomic_path, write_text_atomic
+from ..tables.geoparquet import write_table
 
 log = get_logger("bench")
 
@@ -145,8 +150,6 @@ def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int],
             raise UsageError(f"{out} holds runs of another recipe or dataset; give another --out, "
                              "or --overwrite to start over")
     if overwrite and (out / "runs").exists():
-        import shutil
-
         shutil.rmtree(out / "runs")
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(grid_file, json.dumps(
@@ -161,9 +164,6 @@ def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int],
             log.info(f"[{i + 1}/{len(todo)}] {config}, seed {seed}")
             one_run(dataset, out, config, seed, recipe, counts, devices[0])
     elif todo:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
         shares = [todo[i::len(devices)] for i in range(len(devices))]
         with ProcessPoolExecutor(len(devices), mp_context=mp.get_context("spawn")) as pool:
             futures = [pool.submit(_worker, dataset, out, share, recipe, counts, dev, len(devices))
@@ -191,8 +191,6 @@ def _devices(jobs: int) -> list[str]:
 def _worker(dataset, out, share, recipe, counts, device, n_jobs):
     import torch
 
-    from ..log import configure
-
     configure(-1)
     if device == "cpu":
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // n_jobs))
@@ -202,7 +200,6 @@ def _worker(dataset, out, share, recipe, counts, device, n_jobs):
 
 def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, counts: dict, device: str) -> dict:
     """Train (or resume) one config and seed, score it with eval, write result.json."""
-    from ..evaluate.run import EvalOptions, evaluate
     from ..learn.train import TrainOptions, read_history, train
 
     folder = run_dir(out, config, seed)
@@ -249,8 +246,6 @@ def effect(base: np.ndarray, other: np.ndarray, metric: str) -> dict:
 
 def summarize(out: Path, rows: list[dict], configs: list[str], seeds: list[int], recipe: Recipe) -> dict:
     """Per-config means, paired effects against the baseline with their verdicts, and the summary files."""
-    from ..tables.geoparquet import write_table
-
     keys = list(dict.fromkeys(k for r in rows for k in r))
     write_table(out / "runs.parquet", {k: [r.get(k) for r in rows] for k in keys})
     by = {(r["config"], r["seed"]): r for r in rows}

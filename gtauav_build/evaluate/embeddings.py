@@ -12,15 +12,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from ..errors import InputError
+from ..tables.geoparquet import read_table
 
 
 def _from_parquet(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    import pyarrow as pa
-
-    from ..tables.geoparquet import read_table
-
     table = read_table(path, ["id", "embedding"], "embeddings")
     ids = np.asarray(table.column("id").to_pylist(), dtype=object).astype(str)
     col = table.column("embedding").combine_chunks()

@@ -9,14 +9,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import shapely
+from tqdm import tqdm
 
 from ..dataset import Dataset
-from ..errors import DatasetError, UsageError
-from ..log import get_logger
+from ..errors import DatasetError, GtauavError, UsageError
+from ..geo.crs import lonlat_by_map
+from ..log import get_logger, progress_enabled
+from ..tables.atomic import write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
 from . import metrics as M
+from .embeddings import load_embeddings
+from .report import write_report
 
 log = get_logger("eval")
 
@@ -163,8 +169,6 @@ class MapDistance:
     def __init__(self, qxy, qmap, gxy, gmap, manifest: dict):
         from pyproj import Geod
 
-        from ..geo.crs import lonlat_by_map
-
         self.qxy, self.gxy = qxy, gxy
         maps = manifest["tiles"]["maps"]
         number = {name: k for k, name in enumerate(maps)}
@@ -226,8 +230,6 @@ def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, che
     """:func:`rank` of an evaluation set already selected (one source of embeddings)."""
     t0 = time.perf_counter()
     if embeddings is not None:
-        from .embeddings import load_embeddings
-
         qe = load_embeddings(embeddings, "queries", es.all_query_ids)[es.query_rows]
         ge = load_embeddings(embeddings, "gallery", es.all_tile_ids)[es.tile_rows]
         if qe.shape[1] != ge.shape[1]:
@@ -239,10 +241,6 @@ def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, che
         qe, ge, info = embed_dataset(checkpoint, es, batch_size=opts.batch_size, device=opts.device, model=model)
         source = {"checkpoint": str(checkpoint), **info} if checkpoint is not None else {"untrained": True, **info}
     t_embed = time.perf_counter() - t0
-
-    from tqdm import tqdm
-
-    from ..log import progress_enabled
 
     bar = tqdm(total=len(qe), desc="scoring", unit="query", disable=not progress_enabled(), leave=False)
     n = max(M.TOP_N, *M.DEFAULT_SDM_KS, *M.DEFAULT_DIS_KS, top_n or 0)
@@ -296,11 +294,7 @@ def evaluate(
     if (out / "per_query.parquet").exists():
         log.info(f"{out}: replacing the report there (an earlier one, or one that was interrupted)")
     _write_per_query(out / "per_query.parquet", es, per)
-    from .report import write_report
-
     write_report(out, result, es, per, opts)
-    from ..tables.atomic import write_text_atomic
-
     write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
     return result
 
@@ -324,8 +318,6 @@ def _breakdowns(es: EvalSet, per, gallery_size: int, opts: EvalOptions):
 
 
 def _write_per_query(path: Path, es: EvalSet, per) -> None:
-    import pyarrow as pa
-
     n = per.top.shape[1]
     top10 = min(10, n)
     write_table(path, {
@@ -344,8 +336,6 @@ def _write_per_query(path: Path, es: EvalSet, per) -> None:
 def quick_metrics(dataset: Path, model, device) -> dict | None:
     """Test-split headline metrics of an in-memory model, for training's per-epoch log (None when the
     split has no scorable query). Leaves the model in eval mode."""
-    from ..errors import GtauavError
-
     opts = EvalOptions(device=str(device))
     try:
         es = select(dataset, opts)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from .camera import image_corners, pixel_rays, rotation
 
@@ -67,8 +68,6 @@ CORNER_NAMES = ("tl", "tr", "br", "bl")  # image corners in ring order, as queri
 
 def corner_polygons(corners: np.ndarray):
     """(N, 4, 2) corners -> N shapely polygons."""
-    import shapely
-
     return shapely.polygons(np.concatenate([corners, corners[:, :1]], axis=1))
 
 

@@ -18,12 +18,14 @@ fields (GTA-UAV's own cam_* angles use the game's axes and differ).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 
 from ..dataset import Dataset
 from ..errors import DatasetError
+from ..tables.atomic import temporary_path
 from ..tables.lock import locked
 
 
@@ -109,10 +111,6 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
     out.mkdir(parents=True, exist_ok=True)
     # both files written in full first, then renamed together: an interrupted export never pairs a new
     # train file with an old test file
-    import os
-
-    from ..tables.atomic import temporary_path
-
     staged = {}
     try:
         for split, path in files.items():

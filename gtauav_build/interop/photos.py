@@ -47,8 +47,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+from pyarrow import csv
 
-from ..errors import InputError
+from ..errors import DatasetError, InputError
+from ..tables.atomic import atomic_path
 
 XMP_FIELD = r'{p}:{name}\s*=\s*"([^"]*)"|<{p}:{name}>([^<]*)</{p}:{name}>'
 DIAG_35MM = math.hypot(36.0, 24.0)
@@ -270,12 +273,6 @@ def poses_from_images(folder: Path, ground_elevation: float | None = None, hfov:
 
 def write_poses_from_images(folder: Path, out: Path, overwrite: bool = False, **kwargs) -> dict:
     """Write OUT (the pose CSV) and, when photos were refused, OUT's stem + .rejects.csv (image, reason)."""
-    import pyarrow as pa
-    from pyarrow import csv
-
-    from ..errors import DatasetError
-    from ..tables.atomic import atomic_path
-
     out = Path(out)
     rejects = out.with_name(out.stem + ".rejects.csv")
     if out.exists() and not overwrite:

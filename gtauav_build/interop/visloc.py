@@ -34,12 +34,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+from pyarrow import csv as pacsv
 
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger
+from ..pairing.build import PairOptions, build_pairs
+from ..tables.atomic import atomic_path
+from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
 from ..tables.manifest import read_manifest, update_section
+from ..tiles.maps import MAPS_DIR, combine_maps, map_dir
+from ..tiles.source import open_warped_mosaic
 from .photos import camera, read_photo
 
 log = get_logger("import")
@@ -237,11 +244,7 @@ def auto_zooms(long_side_m: float, footprint_side_m: float) -> list[int]:
 @locked("dataset")
 def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: bool = False) -> "VisLocSummary":
     """UAV-VisLoc at ``root`` as a multi-map dataset: tile each flight's map, poses, links, pairs."""
-    from ..pairing.build import PairOptions, build_pairs
-    from ..tiles.maps import combine_maps, map_dir
     from ..tiles.pyramid import TileOptions, build_pyramid
-    from ..tiles.source import open_warped_mosaic
-
     opts.validate()
     root, dataset = Path(root), Path(dataset)
     if not root.is_dir():
@@ -331,8 +334,6 @@ def _prepare(dataset: Path, record: dict, overwrite: bool) -> None:
         return
     if not overwrite:
         raise DatasetError(f"{dataset} already holds a dataset (other arguments); pass --overwrite to replace it")
-    from ..tiles.maps import MAPS_DIR
-
     shutil.rmtree(dataset / MAPS_DIR, ignore_errors=True)
     for name in ("tiles.parquet", "queries.parquet", "pairs.parquet", "rejects.parquet", POSES_FILE, "dataset.json"):
         (dataset / name).unlink(missing_ok=True)
@@ -358,11 +359,6 @@ def _link_photos(dataset: Path, flights: list[Flight], poses: list[dict], overwr
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
-    import pyarrow as pa
-    from pyarrow import csv as pacsv
-
-    from ..tables.atomic import atomic_path
-
     with atomic_path(path) as tmp:
         pacsv.write_csv(pa.Table.from_pylist(rows), tmp)
 
@@ -370,10 +366,6 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 def _append_rejects(dataset: Path, refused: list[dict]) -> None:
     if not refused:
         return
-    import pyarrow as pa
-
-    from ..tables.geoparquet import read_table, write_table
-
     path = Dataset(dataset).table_path("rejects")
     old = read_table(path, ("row", "image", "reason", "source")).select(
         ["row", "image", "reason", "source"])

@@ -16,6 +16,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..errors import UsageError
+
 
 def soft_targets(iou: torch.Tensor, k: float) -> torch.Tensor:
     """The weighted-InfoNCE target weight alpha = sigmoid(k * IoU) of each pair."""
@@ -74,8 +76,6 @@ class TripletLoss(nn.Module):
 
 def make_loss(name: str, k: float):
     """The loss by --loss name: weighted-infonce (with ``k``), infonce or triplet."""
-    from ..errors import UsageError
-
     if name == "weighted-infonce":
         return WeightedInfoNCE(k)
     if name == "infonce":

@@ -16,6 +16,8 @@ from torch import nn
 
 from ..errors import InputError, UsageError
 from ..log import get_logger
+from ..tables.atomic import atomic_path
+from .weights import PACKAGED, load_file_weights, load_packaged, no_source_message
 
 log = get_logger("train")
 
@@ -133,8 +135,6 @@ def data_config(backbone: nn.Module, img_size: int) -> dict:
 def check_init(backbone: str, pretrained: bool, weights, hub: bool) -> bool:
     """Refuse a backbone or weights choice that cannot work, before any data is read; True when
     the weights come from a packaged source."""
-    from .weights import PACKAGED, no_source_message
-
     check_backbone(backbone)
     if weights is not None and pretrained:
         raise UsageError("give --pretrained or --weights FILE, not both")
@@ -153,8 +153,6 @@ def build_model(backbone: str, img_size: int, separate_weights: bool = False, pr
     """The encoder with its initial weights: random, packaged ImageNet (``pretrained``), timm's hub
     (``pretrained`` and ``hub``, for names without a packaged source) or a local file (``weights``).
     ``config["init"]`` records which, so a checkpoint says where it started from."""
-    from .weights import load_file_weights, load_packaged
-
     packaged = check_init(backbone, pretrained, weights, hub)
     config = {"backbone": backbone, "img_size": img_size, "separate_weights": separate_weights,
               "temperature": temperature}
@@ -189,8 +187,6 @@ def build_model(backbone: str, img_size: int, separate_weights: bool = False, pr
 
 def save_checkpoint(path: Path, model: Encoder, extra: dict) -> None:
     """The model's config and weights with ``extra`` (optimizer, epoch...) into ``path``, atomically."""
-    from ..tables.atomic import atomic_path
-
     with atomic_path(Path(path)) as tmp:
         torch.save({"config": model.config, "state_dict": model.state_dict(), **extra}, tmp)
 

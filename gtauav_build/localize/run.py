@@ -14,6 +14,7 @@ worker meets the same tiles again.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -21,6 +22,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import shapely
+from tqdm import tqdm
 
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
@@ -30,8 +34,10 @@ from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
+from ..tiles.maps import lonlat_wkt
 from .estimate import QueryCamera, locate
 from .match import Detector, FeatureCache, MatchOptions, fit, read_gray
+from .report import write_report
 
 log = get_logger("localize")
 
@@ -189,8 +195,6 @@ def _workers(requested: int | None, n_queries: int) -> int:
 
 def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str) -> tuple[list[QueryResult], dict]:
     """Localize every job, in process or with a pool; results in job order and cache counts."""
-    from tqdm import tqdm
-
     workers = _workers(opts.workers, len(jobs))
     # chunks of queries that share a top-1 tile go to the same worker, whose cache then holds its tiles
     order = sorted(range(len(jobs)), key=lambda i: (jobs[i].candidates[0].path, i))
@@ -211,8 +215,6 @@ def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str) -> tuple[
         for chunk in chunks:
             collect(*_run_chunk(chunk, where))
     else:
-        import multiprocessing
-
         # spawn, not fork: a forked child of a process with OpenMP / OpenCV threads can hang on their locks
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
@@ -270,8 +272,6 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").unlink(missing_ok=True)  # the commit marker goes first and comes back last
     _write_localized(out / "localized.parquet", ds, ranked, results, e)
-    from .report import write_report
-
     write_report(out, result, e.err, e.retrieval_err, e.ok)
     write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
     return result
@@ -352,9 +352,6 @@ def _metrics(ds: Dataset, ranked, results, e: _Estimates, opts: LocalizeOptions,
 
 def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates) -> None:
     """localized.parquet: one row per query, a GeoParquet point (lon/lat when there are several maps)."""
-    import pyarrow as pa
-    import shapely
-
     es, multi = ranked.es, ds.is_multi_map
     cols = {
         "query_id": es.query_ids,
@@ -376,8 +373,6 @@ def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates) ->
         "image_to_ground": pa.array([r.image_to_ground for r in results], type=pa.list_(pa.float64())),
     }
     if multi:  # one CRS per geometry column: lon/lat places every map's estimates
-        from ..tiles.maps import lonlat_wkt
-
         points, crs = shapely.points(e.lonlat), lonlat_wkt()
     else:
         points, crs = shapely.points(e.xy), ds.maps()[0].crs_wkt

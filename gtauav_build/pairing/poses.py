@@ -17,6 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
+from pyarrow import csv
+from pyarrow import json as pajson
 
 from ..errors import InputError
 
@@ -79,18 +82,12 @@ def read_pose_table(path: Path) -> pa.Table:
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":
-            from pyarrow import csv
-
             # names stay text: a map called "01" must not become the number 1
             text = csv.ConvertOptions(column_types={"image": pa.string(), "map": pa.string()})
             return csv.read_csv(path, convert_options=text)
         if suffix in (".parquet", ".pq"):
-            import pyarrow.parquet as pq
-
             return pq.read_table(path)
         if suffix in (".jsonl", ".ndjson", ".json"):
-            from pyarrow import json as pajson
-
             return pajson.read_json(path)
     except (pa.ArrowInvalid, OSError) as exc:
         raise InputError(f"{path}: cannot parse as {suffix.lstrip('.')} ({exc})") from exc

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import shapely
+from shapely.ops import transform
 
 from ..errors import InputError, UsageError
 
@@ -83,8 +84,6 @@ def read_test_region(path: Path, crs_wkt: str | None):
     region = shapely.union_all(geoms)
     if crs_wkt:
         from pyproj import CRS, Transformer
-        from shapely.ops import transform
-
         named = data.get("crs", {}).get("properties", {}).get("name") if isinstance(data, dict) else None
         src = CRS.from_user_input(named) if named else CRS.from_epsg(4326)
         dst = CRS.from_wkt(crs_wkt)

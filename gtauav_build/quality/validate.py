@@ -9,6 +9,7 @@ invalid images) also go to DATASET/flags.parquet, which `gtauav pair
 from __future__ import annotations
 
 import json
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -19,6 +20,9 @@ import shapely
 
 from ..dataset import Dataset
 from ..errors import DatasetError
+from ..geo.footprint import corner_polygons, corners_from_columns
+from ..pairing.iou import polygon_area, quad_box_iou
+from ..tables.atomic import write_text_atomic
 from ..tables.flags import write_flags
 from ..tables.geoparquet import read_geometry
 from ..tables.manifest import require_paired
@@ -147,8 +151,6 @@ def _grids(section: dict) -> dict:
 
 def _check_tiles(rep, dataset, man, tiles, decode, threshold, min_valid):
     ids = tiles["tile_id"]
-    from collections import Counter
-
     dup = sorted(i for i, k in Counter(ids).items() if k > 1)
     if dup:
         rep.add("error", "ids", f"{len(dup)} tile id(s) appear more than once", dup)
@@ -220,8 +222,6 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
     multi = man.get("tiles", {}).get("kind") == "multi-map"
     qmap = np.asarray(qd["map"], dtype=object) if multi else np.full(len(qids), None, dtype=object)
     if multi:  # the geometry column is lon/lat; the checks below need each map's metres
-        from ..geo.footprint import corner_polygons, corners_from_columns
-
         fps = corner_polygons(corners_from_columns(qd))
     else:
         fps = read_geometry(q, "footprint")
@@ -278,8 +278,6 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
 
 
 def _check_labels(rep, p, qids, qix, tix, fps, tiles, pairing):
-    from ..pairing.iou import polygon_area, quad_box_iou
-
     qi = np.array([qix[k] for k in p["query_id"]])
     ti = np.array([tix[k] for k in p["tile_id"]])
     corners = np.stack([np.asarray(g.exterior.coords)[:4] if g is not None and len(g.exterior.coords) == 5
@@ -357,8 +355,6 @@ def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, l
 
 def write_outputs(dataset: Path, rep: Report, report_path: Path | None = None) -> Path:
     """validation.json (at ``report_path``, default in the dataset) and flags.parquet; returns the report's path."""
-    from ..tables.atomic import write_text_atomic
-
     dataset = Path(dataset)
     write_flags(dataset, rep.flags)
     out = Path(report_path) if report_path else dataset / "validation.json"

@@ -16,8 +16,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from ..dataset import Dataset
+from ..evaluate.run import EvalOptions, evaluate
 from ..log import get_logger
+from ..pairing.build import PairOptions, build_pairs
 from ..tables.atomic import write_text_atomic
+from ..tiles.source import open_mosaic
+from .mosaic import write_mosaic
+from .poses import PoseRanges, sample_poses, write_poses_csv
 
 log = get_logger("demo")
 
@@ -55,15 +60,10 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     """The whole pipeline on a synthetic world in ``out``; returns summary.json's content."""
     import torch
 
-    from ..evaluate.run import EvalOptions, evaluate
     from ..learn.model import build_model
     from ..learn.train import TrainOptions, read_history, train
     from ..localize.run import LocalizeOptions, localize
-    from ..pairing.build import PairOptions, build_pairs
     from ..tiles.pyramid import TileOptions, build_pyramid
-    from ..tiles.source import open_mosaic
-    from .mosaic import write_mosaic
-    from .poses import PoseRanges, sample_poses, write_poses_csv
     from .render_run import render_poses
 
     cfg = QUICK if quick else FULL

@@ -5,10 +5,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pyarrow as pa
+from pyarrow import csv
 
 from ..errors import UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..geo.footprint import footprints
+from ..tables.atomic import atomic_path, refuse_existing
 
 
 @dataclass
@@ -119,11 +122,6 @@ def sample_flight_lines(
 
 def write_poses_csv(path, poses: dict[str, np.ndarray], overwrite: bool = False) -> None:
     """The poses as CSV in docs/poses.md's columns (atomically; an existing file only with ``overwrite``)."""
-    import pyarrow as pa
-    from pyarrow import csv
-
-    from ..tables.atomic import atomic_path, refuse_existing
-
     refuse_existing(path, overwrite)
 
     order = ["image", "x", "y", "alt", "roll", "pitch", "yaw", "hfov", "vfov", "width", "height"]

@@ -9,6 +9,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
+from pyarrow import csv
+from tqdm import tqdm
 
 from ..errors import InputError, UsageError
 from ..geo.camera import resolve_intrinsics
@@ -65,8 +68,6 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
             if not cv2.imwrite(str(tmp), img[..., ::-1]):
                 raise InputError(f"{out_dir / pose['image']}: OpenCV could not write this image type")
 
-    from tqdm import tqdm
-
     failed = [(j[0]["image"], f"{out_dir / j[0]['image']} leads outside {out_dir} (a symlink); not written")
               for j in escaping]
     with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(total=len(todo), unit="view", desc="rendering",
@@ -84,9 +85,6 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     rejects = Path(dataset) / "drone" / "render_rejects.csv"
     rejects.unlink(missing_ok=True)
     if refused or failed:
-        import pyarrow as pa
-        from pyarrow import csv
-
         both = refused + failed
         with atomic_path(rejects) as tmp:
             csv.write_csv(pa.table({"image": [b[0] for b in both], "reason": [b[1] for b in both]}), tmp)

@@ -13,6 +13,8 @@ import uuid
 from pathlib import Path
 from typing import Iterator
 
+from ..errors import DatasetError
+
 TMP_MARK = ".part-"
 
 
@@ -64,7 +66,5 @@ def remove_stale_temporaries(folder: Path) -> int:
 
 def refuse_existing(path, overwrite: bool) -> None:
     """The one-line error for an output that exists, unless ``overwrite``."""
-    from ..errors import DatasetError
-
     if not overwrite and os.path.exists(path):
         raise DatasetError(f"{path} exists; pass --overwrite to replace it")

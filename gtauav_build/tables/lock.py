@@ -15,12 +15,15 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
+import inspect
 import os
 import sys
 from pathlib import Path
 from typing import Iterator
 
 from ..errors import DatasetError
+from .atomic import remove_stale_temporaries
 
 LOCK_NAME = ".gtauav.lock"
 _held: dict[str, list] = {}  # resolved folder -> [open file, depth]
@@ -61,8 +64,6 @@ def writer_lock(folder: Path, command: str | None = None) -> Iterator[None]:
     fh.write(f"pid {os.getpid()}: {command or ' '.join(sys.argv)}\n")
     fh.flush()
     _held[key] = [fh, 1]
-    from .atomic import remove_stale_temporaries
-
     remove_stale_temporaries(folder)  # the sole writer now: any *.part-* here is a dead writer's leftover
     try:
         yield
@@ -83,9 +84,6 @@ def locked(*names: str):
     """Decorator: hold ``writer_lock`` on the first of the named folder arguments that is given.
 
     Under torchrun only rank 0 takes it (the other ranks write nothing)."""
-    import functools
-    import inspect
-
     def decorate(fn):
         sig = inspect.signature(fn)
 

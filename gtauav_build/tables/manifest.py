@@ -6,6 +6,7 @@ section, atomically, so commands can be rerun independently.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -57,8 +58,6 @@ def update_section(dataset: Path, section: str, value: dict | None, **top_level)
 def file_fingerprint(path: Path, blocks: int = 16, block_size: int = 1 << 16) -> dict:
     """Size and a SHA-256 of ``blocks`` evenly spread 64 KiB blocks (first and last included): about 1 MB read
     whatever the file's size, and a regenerated mosaic differs in its header and sampled data."""
-    import hashlib
-
     path = Path(path)
     size = path.stat().st_size
     h = hashlib.sha256(str(size).encode())

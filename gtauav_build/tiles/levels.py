@@ -12,7 +12,10 @@ and memory is a few bands per level, whatever the mosaic's size.
 
 from __future__ import annotations
 
+import queue
+import threading
 from dataclasses import dataclass, field
+from fractions import Fraction
 from typing import Callable, Iterator
 
 import cv2
@@ -121,8 +124,6 @@ class LevelBuffer:
 
 def rational_scale(s: float, max_den: int = 64) -> tuple[int, int] | None:
     """(p, q) with s == p / q exactly (to 1e-12), or None."""
-    from fractions import Fraction
-
     f = Fraction(s).limit_denominator(max_den)
     return (f.numerator, f.denominator) if abs(float(f) - s) <= 1e-12 * max(1.0, s) else None
 
@@ -180,9 +181,6 @@ def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Ite
 
 def prefetch(iterator: Iterator, depth: int = 1) -> Iterator:
     """Run ``iterator`` one step ahead in a thread (rasterio and numpy release the GIL)."""
-    import queue
-    import threading
-
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
     sentinel = object()

@@ -15,13 +15,16 @@ map's CRS and grid under "maps".
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import shapely
 
 from ..errors import DatasetError, UsageError
+from ..geo.crs import dataset_to_lonlat
 from ..tables.geoparquet import read_table, write_table
 from ..tables.manifest import read_manifest, update_section
 from .grid import TileGrid
@@ -76,10 +79,6 @@ def map_dir(dataset: Path, name: str) -> Path:
 
 def combine_maps(dataset: Path, names: list[str]) -> dict:
     """Write DATASET/tiles.parquet and the multi-map "tiles" section from tiled maps/NAME/ datasets."""
-    import pyarrow as pa
-
-    from ..geo.crs import dataset_to_lonlat
-
     dataset = Path(dataset)
     if len(set(names)) != len(names):
         raise UsageError(f"map names repeat: {names}")
@@ -116,8 +115,6 @@ def combine_maps(dataset: Path, names: list[str]) -> dict:
     for m in maps.values():
         for z, c in (m["tiles_per_zoom"] or {}).items():
             per_zoom[z] = per_zoom.get(z, 0) + c
-    import hashlib
-
     versions = "".join(str(read_manifest(map_dir(dataset, n))["tiles"].get("version")) for n in names)
     section = {"status": "complete", "kind": "multi-map", "maps": maps, "crs_wkt": None,
                "tiles_per_zoom": per_zoom, "tile_count": merged.num_rows,

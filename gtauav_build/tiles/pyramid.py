@@ -30,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import shapely
+from tqdm import tqdm
 
 from ..errors import DatasetError, UsageError
 from ..log import get_logger, progress_enabled
@@ -39,7 +40,7 @@ from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, read_manifest, update_section
 from .grid import TileGrid, tile_name
 from .levels import stream_levels
-from .source import Mosaic
+from .source import Mosaic, open_mosaic, open_warped_mosaic
 
 log = get_logger("tile")
 
@@ -262,8 +263,6 @@ def build_pyramid(
     jobs = [(z, o) for z in sorted(set(options.zooms)) for o in sorted(set(options.offsets))]
     total_tiles = sum(math.prod(grid.tile_counts(z, o)) for z, o in jobs)
 
-    from tqdm import tqdm
-
     bar = tqdm(total=total_tiles, unit="tile", desc="tiling", disable=not progress_enabled(), leave=False)
     pending = threading.BoundedSemaphore(32 * options.workers)
     errors: list[BaseException] = []
@@ -325,8 +324,6 @@ def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple
                 crs: str | None = None, warp: bool = False, overwrite: bool = False) -> TileSummary:
     """`gtauav tile`: open ``mosaic`` (a GeoTIFF; a plain image with ``bounds`` in ``crs``; with ``warp``,
     a mosaic in degrees warped to ``crs``, default its centre's UTM zone) and tile it into ``dataset``."""
-    from .source import open_mosaic, open_warped_mosaic
-
     if warp and bounds:
         raise UsageError("--warp reads the file's own georeferencing; leave out --bounds")
     record = {"mosaic": str(mosaic), "zooms": options.zooms, "tile_size": options.tile_size,

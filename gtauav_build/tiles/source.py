@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CRSError, InputError, UsageError
+from ..log import get_logger
 
 # GDAL's block cache holds decoded strips shared by neighbouring windows; a
 # fixed size keeps peak memory bounded whatever the mosaic's size.
@@ -352,8 +353,6 @@ def _warp_source(ds, path, file_crs, lonlat_bounds, mismatch_px, from_bounds):
         dx = max(abs(t.c - side.c), abs((t.c + t.a * ds.width) - (side.c + side.a * ds.width))) / abs(t.a)
         dy = max(abs(t.f - side.f), abs((t.f + t.e * ds.height) - (side.f + side.e * ds.height))) / abs(t.e)
         if max(dx, dy) > mismatch_px:
-            from ..log import get_logger
-
             get_logger("tile").warning(
                 f"{path}: its own georeferencing and the given corner coordinates differ by "
                 f"{max(dx, dy):.1f} pixels; using the file's"
@@ -376,8 +375,6 @@ def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
     color = others[:3] if len(others) >= 3 else others[:1]
     dropped = [b for b in others if b not in color]
     if dropped:  # e.g. RGB + near infrared: band 4 is not an alpha band unless the file says so
-        from ..log import get_logger
-
         get_logger("tile").warning(
             f"{path}: using bands {color} as RGB; dropped band(s) {dropped} "
             f"({', '.join(interp[b - 1].name for b in dropped)}), which the file does not mark as alpha")
@@ -399,8 +396,6 @@ def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
         if not (maxx > minx and maxy > miny):
             raise UsageError(f"--bounds {bounds}: need MINX < MAXX and MINY < MAXY")
         if georeferenced and not t.is_identity:
-            from ..log import get_logger
-
             get_logger("tile").warning(f"{path}: --bounds overrides the file's own georeferencing")
         x0, y0 = minx, maxy
         res_x, res_y = (maxx - minx) / ds.width, (maxy - miny) / ds.height

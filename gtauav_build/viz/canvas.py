@@ -15,6 +15,7 @@ import numpy as np
 
 from ..dataset import Dataset
 from ..errors import DatasetError
+from ..tables.atomic import atomic_path
 
 
 @dataclass
@@ -114,8 +115,6 @@ def legend(canvas: Canvas, entries: list[tuple[str, tuple]]) -> None:
 
 def save_png(path: Path, image: np.ndarray) -> None:
     """Write an RGB image as PNG, atomically."""
-    from ..tables.atomic import atomic_path
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:

@@ -11,6 +11,8 @@ import shapely
 
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
+from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
+from ..tables.atomic import atomic_path, write_text_atomic
 from .canvas import legend, save_png, scale_bar, stitch
 
 # BGR colours of the pictures (docs/inspect.md)
@@ -21,8 +23,6 @@ FOOTPRINT, POSITIVE, SEMI, TOP_EDGE = (0, 255, 255), (0, 200, 0), (0, 165, 255),
 def _queries(ds: Dataset):
     """Query rows and footprints in metres of their map, rings in image-corner order (tl, tr, br, bl), so the
     first edge is the image's top edge; None where a query has no footprint (e.g. imported GTA-UAV queries)."""
-    from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
-
     extra = ["map"] if ds.is_multi_map else []
     corners = [f"corner_{c}_{a}" for c in CORNER_NAMES for a in "xy"]
     q = ds.read("queries", ["query_id", "image", "split"] + extra)
@@ -115,8 +115,6 @@ def show_stats(dataset: Path, out: Path) -> dict:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from ..tables.atomic import atomic_path, write_text_atomic
 
     dataset, out = Path(dataset), Path(out)
     ds = Dataset(dataset)
