@@ -345,6 +345,8 @@ def test_export_game4loc_entries(tiled, tmp_path):
     gsd = 1024.0 / (64 * 2**z)
     assert e["pair_pos_semipos_sate_loc_x_y_list"][0] == pytest.approx([((x + 0.5) * 64 + o) * gsd, ((y + 0.5) * 64 + o) * gsd])
     assert e["drone_metadata"]["height"] == pytest.approx(row["alt"])
+    for angle in ("roll", "pitch", "yaw"):  # our camera angles (docs/interop.md), under both of GTA's names
+        assert e["drone_metadata"][f"drone_{angle}"] == e["drone_metadata"][f"cam_{angle}"] == pytest.approx(row[angle])
     assert invoke("-q", "export", "game4loc", tiled).exit_code == 1  # exists: needs --overwrite
 
 

@@ -29,6 +29,11 @@ from ..tables.atomic import temporary_path
 from ..tables.lock import locked
 
 
+def _number(v) -> float | None:
+    """A finite value as a float, else None: the meta files stay strict JSON (no NaN)."""
+    return float(v) if v is not None and np.isfinite(v) else None
+
+
 @locked("out", "dataset")
 def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = False) -> list[Path]:
     """Write the official GTA-UAV meta files of a dataset into ``out`` (default: the dataset); returns them."""
@@ -99,13 +104,9 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
             "pair_pos_semipos_sate_weight_list": [float(p["iou"]) for p in ps],
             "pair_pos_semipos_sate_loc_x_y_list": locs(ps),
             "drone_metadata": json.loads(q["source_metadata"]) if q.get("source_metadata") else {
-                "height": float(q["alt"]),
-                "drone_roll": float(q.get("roll", np.nan)),
-                "drone_pitch": float(q.get("pitch", np.nan)),
-                "drone_yaw": float(q.get("yaw", np.nan)),
-                "cam_roll": float(q.get("roll", np.nan)),
-                "cam_pitch": float(q.get("pitch", np.nan)),
-                "cam_yaw": float(q.get("yaw", np.nan)),
+                "height": _number(q["alt"]),
+                **{f"{who}_{angle}": _number(q.get(angle)) for who in ("drone", "cam")
+                   for angle in ("roll", "pitch", "yaw")},
             },
         })
     out.mkdir(parents=True, exist_ok=True)
