@@ -49,7 +49,8 @@ Examples:
 @click.option("--device", default=None, help="torch device (default: cuda when available).")
 @click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
               help="DataLoader processes that decode and augment batches (0: in this process, with one image "
-                   "cache; the faster on 2 CPU cores, see docs/training.md). More help where cores are free.")
+                   "cache; as fast as workers on 2 CPU cores, see docs/training.md). Workers help where cores "
+                   "are idle, e.g. beside a GPU.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
 @click.option("--overwrite", is_flag=True, help="Start over in an --out that holds a run.")
 def train(dataset, out, backbone, img_size, separate_weights, pretrained, hub, weights, freeze, loss, k, temperature, train_pairs,
