@@ -135,6 +135,9 @@ def pair_loader(batches: PairBatches, sampler: EpochBatches, workers: int, pin: 
         persistent_workers=workers > 0, pin_memory=pin, worker_init_fn=_quiet_worker if workers else None,
         # spawned, not forked: a fork after OpenMP/OpenCV threads have started can hang the child
         multiprocessing_context="spawn" if workers else None,
+        # its own generator: each epoch's iterator draws a base seed, which must not come from (and
+        # shift) the global torch stream that dropout draws from
+        generator=torch.Generator().manual_seed(0),
     )
 
 
