@@ -25,7 +25,7 @@ import numpy as np
 
 from ..dataset import Dataset
 from ..errors import DatasetError
-from ..tables.atomic import temporary_path
+from ..tables.atomic import refuse_existing, temporary_path
 from ..tables.lock import locked
 
 
@@ -71,9 +71,8 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
         return [float(x - x0), float(y0 - y)]
 
     files = {s: out / f"{kind}-drone2sate-{s}.json" for s in ("train", "test")}
-    existing = [str(p) for p in files.values() if p.exists()]
-    if existing and not overwrite:
-        raise DatasetError(f"{existing[0]} exists; pass --overwrite to replace it")
+    for path in files.values():
+        refuse_existing(path, overwrite)
     entries: dict[str, list] = {"train": [], "test": []}
     for q in queries:
         ps = by_query.get(q["query_id"])

@@ -50,8 +50,8 @@ import numpy as np
 import pyarrow as pa
 from pyarrow import csv
 
-from ..errors import DatasetError, InputError
-from ..tables.atomic import atomic_path
+from ..errors import InputError
+from ..tables.atomic import atomic_path, refuse_existing
 
 XMP_FIELD = r'{p}:{name}\s*=\s*"([^"]*)"|<{p}:{name}>([^<]*)</{p}:{name}>'
 DIAG_35MM = math.hypot(36.0, 24.0)
@@ -275,8 +275,7 @@ def write_poses_from_images(folder: Path, out: Path, overwrite: bool = False, **
     """Write OUT (the pose CSV) and, when photos were refused, OUT's stem + .rejects.csv (image, reason)."""
     out = Path(out)
     rejects = out.with_name(out.stem + ".rejects.csv")
-    if out.exists() and not overwrite:
-        raise DatasetError(f"{out} exists; pass --overwrite")
+    refuse_existing(out, overwrite)
     cols, refused = poses_from_images(folder, **kwargs)
     rejects.unlink(missing_ok=True)
     if refused:

@@ -98,10 +98,6 @@ class PairDataset(torch.utils.data.Dataset):
     def __getitems__(self, keys: list[tuple[int, int]]):
         return self.batches([i for _, i in keys], keys[0][0] if keys else 0)
 
-    def __getitem__(self, key: tuple[int, int]):
-        d, t, iou = self.batches([key[1]], key[0])
-        return d[0], t[0], iou[0]
-
 
 class EpochBatches:
     """A batch sampler over ``batches_of(epoch)`` (the mutually exclusive sampler's batches, or random

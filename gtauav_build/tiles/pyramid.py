@@ -326,9 +326,8 @@ def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple
     a mosaic in degrees warped to ``crs``, default its centre's UTM zone) and tile it into ``dataset``."""
     if warp and bounds:
         raise UsageError("--warp reads the file's own georeferencing; leave out --bounds")
-    record = {"mosaic": str(mosaic), "zooms": options.zooms, "tile_size": options.tile_size,
-              "offsets": options.offsets, "format": options.fmt, "min_valid": options.min_valid,
-              "bounds": list(bounds) if bounds else None, "crs": crs, "warp": warp}
+    record = {"mosaic": str(mosaic), **options.record(), "bounds": list(bounds) if bounds else None, "crs": crs,
+              "warp": warp}
     opened = open_warped_mosaic(mosaic, dst_crs=crs) if warp else open_mosaic(
         mosaic, bounds=tuple(bounds) if bounds else None, crs=crs)
     with opened as src:
