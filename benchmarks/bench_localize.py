@@ -31,7 +31,7 @@ from gtauav_build.log import configure  # noqa: E402
 
 
 def one(ds, ckpt, out, k, match, workers=None):
-    opts = L.LocalizeOptions(top_k=k, match=match, workers=workers)
+    opts = L.LocalizeOptions(top_k=k, match=match, workers=workers, ranking=EvalOptions(queries="with-positive"))
     return L.localize(ds, out, opts, checkpoint=ckpt, overwrite=True)
 
 

@@ -176,7 +176,8 @@ def test_localize_cli_refines_an_oracle_ranking(paired, tmp_path):
     tiles = pq.read_table(paired / "tiles.parquet").column("tile_id").to_pylist()
     emb = _embeddings(paired, tmp_path / "emb", lambda q, t: tiles.index(best[q["query_id"]][1]) if q["query_id"] in best else 0)
     out = tmp_path / "loc"
-    r = invoke("-q", "localize", paired, "--embeddings", emb, "--out", out, "--top-k", "3", "--workers", "2")
+    r = invoke("-q", "localize", paired, "--embeddings", emb, "--out", out, "--top-k", "3", "--workers", "2",
+               "--queries", "with-positive")
     assert r.exit_code == 0, r.output
     res = json.loads((out / "metrics.json").read_text())
     rows = pq.read_table(out / "localized.parquet").to_pylist()
@@ -211,6 +212,15 @@ def test_localize_cli_refines_an_oracle_ranking(paired, tmp_path):
     # a finished report is not replaced without --overwrite
     r = invoke("-q", "localize", paired, "--embeddings", emb, "--out", out)
     assert r.exit_code == 1 and "--overwrite" in r.output
+    # by default every query of the split gets a row and an error, a positive in the gallery or not
+    r = invoke("-q", "localize", paired, "--embeddings", emb, "--out", tmp_path / "every", "--top-k", "1")
+    assert r.exit_code == 0, r.output
+    every = pq.read_table(tmp_path / "every" / "localized.parquet").to_pylist()
+    test_ids = {k for k, q in queries.items() if q["split"] == "test"}
+    assert {x["query_id"] for x in every} == test_ids and len(test_ids - set(best)) > 0
+    assert all(np.isfinite(x["error_m"]) for x in every)
+    res = json.loads((tmp_path / "every" / "metrics.json").read_text())
+    assert res["queries_without_positive"] == len(test_ids - set(best)) and res["settings"]["queries"] == "all"
 
 
 def test_a_ranking_of_far_tiles_is_not_localized(paired, tmp_path):

@@ -14,6 +14,7 @@ Examples:
   gtauav eval DATASET --embeddings emb/ --out report/ --positives positive+semipositive
   gtauav eval DATASET --checkpoint RUN/best.pt --out r/ --gallery test-area --gallery-zooms 5-7
   gtauav eval DATASET --backbone tf_efficientnet_lite0 --pretrained --out zero-shot/   # no training at all
+  gtauav eval DATASET --backbone tf_efficientnet_lite0 --pretrained --split all --out flight/   # your own flight
 """
 
 
@@ -21,7 +22,8 @@ Examples:
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @model_source_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
-@click.option("--split", default="test", show_default=True, help="Queries of this split are scored.")
+@click.option("--split", default="test", show_default=True,
+              help="Queries of this split are scored; 'all': every query of the dataset (e.g. your own flight).")
 @click.option("--positives", type=click.Choice(["positive", "positive+semipositive"]), default="positive",
               show_default=True, help="Which pairs count as correct retrievals.")
 @click.option("--gallery", type=click.Choice(["all", "test-area"]), default="all", show_default=True)

@@ -13,6 +13,7 @@ Examples:
   gtauav localize DATASET --checkpoint RUN/best.pt --out loc/
   gtauav localize DATASET --embeddings emb/ --out loc/ --top-k 10 --matcher akaze
   gtauav localize DATASET --checkpoint RUN/best.pt --out loc/ --query-location camera
+  gtauav localize DATASET --backbone tf_efficientnet_lite0 --pretrained --split all --top-k 20 --out loc/
   gtauav show localization DATASET 000042 --localized loc/ --out q.png
 """
 
@@ -34,7 +35,14 @@ Examples:
               help="Robust-fit inlier threshold, tile pixels.")
 @click.option("--scale-tolerance", type=click.FloatRange(1.0, 100, min_open=True), default=2.0, show_default=True,
               help="Refuse matches whose ground area differs from the pose's footprint by more than this factor.")
-@click.option("--split", default="test", show_default=True, help="Queries of this split are localized.")
+@click.option("--scale-margin", type=click.FloatRange(1.0, 16), default=2.0, show_default=True,
+              help="A photo finer on the ground than a tile is shrunk until its pixels are at most this many times "
+                   "finer than the tile's (full-size photos against coarser tiles; docs/localization.md).")
+@click.option("--split", default="test", show_default=True,
+              help="Queries of this split are localized; 'all': every query of the dataset.")
+@click.option("--queries", type=click.Choice(["all", "with-positive"]), default="all", show_default=True,
+              help="all: every query of the split, a positive in the gallery or not (its error is measured all the "
+                   "same); with-positive: only those eval scores.")
 @click.option("--gallery", type=click.Choice(["all", "test-area"]), default="all", show_default=True)
 @click.option("--gallery-zooms", callback=zooms_callback, default=None, help="Only tiles of these levels.")
 @click.option("--query-location", type=click.Choice(["footprint", "camera"]), default="footprint", show_default=True,
@@ -45,7 +53,7 @@ Examples:
 @click.option("--device", default=None, help="torch device for embedding (default: cuda when available).")
 @overwrite_option
 def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,
-             min_inliers, ratio, reproj_px, scale_tolerance, split, gallery, gallery_zooms, query_location, workers,
+             min_inliers, ratio, reproj_px, scale_tolerance, scale_margin, split, queries, gallery, gallery_zooms, query_location, workers,
              batch_size, device, overwrite):
     """Refine each query's retrieval to a position in metres by matching it against its top-K tiles."""
     from ..evaluate.run import EvalOptions
@@ -57,10 +65,10 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     opts = LocalizeOptions(
         top_k=top_k, workers=workers,
-        ranking=EvalOptions(split=split, gallery=gallery, gallery_zooms=gallery_zooms, query_location=query_location,
+        ranking=EvalOptions(split=split, queries=queries, gallery=gallery, gallery_zooms=gallery_zooms, query_location=query_location,
                             batch_size=batch_size, device=device),
         match=MatchOptions(matcher=matcher, transform=transform, ratio=ratio, min_inliers=min_inliers,
-                           reproj_px=reproj_px, scale_tolerance=scale_tolerance),
+                           reproj_px=reproj_px, scale_tolerance=scale_tolerance, scale_margin=scale_margin),
     )
     r = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, model=model, overwrite=overwrite)
     f, t1 = r["refined"], r["top1_positive"]["refined"]

@@ -118,14 +118,20 @@ def model_source_options(f):
 
 
 def model_from_options(backbone, pretrained, hub, weights, img_size, seed):
-    """The untrained Encoder --backbone asks for (seeded), or None without --backbone."""
+    """The untrained Encoder --backbone asks for (seeded), built only once the dataset has been checked
+    (a LazyModel), or None without --backbone."""
     if backbone is None:
         if pretrained or weights or hub:
             raise click.UsageError("--pretrained, --hub and --weights go with --backbone NAME")
         return None
-    import torch
+    from ..evaluate.run import LazyModel
 
-    from ..learn.model import build_model
+    def build():
+        import torch
 
-    torch.manual_seed(seed)
-    return build_model(backbone, img_size, pretrained=pretrained, weights=weights, hub=hub)
+        from ..learn.model import build_model
+
+        torch.manual_seed(seed)
+        return build_model(backbone, img_size, pretrained=pretrained, weights=weights, hub=hub)
+
+    return LazyModel(build)

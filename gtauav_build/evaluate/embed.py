@@ -9,7 +9,6 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..errors import InputError
 from ..learn.data import embed_images
 from ..learn.model import load_checkpoint
 from ..log import progress_enabled
@@ -35,9 +34,6 @@ def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None
     model.to(dev)
     root = Path(es.dataset)
     drone = [root / "drone" / "images" / n for n in es.query_images]
-    missing = [str(p) for p in drone if not p.exists()]
-    if missing:
-        raise InputError(f"{len(missing)} drone image(s) missing, e.g. {', '.join(missing[:3])}; run `gtauav render` first")
     tiles = [root / p for p in es.tile_paths]
     with tqdm(total=len(drone) + len(tiles), desc="embedding", unit="img", disable=not progress_enabled(), leave=False) as bar:
         qe = embed_images(model, drone, "drone", batch_size, dev, bar.update)

@@ -54,10 +54,13 @@ def _chunks(n: int, size: int):
         yield s, min(n, s + size)
 
 
-def _as_positive_lists(positives, n_gallery: int) -> list[np.ndarray]:
+def _as_positive_lists(positives, n_gallery: int, allow_none: bool = False) -> list[np.ndarray]:
     out = []
     for i, p in enumerate(positives):
         p = np.unique(np.asarray(p, dtype=np.int64))
+        if len(p) == 0 and allow_none:
+            out.append(p)
+            continue
         if len(p) == 0:
             raise ValueError(f"query {i} has no positive; leave such queries out before scoring")
         if p.min() < 0 or p.max() >= n_gallery:
@@ -114,11 +117,13 @@ def rank_queries(
     chunk: int | None = None,
     progress=None,
     distance=None,
+    allow_no_positive: bool = False,
 ) -> PerQuery:
     """Per-query ranks and top lists. Give ``similarity`` (Q, G) or ``query_emb``/``gallery_emb``.
 
     ``distance(top)`` -> (Q, n) metres replaces the planar distance between
-    query_xy and gallery_xy (datasets of several maps, evaluate/run.py).
+    query_xy and gallery_xy (datasets of several maps, evaluate/run.py). With ``allow_no_positive``
+    a query may have no positive (localize's every-query mode): its first rank is G and its AP 0.
     """
     if similarity is None:
         if query_emb is None or gallery_emb is None:
@@ -136,7 +141,7 @@ def rank_queries(
         def block(a, b):
             return np.asarray(sim[a:b], dtype=np.float32)
 
-    pos = _as_positive_lists(positives, n_g)
+    pos = _as_positive_lists(positives, n_g, allow_no_positive)
     if len(pos) != n_q:
         raise ValueError(f"{len(pos)} positive lists for {n_q} queries")
     query_xy = np.asarray(query_xy, np.float64)
@@ -158,6 +163,9 @@ def rank_queries(
         for i in range(b - a):
             p = pos[a + i]
             pos_mask[i, p] = True
+            if not len(p):
+                first[a + i], ap[a + i] = n_g, 0.0
+                continue
             ranks = np.sort(_pessimistic_ranks(srt[i], scores[i, p], p))
             first[a + i] = ranks[0]
             ap[a + i] = np.mean(np.arange(1, len(ranks) + 1) / (ranks + 1))

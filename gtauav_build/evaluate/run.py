@@ -14,7 +14,7 @@ import shapely
 from tqdm import tqdm
 
 from ..dataset import Dataset
-from ..errors import DatasetError, GtauavError, UsageError
+from ..errors import DatasetError, GtauavError, InputError, UsageError
 from ..geo.crs import lonlat_by_map
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
@@ -27,9 +27,18 @@ from .report import write_report
 log = get_logger("eval")
 
 
+class LazyModel:
+    """A model built only when it is needed, once the queries, positives and images have been checked
+    (the CLI's --backbone: building and loading weights takes seconds and hundreds of MB)."""
+
+    def __init__(self, build):
+        self.build = build
+
+
 @dataclass
 class EvalOptions:
-    """What eval scores: the split, which pairs count, the gallery, where a query lies, SDM's scale."""
+    """What eval scores: the split ("all": every split), which pairs count, the gallery, where a query
+    lies, SDM's scale, and which queries ("with-positive", as the protocol scores; localize also "all")."""
     split: str = "test"
     positives: str = "positive"  # or "positive+semipositive"
     gallery: str = "all"  # or "test-area"
@@ -40,6 +49,7 @@ class EvalOptions:
     examples: int = 6
     batch_size: int = 64
     device: str | None = None
+    queries: str = "with-positive"
 
     def validate(self):
         """Refuse option values eval cannot use, with the flag named."""
@@ -49,6 +59,8 @@ class EvalOptions:
             raise UsageError(f"--gallery {self.gallery!r}: choose all or test-area")
         if self.query_location not in ("footprint", "camera"):
             raise UsageError(f"--query-location {self.query_location!r}: choose footprint or camera")
+        if self.queries not in ("with-positive", "all"):
+            raise UsageError(f"--queries {self.queries!r}: choose all or with-positive")
 
 
 @dataclass
@@ -109,7 +121,7 @@ def select(dataset: Path | Dataset, opts: EvalOptions) -> EvalSet:
         tile_xy=gxy[tile_rows],
         tile_zoom=zoom[tile_rows],
         tile_paths=np.asarray(t.column("path").to_pylist())[tile_rows],
-        positives=[np.asarray(pos[k]) for k in qid[keep]],
+        positives=[np.asarray(pos.get(k, []), dtype=np.int64) for k in qid[keep]],
         left_out=left,
         all_query_ids=qid,
         all_tile_ids=tid,
@@ -152,13 +164,20 @@ def _gallery_positives(pairs, positives: str, tile_ids, tile_rows) -> dict[str, 
 
 
 def _queries_with_positive(dataset: Path, qid, split, pos: dict, opts: EvalOptions) -> tuple[np.ndarray, dict]:
-    """Rows of the split's queries that have a positive in the gallery, and how many were left out."""
-    in_split = np.flatnonzero(split == opts.split)
+    """Rows of the split's queries (every split's for "all") that have a positive in the gallery (every
+    one of them with ``opts.queries`` "all"), and how many were left out."""
+    in_split = np.arange(len(split)) if opts.split == "all" else np.flatnonzero(split == opts.split)
+    splits = sorted(set(split.tolist()))
     if not len(in_split):
-        raise DatasetError(f"{dataset}: the {opts.split!r} split has no query (splits: {sorted(set(split.tolist()))})")
+        raise DatasetError(f"{dataset}: the {opts.split!r} split has no query (splits: {', '.join(splits)}); "
+                           "pass --split all to score every query, or pair with --test-fraction 1")
+    if opts.queries == "all":
+        return in_split.astype(np.int64), {}
     keep = np.array([i for i in in_split if qid[i] in pos], dtype=np.int64)
     if not len(keep):
-        raise DatasetError(f"{dataset}: no {opts.split} query has a {opts.positives} pair in this gallery")
+        other = "" if opts.split == "all" else "; --split all scores the queries of every split"
+        raise DatasetError(f"{dataset}: no {opts.split} query has a {opts.positives} pair in this gallery "
+                           f"({len(in_split)} without one){other}; check --gallery-zooms and the tiled levels")
     return keep, {"no positive in the gallery": int(len(in_split) - len(keep))}
 
 
@@ -236,6 +255,9 @@ def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, che
             raise DatasetError(f"{embeddings}: query embeddings are {qe.shape[1]}-d but gallery ones {ge.shape[1]}-d")
         source = {"embeddings": str(embeddings)}
     else:
+        require_images(es)  # before any model is built or loaded
+        if isinstance(model, LazyModel):
+            model = model.build()
         from .embed import embed_dataset  # torch: only when a model is scored
 
         qe, ge, info = embed_dataset(checkpoint, es, batch_size=opts.batch_size, device=opts.device, model=model)
@@ -245,9 +267,21 @@ def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, che
     bar = tqdm(total=len(qe), desc="scoring", unit="query", disable=not progress_enabled(), leave=False)
     n = max(M.TOP_N, *M.DEFAULT_SDM_KS, *M.DEFAULT_DIS_KS, top_n or 0)
     per = M.rank_queries(None, es.positives, es.query_xy, es.tile_xy, query_emb=qe, gallery_emb=ge,
-                         top_n=n, progress=bar.update, distance=es.distance)
+                         top_n=n, progress=bar.update, distance=es.distance, allow_no_positive=opts.queries == "all")
     bar.close()
     return Ranked(es, per, source, t_embed)
+
+
+def require_images(es: EvalSet) -> None:
+    """Every query's drone image is in DATASET/drone/images; else one line saying how to put them there."""
+    ds = Dataset(es.dataset)
+    missing = [str(ds.image(n)) for n in es.query_images if not ds.image(n).is_file()]
+    if missing:
+        raise InputError(
+            f"{len(missing)} of {len(es.query_images)} drone image(s) missing from {ds.drone_images}, e.g. "
+            f"{', '.join(missing[:3])}; for photos, put them there (`gtauav poses from-images PHOTOS --out P.csv "
+            f"--dataset {ds.path}` links them), for synthetic views run `gtauav render {ds.path} --mosaic MOSAIC "
+            "--poses P.csv`")
 
 
 @locked("out")

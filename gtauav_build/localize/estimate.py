@@ -12,6 +12,14 @@ The query's reference point is mapped through G:
 - camera: the image point of the downward vertical, from the pose's roll,
   pitch and yaw (the attitude an IMU gives; GPS is what is missing).
 
+Attitude from the match: G^-1 (ground -> image) is K [r1 r2 t] up to scale,
+with r1, r2 the first two columns of the world -> camera rotation and t its
+translation; with the intrinsics K known, K^-1 G^-1 gives the rotation (made
+orthonormal) and the camera's position and height, and so the heading, roll
+and pitch in docs/conventions.md's angles (R = Rz(-yaw) Ry(roll) Rx(pitch) R0,
+a Z-Y-X Euler decomposition of R R0^T). Without intrinsics only the heading is
+known: the ground direction of the image's upward axis at its centre.
+
 A match is refused (never a confident wrong position) unless the mapped
 image outline is a convex quadrilateral in front of the camera, with the
 orientation every view from above has (no mirror), and its ground area lies
@@ -21,11 +29,14 @@ field of view predict.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..geo.camera import rotation
+from ..geo.camera import R0, rotation
+
+HEADING_TOLERANCE = 30.0  # degrees between the matched heading and the pose's yaw before it is flagged
 
 
 def tile_to_ground(bounds, shape) -> np.ndarray:
@@ -75,11 +86,88 @@ class QueryCamera:
     pitch: float
     yaw: float
     footprint_area: float  # m^2 the pose predicts (NaN when unknown)
+    alt: float = math.nan  # height above the ground, m (NaN when unknown)
 
     def corners(self) -> np.ndarray:
         """The image corners in pixel-edge coordinates (top-left, top-right, bottom-right, bottom-left)."""
         w, h = self.width, self.height
         return np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
+
+
+    def ground_pixel(self) -> float | None:
+        """Metres on the ground per pixel of the camera model at the image centre (the geometric mean
+        of the two directions): from the altitude, focal length and pitch, else from the footprint area;
+        None when neither is known."""
+        if np.isfinite([self.alt, self.fx, self.fy, self.pitch]).all() and self.alt > 0 and -170 < self.pitch < -10:
+            s = math.sin(math.radians(-self.pitch))
+            return self.alt / s / math.sqrt(self.fx * self.fy * s)  # slant range / focal; along-track 1/s longer
+        if np.isfinite(self.footprint_area) and self.footprint_area > 0 and self.width > 0 and self.height > 0:
+            return math.sqrt(self.footprint_area / (self.width * self.height))
+        return None
+
+    def intrinsics(self) -> np.ndarray | None:
+        """K (pixel-edge coordinates), or None when the dataset does not record it."""
+        if not np.isfinite([self.fx, self.fy, self.cx, self.cy]).all():
+            return None
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class Attitude:
+    """What an image-to-ground map says of the camera: its heading, and with intrinsics its roll,
+    pitch and position (x, y, height above the ground plane)."""
+
+    heading: float  # degrees clockwise from grid north, in [0, 360)
+    roll: float | None = None
+    pitch: float | None = None
+    position: np.ndarray | None = None  # (3,) metres
+
+
+def angles_of(r: np.ndarray) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in degrees of a camera -> world rotation (geo/camera.py's convention; yaw in [0, 360))."""
+    q = r @ R0.T  # = Rz(-yaw) Ry(roll) Rx(pitch)
+    roll = math.degrees(math.asin(float(np.clip(-q[2, 0], -1.0, 1.0))))
+    pitch = math.degrees(math.atan2(q[2, 1], q[2, 2]))
+    yaw = (-math.degrees(math.atan2(q[1, 0], q[0, 0]))) % 360.0
+    return roll, pitch, yaw
+
+
+def attitude_from(g: np.ndarray, cam: QueryCamera) -> Attitude | None:
+    """The camera attitude an image-to-ground map ``g`` (pixel-edge coordinates -> metres) implies;
+    None when the map is degenerate."""
+    k = cam.intrinsics()
+    if k is None:
+        c = np.array([[cam.width / 2, cam.height / 2], [cam.width / 2, cam.height / 4]])
+        (p, q), w = apply(g, c)
+        if not np.isfinite([*p, *q]).all() or np.sign(w[0]) != np.sign(w[1]):
+            return None
+        return Attitude(math.degrees(math.atan2(q[0] - p[0], q[1] - p[1])) % 360.0)
+    centre = apply(g, np.array([[cam.width / 2, cam.height / 2]]))[0][0]
+    if not np.isfinite(centre).all():
+        return None
+    # ground coordinates relative to the view's centre: at UTM magnitudes K^-1 G^-1 loses the position
+    shift = np.array([[1.0, 0.0, -centre[0]], [0.0, 1.0, -centre[1]], [0.0, 0.0, 1.0]])
+    try:
+        m = np.linalg.inv(k) @ np.linalg.inv(shift @ g)
+    except np.linalg.LinAlgError:
+        return None
+    lam = 2.0 / (np.linalg.norm(m[:, 0]) + np.linalg.norm(m[:, 1]))
+    if m[2, 2] < 0:  # the ground (the view's centre, at the new origin) must lie in front of the camera
+        lam = -lam
+    a, b = lam * m[:, 0], lam * m[:, 1]
+    u, _, vt = np.linalg.svd(np.c_[a, b, np.cross(a, b)])
+    rt = u @ vt  # world -> camera, the nearest rotation
+    if np.linalg.det(rt) < 0:
+        return None
+    r = rt.T
+    position = -r @ (lam * m[:, 2]) + np.array([centre[0], centre[1], 0.0])
+    roll, pitch, yaw = angles_of(r)
+    return Attitude(yaw, roll, pitch, position)
+
+
+def heading_gap(heading, yaw):
+    """|heading - yaw| in degrees, wrapped to [0, 180] (NaN in, NaN out; arrays too)."""
+    return np.abs((np.asarray(heading, np.float64) - yaw + 180.0) % 360.0 - 180.0)
 
 
 @dataclass

@@ -5,11 +5,20 @@ robust fit of the drone-pixel -> tile-pixel transform (MAGSAC++ for a
 homography, RANSAC for the affine and similarity models). What a match is
 worth as a position is decided by localize/estimate.py.
 
+Scale: SIFT follows a scale change of a few octaves at best, and a photo at
+full camera resolution can be 10x finer on the ground than a tile (1.7 cm
+against 21 cm a pixel). So a drone photo is matched at the tile's scale: a
+:class:`DroneView` shrinks it until one of its pixels covers at most
+``scale_margin`` tile pixels, for each tile's ground resolution, decoding a
+big JPEG reduced (1/2, 1/4, 1/8 in the DCT) rather than at full size. The
+fitted transform is returned in the photo's own pixels.
+
 Pixel coordinates here are OpenCV's: the centre of pixel (0, 0) is (0, 0).
 """
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +44,8 @@ class MatchOptions:
     scale_tolerance: float = 2.0  # matched footprint area vs the pose's, either way (estimate.py)
     contrast: float = 0.01  # SIFT's contrast threshold (OpenCV's 0.04 finds too few keypoints in hazy views)
     equalize: bool = True  # CLAHE on both images before detection (evens out haze and exposure)
+    # a drone pixel may be this many times finer on the ground than a tile pixel before the photo is shrunk
+    scale_margin: float = 2.0
 
     def validate(self) -> None:
         """Refuse option values matching cannot use, with the flag named."""
@@ -51,6 +62,8 @@ class MatchOptions:
                              "the main modules); use sift or orb, or install an OpenCV build that has it")
         if self.scale_tolerance <= 1:
             raise UsageError(f"--scale-tolerance {self.scale_tolerance}: must be above 1 (a factor either way)")
+        if not self.scale_margin >= 1:
+            raise UsageError(f"--scale-margin {self.scale_margin}: must be at least 1")
 
 
 @dataclass
@@ -111,6 +124,87 @@ def _akaze():
 def read_gray(path: Path) -> np.ndarray | None:
     """The image as 8-bit grey, or None when it cannot be read."""
     return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+
+
+REDUCED_GRAY = {8: cv2.IMREAD_REDUCED_GRAYSCALE_8, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2}
+
+
+def image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from the file's header (nothing decoded); None when it is not a readable image."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, UnidentifiedImageError, ValueError):
+        return None
+
+
+def read_gray_reduced(path: Path, size: tuple[int, int], scale: float) -> np.ndarray | None:
+    """The image (``size`` = its (w, h)) as 8-bit grey at ``scale`` (<= 1) of its size: decoded reduced by
+    the largest of 1/2, 1/4, 1/8 that keeps it at least that big (JPEG decodes reduced in the DCT, other
+    formats are decoded whole and shrunk), then area-resampled to the exact size."""
+    w, h = size
+    target = (max(1, round(w * scale)), max(1, round(h * scale)))
+    flag = next((f for r, f in REDUCED_GRAY.items() if w / r >= target[0] and h / r >= target[1]), None)
+    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if flag is None else flag)
+    if gray is None:
+        return None
+    if (gray.shape[1], gray.shape[0]) != target:
+        gray = cv2.resize(gray, target, interpolation=cv2.INTER_AREA)
+    return gray
+
+
+def file_to_scaled(file_size: tuple[int, int], scaled_shape: tuple[int, int]) -> np.ndarray:
+    """3 x 3: OpenCV pixel coordinates of the file (``file_size`` (w, h)) -> those of its resized copy
+    (``scaled_shape`` (h, w)); pixel edges map onto pixel edges."""
+    kx, ky = scaled_shape[1] / file_size[0], scaled_shape[0] / file_size[1]
+    return np.array([[kx, 0.0, 0.5 * kx - 0.5], [0.0, ky, 0.5 * ky - 0.5], [0.0, 0.0, 1.0]])
+
+
+class DroneView:
+    """One drone photo, matched at the ground resolution of each tile it meets.
+
+    ``ground_px`` is the photo's ground sampling distance in metres per *file* pixel (None when the
+    pose does not say). Features are computed once per scale step (quarter octaves) and kept.
+    """
+
+    def __init__(self, path: Path, detector: Detector, ground_px: float | None):
+        self.path, self.detector, self.ground_px = Path(path), detector, ground_px
+        self.size = image_size(self.path)  # (w, h); None when unreadable
+        self._features: dict[float, tuple[Features, np.ndarray]] = {}
+
+    def scales(self, tile_ground_px: float, tile_shape: tuple[int, int]) -> list[float]:
+        """Scales (photo pixels -> matching pixels, at most 1) to try against a tile of ``tile_ground_px``
+        metres per pixel: one from the photo's ground resolution, else a small pyramid around the size
+        at which the photo would cover as many pixels as the tile (a positive's footprint is about a tile)."""
+        w, h = self.size
+        margin = self.detector.opts.scale_margin
+        if self.ground_px is not None and self.ground_px > 0:
+            wanted = [margin * self.ground_px / tile_ground_px]
+        else:
+            k0 = math.sqrt(tile_shape[0] * tile_shape[1] / (w * h))
+            wanted = [k0, margin * k0, margin * margin * k0]
+        return sorted({_step(min(1.0, k)) for k in wanted}, reverse=True)
+
+    def features(self, scale: float) -> tuple[Features, np.ndarray] | None:
+        """Features of the photo at ``scale`` and the 3 x 3 from file pixels to the matched image's; None
+        when the file cannot be decoded."""
+        if scale not in self._features:
+            gray = read_gray_reduced(self.path, self.size, scale)
+            if gray is None:
+                return None
+            self._features[scale] = (self.detector.detect(gray), file_to_scaled(self.size, gray.shape[:2]))
+        return self._features[scale]
+
+    def most_features(self) -> int:
+        """The most keypoints found at any scale tried so far (-1 before any)."""
+        return max((len(f) for f, _ in self._features.values()), default=-1)
+
+
+def _step(k: float) -> float:
+    """``k`` rounded to quarter octaves (so tiles of one level share the photo's features), 1 kept exact."""
+    return 1.0 if k >= 1.0 else float(2.0 ** (round(4 * math.log2(k)) / 4))
 
 
 class FeatureCache:
@@ -175,3 +269,23 @@ def fit(detector: Detector, drone: Features, tile: Features) -> Match:
     if n < opts.min_inliers:
         return Match(len(ia), n, None, empty, empty, f"{n} inliers, fewer than --min-inliers {opts.min_inliers}")
     return Match(len(ia), n, h.astype(np.float64), src[keep], dst[keep])
+
+
+def fit_view(view: DroneView, tile: Features, tile_ground_px: float) -> Match:
+    """:func:`fit` of a drone photo against a tile at the tile's scale (the best of the scales tried); the
+    transform and inlier points are in the photo's own pixels."""
+    best = None
+    for scale in view.scales(tile_ground_px, tile.shape):
+        got = view.features(scale)
+        if got is None:
+            return Match(0, 0, None, np.empty((0, 2), np.float32), np.empty((0, 2), np.float32),
+                         f"drone image {view.path} cannot be decoded")
+        feats, to_scaled = got
+        m = fit(view.detector, feats, tile)
+        if m.transform is not None:
+            back = np.linalg.inv(to_scaled)
+            m.transform = m.transform @ to_scaled
+            m.src = (np.c_[m.src, np.ones(len(m.src))] @ back.T)[:, :2].astype(np.float32)
+        if best is None or (m.transform is not None, m.inliers) > (best.transform is not None, best.inliers):
+            best = m
+    return best

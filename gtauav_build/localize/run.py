@@ -35,8 +35,8 @@ from ..tables.atomic import write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
 from ..tiles.maps import lonlat_wkt
-from .estimate import QueryCamera, locate
-from .match import Detector, FeatureCache, MatchOptions, fit, read_gray
+from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
+from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view, image_size
 from .report import write_report
 
 log = get_logger("localize")
@@ -49,7 +49,9 @@ CHUNK = 16  # queries per pool task
 class LocalizeOptions:
     """`gtauav localize`'s settings: top-K, the ranking (eval's options), matching, workers."""
     top_k: int = 5
-    ranking: EvalOptions = field(default_factory=EvalOptions)  # split, gallery, query location, embedding batch
+    # split, which queries (every one by default: a query without a positive is localized and measured too),
+    # gallery, query location, embedding batch
+    ranking: EvalOptions = field(default_factory=lambda: EvalOptions(queries="all"))
     match: MatchOptions = field(default_factory=MatchOptions)
     workers: int | None = None  # None: one per free core (at most 8)
     cache_tiles: int = 4096  # tile feature sets kept per worker
@@ -94,6 +96,7 @@ class QueryResult:
     kind: str | None  # short reason class for the report's counts
     seconds: float
     image_to_ground: list[float] | None
+    attitude: Attitude | None = None  # what the chosen match says of the camera (heading; roll, pitch, position)
 
 
 # one detector and tile cache per worker process
@@ -117,7 +120,8 @@ def _run_chunk(jobs: list[QueryJob], where: str) -> tuple[list[QueryResult], tup
 
 
 def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) -> QueryResult:
-    """Match one query against its candidates and keep the accepted match with the most inliers."""
+    """Match one query against its candidates (each at the tile's scale) and keep the accepted match with
+    the most inliers."""
     t0 = time.perf_counter()
 
     def refused(reason: str, kind: str) -> QueryResult:
@@ -125,41 +129,44 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) 
 
     if not Path(job.image).exists():
         return refused(f"drone image {job.image} does not exist", "drone image missing")
-    gray = read_gray(Path(job.image))
-    if gray is None:
+    size = image_size(Path(job.image))
+    if size is None:
         return refused(f"drone image {job.image} cannot be read as an image", "drone image unreadable")
     cam = job.camera
     if not (cam.width > 0 and cam.height > 0):  # imported queries may not record the image size
-        cam = QueryCamera(**{**asdict(cam), "width": gray.shape[1], "height": gray.shape[0]})
+        cam = QueryCamera(**{**asdict(cam), "width": size[0], "height": size[1]})
     if where == "camera" and not np.isfinite([cam.fx, cam.fy, cam.cx, cam.cy, cam.roll, cam.pitch, cam.yaw]).all():
         return refused("--query-location camera needs the query's attitude and intrinsics, which the dataset "
                        "does not record; use --query-location footprint", "no attitude")
-    feats = det.detect(gray)
-    if len(feats) < det.opts.min_inliers:
-        return refused(f"the drone image has {len(feats)} features, fewer than --min-inliers "
-                       f"{det.opts.min_inliers}: too little texture", "too little texture")
-    best = None
-    reasons = []
+    model_px = cam.ground_pixel()
+    view = DroneView(Path(job.image), det, None if model_px is None else model_px * cam.width / size[0])
+    best, reasons = None, []
     for i, c in enumerate(job.candidates):
         tf = cache.get(Path(c.path))
         if tf is None:
             reasons.append(f"rank {c.rank}: tile image {c.path} is missing or unreadable")
             continue
-        m = fit(det, feats, tf)
+        m = fit_view(view, tf, (c.bounds[2] - c.bounds[0]) / tf.shape[1])
+        if m.reason and "cannot be decoded" in m.reason:
+            return refused(m.reason, "drone image unreadable")
         if m.transform is None:
             reasons.append(f"rank {c.rank}: {m.reason}")
             continue
-        est = locate(m.transform, c.bounds, tf.shape, gray.shape[:2], cam, where, det.opts.scale_tolerance)
+        est = locate(m.transform, c.bounds, tf.shape, size[::-1], cam, where, det.opts.scale_tolerance)
         if est.xy is None:
             reasons.append(f"rank {c.rank}: {est.reason}")
             continue
         if best is None or m.inliers > best[1].inliers:
             best = (i, m, est)
+    if best is None and 0 <= view.most_features() < det.opts.min_inliers:
+        return refused(f"the drone image has fewer than --min-inliers {det.opts.min_inliers} features at every "
+                       "tile's scale: too little texture", "too little texture")
     if best is None:
         return refused("no top-K tile matched: " + "; ".join(reasons), "no tile matched")
     i, m, est = best
+    att = attitude_from(est.image_to_ground, cam)
     return QueryResult(job.index, True, (float(est.xy[0]), float(est.xy[1])), i, m.inliers, m.matches, None, None,
-                       time.perf_counter() - t0, est.image_to_ground.ravel().tolist())
+                       time.perf_counter() - t0, est.image_to_ground.ravel().tolist(), att)
 
 
 def _column(q, name, rows, default=np.nan):
@@ -173,7 +180,7 @@ def _jobs(ds: Dataset, q, t, ranked, k: int) -> list[QueryJob]:
     es, per = ranked.es, ranked.per
     rows = es.query_rows
     cols = {n: _column(q, n, rows) for n in ("width", "height", "fx", "fy", "cx", "cy", "roll", "pitch", "yaw",
-                                              "footprint_area")}
+                                              "footprint_area", "alt")}
     b = np.stack([t.column(c).to_numpy() for c in ("minx", "miny", "maxx", "maxy")], -1)[es.tile_rows]
     jobs = []
     for i in range(len(rows)):
@@ -290,6 +297,8 @@ class _Estimates:
     err: np.ndarray  # metres; geodesic between maps
     retrieval_err: np.ndarray  # the top-1 tile centre's distance
     top1_positive: np.ndarray
+    pose_yaw: np.ndarray  # the yaw the query's metadata gives (NaN when unknown)
+    heading_gap: np.ndarray  # degrees between the matched heading and pose_yaw (NaN when either is unknown)
 
 
 def _estimates(ds: Dataset, ranked, results: list[QueryResult], q_table, t_table) -> _Estimates:
@@ -308,9 +317,11 @@ def _estimates(ds: Dataset, ranked, results: list[QueryResult], q_table, t_table
         if r.localized:
             xy[i] = r.xy
     est_map = tile_map[chosen]
+    yaw = _column(q_table, "yaw", es.query_rows)
+    heading = np.array([np.nan if r.attitude is None else r.attitude.heading for r in results])
     return _Estimates(ok, chosen, xy, est_map, lonlat_by_map(xy, est_map, crs_of),
                       ground_distance(xy, est_map, es.query_xy, q_map, crs_of), per.top_dist[:, 0],
-                      per.top_positive[:, 0])
+                      per.top_positive[:, 0], yaw, heading_gap(heading, yaw))
 
 
 def _metrics(ds: Dataset, ranked, results, e: _Estimates, opts: LocalizeOptions, k: int, notes, pool_info) -> dict:
@@ -330,10 +341,12 @@ def _metrics(ds: Dataset, ranked, results, e: _Estimates, opts: LocalizeOptions,
     return {
         "dataset": str(ds.path),
         "model": ranked.source,
-        "settings": {"top_k": k, "split": opts.ranking.split, "gallery": opts.ranking.gallery,
+        "settings": {"top_k": k, "split": opts.ranking.split, "queries": opts.ranking.queries,
+                     "gallery": opts.ranking.gallery,
                      "gallery_zooms": opts.ranking.gallery_zooms, "query_location": opts.ranking.query_location,
                      **asdict(opts.match)},
         "queries": len(results),
+        "queries_without_positive": int(sum(len(p) == 0 for p in es.positives)),
         "localized": int(ok.sum()),
         "localized_share": float(ok.mean()),
         "not_localized_reasons": kinds,
@@ -345,9 +358,39 @@ def _metrics(ds: Dataset, ranked, results, e: _Estimates, opts: LocalizeOptions,
         "dis@1_m": {"refined": refined_dis1, "retrieval": retrieval_dis1,
                     "ratio": retrieval_dis1 / refined_dis1 if refined_dis1 > 0 else None},
         "by_altitude": by_alt,
+        "heading": _heading_summary(es.query_ids, e),
         "matching": pool_info,
         "notes": notes,
     }
+
+
+def _attitude_columns(results: list[QueryResult], e: _Estimates) -> dict:
+    """heading_deg, roll_deg, pitch_deg, camera_x/y/height_m (null where the match does not give them), the
+    pose's yaw, and heading_gap_deg / heading_disagrees (null where the heading or the pose's yaw is unknown)."""
+    def col(get):
+        return pa.array([None if r.attitude is None or get(r.attitude) is None else float(get(r.attitude))
+                         for r in results], type=pa.float64())
+
+    known = np.isfinite(e.heading_gap)
+    return {
+        "heading_deg": col(lambda a: a.heading),
+        "roll_deg": col(lambda a: a.roll), "pitch_deg": col(lambda a: a.pitch),
+        "camera_x": col(lambda a: None if a.position is None else a.position[0]),
+        "camera_y": col(lambda a: None if a.position is None else a.position[1]),
+        "camera_height_m": col(lambda a: None if a.position is None else a.position[2]),
+        "pose_yaw": e.pose_yaw,
+        "heading_gap_deg": pa.array(e.heading_gap, mask=~known, type=pa.float64()),
+        "heading_disagrees": pa.array(e.heading_gap > HEADING_TOLERANCE, mask=~known, type=pa.bool_()),
+    }
+
+
+def _heading_summary(query_ids, e: _Estimates) -> dict:
+    """How many localized queries have a heading to compare, and which disagree with their pose's yaw."""
+    known = np.isfinite(e.heading_gap)
+    bad = known & (e.heading_gap > HEADING_TOLERANCE)
+    return {"tolerance_deg": HEADING_TOLERANCE, "compared": int(known.sum()), "disagree": int(bad.sum()),
+            "median_gap_deg": float(np.median(e.heading_gap[known])) if known.any() else None,
+            "disagreeing_queries": [str(q) for q in query_ids[bad]]}
 
 
 def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates) -> None:
@@ -371,6 +414,7 @@ def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates) ->
         "reason": pa.array([r.reason for r in results], type=pa.string()),
         "seconds": np.array([r.seconds for r in results]),
         "image_to_ground": pa.array([r.image_to_ground for r in results], type=pa.list_(pa.float64())),
+        **_attitude_columns(results, e),
     }
     if multi:  # one CRS per geometry column: lon/lat places every map's estimates
         points, crs = shapely.points(e.lonlat), lonlat_wkt()

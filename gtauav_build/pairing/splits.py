@@ -29,9 +29,10 @@ from ..errors import InputError, UsageError
 
 
 def same_area(n: int, test_fraction: float, seed: int) -> np.ndarray:
-    """Boolean (n,) test mask with round(test_fraction * n) seeded random members."""
-    if not 0.0 < test_fraction < 1.0:
-        raise UsageError(f"--test-fraction {test_fraction}: must lie strictly between 0 and 1")
+    """Boolean (n,) test mask with round(test_fraction * n) seeded random members (1: every query, e.g. to
+    score one's own flight zero-shot)."""
+    if not 0.0 < test_fraction <= 1.0:
+        raise UsageError(f"--test-fraction {test_fraction}: must lie in (0, 1] (1 puts every pose in the test split)")
     rng = np.random.default_rng(seed)
     test = np.zeros(n, bool)
     test[rng.permutation(n)[: int(round(test_fraction * n))]] = True

@@ -110,8 +110,9 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
                        checkpoint=run / "last.pt" if model is None else None)
         results[name] = {k: res["metrics"][k] for k in ("queries", "gallery", *HEADLINE)}
     log.info(f"[7/7] localizing: the fine-tuned model's top {LOCALIZE_TOP_K} tiles matched against each view")
-    loc = localize(dataset, out / "localization", LocalizeOptions(top_k=LOCALIZE_TOP_K), checkpoint=run / "last.pt",
-                   overwrite=True)
+    # the queries eval scores (those with a positive), as the README's figures have always been
+    loc_opts = LocalizeOptions(top_k=LOCALIZE_TOP_K, ranking=EvalOptions(queries="with-positive"))
+    loc = localize(dataset, out / "localization", loc_opts, checkpoint=run / "last.pt", overwrite=True)
     summary = {
         "models": results,
         "backbone": BACKBONE,
