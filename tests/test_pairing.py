@@ -371,3 +371,16 @@ def test_footprints_past_the_edge_keep_their_share_and_validate_agrees(tiled, tm
     rej = pq.read_table(tiled / "rejects.parquet").to_pylist()
     assert [x["row"] for x in rej] == [1] and "only 70% of the footprint lies on the mosaic" in rej[0]["reason"]
     assert "geometry:error" not in {f.check + ":" + f.level for f in validate(tiled, decode=False).findings}
+    # a camera 4 m beyond the edge looks half onto the map: the footprint rule decides, not the position
+    rows[0]["x"] = 2024.0 + 4.0
+    r = invoke("-q", "pair", tiled, "--poses", poses_file(tmp_path, rows), "--min-in-map", "0.4", "--overwrite")
+    assert r.exit_code == 0, r.output
+    q = {row["row"]: row for row in pq.read_table(tiled / "queries.parquet").to_pylist()}
+    assert q[1]["in_map_share"] == pytest.approx(0.5 - 4.0 / w, abs=1e-6)
+    # refused at the default 0.5, the summary naming the row, its image and its values
+    from gtauav_build.pairing.build import PairOptions, build_pairs
+
+    summary = build_pairs(tiled, poses_file(tmp_path, rows), PairOptions(), overwrite=True)
+    text = "\n".join(summary.lines())
+    assert f"row 1 ({rows[0]['image']}): camera position (2028.0, 4600.0) lies outside the mosaic" in text
+    assert "only 48% of the footprint lies on the mosaic (--min-in-map 0.5)" in text

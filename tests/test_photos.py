@@ -140,17 +140,29 @@ def test_refused_photos_are_listed_and_the_rest_written(tmp_path):
     (folder / "broken.jpg").write_bytes(b"\xff\xd8 not really")
     write_photo(folder / "day2" / "later.jpg", (400, 300), gps=(10.1, 20.1, 50.0), camera={41989: 24}, xmp=GIMBAL)
     out = tmp_path / "poses.csv"
+    whole = (folder / "good.jpg").read_bytes()
+    (folder / "cut.jpg").write_bytes(whole[: len(whole) // 2])  # a transfer that stopped half-way
     r = invoke("poses", "from-images", folder, "--out", out)
-    assert r.exit_code == 1 and "4 of 5 photos refused" in r.output and "poses.rejects.csv" in r.output
+    assert r.exit_code == 0, r.output  # the usable photo is written; exit 1 only when none is
     assert list(rows(out)) == ["good.jpg"]
     reasons = {x["image"]: x["reason"] for x in csv.read_csv(tmp_path / "poses.rejects.csv").to_pylist()}
     assert "no GPS position" in reasons["bare.jpg"]
     assert "only EXIF GPSAltitude (180.0 m above sea level); give --ground-elevation" in reasons["msl.jpg"]
     assert "drone-dji:GimbalPitchDegree" in reasons["noatt.jpg"]
     assert "not a readable image" in reasons["broken.jpg"]
+    assert "not a readable image" in reasons["cut.jpg"] and "truncated" in reasons["cut.jpg"]
+    assert len(reasons) == 5
+    # nothing usable at all: exit 1, naming a photo and its reason
+    only_bad = tmp_path / "bad"
+    only_bad.mkdir()
+    (only_bad / "broken.jpg").write_bytes(b"\xff\xd8 not really")
+    r = invoke("poses", "from-images", only_bad, "--out", tmp_path / "none.csv")
+    assert r.exit_code == 1 and "all 1 photos refused" in r.output and "broken.jpg" in r.output
+    assert not (tmp_path / "none.csv").exists()
     # with the ground's height above sea level the EXIF altitude serves; subfolders with --recursive
     r = invoke("poses", "from-images", folder, "--out", out, "--ground-elevation", "30", "--recursive", "--overwrite")
-    assert r.exit_code == 1 and "3 of 6 photos refused" in r.output
+    assert r.exit_code == 0, r.output
+    assert len(csv.read_csv(tmp_path / "poses.rejects.csv").to_pylist()) == 4
     got = rows(out)
     assert sorted(got) == ["day2/later.jpg", "good.jpg", "msl.jpg"]
     assert got["msl.jpg"]["alt"] == pytest.approx(150.0) and got["msl.jpg"]["alt_reference"].startswith("sea level")
@@ -178,3 +190,44 @@ def test_pix4d_camera_attitude_of_other_vendors(tmp_path):
     row = rows(tmp_path / "p.csv")["IMG_0001.JPG"]
     assert (row["pitch"], row["yaw"], row["roll"]) == (-70.0, 45.5, -1.5)
     assert row["attitude_source"] == "xmp pix4d camera" and row["alt"] == pytest.approx(200.0)
+
+
+def test_photos_without_attitude_as_nadir_along_the_track_and_linked_into_a_dataset(tmp_path):
+    """Stripped photos (GPS, no XMP): --assume-nadir gives pitch -90, roll 0 and the track's azimuth;
+    --dataset makes them the dataset's drone images (hard links, never symbolic ones)."""
+    folder = tmp_path / "f"
+    folder.mkdir()
+    # flying due east along a parallel, then north; capture order from DateTimeOriginal, not the names
+    fixes = [("c.jpg", 40.0, 15.0000, "2024:05:01 10:00:00"), ("a.jpg", 40.0, 15.0010, "2024:05:01 10:00:05"),
+             ("b.jpg", 40.0010, 15.0010, "2024:05:01 10:00:10")]
+    for name, lat, lon, when in fixes:
+        write_photo(folder / name, (400, 300), gps=(lat, lon, 80.0), camera={41989: 24, 36867: when})
+    (folder / "x.jpg").write_bytes(b"\xff\xd8 not really")
+    out = tmp_path / "p.csv"
+    r = invoke("poses", "from-images", folder, "--out", out, "--ground-elevation", "20", "--assume-nadir",
+               "--dataset", tmp_path / "ds")
+    assert r.exit_code == 0, r.output
+    got = rows(out)
+    assert list(got) == ["c.jpg", "a.jpg", "b.jpg"]  # capture order
+    assert all((g["pitch"], g["roll"]) == (-90.0, 0.0) for g in got.values())
+    assert got["c.jpg"]["yaw"] == pytest.approx(90.0, abs=0.1)  # east, to the next fix
+    # a.jpg: from c to b, 85 m east and 111 m north: atan2(85, 111) = 37.5 degrees
+    east = 0.0010 * 111_320 * math.cos(math.radians(40.0))
+    assert got["a.jpg"]["yaw"] == pytest.approx(math.degrees(math.atan2(east, 0.0010 * 111_035)), abs=0.5)
+    assert got["b.jpg"]["yaw"] == pytest.approx(0.0, abs=0.1) or got["b.jpg"]["yaw"] == pytest.approx(360.0, abs=0.1)
+    assert got["b.jpg"]["attitude_source"] == "assumed nadir, yaw from the flight track"
+    images = tmp_path / "ds" / "drone" / "images"
+    for name in got:
+        linked = images / name
+        assert not linked.is_symlink() and linked.read_bytes() == (folder / name).read_bytes()
+        assert linked.stat().st_ino == (folder / name).stat().st_ino  # a hard link on one file system
+    assert not (images / "x.jpg").exists()
+    # a different file already in the dataset is not replaced without --overwrite
+    (images / "a.jpg").unlink()
+    (images / "a.jpg").write_bytes(b"other")
+    r = invoke("poses", "from-images", folder, "--out", out, "--overwrite", "--dataset", tmp_path / "ds",
+               "--ground-elevation", "20", "--assume-nadir")
+    assert r.exit_code == 0 and (images / "a.jpg").read_bytes() == (folder / "a.jpg").read_bytes()
+    r = invoke("poses", "from-images", folder, "--out", tmp_path / "q.csv", "--dataset", tmp_path / "ds",
+               "--ground-elevation", "20")
+    assert r.exit_code == 1 and "--assume-nadir" in r.output  # without it, no attitude: refused

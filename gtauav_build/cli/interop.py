@@ -93,9 +93,10 @@ def poses() -> None:
 Examples:
   gtauav poses from-images flight/ --out poses.csv --ground-elevation 12.5
   gtauav poses from-images survey/ --out poses.csv --recursive --sensor-aspect 3:2   # 1-inch 3:2 sensor
+  gtauav poses from-images flight/ --out poses.csv --dataset DATASET --assume-nadir   # photos become its drone images
 \b
-Photos that give no pose are listed with their reason in OUT's stem + .rejects.csv;
-the others are written, and the exit code is 1 when any was refused.
+Photos that give no pose are listed with their reason in OUT's stem + .rejects.csv
+and on stderr; the others are written. The exit code is 1 only when no photo gave a pose.
 """)
 @click.argument("folder", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
@@ -107,24 +108,41 @@ the others are written, and the exit code is 1 when any was refused.
 @click.option("--sensor-aspect", default="4:3", show_default=True, callback=lambda c, p, v: _aspect(v),
               help="The camera's native sensor aspect, for 35 mm equivalents of cropped (e.g. 16:9) photos.")
 @click.option("--recursive", is_flag=True, help="Look for photos in subfolders too.")
+@click.option("--assume-nadir", is_flag=True,
+              help="Photos that record no attitude look straight down (pitch -90, roll 0), with the yaw of the flight "
+                   "track between consecutive GPS fixes (0 without one); attitude_source says which.")
+@click.option("--dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Also make the written photos DATASET's drone images (hard links where possible, else copies).")
 @overwrite_option
-def from_images(folder, out, ground_elevation, hfov, vfov, sensor_aspect, recursive, overwrite):
+def from_images(folder, out, ground_elevation, hfov, vfov, sensor_aspect, recursive, assume_nadir, dataset, overwrite):
     """Poses from drone photos: EXIF or DJI XMP position, DJI gimbal attitude, camera from XMP/EXIF."""
     from ..interop.photos import write_poses_from_images
     from ..log import get_logger
 
     log = get_logger("poses")
-    res = write_poses_from_images(folder, out, overwrite=overwrite, ground_elevation=ground_elevation, hfov=hfov,
-                                  vfov=vfov, sensor_aspect=sensor_aspect, recursive=recursive)
+    res = write_poses_from_images(folder, out, overwrite=overwrite, dataset=dataset, ground_elevation=ground_elevation,
+                                  hfov=hfov, vfov=vfov, sensor_aspect=sensor_aspect, recursive=recursive,
+                                  assume_nadir=assume_nadir)
     if res["relative_altitude"] and not ground_elevation:
         log.warning("alt is DJI's RelativeAltitude: height above the take-off point, not above the "
                     "ground under the drone; give --ground-elevation where the terrain is not flat")
+    if res["assumed_nadir"]:
+        log.warning(f"{res['assumed_nadir']} photo(s) without attitude taken as nadir (--assume-nadir); "
+                    "`gtauav localize` reports the heading each match implies (heading_disagrees)")
+    if res["linked"]:
+        log.info(", ".join(f"{n} {k}" for k, n in res["linked"].items()) + f" into {dataset}/drone/images")
     refused = res["refused"]
+    total = res["written"] + len(refused)
+    for r in refused[:20]:
+        log.warning(f"refused {r['reason']}")
+    if len(refused) > 20:
+        log.warning(f"... and {len(refused) - 20} more")
+    if refused and not res["written"]:
+        raise click.ClickException(f"all {total} photos refused, e.g. {refused[0]['reason']}; every reason in "
+                                   f"{res['rejects']}; nothing written")
     if refused:
-        total = res["written"] + len(refused)
-        raise click.ClickException(
-            f"{len(refused)} of {total} photos refused, e.g. {refused[0]['reason']}; all reasons in {res['rejects']}"
-            + (f"; {res['written']} poses written to {out}" if res["written"] else "; nothing written"))
+        log.warning(f"{len(refused)} of {total} photos refused (reasons in {res['rejects']}); "
+                    f"{res['written']} poses written")
     click.echo(str(out))
 
 

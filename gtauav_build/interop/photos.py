@@ -35,14 +35,27 @@ Camera (focal length in pixels, fx = fy), the first that the photo has:
 4. --hfov (and --vfov, else from hfov and the aspect).
 The camera_source column says which.
 
-A photo that cannot give a pose is refused with its reason (missing tags, an
-unreadable file), never silently skipped; the good ones are still written.
+--assume-nadir, for photos that record no attitude (older cameras, stripped
+files): pitch -90, roll 0, and the yaw of the flight track at the photo (the
+azimuth from the previous GPS fix to the next, photos in capture order:
+EXIF DateTimeOriginal, else file name), 0 where there is no track;
+attitude_source says which. A nadir camera on a drone flying a survey line
+usually faces along it; `gtauav localize` then checks every heading
+(heading_disagrees).
+
+A photo that cannot give a pose is refused with its reason (missing tags, a
+file that does not decode), never silently skipped; the good ones are still
+written. With a dataset given, the written photos become its drone images:
+hard links where the file system allows, else copies (never symbolic links,
+which break when a folder moves).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,14 +63,16 @@ import numpy as np
 import pyarrow as pa
 from pyarrow import csv
 
-from ..errors import InputError
+from ..errors import DatasetError, InputError
 from ..tables.atomic import atomic_path, refuse_existing
+from ..tables.lock import writer_lock
 
 XMP_FIELD = r'{p}:{name}\s*=\s*"([^"]*)"|<{p}:{name}>([^<]*)</{p}:{name}>'
 DIAG_35MM = math.hypot(36.0, 24.0)
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".tif", ".tiff")
 EXIF_IFD, GPS_IFD = 0x8769, 0x8825
 FOCAL_LENGTH, FOCAL_35MM, FOCAL_PLANE_XRES, FOCAL_PLANE_UNIT = 37386, 41989, 41486, 41488
+DATETIME_ORIGINAL = 36867
 GPS_LAT_REF, GPS_LAT, GPS_LON_REF, GPS_LON, GPS_ALT_REF, GPS_ALT = 1, 2, 3, 4, 5, 6
 UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # FocalPlaneResolutionUnit: inch, cm, mm, micrometre
 
@@ -109,7 +124,8 @@ def pix4d_attitude(xmp: str) -> dict | None:
 
 
 def read_photo(path: Path) -> Photo:
-    """A photo's size, EXIF (main and GPS IFDs) and XMP packet; an unreadable file is an InputError."""
+    """A photo's size, EXIF (main and GPS IFDs) and XMP packet; a file that is not an image, or whose pixels
+    do not decode (a truncated or corrupt JPEG, decoded here at 1/8 size), is an InputError."""
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
@@ -119,8 +135,10 @@ def read_photo(path: Path) -> Photo:
             exif = im.getexif()
             sub = dict(exif.get_ifd(EXIF_IFD)) if exif else {}
             gps = dict(exif.get_ifd(GPS_IFD)) if exif else {}
+            im.draft("RGB", (max(1, w // 8), max(1, h // 8)))  # JPEG: decode reduced, just to know it decodes
+            im.load()
         data = path.read_bytes()
-    except (OSError, UnidentifiedImageError) as exc:
+    except (OSError, UnidentifiedImageError, Image.DecompressionBombError, SyntaxError, ValueError) as exc:
         raise InputError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from exc
     return Photo(path, w, h, sub, gps, _xmp(data))
 
@@ -192,8 +210,10 @@ def _aspect_name(a: float) -> str:
     return f"{a:.3f}:1"
 
 
-def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_aspect) -> dict:
-    """One pose row, or InputError naming the photo and everything it lacks."""
+def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_aspect,
+               assume_nadir: bool = False) -> dict:
+    """One pose row, or InputError naming the photo and everything it lacks. With ``assume_nadir`` a photo
+    without attitude looks straight down (its yaw is filled in from the flight track later: NaN here)."""
     xmp, problems = photo.xmp, []
     lat, lon = xmp_number(xmp, "GpsLatitude", "Latitude"), xmp_number(xmp, "GpsLongitude", "GpsLongtitude", "Longitude")
     position = "xmp"
@@ -219,9 +239,11 @@ def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_
     missing = [f"drone-dji:Gimbal{k.capitalize()}Degree" for k, v in angles.items() if v is None]
     if missing and (pix4d := pix4d_attitude(xmp)) is not None:
         angles, attitude, missing = pix4d, "xmp pix4d camera", []
+    if missing and assume_nadir:
+        angles, attitude, missing = {"pitch": -90.0, "roll": 0.0, "yaw": np.nan}, "assumed nadir", []
     if missing:
         problems.append(f"no camera attitude ({', '.join(missing)} missing, and no Pix4D Camera:Yaw/Pitch/Roll"
-                        f"{'' if xmp else '; the photo has no XMP'})")
+                        f"{'' if xmp else '; the photo has no XMP'}; --assume-nadir takes it as looking straight down)")
     try:
         h_fov, v_fov, source = camera(photo, hfov, vfov, sensor_aspect)
     except InputError as exc:
@@ -234,6 +256,44 @@ def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_
             "hfov": h_fov, "vfov": v_fov, "width": photo.width, "height": photo.height,
             "alt_reference": reference, "position_source": position, "attitude_source": attitude,
             "camera_source": source}
+
+
+def capture_time(photo: Photo) -> str:
+    """EXIF DateTimeOriginal ('YYYY:MM:DD HH:MM:SS', sorts as text), '' when absent."""
+    value = photo.exif.get(DATETIME_ORIGINAL)
+    return value.decode("ascii", "replace") if isinstance(value, bytes) else str(value or "")
+
+
+def track_yaws(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    """Azimuth (degrees clockwise from true north, [0, 360)) of the track through each fix: from the
+    previous fix to the next (one-sided at the ends); NaN where the drone did not move (under 0.5 m)."""
+    from pyproj import Geod
+
+    n = len(lat)
+    out = np.full(n, np.nan)
+    if n < 2:
+        return out
+    before = np.r_[0, np.arange(n - 1)]
+    after = np.r_[np.arange(1, n), n - 1]
+    az, _, dist = Geod(ellps="WGS84").inv(lon[before], lat[before], lon[after], lat[after])
+    moved = np.asarray(dist) > 0.5
+    out[moved] = np.mod(np.asarray(az)[moved], 360.0)
+    return out
+
+
+def _fill_track_yaws(rows: list[dict]) -> None:
+    """Yaws of the assumed-nadir rows from the flight track (rows in capture order); 0 where there is none.
+    The grid-north yaw differs from true north by the meridian convergence (under 2 degrees inside a UTM
+    zone), well inside the 30 degrees at which localize calls a heading wrong."""
+    todo = [r for r in rows if r["attitude_source"] == "assumed nadir"]
+    if not todo:
+        return
+    track = track_yaws(np.array([r["lat"] for r in rows]), np.array([r["lon"] for r in rows]))
+    for r, yaw in zip(rows, track):
+        if r["attitude_source"] != "assumed nadir":
+            continue
+        r["yaw"] = 0.0 if np.isnan(yaw) else float(yaw)
+        r["attitude_source"] = "assumed nadir, yaw from the flight track" if np.isfinite(yaw) else "assumed nadir, yaw 0"
 
 
 COLUMNS = ("image", "lat", "lon", "alt", "roll", "pitch", "yaw", "flight_yaw", "hfov", "vfov", "width", "height",
@@ -252,31 +312,84 @@ def find_photos(folder: Path, recursive: bool = False) -> list[Path]:
 
 
 def poses_from_images(folder: Path, ground_elevation: float | None = None, hfov: float | None = None,
-                      vfov: float | None = None, sensor_aspect: float = 4 / 3,
-                      recursive: bool = False) -> tuple[dict[str, list], list[dict]]:
-    """(pose columns, refusals): one row per usable photo; image names are relative to ``folder``."""
+                      vfov: float | None = None, sensor_aspect: float = 4 / 3, recursive: bool = False,
+                      assume_nadir: bool = False) -> tuple[dict[str, list], list[dict]]:
+    """(pose columns, refusals): one row per usable photo, in capture order (EXIF DateTimeOriginal, then
+    name); image names are relative to ``folder``."""
     folder = Path(folder)
-    out: dict[str, list] = {k: [] for k in COLUMNS}
-    refused = []
+    found, refused = [], []
     for path in find_photos(folder, recursive):
         name = path.relative_to(folder).as_posix()
         try:
-            row = photo_pose(read_photo(path), ground_elevation, hfov, vfov, sensor_aspect)
+            photo = read_photo(path)
+            row = photo_pose(photo, ground_elevation, hfov, vfov, sensor_aspect, assume_nadir)
         except InputError as exc:
             refused.append({"image": name, "reason": str(exc)})
             continue
-        out["image"].append(name)
-        for k, v in row.items():
-            out[k].append(v)
-    return out, refused
+        found.append((capture_time(photo), name, {"image": name, **row}))
+    rows = [r for _, _, r in sorted(found, key=lambda f: (f[0], f[1]))]
+    _fill_track_yaws(rows)
+    return {k: [r[k] for r in rows] for k in COLUMNS}, refused
 
 
-def write_poses_from_images(folder: Path, out: Path, overwrite: bool = False, **kwargs) -> dict:
-    """Write OUT (the pose CSV) and, when photos were refused, OUT's stem + .rejects.csv (image, reason)."""
+def link_photos(folder: Path, names: list[str], dataset: Path, overwrite: bool = False) -> dict[str, int]:
+    """Make the photos ``names`` (relative to ``folder``) the drone images of ``dataset``: a hard link where
+    the file system allows, else a copy. A different file already there is refused without ``overwrite``;
+    the same file (one inode, or equal bytes) is left as it is. Returns counts of linked, copied, kept."""
+    with writer_lock(dataset, "poses from-images --dataset"):
+        return _link_photos(Path(folder), names, Path(dataset) / "drone" / "images", overwrite)
+
+
+def _link_photos(folder: Path, names: list[str], images: Path, overwrite: bool) -> dict[str, int]:
+    images.mkdir(parents=True, exist_ok=True)
+    clash = []
+    for name in names:
+        src, dst = Path(folder) / name, images / name
+        if dst.exists() and not _same_file(src, dst):
+            clash.append(str(dst))
+    if clash and not overwrite:
+        raise DatasetError(f"{len(clash)} drone image(s) already in {images} differ from the photos, e.g. "
+                           f"{', '.join(clash[:3])}; pass --overwrite to replace them")
+    counts = {"linked": 0, "copied": 0, "kept": 0}
+    for name in names:
+        src, dst = Path(folder) / name, images / name
+        if dst.exists() and _same_file(src, dst):
+            counts["kept"] += 1
+            continue
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(dst) as tmp:
+            try:
+                os.link(src, tmp)
+                counts["linked"] += 1
+            except OSError:  # another file system, or one without hard links
+                shutil.copyfile(src, tmp)
+                counts["copied"] += 1
+    return counts
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if os.path.samefile(a, b):
+        return True
+    if a.stat().st_size != b.stat().st_size:
+        return False
+    with open(a, "rb") as fa, open(b, "rb") as fb:
+        while True:
+            x, y = fa.read(1 << 20), fb.read(1 << 20)
+            if x != y:
+                return False
+            if not x:
+                return True
+
+
+def write_poses_from_images(folder: Path, out: Path, overwrite: bool = False, dataset: Path | None = None,
+                            **kwargs) -> dict:
+    """Write OUT (the pose CSV) and, when photos were refused, OUT's stem + .rejects.csv (image, reason);
+    with ``dataset``, the written photos become its drone images (:func:`link_photos`)."""
     out = Path(out)
     rejects = out.with_name(out.stem + ".rejects.csv")
     refuse_existing(out, overwrite)
     cols, refused = poses_from_images(folder, **kwargs)
+    linked = link_photos(folder, cols["image"], dataset, overwrite) if dataset is not None and cols["image"] else None
     rejects.unlink(missing_ok=True)
     if refused:
         with atomic_path(rejects) as tmp:
@@ -284,5 +397,6 @@ def write_poses_from_images(folder: Path, out: Path, overwrite: bool = False, **
     if cols["image"]:
         with atomic_path(out) as tmp:
             csv.write_csv(pa.table(cols), tmp)
-    return {"written": len(cols["image"]), "refused": refused, "out": out, "rejects": rejects,
-            "relative_altitude": any(r.startswith("take-off point") for r in cols["alt_reference"])}
+    return {"written": len(cols["image"]), "refused": refused, "out": out, "rejects": rejects, "linked": linked,
+            "relative_altitude": any(r.startswith("take-off point") for r in cols["alt_reference"]),
+            "assumed_nadir": sum(a.startswith("assumed nadir") for a in cols["attitude_source"])}

@@ -99,6 +99,7 @@ class PairSummary:
     queries_in: int
     accepted: int
     refused: Counter
+    refused_examples: dict[str, list[str]]  # reason kind -> up to 3 "image: reason" lines
     pairs_by_label_zoom: Counter
     without_positive: dict[str, int]
     per_split: dict[str, int]
@@ -111,6 +112,7 @@ class PairSummary:
         out = [f"{self.queries_in} poses in, {self.accepted} accepted, {sum(self.refused.values())} refused"]
         for reason, n in self.refused.most_common():
             out.append(f"  refused {n}: {reason}")
+            out.extend(f"    {example}" for example in self.refused_examples.get(reason, []))
         zooms = sorted({z for _, z in self.pairs_by_label_zoom})
         for label in ("positive", "semipositive"):
             per = ", ".join(f"z{z}: {self.pairs_by_label_zoom[(label, z)]}" for z in zooms)
@@ -178,21 +180,14 @@ def _check_maps(poses: Poses, groups: list[TileGroup]) -> None:
 
 
 def _positions(poses: Poses, groups: list[TileGroup], multi: bool) -> None:
-    """Positions in each row's map CRS; refuse rows outside their map."""
+    """Positions in each row's map CRS. A camera off its map is judged by its footprint (--min-in-map),
+    not refused here: a photo taken just beyond the edge may look mostly onto the map."""
     for g in groups:
         rows = (poses.map == g.info.name) if multi else np.ones(len(poses), bool)
         ok = poses.ok & rows
         if poses.lat is not None:
             x, y = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], g.info.crs_wkt, str(poses.source))
             poses.x[ok], poses.y[ok] = x, y
-        minx, miny, maxx, maxy = g.info.grid.bounds
-        inside = (poses.x >= minx) & (poses.x <= maxx) & (poses.y >= miny) & (poses.y <= maxy)
-        where = f" of map {g.info.name}" if multi else ""
-        poses.refuse(
-            rows & ~inside,
-            lambda i: f"position ({poses.x[i]:.1f}, {poses.y[i]:.1f}) lies outside the mosaic{where} "
-            f"[{minx:.1f}, {miny:.1f}, {maxx:.1f}, {maxy:.1f}]",
-        )
 
 
 def in_map_share(corners: np.ndarray, qmap, groups: list[TileGroup]) -> np.ndarray:
@@ -329,6 +324,7 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
         queries_in=len(poses),
         accepted=len(accepted.rows),
         refused=Counter(_reason_kind(r) for r in poses.reason[~poses.ok]),
+        refused_examples=_refusal_examples(poses),
         pairs_by_label_zoom=Counter(zip(labels.tolist(), tiles.zoom[pairs.tile].tolist())),
         without_positive=counts["without_positive"],
         per_split=counts["queries_per_split"],
@@ -387,9 +383,17 @@ def _footprints(poses: Poses, options: PairOptions, groups, multi):
     ok = np.flatnonzero(poses.ok)
     in_map = np.ones(len(poses))
     in_map[ok] = in_map_share(fp.corners[ok], poses.map[ok] if multi else None, groups)
-    poses.refuse(in_map < options.min_in_map,
-                 lambda i: f"only {100 * in_map[i]:.0f}% of the footprint lies on the mosaic (--min-in-map "
-                           f"{options.min_in_map:g})")
+    bounds = {g.info.name: g.info.grid.bounds for g in groups}
+
+    def off_map(i):
+        minx, miny, maxx, maxy = bounds[poses.map[i] if multi else groups[0].info.name]
+        where = f" of map {poses.map[i]}" if multi else ""
+        camera = ("" if minx <= poses.x[i] <= maxx and miny <= poses.y[i] <= maxy else
+                  f"camera position ({poses.x[i]:.1f}, {poses.y[i]:.1f}) lies outside the mosaic{where} "
+                  f"[{minx:.1f}, {miny:.1f}, {maxx:.1f}, {maxy:.1f}] and ")
+        return f"{camera}only {100 * in_map[i]:.0f}% of the footprint lies on the mosaic (--min-in-map {options.min_in_map:g})"
+
+    poses.refuse(in_map < options.min_in_map, off_map)
     return fp, in_map
 
 
@@ -455,6 +459,16 @@ def _assign_sides(split: Split, accepted: Accepted, pairs: PairArrays, tiles, op
         leak = ~split.test[pairs.query] & tile_test[pairs.tile]
         split.dropped = int(leak.sum())
         pairs.query, pairs.tile, pairs.iou = pairs.query[~leak], pairs.tile[~leak], pairs.iou[~leak]
+
+
+def _refusal_examples(poses: Poses, per_kind: int = 3) -> dict[str, list[str]]:
+    """A few refused rows of each reason kind, named by row and image with their values."""
+    out: dict[str, list[str]] = {}
+    for i in np.flatnonzero(~poses.ok):
+        kind = out.setdefault(_reason_kind(poses.reason[i]), [])
+        if len(kind) < per_kind:
+            kind.append(f"row {i + 1} ({poses.image[i] or 'no image name'}): {poses.reason[i]}")
+    return out
 
 
 def _reason_kind(reason: str) -> str:
