@@ -14,14 +14,24 @@ Examples:
   gtauav tile map.png DATASET --bounds 0 0 11059 11059 --zooms 4-7 --offset 0 --offset 128
   gtauav tile ortho.tif DATASET --zooms 2,3,4 --format jpg --min-valid 0.5
   gtauav tile lonlat.tif DATASET --zooms 3-5 --warp          # degrees: warped to UTM while tiling
+  gtauav tile ortho.tif DATASET --zooms auto --poses poses.csv   # levels from the footprints the poses imply
+\b
+--zooms auto picks the levels at which the poses' footprints get positives (IoU > --pos) and,
+without --offset, cuts four grids (offsets 0, T/4, T/2, 3T/4): docs/tiling.md says why.
 """
 
 
 @click.command(epilog=EXAMPLES)
 @click.argument("mosaic", type=click.Path(path_type=Path))
 @click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--zooms", callback=zooms_callback, default="4-7", show_default=True,
-              help="Levels to cut: a range 4-7 or a list 2,3,5. Level z splits the longer side into 2^z tiles.")
+@click.option("--zooms", callback=lambda c, p, v: v if v == "auto" else zooms_callback(c, p, v), default="4-7",
+              show_default=True, help="Levels to cut: a range 4-7 or a list 2,3,5 (level z splits the longer side into "
+                                      "2^z tiles), or auto with --poses.")
+@click.option("--poses", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="A pose file: with --zooms auto the levels come from its footprints; with explicit --zooms, how "
+                   "many poses get a positive is checked and a better choice named.")
+@click.option("--pos", type=click.FloatRange(0, 1), default=0.39, show_default=True,
+              help="With --poses: the IoU a positive needs (as `gtauav pair --pos`).")
 @click.option("--tile-size", type=int, default=256, show_default=True, help="Tile side in pixels.")
 @click.option("--offset", "offsets", type=int, multiple=True,
               help="Shift the grid by PX level pixels east and south (repeatable; default 0).")
@@ -38,7 +48,8 @@ Examples:
               help="Cut zooms more than 4 levels past the mosaic's resolution, or over 2 million tiles.")
 @workers_option
 @overwrite_option
-def tile(mosaic, dataset, zooms, tile_size, offsets, fmt, min_valid, bounds, crs, warp, force, workers, overwrite):
+def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid, bounds, crs, warp, force, workers,
+         overwrite):
     """Cut MOSAIC (GeoTIFF, or PNG/JPEG with --bounds) into DATASET/satellite/ and tiles.parquet.
 
     Tiles are named {zoom}_{offset}_{x}_{y}.{ext} (x column from west, y row from
@@ -48,9 +59,25 @@ def tile(mosaic, dataset, zooms, tile_size, offsets, fmt, min_valid, bounds, crs
     from ..log import get_logger
     from ..tiles.pyramid import TileOptions, tile_mosaic
 
-    options = TileOptions(zooms=zooms, tile_size=tile_size, offsets=list(offsets) or [0], fmt=fmt,
+    log = get_logger("tile")
+    auto = zooms == "auto"
+    if auto and poses is None:
+        raise click.UsageError("--zooms auto needs --poses FILE (the levels come from the poses' footprints)")
+    if auto and not offsets:
+        from ..pairing.levels import recommended_offsets
+
+        offsets = recommended_offsets(tile_size)
+    options = TileOptions(zooms=[0] if auto else zooms, tile_size=tile_size, offsets=list(offsets) or [0], fmt=fmt,
                           min_valid=min_valid, workers=workers, force=force)
-    summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite)
+    choose = None
+    if poses is not None:
+        from ..pairing.levels import advise_zooms
+
+        def choose(grid, crs_wkt):
+            return advise_zooms(poses, grid, crs_wkt, options.offsets, pos, None if auto else zooms, log)
+
+    summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite,
+                          choose_zooms=choose)
     for line in summary.lines(dataset):
-        get_logger("tile").info(line)
+        log.info(line)
     click.echo(str(Path(dataset) / "tiles.parquet"))

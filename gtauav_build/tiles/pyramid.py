@@ -24,8 +24,9 @@ import threading
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -138,8 +139,9 @@ def check_levels(mosaic: Mosaic, grid: TileGrid, options: TileOptions) -> None:
            f"{total:,} tiles (more than {MAX_TILES:,})")
     fits = [z for z in range(deepest + 1)
             if sum(math.prod(grid.tile_counts(k, o)) for k in range(z + 1) for o in set(options.offsets)) <= MAX_TILES]
-    raise UsageError(f"--zooms {','.join(map(str, zooms))}: {why}; sensible for this mosaic: 0-{fits[-1] if fits else 0}; "
-                     "pass --force to cut them anyway")
+    raise UsageError(f"--zooms {','.join(map(str, zooms))}: {why}; sensible for this mosaic: 0-{fits[-1] if fits else 0} "
+                     "(--zooms auto --poses P picks the levels your poses' footprints need); pass --force to cut "
+                     "them anyway")
 
 
 def grid_for(mosaic: Mosaic, tile_size: int) -> TileGrid:
@@ -321,16 +323,20 @@ def build_pyramid(
 
 
 def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple | None = None,
-                crs: str | None = None, warp: bool = False, overwrite: bool = False) -> TileSummary:
+                crs: str | None = None, warp: bool = False, overwrite: bool = False,
+                choose_zooms: Callable[[TileGrid, str | None], list[int]] | None = None) -> TileSummary:
     """`gtauav tile`: open ``mosaic`` (a GeoTIFF; a plain image with ``bounds`` in ``crs``; with ``warp``,
-    a mosaic in degrees warped to ``crs``, default its centre's UTM zone) and tile it into ``dataset``."""
+    a mosaic in degrees warped to ``crs``, default its centre's UTM zone) and tile it into ``dataset``.
+    ``choose_zooms(grid, crs_wkt)``, when given, picks the levels once the grid is known (--zooms auto)."""
     if warp and bounds:
         raise UsageError("--warp reads the file's own georeferencing; leave out --bounds")
-    record = {"mosaic": str(mosaic), **options.record(), "bounds": list(bounds) if bounds else None, "crs": crs,
-              "warp": warp}
     opened = open_warped_mosaic(mosaic, dst_crs=crs) if warp else open_mosaic(
         mosaic, bounds=tuple(bounds) if bounds else None, crs=crs)
     with opened as src:
+        if choose_zooms is not None:
+            options = replace(options, zooms=choose_zooms(grid_for(src, options.tile_size), src.crs_wkt))
+        record = {"mosaic": str(mosaic), **options.record(), "bounds": list(bounds) if bounds else None, "crs": crs,
+                  "warp": warp}
         return build_pyramid(src, dataset, options, overwrite=overwrite, command_args=record)
 
 
