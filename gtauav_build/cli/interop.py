@@ -146,6 +146,29 @@ def from_images(folder, out, ground_elevation, hfov, vfov, sensor_aspect, recurs
     click.echo(str(out))
 
 
+@poses.command("refine", epilog="""\b
+Example:
+  gtauav localize DATASET --backbone tf_efficientnet_lite0 --pretrained --split all --top-k 20 --out loc/
+  gtauav poses refine DATASET --localized loc/ --out refined.csv
+  gtauav pair DATASET --poses refined.csv --overwrite
+""")
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--localized", type=click.Path(file_okay=False, exists=True, path_type=Path), required=True,
+              help="The report folder of `gtauav localize`.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The pose CSV to write.")
+@overwrite_option
+def refine(dataset, localized, out, overwrite):
+    """A pose file with each localized photo's matched camera position and heading (the rest as they were)."""
+    from ..localize.refine import refine_poses
+    from ..log import get_logger
+
+    res = refine_poses(dataset, localized, out, overwrite=overwrite)
+    get_logger("poses").info(f"{res['queries']} poses: position from the match for {res['position_from_match']}, "
+                             f"yaw for {res['yaw_from_match']} ({res['heading_disagreed']} disagreed with the "
+                             "metadata by more than 30 degrees)")
+    click.echo(str(out))
+
+
 def _aspect(text: str) -> float:
     a, sep, b = str(text).partition(":")
     try:

@@ -31,11 +31,13 @@ def show_map(dataset, out, max_side, map_name):
 @DS
 @click.argument("query_id")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
-def show_query(dataset, query_id, out):
+@click.option("--localized", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
+              help="A `gtauav localize` report: say what heading the match gives and whether the pose's yaw disagrees.")
+def show_query(dataset, query_id, out, localized):
     """The drone image beside the mosaic around its footprint (yellow), positive (green) and semi-positive (orange) tiles."""
     from ..viz.show import show_query as run
 
-    click.echo(run(dataset, query_id, out)["out"])
+    click.echo(run(dataset, query_id, out, localized=localized)["out"])
 
 
 @show.command("stats", epilog="\b\nExample:\n  gtauav show stats DATASET --out stats/")

@@ -12,6 +12,7 @@ import click
 Examples:
   gtauav validate DATASET
   gtauav validate DATASET --no-decode --report checks.json
+  gtauav validate DATASET --localized loc/          # also: photos whose matched heading disagrees
   gtauav validate DATASET && gtauav pair DATASET --poses poses.csv --drop-flagged --overwrite
 """)
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
@@ -20,12 +21,14 @@ Examples:
 @click.option("--no-decode", is_flag=True, help="Check that images exist without decoding them (faster).")
 @click.option("--texture-threshold", type=float, default=6.0, show_default=True,
               help="Flag views and tiles whose grey-level std (64 x 64 copy) is below this.")
-def validate(dataset, report, no_decode, texture_threshold):
+@click.option("--localized", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
+              help="A `gtauav localize` report: also name the photos whose matched heading disagrees with their yaw.")
+def validate(dataset, report, no_decode, texture_threshold, localized):
     """Files, geometry, labels, content and splits of DATASET; exit 1 when an error-level finding exists."""
     from ..quality.validate import validate as run
     from ..quality.validate import write_outputs
 
-    rep = run(dataset, decode=not no_decode, texture_threshold=texture_threshold)
+    rep = run(dataset, decode=not no_decode, texture_threshold=texture_threshold, localized=localized)
     path = write_outputs(dataset, rep, report)
     for line in rep.lines():
         click.echo(line)

@@ -94,6 +94,17 @@ class QueryCamera:
         return np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
 
 
+    @classmethod
+    def from_row(cls, row: dict) -> "QueryCamera":
+        """From a queries.parquet row (columns it lacks or leaves null: NaN, image size 0 = unknown)."""
+        def num(name):
+            v = row.get(name)
+            return math.nan if v is None else float(v)
+
+        size = {k: int(row[k]) if row.get(k) is not None and math.isfinite(row[k]) else 0 for k in ("width", "height")}
+        return cls(**size, **{k: num(k) for k in ("fx", "fy", "cx", "cy", "roll", "pitch", "yaw", "footprint_area",
+                                                  "alt")})
+
     def ground_pixel(self) -> float | None:
         """Metres on the ground per pixel of the camera model at the image centre (the geometric mean
         of the two directions): from the altitude, focal length and pitch, else from the footprint area;

@@ -88,8 +88,10 @@ def _dhash(img: np.ndarray) -> int:
     return int(np.packbits(bits).view(">u8")[0])
 
 
-def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0, min_valid: float = 0.5) -> Report:
-    """Check a dataset's files, geometry, labels, image content and splits."""
+def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0, min_valid: float = 0.5,
+             localized: Path | None = None) -> Report:
+    """Check a dataset's files, geometry, labels, image content and splits; with ``localized`` (a `gtauav
+    localize` report) also the photos whose matched heading disagrees with their pose's yaw."""
     ds = Dataset.of(dataset)
     dataset = ds.path
     rep = Report(str(dataset))
@@ -120,7 +122,31 @@ def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0,
     _check_tiles(rep, dataset, man, tiles, decode, texture_threshold, min_valid)
     if "queries.parquet" in tables:
         _check_queries(rep, dataset, man, tables, tiles, decode, texture_threshold)
+    if localized is not None:
+        _check_headings(rep, localized)
     return rep
+
+
+def _check_headings(rep: Report, localized: Path) -> None:
+    """A warning naming the photos whose match faces elsewhere than their yaw says (a flipped heading)."""
+    from ..localize.refine import read_localized
+
+    table, metrics = read_localized(localized)
+    if "heading_disagrees" not in table.column_names:
+        rep.add("warning", "heading", f"{localized}: written by an older `gtauav localize` without headings; rerun it")
+        return
+    rows = table.to_pylist()
+    compared = [r for r in rows if r["heading_disagrees"] is not None]
+    bad = [r for r in compared if r["heading_disagrees"]]
+    tol = metrics.get("heading", {}).get("tolerance_deg", 30.0)
+    if bad:
+        gaps = ", ".join(f"{r['query_id']} {r['heading_gap_deg']:.0f} deg" for r in bad[:5])
+        rep.add("warning", "heading", f"{len(bad)} of {len(compared)} localized photos face more than {tol:g} degrees "
+                f"from their pose's yaw ({gaps}{', ...' if len(bad) > 5 else ''}): metadata heading wrong (often "
+                "flipped by 180); `gtauav poses refine` writes poses with the matched heading", [r["query_id"] for r in bad])
+    else:
+        rep.add("info", "heading", f"{len(compared)} localized photos: every matched heading within {tol:g} degrees "
+                "of the pose's yaw")
 
 
 def _check_crs(rep, dataset, tables, crs_wkt):

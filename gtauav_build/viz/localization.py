@@ -10,22 +10,20 @@ import numpy as np
 
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
-from ..localize.estimate import apply, tile_to_ground
-from ..localize.match import Detector, MatchOptions, fit, read_gray
-from ..tables.geoparquet import read_table
+from ..localize.estimate import QueryCamera, apply, tile_to_ground
+from ..localize.match import Detector, DroneView, MatchOptions, fit_view, read_gray
+from ..localize.refine import read_localized
 from .canvas import save_png
 
 INLIER, OUTLINE, TRUTH, ESTIMATE, TEXT = (0, 200, 0), (0, 255, 255), (0, 220, 0), (0, 0, 255), (255, 255, 255)
 
 
 def _row(localized: Path, query_id: str) -> dict:
-    path = Path(localized) / "localized.parquet"
-    if not (Path(localized) / "metrics.json").exists() or not path.exists():
-        raise DatasetError(f"{localized}: no finished `gtauav localize` report there (metrics.json, localized.parquet)")
-    rows = read_table(path).to_pylist()
+    rows = read_localized(localized)[0].to_pylist()
     row = next((r for r in rows if r["query_id"] == query_id), None)
     if row is None:
-        raise UsageError(f"{path}: no query {query_id!r} (e.g. {', '.join(r['query_id'] for r in rows[:3])})")
+        raise UsageError(f"{Path(localized) / 'localized.parquet'}: no query {query_id!r} "
+                         f"(e.g. {', '.join(r['query_id'] for r in rows[:3])})")
     return row
 
 
@@ -37,8 +35,7 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
     row = _row(localized, query_id)
     settings = json.loads((Path(localized) / "metrics.json").read_text())["settings"]
     opts = MatchOptions(**{k: settings[k] for k in MatchOptions.__dataclass_fields__ if k in settings})
-    q = next(r for r in ds.read("queries", ["query_id", "image"]).to_pylist()
-             if r["query_id"] == query_id)
+    q = next(r for r in ds.read("queries", ["query_id", "image"]).to_pylist() if r["query_id"] == query_id)
     t = next(r for r in ds.read("tiles", ["tile_id", "path", "minx", "miny", "maxx", "maxy"]).to_pylist()
              if r["tile_id"] == row["tile_id"])
     drone_path, tile_path = ds.image(q["image"]), ds.tile_image(t["path"])
@@ -55,8 +52,13 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
     dx = left.shape[1] + gap
     inliers = 0
     if row["localized"]:
-        det = Detector(opts)
-        m = fit(det, det.detect(read_gray(drone_path)), det.detect(read_gray(tile_path)))
+        det = Detector(opts)  # the match localize made: the photo at the tile's scale
+        cam = QueryCamera.from_row(q)
+        w = cam.width or drone.shape[1]
+        px = cam.ground_pixel()
+        view = DroneView(drone_path, det, None if px is None else px * w / drone.shape[1])
+        tile_feats = det.detect(read_gray(tile_path))
+        m = fit_view(view, tile_feats, (t["maxx"] - t["minx"]) / tile.shape[1])
         if m.transform is not None:
             inliers = m.inliers
             for (u, v), (s, r) in zip(m.src, m.dst):
@@ -71,6 +73,8 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
     cv2.drawMarker(picture, (int(ex) + dx, int(ey)), ESTIMATE, cv2.MARKER_CROSS, 18, 2, cv2.LINE_AA)
     if row["localized"]:
         caption = f"{query_id}: {row['inliers']} inliers on {row['tile_id']} (rank {row['tile_rank']}), error {row['error_m']:.1f} m"
+        if row.get("heading_deg") is not None:
+            caption += f", faces {row['heading_deg']:.0f} deg" + (" (pose yaw DISAGREES)" if row.get("heading_disagrees") else "")
     else:
         caption = f"{query_id}: NOT LOCALIZED, fallback top-1 tile centre ({row['error_m']:.0f} m off)"
     band = np.zeros((28, picture.shape[1], 3), np.uint8)

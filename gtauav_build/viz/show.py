@@ -32,7 +32,8 @@ def _queries(ds: Dataset):
         known = np.isfinite(xy).all(axis=(1, 2))
         if known.any():
             geoms[known] = corner_polygons(xy[known])
-    return q.select(["query_id", "image", "split"] + extra).to_pylist(), geoms
+    keep = ["query_id", "image", "split"] + extra + (["yaw"] if "yaw" in q.column_names else [])
+    return q.select(keep).to_pylist(), geoms
 
 
 def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | None = None) -> dict:
@@ -61,8 +62,9 @@ def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | Non
     return {"out": str(out), "gsd": canvas.gsd, "scale_bar_m": bar, "footprints": len(rows)}
 
 
-def show_query(dataset: Path, query_id: str, out: Path, height: int = 480) -> dict:
-    """One query's drone image beside the mosaic around its footprint and its pair tiles, as a PNG."""
+def show_query(dataset: Path, query_id: str, out: Path, height: int = 480, localized: Path | None = None) -> dict:
+    """One query's drone image beside the mosaic around its footprint and its pair tiles, as a PNG; with
+    ``localized``, a caption with the heading the match gives against the pose's yaw."""
     ds = Dataset.of(dataset)
     dataset = ds.path
     ds.require("pairing")  # a stale or half-written pairing would draw tiles that are no longer there
@@ -104,9 +106,29 @@ def show_query(dataset: Path, query_id: str, out: Path, height: int = 480) -> di
     left[:4] = TOP_EDGE  # the same colour on the drone image's top edge
     gap = np.full((height, 8, 3), 255, np.uint8)
     picture = np.hstack([left, gap, right])
+    heading = None if localized is None else _heading_caption(localized, query_id, rows[idx].get("yaw"))
+    if heading is not None:
+        band = np.zeros((28, picture.shape[1], 3), np.uint8)
+        colour = (0, 0, 255) if "DISAGREES" in heading else (255, 255, 255)
+        cv2.putText(band, heading, (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+        picture = np.vstack([picture, band])
     save_png(out, picture)
     return {"out": str(out), "pairs": len(pairs), "left_width": left.shape[1], "crop_origin": (canvas.x0, canvas.y0),
-            "crop_gsd": canvas.gsd / scale}
+            "crop_gsd": canvas.gsd / scale, "heading": heading}
+
+
+def _heading_caption(localized: Path, query_id: str, yaw) -> str:
+    """What a localize report says of the query's heading, in one line."""
+    from ..localize.refine import read_localized
+
+    row = next((r for r in read_localized(localized)[0].to_pylist() if r["query_id"] == query_id), None)
+    if row is None or not row["localized"] or row.get("heading_deg") is None:
+        return f"{query_id}: not localized in {localized}, no matched heading"
+    text = f"{query_id}: the match faces {row['heading_deg']:.0f} deg"
+    if yaw is None or row.get("heading_disagrees") is None:
+        return text + " (the pose has no yaw to compare)"
+    verdict = "DISAGREES" if row["heading_disagrees"] else "agrees"
+    return text + f", the pose's yaw {float(yaw) % 360:.0f} deg: {verdict} ({row['heading_gap_deg']:.0f} deg apart)"
 
 
 def show_stats(dataset: Path, out: Path) -> dict:
