@@ -35,7 +35,7 @@ Examples:
               help="Robust-fit inlier threshold, tile pixels.")
 @click.option("--scale-tolerance", type=click.FloatRange(1.0, 100, min_open=True), default=2.0, show_default=True,
               help="Refuse matches whose ground area differs from the pose's footprint by more than this factor.")
-@click.option("--scale-margin", type=click.FloatRange(1.0, 16), default=2.0, show_default=True,
+@click.option("--scale-margin", type=click.FloatRange(1.0, 16), default=1.0, show_default=True,
               help="A photo finer on the ground than a tile is shrunk until its pixels are at most this many times "
                    "finer than the tile's (full-size photos against coarser tiles; docs/localization.md).")
 @click.option("--split", default="test", show_default=True,

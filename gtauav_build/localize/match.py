@@ -9,7 +9,7 @@ Scale: SIFT follows a scale change of a few octaves at best, and a photo at
 full camera resolution can be 10x finer on the ground than a tile (1.7 cm
 against 21 cm a pixel). So a drone photo is matched at the tile's scale: a
 :class:`DroneView` shrinks it until one of its pixels covers at most
-``scale_margin`` tile pixels, for each tile's ground resolution, decoding a
+``scale_margin`` (1) tile pixels, for each tile's ground resolution, decoding a
 big JPEG reduced (1/2, 1/4, 1/8 in the DCT) rather than at full size. The
 fitted transform is returned in the photo's own pixels.
 
@@ -45,7 +45,8 @@ class MatchOptions:
     contrast: float = 0.01  # SIFT's contrast threshold (OpenCV's 0.04 finds too few keypoints in hazy views)
     equalize: bool = True  # CLAHE on both images before detection (evens out haze and exposure)
     # a drone pixel may be this many times finer on the ground than a tile pixel before the photo is shrunk
-    scale_margin: float = 2.0
+    # (1: matched at the tile's own resolution, measured best: benchmarks/bench_real_flight.py)
+    scale_margin: float = 1.0
 
     def validate(self) -> None:
         """Refuse option values matching cannot use, with the flag named."""
@@ -183,8 +184,8 @@ class DroneView:
         if self.ground_px is not None and self.ground_px > 0:
             wanted = [margin * self.ground_px / tile_ground_px]
         else:
-            k0 = math.sqrt(tile_shape[0] * tile_shape[1] / (w * h))
-            wanted = [k0, margin * k0, margin * margin * k0]
+            k0 = margin * math.sqrt(tile_shape[0] * tile_shape[1] / (w * h))
+            wanted = [k0, 2 * k0, 4 * k0]
         return sorted({_step(min(1.0, k)) for k in wanted}, reverse=True)
 
     def features(self, scale: float) -> tuple[Features, np.ndarray] | None:

@@ -278,7 +278,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
                          "total": time.perf_counter() - t0}
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").unlink(missing_ok=True)  # the commit marker goes first and comes back last
-    _write_localized(out / "localized.parquet", ds, ranked, results, e)
+    _write_localized(out / "localized.parquet", ds, ranked, results, e, k)
     write_report(out, result, e.err, e.retrieval_err, e.ok)
     write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
     return result
@@ -393,7 +393,7 @@ def _heading_summary(query_ids, e: _Estimates) -> dict:
             "disagreeing_queries": [str(q) for q in query_ids[bad]]}
 
 
-def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates) -> None:
+def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates, k: int) -> None:
     """localized.parquet: one row per query, a GeoParquet point (lon/lat when there are several maps)."""
     es, multi = ranked.es, ds.is_multi_map
     cols = {
@@ -410,6 +410,7 @@ def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates) ->
         "error_m": e.err,
         "retrieval_error_m": e.retrieval_err,
         "top1_positive": e.top1_positive,
+        "positive_in_top_k": ranked.per.top_positive[:, :k].any(axis=1),
         "alt": es.query_alt,
         "reason": pa.array([r.reason for r in results], type=pa.string()),
         "seconds": np.array([r.seconds for r in results]),

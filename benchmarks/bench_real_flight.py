@@ -1,0 +1,190 @@
+"""A DJI-like flight at full camera resolution: localize today against matching the photo as it is.
+
+    python benchmarks/bench_real_flight.py                 # builds the world in bench-flight/ once (about 2 min)
+    python benchmarks/bench_real_flight.py --work DIR --photos 18 --top-k 20
+
+The world is a 10,240 px synthetic orthophoto at 5 cm a pixel (512 m). A flight of
+--photos nadir photos, 4000 x 2250 (a Phantom 3's 16:9 frame, 20 mm equivalent),
+flies out along a survey line at 40 degrees and back at 220; each photo sees the
+ground at 5 cm a pixel, so the level-2 tiles (0.5 m a pixel) are 10x coarser. The
+return leg's metadata yaw is flipped by 180 degrees (as 6 of 18 photos of a real
+Phantom 3 flight were). Steps, each with the CLI:
+`gtauav render --size 4000x2250`, `gtauav tile --zooms auto --poses`, `gtauav pair
+--test-fraction 1`, then `gtauav localize --split all --query-location camera`
+ranked zero-shot by the packaged ImageNet EfficientNet-Lite0, twice:
+
+- matched at the tile's scale (this code);
+- the photo matched as it is (the previous code: DroneView.scales patched to full size).
+
+Printed per run: localized share among the photos with a positive in their top K,
+median and worst error of the localized ones (to the point under the camera),
+flipped headings flagged (of the flipped ones) and false flags, wall time, and
+the peak resident memory of the whole process tree (sampled every 50 ms).
+Run it alone on idle cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import pyarrow.parquet as pq  # noqa: E402
+
+W, H = 4000, 2250
+FX = 20 * math.hypot(4000, 3000) / math.hypot(36, 24)
+GSD = 0.05
+SIZE = 10240
+ORIGIN = (500000.0, 4500000.0)
+GTAUAV = [sys.executable, "-m", "gtauav_build.cli"]
+OLD = ("import sys; from gtauav_build.localize.match import DroneView; DroneView.scales = lambda self, *a: [1.0]; "
+       "from gtauav_build.cli.main import cli; sys.argv = ['gtauav'] + sys.argv[1:]; cli()")
+
+
+def tree_rss_mb(root: int) -> float:
+    """Resident memory of ``root`` and all its descendants, MB (from /proc)."""
+    parent, rss = {}, {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            parent[int(d)] = int(fields[1])
+            rss[int(d)] = int(fields[21]) * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, IndexError, ValueError):
+            continue
+    keep, grew = {root}, True
+    while grew:
+        new = {p for p, pp in parent.items() if pp in keep} - keep
+        grew = bool(new)
+        keep |= new
+    return sum(rss.get(p, 0) for p in keep) / 1e6
+
+
+def run_measured(cmd: list[str]) -> tuple[float, float]:
+    """(wall seconds, peak tree RSS MB) of a command; a failure stops the benchmark with its output."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    peak = 0.0
+    while proc.poll() is None:
+        peak = max(peak, tree_rss_mb(proc.pid))
+        time.sleep(0.05)
+    out, err = proc.communicate()
+    if proc.returncode:
+        sys.exit(f"failed: {' '.join(cmd)}\n{out}\n{err}")
+    return time.perf_counter() - t0, peak
+
+
+def flight(n: int) -> list[dict]:
+    """Photos along a survey line out (heading 40) and back (220), 30 m between the legs."""
+    out_n = n - n // 3
+    cx, cy = ORIGIN[0] + SIZE * GSD / 2, ORIGIN[1] - SIZE * GSD / 2
+    rows = []
+    for i in range(n):
+        back = i >= out_n
+        k = (i - out_n) if back else i
+        legs = n - out_n if back else out_n
+        heading = 220.0 if back else 40.0
+        along = (k - (legs - 1) / 2) * 18.0 * (-1 if back else 1)
+        side = 15.0 if back else -15.0
+        h = math.radians(40.0)
+        x = cx + along * math.sin(h) + side * math.cos(h)
+        y = cy + along * math.cos(h) - side * math.sin(h)
+        rows.append(dict(image=f"DJI_{i + 1:04d}.JPG", x=x, y=y, alt=GSD * FX, roll=0.0, pitch=-90.0, yaw=heading,
+                         fx=FX, fy=FX, cx=W / 2, cy=H / 2, width=W, height=H, flipped=back))
+    return rows
+
+
+def write_poses(path: Path, rows: list[dict], flip: bool) -> Path:
+    cols = ["image", "x", "y", "alt", "roll", "pitch", "yaw", "fx", "fy", "cx", "cy", "width", "height"]
+    with open(path, "w") as f:
+        f.write(",".join(cols) + "\n")
+        for r in rows:
+            yaw = (r["yaw"] + 180.0) % 360.0 if flip and r["flipped"] else r["yaw"]
+            f.write(",".join(str(yaw if c == "yaw" else r[c]) for c in cols) + "\n")
+    return path
+
+
+def build(work: Path, n: int) -> Path:
+    from gtauav_build.synth.mosaic import write_mosaic
+
+    work.mkdir(parents=True, exist_ok=True)
+    world = work / "world.tif"
+    if not world.exists():
+        t0 = time.perf_counter()
+        write_mosaic(world, size=SIZE, gsd=GSD, seed=7)
+        print(f"world: {SIZE} px at {GSD} m, {time.perf_counter() - t0:.0f} s")
+    rows = flight(n)
+    truth = write_poses(work / "poses_true.csv", rows, flip=False)
+    meta = write_poses(work / "poses.csv", rows, flip=True)
+    ds = work / "ds"
+    if not (ds / "queries.parquet").exists():
+        for cmd in (["tile", world, ds, "--zooms", "auto", "--poses", meta],
+                    ["render", ds, "--mosaic", world, "--poses", truth, "--style", "mild"],
+                    ["pair", ds, "--poses", meta, "--test-fraction", "1"]):
+            t, _ = run_measured(GTAUAV + ["-q"] + [str(c) for c in cmd])
+            print(f"gtauav {cmd[0]}: {t:.0f} s")
+    return ds
+
+
+def localize(ds: Path, out: Path, k: int, old: bool) -> dict:
+    args = [str(ds), "--backbone", "tf_efficientnet_lite0", "--pretrained", "--split", "all", "--top-k", str(k),
+            "--query-location", "camera", "--out", str(out), "--overwrite"]
+    cmd = [sys.executable, "-c", OLD, "-q", "localize", *args] if old else GTAUAV + ["-q", "localize", *args]
+    wall, peak = run_measured(cmd)
+    rows = pq.read_table(out / "localized.parquet").to_pylist()
+    with_pos = [r for r in rows if r["positive_in_top_k"]]
+    ok = [r for r in with_pos if r["localized"]]
+    err = np.array([r["error_m"] for r in ok])
+    flipped = {r["image"] for r in flight(len(rows)) if r["flipped"]}
+    flagged = {r["query_id"] + ".JPG" for r in rows if r.get("heading_disagrees")}
+    compared = {r["query_id"] + ".JPG" for r in rows if r.get("heading_disagrees") is not None}
+    return {"photos": len(rows), "localized_all": sum(r["localized"] for r in rows),
+            "with_error": sum(math.isfinite(r["error_m"]) for r in rows),
+            "with_positive_in_top_k": len(with_pos), "localized": len(ok),
+            "median_m": float(np.median(err)) if len(err) else None, "max_m": float(err.max()) if len(err) else None,
+            "flipped_flagged": f"{len(flagged & flipped)} of {len(flipped & compared)}",
+            "false_flags": len(flagged - flipped), "wall_s": wall, "peak_mb": peak,
+            "metrics": json.loads((out / "metrics.json").read_text())["seconds"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("bench-flight"))
+    ap.add_argument("--photos", type=int, default=18)
+    ap.add_argument("--top-k", type=int, default=20)
+    ap.add_argument("--skip-old", action="store_true", help="Only this code (the full-size run takes minutes).")
+    a = ap.parse_args()
+    ds = build(a.work, a.photos)
+    runs = [("tile's scale (this code)", False)] + ([] if a.skip_old else [("photo as it is (before)", True)])
+    print(f"{a.photos} photos {W} x {H}, tiles 10x coarser, top-{a.top_k}, zero-shot EfficientNet-Lite0")
+    print(f"{'matching':<26} {'localized':>14} {'median':>8} {'worst':>8} {'flips flagged':>14} {'false':>6} "
+          f"{'wall':>7} {'peak RSS':>9}")
+    res = {}
+    for label, old in runs:
+        r = localize(ds, a.work / ("loc-old" if old else "loc"), a.top_k, old)
+        res[label] = r
+        med = "-" if r["median_m"] is None else f"{r['median_m']:.2f} m"
+        worst = "-" if r["max_m"] is None else f"{r['max_m']:.2f} m"
+        print(f"{label:<26} {r['localized']:>5} of {r['with_positive_in_top_k']:<5} {med:>8} {worst:>8} "
+              f"{r['flipped_flagged']:>14} {r['false_flags']:>6} {r['wall_s']:>6.1f}s {r['peak_mb']:>7.0f} MB")
+    for label, r in res.items():
+        print(f"{label}: {r['photos']} rows, {r['with_error']} with an error, {r['localized_all']} localized in all")
+    if len(res) == 2:
+        new, old = res[runs[0][0]], res[runs[1][0]]
+        print(f"ratio (before / this code): wall {old['wall_s'] / new['wall_s']:.1f}x, "
+              f"peak memory {old['peak_mb'] / new['peak_mb']:.1f}x")
+
+
+if __name__ == "__main__":
+    main()
