@@ -60,7 +60,7 @@ def test_benchmark_from_dji_photos(tmp_path):
                          "GimbalYawDegree": f"{yaw:+.2f}", "GimbalRollDegree": "+0.00"}, model="FC6310")
         truth[Path(name).stem] = (x, y, alt, yaw)
     ds = tmp_path / "ds"
-    out = run_example("benchmark_from_photos.py", mosaic, photos, ds, "--zooms", "1,2")
+    out = run_example("benchmark_from_photos.py", mosaic, photos, ds, "--img-size", "64")
     assert "photos with a pose: 4, refused: 0" in out
     q = {r["query_id"]: r for r in pq.read_table(ds / "queries.parquet").to_pylist()}
     assert set(q) == set(truth)
@@ -69,8 +69,16 @@ def test_benchmark_from_dji_photos(tmp_path):
         assert math.hypot(r["cam_x"] - x, r["cam_y"] - y) < 0.05  # EXIF DMS to 1e-4 arc-seconds: millimetres
         assert r["alt"] == pytest.approx(alt) and r["yaw"] == pytest.approx(yaw)
         assert r["hfov"] == pytest.approx(hfov, abs=1e-6) and (ds / "drone" / "images" / r["image"]).is_file()
+        assert (ds / "drone" / "images" / r["image"]).stat().st_ino == (photos / r["image"]).stat().st_ino  # hard link
+        assert r["split"] == "test"  # every photo scored
     pairs = pq.read_table(ds / "pairs.parquet").to_pylist()
-    assert {p["query_id"] for p in pairs if p["label"] == "positive"} == set(truth)
+    with_positive = {p["query_id"] for p in pairs if p["label"] == "positive"}
+    assert len(with_positive) >= 3  # the levels auto picked serve the photos (docs/tiling.md: all but a few)
+    assert f"zero-shot: {len(with_positive)} photos scored" in out
+    # an existing dataset is not replaced without --overwrite
+    r = subprocess.run([sys.executable, str(EXAMPLES / "benchmark_from_photos.py"), str(mosaic), str(photos), str(ds)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 1 and "--overwrite" in r.stderr
 
 
 def test_score_embeddings_with_the_python_api(tmp_path):
