@@ -173,6 +173,7 @@ class DroneView:
     def __init__(self, path: Path, detector: Detector, ground_px: float | None):
         self.path, self.detector, self.ground_px = Path(path), detector, ground_px
         self.size = image_size(self.path)  # (w, h); None when unreadable
+        self.undecodable = False  # its header reads but its pixels do not decode
         self._features: dict[float, tuple[Features, np.ndarray]] = {}
 
     def scales(self, tile_ground_px: float, tile_shape: tuple[int, int]) -> list[float]:
@@ -194,6 +195,7 @@ class DroneView:
         if scale not in self._features:
             gray = read_gray_reduced(self.path, self.size, scale)
             if gray is None:
+                self.undecodable = True
                 return None
             self._features[scale] = (self.detector.detect(gray), file_to_scaled(self.size, gray.shape[:2]))
         return self._features[scale]

@@ -52,6 +52,19 @@ def _cdf_plot(path: Path, err: np.ndarray, retrieval_err: np.ndarray, ok: np.nda
     _save(fig, path)
 
 
+def _headings(h: dict) -> str:
+    """The heading check in a sentence or two."""
+    if not h["compared"]:
+        return "No localized query has both a matched heading and a yaw in its pose to compare."
+    text = (f"{h['compared']} localized queries compared with their pose's yaw: median gap "
+            f"{h['median_gap_deg']:.1f} degrees; {h['disagree']} more than {h['tolerance_deg']:g} degrees off")
+    if h["disagree"]:
+        ids = h["disagreeing_queries"]
+        text += (f" ({', '.join(ids[:10])}{', ...' if len(ids) > 10 else ''}): their metadata heading is wrong "
+                 "(often flipped by 180); `gtauav poses refine` writes poses with the matched one")
+    return text + "."
+
+
 def write_report(out: Path, result: dict, err: np.ndarray, retrieval_err: np.ndarray, ok: np.ndarray) -> None:
     """report.md and the error CDF plot of a localization run into ``out``."""
     plots = out / "plots"
@@ -95,6 +108,10 @@ Dis@1 (mean error of the position): refined {_m(d1['refined'])}, retrieval only 
 {chr(10).join(f'- {v} queries: {k}' for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])) or 'Every query localized.'}
 
 Per-query reasons: the `reason` column of localized.parquet.
+
+## Headings
+
+{_headings(result['heading'])}
 
 ## By altitude
 

@@ -147,7 +147,7 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) 
             reasons.append(f"rank {c.rank}: tile image {c.path} is missing or unreadable")
             continue
         m = fit_view(view, tf, (c.bounds[2] - c.bounds[0]) / tf.shape[1])
-        if m.reason and "cannot be decoded" in m.reason:
+        if view.undecodable:
             return refused(m.reason, "drone image unreadable")
         if m.transform is None:
             reasons.append(f"rank {c.rank}: {m.reason}")
