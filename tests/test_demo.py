@@ -1,4 +1,5 @@
-"""The README's first command, end to end on the quick configuration."""
+"""The README's first command, end to end on the quick configuration (fine-tuned 8 epochs instead of
+20, to keep the suite short: fine-tuned R@1 26% against zero-shot 11% when measured, 31% at 20)."""
 
 import json
 
@@ -12,7 +13,7 @@ from gtauav_build.cli.main import cli
 @pytest.mark.slow
 def test_quick_demo_runs_the_pipeline_and_fine_tuning_helps(tmp_path):
     out = tmp_path / "demo"
-    r = CliRunner().invoke(cli, ["-q", "demo", "--out", str(out), "--quick"])
+    r = CliRunner().invoke(cli, ["-q", "demo", "--out", str(out), "--quick", "--epochs", "8"])
     assert r.exit_code == 0, r.output
     s = json.loads((out / "summary.json").read_text())
     ds = out / "dataset"

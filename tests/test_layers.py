@@ -19,7 +19,7 @@ LAYERS = [
     {"dataset"},
     {"pairing", "learn"},
     {"evaluate"},
-    {"localize", "synth", "interop", "quality", "viz"},
+    {"localize", "locate", "synth", "interop", "quality", "viz"},
     {"bench"},
     {"cli"},
 ]
@@ -78,7 +78,7 @@ def test_imports_inside_functions_are_only_the_heavy_ones():
     matplotlib (and the package's modules that load one of them on import) wait for the function that
     needs them, so `gtauav pair` or `gtauav tile` never loads torch. A module that is not one of those
     is imported in a fresh interpreter to see what it loads."""
-    heavy = ("torch", "timm", "rasterio", "pyproj", "cv2", "PIL", "matplotlib", "safetensors", "sklearn")
+    heavy = ("torch", "timm", "rasterio", "pyproj", "cv2", "PIL", "matplotlib", "safetensors", "sklearn", "faiss")
     lazy = set()
     for f in ROOT.rglob("*.py"):
         parts = f.relative_to(ROOT).with_suffix("").parts

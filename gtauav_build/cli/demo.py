@@ -12,8 +12,10 @@ import click
               help="Folder for the demo's mosaic and dataset.")
 @click.option("--quick", is_flag=True, help="A smaller world, for a fast look.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--epochs", type=click.IntRange(1, 1000), default=None,
+              help="Fine-tuning epochs (default: the recipe's 20, which the README's figures come from).")
 @click.option("--overwrite", is_flag=True, help="Rebuild from scratch instead of resuming.")
-def demo(out, quick, seed, overwrite):
+def demo(out, quick, seed, epochs, overwrite):
     """Build a small synthetic world and run the pipeline on it.
 
     \b
@@ -22,6 +24,6 @@ def demo(out, quick, seed, overwrite):
     """
     from ..synth.demo import run_demo
 
-    summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite)
+    summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite, epochs=epochs)
     for line in summary["lines"]:
         click.echo(line)

@@ -21,6 +21,7 @@ import shapely
 from ..dataset import Dataset
 from ..errors import DatasetError
 from ..geo.footprint import corner_polygons, corners_from_columns
+from ..localize.refine import read_localized
 from ..pairing.iou import polygon_area, quad_box_iou
 from ..tables.atomic import write_text_atomic
 from ..tables.flags import write_flags
@@ -129,8 +130,6 @@ def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0,
 
 def _check_headings(rep: Report, localized: Path) -> None:
     """A warning naming the photos whose match faces elsewhere than their yaw says (a flipped heading)."""
-    from ..localize.refine import read_localized
-
     table, metrics = read_localized(localized)
     if "heading_disagrees" not in table.column_names:
         rep.add("warning", "heading", f"{localized}: written by an older `gtauav localize` without headings; rerun it")

@@ -12,10 +12,11 @@ Every stage resumes: a rerun skips what is done (tiles, images, a finished run).
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from ..dataset import Dataset
+from ..errors import UsageError
 from ..evaluate.run import EvalOptions, evaluate
 from ..log import get_logger
 from ..pairing.build import PairOptions, build_pairs
@@ -56,8 +57,9 @@ LOCALIZE_TOP_K = 20  # docs/localization.md: K = 20 localizes 80% of the quick d
 MODELS = {"random_init": "random init", "zero_shot": "zero-shot", "fine_tuned": "fine-tuned"}
 
 
-def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = False) -> dict:
-    """The whole pipeline on a synthetic world in ``out``; returns summary.json's content."""
+def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = False, epochs: int | None = None) -> dict:
+    """The whole pipeline on a synthetic world in ``out``; returns summary.json's content. ``epochs``
+    shortens (or lengthens) the fine-tuning; None keeps the recipe's (the README's figures)."""
     import torch
 
     from ..learn.model import build_model
@@ -67,6 +69,10 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     from .render_run import render_poses
 
     cfg = QUICK if quick else FULL
+    if epochs is not None:
+        if epochs < 1:
+            raise UsageError(f"--epochs {epochs}: must be at least 1")
+        cfg = replace(cfg, epochs=epochs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     mosaic_path = out / f"world-seed{seed}-{cfg.size}px.tif"

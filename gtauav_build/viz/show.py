@@ -12,6 +12,7 @@ import shapely
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
+from ..localize.refine import read_localized
 from ..tables.atomic import atomic_path, write_text_atomic
 from .canvas import legend, save_png, scale_bar, stitch
 
@@ -119,8 +120,6 @@ def show_query(dataset: Path, query_id: str, out: Path, height: int = 480, local
 
 def _heading_caption(localized: Path, query_id: str, yaw) -> str:
     """What a localize report says of the query's heading, in one line."""
-    from ..localize.refine import read_localized
-
     row = next((r for r in read_localized(localized)[0].to_pylist() if r["query_id"] == query_id), None)
     if row is None or not row["localized"] or row.get("heading_deg") is None:
         return f"{query_id}: not localized in {localized}, no matched heading"

@@ -1,0 +1,1 @@
+"""Locating photos that have no position: a gallery index and `gtauav locate`."""

@@ -1,0 +1,213 @@
+"""`gtauav index`: a dataset's tiles embedded once, as a gallery index that `gtauav locate` searches.
+
+INDEX/ holds (docs/locate.md):
+- index.json: the format, the dataset (path, and a fingerprint of its tile table and tiling
+  section), the model (its identity: backbone, input size, where its weights came from, and
+  the checkpoint's SHA-256 when there is one), the embedding size, the tile count, the maps'
+  CRSs and the search (exact, or faiss HNSW); written last, so a folder without it is no index;
+- tiles.parquet: tile_id, map, zoom, path (relative to the dataset), bounds and centre;
+- embeddings.npy: float32 (tiles, dim), L2-normalised, in tiles.parquet's order;
+- hnsw.faiss: the approximate index, for galleries past ``ANN_FROM`` tiles.
+
+Search: below ANN_FROM tiles, exact (a matrix product in chunks: a few ms for 100,000
+tiles); above, an HNSW graph (faiss, inner product), whose recall and speed
+benchmarks/bench_index.py measures. A stale index (the dataset's tiles changed) or one
+built with another model than the one asked for is refused in one line.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from ..dataset import Dataset
+from ..errors import DatasetError, UsageError
+from ..tables.atomic import atomic_path, write_text_atomic
+from ..tables.geoparquet import read_table, write_table
+from ..tables.manifest import file_fingerprint
+from ..version import __version__
+
+FORMAT = "gtauav-index/1"
+ANN_FROM = 200_000  # tiles: from here on an HNSW graph, below it exact search
+HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
+TILE_COLUMNS = ["tile_id", "zoom", "path", "minx", "miny", "maxx", "maxy", "center_x", "center_y"]
+
+
+def dataset_fingerprint(ds: Dataset) -> dict:
+    """What the index was built from: the tiling section's version and the tile table's fingerprint."""
+    fp = file_fingerprint(ds.table_path("tiles"))
+    return {"tiles_version": ds.section("tiles").get("version"), "tiles_size": fp["size"],
+            "tiles_sampled_sha256": fp["sampled_sha256"]}
+
+
+def sha256_of(path: Path) -> str:
+    """SHA-256 of a whole file (a checkpoint: read once, in 1 MB blocks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def model_identity(model, checkpoint: Path | None) -> dict:
+    """What makes two models embed alike: backbone, input size, the weights' origin (and file hash)."""
+    cfg = model.config
+    out = {"backbone": cfg["backbone"], "img_size": cfg["img_size"], "embedding_dim": cfg.get("embedding_dim"),
+           "init": cfg.get("init", {"kind": "unrecorded"})}
+    if checkpoint is not None:
+        out["checkpoint"] = str(Path(checkpoint).resolve())
+        out["checkpoint_sha256"] = sha256_of(checkpoint)
+    return out
+
+
+def same_model(recorded: dict, asked: dict) -> str | None:
+    """Why the model asked for differs from the index's (None when it does not)."""
+    for key in ("backbone", "img_size", "embedding_dim", "checkpoint_sha256", "init"):
+        if recorded.get(key) != asked.get(key):
+            return f"{key} {asked.get(key)!r} (the index was built with {recorded.get(key)!r})"
+    return None
+
+
+@dataclass
+class GalleryIndex:
+    """An opened index: its record, tile table, embeddings (memory-mapped) and search."""
+
+    path: Path
+    record: dict
+    tiles: pa.Table
+    embeddings: np.ndarray
+    _ann: object = None
+
+    @property
+    def dataset(self) -> Dataset:
+        """The dataset whose tiles the index holds."""
+        return Dataset(self.record["dataset"])
+
+    def search(self, queries: np.ndarray, k: int, subset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(scores, tile rows), each (Q, k'), k' = min(k, candidates), best first; ``subset`` (tile rows)
+        restricts the search to those tiles (exactly)."""
+        q = np.ascontiguousarray(queries, np.float32)
+        if subset is None and self._ann is not None:
+            scores, rows = self._ann.search(q, min(k, len(self.embeddings)))
+            return scores, rows.astype(np.int64)
+        rows = np.arange(len(self.embeddings)) if subset is None else np.asarray(subset, np.int64)
+        if not len(rows):
+            return np.zeros((len(q), 0), np.float32), np.zeros((len(q), 0), np.int64)
+        return exact_top_k(q, self.embeddings, rows, k)
+
+
+def exact_top_k(q: np.ndarray, gallery: np.ndarray, rows: np.ndarray, k: int, chunk: int = 65536):
+    """Exact top-k inner products of ``q`` against ``gallery[rows]``, in chunks of tiles (bounded memory)."""
+    k = min(k, len(rows))
+    best_s = np.full((len(q), 0), -np.inf, np.float32)
+    best_r = np.zeros((len(q), 0), np.int64)
+    for s in range(0, len(rows), chunk):
+        part = rows[s:s + chunk]
+        scores = q @ np.asarray(gallery[part], np.float32).T
+        cand_s = np.concatenate([best_s, scores], 1)
+        cand_r = np.concatenate([best_r, np.broadcast_to(part, scores.shape)], 1)
+        take = np.argpartition(-cand_s, k - 1, axis=1)[:, :k] if cand_s.shape[1] > k else \
+            np.broadcast_to(np.arange(cand_s.shape[1]), (len(q), cand_s.shape[1]))
+        best_s = np.take_along_axis(cand_s, take, 1)
+        best_r = np.take_along_axis(cand_r, take, 1)
+    order = np.argsort(-best_s, axis=1, kind="stable")
+    return np.take_along_axis(best_s, order, 1), np.take_along_axis(best_r, order, 1)
+
+
+def build_hnsw(embeddings: np.ndarray):
+    """faiss HNSW graph over the embeddings (inner product), efSearch preset."""
+    try:
+        import faiss
+    except ImportError:
+        raise UsageError("a gallery this large needs faiss for its approximate index: pip install faiss-cpu "
+                         "(or gtauav[index]); or pass --search exact") from None
+    index = faiss.IndexHNSWFlat(embeddings.shape[1], HNSW_M, faiss.METRIC_INNER_PRODUCT)
+    index.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
+    index.add(np.ascontiguousarray(embeddings, np.float32))
+    index.hnsw.efSearch = HNSW_EF_SEARCH
+    return index
+
+
+def write_index(out: Path, ds: Dataset, tiles: pa.Table, embeddings: np.ndarray, model_id: dict, search: str,
+                overwrite: bool = False) -> dict:
+    """Write INDEX (module docstring) atomically enough: the files first, index.json last."""
+    out = Path(out)
+    if (out / "index.json").exists() and not overwrite:
+        raise DatasetError(f"{out}/index.json exists; pass --overwrite to replace the index")
+    if search not in ("auto", "exact", "hnsw"):
+        raise UsageError(f"--search {search!r}: choose auto, exact or hnsw")
+    kind = ("hnsw" if len(embeddings) >= ANN_FROM else "exact") if search == "auto" else search
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "index.json").unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    with atomic_path(out / "embeddings.npy") as tmp:
+        with open(tmp, "wb") as fh:
+            np.save(fh, np.ascontiguousarray(embeddings, np.float32))
+    write_table(out / "tiles.parquet", {c: tiles.column(c) for c in tiles.column_names})
+    (out / "hnsw.faiss").unlink(missing_ok=True)
+    if kind == "hnsw":
+        import faiss
+
+        graph = build_hnsw(embeddings)
+        with atomic_path(out / "hnsw.faiss") as tmp:
+            faiss.write_index(graph, str(tmp))
+    record = {
+        "format": FORMAT, "version": __version__, "dataset": str(ds.path.resolve()),
+        "dataset_fingerprint": dataset_fingerprint(ds), "model": model_id,
+        "embedding_dim": int(embeddings.shape[1]), "tiles": int(len(embeddings)), "search": kind,
+        "hnsw": {"M": HNSW_M, "efConstruction": HNSW_EF_CONSTRUCTION, "efSearch": HNSW_EF_SEARCH} if kind == "hnsw" else None,
+        "maps": {str(m.name): {"crs_wkt": m.crs_wkt} for m in ds.maps()}, "multi_map": ds.is_multi_map,
+        "seconds_write": time.perf_counter() - t0,
+    }
+    write_text_atomic(out / "index.json", json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
+    """An index folder, checked: its format, and (``check_dataset``) that the dataset's tiles are the ones
+    it was built from. One-line errors naming what differs and the fix."""
+    path = Path(path)
+    rec_path = path / "index.json"
+    if not rec_path.is_file():
+        raise DatasetError(f"{path}: not a gtauav index (no index.json); build one with `gtauav index DATASET --out {path}`")
+    try:
+        record = json.loads(rec_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{rec_path}: not valid JSON ({exc})") from None
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        raise DatasetError(f"{rec_path}: format {record.get('format') if isinstance(record, dict) else None!r}, "
+                           f"not {FORMAT!r}; rebuild it with `gtauav index`")
+    if check_dataset:
+        ds = Dataset(record["dataset"])
+        if not ds.manifest_path.exists():
+            raise DatasetError(f"{path}: its dataset {ds.path} is gone; rebuild the index where the dataset is")
+        now = dataset_fingerprint(ds)
+        if now != record["dataset_fingerprint"]:
+            raise DatasetError(f"{path}: stale: the tiles of {ds.path} changed since the index was built; rebuild it "
+                               f"with `gtauav index {ds.path} ... --out {path} --overwrite`")
+    emb = np.load(path / "embeddings.npy", mmap_mode="r", allow_pickle=False)
+    tiles = read_table(path / "tiles.parquet", TILE_COLUMNS, what="index tile table")
+    if emb.ndim != 2 or emb.shape != (tiles.num_rows, record["embedding_dim"]):
+        raise DatasetError(f"{path}: embeddings.npy is {emb.shape}, not ({tiles.num_rows}, {record['embedding_dim']}); "
+                           "rebuild the index")
+    ann = None
+    if record.get("search") == "hnsw":
+        import faiss
+
+        ann = faiss.read_index(str(path / "hnsw.faiss"))
+        ann.hnsw.efSearch = record["hnsw"]["efSearch"]
+    return GalleryIndex(path, record, tiles, emb, ann)
+
+
+def remove_index(path: Path) -> None:
+    """Delete an index folder (its files only)."""
+    for name in ("index.json", "embeddings.npy", "tiles.parquet", "hnsw.faiss"):
+        (Path(path) / name).unlink(missing_ok=True)
+    shutil.rmtree(path, ignore_errors=True)
