@@ -45,7 +45,7 @@ def main():
     q = g[rng.choice(a.n, a.queries, replace=False)] + 0.05 * rng.standard_normal((a.queries, a.dim), dtype=np.float32)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     print(f"{a.n:,} x {a.dim}-d gallery ({g.nbytes / 1e9:.2f} GB), {a.queries} queries, top {a.k}; RSS {rss_mb():.0f} MB")
-    rows = np.arange(a.n)
+    rows = None  # the whole gallery
 
     t0 = time.perf_counter()
     _, truth = exact_top_k(q, g, rows, a.k)

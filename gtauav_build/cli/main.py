@@ -29,7 +29,7 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import bench, demo, evaluate, export, interop, localize, pair, show, synth, tile, train, validate
+    from . import bench, demo, evaluate, export, interop, localize, locate, pair, show, synth, tile, train, validate
 
     cli.add_command(tile.tile)
     cli.add_command(pair.pair)
@@ -38,6 +38,8 @@ def _register() -> None:
     cli.add_command(train.train)
     cli.add_command(evaluate.evaluate)
     cli.add_command(localize.localize)
+    cli.add_command(locate.index)
+    cli.add_command(locate.locate)
     cli.add_command(export.export)
     cli.add_command(interop.import_)
     cli.add_command(interop.poses)

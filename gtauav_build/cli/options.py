@@ -117,6 +117,13 @@ def model_source_options(f):
     return f
 
 
+def model_options(f):
+    """The model a command embeds with itself: --checkpoint, or --backbone and its weights (no --embeddings)."""
+    for option in reversed([MODEL_SOURCE[0], *MODEL_SOURCE[2:]]):
+        f = option(f)
+    return f
+
+
 def model_from_options(backbone, pretrained, hub, weights, img_size, seed):
     """The untrained Encoder --backbone asks for (seeded), built only once the dataset has been checked
     (a LazyModel), or None without --backbone."""

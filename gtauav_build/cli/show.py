@@ -11,7 +11,7 @@ DS = click.argument("dataset", type=click.Path(file_okay=False, exists=True, pat
 
 @click.group()
 def show() -> None:
-    """Pictures of a dataset: the map with footprints, one query, statistics, one localization."""
+    """Pictures of a dataset: the map with footprints, one query, statistics, one localization, one fix."""
 
 
 @show.command("map", epilog="\b\nExample:\n  gtauav show map DATASET --out map.png")
@@ -61,3 +61,14 @@ def show_localization(dataset, query_id, localized, out):
     from ..viz.localization import show_localization as run
 
     click.echo(run(dataset, query_id, localized, out)["out"])
+
+
+@show.command("locate", epilog="\b\nExample:\n  gtauav show locate fixes/ DJI_0042.JPG --out fix.png")
+@click.argument("fixes", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.argument("image")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+def show_locate(fixes, image, out):
+    """A photo beside the map around its fix: the matched outline (yellow), its tile (green), the fix (red)."""
+    from ..viz.locate import show_locate as run
+
+    click.echo(run(fixes, image, out)["out"])

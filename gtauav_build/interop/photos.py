@@ -210,6 +210,37 @@ def _aspect_name(a: float) -> str:
     return f"{a:.3f}:1"
 
 
+def photo_height(photo: Photo, ground_elevation: float | None) -> tuple[float | None, str | None, str | None]:
+    """(height above the ground, its reference, the problem when there is none) from the photo's tags."""
+    rel = xmp_number(photo.xmp, "RelativeAltitude")
+    if rel is not None:
+        return rel - (ground_elevation or 0.0), ("take-off point" if not ground_elevation else
+                                                 f"take-off point minus ground elevation {ground_elevation:g} m"), None
+    msl = exif_position(photo.gps)[2]
+    if msl is None:
+        return None, None, "no height (neither DJI XMP RelativeAltitude nor EXIF GPSAltitude)"
+    if ground_elevation is None:
+        return None, None, (f"only EXIF GPSAltitude ({msl:.1f} m above sea level); give --ground-elevation, "
+                            "the ground's height above sea level in metres")
+    return msl - ground_elevation, f"sea level minus ground elevation {ground_elevation:g} m", None
+
+
+def photo_attitude(photo: Photo, assume_nadir: bool = False) -> tuple[dict | None, str | None, str | None]:
+    """(pitch, yaw, roll; their source; the problem when there are none): DJI gimbal, else Pix4D's camera
+    namespace, else with ``assume_nadir`` straight down (yaw NaN: filled in from the track, or unknown)."""
+    xmp = photo.xmp
+    angles = {k: xmp_number(xmp, f"Gimbal{k.capitalize()}Degree") for k in ("pitch", "yaw", "roll")}
+    missing = [f"drone-dji:Gimbal{k.capitalize()}Degree" for k, v in angles.items() if v is None]
+    if not missing:
+        return angles, "xmp drone-dji gimbal", None
+    if (pix4d := pix4d_attitude(xmp)) is not None:
+        return pix4d, "xmp pix4d camera", None
+    if assume_nadir:
+        return {"pitch": -90.0, "roll": 0.0, "yaw": np.nan}, "assumed nadir", None
+    return None, None, (f"no camera attitude ({', '.join(missing)} missing, and no Pix4D Camera:Yaw/Pitch/Roll"
+                        f"{'' if xmp else '; the photo has no XMP'}; --assume-nadir takes it as looking straight down)")
+
+
 def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_aspect,
                assume_nadir: bool = False) -> dict:
     """One pose row, or InputError naming the photo and everything it lacks. With ``assume_nadir`` a photo
@@ -222,28 +253,9 @@ def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_
         position = "exif gps"
     if lat is None or lon is None:
         problems.append("no GPS position (neither EXIF GPSLatitude/GPSLongitude nor DJI XMP GpsLatitude/GpsLongitude)")
-    rel, alt, reference = xmp_number(xmp, "RelativeAltitude"), None, None
-    if rel is not None:
-        alt = rel - (ground_elevation or 0.0)
-        reference = ("take-off point" if not ground_elevation else
-                     f"take-off point minus ground elevation {ground_elevation:g} m")
-    elif (msl := exif_position(photo.gps)[2]) is None:
-        problems.append("no height (neither DJI XMP RelativeAltitude nor EXIF GPSAltitude)")
-    elif ground_elevation is None:
-        problems.append(f"only EXIF GPSAltitude ({msl:.1f} m above sea level); give --ground-elevation, "
-                        "the ground's height above sea level in metres")
-    else:
-        alt, reference = msl - ground_elevation, f"sea level minus ground elevation {ground_elevation:g} m"
-    angles = {k: xmp_number(xmp, f"Gimbal{k.capitalize()}Degree") for k in ("pitch", "yaw", "roll")}
-    attitude = "xmp drone-dji gimbal"
-    missing = [f"drone-dji:Gimbal{k.capitalize()}Degree" for k, v in angles.items() if v is None]
-    if missing and (pix4d := pix4d_attitude(xmp)) is not None:
-        angles, attitude, missing = pix4d, "xmp pix4d camera", []
-    if missing and assume_nadir:
-        angles, attitude, missing = {"pitch": -90.0, "roll": 0.0, "yaw": np.nan}, "assumed nadir", []
-    if missing:
-        problems.append(f"no camera attitude ({', '.join(missing)} missing, and no Pix4D Camera:Yaw/Pitch/Roll"
-                        f"{'' if xmp else '; the photo has no XMP'}; --assume-nadir takes it as looking straight down)")
+    alt, reference, problem = photo_height(photo, ground_elevation)
+    angles, attitude, problem2 = photo_attitude(photo, assume_nadir)
+    problems += [p for p in (problem, problem2) if p]
     try:
         h_fov, v_fov, source = camera(photo, hfov, vfov, sensor_aspect)
     except InputError as exc:

@@ -9,17 +9,21 @@ INDEX/ holds (docs/locate.md):
 - embeddings.npy: float32 (tiles, dim), L2-normalised, in tiles.parquet's order;
 - hnsw.faiss: the approximate index, for galleries past ``ANN_FROM`` tiles.
 
-Search: below ANN_FROM tiles, exact (a matrix product in chunks: a few ms for 100,000
-tiles); above, an HNSW graph (faiss, inner product), whose recall and speed
-benchmarks/bench_index.py measures. A stale index (the dataset's tiles changed) or one
-built with another model than the one asked for is refused in one line.
+Search (measured by benchmarks/bench_index.py on 1,000,000 random 320-d unit vectors, 2 cores):
+exact by default, through faiss's flat inner-product index when faiss is installed (a BLAS
+matrix product and a heap per query: 5.9 ms a photo in batches of 100, recall 1.0; numpy's
+product and argpartition otherwise, 3-4x slower), since an HNSW graph on such vectors reached
+a recall@20 of only 0.28-0.71 (efSearch 64-512, at 100,000 tiles). `--search hnsw` builds one
+(faiss, M 32) for galleries of real embeddings too large to scan, whose neighbourhoods are far
+more structured than random vectors; it is the default past ``ANN_FROM`` tiles, where a flat
+index no longer fits in memory. A stale index (the dataset's tiles changed) or one built with
+another model than the one asked for is refused in one line.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,11 +35,12 @@ from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import read_table, write_table
+from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint
 from ..version import __version__
 
 FORMAT = "gtauav-index/1"
-ANN_FROM = 200_000  # tiles: from here on an HNSW graph, below it exact search
+ANN_FROM = 4_000_000  # tiles: from here on an HNSW graph (5 GB of 320-d float32 to scan), below it exact search
 HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
 TILE_COLUMNS = ["tile_id", "zoom", "path", "minx", "miny", "maxx", "maxy", "center_x", "center_y"]
 
@@ -75,6 +80,53 @@ def same_model(recorded: dict, asked: dict) -> str | None:
     return None
 
 
+def weights_digest(model) -> str:
+    """SHA-256 of the first and last tensors of the model's state dict: tells two seeds or files apart."""
+    h = hashlib.sha256()
+    state = model.state_dict()
+    keys = list(state)
+    for key in keys[:4] + keys[-2:]:
+        h.update(key.encode())
+        h.update(state[key].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+@locked("out")
+def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, search: str = "auto",
+                overwrite: bool = False, batch_size: int = 64, device: str | None = None) -> dict:
+    """`gtauav index`: embed every tile of ``dataset`` with the model (``model``: an Encoder or a LazyModel,
+    or ``checkpoint``) and write INDEX; returns index.json's content."""
+    from ..evaluate.embed import pick_device
+    from ..learn.data import embed_images
+    from ..learn.model import load_checkpoint
+
+    out = Path(out)
+    if (out / "index.json").exists() and not overwrite:
+        raise DatasetError(f"{out}/index.json exists; pass --overwrite to replace the index")
+    if (model is None) == (checkpoint is None):
+        raise UsageError("give exactly one of --checkpoint and --backbone")
+    ds = Dataset.of(dataset)
+    ds.require("tiles")
+    tiles = ds.read("tiles", TILE_COLUMNS + (["map"] if ds.is_multi_map else []))
+    tiles = tiles.select([c for c in TILE_COLUMNS + ["map"] if c in tiles.column_names])
+    paths = [ds.tile_image(p) for p in tiles.column("path").to_pylist()]
+    missing = [str(p) for p in paths if not p.is_file()]
+    if missing:
+        raise DatasetError(f"{len(missing)} tile image(s) missing, e.g. {missing[0]}; rerun `gtauav tile`")
+    if checkpoint is not None:
+        model, _ = load_checkpoint(checkpoint)
+    elif hasattr(model, "build"):
+        model = model.build()
+    t0 = time.perf_counter()
+    dev = pick_device(device)
+    model.to(dev)
+    emb = embed_images(model, paths, "satellite", batch_size, dev)
+    model_id = {**model_identity(model, checkpoint), "weights_digest": weights_digest(model)}
+    record = write_index(out, ds, tiles, emb, model_id, search, overwrite=True)
+    record["seconds_embed"] = time.perf_counter() - t0
+    return record
+
+
 @dataclass
 class GalleryIndex:
     """An opened index: its record, tile table, embeddings (memory-mapped) and search."""
@@ -92,25 +144,32 @@ class GalleryIndex:
 
     def search(self, queries: np.ndarray, k: int, subset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(scores, tile rows), each (Q, k'), k' = min(k, candidates), best first; ``subset`` (tile rows)
-        restricts the search to those tiles (exactly)."""
+        restricts the search to those tiles (exactly). Ask for many queries at once: a batch costs little
+        more than one."""
         q = np.ascontiguousarray(queries, np.float32)
+        if subset is None and self._ann is None and self.record.get("search") == "exact":
+            self._ann = _flat(self.embeddings)  # faiss's flat index, built on first use (None without faiss)
+            self.record = {**self.record, "search": "exact (faiss)" if self._ann is not None else "exact (numpy)"}
         if subset is None and self._ann is not None:
             scores, rows = self._ann.search(q, min(k, len(self.embeddings)))
             return scores, rows.astype(np.int64)
-        rows = np.arange(len(self.embeddings)) if subset is None else np.asarray(subset, np.int64)
-        if not len(rows):
+        rows = None if subset is None else np.asarray(subset, np.int64)
+        if rows is not None and not len(rows):
             return np.zeros((len(q), 0), np.float32), np.zeros((len(q), 0), np.int64)
         return exact_top_k(q, self.embeddings, rows, k)
 
 
-def exact_top_k(q: np.ndarray, gallery: np.ndarray, rows: np.ndarray, k: int, chunk: int = 65536):
-    """Exact top-k inner products of ``q`` against ``gallery[rows]``, in chunks of tiles (bounded memory)."""
-    k = min(k, len(rows))
+def exact_top_k(q: np.ndarray, gallery: np.ndarray, rows: np.ndarray | None, k: int, chunk: int = 131072):
+    """Exact top-k inner products of ``q`` against ``gallery[rows]`` (every row when None), in chunks of
+    tiles: memory is Q x chunk scores, and a whole gallery is read in slices, never copied."""
+    n = len(gallery) if rows is None else len(rows)
+    k = min(k, n)
     best_s = np.full((len(q), 0), -np.inf, np.float32)
     best_r = np.zeros((len(q), 0), np.int64)
-    for s in range(0, len(rows), chunk):
-        part = rows[s:s + chunk]
-        scores = q @ np.asarray(gallery[part], np.float32).T
+    for s in range(0, n, chunk):
+        part = np.arange(s, min(n, s + chunk)) if rows is None else rows[s:s + chunk]
+        block = gallery[s:s + chunk] if rows is None else gallery[part]
+        scores = q @ np.asarray(block, np.float32).T
         cand_s = np.concatenate([best_s, scores], 1)
         cand_r = np.concatenate([best_r, np.broadcast_to(part, scores.shape)], 1)
         take = np.argpartition(-cand_s, k - 1, axis=1)[:, :k] if cand_s.shape[1] > k else \
@@ -119,6 +178,17 @@ def exact_top_k(q: np.ndarray, gallery: np.ndarray, rows: np.ndarray, k: int, ch
         best_r = np.take_along_axis(cand_r, take, 1)
     order = np.argsort(-best_s, axis=1, kind="stable")
     return np.take_along_axis(best_s, order, 1), np.take_along_axis(best_r, order, 1)
+
+
+def _flat(embeddings: np.ndarray):
+    """faiss's exact inner-product index over the embeddings; None when faiss is not installed."""
+    try:
+        import faiss
+    except ImportError:
+        return None
+    index = faiss.IndexFlatIP(embeddings.shape[1])
+    index.add(np.ascontiguousarray(embeddings, np.float32))
+    return index
 
 
 def build_hnsw(embeddings: np.ndarray):
@@ -204,10 +274,3 @@ def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
         ann = faiss.read_index(str(path / "hnsw.faiss"))
         ann.hnsw.efSearch = record["hnsw"]["efSearch"]
     return GalleryIndex(path, record, tiles, emb, ann)
-
-
-def remove_index(path: Path) -> None:
-    """Delete an index folder (its files only)."""
-    for name in ("index.json", "embeddings.npy", "tiles.parquet", "hnsw.faiss"):
-        (Path(path) / name).unlink(missing_ok=True)
-    shutil.rmtree(path, ignore_errors=True)

@@ -1,0 +1,103 @@
+"""`gtauav index` (a dataset's tiles embedded once) and `gtauav locate` (photos without GPS found on it)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .options import model_from_options, model_options, overwrite_option
+
+INDEX_EXAMPLES = """\b
+Examples:
+  gtauav index DATASET --backbone tf_efficientnet_lite0 --pretrained --out INDEX
+  gtauav index DATASET --checkpoint RUN/best.pt --out INDEX --search hnsw     # millions of tiles
+"""
+
+LOCATE_EXAMPLES = """\b
+Examples:
+  gtauav locate INDEX photos/ --out fixes/
+  gtauav locate INDEX DJI_0042.JPG --out fixes/ --near 46.52,6.63 --radius 2000
+  gtauav locate INDEX flight/ --out fixes/ --sequence --altitude 120 --assume-nadir
+  gtauav show locate fixes/ DJI_0042.JPG --out fix.png
+\b
+Every photo gets a row in fixes.csv / fixes.parquet (located or not, with the reason);
+the exit code is 1 only when no photo was located.
+"""
+
+@click.command("index", epilog=INDEX_EXAMPLES)
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@model_options
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="The index folder.")
+@click.option("--search", type=click.Choice(["auto", "exact", "hnsw"]), default="auto", show_default=True,
+              help="exact (faiss's flat index when installed, else numpy) or an HNSW graph (faiss); auto: exact "
+                   "below 4 million tiles (docs/locate.md has the measurements).")
+@click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True)
+@click.option("--device", default=None, help="torch device (default: cuda when available).")
+@overwrite_option
+def index(dataset, checkpoint, backbone, pretrained, hub, weights, img_size, seed, out, search, batch_size, device,
+          overwrite):
+    """Embed every tile of DATASET once into a gallery index that `gtauav locate` searches."""
+    from ..locate.index import build_index
+    from ..log import get_logger
+
+    model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
+    rec = build_index(dataset, out, model=model, checkpoint=checkpoint, search=search, overwrite=overwrite,
+                      batch_size=batch_size, device=device)
+    get_logger("index").info(f"{rec['tiles']} tiles, {rec['embedding_dim']}-d, search {rec['search']}; "
+                             f"embedded in {rec['seconds_embed']:.1f} s")
+    click.echo(str(Path(out) / "index.json"))
+
+
+def _near(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        lat, lon = (float(v) for v in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: give LAT,LON in degrees, e.g. 46.52,6.63") from None
+    return lat, lon
+
+
+@click.command("locate", epilog=LOCATE_EXAMPLES)
+@click.argument("index_dir", metavar="INDEX", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.argument("photos", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Folder for the fixes.")
+@model_options
+@click.option("--top-k", type=click.IntRange(1, 1000), default=20, show_default=True, help="Tiles matched per photo.")
+@click.option("--near", callback=_near, default=None, help="LAT,LON: only tiles within --radius of it.")
+@click.option("--radius", type=click.FloatRange(0, None, min_open=True), default=None,
+              help="Metres around --near, or around the previous fix with --sequence (default 500 there).")
+@click.option("--sequence", is_flag=True,
+              help="The photos are one flight in capture order: search near the previous fix first.")
+@click.option("--altitude", type=click.FloatRange(0, None, min_open=True), default=None,
+              help="Height above the ground (m) for photos that record none.")
+@click.option("--ground-elevation", type=float, default=None,
+              help="The ground's height in the photo's altitude reference (as `poses from-images`).")
+@click.option("--assume-nadir", is_flag=True, help="Photos that record no attitude look straight down.")
+@click.option("--hfov", type=click.FloatRange(1, 179), default=None, help="For photos that record no focal length.")
+@click.option("--min-inliers", type=click.IntRange(4, None), default=12, show_default=True)
+@click.option("--recursive", is_flag=True, help="Look for photos in subfolders too.")
+@click.option("--device", default=None, help="torch device for embedding the photos.")
+@overwrite_option
+def locate(index_dir, photos, out, checkpoint, backbone, pretrained, hub, weights, img_size, seed, top_k, near, radius,
+           sequence, altitude, ground_elevation, assume_nadir, hfov, min_inliers, recursive, device, overwrite):
+    """Find PHOTOS (files or folders) that have no position on the map of INDEX."""
+    from ..localize.match import MatchOptions
+    from ..locate.run import LocateOptions
+    from ..locate.run import locate as run
+    from ..log import get_logger
+
+    model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
+    opts = LocateOptions(top_k=top_k, match=MatchOptions(min_inliers=min_inliers), altitude=altitude,
+                         ground_elevation=ground_elevation, assume_nadir=assume_nadir, hfov=hfov, near=near,
+                         radius=radius, sequence=sequence, device=device)
+    s = run(index_dir, list(photos), out, opts, model=model, checkpoint=checkpoint, overwrite=overwrite,
+            recursive=recursive)
+    inl = "-" if s["median_inliers"] is None else f"{s['median_inliers']:.0f}"
+    get_logger("locate").info(f"located {s['located']} of {s['photos']} photos; median inliers {inl}; "
+                              f"{s['seconds']['per_photo']:.2f} s per photo")
+    click.echo(str(Path(out) / "fixes.csv"))
+    if not s["located"]:
+        first = next(iter(s["not_located"].values()), "no photo")
+        raise click.ClickException(f"no photo located, e.g. {first}")
