@@ -1,0 +1,143 @@
+"""`gtauav index` and `gtauav locate`: photos with no GPS found on the map they were taken over.
+
+Photos are views rendered at known poses from the world the tiles are cut from, written as a
+DJI camera writes them but without any GPS (XMP gimbal angles and relative altitude, EXIF 35 mm
+focal length); truth is the pose each was rendered from. Bad input rides along: a photo of
+another world, one with no metadata at all, and a truncated JPEG.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import pyarrow.parquet as pq
+import pytest
+from pyarrow import csv
+
+from gtauav_build.synth.mosaic import write_mosaic
+from gtauav_build.synth.render import Texture, apply_style, render_view
+from gtauav_build.tiles.source import open_mosaic
+
+from .conftest import invoke
+from .test_photos import write_photo
+
+W, H, F35 = 1200, 675, 25
+FX = F35 * math.hypot(1200, 900) / math.hypot(36, 24)  # a 16:9 crop of a 4:3 sensor's full width
+ALT = 0.1 * FX  # 10 cm a pixel on the ground, tiles 2.5-5x coarser
+ORIGIN = (500000.0, 4500000.0)
+POSES = [("P1.JPG", 90.0, 80.0, 0.0), ("P2.JPG", 160.0, 170.0, 123.0), ("P3.JPG", 130.0, 120.0, 250.0)]
+MODEL = ("--backbone", "tf_efficientnet_lite0", "--pretrained", "--img-size", "64")
+
+
+def _render(tex, x, y, yaw):
+    pose = dict(x=x, y=y, alt=ALT, roll=0.0, pitch=-90.0, yaw=yaw, fx=FX, fy=FX, cx=W / 2, cy=H / 2)
+    return apply_style(render_view(tex, pose, W, H), "mild", 3)
+
+
+def _xmp(yaw):
+    return {"RelativeAltitude": f"+{ALT:.2f}", "GimbalPitchDegree": "-90.00", "GimbalYawDegree": f"{yaw:+.2f}",
+            "GimbalRollDegree": "+0.00"}
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("locate")
+    world = write_mosaic(tmp / "world.tif", size=1024, gsd=0.25, seed=21)
+    other = write_mosaic(tmp / "other.tif", size=1024, gsd=0.25, seed=99)
+    ds = tmp / "ds"
+    assert invoke("-q", "tile", world, ds, "--zooms", "1-2", "--offset", "0", "--offset", "128").exit_code == 0
+    photos = tmp / "photos"
+    photos.mkdir()
+    with open_mosaic(world) as m:
+        tex = Texture.from_mosaic(m)
+    for name, east, south, yaw in POSES:  # no GPS anywhere in these files
+        write_photo(photos / name, (W, H), camera={41989: F35}, xmp=_xmp(yaw),
+                    pixels=_render(tex, ORIGIN[0] + east, ORIGIN[1] - south, yaw))
+    with open_mosaic(other) as m:
+        write_photo(photos / "ELSEWHERE.JPG", (W, H), camera={41989: F35}, xmp=_xmp(0.0),
+                    pixels=_render(Texture.from_mosaic(m), ORIGIN[0] + 128, ORIGIN[1] - 128, 0.0))
+    from PIL import Image  # the same view as P2, saved with no metadata at all: scales tried blind
+
+    Image.fromarray(_render(tex, ORIGIN[0] + 160, ORIGIN[1] - 170, 123.0)).save(photos / "BARE.JPG", quality=90)
+    good = (photos / "P1.JPG").read_bytes()
+    (photos / "CUT.JPG").write_bytes(good[: len(good) // 3])
+    index = tmp / "index"
+    r = invoke("-q", "index", ds, *MODEL, "--out", index)
+    assert r.exit_code == 0, r.output
+    return {"tmp": tmp, "ds": ds, "photos": photos, "index": index, "world": world}
+
+
+def _errors(fixes_dir):
+    rows = {r["image"].rsplit("/", 1)[-1]: r for r in csv.read_csv(fixes_dir / "fixes.csv").to_pylist()}
+    out = {}
+    for name, east, south, yaw in POSES:
+        r = rows[name]
+        assert r["localized"], r["reason"]
+        out[name] = (math.hypot(r["x"] - ORIGIN[0] - east, r["y"] - ORIGIN[1] + south),
+                     abs((r["heading_deg"] - yaw + 180) % 360 - 180))
+    return rows, out
+
+
+def test_photos_without_gps_are_located_and_bad_ones_named(built):
+    out = built["tmp"] / "fixes"
+    r = invoke("-q", "locate", built["index"], built["photos"], "--out", out, "--top-k", "100")
+    assert r.exit_code == 0, r.output
+    rows, err = _errors(out)
+    for name, (metres, degrees) in err.items():
+        assert metres < 5.0 and degrees < 5.0, (name, metres, degrees)
+    assert not rows["ELSEWHERE.JPG"]["localized"] and "no top-K tile matched" in rows["ELSEWHERE.JPG"]["reason"]
+    assert not rows["CUT.JPG"]["localized"] and "not a readable image" in rows["CUT.JPG"]["reason"]
+    # GeoParquet points in lon/lat (EPSG:32633 near 500 km E, 4500 km N: about 15 E, 40.6 N), null where not located
+    t = pq.read_table(out / "fixes.parquet")
+    geo = json.loads(t.schema.metadata[b"geo"])
+    assert geo["primary_column"] == "position" and geo["columns"]["position"]["geometry_types"] == ["Point"]
+    by_name = {p["image"].rsplit("/", 1)[-1]: p for p in t.to_pylist()}
+    assert by_name["CUT.JPG"]["position"] is None and by_name["P1.JPG"]["position"] is not None
+    assert 14.9 < by_name["P1.JPG"]["lon"] < 15.1 and 40.5 < by_name["P1.JPG"]["lat"] < 40.7
+    bare = rows["BARE.JPG"]  # no focal length, height or attitude: a small scale pyramid, the view's centre
+    assert bare["localized"] and math.hypot(bare["x"] - ORIGIN[0] - 160, bare["y"] - ORIGIN[1] + 170) < 5.0
+    assert abs((bare["heading_deg"] - 123 + 180) % 360 - 180) < 5.0 and bare["height_m"] is None
+    s = json.loads((out / "summary.json").read_text())
+    assert s["photos"] == 6 and s["located"] == 4
+    # one picture of a fix
+    r = invoke("-q", "show", "locate", out, "P2.JPG", "--out", built["tmp"] / "fix.png")
+    assert r.exit_code == 0 and (built["tmp"] / "fix.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_sequence_and_near_find_the_same_fixes(built):
+    good = [built["photos"] / n for n, *_ in POSES]
+    out = built["tmp"] / "seq"
+    r = invoke("-q", "locate", built["index"], *good, "--out", out, "--top-k", "100", "--sequence")
+    assert r.exit_code == 0, r.output
+    rows, err = _errors(out)
+    assert all(m < 5.0 for m, _ in err.values())
+    assert [rows[n]["search"] for n, *_ in POSES][1:] == ["near the previous fix"] * 2
+    lat, lon = rows["P1.JPG"]["lat"], rows["P1.JPG"]["lon"]
+    r = invoke("-q", "locate", built["index"], good[0], "--out", built["tmp"] / "near", "--near", f"{lat},{lon}",
+               "--radius", "150")
+    assert r.exit_code == 0, r.output
+    r = invoke("-q", "locate", built["index"], good[0], "--out", built["tmp"] / "far", "--near", "10,10",
+               "--radius", "100")
+    assert r.exit_code == 2 and "no tile of the index lies there" in r.output
+
+
+def test_a_stale_index_or_another_model_is_refused_in_one_line(built, tmp_path):
+    photo = built["photos"] / "P1.JPG"
+    r = invoke("-q", "locate", built["index"], photo, "--out", tmp_path / "m", "--backbone", "tf_efficientnet_lite0",
+               "--pretrained", "--img-size", "96")
+    assert r.exit_code == 2 and "img_size 96 (the index was built with 64)" in r.output
+    r = invoke("-q", "locate", built["index"], built["photos"] / "CUT.JPG", "--out", tmp_path / "none")
+    assert r.exit_code == 1 and "no photo located" in r.output
+    # the dataset re-tiled after the index was built: the index is stale
+    ds = tmp_path / "ds"
+    shutil.copytree(built["ds"], ds)
+    idx = tmp_path / "index"
+    shutil.copytree(built["index"], idx)
+    record = json.loads((idx / "index.json").read_text())
+    (idx / "index.json").write_text(json.dumps({**record, "dataset": str(ds)}))
+    assert invoke("-q", "tile", built["world"], ds, "--zooms", "1-2", "--overwrite").exit_code == 0
+    r = invoke("-q", "locate", idx, photo, "--out", tmp_path / "s")
+    assert r.exit_code == 1 and "stale" in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "s" / "summary.json").exists()
