@@ -6,9 +6,11 @@
 Random Gaussian vectors made unit: the hardest case for an approximate index (no
 clusters to exploit); real embeddings are easier. Queries are gallery vectors
 plus noise (a photo's embedding near its tile's), so the top 20 is meaningful.
-Prints build time and memory, per-query time one photo at a time (the way
-`gtauav locate` asks when it walks a flight) and in one batch, and recall@20
-of HNSW against exact search at several efSearch. Run it alone on idle cores.
+Prints, against exact search (numpy, and faiss's flat index: what `gtauav index`
+uses), per-query time one photo at a time and in batches (`gtauav locate` asks
+for a folder's photos at once), and the recall@20, build time and memory of an
+HNSW graph (faiss, on --hnsw-n vectors) at several efSearch. Run it alone on
+idle cores.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ def main():
     ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--k", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--hnsw-n", type=int, default=100_000, help="vectors the HNSW graph is built on")
     a = ap.parse_args()
     rng = np.random.default_rng(a.seed)
     g = rng.standard_normal((a.n, a.dim), dtype=np.float32)
@@ -57,6 +60,26 @@ def main():
     print(f"exact:  {1000 * single:7.2f} ms/query one at a time, {1000 * batch:6.2f} ms/query in a batch of "
           f"{a.queries}; recall 1.000")
 
+    import faiss
+
+    flat = faiss.IndexFlatIP(a.dim)
+    flat.add(g)
+    for batch in (1, 20, 100):
+        reps = max(1, 40 // batch)
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            _, found = flat.search(q[:batch], a.k)
+        per = (time.perf_counter() - t0) / (reps * batch)
+        recall = np.mean([len(set(f) & set(t)) / a.k for f, t in zip(found, truth[:batch])])
+        print(f"faiss flat (exact): {1000 * per:7.2f} ms/query in batches of {batch:3d}; recall {recall:.3f}")
+    del flat
+    if a.hnsw_n < a.n:  # an HNSW graph of the whole gallery takes long on 2 cores: built on its first rows
+        g = g[: a.hnsw_n]
+        sel = np.flatnonzero(truth[:, 0] < a.hnsw_n)  # queries whose own tile is kept
+        q = q[sel]
+        _, truth = exact_top_k(q, g, None, a.k)
+        a.queries = len(q)
+        print(f"HNSW on the first {a.hnsw_n:,} vectors ({a.queries} of the queries):")
     t0 = time.perf_counter()
     index = build_hnsw(g)
     build = time.perf_counter() - t0

@@ -2,6 +2,7 @@
 
     python benchmarks/bench_real_flight.py                 # builds the world in bench-flight/ once (about 2 min)
     python benchmarks/bench_real_flight.py --work DIR --photos 18 --top-k 20
+    python benchmarks/bench_real_flight.py --skip-old --locate   # and the same photos located with no GPS
 
 The world is a 10,240 px synthetic orthophoto at 5 cm a pixel (512 m). A flight of
 --photos nadir photos, 4000 x 2250 (a Phantom 3's 16:9 frame, 20 mm equivalent),
@@ -158,12 +159,49 @@ def localize(ds: Path, out: Path, k: int, old: bool) -> dict:
             "metrics": json.loads((out / "metrics.json").read_text())["seconds"]}
 
 
+def locate_runs(ds: Path, work: Path, k: int) -> None:
+    """`gtauav index` once, then `gtauav locate` on the photos with every position stripped (rendered
+    views carry no metadata at all: --altitude, --assume-nadir and --hfov say what the flight plan
+    says), over the whole gallery and with --sequence; errors against the poses they were rendered from."""
+    import csv
+
+    hfov = math.degrees(2 * math.atan(W / 2 / FX))
+    index = work / "index"
+    t, peak = run_measured(GTAUAV + ["-q", "index", str(ds), "--backbone", "tf_efficientnet_lite0", "--pretrained",
+                                     "--out", str(index), "--overwrite"])
+    print(f"gtauav index: {t:.1f} s, peak {peak:.0f} MB")
+    truth = {r["image"]: r for r in csv.DictReader(open(work / "poses_true.csv"))}
+    positives: dict[str, set] = {}
+    for p in pq.read_table(ds / "pairs.parquet").to_pylist():
+        if p["label"] == "positive":
+            positives.setdefault(p["query_id"] + ".JPG", set()).add(p["tile_id"])
+    print(f"{'gtauav locate':<34} {'within 5 m (positive in top K)':>31} {'all photos':>11} {'s/photo':>8} {'peak':>8}")
+    for label, extra in (("whole gallery", []), ("--sequence", ["--sequence"])):
+        out = work / ("fixes-seq" if extra else "fixes")
+        t, peak = run_measured(GTAUAV + ["-q", "locate", str(index), str(ds / "drone" / "images"), "--out", str(out),
+                                         "--top-k", str(k), "--altitude", f"{GSD * FX:.3f}", "--assume-nadir",
+                                         "--hfov", f"{hfov:.4f}", "--overwrite", *extra])
+        rows = pq.read_table(out / "fixes.parquet").to_pylist()
+        ok, ok_pos, n_pos = 0, 0, 0
+        for r in rows:
+            name = Path(r["image"]).name
+            err = (math.hypot(r["x"] - float(truth[name]["x"]), r["y"] - float(truth[name]["y"]))
+                   if r["localized"] else math.inf)
+            has = bool(positives.get(name, set()) & set(r["candidates"]))
+            ok += err < 5
+            n_pos += has
+            ok_pos += has and err < 5
+        print(f"{label:<34} {ok_pos:>14} of {n_pos:<14} {ok:>4} of {len(rows):<4} {t / len(rows):>8.2f} {peak:>6.0f} MB")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("bench-flight"))
     ap.add_argument("--photos", type=int, default=18)
     ap.add_argument("--top-k", type=int, default=20)
     ap.add_argument("--skip-old", action="store_true", help="Only this code (the full-size run takes minutes).")
+    ap.add_argument("--locate", action="store_true", help="Also `gtauav index` and `gtauav locate` the photos, "
+                    "positions stripped, whole gallery and --sequence.")
     a = ap.parse_args()
     ds = build(a.work, a.photos)
     runs = [("tile's scale (this code)", False)] + ([] if a.skip_old else [("photo as it is (before)", True)])
@@ -184,6 +222,8 @@ def main() -> None:
         new, old = res[runs[0][0]], res[runs[1][0]]
         print(f"ratio (before / this code): wall {old['wall_s'] / new['wall_s']:.1f}x, "
               f"peak memory {old['peak_mb'] / new['peak_mb']:.1f}x")
+    if a.locate:
+        locate_runs(ds, a.work, a.top_k)
 
 
 if __name__ == "__main__":

@@ -141,3 +141,23 @@ def test_a_stale_index_or_another_model_is_refused_in_one_line(built, tmp_path):
     r = invoke("-q", "locate", idx, photo, "--out", tmp_path / "s")
     assert r.exit_code == 1 and "stale" in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "s" / "summary.json").exists()
+
+
+def test_exact_search_against_a_full_sort():
+    """exact_top_k in chunks, the faiss flat index for batches, and a subset search, against argsort."""
+    import numpy as np
+
+    from gtauav_build.locate.index import FLAT_FROM, GalleryIndex, exact_top_k
+
+    rng = np.random.default_rng(0)
+    g = rng.standard_normal((5000, 32)).astype(np.float32)
+    q = rng.standard_normal((FLAT_FROM + 4, 32)).astype(np.float32)
+    ref = np.argsort(-(q @ g.T), axis=1, kind="stable")[:, :20]
+    _, rows = exact_top_k(q, g, None, 20, chunk=700)  # merging across chunks
+    np.testing.assert_array_equal(rows, ref)
+    index = GalleryIndex(None, {"search": "exact"}, None, g)
+    np.testing.assert_array_equal(index.search(q, 20)[1], ref)  # a batch: faiss's flat index
+    np.testing.assert_array_equal(index.search(q[:2], 20)[1], ref[:2])  # one or two photos: numpy
+    subset = np.arange(0, 5000, 7)
+    sub_ref = subset[np.argsort(-(q @ g[subset].T), axis=1, kind="stable")[:, :5]]
+    np.testing.assert_array_equal(index.search(q, 5, subset)[1], sub_ref)

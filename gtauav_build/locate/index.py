@@ -10,10 +10,11 @@ INDEX/ holds (docs/locate.md):
 - hnsw.faiss: the approximate index, for galleries past ``ANN_FROM`` tiles.
 
 Search (measured by benchmarks/bench_index.py on 1,000,000 random 320-d unit vectors, 2 cores):
-exact by default, through faiss's flat inner-product index when faiss is installed (a BLAS
-matrix product and a heap per query: 5.9 ms a photo in batches of 100, recall 1.0; numpy's
-product and argpartition otherwise, 3-4x slower), since an HNSW graph on such vectors reached
-a recall@20 of only 0.28-0.71 (efSearch 64-512, at 100,000 tiles). `--search hnsw` builds one
+exact by default: batches of photos through faiss's flat inner-product index when faiss is
+installed (a BLAS product and a heap per query: 3.8 ms a photo in batches of 100, 9.3 ms in
+batches of 20, recall 1.0), single photos through numpy (55 ms: a scan of 1.28 GB, where
+faiss takes 135 ms), since an HNSW graph on such vectors reached a recall@20 of only
+0.25-0.70 (efSearch 64-512, on 100,000 of them). `--search hnsw` builds one
 (faiss, M 32) for galleries of real embeddings too large to scan, whose neighbourhoods are far
 more structured than random vectors; it is the default past ``ANN_FROM`` tiles, where a flat
 index no longer fits in memory. A stale index (the dataset's tiles changed) or one built with
@@ -42,6 +43,7 @@ from ..version import __version__
 FORMAT = "gtauav-index/1"
 ANN_FROM = 4_000_000  # tiles: from here on an HNSW graph (5 GB of 320-d float32 to scan), below it exact search
 HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
+FLAT_FROM = 16  # queries at once from which faiss's flat index beats numpy (one query: numpy 55 ms, faiss 135 ms)
 TILE_COLUMNS = ["tile_id", "zoom", "path", "minx", "miny", "maxx", "maxy", "center_x", "center_y"]
 
 
@@ -135,7 +137,8 @@ class GalleryIndex:
     record: dict
     tiles: pa.Table
     embeddings: np.ndarray
-    _ann: object = None
+    _ann: object = None  # the HNSW graph, when the index has one
+    _flat: object = None  # faiss's flat index for batches, built on first use
 
     @property
     def dataset(self) -> Dataset:
@@ -147,9 +150,12 @@ class GalleryIndex:
         restricts the search to those tiles (exactly). Ask for many queries at once: a batch costs little
         more than one."""
         q = np.ascontiguousarray(queries, np.float32)
-        if subset is None and self._ann is None and self.record.get("search") == "exact":
-            self._ann = _flat(self.embeddings)  # faiss's flat index, built on first use (None without faiss)
-            self.record = {**self.record, "search": "exact (faiss)" if self._ann is not None else "exact (numpy)"}
+        exact = self.record.get("search") == "exact"
+        if exact and subset is None and len(q) >= FLAT_FROM and self._flat is None:
+            self._flat = _flat(self.embeddings)  # faiss's flat index, built on first use (None without faiss)
+        if exact and subset is None and len(q) >= FLAT_FROM and self._flat is not None:
+            scores, rows = self._flat.search(q, min(k, len(self.embeddings)))
+            return scores, rows.astype(np.int64)
         if subset is None and self._ann is not None:
             scores, rows = self._ann.search(q, min(k, len(self.embeddings)))
             return scores, rows.astype(np.int64)
