@@ -20,7 +20,6 @@ the model config keeps, so a checkpoint says where its initial weights came from
 
 from __future__ import annotations
 
-import hashlib
 import importlib.metadata
 import importlib.resources
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from pathlib import Path
 import torch
 
 from ..errors import InputError, UsageError
+from ..tables.manifest import file_sha256
 
 
 @dataclass(frozen=True)
@@ -85,19 +85,11 @@ def packaged_file(src: PackagedWeights) -> Path:
     path = Path(str(root / src.file))
     if not path.is_file():
         raise InputError(f"{path}: missing from the installed {src.distribution}; reinstall it with `{reinstall}`")
-    digest = _sha256(path)
+    digest = file_sha256(path)
     if not digest.startswith(src.sha256_prefix):
         raise InputError(f"{path}: damaged (SHA-256 {digest[:8]}..., expected {src.sha256_prefix}...); "
                          f"reinstall it with `{reinstall}`")
     return path
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _kind(key: str) -> str:
@@ -173,6 +165,6 @@ def load_file_weights(path: Path, backbone: torch.nn.Module, name: str) -> dict:
     backbone.load_state_dict(fitting, strict=False)
     missing = [k for k in own if k not in fitting and not k.endswith("num_batches_tracked")]
     unused = [k for k in state if k not in fitting]
-    return {"kind": "file", "model": name, "file": str(path), "sha256": _sha256(Path(path)),
+    return {"kind": "file", "model": name, "file": str(path), "sha256": file_sha256(Path(path)),
             "tensors": len(fitting), "missing": missing, "unused": unused}
 

@@ -37,7 +37,7 @@ from ..errors import DatasetError, UsageError
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
-from ..tables.manifest import file_fingerprint
+from ..tables.manifest import file_fingerprint, file_sha256
 from ..version import __version__
 
 FORMAT = "gtauav-index/1"
@@ -54,15 +54,6 @@ def dataset_fingerprint(ds: Dataset) -> dict:
             "tiles_sampled_sha256": fp["sampled_sha256"]}
 
 
-def sha256_of(path: Path) -> str:
-    """SHA-256 of a whole file (a checkpoint: read once, in 1 MB blocks)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def model_identity(model, checkpoint: Path | None) -> dict:
     """What makes two models embed alike: backbone, input size, the weights' origin (and file hash)."""
     cfg = model.config
@@ -70,7 +61,7 @@ def model_identity(model, checkpoint: Path | None) -> dict:
            "init": cfg.get("init", {"kind": "unrecorded"})}
     if checkpoint is not None:
         out["checkpoint"] = str(Path(checkpoint).resolve())
-        out["checkpoint_sha256"] = sha256_of(checkpoint)
+        out["checkpoint_sha256"] = file_sha256(checkpoint)
     return out
 
 

@@ -43,7 +43,7 @@ from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
 from ..tiles.maps import lonlat_wkt
-from .index import GalleryIndex, open_index
+from .index import GalleryIndex, model_identity, open_index, same_model, weights_digest
 
 log = get_logger("locate")
 DEFAULT_RADIUS = 500.0  # metres around the previous fix (--sequence) when --radius is not given
@@ -185,7 +185,6 @@ def _model(index: GalleryIndex, model, checkpoint: Path | None):
     """The model the index was built with: the one given (checked against the index's record) or rebuilt
     from the record (a checkpoint, or a packaged pretrained backbone)."""
     from ..learn.model import build_model, load_checkpoint
-    from .index import model_identity, same_model, weights_digest
 
     rec = index.record["model"]
     if model is None and checkpoint is None:

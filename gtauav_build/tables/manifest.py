@@ -55,6 +55,15 @@ def update_section(dataset: Path, section: str, value: dict | None, **top_level)
     return manifest
 
 
+def file_sha256(path: Path) -> str:
+    """SHA-256 of a whole file, read in 1 MB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def file_fingerprint(path: Path, blocks: int = 16, block_size: int = 1 << 16) -> dict:
     """Size and a SHA-256 of ``blocks`` evenly spread 64 KiB blocks (first and last included): about 1 MB read
     whatever the file's size, and a regenerated mosaic differs in its header and sampled data."""
