@@ -264,3 +264,55 @@ def test_bad_input_is_a_reason_per_query(paired, tmp_path):
     kinds = res["not_localized_reasons"]
     assert kinds["drone image missing"] == 1 and kinds["drone image unreadable"] == 1 and kinds["too little texture"] >= 1
     assert res["settings"]["top_k"] == len(tiles) and "larger than the gallery" in res["notes"][0]
+
+
+def test_ground_pixel_and_scaled_coordinates_by_hand():
+    from gtauav_build.localize.match import file_to_scaled
+
+    # nadir, 100 m up, f = 2000 px: 5 cm a pixel; 30 degrees off nadir the slant range is 100 / cos 30 and the
+    # along-track pixel 1 / cos 30 longer still: the geometric mean is r / (f sqrt(cos 30))
+    nadir = QueryCamera(4000, 2250, 2000.0, 2000.0, 2000.0, 1125.0, 0.0, -90.0, 0.0, float("nan"), 100.0)
+    assert nadir.ground_pixel() == pytest.approx(0.05)
+    tilted = QueryCamera(4000, 2250, 2000.0, 2000.0, 2000.0, 1125.0, 0.0, -60.0, 0.0, float("nan"), 100.0)
+    c30 = math.cos(math.radians(30))
+    assert tilted.ground_pixel() == pytest.approx(100 / c30 / (2000 * math.sqrt(c30)))
+    # no altitude: from the footprint area (W x L = 200 m x 112.5 m over 4000 x 2250 px: 5 cm)
+    area_only = QueryCamera(4000, 2250, float("nan"), float("nan"), float("nan"), float("nan"), 0.0, -90.0, 0.0,
+                            200.0 * 112.5)
+    assert area_only.ground_pixel() == pytest.approx(0.05)
+    # a 4000 x 2250 photo shrunk to 400 x 225: its outer pixel edges land on the copy's outer edges
+    m = file_to_scaled((4000, 2250), (225, 400))
+    pts, _ = apply(m, np.array([[-0.5, -0.5], [3999.5, 2249.5], [1999.5, 1124.5]]))
+    assert np.allclose(pts, [[-0.5, -0.5], [399.5, 224.5], [199.5, 112]])
+
+
+def _homography_4pt(src, dst):
+    """The 3 x 3 taking 4 points to 4 points, by the 8 x 8 linear system (float64; h33 = 1)."""
+    a, b = [], []
+    for (x, y), (u, v) in zip(src, dst):
+        a += [[x, y, 1, 0, 0, 0, -u * x, -u * y], [0, 0, 0, x, y, 1, -v * x, -v * y]]
+        b += [u, v]
+    return np.append(np.linalg.solve(np.array(a), np.array(b)), 1.0).reshape(3, 3)
+
+
+@pytest.mark.parametrize("x,y,alt,roll,pitch,yaw", [(0.0, 0.0, 100.0, 0.0, -90.0, 0.0),
+                                                   (1000.0, 2000.0, 100.0, 5.0, -70.0, 40.0),
+                                                   (500123.4, 4499876.5, 120.0, -8.0, -100.0, 300.0),
+                                                   (500000.0, 4500000.0, 80.0, 0.0, -90.0, 221.0)])
+def test_attitude_from_the_ground_map_of_a_known_pose(x, y, alt, roll, pitch, yaw):
+    """The camera model's own footprint corners (tests/test_camera.py checks them against closed forms) give
+    the image -> ground map; decomposing it returns the pose, at UTM magnitudes too."""
+    from gtauav_build.localize.estimate import attitude_from
+
+    w, h, f = 400, 300, 350.0
+    fp = footprints([x], [y], [alt], [roll], [pitch], [yaw], f, f, w / 2, h / 2, w, h, max_range=1e6)
+    g = _homography_4pt([(0, 0), (w, 0), (w, h), (0, h)], fp.corners[0])
+    cam = QueryCamera(w, h, f, f, w / 2, h / 2, math.nan, math.nan, math.nan, math.nan)
+    att = attitude_from(g, cam)
+    assert abs((att.heading - yaw + 180) % 360 - 180) < 1e-4
+    assert att.roll == pytest.approx(roll, abs=1e-4) and att.pitch == pytest.approx(pitch, abs=1e-4)
+    assert np.allclose(att.position, [x, y, alt], atol=1e-3)
+    # without intrinsics, only the heading: the ground direction of the image's upward axis at its centre
+    if pitch == -90.0 and roll == 0.0:
+        bare = attitude_from(g, QueryCamera(w, h, *[math.nan] * 8))
+        assert abs((bare.heading - yaw + 180) % 360 - 180) < 1e-6 and bare.position is None
