@@ -150,3 +150,40 @@ def test_epoch_batches_key_each_index_with_its_epoch_and_keep_the_local_share():
     s = EpochBatches(plan, local=lambda b: b[2:])  # as rank 1 of 2
     s.set_epoch(5)
     assert list(s) == [[(5, 7), (5, 8)], [(5, 17), (5, 18)]] and len(s) == 2
+
+
+class _Payload:
+    """What a crafted checkpoint smuggles in: unpickling it would run a command."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_a_checkpoint_that_smuggles_code_is_refused_and_nothing_runs(small_dataset, tmp_path):
+    from gtauav_build.errors import InputError
+
+    marker = tmp_path / "ran"
+    bad = tmp_path / "evil.pt"
+    torch.save({"config": {"backbone": "resnet18"}, "state_dict": {}, "extra": _Payload(marker)}, bad)
+    with pytest.raises(InputError, match="Python objects"):
+        load_checkpoint(bad)
+    assert not marker.exists()
+    r = invoke("-q", "eval", small_dataset, "--checkpoint", bad, "--out", tmp_path / "r")  # the CLI: one line, exit 1
+    assert r.exit_code == 1 and "Python objects" in r.output and not marker.exists()
+
+
+def test_resume_with_nothing_to_resume_deletes_nothing(tmp_path):
+    from gtauav_build.errors import DatasetError
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "best.pt").write_bytes(b"an earlier best")
+    (run / "log.jsonl").write_text('{"epoch": 0}\n')
+    with pytest.raises(DatasetError, match="nothing to resume"):
+        train(tmp_path / "no-dataset", run, TrainOptions(), resume=True)
+    assert (run / "best.pt").read_bytes() == b"an earlier best" and (run / "log.jsonl").exists()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import pickle
 from pathlib import Path
 
 import torch
@@ -194,10 +195,14 @@ def save_checkpoint(path: Path, model: Encoder, extra: dict) -> None:
 def load_checkpoint(path: Path, map_location="cpu") -> tuple[Encoder, dict]:
     """The model a checkpoint describes (its own config) and the checkpoint dict."""
     path = Path(path)
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    try:  # tensors and plain types only: a file that smuggles in Python objects is refused, never run
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise InputError(f"{path}: holds Python objects besides tensors and plain values, which are not loaded "
+                         f"(they could run code); give a checkpoint written by `gtauav train` "
+                         f"({str(exc).splitlines()[0][:160]})") from None
     except Exception as exc:
-        raise InputError(f"{path}: not a readable checkpoint ({exc})") from exc
+        raise InputError(f"{path}: not a readable checkpoint ({str(exc).splitlines()[0][:200]})") from None
     if not isinstance(ckpt, dict) or "config" not in ckpt or "state_dict" not in ckpt:
         raise InputError(f"{path}: not a gtauav checkpoint (no config/state_dict)")
     model = Encoder(ckpt["config"])

@@ -141,6 +141,12 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         raise UsageError(f"--workers {opts.workers}: must be 0 (load in this process) or more")
     if (out / "last.pt").exists() and not (resume or overwrite):
         raise DatasetError(f"{out} holds a run; pass --resume to continue it or --overwrite to start over")
+    if resume and not (out / "last.pt").exists():
+        left = [p.name for p in (out / "best.pt", out / "log.jsonl") if p.exists()]
+        if left and not overwrite:  # never delete what an interrupted or foreign run left, on a resume
+            raise DatasetError(f"{out}: nothing to resume (no last.pt) but {' and '.join(left)} are there, left as "
+                               "they are; pass --overwrite to start over")
+        log.info(f"{out}: nothing to resume (no last.pt); training from the start")
     if not resume:
         check_init(opts.backbone, opts.pretrained, opts.weights, opts.hub)
     torch.manual_seed(opts.seed)

@@ -98,7 +98,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     opts = TrainOptions(backbone=BACKBONE, pretrained=True, freeze=cfg.freeze, img_size=cfg.img_size,
                         epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr, temperature=0.1, seed=seed,
                         train_pairs=cfg.train_pairs, eval_every=0)
-    last = torch.load(run / "last.pt", map_location="cpu", weights_only=False) if (run / "last.pt").exists() else None
+    last = torch.load(run / "last.pt", map_location="cpu", weights_only=True) if (run / "last.pt").exists() else None
     same = last is not None and not overwrite and last["config"].get("train") == asdict(opts)
     if last is not None and not same and not overwrite:
         log.info(f"{run} was trained with other settings; training anew")
