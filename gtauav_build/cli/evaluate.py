@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import model_from_options, model_source_options, overwrite_option, zooms_callback
+from .options import Finite, model_from_options, model_source_options, overwrite_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -30,8 +30,10 @@ Examples:
 @click.option("--gallery-zooms", callback=zooms_callback, default=None, help="Only tiles of these levels.")
 @click.option("--query-location", type=click.Choice(["footprint", "camera"]), default="footprint", show_default=True,
               help="Measure distances from the footprint centre (GTA-UAV) or the point under the camera.")
-@click.option("--sdm-scale", type=float, default=0.001, show_default=True, help="s in exp(-s d), per metre.")
-@click.option("--batch-size", type=int, default=64, show_default=True, help="Images per batch when embedding.")
+@click.option("--sdm-scale", type=Finite(0, None, min_open=True), default=0.001, show_default=True,
+              help="s in exp(-s d), per metre.")
+@click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
+              help="Images per batch when embedding.")
 @click.option("--device", default=None, help="torch device (default: cuda when available, else cpu).")
 @overwrite_option
 def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, split, positives,

@@ -49,7 +49,8 @@ Examples:
               help="Estimate the footprint centre (as eval measures it) or the point under the camera.")
 @click.option("--workers", type=click.IntRange(1, 64), default=None,
               help="Processes matching queries (default: one per core, at most 8).")
-@click.option("--batch-size", type=int, default=64, show_default=True, help="Images per batch when embedding.")
+@click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
+              help="Images per batch when embedding.")
 @click.option("--device", default=None, help="torch device for embedding (default: cuda when available).")
 @overwrite_option
 def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,

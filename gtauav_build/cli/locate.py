@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import model_from_options, model_options, overwrite_option
+from .options import Finite, model_from_options, model_options, overwrite_option
 
 INDEX_EXAMPLES = """\b
 Examples:
@@ -66,16 +66,16 @@ def _near(ctx, param, value):
 @model_options
 @click.option("--top-k", type=click.IntRange(1, 1000), default=20, show_default=True, help="Tiles matched per photo.")
 @click.option("--near", callback=_near, default=None, help="LAT,LON: only tiles within --radius of it.")
-@click.option("--radius", type=click.FloatRange(0, None, min_open=True), default=None,
+@click.option("--radius", type=Finite(0, None, min_open=True), default=None,
               help="Metres around --near, or around the previous fix with --sequence (default 500 there).")
 @click.option("--sequence", is_flag=True,
               help="The photos are one flight in capture order: search near the previous fix first.")
-@click.option("--altitude", type=click.FloatRange(0, None, min_open=True), default=None,
+@click.option("--altitude", type=Finite(0, None, min_open=True), default=None,
               help="Height above the ground (m) for photos that record none.")
-@click.option("--ground-elevation", type=float, default=None,
+@click.option("--ground-elevation", type=Finite(), default=None,
               help="The ground's height in the photo's altitude reference (as `poses from-images`).")
 @click.option("--assume-nadir", is_flag=True, help="Photos that record no attitude look straight down.")
-@click.option("--hfov", type=click.FloatRange(1, 179), default=None, help="For photos that record no focal length.")
+@click.option("--hfov", type=Finite(1, 179), default=None, help="For photos that record no focal length.")
 @click.option("--min-inliers", type=click.IntRange(4, None), default=12, show_default=True)
 @click.option("--recursive", is_flag=True, help="Look for photos in subfolders too.")
 @click.option("--device", default=None, help="torch device for embedding the photos.")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import math
 from pathlib import Path
 
 import click
@@ -34,6 +35,20 @@ def parse_name_list(text: str | None) -> list[str] | None:
     """'03, 08' -> ['03', '08']; None or empty -> None."""
     names = [t.strip() for t in text.split(",") if t.strip()] if text else []
     return names or None
+
+
+class Finite(click.FloatRange):
+    """A float range that also refuses NaN and infinities (click's FloatRange lets NaN through: every
+    comparison with it is false)."""
+
+    name = "finite float"
+
+    def convert(self, value, param, ctx):
+        """The value as a finite float in the range, else a one-line error naming the option."""
+        rv = super().convert(value, param, ctx)
+        if not math.isfinite(rv):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return rv
 
 
 def zooms_callback(ctx, param, value):

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from .options import Finite
+
 EXAMPLES = """\b
 Examples:
   gtauav train DATASET --out RUN
@@ -33,15 +35,16 @@ Examples:
               help="Freeze the stem and the first N stages (-1: train every layer); faster on CPU.")
 @click.option("--loss", type=click.Choice(["weighted-infonce", "infonce", "triplet"]), default="weighted-infonce",
               show_default=True)
-@click.option("--k", type=float, default=5.0, show_default=True, help="alpha = sigmoid(k * IoU).")
-@click.option("--temperature", type=float, default=1.0, show_default=True, help="Initial (learnable) temperature.")
+@click.option("--k", type=Finite(0, None, min_open=True), default=5.0, show_default=True, help="alpha = sigmoid(k * IoU).")
+@click.option("--temperature", type=Finite(0, None, min_open=True), default=1.0, show_default=True,
+              help="Initial (learnable) temperature.")
 @click.option("--train-pairs", type=click.Choice(["positive", "positive+semipositive"]),
               default="positive+semipositive", show_default=True)
 @click.option("--sampling", type=click.Choice(["mutually-exclusive", "random"]), default="mutually-exclusive",
               show_default=True)
 @click.option("--epochs", type=click.IntRange(1), default=5, show_default=True)
 @click.option("--batch-size", type=click.IntRange(2), default=64, show_default=True, help="Global batch size.")
-@click.option("--lr", type=float, default=1e-4, show_default=True)
+@click.option("--lr", type=Finite(0, None, min_open=True), default=1e-4, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--eval-every", type=click.IntRange(0), default=1, show_default=True,
               help="Evaluate on the test split every N epochs (0: never).")
