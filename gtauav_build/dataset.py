@@ -61,11 +61,18 @@ class Dataset:
         return self.path / "drone" / "images"
 
     def image(self, name: str) -> Path:
-        """A drone image by its queries.image name."""
+        """A drone image by its queries.image name; a name that leads out of drone/images is a DatasetError."""
+        if why := unsafe_name(str(name)):
+            raise DatasetError(f"{self.table_path('queries')}: image {name!r} {why}; the table was not written by "
+                               "gtauav, or was edited: pair again")
         return self.drone_images / name
 
     def tile_image(self, path: str) -> Path:
-        """A tile image by its tiles.path (relative to the dataset, maps/NN/... in multi-map datasets)."""
+        """A tile image by its tiles.path (relative to the dataset, maps/NN/... in multi-map datasets); a path
+        that leads out of the dataset is a DatasetError, so no table can make a reader open files elsewhere."""
+        if why := unsafe_name(str(path)):
+            raise DatasetError(f"{self.table_path('tiles')}: tile path {path!r} {why}; the table was not written "
+                               "by gtauav, or was edited: tile again")
         return self.path / path
 
     # tables
@@ -139,6 +146,17 @@ class Dataset:
     def read_flags(self) -> dict[str, set]:
         """Ids `gtauav validate` flagged, by kind ('query', 'tile')."""
         return read_flags(self.path)
+
+
+def unsafe_name(name: str, inside: str = "the dataset") -> str | None:
+    """Why a name read from a table or a pose file may not be used as a path inside a dataset (None when
+    it may): absolute, or climbing out with '..'. Checked on the text, so links inside the dataset
+    (photos linked in by `poses from-images --dataset`) still work."""
+    if name.startswith(("/", "\\")) or (len(name) > 1 and name[1] == ":"):
+        return f"is an absolute path; give a name inside {inside}"
+    if any(part == ".." for part in name.replace("\\", "/").split("/")):
+        return f"climbs out of the dataset with '..'; give a name inside {inside}"
+    return None
 
 
 def _builder(table: str, path: Path) -> str:

@@ -64,3 +64,19 @@ def test_read_names_missing_columns(tiled):
     assert ds.read("tiles").num_rows == ds.read("tiles", ["zoom"]).num_rows > 0
     with pytest.raises(Exception, match="missing column"):
         ds.read("tiles", ["zoom", "no_such_column"])
+
+
+def test_no_table_can_send_a_reader_outside_the_dataset(tmp_path):
+    """A tile path or image name of '../...' or an absolute path is refused by the one place that turns
+    table values into paths (Dataset.image, Dataset.tile_image), naming the table and the value."""
+    from gtauav_build.dataset import Dataset
+    from gtauav_build.errors import DatasetError
+
+    ds = Dataset(tmp_path)
+    for bad in ("../secret/x.png", "/etc/passwd", "maps/../../x.png", "C:\\\\x.png"):
+        with pytest.raises(DatasetError, match="tiles.parquet: tile path"):
+            ds.tile_image(bad)
+        with pytest.raises(DatasetError, match="queries.parquet: image"):
+            ds.image(bad)
+    assert ds.tile_image("maps/03/satellite/1_0_0_0.png") == tmp_path / "maps/03/satellite/1_0_0_0.png"
+    assert ds.image("sub/DJI_0001.JPG") == tmp_path / "drone" / "images" / "sub/DJI_0001.JPG"

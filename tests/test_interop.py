@@ -172,6 +172,8 @@ def test_an_interrupted_import_overwrite_is_not_taken_for_a_dataset(tmp_path, mo
      "malformed field"),
     ('[{"drone_img_name": "500_0001_0000024847.png", "drone_loc_x_y": [1, "NaN"], "pair_pos_sate_img_list": [], '
      '"pair_pos_semipos_sate_img_list": [], "pair_pos_semipos_sate_weight_list": []}]', "not a finite number"),
+    ('[{"drone_img_name": "../../../secret/outside.png", "drone_loc_x_y": [1, 2], "pair_pos_sate_img_list": [], '
+     '"pair_pos_semipos_sate_img_list": [], "pair_pos_semipos_sate_weight_list": []}]', "climbs out of the dataset"),
 ])
 def test_malformed_meta_files_are_one_line(tmp_path, content, needle):
     root, _ = gta_root(tmp_path)

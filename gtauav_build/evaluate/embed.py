@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..dataset import Dataset
 from ..learn.data import embed_images
 from ..learn.model import load_checkpoint
 from ..log import progress_enabled
@@ -32,9 +33,9 @@ def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None
     info = {"backbone": model.config["backbone"], "img_size": model.config["img_size"],
             "init": model.config.get("init", {"kind": "unrecorded"}), **info}
     model.to(dev)
-    root = Path(es.dataset)
-    drone = [root / "drone" / "images" / n for n in es.query_images]
-    tiles = [root / p for p in es.tile_paths]
+    ds = Dataset(es.dataset)
+    drone = [ds.image(n) for n in es.query_images]
+    tiles = [ds.tile_image(p) for p in es.tile_paths]
     with tqdm(total=len(drone) + len(tiles), desc="embedding", unit="img", disable=not progress_enabled(), leave=False) as bar:
         qe = embed_images(model, drone, "drone", batch_size, dev, bar.update)
         ge = embed_images(model, tiles, "satellite", batch_size, dev, bar.update)

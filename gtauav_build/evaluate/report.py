@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset import Dataset
 from ..tables.atomic import atomic_path, write_text_atomic
 
 HEADLINE = ["recall@1", "recall@5", "recall@10", "recall@1%", "ap", "sdm@1", "sdm@3", "sdm@5", "dis@1", "dis@3", "dis@5"]
@@ -142,24 +143,23 @@ def _examples(path: Path, es, per, n: int) -> str:
     import cv2
     import matplotlib.pyplot as plt
 
-    root = Path(es.dataset)
-    images = root / "drone" / "images"
+    ds = Dataset(es.dataset)
     if n <= 0 or not len(es.query_ids):
         return "No examples requested."
     rng = np.random.default_rng(0)
     pick = np.sort(rng.choice(len(es.query_ids), size=min(n, len(es.query_ids)), replace=False))
-    have = [i for i in pick if (images / es.query_images[i]).exists()]
+    have = [i for i in pick if ds.image(es.query_images[i]).exists()]
     if not have:
-        return f"No example figure: drone images are not in {images} (scored from embeddings)."
+        return f"No example figure: drone images are not in {ds.drone_images} (scored from embeddings)."
     k = min(5, per.top.shape[1])
     fig, axes = plt.subplots(len(have), k + 1, figsize=(2.2 * (k + 1), 2.2 * len(have)), squeeze=False)
     for r, i in enumerate(have):
-        img = cv2.imread(str(images / es.query_images[i]))
+        img = cv2.imread(str(ds.image(es.query_images[i])))
         axes[r, 0].imshow(img[..., ::-1] if img is not None else np.zeros((8, 8, 3)))
         axes[r, 0].set_title(f"{es.query_ids[i]}\n{es.query_alt[i]:.0f} m", fontsize=7)
         for j in range(k):
             g = per.top[i, j]
-            tile = cv2.imread(str(root / es.tile_paths[g]), cv2.IMREAD_COLOR)
+            tile = cv2.imread(str(ds.tile_image(es.tile_paths[g])), cv2.IMREAD_COLOR)
             ax = axes[r, j + 1]
             ax.imshow(tile[..., ::-1] if tile is not None else np.zeros((8, 8, 3)))
             ok = bool(per.top_positive[i, j])

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset import Dataset
+from ..dataset import Dataset, unsafe_name
 from ..errors import DatasetError, InputError, UsageError
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
@@ -179,6 +179,8 @@ def _read_meta(path: Path, split: str, root: Path, sat: Path, tiles: dict) -> tu
             raise InputError(f"{where}: missing or malformed field ({type(exc).__name__}: {exc}); "
                              "each entry needs drone_img_name, drone_loc_x_y [x, y] and the pair_* lists of "
                              "tile names and numeric weights") from exc
+        if why := unsafe_name(name, "drone/images/"):
+            raise InputError(f"{where}: drone_img_name {name!r} {why}")
         if not (np.isfinite([gx, gy]).all() and all(np.isfinite(weights))):
             raise InputError(f"{where}: drone_loc_x_y {[gx, gy]} or a weight is not a finite number")
         img_dir = root / e.get("drone_img_dir", "drone/images")

@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 from pyarrow import csv
 from pyarrow import json as pajson
 
+from ..dataset import unsafe_name
 from ..errors import InputError
 
 ANGLE_RANGES = {"roll": (-90.0, 90.0), "pitch": (-180.0, 90.0), "yaw": (-360.0, 360.0)}
@@ -183,19 +184,10 @@ def _fmt(v) -> str:
 MAX_IMAGE_SIDE = 100_000  # pixels; larger sides are typos (and would not fit in memory when rendered)
 
 
-def unsafe_name(name: str) -> str | None:
-    """Why an image name may not be used inside DATASET/drone/images (None when it may)."""
-    if name.startswith(("/", "\\")) or (len(name) > 1 and name[1] == ":"):
-        return "is an absolute path; give a name inside the dataset's drone/images/"
-    if any(part == ".." for part in name.replace("\\", "/").split("/")):
-        return "climbs out of the dataset with '..'; give a name inside drone/images/"
-    return None
-
-
 def check_rows(p: Poses, use_intrinsics: bool) -> None:
     """Refuse rows with unusable values (position checks come later, in the dataset CRS)."""
     p.refuse(p.image == "", "image name is empty")
-    why = {i: w for i, n in enumerate(p.image) if n and (w := unsafe_name(n))}
+    why = {i: w for i, n in enumerate(p.image) if n and (w := unsafe_name(n, "drone/images/"))}
     p.refuse(np.isin(np.arange(len(p)), list(why)), lambda i: f"image name {p.image[i]!r} {why[i]}")
     first: dict[str, int] = {}
     dup: dict[int, int] = {}
