@@ -75,6 +75,15 @@ class Dataset:
                                "by gtauav, or was edited: tile again")
         return self.path / path
 
+    def refuse_as_output(self, out: Path) -> None:
+        """A report folder may not be the dataset itself or one of its own folders (its files would mix
+        with the dataset's): a UsageError naming --out."""
+        out = Path(out).resolve()
+        own = [self.path.resolve()] + [self.path.resolve() / d for d in ("satellite", "drone", "maps")]
+        if any(out == p or (p != own[0] and out.is_relative_to(p)) for p in own):
+            raise UsageError(f"--out {out}: that is the dataset {self.path} or one of its own folders; give a "
+                             "report folder of its own (e.g. beside the dataset)")
+
     # tables
     def read(self, name: str, required: list[str] | tuple = ()):
         """One table as a pyarrow Table; ``required`` columns missing from it are a one-line error."""

@@ -384,3 +384,13 @@ def test_footprints_past_the_edge_keep_their_share_and_validate_agrees(tiled, tm
     text = "\n".join(summary.lines())
     assert f"row 1 ({rows[0]['image']}): camera position (2028.0, 4600.0) lies outside the mosaic" in text
     assert "only 48% of the footprint lies on the mosaic (--min-in-map 0.5)" in text
+
+
+def test_two_images_with_one_query_id_are_told_apart_from_a_repeated_name(tiled, tmp_path):
+    rows = [good_row(i) for i in range(20)]
+    rows[3]["image"] = rows[0]["image"].replace(".png", ".jpg")  # same stem, another file
+    r = invoke("-q", "pair", tiled, "--poses", poses_file(tmp_path, rows), "--overwrite")
+    assert r.exit_code == 0, r.output
+    rej = pq.read_table(tiled / "rejects.parquet").to_pylist()
+    assert [x["row"] for x in rej] == [4]
+    assert f"has the query id {rows[0]['image'][:-4]!r} of row 1's {rows[0]['image']!r}" in rej[0]["reason"]

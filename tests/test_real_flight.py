@@ -131,6 +131,11 @@ def test_scoring_ones_own_flight_needs_no_workaround(flight, tmp_path):
     # --test-fraction 1 put every photo in the test split: the train split is empty, and the error says what to do
     r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", tmp_path / "train", "--split", "train")
     assert r.exit_code == 1 and "--split all" in r.output
+    # a report may not land in the dataset's own folders
+    for out in (ds, ds / "drone"):
+        r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", out, "--split", "all")
+        assert r.exit_code == 2 and "give a report folder of its own" in r.output
+    assert not (ds / "metrics.json").exists()
     # a missing photo is named, with how to put it there, before any model is built
     image = ds / "drone" / "images" / "DJI_0001.JPG"
     kept = image.read_bytes()

@@ -73,6 +73,9 @@ def test_bad_training_input(small_dataset, tmp_path):
     r = invoke("train", empty, "--out", tmp_path / "r")
     assert r.exit_code == 1 and "not found" in r.output
     assert not (tmp_path / "r").exists()
+    # more than the mutually exclusive sampler can put in one batch: the message says why and what to do
+    r = invoke("train", small_dataset, "--out", tmp_path / "big", "--batch-size", "100000")
+    assert r.exit_code == 1 and "mutually exclusive sampling" in r.output and "lower --batch-size" in r.output
 
 
 @pytest.mark.slow

@@ -298,6 +298,7 @@ def evaluate(
     built in memory, e.g. a pretrained backbone scored zero-shot)."""
     opts.validate()
     out = Path(out)
+    Dataset.of(dataset).refuse_as_output(out)
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the report")
     t0 = time.perf_counter()

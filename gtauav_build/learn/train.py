@@ -154,7 +154,10 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
     sampler, batches_of = _batch_plan(pairs, opts)
     steps_per_epoch = len(batches_of(0))
     if steps_per_epoch == 0:
-        raise DatasetError(f"{dataset}: {len(pairs)} training pairs cannot fill one batch of {opts.batch_size}")
+        why = (" with mutually exclusive sampling (no drone image or tile twice in a batch, and no member paired "
+               "with another's tile)" if opts.sampling == "mutually-exclusive" else "")
+        raise DatasetError(f"{dataset}: {len(pairs)} training pairs cannot fill one batch of {opts.batch_size}{why}; "
+                           "lower --batch-size, pair more poses, or use --train-pairs positive+semipositive")
 
     state = _start(out, opts, resume)
     model = state.model

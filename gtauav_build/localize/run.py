@@ -255,6 +255,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     opts.validate()
     ds = Dataset.of(dataset)
     out = Path(out)
+    ds.refuse_as_output(out)
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the localization report")
     t0 = time.perf_counter()

@@ -199,7 +199,10 @@ def check_rows(p: Poses, use_intrinsics: bool) -> None:
             first.setdefault(stem, i)
     mask = np.zeros(len(p), bool)
     mask[list(dup)] = True
-    p.refuse(mask, lambda i: f"duplicate image name {p.image[i]!r} (first at row {dup[i] + 1})")
+    p.refuse(mask, lambda i: (f"duplicate image name {p.image[i]!r} (first at row {dup[i] + 1})"
+                              if p.image[i] == p.image[dup[i]] else
+                              f"image {p.image[i]!r} has the query id {Path(p.image[i]).stem!r} of row {dup[i] + 1}'s "
+                              f"{p.image[dup[i]]!r} (a query id is the name without its extension); rename one"))
     pos = (p.lat, p.lon) if p.lat is not None else (p.x, p.y)
     labels = ("lat", "lon") if p.lat is not None else ("x", "y")
     for arr, label in zip(pos, labels):
