@@ -190,3 +190,30 @@ def test_resume_with_nothing_to_resume_deletes_nothing(tmp_path):
     with pytest.raises(DatasetError, match="nothing to resume"):
         train(tmp_path / "no-dataset", run, TrainOptions(), resume=True)
     assert (run / "best.pt").read_bytes() == b"an earlier best" and (run / "log.jsonl").exists()
+
+
+def test_resume_refuses_other_options_and_re_paired_data(small_dataset, tmp_path):
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    from gtauav_build.errors import DatasetError, UsageError
+
+    base = dict(img_size=32, batch_size=16, lr=1e-3, eval_every=0, seed=3, max_steps=2)
+    run = tmp_path / "run"
+    train(small_dataset, run, TrainOptions(epochs=1, **base))
+    recorded = load_checkpoint(run / "last.pt")[0].config["train"]
+    for change in ({"lr": 1e-2}, {"batch_size": 8}, {"img_size": 48}, {"loss": "infonce"}):
+        with pytest.raises(UsageError, match=f"--{next(iter(change)).replace('_', '-')} "):
+            train(small_dataset, run, TrainOptions(epochs=2, **{**base, **change}), resume=True)
+    assert load_checkpoint(run / "last.pt")[0].config["train"] == recorded  # nothing rewritten
+    # the same run on pairs that changed since (here: a pair table with one row fewer)
+    ds = tmp_path / "ds"
+    shutil.copytree(small_dataset, ds)
+    shutil.copytree(run, tmp_path / "run2")
+    pairs = pq.read_table(ds / "pairs.parquet")
+    pq.write_table(pairs.slice(0, pairs.num_rows - 1), ds / "pairs.parquet")
+    with pytest.raises(DatasetError, match="changed since this run started"):
+        train(ds, tmp_path / "run2", TrainOptions(epochs=2, **base), resume=True)
+    # longer, and scored more often: a resume may
+    train(small_dataset, run, TrainOptions(epochs=2, **{**base, "eval_every": 0}), resume=True)

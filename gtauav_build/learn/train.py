@@ -23,6 +23,7 @@ from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
 from ..tables.lock import locked
+from ..tables.manifest import file_fingerprint
 from . import distributed as D
 from .data import EpochBatches, PairBatches, pair_loader
 from .loss import make_loss
@@ -161,7 +162,11 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
 
     state = _start(out, opts, resume)
     model = state.model
+    data = training_data(dataset)
+    if state.ckpt is not None:
+        _check_resume(out, state.ckpt["config"], opts, data)
     model.config["train"] = asdict(opts)
+    model.config["train_data"] = data
     model.freeze(opts.freeze)
     model.to(device, memory_format=torch.channels_last)  # 1.3-1.6x faster convolutions on CPU (bench_train.py)
     net = model
@@ -209,6 +214,30 @@ def _unplaced(sampler, epoch: int) -> float:
         return 0.0
     sampler.batches(epoch)  # cached: the batches the loader drew
     return sampler.unplaced_share
+
+
+# what a resume may change: how long and where it runs, how often it is scored; anything else would make
+# another run under this one's name (and its recorded options would no longer say what trained it)
+RESUMABLE = ("epochs", "max_steps", "workers", "device", "eval_every")
+
+
+def training_data(dataset: Path) -> dict:
+    """What the run trains on: fingerprints of the pair and query tables (size and sampled SHA-256)."""
+    ds = Dataset(dataset)
+    return {name: {k: v for k, v in file_fingerprint(ds.table_path(name)).items() if k != "mtime_ns"}
+            for name in ("pairs", "queries")}
+
+
+def _check_resume(out: Path, config: dict, opts: TrainOptions, data: dict) -> None:
+    """Refuse a resume with other options than the run's (but RESUMABLE ones) or on re-paired data."""
+    before, now = config.get("train") or {}, asdict(opts)
+    changed = [k for k in now if k not in RESUMABLE and k in before and before[k] != now[k]]
+    if changed:
+        detail = ", ".join(f"--{k.replace('_', '-')} {now[k]!r} (the run's: {before[k]!r})" for k in changed[:4])
+        raise UsageError(f"--resume {out}: {detail}; resume with the run's options, or start over with --overwrite")
+    if config.get("train_data") not in (None, data):
+        raise DatasetError(f"--resume {out}: the dataset's pairs or queries changed since this run started (paired "
+                           "again?); start over with --overwrite")
 
 
 def _start(out: Path, opts: TrainOptions, resume: bool) -> _State:
