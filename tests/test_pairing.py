@@ -394,3 +394,32 @@ def test_two_images_with_one_query_id_are_told_apart_from_a_repeated_name(tiled,
     rej = pq.read_table(tiled / "rejects.parquet").to_pylist()
     assert [x["row"] for x in rej] == [4]
     assert f"has the query id {rows[0]['image'][:-4]!r} of row 1's {rows[0]['image']!r}" in rej[0]["reason"]
+
+
+def test_an_export_killed_between_its_two_renames_is_redone_not_refused(tiled, tmp_path, monkeypatch):
+    """#24 item 8: train.json new and test.json old after a kill; the rerun writes both again by itself."""
+    import os
+
+    from gtauav_build.interop import game4loc
+
+    assert invoke("-q", "pair", tiled, "--poses", sampled(tiled, tmp_path), "--split", "cross-area").exit_code == 0
+    assert invoke("-q", "export", "game4loc", tiled).exit_code == 0
+    test_file = tiled / "cross-area-drone2sate-test.json"
+    test_file.write_text("[]\n")  # stands for the test file of an older export
+    renames = []
+
+    def killed_after_one(src, dst):
+        if renames:
+            raise KeyboardInterrupt  # the kill, after the first rename
+        renames.append(dst)
+        os.rename(src, dst)
+
+    monkeypatch.setattr(game4loc.os, "replace", killed_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        game4loc.export_game4loc(tiled, overwrite=True)
+    monkeypatch.undo()
+    assert test_file.read_text() == "[]\n"  # the pair is mixed now
+    r = invoke("-q", "export", "game4loc", tiled)  # no --overwrite: the record says it was in progress
+    assert r.exit_code == 0, r.output
+    assert json.loads(test_file.read_text()) != []
+    assert invoke("-q", "export", "game4loc", tiled).exit_code == 1  # committed: needs --overwrite again

@@ -25,8 +25,9 @@ import numpy as np
 
 from ..dataset import Dataset
 from ..errors import DatasetError
-from ..tables.atomic import refuse_existing, temporary_path
+from ..tables.atomic import refuse_existing, temporary_path, write_text_atomic
 from ..tables.lock import locked
+from ..tables.manifest import file_sha256
 
 
 def _number(v) -> float | None:
@@ -71,8 +72,10 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
         return [float(x - x0), float(y0 - y)]
 
     files = {s: out / f"{kind}-drone2sate-{s}.json" for s in ("train", "test")}
-    for path in files.values():
-        refuse_existing(path, overwrite)
+    marker = out / f"{kind}-drone2sate.export.json"  # the commit record: both files' hashes, written last
+    if not _interrupted(files, marker):
+        for path in files.values():
+            refuse_existing(path, overwrite)
     entries: dict[str, list] = {"train": [], "test": []}
     for q in queries:
         ps = by_query.get(q["query_id"])
@@ -116,9 +119,29 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
         for split, path in files.items():
             staged[path] = temporary_path(path)
             staged[path].write_text(json.dumps(entries[split], indent=1) + "\n")
+        write_text_atomic(marker, json.dumps({"status": "in-progress"}) + "\n")  # until both are renamed
         for path, tmp in staged.items():
             os.replace(tmp, path)
     finally:
         for tmp in staged.values():
             tmp.unlink(missing_ok=True)
+    write_text_atomic(marker, json.dumps({"status": "complete",
+                                          "sha256": {p.name: file_sha256(p) for p in files.values()}}, indent=1) + "\n")
     return list(files.values())
+
+
+def _interrupted(files: dict[str, Path], marker: Path) -> bool:
+    """True when the meta files are not as one export committed them: the record says the export was in
+    progress (killed between the two renames) or its hashes no longer match. A rerun then writes both
+    again without asking for --overwrite. Files with no record (an older export, or someone else's)
+    are left to --overwrite."""
+    if not marker.exists() or not any(p.exists() for p in files.values()):
+        return False
+    try:
+        record = json.loads(marker.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return True
+    if record.get("status") != "complete":
+        return True
+    return any(record.get("sha256", {}).get(p.name) != (file_sha256(p) if p.exists() else None)
+               for p in files.values())
