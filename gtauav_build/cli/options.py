@@ -108,11 +108,12 @@ class Group(click.Group):
             return super().invoke(ctx)
 
 
-MODEL_SOURCE = [
-    click.option("--checkpoint", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
-                 help="A checkpoint written by `gtauav train` (carries its model config)."),
-    click.option("--embeddings", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
-                 help="Folder with queries/gallery embeddings (.parquet with id + embedding, or .npy in table order)."),
+CHECKPOINT = click.option("--checkpoint", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+                          help="A checkpoint written by `gtauav train` (carries its model config).")
+EMBEDDINGS = click.option("--embeddings", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
+                          help="Folder with queries/gallery embeddings (.parquet with id + embedding, or .npy in table "
+                               "order).")
+BACKBONE = [
     click.option("--backbone", default=None,
                  help="A timm backbone with no training: random init, or with --pretrained / --weights."),
     click.option("--pretrained", is_flag=True, help="With --backbone: its packaged ImageNet weights (no network)."),
@@ -123,6 +124,7 @@ MODEL_SOURCE = [
                  help="With --backbone: the square input size."),
     click.option("--seed", type=int, default=0, show_default=True, help="With --backbone and no weights: the random init."),
 ]
+MODEL_SOURCE = [CHECKPOINT, EMBEDDINGS, *BACKBONE]
 
 
 def model_source_options(f):
@@ -134,7 +136,7 @@ def model_source_options(f):
 
 def model_options(f):
     """The model a command embeds with itself: --checkpoint, or --backbone and its weights (no --embeddings)."""
-    for option in reversed([MODEL_SOURCE[0], *MODEL_SOURCE[2:]]):
+    for option in reversed([CHECKPOINT, *BACKBONE]):
         f = option(f)
     return f
 

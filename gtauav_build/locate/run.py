@@ -37,7 +37,7 @@ from ..interop.photos import camera, capture_time, find_photos, photo_attitude, 
 from ..localize.estimate import QueryCamera
 from ..localize.match import Detector, FeatureCache, MatchOptions
 from ..localize.run import Candidate, QueryJob, localize_one
-from ..log import get_logger, progress_enabled
+from ..log import progress_enabled
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
@@ -45,7 +45,6 @@ from ..tables.lock import locked
 from ..tiles.maps import lonlat_wkt
 from .index import GalleryIndex, model_identity, open_index, same_model, weights_digest
 
-log = get_logger("locate")
 DEFAULT_RADIUS = 500.0  # metres around the previous fix (--sequence) when --radius is not given
 
 
@@ -370,8 +369,7 @@ def _write_fixes(out: Path, fixes: list[Fix], gallery: _Gallery) -> None:
     flat = {k: v for k, v in table.items() if k not in ("candidates", "image_to_ground")}  # CSV has no lists
     with atomic_path(out / "fixes.csv") as tmp:
         csv.write_csv(pa.table(flat), tmp)
-    georef = any(ll[0] is not None for ll in lonlat) or not any(f.localized for f in fixes)
-    if georef:
+    if any(wkt is not None for wkt in gallery.crs.values()):
         points = np.array([shapely.Point(ll) if ll[0] is not None else None for ll in lonlat], dtype=object)
         write_table(out / "fixes.parquet", table, geometry=points, geometry_column="position", crs_wkt=lonlat_wkt())
     else:  # a local metric frame: the points in its metres, no CRS

@@ -121,10 +121,12 @@ def positives_by_level(corners, areas, grid: TileGrid, offsets: list[int], pos: 
     return out
 
 
-def choose_zooms(poses_path, grid: TileGrid, crs_wkt: str | None, offsets: list[int], pos: float = 0.39) -> LevelChoice:
+def choose_zooms(poses_path, grid: TileGrid, crs_wkt: str | None, offsets: list[int], pos: float = 0.39,
+                 on_map: tuple | None = None) -> LevelChoice:
     """The levels at which every pose on the map gets a positive at ``pos`` with these offsets (module
-    docstring); an InputError when no pose's footprint lies on the mosaic."""
-    corners, areas, images, off_map = footprints_on_map(poses_path, grid, crs_wkt)
+    docstring); an InputError when no pose's footprint lies on the mosaic. ``on_map``: what
+    :func:`footprints_on_map` returned, when the caller has it already."""
+    corners, areas, images, off_map = on_map or footprints_on_map(poses_path, grid, crs_wkt)
     if not len(areas):
         raise InputError(f"{poses_path}: no pose's footprint lies wholly on the mosaic; check the poses' positions "
                          "and camera, or give --zooms")
@@ -138,8 +140,7 @@ def choose_zooms(poses_path, grid: TileGrid, crs_wkt: str | None, offsets: list[
     unserved = images[~covered].tolist()
     suggestion = None
     if unserved:
-        tile = grid.tile_size
-        finer = sorted({*offsets, *(k * tile // 4 for k in range(4))})
+        finer = sorted({*offsets, *recommended_offsets(grid.tile_size)})
         _, better = _greedy(positives_by_level(corners, areas, grid, finer, pos), len(areas))
         if better.sum() > covered.sum():
             suggestion = finer
@@ -174,13 +175,14 @@ def advise_zooms(poses_path, grid: TileGrid, crs_wkt: str | None, offsets: list[
         for line in choice.lines():
             log.info(line)
         return choice.zooms
-    corners, areas, _, _ = footprints_on_map(poses_path, grid, crs_wkt)
+    on_map = footprints_on_map(poses_path, grid, crs_wkt)
+    corners, areas = on_map[0], on_map[1]
     hits = positives_by_level(corners, areas, grid, offsets, pos)
     given = np.zeros(len(areas), bool)
     for z in zooms:
         given |= hits.get(z, False)
     wider = sorted({*offsets, *recommended_offsets(grid.tile_size)})
-    best = choose_zooms(poses_path, grid, crs_wkt, wider, pos)
+    best = choose_zooms(poses_path, grid, crs_wkt, wider, pos, on_map)
     served = best.poses - len(best.unserved)
     if given.sum() < served:
         extra = "" if wider == sorted(set(offsets)) else " with " + " ".join(f"--offset {o}" for o in wider)
