@@ -16,7 +16,7 @@ from pathlib import Path
 from .errors import DatasetError, UsageError
 from .tables.flags import FLAGS, read_flags
 from .tables.geoparquet import read_table
-from .tables.manifest import MANIFEST_NAME, read_manifest, require_paired
+from .tables.manifest import MANIFEST_NAME, file_fingerprint, read_manifest, require_paired
 from .tiles.grid import TileGrid
 from .tiles.maps import MapInfo, dataset_maps, is_multi_map
 
@@ -92,6 +92,18 @@ class Dataset:
             raise DatasetError(f"{path} not found; {_builder(name, self.path)}")
         return read_table(path, required, what=f"{name} table")
 
+    def fingerprints(self, names=("pairs", "queries")) -> dict:
+        """{table: {size, sampled_sha256}} of the named tables: what a run or a report was computed on, so a
+        later reader can tell that the tables were replaced since (modification times left out: a copy keeps
+        its identity)."""
+        out = {}
+        for name in names:
+            path = self.table_path(name)
+            if not path.exists():
+                raise DatasetError(f"{path} not found; {_builder(name, self.path)}")
+            out[name] = {k: v for k, v in file_fingerprint(path).items() if k != "mtime_ns"}
+        return out
+
     # manifest
     @property
     def manifest(self) -> dict:
@@ -154,7 +166,7 @@ class Dataset:
 
     def read_flags(self) -> dict[str, set]:
         """Ids `gtauav validate` flagged, by kind ('query', 'tile')."""
-        return read_flags(self.path)
+        return read_flags(self.path, self.section("tiles").get("version"))
 
 
 def unsafe_name(name: str, inside: str = "the dataset") -> str | None:

@@ -70,9 +70,18 @@ def test_ablation_grid_writes_tables_and_resumes(small_dataset, tmp_path, monkey
     assert summary["effects"]["sampling=random"]["ap"]["mean"] == pytest.approx(np.mean(diff))
     text = (out / "summary.md").read_text()
     assert "mutually exclusive sampling beats random batches" in text and (out / "ablation.png").stat().st_size > 0
+    # the steps each run took are what the summary reports, not the budget (a run takes whole epochs)
+    assert summary["steps"]["baseline"] == sorted({by["baseline", s]["steps"] for s in (0, 1)})
+    assert "budget of 3 optimizer steps" in text and f"took {by['baseline', 0]['steps']}" in text
     # a rerun trains nothing: every run has its result.json
     monkeypatch.setattr(A, "one_run", lambda *a, **k: pytest.fail("a finished run was redone"))
     A.run_ablation(small_dataset, out, configs, [0, 1], recipe)
+    # a grid whose dataset was paired again since is refused, not mixed (#24 item 6)
+    grid = json.loads((out / "grid.json").read_text())
+    grid["train_data"]["pairs"]["sampled_sha256"] = "0" * 64  # what another pairing leaves in grid.json's place
+    (out / "grid.json").write_text(json.dumps(grid))
+    with pytest.raises(UsageError, match="trained on other pairs .pairs.parquet changed"):
+        A.run_ablation(small_dataset, out, configs, [0, 1], recipe)
 
 
 def test_ablation_cli_refuses_bad_input(small_dataset, tmp_path):

@@ -10,7 +10,7 @@ import pytest
 
 from gtauav_build.errors import DatasetError
 from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
-from gtauav_build.tables.lock import writer_lock
+from gtauav_build.tables.lock import locked, reader_lock, writer_lock
 from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
 from gtauav_build.tiles.source import open_mosaic
 
@@ -69,3 +69,65 @@ def test_the_lock_is_reentrant_in_one_process_and_released_after(tmp_path):
     finally:
         holder.kill()
         holder.wait()
+
+
+HOLD_READ = """
+import sys, time
+from gtauav_build.tables.lock import reader_lock
+with reader_lock(sys.argv[1], "reader-under-test"):
+    print("held", flush=True)
+    time.sleep(120)
+"""
+
+
+def _hold(script, folder):
+    holder = subprocess.Popen([sys.executable, "-c", script, str(folder)], stdout=subprocess.PIPE, text=True,
+                              cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+def test_readers_share_a_dataset_and_keep_writers_out(tiled, tmp_path):
+    """#24 item 5: a command reading a dataset (train, eval, ...) keeps `pair --overwrite` from replacing
+    its tables meanwhile; readers share; a writer keeps readers out."""
+    from gtauav_build.evaluate.run import EvalOptions, evaluate
+    from gtauav_build.learn.train import TrainOptions, train
+
+    ds, poses = tiled
+    assert invoke("-q", "pair", ds, "--poses", poses).exit_code == 0
+    before = (ds / "pairs.parquet").stat().st_mtime_ns
+    reader = _hold(HOLD_READ, ds)
+    try:
+        r = invoke("pair", ds, "--poses", poses, "--overwrite")
+        assert r.exit_code == 1 and f"being read by pid {reader.pid}: reader-under-test" in r.output
+        assert "Traceback" not in r.output and (ds / "pairs.parquet").stat().st_mtime_ns == before
+        with reader_lock(ds, "a second reader"):  # readers share
+            pass
+    finally:
+        reader.kill()
+        reader.wait()
+    writer = _hold(HOLD, ds)
+    try:
+        with pytest.raises(DatasetError, match=f"is writing it .pid {writer.pid}: holder-under-test"):
+            evaluate(ds, tmp_path / "ev", EvalOptions())
+        with pytest.raises(DatasetError, match="is writing it"):
+            train(ds, tmp_path / "run", TrainOptions())
+        assert not (tmp_path / "ev").exists() and not (tmp_path / "run").exists()
+        r = invoke("validate", ds)  # validate writes flags and its report into the dataset: a writer
+        assert r.exit_code == 1 and "is writing it" in r.output and not (ds / "flags.parquet").exists()
+    finally:
+        writer.kill()
+        writer.wait()
+    r = invoke("-q", "pair", ds, "--poses", poses, "--overwrite")  # the dead reader's line is no obstacle
+    assert r.exit_code == 0, r.output
+
+
+def test_a_reader_upgrades_in_process_and_locked_checks_its_names(tmp_path):
+    with reader_lock(tmp_path, "reads"):
+        with writer_lock(tmp_path, "then writes"):
+            assert "then writes" in (tmp_path / ".gtauav.lock").read_text()
+        assert (tmp_path / ".gtauav.lock").read_text() == ""
+    with pytest.raises(TypeError, match="no parameter dataset"):
+        @locked("out", reads=("dataset",))
+        def renamed(out, data):  # a renamed parameter would otherwise run unlocked
+            pass

@@ -159,7 +159,7 @@ def test_geoparquet_metadata_and_manifest(tmp_path):
 
 def file_stamps(ds):
     """Modification times of every file but the writer lock, which each command takes."""
-    return {p: p.stat().st_mtime_ns for p in ds.rglob("*") if p.is_file() and p.name != ".gtauav.lock"}
+    return {p: p.stat().st_mtime_ns for p in ds.rglob("*") if p.is_file() and not p.name.startswith(".gtauav.")}
 
 
 def test_rerun_after_finish_changes_nothing(tmp_path):

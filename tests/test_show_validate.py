@@ -152,6 +152,12 @@ def test_flat_and_duplicate_views_are_flagged_and_dropped(built, tmp_path):
     flagged = {f["id"] for f in flags if f["kind"] == "query"}
     assert imgs[0].stem in flagged
     assert {r["image"][:-4] for r in rej} == flagged and all("flagged" in r["reason"] for r in rej)
+    # the flags record what they checked: once a flagged image changes they are stale, and refused (#24 item 9)
+    checked = json.loads((ds / "validation.json").read_text())["checked"]
+    assert checked["tiles_version"] == json.loads((ds / "dataset.json").read_text())["tiles"]["version"]
+    cv2.imwrite(str(imgs[0]), cv2.imread(str(imgs[3])))
+    r = invoke("pair", ds, "--poses", poses, "--drop-flagged", "--overwrite")
+    assert r.exit_code == 1 and f"stale, drone/images/{imgs[0].name}" in r.output and "Traceback" not in r.output
 
 
 def test_cross_area_overlap_is_an_error(built, tmp_path):

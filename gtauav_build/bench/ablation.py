@@ -19,6 +19,9 @@ standard error over seeds, "reversed" when it is below minus twice, else
 
 Resume: DIR/runs/CONFIG-sSEED/ holds the run (train's own resume) and, once
 scored, result.json; a rerun skips scored runs and resumes unfinished ones.
+DIR/grid.json records the recipe and the fingerprints of the pair and query
+tables: a rerun on a dataset paired again since is refused, so no effect is
+ever computed between runs trained on different pairs.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from ..evaluate.run import EvalOptions, evaluate
 from ..log import configure, get_logger
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
+from ..tables.lock import locked
 
 log = get_logger("bench")
 
@@ -134,27 +138,27 @@ def train_pair_counts(dataset: Path) -> dict[str, int]:
     return {"positive": pos, "positive+semipositive": int(np.sum(train))}
 
 
+@locked("out", reads=("dataset",))
 def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int], recipe: Recipe,
                  jobs: int = 1, overwrite: bool = False) -> dict:
     """Train and score every (config, seed) run; write runs.parquet, summary.json and summary.md."""
     dataset, out = Path(dataset), Path(out)
-    Dataset(dataset).require("pairing")
+    ds = Dataset(dataset)
+    ds.require("pairing")
     counts = train_pair_counts(dataset)
     if counts["positive"] < recipe.batch_size:
         raise DatasetError(f"{dataset}: {counts['positive']} positive train pairs cannot fill one batch of "
                            f"{recipe.batch_size}; build a dataset with more train poses")
+    data = ds.fingerprints(("pairs", "queries"))
     grid_file = out / "grid.json"
     if grid_file.exists() and not overwrite:
-        before = json.loads(grid_file.read_text())
-        if before.get("recipe") != asdict(recipe) or before.get("dataset") != str(dataset):
-            raise UsageError(f"{out} holds runs of another recipe or dataset; give another --out, "
-                             "or --overwrite to start over")
+        _check_same_grid(json.loads(grid_file.read_text()), out, dataset, recipe, data)
     if overwrite and (out / "runs").exists():
         shutil.rmtree(out / "runs")
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(grid_file, json.dumps(
         {"dataset": str(dataset), "configs": configs, "seeds": seeds, "recipe": asdict(recipe),
-         "train_pairs": counts}, indent=2) + "\n")
+         "train_pairs": counts, "train_data": data}, indent=2) + "\n")
     tasks = [(c, s) for c in configs for s in seeds]
     todo = [t for t in tasks if not (run_dir(out, *t) / "result.json").exists()]
     log.info(f"{len(tasks)} runs ({len(configs)} configs x {len(seeds)} seeds); {len(tasks) - len(todo)} done already")
@@ -172,6 +176,18 @@ def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int],
                 f.result()
     rows = [json.loads((run_dir(out, c, s) / "result.json").read_text()) for c, s in tasks]
     return summarize(out, rows, configs, seeds, recipe)
+
+
+def _check_same_grid(before: dict, out: Path, dataset: Path, recipe: Recipe, data: dict) -> None:
+    """Refuse to add runs to a grid of another recipe, dataset or set of pairs (one line naming which)."""
+    fix = "give another --out, or --overwrite to start over"
+    if before.get("recipe") != asdict(recipe) or before.get("dataset") != str(dataset):
+        raise UsageError(f"{out} holds runs of another recipe or dataset; {fix}")
+    if before.get("train_data") != data:
+        changed = [n for n in data if (before.get("train_data") or {}).get(n) != data[n]]
+        raise UsageError(f"{out} holds runs trained on other pairs ({', '.join(f'{n}.parquet' for n in changed)} "
+                         f"changed since they ran: the dataset was paired again); their scores cannot be set "
+                         f"against new runs; {fix}")
 
 
 def run_dir(out: Path, config: str, seed: int) -> Path:
@@ -206,6 +222,9 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
     settings = config_settings(config)
     n_pairs = counts[settings.get("train_pairs", "positive+semipositive")]
     epochs = max(1, round(recipe.steps * recipe.batch_size / n_pairs))
+    if epochs * (n_pairs // recipe.batch_size) > 1.5 * recipe.steps:
+        log.warning(f"{config}: one epoch of {n_pairs} pairs is {n_pairs // recipe.batch_size} steps, more than the "
+                    f"budget of {recipe.steps}; the run takes whole epochs (summary.md gives the steps each took)")
     opts = TrainOptions(backbone=recipe.backbone, pretrained=recipe.pretrained, freeze=recipe.freeze,
                         img_size=recipe.img_size, batch_size=recipe.batch_size, lr=recipe.lr,
                         temperature=recipe.temperature, epochs=epochs, seed=seed, eval_every=0,
@@ -253,7 +272,8 @@ def summarize(out: Path, rows: list[dict], configs: list[str], seeds: list[int],
     effects = {c: {m: effect(table["baseline"][m], table[c][m], m) for m in METRICS} for c in configs[1:]}
     write_text_atomic(out / "summary.md", _markdown(rows, table, effects, configs, seeds, recipe))
     _plot(out / "ablation.png", table, configs)
-    summary = {"configs": configs, "seeds": seeds,
+    summary = {"configs": configs, "seeds": seeds, "budget_steps": recipe.steps,
+               "steps": {c: sorted({r["steps"] for r in rows if r["config"] == c}) for c in configs},
                "mean": {c: {m: float(v.mean()) for m, v in t.items()} for c, t in table.items()},
                "std": {c: {m: float(v.std(ddof=1)) if len(v) > 1 else None for m, v in t.items()}
                        for c, t in table.items()},
@@ -268,23 +288,30 @@ def _pm(v: np.ndarray, metric: str) -> str:
     return f"{scale * v.mean():.1f}{std}{unit}"
 
 
+def _span(values) -> str:
+    values = sorted(set(values))
+    return str(values[0]) if len(values) == 1 else f"{values[0]}-{values[-1]}"
+
+
 def _markdown(rows, table, effects, configs, seeds, recipe) -> str:
     per_run = np.mean([r["train_seconds"] for r in rows])
     lines = [
         "# Ablation", "",
         f"Recipe: {recipe.backbone} {'(ImageNet, packaged) ' if recipe.pretrained else ''}"
         f"--freeze {recipe.freeze}, {recipe.img_size} px, batch {recipe.batch_size}, lr {recipe.lr}, "
-        f"initial temperature {recipe.temperature}, {recipe.steps} optimizer steps per run. "
+        f"initial temperature {recipe.temperature}, a budget of {recipe.steps} optimizer steps per run in whole "
+        f"epochs (at least one): the runs took {_span(r['steps'] for r in rows)} steps. "
         f"Seeds {', '.join(map(str, seeds))}; {len(rows)} runs, {per_run / 60:.1f} min of training each on average, "
         f"{sum(r['wall_seconds'] for r in rows) / 60:.0f} min in all (training + eval).", "",
         "Mean ± standard deviation over seeds (R@1, R@5, AP, SDM@3 in %):", "",
-        "| config | epochs | " + " | ".join(m.upper() if m == "ap" else m.replace("recall", "R").replace("sdm", "SDM")
+        "| config | epochs | steps | " + " | ".join(m.upper() if m == "ap" else m.replace("recall", "R").replace("sdm", "SDM")
                                          .replace("dis", "Dis") for m in METRICS) + " |",
-        "|---|---|" + "---|" * len(METRICS),
+        "|---|---|---|" + "---|" * len(METRICS),
     ]
     epochs = {r["config"]: r["epochs"] for r in rows}
     for c in configs:
-        lines.append(f"| {c} | {epochs[c]} | " + " | ".join(_pm(table[c][m], m) for m in METRICS) + " |")
+        steps = _span(r["steps"] for r in rows if r["config"] == c)
+        lines.append(f"| {c} | {epochs[c]} | {steps} | " + " | ".join(_pm(table[c][m], m) for m in METRICS) + " |")
     lines += ["", "Effects: baseline minus config, paired by seed, mean ± standard error "
               "(positive = the baseline is better; points of %, metres for Dis@1):", ""]
     for c in configs[1:]:

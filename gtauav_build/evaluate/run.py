@@ -284,7 +284,7 @@ def require_images(es: EvalSet) -> None:
             "--poses P.csv`")
 
 
-@locked("out")
+@locked("out", reads=("dataset",))
 def evaluate(
     dataset: Path,
     out: Path,

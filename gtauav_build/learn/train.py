@@ -23,7 +23,6 @@ from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
 from ..tables.lock import locked
-from ..tables.manifest import file_fingerprint
 from . import distributed as D
 from .data import EpochBatches, PairBatches, pair_loader
 from .loss import make_loss
@@ -123,7 +122,7 @@ class _State:
     best: float = -math.inf
 
 
-@locked("out")
+@locked("out", reads=("dataset",))
 def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, overwrite: bool = False,
           evaluator: Callable | None = None) -> TrainSummary:
     """Train on DATASET's train pairs into ``out``.
@@ -223,9 +222,7 @@ RESUMABLE = ("epochs", "max_steps", "workers", "device", "eval_every")
 
 def training_data(dataset: Path) -> dict:
     """What the run trains on: fingerprints of the pair and query tables (size and sampled SHA-256)."""
-    ds = Dataset(dataset)
-    return {name: {k: v for k, v in file_fingerprint(ds.table_path(name)).items() if k != "mtime_ns"}
-            for name in ("pairs", "queries")}
+    return Dataset.of(dataset).fingerprints(("pairs", "queries"))
 
 
 def _check_resume(out: Path, config: dict, opts: TrainOptions, data: dict) -> None:

@@ -247,7 +247,7 @@ def error_stats(err: np.ndarray, accuracy_m=ACCURACY_M) -> dict:
     return out
 
 
-@locked("out")
+@locked("out", reads=("dataset",))
 def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path | None = None,
              checkpoint: Path | None = None, model=None, overwrite: bool = False) -> dict:
     """Localize every scored query of ``dataset`` and write localized.parquet, metrics.json, report.md;

@@ -84,7 +84,7 @@ def weights_digest(model) -> str:
     return h.hexdigest()
 
 
-@locked("out")
+@locked("out", reads=("dataset",))
 def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, search: str = "auto",
                 overwrite: bool = False, batch_size: int = 64, device: str | None = None) -> dict:
     """`gtauav index`: embed every tile of ``dataset`` with the model (``model``: an Encoder or a LazyModel,

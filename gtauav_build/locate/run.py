@@ -267,7 +267,7 @@ def _fix_from(photo: Photo, rows: np.ndarray, res, gallery: _Gallery, search: st
                candidates=[int(r) for r in rows], image_to_ground=res.image_to_ground)
 
 
-@locked("out")
+@locked("out", reads=("index_path",))
 def locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions, model=None,
            checkpoint: Path | None = None, overwrite: bool = False, recursive: bool = False) -> dict:
     """Locate every photo of ``inputs`` (files or folders) on the index's map; returns summary.json's content."""

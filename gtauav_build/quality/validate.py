@@ -26,6 +26,7 @@ from ..pairing.iou import polygon_area, quad_box_iou
 from ..tables.atomic import write_text_atomic
 from ..tables.flags import write_flags
 from ..tables.geoparquet import read_geometry
+from ..tables.lock import locked
 from ..tables.manifest import require_paired
 from ..tiles.grid import TileGrid, tile_name_scheme
 
@@ -50,7 +51,8 @@ class Report:
     """The findings of one validation."""
     dataset: str
     findings: list = field(default_factory=list)
-    flags: list = field(default_factory=list)  # (kind, id, score, reason) for flags.parquet
+    flags: list = field(default_factory=list)  # (kind, id, score, reason, file) for flags.parquet
+    checked: dict = field(default_factory=dict)  # what was checked: the tiles version, the tables' fingerprints
 
     def add(self, level, check, message, ids=()):
         """Record a finding (level: error, warning or info)."""
@@ -65,7 +67,8 @@ class Report:
     def to_json(self) -> dict:
         """The report as validation.json holds it."""
         counts = {lvl: sum(f.level == lvl for f in self.findings) for lvl in ("error", "warning", "info")}
-        return {"dataset": self.dataset, "counts": counts, "findings": [asdict(f) for f in self.findings]}
+        return {"dataset": self.dataset, "checked": self.checked, "counts": counts,
+                "findings": [asdict(f) for f in self.findings]}
 
     def lines(self) -> list[str]:
         """The findings as printed lines, errors first."""
@@ -97,6 +100,8 @@ def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0,
     dataset = ds.path
     rep = Report(str(dataset))
     man = ds.manifest
+    present = [n for n in ("tiles", "queries", "pairs") if ds.table_path(n).exists()]
+    rep.checked = {"tiles_version": (man.get("tiles") or {}).get("version"), "tables": ds.fingerprints(present)}
     tables = {}  # by file name: validate reads what is there, broken tables included
     for table, cols in REQUIRED.items():
         path = ds.table_path(table)
@@ -220,9 +225,10 @@ def _check_tiles(rep, dataset, man, tiles, decode, threshold, min_valid):
     low_valid = [i for i, v in zip(ids, tiles["valid_fraction"]) if v < min_valid]
     if low_valid:
         rep.add("warning", "content", f"{len(low_valid)} tile(s) mostly nodata (valid fraction < {min_valid})", low_valid)
-        flags += [("tile", i, float(v), "mostly nodata") for i, v in zip(ids, tiles["valid_fraction"]) if v < min_valid]
+        flags += [("tile", i, float(v), "mostly nodata", p)
+                  for i, v, p in zip(ids, tiles["valid_fraction"], tiles["path"]) if v < min_valid]
     if decode:
-        items = [(tid, dataset / path) for tid, path in zip(ids, tiles["path"]) if path in on_disk]
+        items = [(tid, dataset, path) for tid, path in zip(ids, tiles["path"]) if path in on_disk]
         _scan_images(rep, "tile", items, threshold)
 
 
@@ -347,7 +353,8 @@ def _check_images(rep, dataset, qd, decode, threshold):
                 of_refused)
     if not decode:
         return
-    items = [(qid, folder / name) for qid, name in zip(qd["query_id"], names) if name in on_disk]
+    ds_rel = folder.relative_to(dataset)
+    items = [(qid, dataset, str(ds_rel / name)) for qid, name in zip(qd["query_id"], names) if name in on_disk]
     hashes = _scan_images(rep, "query", items, threshold)
     dups = [ids for ids in hashes.values() if len(ids) > 1]
     if dups:
@@ -356,20 +363,20 @@ def _check_images(rep, dataset, qd, decode, threshold):
 
 
 def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, list]:
-    """Decode each (id, path): report undecodable and near-uniform images, flag the latter;
-    return {dHash: [ids]} for the duplicate check."""
+    """Decode each (id, dataset, path in the dataset): report undecodable and near-uniform images, flag the
+    latter; return {dHash: [ids]} for the duplicate check."""
     what = {"tile": "tile file(s)", "query": "drone image(s)"}[kind]
     looks = {"tile": "tile(s)", "query": "drone view(s)"}[kind]
     broken, flat, hashes = [], [], {}
-    for item_id, path in items:
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    for item_id, root, rel in items:
+        img = cv2.imread(str(root / rel), cv2.IMREAD_COLOR)
         if img is None:
             broken.append(item_id)
             continue
         score = _grey_std(img)
         if score < threshold:
             flat.append(item_id)
-            rep.flags.append((kind, item_id, score, "low texture"))
+            rep.flags.append((kind, item_id, score, "low texture", rel))
         hashes.setdefault(_dhash(img), []).append(item_id)
     if broken:
         rep.add("error", "files", f"{len(broken)} {what} do not decode", broken)
@@ -378,10 +385,18 @@ def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, l
     return hashes
 
 
+@locked("dataset")
+def validate_and_record(dataset: Path, report_path: Path | None = None, **options) -> tuple[Report, Path]:
+    """`gtauav validate`: :func:`validate` and :func:`write_outputs` under the dataset's writer lock, so
+    no writer changes the dataset between the checks and the flags that record them."""
+    rep = validate(dataset, **options)
+    return rep, write_outputs(dataset, rep, report_path)
+
+
 def write_outputs(dataset: Path, rep: Report, report_path: Path | None = None) -> Path:
     """validation.json (at ``report_path``, default in the dataset) and flags.parquet; returns the report's path."""
     dataset = Path(dataset)
-    write_flags(dataset, rep.flags)
+    write_flags(dataset, rep.flags, rep.checked.get("tiles_version"))
     out = Path(report_path) if report_path else dataset / "validation.json"
     write_text_atomic(out, json.dumps(rep.to_json(), indent=1) + "\n")
     return out
