@@ -159,7 +159,19 @@ def test_an_interrupted_import_overwrite_is_not_taken_for_a_dataset(tmp_path, mo
         r = invoke(*args)
         assert r.exit_code == 1 and ("unfinished" in r.output or "interrupted" in r.output), r.output
     assert invoke("-q", "import", "game4loc", root, ds, "--split", "cross-area", "--overwrite").exit_code == 0
-    assert json.loads((ds / "dataset.json").read_text())["pairing"]["status"] == "complete"
+    man = json.loads((ds / "dataset.json").read_text())
+    assert man["pairing"]["status"] == "complete" and man["pairing"]["tiles_version"] == man["tiles"]["version"]
+
+
+def test_a_refused_import_overwrite_changes_nothing(tmp_path, make_mosaic):
+    """#24 item 7: an import refused for the dataset's real satellite/ folder leaves the tiled dataset usable."""
+    root, _ = gta_root(tmp_path)
+    ds = tmp_path / "ds"
+    assert invoke("-q", "tile", make_mosaic(128, 128), ds, "--zooms", "1", "--tile-size", "64").exit_code == 0
+    before = (ds / "dataset.json").read_bytes()
+    r = invoke("import", "game4loc", root, ds, "--overwrite")
+    assert r.exit_code == 1 and "satellite exists; it is a real folder, never deleted" in r.output
+    assert (ds / "dataset.json").read_bytes() == before and not (ds / "drone").exists()
 
 
 @pytest.mark.parametrize("content, needle", [

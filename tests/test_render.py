@@ -4,6 +4,7 @@ import math
 
 import cv2
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import shapely
 from click.testing import CliRunner
@@ -114,7 +115,7 @@ def test_render_cli_writes_skips_and_refuses(tmp_path):
     imgs = ds / "drone" / "images"
     assert sorted(p.name for p in imgs.iterdir()) == ["a.png", "b.png"]
     before = (imgs / "a.png").stat().st_mtime_ns
-    r = CliRunner().invoke(cli, ["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses)])
+    r = CliRunner().invoke(cli, ["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--style", "mild"])
     assert (imgs / "a.png").stat().st_mtime_ns == before  # finished images are skipped
     r = CliRunner().invoke(cli, ["render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--size", "0x10"])
     assert r.exit_code == 2 and "at least 1 pixel" in r.output
@@ -124,6 +125,58 @@ def test_render_cli_writes_skips_and_refuses(tmp_path):
 
     rejects = csv.read_csv(ds / "drone" / "render_rejects.csv").to_pylist()
     assert [x["image"] for x in rejects] == ["c.png"] and rejects[0]["reason"]
+
+
+def test_render_redraws_what_changed_and_pair_refuses_views_of_other_poses(tmp_path):
+    """#24 item 1: views record the pose and settings that drew them; a rerun redraws what changed, keeps
+    what did not and never draws over a file it did not draw; pair refuses a view of another pose."""
+    src = write_geotiff(tmp_path / "m.tif", smooth_rgb(400, 400), x0=X0, y0=Y0, res=(1.0, 1.0))
+    ds = tmp_path / "ds"
+    assert CliRunner().invoke(cli, ["-q", "tile", str(src), str(ds), "--zooms", "1-3", "--tile-size", "64"]).exit_code == 0
+    head = "image,x,y,alt,roll,pitch,yaw,hfov,vfov,width,height\n"
+    first, moved = tmp_path / "first.csv", tmp_path / "moved.csv"
+    first.write_text(head + "a.png,1200,4800,60,0,-90,0,60,46.8,64,48\nb.png,1150,4750,60,0,-90,10,60,46.8,64,48\n")
+    moved.write_text(head + "a.png,1200,4800,60,0,-90,0,60,46.8,64,48\nb.png,1250,4700,70,0,-90,80,60,46.8,64,48\n")
+    imgs = ds / "drone" / "images"
+
+    def render(poses, *more):
+        r = CliRunner().invoke(cli, ["render", str(ds), "--mosaic", str(src), "--poses", str(poses), *more])
+        assert r.exit_code == 0, r.output
+        return r.output, {n: (imgs / n).stat().st_mtime_ns for n in ("a.png", "b.png")}
+
+    _, t0 = render(first)
+    out, t1 = render(first)
+    assert t1 == t0 and "rendered 0, kept 2" in out
+    out, t2 = render(moved)  # b's pose changed: only b is drawn again
+    assert t2["a.png"] == t0["a.png"] and t2["b.png"] != t0["b.png"] and "rendered 1 (1 redrawn" in out
+    out, t3 = render(moved, "--style", "strong")  # other settings: both
+    assert t3["a.png"] != t2["a.png"] and t3["b.png"] != t2["b.png"] and "rendered 2 (2 redrawn" in out
+    r = CliRunner().invoke(cli, ["pair", str(ds), "--poses", str(first)])  # b.png shows moved's pose, not first's
+    assert r.exit_code == 0, r.output
+    rejects = pq.read_table(ds / "rejects.parquet").to_pylist()
+    assert [x["image"] for x in rejects] == ["b.png"] and "rendered from another pose" in rejects[0]["reason"]
+    assert pq.read_table(ds / "queries.parquet").column("image").to_pylist() == ["a.png"]
+    from gtauav_build.quality.validate import validate
+
+    assert CliRunner().invoke(cli, ["-q", "pair", str(ds), "--poses", str(moved), "--overwrite"]).exit_code == 0
+    assert not [f for f in validate(ds, decode=False).errors if "another pose" in f.message]
+    render(first, "--style", "strong")  # b drawn again from first's pose, after pairing with moved's
+    errors = [f for f in validate(ds, decode=False).errors if "another pose" in f.message]
+    assert len(errors) == 1 and errors[0].ids == ["b.png"]
+    render(moved, "--style", "strong")
+    # a file render did not draw (a photo copied in) is kept, whatever the poses, and counted
+    photo = cv2.imread(str(imgs / "a.png"))
+    (imgs / "a.png").unlink()
+    cv2.imwrite(str(imgs / "a.png"), photo[::-1])
+    pq.write_table(pq.read_table(ds / "drone" / "renders.parquet").slice(1), ds / "drone" / "renders.parquet")
+    out, t4 = render(first, "--style", "strong")
+    assert "rendered 1 (1 redrawn" in out and "(1 without a render record)" in out
+    assert np.array_equal(cv2.imread(str(imgs / "a.png")), photo[::-1])
+    # a run killed after writing a view but before recording it: the journal's pending line redraws it
+    (ds / "drone" / "renders.journal.jsonl").write_text('{"pending": ["b.png"]}\n{"image": "b.pn')
+    out, t5 = render(first, "--style", "strong")
+    assert t5["b.png"] != t4["b.png"] and "rendered 1 (1 redrawn" in out
+    assert not (ds / "drone" / "renders.journal.jsonl").exists()
 
 
 def test_render_takes_lonlat_poses_and_fails_when_nothing_renders(tmp_path):

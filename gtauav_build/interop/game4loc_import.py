@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,10 +51,6 @@ def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: 
     before = read_manifest(dataset)
     if before and not overwrite:
         raise DatasetError(f"{dataset} already holds a dataset; pass --overwrite to replace it")
-    if before:  # readers refuse the dataset until the new tables are all in place
-        for name in ("tiles", "pairing"):
-            if before.get(name):
-                update_section(dataset, name, {**before[name], "status": "in-progress"})
     extent = map_px * map_gsd
     grid = TileGrid(0.0, 0.0, extent, extent, tile_size)
     tiles = _scan_tiles(sat)
@@ -62,17 +59,25 @@ def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: 
         q, p = _read_meta(path, split, root, sat, tiles)
         queries += q
         pairs += p
+    links = dataset.resolve() != root.resolve()  # link the images, never copy them
+    if links:
+        for name in ("satellite", "drone"):  # every refusal before the first change: a refused import changes nothing
+            _check_link(dataset / name, overwrite)
+    if before:  # readers refuse the dataset until the new tables are all in place
+        for name in ("tiles", "pairing"):
+            if before.get(name):
+                update_section(dataset, name, {**before[name], "status": "in-progress"})
 
     dataset.mkdir(parents=True, exist_ok=True)
-    if dataset.resolve() != root.resolve():  # link the images, never copy them
+    if links:
         _link(dataset / "satellite", sat, overwrite)
         _link(dataset / "drone", root / "drone", overwrite)
-    _write_tiles(dataset, grid, tiles, {"imported_from": str(root), "map_px": map_px, "map_gsd": map_gsd})
+    version = _write_tiles(dataset, grid, tiles, {"imported_from": str(root), "map_px": map_px, "map_gsd": map_gsd})
     _write_queries_and_pairs(dataset, grid, tiles, queries, pairs)
     n_pos = sum(p.label == "positive" for p in pairs)
     update_section(dataset, "pairing", {
         "arguments": {"imported_from": str(root), "kind": kind},
-        "status": "complete",
+        "status": "complete", "tiles_version": version,
         "thresholds": {"positive": "as given by GTA-UAV", "semipositive": "as given by GTA-UAV"},
         "split": {"kind": kind, "test_region": "from the GTA-UAV meta files", "test_region_wkt": None, "seed": None},
         "counts": {"queries": len(queries), "pairs": len(pairs), "positive_pairs": n_pos,
@@ -199,25 +204,37 @@ def _read_meta(path: Path, split: str, root: Path, sat: Path, tiles: dict) -> tu
     return queries, pairs
 
 
+def _check_link(link: Path, overwrite: bool) -> None:
+    """Refuse a DATASET/satellite or DATASET/drone that the import may not replace."""
+    if link.is_symlink() and overwrite:
+        return
+    if link.is_symlink() or link.exists():
+        fix = ("it is a real folder, never deleted: move it away or import into another folder" if overwrite
+               else "pass --overwrite (a real folder there is never deleted)")
+        raise DatasetError(f"{link} exists; {fix}")
+
+
 def _link(link: Path, target: Path, overwrite: bool) -> None:
     """DATASET/satellite or DATASET/drone as a link to the release's folder (a real folder there is kept)."""
-    if link.is_symlink() and overwrite:
+    _check_link(link, overwrite)
+    if link.is_symlink():
         link.unlink()
-    if link.is_symlink() or link.exists():
-        raise DatasetError(f"{link} exists; pass --overwrite (a real folder there is never deleted)")
     link.symlink_to(target.resolve(), target_is_directory=True)
 
 
-def _write_tiles(dataset: Path, grid: TileGrid, tiles: dict, arguments: dict) -> None:
+def _write_tiles(dataset: Path, grid: TileGrid, tiles: dict, arguments: dict) -> str:
+    """tiles.parquet and the manifest's tiles section; returns the new tiles version."""
     rows = [(t.zoom, t.offset, t.x, t.y, t.path, 1.0) for t in tiles.values()]
     write_tiles_table(Dataset(dataset).table_path("tiles"), grid, rows, None)
     counts = {}
     for t in tiles.values():
         counts[str(t.zoom)] = counts.get(str(t.zoom), 0) + 1
-    update_section(dataset, "tiles", {"status": "complete", "crs_wkt": None,
+    version = uuid.uuid4().hex  # a new version on every import: pairs record the version they belong to
+    update_section(dataset, "tiles", {"status": "complete", "crs_wkt": None, "version": version,
                                       "grid": grid.to_dict() | {"level0_extent": grid.extent},
                                       "arguments": arguments, "tiles_per_zoom": counts, "tile_count": len(rows)},
                    crs_wkt=None)
+    return version
 
 
 def _write_queries_and_pairs(dataset: Path, grid: TileGrid, tiles: dict, queries: list[_Query],

@@ -29,6 +29,7 @@ from ..log import get_logger
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, update_section
+from ..tables.renders import PENDING, drawn_as, read_records
 from ..tiles.maps import MapInfo, lonlat_wkt
 from . import splits
 from .iou import polygon_area
@@ -286,7 +287,7 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     _check_arguments(ds, manifest, options, groups, multi, tiles, record, overwrite)
     stages("load tiles")
 
-    poses = _read_poses(poses_path, options, groups, multi, flags)
+    poses = _read_poses(ds, poses_path, options, groups, multi, flags)
     stages("read poses")
     fp, in_map = _footprints(poses, options, groups, multi)
     stages("footprints")
@@ -356,9 +357,12 @@ def _check_arguments(ds, manifest, options, groups, multi, tiles, record, overwr
             raise UsageError(f"--zooms {options.zooms}: level(s) {missing} were not tiled (tiled: {have})")
 
 
-def _read_poses(poses_path, options, groups, multi, flags) -> Poses:
-    """The pose file with positions in each row's map CRS; rows off their map or flagged are refused."""
+def _read_poses(ds, poses_path, options, groups, multi, flags) -> Poses:
+    """The pose file with positions in each row's map CRS; rows off their map, flagged, or whose rendered view
+    was drawn from another pose are refused."""
     poses = load_poses(poses_path, options.camera)
+    poses.digest = poses.digests()  # of the rows as read, as render records them
+    _refuse_other_renders(ds, poses)
     if multi:
         _check_maps(poses, groups)
     _positions(poses, groups, multi)
@@ -366,6 +370,23 @@ def _read_poses(poses_path, options, groups, multi, flags) -> Poses:
         stems = np.array([Path(n).stem in flags["query"] for n in poses.image])
         poses.refuse(stems, "flagged by `gtauav validate` (low texture); --drop-flagged leaves it out")
     return poses
+
+
+def _refuse_other_renders(ds, poses: Poses) -> None:
+    """Rows whose view `gtauav render` drew from another pose or left pending (drone/renders.parquet)."""
+    records = read_records(ds.path)
+    if not records:
+        return
+    pending, other = np.zeros(len(poses), bool), np.zeros(len(poses), bool)
+    for i in np.flatnonzero(poses.ok):
+        rec = records.get(str(poses.image[i]))
+        if rec is not None:
+            pending[i] = rec["file_size"] == PENDING
+            other[i] = drawn_as(rec, ds.image(poses.image[i])) and rec["pose_digest"] != poses.digest[i]
+    poses.refuse(pending, lambda i: f"drone/images/{poses.image[i]}: an interrupted `gtauav render` left this view "
+                 "unfinished; rerun `gtauav render` with these poses")
+    poses.refuse(other, lambda i: f"drone/images/{poses.image[i]} was rendered from another pose than this row's; "
+                 "rerun `gtauav render` with these poses")
 
 
 def _footprints(poses: Poses, options: PairOptions, groups, multi):
@@ -515,6 +536,7 @@ def _write_tables(ds, poses, accepted: Accepted, split: Split, pairs, tiles, til
         "image": poses.image[keep].astype(str),
         **({"map": qmap.astype(str)} if multi else {}),
         "row": (keep + 1).astype(np.int64),
+        "pose_digest": poses.digest[keep].astype(str),
         "cam_x": poses.x[keep],
         "cam_y": poses.y[keep],
         "alt": poses.alt[keep],

@@ -12,6 +12,7 @@ row only, with a reason that names the row, the column and the value.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +61,7 @@ class Poses:
     lon: np.ndarray | None
     reason: np.ndarray  # None where the row is usable so far
     map: np.ndarray | None = None  # map name per row, for multi-map datasets
+    digest: np.ndarray | None = None  # :meth:`digests` of the rows as read, once a reader asks for them
 
     def __len__(self) -> int:
         return len(self.image)
@@ -73,6 +75,23 @@ class Poses:
     def ok(self) -> np.ndarray:
         """Rows not refused."""
         return self.reason == None  # noqa: E711
+
+    def digests(self) -> np.ndarray:
+        """Per row, a 16-hex digest of the pose as read (position, attitude, and the camera's intrinsics as
+        fractions of the image, which a render at another --size keeps): render records it with each view,
+        pair and validate compare it, so a view drawn from another pose is told apart."""
+        from ..geo.camera import resolve_intrinsics
+
+        with np.errstate(invalid="ignore", divide="ignore"):
+            fx, fy, cx, cy = resolve_intrinsics(self.fx, self.fy, self.cx, self.cy, self.hfov, self.vfov,
+                                                self.width, self.height)
+            w, h = np.asarray(self.width, float), np.asarray(self.height, float)
+            nan = np.full(len(self), np.nan)
+            cols = [self.x, self.y, nan if self.lat is None else self.lat, nan if self.lon is None else self.lon,
+                    self.alt, self.roll, self.pitch, self.yaw, fx / w, fy / h, cx / w, cy / h]
+            values = np.round(np.column_stack([np.asarray(c, np.float64) for c in cols]), 9)
+        values = np.where(np.isfinite(values), values, 0.0) + 0.0  # NaN as 0, -0 as 0: one digest per pose
+        return np.array([hashlib.blake2b(row.tobytes(), digest_size=8).hexdigest() for row in values])
 
 
 def read_pose_table(path: Path) -> pa.Table:

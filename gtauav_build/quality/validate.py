@@ -28,6 +28,7 @@ from ..tables.flags import write_flags
 from ..tables.geoparquet import read_geometry
 from ..tables.lock import locked
 from ..tables.manifest import require_paired
+from ..tables.renders import PENDING, drawn_as, read_records
 from ..tiles.grid import TileGrid, tile_name_scheme
 
 REQUIRED = {
@@ -340,6 +341,7 @@ def _check_images(rep, dataset, qd, decode, threshold):
     missing = [n for n in names if n not in on_disk]
     if missing:
         rep.add("error", "files", f"{len(missing)} drone image(s) in queries.parquet are missing", missing)
+    _check_render_records(rep, dataset, folder, qd)
     refused = set()
     rejects = Dataset(dataset).table_path("rejects")
     if rejects.exists():
@@ -360,6 +362,29 @@ def _check_images(rep, dataset, qd, decode, threshold):
     if dups:
         rep.add("warning", "content", f"{len(dups)} group(s) of duplicate drone images (equal 64-bit dHash)",
                 ["=".join(d) for d in dups])
+
+
+def _check_render_records(rep, dataset, folder, qd) -> None:
+    """Views whose render record (drone/renders.parquet) names another pose than their query's, or that an
+    interrupted render left pending."""
+    records = read_records(dataset)
+    if not records or "pose_digest" not in qd:
+        return
+    other, pending = [], []
+    for name, digest in zip(qd["image"], qd["pose_digest"]):
+        rec = records.get(name)
+        if rec is None:
+            continue
+        if rec["file_size"] == PENDING:
+            pending.append(name)
+        elif drawn_as(rec, folder / name) and rec["pose_digest"] != digest:
+            other.append(name)
+    if other:
+        rep.add("error", "files", f"{len(other)} drone image(s) were rendered from another pose than their query's; "
+                "rerun `gtauav render` with the pose file, then `gtauav pair`", other)
+    if pending:
+        rep.add("error", "files", f"{len(pending)} drone image(s) were left unfinished by an interrupted `gtauav "
+                "render`; rerun it", pending)
 
 
 def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, list]:

@@ -22,6 +22,7 @@ from ..tiles.source import Mosaic
 
 # the in-memory copy of the mosaic is at most this many bytes (a larger mosaic is read decimated)
 TEXTURE_BUDGET = 1 << 30
+RENDER_VERSION = 1  # raise when a change to the renderer changes its pixels: views record it, reruns redraw
 
 
 @dataclass

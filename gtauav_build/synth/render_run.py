@@ -1,7 +1,16 @@
-"""`gtauav render`: drone views for the poses of a file, written into DATASET/drone/images/."""
+"""`gtauav render`: drone views for the poses of a file, written into DATASET/drone/images/.
+
+Each view's record in drone/renders.parquet (tables/renders.py) says which pose
+and settings drew it: a rerun keeps the views whose pose, settings and file are
+unchanged and draws the rest again. A file in drone/images/ without a record
+(a photo copied in, or a view of an older gtauav) is kept and counted: only
+--overwrite draws over it.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -20,8 +29,10 @@ from ..log import get_logger, progress_enabled
 from ..pairing.poses import CameraDefaults, load_poses
 from ..tables.atomic import atomic_path, remove_stale_temporaries
 from ..tables.lock import locked
+from ..tables.manifest import file_fingerprint
+from ..tables.renders import Journal, drawn_as, read_records, write_records
 from ..tiles.source import open_mosaic
-from .render import STYLES, Texture, apply_style, render_view
+from .render import RENDER_VERSION, STYLES, Texture, apply_style, render_view
 
 log = get_logger("render")
 
@@ -38,6 +49,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         raise UsageError(f"--size {size[0]}x{size[1]}: both sides must be at least 1 pixel")
     t0 = time.perf_counter()
     poses = load_poses(poses_path, camera)
+    digests = poses.digests()  # of the rows as read, before any CRS conversion (pair takes them there too)
     out_dir = Path(dataset) / "drone" / "images"
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(out_dir)
@@ -59,7 +71,13 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     inside = [(out_dir / j[0]["image"]).resolve().is_relative_to(root) for j in jobs]
     escaping = [j for j, ok_ in zip(jobs, inside) if not ok_]  # a symlink in drone/images must not lead a write out
     jobs = [j for j, ok_ in zip(jobs, inside) if ok_]
-    todo = [j for j in jobs if overwrite or not (out_dir / j[0]["image"]).exists()]
+    common = {"mosaic": {k: v for k, v in file_fingerprint(mosaic_path).items() if k != "mtime_ns"},
+              "style": style, "renderer": RENDER_VERSION}
+    settings = {j[0]["image"]: _digest({**common, "size": [j[1], j[2]], "style_seed": seed * 1_000_003 + j[3]})
+                for j in jobs}
+    todo, redrawn, unrecorded = _views_to_draw(jobs, out_dir, read_records(dataset), digests, settings, overwrite)
+    journal = Journal(dataset)
+    journal.pending(j[0]["image"] for j in todo)
 
     def work(job):
         pose, w, h, row = job
@@ -73,11 +91,15 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(total=len(todo), unit="view", desc="rendering",
                                                                disable=not progress_enabled(), leave=False) as bar:
         for job, fut in [(j, pool.submit(work, j)) for j in todo]:
+            name = job[0]["image"]
             try:
                 fut.result()
+                journal.done(name, digests[job[3]], settings[name], out_dir / name)
             except InputError as exc:
-                failed.append((job[0]["image"], str(exc)))
+                failed.append((name, str(exc)))
             bar.update(1)
+    journal.close()
+    write_records(dataset, read_records(dataset))
     seconds = time.perf_counter() - t0
     for name, why in failed[:5]:
         log.warning(f"not rendered: {why}")
@@ -89,7 +111,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         with atomic_path(rejects) as tmp:
             csv.write_csv(pa.table({"image": [b[0] for b in both], "reason": [b[1] for b in both]}), tmp)
     summary = RenderSummary(len(todo) - len(failed) + len(escaping), len(jobs) - len(todo), len(refused), len(failed),
-                            refused + failed, rejects, seconds, out_dir)
+                            refused + failed, rejects, seconds, out_dir, redrawn, unrecorded)
     if summary.rendered + summary.kept == 0:
         raise InputError(f"no view rendered: {summary.refused_rows} pose rows refused, {summary.failed} views failed, "
                          f"e.g. {summary.reasons[0][1] if summary.reasons else 'no poses'}; every reason in {rejects}")
@@ -108,8 +130,36 @@ class RenderSummary:
     rejects: Path
     seconds: float
     out: Path
+    redrawn: int = 0  # of ``rendered``: views whose pose or settings changed since they were drawn
+    unrecorded: int = 0  # of ``kept``: files without a render record, kept as they are
 
     def lines(self) -> list[str]:
         """The summary gtauav render logs."""
-        return [f"rendered {self.rendered}, kept {self.kept} from an earlier run, {self.refused_rows} pose rows "
-                f"refused, {self.failed} failed; {self.seconds:.1f} s"]
+        redrawn = f" ({self.redrawn} redrawn: their pose or settings changed)" if self.redrawn else ""
+        unrecorded = f" ({self.unrecorded} without a render record)" if self.unrecorded else ""
+        return [f"rendered {self.rendered}{redrawn}, kept {self.kept} from an earlier run{unrecorded}, "
+                f"{self.refused_rows} pose rows refused, {self.failed} failed; {self.seconds:.1f} s"]
+
+
+def _views_to_draw(jobs, out_dir: Path, records: dict, digests, settings: dict, overwrite: bool):
+    """The jobs to draw (missing views, views whose pose, settings or file changed since their record, every
+    view with ``overwrite``), how many of them are redrawn, and how many files without a record are kept."""
+    todo, redrawn, unrecorded = [], 0, 0
+    for j in jobs:
+        name, path = j[0]["image"], out_dir / j[0]["image"]
+        rec = records.get(name)
+        if overwrite or not path.exists():
+            todo.append(j)
+        elif rec is None:
+            unrecorded += 1  # not drawn by gtauav render (or by an older one): kept, never drawn over
+        elif not (drawn_as(rec, path) and rec["pose_digest"] == digests[j[3]] and rec["settings_digest"] == settings[name]):
+            todo.append(j)
+            redrawn += 1
+    if unrecorded:
+        log.warning(f"{unrecorded} view(s) in {out_dir} have no render record (copied in, or drawn by an older "
+                    "gtauav): kept as they are; pass --overwrite to draw them from these poses")
+    return todo, redrawn, unrecorded
+
+
+def _digest(settings: dict) -> str:
+    return hashlib.blake2b(json.dumps(settings, sort_keys=True).encode(), digest_size=8).hexdigest()

@@ -1,0 +1,115 @@
+"""DATASET/drone/renders.parquet: what drew each rendered view (docs/formats.md).
+
+One record per view `gtauav render` wrote: the image name, a digest of the
+pose row it was drawn from, a digest of the settings (mosaic fingerprint,
+style, style seed, size, renderer version), and the file's size and
+modification time just after it was written. A rerun keeps a view only when
+all of these still hold, so other poses or settings redraw what changed; pair
+and validate refuse a view whose record names another pose than theirs.
+
+While a run goes, each view's record is appended to renders.journal.jsonl
+(after a line naming every view the run is about to write, so a view written
+but not yet recorded when the run is killed is known as pending and redrawn).
+The journal is folded into renders.parquet when the run ends, and by the next
+run if it was killed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .geoparquet import read_table, write_table
+
+RENDERS = Path("drone") / "renders.parquet"
+JOURNAL = Path("drone") / "renders.journal.jsonl"
+PENDING = -1  # file_size of a view a run meant to write and did not record
+
+
+def file_stamp(path: Path) -> tuple[int, int]:
+    """(size, mtime_ns) of a file; (PENDING, PENDING) when it is not there."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return PENDING, PENDING
+    return st.st_size, st.st_mtime_ns
+
+
+def read_records(dataset: Path) -> dict[str, dict]:
+    """image name -> {pose_digest, settings_digest, file_size, file_mtime_ns}: renders.parquet with the journal
+    of an unfinished run folded in (a pending view has file_size PENDING)."""
+    dataset = Path(dataset)
+    records: dict[str, dict] = {}
+    if (dataset / RENDERS).exists():
+        t = read_table(dataset / RENDERS, ["image", "pose_digest", "settings_digest", "file_size", "file_mtime_ns"],
+                       what="renders table").to_pydict()
+        for i, name in enumerate(t["image"]):
+            records[name] = {k: t[k][i] for k in ("pose_digest", "settings_digest", "file_size", "file_mtime_ns")}
+    journal = dataset / JOURNAL
+    if journal.exists():
+        with open(journal, errors="replace") as fh:
+            for line in fh:
+                try:
+                    entry = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # the half line a kill left
+                if not isinstance(entry, dict):
+                    continue
+                for name in entry.get("pending") or ():
+                    records[str(name)] = {"pose_digest": "", "settings_digest": "", "file_size": PENDING,
+                                          "file_mtime_ns": PENDING}
+                if isinstance(entry.get("image"), str):
+                    records[entry["image"]] = {k: entry.get(k) for k in
+                                               ("pose_digest", "settings_digest", "file_size", "file_mtime_ns")}
+    return records
+
+
+def drawn_as(record: dict | None, path: Path) -> bool:
+    """True when ``path`` is still the file its record describes (not pending, not replaced since)."""
+    return (record is not None and record["file_size"] != PENDING
+            and file_stamp(path) == (record["file_size"], record["file_mtime_ns"]))
+
+
+def write_records(dataset: Path, records: dict[str, dict]) -> None:
+    """renders.parquet from ``records`` (views whose files are gone left out), atomically; the journal removed."""
+    dataset = Path(dataset)
+    images = dataset / "drone" / "images"
+    names = sorted(n for n, r in records.items() if r["file_size"] != PENDING and (images / n).exists())
+    write_table(dataset / RENDERS, {
+        "image": np.array(names, dtype=str),
+        "pose_digest": np.array([records[n]["pose_digest"] for n in names], dtype=str),
+        "settings_digest": np.array([records[n]["settings_digest"] for n in names], dtype=str),
+        "file_size": np.array([records[n]["file_size"] for n in names], dtype=np.int64),
+        "file_mtime_ns": np.array([records[n]["file_mtime_ns"] for n in names], dtype=np.int64),
+    })
+    (dataset / JOURNAL).unlink(missing_ok=True)
+
+
+class Journal:
+    """Append-only record of one render run (see the module docstring); the caller holds the writer lock."""
+
+    def __init__(self, dataset: Path):
+        self.path = Path(dataset) / JOURNAL
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "a")
+
+    def pending(self, names) -> None:
+        """Name every view the run is about to write, before it writes any."""
+        self._write({"pending": [str(n) for n in names]})
+
+    def done(self, name: str, pose_digest: str, settings_digest: str, path: Path) -> None:
+        """Record a view just written (its file's size and time as they are now)."""
+        size, mtime = file_stamp(path)
+        self._write({"image": name, "pose_digest": pose_digest, "settings_digest": settings_digest,
+                     "file_size": size, "file_mtime_ns": mtime})
+
+    def _write(self, entry: dict) -> None:
+        self._fh.write(json.dumps(entry) + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        """Close the file (the records stay in it until :func:`write_records` folds them)."""
+        self._fh.close()
