@@ -258,7 +258,7 @@ def test_bad_input_is_a_reason_per_query(paired, tmp_path):
     assert r.exit_code == 0, r.output
     rows = {x["query_id"]: x for x in pq.read_table(out / "localized.parquet").to_pylist()}
     assert "does not exist" in rows[tests[0]["query_id"]]["reason"]
-    assert "cannot be read" in rows[tests[1]["query_id"]]["reason"]
+    assert "not a readable image" in rows[tests[1]["query_id"]]["reason"]
     assert "too little texture" in rows[tests[2]["query_id"]]["reason"]
     res = json.loads((out / "metrics.json").read_text())
     kinds = res["not_localized_reasons"]

@@ -10,6 +10,7 @@ of a 4:3 sensor's full width.
 """
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -142,6 +143,9 @@ def test_refused_photos_are_listed_and_the_rest_written(tmp_path):
     out = tmp_path / "poses.csv"
     whole = (folder / "good.jpg").read_bytes()
     (folder / "cut.jpg").write_bytes(whole[: len(whole) // 2])  # a transfer that stopped half-way
+    sof = whole.index(b"\xff\xc0")  # baseline frame header: length, precision, height, width
+    (folder / "bomb.jpg").write_bytes(whole[: sof + 5] + (20000).to_bytes(2, "big") * 2 + whole[sof + 9 :])
+    os.mkfifo(folder / "pipe.jpg")  # would block a reader forever
     r = invoke("poses", "from-images", folder, "--out", out)
     assert r.exit_code == 0, r.output  # the usable photo is written; exit 1 only when none is
     assert list(rows(out)) == ["good.jpg"]
@@ -151,7 +155,8 @@ def test_refused_photos_are_listed_and_the_rest_written(tmp_path):
     assert "drone-dji:GimbalPitchDegree" in reasons["noatt.jpg"]
     assert "not a readable image" in reasons["broken.jpg"]
     assert "not a readable image" in reasons["cut.jpg"] and "truncated" in reasons["cut.jpg"]
-    assert len(reasons) == 5
+    assert "400000000 pixels) exceeds limit" in reasons["bomb.jpg"] and "is a FIFO" in reasons["pipe.jpg"]
+    assert len(reasons) == 7
     # nothing usable at all: exit 1, naming a photo and its reason
     only_bad = tmp_path / "bad"
     only_bad.mkdir()
@@ -162,7 +167,7 @@ def test_refused_photos_are_listed_and_the_rest_written(tmp_path):
     # with the ground's height above sea level the EXIF altitude serves; subfolders with --recursive
     r = invoke("poses", "from-images", folder, "--out", out, "--ground-elevation", "30", "--recursive", "--overwrite")
     assert r.exit_code == 0, r.output
-    assert len(csv.read_csv(tmp_path / "poses.rejects.csv").to_pylist()) == 4
+    assert len(csv.read_csv(tmp_path / "poses.rejects.csv").to_pylist()) == 6
     got = rows(out)
     assert sorted(got) == ["day2/later.jpg", "good.jpg", "msl.jpg"]
     assert got["msl.jpg"]["alt"] == pytest.approx(150.0) and got["msl.jpg"]["alt_reference"].startswith("sea level")

@@ -9,9 +9,12 @@ from pathlib import Path
 
 import click
 
+MAX_ZOOM = 30  # 2^30 tiles across: finer than a millimetre on the whole Earth
 
-def parse_int_list(text: str, what: str) -> list[int]:
-    """'4-7' -> [4, 5, 6, 7]; '2,4,6' -> [2, 4, 6]; '3' -> [3] (non-negative). Raises click.BadParameter."""
+
+def parse_int_list(text: str, what: str, maximum: int | None = None) -> list[int]:
+    """'4-7' -> [4, 5, 6, 7]; '2,4,6' -> [2, 4, 6]; '3' -> [3] (non-negative, at most ``maximum``).
+    Raises click.BadParameter."""
     out: list[int] = []
     for part in str(text).split(","):
         part = part.strip()
@@ -25,6 +28,8 @@ def parse_int_list(text: str, what: str) -> list[int]:
             raise click.BadParameter(f"{part!r} is not a whole number or a range like 4-7") from None
         if hi_i < lo_i:
             raise click.BadParameter(f"{what} range {part!r} is empty (high end below low end)")
+        if maximum is not None and hi_i > maximum:
+            raise click.BadParameter(f"{what} {hi_i} in {part!r} is past the deepest level there can be ({maximum})")
         out.extend(range(lo_i, hi_i + 1))
     if not out:
         raise click.BadParameter(f"{what} {text!r} selects nothing; give e.g. 4-7 or 2,3")
@@ -55,7 +60,7 @@ def zooms_callback(ctx, param, value):
     """click callback: --zooms '4-7' or '2,3' as a sorted list of levels."""
     if value is None:
         return None
-    return parse_int_list(value, "zoom")
+    return parse_int_list(value, "zoom", MAX_ZOOM)
 
 
 def overwrite_option(f):

@@ -45,7 +45,8 @@ without --offset, cuts four grids (offsets 0, T/4, T/2, 3T/4): docs/tiling.md sa
               help="A mosaic in degrees: warp it (bilinear, window by window) to --crs, default the UTM zone "
                    "of its centre.")
 @click.option("--force", is_flag=True,
-              help="Cut zooms more than 4 levels past the mosaic's resolution, or over 2 million tiles.")
+              help="Cut zooms more than 4 levels past the mosaic's resolution, or over 2 million tiles, or a "
+                   "mosaic whose header declares over 1000 times more pixel bytes than the file holds.")
 @workers_option
 @overwrite_option
 def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid, bounds, crs, warp, force, workers,

@@ -65,6 +65,7 @@ from pyarrow import csv
 
 from ..errors import DatasetError, InputError
 from ..tables.atomic import atomic_path, refuse_existing
+from ..tables.images import require_regular
 from ..tables.lock import writer_lock
 
 XMP_FIELD = r'{p}:{name}\s*=\s*"([^"]*)"|<{p}:{name}>([^<]*)</{p}:{name}>'
@@ -87,6 +88,9 @@ class Photo:
     exif: dict
     gps: dict
     xmp: str
+
+
+XMP_SCAN_BYTES = 1 << 20  # the XMP packet sits in an APP1 segment near the start (at most 64 KB after EXIF)
 
 
 def _xmp(data: bytes) -> str:
@@ -129,6 +133,7 @@ def read_photo(path: Path) -> Photo:
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
+    require_regular(path, "photo")  # a FIFO would block Pillow forever
     try:
         with Image.open(path) as im:
             w, h = im.size
@@ -137,7 +142,8 @@ def read_photo(path: Path) -> Photo:
             gps = dict(exif.get_ifd(GPS_IFD)) if exif else {}
             im.draft("RGB", (max(1, w // 8), max(1, h // 8)))  # JPEG: decode reduced, just to know it decodes
             im.load()
-        data = path.read_bytes()
+        with open(path, "rb") as fh:
+            data = fh.read(XMP_SCAN_BYTES)
     except (OSError, UnidentifiedImageError, Image.DecompressionBombError, SyntaxError, ValueError) as exc:
         raise InputError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from exc
     return Photo(path, w, h, sub, gps, _xmp(data))
@@ -316,7 +322,8 @@ def find_photos(folder: Path, recursive: bool = False) -> list[Path]:
     """The photos in ``folder`` (their subfolders too with ``recursive``), sorted; none is an InputError."""
     folder = Path(folder)
     found = folder.rglob("*") if recursive else folder.iterdir()
-    files = sorted(p for p in found if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES)
+    # not only regular files: a FIFO or device named like a photo is listed, so that read_photo refuses it by name
+    files = sorted(p for p in found if p.suffix.lower() in PHOTO_SUFFIXES and not p.is_dir())
     if not files:
         hint = "" if recursive else " (add --recursive to look in subfolders)"
         raise InputError(f"{folder}: no JPEG or TIFF photos{hint}")

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..errors import InputError
+from ..tables.images import read_image
 
 CACHE_BYTES = 1 << 30
 
@@ -35,9 +35,7 @@ class ImageCache:
         key = str(path)
         img = self.store.get(key)
         if img is None:
-            raw = cv2.imread(key, _reduced_colour_flag(path, self.size))
-            if raw is None:
-                raise InputError(f"{path}: cannot read the image (missing or not an image)")
+            raw = read_image(path, min_side=REDUCE_KEEP * self.size)  # sizes checked before decoding
             img = cv2.resize(raw, (self.size, self.size), interpolation=cv2.INTER_AREA)[..., ::-1].copy()
             if self.used + img.nbytes <= self.budget:
                 self.store[key] = img
@@ -45,23 +43,7 @@ class ImageCache:
         return img
 
 
-# OpenCV decodes a JPEG reduced in the DCT (nothing bigger is ever held); other formats are decoded whole
-REDUCED_COLOUR = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
-REDUCE_KEEP = 4  # a reduced decode keeps at least this many pixels per model pixel, as the area filter wants
-
-
-def _reduced_colour_flag(path: Path, size: int) -> int:
-    """The imread flag that decodes ``path`` as small as possible while its shorter side keeps
-    REDUCE_KEEP x ``size`` pixels (a 4000 x 3000 photo for a 128 px model: 1/4 of it); full size when the
-    header cannot be read here (imread then says what is wrong)."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            short = min(im.size)
-    except (OSError, UnidentifiedImageError, ValueError):
-        return cv2.IMREAD_COLOR
-    return next((flag for r, flag in REDUCED_COLOUR if short / r >= REDUCE_KEEP * size), cv2.IMREAD_COLOR)
+REDUCE_KEEP = 4  # a reduced JPEG decode keeps at least this many pixels per model pixel, as the area filter wants
 
 
 def to_tensor(batch: list[np.ndarray], mean, std) -> torch.Tensor:

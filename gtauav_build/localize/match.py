@@ -26,7 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import UsageError
+from ..errors import InputError, UsageError
+from ..tables.images import FLAGS, check_decodable, header_size, read_image
 
 MATCHERS = ("sift", "orb", "akaze")
 TRANSFORMS = ("homography", "affine", "similarity")
@@ -123,21 +124,22 @@ def _akaze():
 
 
 def read_gray(path: Path) -> np.ndarray | None:
-    """The image as 8-bit grey, or None when it cannot be read."""
-    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    """The image as 8-bit grey, or None when it cannot be read (not a regular file, not an image, too big)."""
+    try:
+        return read_image(path, mode="gray")
+    except InputError:
+        return None
 
 
-REDUCED_GRAY = {8: cv2.IMREAD_REDUCED_GRAYSCALE_8, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2}
+REDUCED_GRAY = {r: FLAGS["gray"][r] for r in (8, 4, 2)}  # the largest reduction first
 
 
 def image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from the file's header (nothing decoded); None when it is not a readable image."""
-    from PIL import Image, UnidentifiedImageError
-
+    """(width, height) from the file's header (nothing decoded); None when it is not a readable image
+    (:func:`~gtauav_build.tables.images.header_size` says why)."""
     try:
-        with Image.open(path) as im:
-            return im.size
-    except (OSError, UnidentifiedImageError, ValueError):
+        return header_size(path)[:2]
+    except InputError:
         return None
 
 
@@ -147,8 +149,12 @@ def read_gray_reduced(path: Path, size: tuple[int, int], scale: float) -> np.nda
     formats are decoded whole and shrunk), then area-resampled to the exact size."""
     w, h = size
     target = (max(1, round(w * scale)), max(1, round(h * scale)))
-    flag = next((f for r, f in REDUCED_GRAY.items() if w / r >= target[0] and h / r >= target[1]), None)
-    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if flag is None else flag)
+    r = next((r for r in REDUCED_GRAY if w / r >= target[0] and h / r >= target[1]), 1)
+    try:
+        check_decodable(path, size, header_size(path)[2], r)
+    except InputError:
+        return None
+    gray = cv2.imread(str(path), FLAGS["gray"][r])
     if gray is None:
         return None
     if (gray.shape[1], gray.shape[0]) != target:

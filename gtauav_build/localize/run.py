@@ -27,16 +27,17 @@ import shapely
 from tqdm import tqdm
 
 from ..dataset import Dataset
-from ..errors import DatasetError, UsageError
+from ..errors import DatasetError, InputError, UsageError
 from ..evaluate.run import EvalOptions, altitude_bands, rank
 from ..geo.crs import ground_distance, lonlat_by_map
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
 from ..tables.geoparquet import write_table
+from ..tables.images import header_size
 from ..tables.lock import locked
 from ..tiles.maps import lonlat_wkt
 from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
-from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view, image_size
+from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view
 from .report import write_report
 
 log = get_logger("localize")
@@ -129,9 +130,10 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) 
 
     if not Path(job.image).exists():
         return refused(f"drone image {job.image} does not exist", "drone image missing")
-    size = image_size(Path(job.image))
-    if size is None:
-        return refused(f"drone image {job.image} cannot be read as an image", "drone image unreadable")
+    try:
+        size = header_size(Path(job.image))[:2]  # a FIFO, a non-image or a declared size too big: refused here
+    except InputError as exc:
+        return refused(f"drone image {exc}", "drone image unreadable")
     cam = job.camera
     if not (cam.width > 0 and cam.height > 0):  # imported queries may not record the image size
         cam = QueryCamera(**{**asdict(cam), "width": size[0], "height": size[1]})

@@ -19,13 +19,14 @@ import pyarrow.parquet as pq
 import shapely
 
 from ..dataset import Dataset
-from ..errors import DatasetError
+from ..errors import DatasetError, InputError
 from ..geo.footprint import corner_polygons, corners_from_columns
 from ..localize.refine import read_localized
 from ..pairing.iou import polygon_area, quad_box_iou
 from ..tables.atomic import write_text_atomic
 from ..tables.flags import write_flags
 from ..tables.geoparquet import read_geometry
+from ..tables.images import read_image
 from ..tables.lock import locked
 from ..tables.manifest import require_paired
 from ..tables.renders import PENDING, drawn_as, read_records
@@ -229,7 +230,8 @@ def _check_tiles(rep, dataset, man, tiles, decode, threshold, min_valid):
         flags += [("tile", i, float(v), "mostly nodata", p)
                   for i, v, p in zip(ids, tiles["valid_fraction"], tiles["path"]) if v < min_valid]
     if decode:
-        items = [(tid, dataset, path) for tid, path in zip(ids, tiles["path"]) if path in on_disk]
+        size = {name: grid.tile_size for name, grid in grids.items()}
+        items = [(tid, dataset, path, size.get(m)) for tid, path, m in zip(ids, tiles["path"], tile_map) if path in on_disk]
         _scan_images(rep, "tile", items, threshold)
 
 
@@ -356,7 +358,7 @@ def _check_images(rep, dataset, qd, decode, threshold):
     if not decode:
         return
     ds_rel = folder.relative_to(dataset)
-    items = [(qid, dataset, str(ds_rel / name)) for qid, name in zip(qd["query_id"], names) if name in on_disk]
+    items = [(qid, dataset, str(ds_rel / name), None) for qid, name in zip(qd["query_id"], names) if name in on_disk]
     hashes = _scan_images(rep, "query", items, threshold)
     dups = [ids for ids in hashes.values() if len(ids) > 1]
     if dups:
@@ -387,16 +389,26 @@ def _check_render_records(rep, dataset, folder, qd) -> None:
                 "render`; rerun it", pending)
 
 
+def _cap(text: str, limit: int = 300) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, list]:
-    """Decode each (id, dataset, path in the dataset): report undecodable and near-uniform images, flag the
-    latter; return {dHash: [ids]} for the duplicate check."""
+    """Decode each (id, dataset, path in the dataset, expected side or None): report images that do not
+    decode (each checked from its header first: a FIFO, a declared size too big) or have the wrong size, and
+    near-uniform ones, flagging the latter; return {dHash: [ids]} for the duplicate check."""
     what = {"tile": "tile file(s)", "query": "drone image(s)"}[kind]
     looks = {"tile": "tile(s)", "query": "drone view(s)"}[kind]
-    broken, flat, hashes = [], [], {}
-    for item_id, root, rel in items:
-        img = cv2.imread(str(root / rel), cv2.IMREAD_COLOR)
-        if img is None:
+    broken, why, wrong_size, flat, hashes = [], [], [], [], {}
+    for item_id, root, rel, side in items:
+        try:  # drone views decode reduced (a JPEG at 1/8 still has 256 px): the checks below use 64 x 64
+            img = read_image(root / rel, min_side=None if side else 256)
+        except InputError as exc:
             broken.append(item_id)
+            why.append(str(exc))
+            continue
+        if side and img.shape[:2] != (side, side):
+            wrong_size.append(f"{item_id} ({img.shape[1]} x {img.shape[0]})")
             continue
         score = _grey_std(img)
         if score < threshold:
@@ -404,7 +416,10 @@ def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, l
             rep.flags.append((kind, item_id, score, "low texture", rel))
         hashes.setdefault(_dhash(img), []).append(item_id)
     if broken:
-        rep.add("error", "files", f"{len(broken)} {what} do not decode", broken)
+        rep.add("error", "files", f"{len(broken)} {what} do not decode, e.g. {_cap(why[0])}", broken)
+    if wrong_size:
+        rep.add("error", "files", f"{len(wrong_size)} {what} are not the grid's tile size (square, "
+                "grid.tile_size in dataset.json); tile again", wrong_size)
     if flat:
         rep.add("warning", "content", f"{len(flat)} near-uniform {looks} (grey std < {threshold})", flat)
     return hashes

@@ -27,6 +27,8 @@ from .source import Mosaic
 
 # level columns resampled at once in the general (float) path
 COLUMN_CHUNK = 2048
+# the most source pixels one block reads (about 20 bytes each while resampled): about 330 MB
+BLOCK_SOURCE_PIXELS = 1 << 24
 
 # (zoom, offset, x, y, rgb uint8 (T, T, 3), alpha float32 (T, T) or None = all valid)
 TileSink = Callable[[int, int, int, int, np.ndarray, np.ndarray | None], None]
@@ -148,7 +150,9 @@ def _opencv_block(mosaic: Mosaic, r: int, n: int, c: int, m: int, pq: tuple[int,
 
 
 def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Iterator[tuple]:
-    """Full-width bands of a level resampled from the source: (rgb, alpha or None)."""
+    """Full-width bands of a level resampled from the source: (rgb, alpha or None). A band whose source
+    window would pass BLOCK_SOURCE_PIXELS (a root level far coarser than the mosaic) is computed in smaller
+    blocks, so memory stays bounded whatever the scale."""
     rows, cols = grid.level_shape(zoom)
     g = grid.gsd(zoom)
     sx, sy = g / mosaic.res_x, g / mosaic.res_y
@@ -156,27 +160,50 @@ def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Ite
     pq = rational_scale(sx) if abs(sx - sy) <= 1e-12 * sx else None
     for r in range(0, rows, band_rows):
         n = min(band_rows, rows - r)
-        s0, s1, start_y = source_span(r, n, sy, margin)
-        whole = start_y == 0 and sx == sy and float(sx).is_integer() and margin == 0
-        chunk = cols if whole else COLUMN_CHUNK
-        parts = []
-        for c in range(0, cols, chunk):
-            m = min(chunk, cols - c)
-            fast = _opencv_block(mosaic, r, n, c, m, pq) if pq is not None and not whole else None
-            if fast is not None:
-                parts.append(fast)
-                continue
-            c0, c1, start_x = source_span(c, m, sx, margin)
-            src, valid = mosaic.read(s0, s1, c0, c1)
-            parts.append(resample_window(src, valid, start_y, start_x, sy, sx, n, m))
-        rgb = np.concatenate([p[0] for p in parts], axis=1) if len(parts) > 1 else parts[0][0]
-        if all(p[1] is None for p in parts):
-            alpha = None
+        step = _block_rows(n, sx, sy, pq[1] if pq else 1)
+        blocks = [_band(mosaic, rr, min(step, r + n - rr), cols, sx, sy, margin, pq) for rr in range(r, r + n, step)]
+        if len(blocks) == 1:
+            yield blocks[0]
         else:
-            alpha = np.concatenate(
-                [p[1] if p[1] is not None else np.ones(p[0].shape[:2], np.float32) for p in parts], axis=1
-            )
-        yield rgb, alpha
+            alphas = [a if a is not None else np.ones(b.shape[:2], np.float32) for b, a in blocks]
+            yield (np.concatenate([b for b, _ in blocks], axis=0),
+                   None if all(a is None for _, a in blocks) else np.concatenate(alphas, axis=0))
+
+
+def _block_rows(n: int, sx: float, sy: float, q: int) -> int:
+    """Level rows per block: ``n`` unless a block one level pixel wide would read more than
+    BLOCK_SOURCE_PIXELS; a multiple of ``q`` (the scale's denominator), as OpenCV's exact path needs."""
+    if (n * sy + 2) * (sx + 2) <= BLOCK_SOURCE_PIXELS:
+        return n
+    return _multiple(max(1, int(BLOCK_SOURCE_PIXELS // ((sy + 2) * (sx + 2)))), q)
+
+
+def _multiple(k: int, q: int) -> int:
+    return max(q, k - k % q) if k > q else k
+
+
+def _band(mosaic: Mosaic, r: int, n: int, cols: int, sx: float, sy: float, margin: int, pq) -> tuple:
+    """Level rows [r, r + n) across the full width, in column chunks."""
+    s0, s1, start_y = source_span(r, n, sy, margin)
+    whole = start_y == 0 and sx == sy and float(sx).is_integer() and margin == 0
+    chunk = cols if whole else COLUMN_CHUNK
+    if (n * sy + 2) * (chunk * sx + 2) > BLOCK_SOURCE_PIXELS:  # a root far coarser than the mosaic
+        chunk = _multiple(max(1, int((BLOCK_SOURCE_PIXELS / (n * sy + 2) - 2) / sx)), pq[1] if pq else 1)
+    parts = []
+    for c in range(0, cols, chunk):
+        m = min(chunk, cols - c)
+        fast = _opencv_block(mosaic, r, n, c, m, pq) if pq is not None and not whole else None
+        if fast is not None:
+            parts.append(fast)
+            continue
+        c0, c1, start_x = source_span(c, m, sx, margin)
+        src, valid = mosaic.read(s0, s1, c0, c1)
+        parts.append(resample_window(src, valid, start_y, start_x, sy, sx, n, m))
+    rgb = np.concatenate([p[0] for p in parts], axis=1) if len(parts) > 1 else parts[0][0]
+    if all(p[1] is None for p in parts):
+        return rgb, None
+    alpha = np.concatenate([p[1] if p[1] is not None else np.ones(p[0].shape[:2], np.float32) for p in parts], axis=1)
+    return rgb, alpha
 
 
 def prefetch(iterator: Iterator, depth: int = 1) -> Iterator:

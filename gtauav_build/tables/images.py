@@ -1,0 +1,88 @@
+"""Reading images safely: regular files only, sizes checked from the header before anything is decoded.
+
+A FIFO or a device in place of an image would block a reader forever; a small
+PNG whose header declares 20000 x 20000 pixels decodes to gigabytes. So every
+image gtauav decodes is first checked here: the path must be a regular file
+(links to one are fine), Pillow reads its size from the header (nothing
+decoded), and the pixels a decode would hold must stay under
+MAX_DECODED_PIXELS. A JPEG is decoded reduced (OpenCV decodes 1/2, 1/4 or 1/8
+in the DCT) when the caller needs fewer pixels, so a 48 Mpx photo costs what a
+6 Mpx one does; other formats are decoded whole.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+
+MAX_DECODED_PIXELS = 150_000_000  # 450 MB as colour: above any drone camera (DJI's 48 Mpx), far below the RAM
+REDUCTIONS = (8, 4, 2)
+FLAGS = {
+    "colour": {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+               8: cv2.IMREAD_REDUCED_COLOR_8},
+    "gray": {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+             8: cv2.IMREAD_REDUCED_GRAYSCALE_8},
+}
+
+
+def require_regular(path: Path, what: str = "image") -> None:
+    """An InputError unless ``path`` is a regular file (after links): never open a FIFO, socket or device."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the {what} ({exc.strerror})") from None
+    if not stat.S_ISREG(mode):
+        kind = "a FIFO" if stat.S_ISFIFO(mode) else "a folder" if stat.S_ISDIR(mode) else "not a regular file"
+        raise InputError(f"{path}: is {kind}, not an {what} file; put the {what} itself there")
+
+
+def header_size(path: Path) -> tuple[int, int, str]:
+    """(width, height, format) from the file's header, nothing decoded; an InputError for a file that is not
+    a regular file or whose header is not an image's."""
+    from PIL import Image, UnidentifiedImageError
+
+    require_regular(path)
+    try:
+        with Image.open(path) as im:  # Pillow's own bomb check is ours to make (below): sizes only here
+            return im.size[0], im.size[1], str(im.format or "")
+    except Image.DecompressionBombError as exc:
+        raise InputError(f"{path}: its header declares too many pixels to decode ({exc})") from None
+    except (OSError, UnidentifiedImageError, ValueError, SyntaxError) as exc:
+        raise InputError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
+
+
+def reduction(size: tuple[int, int], fmt: str, min_side: int | None) -> int:
+    """The largest JPEG reduction (8, 4, 2 or 1) whose shorter side still holds ``min_side`` pixels (1 when
+    the caller needs every pixel, or for formats that decode whole)."""
+    if fmt != "JPEG" or not min_side:
+        return 1
+    return next((r for r in REDUCTIONS if min(size) / r >= min_side), 1)
+
+
+def check_decodable(path: Path, size: tuple[int, int], fmt: str, r: int = 1) -> None:
+    """An InputError when decoding ``path`` (``size`` and ``fmt`` from :func:`header_size`) reduced by ``r``
+    would hold more than MAX_DECODED_PIXELS (only a JPEG decodes reduced; other formats decode whole)."""
+    w, h = size
+    r = r if fmt == "JPEG" else 1
+    if (w // r) * (h // r) > MAX_DECODED_PIXELS:
+        raise InputError(f"{path}: {w} x {h} pixels ({w * h / 1e6:.0f} Mpx) would decode to more than "
+                         f"{MAX_DECODED_PIXELS / 1e6:.0f} Mpx; shrink it (or save it as JPEG, which decodes reduced)")
+
+
+def read_image(path: Path, min_side: int | None = None, mode: str = "colour") -> np.ndarray:
+    """The image as BGR (``mode`` 'colour') or grey uint8, a JPEG decoded reduced while its shorter side keeps
+    ``min_side`` pixels; an InputError, naming the file, for what is not a regular file, not an image, would
+    decode to more than MAX_DECODED_PIXELS, or does not decode."""
+    w, h, fmt = header_size(path)
+    r = reduction((w, h), fmt, min_side)
+    check_decodable(path, (w, h), fmt, r)
+    img = cv2.imread(str(path), FLAGS[mode][r])
+    if img is None:
+        raise InputError(f"{path}: the image does not decode (truncated or corrupt)")
+    return img

@@ -1,0 +1,135 @@
+"""Files that would hang, exhaust memory or smuggle paths (#24 items 13, 14, 15, 16): each ends in a one-line
+refusal naming the file, quickly and in bounded memory."""
+
+import os
+import shutil
+import signal
+import struct
+import zlib
+
+import cv2
+import numpy as np
+import pytest
+
+from gtauav_build.errors import InputError
+from gtauav_build.learn.data import ImageCache
+from gtauav_build.quality.validate import validate
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.tables.images import MAX_DECODED_PIXELS, read_image
+
+from .conftest import invoke, smooth_rgb, write_geotiff
+
+
+@pytest.fixture(autouse=True)
+def no_hang():
+    """A reader that blocks (a FIFO opened for reading) fails the test instead of hanging the suite."""
+    def stop(*_):
+        raise TimeoutError("blocked: a reader opened something that never answers")
+
+    old = signal.signal(signal.SIGALRM, stop)
+    signal.alarm(60)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, old)
+
+
+def forged_png(path, width, height):
+    """A real 8 x 8 PNG whose IHDR (and its CRC) then claims width x height, as a crafted file does."""
+    cv2.imwrite(str(path), np.full((8, 8, 3), 90, np.uint8))
+    data = bytearray(path.read_bytes())
+    assert data[12:16] == b"IHDR"
+    data[16:24] = struct.pack(">II", width, height)
+    data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])))
+    path.write_bytes(bytes(data))
+    return path
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("hostile")
+    src = write_geotiff(tmp / "m.tif", smooth_rgb(256, 256, 4), x0=1000.0, y0=5000.0, res=(1.0, 1.0))
+    ds = tmp / "ds"
+    assert invoke("-q", "tile", src, ds, "--zooms", "1-2", "--tile-size", "64").exit_code == 0
+    poses = tmp / "poses.csv"
+    write_poses_csv(poses, sample_poses((1000, 4744, 1256, 5000), 12, seed=2,
+                                        ranges=PoseRanges(alt=(50, 80), width=64, height=48)))
+    assert invoke("-q", "render", ds, "--mosaic", src, "--poses", poses).exit_code == 0
+    assert invoke("-q", "pair", ds, "--poses", poses).exit_code == 0
+    return ds
+
+
+def test_image_readers_refuse_fifos_and_declared_sizes_before_decoding(tmp_path):
+    os.mkfifo(tmp_path / "pipe.png")
+    huge = forged_png(tmp_path / "huge.png", 20000, 20000)  # 400 Mpx: past Pillow's own bomb limit
+    big = forged_png(tmp_path / "big.png", 12500, 12500)  # 156 Mpx: under Pillow's limit, over what we decode
+    assert 12500 * 12500 > MAX_DECODED_PIXELS
+    with pytest.raises(InputError, match="is a FIFO, not an image file"):
+        read_image(tmp_path / "pipe.png")
+    with pytest.raises(InputError, match="huge.png: its header declares too many pixels"):
+        read_image(huge)
+    with pytest.raises(InputError, match=r"big.png: 12500 x 12500 pixels \(156 Mpx\) would decode to more than"):
+        ImageCache(64).get(big)  # what train and eval decode through
+    # a JPEG that big decodes reduced, within the budget: a 48 Mpx camera photo is fine
+    cv2.imwrite(str(tmp_path / "photo.jpg"), np.full((3000, 4000, 3), 100, np.uint8))
+    assert read_image(tmp_path / "photo.jpg", min_side=256).shape == (375, 500, 3)
+
+
+def test_validate_names_hostile_and_wrong_sized_files(built, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(built, ds, symlinks=True)
+    views = sorted((ds / "drone" / "images").iterdir())
+    views[0].unlink()
+    os.mkfifo(views[0])
+    forged_png(views[1], 20000, 20000)
+    tile = sorted((ds / "satellite").iterdir())[0]
+    cv2.imwrite(str(tile), np.full((57, 100, 3), 80, np.uint8))  # a tile replaced by an image of another size
+    errors = [f for f in validate(ds).errors if f.check == "files"]
+    text = " | ".join(f.message + " " + " ".join(f.ids) for f in errors)
+    assert "2 drone image(s) do not decode" in text and views[0].stem in text and views[1].stem in text
+    assert "not the grid's tile size" in text and f"{tile.stem} (100 x 57)" in text
+    r = invoke("eval", ds, "--out", tmp_path / "ev", "--backbone", "resnet18", "--img-size", "32")
+    assert r.exit_code == 1 and "Traceback" not in r.output and len(r.output) < 600
+
+
+def test_tile_refuses_a_forged_mosaic_header_and_absurd_zooms(tmp_path):
+    import rasterio
+    from rasterio.transform import from_origin
+
+    forged = tmp_path / "forged.tif"  # 65000 x 65000 declared, one block written: under 1 MB on disk
+    with rasterio.open(forged, "w", driver="GTiff", width=65000, height=65000, count=3, dtype="uint8",
+                       crs="EPSG:32633", transform=from_origin(500000, 4600000, 0.3, 0.3), tiled=True,
+                       compress="deflate", sparse_ok=True) as dst:
+        dst.write(np.full((3, 256, 256), 120, np.uint8), window=((0, 256), (0, 256)))
+    r = invoke("tile", forged, tmp_path / "ds", "--zooms", "2")
+    assert r.exit_code == 2 and "declares 65000 x 65000 pixels" in r.output and "--force" in r.output
+    assert not (tmp_path / "ds").exists()
+    for args in (["tile", forged, tmp_path / "ds", "--zooms", "3-99999999999"],
+                 ["pair", tmp_path, "--poses", forged, "--zooms", "3-99999999999"]):
+        r = invoke(*args)
+        assert r.exit_code == 2 and "past the deepest level there can be (30)" in r.output and len(r.output) < 400
+
+
+def test_a_coarse_root_is_read_in_bounded_blocks_with_the_same_pixels(tmp_path, monkeypatch):
+    """A root level far coarser than the mosaic reads the source in blocks under BLOCK_SOURCE_PIXELS; the
+    tiles are the ones the unsplit read gives (rational and irrational scales)."""
+    from gtauav_build.tiles import levels
+    from gtauav_build.tiles.grid import TileGrid
+    from gtauav_build.tiles.source import open_mosaic
+
+    src = write_geotiff(tmp_path / "m.tif", smooth_rgb(600, 700, 5))
+    with open_mosaic(src) as m:
+        for extent in (700.0, 731.3):  # scale 700/128 = 5.47 (rational), and an irrational one
+            grid = TileGrid(m.x0, m.y0, extent, extent, 64)
+
+            def bands():
+                return [(b.copy(), None if a is None else a.copy()) for b, a in levels.root_bands(m, grid, 1, 64)]
+
+            whole = bands()
+            monkeypatch.setattr(levels, "BLOCK_SOURCE_PIXELS", 3000)  # every band split in rows and columns
+            split = bands()
+            monkeypatch.undo()
+            assert len(whole) == len(split)
+            for (a, aa), (b, ba) in zip(whole, split):
+                assert np.array_equal(a, b)
+                ones = np.ones(a.shape[:2], np.float32)  # alpha None means every pixel valid
+                assert np.array_equal(ones if aa is None else aa, ones if ba is None else ba)
