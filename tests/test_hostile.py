@@ -133,3 +133,48 @@ def test_a_coarse_root_is_read_in_bounded_blocks_with_the_same_pixels(tmp_path, 
                 assert np.array_equal(a, b)
                 ones = np.ones(a.shape[:2], np.float32)  # alpha None means every pixel valid
                 assert np.array_equal(ones if aa is None else aa, ones if ba is None else ba)
+
+
+POOL = """
+import multiprocessing as mp, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from gtauav_build.orphans import die_with_parent
+
+def pid(_):
+    time.sleep(0.2)
+    return os.getpid()
+
+if __name__ == "__main__":
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn"), initializer=die_with_parent) as pool:
+        print(" ".join(map(str, sorted(set(pool.map(pid, range(8)))))), flush=True)
+        time.sleep(120)
+"""
+
+
+def test_pool_workers_die_with_a_killed_parent(tmp_path):
+    """#24 item 14: kill -9 of a command with a process pool (localize, bench) leaves no worker behind."""
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "pool.py"
+    script.write_text(POOL)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                              cwd=os.path.dirname(os.path.dirname(__file__)))
+    workers = [int(p) for p in parent.stdout.readline().split()]
+    assert workers
+    parent.kill()
+    parent.wait()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+            with open(f"/proc/{pid}/stat") as fh:
+                return fh.read().split()[2] != "Z"
+        except (ProcessLookupError, FileNotFoundError):
+            return False
+
+    deadline = time.monotonic() + 10
+    while any(alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(p) for p in workers)

@@ -42,6 +42,7 @@ from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..evaluate.run import EvalOptions, evaluate
 from ..log import configure, get_logger
+from ..orphans import die_with_parent
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
@@ -169,7 +170,8 @@ def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int],
             one_run(dataset, out, config, seed, recipe, counts, devices[0])
     elif todo:
         shares = [todo[i::len(devices)] for i in range(len(devices))]
-        with ProcessPoolExecutor(len(devices), mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(len(devices), mp_context=mp.get_context("spawn"),
+                                 initializer=die_with_parent) as pool:
             futures = [pool.submit(_worker, dataset, out, share, recipe, counts, dev, len(devices))
                        for share, dev in zip(shares, devices) if share]
             for f in futures:

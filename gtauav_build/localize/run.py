@@ -31,6 +31,7 @@ from ..errors import DatasetError, InputError, UsageError
 from ..evaluate.run import EvalOptions, altitude_bands, rank
 from ..geo.crs import ground_distance, lonlat_by_map
 from ..log import get_logger, progress_enabled
+from ..orphans import die_with_parent
 from ..tables.atomic import write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.images import header_size
@@ -107,8 +108,9 @@ _worker: dict = {}
 def _init_worker(match: MatchOptions, cache_tiles: int, threads: int | None) -> None:
     import cv2
 
-    if threads is not None:
+    if threads is not None:  # a pool worker
         cv2.setNumThreads(threads)
+        die_with_parent()
     det = Detector(match)
     _worker.update(detector=det, cache=FeatureCache(det, cache_tiles))
 

@@ -24,6 +24,7 @@ from pyarrow import json as pajson
 
 from ..dataset import unsafe_name
 from ..errors import InputError
+from ..geo.camera import resolve_intrinsics
 
 ANGLE_RANGES = {"roll": (-90.0, 90.0), "pitch": (-180.0, 90.0), "yaw": (-360.0, 360.0)}
 
@@ -80,8 +81,6 @@ class Poses:
         """Per row, a 16-hex digest of the pose as read (position, attitude, and the camera's intrinsics as
         fractions of the image, which a render at another --size keeps): render records it with each view,
         pair and validate compare it, so a view drawn from another pose is told apart."""
-        from ..geo.camera import resolve_intrinsics
-
         with np.errstate(invalid="ignore", divide="ignore"):
             fx, fy, cx, cy = resolve_intrinsics(self.fx, self.fy, self.cx, self.cy, self.hfov, self.vfov,
                                                 self.width, self.height)
