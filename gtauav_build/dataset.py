@@ -17,6 +17,7 @@ from .errors import DatasetError, UsageError
 from .tables.flags import FLAGS, read_flags
 from .tables.geoparquet import read_table
 from .tables.manifest import MANIFEST_NAME, file_fingerprint, read_manifest, require_paired
+from .tables.schema import check_columns
 from .tiles.grid import TileGrid
 from .tiles.maps import MapInfo, dataset_maps, is_multi_map
 
@@ -90,7 +91,9 @@ class Dataset:
         path = self.table_path(name)
         if not path.exists():
             raise DatasetError(f"{path} not found; {_builder(name, self.path)}")
-        return read_table(path, required, what=f"{name} table")
+        table = read_table(path, required, what=f"{name} table")
+        check_columns(table, path, f"the table was not written by gtauav, or was edited: {_builder(name, self.path)}")
+        return table
 
     def fingerprints(self, names=("pairs", "queries")) -> dict:
         """{table: {size, sampled_sha256}} of the named tables: what a run or a report was computed on, so a
@@ -171,8 +174,14 @@ class Dataset:
 
 def unsafe_name(name: str, inside: str = "the dataset") -> str | None:
     """Why a name read from a table or a pose file may not be used as a path inside a dataset (None when
-    it may): absolute, or climbing out with '..'. Checked on the text, so links inside the dataset
+    it may): control characters, no file name, absolute, or climbing out with '..'. Checked on the text, so
+    links inside the dataset
     (photos linked in by `poses from-images --dataset`) still work."""
+    if any(ord(ch) < 32 or ord(ch) == 127 for ch in name):
+        return "holds a control character (NUL, newline, ...); give a plain file name"
+    last = name.replace("\\", "/").rsplit("/", 1)[-1]
+    if last in ("", ".", "..") or last.startswith("."):
+        return "names no file (a folder, '.', or a hidden name starting with '.'); give a file name such as 000001.png"
     if name.startswith(("/", "\\")) or (len(name) > 1 and name[1] == ":"):
         return f"is an absolute path; give a name inside {inside}"
     if any(part == ".." for part in name.replace("\\", "/").split("/")):

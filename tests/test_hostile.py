@@ -2,6 +2,7 @@
 refusal naming the file, quickly and in bounded memory."""
 
 import os
+import re
 import shutil
 import signal
 import struct
@@ -58,6 +59,7 @@ def built(tmp_path_factory):
     return ds
 
 
+@pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")
 def test_image_readers_refuse_fifos_and_declared_sizes_before_decoding(tmp_path):
     os.mkfifo(tmp_path / "pipe.png")
     huge = forged_png(tmp_path / "huge.png", 20000, 20000)  # 400 Mpx: past Pillow's own bomb limit
@@ -178,3 +180,101 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path):
     while any(alive(p) for p in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(alive(p) for p in workers)
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda m: [], "the top level is [], but must be a JSON object"),
+    (lambda m: {**m, "tiles": "oops"}, 'tiles is "oops", but must be a JSON object'),
+    (lambda m: {**m, "pairing": "complete"}, 'pairing is "complete", but must be a JSON object'),
+    (lambda m: {**m, "tiles": {**m["tiles"], "grid": {**m["tiles"]["grid"], "tile_size": "abc"}}},
+     'tiles.grid.tile_size is "abc", but must be a whole number'),
+    (lambda m: {**m, "pairing": {**m["pairing"], "arguments": None}}, "pairing.arguments is null"),
+    (lambda m: {**m, "tiles": {k: v for k, v in m["tiles"].items() if k != "grid"}}, "tiles.grid is missing"),
+])
+def test_a_damaged_manifest_is_one_line_for_every_command(built, tmp_path, edit, needle):
+    import json
+
+    ds = tmp_path / "ds"
+    shutil.copytree(built, ds, symlinks=True)
+    (ds / "dataset.json").write_text(json.dumps(edit(json.loads((ds / "dataset.json").read_text()))))
+    for args in (["validate", ds], ["pair", ds, "--poses", built.parent / "poses.csv", "--overwrite"],
+                 ["eval", ds, "--out", tmp_path / "ev", "--backbone", "resnet18"]):
+        r = invoke(*args)
+        assert r.exit_code == 1 and needle in r.output and "Traceback" not in r.output, (args, r.output)
+
+
+def test_checkpoints_embeddings_and_tables_that_lie_about_their_content(built, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    import torch
+
+    from gtauav_build.dataset import Dataset
+    from gtauav_build.errors import DatasetError
+    from gtauav_build.evaluate.embeddings import load_embeddings
+    from gtauav_build.learn.model import build_model, load_checkpoint
+
+    good = build_model("resnet18", 32).config
+    cases = {"not a dict": ("just text", "config: the top level is \"just text\", but must be a JSON object"),
+             "no img_size": ({k: v for k, v in good.items() if k != "img_size"}, "config: img_size is missing"),
+             "big": ({**good, "img_size": "big"}, 'config: img_size is "big", but must be a whole number'),
+             "unknown": ({**good, "backbone": "no_such_net"}, "its config names backbone 'no_such_net'")}
+    for name, (config, needle) in cases.items():
+        torch.save({"config": config, "state_dict": {}}, tmp_path / f"{name}.pt")
+        with pytest.raises(InputError, match=re.escape(needle)):
+            load_checkpoint(tmp_path / f"{name}.pt")
+    torch.save({"config": good, "state_dict": {"drone.fc.weight": torch.zeros(2)}}, tmp_path / "other.pt")
+    with pytest.raises(InputError) as err:
+        load_checkpoint(tmp_path / "other.pt")
+    msg = str(err.value)
+    assert "do not fit backbone resnet18 (Error(s) in loading state_dict" in msg and msg.endswith(" ...)")
+    assert msg.count("\n") == 0
+    # embeddings: complex, repeated ids, overflowing lengths, no dimension
+    ids = np.array(["a", "b"])
+    for name, arr in (("complex", np.ones((2, 3), np.complex64)), ("huge", np.full((2, 3), 1e38, np.float32)),
+                      ("flat", np.ones((2, 0), np.float32))):
+        (tmp_path / name).mkdir()
+        np.save(tmp_path / name / "queries.npy", arr)
+    with pytest.raises(InputError, match="holds complex64 values; give a real float array"):
+        load_embeddings(tmp_path / "complex", "queries", ids)
+    with pytest.raises(InputError, match="has length 1.73e\\+38, too large for float32"):
+        load_embeddings(tmp_path / "huge", "queries", ids)
+    with pytest.raises(InputError, match="0 dimensions"):
+        load_embeddings(tmp_path / "flat", "queries", ids)
+    (tmp_path / "dup").mkdir()
+    pq.write_table(pa.table({"id": ["a", "b", "a"], "embedding": [[1.0], [2.0], [3.0]]}), tmp_path / "dup" / "queries.parquet")
+    with pytest.raises(InputError, match="id 'a' appears more than once .rows 1 and 3."):
+        load_embeddings(tmp_path / "dup", "queries", ids)
+    (tmp_path / "holes").mkdir()
+    pq.write_table(pa.table({"id": ["a", "b"], "embedding": [[1.0], None]}), tmp_path / "holes" / "queries.parquet")
+    with pytest.raises(InputError, match="row 2 .b. has no embedding .null."):
+        load_embeddings(tmp_path / "holes", "queries", ids)
+    # a pairs table whose iou is text
+    ds = tmp_path / "ds"
+    shutil.copytree(built, ds, symlinks=True)
+    pairs = pq.read_table(ds / "pairs.parquet")
+    i = pairs.column_names.index("iou")
+    pq.write_table(pairs.set_column(i, "iou", pa.array([str(v) for v in pairs.column("iou").to_pylist()])),
+                   ds / "pairs.parquet")
+    with pytest.raises(DatasetError, match="column iou holds string values, but must hold numbers"):
+        Dataset(ds).read("pairs", ["iou"])
+
+
+def test_device_and_pose_names_refused_at_the_door(built, tmp_path):
+    import torch
+
+    if not torch.cuda.is_available():
+        r = invoke("eval", built, "--out", tmp_path / "ev", "--device", "cuda")
+        assert r.exit_code == 2 and "sees no CUDA GPU" in r.output
+    r = invoke("train", built, "--out", tmp_path / "run", "--device", "bogus")
+    assert r.exit_code == 2 and "'bogus' is not a torch device" in r.output
+    poses = tmp_path / "p.csv"
+    row = ",1100,4900,60,0,-90,0,60,46.8,64,48\n"
+    poses.write_text("image,x,y,alt,roll,pitch,yaw,hfov,vfov,width,height\n"
+                     + "".join(n + row for n in (".", "sub/", "a\x00b.png", ".png", "ok.png")))
+    ds = tmp_path / "ds"
+    shutil.copytree(built, ds, symlinks=True)
+    assert invoke("-q", "pair", ds, "--poses", poses, "--overwrite").exit_code == 0
+    reasons = {r["image"]: r["reason"] for r in __import__("pyarrow.parquet").parquet.read_table(
+        ds / "rejects.parquet").to_pylist()}
+    assert "names no file" in reasons["."] and "names no file" in reasons["sub/"] and "names no file" in reasons[".png"]
+    assert "control character" in reasons["a\x00b.png"] and "ok.png" not in reasons

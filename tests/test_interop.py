@@ -45,7 +45,7 @@ def gta_root(tmp_path, broken_image=False, extra_tile=None):
         if not broken_image:
             cv2.imwrite(str(root / "drone" / "images" / e["drone_img_name"]), img)
     for name in ENTRY["pair_pos_semipos_sate_img_list"] + ([extra_tile] if extra_tile else []):
-        cv2.imwrite(str(root / "satellite" / name), np.full((16, 16, 3), 80, np.uint8))
+        cv2.imwrite(str(root / "satellite" / name), np.full((256, 256, 3), 80, np.uint8))
     for kind in ("same-area", "cross-area"):
         (root / f"{kind}-drone2sate-train.json").write_text(json.dumps([ENTRY]))
         (root / f"{kind}-drone2sate-test.json").write_text(json.dumps([test_entry]))

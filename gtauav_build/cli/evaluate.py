@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import Finite, model_from_options, model_source_options, overwrite_option, zooms_callback
+from .options import Finite, device_callback, model_from_options, model_source_options, overwrite_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -34,7 +34,7 @@ Examples:
               help="s in exp(-s d), per metre.")
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
               help="Images per batch when embedding.")
-@click.option("--device", default=None, help="torch device (default: cuda when available, else cpu).")
+@click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available, else cpu).")
 @overwrite_option
 def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, split, positives,
              gallery, gallery_zooms, query_location,

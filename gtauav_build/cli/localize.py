@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import model_from_options, model_source_options, overwrite_option, zooms_callback
+from .options import device_callback, model_from_options, model_source_options, overwrite_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -51,7 +51,7 @@ Examples:
               help="Processes matching queries (default: one per core, at most 8).")
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
               help="Images per batch when embedding.")
-@click.option("--device", default=None, help="torch device for embedding (default: cuda when available).")
+@click.option("--device", default=None, callback=device_callback, help="torch device for embedding (default: cuda when available).")
 @overwrite_option
 def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,
              min_inliers, ratio, reproj_px, scale_tolerance, scale_margin, split, queries, gallery, gallery_zooms, query_location, workers,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import Finite, model_from_options, model_options, overwrite_option
+from .options import Finite, device_callback, model_from_options, model_options, overwrite_option
 
 INDEX_EXAMPLES = """\b
 Examples:
@@ -33,7 +33,7 @@ the exit code is 1 only when no photo was located.
               help="exact (faiss's flat index when installed, else numpy) or an HNSW graph (faiss); auto: exact "
                    "below 4 million tiles (docs/locate.md has the measurements).")
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True)
-@click.option("--device", default=None, help="torch device (default: cuda when available).")
+@click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available).")
 @overwrite_option
 def index(dataset, checkpoint, backbone, pretrained, hub, weights, img_size, seed, out, search, batch_size, device,
           overwrite):
@@ -78,7 +78,7 @@ def _near(ctx, param, value):
 @click.option("--hfov", type=Finite(1, 179), default=None, help="For photos that record no focal length.")
 @click.option("--min-inliers", type=click.IntRange(4, None), default=12, show_default=True)
 @click.option("--recursive", is_flag=True, help="Look for photos in subfolders too.")
-@click.option("--device", default=None, help="torch device for embedding the photos.")
+@click.option("--device", default=None, callback=device_callback, help="torch device for embedding the photos.")
 @overwrite_option
 def locate(index_dir, photos, out, checkpoint, backbone, pretrained, hub, weights, img_size, seed, top_k, near, radius,
            sequence, altitude, ground_elevation, assume_nadir, hfov, min_inliers, recursive, device, overwrite):

@@ -63,6 +63,27 @@ def zooms_callback(ctx, param, value):
     return parse_int_list(value, "zoom", MAX_ZOOM)
 
 
+def device_callback(ctx, param, value):
+    """click callback: --device as torch spells it, and present on this machine (a one-line error otherwise)."""
+    if value is None:
+        return None
+    import torch
+
+    try:
+        dev = torch.device(value)
+    except (RuntimeError, ValueError):
+        raise click.BadParameter(f"{value!r} is not a torch device; give e.g. cpu, cuda or cuda:1") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise click.BadParameter(f"{value!r}: this machine's torch sees no CUDA GPU; leave --device out to use "
+                                 "the CPU")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise click.BadParameter(f"{value!r}: this machine has {torch.cuda.device_count()} CUDA GPU(s), "
+                                 f"numbered from 0")
+    if dev.type not in ("cpu", "cuda") and not (dev.type == "mps" and torch.backends.mps.is_available()):
+        raise click.BadParameter(f"{value!r}: gtauav runs on cpu or cuda (or mps where available)")
+    return value
+
+
 def overwrite_option(f):
     """The --overwrite flag every writing command takes."""
     return click.option("--overwrite", is_flag=True, help="Replace existing outputs instead of refusing.")(f)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import Finite
+from .options import Finite, device_callback
 
 EXAMPLES = """\b
 Examples:
@@ -49,7 +49,7 @@ Examples:
 @click.option("--eval-every", type=click.IntRange(0), default=1, show_default=True,
               help="Evaluate on the test split every N epochs (0: never).")
 @click.option("--no-augment", is_flag=True, help="Turn off flips, rotations and colour jitter.")
-@click.option("--device", default=None, help="torch device (default: cuda when available).")
+@click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available).")
 @click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
               help="DataLoader processes that decode and augment batches (0: in this process, with one image "
                    "cache; as fast as workers on 2 CPU cores, see docs/training.md). Workers help where cores "

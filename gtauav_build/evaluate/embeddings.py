@@ -27,12 +27,40 @@ def _from_parquet(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"{path}: column 'embedding' is {col.type}; give a list of floats per row")
     if not len(ids):
         raise InputError(f"{path}: has no rows")
+    if col.null_count:
+        bad = int(np.flatnonzero(np.asarray(col.is_null()))[0])
+        raise InputError(f"{path}: row {bad + 1} ({ids[bad]}) has no embedding (null); give every row one")
+    _refuse_duplicates(path, ids)
     lengths = np.asarray(col.value_lengths()) if hasattr(col, "value_lengths") else None
     if lengths is not None and len(lengths) and (lengths != lengths[0]).any():
         bad = int(np.flatnonzero(lengths != lengths[0])[0])
-        raise InputError(f"{path}: row {bad + 1} ({ids[bad]}) has a {lengths[bad]}-d embedding, others {lengths[0]}-d")
+        raise InputError(f"{path}: row {bad + 1} ({ids[bad]}) has an embedding of {lengths[bad]} values, row 1 "
+                         f"of {lengths[0]}; give every row the same length")
     emb = np.asarray(col.flatten().to_numpy(zero_copy_only=False), dtype=np.float32).reshape(len(ids), -1)
     return ids, emb
+
+
+def _refuse_duplicates(path: Path, ids: np.ndarray) -> None:
+    uniq, counts = np.unique(ids, return_counts=True)
+    if (counts > 1).any():
+        dup = str(uniq[counts > 1][0])
+        rows = np.flatnonzero(ids == dup)[:2] + 1
+        raise InputError(f"{path}: id {dup!r} appears more than once (rows {rows[0]} and {rows[1]}); give one "
+                         "embedding per id")
+
+
+def _check_values(source: Path, emb: np.ndarray, ids) -> None:
+    """Finite, at least one dimension, and small enough that float32 dot products stay finite."""
+    if emb.shape[1] == 0:
+        raise InputError(f"{source}: the embeddings have 0 dimensions; give (N, D) with D >= 1")
+    if not np.isfinite(emb).all():
+        row = int(np.flatnonzero(~np.isfinite(emb).all(1))[0])
+        raise InputError(f"{source}: embedding of {ids[row]} has NaN or inf")
+    norms = np.linalg.norm(emb.astype(np.float64), axis=1)
+    if norms.max() > 1e18:  # its dot product with itself would pass float32's 3.4e38
+        row = int(np.argmax(norms))
+        raise InputError(f"{source}: embedding of {ids[row]} has length {norms[row]:.3g}, too large for float32 "
+                         "similarities; scale the embeddings (e.g. L2-normalise them)")
 
 
 def load_embeddings(folder: Path, kind: str, expected_ids: np.ndarray) -> np.ndarray:
@@ -54,8 +82,8 @@ def load_embeddings(folder: Path, kind: str, expected_ids: np.ndarray) -> np.nda
             emb = np.load(npy_path, allow_pickle=False)
         except ValueError as exc:  # an object array, or not a .npy file at all
             raise InputError(f"{npy_path}: not a numeric .npy array ({exc}); save it with np.save(path, float_array)") from None
-        if not np.issubdtype(emb.dtype, np.number):
-            raise InputError(f"{npy_path}: holds {emb.dtype} values; give a float array (N, D)")
+        if not (np.issubdtype(emb.dtype, np.floating) or np.issubdtype(emb.dtype, np.integer)):
+            raise InputError(f"{npy_path}: holds {emb.dtype} values; give a real float array (N, D)")
         emb = emb.astype(np.float32)
         if emb.ndim != 2 or len(emb) != len(expected_ids):
             raise InputError(
@@ -64,7 +92,5 @@ def load_embeddings(folder: Path, kind: str, expected_ids: np.ndarray) -> np.nda
         source = npy_path
     else:
         raise InputError(f"{folder}: neither {kind}.parquet nor {kind}.npy found")
-    if not np.isfinite(emb).all():
-        row = int(np.flatnonzero(~np.isfinite(emb).all(1))[0])
-        raise InputError(f"{source}: embedding of {expected_ids[row]} has NaN or inf")
+    _check_values(source, emb, expected_ids)
     return emb

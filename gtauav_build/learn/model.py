@@ -18,6 +18,7 @@ from torch import nn
 from ..errors import InputError, UsageError
 from ..log import get_logger
 from ..tables.atomic import atomic_path
+from ..tables.schema import check
 from .weights import PACKAGED, load_file_weights, load_packaged, no_source_message
 
 log = get_logger("train")
@@ -205,9 +206,42 @@ def load_checkpoint(path: Path, map_location="cpu") -> tuple[Encoder, dict]:
         raise InputError(f"{path}: not a readable checkpoint ({str(exc).splitlines()[0][:200]})") from None
     if not isinstance(ckpt, dict) or "config" not in ckpt or "state_dict" not in ckpt:
         raise InputError(f"{path}: not a gtauav checkpoint (no config/state_dict)")
-    model = Encoder(ckpt["config"])
+    check(ckpt["config"], CHECKPOINT_CONFIG, f"{path}: config", "give a checkpoint written by `gtauav train`",
+          InputError)
+    try:
+        model = Encoder(ckpt["config"])
+    except UsageError as exc:  # the backbone named inside the file, not an option the user gave
+        raise InputError(f"{path}: its config names backbone {ckpt['config']['backbone']!r}, which this timm "
+                         f"cannot build ({str(exc).partition(': ')[2][:160]}); update timm, or give another "
+                         "checkpoint") from None
     try:
         model.load_state_dict(ckpt["state_dict"])
-    except RuntimeError as exc:
-        raise InputError(f"{path}: its weights do not fit backbone {ckpt['config'].get('backbone')} ({str(exc)[:200]})") from exc
+    except (RuntimeError, TypeError) as exc:
+        raise InputError(f"{path}: its weights do not fit backbone {ckpt['config']['backbone']} "
+                         f"({_first_lines(str(exc))})") from None
     return model, ckpt
+
+
+def _first_lines(text: str, limit: int = 300) -> str:
+    """A state-dict error's first lines, cut at a line or word boundary (never mid-word)."""
+    text = " ".join(line.strip() for line in text.splitlines() if line.strip())
+    if len(text) <= limit:
+        return text
+    cut = text.rfind(" ", 0, limit)
+    return text[: cut if cut > 0 else limit] + " ..."
+
+
+CHECKPOINT_CONFIG = {  # what a checkpoint's config must hold for a model to be built from it
+    "type": "object",
+    "required": ["backbone", "img_size", "mean", "std"],
+    "properties": {
+        "backbone": {"type": "string", "minLength": 1},
+        "img_size": {"type": "integer", "minimum": 8, "maximum": 4096},
+        "mean": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+        "std": {"type": "array", "items": {"type": "number", "exclusiveMinimum": 0}, "minItems": 3, "maxItems": 3},
+        "temperature": {"type": "number", "exclusiveMinimum": 0},
+        "separate_weights": {"type": "boolean"},
+        "pass_img_size": {"type": "boolean"},
+        "embedding_dim": {"type": "integer", "minimum": 1},
+    },
+}

@@ -583,7 +583,7 @@ def _write_tables(ds, poses, accepted: Accepted, split: Split, pairs, tiles, til
         ds.path / REJECTS,
         {
             "row": (refused + 1).astype(np.int64),
-            "image": poses.image[refused].astype(str),
+            "image": pa.array([str(v) for v in poses.image[refused]], pa.string()),  # numpy text would stop at a NUL
             "reason": np.array([str(r) for r in poses.reason[refused]], dtype=str),
             "source": np.full(len(refused), str(poses.source)),
         },

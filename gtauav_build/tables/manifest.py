@@ -13,6 +13,7 @@ from pathlib import Path
 from ..errors import DatasetError
 from ..version import __version__
 from .atomic import write_text_atomic
+from .schema import MANIFEST, check
 
 MANIFEST_NAME = "dataset.json"
 
@@ -30,9 +31,11 @@ def read_manifest(dataset: Path, required: bool = False) -> dict:
             raise DatasetError(f"{path} not found: build the dataset first with `gtauav tile MOSAIC {dataset}`")
         return {}
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{path}: not valid JSON ({exc}); rebuild with --overwrite") from exc
+    check(manifest, MANIFEST, str(path), "the file was edited or damaged: rebuild the dataset with --overwrite")
+    return manifest
 
 
 def write_manifest(dataset: Path, manifest: dict) -> None:

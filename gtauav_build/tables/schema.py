@@ -1,0 +1,98 @@
+"""JSON schemas of the files gtauav reads back (dataset.json, checkpoint configs), checked with jsonschema.
+
+Only what the code relies on is constrained (types, required keys, ranges):
+a hand-edited or damaged file then fails with one line naming the file, the
+key and what is wrong, instead of a traceback deep in a reader.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jsonschema
+import pyarrow as pa
+
+from ..errors import DatasetError, GtauavError
+
+NUMBER = {"type": "number"}
+TEXT = {"type": "string"}
+TEXT_OR_NULL = {"type": ["string", "null"]}
+GRID = {
+    "type": "object",
+    "required": ["origin_x", "origin_y", "width_m", "height_m", "tile_size"],
+    "properties": {"origin_x": NUMBER, "origin_y": NUMBER, "width_m": {"type": "number", "exclusiveMinimum": 0},
+                   "height_m": {"type": "number", "exclusiveMinimum": 0},
+                   "tile_size": {"type": "integer", "minimum": 1}},
+}
+MANIFEST = {
+    "type": "object",
+    "properties": {
+        "tiles": {
+            "type": "object",
+            "properties": {
+                "status": TEXT, "version": TEXT_OR_NULL, "kind": TEXT, "crs_wkt": TEXT_OR_NULL, "grid": GRID,
+                "arguments": {"type": "object"}, "tile_count": {"type": "integer", "minimum": 0},
+                "tiles_per_zoom": {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}},
+                "maps": {"type": "object", "additionalProperties": {
+                    "type": "object", "required": ["grid"],
+                    "properties": {"dir": TEXT, "crs_wkt": TEXT_OR_NULL, "grid": GRID}}},
+            },
+            # finished tiles of one map have their grid (a multi-map dataset has one per map)
+            "if": {"required": ["status"], "properties": {"status": {"const": "complete"},
+                                                          "kind": {"not": {"const": "multi-map"}}}},
+            "then": {"required": ["grid"]},
+        },
+        "pairing": {
+            "type": "object",
+            "properties": {"status": TEXT, "tiles_version": TEXT_OR_NULL, "stale_reason": TEXT,
+                           "arguments": {"type": "object"}, "thresholds": {"type": "object"},
+                           "split": {"type": "object"}, "counts": {"type": "object"}},
+        },
+        "import": {"type": "object"},
+        "crs_wkt": TEXT_OR_NULL,
+    },
+}
+
+
+# the columns readers compute with, and the kind of value each must hold (tables written by gtauav always do)
+NUMERIC = ("iou", "loc_x", "loc_y", "minx", "miny", "maxx", "maxy", "center_x", "center_y", "valid_fraction",
+           "cam_x", "cam_y", "alt", "roll", "pitch", "yaw", "fx", "fy", "cx", "cy", "distance", "zoom", "offset",
+           "x", "y", "width", "height", "row")
+TEXTUAL = ("query_id", "tile_id", "image", "path", "label", "split", "map")
+
+
+def check_columns(table, path, fix: str) -> None:
+    """A DatasetError naming the first of ``table``'s known columns that holds the wrong kind of value."""
+    for name, field in zip(table.column_names, table.schema):
+        t = field.type
+        if name in NUMERIC and not (pa.types.is_floating(t) or pa.types.is_integer(t) or pa.types.is_null(t)):
+            raise DatasetError(f"{path}: column {name} holds {t} values, but must hold numbers; {fix}")
+        if name in TEXTUAL and not (pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_null(t)
+                                    or pa.types.is_dictionary(t)):
+            raise DatasetError(f"{path}: column {name} holds {t} values, but must hold text; {fix}")
+
+
+def check(document, schema: dict, where: str, fix: str, error: type[GtauavError] = DatasetError) -> None:
+    """Raise ``error`` naming ``where``, the key path and the problem when ``document`` breaks ``schema``."""
+    err = jsonschema.exceptions.best_match(jsonschema.Draft202012Validator(schema).iter_errors(document))
+    if err is None:
+        return
+    key = ".".join(str(p) for p in err.absolute_path)
+    if err.validator == "required":
+        missing = err.message.split("'")[1] if "'" in err.message else err.message
+        raise error(f"{where}: {key + '.' if key else ''}{missing} is missing; {fix}")
+    key = key or "the top level"
+    value = json.dumps(err.instance, default=str)
+    value = value if len(value) <= 60 else value[:57] + "..."
+    raise error(f"{where}: {key} is {value}, but {_expected(err)}; {fix}")
+
+
+def _expected(err) -> str:
+    if err.validator == "type":
+        kinds = err.validator_value if isinstance(err.validator_value, list) else [err.validator_value]
+        return "must be " + " or ".join({"object": "a JSON object", "array": "a list", "integer": "a whole number",
+                                          "number": "a number", "string": "text", "null": "null"}.get(k, k)
+                                         for k in kinds)
+    if err.validator in ("minimum", "exclusiveMinimum"):
+        return f"must be {'at least' if err.validator == 'minimum' else 'above'} {err.validator_value}"
+    return err.message
