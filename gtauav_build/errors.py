@@ -28,3 +28,12 @@ class DatasetError(GtauavError):
 
 class CRSError(InputError):
     """A coordinate reference system that is missing, unsupported or mismatched."""
+
+
+def one_line(text: str, limit: int = 300) -> str:
+    """A library's message as one line of at most ``limit`` characters, cut at a word (never mid-word)."""
+    text = " ".join(line.strip() for line in str(text).splitlines() if line.strip())
+    if len(text) <= limit:
+        return text
+    cut = text.rfind(" ", 0, limit)
+    return text[: cut if cut > 0 else limit] + " ..."

@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..errors import InputError, UsageError
+from ..errors import InputError, UsageError, one_line
 from ..log import get_logger
 from ..tables.atomic import atomic_path
 from ..tables.schema import check
@@ -218,17 +218,8 @@ def load_checkpoint(path: Path, map_location="cpu") -> tuple[Encoder, dict]:
         model.load_state_dict(ckpt["state_dict"])
     except (RuntimeError, TypeError) as exc:
         raise InputError(f"{path}: its weights do not fit backbone {ckpt['config']['backbone']} "
-                         f"({_first_lines(str(exc))})") from None
+                         f"({one_line(exc)})") from None
     return model, ckpt
-
-
-def _first_lines(text: str, limit: int = 300) -> str:
-    """A state-dict error's first lines, cut at a line or word boundary (never mid-word)."""
-    text = " ".join(line.strip() for line in text.splitlines() if line.strip())
-    if len(text) <= limit:
-        return text
-    cut = text.rfind(" ", 0, limit)
-    return text[: cut if cut > 0 else limit] + " ..."
 
 
 CHECKPOINT_CONFIG = {  # what a checkpoint's config must hold for a model to be built from it

@@ -15,12 +15,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import shapely
 
 from ..dataset import Dataset
-from ..errors import DatasetError, InputError
-from ..geo.footprint import corner_polygons, corners_from_columns
+from ..errors import DatasetError, InputError, one_line
+from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
 from ..localize.refine import read_localized
 from ..pairing.iou import polygon_area, quad_box_iou
 from ..tables.atomic import write_text_atomic
@@ -37,6 +39,8 @@ REQUIRED = {
     "queries": ["query_id", "image", "split", "loc_x", "loc_y", "footprint"],
     "pairs": ["query_id", "tile_id", "iou", "label"],
 }
+ALSO_READ = {"tiles": ["map"], "pairs": [],  # where present
+             "queries": ["map", "pose_digest"] + [f"corner_{c}_{a}" for c in CORNER_NAMES for a in "xy"]}
 
 
 @dataclass
@@ -112,14 +116,15 @@ def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0,
             if name == "tiles.parquet" or man.get("pairing"):
                 rep.add("error", "files", f"{name} is missing")
             continue
-        try:
-            t = pq.read_table(path)
+        try:  # only the columns the checks use: a million queries' other columns would cost gigabytes
+            have = pq.read_schema(path).names
+            missing = [c for c in cols if c not in have]
+            if missing:
+                rep.add("error", "schema", f"{name} lacks column(s) {', '.join(missing)}")
+                continue
+            t = pq.read_table(path, columns=[c for c in have if c in cols or c in ALSO_READ[table]])
         except Exception as exc:
-            rep.add("error", "schema", f"{name} does not read as Parquet ({exc})")
-            continue
-        missing = [c for c in cols if c not in t.column_names]
-        if missing:
-            rep.add("error", "schema", f"{name} lacks column(s) {', '.join(missing)}")
+            rep.add("error", "schema", f"{name} does not read as Parquet ({one_line(exc)})")
             continue
         tables[name] = t
     if "tiles.parquet" not in tables:
@@ -237,7 +242,8 @@ def _check_tiles(rep, dataset, man, tiles, decode, threshold, min_valid):
 
 def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
     q = tables["queries.parquet"]
-    qd = q.to_pydict()
+    qd = {c: q.column(c).to_pylist() for c in ("query_id", "image", "split", "map", "pose_digest") if c in q.column_names}
+    qd.update({c: q.column(c).to_numpy() for c in q.column_names if c.startswith("corner_")})
     qids = qd["query_id"]
     if len(set(qids)) != len(qids):
         seen, dup = set(), []
@@ -263,7 +269,8 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
     if imported:
         rep.add("info", "geometry", "imported dataset without footprints: footprint and IoU checks skipped")
         fps = np.array([None] * len(qids), dtype=object)
-    invalid = [] if imported else [qids[i] for i, g in enumerate(fps) if g is None or not g.is_valid or g.area <= 0]
+    good = np.zeros(len(qids), bool) if imported else shapely.is_valid(fps) & (shapely.area(fps) > 0)
+    invalid = [] if imported else [qids[i] for i in np.flatnonzero(~good)]
     if invalid:
         rep.add("error", "geometry", f"{len(invalid)} invalid footprint(s)", invalid)
     # pair's rule: a footprint may reach past the mosaic's edge by less than 1 - min_in_map of its area
@@ -272,10 +279,11 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
     partly, too_far = [], []
     for name, grid in grids.items():
         mosaic = shapely.box(*grid.bounds)
-        for i, g in enumerate(fps):
-            if qmap[i] == name and g is not None and g.is_valid and g.area > 0 and not mosaic.buffer(1e-6).contains(g):
-                share = g.intersection(mosaic).area / g.area
-                (too_far if share < min_in_map - 1e-9 else partly).append(qids[i])
+        sel = good & (qmap == name)
+        out = np.flatnonzero(sel & ~shapely.contains(mosaic.buffer(1e-6), np.where(sel, fps, None)))
+        share = shapely.area(shapely.intersection(fps[out], mosaic)) / shapely.area(fps[out])
+        for i, s_ in zip(out, share):
+            (too_far if s_ < min_in_map - 1e-9 else partly).append(qids[i])
     if too_far:
         rep.add("error", "geometry", f"{len(too_far)} footprint(s) have less than {100 * min_in_map:.0f}% of their "
                 "area on the mosaic (pair's --min-in-map)", too_far)
@@ -285,16 +293,22 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
 
     pairs = tables.get("pairs.parquet")
     if pairs is not None:
-        p = pairs.to_pydict()
-        tix = {t: i for i, t in enumerate(tiles["tile_id"])}
-        qix = {k: i for i, k in enumerate(qids)}
-        unknown = sorted({a for a in p["tile_id"] if a not in tix} | {a for a in p["query_id"] if a not in qix})
-        if unknown:
-            rep.add("error", "ids", f"{len(unknown)} id(s) in pairs.parquet match no tile or query", unknown)
+        # ids as row numbers, computed in Arrow: Python dicts of a few million pairs would cost gigabytes
+        qi = pc.index_in(pairs.column("query_id"), value_set=q.column("query_id")).to_numpy(zero_copy_only=False)
+        ti = pc.index_in(pairs.column("tile_id"), value_set=pa.array(tiles["tile_id"])).to_numpy(zero_copy_only=False)
+        unknown_rows = np.flatnonzero(np.isnan(qi.astype(float)) | np.isnan(ti.astype(float)))
+        p = {"query_id": pairs.column("query_id"), "tile_id": pairs.column("tile_id"),
+             "iou": pairs.column("iou").to_numpy(), "label": pairs.column("label").to_numpy(zero_copy_only=False)}
+        if len(unknown_rows):
+            unknown = sorted({str(p[c][int(i)]) for i in unknown_rows[:1000] for c in ("query_id", "tile_id")}
+                             - set(tiles["tile_id"]) - set(qids))
+            rep.add("error", "ids", f"{len(unknown_rows)} pair(s) in pairs.parquet name an id that matches no tile "
+                    "or query", unknown)
         elif not imported:
-            _check_labels(rep, p, qids, qix, tix, fps, tiles, pairing)
-        has_pos = {a for a, lab in zip(p["query_id"], p["label"]) if lab == "positive"}
-        none = [k for k in qids if k not in has_pos]
+            _check_labels(rep, p, qi.astype(np.int64), ti.astype(np.int64), fps, tiles, pairing)
+        positive = np.zeros(len(qids), bool)
+        positive[qi[(p["label"] == "positive") & ~np.isnan(qi.astype(float))].astype(np.int64)] = True
+        none = [qids[i] for i in np.flatnonzero(~positive)]
         if none:
             rep.add("warning", "labels", f"{len(none)} of {len(qids)} queries have no positive tile", none)
     _check_images(rep, dataset, qd, decode, threshold)
@@ -311,18 +325,23 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
                     sorted({qids[test[i]] for i in a})[:50])
 
 
-def _check_labels(rep, p, qids, qix, tix, fps, tiles, pairing):
-    qi = np.array([qix[k] for k in p["query_id"]])
-    ti = np.array([tix[k] for k in p["tile_id"]])
-    corners = np.stack([np.asarray(g.exterior.coords)[:4] if g is not None and len(g.exterior.coords) == 5
-                        else np.full((4, 2), np.nan) for g in fps])
+def _check_labels(rep, p, qi, ti, fps, tiles, pairing, chunk: int = 1 << 18):
+    """Each pair's IoU recomputed from the footprints and tile bounds (in chunks: bounded memory), and
+    each label against the recorded thresholds."""
+    corners = np.full((len(fps), 4, 2), np.nan)
+    quad = shapely.get_num_coordinates(fps) == 5  # four corners and the closing one (None has 0)
+    corners[quad] = shapely.get_coordinates(fps[quad]).reshape(-1, 5, 2)[:, :4]
+    areas = np.abs(polygon_area(corners))
     boxes = np.stack([np.asarray(tiles[c]) for c in ("minx", "miny", "maxx", "maxy")], -1)
-    iou = quad_box_iou(corners[qi], np.abs(polygon_area(corners[qi])), boxes[ti])
     stored = np.asarray(p["iou"])
-    bad = np.flatnonzero(~(np.abs(iou - stored) <= 1e-6))
+    bad = []
+    for a in range(0, len(qi), chunk):
+        q, t = qi[a:a + chunk], ti[a:a + chunk]
+        iou = quad_box_iou(corners[q], areas[q], boxes[t])
+        bad.extend((a + np.flatnonzero(~(np.abs(iou - stored[a:a + chunk]) <= 1e-6))).tolist())
     if len(bad):
         rep.add("error", "labels", f"{len(bad)} pair(s) whose IoU recomputed from the tables differs from the stored value",
-                [f"{p['query_id'][i]}/{p['tile_id'][i]}" for i in bad])
+                [f"{p['query_id'][i]}/{p['tile_id'][i]}" for i in bad[:50]])
     args = pairing.get("arguments", {})
     pos, semi = args.get("pos"), args.get("semi")
     if pos is not None and semi is not None:
@@ -330,7 +349,7 @@ def _check_labels(rep, p, qids, qix, tix, fps, tiles, pairing):
         wrong = np.flatnonzero(want != np.asarray(p["label"]))
         if len(wrong):
             rep.add("error", "labels", f"{len(wrong)} pair label(s) disagree with the recorded thresholds "
-                    f"(pos {pos}, semi {semi})", [f"{p['query_id'][i]}/{p['tile_id'][i]}" for i in wrong])
+                    f"(pos {pos}, semi {semi})", [f"{p['query_id'][i]}/{p['tile_id'][i]}" for i in wrong[:50]])
 
 
 def _check_images(rep, dataset, qd, decode, threshold):
@@ -389,10 +408,6 @@ def _check_render_records(rep, dataset, folder, qd) -> None:
                 "render`; rerun it", pending)
 
 
-def _cap(text: str, limit: int = 300) -> str:
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, list]:
     """Decode each (id, dataset, path in the dataset, expected side or None): report images that do not
     decode (each checked from its header first: a FIFO, a declared size too big) or have the wrong size, and
@@ -416,7 +431,7 @@ def _scan_images(rep: Report, kind: str, items, threshold: float) -> dict[int, l
             rep.flags.append((kind, item_id, score, "low texture", rel))
         hashes.setdefault(_dhash(img), []).append(item_id)
     if broken:
-        rep.add("error", "files", f"{len(broken)} {what} do not decode, e.g. {_cap(why[0])}", broken)
+        rep.add("error", "files", f"{len(broken)} {what} do not decode, e.g. {one_line(why[0])}", broken)
     if wrong_size:
         rep.add("error", "files", f"{len(wrong_size)} {what} are not the grid's tile size (square, "
                 "grid.tile_size in dataset.json); tile again", wrong_size)

@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
-from ..errors import InputError
+from ..errors import InputError, one_line
 from .atomic import atomic_path
 
 GEOPARQUET_VERSION = "1.1.0"
@@ -85,7 +85,7 @@ def read_table(path: Path, required: Sequence[str] = (), what: str = "table") ->
     try:
         table = pq.read_table(path)
     except Exception as exc:  # pyarrow raises several kinds
-        raise InputError(f"{path}: cannot read as Parquet ({exc})") from exc
+        raise InputError(f"{path}: cannot read as Parquet ({one_line(exc)}): the file is damaged or not Parquet") from None
     missing = [c for c in required if c not in table.column_names]
     if missing:
         raise InputError(f"{path}: missing column(s) {', '.join(missing)}; has {', '.join(table.column_names)}")
