@@ -186,6 +186,9 @@ def test_a_refused_import_overwrite_changes_nothing(tmp_path, make_mosaic):
      '"pair_pos_semipos_sate_img_list": [], "pair_pos_semipos_sate_weight_list": []}]', "not a finite number"),
     ('[{"drone_img_name": "../../../secret/outside.png", "drone_loc_x_y": [1, 2], "pair_pos_sate_img_list": [], '
      '"pair_pos_semipos_sate_img_list": [], "pair_pos_semipos_sate_weight_list": []}]', "climbs out of the dataset"),
+    ('[{"drone_img_name": "500_0001_0000024847.png", "drone_loc_x_y": [1, 2], "pair_pos_sate_img_list": "5_10_20.png", '
+     '"pair_pos_semipos_sate_img_list": ["5_10_20.png"], "pair_pos_semipos_sate_weight_list": [0.5]}]',
+     "pair_pos_sate_img_list is str '5_10_20.png', not a list"),  # #24 item 16: never read letter by letter
 ])
 def test_malformed_meta_files_are_one_line(tmp_path, content, needle):
     root, _ = gta_root(tmp_path)

@@ -172,10 +172,10 @@ def _read_meta(path: Path, split: str, root: Path, sat: Path, tiles: dict) -> tu
         where = f"{path}, entry {i + 1}"
         try:
             name = e["drone_img_name"]
-            gx, gy = (float(v) for v in e["drone_loc_x_y"])
-            semi = [str(t) for t in e["pair_pos_semipos_sate_img_list"]]
-            weights = [float(w) for w in e["pair_pos_semipos_sate_weight_list"]]
-            pos = set(e["pair_pos_sate_img_list"])
+            gx, gy = (float(v) for v in _listed(e, "drone_loc_x_y"))
+            semi = [str(t) for t in _listed(e, "pair_pos_semipos_sate_img_list")]
+            weights = [float(w) for w in _listed(e, "pair_pos_semipos_sate_weight_list")]
+            pos = set(_listed(e, "pair_pos_sate_img_list"))
             meta = e.get("drone_metadata") or {}
             if not isinstance(name, str) or not isinstance(meta, dict):
                 raise TypeError("drone_img_name must be text and drone_metadata an object")
@@ -188,7 +188,9 @@ def _read_meta(path: Path, split: str, root: Path, sat: Path, tiles: dict) -> tu
             raise InputError(f"{where}: drone_img_name {name!r} {why}")
         if not (np.isfinite([gx, gy]).all() and all(np.isfinite(weights))):
             raise InputError(f"{where}: drone_loc_x_y {[gx, gy]} or a weight is not a finite number")
-        img_dir = root / e.get("drone_img_dir", "drone/images")
+        img_dir = root / str(e.get("drone_img_dir", "drone/images"))
+        if why := unsafe_name(str(e.get("drone_img_dir", "drone/images")), "the release"):
+            raise InputError(f"{where}: drone_img_dir {e.get('drone_img_dir')!r} {why}")
         if not (img_dir / name).exists():
             raise InputError(f"{where}: drone image {img_dir / name} does not exist")
         if len(semi) != len(weights):
@@ -202,6 +204,14 @@ def _read_meta(path: Path, split: str, root: Path, sat: Path, tiles: dict) -> tu
                 raise InputError(f"{where}: tile {tname} is not in {sat}")
             pairs.append(_Pair(qid, stem, float(w), "positive" if tname in pos else "semipositive", split))
     return queries, pairs
+
+
+def _listed(entry: dict, key: str) -> list:
+    """entry[key], which must be a JSON list (a string would otherwise be read one character at a time)."""
+    value = entry[key]
+    if not isinstance(value, list):
+        raise TypeError(f"{key} is {type(value).__name__} {str(value)[:40]!r}, not a list")
+    return value
 
 
 def _check_link(link: Path, overwrite: bool) -> None:

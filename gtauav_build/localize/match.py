@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, UsageError
-from ..tables.images import FLAGS, check_decodable, header_size, read_image
+from ..tables.images import check_decodable, header_size, imread_flag, read_image
 
 MATCHERS = ("sift", "orb", "akaze")
 TRANSFORMS = ("homography", "affine", "similarity")
@@ -131,7 +131,7 @@ def read_gray(path: Path) -> np.ndarray | None:
         return None
 
 
-REDUCED_GRAY = {r: FLAGS["gray"][r] for r in (8, 4, 2)}  # the largest reduction first
+REDUCED_GRAY = {r: imread_flag("gray", r) for r in (8, 4, 2)}  # the largest reduction first
 
 
 def image_size(path: Path) -> tuple[int, int] | None:
@@ -154,7 +154,7 @@ def read_gray_reduced(path: Path, size: tuple[int, int], scale: float) -> np.nda
         check_decodable(path, size, header_size(path)[2], r)
     except InputError:
         return None
-    gray = cv2.imread(str(path), FLAGS["gray"][r])
+    gray = cv2.imread(str(path), imread_flag("gray", r))
     if gray is None:
         return None
     if (gray.shape[1], gray.shape[0]) != target:

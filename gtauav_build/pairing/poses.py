@@ -25,6 +25,7 @@ from pyarrow import json as pajson
 from ..dataset import unsafe_name
 from ..errors import InputError
 from ..geo.camera import resolve_intrinsics
+from ..tables.images import require_regular
 
 ANGLE_RANGES = {"roll": (-90.0, 90.0), "pitch": (-180.0, 90.0), "yaw": (-360.0, 360.0)}
 
@@ -98,6 +99,7 @@ def read_pose_table(path: Path) -> pa.Table:
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: poses file not found")
+    require_regular(path, "poses")  # a FIFO would block the reader forever
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":

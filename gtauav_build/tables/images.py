@@ -16,19 +16,23 @@ import os
 import stat
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ..errors import InputError
 
 MAX_DECODED_PIXELS = 150_000_000  # 450 MB as colour: above any drone camera (DJI's 48 Mpx), far below the RAM
 REDUCTIONS = (8, 4, 2)
-FLAGS = {
-    "colour": {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-               8: cv2.IMREAD_REDUCED_COLOR_8},
-    "gray": {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
-             8: cv2.IMREAD_REDUCED_GRAYSCALE_8},
-}
+_FLAGS = {"colour": {1: "IMREAD_COLOR", 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4",
+                     8: "IMREAD_REDUCED_COLOR_8"},
+          "gray": {1: "IMREAD_GRAYSCALE", 2: "IMREAD_REDUCED_GRAYSCALE_2", 4: "IMREAD_REDUCED_GRAYSCALE_4",
+                   8: "IMREAD_REDUCED_GRAYSCALE_8"}}
+
+
+def imread_flag(mode: str, r: int) -> int:
+    """OpenCV's imread flag for ``mode`` ('colour' or 'gray') decoded reduced by ``r`` (1, 2, 4 or 8)."""
+    import cv2  # here, so that reading a table never loads OpenCV
+
+    return getattr(cv2, _FLAGS[mode][r])
 
 
 def require_regular(path: Path, what: str = "image") -> None:
@@ -82,7 +86,9 @@ def read_image(path: Path, min_side: int | None = None, mode: str = "colour") ->
     w, h, fmt = header_size(path)
     r = reduction((w, h), fmt, min_side)
     check_decodable(path, (w, h), fmt, r)
-    img = cv2.imread(str(path), FLAGS[mode][r])
+    import cv2
+
+    img = cv2.imread(str(path), imread_flag(mode, r))
     if img is None:
         raise InputError(f"{path}: the image does not decode (truncated or corrupt)")
     return img

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import CRSError, InputError, UsageError
 from ..log import get_logger
+from ..tables.images import require_regular
 
 # GDAL's block cache holds decoded strips shared by neighbouring windows; a
 # fixed size keeps peak memory bounded whatever the mosaic's size.
@@ -160,6 +161,7 @@ def _open_file(path: Path):
 
     if not path.exists():
         raise InputError(f"{path}: mosaic not found")
+    require_regular(path, "mosaic")  # a FIFO would block GDAL forever
     env = rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB, GDAL_PAM_ENABLED="NO", GDAL_NUM_THREADS="ALL_CPUS")
     env.__enter__()
     try:
