@@ -15,6 +15,8 @@ Examples:
   gtauav train DATASET --out RUN --backbone convnext_atto --img-size 128 --epochs 10 --batch-size 64
   gtauav train DATASET --out RUN --loss infonce --sampling random
   gtauav train DATASET --out RUN --resume
+  gtauav train DATASET --out RUN --recipe game4loc-cross               # the paper's settings (a GPU, a network)
+  gtauav train DATASET --out RUN --recipe game4loc-cross --batch-size 256 --grad-cache 32   # 256 on a small GPU
   torchrun --nproc-per-node 2 -m gtauav_build.cli train DATASET --out RUN
 """
 
@@ -25,10 +27,11 @@ Examples:
 @click.option("--backbone", default="mobilenetv3_small_100", show_default=True, help="Any timm model name.")
 @click.option("--img-size", type=click.IntRange(16, 2048), default=128, show_default=True)
 @click.option("--separate-weights", is_flag=True, help="One backbone per view instead of shared weights.")
-@click.option("--pretrained", is_flag=True,
+@click.option("--pretrained/--no-pretrained", default=False,
               help="Start from ImageNet weights that install with the project (no network): "
                    "tf_efficientnet_lite0 (lite1, lite2 with the `pretrained` extra).")
-@click.option("--hub", is_flag=True, help="With --pretrained: timm's hub weights for other names (needs a network).")
+@click.option("--hub/--no-hub", default=False,
+              help="With --pretrained: timm's hub weights for other names (needs a network).")
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Local backbone weights (.safetensors / .pth, timm key names); keys left random are reported.")
 @click.option("--freeze", type=click.IntRange(-1), default=-1, show_default=True,
@@ -54,23 +57,44 @@ Examples:
               help="DataLoader processes that decode and augment batches (0: in this process, with one image "
                    "cache; as fast as workers on 2 CPU cores, see docs/training.md). Workers help where cores "
                    "are idle, e.g. beside a GPU.")
+@click.option("--recipe", type=click.Choice(["game4loc-cross", "game4loc-same"]), default=None,
+              help="The official Game4Loc settings (ViT-B/16 RoPE at 384 px from timm's hub, batch 64, lr 1e-4, "
+                   "k 5, clip 100, 0.1 warm-up epoch, mixed precision; 5 epochs cross-area, 20 same-area) for "
+                   "every option not given; each value is logged and recorded (docs/training.md).")
+@click.option("--label-smoothing", type=Finite(0, 1, max_open=True), default=0.0, show_default=True,
+              help="Mix each InfoNCE target row with the uniform one (the official InfoNCE: 0.1; the recipe sets "
+                   "it for --loss infonce).")
+@click.option("--clip", type=Finite(0, None, min_open=True), default=5.0, show_default=True,
+              help="Gradient norm clipping.")
+@click.option("--warmup-epochs", type=Finite(0, None), default=0.5, show_default=True,
+              help="Linear warm-up, in (fractional) epochs, before the cosine decay.")
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto", show_default=True,
+              help="Autocast precision of the backbones (the loss is fp32 always); auto: bf16 on GPUs that have "
+                   "it, fp32 on the CPU; fp16 scales the loss.")
+@click.option("--grad-checkpointing", is_flag=True,
+              help="timm's activation checkpointing: less memory for about a third more compute.")
+@click.option("--grad-cache", type=click.IntRange(0), default=0, show_default=True, metavar="CHUNK",
+              help="Embed the batch CHUNK pairs at a time (gradient cache): a big contrastive batch in the memory "
+                   "of a small one, with the same gradient. Exact for LayerNorm models (ViT, ConvNeXt) and frozen "
+                   "BatchNorm; train-mode BatchNorm sees the chunk's statistics instead of the batch's. 0: off.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
 @click.option("--overwrite", is_flag=True, help="Start over in an --out that holds a run.")
-def train(dataset, out, backbone, img_size, separate_weights, pretrained, hub, weights, freeze, loss, k, temperature, train_pairs,
-          sampling, epochs, batch_size, lr, seed, eval_every, no_augment, device, workers, resume, overwrite):
+def train(dataset, out, recipe, resume, overwrite, no_augment, weights, **options):
     """Train a retrieval encoder on DATASET's train pairs; checkpoints in --out (last.pt, best.pt)."""
     import functools
 
     from ..evaluate.run import quick_metrics
+    from ..learn.recipes import apply_recipe
     from ..learn.train import TrainOptions
     from ..learn.train import train as run
     from ..log import get_logger
 
-    opts = TrainOptions(backbone=backbone, img_size=img_size, separate_weights=separate_weights, pretrained=pretrained,
-                        hub=hub, weights=str(weights) if weights else None, freeze=freeze, loss=loss, k=k, temperature=temperature,
-                        train_pairs=train_pairs, sampling=sampling, epochs=epochs, batch_size=batch_size, lr=lr,
-                        seed=seed, eval_every=eval_every, augment=not no_augment, device=device,
-                        workers=workers)
+    ctx = click.get_current_context()
+    explicit = {n for n in options if ctx.get_parameter_source(n) == click.core.ParameterSource.COMMANDLINE}
+    options, lines = apply_recipe(recipe, options, explicit)
+    for line in lines:
+        get_logger("train").info(line)
+    opts = TrainOptions(**options, weights=str(weights) if weights else None, augment=not no_augment)
     result = run(dataset, out, opts, resume=resume, overwrite=overwrite,
                  evaluator=functools.partial(quick_metrics, dataset))
     for line in result.lines():

@@ -9,6 +9,11 @@ references (so the own pair gets alpha_i + (1 - alpha_i)/N):
 
 computed drone->satellite (rows) and satellite->drone (columns), averaged.
 k -> inf gives plain symmetric InfoNCE.
+
+Label smoothing eps mixes every target row with the uniform one,
+(1 - eps) t_i + eps / N, as torch's cross_entropy(label_smoothing=eps) does: the
+official Game4Loc code trains its InfoNCE baseline with eps = 0.1 (Sample4Geo's
+loss), so the paper's InfoNCE row is `--loss infonce --label-smoothing 0.1`.
 """
 
 from __future__ import annotations
@@ -19,11 +24,13 @@ from torch import nn
 from ..errors import UsageError
 
 
-def soft_targets(iou: torch.Tensor, k: float) -> torch.Tensor:
-    """The weighted-InfoNCE target weight alpha = sigmoid(k * IoU) of each pair."""
+def soft_targets(iou: torch.Tensor, k: float, smoothing: float = 0.0) -> torch.Tensor:
+    """The (n, n) targets: alpha = sigmoid(k * IoU) on each pair, (1 - alpha) / n spread over the row, then
+    mixed with the uniform row by ``smoothing``."""
     n = iou.shape[0]
     alpha = torch.sigmoid(k * iou) if k != float("inf") else torch.ones_like(iou)
-    return torch.diag(alpha) + ((1 - alpha) / n)[:, None].expand(n, n)
+    targets = torch.diag(alpha) + ((1 - alpha) / n)[:, None].expand(n, n)
+    return targets if not smoothing else (1 - smoothing) * targets + smoothing / n
 
 
 class WeightedInfoNCE(nn.Module):
@@ -33,9 +40,9 @@ class WeightedInfoNCE(nn.Module):
     by the caller); iou: (N,); logit_scale: scalar tensor (1/temperature), owned by the model.
     """
 
-    def __init__(self, k: float = 5.0):
+    def __init__(self, k: float = 5.0, smoothing: float = 0.0):
         super().__init__()
-        self.k = float(k)
+        self.k, self.smoothing = float(k), float(smoothing)
 
     def logits(self, query_emb, ref_emb, logit_scale):
         """Scaled cosine similarities of every query with every reference (n, n)."""
@@ -44,7 +51,7 @@ class WeightedInfoNCE(nn.Module):
     def forward(self, query_emb, ref_emb, iou, logit_scale):
         """Weighted-InfoNCE over both directions (drone to satellite and back), averaged."""
         logits = self.logits(query_emb, ref_emb, logit_scale)
-        targets = soft_targets(iou.to(logits.dtype), self.k)
+        targets = soft_targets(iou.to(logits.dtype), self.k, self.smoothing)
         rows = -(targets * torch.log_softmax(logits, dim=1)).sum(1).mean()
         cols = -(targets * torch.log_softmax(logits.T, dim=1)).sum(1).mean()
         return (rows + cols) / 2
@@ -53,8 +60,8 @@ class WeightedInfoNCE(nn.Module):
 class InfoNCE(WeightedInfoNCE):
     """Plain symmetric InfoNCE (every pair a full positive)."""
 
-    def __init__(self):
-        super().__init__(k=float("inf"))
+    def __init__(self, smoothing: float = 0.0):
+        super().__init__(k=float("inf"), smoothing=smoothing)
 
 
 class TripletLoss(nn.Module):
@@ -74,12 +81,14 @@ class TripletLoss(nn.Module):
         return (torch.relu(self.margin + neg_r - pos).mean() + torch.relu(self.margin + neg_c - pos).mean()) / 2
 
 
-def make_loss(name: str, k: float):
-    """The loss by --loss name: weighted-infonce (with ``k``), infonce or triplet."""
+def make_loss(name: str, k: float, smoothing: float = 0.0):
+    """The loss by --loss name: weighted-infonce (with ``k``), infonce or triplet; ``smoothing`` for the first two."""
     if name == "weighted-infonce":
-        return WeightedInfoNCE(k)
+        return WeightedInfoNCE(k, smoothing)
     if name == "infonce":
-        return InfoNCE()
+        return InfoNCE(smoothing)
     if name == "triplet":
+        if smoothing:
+            raise UsageError("--label-smoothing: the triplet loss has no targets to smooth; leave it at 0")
         return TripletLoss()
     raise UsageError(f"--loss {name!r}: choose weighted-infonce, infonce or triplet")

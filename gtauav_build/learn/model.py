@@ -126,6 +126,15 @@ def early_modules(net: nn.Module, stages: int) -> list[nn.Module]:
     return stem + stage_list[:stages]
 
 
+def set_grad_checkpointing(model: "Encoder") -> None:
+    """timm's activation checkpointing on every backbone (recomputes activations in the backward pass)."""
+    for net in model.backbones():
+        if not hasattr(net, "set_grad_checkpointing"):
+            raise UsageError(f"--grad-checkpointing: timm's {model.config['backbone']} does not offer it; "
+                             "use --grad-cache CHUNK to save memory instead")
+        net.set_grad_checkpointing(True)
+
+
 def data_config(backbone: nn.Module, img_size: int) -> dict:
     """The backbone's input normalisation (mean, std) and the square input size."""
     import timm

@@ -26,8 +26,9 @@ from ..tables.lock import locked
 from . import distributed as D
 from .data import EpochBatches, PairBatches, pair_loader
 from .loss import make_loss
-from .model import DEFAULT_BACKBONE, build_model, check_init, load_checkpoint, save_checkpoint
+from .model import DEFAULT_BACKBONE, build_model, check_init, load_checkpoint, save_checkpoint, set_grad_checkpointing
 from .sampler import MutuallyExclusiveBatchSampler
+from .step import PRECISIONS, cached_backward, make_scaler, plain_backward, resolve_precision
 
 log = get_logger("train")
 
@@ -59,6 +60,11 @@ class TrainOptions:
     device: str | None = None
     workers: int = 0  # DataLoader worker processes; 0 loads in this process (benchmarks/bench_train.py --loader)
     max_steps: int | None = None  # stop early (tests, smoke runs)
+    label_smoothing: float = 0.0  # mixes each InfoNCE target row with the uniform one (the official InfoNCE: 0.1)
+    precision: str = "auto"  # fp32 | bf16 | fp16 | auto (bf16 on GPUs that have it, fp32 on the CPU)
+    grad_checkpointing: bool = False  # timm's activation checkpointing: less memory, about a third more compute
+    grad_cache: int = 0  # embed the batch in chunks of this many pairs (gradient cache); 0 = the whole batch at once
+    recipe: str | None = None  # the named recipe the defaults came from (recipes.py), recorded with the run
 
 
 def _load_pairs(dataset: Path, opts: TrainOptions):
@@ -139,6 +145,7 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         raise UsageError(f"--batch-size {opts.batch_size} must divide among {size} processes")
     if opts.workers < 0:
         raise UsageError(f"--workers {opts.workers}: must be 0 (load in this process) or more")
+    _check_memory_options(opts)
     if (out / "last.pt").exists() and not (resume or overwrite):
         raise DatasetError(f"{out} holds a run; pass --resume to continue it or --overwrite to start over")
     if resume and not (out / "last.pt").exists():
@@ -167,6 +174,8 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
     model.config["train"] = asdict(opts)
     model.config["train_data"] = data
     model.freeze(opts.freeze)
+    if opts.grad_checkpointing:
+        set_grad_checkpointing(model)
     model.to(device, memory_format=torch.channels_last)  # 1.3-1.6x faster convolutions on CPU (bench_train.py)
     net = model
     if size > 1:
@@ -178,7 +187,7 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
     out.mkdir(parents=True, exist_ok=True)
     if rank == 0:
         _prepare_log(out, state)
-    loss_fn = make_loss(opts.loss, opts.k)
+    loss_fn = make_loss(opts.loss, opts.k, opts.label_smoothing)
 
     history, step, best = [], state.step, state.best
     for epoch in range(state.start_epoch, opts.epochs):
@@ -194,6 +203,16 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         if opts.max_steps and step >= opts.max_steps:
             break
     return TrainSummary(history, step, out, len(pairs))
+
+
+def _check_memory_options(opts: TrainOptions) -> None:
+    """One-line refusals of precision, gradient-cache and label-smoothing values that cannot work."""
+    if opts.precision not in PRECISIONS:
+        raise UsageError(f"--precision {opts.precision!r}: choose one of {', '.join(PRECISIONS)}")
+    if opts.grad_cache < 0:
+        raise UsageError(f"--grad-cache {opts.grad_cache}: give a chunk of at least 1 pair (0 turns it off)")
+    if not 0 <= opts.label_smoothing < 1:
+        raise UsageError(f"--label-smoothing {opts.label_smoothing}: give a value in [0, 1)")
 
 
 def _batch_plan(pairs: list[dict], opts: TrainOptions):
@@ -217,7 +236,7 @@ def _unplaced(sampler, epoch: int) -> float:
 
 # what a resume may change: how long and where it runs, how often it is scored; anything else would make
 # another run under this one's name (and its recorded options would no longer say what trained it)
-RESUMABLE = ("epochs", "max_steps", "workers", "device", "eval_every")
+RESUMABLE = ("epochs", "max_steps", "workers", "device", "eval_every", "grad_checkpointing", "grad_cache")
 
 
 def training_data(dataset: Path) -> dict:
@@ -278,23 +297,28 @@ def _train_epoch(net, model, loader, loss_fn, optim, sched, opts, epoch, step, d
     t0, seen, losses = time.perf_counter(), 0, []
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{opts.epochs}", unit="batch",
                disable=not progress_enabled() or rank != 0, leave=False)
-    amp = device.type == "cuda"
+    precision = resolve_precision(opts.precision, device)
+    scaler = make_scaler(precision, device)
     for d, t, iou in bar:
         d = d.to(device, memory_format=torch.channels_last, non_blocking=True)
         t = t.to(device, memory_format=torch.channels_last, non_blocking=True)
         iou = iou.to(device, non_blocking=True)
-        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
-            qe, re = net(d, t)
-        qe, re = D.gather_with_grad(qe.float()), D.gather_with_grad(re.float())
-        iou_all = D.gather_with_grad(iou.float()) if size > 1 else iou.float()
-        loss = loss_fn(qe, re, iou_all, model.scale())
         optim.zero_grad(set_to_none=True)
-        loss.backward()
+        if opts.grad_cache and opts.grad_cache < len(d):
+            loss, n = cached_backward(net, model, d, t, iou, loss_fn, precision, device, size, scaler, opts.grad_cache)
+        else:
+            loss, n = plain_backward(net, model, d, t, iou, loss_fn, precision, device, size, scaler)
+        if scaler is not None:
+            scaler.unscale_(optim)  # clip the true gradients
         torch.nn.utils.clip_grad_norm_(model.parameters(), opts.clip)
-        optim.step()
+        if scaler is not None:
+            scaler.step(optim)
+            scaler.update()
+        else:
+            optim.step()
         sched.step()
         step += 1
-        seen += len(iou_all)
+        seen += n
         losses.append(float(loss.detach()))
         bar.set_postfix(loss=f"{losses[-1]:.3f}", img_s=f"{2 * seen / (time.perf_counter() - t0):.0f}")
         if opts.max_steps and step >= opts.max_steps:

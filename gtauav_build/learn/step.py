@@ -1,0 +1,119 @@
+"""One optimisation step's forward and backward: plain, or with a gradient cache.
+
+Precision: the backbones run under autocast (bf16 or fp16) when asked; the
+embeddings are cast to fp32 before the loss, so the similarities, the softmax
+and the loss are always computed in fp32. fp16 scales the loss (GradScaler)
+against underflow; bf16 needs no scaling.
+
+Gradient cache (Gao et al. 2021, "Scaling Deep Contrastive Learning Batch Size
+under Memory Limited Setup"): the batch is embedded in chunks without a graph,
+the loss and its gradient with respect to every embedding are computed on the
+whole batch, then each chunk is embedded again with a graph and
+back-propagated with its cached embedding gradient. Memory is that of one chunk;
+the gradient is the whole batch's. Each chunk's random state is saved before its
+first pass and restored before its second, so dropout and stochastic depth draw
+the same masks in both passes. BatchNorm in train mode normalises a chunk with
+the chunk's statistics, not the batch's (exact for LayerNorm models such as ViT
+and ConvNeXt, and for frozen BatchNorm); its running statistics are updated
+once per chunk, in the second pass only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+from . import distributed as D
+
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """'auto' as bf16 on a GPU that supports it (fp16 on an older one), fp32 on the CPU; others as given."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    return "fp32"
+
+
+def autocast(precision: str, device: torch.device):
+    """The autocast context of a resolved precision (a no-op for fp32)."""
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16 if precision == "bf16" else torch.float16)
+
+
+def make_scaler(precision: str, device: torch.device):
+    """A GradScaler for fp16 (None otherwise: bf16 and fp32 need no loss scaling)."""
+    if precision != "fp16":
+        return None
+    return torch.amp.GradScaler(device.type)
+
+
+def _bn_buffers(model: torch.nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    return [(b, b.detach().clone()) for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+            for b in (m.running_mean, m.running_var, m.num_batches_tracked) if b is not None]
+
+
+def _rng_state(device: torch.device):
+    return torch.random.get_rng_state(), (torch.cuda.get_rng_state(device) if device.type == "cuda" else None)
+
+
+def _set_rng_state(state, device: torch.device) -> None:
+    torch.random.set_rng_state(state[0])
+    if state[1] is not None:
+        torch.cuda.set_rng_state(state[1], device)
+
+
+def embed_pair(net, d, t, precision: str, device: torch.device):
+    """Both views' embeddings in fp32 (the backbones under autocast)."""
+    with autocast(precision, device):
+        qe, re = net(d, t)
+    return qe.float(), re.float()
+
+
+def loss_on_batch(qe, re, iou, loss_fn, scale, size: int):
+    """The loss on the global batch: every process's embeddings gathered (with gradient) when distributed."""
+    qe, re = D.gather_with_grad(qe), D.gather_with_grad(re)
+    iou = D.gather_with_grad(iou.float()) if size > 1 else iou.float()
+    return loss_fn(qe, re, iou, scale), len(iou)
+
+
+def plain_backward(net, model, d, t, iou, loss_fn, precision, device, size, scaler):
+    """Forward the whole batch with a graph, backward the loss; returns (loss, pairs in the global batch)."""
+    qe, re = embed_pair(net, d, t, precision, device)
+    loss, n = loss_on_batch(qe, re, iou, loss_fn, model.scale(), size)
+    (scaler.scale(loss) if scaler is not None else loss).backward()
+    return loss.detach(), n
+
+
+def cached_backward(net, model, d, t, iou, loss_fn, precision, device, size, scaler, chunk: int):
+    """:func:`plain_backward`'s gradient, holding the graph of at most ``chunk`` pairs at a time (chunks as
+    equal as can be: 16 pairs in chunks of 5 are 4 x 4, so no chunk of one trips BatchNorm)."""
+    count = -(-len(d) // chunk)
+    edges = [round(i * len(d) / count) for i in range(count + 1)]
+    pieces = list(zip(edges[:-1], edges[1:]))
+    states, qs, rs = [], [], []
+    saved = _bn_buffers(model)  # the first pass must not move BatchNorm's running statistics
+    with torch.no_grad():
+        for a, b in pieces:
+            states.append(_rng_state(device))
+            q, r = embed_pair(net, d[a:b], t[a:b], precision, device)
+            qs.append(q)
+            rs.append(r)
+    for buf, before in saved:
+        buf.copy_(before)
+    qe, re = torch.cat(qs).requires_grad_(True), torch.cat(rs).requires_grad_(True)
+    loss, n = loss_on_batch(qe, re, iou, loss_fn, model.scale(), size)
+    (scaler.scale(loss) if scaler is not None else loss).backward()  # the embeddings' (and temperature's) gradients
+    after = _rng_state(device)
+    sync = net.no_sync if isinstance(net, torch.nn.parallel.DistributedDataParallel) else contextlib.nullcontext
+    for i, (a, b) in enumerate(pieces):
+        _set_rng_state(states[i], device)
+        with sync() if i < len(pieces) - 1 else contextlib.nullcontext():  # DDP reduces once, after the last
+            q, r = embed_pair(net, d[a:b], t[a:b], precision, device)
+            ((q * qe.grad[a:b]).sum() + (r * re.grad[a:b]).sum()).backward()
+    _set_rng_state(after, device)
+    return loss.detach(), n
