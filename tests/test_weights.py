@@ -122,7 +122,7 @@ def test_weights_file_must_fit_the_backbone(tmp_path):
     torch.save({"fc.weight": torch.zeros(3, 3)}, foreign)
     r = invoke("train", ".", "--out", tmp_path / "run", "--backbone", "tf_efficientnet_lite0", "--weights", foreign)
     assert r.exit_code != 0
-    with pytest.raises(InputError, match="none of its 1 tensors fits"):
+    with pytest.raises(InputError, match="none of its 1 backbone tensors .timm layout. fits"):
         build_model("tf_efficientnet_lite0", 64, weights=foreign)
     text = tmp_path / "text.pth"
     text.write_text("not a state dict")
@@ -134,7 +134,7 @@ def test_weights_file_must_fit_the_backbone(tmp_path):
     mine = tmp_path / "mine.pth"
     torch.save({"state_dict": net.state_dict()}, mine)
     model = build_model("tf_efficientnet_lite0", 64, weights=mine)
-    assert model.config["init"]["kind"] == "file" and model.config["init"]["missing"] == 0
+    assert model.config["init"]["kind"] == "file" and sum(model.config["init"]["missing"].values()) == 0
     assert torch.equal(model.drone.conv_head.weight, net.conv_head.weight)
 
 

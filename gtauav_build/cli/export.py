@@ -1,4 +1,4 @@
-"""`gtauav export`: write a dataset in other tools' formats."""
+"""`gtauav export`: write a dataset, or a checkpoint, in other tools' formats."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from .options import overwrite_option
 
 @click.group()
 def export() -> None:
-    """Write a dataset in another tool's format."""
+    """Write a dataset or a checkpoint in another tool's format."""
 
 
 @export.command("game4loc", epilog="""\b
@@ -29,3 +29,31 @@ def game4loc(dataset, out, overwrite):
 
     for path in export_game4loc(dataset, out, overwrite=overwrite):
         click.echo(str(path))
+
+
+@export.command("checkpoint", epilog="""\b
+Example:
+  gtauav export checkpoint RUN/best.pt --format game4loc --out best-game4loc.pth
+""")
+@click.argument("checkpoint", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.option("--format", "fmt", type=click.Choice(["game4loc"]), default="game4loc", show_default=True,
+              help="game4loc: the official DesModel's state dict (model.* or model1.* / model2.*, logit_scale), "
+                   "which Game4Loc's eval_gta.py and Sample4Geo load.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The .pth to write.")
+@overwrite_option
+def checkpoint(checkpoint, fmt, out, overwrite):
+    """A `gtauav train` checkpoint in another code's layout (prints the file and the timm model to build)."""
+    import torch
+
+    from ..learn.model import load_checkpoint
+    from ..learn.release import to_release
+    from ..tables.atomic import atomic_path
+
+    if out.exists() and not overwrite:
+        raise click.UsageError(f"--out {out} exists; pass --overwrite to replace it")
+    model, _ = load_checkpoint(checkpoint)
+    with atomic_path(out) as tmp:
+        torch.save(to_release(model), tmp)
+    cfg = model.config
+    click.echo(f"{out}  (timm {cfg['backbone']}, img_size {cfg['img_size']}, "
+               f"{'separate' if cfg.get('separate_weights') else 'shared'} weights)")

@@ -19,7 +19,8 @@ from ..errors import InputError, UsageError, one_line
 from ..log import get_logger
 from ..tables.atomic import atomic_path
 from ..tables.schema import check
-from .weights import PACKAGED, load_file_weights, load_packaged, no_source_message
+from .release import load_parts, release_parts
+from .weights import PACKAGED, load_packaged, no_source_message, read_state_file
 
 log = get_logger("train")
 
@@ -165,26 +166,27 @@ def build_model(backbone: str, img_size: int, separate_weights: bool = False, pr
     (``pretrained`` and ``hub``, for names without a packaged source) or a local file (``weights``).
     ``config["init"]`` records which, so a checkpoint says where it started from."""
     packaged = check_init(backbone, pretrained, weights, hub)
+    parts = release_parts(read_state_file(Path(weights))) if weights is not None else None
+    if parts is not None and parts.satellite is not None and not separate_weights:
+        log.info(f"{weights}: holds a drone and a satellite backbone (model1 / model2): separate weights, as it has")
+        separate_weights = True
     config = {"backbone": backbone, "img_size": img_size, "separate_weights": separate_weights,
               "temperature": temperature}
     if "vit" in backbone or "deit" in backbone or "swin" in backbone:
         config["pass_img_size"] = True
     model = Encoder(config, hub=pretrained and not packaged)
     model.config.update(data_config(model.drone, img_size))  # the backbone's own mean/std
-    if weights is not None:
-        init = load_file_weights(Path(weights), model.drone, backbone)
-        if init["missing"]:
-            log.warning(f"{weights}: {len(init['missing'])} backbone tensor(s) keep their random start, "
-                        f"e.g. {init['missing'][0]}")
-        init["missing"], init["unused"] = len(init["missing"]), len(init["unused"])
+    if parts is not None:
+        init = load_parts(parts, model, backbone, weights)
+        _log_placed(weights, init)
     elif packaged:
         init = load_packaged(backbone, model.drone)
+        if model.satellite is not None:  # read and checked once, for both
+            model.satellite.load_state_dict(model.drone.state_dict())
     elif pretrained:
         init = {"kind": "hub", "model": backbone, "source": "timm hub"}
     else:
         init = {"kind": "random"}
-    if model.satellite is not None and init["kind"] in ("file", "packaged"):  # read and checked once, for both
-        model.satellite.load_state_dict(model.drone.state_dict())
     model.config["init"] = init
     model.eval()
     try:
@@ -194,6 +196,18 @@ def build_model(backbone: str, img_size: int, separate_weights: bool = False, pr
         raise UsageError(f"--img-size {img_size}: the {backbone} backbone cannot take it ({exc})") from exc
     model.config["embedding_dim"] = int(out.shape[-1])
     return model
+
+
+def _log_placed(weights, init: dict) -> None:
+    """One line saying what --weights did with the file's keys; a warning when tensors stay random."""
+    placed = ", ".join(f"{n} in the {view} backbone" for view, n in init["tensors"].items())
+    scale = "" if init["logit_scale"] is None else f", logit scale {init['logit_scale']:.3f} (its temperature)"
+    prefix = f", '{init['prefix_stripped']}' prefix removed" if init["prefix_stripped"] else ""
+    log.info(f"{weights}: {init['layout']} layout{prefix}: {placed}{scale}; {init['unused']} key(s) unused"
+             + "".join(f"; {d} left out" for d in init["dropped"]))
+    missing = sum(init["missing"].values())
+    if missing:
+        log.warning(f"{weights}: {missing} backbone tensor(s) keep their random start, e.g. {init['missing_first']}")
 
 
 def save_checkpoint(path: Path, model: Encoder, extra: dict) -> None:

@@ -152,19 +152,3 @@ def read_state_file(path: Path) -> dict:
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise InputError(f"{path}: not a state dict (a mapping of names to tensors)")
     return state
-
-
-def load_file_weights(path: Path, backbone: torch.nn.Module, name: str) -> dict:
-    """Load a local state dict into ``backbone`` by key; refuse one that places no tensor at all."""
-    state = read_state_file(path)
-    own = backbone.state_dict()
-    fitting = {k: v for k, v in state.items() if k in own and tuple(own[k].shape) == tuple(v.shape)}
-    if not fitting:
-        raise InputError(f"{path}: none of its {len(state)} tensors fits timm's {name} by name and shape; "
-                         "give the state dict of this backbone (timm key names)")
-    backbone.load_state_dict(fitting, strict=False)
-    missing = [k for k in own if k not in fitting and not k.endswith("num_batches_tracked")]
-    unused = [k for k in state if k not in fitting]
-    return {"kind": "file", "model": name, "file": str(path), "sha256": file_sha256(Path(path)),
-            "tensors": len(fitting), "missing": missing, "unused": unused}
-
