@@ -122,3 +122,24 @@ def test_train_cli_records_the_recipe_and_trains_with_a_gradient_cache(small_dat
     assert train["recipe"] == "game4loc-cross" and train["clip"] == 100.0 and train["warmup_epochs"] == 0.1
     assert train["grad_cache"] == 5 and train["precision"] == "bf16" and train["label_smoothing"] == 0.0
     assert train["backbone"] == "mobilenetv3_small_050" and train["temperature"] == 0.07
+
+
+def test_bf16_embeddings_are_normalised_fp32_and_close_to_fp32(tmp_path):
+    import cv2
+    import numpy as np
+
+    from gtauav_build.learn.data import embed_images
+    from gtauav_build.learn.model import build_model
+
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(4):
+        paths.append(tmp_path / f"{i}.png")
+        cv2.imwrite(str(paths[-1]), rng.integers(0, 255, (40, 40, 3), dtype=np.uint8))
+    torch.manual_seed(0)
+    model = build_model("resnet18", 32)
+    cpu = torch.device("cpu")
+    full = embed_images(model, paths, "drone", 2, cpu, precision="fp32")
+    half = embed_images(model, paths, "drone", 2, cpu, precision="bf16")
+    assert half.dtype == np.float32 and np.allclose(np.linalg.norm(half, axis=1), 1, atol=1e-5)
+    assert (full * half).sum(1).min() > 0.99 and not np.array_equal(full, half)  # bf16 really ran

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import Finite, device_callback, model_from_options, model_source_options, overwrite_option, zooms_callback
+from .options import Finite, device_callback, model_from_options, model_source_options, overwrite_option, precision_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -35,17 +35,19 @@ Examples:
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
               help="Images per batch when embedding.")
 @click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available, else cpu).")
+@precision_option
 @overwrite_option
 def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, split, positives,
              gallery, gallery_zooms, query_location,
-             sdm_scale, batch_size, device, overwrite):
+             sdm_scale, batch_size, device, precision, overwrite):
     """Recall@K, AP, SDM@K, Dis@K and metre-level accuracy of retrieval on DATASET."""
     from ..evaluate.run import EvalOptions
     from ..evaluate.run import evaluate as run
     from ..log import get_logger
 
     opts = EvalOptions(split=split, positives=positives, gallery=gallery, gallery_zooms=gallery_zooms,
-                       query_location=query_location, sdm_scale=sdm_scale, batch_size=batch_size, device=device)
+                       query_location=query_location, sdm_scale=sdm_scale, batch_size=batch_size, device=device,
+                       precision=precision)
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     result = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, overwrite=overwrite, model=model)
     m = result["metrics"]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import device_callback, model_from_options, model_source_options, overwrite_option, zooms_callback
+from .options import device_callback, model_from_options, model_source_options, overwrite_option, precision_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -52,10 +52,11 @@ Examples:
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
               help="Images per batch when embedding.")
 @click.option("--device", default=None, callback=device_callback, help="torch device for embedding (default: cuda when available).")
+@precision_option
 @overwrite_option
 def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,
              min_inliers, ratio, reproj_px, scale_tolerance, scale_margin, split, queries, gallery, gallery_zooms, query_location, workers,
-             batch_size, device, overwrite):
+             batch_size, device, precision, overwrite):
     """Refine each query's retrieval to a position in metres by matching it against its top-K tiles."""
     from ..evaluate.run import EvalOptions
     from ..localize.match import MatchOptions
@@ -67,7 +68,7 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
     opts = LocalizeOptions(
         top_k=top_k, workers=workers,
         ranking=EvalOptions(split=split, queries=queries, gallery=gallery, gallery_zooms=gallery_zooms, query_location=query_location,
-                            batch_size=batch_size, device=device),
+                            batch_size=batch_size, device=device, precision=precision),
         match=MatchOptions(matcher=matcher, transform=transform, ratio=ratio, min_inliers=min_inliers,
                            reproj_px=reproj_px, scale_tolerance=scale_tolerance, scale_margin=scale_margin),
     )

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import Finite, device_callback, model_from_options, model_options, overwrite_option
+from .options import Finite, device_callback, model_from_options, model_options, overwrite_option, precision_option
 
 INDEX_EXAMPLES = """\b
 Examples:
@@ -34,16 +34,17 @@ the exit code is 1 only when no photo was located.
                    "below 4 million tiles (docs/locate.md has the measurements).")
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True)
 @click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available).")
+@precision_option
 @overwrite_option
 def index(dataset, checkpoint, backbone, pretrained, hub, weights, img_size, seed, out, search, batch_size, device,
-          overwrite):
+          precision, overwrite):
     """Embed every tile of DATASET once into a gallery index that `gtauav locate` searches."""
     from ..locate.index import build_index
     from ..log import get_logger
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     rec = build_index(dataset, out, model=model, checkpoint=checkpoint, search=search, overwrite=overwrite,
-                      batch_size=batch_size, device=device)
+                      batch_size=batch_size, device=device, precision=precision)
     get_logger("index").info(f"{rec['tiles']} tiles, {rec['embedding_dim']}-d, search {rec['search']}; "
                              f"embedded in {rec['seconds_embed']:.1f} s")
     click.echo(str(Path(out) / "index.json"))
@@ -79,9 +80,10 @@ def _near(ctx, param, value):
 @click.option("--min-inliers", type=click.IntRange(4, None), default=12, show_default=True)
 @click.option("--recursive", is_flag=True, help="Look for photos in subfolders too.")
 @click.option("--device", default=None, callback=device_callback, help="torch device for embedding the photos.")
+@precision_option
 @overwrite_option
 def locate(index_dir, photos, out, checkpoint, backbone, pretrained, hub, weights, img_size, seed, top_k, near, radius,
-           sequence, altitude, ground_elevation, assume_nadir, hfov, min_inliers, recursive, device, overwrite):
+           sequence, altitude, ground_elevation, assume_nadir, hfov, min_inliers, recursive, device, precision, overwrite):
     """Find PHOTOS (files or folders) that have no position on the map of INDEX."""
     from ..localize.match import MatchOptions
     from ..locate.run import LocateOptions
@@ -91,7 +93,7 @@ def locate(index_dir, photos, out, checkpoint, backbone, pretrained, hub, weight
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     opts = LocateOptions(top_k=top_k, match=MatchOptions(min_inliers=min_inliers), altitude=altitude,
                          ground_elevation=ground_elevation, assume_nadir=assume_nadir, hfov=hfov, near=near,
-                         radius=radius, sequence=sequence, device=device)
+                         radius=radius, sequence=sequence, device=device, precision=precision)
     s = run(index_dir, list(photos), out, opts, model=model, checkpoint=checkpoint, overwrite=overwrite,
             recursive=recursive)
     inl = "-" if s["median_inliers"] is None else f"{s['median_inliers']:.0f}"

@@ -84,6 +84,13 @@ def device_callback(ctx, param, value):
     return value
 
 
+def precision_option(f):
+    """--precision of the embedding (eval, localize, index, locate)."""
+    return click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto",
+                        show_default=True, help="Autocast precision of the embedding (normalised in fp32); auto: "
+                                                "bf16 on GPUs that have it, fp32 on the CPU.")(f)
+
+
 def overwrite_option(f):
     """The --overwrite flag every writing command takes."""
     return click.option("--overwrite", is_flag=True, help="Replace existing outputs instead of refusing.")(f)

@@ -22,7 +22,8 @@ def pick_device(device: str | None) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None = None, model=None):
+def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None = None, model=None,
+                  precision: str = "auto"):
     """Embeddings of an evaluation set's queries and gallery tiles, and what produced them."""
     dev = pick_device(device)
     if model is None:
@@ -37,6 +38,6 @@ def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None
     drone = [ds.image(n) for n in es.query_images]
     tiles = [ds.tile_image(p) for p in es.tile_paths]
     with tqdm(total=len(drone) + len(tiles), desc="embedding", unit="img", disable=not progress_enabled(), leave=False) as bar:
-        qe = embed_images(model, drone, "drone", batch_size, dev, bar.update)
-        ge = embed_images(model, tiles, "satellite", batch_size, dev, bar.update)
+        qe = embed_images(model, drone, "drone", batch_size, dev, bar.update, precision)
+        ge = embed_images(model, tiles, "satellite", batch_size, dev, bar.update, precision)
     return qe.astype(np.float32), ge.astype(np.float32), info

@@ -49,10 +49,13 @@ class EvalOptions:
     examples: int = 6
     batch_size: int = 64
     device: str | None = None
+    precision: str = "auto"  # of the embedding (learn/step.py): auto is bf16 on GPUs that have it, fp32 on the CPU
     queries: str = "with-positive"
 
     def validate(self):
         """Refuse option values eval cannot use, with the flag named."""
+        if self.precision not in ("auto", "fp32", "bf16", "fp16"):
+            raise UsageError(f"--precision {self.precision!r}: choose auto, fp32, bf16 or fp16")
         if self.positives not in ("positive", "positive+semipositive"):
             raise UsageError(f"--positives {self.positives!r}: choose positive or positive+semipositive")
         if self.gallery not in ("all", "test-area"):
@@ -260,7 +263,8 @@ def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, che
             model = model.build()
         from .embed import embed_dataset  # torch: only when a model is scored
 
-        qe, ge, info = embed_dataset(checkpoint, es, batch_size=opts.batch_size, device=opts.device, model=model)
+        qe, ge, info = embed_dataset(checkpoint, es, batch_size=opts.batch_size, device=opts.device, model=model,
+                                     precision=opts.precision)
         source = {"checkpoint": str(checkpoint), **info} if checkpoint is not None else {"untrained": True, **info}
     t_embed = time.perf_counter() - t0
 

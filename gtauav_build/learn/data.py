@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ..tables.images import read_image
+from .step import autocast, resolve_precision
 
 CACHE_BYTES = 1 << 30
 
@@ -148,8 +149,10 @@ def _quiet_worker(_):
     torch.set_num_threads(1)
 
 
-def embed_images(model, paths, view: str, batch_size: int, device, progress=None) -> np.ndarray:
-    """L2-normalised embeddings (N, D) of image files, in batches."""
+def embed_images(model, paths, view: str, batch_size: int, device, progress=None, precision: str = "auto") -> np.ndarray:
+    """L2-normalised embeddings (N, D) of image files, in batches; the backbone under ``precision``'s autocast
+    (auto: bf16 on GPUs that have it, fp32 on the CPU), the normalisation in fp32."""
+    precision = resolve_precision(precision, device)
     cache = ImageCache(model.config["img_size"], budget=0)
     out = []
     model.eval()
@@ -157,7 +160,7 @@ def embed_images(model, paths, view: str, batch_size: int, device, progress=None
         for s in range(0, len(paths), batch_size):
             imgs = [cache.get(p) for p in paths[s : s + batch_size]]
             x = to_tensor(imgs, model.config["mean"], model.config["std"]).to(device)
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            with autocast(precision, device):
                 out.append(model.encode(x, view).float().cpu().numpy())
             if progress is not None:
                 progress(len(imgs))

@@ -86,7 +86,7 @@ def weights_digest(model) -> str:
 
 @locked("out", reads=("dataset",))
 def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, search: str = "auto",
-                overwrite: bool = False, batch_size: int = 64, device: str | None = None) -> dict:
+                overwrite: bool = False, batch_size: int = 64, device: str | None = None, precision: str = "auto") -> dict:
     """`gtauav index`: embed every tile of ``dataset`` with the model (``model``: an Encoder or a LazyModel,
     or ``checkpoint``) and write INDEX; returns index.json's content."""
     from ..evaluate.embed import pick_device
@@ -113,7 +113,7 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
     t0 = time.perf_counter()
     dev = pick_device(device)
     model.to(dev)
-    emb = embed_images(model, paths, "satellite", batch_size, dev)
+    emb = embed_images(model, paths, "satellite", batch_size, dev, precision=precision)
     model_id = {**model_identity(model, checkpoint), "weights_digest": weights_digest(model)}
     record = write_index(out, ds, tiles, emb, model_id, search, overwrite=True)
     record["seconds_embed"] = time.perf_counter() - t0

@@ -63,6 +63,7 @@ class LocateOptions:
     radius: float | None = None  # metres, around --near or (with sequence) the previous fix
     sequence: bool = False
     batch_size: int = 32
+    precision: str = "auto"  # of the photos' embedding; the index records its own
     device: str | None = None
 
     def validate(self) -> None:
@@ -215,7 +216,8 @@ def _embed(model, photos: list[Photo], opts: LocateOptions) -> np.ndarray:
 
     dev = pick_device(opts.device)
     model.to(dev)
-    return embed_images(model, [p.path for p in photos], "drone", opts.batch_size, dev).astype(np.float32)
+    return embed_images(model, [p.path for p in photos], "drone", opts.batch_size, dev,
+                        precision=opts.precision).astype(np.float32)
 
 
 @dataclass
