@@ -15,7 +15,10 @@ first pass and restored before its second, so dropout and stochastic depth draw
 the same masks in both passes. BatchNorm in train mode normalises a chunk with
 the chunk's statistics, not the batch's (exact for LayerNorm models such as ViT
 and ConvNeXt, and for frozen BatchNorm); its running statistics are updated
-once per chunk, in the second pass only.
+once per chunk, in the second pass only. Under DDP the second pass runs on the
+wrapped module and the gradients are averaged over the processes once, in one
+all-reduce, at the end (DDP's own reducer gave wrong gradients when its
+forward ran once per chunk; tests/test_ddp.py checks the result).
 """
 
 from __future__ import annotations
@@ -52,6 +55,21 @@ def make_scaler(precision: str, device: torch.device):
     return torch.amp.GradScaler(device.type)
 
 
+def _average_gradients(model: torch.nn.Module, size: int) -> None:
+    """Average every gradient over the processes in one collective, as DDP would (each process's gradient
+    holds its own pairs' share of the global loss, counted once per process by the gather's backward)."""
+    import torch.distributed as dist
+
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= size
+    offset = 0
+    for g in grads:
+        g.copy_(flat[offset:offset + g.numel()].view_as(g))
+        offset += g.numel()
+
+
 def _bn_buffers(model: torch.nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
     return [(b, b.detach().clone()) for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
             for b in (m.running_mean, m.running_var, m.num_batches_tracked) if b is not None]
@@ -68,16 +86,20 @@ def _set_rng_state(state, device: torch.device) -> None:
 
 
 def embed_pair(net, d, t, precision: str, device: torch.device):
-    """Both views' embeddings in fp32 (the backbones under autocast)."""
+    """Both views' embeddings in fp32 or wider (the backbones under autocast)."""
     with autocast(precision, device):
         qe, re = net(d, t)
-    return qe.float(), re.float()
+    return _at_least_fp32(qe), _at_least_fp32(re)
+
+
+def _at_least_fp32(x: torch.Tensor) -> torch.Tensor:
+    return x if x.dtype == torch.float64 else x.float()
 
 
 def loss_on_batch(qe, re, iou, loss_fn, scale, size: int):
     """The loss on the global batch: every process's embeddings gathered (with gradient) when distributed."""
     qe, re = D.gather_with_grad(qe), D.gather_with_grad(re)
-    iou = D.gather_with_grad(iou.float()) if size > 1 else iou.float()
+    iou = D.gather_with_grad(_at_least_fp32(iou)) if size > 1 else _at_least_fp32(iou)
     return loss_fn(qe, re, iou, scale), len(iou)
 
 
@@ -109,11 +131,13 @@ def cached_backward(net, model, d, t, iou, loss_fn, precision, device, size, sca
     loss, n = loss_on_batch(qe, re, iou, loss_fn, model.scale(), size)
     (scaler.scale(loss) if scaler is not None else loss).backward()  # the embeddings' (and temperature's) gradients
     after = _rng_state(device)
-    sync = net.no_sync if isinstance(net, torch.nn.parallel.DistributedDataParallel) else contextlib.nullcontext
+    ddp = isinstance(net, torch.nn.parallel.DistributedDataParallel)
+    inner = net.module if ddp else net  # the second pass bypasses DDP's reducer: gradients are averaged below
     for i, (a, b) in enumerate(pieces):
         _set_rng_state(states[i], device)
-        with sync() if i < len(pieces) - 1 else contextlib.nullcontext():  # DDP reduces once, after the last
-            q, r = embed_pair(net, d[a:b], t[a:b], precision, device)
-            ((q * qe.grad[a:b]).sum() + (r * re.grad[a:b]).sum()).backward()
+        q, r = embed_pair(inner, d[a:b], t[a:b], precision, device)
+        ((q * qe.grad[a:b]).sum() + (r * re.grad[a:b]).sum()).backward()
+    if ddp:
+        _average_gradients(model, size)
     _set_rng_state(after, device)
     return loss.detach(), n
