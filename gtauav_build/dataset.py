@@ -44,6 +44,9 @@ class Dataset:
     def __repr__(self) -> str:
         return f"Dataset({str(self.path)!r})"
 
+    def __str__(self) -> str:  # reports and messages name the folder, not the object
+        return str(self.path)
+
     # paths
     def table_path(self, name: str) -> Path:
         """DATASET/<name>.parquet for one of tiles, queries, pairs, rejects, flags."""

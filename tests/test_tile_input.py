@@ -44,6 +44,20 @@ def test_rgb_plus_nir_keeps_rgb_and_says_band_4_was_dropped(tmp_path):
     assert np.abs(tile.astype(int) - rgb.astype(int)).max() <= 1
 
 
+def test_warping_rgb_plus_nir_follows_the_same_alpha_rule(tmp_path):
+    """#27's trap: the warp took an unmarked fourth band for alpha while plain tiling did not. One rule now:
+    band 4 is dropped as colour, and the warp adds its own alpha for the pixels outside the warped map."""
+    from gtauav_build.tiles.source import open_warped_mosaic
+
+    rgb = smooth_rgb(64, 64)
+    src = write_bands(tmp_path / "rgbn-lonlat.tif", [rgb[..., 0], rgb[..., 1], rgb[..., 2], np.zeros((64, 64), np.uint8)],
+                      transform=from_origin(17.5, 45.01, 0.0002, 0.0002), crs="EPSG:4326", photometric="RGB")
+    with open_warped_mosaic(src) as m:
+        assert m.color_bands == [1, 2, 3] and m.alpha_band == 5  # the warp's own alpha, after the four bands
+        _, valid = m.read(0, m.height, 0, m.width)
+        assert valid is not None and 0.5 < valid.mean() < 1  # 2.5 degrees east of zone 33N's meridian: turned
+
+
 @pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")  # the GCP file, before its GCPs
 def test_mirrored_and_gcp_only_rasters_are_refused_in_one_line(tmp_path):
     rgb = smooth_rgb(64, 64)

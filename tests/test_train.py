@@ -217,3 +217,16 @@ def test_resume_refuses_other_options_and_re_paired_data(small_dataset, tmp_path
         train(ds, tmp_path / "run2", TrainOptions(epochs=2, **base), resume=True)
     # longer, and scored more often: a resume may
     train(small_dataset, run, TrainOptions(epochs=2, **{**base, "eval_every": 0}), resume=True)
+
+
+def test_a_failed_evaluation_is_logged_and_counted_not_swallowed(small_dataset, tmp_path):
+    """#27's trap: an evaluation that fails during training is recorded with its reason, and the run says
+    that best.pt followed the loss there."""
+    import json
+
+    opts = TrainOptions(backbone="mobilenetv3_small_050", img_size=32, epochs=1, batch_size=16, eval_every=1,
+                        max_steps=2)
+    summary = train(small_dataset, tmp_path / "run", opts, evaluator=lambda model, device: {"error": "no test query"})
+    record = json.loads((tmp_path / "run" / "log.jsonl").read_text().splitlines()[-1])
+    assert record["eval"] == {"error": "no test query"} and record["best_by"] == "loss"
+    assert any("1 evaluation(s) failed" in line for line in summary.lines())

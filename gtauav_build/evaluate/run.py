@@ -372,13 +372,13 @@ def _write_per_query(path: Path, es: EvalSet, per) -> None:
     })
 
 
-def quick_metrics(dataset: Path, model, device) -> dict | None:
-    """Test-split headline metrics of an in-memory model, for training's per-epoch log (None when the
-    split has no scorable query). Leaves the model in eval mode."""
+def quick_metrics(dataset: Path, model, device) -> dict:
+    """Test-split headline metrics of an in-memory model, for training's per-epoch log; {"error": why} when
+    the split cannot be scored (training logs it and counts it in its record). Leaves the model in eval mode."""
     opts = EvalOptions(device=str(device))
     try:
         es = select(dataset, opts)
-    except GtauavError:
-        return None
+    except GtauavError as exc:
+        return {"error": str(exc)}
     r = rank_set(es, opts, model=model)
     return {k: v for k, v in M.summarize(r.per, r.gallery_size).items() if k in ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")}

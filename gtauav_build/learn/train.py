@@ -112,6 +112,9 @@ class TrainSummary:
         """The summary gtauav train logs."""
         last = self.history[-1] if self.history else {}
         out = [f"{self.train_pairs} training pairs, {self.steps} steps, {len(self.history)} epoch(s) this run"]
+        failed = sum(1 for h in self.history if (h.get("eval") or {}).get("error"))
+        if failed:
+            out.append(f"{failed} evaluation(s) failed (log.jsonl says why); best.pt followed the loss there")
         if last.get("loss") is not None:
             out.append(f"last epoch: loss {last['loss']:.4f}, {last['images_per_s']:.0f} img/s")
         return out
@@ -197,6 +200,9 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         if evaluator is not None and opts.eval_every and (epoch + 1) % opts.eval_every == 0 and rank == 0:
             record["eval"] = evaluator(model, device)
             model.train()
+            if (record["eval"] or {}).get("error"):
+                log.warning(f"epoch {epoch + 1}: the evaluation failed ({record['eval']['error']}); best.pt "
+                            "follows the training loss for this epoch")
         if rank == 0:
             best = _commit_epoch(out, model, optim, sched, record, best)
         history.append(record)
@@ -334,6 +340,7 @@ def _commit_epoch(out: Path, model, optim, sched, record: dict, best: float) -> 
     """best.pt (when the score beats ``best``) and the log line first, last.pt last: last.pt is the
     commit point a resume starts from. The score: test R@1 when evaluated, else minus the loss."""
     score = (record.get("eval") or {}).get("recall@1", -record["loss"] if record["loss"] is not None else -1)
+    record["best_by"] = "recall@1" if "recall@1" in (record.get("eval") or {}) else "loss"
     extra = {"epoch": record["epoch"], "step": record["step"], "optimizer": optim.state_dict(),
              "scheduler": sched.state_dict(), "best": max(best, score)}
     if score > best:
@@ -343,7 +350,7 @@ def _commit_epoch(out: Path, model, optim, sched, record: dict, best: float) -> 
         fh.write(json.dumps(record) + "\n")
     save_checkpoint(out / "last.pt", model, extra)
     log.info(f"epoch {record['epoch'] + 1}: loss {record['loss']:.4f}, {record['images_per_s']:.0f} img/s"
-             + (f", test R@1 {100 * record['eval']['recall@1']:.1f}%" if record.get("eval") else ""))
+             + (f", test R@1 {100 * record['eval']['recall@1']:.1f}%" if record["best_by"] == "recall@1" else ""))
     return best
 
 

@@ -7,6 +7,7 @@ UTM zone to warp to. Rotated or sheared geotransforms are refused likewise.
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,7 +115,7 @@ class Mosaic:
             self._base.close()
             self._base = None
         if self._env is not None:
-            self._env.__exit__(None, None, None)
+            self._env.close()  # the ExitStack of the file and its GDAL environment
             self._env = None
 
     def __enter__(self) -> "Mosaic":
@@ -133,8 +134,9 @@ def utm_epsg(west: float, south: float, east: float, north: float) -> int | None
     return (32600 if lat >= 0 else 32700) + zone
 
 
-def _utm_hint(crs, bounds) -> str:
-    code = utm_epsg(*bounds)
+def _utm_hint(lonlat_bounds) -> str:
+    """The gdalwarp target for a raster in degrees: the UTM zone of its (west, south, east, north) centre."""
+    code = utm_epsg(*lonlat_bounds)
     return f"EPSG:{code}" if code else "a UTM zone (EPSG:326xx north, EPSG:327xx south)"
 
 
@@ -155,21 +157,21 @@ def parse_crs(text: str | None) -> str | None:
 
 
 def _open_file(path: Path):
-    """(rasterio dataset, entered rasterio.Env) with this module's GDAL settings."""
+    """(rasterio dataset, the ExitStack that holds it and this module's GDAL environment: close it to close both)."""
     import rasterio
     from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 
     if not path.exists():
         raise InputError(f"{path}: mosaic not found")
     require_regular(path, "mosaic")  # a FIFO would block GDAL forever
-    env = rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB, GDAL_PAM_ENABLED="NO", GDAL_NUM_THREADS="ALL_CPUS")
-    env.__enter__()
+    stack = contextlib.ExitStack()  # the GDAL environment stays entered while the mosaic is open
+    stack.enter_context(rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB, GDAL_PAM_ENABLED="NO", GDAL_NUM_THREADS="ALL_CPUS"))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            return rasterio.open(path), env
+            return stack.enter_context(rasterio.open(path)), stack
     except RasterioIOError as exc:
-        env.__exit__(None, None, None)
+        stack.close()
         raise InputError(f"{path}: not a readable image or GeoTIFF ({exc})") from exc
 
 
@@ -190,8 +192,7 @@ def open_mosaic(
     try:
         mosaic = _describe(ds, path, bounds, crs, ColorInterp)
     except BaseException:
-        ds.close()
-        env.__exit__(None, None, None)
+        env.close()
         raise
     mosaic._ds = ds
     mosaic._env = env
@@ -224,8 +225,7 @@ def open_warped_mosaic(
     ds, env = _open_file(path)
     file_crs = CRS.from_wkt(ds.crs.to_wkt()) if ds.crs is not None else None
     if file_crs is not None and file_crs.is_projected:  # nothing to warp; --crs must agree with the file's
-        ds.close()
-        env.__exit__(None, None, None)
+        env.close()
         return open_mosaic(path, crs=dst_crs)
     try:
         src_crs, src_transform = _warp_source(ds, path, file_crs, lonlat_bounds, mismatch_px, from_bounds)
@@ -241,8 +241,7 @@ def open_warped_mosaic(
                 raise CRSError(f"{path}: lies outside the UTM zones (lat {s:.2f}..{n:.2f}); give a projected CRS")
             dst_crs = f"EPSG:{code}"
         dst = CRS.from_wkt(parse_crs(dst_crs))  # a projected CRS, or a clear error
-        interp = list(ds.colorinterp)
-        has_alpha = ColorInterp.alpha in interp or ds.count in (2, 4)
+        has_alpha = bool(alpha_bands(list(ds.colorinterp), ColorInterp))
         # the output grid is computed here: GDAL's own guess ignores an overriding src_transform
         dst_transform, dst_w, dst_h = calculate_default_transform(src_crs, dst.to_wkt(), ds.width, ds.height,
                                                                   w, s, e, n)
@@ -253,8 +252,7 @@ def open_warped_mosaic(
         )
         mosaic = _describe(vrt, path, None, None, ColorInterp)
     except BaseException:
-        ds.close()
-        env.__exit__(None, None, None)
+        env.close()
         raise
     mosaic._ds, mosaic._base, mosaic._env = _RowCache(vrt), ds, env
     return mosaic
@@ -308,7 +306,10 @@ MAX_WARP_DEGREES = 20.0
 
 
 def _check_orientation(path: Path, t) -> None:
-    """Refuse a mirrored north-up geotransform in one line (rows must run south, columns east)."""
+    """Refuse a rotated, sheared or mirrored geotransform in one line (rows must run south, columns east)."""
+    if t.b != 0 or t.d != 0:
+        raise InputError(f"{path}: the geotransform is rotated or sheared ({tuple(t)[:6]}); "
+                         f"warp it north-up first (gdalwarp {path} northup.tif)")
     if t.e >= 0 or t.a <= 0:
         which = "south-up (pixel height %g >= 0)" % t.e if t.e >= 0 else "mirrored east-west (pixel width %g <= 0)" % t.a
         raise InputError(f"{path}: the image is stored {which}; warp it north-up first "
@@ -326,7 +327,7 @@ def _gcp_hint(ds, path: Path) -> str:
     source = crs.to_string() if crs is not None else "EPSG:4326"
     if crs is None or crs.is_geographic:  # the UTM zone of the points, as for other rasters in degrees
         xs, ys = [p.x for p in points], [p.y for p in points]
-        target = _utm_hint(crs, (min(xs), min(ys), max(xs), max(ys)))
+        target = _utm_hint((min(xs), min(ys), max(xs), max(ys)))
     else:
         target = source
     return (f"; it has {len(points)} ground control points ({source}): warp with them first, "
@@ -336,8 +337,8 @@ def _gcp_hint(ds, path: Path) -> str:
 def _warp_source(ds, path, file_crs, lonlat_bounds, mismatch_px, from_bounds):
     """(source CRS, source transform) from the file, the side-file corners, or both (checked)."""
     t = ds.transform
-    if t.b != 0 or t.d != 0:
-        raise InputError(f"{path}: the geotransform is rotated or sheared ({tuple(t)[:6]}); warp it north-up first")
+    if not t.is_identity:
+        _check_orientation(path, t)
     side = None
     if lonlat_bounds is not None:
         west, south, east, north = map(float, lonlat_bounds)
@@ -362,6 +363,13 @@ def _warp_source(ds, path, file_crs, lonlat_bounds, mismatch_px, from_bounds):
     return file_crs.to_wkt(), t
 
 
+def alpha_bands(interp: list, ColorInterp) -> list[int]:
+    """The 1-based bands that mark valid pixels: those the file marks as alpha, else band 2 of a two-band
+    (grey + alpha) file. An unmarked fourth band is not alpha (it may be near infrared)."""
+    alpha = [i + 1 for i, c in enumerate(interp) if c == ColorInterp.alpha]
+    return alpha or ([2] if len(interp) == 2 else [])
+
+
 def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
     if ds.dtypes[0] != "uint8":
         raise InputError(
@@ -369,11 +377,8 @@ def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
             f"(gdal_translate -ot Byte -scale {path} out.tif)"
         )
     interp = list(ds.colorinterp)
-    alpha = [i + 1 for i, c in enumerate(interp) if c == ColorInterp.alpha]
-    others = [i + 1 for i, c in enumerate(interp) if c != ColorInterp.alpha]
-    if ds.count == 2 and not alpha:
-        alpha = [2]
-        others = [1]
+    alpha = alpha_bands(interp, ColorInterp)
+    others = [i + 1 for i in range(len(interp)) if i + 1 not in alpha]
     color = others[:3] if len(others) >= 3 else others[:1]
     dropped = [b for b in others if b not in color]
     if dropped:  # e.g. RGB + near infrared: band 4 is not an alpha band unless the file says so
@@ -386,11 +391,8 @@ def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
     user_crs = parse_crs(crs_text)
     t = ds.transform
     georeferenced = not t.is_identity or ds.crs is not None
-    if t.b != 0 or t.d != 0:
-        raise InputError(
-            f"{path}: the geotransform is rotated or sheared ({tuple(t)[:6]}); "
-            f"warp it north-up first (gdalwarp {path} northup.tif)"
-        )
+    if not t.is_identity:
+        _check_orientation(path, t)
     if bounds is not None:
         minx, miny, maxx, maxy = bounds
         if not all(np.isfinite(bounds)):
@@ -416,7 +418,7 @@ def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
 
         file_crs = CRS.from_wkt(ds.crs.to_wkt())
         if file_crs.is_geographic:
-            hint = _utm_hint(file_crs, (x0, y0 - ds.height * res_y, x0 + ds.width * res_x, y0))
+            hint = _utm_hint((x0, y0 - ds.height * res_y, x0 + ds.width * res_x, y0))
             raise CRSError(
                 f"{path}: the CRS is geographic ({file_crs.name}, degrees); tiles need metres. "
                 f"Give --warp to warp it while tiling, or warp it first: "
