@@ -423,3 +423,18 @@ def test_an_export_killed_between_its_two_renames_is_redone_not_refused(tiled, t
     assert r.exit_code == 0, r.output
     assert json.loads(test_file.read_text()) != []
     assert invoke("-q", "export", "game4loc", tiled).exit_code == 1  # committed: needs --overwrite again
+
+
+def test_the_label_rule_at_its_edges():
+    """One rule (tables/labels.py): IoU > pos positive, pos >= IoU > semi semi-positive, else no pair."""
+    from gtauav_build.errors import UsageError
+    from gtauav_build.tables.labels import Thresholds, label_set
+
+    rule = Thresholds(0.39, 0.14)
+    assert rule.label([0.39000001, 0.39, 0.14000001, 0.14, 0.0]).tolist() == [
+        "positive", "semipositive", "semipositive", "none", "none"]
+    assert label_set("positive+semipositive", "--positives") == {"positive", "semipositive"}
+    with pytest.raises(UsageError, match="--train-pairs 'pos': choose positive or positive\\+semipositive"):
+        label_set("pos", "--train-pairs")
+    with pytest.raises(UsageError, match="--semi 0.5 and --pos 0.39"):
+        Thresholds(0.39, 0.5).check()

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from ..tables.labels import LABEL_SETS
 from .options import Finite, device_callback, model_from_options, model_source_options, overwrite_option, precision_option, zooms_callback
 
 EXAMPLES = """\b
@@ -24,7 +25,7 @@ Examples:
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
 @click.option("--split", default="test", show_default=True,
               help="Queries of this split are scored; 'all': every query of the dataset (e.g. your own flight).")
-@click.option("--positives", type=click.Choice(["positive", "positive+semipositive"]), default="positive",
+@click.option("--positives", type=click.Choice(list(LABEL_SETS)), default="positive",
               show_default=True, help="Which pairs count as correct retrievals.")
 @click.option("--gallery", type=click.Choice(["all", "test-area"]), default="all", show_default=True)
 @click.option("--gallery-zooms", callback=zooms_callback, default=None, help="Only tiles of these levels.")

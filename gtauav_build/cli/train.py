@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from ..tables.labels import LABEL_SETS
 from .options import Finite, device_callback
 
 EXAMPLES = """\b
@@ -41,7 +42,7 @@ Examples:
 @click.option("--k", type=Finite(0, None, min_open=True), default=5.0, show_default=True, help="alpha = sigmoid(k * IoU).")
 @click.option("--temperature", type=Finite(0, None, min_open=True), default=1.0, show_default=True,
               help="Initial (learnable) temperature.")
-@click.option("--train-pairs", type=click.Choice(["positive", "positive+semipositive"]),
+@click.option("--train-pairs", type=click.Choice(list(LABEL_SETS)),
               default="positive+semipositive", show_default=True)
 @click.option("--sampling", type=click.Choice(["mutually-exclusive", "random"]), default="mutually-exclusive",
               show_default=True)

@@ -19,6 +19,7 @@ from ..geo.crs import lonlat_by_map
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
 from ..tables.geoparquet import write_table
+from ..tables.labels import label_set
 from ..tables.lock import locked
 from . import metrics as M
 from .embeddings import load_embeddings
@@ -56,8 +57,7 @@ class EvalOptions:
         """Refuse option values eval cannot use, with the flag named."""
         if self.precision not in ("auto", "fp32", "bf16", "fp16"):
             raise UsageError(f"--precision {self.precision!r}: choose auto, fp32, bf16 or fp16")
-        if self.positives not in ("positive", "positive+semipositive"):
-            raise UsageError(f"--positives {self.positives!r}: choose positive or positive+semipositive")
+        label_set(self.positives, "--positives")
         if self.gallery not in ("all", "test-area"):
             raise UsageError(f"--gallery {self.gallery!r}: choose all or test-area")
         if self.query_location not in ("footprint", "camera"):
@@ -152,7 +152,7 @@ def _gallery_rows(opts: EvalOptions, split: dict, zoom, gxy, tmap) -> np.ndarray
 
 def _gallery_positives(pairs, positives: str, tile_ids, tile_rows) -> dict[str, list[int]]:
     """Each query's positives (``positives``: positive, or positive+semipositive) as gallery positions."""
-    labels = {"positive"} if positives == "positive" else {"positive", "semipositive"}
+    labels = label_set(positives, "--positives")
     tile_pos = np.full(len(tile_ids), -1)
     tile_pos[tile_rows] = np.arange(len(tile_rows))
     tile_index = {k: i for i, k in enumerate(tile_ids)}

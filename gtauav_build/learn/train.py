@@ -22,6 +22,7 @@ from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
+from ..tables.labels import label_set
 from ..tables.lock import locked
 from . import distributed as D
 from .data import EpochBatches, PairBatches, pair_loader
@@ -73,9 +74,7 @@ def _load_pairs(dataset: Path, opts: TrainOptions):
     pairs = ds.read("pairs", ["query_id", "tile_id", "iou", "label", "split"]).to_pylist()
     q = {r["query_id"]: r["image"] for r in ds.read("queries", ["query_id", "image"]).to_pylist()}
     t = {r["tile_id"]: r["path"] for r in ds.read("tiles", ["tile_id", "path"]).to_pylist()}
-    labels = {"positive"} if opts.train_pairs == "positive" else {"positive", "semipositive"}
-    if opts.train_pairs not in ("positive", "positive+semipositive"):
-        raise UsageError(f"--train-pairs {opts.train_pairs!r}: choose positive or positive+semipositive")
+    labels = label_set(opts.train_pairs, "--train-pairs")
     train = [p for p in pairs if p["split"] == "train" and p["label"] in labels]
     if not train:
         raise DatasetError(f"{dataset}: no training pair ({opts.train_pairs}) in the train split")

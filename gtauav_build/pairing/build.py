@@ -27,6 +27,7 @@ from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, corner_polygons, footprints
 from ..log import get_logger
 from ..tables.geoparquet import read_table, write_table
+from ..tables.labels import Thresholds
 from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, update_section
 from ..tables.renders import PENDING, drawn_as, read_records
@@ -60,8 +61,7 @@ class PairOptions:
 
     def validate(self) -> None:
         """Refuse option values pairing cannot use, with the flag named."""
-        if not 0.0 <= self.semi < self.pos <= 1.0:
-            raise UsageError(f"--semi {self.semi} and --pos {self.pos}: need 0 <= semi < pos <= 1")
+        Thresholds(self.pos, self.semi).check()
         if self.split not in ("same-area", "cross-area"):
             raise UsageError(f"--split {self.split!r}: choose same-area or cross-area")
         if self.test_region is not None and self.split != "cross-area":
@@ -312,7 +312,7 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     update_section(ds.path, "pairing", {
         **provenance,
         "status": "complete",
-        "thresholds": {"positive": f"iou > {options.pos}", "semipositive": f"{options.semi} < iou <= {options.pos}"},
+        "thresholds": Thresholds(options.pos, options.semi).describe(),
         "split": split.record(options.seed),
         "counts": counts,
         "dropped_cross_boundary_pairs": split.dropped,
@@ -320,7 +320,7 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     ds.reload()  # a Dataset the caller passed in sees the new section
     stages("write")
 
-    labels = np.where(pairs.iou > options.pos, "positive", "semipositive")
+    labels = Thresholds(options.pos, options.semi).label(pairs.iou)  # every pair passed semi
     return PairSummary(
         queries_in=len(poses),
         accepted=len(accepted.rows),
@@ -527,7 +527,7 @@ def _write_tables(ds, poses, accepted: Accepted, split: Split, pairs, tiles, til
     n = len(keep)
     query_id = np.array([Path(poses.image[i]).stem for i in keep], dtype=object)
     side = np.where(split.test, "test", "train")
-    label = np.where(pairs.iou > options.pos, "positive", "semipositive")
+    label = Thresholds(options.pos, options.semi).label(pairs.iou)
     n_pos = np.bincount(pairs.query[label == "positive"], minlength=n)
     n_semi = np.bincount(pairs.query[label == "semipositive"], minlength=n)
     poly, crs_wkt = _footprint_geometry(accepted.corners, qmap, groups, multi)

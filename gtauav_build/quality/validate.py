@@ -29,6 +29,7 @@ from ..tables.atomic import write_text_atomic
 from ..tables.flags import write_flags
 from ..tables.geoparquet import read_geometry
 from ..tables.images import read_image
+from ..tables.labels import Thresholds
 from ..tables.lock import locked
 from ..tables.manifest import require_paired
 from ..tables.renders import PENDING, drawn_as, read_records
@@ -345,7 +346,7 @@ def _check_labels(rep, p, qi, ti, fps, tiles, pairing, chunk: int = 1 << 18):
     args = pairing.get("arguments", {})
     pos, semi = args.get("pos"), args.get("semi")
     if pos is not None and semi is not None:
-        want = np.where(stored > pos, "positive", np.where(stored > semi, "semipositive", "none"))
+        want = Thresholds(pos, semi).label(stored)
         wrong = np.flatnonzero(want != np.asarray(p["label"]))
         if len(wrong):
             rep.add("error", "labels", f"{len(wrong)} pair label(s) disagree with the recorded thresholds "
