@@ -55,8 +55,9 @@ def gta_root(tmp_path, broken_image=False, extra_tile=None):
 def test_import_game4loc_hand_checked(tmp_path):
     root, _ = gta_root(tmp_path)
     ds = tmp_path / "ds"
-    r = invoke("-q", "import", "game4loc", root, ds)
+    r = invoke("import", "game4loc", root, ds)
     assert r.exit_code == 0, r.output
+    assert r.stdout.strip() == str(ds / "pairs.parquet")  # stdout: the result only; the summary is logged
     tiles = {t["tile_id"]: t for t in pq.read_table(ds / "tiles.parquet").to_pylist()}
     # zoom 5: tile_px = 24576 / 32 = 768 map px = 345.6 units; centre = 768 * 10.5 * 0.45 = 3628.8, y south
     t = tiles["5_10_20"]

@@ -29,9 +29,11 @@ Example:
 def import_game4loc(root, dataset, kind, map_px, map_gsd, overwrite):
     """The official GTA-UAV layout (drone/images, satellite/, *-drone2sate-*.json) as a DATASET."""
     from ..interop.game4loc_import import import_game4loc as run
+    from ..log import get_logger
 
     for line in run(root, dataset, kind=kind, map_px=map_px, map_gsd=map_gsd, overwrite=overwrite).lines():
-        click.echo(line)
+        get_logger("import").info(line)  # the summary on stderr, as every command logs it; the result on stdout
+    click.echo(str(Path(dataset) / "pairs.parquet"))
 
 
 @import_.command("visloc", epilog="""\b
