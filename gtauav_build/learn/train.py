@@ -145,17 +145,7 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         device = torch.device(opts.device)
     if opts.batch_size % size:
         raise UsageError(f"--batch-size {opts.batch_size} must divide among {size} processes")
-    if opts.workers < 0:
-        raise UsageError(f"--workers {opts.workers}: must be 0 (load in this process) or more")
-    _check_memory_options(opts)
-    if (out / "last.pt").exists() and not (resume or overwrite):
-        raise DatasetError(f"{out} holds a run; pass --resume to continue it or --overwrite to start over")
-    if resume and not (out / "last.pt").exists():
-        left = [p.name for p in (out / "best.pt", out / "log.jsonl") if p.exists()]
-        if left and not overwrite:  # never delete what an interrupted or foreign run left, on a resume
-            raise DatasetError(f"{out}: nothing to resume (no last.pt) but {' and '.join(left)} are there, left as "
-                               "they are; pass --overwrite to start over")
-        log.info(f"{out}: nothing to resume (no last.pt); training from the start")
+    _check_start(out, opts, resume, overwrite)
     if not resume:
         check_init(opts.backbone, opts.pretrained, opts.weights, opts.hub)
     torch.manual_seed(opts.seed)
@@ -208,6 +198,21 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
         if opts.max_steps and step >= opts.max_steps:
             break
     return TrainSummary(history, step, out, len(pairs))
+
+
+def _check_start(out: Path, opts: TrainOptions, resume: bool, overwrite: bool) -> None:
+    """Refuse options that cannot work and a run folder that --resume / --overwrite do not account for."""
+    if opts.workers < 0:
+        raise UsageError(f"--workers {opts.workers}: must be 0 (load in this process) or more")
+    _check_memory_options(opts)
+    if (out / "last.pt").exists() and not (resume or overwrite):
+        raise DatasetError(f"{out} holds a run; pass --resume to continue it or --overwrite to start over")
+    if resume and not (out / "last.pt").exists():
+        left = [p.name for p in (out / "best.pt", out / "log.jsonl") if p.exists()]
+        if left and not overwrite:  # never delete what an interrupted or foreign run left, on a resume
+            raise DatasetError(f"{out}: nothing to resume (no last.pt) but {' and '.join(left)} are there, left as "
+                               "they are; pass --overwrite to start over")
+        log.info(f"{out}: nothing to resume (no last.pt); training from the start")
 
 
 def _check_memory_options(opts: TrainOptions) -> None:

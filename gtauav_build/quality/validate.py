@@ -262,23 +262,31 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
         rep.add("error", "manifest", f"queries.parquet has {len(qids)} rows, dataset.json says {counts['queries']}")
     multi = man.get("tiles", {}).get("kind") == "multi-map"
     qmap = np.asarray(qd["map"], dtype=object) if multi else np.full(len(qids), None, dtype=object)
-    if multi:  # the geometry column is lon/lat; the checks below need each map's metres
-        fps = corner_polygons(corners_from_columns(qd))
-    else:
-        fps = read_geometry(q, "footprint")
+    # the geometry column of a multi-map dataset is lon/lat; the checks below need each map's metres
+    fps = corner_polygons(corners_from_columns(qd)) if multi else read_geometry(q, "footprint")
     imported = "imported_from" in pairing.get("arguments", {})
     if imported:
         rep.add("info", "geometry", "imported dataset without footprints: footprint and IoU checks skipped")
         fps = np.array([None] * len(qids), dtype=object)
-    good = np.zeros(len(qids), bool) if imported else shapely.is_valid(fps) & (shapely.area(fps) > 0)
-    invalid = [] if imported else [qids[i] for i in np.flatnonzero(~good)]
+    else:
+        _check_footprints(rep, man, qids, qmap, fps)
+    if tables.get("pairs.parquet") is not None:
+        _check_pairs(rep, tables["pairs.parquet"], q, qids, tiles, fps, pairing, imported)
+    _check_images(rep, dataset, qd, decode, threshold)
+    if pairing.get("split", {}).get("kind") == "cross-area" and not imported:
+        _check_split_overlap(rep, np.asarray(qd["split"]), qids, qmap, fps)
+
+
+def _check_footprints(rep, man, qids, qmap, fps) -> None:
+    """Invalid footprints, and footprints with less of their area on their map than pair's --min-in-map."""
+    good = shapely.is_valid(fps) & (shapely.area(fps) > 0)
+    invalid = [qids[i] for i in np.flatnonzero(~good)]
     if invalid:
         rep.add("error", "geometry", f"{len(invalid)} invalid footprint(s)", invalid)
     # pair's rule: a footprint may reach past the mosaic's edge by less than 1 - min_in_map of its area
-    grids = _grids(man.get("tiles", {}))
-    min_in_map = pairing.get("arguments", {}).get("min_in_map", 1.0)  # datasets paired before the rule: inside
+    min_in_map = (man.get("pairing") or {}).get("arguments", {}).get("min_in_map", 1.0)  # older datasets: inside
     partly, too_far = [], []
-    for name, grid in grids.items():
+    for name, grid in _grids(man.get("tiles", {})).items():
         mosaic = shapely.box(*grid.bounds)
         sel = good & (qmap == name)
         out = np.flatnonzero(sel & ~shapely.contains(mosaic.buffer(1e-6), np.where(sel, fps, None)))
@@ -292,38 +300,40 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
         rep.add("info", "geometry", f"{len(partly)} footprint(s) reach past the mosaic's edge, each with at least "
                 f"{100 * min_in_map:.0f}% on it (queries.parquet in_map_share)", partly)
 
-    pairs = tables.get("pairs.parquet")
-    if pairs is not None:
-        # ids as row numbers, computed in Arrow: Python dicts of a few million pairs would cost gigabytes
-        qi = pc.index_in(pairs.column("query_id"), value_set=q.column("query_id")).to_numpy(zero_copy_only=False)
-        ti = pc.index_in(pairs.column("tile_id"), value_set=pa.array(tiles["tile_id"])).to_numpy(zero_copy_only=False)
-        unknown_rows = np.flatnonzero(np.isnan(qi.astype(float)) | np.isnan(ti.astype(float)))
-        p = {"query_id": pairs.column("query_id"), "tile_id": pairs.column("tile_id"),
-             "iou": pairs.column("iou").to_numpy(), "label": pairs.column("label").to_numpy(zero_copy_only=False)}
-        if len(unknown_rows):
-            unknown = sorted({str(p[c][int(i)]) for i in unknown_rows[:1000] for c in ("query_id", "tile_id")}
-                             - set(tiles["tile_id"]) - set(qids))
-            rep.add("error", "ids", f"{len(unknown_rows)} pair(s) in pairs.parquet name an id that matches no tile "
-                    "or query", unknown)
-        elif not imported:
-            _check_labels(rep, p, qi.astype(np.int64), ti.astype(np.int64), fps, tiles, pairing)
-        positive = np.zeros(len(qids), bool)
-        positive[qi[(p["label"] == "positive") & ~np.isnan(qi.astype(float))].astype(np.int64)] = True
-        none = [qids[i] for i in np.flatnonzero(~positive)]
-        if none:
-            rep.add("warning", "labels", f"{len(none)} of {len(qids)} queries have no positive tile", none)
-    _check_images(rep, dataset, qd, decode, threshold)
-    if pairing.get("split", {}).get("kind") == "cross-area" and not imported:
-        split = np.asarray(qd["split"])
-        test, train = np.flatnonzero(split == "test"), np.flatnonzero(split == "train")
-        tree = shapely.STRtree(fps[train])
-        a, b = tree.query(fps[test], predicate="intersects")
-        same = qmap[test][a] == qmap[train][b]  # metres of different maps are different frames
-        a, b = a[same], b[same]
-        overl = [g for g in (shapely.intersection(fps[test][a], fps[train][b])) if g.area > 1e-6]
-        if len(overl):
-            rep.add("error", "splits", f"{len(overl)} test/train footprint pair(s) overlap in a cross-area split",
-                    sorted({qids[test[i]] for i in a})[:50])
+
+def _check_pairs(rep, pairs, q, qids, tiles, fps, pairing, imported) -> None:
+    """Pair ids that match nothing, IoUs and labels against the footprints, queries without a positive."""
+    # ids as row numbers, computed in Arrow: Python dicts of a few million pairs would cost gigabytes
+    qi = pc.index_in(pairs.column("query_id"), value_set=q.column("query_id")).to_numpy(zero_copy_only=False)
+    ti = pc.index_in(pairs.column("tile_id"), value_set=pa.array(tiles["tile_id"])).to_numpy(zero_copy_only=False)
+    unknown_rows = np.flatnonzero(np.isnan(qi.astype(float)) | np.isnan(ti.astype(float)))
+    p = {"query_id": pairs.column("query_id"), "tile_id": pairs.column("tile_id"),
+         "iou": pairs.column("iou").to_numpy(), "label": pairs.column("label").to_numpy(zero_copy_only=False)}
+    if len(unknown_rows):
+        unknown = sorted({str(p[c][int(i)]) for i in unknown_rows[:1000] for c in ("query_id", "tile_id")}
+                         - set(tiles["tile_id"]) - set(qids))
+        rep.add("error", "ids", f"{len(unknown_rows)} pair(s) in pairs.parquet name an id that matches no tile "
+                "or query", unknown)
+    elif not imported:
+        _check_labels(rep, p, qi.astype(np.int64), ti.astype(np.int64), fps, tiles, pairing)
+    positive = np.zeros(len(qids), bool)
+    positive[qi[(p["label"] == "positive") & ~np.isnan(qi.astype(float))].astype(np.int64)] = True
+    none = [qids[i] for i in np.flatnonzero(~positive)]
+    if none:
+        rep.add("warning", "labels", f"{len(none)} of {len(qids)} queries have no positive tile", none)
+
+
+def _check_split_overlap(rep, split, qids, qmap, fps) -> None:
+    """Test footprints that overlap train ones of the same map, in a cross-area split."""
+    test, train = np.flatnonzero(split == "test"), np.flatnonzero(split == "train")
+    tree = shapely.STRtree(fps[train])
+    a, b = tree.query(fps[test], predicate="intersects")
+    same = qmap[test][a] == qmap[train][b]  # metres of different maps are different frames
+    a, b = a[same], b[same]
+    overl = [g for g in (shapely.intersection(fps[test][a], fps[train][b])) if g.area > 1e-6]
+    if len(overl):
+        rep.add("error", "splits", f"{len(overl)} test/train footprint pair(s) overlap in a cross-area split",
+                sorted({qids[test[i]] for i in a})[:50])
 
 
 def _check_labels(rep, p, qi, ti, fps, tiles, pairing, chunk: int = 1 << 18):

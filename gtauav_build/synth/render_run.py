@@ -59,14 +59,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         crs_wkt = mosaic.crs_wkt
     if poses.lat is not None:  # lon/lat poses (e.g. from `poses from-images`) into the mosaic's CRS, as pair does
         poses.x[ok], poses.y[ok] = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], crs_wkt, str(poses_path))
-    jobs = []
-    for i in ok:
-        w, h = size if size is not None else (int(poses.width[i]), int(poses.height[i]))
-        fx, fy, cx, cy = resolve_intrinsics(poses.fx[i], poses.fy[i], poses.cx[i], poses.cy[i], poses.hfov[i],
-                                            poses.vfov[i], poses.width[i], poses.height[i], w, h)
-        pose = dict(image=poses.image[i], x=poses.x[i], y=poses.y[i], alt=poses.alt[i], roll=poses.roll[i],
-                    pitch=poses.pitch[i], yaw=poses.yaw[i], fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy))
-        jobs.append((pose, w, h, int(i)))
+    jobs = _view_jobs(poses, ok, size)
     root = out_dir.resolve()
     inside = [(out_dir / j[0]["image"]).resolve().is_relative_to(root) for j in jobs]
     escaping = [j for j, ok_ in zip(jobs, inside) if not ok_]  # a symlink in drone/images must not lead a write out
@@ -104,12 +97,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     for name, why in failed[:5]:
         log.warning(f"not rendered: {why}")
     refused = [(str(poses.image[i]), f"pose row {i + 1}: {poses.reason[i]}") for i in np.flatnonzero(~poses.ok)]
-    rejects = Path(dataset) / "drone" / "render_rejects.csv"
-    rejects.unlink(missing_ok=True)
-    if refused or failed:
-        both = refused + failed
-        with atomic_path(rejects) as tmp:
-            csv.write_csv(pa.table({"image": [b[0] for b in both], "reason": [b[1] for b in both]}), tmp)
+    rejects = _write_rejects(Path(dataset) / "drone" / "render_rejects.csv", refused + failed)
     summary = RenderSummary(len(todo) - len(failed) + len(escaping), len(jobs) - len(todo), len(refused), len(failed),
                             refused + failed, rejects, seconds, out_dir, redrawn, unrecorded)
     if summary.rendered + summary.kept == 0:
@@ -139,6 +127,28 @@ class RenderSummary:
         unrecorded = f" ({self.unrecorded} without a render record)" if self.unrecorded else ""
         return [f"rendered {self.rendered}{redrawn}, kept {self.kept} from an earlier run{unrecorded}, "
                 f"{self.refused_rows} pose rows refused, {self.failed} failed; {self.seconds:.1f} s"]
+
+
+def _view_jobs(poses, ok, size) -> list[tuple[dict, int, int, int]]:
+    """(pose with intrinsics at the output size, width, height, row) of every usable row."""
+    jobs = []
+    for i in ok:
+        w, h = size if size is not None else (int(poses.width[i]), int(poses.height[i]))
+        fx, fy, cx, cy = resolve_intrinsics(poses.fx[i], poses.fy[i], poses.cx[i], poses.cy[i], poses.hfov[i],
+                                            poses.vfov[i], poses.width[i], poses.height[i], w, h)
+        pose = dict(image=poses.image[i], x=poses.x[i], y=poses.y[i], alt=poses.alt[i], roll=poses.roll[i],
+                    pitch=poses.pitch[i], yaw=poses.yaw[i], fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy))
+        jobs.append((pose, w, h, int(i)))
+    return jobs
+
+
+def _write_rejects(path: Path, reasons: list[tuple[str, str]]) -> Path:
+    """drone/render_rejects.csv with the (image, reason) rows of this run (none: no file)."""
+    path.unlink(missing_ok=True)
+    if reasons:
+        with atomic_path(path) as tmp:
+            csv.write_csv(pa.table({"image": [b[0] for b in reasons], "reason": [b[1] for b in reasons]}), tmp)
+    return path
 
 
 def _views_to_draw(jobs, out_dir: Path, records: dict, digests, settings: dict, overwrite: bool):
