@@ -12,6 +12,12 @@ from gtauav_build.learn.distributed import gather_with_grad, local_slice
 from gtauav_build.learn.loss import WeightedInfoNCE
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def make_model():
     torch.manual_seed(0)
     return torch.nn.Linear(12, 8).double()
@@ -47,9 +53,7 @@ def worker(rank, size, port, out):
 
 @pytest.mark.slow
 def test_two_gloo_processes_match_one(tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     out = tmp_path / "rank0.pt"
     mp.spawn(worker, args=(2, port, str(out)), nprocs=2, join=True)
     got = torch.load(out)
@@ -97,9 +101,7 @@ def cache_worker(rank, size, port, out):
 def test_two_gloo_processes_with_a_gradient_cache_match_one_full_batch(tmp_path):
     """#25 item 6: DDP and the gradient cache together give the one-process, whole-batch loss and gradient.
     (DDP averages gradients over ranks; each rank's loss is the global loss, so the average is that gradient.)"""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     out = tmp_path / "rank0.pt"
     mp.spawn(cache_worker, args=(2, port, str(out)), nprocs=2, join=True)
     got = torch.load(out)

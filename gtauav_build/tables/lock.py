@@ -94,6 +94,16 @@ def _open_lock(folder: Path, create: bool):
         raise DatasetError(f"{path}: cannot open the lock file ({exc.strerror}); is {folder} writable?") from exc
 
 
+def _take(fh, folder: Path, mode: str) -> None:
+    """flock ``fh`` exclusive ("write") or shared ("read") without waiting; refused naming the holders."""
+    try:
+        fcntl.flock(fh, (fcntl.LOCK_EX if mode == "write" else fcntl.LOCK_SH) | fcntl.LOCK_NB)
+    except BlockingIOError:
+        err = _refusal(folder, fh, mode)
+        fh.close()
+        raise err from None
+
+
 @contextlib.contextmanager
 def _reenter(key: str, mode: str, folder: Path, command: str | None) -> Iterator[None]:
     entry = _held[key]
@@ -136,12 +146,7 @@ def writer_lock(folder: Path, command: str | None = None) -> Iterator[None]:
             yield
         return
     fh = _open_lock(folder, create=True)
-    try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        err = _refusal(folder, fh, "write")
-        fh.close()
-        raise err from None
+    _take(fh, folder, "write")
     fh.seek(0)
     fh.truncate()
     fh.write(f"pid {os.getpid()}: {_command(command)}\n")
@@ -182,12 +187,7 @@ def reader_lock(folder: Path, command: str | None = None) -> Iterator[None]:
     if fh is None:
         yield
         return
-    try:
-        fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        err = _refusal(folder, fh, "read")
-        fh.close()
-        raise err from None
+    _take(fh, folder, "read")
     with contextlib.suppress(OSError):
         with open(folder / READERS_NAME, "a") as readers:  # O_APPEND: concurrent readers' lines do not mix
             readers.write(f"pid {os.getpid()}: {_command(command)}\n")
