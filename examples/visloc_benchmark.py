@@ -3,12 +3,12 @@
 ROOT is the release: NN/NN.csv (one row per photo), NN/satelliteNN.tif and
 NN/drone/*.JPG per flight, and satellite_ coordinates_range.csv. Each flight's
 map is tiled in its own UTM zone (DATASET/maps/NN/), the photos' camera comes
-from their EXIF, and the queries of the --test-flights are the test split.
+from their EXIF, and the queries of the --test-maps are the test split.
 Within a map distances are planar; between maps (a retrieval that picks
 another flight's tile) they are geodesic. The gallery is the test flights'
 tiles, so Recall@K asks whether the right place of the right map comes first.
 
-    python examples/visloc_benchmark.py UAV-VisLoc/ work/ --test-flights 03,08
+    python examples/visloc_benchmark.py UAV-VisLoc/ work/ --test-maps 03,08
 """
 
 from __future__ import annotations
@@ -32,14 +32,14 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("root", type=Path, help="the UAV-VisLoc release")
     ap.add_argument("work", type=Path, help="folder for the dataset and the report")
-    ap.add_argument("--test-flights", required=True, help="comma-separated flight numbers, e.g. 03,08")
+    ap.add_argument("--test-maps", required=True, help="comma-separated flight numbers, e.g. 03,08")
     ap.add_argument("--flights", default=None, help="import only these flights (default: every one)")
     ap.add_argument("--img-size", type=int, default=128)
     a = ap.parse_args(argv)
 
     split = lambda text: [t.strip() for t in text.split(",") if t.strip()] if text else None  # noqa: E731
     dataset = a.work / "dataset"
-    r = import_visloc(a.root, dataset, VisLocOptions(split="cross-area", test_flights=split(a.test_flights),
+    r = import_visloc(a.root, dataset, VisLocOptions(split="cross-area", test_flights=split(a.test_maps),
                                                      flights=split(a.flights)), overwrite=True)
     for text in r.lines():
         print(text)

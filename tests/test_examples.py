@@ -134,7 +134,7 @@ def test_a_multi_map_visloc_benchmark(tmp_path):
     from .test_visloc import make_release
 
     root = make_release(tmp_path / "UAV-VisLoc")
-    out = run_example("visloc_benchmark.py", root, tmp_path / "work", "--test-flights", "03", "--img-size", 64)
+    out = run_example("visloc_benchmark.py", root, tmp_path / "work", "--test-maps", "03", "--img-size", 64)
     ds = tmp_path / "work" / "dataset"
     q = pq.read_table(ds / "queries.parquet").to_pylist()
     tiles = pq.read_table(ds / "tiles.parquet").to_pylist()

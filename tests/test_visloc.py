@@ -72,8 +72,9 @@ def imported(tmp_path_factory):
     base = tmp_path_factory.mktemp("visloc")
     root = make_release(base / "UAV-VisLoc")
     ds = base / "ds"
-    r = invoke("import", "visloc", root, ds, "--split", "cross-area", "--test-flights", "03")
+    r = invoke("import", "visloc", root, ds, "--split", "cross-area", "--test-flights", "03")  # the old spelling
     assert r.exit_code == 0, r.output
+    assert "--test-flights is deprecated; it is --test-maps" in r.output
     return root, ds
 
 

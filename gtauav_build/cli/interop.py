@@ -39,7 +39,7 @@ def import_game4loc(root, dataset, kind, map_px, map_gsd, overwrite):
 @import_.command("visloc", epilog="""\b
 Examples:
   gtauav import visloc /data/UAV-VisLoc DATASET
-  gtauav import visloc /data/UAV-VisLoc DATASET --split cross-area --test-flights 03,08 --hfov 70
+  gtauav import visloc /data/UAV-VisLoc DATASET --split cross-area --test-maps 03,08 --hfov 70
   gtauav import visloc /data/UAV-VisLoc DATASET --flights 01,02,03 --zooms 3-5 --yaw-column Phi2
 """)
 @click.argument("root", type=click.Path(file_okay=False, exists=True, path_type=Path))
@@ -58,8 +58,10 @@ Examples:
               help="Subtracted from the CSV's height to give the height above the ground (m).")
 @click.option("--split", type=click.Choice(["same-area", "cross-area"]), default="same-area", show_default=True,
               help="cross-area splits by flight: the test flights' photos are test.")
-@click.option("--test-flights", default=None, metavar="NN,NN",
-              help="cross-area: the test flights (default: --test-fraction of them, chosen by --seed).")
+@click.option("--test-maps", default=None, metavar="NN,NN",
+              help="cross-area: the test flights, each a map of the dataset, as `gtauav pair --test-maps` names "
+                   "them (default: --test-fraction of them, chosen by --seed).")
+@click.option("--test-flights", default=None, hidden=True, help="Deprecated spelling of --test-maps.")
 @click.option("--test-fraction", type=float, default=0.2, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--pos", type=float, default=0.39, show_default=True)
@@ -67,7 +69,7 @@ Examples:
 @workers_option
 @overwrite_option
 def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_column, ground_elevation, split,
-                  test_flights, test_fraction, seed, pos, semi, workers, overwrite):
+                  test_maps, test_flights, test_fraction, seed, pos, semi, workers, overwrite):
     """UAV-VisLoc (NN/NN.csv, NN/satelliteNN.tif, NN/drone/) as a DATASET with one map per flight.
 
     Tiles each map (warped to its UTM zone), writes DATASET/visloc_poses.csv,
@@ -77,9 +79,14 @@ def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_colum
     from ..interop.visloc import import_visloc as run
     from ..log import get_logger
 
+    if test_flights is not None:  # kept for one release: one name per meaning across commands (#27)
+        get_logger("import").warning("--test-flights is deprecated; it is --test-maps, as `gtauav pair` names it")
+        if test_maps is not None and test_maps != test_flights:
+            raise click.UsageError(f"--test-maps {test_maps} and --test-flights {test_flights}: give --test-maps only")
+        test_maps = test_flights
     opts = VisLocOptions(zooms=zooms, tile_size=tile_size, fmt=fmt, hfov=hfov, yaw_column=yaw_column,
                          ground_elevation=ground_elevation, flights=parse_name_list(flights), split=split,
-                         test_flights=parse_name_list(test_flights), test_fraction=test_fraction, seed=seed, pos=pos,
+                         test_flights=parse_name_list(test_maps), test_fraction=test_fraction, seed=seed, pos=pos,
                          semi=semi, workers=workers)
     for line in run(root, dataset, opts, overwrite=overwrite).lines():
         get_logger("import").info(line)

@@ -84,7 +84,7 @@ class VisLocOptions:
         if self.hfov is not None and not 0 < self.hfov < 180:
             raise UsageError(f"--hfov {self.hfov}: must lie in (0, 180) degrees")
         if self.test_flights is not None and self.split != "cross-area":
-            raise UsageError("--test-flights needs --split cross-area")
+            raise UsageError("--test-maps needs --split cross-area")
 
     def record(self, root: Path) -> dict:
         """The options as dataset.json records them (with the release's resolved path)."""
