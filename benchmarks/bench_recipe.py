@@ -42,7 +42,7 @@ def one_row(args) -> dict:
 
     from gtauav_build.learn.loss import WeightedInfoNCE
     from gtauav_build.learn.model import build_model, set_grad_checkpointing
-    from gtauav_build.learn.step import cached_backward, make_scaler, plain_backward
+    from gtauav_build.learn.step import cached_backward, make_scaler, optimizer_step, plain_backward
 
     dev = torch.device(args.device)
     torch.manual_seed(0)
@@ -62,10 +62,7 @@ def one_row(args) -> dict:
             cached_backward(model, model, d, t, iou, loss_fn, args.precision, dev, 1, scaler, args.chunk)
         else:
             plain_backward(model, model, d, t, iou, loss_fn, args.precision, dev, 1, scaler)
-        if scaler is not None:
-            scaler.unscale_(optim)
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 100.0)
-        (scaler.step(optim), scaler.update()) if scaler is not None else optim.step()
+        optimizer_step(model, optim, scaler, 100.0)
 
     try:
         step()  # warm-up (and the allocator's first growth)

@@ -224,9 +224,9 @@ def load_checkpoint(path: Path, map_location="cpu") -> tuple[Encoder, dict]:
     except pickle.UnpicklingError as exc:
         raise InputError(f"{path}: holds Python objects besides tensors and plain values, which are not loaded "
                          f"(they could run code); give a checkpoint written by `gtauav train` "
-                         f"({str(exc).splitlines()[0][:160]})") from None
+                         f"({one_line(exc, 160)})") from None
     except Exception as exc:
-        raise InputError(f"{path}: not a readable checkpoint ({str(exc).splitlines()[0][:200]})") from None
+        raise InputError(f"{path}: not a readable checkpoint ({one_line(exc, 200)})") from None
     if not isinstance(ckpt, dict) or "config" not in ckpt or "state_dict" not in ckpt:
         raise InputError(f"{path}: not a gtauav checkpoint (no config/state_dict)")
     check(ckpt["config"], CHECKPOINT_CONFIG, f"{path}: config", "give a checkpoint written by `gtauav train`",

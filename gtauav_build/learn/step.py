@@ -55,6 +55,18 @@ def make_scaler(precision: str, device: torch.device):
     return torch.amp.GradScaler(device.type)
 
 
+def optimizer_step(model: torch.nn.Module, optim, scaler, clip: float) -> None:
+    """Clip the (unscaled) gradients to norm ``clip`` and step; with fp16's scaler, a step it may skip."""
+    if scaler is not None:
+        scaler.unscale_(optim)  # clip the true gradients
+    torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+    if scaler is not None:
+        scaler.step(optim)
+        scaler.update()
+    else:
+        optim.step()
+
+
 def _average_gradients(model: torch.nn.Module, size: int) -> None:
     """Average every gradient over the processes in one collective, as DDP would (each process's gradient
     holds its own pairs' share of the global loss, counted once per process by the gather's backward)."""

@@ -29,7 +29,7 @@ from .data import EpochBatches, PairBatches, pair_loader
 from .loss import make_loss
 from .model import DEFAULT_BACKBONE, build_model, check_init, load_checkpoint, save_checkpoint, set_grad_checkpointing
 from .sampler import MutuallyExclusiveBatchSampler
-from .step import PRECISIONS, cached_backward, make_scaler, plain_backward, resolve_precision
+from .step import PRECISIONS, cached_backward, make_scaler, optimizer_step, plain_backward, resolve_precision
 
 log = get_logger("train")
 
@@ -318,14 +318,7 @@ def _train_epoch(net, model, loader, loss_fn, optim, sched, opts, epoch, step, d
             loss, n = cached_backward(net, model, d, t, iou, loss_fn, precision, device, size, scaler, opts.grad_cache)
         else:
             loss, n = plain_backward(net, model, d, t, iou, loss_fn, precision, device, size, scaler)
-        if scaler is not None:
-            scaler.unscale_(optim)  # clip the true gradients
-        torch.nn.utils.clip_grad_norm_(model.parameters(), opts.clip)
-        if scaler is not None:
-            scaler.step(optim)
-            scaler.update()
-        else:
-            optim.step()
+        optimizer_step(model, optim, scaler, opts.clip)
         sched.step()
         step += 1
         seen += n

@@ -30,7 +30,7 @@ from ..tables.geoparquet import read_table, write_table
 from ..tables.labels import Thresholds
 from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, update_section
-from ..tables.renders import PENDING, drawn_as, read_records
+from ..tables.renders import read_records, view_mismatch
 from ..tiles.maps import MapInfo, lonlat_wkt
 from . import splits
 from .iou import polygon_area
@@ -377,12 +377,11 @@ def _refuse_other_renders(ds, poses: Poses) -> None:
     records = read_records(ds.path)
     if not records:
         return
-    pending, other = np.zeros(len(poses), bool), np.zeros(len(poses), bool)
+    why = np.full(len(poses), None, dtype=object)
     for i in np.flatnonzero(poses.ok):
-        rec = records.get(str(poses.image[i]))
-        if rec is not None:
-            pending[i] = rec["file_size"] == PENDING
-            other[i] = drawn_as(rec, ds.image(poses.image[i])) and rec["pose_digest"] != poses.digest[i]
+        name = str(poses.image[i])
+        why[i] = view_mismatch(records.get(name), ds.image(name), poses.digest[i])
+    pending, other = why == "pending", why == "other pose"
     poses.refuse(pending, lambda i: f"drone/images/{poses.image[i]}: an interrupted `gtauav render` left this view "
                  "unfinished; rerun `gtauav render` with these poses")
     poses.refuse(other, lambda i: f"drone/images/{poses.image[i]} was rendered from another pose than this row's; "

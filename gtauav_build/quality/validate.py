@@ -32,7 +32,7 @@ from ..tables.images import read_image
 from ..tables.labels import Thresholds
 from ..tables.lock import locked
 from ..tables.manifest import require_paired
-from ..tables.renders import PENDING, drawn_as, read_records
+from ..tables.renders import read_records, view_mismatch
 from ..tiles.grid import TileGrid, tile_name_scheme
 
 REQUIRED = {
@@ -304,9 +304,11 @@ def _check_footprints(rep, man, qids, qmap, fps) -> None:
 def _check_pairs(rep, pairs, q, qids, tiles, fps, pairing, imported) -> None:
     """Pair ids that match nothing, IoUs and labels against the footprints, queries without a positive."""
     # ids as row numbers, computed in Arrow: Python dicts of a few million pairs would cost gigabytes
-    qi = pc.index_in(pairs.column("query_id"), value_set=q.column("query_id")).to_numpy(zero_copy_only=False)
-    ti = pc.index_in(pairs.column("tile_id"), value_set=pa.array(tiles["tile_id"])).to_numpy(zero_copy_only=False)
-    unknown_rows = np.flatnonzero(np.isnan(qi.astype(float)) | np.isnan(ti.astype(float)))
+    qa = pc.index_in(pairs.column("query_id"), value_set=q.column("query_id"))
+    ta = pc.index_in(pairs.column("tile_id"), value_set=pa.array(tiles["tile_id"]))
+    known_q = ~np.asarray(qa.is_null())
+    unknown_rows = np.flatnonzero(~known_q | np.asarray(ta.is_null()))
+    qi, ti = (np.asarray(a.fill_null(-1), np.int64) for a in (qa, ta))  # -1: no such id
     p = {"query_id": pairs.column("query_id"), "tile_id": pairs.column("tile_id"),
          "iou": pairs.column("iou").to_numpy(), "label": pairs.column("label").to_numpy(zero_copy_only=False)}
     if len(unknown_rows):
@@ -315,9 +317,9 @@ def _check_pairs(rep, pairs, q, qids, tiles, fps, pairing, imported) -> None:
         rep.add("error", "ids", f"{len(unknown_rows)} pair(s) in pairs.parquet name an id that matches no tile "
                 "or query", unknown)
     elif not imported:
-        _check_labels(rep, p, qi.astype(np.int64), ti.astype(np.int64), fps, tiles, pairing)
+        _check_labels(rep, p, qi, ti, fps, tiles, pairing)
     positive = np.zeros(len(qids), bool)
-    positive[qi[(p["label"] == "positive") & ~np.isnan(qi.astype(float))].astype(np.int64)] = True
+    positive[qi[(p["label"] == "positive") & known_q]] = True
     none = [qids[i] for i in np.flatnonzero(~positive)]
     if none:
         rep.add("warning", "labels", f"{len(none)} of {len(qids)} queries have no positive tile", none)
@@ -402,15 +404,10 @@ def _check_render_records(rep, dataset, folder, qd) -> None:
     records = read_records(dataset)
     if not records or "pose_digest" not in qd:
         return
-    other, pending = [], []
-    for name, digest in zip(qd["image"], qd["pose_digest"]):
-        rec = records.get(name)
-        if rec is None:
-            continue
-        if rec["file_size"] == PENDING:
-            pending.append(name)
-        elif drawn_as(rec, folder / name) and rec["pose_digest"] != digest:
-            other.append(name)
+    why = {name: view_mismatch(records.get(name), folder / name, digest)
+           for name, digest in zip(qd["image"], qd["pose_digest"])}
+    other = [name for name, w in why.items() if w == "other pose"]
+    pending = [name for name, w in why.items() if w == "pending"]
     if other:
         rep.add("error", "files", f"{len(other)} drone image(s) were rendered from another pose than their query's; "
                 "rerun `gtauav render` with the pose file, then `gtauav pair`", other)

@@ -12,7 +12,6 @@ flag would leave out a view that is fine now, or keep one that is not.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ import pyarrow.parquet as pq
 
 from ..errors import DatasetError
 from .geoparquet import read_table, write_table
+from .manifest import file_stamp
 
 FLAGS = "flags.parquet"
 META_KEY = "gtauav_flags"
@@ -42,13 +42,7 @@ def write_flags(dataset: Path, flags: list[tuple], tiles_version: str | None) ->
 
 
 def _stat(dataset: Path, rel: str | None) -> tuple[int, int]:
-    if not rel:
-        return -1, -1
-    try:
-        st = os.stat(dataset / rel)
-    except OSError:
-        return -1, -1
-    return st.st_size, st.st_mtime_ns
+    return file_stamp(dataset / rel) if rel else (-1, -1)
 
 
 def read_flags(dataset: Path, tiles_version: str | None = None) -> dict[str, set]:

@@ -44,12 +44,26 @@ def _command(command: str | None) -> str:
 
 def _alive(pid: int) -> bool:
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # PermissionError: alive, under another user
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
+        pass
     return True
+
+
+def _name_holder(fh, command: str | None) -> None:
+    """Write this process's pid and command into the lock file (what a refused command shows)."""
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"pid {os.getpid()}: {_command(command)}\n")
+    fh.flush()
+
+
+def _clear_holder(fh) -> None:
+    with contextlib.suppress(OSError):
+        fh.seek(0)
+        fh.truncate()
 
 
 def _readers(folder: Path) -> list[str]:
@@ -114,19 +128,14 @@ def _reenter(key: str, mode: str, folder: Path, command: str | None) -> Iterator
         except BlockingIOError:
             raise _refusal(folder, entry[0], "write") from None
         entry[2], upgraded = "write", True
-        entry[0].seek(0)
-        entry[0].truncate()
-        entry[0].write(f"pid {os.getpid()}: {_command(command)}\n")
-        entry[0].flush()
+        _name_holder(entry[0], command)
     entry[1] += 1
     try:
         yield
     finally:
         entry[1] -= 1
         if upgraded:
-            with contextlib.suppress(OSError):
-                entry[0].seek(0)
-                entry[0].truncate()
+            _clear_holder(entry[0])
             fcntl.flock(entry[0], fcntl.LOCK_SH)
             entry[2] = "read"
 
@@ -147,10 +156,7 @@ def writer_lock(folder: Path, command: str | None = None) -> Iterator[None]:
         return
     fh = _open_lock(folder, create=True)
     _take(fh, folder, "write")
-    fh.seek(0)
-    fh.truncate()
-    fh.write(f"pid {os.getpid()}: {_command(command)}\n")
-    fh.flush()
+    _name_holder(fh, command)
     with contextlib.suppress(OSError):
         (folder / READERS_NAME).unlink()  # no reader holds the folder now: their lines are stale
     _held[key] = [fh, 1, "write"]
@@ -159,9 +165,7 @@ def writer_lock(folder: Path, command: str | None = None) -> Iterator[None]:
         yield
     finally:
         _held.pop(key, None)
-        with contextlib.suppress(OSError):
-            fh.seek(0)
-            fh.truncate()
+        _clear_holder(fh)
         fcntl.flock(fh, fcntl.LOCK_UN)
         fh.close()
         if created and [p.name for p in folder.iterdir()] == [LOCK_NAME]:  # a command that failed leaves no folder

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 from ..errors import DatasetError
@@ -65,6 +66,15 @@ def file_sha256(path: Path) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def file_stamp(path: Path) -> tuple[int, int]:
+    """(size, mtime_ns) of a file, what a record of it keeps to tell it was replaced; (-1, -1) when absent."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return -1, -1
+    return st.st_size, st.st_mtime_ns
 
 
 def file_fingerprint(path: Path, blocks: int = 16, block_size: int = 1 << 16) -> dict:

@@ -17,25 +17,16 @@ run if it was killed.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from .geoparquet import read_table, write_table
+from .manifest import file_stamp
 
 RENDERS = Path("drone") / "renders.parquet"
 JOURNAL = Path("drone") / "renders.journal.jsonl"
-PENDING = -1  # file_size of a view a run meant to write and did not record
-
-
-def file_stamp(path: Path) -> tuple[int, int]:
-    """(size, mtime_ns) of a file; (PENDING, PENDING) when it is not there."""
-    try:
-        st = os.stat(path)
-    except OSError:
-        return PENDING, PENDING
-    return st.st_size, st.st_mtime_ns
+PENDING = -1  # file_size of a view a run meant to write and did not record (file_stamp's "absent" too)
 
 
 def read_records(dataset: Path) -> dict[str, dict]:
@@ -71,6 +62,19 @@ def drawn_as(record: dict | None, path: Path) -> bool:
     """True when ``path`` is still the file its record describes (not pending, not replaced since)."""
     return (record is not None and record["file_size"] != PENDING
             and file_stamp(path) == (record["file_size"], record["file_mtime_ns"]))
+
+
+def view_mismatch(record: dict | None, path: Path, pose_digest: str) -> str | None:
+    """Why the view at ``path`` does not show the pose of digest ``pose_digest``: "pending" (an interrupted
+    render meant to write it), "other pose" (drawn from another pose, file unchanged since), or None (no
+    record, a file replaced since it was drawn, or the same pose)."""
+    if record is None:
+        return None
+    if record["file_size"] == PENDING:
+        return "pending"
+    if drawn_as(record, path) and record["pose_digest"] != pose_digest:
+        return "other pose"
+    return None
 
 
 def write_records(dataset: Path, records: dict[str, dict]) -> None:

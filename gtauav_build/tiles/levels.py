@@ -161,13 +161,8 @@ def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Ite
     for r in range(0, rows, band_rows):
         n = min(band_rows, rows - r)
         step = _block_rows(n, sx, sy, pq[1] if pq else 1)
-        blocks = [_band(mosaic, rr, min(step, r + n - rr), cols, sx, sy, margin, pq) for rr in range(r, r + n, step)]
-        if len(blocks) == 1:
-            yield blocks[0]
-        else:
-            alphas = [a if a is not None else np.ones(b.shape[:2], np.float32) for b, a in blocks]
-            yield (np.concatenate([b for b, _ in blocks], axis=0),
-                   None if all(a is None for _, a in blocks) else np.concatenate(alphas, axis=0))
+        yield _join([_band(mosaic, rr, min(step, r + n - rr), cols, sx, sy, margin, pq)
+                     for rr in range(r, r + n, step)], axis=0)
 
 
 def _block_rows(n: int, sx: float, sy: float, q: int) -> int:
@@ -199,11 +194,18 @@ def _band(mosaic: Mosaic, r: int, n: int, cols: int, sx: float, sy: float, margi
         c0, c1, start_x = source_span(c, m, sx, margin)
         src, valid = mosaic.read(s0, s1, c0, c1)
         parts.append(resample_window(src, valid, start_y, start_x, sy, sx, n, m))
-    rgb = np.concatenate([p[0] for p in parts], axis=1) if len(parts) > 1 else parts[0][0]
+    return _join(parts, axis=1)
+
+
+def _join(parts: list[tuple], axis: int) -> tuple:
+    """(rgb, alpha or None) blocks side by side (axis 1) or stacked (axis 0); alpha None means all valid."""
+    if len(parts) == 1:
+        return parts[0]
+    rgb = np.concatenate([p[0] for p in parts], axis=axis)
     if all(p[1] is None for p in parts):
         return rgb, None
-    alpha = np.concatenate([p[1] if p[1] is not None else np.ones(p[0].shape[:2], np.float32) for p in parts], axis=1)
-    return rgb, alpha
+    return rgb, np.concatenate([p[1] if p[1] is not None else np.ones(p[0].shape[:2], np.float32) for p in parts],
+                               axis=axis)
 
 
 def prefetch(iterator: Iterator, depth: int = 1) -> Iterator:
