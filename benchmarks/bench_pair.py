@@ -48,7 +48,7 @@ def make_index(ds: Path) -> TileGrid:
             for x in range(n):
                 rows.append((z, 0, x, y, f"satellite/{z}_0_{x}_{y}.png", 1.0))
     ds.mkdir(parents=True, exist_ok=True)
-    write_tiles_table(ds / "tiles.parquet", grid, rows, None)
+    write_tiles_table(ds, grid, rows, None)
     update_section(ds, "tiles", {"status": "complete", "crs_wkt": None, "grid": grid.to_dict()}, crs_wkt=None)
     return grid
 

@@ -14,15 +14,15 @@ from __future__ import annotations
 from pathlib import Path
 
 from .errors import DatasetError, UsageError
-from .tables.flags import FLAGS, read_flags
+from .tables.flags import read_flags
+from .tables.format import TABLES as FORMATS
 from .tables.geoparquet import read_table
 from .tables.manifest import MANIFEST_NAME, file_fingerprint, read_manifest, require_paired
 from .tables.schema import check_columns
 from .tiles.grid import TileGrid
-from .tiles.maps import MapInfo, dataset_maps, is_multi_map
+from .tiles.maps import MapInfo, dataset_maps, is_multi_map, lonlat_wkt
 
-TABLES = {"tiles": "tiles.parquet", "queries": "queries.parquet", "pairs": "pairs.parquet",
-          "rejects": "rejects.parquet", "flags": FLAGS}
+TABLES = {name: fmt.file for name, fmt in FORMATS.items()}
 STAGES = ("tiles", "pairing")
 
 
@@ -152,6 +152,11 @@ class Dataset:
     def grid(self, map_name: str | None = None) -> TileGrid:
         """The tile grid of a map (see :meth:`map`)."""
         return self.map(map_name).grid
+
+    @property
+    def geometry_crs(self) -> str | None:
+        """The CRS of the tables' geometry columns: the map's own, or lon/lat (OGC:CRS84) for several maps."""
+        return lonlat_wkt() if self.is_multi_map else self.maps()[0].crs_wkt
 
     def crs_wkt(self, map_name: str | None = None) -> str | None:
         """The CRS of a map as WKT; None for a local metric frame."""

@@ -145,14 +145,14 @@ def test_an_interrupted_import_overwrite_is_not_taken_for_a_dataset(tmp_path, mo
     assert invoke("-q", "import", "game4loc", root, ds).exit_code == 0
     import gtauav_build.interop.game4loc_import as imp
 
-    real = imp.write_table
+    real = imp.write_dataset_table
 
-    def die_at_pairs(path, *a, **k):
-        if path.name == "pairs.parquet":
+    def die_at_pairs(dataset, name, *a, **k):
+        if name == "pairs":
             raise KeyboardInterrupt  # killed between the new queries and the new pairs
-        return real(path, *a, **k)
+        return real(dataset, name, *a, **k)
 
-    monkeypatch.setattr(imp, "write_table", die_at_pairs)
+    monkeypatch.setattr(imp, "write_dataset_table", die_at_pairs)
     r = invoke("-q", "import", "game4loc", root, ds, "--split", "cross-area", "--overwrite")
     assert r.exit_code != 0
     monkeypatch.undo()

@@ -144,14 +144,14 @@ def test_an_interrupted_pair_is_refused_by_readers_and_redone(paired, tmp_path, 
     import gtauav_build.pairing.build as build
 
     _, ds, poses = paired
-    real = build.write_table
+    real = build.write_dataset_table
 
-    def die_at_pairs(path, *a, **k):
-        if path.name == "pairs.parquet":
+    def die_at_pairs(dataset, name, *a, **k):
+        if name == "pairs":
             raise KeyboardInterrupt  # killed after the new queries, before the new pairs
-        return real(path, *a, **k)
+        return real(dataset, name, *a, **k)
 
-    monkeypatch.setattr(build, "write_table", die_at_pairs)
+    monkeypatch.setattr(build, "write_dataset_table", die_at_pairs)
     assert invoke("-q", "pair", ds, "--poses", poses, "--overwrite").exit_code != 0
     monkeypatch.undo()
     r = invoke("eval", ds, "--embeddings", tmp_path, "--out", tmp_path / "rep")

@@ -19,17 +19,17 @@ from __future__ import annotations
 
 import json
 import os
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..dataset import Dataset, unsafe_name
+from ..dataset import unsafe_name
 from ..errors import DatasetError, InputError, UsageError
-from ..tables.geoparquet import write_table
+from ..tables.format import write_dataset_table
+from ..tables.labels import POSITIVE, SEMIPOSITIVE
 from ..tables.lock import locked
-from ..tables.manifest import read_manifest, update_section
+from ..tables.manifest import begin_section, commit_section, read_manifest
 from ..tiles.grid import TILE_SUFFIXES, TileGrid, parse_tile_name
 from ..tiles.pyramid import write_tiles_table
 
@@ -63,22 +63,20 @@ def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: 
     if links:
         for name in ("satellite", "drone"):  # every refusal before the first change: a refused import changes nothing
             _check_link(dataset / name, overwrite)
-    if before:  # readers refuse the dataset until the new tables are all in place
-        for name in ("tiles", "pairing"):
-            if before.get(name):
-                update_section(dataset, name, {**before[name], "status": "in-progress"})
-
     dataset.mkdir(parents=True, exist_ok=True)
+    # a new tiles version: the old pairs (if any) are refused as stale from here until the new ones are in place
+    begin_section(dataset, "tiles", {"crs_wkt": None, "arguments": {"imported_from": str(root), "map_px": map_px,
+                                                                     "map_gsd": map_gsd}}, crs_wkt=None)
     if links:
         _link(dataset / "satellite", sat, overwrite)
         _link(dataset / "drone", root / "drone", overwrite)
-    version = _write_tiles(dataset, grid, tiles, {"imported_from": str(root), "map_px": map_px, "map_gsd": map_gsd})
+    _write_tiles(dataset, grid, tiles)
+    begin_section(dataset, "pairing", {"arguments": {"imported_from": str(root), "kind": kind}},
+                  inputs={f"meta_{s}": p for s, p in metas.items()})
     _write_queries_and_pairs(dataset, grid, tiles, queries, pairs)
-    n_pos = sum(p.label == "positive" for p in pairs)
-    update_section(dataset, "pairing", {
-        "arguments": {"imported_from": str(root), "kind": kind},
-        "status": "complete", "tiles_version": version,
-        "thresholds": {"positive": "as given by GTA-UAV", "semipositive": "as given by GTA-UAV"},
+    n_pos = sum(p.label == POSITIVE for p in pairs)
+    commit_section(dataset, "pairing", {
+        "thresholds": {POSITIVE: "as given by GTA-UAV", SEMIPOSITIVE: "as given by GTA-UAV"},
         "split": {"kind": kind, "test_region": "from the GTA-UAV meta files", "test_region_wkt": None, "seed": None},
         "counts": {"queries": len(queries), "pairs": len(pairs), "positive_pairs": n_pos,
                    "semipositive_pairs": len(pairs) - n_pos,
@@ -202,7 +200,7 @@ def _read_meta(path: Path, split: str, root: Path, sat: Path, tiles: dict) -> tu
             if stem not in tiles:
                 parse_gta_tile(tname, path)  # a name that does not parse says so first
                 raise InputError(f"{where}: tile {tname} is not in {sat}")
-            pairs.append(_Pair(qid, stem, float(w), "positive" if tname in pos else "semipositive", split))
+            pairs.append(_Pair(qid, stem, float(w), POSITIVE if tname in pos else SEMIPOSITIVE, split))
     return queries, pairs
 
 
@@ -232,19 +230,15 @@ def _link(link: Path, target: Path, overwrite: bool) -> None:
     link.symlink_to(target.resolve(), target_is_directory=True)
 
 
-def _write_tiles(dataset: Path, grid: TileGrid, tiles: dict, arguments: dict) -> str:
-    """tiles.parquet and the manifest's tiles section; returns the new tiles version."""
+def _write_tiles(dataset: Path, grid: TileGrid, tiles: dict) -> None:
+    """tiles.parquet, and the manifest's tiles section committed."""
     rows = [(t.zoom, t.offset, t.x, t.y, t.path, 1.0) for t in tiles.values()]
-    write_tiles_table(Dataset(dataset).table_path("tiles"), grid, rows, None)
+    write_tiles_table(dataset, grid, rows, None)
     counts = {}
     for t in tiles.values():
         counts[str(t.zoom)] = counts.get(str(t.zoom), 0) + 1
-    version = uuid.uuid4().hex  # a new version on every import: pairs record the version they belong to
-    update_section(dataset, "tiles", {"status": "complete", "crs_wkt": None, "version": version,
-                                      "grid": grid.to_dict() | {"level0_extent": grid.extent},
-                                      "arguments": arguments, "tiles_per_zoom": counts, "tile_count": len(rows)},
-                   crs_wkt=None)
-    return version
+    commit_section(dataset, "tiles", {"grid": grid.to_dict() | {"level0_extent": grid.extent},
+                                      "tiles_per_zoom": counts, "tile_count": len(rows)})
 
 
 def _write_queries_and_pairs(dataset: Path, grid: TileGrid, tiles: dict, queries: list[_Query],
@@ -253,33 +247,30 @@ def _write_queries_and_pairs(dataset: Path, grid: TileGrid, tiles: dict, queries
     n = len(queries)
     nan = np.full(n, np.nan)
     qcols = {
-        "query_id": np.array([q.query_id for q in queries], dtype=str),
-        "image": np.array([q.image for q in queries], dtype=str),
+        "query_id": [q.query_id for q in queries],
+        "image": [q.image for q in queries],
         "row": np.arange(1, n + 1),
         "cam_x": nan, "cam_y": nan,
         "alt": np.array([q.alt for q in queries]),
         "roll": nan, "pitch": nan, "yaw": nan,
         "loc_x": np.array([q.loc_x for q in queries]),
         "loc_y": np.array([q.loc_y for q in queries]),
-        "split": np.array([q.split for q in queries], dtype=str),
-        "source_metadata": np.array([json.dumps(q.meta) for q in queries], dtype=str),
+        "split": [q.split for q in queries],
+        "source_metadata": [json.dumps(q.meta) for q in queries],
     }
-    ds = Dataset(dataset)
-    write_table(ds.table_path("queries"), qcols, geometry=np.array([None] * n, dtype=object),
-                geometry_column="footprint", crs_wkt=None)
+    write_dataset_table(dataset, "queries", qcols, geometry=np.array([None] * n, dtype=object), crs_wkt=None)
     loc = {q.query_id: (q.loc_x, q.loc_y) for q in queries}
     tile = [tiles[p.tile_id] for p in pairs]
     centers = np.array([grid.tile_bounds(t.zoom, t.offset, t.x, t.y).center for t in tile]).reshape(-1, 2)
     where = np.array([loc[p.query_id] for p in pairs]).reshape(-1, 2)
-    write_table(ds.table_path("pairs"), {
-        "query_id": np.array([p.query_id for p in pairs], dtype=str),
-        "tile_id": np.array([p.tile_id for p in pairs], dtype=str),
+    write_dataset_table(dataset, "pairs", {
+        "query_id": [p.query_id for p in pairs],
+        "tile_id": [p.tile_id for p in pairs],
         "zoom": np.array([t.zoom for t in tile], dtype=np.int16),
         "offset": np.array([t.offset for t in tile], dtype=np.int16),
-        "iou": np.array([p.iou for p in pairs]),
-        "label": np.array([p.label for p in pairs], dtype=str),
+        "iou": np.array([p.iou for p in pairs], dtype=np.float64),
+        "label": [p.label for p in pairs],
         "distance": np.hypot(where[:, 0] - centers[:, 0], where[:, 1] - centers[:, 1]),
-        "split": np.array([p.split for p in pairs], dtype=str),
+        "split": [p.split for p in pairs],
     })
-    write_table(ds.table_path("rejects"), {"row": np.zeros(0, np.int64), "image": np.array([], dtype=str),
-                                              "reason": np.array([], dtype=str), "source": np.array([], dtype=str)})
+    write_dataset_table(dataset, "rejects", {"row": np.zeros(0, np.int64), "image": [], "reason": [], "source": []})

@@ -42,9 +42,10 @@ from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger
 from ..pairing.build import PairOptions, build_pairs
 from ..tables.atomic import atomic_path
-from ..tables.geoparquet import read_table, write_table
+from ..tables.format import TABLES, write_dataset_table
+from ..tables.geoparquet import read_table
 from ..tables.lock import locked
-from ..tables.manifest import read_manifest, update_section
+from ..tables.manifest import MANIFEST_NAME, begin_section, commit_section, read_manifest
 from ..tiles.maps import MAPS_DIR, combine_maps, map_dir
 from ..tiles.source import open_warped_mosaic
 from .photos import camera, read_photo
@@ -265,6 +266,8 @@ def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: boo
         first = refused[0] if refused else {"reason": "no rows"}
         raise InputError(f"{root}: no usable pose in any flight; first reason: {first['reason']}")
 
+    dataset.mkdir(parents=True, exist_ok=True)  # every refusal above: a refused import changes nothing
+    begin_section(dataset, "import", {"from": "UAV-VisLoc", "arguments": opts.record(root)})
     names = []
     for f in flights:
         mine = [p for p in poses if p["map"] == f.name]
@@ -294,9 +297,7 @@ def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: boo
                             test_maps=opts.test_flights, seed=opts.seed)
     summary = build_pairs(dataset, poses_path, pair_opts, overwrite=True)
     _append_rejects(dataset, refused)
-    update_section(dataset, "import", {
-        "from": "UAV-VisLoc",
-        "arguments": opts.record(root),
+    commit_section(dataset, "import", {
         "conventions": {
             "position": "lat, lon: the drone's position (= the nadir image centre)",
             "alt": f"height - {opts.ground_elevation:g} m (taken as metres above the ground)",
@@ -335,7 +336,7 @@ def _prepare(dataset: Path, record: dict, overwrite: bool) -> None:
     if not overwrite:
         raise DatasetError(f"{dataset} already holds a dataset (other arguments); pass --overwrite to replace it")
     shutil.rmtree(dataset / MAPS_DIR, ignore_errors=True)
-    for name in ("tiles.parquet", "queries.parquet", "pairs.parquet", "rejects.parquet", POSES_FILE, "dataset.json"):
+    for name in [TABLES[t].file for t in ("tiles", "queries", "pairs", "rejects")] + [POSES_FILE, MANIFEST_NAME]:
         (dataset / name).unlink(missing_ok=True)
 
 
@@ -373,4 +374,4 @@ def _append_rejects(dataset: Path, refused: list[dict]) -> None:
                     "image": [r["image"] for r in refused], "reason": [r["reason"] for r in refused],
                     "source": [r["source"] for r in refused]})
     merged = pa.concat_tables([new, old.cast(new.schema)])
-    write_table(path, {c: merged.column(c) for c in merged.column_names})
+    write_dataset_table(dataset, "rejects", {c: merged.column(c) for c in merged.column_names})

@@ -26,20 +26,19 @@ from ..geo.camera import resolve_intrinsics
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, corner_polygons, footprints
 from ..log import get_logger
-from ..tables.geoparquet import read_table, write_table
-from ..tables.labels import Thresholds
+from ..tables.format import TABLES, write_dataset_table
+from ..tables.geoparquet import read_table
+from ..tables.labels import POSITIVE, SEMIPOSITIVE, Thresholds
 from ..tables.lock import locked
-from ..tables.manifest import file_fingerprint, update_section
+from ..tables.manifest import begin_section, commit_section
 from ..tables.renders import read_records, view_mismatch
-from ..tiles.maps import MapInfo, lonlat_wkt
+from ..tiles.maps import MapInfo
 from . import splits
 from .iou import polygon_area
 from .pairs import PairArrays, TileIndex, pair_footprints
 from .poses import CameraDefaults, Poses, load_poses
 
 log = get_logger("pair")
-
-QUERIES, PAIRS, REJECTS = "queries.parquet", "pairs.parquet", "rejects.parquet"
 
 
 @dataclass
@@ -142,16 +141,16 @@ def load_tile_groups(dataset, exclude: set | None = None) -> tuple[list[TileGrou
     manifest = ds.manifest
     if ds.section("tiles").get("status") != "complete":
         raise DatasetError(f"{ds.path}: tiling is missing or unfinished; run `gtauav tile MOSAIC {ds.path}` first")
-    multi = ds.is_multi_map
-    needed = ["tile_id", "zoom", "offset", "x", "y", "minx", "miny", "maxx", "maxy"] + (["map"] if multi else [])
+    maps = ds.maps()
+    needed = ["tile_id", "zoom", "offset", "x", "y", "minx", "miny", "maxx", "maxy"] + (["map"] if ds.is_multi_map else [])
     table = read_table(ds.table_path("tiles"), needed, "tile index")
     if exclude:
         table = table.filter(pc.invert(pc.is_in(table.column("tile_id"), value_set=pa.array(sorted(exclude)))))
     cols = {c: table.column(c).to_numpy() for c in ("zoom", "offset", "x", "y", "minx", "miny", "maxx", "maxy")}
-    names = np.asarray(table.column("map").to_pylist(), dtype=object) if multi else None
+    group = map_numbers(table.column("map").to_pylist() if ds.is_multi_map else None, maps, table.num_rows)
     groups = []
-    for info in ds.maps():
-        rows = np.flatnonzero(names == info.name) if multi else np.arange(table.num_rows)
+    for k, info in enumerate(maps):
+        rows = np.flatnonzero(group == k)
         index = TileIndex(
             info.grid,
             *(cols[c][rows].astype(np.int64) for c in ("zoom", "offset", "x", "y")),
@@ -159,6 +158,14 @@ def load_tile_groups(dataset, exclude: set | None = None) -> tuple[list[TileGrou
         )
         groups.append(TileGroup(info, index, rows))
     return groups, manifest, table
+
+
+def map_numbers(names, maps: list[MapInfo], n: int) -> np.ndarray:
+    """Each row's map as its number in ``maps`` (-1: not one of them); ``names`` None means the one map."""
+    if names is None:
+        return np.zeros(n, np.int64)
+    number = {m.name: k for k, m in enumerate(maps)}
+    return np.array([number.get(v, -1) for v in names], dtype=np.int64).reshape(n)
 
 
 def load_tile_index(dataset: Path, exclude: set | None = None) -> tuple[TileIndex, dict, object]:
@@ -169,33 +176,56 @@ def load_tile_index(dataset: Path, exclude: set | None = None) -> tuple[TileInde
     return groups[0].index, manifest, table
 
 
-def _check_maps(poses: Poses, groups: list[TileGroup]) -> None:
-    names = sorted(g.info.name for g in groups)
-    if poses.map is None:
+@dataclass
+class _Run:
+    """One pairing run: the dataset and its maps, the tile table, the options and the pose file."""
+
+    ds: Dataset
+    options: PairOptions
+    groups: list[TileGroup]
+    tile_table: object
+    tiles: "_TileColumns"
+    poses_path: Path
+
+    @property
+    def multi(self) -> bool:
+        """A dataset of several maps (each query names its map)."""
+        return self.ds.is_multi_map
+
+    @property
+    def names(self) -> list[str | None]:
+        """The maps' names, in their numbers' order."""
+        return [g.info.name for g in self.groups]
+
+
+def _assign_maps(poses: Poses, run: _Run) -> None:
+    """poses.group: each row's map number. Each row of a dataset of several maps must name one of them."""
+    if run.multi and poses.map is None:
         raise InputError(
-            f"{poses.source}: the dataset holds {len(names)} maps ({', '.join(names)}); "
+            f"{poses.source}: the dataset holds {len(run.groups)} maps ({', '.join(sorted(run.names))}); "
             "the poses need a `map` column naming each row's map"
         )
-    poses.refuse(~np.isin(poses.map, names),
-                 lambda i: f"map {poses.map[i]!r} is not one of the dataset's maps ({', '.join(names)})")
+    poses.group = map_numbers(poses.map if run.multi else None, [g.info for g in run.groups], len(poses))
+    poses.refuse(poses.group < 0, lambda i: f"map {poses.map[i]!r} is not one of the dataset's maps "
+                 f"({', '.join(sorted(run.names))})")
 
 
-def _positions(poses: Poses, groups: list[TileGroup], multi: bool) -> None:
+def _positions(poses: Poses, groups: list[TileGroup]) -> None:
     """Positions in each row's map CRS. A camera off its map is judged by its footprint (--min-in-map),
     not refused here: a photo taken just beyond the edge may look mostly onto the map."""
-    for g in groups:
-        rows = (poses.map == g.info.name) if multi else np.ones(len(poses), bool)
-        ok = poses.ok & rows
-        if poses.lat is not None:
-            x, y = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], g.info.crs_wkt, str(poses.source))
-            poses.x[ok], poses.y[ok] = x, y
+    if poses.lat is None:
+        return
+    for k, g in enumerate(groups):
+        ok = poses.ok & (poses.group == k)
+        x, y = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], g.info.crs_wkt, str(poses.source))
+        poses.x[ok], poses.y[ok] = x, y
 
 
-def in_map_share(corners: np.ndarray, qmap, groups: list[TileGroup]) -> np.ndarray:
+def in_map_share(corners: np.ndarray, group: np.ndarray, groups: list[TileGroup]) -> np.ndarray:
     """Share of each footprint's area on its map's mosaic (1 inside; footprints near an edge reach past it)."""
     share = np.ones(len(corners))
-    for g in groups:
-        sel = np.ones(len(corners), bool) if qmap is None else (qmap == g.info.name)
+    for k, g in enumerate(groups):
+        sel = group == k
         if not sel.any():
             continue
         box = shapely.box(*g.info.grid.bounds)
@@ -205,14 +235,14 @@ def in_map_share(corners: np.ndarray, qmap, groups: list[TileGroup]) -> np.ndarr
     return share
 
 
-def _pair_groups(corners, areas, qmap, groups, semi, zooms) -> PairArrays:
+def _pair_groups(accepted: "Accepted", groups: list[TileGroup], semi: float, zooms) -> PairArrays:
     """pair_footprints per map (footprints only meet their own map's tiles), in table rows."""
     out_q, out_t, out_iou, candidates = [], [], [], 0
-    for g in groups:
-        local = np.arange(len(corners)) if qmap is None else np.flatnonzero(qmap == g.info.name)
+    for k, g in enumerate(groups):
+        local = np.flatnonzero(accepted.group == k)
         if not len(local):
             continue
-        found = pair_footprints(corners[local], areas[local], g.index, semi, zooms)
+        found = pair_footprints(accepted.corners[local], accepted.areas[local], g.index, semi, zooms)
         out_q.append(local[found.query])
         out_t.append(g.rows[found.tile])
         out_iou.append(found.iou)
@@ -233,7 +263,7 @@ class Accepted:
     corners: np.ndarray  # (n, 4, 2) footprint corners, map CRS
     areas: np.ndarray
     in_map: np.ndarray  # share of each footprint on its map
-    qmap: np.ndarray | None  # each query's map (multi-map datasets)
+    group: np.ndarray  # each query's map, by its number
 
     @property
     def location(self) -> np.ndarray:
@@ -274,30 +304,42 @@ class _Stages:
 
 @locked("dataset")
 def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite: bool = False) -> PairSummary:
-    """Pair the poses in ``poses_path`` with the tiles of ``dataset`` (docs/formats.md for the tables)."""
+    """Pair the poses in ``poses_path`` with the tiles of ``dataset`` (docs/formats.md for the tables).
+
+    Args:
+        dataset: the tiled dataset (a path or a Dataset); its writer lock is held throughout.
+        poses_path: the pose file (docs/poses.md).
+        options: thresholds, split rule, camera defaults (PairOptions).
+        overwrite: replace a pairing made with other arguments.
+
+    Returns:
+        The run's PairSummary.
+
+    Raises:
+        UsageError, InputError, DatasetError: one line naming the option, file or row.
+    """
     options.validate()
     ds = Dataset.of(dataset)
     ds.reload()  # under the writer lock now: what is on disk, not what a caller's Dataset read before
     stages = _Stages()
     flags = ds.read_flags() if options.drop_flagged else None
     groups, manifest, tile_table = load_tile_groups(ds, exclude=flags["tile"] if flags else None)
-    multi = ds.is_multi_map
-    tiles = _TileColumns(tile_table)
+    run = _Run(ds, options, groups, tile_table, _TileColumns(tile_table), Path(poses_path))
     record = options.record(poses_path)
-    _check_arguments(ds, manifest, options, groups, multi, tiles, record, overwrite)
+    _check_arguments(run, record, overwrite)
     stages("load tiles")
 
-    poses = _read_poses(ds, poses_path, options, groups, multi, flags)
+    poses = _read_poses(run, flags)
     stages("read poses")
-    fp, in_map = _footprints(poses, options, groups, multi)
+    fp, in_map = _footprints(poses, run)
     stages("footprints")
 
-    split = _split_rule(ds, options, groups, multi)
+    split = _split_rule(run)
     _refuse_straddlers(poses, fp, split)
-    accepted = _accept(poses, fp, in_map, options, poses_path, multi)
-    pairs = _pair_groups(accepted.corners, accepted.areas, accepted.qmap, groups, options.semi, options.zooms)
+    accepted = _accept(poses, fp, in_map, run)
+    pairs = _pair_groups(accepted, groups, options.semi, options.zooms)
     stages("pairing")
-    _assign_sides(split, accepted, pairs, tiles, options)
+    _assign_sides(split, accepted, pairs, run)
     if not len(pairs.query):
         raise DatasetError(
             f"{ds.path}: no footprint overlaps any tile with IoU > {options.semi}; check the poses' "
@@ -305,13 +347,9 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
         )
     stages("split")
 
-    tiles_version = manifest["tiles"].get("version")  # readers refuse these pairs once the tiles change
-    provenance = {"arguments": record, "tiles_version": tiles_version, "poses_fingerprint": file_fingerprint(poses_path)}
-    update_section(ds.path, "pairing", {**provenance, "status": "in-progress"})
-    counts = _write_tables(ds, poses, accepted, split, pairs, tiles, tile_table, options, groups)
-    update_section(ds.path, "pairing", {
-        **provenance,
-        "status": "complete",
+    begin_section(ds.path, "pairing", {"arguments": record}, inputs={"poses": poses_path})
+    counts = _write_tables(run, poses, accepted, split, pairs)
+    commit_section(ds.path, "pairing", {
         "thresholds": Thresholds(options.pos, options.semi).describe(),
         "split": split.record(options.seed),
         "counts": counts,
@@ -326,7 +364,7 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
         accepted=len(accepted.rows),
         refused=Counter(_reason_kind(r) for r in poses.reason[~poses.ok]),
         refused_examples=_refusal_examples(poses),
-        pairs_by_label_zoom=Counter(zip(labels.tolist(), tiles.zoom[pairs.tile].tolist())),
+        pairs_by_label_zoom=Counter(zip(labels.tolist(), run.tiles.zoom[pairs.tile].tolist())),
         without_positive=counts["without_positive"],
         per_split=counts["queries_per_split"],
         dropped_cross_boundary=split.dropped,
@@ -335,37 +373,35 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     )
 
 
-def _check_arguments(ds, manifest, options, groups, multi, tiles, record, overwrite) -> None:
+def _check_arguments(run: _Run, record: dict, overwrite: bool) -> None:
     """Refuse options the dataset cannot honour, and a rerun with other arguments without --overwrite."""
-    if not multi and options.test_maps is not None:
+    ds, options = run.ds, run.options
+    if not run.multi and options.test_maps is not None:
         raise UsageError("--test-maps needs a multi-map dataset (one tiled per flight, e.g. by `gtauav import visloc`)")
-    if multi and options.test_region is not None:
-        raise UsageError(f"{ds.path} holds {len(groups)} maps: split it by map with --test-maps, not --test-region")
-    old = manifest.get("pairing")
+    if run.multi and options.test_region is not None:
+        raise UsageError(f"{ds.path} holds {len(run.groups)} maps: split it by map with --test-maps, not --test-region")
+    old = ds.manifest.get("pairing")
     if old and old.get("status") in ("in-progress", "stale"):
         log.info(f"{ds.path}: the previous pairing was {'interrupted' if old['status'] == 'in-progress' else 'stale'}; "
                  "pairing anew")
     if old and not overwrite and old.get("arguments") != record:
-        raise DatasetError(
-            f"{ds.path}: already paired with other arguments; pass --overwrite to replace "
-            f"{QUERIES}, {PAIRS} and {REJECTS}"
-        )
+        names = ", ".join(TABLES[t].file for t in ("queries", "pairs", "rejects"))
+        raise DatasetError(f"{ds.path}: already paired with other arguments; pass --overwrite to replace {names}")
     if options.zooms is not None:
-        have = sorted(set(tiles.zoom.tolist()))
+        have = sorted(set(run.tiles.zoom.tolist()))
         missing = [z for z in options.zooms if z not in have]
         if missing:
             raise UsageError(f"--zooms {options.zooms}: level(s) {missing} were not tiled (tiled: {have})")
 
 
-def _read_poses(ds, poses_path, options, groups, multi, flags) -> Poses:
+def _read_poses(run: _Run, flags) -> Poses:
     """The pose file with positions in each row's map CRS; rows off their map, flagged, or whose rendered view
     was drawn from another pose are refused."""
-    poses = load_poses(poses_path, options.camera)
+    poses = load_poses(run.poses_path, run.options.camera)
     poses.digest = poses.digests()  # of the rows as read, as render records them
-    _refuse_other_renders(ds, poses)
-    if multi:
-        _check_maps(poses, groups)
-    _positions(poses, groups, multi)
+    _refuse_other_renders(run.ds, poses)
+    _assign_maps(poses, run)
+    _positions(poses, run.groups)
     if flags:
         stems = np.array([Path(n).stem in flags["query"] for n in poses.image])
         poses.refuse(stems, "flagged by `gtauav validate` (low texture); --drop-flagged leaves it out")
@@ -388,7 +424,7 @@ def _refuse_other_renders(ds, poses: Poses) -> None:
                  "rerun `gtauav render` with these poses")
 
 
-def _footprints(poses: Poses, options: PairOptions, groups, multi):
+def _footprints(poses: Poses, run: _Run):
     """Every pose's ground footprint and the share of it on its map; refuses the poses without one."""
     fx, fy, cx, cy = resolve_intrinsics(poses.fx, poses.fy, poses.cx, poses.cy, poses.hfov, poses.vfov,
                                         poses.width, poses.height)
@@ -397,46 +433,50 @@ def _footprints(poses: Poses, options: PairOptions, groups, multi):
     fp = footprints(
         safe(poses.x, 0.0), safe(poses.y, 0.0), safe(poses.alt, 1.0), safe(poses.roll, 0.0),
         safe(poses.pitch, -90.0), safe(poses.yaw, 0.0), safe(fx, 1.0), safe(fy, 1.0), safe(cx, 0.5), safe(cy, 0.5),
-        safe(poses.width, 1.0), safe(poses.height, 1.0), options.max_range,
+        safe(poses.width, 1.0), safe(poses.height, 1.0), run.options.max_range,
     )
     poses.refuse(ok & ~fp.ok, lambda i: fp.reason[i])
     ok = np.flatnonzero(poses.ok)
     in_map = np.ones(len(poses))
-    in_map[ok] = in_map_share(fp.corners[ok], poses.map[ok] if multi else None, groups)
-    bounds = {g.info.name: g.info.grid.bounds for g in groups}
+    in_map[ok] = in_map_share(fp.corners[ok], poses.group[ok], run.groups)
 
     def off_map(i):
-        minx, miny, maxx, maxy = bounds[poses.map[i] if multi else groups[0].info.name]
-        where = f" of map {poses.map[i]}" if multi else ""
+        info = run.groups[poses.group[i]].info
+        minx, miny, maxx, maxy = info.grid.bounds
+        where = f" of map {info.name}" if info.name else ""
         camera = ("" if minx <= poses.x[i] <= maxx and miny <= poses.y[i] <= maxy else
                   f"camera position ({poses.x[i]:.1f}, {poses.y[i]:.1f}) lies outside the mosaic{where} "
                   f"[{minx:.1f}, {miny:.1f}, {maxx:.1f}, {maxy:.1f}] and ")
-        return f"{camera}only {100 * in_map[i]:.0f}% of the footprint lies on the mosaic (--min-in-map {options.min_in_map:g})"
+        return (f"{camera}only {100 * in_map[i]:.0f}% of the footprint lies on the mosaic "
+                f"(--min-in-map {run.options.min_in_map:g})")
 
-    poses.refuse(in_map < options.min_in_map, off_map)
+    poses.refuse(in_map < run.options.min_in_map, off_map)
     return fp, in_map
 
 
-def _split_rule(ds, options: PairOptions, groups, multi) -> Split:
-    """The split's rule: same-area, cross-area by test maps (multi-map), or by a test region."""
+def _split_rule(run: _Run) -> Split:
+    """The split's rule: same-area, or cross-area by test maps (the rule of a dataset of several maps) or by a
+    test region."""
+    options = run.options
     split = Split(options.split)
     if options.split != "cross-area":
         return split
-    if multi:
-        names = [g.info.name for g in groups]
+    if run.multi:
+        names = run.names
         test_maps = options.test_maps or splits.default_test_maps(names, options.test_fraction, options.seed)
         unknown = sorted(set(test_maps) - set(names))
         if unknown:
-            raise UsageError(f"--test-maps {unknown}: not maps of {ds.path} (maps: {', '.join(names)})")
+            raise UsageError(f"--test-maps {unknown}: not maps of {run.ds.path} (maps: {', '.join(names)})")
         if set(test_maps) == set(names):
             raise UsageError(f"--test-maps names every map ({', '.join(names)}); leave at least one for training")
         split.test_maps, split.description = test_maps, f"maps {', '.join(test_maps)}"
         return split  # no footprint straddles: each pairs with its own map's tiles only
+    info = run.groups[0].info
     if options.test_region is not None:
-        split.region = splits.read_test_region(options.test_region, groups[0].info.crs_wkt)
+        split.region = splits.read_test_region(options.test_region, info.crs_wkt)
         split.description = f"polygons from {options.test_region}"
     else:
-        split.region, split.description = splits.default_test_region(groups[0].info.grid.bounds)
+        split.region, split.description = splits.default_test_region(info.grid.bounds)
     shapely.prepare(split.region)
     return split
 
@@ -452,30 +492,30 @@ def _refuse_straddlers(poses: Poses, fp, split: Split) -> None:
     poses.refuse(straddle, "footprint straddles the cross-area boundary (it would overlap both splits)")
 
 
-def _accept(poses: Poses, fp, in_map, options: PairOptions, poses_path, multi) -> Accepted:
+def _accept(poses: Poses, fp, in_map, run: _Run) -> Accepted:
     """The poses not refused (with --strict, any refusal is an error)."""
     keep = np.flatnonzero(poses.ok)
-    if options.strict and len(keep) < len(poses):
+    if run.options.strict and len(keep) < len(poses):
         first = np.flatnonzero(~poses.ok)[:5]
         detail = "; ".join(f"row {i + 1} ({poses.image[i] or '?'}): {poses.reason[i]}" for i in first)
-        raise InputError(f"{poses_path}: --strict and {len(poses) - len(keep)} row(s) refused: {detail}")
+        raise InputError(f"{run.poses_path}: --strict and {len(poses) - len(keep)} row(s) refused: {detail}")
     if not len(poses):
-        raise InputError(f"{poses_path}: has a header but no pose rows")
+        raise InputError(f"{run.poses_path}: has a header but no pose rows")
     if not len(keep):
-        raise InputError(f"{poses_path}: every row was refused; first reason: {poses.reason[0]}")
+        raise InputError(f"{run.poses_path}: every row was refused; first reason: {poses.reason[0]}")
     corners = fp.corners[keep]
-    return Accepted(keep, corners, np.abs(polygon_area(corners)), in_map[keep], poses.map[keep] if multi else None)
+    return Accepted(keep, corners, np.abs(polygon_area(corners)), in_map[keep], poses.group[keep])
 
 
-def _assign_sides(split: Split, accepted: Accepted, pairs: PairArrays, tiles, options: PairOptions) -> None:
+def _assign_sides(split: Split, accepted: Accepted, pairs: PairArrays, run: _Run) -> None:
     """Each query's side; cross-area by region drops the train pairs whose tile is centred in the test area."""
     if split.test_maps is not None:
-        split.test = np.isin(accepted.qmap, split.test_maps)
+        split.test = np.isin(np.asarray(run.names, dtype=object)[accepted.group], split.test_maps)
     elif split.region is None:
-        split.test = splits.same_area(len(accepted.rows), options.test_fraction, options.seed)
+        split.test = splits.same_area(len(accepted.rows), run.options.test_fraction, run.options.seed)
     else:
         split.test = splits.footprint_sides(split.region, accepted.corners) > 0
-        tile_test = splits.in_region(split.region, tiles.centers)
+        tile_test = splits.in_region(split.region, run.tiles.centers)
         leak = ~split.test[pairs.query] & tile_test[pairs.tile]
         split.dropped = int(leak.sum())
         pairs.query, pairs.tile, pairs.iou = pairs.query[~leak], pairs.tile[~leak], pairs.iou[~leak]
@@ -506,95 +546,81 @@ class _TileColumns:
         self.centers = np.stack([(b["minx"] + b["maxx"]) / 2, (b["miny"] + b["maxy"]) / 2], -1)
 
 
-def _footprint_geometry(corners, qmap, groups, multi):
-    """Footprint polygons: in the dataset CRS, or lon/lat for a multi-map dataset (docs/formats.md)."""
-    if not multi:
-        return corner_polygons(corners), groups[0].info.crs_wkt
-    lonlat = corners.copy()
-    for g in groups:
-        sel = qmap == g.info.name
-        if sel.any():
-            lonlat[sel, :, 0], lonlat[sel, :, 1] = dataset_to_lonlat(corners[sel, :, 0], corners[sel, :, 1],
-                                                                     g.info.crs_wkt)
-    return corner_polygons(lonlat), lonlat_wkt()
+def _footprint_geometry(corners: np.ndarray, group: np.ndarray, run: _Run):
+    """Footprint polygons in the dataset's geometry CRS: a map's own CRS, or lon/lat for a dataset of several
+    maps, whose maps' metres are converted to it (docs/formats.md)."""
+    crs_wkt = run.ds.geometry_crs
+    out = corners.copy()
+    for k, g in enumerate(run.groups):
+        sel = group == k
+        if sel.any() and g.info.crs_wkt != crs_wkt:
+            out[sel, :, 0], out[sel, :, 1] = dataset_to_lonlat(corners[sel, :, 0], corners[sel, :, 1], g.info.crs_wkt)
+    return corner_polygons(out), crs_wkt
 
 
-def _write_tables(ds, poses, accepted: Accepted, split: Split, pairs, tiles, tile_table, options, groups) -> dict:
+def _write_tables(run: _Run, poses: Poses, accepted: Accepted, split: Split, pairs: PairArrays) -> dict:
     """queries, pairs and rejects (each atomically); returns the counts for the manifest."""
-    keep, location, qmap = accepted.rows, accepted.location, accepted.qmap
-    multi = qmap is not None
+    keep, location = accepted.rows, accepted.location
     n = len(keep)
     query_id = np.array([Path(poses.image[i]).stem for i in keep], dtype=object)
     side = np.where(split.test, "test", "train")
-    label = Thresholds(options.pos, options.semi).label(pairs.iou)
-    n_pos = np.bincount(pairs.query[label == "positive"], minlength=n)
-    n_semi = np.bincount(pairs.query[label == "semipositive"], minlength=n)
-    poly, crs_wkt = _footprint_geometry(accepted.corners, qmap, groups, multi)
-    cols = {
-        "query_id": query_id.astype(str),
-        "image": poses.image[keep].astype(str),
-        **({"map": qmap.astype(str)} if multi else {}),
-        "row": (keep + 1).astype(np.int64),
-        "pose_digest": poses.digest[keep].astype(str),
-        "cam_x": poses.x[keep],
-        "cam_y": poses.y[keep],
-        "alt": poses.alt[keep],
-        "roll": poses.roll[keep],
-        "pitch": poses.pitch[keep],
-        "yaw": poses.yaw[keep],
-        "hfov": poses.hfov[keep],
-        "vfov": poses.vfov[keep],
-    }
-    fx, fy, cx, cy = resolve_intrinsics(poses.fx[keep], poses.fy[keep], poses.cx[keep], poses.cy[keep],
-                                        poses.hfov[keep], poses.vfov[keep], poses.width[keep], poses.height[keep])
-    cols.update(
-        fx=fx, fy=fy, cx=cx, cy=cy,
-        width=poses.width[keep].astype(np.int32), height=poses.height[keep].astype(np.int32),
-        loc_x=location[:, 0], loc_y=location[:, 1], footprint_area=accepted.areas,
-        in_map_share=accepted.in_map, split=side,
-        n_positive=n_pos.astype(np.int32), n_semipositive=n_semi.astype(np.int32),
-    )
-    if poses.lat is not None:
-        cols["lat"], cols["lon"] = poses.lat[keep], poses.lon[keep]
-    for k, name in enumerate(CORNER_NAMES):
-        cols[f"corner_{name}_x"] = accepted.corners[:, k, 0]
-        cols[f"corner_{name}_y"] = accepted.corners[:, k, 1]
-    write_table(ds.path / QUERIES, cols, geometry=poly, geometry_column="footprint", crs_wkt=crs_wkt)
+    label = Thresholds(run.options.pos, run.options.semi).label(pairs.iou)
+    n_pos = np.bincount(pairs.query[label == POSITIVE], minlength=n)
+    n_semi = np.bincount(pairs.query[label == SEMIPOSITIVE], minlength=n)
+    poly, crs_wkt = _footprint_geometry(accepted.corners, accepted.group, run)
+    write_dataset_table(run.ds.path, "queries", _query_columns(run, poses, accepted, query_id, side, n_pos, n_semi),
+                        geometry=poly, crs_wkt=crs_wkt)
 
-    tile_ids = np.asarray(tile_table.column("tile_id").to_pylist(), dtype=object)
+    tiles = run.tiles
+    tile_ids = np.asarray(run.tile_table.column("tile_id").to_pylist(), dtype=object)
     centers = tiles.centers[pairs.tile]
-    dist = np.hypot(location[pairs.query, 0] - centers[:, 0], location[pairs.query, 1] - centers[:, 1])
-    write_table(
-        ds.path / PAIRS,
-        {
-            "query_id": query_id[pairs.query].astype(str),
-            "tile_id": tile_ids[pairs.tile].astype(str),
-            "zoom": tiles.zoom[pairs.tile].astype(np.int16),
-            "offset": tiles.offset[pairs.tile].astype(np.int16),
-            "iou": pairs.iou,
-            "label": label.astype(str),
-            "distance": dist,
-            "split": side[pairs.query].astype(str),
-        },
-    )
+    write_dataset_table(run.ds.path, "pairs", {
+        "query_id": query_id[pairs.query],
+        "tile_id": tile_ids[pairs.tile],
+        "zoom": tiles.zoom[pairs.tile],
+        "offset": tiles.offset[pairs.tile],
+        "iou": pairs.iou,
+        "label": label,
+        "distance": np.hypot(location[pairs.query, 0] - centers[:, 0], location[pairs.query, 1] - centers[:, 1]),
+        "split": side[pairs.query],
+    })
     refused = np.flatnonzero(~poses.ok)
-    write_table(
-        ds.path / REJECTS,
-        {
-            "row": (refused + 1).astype(np.int64),
-            "image": pa.array([str(v) for v in poses.image[refused]], pa.string()),  # numpy text would stop at a NUL
-            "reason": np.array([str(r) for r in poses.reason[refused]], dtype=str),
-            "source": np.full(len(refused), str(poses.source)),
-        },
-    )
+    write_dataset_table(run.ds.path, "rejects", {
+        "row": refused + 1, "image": poses.image[refused], "reason": poses.reason[refused],
+        "source": np.full(len(refused), str(poses.source)),
+    })
     has_pos = n_pos > 0
     return {
         "queries_in": len(poses),
         "queries": n,
         "refused": int(len(refused)),
         "pairs": int(len(pairs.query)),
-        "positive_pairs": int((label == "positive").sum()),
-        "semipositive_pairs": int((label == "semipositive").sum()),
+        "positive_pairs": int((label == POSITIVE).sum()),
+        "semipositive_pairs": int((label == SEMIPOSITIVE).sum()),
         "queries_per_split": {s: int((side == s).sum()) for s in ("train", "test")},
         "without_positive": {s: int(((side == s) & ~has_pos).sum()) for s in ("train", "test")},
     }
+
+
+def _query_columns(run: _Run, poses: Poses, accepted: Accepted, query_id, side, n_pos, n_semi) -> dict:
+    """queries.parquet's columns (tables/format.py QUERIES) for the accepted poses."""
+    keep = accepted.rows
+    fx, fy, cx, cy = resolve_intrinsics(poses.fx[keep], poses.fy[keep], poses.cx[keep], poses.cy[keep],
+                                        poses.hfov[keep], poses.vfov[keep], poses.width[keep], poses.height[keep])
+    cols = {"query_id": query_id, "image": poses.image[keep], "row": keep + 1, "pose_digest": poses.digest[keep]}
+    if run.multi:
+        cols["map"] = np.asarray(run.names, dtype=object)[accepted.group]
+    for name in ("x", "y"):
+        cols[f"cam_{name}"] = getattr(poses, name)[keep]
+    for name in ("alt", "roll", "pitch", "yaw", "hfov", "vfov"):
+        cols[name] = getattr(poses, name)[keep]
+    cols.update(fx=fx, fy=fy, cx=cx, cy=cy, width=poses.width[keep].astype(np.int64),
+                height=poses.height[keep].astype(np.int64), loc_x=accepted.location[:, 0],
+                loc_y=accepted.location[:, 1], footprint_area=accepted.areas, in_map_share=accepted.in_map,
+                split=side, n_positive=n_pos, n_semipositive=n_semi)
+    if poses.lat is not None:
+        cols["lat"], cols["lon"] = poses.lat[keep], poses.lon[keep]
+    for k, name in enumerate(CORNER_NAMES):
+        cols[f"corner_{name}_x"] = accepted.corners[:, k, 0]
+        cols[f"corner_{name}_y"] = accepted.corners[:, k, 1]
+    return cols

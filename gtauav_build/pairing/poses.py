@@ -64,6 +64,7 @@ class Poses:
     reason: np.ndarray  # None where the row is usable so far
     map: np.ndarray | None = None  # map name per row, for multi-map datasets
     digest: np.ndarray | None = None  # :meth:`digests` of the rows as read, once a reader asks for them
+    group: np.ndarray | None = None  # each row's map, by its number in the dataset (pairing sets it)
 
     def __len__(self) -> int:
         return len(self.image)

@@ -27,6 +27,7 @@ from ..localize.refine import read_localized
 from ..pairing.iou import polygon_area, quad_box_iou
 from ..tables.atomic import write_text_atomic
 from ..tables.flags import write_flags
+from ..tables.format import TABLES
 from ..tables.geoparquet import read_geometry
 from ..tables.images import read_image
 from ..tables.labels import Thresholds
@@ -109,12 +110,12 @@ def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0,
     man = ds.manifest
     present = [n for n in ("tiles", "queries", "pairs") if ds.table_path(n).exists()]
     rep.checked = {"tiles_version": (man.get("tiles") or {}).get("version"), "tables": ds.fingerprints(present)}
-    tables = {}  # by file name: validate reads what is there, broken tables included
+    tables = {}  # by table name: validate reads what is there, broken tables included
     for table, cols in REQUIRED.items():
         path = ds.table_path(table)
         name = path.name
         if not path.exists():
-            if name == "tiles.parquet" or man.get("pairing"):
+            if table == "tiles" or man.get("pairing"):
                 rep.add("error", "files", f"{name} is missing")
             continue
         try:  # only the columns the checks use: a million queries' other columns would cost gigabytes
@@ -127,14 +128,14 @@ def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0,
         except Exception as exc:
             rep.add("error", "schema", f"{name} does not read as Parquet ({one_line(exc)})")
             continue
-        tables[name] = t
-    if "tiles.parquet" not in tables:
+        tables[table] = t
+    if "tiles" not in tables:
         return rep
-    tiles = tables["tiles.parquet"].to_pydict()
+    tiles = tables["tiles"].to_pydict()
     crs_wkt = man.get("crs_wkt")
     _check_crs(rep, dataset, tables, crs_wkt)
     _check_tiles(rep, dataset, man, tiles, decode, texture_threshold, min_valid)
-    if "queries.parquet" in tables:
+    if "queries" in tables:
         _check_queries(rep, dataset, man, tables, tiles, decode, texture_threshold)
     if localized is not None:
         _check_headings(rep, localized)
@@ -165,10 +166,11 @@ def _check_crs(rep, dataset, tables, crs_wkt):
     from pyproj import CRS
 
     want = CRS.from_wkt(crs_wkt) if crs_wkt else None
-    for name, t in tables.items():
+    for table, t in tables.items():
+        name = TABLES[table].file
         meta = (t.schema.metadata or {}).get(b"geo")
         if meta is None:
-            if name != "pairs.parquet":
+            if table != "pairs":
                 rep.add("error", "crs", f"{name} has no GeoParquet metadata")
             continue
         geo = json.loads(meta)
@@ -242,7 +244,7 @@ def _check_tiles(rep, dataset, man, tiles, decode, threshold, min_valid):
 
 
 def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
-    q = tables["queries.parquet"]
+    q = tables["queries"]
     qd = {c: q.column(c).to_pylist() for c in ("query_id", "image", "split", "map", "pose_digest") if c in q.column_names}
     qd.update({c: q.column(c).to_numpy() for c in q.column_names if c.startswith("corner_")})
     qids = qd["query_id"]
@@ -270,8 +272,8 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
         fps = np.array([None] * len(qids), dtype=object)
     else:
         _check_footprints(rep, man, qids, qmap, fps)
-    if tables.get("pairs.parquet") is not None:
-        _check_pairs(rep, tables["pairs.parquet"], q, qids, tiles, fps, pairing, imported)
+    if tables.get("pairs") is not None:
+        _check_pairs(rep, tables["pairs"], q, qids, tiles, fps, pairing, imported)
     _check_images(rep, dataset, qd, decode, threshold)
     if pairing.get("split", {}).get("kind") == "cross-area" and not imported:
         _check_split_overlap(rep, np.asarray(qd["split"]), qids, qmap, fps)

@@ -18,10 +18,11 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ..errors import DatasetError
-from .geoparquet import read_table, write_table
+from .format import TABLES, write_dataset_table
+from .geoparquet import read_table
 from .manifest import file_stamp
 
-FLAGS = "flags.parquet"
+FLAGS = TABLES["flags"].file
 META_KEY = "gtauav_flags"
 
 
@@ -30,7 +31,7 @@ def write_flags(dataset: Path, flags: list[tuple], tiles_version: str | None) ->
     dataset (or None); each file's size and modification time are recorded with it."""
     dataset = Path(dataset)
     stats = [_stat(dataset, f[4] if len(f) > 4 else None) for f in flags]
-    write_table(dataset / FLAGS, {
+    write_dataset_table(dataset, "flags", {
         "kind": np.array([f[0] for f in flags], dtype=str),
         "id": np.array([f[1] for f in flags], dtype=str),
         "score": np.array([f[2] for f in flags], dtype=np.float64),

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import uuid
 from pathlib import Path
 
 from ..errors import DatasetError
@@ -110,3 +111,54 @@ def require_paired(dataset: Path, manifest: dict | None = None) -> dict:
     if status != "complete":
         raise DatasetError(f"{dataset}: pairing was interrupted; rerun `gtauav pair {dataset} --poses FILE --overwrite`")
     return manifest
+
+
+def begin_section(dataset: Path, name: str, fields: dict, inputs: dict | None = None, **top_level) -> dict:
+    """Mark section ``name`` "in-progress" before its files are replaced, stamped with what it is built on.
+
+    Args:
+        dataset: the dataset directory.
+        name: the section: "tiles", "pairing" or "import".
+        fields: the section's content so far (its arguments, say); ``status`` is set here.
+        inputs: key -> input file, each recorded as ``{key}_fingerprint`` (file_fingerprint).
+        **top_level: top-level manifest keys to set with it (crs_wkt).
+
+    Returns:
+        The section as written. "tiles" keeps ``fields["version"]`` when given (a resumed build) and draws a
+        new one otherwise; "pairing" records the tiles' version as ``tiles_version``, so readers refuse the
+        pairs once the tiles are rebuilt.
+
+    Raises:
+        DatasetError: "pairing" begun on tiles that are not complete.
+    """
+    section = dict(fields)
+    for key, path in (inputs or {}).items():
+        section[f"{key}_fingerprint"] = file_fingerprint(path)
+    if name == "tiles":
+        section["version"] = section.get("version") or uuid.uuid4().hex
+    elif name == "pairing":
+        tiles = read_manifest(dataset).get("tiles") or {}
+        if tiles.get("status") != "complete":
+            raise DatasetError(f"{dataset}: tiling is missing or unfinished; run `gtauav tile MOSAIC {dataset}` first")
+        section["tiles_version"] = tiles.get("version")
+    section["status"] = "in-progress"
+    update_section(dataset, name, section, **top_level)
+    return section
+
+
+def commit_section(dataset: Path, name: str, fields: dict | None = None) -> dict:
+    """Mark section ``name`` "complete": the in-progress section begun by :func:`begin_section` plus ``fields``.
+    A section not in progress is a bug in the writer (a ValueError), not bad input."""
+    section = read_manifest(dataset).get(name) or {}
+    if section.get("status") != "in-progress":
+        raise ValueError(f"{dataset}: commit_section({name!r}) without begin_section")
+    section.update(fields or {}, status="complete")
+    update_section(dataset, name, section)
+    return section
+
+
+def mark_stale(dataset: Path, name: str, reason: str) -> None:
+    """Mark a complete section "stale" with the reason, so readers refuse it and say why."""
+    section = read_manifest(dataset).get(name)
+    if section:
+        update_section(dataset, name, {**section, "status": "stale", "stale_reason": reason})

@@ -13,6 +13,7 @@ import jsonschema
 import pyarrow as pa
 
 from ..errors import DatasetError, GtauavError
+from .format import column_kinds
 
 NUMBER = {"type": "number"}
 TEXT = {"type": "string"}
@@ -54,20 +55,15 @@ MANIFEST = {
 }
 
 
-# the columns readers compute with, and the kind of value each must hold (tables written by gtauav always do)
-NUMERIC = ("iou", "loc_x", "loc_y", "minx", "miny", "maxx", "maxy", "center_x", "center_y", "valid_fraction",
-           "cam_x", "cam_y", "alt", "roll", "pitch", "yaw", "fx", "fy", "cx", "cy", "distance", "zoom", "offset",
-           "x", "y", "width", "height", "row")
-TEXTUAL = ("query_id", "tile_id", "image", "path", "label", "split", "map")
-
-
 def check_columns(table, path, fix: str) -> None:
-    """A DatasetError naming the first of ``table``'s known columns that holds the wrong kind of value."""
+    """A DatasetError naming the first of ``table``'s known columns (tables/format.py) that holds the wrong kind
+    of value (tables written by gtauav always hold the right one)."""
+    kinds = column_kinds()
     for name, field in zip(table.column_names, table.schema):
         t = field.type
-        if name in NUMERIC and not (pa.types.is_floating(t) or pa.types.is_integer(t) or pa.types.is_null(t)):
+        if kinds.get(name) == "number" and not (pa.types.is_floating(t) or pa.types.is_integer(t) or pa.types.is_null(t)):
             raise DatasetError(f"{path}: column {name} holds {t} values, but must hold numbers; {fix}")
-        if name in TEXTUAL and not (pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_null(t)
+        if kinds.get(name) == "text" and not (pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_null(t)
                                     or pa.types.is_dictionary(t)):
             raise DatasetError(f"{path}: column {name} holds {t} values, but must hold text; {fix}")
 

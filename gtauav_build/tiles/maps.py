@@ -25,12 +25,13 @@ import shapely
 
 from ..errors import DatasetError, UsageError
 from ..geo.crs import dataset_to_lonlat
-from ..tables.geoparquet import read_table, write_table
-from ..tables.manifest import read_manifest, update_section
+from ..tables.format import TABLES, write_dataset_table
+from ..tables.geoparquet import read_table
+from ..tables.manifest import begin_section, commit_section, read_manifest
 from .grid import TileGrid
 
 MAPS_DIR = "maps"
-TILES_TABLE = "tiles.parquet"
+TILES_TABLE = TABLES["tiles"].file
 MAP_NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_")
 
 
@@ -109,15 +110,14 @@ def combine_maps(dataset: Path, names: list[str]) -> dict:
                       "mosaic": section.get("mosaic"), "tiles_per_zoom": section.get("tiles_per_zoom"),
                       "tile_count": n}
     merged = pa.concat_tables(columns, promote_options="default")
-    write_table(dataset / TILES_TABLE, {c: merged.column(c) for c in merged.column_names},
-                geometry=np.concatenate(geoms), crs_wkt=lonlat_wkt())
+    versions = "".join(str(read_manifest(map_dir(dataset, n))["tiles"].get("version")) for n in names)
+    begin_section(dataset, "tiles", {"kind": "multi-map", "maps": maps, "crs_wkt": None,
+                                     "version": hashlib.sha1(versions.encode()).hexdigest()},  # new when a map is
+                  crs_wkt=lonlat_wkt())
+    write_dataset_table(dataset, "tiles", {c: merged.column(c) for c in merged.column_names},
+                        geometry=np.concatenate(geoms), crs_wkt=lonlat_wkt())
     per_zoom: dict[str, int] = {}
     for m in maps.values():
         for z, c in (m["tiles_per_zoom"] or {}).items():
             per_zoom[z] = per_zoom.get(z, 0) + c
-    versions = "".join(str(read_manifest(map_dir(dataset, n))["tiles"].get("version")) for n in names)
-    section = {"status": "complete", "kind": "multi-map", "maps": maps, "crs_wkt": None,
-               "tiles_per_zoom": per_zoom, "tile_count": merged.num_rows,
-               "version": hashlib.sha1(versions.encode()).hexdigest()}  # changes when any map is tiled anew
-    update_section(dataset, "tiles", section, crs_wkt=lonlat_wkt())
-    return section
+    return commit_section(dataset, "tiles", {"tiles_per_zoom": per_zoom, "tile_count": merged.num_rows})

@@ -22,7 +22,6 @@ import math
 import shutil
 import threading
 import time
-import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -36,9 +35,9 @@ from tqdm import tqdm
 from ..errors import DatasetError, UsageError
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import atomic_path, remove_stale_temporaries
-from ..tables.geoparquet import write_table
+from ..tables.format import TABLES, write_dataset_table
 from ..tables.lock import locked
-from ..tables.manifest import file_fingerprint, read_manifest, update_section
+from ..tables.manifest import begin_section, commit_section, file_fingerprint, mark_stale, read_manifest
 from .grid import TileGrid, tile_name
 from .levels import stream_levels
 from .source import Mosaic, open_mosaic, open_warped_mosaic
@@ -47,7 +46,7 @@ log = get_logger("tile")
 
 FORMATS = {"png": ".png", "jpg": ".jpg", "webp": ".webp"}
 SATELLITE_DIR = "satellite"
-TILES_TABLE = "tiles.parquet"
+TILES_TABLE = TABLES["tiles"].file
 
 
 @dataclass
@@ -218,17 +217,16 @@ def _prepare(dataset: Path, mosaic: Mosaic, options: TileOptions, overwrite: boo
         shutil.rmtree(sat, ignore_errors=True)
         table.unlink(missing_ok=True)
         if manifest.get("pairing"):  # its pairs name the old tiles: readers must refuse them from now on
-            update_section(dataset, "pairing", {**manifest["pairing"], "status": "stale",
-                                                "stale_reason": "the tiles were rebuilt with --overwrite"})
+            mark_stale(dataset, "pairing", "the tiles were rebuilt with --overwrite")
             log.warning(f"{dataset}: its pairs were built on the old tiles and are now stale: rerun `gtauav pair`")
     sat.mkdir(parents=True, exist_ok=True)
     removed = remove_stale_temporaries(sat)
     if removed:
         log.info(f"removed {removed} partial tile file(s) left by an interrupted run")
-    # a new version on every (re)build: pairs record the version they were built on
-    version = section.get("version") if section and not overwrite and section.get("version") else uuid.uuid4().hex
-    update_section(dataset, "tiles", {**wanted, "mosaic_fingerprint": fingerprint, "version": version,
-                                      "status": "in-progress"}, crs_wkt=mosaic.crs_wkt)
+    # a new version on every (re)build, kept by a resumed one: pairs record the version they were built on
+    version = section.get("version") if section and not overwrite else None
+    begin_section(dataset, "tiles", {**wanted, "mosaic_fingerprint": fingerprint, "version": version},
+                  crs_wkt=mosaic.crs_wkt)
     return False
 
 
@@ -325,17 +323,14 @@ def build_pyramid(
             + (f" above --min-valid {options.min_valid}" if options.min_valid > 0 else "")
             + "; check the mosaic's alpha band or nodata value"
         )
-    write_tiles_table(dataset / TILES_TABLE, grid, rows, mosaic.crs_wkt)
+    write_tiles_table(dataset, grid, rows, mosaic.crs_wkt)
     seconds = time.perf_counter() - t_start
-    section = read_manifest(dataset)["tiles"]
-    section.update(
-        status="complete",
-        grid=grid.to_dict() | {"level0_extent": grid.extent, "gsd": {str(z): grid.gsd(z) for z in counts}},
-        tiles_per_zoom={str(z): c for z, c in counts.items()},
-        tile_count=len(rows),
-        command=command_args or {},
-    )
-    update_section(dataset, "tiles", section)
+    commit_section(dataset, "tiles", {
+        "grid": grid.to_dict() | {"level0_extent": grid.extent, "gsd": {str(z): grid.gsd(z) for z in counts}},
+        "tiles_per_zoom": {str(z): c for z, c in counts.items()},
+        "tile_count": len(rows),
+        "command": command_args or {},
+    })
     return TileSummary(counts, written, reused, empty, low, seconds)
 
 
@@ -357,8 +352,8 @@ def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple
         return build_pyramid(src, dataset, options, overwrite=overwrite, command_args=record)
 
 
-def write_tiles_table(path: Path, grid: TileGrid, rows: list[tuple], crs_wkt: str | None) -> None:
-    """tiles.parquet from rows (zoom, offset, x, y, relative path, valid fraction); bounds from the grid."""
+def write_tiles_table(dataset: Path, grid: TileGrid, rows: list[tuple], crs_wkt: str | None) -> None:
+    """DATASET/tiles.parquet from rows (zoom, offset, x, y, relative path, valid fraction); bounds from the grid."""
     zoom, offset, x, y, rel, frac = (np.array(c) for c in zip(*rows))
     zoom = zoom.astype(np.int16)
     offset = offset.astype(np.int16)
@@ -375,8 +370,9 @@ def write_tiles_table(path: Path, grid: TileGrid, rows: list[tuple], crs_wkt: st
             gsd[sel] = grid.gsd(int(z))
     tile_id = np.array([p.rsplit("/", 1)[-1].rsplit(".", 1)[0] for p in rel], dtype=object)
     geometry = shapely.box(minx, miny, maxx, maxy)
-    write_table(
-        path,
+    write_dataset_table(
+        dataset,
+        "tiles",
         {
             "tile_id": tile_id.astype(str),
             "zoom": zoom,

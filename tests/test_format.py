@@ -1,0 +1,71 @@
+"""tables/format.py owns the tables: what gtauav writes has the documented columns and types, and
+docs/formats.md shows exactly the format's column tables."""
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from gtauav_build.tables.format import TABLES, Columns, markdown_table, write_dataset_table
+
+from .conftest import invoke
+from .test_interop import gta_root
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "formats.md"
+
+
+def test_brace_names_expand_as_written():
+    assert Columns("corner_{tl,br}_{x,y}", pa.float64(), "").expand() == [
+        "corner_tl_x", "corner_tl_y", "corner_br_x", "corner_br_y"]
+    assert Columns("minx, miny, maxx", pa.float64(), "").expand() == ["minx", "miny", "maxx"]
+
+
+@pytest.mark.parametrize("name", sorted(TABLES))
+def test_the_docs_hold_the_formats_column_table(name):
+    assert markdown_table(name) in DOCS.read_text(), f"docs/formats.md: regenerate the {name} table"
+
+
+def _check_written(path: Path, name: str, geometry: bool) -> set:
+    """Every column of the file is in the format with its type; returns the columns present."""
+    schema = pq.read_schema(path)
+    fields = TABLES[name].fields()
+    geo = TABLES[name].geometry
+    for f in schema:
+        if geo is not None and f.name == geo.names:
+            assert pa.types.is_binary(f.type)
+            continue
+        assert f.name in fields, f"{path}: column {f.name} is not in tables/format.py"
+        assert f.type == fields[f.name].type, f"{path}: {f.name} is {f.type}, the format says {fields[f.name].type}"
+    assert set(TABLES[name].required()) <= set(schema.names)
+    assert (geo is not None and geo.names in schema.names) == geometry
+    return set(schema.names)
+
+
+def test_pair_writes_the_documented_columns_and_types(small_dataset):
+    for name in ("tiles", "queries", "pairs", "rejects"):
+        present = _check_written(small_dataset / TABLES[name].file, name, TABLES[name].geometry is not None)
+        if name == "queries":  # pair writes every camera column
+            assert {"fx", "corner_bl_y", "n_semipositive", "pose_digest"} <= present and "map" not in present
+
+
+def test_import_game4loc_writes_the_same_format(tmp_path):
+    root, _ = gta_root(tmp_path)
+    ds = tmp_path / "ds"
+    assert invoke("-q", "import", "game4loc", root, ds).exit_code == 0
+    present = _check_written(ds / "queries.parquet", "queries", True)
+    assert "source_metadata" in present and "fx" not in present
+    for name in ("tiles", "pairs", "rejects"):
+        _check_written(ds / TABLES[name].file, name, TABLES[name].geometry is not None)
+
+
+def test_a_writer_with_a_column_the_format_lacks_is_stopped(tmp_path):
+    row = {"row": np.array([1]), "image": ["a.png"], "reason": ["why"], "source": ["p.csv"]}
+    with pytest.raises(ValueError, match="colour"):
+        write_dataset_table(tmp_path, "rejects", {**row, "colour": ["red"]})
+    with pytest.raises(ValueError, match="source"):
+        write_dataset_table(tmp_path, "rejects", {k: v for k, v in row.items() if k != "source"})
+    assert not (tmp_path / "rejects.parquet").exists()
+    write_dataset_table(tmp_path, "rejects", {**row, "row": np.array([1], np.int16)})  # cast to the format's int64
+    assert pq.read_schema(tmp_path / "rejects.parquet").field("row").type == pa.int64()
