@@ -11,7 +11,7 @@ ground at 5 cm a pixel, so the level-2 tiles (0.5 m a pixel) are 10x coarser. Th
 return leg's metadata yaw is flipped by 180 degrees (as 6 of 18 photos of a real
 Phantom 3 flight were). Steps, each with the CLI:
 `gtauav render --size 4000x2250`, `gtauav tile --zooms auto --poses`, `gtauav pair
---test-fraction 1`, then `gtauav localize --split all --query-location camera`
+--test-fraction 1`, then `gtauav localize --queries-from all --query-location camera`
 ranked zero-shot by the packaged ImageNet EfficientNet-Lite0, twice:
 
 - matched at the tile's scale (this code);
@@ -139,7 +139,7 @@ def build(work: Path, n: int) -> Path:
 
 
 def localize(ds: Path, out: Path, k: int, old: bool) -> dict:
-    args = [str(ds), "--backbone", "tf_efficientnet_lite0", "--pretrained", "--split", "all", "--top-k", str(k),
+    args = [str(ds), "--backbone", "tf_efficientnet_lite0", "--pretrained", "--queries-from", "all", "--top-k", str(k),
             "--query-location", "camera", "--out", str(out), "--overwrite"]
     cmd = [sys.executable, "-c", OLD, "-q", "localize", *args] if old else GTAUAV + ["-q", "localize", *args]
     wall, peak = run_measured(cmd)

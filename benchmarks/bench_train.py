@@ -5,7 +5,7 @@
     python benchmarks/bench_train.py --loader DIR/dataset   # batches in this process vs DataLoader workers
 
 --loader: `gtauav train`'s whole loop (decode, augment, forward, backward, step) on a real dataset
-(DIR from `gtauav demo --quick`) with the demo's recipe, for --workers 0 (this process, one image
+(DIR from `gtauav demo --quick`) with the demo's recipe, for --loader-workers 0 (this process, one image
 cache) and worker processes; epoch 1 decodes every image, later epochs hit the caches.
 
 The loss: our vectorised weighted-InfoNCE (forward + backward) against a
@@ -102,13 +102,13 @@ def loader_comparison(dataset: Path, workers: list[int], epochs: int) -> None:
     for n in workers:
         opts = TrainOptions(backbone=BACKBONE, pretrained=True, freeze=QUICK.freeze, img_size=QUICK.img_size,
                             epochs=epochs, batch_size=QUICK.batch_size, lr=QUICK.lr, temperature=0.1,
-                            train_pairs=QUICK.train_pairs, eval_every=0, workers=n)
+                            train_pairs=QUICK.train_pairs, eval_every=0, loader_workers=n)
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             h = train(dataset, Path(tmp) / "run", opts).history
             wall = time.perf_counter() - t0
         later = [r["images_per_s"] for r in h[1:]]
-        print(f"--workers {n}: epoch 1 {h[0]['images_per_s']:.0f} images/s, later epochs "
+        print(f"--loader-workers {n}: epoch 1 {h[0]['images_per_s']:.0f} images/s, later epochs "
               f"{sum(later) / len(later):.0f} images/s; {wall:.1f} s for the run (model build and checkpoints included)")
 
 
@@ -116,11 +116,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vit", action="store_true")
     ap.add_argument("--loader", type=Path, default=None, metavar="DATASET")
-    ap.add_argument("--workers", default="0,1,2", help="--loader: the worker counts to compare")
+    ap.add_argument("--loader-workers", default="0,1,2", help="--loader: the worker counts to compare")
     ap.add_argument("--epochs", type=int, default=4)
     args = ap.parse_args()
     if args.loader is not None:
-        loader_comparison(args.loader, [int(w) for w in args.workers.split(",")], args.epochs)
+        loader_comparison(args.loader, [int(w) for w in args.loader_workers.split(",")], args.epochs)
         return
     from gtauav_build.learn.loss import WeightedInfoNCE
 

@@ -8,7 +8,7 @@ levels the photos' footprints need (--zooms auto) into four overlapping grids;
 every photo is paired with the tiles its footprint overlaps and, by default,
 scored zero-shot with the packaged ImageNet EfficientNet-Lite0 (Recall@K, AP,
 SDM@K, Dis@K over every photo that has a positive). The dataset is then ready
-for `gtauav train`, `gtauav eval` and `gtauav localize --split all`.
+for `gtauav train`, `gtauav eval` and `gtauav localize --queries-from all`.
 
     python examples/benchmark_from_photos.py mosaic.tif photos/ DATASET
     python examples/benchmark_from_photos.py mosaic.tif photos/ DATASET --zooms 4,5,6 --split cross-area --no-score

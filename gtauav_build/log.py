@@ -2,6 +2,7 @@
 
 import logging
 import sys
+from typing import Protocol
 
 LOGGER_NAME = "gtauav"
 
@@ -26,3 +27,17 @@ def configure(verbosity: int) -> None:
 def progress_enabled() -> bool:
     """Progress bars only when info-level logging is on."""
     return logging.getLogger(LOGGER_NAME).getEffectiveLevel() <= logging.INFO
+
+
+class Summary(Protocol):
+    """What every command's run returns to its CLI: the lines it logs when done."""
+
+    def lines(self) -> list[str]:
+        """The summary, a line per fact, for stderr."""
+
+
+def log_summary(command: str, summary: Summary) -> None:
+    """Log a run's summary on stderr (stdout is for results)."""
+    logger = get_logger(command)
+    for line in summary.lines():
+        logger.info(line)

@@ -10,10 +10,49 @@ from click.testing import CliRunner
 
 
 def invoke(*args):
-    """Run the gtauav CLI in-process; arguments may be paths or numbers."""
+    """Run the gtauav CLI in-process; arguments may be paths or numbers. A command that succeeds must have
+    kept stdout for its results (check_stdout)."""
     from gtauav_build.cli.main import cli
 
-    return CliRunner().invoke(cli, [str(a) for a in args])
+    result = CliRunner().invoke(cli, [str(a) for a in args])
+    if result.exit_code == 0:
+        check_stdout([str(a) for a in args], result)
+    return result
+
+
+# commands whose result is a table or a text, not the paths of what they wrote
+TEXT_RESULTS = {"demo", "validate", "bench ablation", "export checkpoint"}
+
+
+def command_of(args: list[str]) -> str:
+    """The command an argument list runs ("tile", "show map"), options before it left out."""
+    from gtauav_build.cli.main import cli
+
+    words, group = [], cli
+    for a in args:
+        if a.startswith("-"):
+            continue
+        sub = getattr(group, "commands", {}).get(a)
+        if sub is None:
+            break
+        words.append(a)
+        group = sub
+    return " ".join(words)
+
+
+def check_stdout(args: list[str], result) -> None:
+    """stdout carries only results (the README's promise): the paths the command wrote, each on a line of its
+    own and existing, or (TEXT_RESULTS) its result text; log lines and progress go to stderr."""
+    if {"--help", "-h", "--version"} & set(args):
+        return
+    command = command_of(args)
+    lines = [line for line in result.stdout.splitlines() if line.strip()]
+    assert lines, f"gtauav {command}: printed no result on stdout"
+    logged = {line.strip() for line in result.stderr.splitlines() if line.strip()}
+    assert not logged & {line.strip() for line in lines}, f"gtauav {command}: a log line went to stdout"
+    if command not in TEXT_RESULTS:
+        for line in lines:
+            assert Path(line).exists(), f"gtauav {command}: stdout line {line!r} is not the path of a result"
 
 
 def write_geotiff(path: Path, rgb: np.ndarray, x0=1000.0, y0=5000.0, res=(1.0, 1.0), crs="EPSG:32633",

@@ -5,15 +5,14 @@ import json
 
 import pyarrow.parquet as pq
 import pytest
-from click.testing import CliRunner
 
-from gtauav_build.cli.main import cli
+from .conftest import invoke
 
 
 @pytest.mark.slow
 def test_quick_demo_runs_the_pipeline_and_fine_tuning_helps(tmp_path):
     out = tmp_path / "demo"
-    r = CliRunner().invoke(cli, ["-q", "demo", "--out", str(out), "--quick", "--epochs", "8"])
+    r = invoke(*["-q", "demo", "--out", str(out), "--quick", "--epochs", "8"])
     assert r.exit_code == 0, r.output
     s = json.loads((out / "summary.json").read_text())
     ds = out / "dataset"

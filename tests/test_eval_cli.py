@@ -94,6 +94,6 @@ def test_eval_refuses_bad_embeddings(paired, tmp_path):
     np.save(emb2 / "queries.npy", g)
     r = invoke("-q", "eval", paired, "--embeddings", emb2, "--out", tmp_path / "r3")
     assert r.exit_code == 1 and "NaN" in r.output
-    r = invoke("-q", "eval", paired, "--embeddings", emb, "--out", tmp_path / "r4", "--split", "val")
+    r = invoke("-q", "eval", paired, "--embeddings", emb, "--out", tmp_path / "r4", "--queries-from", "val")
     assert r.exit_code == 1 and "'val' split has no query" in r.output
     assert not (tmp_path / "r4").exists()

@@ -13,7 +13,7 @@ import gtauav_build
 
 ROOT = Path(gtauav_build.__file__).parent
 LAYERS = [
-    {"errors", "log", "version", "orphans"},
+    {"errors", "log", "version", "orphans", "cores"},
     {"tables", "geo"},
     {"tiles"},
     {"dataset"},

@@ -121,21 +121,18 @@ def test_sampler_exclusive_and_covers_gta_like_graph(seed, batch):
 
 
 def test_sampler_on_a_real_pair_table(tmp_path):
-    from click.testing import CliRunner
-
-    from gtauav_build.cli.main import cli
     from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
     from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
     from gtauav_build.tiles.source import open_mosaic
 
-    from .conftest import smooth_rgb, write_geotiff
+    from .conftest import invoke, smooth_rgb, write_geotiff
 
     src = write_geotiff(tmp_path / "m.tif", smooth_rgb(512, 512), x0=1000.0, y0=5000.0, res=(2.0, 2.0))
     ds = tmp_path / "ds"
     with open_mosaic(src) as m:
         build_pyramid(m, ds, TileOptions(zooms=[2, 3, 4], tile_size=64, offsets=[0, 32]))
     write_poses_csv(tmp_path / "p.csv", sample_poses((1000, 3976, 2024, 5000), 400, seed=3, ranges=PoseRanges(alt=(60, 250))))
-    assert CliRunner().invoke(cli, ["-q", "pair", str(ds), "--poses", str(tmp_path / "p.csv")]).exit_code == 0
+    assert invoke(*["-q", "pair", str(ds), "--poses", str(tmp_path / "p.csv")]).exit_code == 0
     p = pq.read_table(ds / "pairs.parquet").to_pylist()
     queries, tiles = [r["query_id"] for r in p], [r["tile_id"] for r in p]
     for seed in range(3):

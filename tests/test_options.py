@@ -23,3 +23,40 @@ def test_bad_numbers_are_refused_at_parse_time(tmp_path, args, flag):
     r = invoke(*[str(tmp_path / a) if a in ("DS", "R") else a for a in args])
     assert r.exit_code == 2 and flag in r.output, r.output
     assert not (tmp_path / "R").exists()
+
+
+def test_an_old_spelling_works_for_a_release_with_a_warning(caplog):
+    import click
+    from click.testing import CliRunner
+
+    from gtauav_build.cli.options import renamed
+
+    @click.command()
+    @renamed("--split", "--queries-from")
+    @click.option("--queries-from", default="test")
+    def cmd(queries_from):
+        click.echo(queries_from)
+
+    r = CliRunner().invoke(cmd, ["--split", "all"])
+    assert r.exit_code == 0 and r.stdout.strip() == "all" and "--split is deprecated" in caplog.text
+    assert CliRunner().invoke(cmd, []).stdout.strip() == "test"
+    r = CliRunner().invoke(cmd, ["--split", "all", "--queries-from", "train"])
+    assert r.exit_code == 2 and "give --queries-from only" in r.output
+    assert "--split" not in CliRunner().invoke(cmd, ["--help"]).stdout
+
+
+def test_one_meaning_per_option_name_across_commands():
+    """--split is the same-area/cross-area rule wherever it is shown; --workers counts jobs at once everywhere."""
+    from gtauav_build.cli.main import cli
+
+    from .test_stdout import leaf_commands
+
+    for name in leaf_commands():
+        cmd = cli
+        for word in name.split():
+            cmd = cmd.commands[word]
+        for p in cmd.params:
+            if "--split" in getattr(p, "opts", []) and not p.hidden:
+                assert set(p.type.choices) == {"same-area", "cross-area"}, name
+            if "--workers" in getattr(p, "opts", []) and not p.hidden:
+                assert p.default is None and "at once (default: one per core, at most 8)" in p.help, name

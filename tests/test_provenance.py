@@ -129,7 +129,7 @@ def test_an_interrupted_eval_overwrite_leaves_no_mixed_report(paired, tmp_path, 
     out = tmp_path / "rep"
     assert invoke("-q", "eval", ds, "--embeddings", emb, "--out", out).exit_code == 0
     # bad input on --overwrite loses nothing
-    r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", out, "--overwrite", "--split", "nope")
+    r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", out, "--overwrite", "--queries-from", "nope")
     assert r.exit_code == 1 and (out / "metrics.json").exists()
     # killed while writing the new report: no metrics.json stands beside the half-written tables
     monkeypatch.setattr("gtauav_build.evaluate.run.write_report", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))

@@ -91,7 +91,7 @@ def test_full_size_photos_localize_and_the_flipped_heading_is_named(flight):
     ds, tmp = flight["ds"], flight["tmp"]
     emb = _oracle_embeddings(ds, tmp / "emb")
     loc = tmp / "loc"
-    r = invoke("-q", "localize", ds, "--embeddings", emb, "--out", loc, "--split", "all", "--top-k", "2",
+    r = invoke("-q", "localize", ds, "--embeddings", emb, "--out", loc, "--queries-from", "all", "--top-k", "2",
                "--query-location", "camera", "--workers", "1")
     assert r.exit_code == 0, r.output
     rows = {x["query_id"]: x for x in pq.read_table(loc / "localized.parquet").to_pylist()}
@@ -125,15 +125,15 @@ def test_full_size_photos_localize_and_the_flipped_heading_is_named(flight):
 def test_scoring_ones_own_flight_needs_no_workaround(flight, tmp_path):
     ds = flight["ds"]
     emb = _oracle_embeddings(ds, tmp_path / "emb")
-    r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", tmp_path / "all", "--split", "all")
+    r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", tmp_path / "all", "--queries-from", "all")
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "all" / "metrics.json").read_text())["metrics"]["queries"] == 2
     # --test-fraction 1 put every photo in the test split: the train split is empty, and the error says what to do
-    r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", tmp_path / "train", "--split", "train")
-    assert r.exit_code == 1 and "--split all" in r.output
+    r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", tmp_path / "train", "--queries-from", "train")
+    assert r.exit_code == 1 and "--queries-from all" in r.output
     # a report may not land in the dataset's own folders
     for out in (ds, ds / "drone"):
-        r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", out, "--split", "all")
+        r = invoke("-q", "eval", ds, "--embeddings", emb, "--out", out, "--queries-from", "all")
         assert r.exit_code == 2 and "give a report folder of its own" in r.output
     assert not (ds / "metrics.json").exists()
     # a missing photo is named, with how to put it there, before any model is built
@@ -141,7 +141,7 @@ def test_scoring_ones_own_flight_needs_no_workaround(flight, tmp_path):
     kept = image.read_bytes()
     image.unlink()
     try:
-        r = invoke("-q", "eval", ds, "--backbone", "no_such_backbone_is_built", "--out", tmp_path / "m", "--split", "all")
+        r = invoke("-q", "eval", ds, "--backbone", "no_such_backbone_is_built", "--out", tmp_path / "m", "--queries-from", "all")
         assert r.exit_code == 1 and "DJI_0001.JPG" in r.output and "poses from-images" in r.output, r.output
     finally:
         image.write_bytes(kept)

@@ -7,16 +7,14 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import shapely
-from click.testing import CliRunner
 from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
-from gtauav_build.cli.main import cli
 from gtauav_build.geo.camera import intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
 from gtauav_build.synth.render import Texture, render_view
 
-from .conftest import smooth_rgb, write_geotiff
+from .conftest import invoke, smooth_rgb, write_geotiff
 
 RES = 0.5
 X0, Y0 = 1000.0, 5000.0
@@ -110,16 +108,16 @@ def test_render_cli_writes_skips_and_refuses(tmp_path):
         "c.png,1390,4800,80,0,-90,0,60,46.8,64,48\n"  # reaches past the east edge
     )
     ds = tmp_path / "ds"
-    r = CliRunner().invoke(cli, ["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--style", "mild"])
+    r = invoke(*["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--style", "mild"])
     assert r.exit_code == 0, r.output
     imgs = ds / "drone" / "images"
     assert sorted(p.name for p in imgs.iterdir()) == ["a.png", "b.png"]
     before = (imgs / "a.png").stat().st_mtime_ns
-    r = CliRunner().invoke(cli, ["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--style", "mild"])
+    r = invoke(*["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--style", "mild"])
     assert (imgs / "a.png").stat().st_mtime_ns == before  # finished images are skipped
-    r = CliRunner().invoke(cli, ["render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--size", "0x10"])
+    r = invoke(*["render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--size", "0x10"])
     assert r.exit_code == 2 and "at least 1 pixel" in r.output
-    r = CliRunner().invoke(cli, ["render", str(ds), "--mosaic", str(tmp_path / "nope.tif"), "--poses", str(poses)])
+    r = invoke(*["render", str(ds), "--mosaic", str(tmp_path / "nope.tif"), "--poses", str(poses)])
     assert r.exit_code == 1 and "not found" in r.output
     from pyarrow import csv
 
@@ -132,7 +130,7 @@ def test_render_redraws_what_changed_and_pair_refuses_views_of_other_poses(tmp_p
     what did not and never draws over a file it did not draw; pair refuses a view of another pose."""
     src = write_geotiff(tmp_path / "m.tif", smooth_rgb(400, 400), x0=X0, y0=Y0, res=(1.0, 1.0))
     ds = tmp_path / "ds"
-    assert CliRunner().invoke(cli, ["-q", "tile", str(src), str(ds), "--zooms", "1-3", "--tile-size", "64"]).exit_code == 0
+    assert invoke(*["-q", "tile", str(src), str(ds), "--zooms", "1-3", "--tile-size", "64"]).exit_code == 0
     head = "image,x,y,alt,roll,pitch,yaw,hfov,vfov,width,height\n"
     first, moved = tmp_path / "first.csv", tmp_path / "moved.csv"
     first.write_text(head + "a.png,1200,4800,60,0,-90,0,60,46.8,64,48\nb.png,1150,4750,60,0,-90,10,60,46.8,64,48\n")
@@ -140,7 +138,7 @@ def test_render_redraws_what_changed_and_pair_refuses_views_of_other_poses(tmp_p
     imgs = ds / "drone" / "images"
 
     def render(poses, *more):
-        r = CliRunner().invoke(cli, ["render", str(ds), "--mosaic", str(src), "--poses", str(poses), *more])
+        r = invoke(*["render", str(ds), "--mosaic", str(src), "--poses", str(poses), *more])
         assert r.exit_code == 0, r.output
         return r.output, {n: (imgs / n).stat().st_mtime_ns for n in ("a.png", "b.png")}
 
@@ -151,14 +149,14 @@ def test_render_redraws_what_changed_and_pair_refuses_views_of_other_poses(tmp_p
     assert t2["a.png"] == t0["a.png"] and t2["b.png"] != t0["b.png"] and "rendered 1 (1 redrawn" in out
     out, t3 = render(moved, "--style", "strong")  # other settings: both
     assert t3["a.png"] != t2["a.png"] and t3["b.png"] != t2["b.png"] and "rendered 2 (2 redrawn" in out
-    r = CliRunner().invoke(cli, ["pair", str(ds), "--poses", str(first)])  # b.png shows moved's pose, not first's
+    r = invoke(*["pair", str(ds), "--poses", str(first)])  # b.png shows moved's pose, not first's
     assert r.exit_code == 0, r.output
     rejects = pq.read_table(ds / "rejects.parquet").to_pylist()
     assert [x["image"] for x in rejects] == ["b.png"] and "rendered from another pose" in rejects[0]["reason"]
     assert pq.read_table(ds / "queries.parquet").column("image").to_pylist() == ["a.png"]
     from gtauav_build.quality.validate import validate
 
-    assert CliRunner().invoke(cli, ["-q", "pair", str(ds), "--poses", str(moved), "--overwrite"]).exit_code == 0
+    assert invoke(*["-q", "pair", str(ds), "--poses", str(moved), "--overwrite"]).exit_code == 0
     assert not [f for f in validate(ds, decode=False).errors if "another pose" in f.message]
     render(first, "--style", "strong")  # b drawn again from first's pose, after pairing with moved's
     errors = [f for f in validate(ds, decode=False).errors if "another pose" in f.message]
@@ -188,14 +186,14 @@ def test_render_takes_lonlat_poses_and_fails_when_nothing_renders(tmp_path):
     (tmp_path / "xy.csv").write_text(head.format("x,y") + "a.png,1200,4800,60,0,-90,30,60,46.8,64,48\n")
     (tmp_path / "ll.csv").write_text(head.format("lat,lon") + f"a.png,{lat!r},{lon!r},60,0,-90,30,60,46.8,64,48\n")
     for name in ("xy", "ll"):
-        r = CliRunner().invoke(cli, ["-q", "render", str(tmp_path / name), "--mosaic", str(src),
+        r = invoke(*["-q", "render", str(tmp_path / name), "--mosaic", str(src),
                                      "--poses", str(tmp_path / f"{name}.csv")])
         assert r.exit_code == 0, r.output
     a, b = (cv2.imread(str(tmp_path / n / "drone" / "images" / "a.png")).astype(int) for n in ("xy", "ll"))
     assert np.abs(a - b).max() <= 1  # the same view, whichever way the position was given
     (tmp_path / "off.csv").write_text(head.format("x,y") + "c.png,1390,4800,80,0,-90,0,60,46.8,64,48\n"
                                       "d.png,1200,4800,nan,0,-90,0,60,46.8,64,48\n")
-    r = CliRunner().invoke(cli, ["render", str(tmp_path / "off"), "--mosaic", str(src), "--poses", str(tmp_path / "off.csv")])
+    r = invoke(*["render", str(tmp_path / "off"), "--mosaic", str(src), "--poses", str(tmp_path / "off.csv")])
     assert r.exit_code == 1 and "no view rendered: 1 pose rows refused, 1 views failed" in r.output
     assert "render_rejects.csv" in r.output
 
@@ -231,7 +229,7 @@ def test_synth_poses_layouts_keep_footprints_inside(tmp_path):
     a = sample_flight_lines(bounds, 50, seed=3, ranges=ranges)
     b = sample_flight_lines(bounds, 50, seed=3, ranges=ranges)
     assert all((a[k] == b[k]).all() for k in ("x", "y", "yaw"))
-    r = CliRunner().invoke(cli, ["synth", "poses", "--mosaic", str(tmp_path / "none.tif"), "--n", "5", "--out",
+    r = invoke(*["synth", "poses", "--mosaic", str(tmp_path / "none.tif"), "--n", "5", "--out",
                                  str(tmp_path / "p.csv"), "--layout", "lines"])
     assert r.exit_code == 2  # the mosaic does not exist
 
@@ -250,7 +248,7 @@ def test_render_never_writes_outside_the_dataset(tmp_path):
                      + "".join(n + row for n in ("../../../outside/keep.png", str(victim / "abs.png"),
                                                  "link/new.png", "ok.png"))
                      + "huge.png,1200,4800,60,0,-90,0,60,46.8,3000000000,48\n")
-    r = CliRunner().invoke(cli, ["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--overwrite"])
+    r = invoke(*["-q", "render", str(ds), "--mosaic", str(src), "--poses", str(poses), "--overwrite"])
     assert r.exit_code == 0, r.output
     assert (victim / "keep.png").read_bytes() == b"precious" and sorted(p.name for p in victim.iterdir()) == ["keep.png"]
     assert (ds / "drone" / "images" / "ok.png").exists()

@@ -36,7 +36,7 @@ def test_training_lowers_loss_and_beats_untrained(small_dataset, tmp_path):
     assert ckpt["config"]["backbone"] == "mobilenetv3_small_100" and ckpt["config"]["img_size"] == 64
     # eval --checkpoint needs nothing else
     r = invoke("-q", "eval", small_dataset, "--checkpoint", tmp_path / "run" / "last.pt", "--out", tmp_path / "rep",
-               "--split", "train")
+               "--queries-from", "train")
     assert r.exit_code == 0, r.output
     m = json.loads((tmp_path / "rep" / "metrics.json").read_text())
     assert m["model"]["backbone"] == "mobilenetv3_small_100"
@@ -94,7 +94,7 @@ def test_pretrained_fine_tune_records_its_start_and_zero_shot_eval(small_dataset
     scores = {}
     for name, extra in (("zero-shot", ["--pretrained"]), ("random", [])):
         r = invoke("-q", "eval", small_dataset, "--backbone", "tf_efficientnet_lite0", *extra, "--img-size", 64,
-                   "--split", "train", "--positives", "positive+semipositive", "--out", tmp_path / name)
+                   "--queries-from", "train", "--positives", "positive+semipositive", "--out", tmp_path / name)
         assert r.exit_code == 0, r.output
         report = json.loads((tmp_path / name / "metrics.json").read_text())
         assert report["model"]["init"]["kind"] == ("packaged" if extra else "random")

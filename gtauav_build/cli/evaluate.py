@@ -7,7 +7,16 @@ from pathlib import Path
 import click
 
 from ..tables.labels import LABEL_SETS
-from .options import Finite, device_callback, model_from_options, model_source_options, overwrite_option, precision_option, zooms_callback
+from .options import (
+    Finite,
+    device_callback,
+    model_from_options,
+    model_source_options,
+    overwrite_option,
+    precision_option,
+    renamed,
+    zooms_callback,
+)
 
 EXAMPLES = """\b
 Examples:
@@ -15,16 +24,18 @@ Examples:
   gtauav eval DATASET --embeddings emb/ --out report/ --positives positive+semipositive
   gtauav eval DATASET --checkpoint RUN/best.pt --out r/ --gallery test-area --gallery-zooms 5-7
   gtauav eval DATASET --backbone tf_efficientnet_lite0 --pretrained --out zero-shot/   # no training at all
-  gtauav eval DATASET --backbone tf_efficientnet_lite0 --pretrained --split all --out flight/   # your own flight
+  gtauav eval DATASET --backbone tf_efficientnet_lite0 --pretrained --queries-from all --out flight/   # your own flight
 """
 
 
 @click.command("eval", epilog=EXAMPLES)
+@renamed("--split", "--queries-from")
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @model_source_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
-@click.option("--split", default="test", show_default=True,
-              help="Queries of this split are scored; 'all': every query of the dataset (e.g. your own flight).")
+@click.option("--queries-from", default="test", show_default=True,
+              help="Score the queries of this split (test, train); 'all': every query of the dataset (e.g. your own "
+                   "flight).")
 @click.option("--positives", type=click.Choice(list(LABEL_SETS)), default="positive",
               show_default=True, help="Which pairs count as correct retrievals.")
 @click.option("--gallery", type=click.Choice(["all", "test-area"]), default="all", show_default=True)
@@ -38,7 +49,7 @@ Examples:
 @click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available, else cpu).")
 @precision_option
 @overwrite_option
-def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, split, positives,
+def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, queries_from, positives,
              gallery, gallery_zooms, query_location,
              sdm_scale, batch_size, device, precision, overwrite):
     """Recall@K, AP, SDM@K, Dis@K and metre-level accuracy of retrieval on DATASET."""
@@ -46,7 +57,7 @@ def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
     from ..evaluate.run import evaluate as run
     from ..log import get_logger
 
-    opts = EvalOptions(split=split, positives=positives, gallery=gallery, gallery_zooms=gallery_zooms,
+    opts = EvalOptions(split=queries_from, positives=positives, gallery=gallery, gallery_zooms=gallery_zooms,
                        query_location=query_location, sdm_scale=sdm_scale, batch_size=batch_size, device=device,
                        precision=precision)
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from ..cores import default_workers
 from .options import overwrite_option, parse_name_list, workers_option, zooms_callback
 
 
@@ -29,10 +30,9 @@ Example:
 def import_game4loc(root, dataset, kind, map_px, map_gsd, overwrite):
     """The official GTA-UAV layout (drone/images, satellite/, *-drone2sate-*.json) as a DATASET."""
     from ..interop.game4loc_import import import_game4loc as run
-    from ..log import get_logger
+    from ..log import log_summary
 
-    for line in run(root, dataset, kind=kind, map_px=map_px, map_gsd=map_gsd, overwrite=overwrite).lines():
-        get_logger("import").info(line)  # the summary on stderr, as every command logs it; the result on stdout
+    log_summary("import", run(root, dataset, kind=kind, map_px=map_px, map_gsd=map_gsd, overwrite=overwrite))
     click.echo(str(Path(dataset) / "pairs.parquet"))
 
 
@@ -61,15 +61,14 @@ Examples:
 @click.option("--test-maps", default=None, metavar="NN,NN",
               help="cross-area: the test flights, each a map of the dataset, as `gtauav pair --test-maps` names "
                    "them (default: --test-fraction of them, chosen by --seed).")
-@click.option("--test-flights", default=None, hidden=True, help="Deprecated spelling of --test-maps.")
 @click.option("--test-fraction", type=float, default=0.2, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--pos", type=float, default=0.39, show_default=True)
 @click.option("--semi", type=float, default=0.14, show_default=True)
-@workers_option
+@workers_option("threads tiling and encoding")
 @overwrite_option
 def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_column, ground_elevation, split,
-                  test_maps, test_flights, test_fraction, seed, pos, semi, workers, overwrite):
+                  test_maps, test_fraction, seed, pos, semi, workers, overwrite):
     """UAV-VisLoc (NN/NN.csv, NN/satelliteNN.tif, NN/drone/) as a DATASET with one map per flight.
 
     Tiles each map (warped to its UTM zone), writes DATASET/visloc_poses.csv,
@@ -77,19 +76,13 @@ def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_colum
     """
     from ..interop.visloc import VisLocOptions
     from ..interop.visloc import import_visloc as run
-    from ..log import get_logger
+    from ..log import log_summary
 
-    if test_flights is not None:  # kept for one release: one name per meaning across commands (#27)
-        get_logger("import").warning("--test-flights is deprecated; it is --test-maps, as `gtauav pair` names it")
-        if test_maps is not None and test_maps != test_flights:
-            raise click.UsageError(f"--test-maps {test_maps} and --test-flights {test_flights}: give --test-maps only")
-        test_maps = test_flights
     opts = VisLocOptions(zooms=zooms, tile_size=tile_size, fmt=fmt, hfov=hfov, yaw_column=yaw_column,
                          ground_elevation=ground_elevation, flights=parse_name_list(flights), split=split,
                          test_flights=parse_name_list(test_maps), test_fraction=test_fraction, seed=seed, pos=pos,
-                         semi=semi, workers=workers)
-    for line in run(root, dataset, opts, overwrite=overwrite).lines():
-        get_logger("import").info(line)
+                         semi=semi, workers=workers or default_workers())
+    log_summary("import", run(root, dataset, opts, overwrite=overwrite))
     click.echo(str(Path(dataset) / "pairs.parquet"))
 
 
@@ -157,7 +150,7 @@ def from_images(folder, out, ground_elevation, hfov, vfov, sensor_aspect, recurs
 
 @poses.command("refine", epilog="""\b
 Example:
-  gtauav localize DATASET --backbone tf_efficientnet_lite0 --pretrained --split all --top-k 20 --out loc/
+  gtauav localize DATASET --backbone tf_efficientnet_lite0 --pretrained --queries-from all --top-k 20 --out loc/
   gtauav poses refine DATASET --localized loc/ --out refined.csv
   gtauav pair DATASET --poses refined.csv --overwrite
 """)

@@ -6,19 +6,29 @@ from pathlib import Path
 
 import click
 
-from .options import device_callback, model_from_options, model_source_options, overwrite_option, precision_option, zooms_callback
+from .options import (
+    device_callback,
+    model_from_options,
+    model_source_options,
+    overwrite_option,
+    precision_option,
+    renamed,
+    workers_option,
+    zooms_callback,
+)
 
 EXAMPLES = """\b
 Examples:
   gtauav localize DATASET --checkpoint RUN/best.pt --out loc/
   gtauav localize DATASET --embeddings emb/ --out loc/ --top-k 10 --matcher akaze
   gtauav localize DATASET --checkpoint RUN/best.pt --out loc/ --query-location camera
-  gtauav localize DATASET --backbone tf_efficientnet_lite0 --pretrained --split all --top-k 20 --out loc/
+  gtauav localize DATASET --backbone tf_efficientnet_lite0 --pretrained --queries-from all --top-k 20 --out loc/
   gtauav show localization DATASET 000042 --localized loc/ --out q.png
 """
 
 
 @click.command("localize", epilog=EXAMPLES)
+@renamed("--split", "--queries-from")
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @model_source_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
@@ -38,8 +48,8 @@ Examples:
 @click.option("--scale-margin", type=click.FloatRange(1.0, 16), default=1.0, show_default=True,
               help="A photo finer on the ground than a tile is shrunk until its pixels are at most this many times "
                    "finer than the tile's (full-size photos against coarser tiles; docs/localization.md).")
-@click.option("--split", default="test", show_default=True,
-              help="Queries of this split are localized; 'all': every query of the dataset.")
+@click.option("--queries-from", default="test", show_default=True,
+              help="Localize the queries of this split (test, train); 'all': every query of the dataset.")
 @click.option("--queries", type=click.Choice(["all", "with-positive"]), default="all", show_default=True,
               help="all: every query of the split, a positive in the gallery or not (its error is measured all the "
                    "same); with-positive: only those eval scores.")
@@ -47,16 +57,15 @@ Examples:
 @click.option("--gallery-zooms", callback=zooms_callback, default=None, help="Only tiles of these levels.")
 @click.option("--query-location", type=click.Choice(["footprint", "camera"]), default="footprint", show_default=True,
               help="Estimate the footprint centre (as eval measures it) or the point under the camera.")
-@click.option("--workers", type=click.IntRange(1, 64), default=None,
-              help="Processes matching queries (default: one per core, at most 8).")
+@workers_option("processes matching queries")
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
               help="Images per batch when embedding.")
 @click.option("--device", default=None, callback=device_callback, help="torch device for embedding (default: cuda when available).")
 @precision_option
 @overwrite_option
 def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,
-             min_inliers, ratio, reproj_px, scale_tolerance, scale_margin, split, queries, gallery, gallery_zooms, query_location, workers,
-             batch_size, device, precision, overwrite):
+             min_inliers, ratio, reproj_px, scale_tolerance, scale_margin, queries_from, queries, gallery, gallery_zooms,
+             query_location, workers, batch_size, device, precision, overwrite):
     """Refine each query's retrieval to a position in metres by matching it against its top-K tiles."""
     from ..evaluate.run import EvalOptions
     from ..localize.match import MatchOptions
@@ -67,8 +76,8 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     opts = LocalizeOptions(
         top_k=top_k, workers=workers,
-        ranking=EvalOptions(split=split, queries=queries, gallery=gallery, gallery_zooms=gallery_zooms, query_location=query_location,
-                            batch_size=batch_size, device=device, precision=precision),
+        ranking=EvalOptions(split=queries_from, queries=queries, gallery=gallery, gallery_zooms=gallery_zooms,
+                            query_location=query_location, batch_size=batch_size, device=device, precision=precision),
         match=MatchOptions(matcher=matcher, transform=transform, ratio=ratio, min_inliers=min_inliers,
                            reproj_px=reproj_px, scale_tolerance=scale_tolerance, scale_margin=scale_margin),
     )

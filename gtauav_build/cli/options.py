@@ -96,11 +96,39 @@ def overwrite_option(f):
     return click.option("--overwrite", is_flag=True, help="Replace existing outputs instead of refusing.")(f)
 
 
-def workers_option(f):
-    """The --workers option (threads) of the tiler, the renderer and the importers."""
-    return click.option(
-        "--workers", type=click.IntRange(1, 64), default=2, show_default=True, help="Threads for encoding and writing."
-    )(f)
+def workers_option(what: str):
+    """--workers, one meaning in every command: how many of its jobs (``what``) run at once; default one per
+    core, at most 8 (gtauav_build/cores.py)."""
+    return click.option("--workers", type=click.IntRange(1, 64), default=None,
+                        help=f"How many {what} run at once (default: one per core, at most 8).")
+
+
+def renamed(old: str, new: str, since: str = "0.2", **option):
+    """Keep the spelling ``old`` of option ``new`` working for one release, with a warning (one name per meaning
+    across commands, #27). Put it right under @click.command, above the options."""
+    import functools
+
+    dest = new.lstrip("-").replace("-", "_")
+    hidden = "deprecated_" + old.lstrip("-").replace("-", "_")
+
+    def decorate(f):
+        @functools.wraps(f)
+        def command(*args, **kwargs):
+            value = kwargs.pop(hidden)
+            if value is not None:
+                from ..log import get_logger
+
+                ctx = click.get_current_context()
+                get_logger(ctx.info_name).warning(f"{old} is deprecated and goes in gtauav {since}; it is {new} now")
+                if ctx.get_parameter_source(dest) == click.core.ParameterSource.COMMANDLINE and kwargs[dest] != value:
+                    raise click.UsageError(f"{new} {kwargs[dest]} and {old} {value}: give {new} only")
+                kwargs[dest] = value
+            return f(*args, **kwargs)
+
+        return click.option(old, hidden, default=None, hidden=True, help=f"Deprecated spelling of {new}.",
+                            **option)(command)
+
+    return decorate
 
 
 OS_HINTS = {

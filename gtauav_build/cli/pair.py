@@ -52,7 +52,7 @@ def pair(dataset, poses_path, pos, semi, zooms, split, test_fraction, test_regio
     Writes DATASET/queries.parquet, pairs.parquet and rejects.parquet.
     Positive: IoU > --pos; semi-positive: --semi < IoU <= --pos (strict, as in the paper).
     """
-    from ..log import get_logger
+    from ..log import log_summary
     from ..pairing.build import PairOptions, build_pairs
     from ..pairing.poses import CameraDefaults
 
@@ -62,7 +62,5 @@ def pair(dataset, poses_path, pos, semi, zooms, split, test_fraction, test_regio
                        max_range=max_range, min_in_map=min_in_map, strict=strict, drop_flagged=drop_flagged,
                        camera=CameraDefaults(hfov, vfov, width, height))
     summary = build_pairs(dataset, poses_path, opts, overwrite=overwrite)
-    log = get_logger("pair")
-    for line in summary.lines():
-        log.info(line)
+    log_summary("pair", summary)
     click.echo(str(Path(dataset) / "pairs.parquet"))

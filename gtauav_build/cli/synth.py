@@ -98,15 +98,14 @@ Examples:
 @click.option("--style", type=click.Choice(["none", "mild", "strong"]), default="none", show_default=True,
               help="Domain gap: exposure/colour shift, blur, noise, haze, shadows (seeded per image).")
 @click.option("--seed", type=int, default=0, show_default=True)
-@workers_option
+@workers_option("threads rendering views")
 @overwrite_option
 def render(dataset, mosaic, poses_path, size, style, seed, workers, overwrite):
     """Render drone views of MOSAIC for the poses into DATASET/drone/images/ (skips finished images)."""
-    from ..log import get_logger
+    from ..log import log_summary
     from ..synth.render_run import render_poses
 
     r = render_poses(dataset, mosaic, poses_path, size=size, style=style, seed=seed, workers=workers,
                      overwrite=overwrite)
-    for line in r.lines():
-        get_logger("render").info(line)
+    log_summary("render", r)
     click.echo(str(r.out))

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from ..cores import default_workers
 from .options import Finite, overwrite_option, workers_option, zooms_callback
 
 EXAMPLES = """\b
@@ -47,7 +48,7 @@ without --offset, cuts four grids (offsets 0, T/4, T/2, 3T/4): docs/tiling.md sa
 @click.option("--force", is_flag=True,
               help="Cut zooms more than 4 levels past the mosaic's resolution, or over 2 million tiles, or a "
                    "mosaic whose header declares over 1000 times more pixel bytes than the file holds.")
-@workers_option
+@workers_option("threads encoding tiles")
 @overwrite_option
 def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid, bounds, crs, warp, force, workers,
          overwrite):
@@ -57,7 +58,7 @@ def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid,
     north). Rerunning with the same arguments resumes an interrupted run and does
     nothing after a finished one.
     """
-    from ..log import get_logger
+    from ..log import get_logger, log_summary
     from ..tiles.pyramid import TileOptions, tile_mosaic
 
     log = get_logger("tile")
@@ -69,7 +70,7 @@ def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid,
 
         offsets = recommended_offsets(tile_size)
     options = TileOptions(zooms=[0] if auto else zooms, tile_size=tile_size, offsets=list(offsets) or [0], fmt=fmt,
-                          min_valid=min_valid, workers=workers, force=force)
+                          min_valid=min_valid, workers=workers or default_workers(), force=force)
     choose = None
     if poses is not None:
         from ..pairing.levels import advise_zooms
@@ -79,6 +80,5 @@ def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid,
 
     summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite,
                           choose_zooms=choose)
-    for line in summary.lines(dataset):
-        log.info(line)
+    log_summary("tile", summary)
     click.echo(str(Path(dataset) / "tiles.parquet"))

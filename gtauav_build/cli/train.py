@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from ..tables.labels import LABEL_SETS
-from .options import Finite, device_callback
+from .options import Finite, device_callback, renamed
 
 EXAMPLES = """\b
 Examples:
@@ -23,6 +23,7 @@ Examples:
 
 
 @click.command(epilog=EXAMPLES)
+@renamed("--workers", "--loader-workers", type=click.IntRange(0))
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Run folder.")
 @click.option("--backbone", default="mobilenetv3_small_100", show_default=True, help="Any timm model name.")
@@ -54,7 +55,7 @@ Examples:
               help="Evaluate on the test split every N epochs (0: never).")
 @click.option("--no-augment", is_flag=True, help="Turn off flips, rotations and colour jitter.")
 @click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available).")
-@click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
+@click.option("--loader-workers", type=click.IntRange(0), default=0, show_default=True,
               help="DataLoader processes that decode and augment batches (0: in this process, with one image "
                    "cache; as fast as workers on 2 CPU cores, see docs/training.md). Workers help where cores "
                    "are idle, e.g. beside a GPU.")
@@ -88,7 +89,7 @@ def train(dataset, out, recipe, resume, overwrite, no_augment, weights, **option
     from ..learn.recipes import apply_recipe
     from ..learn.train import TrainOptions
     from ..learn.train import train as run
-    from ..log import get_logger
+    from ..log import get_logger, log_summary
 
     ctx = click.get_current_context()
     explicit = {n for n in options if ctx.get_parameter_source(n) == click.core.ParameterSource.COMMANDLINE}
@@ -98,6 +99,5 @@ def train(dataset, out, recipe, resume, overwrite, no_augment, weights, **option
     opts = TrainOptions(**options, weights=str(weights) if weights else None, augment=not no_augment)
     result = run(dataset, out, opts, resume=resume, overwrite=overwrite,
                  evaluator=functools.partial(quick_metrics, dataset))
-    for line in result.lines():
-        get_logger("train").info(line)
+    log_summary("train", result)
     click.echo(str(Path(result.out) / "best.pt"))

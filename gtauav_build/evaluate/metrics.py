@@ -105,6 +105,35 @@ def _top_n(scores: np.ndarray, pos_mask: np.ndarray, n: int) -> np.ndarray:
     return np.take_along_axis(cand, order, 1)
 
 
+def _score_blocks(similarity, query_emb, gallery_emb):
+    """(n queries, n gallery, block(a, b) -> the float32 scores of queries a..b against the whole gallery)."""
+    if similarity is None:
+        if query_emb is None or gallery_emb is None:
+            raise ValueError("give similarity, or query_emb and gallery_emb")
+        q_emb = np.asarray(query_emb, np.float32)
+        g_emb = np.asarray(gallery_emb, np.float32)
+        return len(q_emb), len(g_emb), lambda a, b: q_emb[a:b] @ g_emb.T
+    sim = np.asarray(similarity)
+    return sim.shape[0], sim.shape[1], lambda a, b: np.asarray(sim[a:b], dtype=np.float32)
+
+
+def _first_rank_and_ap(scores: np.ndarray, pos: list, first: np.ndarray, ap: np.ndarray) -> np.ndarray:
+    """Fill each query's first positive rank and AP (pessimistic ties; a query without positives ranks its
+    first at G with AP 0) into ``first`` and ``ap``; returns the (n, G) positive mask."""
+    n_g = scores.shape[1]
+    srt = np.sort(scores, axis=1)
+    pos_mask = np.zeros(scores.shape, bool)
+    for i, p in enumerate(pos):
+        pos_mask[i, p] = True
+        if not len(p):
+            first[i], ap[i] = n_g, 0.0
+            continue
+        ranks = np.sort(_pessimistic_ranks(srt[i], scores[i, p], p))
+        first[i] = ranks[0]
+        ap[i] = np.mean(np.arange(1, len(ranks) + 1) / (ranks + 1))
+    return pos_mask
+
+
 def rank_queries(
     similarity=None,
     positives=None,
@@ -125,22 +154,7 @@ def rank_queries(
     query_xy and gallery_xy (datasets of several maps, evaluate/run.py). With ``allow_no_positive``
     a query may have no positive (localize's every-query mode): its first rank is G and its AP 0.
     """
-    if similarity is None:
-        if query_emb is None or gallery_emb is None:
-            raise ValueError("give similarity, or query_emb and gallery_emb")
-        q_emb = np.asarray(query_emb, np.float32)
-        g_emb = np.asarray(gallery_emb, np.float32)
-        n_q, n_g = len(q_emb), len(g_emb)
-
-        def block(a, b):
-            return q_emb[a:b] @ g_emb.T
-    else:
-        sim = np.asarray(similarity)
-        n_q, n_g = sim.shape
-
-        def block(a, b):
-            return np.asarray(sim[a:b], dtype=np.float32)
-
+    n_q, n_g, block = _score_blocks(similarity, query_emb, gallery_emb)
     pos = _as_positive_lists(positives, n_g, allow_no_positive)
     if len(pos) != n_q:
         raise ValueError(f"{len(pos)} positive lists for {n_q} queries")
@@ -158,17 +172,7 @@ def rank_queries(
         if not np.isfinite(scores).all():
             bad = a + int(np.flatnonzero(~np.isfinite(scores).all(1))[0])
             raise ValueError(f"query {bad}: similarity has NaN or inf")
-        srt = np.sort(scores, axis=1)
-        pos_mask = np.zeros(scores.shape, bool)
-        for i in range(b - a):
-            p = pos[a + i]
-            pos_mask[i, p] = True
-            if not len(p):
-                first[a + i], ap[a + i] = n_g, 0.0
-                continue
-            ranks = np.sort(_pessimistic_ranks(srt[i], scores[i, p], p))
-            first[a + i] = ranks[0]
-            ap[a + i] = np.mean(np.arange(1, len(ranks) + 1) / (ranks + 1))
+        pos_mask = _first_rank_and_ap(scores, pos[a:b], first[a:b], ap[a:b])
         top[a:b] = _top_n(scores, pos_mask, n_top)
         top_scores[a:b] = np.take_along_axis(scores, top[a:b], 1)
         top_pos[a:b] = np.take_along_axis(pos_mask, top[a:b], 1)

@@ -58,39 +58,46 @@ def write_report(out: Path, result: dict, es, per, opts) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    m = result["metrics"]
+    _plot_accuracy(result["accuracy_curve"], plots / "accuracy_vs_distance.png")
+    if result["by_altitude"]:
+        _plot_altitude(result["by_altitude"], plots / "by_altitude.png")
+    example_note = _examples(plots / "examples.png", es, per, opts.examples)
+    write_text_atomic(out / "report.md", _report_text(result, example_note))
 
-    # accuracy vs distance
+
+def _plot_accuracy(c: dict, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6, 4))
-    c = result["accuracy_curve"]
     ax.plot(c["metres"], np.array(c["accuracy"]) * 100)
     ax.set_xlabel("distance of the top-1 tile centre (m)")
     ax.set_ylabel("queries within distance (%)")
     ax.set_title("metre-level accuracy")
     ax.grid(alpha=0.3)
-    _save(fig, plots / "accuracy_vs_distance.png")
+    _save(fig, path)
 
-    # metrics by altitude
-    bands = result["by_altitude"]
-    if bands:
-        fig, ax = plt.subplots(figsize=(6, 4))
-        labels = [f"{int(b['altitude_m'][0])}-{int(b['altitude_m'][1])}" for b in bands]
-        x = np.arange(len(bands))
-        for i, key in enumerate(["recall@1", "recall@5", "ap"]):
-            ax.bar(x + (i - 1) * 0.27, [100 * b.get(key, 0) for b in bands], 0.27, label=key)
-        ax.set_xticks(x, labels)
-        ax.set_xlabel("altitude band (m)")
-        ax.set_ylabel("%")
-        ax.legend()
-        ax.set_title("retrieval by altitude")
-        _save(fig, plots / "by_altitude.png")
 
-    example_note = _examples(plots / "examples.png", es, per, opts.examples)
+def _plot_altitude(bands: list[dict], path: Path) -> None:
+    import matplotlib.pyplot as plt
 
+    fig, ax = plt.subplots(figsize=(6, 4))
+    labels = [f"{int(b['altitude_m'][0])}-{int(b['altitude_m'][1])}" for b in bands]
+    x = np.arange(len(bands))
+    for i, key in enumerate(["recall@1", "recall@5", "ap"]):
+        ax.bar(x + (i - 1) * 0.27, [100 * b.get(key, 0) for b in bands], 0.27, label=key)
+    ax.set_xticks(x, labels)
+    ax.set_xlabel("altitude band (m)")
+    ax.set_ylabel("%")
+    ax.legend()
+    ax.set_title("retrieval by altitude")
+    _save(fig, path)
+
+
+def _report_text(result: dict, example_note: str) -> str:
+    """report.md's text."""
+    m, bands = result["metrics"], result["by_altitude"]
     rows = [{"label": "all", **m}]
     alt_rows = [{"label": f"{int(b['altitude_m'][0])}-{int(b['altitude_m'][1])} m", **b} for b in bands]
     zoom_rows = [{"label": f"z{z['zoom']}", **z} for z in result["by_top1_zoom"]]
@@ -98,7 +105,7 @@ def write_report(out: Path, result: dict, es, per, opts) -> None:
     acc_keys = [k for k in m if k.startswith("accuracy@")]
     model = ", ".join(f"{k} `{v}`" for k, v in result["model"].items() if not isinstance(v, dict))
     zooms = "" if s["gallery_zooms"] is None else f" zooms {s['gallery_zooms']}"
-    text = f"""# Evaluation report
+    return f"""# Evaluation report
 
 - dataset: `{result['dataset']}` (manifest sha1 {result['dataset_manifest_sha1'][:12]})
 - model: {model}; started from {describe_init(result['model'].get('init'))}
@@ -135,7 +142,6 @@ def write_report(out: Path, result: dict, es, per, opts) -> None:
 
 Definitions: docs/metrics.md. All numbers: metrics.json; per query: per_query.parquet.
 """
-    write_text_atomic(out / "report.md", text)
 
 
 def _examples(path: Path, es, per, n: int) -> str:

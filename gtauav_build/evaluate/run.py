@@ -173,12 +173,12 @@ def _queries_with_positive(dataset: Path, qid, split, pos: dict, opts: EvalOptio
     splits = sorted(set(split.tolist()))
     if not len(in_split):
         raise DatasetError(f"{dataset}: the {opts.split!r} split has no query (splits: {', '.join(splits)}); "
-                           "pass --split all to score every query, or pair with --test-fraction 1")
+                           "pass --queries-from all to score every query, or pair with --test-fraction 1")
     if opts.queries == "all":
         return in_split.astype(np.int64), {}
     keep = np.array([i for i in in_split if qid[i] in pos], dtype=np.int64)
     if not len(keep):
-        other = "" if opts.split == "all" else "; --split all scores the queries of every split"
+        other = "" if opts.split == "all" else "; --queries-from all scores the queries of every split"
         raise DatasetError(f"{dataset}: no {opts.split} query has a {opts.positives} pair in this gallery "
                            f"({len(in_split)} without one){other}; check --gallery-zooms and the tiled levels")
     return keep, {"no positive in the gallery": int(len(in_split) - len(keep))}

@@ -26,6 +26,7 @@ import numpy as np
 from ..dataset import Dataset
 from ..errors import DatasetError
 from ..tables.atomic import refuse_existing, temporary_path, write_text_atomic
+from ..tables.labels import POSITIVE
 from ..tables.lock import locked
 from ..tables.manifest import file_sha256
 
@@ -41,63 +42,65 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
     dataset = Path(dataset)
     out = Path(out) if out else dataset
     ds = Dataset(dataset)
-    manifest = ds.require("pairing")
-    pairing = manifest["pairing"]
-    kind = pairing["split"]["kind"]
-    sate_dir = "satellite"
-    if manifest["tiles"].get("kind") == "multi-map":
-        maps = manifest["tiles"]["maps"]
-        if len(maps) != 1:
-            raise DatasetError(
-                f"{dataset}: holds several maps ({', '.join(maps)}); the Game4Loc format describes one map in one "
-                "frame. Import the flight you need on its own (e.g. `gtauav import visloc ROOT DS --flights 03`) "
-                "and export that"
-            )
-        (name, only), = maps.items()
-        grid, sate_dir = only["grid"], f"{only['dir']}/satellite"
-    else:
-        grid = manifest["tiles"]["grid"]
-    x0, y0 = grid["origin_x"], grid["origin_y"]
-    queries = ds.read("queries", ["query_id", "image", "loc_x", "loc_y", "alt", "split"]).to_pylist()
-    # an imported GTA-UAV dataset keeps its original drone_metadata verbatim
-    pairs = ds.read("pairs", ["query_id", "tile_id", "iou", "label"]).to_pylist()
-    tiles = ds.read("tiles", ["tile_id", "path", "zoom", "offset", "x", "y", "gsd"]).to_pylist()
-    size = grid["tile_size"]
-    tile_by_id = {t["tile_id"]: t for t in tiles}
-    by_query: dict[str, list] = {}
-    for p in pairs:
-        by_query.setdefault(p["query_id"], []).append(p)
-
-    def loc(x, y):
-        return [float(x - x0), float(y0 - y)]
-
+    kind = ds.require("pairing")["pairing"]["split"]["kind"]
     files = {s: out / f"{kind}-drone2sate-{s}.json" for s in ("train", "test")}
     marker = out / f"{kind}-drone2sate.export.json"  # the commit record: both files' hashes, written last
     if not _interrupted(files, marker):
         for path in files.values():
             refuse_existing(path, overwrite)
+    entries = _entries(ds, *_one_map(ds))
+    out.mkdir(parents=True, exist_ok=True)
+    _commit(files, marker, entries)
+    return list(files.values())
+
+
+def _one_map(ds: Dataset) -> tuple[dict, str]:
+    """The grid (as dataset.json holds it) and satellite folder of the dataset's one map: the Game4Loc format
+    describes one map in one frame."""
+    tiles = ds.section("tiles")
+    if not ds.is_multi_map:
+        return tiles["grid"], "satellite"
+    maps = tiles["maps"]
+    if len(maps) != 1:
+        raise DatasetError(
+            f"{ds.path}: holds several maps ({', '.join(maps)}); the Game4Loc format describes one map in one "
+            "frame. Import the flight you need on its own (e.g. `gtauav import visloc ROOT DS --flights 03`) "
+            "and export that"
+        )
+    (only,) = maps.values()
+    return only["grid"], f"{only['dir']}/satellite"
+
+
+def _entries(ds: Dataset, grid: dict, sate_dir: str) -> dict[str, list]:
+    """The meta files' entries by split: one per query with at least one pair."""
+    x0, y0, size = grid["origin_x"], grid["origin_y"], grid["tile_size"]
+    queries = ds.read("queries", ["query_id", "image", "loc_x", "loc_y", "alt", "split"]).to_pylist()
+    pairs = ds.read("pairs", ["query_id", "tile_id", "iou", "label"]).to_pylist()
+    tile_by_id = {t["tile_id"]: t for t in ds.read("tiles", ["tile_id", "path", "zoom", "offset", "x", "y",
+                                                                "gsd"]).to_pylist()}
+    by_query: dict[str, list] = {}
+    for p in pairs:
+        by_query.setdefault(p["query_id"], []).append(p)
+
+    def names(lst):
+        return [Path(tile_by_id[p["tile_id"]]["path"]).name for p in lst]
+
+    def locs(lst):
+        # from the grid indices, exactly as GTA-UAV: tile_px * (x + 1/2 + offset/T) * gsd0
+        ts = [tile_by_id[p["tile_id"]] for p in lst]
+        return [[((t["x"] + 0.5) * size + t["offset"]) * t["gsd"], ((t["y"] + 0.5) * size + t["offset"]) * t["gsd"]]
+                for t in ts]
+
     entries: dict[str, list] = {"train": [], "test": []}
     for q in queries:
         ps = by_query.get(q["query_id"])
         if not ps:
             continue
-        pos = [p for p in ps if p["label"] == "positive"]
-
-        def names(lst):
-            return [Path(tile_by_id[p["tile_id"]]["path"]).name for p in lst]
-
-        def locs(lst):
-            # from the grid indices, exactly as GTA-UAV: tile_px * (x + 1/2 + offset/T) * gsd0
-            out = []
-            for p in lst:
-                t = tile_by_id[p["tile_id"]]
-                out.append([((t["x"] + 0.5) * size + t["offset"]) * t["gsd"], ((t["y"] + 0.5) * size + t["offset"]) * t["gsd"]])
-            return out
-
+        pos = [p for p in ps if p["label"] == POSITIVE]
         entries[q["split"]].append({
             "drone_img_dir": "drone/images",
             "drone_img_name": q["image"],
-            "drone_loc_x_y": loc(q["loc_x"], q["loc_y"]),
+            "drone_loc_x_y": [float(q["loc_x"] - x0), float(y0 - q["loc_y"])],  # metres east, south of the NW corner
             "sate_img_dir": sate_dir,
             "pair_pos_sate_img_list": names(pos),
             "pair_pos_sate_weight_list": [float(p["iou"]) for p in pos],
@@ -105,15 +108,22 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
             "pair_pos_semipos_sate_img_list": names(ps),
             "pair_pos_semipos_sate_weight_list": [float(p["iou"]) for p in ps],
             "pair_pos_semipos_sate_loc_x_y_list": locs(ps),
-            "drone_metadata": json.loads(q["source_metadata"]) if q.get("source_metadata") else {
-                "height": _number(q["alt"]),
-                **{f"{who}_{angle}": _number(q.get(angle)) for who in ("drone", "cam")
-                   for angle in ("roll", "pitch", "yaw")},
-            },
+            "drone_metadata": _metadata(q),
         })
-    out.mkdir(parents=True, exist_ok=True)
-    # both files written in full first, then renamed together: an interrupted export never pairs a new
-    # train file with an old test file
+    return entries
+
+
+def _metadata(q: dict) -> dict:
+    """An entry's drone_metadata: an imported GTA-UAV query's own, verbatim, else ours."""
+    if q.get("source_metadata"):
+        return json.loads(q["source_metadata"])
+    return {"height": _number(q["alt"]),
+            **{f"{who}_{angle}": _number(q.get(angle)) for who in ("drone", "cam") for angle in ("roll", "pitch", "yaw")}}
+
+
+def _commit(files: dict[str, Path], marker: Path, entries: dict[str, list]) -> None:
+    """Both files written in full first, then renamed together: an interrupted export never pairs a new train
+    file with an old test file; the marker records both files' hashes last."""
     staged = {}
     try:
         for split, path in files.items():
@@ -127,7 +137,6 @@ def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = Fa
             tmp.unlink(missing_ok=True)
     write_text_atomic(marker, json.dumps({"status": "complete",
                                           "sha256": {p.name: file_sha256(p) for p in files.values()}}, indent=1) + "\n")
-    return list(files.values())
 
 
 def _interrupted(files: dict[str, Path], marker: Path) -> bool:

@@ -37,6 +37,7 @@ import numpy as np
 import pyarrow as pa
 from pyarrow import csv as pacsv
 
+from ..cores import default_workers
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger
@@ -75,7 +76,7 @@ class VisLocOptions:
     seed: int = 0
     pos: float = 0.39
     semi: float = 0.14
-    workers: int = 2
+    workers: int = field(default_factory=default_workers)  # threads tiling each map
     offsets: list[int] = field(default_factory=lambda: [0])
 
     def validate(self) -> None:
@@ -245,7 +246,6 @@ def auto_zooms(long_side_m: float, footprint_side_m: float) -> list[int]:
 @locked("dataset")
 def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: bool = False) -> "VisLocSummary":
     """UAV-VisLoc at ``root`` as a multi-map dataset: tile each flight's map, poses, links, pairs."""
-    from ..tiles.pyramid import TileOptions, build_pyramid
     opts.validate()
     root, dataset = Path(root), Path(dataset)
     if not root.is_dir():
@@ -268,26 +268,8 @@ def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: boo
 
     dataset.mkdir(parents=True, exist_ok=True)  # every refusal above: a refused import changes nothing
     begin_section(dataset, "import", {"from": "UAV-VisLoc", "arguments": opts.record(root)})
-    names = []
-    for f in flights:
-        mine = [p for p in poses if p["map"] == f.name]
-        if not mine:
-            continue
-        if f.name not in corners:
-            log.info(f"{f.satellite}: no row in the range file; using the GeoTIFF's own georeferencing")
-        with open_warped_mosaic(f.satellite, corners.get(f.name)) as mosaic:
-            zooms = opts.zooms
-            if zooms is None:
-                side = np.median([2 * p["alt"] * math.sqrt(math.tan(math.radians(p["hfov"]) / 2)
-                                                           * math.tan(math.radians(p["vfov"]) / 2)) for p in mine])
-                zooms = auto_zooms(max(mosaic.width_m, mosaic.height_m), float(side))
-            tile_opts = TileOptions(zooms=zooms, tile_size=opts.tile_size, offsets=opts.offsets, fmt=opts.fmt,
-                                    workers=opts.workers)
-            summary = build_pyramid(mosaic, map_dir(dataset, f.name), tile_opts, overwrite=overwrite,
-                                    command_args={"import": "visloc", "mosaic": str(f.satellite)})
-        log.info(f"map {f.name}: {summary.total} tiles at zooms {zooms}"
-                 + (" (up to date)" if summary.up_to_date else f" in {summary.seconds:.1f} s"))
-        names.append(f.name)
+    names = [f.name for f in flights if _tile_flight(dataset, f, [p for p in poses if p["map"] == f.name],
+                                                       corners.get(f.name), opts, overwrite)]
     combine_maps(dataset, names)
 
     _link_photos(dataset, flights, poses, overwrite)
@@ -309,6 +291,30 @@ def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: boo
         "refused_by_import": len(refused),
     })
     return VisLocSummary(names, len(poses) + len(refused), len(refused), summary)
+
+
+def _tile_flight(dataset: Path, f: "Flight", poses: list[dict], corners, opts: VisLocOptions, overwrite: bool) -> bool:
+    """Tile one flight's map into DATASET/maps/NAME (zooms from its poses' footprints unless given); False when
+    the flight has no usable pose, and so no map."""
+    from ..tiles.pyramid import TileOptions, build_pyramid
+
+    if not poses:
+        return False
+    if corners is None:
+        log.info(f"{f.satellite}: no row in the range file; using the GeoTIFF's own georeferencing")
+    with open_warped_mosaic(f.satellite, corners) as mosaic:
+        zooms = opts.zooms
+        if zooms is None:
+            side = np.median([2 * p["alt"] * math.sqrt(math.tan(math.radians(p["hfov"]) / 2)
+                                                       * math.tan(math.radians(p["vfov"]) / 2)) for p in poses])
+            zooms = auto_zooms(max(mosaic.width_m, mosaic.height_m), float(side))
+        tile_opts = TileOptions(zooms=zooms, tile_size=opts.tile_size, offsets=opts.offsets, fmt=opts.fmt,
+                                workers=opts.workers)
+        summary = build_pyramid(mosaic, map_dir(dataset, f.name), tile_opts, overwrite=overwrite,
+                                command_args={"import": "visloc", "mosaic": str(f.satellite)})
+    log.info(f"map {f.name}: {summary.total} tiles at zooms {zooms}"
+             + (" (up to date)" if summary.up_to_date else f" in {summary.seconds:.1f} s"))
+    return True
 
 
 @dataclass

@@ -59,7 +59,7 @@ class TrainOptions:
     eval_every: int = 1
     augment: bool = True
     device: str | None = None
-    workers: int = 0  # DataLoader worker processes; 0 loads in this process (benchmarks/bench_train.py --loader)
+    loader_workers: int = 0  # DataLoader worker processes; 0 loads in this process (benchmarks/bench_train.py --loader)
     max_steps: int | None = None  # stop early (tests, smoke runs)
     label_smoothing: float = 0.0  # mixes each InfoNCE target row with the uniform one (the official InfoNCE: 0.1)
     precision: str = "auto"  # fp32 | bf16 | fp16 | auto (bf16 on GPUs that have it, fp32 on the CPU)
@@ -153,29 +153,15 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
     sampler, batches_of = _batch_plan(pairs, opts)
     steps_per_epoch = len(batches_of(0))
     if steps_per_epoch == 0:
-        why = (" with mutually exclusive sampling (no drone image or tile twice in a batch, and no member paired "
-               "with another's tile)" if opts.sampling == "mutually-exclusive" else "")
-        raise DatasetError(f"{dataset}: {len(pairs)} training pairs cannot fill one batch of {opts.batch_size}{why}; "
-                           "lower --batch-size, pair more poses, or use --train-pairs positive+semipositive")
+        raise DatasetError(_no_batch(dataset, len(pairs), opts))
 
     state = _start(out, opts, resume)
     model = state.model
-    data = training_data(dataset)
-    if state.ckpt is not None:
-        _check_resume(out, state.ckpt["config"], opts, data)
-    model.config["train"] = asdict(opts)
-    model.config["train_data"] = data
-    model.freeze(opts.freeze)
-    if opts.grad_checkpointing:
-        set_grad_checkpointing(model)
-    model.to(device, memory_format=torch.channels_last)  # 1.3-1.6x faster convolutions on CPU (bench_train.py)
-    net = model
-    if size > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    net = _place_model(dataset, out, state, opts, device, size)
     optim, sched = _optimizer(model, opts, steps_per_epoch, state.ckpt)
     epochs = EpochBatches(batches_of, D.local_slice if size > 1 else None)
     loader = pair_loader(PairBatches(drone, tiles, [p["iou"] for p in pairs], model.config, opts.augment, opts.seed),
-                         epochs, opts.workers, pin=device.type == "cuda")
+                         epochs, opts.loader_workers, pin=device.type == "cuda")
     out.mkdir(parents=True, exist_ok=True)
     if rank == 0:
         _prepare_log(out, state)
@@ -200,10 +186,35 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
     return TrainSummary(history, step, out, len(pairs))
 
 
+def _no_batch(dataset: Path, n_pairs: int, opts: TrainOptions) -> str:
+    why = (" with mutually exclusive sampling (no drone image or tile twice in a batch, and no member paired "
+           "with another's tile)" if opts.sampling == "mutually-exclusive" else "")
+    return (f"{dataset}: {n_pairs} training pairs cannot fill one batch of {opts.batch_size}{why}; "
+            "lower --batch-size, pair more poses, or use --train-pairs positive+semipositive")
+
+
+def _place_model(dataset: Path, out: Path, state, opts: TrainOptions, device, size: int):
+    """The run's model configured (its record of the run and data, frozen stages, checkpointing) on ``device``;
+    returns what the steps call: the model, or its DDP wrapper across ``size`` processes."""
+    model = state.model
+    data = training_data(dataset)
+    if state.ckpt is not None:
+        _check_resume(out, state.ckpt["config"], opts, data)
+    model.config["train"] = asdict(opts)
+    model.config["train_data"] = data
+    model.freeze(opts.freeze)
+    if opts.grad_checkpointing:
+        set_grad_checkpointing(model)
+    model.to(device, memory_format=torch.channels_last)  # 1.3-1.6x faster convolutions on CPU (bench_train.py)
+    if size == 1:
+        return model
+    return torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+
 def _check_start(out: Path, opts: TrainOptions, resume: bool, overwrite: bool) -> None:
     """Refuse options that cannot work and a run folder that --resume / --overwrite do not account for."""
-    if opts.workers < 0:
-        raise UsageError(f"--workers {opts.workers}: must be 0 (load in this process) or more")
+    if opts.loader_workers < 0:
+        raise UsageError(f"--loader-workers {opts.loader_workers}: must be 0 (load in this process) or more")
     _check_memory_options(opts)
     if (out / "last.pt").exists() and not (resume or overwrite):
         raise DatasetError(f"{out} holds a run; pass --resume to continue it or --overwrite to start over")
@@ -246,7 +257,7 @@ def _unplaced(sampler, epoch: int) -> float:
 
 # what a resume may change: how long and where it runs, how often it is scored; anything else would make
 # another run under this one's name (and its recorded options would no longer say what trained it)
-RESUMABLE = ("epochs", "max_steps", "workers", "device", "eval_every", "grad_checkpointing", "grad_cache")
+RESUMABLE = ("epochs", "max_steps", "workers", "loader_workers", "device", "eval_every", "grad_checkpointing", "grad_cache")
 
 
 def training_data(dataset: Path) -> dict:

@@ -70,19 +70,29 @@ def write_report(out: Path, result: dict, err: np.ndarray, retrieval_err: np.nda
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
     _cdf_plot(plots / "error_cdf.png", err, retrieval_err, ok)
+    write_text_atomic(out / "report.md", _report_text(result))
+
+
+def _altitude_rows(result: dict) -> list[tuple]:
+    rows = []
+    for b in result["by_altitude"]:
+        lo, hi = b["altitude_m"]
+        rows.append((f"{lo:.0f}-{hi:.0f} m refined ({100 * b['localized_share']:.0f}% localized)", b["refined"]))
+        rows.append((f"{lo:.0f}-{hi:.0f} m retrieval", b["retrieval"]))
+    return rows
+
+
+def _report_text(result: dict) -> str:
+    """report.md's text."""
     s = result["settings"]
     model = result["model"]
     t1 = result["top1_positive"]
     d1 = result["dis@1_m"]
     sec = result["seconds"]
     reasons = result["not_localized_reasons"]
-    alt_rows = []
-    for b in result["by_altitude"]:
-        lo, hi = b["altitude_m"]
-        alt_rows.append((f"{lo:.0f}-{hi:.0f} m refined ({100 * b['localized_share']:.0f}% localized)", b["refined"]))
-        alt_rows.append((f"{lo:.0f}-{hi:.0f} m retrieval", b["retrieval"]))
+    alt_rows = _altitude_rows(result)
     ratio = f"{d1['ratio']:.1f}x lower" if d1["ratio"] else "-"
-    text = f"""# Localization report
+    return f"""# Localization report
 
 - dataset: `{result['dataset']}`
 - retrieval: {', '.join(f'{k} `{v}`' for k, v in model.items() if not isinstance(v, dict))}; started from {describe_init(model.get('init'))}
@@ -125,4 +135,3 @@ tile features computed {result['matching']['tile_feature_misses']} times, reused
 
 All numbers: metrics.json; per query: localized.parquet; conventions: docs/localization.md.
 """
-    write_text_atomic(out / "report.md", text)

@@ -26,6 +26,7 @@ import pyarrow as pa
 import shapely
 from tqdm import tqdm
 
+from ..cores import default_workers
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..evaluate.run import EvalOptions, altitude_bands, rank
@@ -200,8 +201,7 @@ def _jobs(ds: Dataset, q, t, ranked, k: int) -> list[QueryJob]:
 def _workers(requested: int | None, n_queries: int) -> int:
     if requested is not None:
         return requested
-    free = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(8, free, n_queries // CHUNK or 1))
+    return max(1, min(default_workers(), n_queries // CHUNK or 1))
 
 
 def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str) -> tuple[list[QueryResult], dict]:

@@ -357,8 +357,12 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     })
     ds.reload()  # a Dataset the caller passed in sees the new section
     stages("write")
+    return _summary(run, poses, accepted, pairs, split, counts, stages)
 
-    labels = Thresholds(options.pos, options.semi).label(pairs.iou)  # every pair passed semi
+
+def _summary(run: _Run, poses: Poses, accepted: Accepted, pairs: PairArrays, split: Split, counts: dict,
+             stages: _Stages) -> PairSummary:
+    labels = Thresholds(run.options.pos, run.options.semi).label(pairs.iou)  # every pair passed semi
     return PairSummary(
         queries_in=len(poses),
         accepted=len(accepted.rows),

@@ -133,27 +133,53 @@ def _float_column(table: pa.Table, name: str, path: Path) -> np.ndarray:
 def load_poses(path: Path, defaults: CameraDefaults | None = None) -> Poses:
     """Read the file, check the columns, and return per-row arrays (rows not yet judged)."""
     path = Path(path)
-    defaults = defaults or CameraDefaults()
     table = read_pose_table(path)
-    names = set(table.column_names)
     n = table.num_rows
+    _need(table, path, ["image", "alt", "roll", "pitch", "yaw"])
+    x, y, lat, lon = _position_columns(table, path)
+    camera, use_intrinsics = _camera_columns(table, path, defaults or CameraDefaults())
 
-    def need(cols, hint=""):
-        missing = [c for c in cols if c not in names]
-        if missing:
-            raise InputError(
-                f"{path}: missing column(s) {', '.join(missing)}{hint}; the file has {', '.join(table.column_names)}"
-            )
+    def text(name):
+        return np.asarray(["" if v is None else str(v) for v in table.column(name).to_pylist()], dtype=object)
 
-    need(["image", "alt", "roll", "pitch", "yaw"])
+    poses = Poses(
+        source=path,
+        image=text("image"),
+        x=x if x is not None else np.full(n, np.nan),
+        y=y if y is not None else np.full(n, np.nan),
+        **{c: _float_column(table, c, path) for c in ("alt", "roll", "pitch", "yaw")},
+        **camera,
+        lat=lat, lon=lon,
+        reason=np.full(n, None, dtype=object),
+        map=text("map") if "map" in table.column_names else None,
+    )
+    check_rows(poses, use_intrinsics)
+    return poses
+
+
+def _need(table, path: Path, cols: list[str], hint: str = "") -> None:
+    missing = [c for c in cols if c not in table.column_names]
+    if missing:
+        raise InputError(
+            f"{path}: missing column(s) {', '.join(missing)}{hint}; the file has {', '.join(table.column_names)}"
+        )
+
+
+def _position_columns(table, path: Path) -> tuple:
+    """(x, y, lat, lon): metres in the map's CRS, or WGS84 degrees; the pair not given is None."""
+    names = set(table.column_names)
     if {"x", "y"} <= names:
-        x, y = _float_column(table, "x", path), _float_column(table, "y", path)
-        lat = lon = None
-    elif {"lat", "lon"} <= names:
-        lat, lon = _float_column(table, "lat", path), _float_column(table, "lon", path)
-        x = y = None
-    else:
-        need(["x", "y"], " (or lat, lon)")
+        return _float_column(table, "x", path), _float_column(table, "y", path), None, None
+    if {"lat", "lon"} <= names:
+        return None, None, _float_column(table, "lat", path), _float_column(table, "lon", path)
+    _need(table, path, ["x", "y"], " (or lat, lon)")
+    raise AssertionError("unreachable")
+
+
+def _camera_columns(table, path: Path, defaults: CameraDefaults) -> tuple[dict, bool]:
+    """fx, fy, cx, cy, hfov, vfov, width, height per row (columns, else the --hfov ... defaults), and whether
+    the file gives intrinsics (then the fields of view are NaN, else the intrinsics are)."""
+    names, n = set(table.column_names), table.num_rows
 
     def camera(name, default):
         values = _float_column(table, name, path) if name in names else np.full(n, np.nan)
@@ -162,40 +188,22 @@ def load_poses(path: Path, defaults: CameraDefaults | None = None) -> Poses:
         return values
 
     use_intrinsics = {"fx", "fy", "cx", "cy"} <= names
+    nan = np.full(n, np.nan)
     if use_intrinsics:
-        fx, fy, cx, cy = (camera(c, None) for c in ("fx", "fy", "cx", "cy"))
-        hfov = vfov = np.full(n, np.nan)
+        out = {c: camera(c, None) for c in ("fx", "fy", "cx", "cy")} | {"hfov": nan, "vfov": nan}
     else:
         for c, d in (("hfov", defaults.hfov), ("vfov", defaults.vfov)):
             if c not in names and d is None:
                 raise InputError(
                     f"{path}: missing column {c} (or fx, fy, cx, cy); add it or give --{c} for every row"
                 )
-        hfov, vfov = camera("hfov", defaults.hfov), camera("vfov", defaults.vfov)
-        fx = fy = cx = cy = np.full(n, np.nan)
+        out = {"fx": nan, "fy": nan, "cx": nan, "cy": nan,
+               "hfov": camera("hfov", defaults.hfov), "vfov": camera("vfov", defaults.vfov)}
     for c, d in (("width", defaults.width), ("height", defaults.height)):
         if c not in names and d is None:
             raise InputError(f"{path}: missing column {c}; add it or give --{c} (image size in pixels)")
-    width, height = camera("width", defaults.width), camera("height", defaults.height)
-
-    images = np.asarray(["" if v is None else str(v) for v in table.column("image").to_pylist()], dtype=object)
-    poses = Poses(
-        source=path,
-        image=images,
-        x=x if x is not None else np.full(n, np.nan),
-        y=y if y is not None else np.full(n, np.nan),
-        alt=_float_column(table, "alt", path),
-        roll=_float_column(table, "roll", path),
-        pitch=_float_column(table, "pitch", path),
-        yaw=_float_column(table, "yaw", path),
-        fx=fx, fy=fy, cx=cx, cy=cy, hfov=hfov, vfov=vfov, width=width, height=height,
-        lat=lat, lon=lon,
-        reason=np.full(n, None, dtype=object),
-        map=(np.asarray(["" if v is None else str(v) for v in table.column("map").to_pylist()], dtype=object)
-             if "map" in names else None),
-    )
-    check_rows(poses, use_intrinsics)
-    return poses
+    out["width"], out["height"] = camera("width", defaults.width), camera("height", defaults.height)
+    return out, use_intrinsics
 
 
 def _fmt(v) -> str:

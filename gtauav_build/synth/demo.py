@@ -58,15 +58,22 @@ MODELS = {"random_init": "random init", "zero_shot": "zero-shot", "fine_tuned": 
 
 
 def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = False, epochs: int | None = None) -> dict:
-    """The whole pipeline on a synthetic world in ``out``; returns summary.json's content. ``epochs``
-    shortens (or lengthens) the fine-tuning; None keeps the recipe's (the README's figures)."""
-    import torch
+    """The whole pipeline on a synthetic world in ``out``.
 
-    from ..learn.model import build_model
-    from ..learn.train import TrainOptions, read_history, train
+    Args:
+        out: the demo's folder (world, dataset, run, reports); a rerun resumes what is there.
+        quick: the smaller world (QUICK) instead of FULL.
+        seed: world, poses, split and training seed.
+        overwrite: redo every stage.
+        epochs: shortens (or lengthens) the fine-tuning; None keeps the recipe's (the README's figures).
+
+    Returns:
+        summary.json's content, plus ``lines``: the result table the CLI prints.
+
+    Raises:
+        UsageError: ``epochs`` below 1.
+    """
     from ..localize.run import LocalizeOptions, localize
-    from ..tiles.pyramid import TileOptions, build_pyramid
-    from .render_run import render_poses
 
     cfg = QUICK if quick else FULL
     if epochs is not None:
@@ -75,6 +82,26 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         cfg = replace(cfg, epochs=epochs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    dataset, tiles = _build_dataset(out, cfg, seed, overwrite)
+    counts = Dataset(dataset).section("pairing")["counts"]
+    run = out / "run"
+    _fine_tune(dataset, run, cfg, seed, overwrite)
+    log.info("[6/7] evaluating: random init, zero-shot, fine-tuned")
+    results = _evaluate_models(dataset, out, run, cfg, seed)
+    log.info(f"[7/7] localizing: the fine-tuned model's top {LOCALIZE_TOP_K} tiles matched against each view")
+    # the queries eval scores (those with a positive), as the README's figures have always been
+    loc_opts = LocalizeOptions(top_k=LOCALIZE_TOP_K, ranking=EvalOptions(queries="with-positive"))
+    loc = localize(dataset, out / "localization", loc_opts, checkpoint=run / "last.pt", overwrite=True)
+    summary = _summary(out, dataset, run, cfg, seed, tiles.total, counts, results, loc)
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return {**summary, "lines": _lines(out, cfg, summary)}
+
+
+def _build_dataset(out: Path, cfg: DemoConfig, seed: int, overwrite: bool):
+    """Stages 1-4: world, tiles, poses, rendered views, pairs; returns the dataset and the tiling summary."""
+    from ..tiles.pyramid import TileOptions, build_pyramid
+    from .render_run import render_poses
+
     mosaic_path = out / f"world-seed{seed}-{cfg.size}px.tif"
     if overwrite or not mosaic_path.exists():
         log.info(f"[1/7] generating a {cfg.size} x {cfg.size} px synthetic world (seed {seed})")
@@ -92,9 +119,15 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     render_poses(dataset, mosaic_path, poses_path, style="mild", seed=seed, overwrite=overwrite)
     log.info("[4/7] pairing")
     build_pairs(dataset, poses_path, PairOptions(seed=seed), overwrite=True)
-    counts = Dataset(dataset).section("pairing")["counts"]
+    return dataset, tiles
 
-    run = out / "run"
+
+def _fine_tune(dataset: Path, run: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> None:
+    """Stage 5: fine-tune into ``run``, resuming a run of the same settings and keeping a finished one."""
+    import torch
+
+    from ..learn.train import TrainOptions, train
+
     opts = TrainOptions(backbone=BACKBONE, pretrained=True, freeze=cfg.freeze, img_size=cfg.img_size,
                         epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr, temperature=0.1, seed=seed,
                         train_pairs=cfg.train_pairs, eval_every=0)
@@ -105,7 +138,14 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     if not (same and last["epoch"] == cfg.epochs - 1):
         log.info(f"[5/7] fine-tuning ImageNet {BACKBONE} for {cfg.epochs} epochs")
         train(dataset, run, opts, resume=same, overwrite=not same)
-    log.info("[6/7] evaluating: random init, zero-shot, fine-tuned")
+
+
+def _evaluate_models(dataset: Path, out: Path, run: Path, cfg: DemoConfig, seed: int) -> dict:
+    """Stage 6: the headline metrics of random init, zero-shot and the fine-tuned run, by eval's own code."""
+    import torch
+
+    from ..learn.model import build_model
+
     results = {}
     for name in MODELS:
         model = None
@@ -115,15 +155,19 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         res = evaluate(dataset, out / f"report-{name}", EvalOptions(), overwrite=True, model=model,
                        checkpoint=run / "last.pt" if model is None else None)
         results[name] = {k: res["metrics"][k] for k in ("queries", "gallery", *HEADLINE)}
-    log.info(f"[7/7] localizing: the fine-tuned model's top {LOCALIZE_TOP_K} tiles matched against each view")
-    # the queries eval scores (those with a positive), as the README's figures have always been
-    loc_opts = LocalizeOptions(top_k=LOCALIZE_TOP_K, ranking=EvalOptions(queries="with-positive"))
-    loc = localize(dataset, out / "localization", loc_opts, checkpoint=run / "last.pt", overwrite=True)
-    summary = {
+    return results
+
+
+def _summary(out: Path, dataset: Path, run: Path, cfg: DemoConfig, seed: int, n_tiles: int, counts: dict,
+             results: dict, loc: dict) -> dict:
+    """summary.json's content."""
+    from ..learn.train import read_history
+
+    return {
         "models": results,
         "backbone": BACKBONE,
         "train_seconds": sum(h.get("seconds", 0.0) for h in read_history(run)),
-        "dataset": {"path": str(dataset), "tiles": tiles.total, "queries": counts["queries"], "pairs": counts["pairs"],
+        "dataset": {"path": str(dataset), "tiles": n_tiles, "queries": counts["queries"], "pairs": counts["pairs"],
                     "positive_pairs": counts["positive_pairs"], "semipositive_pairs": counts["semipositive_pairs"],
                     "queries_per_split": counts["queries_per_split"]},
         "localization": {"top_k": LOCALIZE_TOP_K, "queries": loc["queries"], "localized_share": loc["localized_share"],
@@ -135,15 +179,19 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         "config": asdict(cfg),
         "seed": seed,
     }
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+
+
+def _lines(out: Path, cfg: DemoConfig, summary: dict) -> list[str]:
+    """The result table `gtauav demo` prints."""
+    d = summary["dataset"]
     lines = [
-        f"world {cfg.size} px at {cfg.gsd} m; {tiles.total} tiles; {counts['queries']} queries "
-        f"({counts['queries_per_split']['test']} test); {counts['pairs']} pairs "
-        f"({counts['positive_pairs']} positive, {counts['semipositive_pairs']} semi-positive)",
+        f"world {cfg.size} px at {cfg.gsd} m; {d['tiles']} tiles; {d['queries']} queries "
+        f"({d['queries_per_split']['test']} test); {d['pairs']} pairs "
+        f"({d['positive_pairs']} positive, {d['semipositive_pairs']} semi-positive)",
         "",
         f"{'model':<12} {'queries':>7} {'R@1':>7} {'R@5':>7} {'AP':>7} {'SDM@3':>7} {'Dis@1':>9}",
     ]
-    for name, m in results.items():
+    for name, m in summary["models"].items():
         lines.append(f"{MODELS[name]:<12} {m['queries']:>7} {100 * m['recall@1']:>6.2f}% {100 * m['recall@5']:>6.2f}% "
                      f"{100 * m['ap']:>6.2f}% {100 * m['sdm@3']:>6.2f}% {m['dis@1']:>7.1f} m")
     lo = summary["localization"]
@@ -154,5 +202,4 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     lines += ["", f"{BACKBONE}, ImageNet weights packaged with the project; fine-tuned {cfg.epochs} epochs "
                   f"in {summary['train_seconds'] / 60:.1f} min",
               f"reports: {out}/report-*/report.md, {out}/localization/report.md; numbers: {out / 'summary.json'}"]
-    return {**summary, "lines": lines}
-
+    return lines

@@ -22,6 +22,7 @@ import pyarrow as pa
 from pyarrow import csv
 from tqdm import tqdm
 
+from ..cores import default_workers
 from ..errors import InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import lonlat_to_dataset
@@ -39,7 +40,7 @@ log = get_logger("render")
 
 @locked("dataset")
 def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple[int, int] | None = None,
-                 style: str = "none", seed: int = 0, workers: int = 2, overwrite: bool = False,
+                 style: str = "none", seed: int = 0, workers: int | None = None, overwrite: bool = False,
                  camera: CameraDefaults | None = None) -> RenderSummary:
     """Render every usable pose; skip images already on disk unless overwrite. An error when no view
     is rendered or kept; otherwise the refused rows and failed views are in the summary and rejects."""
@@ -59,11 +60,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         crs_wkt = mosaic.crs_wkt
     if poses.lat is not None:  # lon/lat poses (e.g. from `poses from-images`) into the mosaic's CRS, as pair does
         poses.x[ok], poses.y[ok] = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], crs_wkt, str(poses_path))
-    jobs = _view_jobs(poses, ok, size)
-    root = out_dir.resolve()
-    inside = [(out_dir / j[0]["image"]).resolve().is_relative_to(root) for j in jobs]
-    escaping = [j for j, ok_ in zip(jobs, inside) if not ok_]  # a symlink in drone/images must not lead a write out
-    jobs = [j for j, ok_ in zip(jobs, inside) if ok_]
+    jobs, escaping = _inside(_view_jobs(poses, ok, size), out_dir)
     common = {"mosaic": {k: v for k, v in file_fingerprint(mosaic_path).items() if k != "mtime_ns"},
               "style": style, "renderer": RENDER_VERSION}
     settings = {j[0]["image"]: _digest({**common, "size": [j[1], j[2]], "style_seed": seed * 1_000_003 + j[3]})
@@ -71,26 +68,11 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     todo, redrawn, unrecorded = _views_to_draw(jobs, out_dir, read_records(dataset), digests, settings, overwrite)
     journal = Journal(dataset)
     journal.pending(j[0]["image"] for j in todo)
-
-    def work(job):
-        pose, w, h, row = job
-        img = apply_style(render_view(tex, pose, w, h), style, seed * 1_000_003 + row)
-        with atomic_path(out_dir / pose["image"]) as tmp:
-            if not cv2.imwrite(str(tmp), img[..., ::-1]):
-                raise InputError(f"{out_dir / pose['image']}: OpenCV could not write this image type")
-
     failed = [(j[0]["image"], f"{out_dir / j[0]['image']} leads outside {out_dir} (a symlink); not written")
               for j in escaping]
-    with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(total=len(todo), unit="view", desc="rendering",
-                                                               disable=not progress_enabled(), leave=False) as bar:
-        for job, fut in [(j, pool.submit(work, j)) for j in todo]:
-            name = job[0]["image"]
-            try:
-                fut.result()
-                journal.done(name, digests[job[3]], settings[name], out_dir / name)
-            except InputError as exc:
-                failed.append((name, str(exc)))
-            bar.update(1)
+    failed += _draw(todo, tex, style, seed, out_dir, workers,
+                    lambda job: journal.done(job[0]["image"], digests[job[3]], settings[job[0]["image"]],
+                                             out_dir / job[0]["image"]))
     journal.close()
     write_records(dataset, read_records(dataset))
     seconds = time.perf_counter() - t0
@@ -104,6 +86,37 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         raise InputError(f"no view rendered: {summary.refused_rows} pose rows refused, {summary.failed} views failed, "
                          f"e.g. {summary.reasons[0][1] if summary.reasons else 'no poses'}; every reason in {rejects}")
     return summary
+
+
+def _inside(jobs: list, out_dir: Path) -> tuple[list, list]:
+    """The jobs whose view lands inside ``out_dir``, and those a symlink there would lead out of it."""
+    root = out_dir.resolve()
+    inside = [(out_dir / j[0]["image"]).resolve().is_relative_to(root) for j in jobs]
+    return [j for j, ok in zip(jobs, inside) if ok], [j for j, ok in zip(jobs, inside) if not ok]
+
+
+def _draw(todo: list, tex: Texture, style: str, seed: int, out_dir: Path, workers: int | None, done) -> list:
+    """Render and write each job's view (``workers`` threads), calling ``done(job)`` as each is written; returns
+    the (image, reason) of the views that could not be written."""
+
+    def work(job):
+        pose, w, h, row = job
+        img = apply_style(render_view(tex, pose, w, h), style, seed * 1_000_003 + row)
+        with atomic_path(out_dir / pose["image"]) as tmp:
+            if not cv2.imwrite(str(tmp), img[..., ::-1]):
+                raise InputError(f"{out_dir / pose['image']}: OpenCV could not write this image type")
+
+    failed = []
+    with ThreadPoolExecutor(max_workers=workers or default_workers()) as pool, \
+            tqdm(total=len(todo), unit="view", desc="rendering", disable=not progress_enabled(), leave=False) as bar:
+        for job, fut in [(j, pool.submit(work, j)) for j in todo]:
+            try:
+                fut.result()
+                done(job)
+            except InputError as exc:
+                failed.append((job[0]["image"], str(exc)))
+            bar.update(1)
+    return failed
 
 
 @dataclass

@@ -22,6 +22,7 @@ import math
 import shutil
 import threading
 import time
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -32,6 +33,7 @@ import numpy as np
 import shapely
 from tqdm import tqdm
 
+from ..cores import default_workers
 from ..errors import DatasetError, UsageError
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import atomic_path, remove_stale_temporaries
@@ -57,7 +59,7 @@ class TileOptions:
     offsets: list[int] = field(default_factory=lambda: [0])
     fmt: str = "png"
     min_valid: float = 0.0
-    workers: int = 2
+    workers: int = field(default_factory=default_workers)  # threads encoding tiles
     png_compression: int = 1
     jpeg_quality: int = 92
     force: bool = False  # cut levels far past the mosaic's resolution, or a huge number of tiles
@@ -101,16 +103,17 @@ class TileSummary:
     skipped_low_valid: int
     seconds: float
     up_to_date: bool = False
+    dataset: Path | None = None
 
     @property
     def total(self) -> int:
         """Tiles in the pyramid."""
         return sum(self.tiles_per_zoom.values())
 
-    def lines(self, dataset) -> list[str]:
+    def lines(self) -> list[str]:
         """The summary gtauav tile logs."""
         if self.up_to_date:
-            return [f"{dataset}: tiles are up to date ({self.total} tiles); nothing to do"]
+            return [f"{self.dataset}: tiles are up to date ({self.total} tiles); nothing to do"]
         per = ", ".join(f"z{z}: {c}" for z, c in self.tiles_per_zoom.items())
         return [f"{self.total} tiles ({per}); wrote {self.written}, kept {self.reused} from an earlier run, "
                 f"skipped {self.skipped_empty} empty and {self.skipped_low_valid} below --min-valid; "
@@ -251,6 +254,52 @@ def _encode(path: Path, rgb: np.ndarray, alpha: np.ndarray, options: TileOptions
             raise DatasetError(f"{path}: OpenCV could not encode the tile")
 
 
+def _cut_levels(mosaic: Mosaic, grid: TileGrid, options: TileOptions, sat: Path) -> tuple[list, dict, Counter]:
+    """Stream every level and offset of the mosaic, encoding each tile with enough valid pixels into ``sat``
+    (``options.workers`` threads; a tile already there is kept). Returns the table rows (zoom, offset, x, y,
+    path, valid fraction), tiles per level, and the counts written / reused / empty / low (below --min-valid)."""
+    ext = FORMATS[options.fmt]
+    existing = {p.name for p in sat.iterdir()}
+    rows: list[tuple] = []
+    counts = {z: 0 for z in sorted(set(options.zooms))}
+    tally: Counter = Counter(written=0, reused=0, empty=0, low=0)
+    jobs = [(z, o) for z in sorted(set(options.zooms)) for o in sorted(set(options.offsets))]
+    total_tiles = sum(math.prod(grid.tile_counts(z, o)) for z, o in jobs)
+    bar = tqdm(total=total_tiles, unit="tile", desc="tiling", disable=not progress_enabled(), leave=False)
+    pending = threading.BoundedSemaphore(32 * options.workers)  # tiles queued for encoding, bounded in memory
+    errors: list[BaseException] = []
+
+    def done(fut):
+        pending.release()
+        if fut.exception() is not None:
+            errors.append(fut.exception())
+
+    def on_tile(zoom, offset, x, y, rgb, alpha):
+        if errors:
+            raise errors[0]
+        bar.update(1)
+        frac = 1.0 if alpha is None else float(alpha.mean())
+        if frac <= 0.0 or frac < options.min_valid:
+            tally["empty" if frac <= 0.0 else "low"] += 1
+            return
+        name = tile_name(zoom, offset, x, y, ext.lstrip("."))
+        rows.append((zoom, offset, x, y, f"{SATELLITE_DIR}/{name}", frac))
+        counts[zoom] += 1
+        if name in existing:
+            tally["reused"] += 1
+            return
+        pending.acquire()
+        pool.submit(_encode, sat / name, rgb, alpha, options).add_done_callback(done)
+        tally["written"] += 1
+
+    with ThreadPoolExecutor(max_workers=options.workers) as pool:
+        stream_levels(mosaic, grid, sorted(set(options.zooms)), sorted(set(options.offsets)), on_tile)
+    bar.close()
+    if errors:
+        raise errors[0]
+    return rows, counts, tally
+
+
 @locked("dataset")
 def build_pyramid(
     mosaic: Mosaic,
@@ -269,54 +318,10 @@ def build_pyramid(
     if _prepare(dataset, mosaic, options, overwrite):
         section = read_manifest(dataset)["tiles"]
         counts = {int(k): v for k, v in section.get("tiles_per_zoom", {}).items()}
-        return TileSummary(counts, 0, sum(counts.values()), 0, 0, time.perf_counter() - t_start, up_to_date=True)
+        return TileSummary(counts, 0, sum(counts.values()), 0, 0, time.perf_counter() - t_start, up_to_date=True,
+                           dataset=dataset)
 
-    ext = FORMATS[options.fmt]
-    sat = dataset / SATELLITE_DIR
-    existing = {p.name for p in sat.iterdir()}
-    rows: list[tuple] = []
-    counts = {z: 0 for z in sorted(set(options.zooms))}
-    written = reused = empty = low = 0
-    jobs = [(z, o) for z in sorted(set(options.zooms)) for o in sorted(set(options.offsets))]
-    total_tiles = sum(math.prod(grid.tile_counts(z, o)) for z, o in jobs)
-
-    bar = tqdm(total=total_tiles, unit="tile", desc="tiling", disable=not progress_enabled(), leave=False)
-    pending = threading.BoundedSemaphore(32 * options.workers)
-    errors: list[BaseException] = []
-
-    def done(fut):
-        pending.release()
-        if fut.exception() is not None:
-            errors.append(fut.exception())
-
-    def on_tile(zoom, offset, x, y, rgb, alpha):
-        nonlocal written, reused, empty, low
-        if errors:
-            raise errors[0]
-        bar.update(1)
-        frac = 1.0 if alpha is None else float(alpha.mean())
-        if frac <= 0.0:
-            empty += 1
-            return
-        if frac < options.min_valid:
-            low += 1
-            return
-        name = tile_name(zoom, offset, x, y, ext.lstrip("."))
-        rows.append((zoom, offset, x, y, f"{SATELLITE_DIR}/{name}", frac))
-        counts[zoom] += 1
-        if name in existing:
-            reused += 1
-            return
-        pending.acquire()
-        pool.submit(_encode, sat / name, rgb, alpha, options).add_done_callback(done)
-        written += 1
-
-    with ThreadPoolExecutor(max_workers=options.workers) as pool:
-        stream_levels(mosaic, grid, sorted(set(options.zooms)), sorted(set(options.offsets)), on_tile)
-    bar.close()
-    if errors:
-        raise errors[0]
-
+    rows, counts, tally = _cut_levels(mosaic, grid, options, dataset / SATELLITE_DIR)
     if not rows:
         raise DatasetError(
             f"{mosaic.path}: no tile at zooms {options.zooms} has valid pixels"
@@ -331,7 +336,7 @@ def build_pyramid(
         "tile_count": len(rows),
         "command": command_args or {},
     })
-    return TileSummary(counts, written, reused, empty, low, seconds)
+    return TileSummary(counts, tally["written"], tally["reused"], tally["empty"], tally["low"], seconds, dataset=dataset)
 
 
 def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple | None = None,

@@ -370,12 +370,8 @@ def alpha_bands(interp: list, ColorInterp) -> list[int]:
     return alpha or ([2] if len(interp) == 2 else [])
 
 
-def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
-    if ds.dtypes[0] != "uint8":
-        raise InputError(
-            f"{path}: pixel type {ds.dtypes[0]} is not supported; convert to 8-bit first "
-            f"(gdal_translate -ot Byte -scale {path} out.tif)"
-        )
+def _bands(ds, path: Path, ColorInterp) -> tuple[list[int], list[int]]:
+    """The alpha band(s) and the colour bands (RGB, or one grey band) of a mosaic."""
     interp = list(ds.colorinterp)
     alpha = alpha_bands(interp, ColorInterp)
     others = [i + 1 for i in range(len(interp)) if i + 1 not in alpha]
@@ -387,10 +383,13 @@ def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
             f"({', '.join(interp[b - 1].name for b in dropped)}), which the file does not mark as alpha")
     if not color:
         raise InputError(f"{path}: no colour band found (bands: {[c.name for c in interp]})")
+    return alpha, color
 
-    user_crs = parse_crs(crs_text)
+
+def _placement(ds, path: Path, bounds) -> tuple[float, float, float, float]:
+    """The mosaic's north-west corner and pixel size (x0, y0, res_x, res_y): from --bounds, else the file's
+    north-up transform."""
     t = ds.transform
-    georeferenced = not t.is_identity or ds.crs is not None
     if not t.is_identity:
         _check_orientation(path, t)
     if bounds is not None:
@@ -399,40 +398,48 @@ def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
             raise UsageError(f"--bounds {bounds}: every value must be a finite number of metres")
         if not (maxx > minx and maxy > miny):
             raise UsageError(f"--bounds {bounds}: need MINX < MAXX and MINY < MAXY")
-        if georeferenced and not t.is_identity:
+        if not t.is_identity:
             get_logger("tile").warning(f"{path}: --bounds overrides the file's own georeferencing")
-        x0, y0 = minx, maxy
-        res_x, res_y = (maxx - minx) / ds.width, (maxy - miny) / ds.height
-    elif t.is_identity:
+        return minx, maxy, (maxx - minx) / ds.width, (maxy - miny) / ds.height
+    if t.is_identity:
         gcps = _gcp_hint(ds, path)
         raise InputError(f"{path}: has no georeferencing{gcps}" if gcps else
                          f"{path}: has no georeferencing; give --bounds MINX MINY MAXX MAXY "
                          "(metres; add --crs EPSG:xxxx, or leave it out for a local frame)")
-    else:
-        _check_orientation(path, t)
-        x0, y0, res_x, res_y = t.c, t.f, t.a, -t.e
+    return t.c, t.f, t.a, -t.e
 
-    crs_wkt = None
+
+def _file_crs(ds, path: Path, user_crs: str | None, extent: tuple) -> str:
+    """The file's own CRS as WKT: metric, and the one --crs names when given."""
+    from pyproj import CRS
+
+    file_crs = CRS.from_wkt(ds.crs.to_wkt())
+    if file_crs.is_geographic:
+        raise CRSError(
+            f"{path}: the CRS is geographic ({file_crs.name}, degrees); tiles need metres. "
+            f"Give --warp to warp it while tiling, or warp it first: "
+            f"gdalwarp -t_srs {_utm_hint(extent)} -r bilinear {path} projected.tif"
+        )
+    if user_crs is not None and not CRS.from_wkt(user_crs).equals(file_crs, ignore_axis_order=True):
+        raise CRSError(
+            f"{path}: its CRS ({file_crs.name}) does not match --crs ({CRS.from_wkt(user_crs).name}); "
+            "drop --crs or warp the file to that CRS"
+        )
+    return file_crs.to_wkt()
+
+
+def _describe(ds, path: Path, bounds, crs_text, ColorInterp) -> Mosaic:
+    if ds.dtypes[0] != "uint8":
+        raise InputError(
+            f"{path}: pixel type {ds.dtypes[0]} is not supported; convert to 8-bit first "
+            f"(gdal_translate -ot Byte -scale {path} out.tif)"
+        )
+    alpha, color = _bands(ds, path, ColorInterp)
+    user_crs = parse_crs(crs_text)
+    x0, y0, res_x, res_y = _placement(ds, path, bounds)
+    crs_wkt = user_crs
     if ds.crs is not None and bounds is None:
-        from pyproj import CRS
-
-        file_crs = CRS.from_wkt(ds.crs.to_wkt())
-        if file_crs.is_geographic:
-            hint = _utm_hint((x0, y0 - ds.height * res_y, x0 + ds.width * res_x, y0))
-            raise CRSError(
-                f"{path}: the CRS is geographic ({file_crs.name}, degrees); tiles need metres. "
-                f"Give --warp to warp it while tiling, or warp it first: "
-                f"gdalwarp -t_srs {hint} -r bilinear {path} projected.tif"
-            )
-        if user_crs is not None and not CRS.from_wkt(user_crs).equals(file_crs, ignore_axis_order=True):
-            raise CRSError(
-                f"{path}: its CRS ({file_crs.name}) does not match --crs ({CRS.from_wkt(user_crs).name}); "
-                "drop --crs or warp the file to that CRS"
-            )
-        crs_wkt = file_crs.to_wkt()
-    else:
-        crs_wkt = user_crs
-
+        crs_wkt = _file_crs(ds, path, user_crs, (x0, y0 - ds.height * res_y, x0 + ds.width * res_x, y0))
     nodata = ds.nodata if not alpha else None
     mask_flags = ds.mask_flag_enums[0] if ds.count else []
     from rasterio.enums import MaskFlags

@@ -1,0 +1,51 @@
+"""stdout carries only results, for every command: conftest.invoke checks each successful run (check_stdout),
+and here every command is checked to be run by some test through it."""
+
+import re
+from pathlib import Path
+
+import click
+import pytest
+
+from gtauav_build.cli.main import cli
+
+from .conftest import check_stdout, command_of
+
+TESTS = Path(__file__).parent
+
+
+def leaf_commands(group=cli, prefix=()):
+    for name, c in group.commands.items():
+        if isinstance(c, click.Group):
+            yield from leaf_commands(c, prefix + (name,))
+        else:
+            yield " ".join(prefix + (name,))
+
+
+def test_every_command_is_run_by_a_test_through_the_checking_invoke():
+    text = "\n".join(p.read_text() for p in TESTS.glob("test_*.py"))
+    calls = re.findall(r"invoke\(\*?\[?((?:\s*\"[^\"]*\",?)+)", text)  # the literal words each invoke( starts with
+    seen = {command_of(re.findall(r"\"([^\"]*)\"", words)) for words in calls}
+    missing = sorted(set(leaf_commands()) - seen)
+    assert not missing, f"no test runs these commands through conftest.invoke: {missing}"
+
+
+class _Result:
+    def __init__(self, stdout, stderr=""):
+        self.stdout, self.stderr = stdout, stderr
+
+
+@pytest.mark.parametrize("stdout", ["12 tiles; 0.1 s\n{out}\n", "", "ds: 12 tiles\n"])
+def test_the_check_catches_a_log_line_a_summary_or_nothing_on_stdout(tmp_path, stdout):
+    out = tmp_path / "tiles.parquet"
+    out.write_text("")
+    check_stdout(["tile", "m.tif", "ds"], _Result(f"{out}\n", "12 tiles; 0.1 s\n"))  # the path alone passes
+    with pytest.raises(AssertionError):
+        check_stdout(["-q", "tile", "m.tif", "ds"], _Result(stdout.format(out=out), "12 tiles; 0.1 s\n"))
+
+
+def test_synth_map_prints_the_world_it_wrote(tmp_path):
+    from .conftest import invoke
+
+    r = invoke("synth", "map", tmp_path / "w.tif", "--size", "64", "--seed", "1")
+    assert r.exit_code == 0 and r.stdout.strip() == str(tmp_path / "w.tif")
