@@ -100,3 +100,44 @@ def test_imports_inside_functions_are_only_the_heavy_ones():
         loads[m] = r.stdout.strip() == "True"
     light = sorted((f, m) for m, f in lazy if m in loads and not loads[m])
     assert not light, f"imports inside functions that load nothing heavy (move them to the top): {light}"
+
+
+def _functions():
+    for f in sorted(ROOT.rglob("*.py")):
+        tree = ast.parse(f.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                yield f.relative_to(ROOT), node
+
+
+def _code_lines(fn) -> int:
+    """A function's lines, its docstring left out (the Args/Returns a long signature needs is not code)."""
+    first = fn.body[0]
+    doc = isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(first.value.value, str)
+    return fn.end_lineno - fn.lineno + 1 - ((first.end_lineno - first.lineno + 1) if doc else 0)
+
+
+def test_no_function_is_over_60_lines():
+    long = [f"{f}:{n.lineno} {n.name} ({_code_lines(n)} lines)" for f, n in _functions() if _code_lines(n) > 60]
+    assert not long, long
+
+
+def test_public_functions_of_more_than_two_parameters_document_them():
+    """Args (and Returns / Raises where they apply) in the docstring of every public function or method of a
+    public class, outside the thin CLI, that takes more than two parameters."""
+    missing = []
+    for f in sorted(ROOT.rglob("*.py")):
+        if f.relative_to(ROOT).parts[0] == "cli":
+            continue
+        tree = ast.parse(f.read_text())
+        for node in tree.body:
+            members = [n for n in node.body if isinstance(n, ast.FunctionDef)] if (
+                isinstance(node, ast.ClassDef) and not node.name.startswith("_")) else []
+            for fn in [node, *members]:
+                if not isinstance(fn, ast.FunctionDef) or fn.name.startswith("_"):
+                    continue
+                a = fn.args
+                params = [p for p in a.posonlyargs + a.args + a.kwonlyargs if p.arg not in ("self", "cls")]
+                if len(params) > 2 and "Args:" not in (ast.get_docstring(fn) or ""):
+                    missing.append(f"{f.relative_to(ROOT)}:{fn.lineno} {fn.name}")
+    assert not missing, missing

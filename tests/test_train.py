@@ -138,8 +138,8 @@ def test_worker_processes_train_exactly_as_in_process(small_dataset, tmp_path):
     # the same batches and the same per-(epoch, pair) augmentation, whoever builds them: epoch 2
     # proves the epoch reaches persistent workers (its augmentation differs from epoch 1's)
     base = dict(img_size=48, batch_size=16, lr=1e-3, eval_every=0, seed=3, epochs=2, augment=True)
-    a = train(small_dataset, tmp_path / "inproc", TrainOptions(workers=0, **base))
-    b = train(small_dataset, tmp_path / "workers", TrainOptions(workers=2, **base))
+    a = train(small_dataset, tmp_path / "inproc", TrainOptions(loader_workers=0, **base))
+    b = train(small_dataset, tmp_path / "workers", TrainOptions(loader_workers=2, **base))
     assert [h["loss"] for h in a.history] == [h["loss"] for h in b.history]
     wa, wb = load_checkpoint(tmp_path / "inproc" / "last.pt")[0], load_checkpoint(tmp_path / "workers" / "last.pt")[0]
     for (name, x), (_, y) in zip(wa.state_dict().items(), wb.state_dict().items()):

@@ -142,7 +142,23 @@ def train_pair_counts(dataset: Path) -> dict[str, int]:
 @locked("out", reads=("dataset",))
 def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int], recipe: Recipe,
                  jobs: int = 1, overwrite: bool = False) -> dict:
-    """Train and score every (config, seed) run; write runs.parquet, summary.json and summary.md."""
+    """`gtauav bench ablation`: train and score every (config, seed) run, resuming finished ones.
+
+    Args:
+        dataset: the paired dataset; a reader lock is held on it.
+        out: the bench folder (runs/, grid.json, runs.parquet, summary.json, summary.md).
+        configs: the configurations; the first is the baseline the others are compared with.
+        seeds: the seeds every configuration runs with.
+        recipe: the training recipe every run shares.
+        jobs: runs at once (each with its share of the cores).
+        overwrite: start a grid anew over one of other settings or data.
+
+    Returns:
+        summary.json's content.
+
+    Raises:
+        UsageError, DatasetError: a bad grid, or a grid begun on other pairs.
+    """
     dataset, out = Path(dataset), Path(out)
     ds = Dataset(dataset)
     ds.require("pairing")
@@ -193,7 +209,16 @@ def _check_same_grid(before: dict, out: Path, dataset: Path, recipe: Recipe, dat
 
 
 def run_dir(out: Path, config: str, seed: int) -> Path:
-    """The folder of one run: OUT/runs/<config>-s<seed>."""
+    """The folder of one run.
+
+    Args:
+        out: the bench folder.
+        config: the configuration's name.
+        seed: the run's seed.
+
+    Returns:
+        OUT/runs/<config>-s<seed>.
+    """
     return Path(out) / "runs" / f"{config.replace('=', '-')}-s{seed}"
 
 
@@ -217,7 +242,20 @@ def _worker(dataset, out, share, recipe, counts, device, n_jobs):
 
 
 def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, counts: dict, device: str) -> dict:
-    """Train (or resume) one config and seed, score it with eval, write result.json."""
+    """Train (or resume) one config and seed, score it with eval, write its result.json.
+
+    Args:
+        dataset: the paired dataset.
+        out: the bench folder.
+        config: the configuration's name.
+        seed: the seed.
+        recipe: the shared training recipe.
+        counts: the dataset's pair counts, recorded with the result.
+        device: the torch device.
+
+    Returns:
+        The run's result row (config, seed, steps taken, headline metrics).
+    """
     from ..learn.train import TrainOptions, read_history, train
 
     folder = run_dir(out, config, seed)
@@ -248,7 +286,17 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
 
 
 def effect(base: np.ndarray, other: np.ndarray, metric: str) -> dict:
-    """Baseline minus other per seed (sign: positive = baseline better), mean, std, standard error, verdict."""
+    """The paired effect of a configuration against the baseline on one metric.
+
+    Args:
+        base, other: the metric per seed (same seeds, same order).
+        metric: the metric's name (its direction: Dis@K is better lower).
+
+    Returns:
+        {mean, std, se, n, verdict} of baseline minus other per seed, signed so that positive means the baseline
+        is better (Dis@K included); the verdict is "holds" or "reversed" beyond 2 standard errors, else "within
+        noise".
+    """
     d = (other - base) if metric in LOWER_IS_BETTER else (base - other)
     n = len(d)
     mean = float(np.mean(d))
@@ -266,7 +314,18 @@ def effect(base: np.ndarray, other: np.ndarray, metric: str) -> dict:
 
 
 def summarize(out: Path, rows: list[dict], configs: list[str], seeds: list[int], recipe: Recipe) -> dict:
-    """Per-config means, paired effects against the baseline with their verdicts, and the summary files."""
+    """Per-config means, paired effects against the baseline with their verdicts, and the summary files.
+
+    Args:
+        out: the bench folder (summary.json, summary.md written there).
+        rows: every run's result row.
+        configs: the configurations, baseline first.
+        seeds: the seeds.
+        recipe: the shared recipe (its budget and the steps each run took go in the summary).
+
+    Returns:
+        summary.json's content.
+    """
     keys = list(dict.fromkeys(k for r in rows for k in r))
     write_table(out / "runs.parquet", {k: [r.get(k) for r in rows] for k in keys})
     by = {(r["config"], r["seed"]): r for r in rows}

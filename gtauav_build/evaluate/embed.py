@@ -24,7 +24,19 @@ def pick_device(device: str | None) -> torch.device:
 
 def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None = None, model=None,
                   precision: str = "auto"):
-    """Embeddings of an evaluation set's queries and gallery tiles, and what produced them."""
+    """Embeddings of an evaluation set's queries and gallery tiles, and what produced them.
+
+    Args:
+        checkpoint: a `gtauav train` checkpoint, or None with ``model``.
+        es: the EvalSet.
+        batch_size: images per batch.
+        device: the torch device (default: cuda when available).
+        model: an Encoder in memory, instead of a checkpoint.
+        precision: autocast of the backbone.
+
+    Returns:
+        (query embeddings, gallery embeddings, the model's record for the report).
+    """
     dev = pick_device(device)
     if model is None:
         model, ckpt = load_checkpoint(checkpoint)

@@ -64,7 +64,19 @@ def _check_values(source: Path, emb: np.ndarray, ids) -> None:
 
 
 def load_embeddings(folder: Path, kind: str, expected_ids: np.ndarray) -> np.ndarray:
-    """Embeddings (len(expected_ids), D) in the order of ``expected_ids``; kind is 'queries' or 'gallery'."""
+    """Precomputed embeddings, checked and in the order the evaluation needs.
+
+    Args:
+        folder: holds queries / gallery embeddings (.parquet with id + embedding, or .npy in table order).
+        kind: "queries" or "gallery".
+        expected_ids: the ids, in order.
+
+    Returns:
+        float32 (len(expected_ids), D).
+
+    Raises:
+        InputError: missing or extra ids, a wrong shape, or values that are not finite.
+    """
     folder = Path(folder)
     pq_path, npy_path = folder / f"{kind}.parquet", folder / f"{kind}.npy"
     if pq_path.exists():

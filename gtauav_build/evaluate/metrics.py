@@ -148,11 +148,24 @@ def rank_queries(
     distance=None,
     allow_no_positive: bool = False,
 ) -> PerQuery:
-    """Per-query ranks and top lists. Give ``similarity`` (Q, G) or ``query_emb``/``gallery_emb``.
+    """Per-query ranks and top lists, in chunks of queries.
 
-    ``distance(top)`` -> (Q, n) metres replaces the planar distance between
-    query_xy and gallery_xy (datasets of several maps, evaluate/run.py). With ``allow_no_positive``
-    a query may have no positive (localize's every-query mode): its first rank is G and its AP 0.
+    Args:
+        similarity: (Q, G) scores; or give ``query_emb`` (Q, D) and ``gallery_emb`` (G, D).
+        positives: per query, the gallery indices of its positives.
+        query_xy, gallery_xy: (Q, 2), (G, 2) locations in metres.
+        top_n: how many top tiles to keep per query.
+        chunk: queries per chunk (default: about 32 M scores a chunk).
+        progress: called with the number of queries done per chunk.
+        distance: ``distance(top) -> (Q, n)`` metres, replacing the planar distance (datasets of several maps).
+        allow_no_positive: a query may have no positive (localize's every-query mode): its first rank is G and
+            its AP 0.
+
+    Returns:
+        PerQuery: first positive rank, AP, top indices, scores, distances and positive flags.
+
+    Raises:
+        ValueError: mismatched inputs, or a score that is NaN or infinite.
     """
     n_q, n_g, block = _score_blocks(similarity, query_emb, gallery_emb)
     pos = _as_positive_lists(positives, n_g, allow_no_positive)
@@ -195,7 +208,19 @@ def summarize(
     accuracy_m=DEFAULT_ACCURACY_M,
     mask: np.ndarray | None = None,
 ) -> dict:
-    """Aggregate per-query results (optionally a subset) into the metric dict."""
+    """Aggregate per-query results into the metric dict (docs/metrics.md).
+
+    Args:
+        pq: the PerQuery results.
+        n_gallery: the gallery's size (Recall@1% and random baselines).
+        ks, sdm_ks, dis_ks: the K of Recall@K, SDM@K and Dis@K.
+        sdm_scale: s in SDM's exp(-s d), per metre.
+        accuracy_m: the distances of accuracy@d.
+        mask: only these queries (a subset, e.g. an altitude band).
+
+    Returns:
+        Metric name -> value.
+    """
     sel = slice(None) if mask is None else np.asarray(mask, bool)
     first, ap, d = pq.first_rank[sel], pq.ap[sel], pq.top_dist[sel]
     out: dict = {"queries": int(len(first)), "gallery": int(n_gallery)}
@@ -235,11 +260,19 @@ def retrieval_metrics(
     accuracy_m=DEFAULT_ACCURACY_M,
     chunk: int | None = None,
 ) -> dict:
-    """All metrics as a dict (docs/metrics.md).
+    """All retrieval metrics as a dict (docs/metrics.md).
 
-    similarity: (Q, G) scores, or pass query_emb (Q, D) and gallery_emb (G, D)
-    to score in chunks; positives: per query, an array of gallery indices;
-    query_xy (Q, 2), gallery_xy (G, 2): locations in metres.
+    Args:
+        similarity: (Q, G) scores; or give ``query_emb`` (Q, D) and ``gallery_emb`` (G, D) to score in chunks.
+        positives: per query, an array of gallery indices.
+        query_xy, gallery_xy: (Q, 2), (G, 2) locations in metres.
+        ks, sdm_ks, dis_ks: the K of Recall@K, SDM@K and Dis@K.
+        sdm_scale: s in SDM's exp(-s d), per metre.
+        accuracy_m: the distances of accuracy@d.
+        chunk: queries per chunk.
+
+    Returns:
+        Metric name -> value.
     """
     n_g = (np.shape(similarity)[1] if similarity is not None else len(gallery_emb))
     top_n = max([TOP_N, *ks, *sdm_ks, *dis_ks])

@@ -54,7 +54,15 @@ def _save(fig, path: Path) -> None:
 
 
 def write_report(out: Path, result: dict, es, per, opts) -> None:
-    """report.md and the plots of one evaluation into ``out``."""
+    """report.md and the plots of one evaluation.
+
+    Args:
+        out: the report folder.
+        result: the evaluation's metrics.json content.
+        es: the EvalSet (image paths for the examples).
+        per: the PerQuery results.
+        opts: the EvalOptions (how many examples).
+    """
     import matplotlib
 
     matplotlib.use("Agg")

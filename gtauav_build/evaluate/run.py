@@ -240,7 +240,16 @@ def rank(dataset: Path, opts: EvalOptions, embeddings: Path | None = None, check
          model=None, top_n: int | None = None) -> Ranked:
     """Select queries and gallery, embed (or load embeddings) and rank the gallery for every query.
 
-    Keeps the best ``top_n`` tiles per query (at least what the report's metrics read).
+    Args:
+        dataset: the paired dataset.
+        opts: which queries and gallery, and how to embed.
+        embeddings: a folder of precomputed embeddings; or give ``checkpoint`` or ``model``.
+        checkpoint: a `gtauav train` checkpoint.
+        model: an Encoder in memory.
+        top_n: the best tiles kept per query (at least what the report's metrics read).
+
+    Returns:
+        Ranked: the EvalSet, the PerQuery results and what produced the embeddings.
     """
     if sum(x is not None for x in (embeddings, checkpoint, model)) != 1:
         raise UsageError("give exactly one of --checkpoint, --embeddings and --backbone")
@@ -249,7 +258,15 @@ def rank(dataset: Path, opts: EvalOptions, embeddings: Path | None = None, check
 
 def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, checkpoint: Path | None = None,
              model=None, top_n: int | None = None) -> Ranked:
-    """:func:`rank` of an evaluation set already selected (one source of embeddings)."""
+    """:func:`rank` of an evaluation set already selected.
+
+    Args:
+        es: the EvalSet.
+        opts, embeddings, checkpoint, model, top_n: as :func:`rank` (one source of embeddings).
+
+    Returns:
+        Ranked.
+    """
     t0 = time.perf_counter()
     if embeddings is not None:
         qe = load_embeddings(embeddings, "queries", es.all_query_ids)[es.query_rows]
@@ -298,8 +315,23 @@ def evaluate(
     overwrite: bool = False,
     model=None,
 ) -> dict:
-    """Score one source: ``embeddings`` (a folder), ``checkpoint`` (a file) or ``model`` (an Encoder
-    built in memory, e.g. a pretrained backbone scored zero-shot)."""
+    """`gtauav eval`: score one source of embeddings on a dataset, with a report.
+
+    Args:
+        dataset: the paired dataset; a reader lock is held on it.
+        out: the report folder (metrics.json, report.md, per_query.parquet, plots/); its own lock is held.
+        opts: the EvalOptions.
+        embeddings: a folder of precomputed embeddings; or
+        checkpoint: a `gtauav train` checkpoint; or
+        model: an Encoder built in memory (e.g. a pretrained backbone scored zero-shot).
+        overwrite: replace a report in ``out``.
+
+    Returns:
+        metrics.json's content.
+
+    Raises:
+        UsageError, DatasetError, InputError: one line naming the option, file or what the data lacks.
+    """
     opts.validate()
     out = Path(out)
     Dataset.of(dataset).refuse_as_output(out)
@@ -373,8 +405,17 @@ def _write_per_query(path: Path, es: EvalSet, per) -> None:
 
 
 def quick_metrics(dataset: Path, model, device) -> dict:
-    """Test-split headline metrics of an in-memory model, for training's per-epoch log; {"error": why} when
-    the split cannot be scored (training logs it and counts it in its record). Leaves the model in eval mode."""
+    """Test-split headline metrics of an in-memory model, for training's per-epoch log.
+
+    Args:
+        dataset: the paired dataset.
+        model: the Encoder (left in eval mode).
+        device: the torch device.
+
+    Returns:
+        The headline metrics; {"error": why} when the split cannot be scored (training logs it and counts it in
+        its record).
+    """
     opts = EvalOptions(device=str(device))
     try:
         es = select(dataset, opts)

@@ -41,13 +41,28 @@ def _rz(a):
 
 
 def rotation(roll, pitch, yaw) -> np.ndarray:
-    """Camera -> world rotations, shape (N, 3, 3), from angles in degrees."""
+    """Camera -> world rotation matrices from angles in degrees (docs/conventions.md).
+
+    Args:
+        roll, pitch, yaw: arrays (N,) or scalars, degrees; pitch -90 looks straight down, yaw is clockwise from north.
+
+    Returns:
+        (N, 3, 3) rotations taking camera-frame vectors (x right, y down, z forward) to world (east, north, up).
+    """
     r, p, y = (np.radians(np.asarray(v, dtype=np.float64)) for v in (roll, pitch, yaw))
     return _rz(-y) @ _ry(r) @ _rx(p) @ R0
 
 
 def intrinsics_from_fov(hfov, vfov, width, height):
-    """(fx, fy, cx, cy) in pixels: the field of view spans the image edges (pixel edges 0 and W)."""
+    """Pinhole intrinsics whose field of view spans the image edges (pixel edges 0 and W).
+
+    Args:
+        hfov, vfov: horizontal and vertical field of view, degrees.
+        width, height: image size, pixels.
+
+    Returns:
+        (fx, fy, cx, cy) in pixels, arrays broadcast from the inputs.
+    """
     width = np.asarray(width, dtype=np.float64)
     height = np.asarray(height, dtype=np.float64)
     fx = (width / 2) / np.tan(np.radians(np.asarray(hfov, dtype=np.float64)) / 2)
@@ -56,9 +71,17 @@ def intrinsics_from_fov(hfov, vfov, width, height):
 
 
 def resolve_intrinsics(fx, fy, cx, cy, hfov, vfov, width, height, out_width=None, out_height=None):
-    """(fx, fy, cx, cy) in pixels of an image ``out_width`` x ``out_height`` (default: width x height):
-    the given intrinsics where fx is finite (scaled with the image), else derived from the field of view.
-    Vectorised; the one rule pair, render and the importers share."""
+    """The one intrinsics rule pair, render and the importers share (vectorised).
+
+    Args:
+        fx, fy, cx, cy: given intrinsics in pixels of a width x height image; NaN fx where not given.
+        hfov, vfov: fields of view in degrees, used where fx is NaN.
+        width, height: the image size the intrinsics refer to.
+        out_width, out_height: the size to express them for (default: width x height); given ones scale with it.
+
+    Returns:
+        (fx, fy, cx, cy) in pixels of an out_width x out_height image.
+    """
     fx, fy, cx, cy, width, height = (np.asarray(a, np.float64) for a in (fx, fy, cx, cy, width, height))
     ow = width if out_width is None else np.asarray(out_width, np.float64)
     oh = height if out_height is None else np.asarray(out_height, np.float64)
@@ -70,7 +93,15 @@ def resolve_intrinsics(fx, fy, cx, cy, hfov, vfov, width, height, out_width=None
 
 
 def pixel_rays(u, v, fx, fy, cx, cy) -> np.ndarray:
-    """Camera-frame rays (..., 3) through pixel coordinates u (right), v (down)."""
+    """Camera-frame rays through pixel coordinates.
+
+    Args:
+        u, v: pixel coordinates (...), u to the right, v down, pixel edges at integers.
+        fx, fy, cx, cy: intrinsics in pixels, broadcastable to u.
+
+    Returns:
+        (..., 3) unnormalised rays (x right, y down, z forward).
+    """
     u, v = np.broadcast_arrays(np.asarray(u, np.float64), np.asarray(v, np.float64))
     return np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1)
 

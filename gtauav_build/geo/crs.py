@@ -8,7 +8,19 @@ from ..errors import CRSError
 
 
 def lonlat_to_dataset(lon, lat, crs_wkt: str | None, source: str = "poses"):
-    """WGS84 lon/lat -> dataset CRS metres (always_xy)."""
+    """WGS84 lon/lat to metres of the dataset's CRS (always_xy).
+
+    Args:
+        lon, lat: degrees.
+        crs_wkt: the dataset's CRS; None (a local metric frame) cannot take lon/lat.
+        source: the file the positions came from, for the error.
+
+    Returns:
+        (x, y) in metres.
+
+    Raises:
+        CRSError: the dataset has no CRS.
+    """
     if not crs_wkt:
         raise CRSError(
             f"{source}: positions are given as lat/lon but the dataset is in a local metric frame "
@@ -22,7 +34,15 @@ def lonlat_to_dataset(lon, lat, crs_wkt: str | None, source: str = "poses"):
 
 
 def dataset_to_lonlat(x, y, crs_wkt: str | None):
-    """Dataset coordinates to (lon, lat) in degrees; (None, None) for a dataset without CRS."""
+    """Dataset coordinates to WGS84 degrees.
+
+    Args:
+        x, y: metres in ``crs_wkt``.
+        crs_wkt: the dataset's CRS, or None for a local metric frame.
+
+    Returns:
+        (lon, lat) in degrees; (None, None) for a dataset without a CRS.
+    """
     if not crs_wkt:
         return None, None
     from pyproj import CRS, Transformer
@@ -33,8 +53,16 @@ def dataset_to_lonlat(x, y, crs_wkt: str | None):
 
 
 def lonlat_by_map(xy, maps, crs_of: dict) -> np.ndarray:
-    """(N, 2) lon/lat of points ``xy`` (N, 2), each in the CRS of its map (``crs_of[maps[i]]``);
-    NaN for a map in a local metric frame (no CRS)."""
+    """Lon/lat of points that each lie in their own map's CRS.
+
+    Args:
+        xy: (N, 2) metres, point i in the CRS of map ``maps[i]``.
+        maps: (N,) map names.
+        crs_of: map name -> CRS WKT (None for a local metric frame).
+
+    Returns:
+        (N, 2) lon/lat in degrees; NaN for points of a map without a CRS.
+    """
     xy = np.asarray(xy, np.float64)
     maps = np.asarray(maps, dtype=object)
     out = np.full(xy.shape, np.nan)
@@ -47,8 +75,16 @@ def lonlat_by_map(xy, maps, crs_of: dict) -> np.ndarray:
 
 
 def ground_distance(a_xy, a_map, b_xy, b_map, crs_of: dict) -> np.ndarray:
-    """Metres between paired points a[i] and b[i], each in its map's CRS: planar within a map (as
-    pairs.distance), geodesic on the WGS 84 ellipsoid between maps."""
+    """Metres between paired points a[i] and b[i], each in its own map's CRS.
+
+    Args:
+        a_xy, b_xy: (N, 2) metres.
+        a_map, b_map: (N,) map names of the points.
+        crs_of: map name -> CRS WKT.
+
+    Returns:
+        (N,) distances: planar within one map (as pairs.distance), geodesic on the WGS 84 ellipsoid between maps.
+    """
     a_xy, b_xy = np.asarray(a_xy, np.float64), np.asarray(b_xy, np.float64)
     a_map, b_map = np.asarray(a_map, dtype=object), np.asarray(b_map, dtype=object)
     d = np.hypot(a_xy[:, 0] - b_xy[:, 0], a_xy[:, 1] - b_xy[:, 1])

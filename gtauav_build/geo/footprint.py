@@ -32,7 +32,17 @@ class Footprints:
 
 
 def project_pixels(cam_xyz, rot, fx, fy, cx, cy, u, v):
-    """Ground points (N, K, 2) of pixels (N, K) and the ray descent (N, K) (< 0 means it falls)."""
+    """Where pixels' rays meet flat ground (z = 0).
+
+    Args:
+        cam_xyz: (N, 3) camera positions, metres (z the altitude above the ground).
+        rot: (N, 3, 3) camera -> world rotations (camera.rotation).
+        fx, fy, cx, cy: (N,) intrinsics in pixels.
+        u, v: (N, K) pixel coordinates.
+
+    Returns:
+        (ground points (N, K, 2), ray descent (N, K)); a descent >= 0 means the ray never falls to the ground.
+    """
     rays = pixel_rays(u, v, fx[:, None], fy[:, None], cx[:, None], cy[:, None])  # (N, K, 3)
     world = np.einsum("nij,nkj->nki", rot, rays)
     dz = world[..., 2]
@@ -43,8 +53,18 @@ def project_pixels(cam_xyz, rot, fx, fy, cx, cy, u, v):
 
 
 def footprints(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height, max_range: float) -> Footprints:
-    """Footprints of N poses; a pose whose corner ray misses the ground or lands
-    farther than ``max_range`` metres (horizontally) from the camera is refused."""
+    """Ground footprints (the 4 image corners projected to flat ground) of N poses.
+
+    Args:
+        x, y, alt: (N,) camera position in metres (alt above the ground).
+        roll, pitch, yaw: (N,) attitude in degrees (docs/conventions.md).
+        fx, fy, cx, cy: (N,) intrinsics in pixels.
+        width, height: (N,) image size in pixels.
+        max_range: metres; a corner landing farther from the camera (horizontally) refuses the pose.
+
+    Returns:
+        Footprints: corners (N, 4, 2) in tl, tr, br, bl order, ok (N,) and the reason of each refused pose.
+    """
     x, y, alt = (np.asarray(a, np.float64) for a in (x, y, alt))
     fx, fy, cx, cy = (np.asarray(a, np.float64) * np.ones_like(x) for a in (fx, fy, cx, cy))
     rot = rotation(roll, pitch, yaw)

@@ -38,7 +38,19 @@ def _number(v) -> float | None:
 
 @locked("out", "dataset")
 def export_game4loc(dataset: Path, out: Path | None = None, overwrite: bool = False) -> list[Path]:
-    """Write the official GTA-UAV meta files of a dataset into ``out`` (default: the dataset); returns them."""
+    """`gtauav export game4loc`: the official GTA-UAV meta files of a dataset of one map.
+
+    Args:
+        dataset: the paired dataset; its writer lock is held.
+        out: the folder to write to (default: the dataset); its lock is held too.
+        overwrite: replace meta files gtauav did not commit (an interrupted export is redone without it).
+
+    Returns:
+        The train and test meta files.
+
+    Raises:
+        DatasetError: stale or unfinished pairs, several maps, or files in the way.
+    """
     dataset = Path(dataset)
     out = Path(out) if out else dataset
     ds = Dataset(dataset)

@@ -45,7 +45,24 @@ def parse_gta_tile(name: str, path: Path) -> tuple[int, int, int, int]:
 @locked("dataset")
 def import_game4loc(root: Path, dataset: Path, kind: str = "same-area", map_px: int = 24576, map_gsd: float = 0.45,
                     tile_size: int = 256, overwrite: bool = False) -> ImportSummary:
-    """GTA-UAV's release at ``root`` as our dataset at ``dataset``."""
+    """`gtauav import game4loc`: GTA-UAV's release as our dataset (module doc for the frame).
+
+    Args:
+        root: the release (meta files, satellite/, drone/images/).
+        dataset: the dataset to write; its writer lock is held. The images are linked, not copied.
+        kind: which split's meta files: same-area or cross-area.
+        map_px: the game map's side in pixels.
+        map_gsd: location units per map pixel.
+        tile_size: the tiles' side in pixels.
+        overwrite: replace a dataset already there (a real satellite/ or drone/ folder is never deleted).
+
+    Returns:
+        The ImportSummary.
+
+    Raises:
+        InputError, DatasetError, UsageError: naming the file, entry or what is in the way; a refused import
+            changes nothing.
+    """
     root, dataset = Path(root), Path(dataset)
     metas, sat = _release_files(root, kind)
     before = read_manifest(dataset)

@@ -178,7 +178,16 @@ def exif_position(gps: dict) -> tuple[float | None, float | None, float | None]:
 
 
 def focal_from_35mm(f35: float, w: int, h: int, sensor_aspect: float) -> float:
-    """Focal length in pixels from the 35 mm equivalent (see the module docstring, rule 3)."""
+    """Focal length in pixels from the 35 mm equivalent (module docstring, rule 3).
+
+    Args:
+        f35: the 35 mm equivalent focal length, mm.
+        w, h: the image's size in pixels.
+        sensor_aspect: the sensor's aspect ratio (the image may be a crop of it, e.g. 16:9 of 4:3).
+
+    Returns:
+        fx in pixels of this image.
+    """
     long_side, short_side = max(w, h), min(w, h)
     if long_side / short_side >= sensor_aspect:  # as wide as the sensor or wider: spans its full width
         diag = math.hypot(long_side, long_side / sensor_aspect)
@@ -188,7 +197,19 @@ def focal_from_35mm(f35: float, w: int, h: int, sensor_aspect: float) -> float:
 
 
 def camera(photo: Photo, hfov: float | None = None, vfov: float | None = None, sensor_aspect: float = 4 / 3):
-    """(hfov, vfov, source) in degrees; raises InputError when nothing gives the focal length."""
+    """A photo's field of view.
+
+    Args:
+        photo: the photo's metadata.
+        hfov, vfov: degrees, given by the user (override the metadata).
+        sensor_aspect: the sensor's aspect ratio, for the 35 mm rule.
+
+    Returns:
+        (hfov, vfov, what they came from), degrees.
+
+    Raises:
+        InputError: nothing gives the focal length.
+    """
     w, h = photo.width, photo.height
     fx, source = xmp_number(photo.xmp, "CalibratedFocalLength"), "xmp CalibratedFocalLength"
     if not fx or fx <= 0:
@@ -249,8 +270,23 @@ def photo_attitude(photo: Photo, assume_nadir: bool = False) -> tuple[dict | Non
 
 def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_aspect,
                assume_nadir: bool = False) -> dict:
-    """One pose row, or InputError naming the photo and everything it lacks. With ``assume_nadir`` a photo
-    without attitude looks straight down (its yaw is filled in from the flight track later: NaN here)."""
+    """One pose row of a photo.
+
+    Args:
+        photo: the photo's metadata.
+        ground_elevation: the ground's height above the altitude's datum (None: the metadata's relative altitude).
+        hfov, vfov: degrees given by the user, or None.
+        sensor_aspect: the sensor's aspect ratio.
+        assume_nadir: a photo without attitude looks straight down (its yaw is filled in from the flight track
+            later: NaN here).
+
+    Returns:
+        The row: lat, lon, alt, roll, pitch, yaw, flight_yaw, hfov, vfov, width, height, and where the altitude,
+        position, attitude and camera came from.
+
+    Raises:
+        InputError: naming the photo and everything it lacks.
+    """
     xmp, problems = photo.xmp, []
     lat, lon = xmp_number(xmp, "GpsLatitude", "Latitude"), xmp_number(xmp, "GpsLongitude", "GpsLongtitude", "Longitude")
     position = "xmp"
@@ -333,8 +369,17 @@ def find_photos(folder: Path, recursive: bool = False) -> list[Path]:
 def poses_from_images(folder: Path, ground_elevation: float | None = None, hfov: float | None = None,
                       vfov: float | None = None, sensor_aspect: float = 4 / 3, recursive: bool = False,
                       assume_nadir: bool = False) -> tuple[dict[str, list], list[dict]]:
-    """(pose columns, refusals): one row per usable photo, in capture order (EXIF DateTimeOriginal, then
-    name); image names are relative to ``folder``."""
+    """Pose rows of a folder of photos (GPS and attitude from EXIF / XMP).
+
+    Args:
+        folder: the photos.
+        ground_elevation, hfov, vfov, sensor_aspect, assume_nadir: as :func:`photo_pose`.
+        recursive: look in subfolders too.
+
+    Returns:
+        (pose columns, refusals): one row per usable photo, in capture order (EXIF DateTimeOriginal, then name),
+        image names relative to ``folder``; each refusal names the image and why.
+    """
     folder = Path(folder)
     found, refused = [], []
     for path in find_photos(folder, recursive):
@@ -352,9 +397,20 @@ def poses_from_images(folder: Path, ground_elevation: float | None = None, hfov:
 
 
 def link_photos(folder: Path, names: list[str], dataset: Path, overwrite: bool = False) -> dict[str, int]:
-    """Make the photos ``names`` (relative to ``folder``) the drone images of ``dataset``: a hard link where
-    the file system allows, else a copy. A different file already there is refused without ``overwrite``;
-    the same file (one inode, or equal bytes) is left as it is. Returns counts of linked, copied, kept."""
+    """Make photos the drone images of a dataset: a hard link where the file system allows, else a copy.
+
+    Args:
+        folder: where the photos are.
+        names: their names, relative to ``folder``.
+        dataset: the dataset.
+        overwrite: replace a different file already there (the same file, one inode or equal bytes, is kept).
+
+    Returns:
+        Counts of linked, copied and kept photos.
+
+    Raises:
+        DatasetError: a different file is in the way and ``overwrite`` is not given.
+    """
     with writer_lock(dataset, "poses from-images --dataset"):
         return _link_photos(Path(folder), names, Path(dataset) / "drone" / "images", overwrite)
 
@@ -402,8 +458,18 @@ def _same_file(a: Path, b: Path) -> bool:
 
 def write_poses_from_images(folder: Path, out: Path, overwrite: bool = False, dataset: Path | None = None,
                             **kwargs) -> dict:
-    """Write OUT (the pose CSV) and, when photos were refused, OUT's stem + .rejects.csv (image, reason);
-    with ``dataset``, the written photos become its drone images (:func:`link_photos`)."""
+    """`gtauav poses from-images`: the pose CSV of a folder of photos.
+
+    Args:
+        folder: the photos.
+        out: the pose CSV; refused photos go to OUT's stem + .rejects.csv (image, reason).
+        overwrite: replace existing outputs.
+        dataset: when given, the written photos become its drone images (:func:`link_photos`).
+        **kwargs: :func:`poses_from_images`' options.
+
+    Returns:
+        What was written: rows, refusals, files and link counts.
+    """
     out = Path(out)
     rejects = out.with_name(out.stem + ".rejects.csv")
     refuse_existing(out, overwrite)

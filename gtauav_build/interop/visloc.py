@@ -245,7 +245,23 @@ def auto_zooms(long_side_m: float, footprint_side_m: float) -> list[int]:
 
 @locked("dataset")
 def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: bool = False) -> "VisLocSummary":
-    """UAV-VisLoc at ``root`` as a multi-map dataset: tile each flight's map, poses, links, pairs."""
+    """`gtauav import visloc`: UAV-VisLoc as a dataset with one map per flight.
+
+    Tiles each flight's map (warped to its UTM zone), writes DATASET/visloc_poses.csv, links the photos and
+    pairs them.
+
+    Args:
+        root: the release (NN/NN.csv, NN/satelliteNN.tif, NN/drone/).
+        dataset: the dataset to write; its writer lock is held.
+        opts: the VisLocOptions.
+        overwrite: replace a dataset imported with other arguments (the same ones resume).
+
+    Returns:
+        The VisLocSummary.
+
+    Raises:
+        InputError, DatasetError: naming the file, row or what is in the way; a refused import changes nothing.
+    """
     opts.validate()
     root, dataset = Path(root), Path(dataset)
     if not root.is_dir():

@@ -48,7 +48,15 @@ REDUCE_KEEP = 4  # a reduced JPEG decode keeps at least this many pixels per mod
 
 
 def to_tensor(batch: list[np.ndarray], mean, std) -> torch.Tensor:
-    """uint8 RGB images (H, W, 3) as one normalised float batch (N, 3, H, W)."""
+    """Images as one normalised float batch.
+
+    Args:
+        batch: uint8 RGB images (H, W, 3), all one size.
+        mean, std: per-channel normalisation of the model (0-1 scale).
+
+    Returns:
+        float32 tensor (N, 3, H, W).
+    """
     x = torch.from_numpy(np.stack(batch)).permute(0, 3, 1, 2).float().div_(255.0)
     m = torch.tensor(mean).view(1, 3, 1, 1)
     s = torch.tensor(std).view(1, 3, 1, 1)
@@ -125,9 +133,19 @@ class EpochBatches:
 
 
 def pair_loader(batches: PairBatches, sampler: EpochBatches, workers: int, pin: bool = False):
-    """A DataLoader of (drone, tile, iou) batches. ``workers`` = 0 builds them in this process (one
-    image cache for the run); more decode and augment in persistent worker processes, each with its
-    own cache, while this one trains (they start once per run, a few seconds each)."""
+    """A DataLoader of (drone, tile, iou) batches in the sampler's order.
+
+    Args:
+        batches: what builds a batch from pair indices (PairBatches).
+        sampler: the epoch's batches of pair indices (EpochBatches).
+        workers: 0 builds batches in this process (one image cache for the run); more decode and augment in
+            persistent worker processes, each with its own cache, while this one trains (they start once per
+            run, a few seconds each).
+        pin: pin host memory (for a GPU).
+
+    Returns:
+        The DataLoader.
+    """
     return torch.utils.data.DataLoader(
         PairDataset(batches), batch_sampler=sampler, num_workers=workers, collate_fn=_as_built,
         persistent_workers=workers > 0, pin_memory=pin, worker_init_fn=_quiet_worker if workers else None,
@@ -150,8 +168,21 @@ def _quiet_worker(_):
 
 
 def embed_images(model, paths, view: str, batch_size: int, device, progress=None, precision: str = "auto") -> np.ndarray:
-    """L2-normalised embeddings (N, D) of image files, in batches; the backbone under ``precision``'s autocast
-    (auto: bf16 on GPUs that have it, fp32 on the CPU), the normalisation in fp32."""
+    """L2-normalised embeddings of image files, in batches.
+
+    Args:
+        model: the Encoder.
+        paths: image files.
+        view: "drone" or "satellite" (which branch embeds them).
+        batch_size: images per batch.
+        device: the torch device.
+        progress: called with the number of images done per batch.
+        precision: autocast of the backbone (auto: bf16 on GPUs that have it, fp32 on the CPU); the
+            normalisation runs in fp32.
+
+    Returns:
+        float32 (N, D).
+    """
     precision = resolve_precision(precision, device)
     cache = ImageCache(model.config["img_size"], budget=0)
     out = []

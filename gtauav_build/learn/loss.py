@@ -25,8 +25,16 @@ from ..errors import UsageError
 
 
 def soft_targets(iou: torch.Tensor, k: float, smoothing: float = 0.0) -> torch.Tensor:
-    """The (n, n) targets: alpha = sigmoid(k * IoU) on each pair, (1 - alpha) / n spread over the row, then
-    mixed with the uniform row by ``smoothing``."""
+    """Weighted-InfoNCE's (n, n) targets.
+
+    Args:
+        iou: (n,) IoU of each batch member's pair.
+        k: the sigmoid's slope: alpha = sigmoid(k * IoU) goes to the pair.
+        smoothing: label smoothing, a share mixed with the uniform row.
+
+    Returns:
+        (n, n) rows summing to 1: alpha on the diagonal, (1 - alpha) / n spread over the row.
+    """
     n = iou.shape[0]
     alpha = torch.sigmoid(k * iou) if k != float("inf") else torch.ones_like(iou)
     targets = torch.diag(alpha) + ((1 - alpha) / n)[:, None].expand(n, n)
@@ -45,11 +53,28 @@ class WeightedInfoNCE(nn.Module):
         self.k, self.smoothing = float(k), float(smoothing)
 
     def logits(self, query_emb, ref_emb, logit_scale):
-        """Scaled cosine similarities of every query with every reference (n, n)."""
+        """Scaled cosine similarities of every query with every reference.
+
+        Args:
+            query_emb, ref_emb: (n, D) L2-normalised embeddings.
+            logit_scale: the scale (1 / temperature).
+
+        Returns:
+            (n, n) logits.
+        """
         return logit_scale * query_emb @ ref_emb.T
 
     def forward(self, query_emb, ref_emb, iou, logit_scale):
-        """Weighted-InfoNCE over both directions (drone to satellite and back), averaged."""
+        """Weighted-InfoNCE over both directions (drone to satellite and back), averaged.
+
+        Args:
+            query_emb, ref_emb: (n, D) L2-normalised embeddings, row i of each a pair.
+            iou: (n,) the pairs' IoU (their targets' weights).
+            logit_scale: the scale (1 / temperature).
+
+        Returns:
+            The scalar loss.
+        """
         logits = self.logits(query_emb, ref_emb, logit_scale)
         targets = soft_targets(iou.to(logits.dtype), self.k, self.smoothing)
         rows = -(targets * torch.log_softmax(logits, dim=1)).sum(1).mean()
@@ -72,7 +97,16 @@ class TripletLoss(nn.Module):
         self.margin = margin
 
     def forward(self, query_emb, ref_emb, iou, logit_scale=None):
-        """Triplet margin loss with the hardest in-batch negative, both directions."""
+        """Triplet margin loss with the hardest in-batch negative, both directions.
+
+        Args:
+            query_emb, ref_emb: (n, D) L2-normalised embeddings, row i of each a pair.
+            iou: unused (the signature of every loss).
+            logit_scale: unused.
+
+        Returns:
+            The scalar loss.
+        """
         sim = query_emb @ ref_emb.T
         pos = sim.diag()
         mask = torch.eye(len(sim), dtype=torch.bool, device=sim.device)
@@ -82,7 +116,19 @@ class TripletLoss(nn.Module):
 
 
 def make_loss(name: str, k: float, smoothing: float = 0.0):
-    """The loss by --loss name: weighted-infonce (with ``k``), infonce or triplet; ``smoothing`` for the first two."""
+    """The loss by its --loss name.
+
+    Args:
+        name: weighted-infonce, infonce or triplet.
+        k: weighted-infonce's sigmoid slope.
+        smoothing: label smoothing of the two InfoNCE losses.
+
+    Returns:
+        The loss module.
+
+    Raises:
+        UsageError: an unknown name.
+    """
     if name == "weighted-infonce":
         return WeightedInfoNCE(k, smoothing)
     if name == "infonce":

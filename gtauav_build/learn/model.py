@@ -145,8 +145,20 @@ def data_config(backbone: nn.Module, img_size: int) -> dict:
 
 
 def check_init(backbone: str, pretrained: bool, weights, hub: bool) -> bool:
-    """Refuse a backbone or weights choice that cannot work, before any data is read; True when
-    the weights come from a packaged source."""
+    """Refuse a backbone or weights choice that cannot work, before any data is read.
+
+    Args:
+        backbone: the timm name.
+        pretrained: ImageNet weights wanted.
+        weights: a local weights file, or None.
+        hub: allow timm's hub for names without a packaged source.
+
+    Returns:
+        True when the weights come from a packaged source.
+
+    Raises:
+        UsageError, InputError: naming the option and what would work.
+    """
     check_backbone(backbone)
     if weights is not None and pretrained:
         raise UsageError("give --pretrained or --weights FILE, not both")
@@ -162,9 +174,20 @@ def check_init(backbone: str, pretrained: bool, weights, hub: bool) -> bool:
 
 def build_model(backbone: str, img_size: int, separate_weights: bool = False, pretrained: bool = False,
                 weights: Path | None = None, temperature: float = 1.0, hub: bool = False) -> Encoder:
-    """The encoder with its initial weights: random, packaged ImageNet (``pretrained``), timm's hub
-    (``pretrained`` and ``hub``, for names without a packaged source) or a local file (``weights``).
-    ``config["init"]`` records which, so a checkpoint says where it started from."""
+    """The encoder with its initial weights.
+
+    Args:
+        backbone: the timm name.
+        img_size: the input side in pixels.
+        separate_weights: one backbone per view instead of the shared one.
+        pretrained: packaged ImageNet weights (or timm's hub with ``hub``).
+        weights: a local weights file (timm, Game4Loc or Sample4Geo checkpoint).
+        temperature: the initial temperature of the logit scale.
+        hub: allow timm's hub for names without a packaged source.
+
+    Returns:
+        The Encoder; ``config["init"]`` records where its weights came from, so a checkpoint says so too.
+    """
     packaged = check_init(backbone, pretrained, weights, hub)
     parts = release_parts(read_state_file(Path(weights))) if weights is not None else None
     if parts is not None and parts.satellite is not None and not separate_weights:
@@ -211,7 +234,13 @@ def _log_placed(weights, init: dict) -> None:
 
 
 def save_checkpoint(path: Path, model: Encoder, extra: dict) -> None:
-    """The model's config and weights with ``extra`` (optimizer, epoch...) into ``path``, atomically."""
+    """The model's config and weights, with ``extra``, into ``path`` atomically.
+
+    Args:
+        path: the checkpoint file.
+        model: the Encoder.
+        extra: more entries (optimizer, epoch, ...).
+    """
     with atomic_path(Path(path)) as tmp:
         torch.save({"config": model.config, "state_dict": model.state_dict(), **extra}, tmp)
 

@@ -42,8 +42,19 @@ INFONCE_SMOOTHING = 0.1  # the official InfoNCE (Sample4Geo's cross entropy with
 
 
 def apply_recipe(name: str | None, given: dict, explicit: set[str]) -> tuple[dict, list[str]]:
-    """(options, lines saying where each recipe value came from): the recipe's values for the options not in
-    ``explicit`` (those given on the command line), ``given`` for the rest."""
+    """A recipe's values under the options given on the command line.
+
+    Args:
+        name: the recipe (learn/recipes.py RECIPES), or None.
+        given: every option's value as click parsed it.
+        explicit: the options given on the command line (they win).
+
+    Returns:
+        (options, lines saying where each recipe value came from).
+
+    Raises:
+        UsageError: an unknown recipe.
+    """
     if name is None:
         return dict(given), []
     if name not in RECIPES:

@@ -61,8 +61,20 @@ def _place(part: dict, backbone: torch.nn.Module) -> tuple[int, list[str], list[
 
 
 def load_parts(parts: ReleaseParts, model, name: str, path) -> dict:
-    """Place ``parts`` into ``model`` (an Encoder) by key and shape; the init record says what went where.
-    A file whose drone part places no tensor is refused."""
+    """Place a release's tensors into ``model`` by key and shape.
+
+    Args:
+        parts: the release's drone and satellite state dicts (ReleaseParts).
+        model: the Encoder.
+        name: the release kind, for the record.
+        path: the file, for the record and errors.
+
+    Returns:
+        The init record: what went where.
+
+    Raises:
+        InputError: the drone part places no tensor.
+    """
     placed, missing, unused = {}, {}, {}
     for view, net in (("drone", model.drone), ("satellite", model.satellite)):
         if net is None:

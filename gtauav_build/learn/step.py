@@ -56,7 +56,14 @@ def make_scaler(precision: str, device: torch.device):
 
 
 def optimizer_step(model: torch.nn.Module, optim, scaler, clip: float) -> None:
-    """Clip the (unscaled) gradients to norm ``clip`` and step; with fp16's scaler, a step it may skip."""
+    """Clip the (unscaled) gradients and step.
+
+    Args:
+        model: the module whose gradients are clipped.
+        optim: the optimizer.
+        scaler: fp16's GradScaler, or None; with it a step may be skipped.
+        clip: the gradient norm limit (0: no clipping).
+    """
     if scaler is not None:
         scaler.unscale_(optim)  # clip the true gradients
     torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
@@ -98,7 +105,17 @@ def _set_rng_state(state, device: torch.device) -> None:
 
 
 def embed_pair(net, d, t, precision: str, device: torch.device):
-    """Both views' embeddings in fp32 or wider (the backbones under autocast)."""
+    """Both views' embeddings, the backbones under autocast.
+
+    Args:
+        net: the model (or its DDP wrapper).
+        d, t: drone and tile batches.
+        precision: fp32, bf16 or fp16.
+        device: the torch device.
+
+    Returns:
+        (drone embeddings, tile embeddings) in fp32 or wider.
+    """
     with autocast(precision, device):
         qe, re = net(d, t)
     return _at_least_fp32(qe), _at_least_fp32(re)
@@ -109,14 +126,38 @@ def _at_least_fp32(x: torch.Tensor) -> torch.Tensor:
 
 
 def loss_on_batch(qe, re, iou, loss_fn, scale, size: int):
-    """The loss on the global batch: every process's embeddings gathered (with gradient) when distributed."""
+    """The loss on the global batch.
+
+    Args:
+        qe, re: this process's drone and tile embeddings.
+        iou: this process's pairs' IoU.
+        loss_fn: the loss module.
+        scale: the logit scale.
+        size: processes; above 1, every process's embeddings are gathered (with gradient).
+
+    Returns:
+        The scalar loss.
+    """
     qe, re = D.gather_with_grad(qe), D.gather_with_grad(re)
     iou = D.gather_with_grad(_at_least_fp32(iou)) if size > 1 else _at_least_fp32(iou)
     return loss_fn(qe, re, iou, scale), len(iou)
 
 
 def plain_backward(net, model, d, t, iou, loss_fn, precision, device, size, scaler):
-    """Forward the whole batch with a graph, backward the loss; returns (loss, pairs in the global batch)."""
+    """Forward the whole batch with a graph, backward the loss.
+
+    Args:
+        net: the model (or its DDP wrapper); model: the Encoder (its logit scale).
+        d, t, iou: the batch.
+        loss_fn: the loss module.
+        precision: fp32, bf16 or fp16.
+        device: the torch device.
+        size: processes.
+        scaler: fp16's GradScaler, or None.
+
+    Returns:
+        (loss, pairs in the global batch).
+    """
     qe, re = embed_pair(net, d, t, precision, device)
     loss, n = loss_on_batch(qe, re, iou, loss_fn, model.scale(), size)
     (scaler.scale(loss) if scaler is not None else loss).backward()
@@ -124,8 +165,20 @@ def plain_backward(net, model, d, t, iou, loss_fn, precision, device, size, scal
 
 
 def cached_backward(net, model, d, t, iou, loss_fn, precision, device, size, scaler, chunk: int):
-    """:func:`plain_backward`'s gradient, holding the graph of at most ``chunk`` pairs at a time (chunks as
-    equal as can be: 16 pairs in chunks of 5 are 4 x 4, so no chunk of one trips BatchNorm)."""
+    """:func:`plain_backward`'s gradient, holding the graph of at most ``chunk`` pairs at a time.
+
+    The embeddings are computed without a graph, the loss's gradient taken with
+    respect to them, then each chunk is forwarded again (same RNG, BatchNorm
+    buffers restored) and backwarded with its share.
+
+    Args:
+        net, model, d, t, iou, loss_fn, precision, device, size, scaler: as :func:`plain_backward`.
+        chunk: pairs per chunk; chunks are as equal as can be (16 pairs in chunks of 5 are 4 x 4, so no chunk
+            of one trips BatchNorm).
+
+    Returns:
+        (loss, pairs in the global batch).
+    """
     count = -(-len(d) // chunk)
     edges = [round(i * len(d) / count) for i in range(count + 1)]
     pieces = list(zip(edges[:-1], edges[1:]))

@@ -133,11 +133,23 @@ class _State:
 @locked("out", reads=("dataset",))
 def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, overwrite: bool = False,
           evaluator: Callable | None = None) -> TrainSummary:
-    """Train on DATASET's train pairs into ``out``.
+    """Train on DATASET's train pairs into ``out`` (last.pt, best.pt, history.jsonl).
 
-    ``evaluator(model, device) -> dict | None`` scores the model every ``opts.eval_every`` epochs
-    (`gtauav train` passes eval's :func:`~gtauav_build.evaluate.run.quick_metrics`; learn never
-    imports evaluate); without one, best.pt follows the training loss.
+    Args:
+        dataset: the paired dataset; a reader lock is held on it.
+        out: the run folder; its own lock is held.
+        opts: the TrainOptions.
+        resume: continue the run in ``out`` from last.pt (with its own options).
+        overwrite: start anew over a run in ``out``.
+        evaluator: ``evaluator(model, device) -> dict`` scores the model every ``opts.eval_every`` epochs
+            (`gtauav train` passes eval's :func:`~gtauav_build.evaluate.run.quick_metrics`; learn never imports
+            evaluate); without one, best.pt follows the training loss.
+
+    Returns:
+        The TrainSummary.
+
+    Raises:
+        UsageError, DatasetError: one line naming the option or what the data lacks.
     """
     dataset, out = Path(dataset), Path(out)
     rank, size, device = D.init_from_env()

@@ -97,7 +97,20 @@ def _kind(key: str) -> str:
 
 
 def map_in_order(state: dict, model: torch.nn.Module, drop_prefixes=(), what: str = "state dict") -> dict:
-    """Rename ``state``'s tensors, in order, to ``model``'s keys; refuse unless count, shapes and kinds agree."""
+    """Rename ``state``'s tensors, in order, to ``model``'s keys.
+
+    Args:
+        state: the weights read.
+        model: the module they are for.
+        drop_prefixes: key prefixes of ``state`` left out (heads).
+        what: what the weights are, for the error.
+
+    Returns:
+        The renamed state dict.
+
+    Raises:
+        InputError: the count, shapes or kinds do not agree (the first difference named).
+    """
     src = [(k, v) for k, v in state.items()
            if not k.endswith("num_batches_tracked") and not k.startswith(tuple(drop_prefixes))]
     dst = [(k, v) for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")]

@@ -64,7 +64,15 @@ def apply(m: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def nadir_pixel(roll, pitch, yaw, fx, fy, cx, cy) -> np.ndarray | None:
-    """Pixel-edge coordinates of the point straight below the camera; None when it is not in front."""
+    """Where the point straight below the camera appears in its image.
+
+    Args:
+        roll, pitch, yaw: the attitude, degrees.
+        fx, fy, cx, cy: intrinsics in pixels.
+
+    Returns:
+        Pixel-edge coordinates (u, v); None when the nadir is not in front of the camera.
+    """
     r = rotation([roll], [pitch], [yaw])[0]
     d = r.T @ np.array([0.0, 0.0, -1.0])  # world down, in camera axes
     if d[2] <= 1e-9:
@@ -202,7 +210,20 @@ def _cross_z(ring: np.ndarray) -> np.ndarray:
 
 def locate(h: np.ndarray, tile_bounds, tile_shape, drone_shape, cam: QueryCamera, where: str,
            scale_tolerance: float) -> Estimate:
-    """The query's ``where`` point ('footprint' or 'camera') on the ground through the tile match ``h``."""
+    """The query's point on the ground through its match with a tile.
+
+    Args:
+        h: the 3 x 3 drone -> tile pixel transform.
+        tile_bounds: the tile's ground bounds.
+        tile_shape: the tile image's (h, w).
+        drone_shape: the drone image's (h, w).
+        cam: the query's camera (intrinsics, attitude, footprint area).
+        where: 'footprint' (its centre) or 'camera' (the point below it).
+        scale_tolerance: refuse a match whose ground area differs from the footprint's by more than this factor.
+
+    Returns:
+        Estimate: the ground position, heading, and the reason when refused.
+    """
     g = tile_to_ground(tile_bounds, tile_shape) @ h @ edges_to_file((cam.width, cam.height), drone_shape)
     ring, w = apply(g, cam.corners())
     if not (np.all(w > 0) or np.all(w < 0)) or not np.isfinite(ring).all():

@@ -144,9 +144,18 @@ def image_size(path: Path) -> tuple[int, int] | None:
 
 
 def read_gray_reduced(path: Path, size: tuple[int, int], scale: float) -> np.ndarray | None:
-    """The image (``size`` = its (w, h)) as 8-bit grey at ``scale`` (<= 1) of its size: decoded reduced by
-    the largest of 1/2, 1/4, 1/8 that keeps it at least that big (JPEG decodes reduced in the DCT, other
-    formats are decoded whole and shrunk), then area-resampled to the exact size."""
+    """An image as 8-bit grey at ``scale`` of its size, decoded as little as it can be.
+
+    Args:
+        path: the image.
+        size: its (w, h), from the header.
+        scale: the wanted share of its size (<= 1).
+
+    Returns:
+        The grey image, area-resampled to the exact size after a decode reduced by the largest of 1/2, 1/4,
+        1/8 that keeps it at least that big (a JPEG decodes reduced in the DCT, other formats whole); None
+        when it does not decode.
+    """
     w, h = size
     target = (max(1, round(w * scale)), max(1, round(h * scale)))
     r = next((r for r in REDUCED_GRAY if w / r >= target[0] and h / r >= target[1]), 1)
@@ -253,7 +262,16 @@ class Match:
 
 
 def fit(detector: Detector, drone: Features, tile: Features) -> Match:
-    """Match drone features to tile features and fit the transform; the reason when it fails."""
+    """Match drone features to tile features and fit the transform.
+
+    Args:
+        detector: the matcher (its ratio test and fit settings).
+        drone: the drone view's features.
+        tile: the tile's features.
+
+    Returns:
+        Match: the transform and inliers, or the reason it failed.
+    """
     opts = detector.opts
     empty = np.empty((0, 2), np.float32)
     if len(drone) < opts.min_inliers or len(tile) < opts.min_inliers:
@@ -281,8 +299,16 @@ def fit(detector: Detector, drone: Features, tile: Features) -> Match:
 
 
 def fit_view(view: DroneView, tile: Features, tile_ground_px: float) -> Match:
-    """:func:`fit` of a drone photo against a tile at the tile's scale (the best of the scales tried); the
-    transform and inlier points are in the photo's own pixels."""
+    """Fit a drone photo against a tile at the tile's scale.
+
+    Args:
+        view: the drone view (its features at the scales tried).
+        tile: the tile's features.
+        tile_ground_px: metres per tile pixel.
+
+    Returns:
+        The best Match of the scales tried; its transform and inliers in the photo's own pixels.
+    """
     best = None
     for scale in view.scales(tile_ground_px, tile.shape):
         got = view.features(scale)

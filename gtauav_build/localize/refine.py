@@ -37,7 +37,18 @@ def read_localized(folder: Path) -> tuple[pa.Table, dict]:
 
 
 def refine_poses(dataset: Path, localized: Path, out: Path, overwrite: bool = False) -> dict:
-    """Write OUT (CSV, docs/poses.md columns) with each query's refined pose; returns counts."""
+    """`gtauav poses refine`: each query's pose with what its match measured.
+
+    Args:
+        dataset: the dataset.
+        localized: a `gtauav localize` report folder.
+        out: the pose CSV to write (docs/poses.md columns).
+        overwrite: replace it.
+
+    Returns:
+        {out, queries, position_from_match, ...}: what was written and how many poses took the match's
+        position and heading.
+    """
     ds = Dataset.of(dataset)
     ds.require("pairing")
     out = Path(out)

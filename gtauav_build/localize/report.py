@@ -66,7 +66,15 @@ def _headings(h: dict) -> str:
 
 
 def write_report(out: Path, result: dict, err: np.ndarray, retrieval_err: np.ndarray, ok: np.ndarray) -> None:
-    """report.md and the error CDF plot of a localization run into ``out``."""
+    """report.md and the error CDF plot of a localization run.
+
+    Args:
+        out: the report folder.
+        result: metrics.json's content.
+        err: (Q,) refined error per query, metres.
+        retrieval_err: (Q,) retrieval-only error per query.
+        ok: (Q,) whether each query was localized.
+    """
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
     _cdf_plot(plots / "error_cdf.png", err, retrieval_err, ok)

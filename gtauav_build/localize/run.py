@@ -124,8 +124,17 @@ def _run_chunk(jobs: list[QueryJob], where: str) -> tuple[list[QueryResult], tup
 
 
 def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) -> QueryResult:
-    """Match one query against its candidates (each at the tile's scale) and keep the accepted match with
-    the most inliers."""
+    """Match one query against its candidate tiles and keep the accepted match with the most inliers.
+
+    Args:
+        job: the query's image, camera and candidates.
+        det: the matcher.
+        cache: tile features, shared by the queries of one worker.
+        where: 'footprint' or 'camera'.
+
+    Returns:
+        QueryResult: the estimate and the reason when no candidate is accepted.
+    """
     t0 = time.perf_counter()
 
     def refused(reason: str, kind: str) -> QueryResult:
@@ -205,7 +214,16 @@ def _workers(requested: int | None, n_queries: int) -> int:
 
 
 def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str) -> tuple[list[QueryResult], dict]:
-    """Localize every job, in process or with a pool; results in job order and cache counts."""
+    """Localize every job, in this process or with a pool of ``opts.workers`` processes.
+
+    Args:
+        jobs: the queries.
+        opts: the LocalizeOptions.
+        where: 'footprint' or 'camera'.
+
+    Returns:
+        (results in job order, cache counts).
+    """
     workers = _workers(opts.workers, len(jobs))
     # chunks of queries that share a top-1 tile go to the same worker, whose cache then holds its tiles
     order = sorted(range(len(jobs)), key=lambda i: (jobs[i].candidates[0].path, i))
@@ -254,8 +272,20 @@ def error_stats(err: np.ndarray, accuracy_m=ACCURACY_M) -> dict:
 @locked("out", reads=("dataset",))
 def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path | None = None,
              checkpoint: Path | None = None, model=None, overwrite: bool = False) -> dict:
-    """Localize every scored query of ``dataset`` and write localized.parquet, metrics.json, report.md;
-    returns metrics.json's content."""
+    """`gtauav localize`: refine each scored query's retrieval to metres.
+
+    Args:
+        dataset: the paired dataset; a reader lock is held on it.
+        out: the report folder (localized.parquet, metrics.json, report.md, plots/).
+        opts: the LocalizeOptions.
+        embeddings: a folder of precomputed embeddings; or
+        checkpoint: a `gtauav train` checkpoint; or
+        model: an Encoder in memory.
+        overwrite: replace a report in ``out``.
+
+    Returns:
+        metrics.json's content.
+    """
     opts.validate()
     ds = Dataset.of(dataset)
     out = Path(out)

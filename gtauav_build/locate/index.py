@@ -87,8 +87,22 @@ def weights_digest(model) -> str:
 @locked("out", reads=("dataset",))
 def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, search: str = "auto",
                 overwrite: bool = False, batch_size: int = 64, device: str | None = None, precision: str = "auto") -> dict:
-    """`gtauav index`: embed every tile of ``dataset`` with the model (``model``: an Encoder or a LazyModel,
-    or ``checkpoint``) and write INDEX; returns index.json's content."""
+    """`gtauav index`: embed every tile of a dataset and write the search index.
+
+    Args:
+        dataset: the tiled dataset; a reader lock is held on it.
+        out: the index folder (module docstring).
+        model: an Encoder or a LazyModel; or
+        checkpoint: a `gtauav train` checkpoint.
+        search: exact, hnsw (faiss) or auto (hnsw from ANN_FROM tiles on).
+        overwrite: replace an index in ``out``.
+        batch_size: tiles per batch.
+        device: the torch device.
+        precision: autocast of the backbone.
+
+    Returns:
+        index.json's content.
+    """
     from ..evaluate.embed import pick_device
     from ..learn.data import embed_images
     from ..learn.model import load_checkpoint
@@ -137,9 +151,16 @@ class GalleryIndex:
         return Dataset(self.record["dataset"])
 
     def search(self, queries: np.ndarray, k: int, subset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(scores, tile rows), each (Q, k'), k' = min(k, candidates), best first; ``subset`` (tile rows)
-        restricts the search to those tiles (exactly). Ask for many queries at once: a batch costs little
-        more than one."""
+        """The best tiles for each query embedding.
+
+        Args:
+            queries: (Q, D) L2-normalised embeddings (ask for many at once: a batch costs little more than one).
+            k: tiles per query.
+            subset: tile rows the search is restricted to (exactly), or None for all.
+
+        Returns:
+            (scores, tile rows), each (Q, k'), k' = min(k, candidates), best first.
+        """
         q = np.ascontiguousarray(queries, np.float32)
         exact = self.record.get("search") == "exact"
         if exact and subset is None and len(q) >= FLAT_FROM and self._flat is None:
@@ -157,8 +178,18 @@ class GalleryIndex:
 
 
 def exact_top_k(q: np.ndarray, gallery: np.ndarray, rows: np.ndarray | None, k: int, chunk: int = 131072):
-    """Exact top-k inner products of ``q`` against ``gallery[rows]`` (every row when None), in chunks of
-    tiles: memory is Q x chunk scores, and a whole gallery is read in slices, never copied."""
+    """Exact top-k inner products, in chunks of tiles.
+
+    Args:
+        q: (Q, D) queries.
+        gallery: (G, D) embeddings, read in slices, never copied.
+        rows: the gallery rows to search, or None for every row.
+        k: how many.
+        chunk: tiles per chunk (memory is Q x chunk scores).
+
+    Returns:
+        (scores, rows), each (Q, k'), best first.
+    """
     n = len(gallery) if rows is None else len(rows)
     k = min(k, n)
     best_s = np.full((len(q), 0), -np.inf, np.float32)
@@ -204,7 +235,20 @@ def build_hnsw(embeddings: np.ndarray):
 
 def write_index(out: Path, ds: Dataset, tiles: pa.Table, embeddings: np.ndarray, model_id: dict, search: str,
                 overwrite: bool = False) -> dict:
-    """Write INDEX (module docstring) atomically enough: the files first, index.json last."""
+    """Write the index folder: the files first, index.json (the commit) last.
+
+    Args:
+        out: the index folder.
+        ds: the dataset indexed.
+        tiles: its tile table.
+        embeddings: (G, D) tile embeddings.
+        model_id: what produced them.
+        search: the search kind recorded.
+        overwrite: replace an index there.
+
+    Returns:
+        index.json's content.
+    """
     out = Path(out)
     if (out / "index.json").exists() and not overwrite:
         raise DatasetError(f"{out}/index.json exists; pass --overwrite to replace the index")

@@ -272,7 +272,21 @@ def _fix_from(photo: Photo, rows: np.ndarray, res, gallery: _Gallery, search: st
 @locked("out", reads=("index_path",))
 def locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions, model=None,
            checkpoint: Path | None = None, overwrite: bool = False, recursive: bool = False) -> dict:
-    """Locate every photo of ``inputs`` (files or folders) on the index's map; returns summary.json's content."""
+    """`gtauav locate`: find photos without GPS on the index's map.
+
+    Args:
+        index_path: a `gtauav index` folder; a reader lock is held on it.
+        inputs: photos, or folders of them.
+        out: the fixes folder (fixes.parquet, fixes.csv, summary.json).
+        opts: the LocateOptions.
+        model: an Encoder in memory; or
+        checkpoint: the checkpoint, which must be the one the index was built with.
+        overwrite: replace fixes in ``out``.
+        recursive: look in subfolders of ``inputs``.
+
+    Returns:
+        summary.json's content.
+    """
     opts.validate()
     out = Path(out)
     if (out / "summary.json").exists() and not overwrite:

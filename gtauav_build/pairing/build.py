@@ -161,7 +161,16 @@ def load_tile_groups(dataset, exclude: set | None = None) -> tuple[list[TileGrou
 
 
 def map_numbers(names, maps: list[MapInfo], n: int) -> np.ndarray:
-    """Each row's map as its number in ``maps`` (-1: not one of them); ``names`` None means the one map."""
+    """Each row's map as its number in ``maps``.
+
+    Args:
+        names: each row's map name, or None when the dataset has one map.
+        maps: the dataset's maps, in order.
+        n: the number of rows.
+
+    Returns:
+        (n,) int64: the map's index, -1 where the name is not one of the maps.
+    """
     if names is None:
         return np.zeros(n, np.int64)
     number = {m.name: k for k, m in enumerate(maps)}
@@ -222,7 +231,16 @@ def _positions(poses: Poses, groups: list[TileGroup]) -> None:
 
 
 def in_map_share(corners: np.ndarray, group: np.ndarray, groups: list[TileGroup]) -> np.ndarray:
-    """Share of each footprint's area on its map's mosaic (1 inside; footprints near an edge reach past it)."""
+    """Share of each footprint's area that lies on its own map's mosaic.
+
+    Args:
+        corners: (N, 4, 2) footprints, metres of their map's CRS.
+        group: (N,) each footprint's map number.
+        groups: the maps' TileGroups, in number order.
+
+    Returns:
+        (N,) shares in [0, 1]; 1 inside (footprints near an edge reach past it).
+    """
     share = np.ones(len(corners))
     for k, g in enumerate(groups):
         sel = group == k

@@ -71,7 +71,16 @@ def quad_box_intersection_area(quads: np.ndarray, boxes: np.ndarray) -> np.ndarr
 
 
 def quad_box_iou(quads: np.ndarray, quad_areas: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """IoU of (M, K, 2) polygons with known areas (M,) and boxes (M, 4)."""
+    """Exact IoU of convex polygons with axis-aligned boxes, row by row.
+
+    Args:
+        quads: (M, K, 2) polygons.
+        quad_areas: (M,) their areas.
+        boxes: (M, 4) minx, miny, maxx, maxy.
+
+    Returns:
+        (M,) IoU.
+    """
     inter = quad_box_intersection_area(quads, boxes)
     box_area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     union = quad_areas + box_area - inter

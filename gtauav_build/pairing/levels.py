@@ -66,8 +66,16 @@ def level_span(zooms: list[int], named: bool = True) -> str:
 
 
 def footprints_on_map(poses_path, grid: TileGrid, crs_wkt: str | None):
-    """(corners (n, 4, 2), areas, images) of the poses whose footprint lies wholly on the mosaic, and the
-    number of the others."""
+    """The poses whose footprint lies wholly on the mosaic.
+
+    Args:
+        poses_path: the pose file.
+        grid: the mosaic's tile grid.
+        crs_wkt: its CRS (for lat/lon poses).
+
+    Returns:
+        ((corners (n, 4, 2), areas (n,), images (n,)), the number of other poses).
+    """
     p = load_poses(poses_path)
     ok = p.ok.copy()
     if p.lat is not None:
@@ -101,7 +109,18 @@ def _full_index(grid: TileGrid, zoom: int, offsets: list[int]) -> TileIndex | No
 
 
 def positives_by_level(corners, areas, grid: TileGrid, offsets: list[int], pos: float) -> dict[int, np.ndarray]:
-    """Level -> boolean (n,) whether each footprint has a tile with IoU > pos there (levels that can)."""
+    """Which footprints have a positive tile at each level that can give one.
+
+    Args:
+        corners: (n, 4, 2) footprints.
+        areas: (n,) their areas.
+        grid: the tile grid.
+        offsets: the grid shifts the tiling will use.
+        pos: the positive IoU threshold.
+
+    Returns:
+        Level -> boolean (n,): whether the footprint has a tile with IoU > pos there.
+    """
     out = {}
     if not len(areas):
         return out
@@ -123,9 +142,22 @@ def positives_by_level(corners, areas, grid: TileGrid, offsets: list[int], pos: 
 
 def choose_zooms(poses_path, grid: TileGrid, crs_wkt: str | None, offsets: list[int], pos: float = 0.39,
                  on_map: tuple | None = None) -> LevelChoice:
-    """The levels at which every pose on the map gets a positive at ``pos`` with these offsets (module
-    docstring); an InputError when no pose's footprint lies on the mosaic. ``on_map``: what
-    :func:`footprints_on_map` returned, when the caller has it already."""
+    """The levels at which every pose on the map gets a positive at ``pos`` (module docstring).
+
+    Args:
+        poses_path: the pose file.
+        grid: the mosaic's tile grid.
+        crs_wkt: its CRS.
+        offsets: the grid shifts the tiling will use.
+        pos: the positive IoU threshold.
+        on_map: what :func:`footprints_on_map` returned, when the caller has it already.
+
+    Returns:
+        The LevelChoice (levels, and the share of poses with a positive).
+
+    Raises:
+        InputError: no pose's footprint lies on the mosaic.
+    """
     corners, areas, images, off_map = on_map or footprints_on_map(poses_path, grid, crs_wkt)
     if not len(areas):
         raise InputError(f"{poses_path}: no pose's footprint lies wholly on the mosaic; check the poses' positions "
@@ -167,9 +199,18 @@ def recommended_offsets(tile_size: int) -> list[int]:
 
 def advise_zooms(poses_path, grid: TileGrid, crs_wkt: str | None, offsets: list[int], pos: float,
                  zooms: list[int] | None, log) -> list[int]:
-    """`gtauav tile --poses`: the levels to cut. ``zooms`` None (--zooms auto) takes :func:`choose_zooms`'
-    and logs why; explicit ``zooms`` are kept, with a warning naming a better choice (levels, and offsets
-    where those help) when they give fewer poses a positive."""
+    """`gtauav tile --poses`: the levels to cut.
+
+    Args:
+        poses_path, grid, crs_wkt, offsets, pos: as :func:`choose_zooms`.
+        zooms: None (--zooms auto) takes :func:`choose_zooms`' levels and logs why; explicit levels are kept, with
+            a warning naming a better choice (levels, and offsets where those help) when they give fewer poses a
+            positive.
+        log: the logger to write to.
+
+    Returns:
+        The levels.
+    """
     if zooms is None:
         choice = choose_zooms(poses_path, grid, crs_wkt, offsets, pos)
         for line in choice.lines():

@@ -67,7 +67,18 @@ def _expand_ranges(x0, x1, y0, y1):
 def pair_footprints(
     corners: np.ndarray, areas: np.ndarray, tiles: TileIndex, semi: float, zooms: list[int] | None = None
 ) -> PairArrays:
-    """Every (footprint, tile) with IoU > semi. corners (N, 4, 2), areas (N,)."""
+    """Every (footprint, tile) pair with IoU > semi.
+
+    Args:
+        corners: (N, 4, 2) footprints, metres.
+        areas: (N,) their areas.
+        tiles: the TileIndex of one map.
+        semi: the IoU a pair must pass.
+        zooms: only tiles of these levels (None: all).
+
+    Returns:
+        PairArrays (query row, tile row, IoU, candidates tested).
+    """
     grid = tiles.grid
     bb = np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)  # minx, miny, maxx, maxy
     out_q, out_t, out_iou = [], [], []

@@ -29,8 +29,16 @@ from ..errors import InputError, UsageError
 
 
 def same_area(n: int, test_fraction: float, seed: int) -> np.ndarray:
-    """Boolean (n,) test mask with round(test_fraction * n) seeded random members (1: every query, e.g. to
-    score one's own flight zero-shot)."""
+    """The same-area split's test queries.
+
+    Args:
+        n: the number of queries.
+        test_fraction: the share in test (1: every query, e.g. to score one's own flight zero-shot).
+        seed: the seed of the draw.
+
+    Returns:
+        Boolean (n,) mask with round(test_fraction * n) members.
+    """
     if not 0.0 < test_fraction <= 1.0:
         raise UsageError(f"--test-fraction {test_fraction}: must lie in (0, 1] (1 puts every pose in the test split)")
     rng = np.random.default_rng(seed)
@@ -40,7 +48,16 @@ def same_area(n: int, test_fraction: float, seed: int) -> np.ndarray:
 
 
 def default_test_maps(names: list[str], test_fraction: float, seed: int) -> list[str]:
-    """round(test_fraction * n) maps, at least one and at most n - 1, chosen by seed; in name order."""
+    """The test maps of a cross-area split by map, when none are named.
+
+    Args:
+        names: the dataset's maps.
+        test_fraction: the share of maps in test.
+        seed: the seed of the draw.
+
+    Returns:
+        round(test_fraction * n) names, at least one and at most n - 1, in name order.
+    """
     if len(names) < 2:
         raise UsageError(f"a cross-area split by map needs at least two maps; the dataset has {len(names)}")
     if not 0.0 < test_fraction < 1.0:

@@ -63,7 +63,14 @@ class Report:
     checked: dict = field(default_factory=dict)  # what was checked: the tiles version, the tables' fingerprints
 
     def add(self, level, check, message, ids=()):
-        """Record a finding (level: error, warning or info)."""
+        """Record a finding.
+
+        Args:
+            level: error, warning or info.
+            check: the check's name (files, schema, crs, ...).
+            message: the finding, one line.
+            ids: the query or tile ids concerned (the first 50 kept).
+        """
         ids = [str(i) for i in ids]
         self.findings.append(Finding(level, check, message, ids[:50]))
 
@@ -102,8 +109,19 @@ def _dhash(img: np.ndarray) -> int:
 
 def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0, min_valid: float = 0.5,
              localized: Path | None = None) -> Report:
-    """Check a dataset's files, geometry, labels, image content and splits; with ``localized`` (a `gtauav
-    localize` report) also the photos whose matched heading disagrees with their pose's yaw."""
+    """`gtauav validate`: check a dataset's files, geometry, labels, image content and splits.
+
+    Args:
+        dataset: the dataset.
+        decode: decode every image (content checks); False checks files and tables only.
+        texture_threshold: the texture score below which an image is flagged.
+        min_valid: the valid-pixel share below which a tile is reported mostly nodata.
+        localized: a `gtauav localize` report: also name the photos whose matched heading disagrees with their
+            pose's yaw.
+
+    Returns:
+        The Report (findings and flags); :func:`write_outputs` writes it.
+    """
     ds = Dataset.of(dataset)
     dataset = ds.path
     rep = Report(str(dataset))
@@ -459,7 +477,16 @@ def validate_and_record(dataset: Path, report_path: Path | None = None, **option
 
 
 def write_outputs(dataset: Path, rep: Report, report_path: Path | None = None) -> Path:
-    """validation.json (at ``report_path``, default in the dataset) and flags.parquet; returns the report's path."""
+    """validation.json and flags.parquet of a validation.
+
+    Args:
+        dataset: the dataset.
+        rep: the Report.
+        report_path: where validation.json goes (default: in the dataset).
+
+    Returns:
+        validation.json's path.
+    """
     dataset = Path(dataset)
     write_flags(dataset, rep.flags, rep.checked.get("tiles_version"))
     out = Path(report_path) if report_path else dataset / "validation.json"

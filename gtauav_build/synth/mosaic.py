@@ -84,7 +84,17 @@ ROOFS = np.array([(150, 70, 60), (110, 110, 115), (180, 175, 165), (90, 80, 75),
 
 
 def render_window(row0: int, col0: int, height: int, width: int, seed: int = 0, gsd: float = 0.5) -> np.ndarray:
-    """RGB uint8 (height, width, 3) of the world ``seed`` at pixel rows/cols from (row0, col0)."""
+    """Pixels of the procedural world: a pure function of position and seed, so any window of any size.
+
+    Args:
+        row0, col0: the window's first row and column.
+        height, width: its size.
+        seed: the world.
+        gsd: metres per pixel.
+
+    Returns:
+        RGB uint8 (height, width, 3).
+    """
     m = 1.0 / gsd  # pixels per metre
     rows = np.arange(row0, row0 + height, dtype=np.float64)
     cols = np.arange(col0, col0 + width, dtype=np.float64)
@@ -149,11 +159,25 @@ def write_mosaic(
     compress: str | None = "deflate",
     overwrite: bool = False,
 ) -> Path:
-    """Write a (height or size) x size RGB GeoTIFF strip by strip; return its path.
+    """Write the procedural world as an RGB GeoTIFF, strip by strip.
 
-    origin: ground coordinates of the north-west corner, metres. crs None writes
-    a GeoTIFF in a local metric frame (no CRS), as for a game map. An existing
-    file is replaced only with ``overwrite``.
+    Args:
+        path: the file.
+        size: width in pixels (and height, unless ``height``).
+        gsd: metres per pixel.
+        seed: the world.
+        crs: its CRS; None writes a GeoTIFF in a local metric frame, as for a game map.
+        origin: ground coordinates of the north-west corner, metres.
+        height: rows, when not square.
+        strip: rows generated and written at a time.
+        compress: GeoTIFF compression (None: none).
+        overwrite: replace an existing file.
+
+    Returns:
+        The path.
+
+    Raises:
+        DatasetError: the file exists and ``overwrite`` is not given.
     """
     import rasterio
     from rasterio.transform import from_origin

@@ -51,7 +51,18 @@ def sample_poses(
     bounds: tuple[float, float, float, float], n: int, seed: int = 0, ranges: PoseRanges | None = None,
     max_tries: int = 200,
 ) -> dict[str, np.ndarray]:
-    """n poses uniformly over ``bounds`` (minx, miny, maxx, maxy) with the whole footprint inside."""
+    """Poses drawn uniformly over a box, each with its whole footprint inside.
+
+    Args:
+        bounds: (minx, miny, maxx, maxy) metres.
+        n: how many.
+        seed: the draw's seed.
+        ranges: altitude, attitude and camera ranges (PoseRanges defaults).
+        max_tries: draws per pose before giving up.
+
+    Returns:
+        Column name -> (n,) array, in docs/poses.md's columns.
+    """
     r = ranges or PoseRanges()
     rng = np.random.default_rng(seed)
     minx, miny, maxx, maxy = bounds
@@ -85,9 +96,19 @@ def sample_flight_lines(
     bounds: tuple[float, float, float, float], n: int, seed: int = 0, ranges: PoseRanges | None = None,
     overlap: float = 0.6, max_lines: int = 100_000,
 ) -> dict[str, np.ndarray]:
-    """n poses along straight survey lines: each line has one altitude and heading (yaw follows
-    the line, +-5 degrees), consecutive views overlap by ``overlap`` of the footprint length,
-    and only poses whose whole footprint lies inside ``bounds`` are kept."""
+    """Poses along straight survey lines, as a mapping flight flies.
+
+    Args:
+        bounds: (minx, miny, maxx, maxy) metres; only poses whose whole footprint lies inside are kept.
+        n: how many.
+        seed: the draw's seed.
+        ranges: altitude, attitude and camera ranges.
+        overlap: consecutive views overlap by this share of the footprint length.
+        max_lines: lines tried before giving up.
+
+    Returns:
+        Column name -> (n,) array; each line has one altitude and heading (yaw follows the line, +-5 degrees).
+    """
     r = ranges or PoseRanges()
     if not 0.0 <= overlap < 1.0:
         raise UsageError(f"overlap {overlap}: must lie in [0, 1)")
@@ -121,7 +142,13 @@ def sample_flight_lines(
 
 
 def write_poses_csv(path, poses: dict[str, np.ndarray], overwrite: bool = False) -> None:
-    """The poses as CSV in docs/poses.md's columns (atomically; an existing file only with ``overwrite``)."""
+    """The poses as CSV in docs/poses.md's columns, atomically.
+
+    Args:
+        path: the file.
+        poses: column name -> array.
+        overwrite: replace an existing file.
+    """
     refuse_existing(path, overwrite)
 
     order = ["image", "x", "y", "alt", "roll", "pitch", "yaw", "hfov", "vfov", "width", "height"]

@@ -60,7 +60,16 @@ class Texture:
 
 
 def ground_points(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height) -> np.ndarray:
-    """Ground (x, y) of every pixel centre of one view: (height, width, 2). NaN where the ray misses."""
+    """Where every pixel centre of one view meets flat ground.
+
+    Args:
+        x, y, alt, roll, pitch, yaw: the pose (metres, degrees).
+        fx, fy, cx, cy: intrinsics in pixels of this view's size.
+        width, height: the view's size.
+
+    Returns:
+        (height, width, 2) ground x, y; NaN where the ray misses the ground.
+    """
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
     rays = pixel_rays(u, v, fx, fy, cx, cy)
     r = rotation([roll], [pitch], [yaw])[0]
@@ -71,7 +80,16 @@ def ground_points(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height) ->
 
 
 def render_view(tex: Texture, pose: dict, width: int, height: int) -> np.ndarray:
-    """RGB uint8 (height, width, 3). pose: x, y, alt, roll, pitch, yaw, fx, fy, cx, cy (for this size)."""
+    """One drone view of the texture.
+
+    Args:
+        tex: the mosaic's Texture.
+        pose: x, y, alt, roll, pitch, yaw, fx, fy, cx, cy (intrinsics for this size).
+        width, height: the view's size.
+
+    Returns:
+        RGB uint8 (height, width, 3).
+    """
     if width < 1 or height < 1:
         raise UsageError(f"image size {width}x{height}: both sides must be at least 1 pixel")
     g = ground_points(pose["x"], pose["y"], pose["alt"], pose["roll"], pose["pitch"], pose["yaw"],
@@ -100,7 +118,19 @@ STYLES = {
 
 
 def apply_style(img: np.ndarray, style: str, seed: int) -> np.ndarray:
-    """A controllable domain gap between drone and satellite views, seeded per image."""
+    """A controllable domain gap between drone and satellite views.
+
+    Args:
+        img: RGB uint8.
+        style: one of STYLES ("none" returns the image unchanged).
+        seed: the image's own seed (its exposure, colour, shadow and haze draws).
+
+    Returns:
+        The styled image.
+
+    Raises:
+        UsageError: an unknown style.
+    """
     p = STYLES.get(style)
     if p is None:
         raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")

@@ -42,8 +42,28 @@ log = get_logger("render")
 def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple[int, int] | None = None,
                  style: str = "none", seed: int = 0, workers: int | None = None, overwrite: bool = False,
                  camera: CameraDefaults | None = None) -> RenderSummary:
-    """Render every usable pose; skip images already on disk unless overwrite. An error when no view
-    is rendered or kept; otherwise the refused rows and failed views are in the summary and rejects."""
+    """`gtauav render`: draw every usable pose's view into DATASET/drone/images.
+
+    Views already drawn from the same pose and settings are kept (drone/renders.parquet); files gtauav did not draw
+    are kept unless ``overwrite``.
+
+    Args:
+        dataset: the dataset directory; its writer lock is held throughout.
+        mosaic_path: the orthomosaic to render from.
+        poses_path: the pose file.
+        size: (width, height) of every view, overriding the file's.
+        style: the domain gap (synth/render.py STYLES).
+        seed: the style's seed (each view's own depends on its row).
+        workers: threads drawing views (default: one per core, at most 8).
+        overwrite: redraw every view, and draw over files gtauav did not draw.
+        camera: defaults for the camera columns the file lacks.
+
+    Returns:
+        The RenderSummary; refused rows and failed views are in it and in drone/render_rejects.csv.
+
+    Raises:
+        InputError: no view rendered or kept.
+    """
     if style not in STYLES:
         raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")
     if size is not None and (size[0] < 1 or size[1] < 1):

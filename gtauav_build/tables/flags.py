@@ -27,8 +27,14 @@ META_KEY = "gtauav_flags"
 
 
 def write_flags(dataset: Path, flags: list[tuple], tiles_version: str | None) -> None:
-    """(kind, id, score, reason, file) rows, kind 'query' or 'tile', file the flagged image relative to the
-    dataset (or None); each file's size and modification time are recorded with it."""
+    """Write DATASET/flags.parquet, each flagged image's size and modification time recorded with it.
+
+    Args:
+        dataset: the dataset directory.
+        flags: (kind, id, score, reason, file) rows: kind 'query' or 'tile', file the flagged image relative to
+            the dataset (or None).
+        tiles_version: the tiles' version the flags were computed on (stored in the file's metadata).
+    """
     dataset = Path(dataset)
     stats = [_stat(dataset, f[4] if len(f) > 4 else None) for f in flags]
     write_dataset_table(dataset, "flags", {

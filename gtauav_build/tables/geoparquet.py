@@ -32,7 +32,16 @@ def crs_projjson(crs_wkt: str | None) -> dict | None:
 
 
 def geo_metadata(geometries: np.ndarray, column: str, crs_wkt: str | None) -> dict:
-    """GeoParquet 1.1 "geo" metadata for a WKB geometry column."""
+    """GeoParquet 1.1 "geo" metadata for a WKB geometry column.
+
+    Args:
+        geometries: shapely geometries (None allowed), for the bounding box and geometry types.
+        column: the geometry column's name (the primary column).
+        crs_wkt: its CRS, or None for a local metric frame ("crs": null).
+
+    Returns:
+        The metadata as a dict, ready for json.dumps.
+    """
     geometries = geometries[~shapely.is_missing(geometries)]  # nulls (e.g. imported queries) carry no shape
     types = sorted({t for t in shapely.get_type_id(geometries).tolist()})
     names = {0: "Point", 1: "LineString", 3: "Polygon", 6: "MultiPolygon"}
@@ -62,7 +71,17 @@ def write_table(
     schema: pa.Schema | None = None,
     extra_metadata: Mapping[str, str] | None = None,
 ) -> None:
-    """Write ``columns`` (name -> array) plus an optional shapely geometry column, atomically."""
+    """Write a Parquet table (zstd) atomically, with an optional GeoParquet geometry column.
+
+    Args:
+        path: the file to replace.
+        columns: name -> values (numpy, list or pyarrow arrays).
+        geometry: shapely geometries, stored as WKB in ``geometry_column`` with GeoParquet metadata.
+        geometry_column: its name.
+        crs_wkt: the geometry's CRS (None: a local metric frame).
+        schema: the pyarrow schema to write with, when the columns' own types are not the ones wanted.
+        extra_metadata: key -> text added to the file's metadata.
+    """
     arrays = dict(columns)
     if geometry is not None:
         arrays[geometry_column] = pa.array(shapely.to_wkb(geometry).tolist(), type=pa.binary())
@@ -78,7 +97,19 @@ def write_table(
 
 
 def read_table(path: Path, required: Sequence[str] = (), what: str = "table") -> pa.Table:
-    """Read a Parquet table and check it has the required columns."""
+    """Read a Parquet table and check its columns.
+
+    Args:
+        path: the file.
+        required: columns that must be present.
+        what: what the table is, for the error.
+
+    Returns:
+        The pyarrow Table.
+
+    Raises:
+        DatasetError: the file does not read as Parquet, or lacks a required column (named).
+    """
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: {what} not found")

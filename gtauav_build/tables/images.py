@@ -62,16 +62,34 @@ def header_size(path: Path) -> tuple[int, int, str]:
 
 
 def reduction(size: tuple[int, int], fmt: str, min_side: int | None) -> int:
-    """The largest JPEG reduction (8, 4, 2 or 1) whose shorter side still holds ``min_side`` pixels (1 when
-    the caller needs every pixel, or for formats that decode whole)."""
+    """The JPEG DCT reduction to decode with.
+
+    Args:
+        size: (width, height) from the header.
+        fmt: the format the header names ("jpeg", "png", ...).
+        min_side: pixels the reader needs on the shorter side; None for every pixel.
+
+    Returns:
+        The largest of 8, 4, 2, 1 that keeps ``min_side`` pixels on the shorter side (1 for formats that decode
+        whole, or when every pixel is needed).
+    """
     if fmt != "JPEG" or not min_side:
         return 1
     return next((r for r in REDUCTIONS if min(size) / r >= min_side), 1)
 
 
 def check_decodable(path: Path, size: tuple[int, int], fmt: str, r: int = 1) -> None:
-    """An InputError when decoding ``path`` (``size`` and ``fmt`` from :func:`header_size`) reduced by ``r``
-    would hold more than MAX_DECODED_PIXELS (only a JPEG decodes reduced; other formats decode whole)."""
+    """Refuse an image whose decode would hold more than MAX_DECODED_PIXELS.
+
+    Args:
+        path: the image, for the error.
+        size: (width, height) from :func:`header_size`.
+        fmt: the format from :func:`header_size` (only a JPEG decodes reduced).
+        r: the reduction the decode will use.
+
+    Raises:
+        InputError: naming the file, its size and what to do.
+    """
     w, h = size
     r = r if fmt == "JPEG" else 1
     if (w // r) * (h // r) > MAX_DECODED_PIXELS:
@@ -80,9 +98,20 @@ def check_decodable(path: Path, size: tuple[int, int], fmt: str, r: int = 1) -> 
 
 
 def read_image(path: Path, min_side: int | None = None, mode: str = "colour") -> np.ndarray:
-    """The image as BGR (``mode`` 'colour') or grey uint8, a JPEG decoded reduced while its shorter side keeps
-    ``min_side`` pixels; an InputError, naming the file, for what is not a regular file, not an image, would
-    decode to more than MAX_DECODED_PIXELS, or does not decode."""
+    """Read an image safely: header first, bounded decode, one-line errors.
+
+    Args:
+        path: a regular image file.
+        min_side: pixels the caller needs on the shorter side; a JPEG decodes reduced while it keeps them.
+        mode: 'colour' (BGR) or 'grey'.
+
+    Returns:
+        uint8 array, (H, W, 3) BGR or (H, W).
+
+    Raises:
+        InputError: naming the file, for what is not a regular file, not an image, would decode to more than
+            MAX_DECODED_PIXELS, or does not decode.
+    """
     w, h, fmt = header_size(path)
     r = reduction((w, h), fmt, min_side)
     check_decodable(path, (w, h), fmt, r)

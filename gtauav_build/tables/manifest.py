@@ -49,7 +49,17 @@ def write_manifest(dataset: Path, manifest: dict) -> None:
 
 
 def update_section(dataset: Path, section: str, value: dict | None, **top_level) -> dict:
-    """Replace one section (None removes it) and any top-level keys; return the new manifest."""
+    """Replace one section of dataset.json atomically (the low-level writer under begin/commit_section).
+
+    Args:
+        dataset: the dataset directory.
+        section: the section's name; its value replaces the old one whole.
+        value: the new section; None removes it.
+        **top_level: top-level keys to set with it (crs_wkt).
+
+    Returns:
+        The new manifest.
+    """
     manifest = read_manifest(dataset)
     if value is None:
         manifest.pop(section, None)
@@ -79,8 +89,17 @@ def file_stamp(path: Path) -> tuple[int, int]:
 
 
 def file_fingerprint(path: Path, blocks: int = 16, block_size: int = 1 << 16) -> dict:
-    """Size and a SHA-256 of ``blocks`` evenly spread 64 KiB blocks (first and last included): about 1 MB read
-    whatever the file's size, and a regenerated mosaic differs in its header and sampled data."""
+    """A file's identity, cheap whatever its size.
+
+    Args:
+        path: the file.
+        blocks: how many evenly spread blocks to hash (first and last included).
+        block_size: bytes per block (64 KiB: about 1 MB read in all).
+
+    Returns:
+        {"size", "sampled_sha256", "mtime_ns"}: a regenerated mosaic differs in its header and sampled data; the
+        mtime is recorded, not compared, so a copy keeps its identity.
+    """
     path = Path(path)
     size = path.stat().st_size
     h = hashlib.sha256(str(size).encode())
@@ -147,8 +166,19 @@ def begin_section(dataset: Path, name: str, fields: dict, inputs: dict | None = 
 
 
 def commit_section(dataset: Path, name: str, fields: dict | None = None) -> dict:
-    """Mark section ``name`` "complete": the in-progress section begun by :func:`begin_section` plus ``fields``.
-    A section not in progress is a bug in the writer (a ValueError), not bad input."""
+    """Mark section ``name`` "complete": the section :func:`begin_section` wrote, plus ``fields``.
+
+    Args:
+        dataset: the dataset directory.
+        name: the section begun.
+        fields: what the finished section adds (counts, grid, ...).
+
+    Returns:
+        The section as written.
+
+    Raises:
+        ValueError: the section is not in progress (a bug in the writer, not bad input).
+    """
     section = read_manifest(dataset).get(name) or {}
     if section.get("status") != "in-progress":
         raise ValueError(f"{dataset}: commit_section({name!r}) without begin_section")
@@ -158,7 +188,13 @@ def commit_section(dataset: Path, name: str, fields: dict | None = None) -> dict
 
 
 def mark_stale(dataset: Path, name: str, reason: str) -> None:
-    """Mark a complete section "stale" with the reason, so readers refuse it and say why."""
+    """Mark a section "stale", so readers refuse it and say why.
+
+    Args:
+        dataset: the dataset directory.
+        name: the section (e.g. "pairing" once its tiles are rebuilt); absent sections are left alone.
+        reason: why, as readers will print it.
+    """
     section = read_manifest(dataset).get(name)
     if section:
         update_section(dataset, name, {**section, "status": "stale", "stale_reason": reason})

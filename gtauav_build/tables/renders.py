@@ -65,9 +65,17 @@ def drawn_as(record: dict | None, path: Path) -> bool:
 
 
 def view_mismatch(record: dict | None, path: Path, pose_digest: str) -> str | None:
-    """Why the view at ``path`` does not show the pose of digest ``pose_digest``: "pending" (an interrupted
-    render meant to write it), "other pose" (drawn from another pose, file unchanged since), or None (no
-    record, a file replaced since it was drawn, or the same pose)."""
+    """Why the view at ``path`` does not show the pose of digest ``pose_digest``.
+
+    Args:
+        record: the view's render record (drone/renders.parquet), or None.
+        path: the view's file.
+        pose_digest: the digest of the pose row that should be shown.
+
+    Returns:
+        "pending" (an interrupted render meant to write it), "other pose" (drawn from another pose, file unchanged
+        since), or None (no record, a file replaced since it was drawn, or the same pose).
+    """
     if record is None:
         return None
     if record["file_size"] == PENDING:
@@ -105,7 +113,14 @@ class Journal:
         self._write({"pending": [str(n) for n in names]})
 
     def done(self, name: str, pose_digest: str, settings_digest: str, path: Path) -> None:
-        """Record a view just written (its file's size and time as they are now)."""
+        """Record a view just written.
+
+        Args:
+            name: the view's image name.
+            pose_digest: the digest of the pose row it shows.
+            settings_digest: the digest of the render settings it was drawn with.
+            path: its file, whose size and modification time are recorded as they are now.
+        """
         size, mtime = file_stamp(path)
         self._write({"image": name, "pose_digest": pose_digest, "settings_digest": settings_digest,
                      "file_size": size, "file_mtime_ns": mtime})

@@ -56,8 +56,16 @@ MANIFEST = {
 
 
 def check_columns(table, path, fix: str) -> None:
-    """A DatasetError naming the first of ``table``'s known columns (tables/format.py) that holds the wrong kind
-    of value (tables written by gtauav always hold the right one)."""
+    """Refuse a table whose known columns (tables/format.py) hold the wrong kind of value.
+
+    Args:
+        table: the pyarrow Table read.
+        path: its file, for the error.
+        fix: what to do, appended to the error.
+
+    Raises:
+        DatasetError: naming the first column that holds text where numbers belong, or the reverse.
+    """
     kinds = column_kinds()
     for name, field in zip(table.column_names, table.schema):
         t = field.type
@@ -69,7 +77,18 @@ def check_columns(table, path, fix: str) -> None:
 
 
 def check(document, schema: dict, where: str, fix: str, error: type[GtauavError] = DatasetError) -> None:
-    """Raise ``error`` naming ``where``, the key path and the problem when ``document`` breaks ``schema``."""
+    """Check a JSON document against a schema, in one line when it breaks it.
+
+    Args:
+        document: the parsed JSON.
+        schema: a JSON schema (draft 2020-12).
+        where: the file, for the error.
+        fix: what to do, appended to the error.
+        error: the GtauavError class to raise.
+
+    Raises:
+        error: naming ``where``, the key path, the value and what was expected.
+    """
     err = jsonschema.exceptions.best_match(jsonschema.Draft202012Validator(schema).iter_errors(document))
     if err is None:
         return

@@ -88,12 +88,29 @@ class TileGrid:
         return max(0, math.ceil((cols - offset) / t)), max(0, math.ceil((rows - offset) / t))
 
     def tile_bounds(self, zoom: int, offset: int, x: int, y: int) -> TileBounds:
-        """Ground bounds of tile (x, y) of level ``zoom`` in the grid shifted by ``offset`` level pixels."""
+        """Ground bounds of one tile.
+
+        Args:
+            zoom: the level.
+            offset: the grid's shift in level pixels (east and south).
+            x, y: the tile's column from west and row from north.
+
+        Returns:
+            TileBounds in metres of the grid's CRS.
+        """
         minx, miny, maxx, maxy = self.tile_bounds_array(zoom, offset, np.asarray(x), np.asarray(y))
         return TileBounds(float(minx), float(miny), float(maxx), float(maxy))
 
     def tile_bounds_array(self, zoom: int, offset: int, x, y):
-        """Vectorised bounds: arrays (minx, miny, maxx, maxy)."""
+        """Vectorised :meth:`tile_bounds`.
+
+        Args:
+            zoom, offset: the level and grid shift.
+            x, y: arrays of tile columns and rows.
+
+        Returns:
+            Arrays (minx, miny, maxx, maxy), metres.
+        """
         g = self.gsd(zoom)
         t = self.tile_size
         x = np.asarray(x, dtype=np.int64)
@@ -105,15 +122,28 @@ class TileGrid:
         return minx, miny, maxx, maxy
 
     def tile_for_point(self, zoom: int, offset: int, px: float, py: float) -> tuple[int, int]:
-        """The (x, y) of the tile at ``zoom``/``offset`` that contains the point (edge rule above).
+        """The tile at ``zoom``/``offset`` that contains a point (edge rule above).
 
-        Indices may be negative or past the last tile for points off the mosaic.
+        Args:
+            zoom, offset: the level and grid shift.
+            px, py: the point, metres.
+
+        Returns:
+            (x, y) of the tile; negative or past the last tile for points off the mosaic.
         """
         xs, ys = self.tiles_for_points(zoom, offset, np.asarray([px]), np.asarray([py]))
         return int(xs[0]), int(ys[0])
 
     def tiles_for_points(self, zoom: int, offset: int, px, py):
-        """Vectorised tile_for_point, exactly consistent with ``tile_bounds_array``."""
+        """Vectorised :meth:`tile_for_point`, exactly consistent with :meth:`tile_bounds_array`.
+
+        Args:
+            zoom, offset: the level and grid shift.
+            px, py: arrays of points, metres.
+
+        Returns:
+            Arrays (x, y) of tile indices.
+        """
         g = self.gsd(zoom)
         t = self.tile_size
         px = np.asarray(px, dtype=np.float64)
@@ -138,7 +168,15 @@ class TileGrid:
 
 
 def tile_name(zoom: int, offset: int, x: int, y: int, ext: str) -> str:
-    """GTA-UAV naming: {zoom}_{offset}_{x}_{y}.{ext}."""
+    """A tile's file name in GTA-UAV's naming.
+
+    Args:
+        zoom, offset, x, y: the tile's level, grid shift, column and row.
+        ext: the file extension without the dot.
+
+    Returns:
+        "{zoom}_{offset}_{x}_{y}.{ext}".
+    """
     return f"{zoom}_{offset}_{x}_{y}.{ext}"
 
 

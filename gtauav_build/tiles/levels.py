@@ -35,7 +35,17 @@ TileSink = Callable[[int, int, int, int, np.ndarray, np.ndarray | None], None]
 
 
 def plan_chains(grid: TileGrid, mosaic: Mosaic, zooms: list[int]) -> list[list[int]]:
-    """Group zooms into chains, finest first: [[root, root-1, ..., lowest], [upsampled root], ...]."""
+    """Group levels into chains that each read the mosaic once.
+
+    Args:
+        grid: the tile grid.
+        mosaic: the source (its resolution decides which levels are resampled from it).
+        zooms: the levels to cut.
+
+    Returns:
+        Chains, finest first: [[root, root-1, ..., lowest], [an upsampled root], ...]; each chain's coarser levels
+        are reduced from its root.
+    """
     finer, coarser = [], []
     for z in sorted(set(zooms), reverse=True):
         g = grid.gsd(z)
@@ -150,9 +160,18 @@ def _opencv_block(mosaic: Mosaic, r: int, n: int, c: int, m: int, pq: tuple[int,
 
 
 def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Iterator[tuple]:
-    """Full-width bands of a level resampled from the source: (rgb, alpha or None). A band whose source
-    window would pass BLOCK_SOURCE_PIXELS (a root level far coarser than the mosaic) is computed in smaller
-    blocks, so memory stays bounded whatever the scale."""
+    """Full-width bands of a level resampled from the source, memory bounded whatever the scale.
+
+    Args:
+        mosaic: the source.
+        grid: the tile grid.
+        zoom: the level.
+        band_rows: level rows per band.
+
+    Yields:
+        (rgb, alpha or None) per band; a band whose source window would pass BLOCK_SOURCE_PIXELS (a root level far
+        coarser than the mosaic) is computed in smaller blocks with the same pixels.
+    """
     rows, cols = grid.level_shape(zoom)
     g = grid.gsd(zoom)
     sx, sy = g / mosaic.res_x, g / mosaic.res_y
@@ -251,7 +270,16 @@ def stream_levels(
     sink: TileSink,
     on_band: Callable[[], None] | None = None,
 ) -> None:
-    """Produce every tile of ``zooms`` x ``offsets`` (with padding) through ``sink``."""
+    """Produce every tile of ``zooms`` x ``offsets``, reading the mosaic once per chain.
+
+    Args:
+        mosaic: the source.
+        grid: the tile grid.
+        zooms: the levels.
+        offsets: the grid shifts, level pixels.
+        sink: called as sink(zoom, offset, x, y, rgb, alpha) for each tile, padding included.
+        on_band: called after each band is read (progress, tests).
+    """
     wanted = set(zooms)
     for chain in plan_chains(grid, mosaic, zooms):
         buffers = [LevelBuffer(z, grid, offsets, sink if z in wanted else None) for z in chain]

@@ -141,7 +141,16 @@ def check_declared_size(mosaic: Mosaic) -> None:
 
 
 def check_levels(mosaic: Mosaic, grid: TileGrid, options: TileOptions) -> None:
-    """Refuse zooms far past the mosaic's own resolution, or more tiles than a disk holds, unless forced."""
+    """Refuse levels far past the mosaic's own resolution, or more tiles than a disk holds.
+
+    Args:
+        mosaic: the source.
+        grid: the tile grid.
+        options: the tiling options (``force`` lets both through).
+
+    Raises:
+        UsageError: naming the levels and the tile count, and --force.
+    """
     if options.force:
         return
     check_declared_size(mosaic)
@@ -308,7 +317,21 @@ def build_pyramid(
     overwrite: bool = False,
     command_args: dict | None = None,
 ) -> TileSummary:
-    """Tile ``mosaic`` into ``dataset``; see the module doc for resume rules."""
+    """Tile ``mosaic`` into ``dataset`` (resume rules in the module doc).
+
+    Args:
+        mosaic: an open Mosaic.
+        dataset: the dataset directory; its writer lock is held throughout.
+        options: levels, tile size, offsets, format, workers.
+        overwrite: replace tiles made with other arguments (and mark the pairing stale).
+        command_args: the command line's arguments, recorded in dataset.json.
+
+    Returns:
+        The run's TileSummary.
+
+    Raises:
+        UsageError, DatasetError: one line naming the option or what is in the way.
+    """
     options.validate()
     dataset = Path(dataset)
     t_start = time.perf_counter()
@@ -342,9 +365,21 @@ def build_pyramid(
 def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple | None = None,
                 crs: str | None = None, warp: bool = False, overwrite: bool = False,
                 choose_zooms: Callable[[TileGrid, str | None], list[int]] | None = None) -> TileSummary:
-    """`gtauav tile`: open ``mosaic`` (a GeoTIFF; a plain image with ``bounds`` in ``crs``; with ``warp``,
-    a mosaic in degrees warped to ``crs``, default its centre's UTM zone) and tile it into ``dataset``.
-    ``choose_zooms(grid, crs_wkt)``, when given, picks the levels once the grid is known (--zooms auto)."""
+    """`gtauav tile`: open a mosaic and tile it into ``dataset``.
+
+    Args:
+        dataset: the dataset directory.
+        mosaic: a GeoTIFF, or a plain image georeferenced by ``bounds`` in ``crs``.
+        options: the tiling options.
+        bounds: (minx, miny, maxx, maxy) metres for a plain image.
+        crs: the CRS of ``bounds``, or with ``warp`` the CRS to warp to (default: the centre's UTM zone).
+        warp: warp a mosaic in degrees to metres while tiling.
+        overwrite: replace tiles made with other arguments.
+        choose_zooms: (grid, crs_wkt) -> levels, when the levels are picked once the grid is known (--zooms auto).
+
+    Returns:
+        The run's TileSummary.
+    """
     if warp and bounds:
         raise UsageError("--warp reads the file's own georeferencing; leave out --bounds")
     opened = open_warped_mosaic(mosaic, dst_crs=crs) if warp else open_mosaic(
@@ -358,7 +393,14 @@ def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple
 
 
 def write_tiles_table(dataset: Path, grid: TileGrid, rows: list[tuple], crs_wkt: str | None) -> None:
-    """DATASET/tiles.parquet from rows (zoom, offset, x, y, relative path, valid fraction); bounds from the grid."""
+    """Write DATASET/tiles.parquet (tables/format.py TILES); bounds come from the grid.
+
+    Args:
+        dataset: the dataset directory.
+        grid: the tile grid.
+        rows: (zoom, offset, x, y, path relative to the dataset, valid fraction) per tile.
+        crs_wkt: the grid's CRS, or None for a local metric frame.
+    """
     zoom, offset, x, y, rel, frac = (np.array(c) for c in zip(*rows))
     zoom = zoom.astype(np.int16)
     offset = offset.astype(np.int16)

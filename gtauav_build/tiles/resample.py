@@ -30,6 +30,16 @@ def area_axis(a: np.ndarray, axis: int, start: float, scale: float, n_out: int) 
     few source pixels k its interval meets (at most ceil(scale) + 1), summed as
     one weighted gather per term: the same integral a cumulative sum gives,
     without the cumulative sum's strided passes over the whole window.
+
+    Args:
+        a: the window, float.
+        axis: the axis resampled.
+        start: where output pixel 0 starts, in source pixels.
+        scale: source pixels per output pixel (>= 1).
+        n_out: output pixels.
+
+    Returns:
+        The resampled array.
     """
     n_in = a.shape[axis]
     edges = np.clip(start + scale * np.arange(n_out + 1, dtype=np.float64), 0.0, n_in)
@@ -50,7 +60,18 @@ def area_axis(a: np.ndarray, axis: int, start: float, scale: float, n_out: int) 
 
 
 def linear_axis(a: np.ndarray, axis: int, start: float, scale: float, n_out: int) -> np.ndarray:
-    """Linear interpolation at output pixel centres along ``axis``; zero outside the window."""
+    """Linear interpolation at output pixel centres along ``axis``; zero outside the window.
+
+    Args:
+        a: the window, float.
+        axis: the axis resampled.
+        start: where output pixel 0 starts, in source pixels.
+        scale: source pixels per output pixel (< 1: enlarging).
+        n_out: output pixels.
+
+    Returns:
+        The resampled array.
+    """
     a = np.moveaxis(a, axis, 0)
     n_in = a.shape[0]
     centers = start + scale * (np.arange(n_out, dtype=np.float64) + 0.5) - 0.5
@@ -64,7 +85,14 @@ def linear_axis(a: np.ndarray, axis: int, start: float, scale: float, n_out: int
 
 
 def resample_axis(a, axis, start, scale, n_out):
-    """Resample ``a`` along ``axis``: area averaging when shrinking (scale >= 1), linear when enlarging."""
+    """Resample ``a`` along ``axis``: area averaging when shrinking (scale >= 1), linear when enlarging.
+
+    Args:
+        a, axis, start, scale, n_out: as :func:`area_axis`.
+
+    Returns:
+        The resampled array.
+    """
     fn = area_axis if scale >= 1 else linear_axis
     return fn(a, axis, start, scale, n_out)
 
@@ -79,12 +107,18 @@ def resample_window(
     out_h: int,
     out_w: int,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Resample a source window to (out_h, out_w).
+    """Resample a source window to (out_h, out_w), validity weighted.
 
-    rgb: uint8 (h, w, 3); valid: validity weights (h, w) in [0, 1] (uint8 or
-    float), or None when every pixel is valid.
-    Returns (rgb uint8 (out_h, out_w, 3), alpha float32 (out_h, out_w) in [0, 1],
-    or None when the fast path ran and every output pixel is fully valid).
+    Args:
+        rgb: uint8 (h, w, 3).
+        valid: validity weights (h, w) in [0, 1] (uint8 or float), or None when every pixel is valid.
+        start_y, start_x: where the output grid starts inside the window, source pixels.
+        scale_y, scale_x: source pixels per output pixel.
+        out_h, out_w: the output size.
+
+    Returns:
+        (rgb uint8 (out_h, out_w, 3), alpha float32 (out_h, out_w) in [0, 1], or None when the fast path ran and
+        every output pixel is fully valid).
     """
     f = scale_x
     aligned = (
@@ -143,9 +177,17 @@ def halve(rgb: np.ndarray, alpha: np.ndarray | None) -> tuple[np.ndarray, np.nda
 
 
 def source_span(start_level_px: int, n_level_px: int, scale: float, margin: int) -> tuple[int, int, float]:
-    """Integer source pixel range covering level pixels [start, start + n), and the
-    fractional start of the level grid inside it. ``margin`` extra source pixels
-    each side serve interpolation."""
+    """The source pixels a run of level pixels needs.
+
+    Args:
+        start_level_px: the first level pixel.
+        n_level_px: how many level pixels.
+        scale: source pixels per level pixel.
+        margin: extra source pixels each side, for interpolation.
+
+    Returns:
+        (first source pixel, source pixel count, fractional start of the level grid inside that range).
+    """
     lo = start_level_px * scale
     hi = (start_level_px + n_level_px) * scale
     s0 = math.floor(lo + 1e-9) - margin

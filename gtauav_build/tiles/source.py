@@ -69,10 +69,15 @@ class Mosaic:
         return (self.x0, self.y0 - self.height_m, self.x0 + self.width_m, self.y0)
 
     def read(self, row0: int, row1: int, col0: int, col1: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """Pixels [row0, row1) x [col0, col1), zero-padded outside the mosaic.
+        """Read a window, zero-padded outside the mosaic.
 
-        Returns (rgb uint8 (h, w, 3), valid uint8 (h, w) with 1 = valid, or None
-        when every pixel of the window lies on the mosaic and the mosaic has no mask).
+        Args:
+            row0, row1: rows [row0, row1), may pass the mosaic's edges.
+            col0, col1: columns [col0, col1).
+
+        Returns:
+            (rgb uint8 (h, w, 3), valid uint8 (h, w) with 1 = valid, or None when every pixel of the window lies on
+            the mosaic and the mosaic has no mask).
         """
         from rasterio.windows import Window
 
@@ -126,7 +131,14 @@ class Mosaic:
 
 
 def utm_epsg(west: float, south: float, east: float, north: float) -> int | None:
-    """The WGS 84 UTM zone (EPSG code) of a lon/lat box's centre, or None outside UTM's range."""
+    """The WGS 84 UTM zone of a lon/lat box's centre.
+
+    Args:
+        west, south, east, north: the box, degrees.
+
+    Returns:
+        The zone's EPSG code (326xx north, 327xx south), or None outside UTM's latitudes.
+    """
     lon, lat = (west + east) / 2, (south + north) / 2
     if not (-80 <= lat <= 84 and -180 <= lon <= 180):
         return None
@@ -182,8 +194,17 @@ def open_mosaic(
 ) -> Mosaic:
     """Open a mosaic for windowed reading; refuse what cannot be tiled on a metric grid.
 
-    bounds (minx, miny, maxx, maxy) and crs georeference a plain image; for a
-    GeoTIFF they must agree with the file (bounds override with a warning).
+    Args:
+        path: a GeoTIFF (north-up, 8-bit), or a plain image.
+        bounds: (minx, miny, maxx, maxy) metres georeferencing a plain image; for a GeoTIFF they override the
+            file's own, with a warning.
+        crs: the CRS of the bounds; for a GeoTIFF it must agree with the file's.
+
+    Returns:
+        The Mosaic (a context manager that closes the file).
+
+    Raises:
+        InputError, CRSError, UsageError: one line naming the file or option and what to do.
     """
     from rasterio.enums import ColorInterp
 
@@ -208,12 +229,19 @@ def open_warped_mosaic(
     """Open a mosaic in degrees (or without georeferencing) through a WarpedVRT onto a metric CRS.
 
     Real datasets (UAV-VisLoc) ship maps in WGS84 lon/lat, sometimes with the
-    corners only in a side file: ``lonlat_bounds`` (west, south, east, north,
-    outer pixel edges) georeferences a file that has none, and is checked
-    against one that has. The warp (bilinear) happens window by window as the
-    tiler reads, so nothing is written and memory stays bounded. dst_crs
-    defaults to the UTM zone of the map's centre. A file already in a
-    projected CRS opens unwarped.
+    corners only in a side file. The warp (bilinear) happens window by window as
+    the tiler reads, so nothing is written and memory stays bounded. A file
+    already in a projected CRS opens unwarped.
+
+    Args:
+        path: the mosaic.
+        lonlat_bounds: (west, south, east, north) outer pixel edges, degrees: georeference a file that has none,
+            and are checked against one that has.
+        dst_crs: the metric CRS to warp to (default: the UTM zone of the map's centre).
+        mismatch_px: how far (pixels) the file's own corners may lie from ``lonlat_bounds`` before a warning.
+
+    Returns:
+        The Mosaic.
     """
     from pyproj import CRS
     from rasterio.enums import ColorInterp, Resampling

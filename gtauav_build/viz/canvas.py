@@ -31,7 +31,14 @@ class Canvas:
         return (np.asarray(x) - self.x0) / self.gsd, (self.y0 - np.asarray(y)) / self.gsd
 
     def polyline(self, xy: np.ndarray, colour, thickness: int = 2, closed: bool = True) -> None:
-        """Draw a ground polyline (n, 2) on the picture."""
+        """Draw a ground polyline on the picture.
+
+        Args:
+            xy: (n, 2) ground points, metres.
+            colour: BGR.
+            thickness: pixels.
+            closed: join the last point to the first.
+        """
         c, r = self.to_px(xy[:, 0], xy[:, 1])
         pts = np.round(np.stack([c, r], -1) * 16).astype(np.int32)  # 4 bits of sub-pixel precision
         cv2.polylines(self.image, [pts], closed, colour, thickness, cv2.LINE_8, shift=4)
@@ -39,7 +46,18 @@ class Canvas:
 
 def stitch(dataset: Path, zoom: int | None = None, bounds=None, max_side: int = 1600,
            map_name: str | None = None) -> Canvas:
-    """The level raster of ``zoom`` (offset-0 tiles) over ``bounds`` (default: the whole mosaic or map)."""
+    """A level raster stitched from its offset-0 tiles.
+
+    Args:
+        dataset: the tiled dataset.
+        zoom: the level (default: the finest that fits ``max_side``).
+        bounds: the ground box (default: the whole mosaic or map).
+        max_side: the picture's longer side, pixels.
+        map_name: the map, in a dataset of several.
+
+    Returns:
+        The Canvas (picture plus ground-to-pixel transform).
+    """
     ds = Dataset.of(dataset)
     grid = ds.grid(map_name)
     cols = ["zoom", "offset", "x", "y", "path"] + (["map"] if map_name is not None else [])

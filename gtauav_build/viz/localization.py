@@ -28,9 +28,22 @@ def _row(localized: Path, query_id: str) -> dict:
 
 
 def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, height: int = 480) -> dict:
-    """Drone view (left) and chosen tile (right) with the inlier matches, the view's outline on the tile,
-    the true position (green circle) and the estimate (red cross); a refused query shows its top-1 tile
-    and the reason."""
+    """`gtauav show localization`: one query's match as a PNG.
+
+    The drone view (left) and the chosen tile (right) with the inlier matches, the view's outline on the tile,
+    the true position (green circle) and the estimate (red cross); a refused query shows its top-1 tile and
+    the reason.
+
+    Args:
+        dataset: the dataset.
+        query_id: the query.
+        localized: a `gtauav localize` report folder.
+        out: the PNG.
+        height: the picture's height, pixels.
+
+    Returns:
+        {"out": the PNG's path, ...}.
+    """
     ds = Dataset.of(dataset)
     row = _row(localized, query_id)
     settings = json.loads((Path(localized) / "metrics.json").read_text())["settings"]

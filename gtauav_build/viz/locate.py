@@ -19,8 +19,20 @@ OUTLINE, FIX, TILE, TEXT = (0, 255, 255), (0, 0, 255), (0, 200, 0), (255, 255, 2
 
 
 def show_locate(fixes: Path, image: str, out: Path, height: int = 480) -> dict:
-    """The photo (left) beside the map around its fix (right): the matched view's outline (yellow), the
-    chosen tile (green) and the fix (red cross); a photo that was not located shows its reason."""
+    """`gtauav show locate`: one photo's fix as a PNG.
+
+    The photo (left) beside the map around its fix (right): the matched view's outline (yellow), the chosen
+    tile (green) and the fix (red cross); a photo that was not located shows its reason.
+
+    Args:
+        fixes: a `gtauav locate` folder.
+        image: the photo's name.
+        out: the PNG.
+        height: the picture's height, pixels.
+
+    Returns:
+        {"out": the PNG's path, ...}.
+    """
     fixes = Path(fixes)
     if not (fixes / "summary.json").is_file():
         raise DatasetError(f"{fixes}: no finished `gtauav locate` run there (summary.json, fixes.parquet)")

@@ -38,7 +38,17 @@ def _queries(ds: Dataset):
 
 
 def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | None = None) -> dict:
-    """The mosaic (or one map) with every footprint and the test area, as a PNG."""
+    """`gtauav show map`: the mosaic (or one map) with every footprint and the test area, as a PNG.
+
+    Args:
+        dataset: the dataset.
+        out: the PNG.
+        max_side: the picture's longer side, pixels.
+        map_name: the map, in a dataset of several.
+
+    Returns:
+        {"out": the PNG's path, ...}.
+    """
     ds = Dataset.of(dataset)
     canvas = stitch(ds, max_side=max_side, map_name=map_name)
     rows, geoms = _queries(ds)
@@ -64,8 +74,18 @@ def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | Non
 
 
 def show_query(dataset: Path, query_id: str, out: Path, height: int = 480, localized: Path | None = None) -> dict:
-    """One query's drone image beside the mosaic around its footprint and its pair tiles, as a PNG; with
-    ``localized``, a caption with the heading the match gives against the pose's yaw."""
+    """`gtauav show query`: one query's drone image beside the mosaic around its footprint and pair tiles.
+
+    Args:
+        dataset: the paired dataset.
+        query_id: the query.
+        out: the PNG.
+        height: the picture's height, pixels.
+        localized: a `gtauav localize` report: a caption with the heading the match gives against the pose's yaw.
+
+    Returns:
+        {"out": the PNG's path, ...}.
+    """
     ds = Dataset.of(dataset)
     dataset = ds.path
     ds.require("pairing")  # a stale or half-written pairing would draw tiles that are no longer there
