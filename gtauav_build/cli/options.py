@@ -103,6 +103,17 @@ def workers_option(what: str):
                         help=f"How many {what} run at once (default: one per core, at most 8).")
 
 
+def dem_options(f):
+    """--dem and --alt-ref: footprints (or views) on a terrain, and what each pose's altitude is measured from."""
+    f = click.option("--alt-ref", type=click.Choice(["agl", "asl", "takeoff"]), default="agl", show_default=True,
+                     help="What `alt` is measured from where the poses have no alt_ref column: the ground under the "
+                          "camera, the DEM's datum (sea level), or the take-off point (DJI's RelativeAltitude; "
+                          "give takeoff_elevation or takeoff_x, takeoff_y columns). asl and takeoff need --dem.")(f)
+    return click.option("--dem", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+                        help="A DEM/DSM GeoTIFF (any CRS, heights in metres): footprints where the rays meet it, "
+                             "not flat ground (docs/terrain.md).")(f)
+
+
 def renamed(old: str, new: str, since: str = "0.2", **option):
     """Keep the spelling ``old`` of option ``new`` working for one release, with a warning (one name per meaning
     across commands, #27). Put it right under @click.command, above the options."""

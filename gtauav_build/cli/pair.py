@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import overwrite_option, parse_name_list, zooms_callback
+from .options import dem_options, overwrite_option, parse_name_list, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -15,6 +15,7 @@ Examples:
   gtauav pair DATASET --poses flights.jsonl --hfov 60 --vfov 46.8 --width 512 --height 384
   gtauav pair DATASET --poses poses.csv --split cross-area --test-region test.geojson --overwrite
   gtauav pair VISLOC --poses VISLOC/visloc_poses.csv --split cross-area --test-maps 03,08
+  gtauav pair DATASET --poses dji.csv --dem dem.tif --alt-ref takeoff   # footprints on the terrain
 """
 
 
@@ -44,9 +45,10 @@ Examples:
 @click.option("--drop-flagged", is_flag=True,
               help="Leave out the views and tiles DATASET/flags.parquet flags (written by `gtauav validate`).")
 @click.option("--strict", is_flag=True, help="Fail on any refused row instead of writing it to rejects.parquet.")
+@dem_options
 @overwrite_option
 def pair(dataset, poses_path, pos, semi, zooms, split, test_fraction, test_region, test_maps, seed, hfov, vfov, width,
-         height, max_range, min_in_map, drop_flagged, strict, overwrite):
+         height, max_range, min_in_map, drop_flagged, strict, dem, alt_ref, overwrite):
     """Pair each drone pose in --poses with the tiles of DATASET its footprint overlaps.
 
     Writes DATASET/queries.parquet, pairs.parquet and rejects.parquet.
@@ -60,7 +62,7 @@ def pair(dataset, poses_path, pos, semi, zooms, split, test_fraction, test_regio
                        test_region=test_region, seed=seed,
                        test_maps=parse_name_list(test_maps),
                        max_range=max_range, min_in_map=min_in_map, strict=strict, drop_flagged=drop_flagged,
-                       camera=CameraDefaults(hfov, vfov, width, height))
+                       camera=CameraDefaults(hfov, vfov, width, height), dem=dem, alt_ref=alt_ref)
     summary = build_pairs(dataset, poses_path, opts, overwrite=overwrite)
     log_summary("pair", summary)
     click.echo(str(Path(dataset) / "pairs.parquet"))

@@ -1,4 +1,5 @@
-"""Ground footprints: where the rays through the image corners meet z = 0."""
+"""Ground footprints: where the rays through the image corners meet z = 0, or the rays through points
+along the image's edges meet a terrain (a polygon, geo/terrain.py)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 import shapely
 
 from .camera import image_corners, pixel_rays, rotation
+from .terrain import cast_rays
 
 # a ray that descends less steeply than this never meets the ground in practice
 MIN_DESCENT = 1e-9
@@ -24,6 +26,11 @@ class Footprints:
     corners: np.ndarray
     ok: np.ndarray
     reason: np.ndarray
+
+    @property
+    def ring(self) -> np.ndarray:
+        """The footprint polygons' vertices (N, K, 2): the 4 corners on flat ground."""
+        return self.corners
 
     @property
     def location(self) -> np.ndarray:
@@ -81,6 +88,77 @@ def footprints(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height, max_r
     ok = ~(misses | far)
     ground[~ok] = np.nan
     return Footprints(ground, ok, reason)
+
+
+EDGE_SAMPLES = 8  # points per image edge on terrain (corners included): a 32-gon outline
+
+
+def outline_pixels(width, height, per_edge: int = EDGE_SAMPLES) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-edge points along the image's boundary in ring order.
+
+    Args:
+        width, height: (N,) image sizes.
+        per_edge: points per edge, starting at its first corner.
+
+    Returns:
+        (u, v), each (N, 4 * per_edge): the top edge left to right, then the right, bottom and left edges;
+        points 0, per_edge, 2 per_edge and 3 per_edge are the corners TL, TR, BR, BL.
+    """
+    w = np.asarray(width, np.float64)[..., None]
+    h = np.asarray(height, np.float64)[..., None]
+    s = np.arange(per_edge) / per_edge
+    u = np.concatenate([s * w, w + 0 * s, (1 - s) * w, 0 * s + 0 * w], -1)
+    v = np.concatenate([0 * s + 0 * h, s * h, h + 0 * s, (1 - s) * h], -1)
+    return u, v
+
+
+@dataclass
+class TerrainFootprints(Footprints):
+    """Footprints on a terrain: ``outline`` (N, 4 * per_edge, 2) is the polygon, ``corners`` its 4 corners."""
+
+    outline: np.ndarray = None
+    cam_z: np.ndarray = None  # camera heights in the terrain's datum
+    ground_z: np.ndarray = None  # the terrain under each camera
+
+    @property
+    def ring(self) -> np.ndarray:
+        """The outline."""
+        return self.outline
+
+
+def terrain_footprints(x, y, cam_z, roll, pitch, yaw, fx, fy, cx, cy, width, height, terrain, max_range: float,
+                       per_edge: int = EDGE_SAMPLES) -> TerrainFootprints:
+    """Footprints where the rays through points along each image edge meet a terrain.
+
+    Args:
+        x, y: (N,) camera positions, metres.
+        cam_z: (N,) camera heights in the terrain's datum (terrain.camera_heights).
+        roll, pitch, yaw: (N,) attitude, degrees.
+        fx, fy, cx, cy: (N,) intrinsics in pixels.
+        width, height: (N,) image size.
+        terrain: the geo.terrain.Terrain.
+        max_range: metres; a boundary ray meeting the ground farther from the camera refuses the pose.
+        per_edge: boundary points per edge, corners included.
+
+    Returns:
+        TerrainFootprints: outline (N, K, 2), corners (N, 4, 2), ok and the reason of each refused pose (the
+        first of its rays' reasons).
+    """
+    x, y, cam_z = (np.asarray(a, np.float64) for a in (x, y, cam_z))
+    n = len(x)
+    fx, fy, cx, cy = (np.asarray(a, np.float64) * np.ones_like(x) for a in (fx, fy, cx, cy))
+    u, v = outline_pixels(width * np.ones_like(x), height * np.ones_like(x), per_edge)
+    rays = np.einsum("nij,nkj->nki", rotation(roll, pitch, yaw),
+                     pixel_rays(u, v, fx[:, None], fy[:, None], cx[:, None], cy[:, None]))
+    k = rays.shape[1]
+    origins = np.repeat(np.stack([x, y, cam_z], -1), k, axis=0)
+    hits = cast_rays(origins, rays.reshape(-1, 3), terrain, max_range)
+    outline = hits.xy.reshape(n, k, 2)
+    why = hits.reason.reshape(n, k)
+    reason = np.array([next((r for r in row if r is not None), None) for row in why], dtype=object)
+    ok = reason == None  # noqa: E711
+    outline[~ok] = np.nan
+    return TerrainFootprints(outline[:, ::per_edge].copy(), ok, reason, outline=outline)
 
 
 CORNER_NAMES = ("tl", "tr", "br", "bl")  # image corners in ring order, as queries.parquet names them

@@ -24,7 +24,8 @@ from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
-from ..geo.footprint import CORNER_NAMES, corner_polygons, footprints
+from ..geo.footprint import CORNER_NAMES, EDGE_SAMPLES, TerrainFootprints, corner_polygons, footprints, terrain_footprints
+from ..geo.terrain import ALT_REFS, camera_heights, open_dem
 from ..log import get_logger
 from ..tables.format import TABLES, write_dataset_table
 from ..tables.geoparquet import read_table
@@ -57,6 +58,8 @@ class PairOptions:
     strict: bool = False
     drop_flagged: bool = False
     camera: CameraDefaults = field(default_factory=CameraDefaults)
+    dem: Path | None = None  # footprints on this terrain (geo/terrain.py) instead of flat ground
+    alt_ref: str = "agl"  # the altitude reference of rows without an alt_ref column
 
     def validate(self) -> None:
         """Refuse option values pairing cannot use, with the flag named."""
@@ -73,6 +76,8 @@ class PairOptions:
             raise UsageError(f"--min-in-map {self.min_in_map}: must lie in 0..1")
         if self.max_range <= 0:
             raise UsageError(f"--max-range {self.max_range}: must be positive (metres)")
+        if self.alt_ref not in ALT_REFS:
+            raise UsageError(f"--alt-ref {self.alt_ref!r}: choose {', '.join(ALT_REFS)}")
 
     def record(self, poses: Path) -> dict:
         """The options as dataset.json records them; a rerun with other values needs --overwrite."""
@@ -90,6 +95,9 @@ class PairOptions:
             "min_in_map": self.min_in_map,
             "drop_flagged": self.drop_flagged,
             "camera_defaults": vars(self.camera),
+            # only when used, so datasets paired before terrain existed keep their record
+            **({"dem": str(self.dem)} if self.dem else {}),
+            **({"alt_ref": self.alt_ref} if self.alt_ref != "agl" else {}),
         }
 
 
@@ -195,6 +203,7 @@ class _Run:
     tile_table: object
     tiles: "_TileColumns"
     poses_path: Path
+    terrains: list | None = None  # per map, with --dem
 
     @property
     def multi(self) -> bool:
@@ -260,7 +269,7 @@ def _pair_groups(accepted: "Accepted", groups: list[TileGroup], semi: float, zoo
         local = np.flatnonzero(accepted.group == k)
         if not len(local):
             continue
-        found = pair_footprints(accepted.corners[local], accepted.areas[local], g.index, semi, zooms)
+        found = pair_footprints(accepted.ring[local], accepted.areas[local], g.index, semi, zooms)
         out_q.append(local[found.query])
         out_t.append(g.rows[found.tile])
         out_iou.append(found.iou)
@@ -282,6 +291,8 @@ class Accepted:
     areas: np.ndarray
     in_map: np.ndarray  # share of each footprint on its map
     group: np.ndarray  # each query's map, by its number
+    ring: np.ndarray  # (n, K, 2) the footprint polygons: the corners on flat ground, the outline on terrain
+    heights: tuple | None = None  # (camera z, ground z under it) on terrain
 
     @property
     def location(self) -> np.ndarray:
@@ -342,7 +353,7 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     stages = _Stages()
     flags = ds.read_flags() if options.drop_flagged else None
     groups, manifest, tile_table = load_tile_groups(ds, exclude=flags["tile"] if flags else None)
-    run = _Run(ds, options, groups, tile_table, _TileColumns(tile_table), Path(poses_path))
+    run = _Run(ds, options, groups, tile_table, _TileColumns(tile_table), Path(poses_path), _terrains(options, groups))
     record = options.record(poses_path)
     _check_arguments(run, record, overwrite)
     stages("load tiles")
@@ -365,7 +376,8 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
         )
     stages("split")
 
-    begin_section(ds.path, "pairing", {"arguments": record}, inputs={"poses": poses_path})
+    inputs = {"poses": poses_path, **({"dem": options.dem} if options.dem else {})}
+    begin_section(ds.path, "pairing", {"arguments": record}, inputs=inputs)
     counts = _write_tables(run, poses, accepted, split, pairs)
     commit_section(ds.path, "pairing", {
         "thresholds": Thresholds(options.pos, options.semi).describe(),
@@ -424,6 +436,10 @@ def _read_poses(run: _Run, flags) -> Poses:
     _refuse_other_renders(run.ds, poses)
     _assign_maps(poses, run)
     _positions(poses, run.groups)
+    if run.terrains is None:
+        refs = poses.alt_refs(run.options.alt_ref)
+        poses.refuse(refs != "agl", lambda i: f"alt_ref {refs[i]} needs --dem: a height above a datum or the take-off "
+                     "point says nothing of the ground's height under the camera")
     if flags:
         stems = np.array([Path(n).stem in flags["query"] for n in poses.image])
         poses.refuse(stems, "flagged by `gtauav validate` (low texture); --drop-flagged leaves it out")
@@ -451,16 +467,19 @@ def _footprints(poses: Poses, run: _Run):
     fx, fy, cx, cy = resolve_intrinsics(poses.fx, poses.fy, poses.cx, poses.cy, poses.hfov, poses.vfov,
                                         poses.width, poses.height)
     ok = poses.ok
-    safe = lambda a, fill: np.where(ok, a, fill)  # noqa: E731 (keep refused rows finite)
-    fp = footprints(
-        safe(poses.x, 0.0), safe(poses.y, 0.0), safe(poses.alt, 1.0), safe(poses.roll, 0.0),
-        safe(poses.pitch, -90.0), safe(poses.yaw, 0.0), safe(fx, 1.0), safe(fy, 1.0), safe(cx, 0.5), safe(cy, 0.5),
-        safe(poses.width, 1.0), safe(poses.height, 1.0), run.options.max_range,
-    )
+    if run.terrains is not None:
+        fp = _terrain_footprints(poses, run, fx, fy, cx, cy)
+    else:
+        safe = lambda a, fill: np.where(ok, a, fill)  # noqa: E731 (keep refused rows finite)
+        fp = footprints(
+            safe(poses.x, 0.0), safe(poses.y, 0.0), safe(poses.alt, 1.0), safe(poses.roll, 0.0),
+            safe(poses.pitch, -90.0), safe(poses.yaw, 0.0), safe(fx, 1.0), safe(fy, 1.0), safe(cx, 0.5),
+            safe(cy, 0.5), safe(poses.width, 1.0), safe(poses.height, 1.0), run.options.max_range,
+        )
     poses.refuse(ok & ~fp.ok, lambda i: fp.reason[i])
     ok = np.flatnonzero(poses.ok)
     in_map = np.ones(len(poses))
-    in_map[ok] = in_map_share(fp.corners[ok], poses.group[ok], run.groups)
+    in_map[ok] = in_map_share(fp.ring[ok], poses.group[ok], run.groups)
 
     def off_map(i):
         info = run.groups[poses.group[i]].info
@@ -474,6 +493,51 @@ def _footprints(poses: Poses, run: _Run):
 
     poses.refuse(in_map < run.options.min_in_map, off_map)
     return fp, in_map
+
+
+def _terrains(options: PairOptions, groups: list[TileGroup]) -> list | None:
+    """Each map's terrain from --dem: the DEM over the map, and around it as far as --max-range (or the DEM)."""
+    if options.dem is None:
+        return None
+    return [open_dem(options.dem, g.info.crs_wkt, g.info.grid.bounds, margin=min(options.max_range, 5000.0))
+            for g in groups]
+
+
+def _terrain_footprints(poses: Poses, run: _Run, fx, fy, cx, cy) -> TerrainFootprints:
+    """Footprints on each map's terrain for the rows still usable: the camera's height from its alt_ref, then
+    the boundary rays cast (geo/terrain.py); rows whose height or rays fail get the reason."""
+    n, k = len(poses), 4 * EDGE_SAMPLES
+    out = TerrainFootprints(np.full((n, 4, 2), np.nan), np.zeros(n, bool), np.full(n, None, dtype=object),
+                            outline=np.full((n, k, 2), np.nan), cam_z=np.full(n, np.nan), ground_z=np.full(n, np.nan))
+    refs = poses.alt_refs(run.options.alt_ref)
+    for g, (info, terrain) in enumerate(zip([t.info for t in run.groups], run.terrains)):
+        rows = np.flatnonzero(poses.ok & (poses.group == g))
+        if not len(rows):
+            continue
+        z, why = camera_heights(poses.x[rows], poses.y[rows], poses.alt[rows], refs[rows], terrain,
+                                _takeoff_heights(poses, rows, terrain, info.crs_wkt))
+        out.cam_z[rows], out.ground_z[rows] = z, terrain.height(poses.x[rows], poses.y[rows])
+        out.reason[rows] = why
+        go = rows[why == None]  # noqa: E711
+        fp = terrain_footprints(poses.x[go], poses.y[go], z[why == None], poses.roll[go], poses.pitch[go],  # noqa: E711
+                                poses.yaw[go], fx[go], fy[go], cx[go], cy[go], poses.width[go], poses.height[go],
+                                terrain, run.options.max_range)
+        out.corners[go], out.outline[go], out.ok[go], out.reason[go] = fp.corners, fp.outline, fp.ok, fp.reason
+    return out
+
+
+def _takeoff_heights(poses: Poses, rows: np.ndarray, terrain, crs_wkt) -> np.ndarray:
+    """The ground height of each row's take-off point: takeoff_elevation, else the terrain at takeoff_x, y (or
+    takeoff_lat, lon); NaN where the file says nothing of it."""
+    t = poses.takeoff or {}
+    if "elevation" in t:
+        return t["elevation"][rows]
+    if {"x", "y"} <= set(t):
+        return terrain.height(t["x"][rows], t["y"][rows])
+    if {"lat", "lon"} <= set(t):
+        x, y = lonlat_to_dataset(t["lon"][rows], t["lat"][rows], crs_wkt, str(poses.source))
+        return terrain.height(x, y)
+    return np.full(len(rows), np.nan)
 
 
 def _split_rule(run: _Run) -> Split:
@@ -508,7 +572,7 @@ def _refuse_straddlers(poses: Poses, fp, split: Split) -> None:
     if split.region is None:
         return
     ok = np.flatnonzero(poses.ok)
-    side = splits.footprint_sides(split.region, fp.corners[ok])
+    side = splits.footprint_sides(split.region, fp.ring[ok])
     straddle = np.zeros(len(poses), bool)
     straddle[ok[side == 0]] = True
     poses.refuse(straddle, "footprint straddles the cross-area boundary (it would overlap both splits)")
@@ -525,8 +589,9 @@ def _accept(poses: Poses, fp, in_map, run: _Run) -> Accepted:
         raise InputError(f"{run.poses_path}: has a header but no pose rows")
     if not len(keep):
         raise InputError(f"{run.poses_path}: every row was refused; first reason: {poses.reason[0]}")
-    corners = fp.corners[keep]
-    return Accepted(keep, corners, np.abs(polygon_area(corners)), in_map[keep], poses.group[keep])
+    ring = fp.ring[keep]
+    return Accepted(keep, fp.corners[keep], np.abs(polygon_area(ring)), in_map[keep], poses.group[keep], ring,
+                    None if fp.ring is fp.corners else (fp.cam_z[keep], fp.ground_z[keep]))
 
 
 def _assign_sides(split: Split, accepted: Accepted, pairs: PairArrays, run: _Run) -> None:
@@ -536,7 +601,7 @@ def _assign_sides(split: Split, accepted: Accepted, pairs: PairArrays, run: _Run
     elif split.region is None:
         split.test = splits.same_area(len(accepted.rows), run.options.test_fraction, run.options.seed)
     else:
-        split.test = splits.footprint_sides(split.region, accepted.corners) > 0
+        split.test = splits.footprint_sides(split.region, accepted.ring) > 0
         tile_test = splits.in_region(split.region, run.tiles.centers)
         leak = ~split.test[pairs.query] & tile_test[pairs.tile]
         split.dropped = int(leak.sum())
@@ -589,7 +654,7 @@ def _write_tables(run: _Run, poses: Poses, accepted: Accepted, split: Split, pai
     label = Thresholds(run.options.pos, run.options.semi).label(pairs.iou)
     n_pos = np.bincount(pairs.query[label == POSITIVE], minlength=n)
     n_semi = np.bincount(pairs.query[label == SEMIPOSITIVE], minlength=n)
-    poly, crs_wkt = _footprint_geometry(accepted.corners, accepted.group, run)
+    poly, crs_wkt = _footprint_geometry(accepted.ring, accepted.group, run)
     write_dataset_table(run.ds.path, "queries", _query_columns(run, poses, accepted, query_id, side, n_pos, n_semi),
                         geometry=poly, crs_wkt=crs_wkt)
 
@@ -642,6 +707,9 @@ def _query_columns(run: _Run, poses: Poses, accepted: Accepted, query_id, side, 
                 split=side, n_positive=n_pos, n_semipositive=n_semi)
     if poses.lat is not None:
         cols["lat"], cols["lon"] = poses.lat[keep], poses.lon[keep]
+    if accepted.heights is not None:
+        cols["alt_ref"] = poses.alt_refs(run.options.alt_ref)[keep]
+        cols["cam_z"], cols["ground_z"] = accepted.heights
     for k, name in enumerate(CORNER_NAMES):
         cols[f"corner_{name}_x"] = accepted.corners[:, k, 0]
         cols[f"corner_{name}_y"] = accepted.corners[:, k, 1]

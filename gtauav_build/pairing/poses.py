@@ -25,6 +25,7 @@ from pyarrow import json as pajson
 from ..dataset import unsafe_name
 from ..errors import InputError
 from ..geo.camera import resolve_intrinsics
+from ..geo.terrain import ALT_REFS
 from ..tables.images import require_regular
 
 ANGLE_RANGES = {"roll": (-90.0, 90.0), "pitch": (-180.0, 90.0), "yaw": (-360.0, 360.0)}
@@ -65,6 +66,14 @@ class Poses:
     map: np.ndarray | None = None  # map name per row, for multi-map datasets
     digest: np.ndarray | None = None  # :meth:`digests` of the rows as read, once a reader asks for them
     group: np.ndarray | None = None  # each row's map, by its number in the dataset (pairing sets it)
+    alt_ref: np.ndarray | None = None  # agl / asl / takeoff per row ("" where the file leaves it to --alt-ref)
+    takeoff: dict | None = None  # takeoff_elevation / _x / _y / _lat / _lon columns the file gives
+
+    def alt_refs(self, default: str) -> np.ndarray:
+        """Each row's altitude reference: its alt_ref, else ``default``."""
+        if self.alt_ref is None:
+            return np.full(len(self), default, dtype=object)
+        return np.where(self.alt_ref == "", default, self.alt_ref).astype(object)
 
     def __len__(self) -> int:
         return len(self.image)
@@ -130,6 +139,9 @@ def _float_column(table: pa.Table, name: str, path: Path) -> np.ndarray:
         raise
 
 
+TAKEOFF_COLUMNS = ("elevation", "x", "y", "lat", "lon")  # takeoff_*: where alt_ref takeoff is measured from
+
+
 def load_poses(path: Path, defaults: CameraDefaults | None = None) -> Poses:
     """Read the file, check the columns, and return per-row arrays (rows not yet judged)."""
     path = Path(path)
@@ -152,6 +164,9 @@ def load_poses(path: Path, defaults: CameraDefaults | None = None) -> Poses:
         lat=lat, lon=lon,
         reason=np.full(n, None, dtype=object),
         map=text("map") if "map" in table.column_names else None,
+        alt_ref=np.char.lower(text("alt_ref").astype(str)).astype(object) if "alt_ref" in table.column_names else None,
+        takeoff={c: _float_column(table, f"takeoff_{c}", path) for c in TAKEOFF_COLUMNS
+                 if f"takeoff_{c}" in table.column_names} or None,
     )
     check_rows(poses, use_intrinsics)
     return poses
@@ -240,6 +255,9 @@ def check_rows(p: Poses, use_intrinsics: bool) -> None:
         p.refuse(np.abs(p.lat) > 90, lambda i: f"lat {p.lat[i]:g} is outside [-90, 90]")
         p.refuse(np.abs(p.lon) > 180, lambda i: f"lon {p.lon[i]:g} is outside [-180, 180]")
     p.refuse(~(p.alt > 0), lambda i: f"alt {_fmt(p.alt[i])} is not a positive height above ground (m)")
+    if p.alt_ref is not None:
+        p.refuse(~np.isin(p.alt_ref, ("",) + ALT_REFS),
+                 lambda i: f"alt_ref {p.alt_ref[i]!r} is not one of {', '.join(ALT_REFS)}")
     for name, (lo, hi) in ANGLE_RANGES.items():
         arr = getattr(p, name)
         p.refuse(~((arr >= lo) & (arr <= hi)),

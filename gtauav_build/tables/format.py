@@ -59,6 +59,7 @@ class TableFormat:
 STR, F64, F32, I64, I32, I16 = pa.string(), pa.float64(), pa.float32(), pa.int64(), pa.int32(), pa.int16()
 TYPE_NAMES = {F64: "float64", F32: "float32"}  # as numpy spells them; pyarrow says double and float
 MULTI = "only in datasets of several maps"
+TERRAIN = "only with `pair --dem`"
 PAIRED = "not from `import game4loc` (its release has no camera)"
 
 TILES = TableFormat("tiles.parquet", (
@@ -93,6 +94,9 @@ QUERIES = TableFormat("queries.parquet", (
     Columns("split", STR, "`train` or `test`"),
     Columns("n_positive, n_semipositive", I32, "pairs of this query per label", when=PAIRED),
     Columns("lat, lon", F64, "the pose's WGS84 position", when="only when the poses gave WGS84 positions"),
+    Columns("alt_ref", STR, "what `alt` is measured from: `agl`, `asl` or `takeoff` (docs/terrain.md)", when=TERRAIN),
+    Columns("cam_z, ground_z", F64, "the camera's height and the ground's under it, m in the DEM's datum",
+            when=TERRAIN),
     Columns("corner_{tl,tr,br,bl}_{x,y}", F64, "the projected image corners", when=PAIRED),
     Columns("source_metadata", STR, "the release's drone_metadata, verbatim (JSON)", when="only from `import game4loc`"),
 ), geometry=Columns("footprint", pa.binary(), "the footprint polygon (GeoParquet primary column; null without "

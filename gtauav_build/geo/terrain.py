@@ -1,0 +1,319 @@
+"""Terrain: ground heights under the camera, and where camera rays meet them (docs/terrain.md).
+
+A :class:`Terrain` gives z(x, y) in metres of the dataset's CRS (heights above
+its own vertical datum). Flat ground is z = 0 everywhere; a DEM (any GeoTIFF,
+any CRS) is read once over the area a command needs, in its own cells, and
+sampled bilinearly at points taken to its CRS with pyproj (never resampled
+through GDAL's warper, whose approximate transformer moves a plane's heights
+by centimetres).
+
+Rays are marched from the camera: each step is as long as the ray's clearance
+above the ground allows for slopes up to 45 degrees, and never advances more
+than half a DEM cell horizontally, so no feature the DEM resolves is stepped
+over. The first step that ends below the ground brackets the hit, which
+bisection then fixes to well under a millimetre.
+
+The camera's height follows each pose's altitude reference (``alt_ref``):
+``agl`` above the ground under the camera (the default, and the only one flat
+ground can honour), ``asl`` above the DEM's vertical datum, ``takeoff`` above
+the take-off point (DJI's RelativeAltitude), whose ground height comes from a
+``takeoff_elevation`` column or from the DEM at ``takeoff_x, takeoff_y``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..log import get_logger
+from ..tables.images import require_regular
+
+ALT_REFS = ("agl", "asl", "takeoff")
+MAX_DEM_PIXELS = 64_000_000  # a DEM window past this is read at a coarser resolution (with a warning)
+BISECTIONS = 40  # a bracket of one step shrinks 2^40-fold: far below a millimetre
+MAX_STEPS = 4000
+
+
+class Terrain:
+    """Ground heights in metres of the dataset's CRS; NaN where the terrain is not known."""
+
+    res: float = 1.0  # the surface's sampling step, metres: rays never step farther than half of it sideways
+
+    def height(self, x, y) -> np.ndarray:
+        """z at points (x, y), arrays of one shape."""
+        raise NotImplementedError
+
+
+@dataclass
+class FlatTerrain(Terrain):
+    """Flat ground at height ``z``."""
+
+    z: float = 0.0
+    res: float = float("inf")
+
+    def height(self, x, y) -> np.ndarray:
+        """``z`` everywhere."""
+        return np.full(np.broadcast(np.asarray(x), np.asarray(y)).shape, float(self.z))
+
+
+@dataclass
+class FunctionTerrain(Terrain):
+    """An analytic surface z = f(x, y) (tests, synthetic worlds), sampled at step ``res``."""
+
+    f: object
+    res: float = 1.0
+
+    def height(self, x, y) -> np.ndarray:
+        """f(x, y)."""
+        return np.asarray(self.f(np.asarray(x, np.float64), np.asarray(y, np.float64)), np.float64)
+
+
+@dataclass
+class GridTerrain(Terrain):
+    """A north-up grid of heights (row 0 north), sampled bilinearly between cell centres (the edge cells' own
+    heights in the outer half cells); NaN off the grid.
+
+    The grid is in its own CRS (a DEM's); ``to_grid(x, y)``, when given, takes the dataset's coordinates to
+    it (pyproj), so the DEM is never resampled: its own cells are interpolated at each point.
+    """
+
+    z: np.ndarray  # (rows, cols) float64, NaN where the DEM has no data
+    x0: float  # west edge, grid units
+    y0: float  # north edge
+    cell_x: float  # cell width, grid units
+    cell_y: float  # cell height
+    res: float = 1.0  # cell size in metres on the ground (the ray marcher's step)
+    to_grid: object = None  # (x, y) of the dataset -> (x, y) of the grid; None when they are one CRS
+    source: str = "DEM"
+
+    def height(self, x, y) -> np.ndarray:
+        """Bilinear heights; NaN where a needed cell is off the grid or has no data."""
+        x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
+        if self.to_grid is not None:
+            x, y = (np.asarray(a, np.float64).reshape(x.shape) for a in self.to_grid(x, y))
+        c = (x - self.x0) / self.cell_x - 0.5  # cell-centre coordinates
+        r = (self.y0 - y) / self.cell_y - 0.5
+        rows, cols = self.z.shape
+        inside = (c >= -0.5) & (r >= -0.5) & (c <= cols - 0.5) & (r <= rows - 0.5)  # the outer half cells: the edge's
+        ci = np.clip(np.floor(np.nan_to_num(c)), 0, max(cols - 2, 0)).astype(np.int64)
+        ri = np.clip(np.floor(np.nan_to_num(r)), 0, max(rows - 2, 0)).astype(np.int64)
+        fc, fr = np.clip(np.nan_to_num(c) - ci, 0.0, 1.0), np.clip(np.nan_to_num(r) - ri, 0.0, 1.0)
+        c1, r1 = np.minimum(ci + 1, cols - 1), np.minimum(ri + 1, rows - 1)
+        z = self.z
+        top = z[ri, ci] * (1 - fc) + z[ri, c1] * fc
+        bottom = z[r1, ci] * (1 - fc) + z[r1, c1] * fc
+        return np.where(inside, top * (1 - fr) + bottom * fr, np.nan)
+
+
+def open_dem(path: Path, crs_wkt: str | None, bounds: tuple[float, float, float, float],
+             max_pixels: int = MAX_DEM_PIXELS, margin: float = 0.0) -> GridTerrain:
+    """A DEM's heights over ``bounds`` of the dataset's CRS.
+
+    Args:
+        path: the DEM, any GeoTIFF rasterio reads, in any CRS (or, for a dataset in a local metric frame, in
+            that frame with no CRS); its first band holds heights in metres.
+        crs_wkt: the dataset's CRS (None: a local metric frame).
+        bounds: (minx, miny, maxx, maxy) metres: the area the command needs; a margin of two cells is added.
+        max_pixels: past this many cells the window is read at a coarser resolution (with a warning).
+        margin: metres around ``bounds`` also read where the DEM has them (footprints reach past a map's edge);
+            only ``bounds`` must be covered.
+
+    Returns:
+        The GridTerrain: the DEM's own cells over the area, sampled through pyproj from the dataset's CRS.
+
+    Raises:
+        InputError: the file is not a raster, has a CRS where the dataset has none (or the reverse), or does
+            not cover ``bounds``.
+    """
+    import rasterio
+    from rasterio.enums import Resampling
+    from rasterio.windows import Window, from_bounds
+
+    path = Path(path)
+    require_regular(path, "elevation model")
+    with rasterio.open(path) as src:
+        if (src.crs is None) != (crs_wkt is None):
+            raise InputError(f"{path}: {'has no CRS' if src.crs is None else 'has a CRS'} but the dataset "
+                             f"{'has one' if crs_wkt else 'is in a local metric frame'}; give a DEM in the "
+                             "dataset's frame")
+        to_grid, metres = _transformer(crs_wkt, src.crs, bounds)
+        minx, miny, maxx, maxy = _grid_bounds(bounds, to_grid)
+        left, bottom, right, top = src.bounds
+        cx, cy = abs(src.transform.a), abs(src.transform.e)
+        slack = 1e-6 * max(cx, cy)  # a DEM cut to the map's own edges covers it
+        if minx < left - slack or maxx > right + slack or miny < bottom - slack or maxy > top + slack:
+            raise InputError(
+                f"{path}: covers [{left:.6g}, {bottom:.6g}, {right:.6g}, {top:.6g}] but the area needed is "
+                f"[{minx:.6g}, {miny:.6g}, {maxx:.6g}, {maxy:.6g}] (in the DEM's CRS); give a DEM that covers "
+                "the map")
+        # two cells (and the margin) around it, as far as the DEM reaches
+        wx0, wy0, wx1, wy1 = _grid_bounds((bounds[0] - margin, bounds[1] - margin, bounds[2] + margin,
+                                           bounds[3] + margin), to_grid) if margin > 0 else (minx, miny, maxx, maxy)
+        minx, miny = max(min(minx, wx0) - 2 * cx, left), max(min(miny, wy0) - 2 * cy, bottom)
+        maxx, maxy = min(max(maxx, wx1) + 2 * cx, right), min(max(maxy, wy1) + 2 * cy, top)
+        w = from_bounds(minx, miny, maxx, maxy, src.transform)  # whole cells around the area
+        c0, r0 = int(np.floor(w.col_off)), int(np.floor(w.row_off))
+        win = Window(c0, r0, int(np.ceil(w.col_off + w.width)) - c0, int(np.ceil(w.row_off + w.height)) - r0)
+        rows, cols = max(2, int(win.height)), max(2, int(win.width))
+        shrink = max(1.0, float(np.sqrt(rows * cols / max_pixels)))
+        shape = (max(2, int(rows / shrink)), max(2, int(cols / shrink)))
+        z = src.read(1, window=win, out_shape=shape, masked=True, resampling=Resampling.bilinear)
+        wt = src.window_transform(win)
+    cell_x, cell_y = abs(wt.a) * cols / shape[1], abs(wt.e) * rows / shape[0]
+    if shrink > 1:
+        get_logger("terrain").warning(f"{path}: read {shrink:.1f}x coarser than its own cells (the area would "
+                                      f"hold {rows * cols / 1e6:.0f} Mpx of it)")
+    heights = np.ma.filled(z.astype(np.float64), np.nan)
+    return GridTerrain(heights, float(wt.c), float(wt.f), cell_x, cell_y, res=min(cell_x, cell_y) * metres,
+                       to_grid=to_grid, source=str(path))
+
+
+def _transformer(crs_wkt, dem_crs, bounds):
+    """(dataset -> DEM coordinates or None when one CRS, metres per DEM unit near ``bounds``)."""
+    if dem_crs is None:
+        return None, 1.0
+    from pyproj import CRS, Transformer
+
+    dst, here = CRS.from_user_input(dem_crs.to_wkt()), CRS.from_wkt(crs_wkt)
+    if dst.equals(here, ignore_axis_order=True):
+        return None, 1.0
+    t = Transformer.from_crs(here, dst, always_xy=True)
+    metres = 1.0
+    if dst.is_geographic:  # a degree of latitude, the shorter side of a cell
+        metres = 111_320.0
+    elif dst.axis_info and dst.axis_info[0].unit_conversion_factor:
+        metres = dst.axis_info[0].unit_conversion_factor
+    return t.transform, metres
+
+
+def _grid_bounds(bounds, to_grid):
+    """``bounds`` in the DEM's coordinates (densified edges, so a curved edge is covered)."""
+    if to_grid is None:
+        return bounds
+    minx, miny, maxx, maxy = bounds
+    s = np.linspace(0.0, 1.0, 21)
+    xs = np.concatenate([minx + s * (maxx - minx), np.full(21, maxx), maxx - s * (maxx - minx), np.full(21, minx)])
+    ys = np.concatenate([np.full(21, miny), miny + s * (maxy - miny), np.full(21, maxy), maxy - s * (maxy - miny)])
+    gx, gy = to_grid(xs, ys)
+    return float(np.min(gx)), float(np.min(gy)), float(np.max(gx)), float(np.max(gy))
+
+
+@dataclass
+class Hits:
+    """Where rays meet the terrain: ground points (M, 2), their heights (M,), and why a ray has none."""
+
+    xy: np.ndarray
+    z: np.ndarray
+    reason: np.ndarray  # (M,) object: None where the ray hit
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Rays that hit."""
+        return self.reason == None  # noqa: E711 (object array)
+
+
+def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range: float) -> Hits:
+    """The first point where each ray meets the terrain.
+
+    Args:
+        origins: (M, 3) camera positions (x, y, z), metres.
+        dirs: (M, 3) ray directions (any length), world frame (x east, y north, z up).
+        terrain: the surface.
+        max_range: metres; a ray that has not met the ground this far from its camera (horizontally) misses.
+
+    Returns:
+        Hits; a ray pointing up or level, one that passes ``max_range``, or one that leaves the terrain's
+        coverage first (NaN heights) has a reason instead.
+    """
+    o = np.asarray(origins, np.float64).reshape(-1, 3)
+    d = np.asarray(dirs, np.float64).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    m = len(o)
+    reason = np.full(m, None, dtype=object)
+    hxy = np.hypot(d[:, 0], d[:, 1])
+    reason[d[:, 2] >= 0] = "a ray points above the horizon"
+    t_max = np.where(hxy > 0, max_range / np.maximum(hxy, 1e-300), np.inf)
+
+    t = np.zeros(m)
+    c = clearance_at(o, d, t, terrain)
+    reason[np.isnan(c) & (reason == None)] = "the DEM does not cover the camera's position"  # noqa: E711
+    reason[(c <= 0) & (reason == None)] = "the camera is at or below the ground (DEM)"  # noqa: E711
+    active = reason == None  # noqa: E711
+    lo, hi = np.zeros(m), np.zeros(m)
+    found = np.zeros(m, bool)
+    side = terrain.res / 2 if np.isfinite(terrain.res) else np.inf
+    for _ in range(MAX_STEPS):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            break
+        # safe for slopes up to 1 (45 degrees); at most half a cell sideways; never a vanishing step
+        step = c[idx] / (-d[idx, 2] + hxy[idx])
+        step = np.minimum(step, side / np.maximum(hxy[idx], 1e-12))
+        step = np.maximum(step, 1e-3)
+        t_new = np.minimum(t[idx] + step, t_max[idx])
+        c_new = clearance_at(o[idx], d[idx], t_new, terrain)
+        lost = np.isnan(c_new)
+        reason[idx[lost]] = "the footprint leaves the DEM's coverage"
+        down = ~lost & (c_new <= 0)
+        lo[idx[down]], hi[idx[down]], found[idx[down]] = t[idx[down]], t_new[down], True
+        far = ~lost & ~down & (t_new >= t_max[idx])
+        reason[idx[far]] = "a ray meets the ground farther than --max-range from the camera"
+        t[idx], c[idx] = t_new, c_new
+        active[idx[lost | down | far]] = False
+    reason[active] = "a ray did not meet the ground within the steps allowed (grazing the terrain)"
+    idx = np.flatnonzero(found & (reason == None))  # noqa: E711
+    a, b = lo[idx], hi[idx]
+    for _ in range(BISECTIONS):
+        mid = (a + b) / 2
+        below = clearance_at(o[idx], d[idx], mid, terrain) <= 0
+        b = np.where(below, mid, b)
+        a = np.where(below, a, mid)
+    xy = np.full((m, 2), np.nan)
+    z = np.full(m, np.nan)
+    p = o[idx] + b[:, None] * d[idx]
+    xy[idx], z[idx] = p[:, :2], p[:, 2]
+    return Hits(xy, z, reason)
+
+
+def clearance_at(o: np.ndarray, d: np.ndarray, t: np.ndarray, terrain: Terrain) -> np.ndarray:
+    """Height above the terrain of points along rays.
+
+    Args:
+        o: (M, 3) ray origins.
+        d: (M, 3) unit directions.
+        t: (M,) distances along the rays.
+        terrain: the surface.
+
+    Returns:
+        (M,) heights of o + t d above the terrain; NaN where the terrain is not known.
+    """
+    p = o + t[:, None] * d
+    return p[:, 2] - terrain.height(p[:, 0], p[:, 1])
+
+
+def camera_heights(x, y, alt, alt_ref, terrain: Terrain, takeoff_z=None) -> tuple[np.ndarray, np.ndarray]:
+    """Each camera's height in the terrain's datum, from its altitude and altitude reference.
+
+    Args:
+        x, y: (N,) camera positions, metres.
+        alt: (N,) altitudes as the poses give them.
+        alt_ref: (N,) "agl", "asl" or "takeoff" per pose.
+        terrain: the ground.
+        takeoff_z: (N,) ground height of each pose's take-off point (NaN where unknown), for "takeoff".
+
+    Returns:
+        (z, why): camera heights, and per pose None or why its height cannot be known.
+    """
+    alt = np.asarray(alt, np.float64)
+    ref = np.asarray(alt_ref, dtype=object)
+    ground = terrain.height(x, y)
+    takeoff_z = np.full(len(alt), np.nan) if takeoff_z is None else np.asarray(takeoff_z, np.float64)
+    z = np.where(ref == "asl", alt, np.where(ref == "takeoff", takeoff_z + alt, ground + alt))
+    why = np.full(len(alt), None, dtype=object)
+    why[(ref == "takeoff") & np.isnan(takeoff_z)] = ("alt_ref takeoff needs the take-off point: a "
+                                                     "takeoff_elevation column, or takeoff_x, takeoff_y on the DEM")
+    why[np.isnan(ground) & (why == None)] = "the DEM does not cover the camera's position"  # noqa: E711
+    return z, why

@@ -1,0 +1,281 @@
+"""Footprints on terrain against independent references: a closed form on a tilted plane, brute-force dense
+sampling along each ray on sinusoidal hills, the geometry of a cliff; DEM files in another CRS; altitude datums."""
+
+import numpy as np
+import pytest
+
+from gtauav_build.geo.camera import intrinsics_from_fov
+from gtauav_build.geo.footprint import footprints, outline_pixels, terrain_footprints
+from gtauav_build.geo.terrain import FlatTerrain, FunctionTerrain, GridTerrain, camera_heights, cast_rays, open_dem
+from gtauav_build.pairing.iou import polygon_area, quad_box_iou
+
+from .conftest import write_geotiff
+
+
+def _rays(n, seed):
+    """Oblique and steep downward rays from cameras 80-400 m up."""
+    rng = np.random.default_rng(seed)
+    o = np.stack([rng.uniform(-200, 200, n), rng.uniform(-200, 200, n), rng.uniform(80, 400, n)], -1)
+    az = rng.uniform(0, 2 * np.pi, n)
+    down = rng.uniform(np.radians(25), np.radians(90), n)  # below the horizon
+    d = np.stack([np.cos(down) * np.cos(az), np.cos(down) * np.sin(az), -np.sin(down)], -1)
+    return o, d
+
+
+def test_tilted_plane_matches_the_closed_form():
+    a, b, c = 0.2, -0.15, 30.0
+    o, d = _rays(400, 0)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    t = (c + a * o[:, 0] + b * o[:, 1] - o[:, 2]) / (d[:, 2] - a * d[:, 0] - b * d[:, 1])
+    want = o[:, :2] + t[:, None] * d[:, :2]
+    plane = FunctionTerrain(lambda x, y: a * x + b * y + c, res=2.0)
+    hits = cast_rays(o, d, plane, max_range=1e5)
+    assert hits.ok.all()
+    assert np.abs(hits.xy - want).max() < 0.01  # the target is 0.1 m
+    # the same plane as a DEM grid: bilinear interpolation of a plane is the plane
+    xs = np.arange(-3000, 3000, 5.0) + 2.5
+    ys = np.arange(3000, -3000, -5.0) - 2.5
+    grid = GridTerrain(a * xs[None, :] + b * ys[:, None] + c, -3000.0, 3000.0, 5.0, 5.0, res=5.0)
+    hits = cast_rays(o, d, grid, max_range=1e5)
+    assert hits.ok.all() and np.abs(hits.xy - want).max() < 0.01
+
+
+def _brute_force(o, d, f, t_end=5000.0, n=400_001):
+    """First crossing of z = f(x, y) found by sampling every ray densely, then bisecting the sign change."""
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    out = np.full((len(o), 2), np.nan)
+    ts = np.linspace(0.0, t_end, n)
+    for i in range(len(o)):
+        p = o[i] + ts[:, None] * d[i]
+        below = np.flatnonzero(p[:, 2] - f(p[:, 0], p[:, 1]) <= 0)
+        if not len(below):
+            continue
+        lo, hi = ts[below[0] - 1], ts[below[0]]
+        for _ in range(60):
+            mid = (lo + hi) / 2
+            q = o[i] + mid * d[i]
+            lo, hi = (lo, mid) if q[2] - f(q[0], q[1]) <= 0 else (mid, hi)
+        out[i] = (o[i] + hi * d[i])[:2]
+    return out
+
+
+def test_sinusoidal_hills_match_dense_sampling():
+    def hills(x, y):
+        return 40 * np.sin(x / 90.0) * np.cos(y / 70.0) + 15 * np.sin((x + y) / 35.0)
+
+    o, d = _rays(60, 1)
+    o[:, 2] += 60  # above the highest hill
+    want = _brute_force(o, d, hills)
+    hits = cast_rays(o, d, FunctionTerrain(hills, res=2.0), max_range=1e5)
+    assert hits.ok.all() and not np.isnan(want).any()
+    assert np.abs(hits.xy - want).max() < 0.1
+
+
+def test_a_cliff_is_met_on_its_face_or_its_top():
+    h = 50.0
+
+    def cliff(x, y):
+        return np.where(x >= 0, h, 0.0)
+
+    o = np.array([[-100.0, 0, 60], [-100.0, 0, 120], [-100.0, 0, 200]])
+    d = np.array([[1.0, 0, -0.2], [1.0, 0, -0.2], [1.0, 0, -1.0]])
+    hits = cast_rays(o, d, FunctionTerrain(cliff, res=0.5), max_range=1e4)
+    assert hits.ok.all()
+    # 1: at x = 0 the ray is 40 m up, below the top: it meets the face, at x = 0
+    assert abs(hits.xy[0, 0]) < 0.01 and abs(hits.z[0] - 40.0) < 0.01
+    # 2: 100 m up at the face, it passes over and lands on the top where z = 50: x = (120 - 50) / 0.2 - 100
+    assert abs(hits.xy[1, 0] - 250.0) < 0.01
+    # 3: steep, it is 100 m up at the face and lands on the top where 200 - (x + 100) = 50: x = 50
+    assert abs(hits.xy[2, 0] - 50.0) < 0.01 and abs(hits.z[2] - h) < 0.01
+    o2 = np.array([[-100.0, 0, 60]])  # the same slope from lower down lands on the low side: x = -40
+    low = cast_rays(o2, np.array([[1.0, 0, -1.0]]), FunctionTerrain(cliff, res=0.5), max_range=1e4)
+    assert abs(low.xy[0, 0] + 40.0) < 0.01 and abs(low.z[0]) < 0.01
+
+
+def test_rays_that_miss_go_out_of_range_or_off_the_dem_say_so():
+    grid = GridTerrain(np.zeros((10, 10)), 0.0, 100.0, 10.0, 10.0, res=10.0)
+    o = np.array([[50.0, 50, 100], [50.0, 50, 100], [50.0, 50, 100], [500.0, 50, 100], [50.0, 50, -5]])
+    d = np.array([[0.0, 0, -1], [1.0, 0, 0.1], [1.0, 0, -0.05], [0.0, 0, -1], [0.0, 0, -1]])
+    hits = cast_rays(o, d, grid, max_range=1e5)
+    assert hits.ok.tolist() == [True, False, False, False, False]
+    assert "above the horizon" in hits.reason[1]
+    assert "leaves the DEM" in hits.reason[2]
+    assert "does not cover the camera" in hits.reason[3]
+    assert "at or below the ground" in hits.reason[4]
+    far = cast_rays(o[:1] + [0, 0, 0], np.array([[1.0, 0, -0.01]]), FlatTerrain(0.0), max_range=500)
+    assert "farther than --max-range" in far.reason[0]
+
+
+def test_bilinear_grid_by_hand():
+    g = GridTerrain(np.array([[0.0, 10.0], [20.0, 30.0]]), 0.0, 2.0, 1.0, 1.0)  # centres at x 0.5, 1.5; y 1.5, 0.5
+    assert g.height(1.0, 1.0) == pytest.approx(15.0)
+    assert g.height(0.5, 1.5) == pytest.approx(0.0) and g.height(1.5, 0.5) == pytest.approx(30.0)
+    assert g.height(0.75, 1.0) == pytest.approx(12.5)
+    assert g.height(0.2, 1.0) == pytest.approx(10.0)  # the outer half cell holds the edge column's heights
+    assert np.isnan(g.height(-0.1, 1.0)) and np.isnan(g.height(1.0, 2.1))
+
+
+def _pose_arrays(n=30, seed=2):
+    rng = np.random.default_rng(seed)
+    w, h = np.full(n, 4000.0), np.full(n, 2250.0)  # a 16:9 crop at full resolution
+    fx, fy, cx, cy = intrinsics_from_fov(np.full(n, 70.0), np.full(n, 42.0), w, h)
+    return dict(x=rng.uniform(-50, 50, n), y=rng.uniform(-50, 50, n), roll=rng.uniform(-5, 5, n),
+                pitch=rng.uniform(-90, -45, n), yaw=rng.uniform(-180, 180, n), fx=fx, fy=fy, cx=cx, cy=cy,
+                width=w, height=h), rng.uniform(80, 300, n)
+
+
+def test_on_flat_ground_the_outline_is_todays_quadrilateral():
+    p, alt = _pose_arrays()
+    quad = footprints(p["x"], p["y"], alt, p["roll"], p["pitch"], p["yaw"], p["fx"], p["fy"], p["cx"], p["cy"],
+                      p["width"], p["height"], 1e5)
+    poly = terrain_footprints(p["x"], p["y"], alt, p["roll"], p["pitch"], p["yaw"], p["fx"], p["fy"], p["cx"],
+                              p["cy"], p["width"], p["height"], FlatTerrain(0.0), 1e5)
+    assert quad.ok.all() and poly.ok.all()
+    assert np.abs(poly.corners - quad.corners).max() < 1e-3
+    np.testing.assert_allclose(np.abs(polygon_area(poly.outline)), np.abs(polygon_area(quad.corners)), rtol=1e-6)
+    boxes = np.column_stack([p["x"] - 60, p["y"] - 60, p["x"] + 60, p["y"] + 60])
+    np.testing.assert_allclose(quad_box_iou(poly.outline, np.abs(polygon_area(poly.outline)), boxes),
+                               quad_box_iou(quad.corners, np.abs(polygon_area(quad.corners)), boxes), atol=1e-6)
+
+
+def test_on_a_hill_the_footprint_shrinks_as_the_ground_rises():
+    """A nadir camera 300 m above take-off over a 100 m plateau is 200 m above the ground: 2/3 the side."""
+    p, _ = _pose_arrays(1)
+    p.update(roll=np.zeros(1), pitch=np.full(1, -90.0))
+    flat = footprints(p["x"], p["y"], np.full(1, 300.0), p["roll"], p["pitch"], p["yaw"], p["fx"], p["fy"], p["cx"],
+                      p["cy"], p["width"], p["height"], 1e5)
+    plateau = FlatTerrain(100.0)
+    poly = terrain_footprints(p["x"], p["y"], np.full(1, 300.0), p["roll"], p["pitch"], p["yaw"], p["fx"], p["fy"],
+                              p["cx"], p["cy"], p["width"], p["height"], plateau, 1e5)
+    ratio = np.sqrt(np.abs(polygon_area(poly.outline)) / np.abs(polygon_area(flat.corners)))
+    assert ratio[0] == pytest.approx(2 / 3, rel=1e-6)
+
+
+def test_outline_points_run_around_the_image_from_its_corners():
+    u, v = outline_pixels(np.array([8.0]), np.array([4.0]), 4)
+    assert list(zip(u[0, ::4], v[0, ::4])) == [(0, 0), (8, 0), (8, 4), (0, 4)]
+    assert list(zip(u[0, :4], v[0, :4])) == [(0, 0), (2, 0), (4, 0), (6, 0)]
+
+
+def test_altitude_references():
+    grid = FunctionTerrain(lambda x, y: 100.0 + 0 * x, res=1.0)
+    z, why = camera_heights(np.zeros(4), np.zeros(4), np.array([50.0, 450.0, 300.0, 300.0]),
+                            np.array(["agl", "asl", "takeoff", "takeoff"], dtype=object), grid,
+                            takeoff_z=np.array([np.nan, np.nan, 40.0, np.nan]))
+    assert z[:3].tolist() == [150.0, 450.0, 340.0]
+    assert why[:3].tolist() == [None, None, None] and "take-off point" in why[3]
+
+
+def test_a_dem_in_degrees_is_warped_onto_the_datasets_utm_grid(tmp_path):
+    """A DEM in EPSG:4326 whose heights are a plane in UTM metres reads back as that plane."""
+    from pyproj import Transformer
+
+    utm = "EPSG:32633"
+    to_utm = Transformer.from_crs("EPSG:4326", utm, always_xy=True)
+    lon0, lat0, step = 14.9, 40.5, 0.0002
+    lon = lon0 + (np.arange(120) + 0.5) * step
+    lat = lat0 - (np.arange(120) + 0.5) * step
+    x, y = to_utm.transform(*np.meshgrid(lon, lat))
+    x_ref, y_ref = to_utm.transform(lon0, lat0)
+
+    def plane(x, y):
+        return 200.0 + 0.05 * (x - x_ref) - 0.03 * (y - y_ref)
+
+    heights = plane(x, y).astype(np.float32)
+    import rasterio
+    from rasterio.transform import from_origin
+
+    path = tmp_path / "dem.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=120, height=120, count=1, dtype="float32", crs="EPSG:4326",
+                       transform=from_origin(lon0, lat0, step, step)) as dst:
+        dst.write(heights, 1)
+    cx, cy = to_utm.transform(lon0 + 60 * step, lat0 - 60 * step)
+    g = open_dem(path, __import__("pyproj").CRS(utm).to_wkt(), (cx - 500, cy - 500, cx + 500, cy + 500))
+    px, py = np.random.default_rng(0).uniform(-400, 400, (2, 200))
+    np.testing.assert_allclose(g.height(cx + px, cy + py), plane(cx + px, cy + py), atol=0.05)
+    with pytest.raises(Exception, match="covers"):
+        open_dem(path, __import__("pyproj").CRS(utm).to_wkt(), (cx - 5000, cy - 500, cx + 500, cy + 500))
+
+
+def test_a_dem_without_crs_for_a_dataset_with_one_is_refused(tmp_path):
+    path = write_geotiff(tmp_path / "dem.tif", np.zeros((8, 8, 3), np.uint8), crs=None)
+    with pytest.raises(Exception, match="has no CRS"):
+        open_dem(path, __import__("pyproj").CRS("EPSG:32633").to_wkt(), (1000, 4990, 1005, 4995))
+
+
+def _write_dem(path, heights, x0, y0, res, crs="EPSG:32633"):
+    import rasterio
+    from rasterio.transform import from_origin
+
+    with rasterio.open(path, "w", driver="GTiff", width=heights.shape[1], height=heights.shape[0], count=1,
+                       dtype="float32", crs=crs, transform=from_origin(x0, y0, res, res)) as dst:
+        dst.write(heights.astype(np.float32), 1)
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiled(tmp_path_factory):
+    from .conftest import invoke, smooth_rgb
+
+    tmp = tmp_path_factory.mktemp("terrain")
+    src = write_geotiff(tmp / "m.tif", smooth_rgb(256, 256, seed=4), x0=1000.0, y0=5000.0, res=(2.0, 2.0))
+    ds = tmp / "ds"
+    assert invoke("-q", "tile", src, ds, "--zooms", "1-3", "--tile-size", "64").exit_code == 0
+    return tmp, ds
+
+
+def _pairs_of(ds):
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(ds / "pairs.parquet").to_pydict()
+    return {(q, k): iou for q, k, iou in zip(t["query_id"], t["tile_id"], t["iou"])}
+
+
+def test_pair_on_terrain_with_every_altitude_reference(tiled):
+    """Over a 100 m plateau, `asl 300` and `takeoff 250 from 50 m` put the camera 200 m above the ground: the
+    pairs must be those of `agl 200` on flat ground; a flat DEM at 0 gives the flat pairs."""
+    import pyarrow.parquet as pq
+
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+
+    from .conftest import invoke
+
+    tmp, ds = tiled
+    poses = sample_poses((1100, 4600, 1400, 4900), 30, seed=5, ranges=PoseRanges(alt=(200, 200)))
+    flat_csv = tmp / "flat.csv"
+    write_poses_csv(flat_csv, poses, overwrite=True)
+    assert invoke("-q", "pair", ds, "--poses", flat_csv, "--overwrite").exit_code == 0
+    want = _pairs_of(ds)
+    assert len(want) > 20
+    cells = np.zeros((300, 300))
+    zero = _write_dem(tmp / "zero.tif", cells, 900.0, 5100.0, 2.5)
+    plateau = _write_dem(tmp / "plateau.tif", cells + 100.0, 900.0, 5100.0, 2.5)
+    r = invoke("-q", "pair", ds, "--poses", flat_csv, "--dem", zero, "--overwrite")
+    assert r.exit_code == 0, r.output
+    got = _pairs_of(ds)
+    assert got.keys() == want.keys() and max(abs(got[k] - want[k]) for k in want) < 1e-6
+    import csv
+
+    rows = list(csv.DictReader(open(flat_csv)))
+    for i, row in enumerate(rows):
+        row["alt_ref"] = "asl" if i % 2 else "takeoff"
+        row["alt"] = "300" if i % 2 else "250"
+        row["takeoff_elevation"] = "50"
+    mixed = tmp / "mixed.csv"
+    with open(mixed, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    r = invoke("-q", "pair", ds, "--poses", mixed, "--dem", plateau, "--overwrite")
+    assert r.exit_code == 0, r.output
+    got = _pairs_of(ds)
+    assert got.keys() == want.keys() and max(abs(got[k] - want[k]) for k in want) < 1e-6
+    q = pq.read_table(ds / "queries.parquet", columns=["alt_ref", "cam_z", "ground_z"]).to_pydict()
+    assert set(q["alt_ref"]) == {"asl", "takeoff"} and set(q["cam_z"]) == {300.0} and set(q["ground_z"]) == {100.0}
+    # without a DEM those rows cannot be placed: refused, with the reason
+    r = invoke("-q", "pair", ds, "--poses", mixed, "--overwrite")
+    assert r.exit_code == 1 and "needs --dem" in r.output
+    # a DEM that does not cover the map is one line naming it
+    small = _write_dem(tmp / "small.tif", cells[:50, :50], 900.0, 5100.0, 2.5)
+    r = invoke("-q", "pair", ds, "--poses", flat_csv, "--dem", small, "--overwrite")
+    assert r.exit_code == 1 and "small.tif: covers" in r.output
