@@ -279,3 +279,50 @@ def test_pair_on_terrain_with_every_altitude_reference(tiled):
     small = _write_dem(tmp / "small.tif", cells[:50, :50], 900.0, 5100.0, 2.5)
     r = invoke("-q", "pair", ds, "--poses", flat_csv, "--dem", small, "--overwrite")
     assert r.exit_code == 1 and "small.tif: covers" in r.output
+
+
+def test_a_view_on_flat_terrain_is_the_flat_renderer(tmp_path):
+    from gtauav_build.synth.mosaic import write_mosaic
+    from gtauav_build.synth.render import Texture, render_view
+    from gtauav_build.tiles.source import open_mosaic
+
+    world = write_mosaic(tmp_path / "w.tif", size=512, gsd=0.5, seed=2)
+    with open_mosaic(world) as m:
+        tex = Texture.from_mosaic(m)
+    fx, fy, cx, cy = (float(v) for v in intrinsics_from_fov(60.0, 45.0, 160, 120))
+    for pitch, yaw in ((-90.0, 0.0), (-60.0, 35.0)):
+        pose = dict(x=500128.0, y=4499872.0, alt=60.0, cam_z=60.0, roll=0.0, pitch=pitch, yaw=yaw, fx=fx, fy=fy,
+                    cx=cx, cy=cy)
+        flat = render_view(tex, pose, 160, 120).astype(np.float64)
+        on = render_view(tex, pose, 160, 120, FlatTerrain(0.0)).astype(np.float64)
+        psnr = 10 * np.log10(255.0**2 / max(np.mean((flat - on) ** 2), 1e-12))
+        assert psnr > 40, psnr
+
+
+def test_render_on_a_plateau_sees_what_flat_ground_from_lower_down_sees(tmp_path):
+    """`render --dem` over a constant 100 m DEM with alt_ref asl 300 draws the views `render` draws at alt 200."""
+    import cv2
+
+    from gtauav_build.synth.mosaic import write_mosaic
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+
+    from .conftest import invoke
+
+    world = write_mosaic(tmp_path / "w.tif", size=512, gsd=0.5, seed=2)
+    bounds = (500000.0 + 40, 4499744.0 + 40, 500256.0 - 40, 4500000.0 - 40)
+    poses = sample_poses(bounds, 4, seed=1, ranges=PoseRanges(alt=(60, 60), width=96, height=72))
+    flat_csv = tmp_path / "flat.csv"
+    write_poses_csv(flat_csv, poses)
+    poses["alt"] = poses["alt"] + 100.0
+    asl_csv = tmp_path / "asl.csv"
+    write_poses_csv(asl_csv, poses)
+    dem = _write_dem(tmp_path / "dem.tif", np.full((120, 120), 100.0), 499990.0, 4500010.0, 2.5)
+    assert invoke("-q", "render", tmp_path / "a", "--mosaic", world, "--poses", flat_csv).exit_code == 0
+    r = invoke("-q", "render", tmp_path / "b", "--mosaic", world, "--poses", asl_csv, "--dem", dem, "--alt-ref", "asl")
+    assert r.exit_code == 0, r.output
+    for name in poses["image"]:
+        a = cv2.imread(str(tmp_path / "a" / "drone" / "images" / name)).astype(np.float64)
+        b = cv2.imread(str(tmp_path / "b" / "drone" / "images" / name)).astype(np.float64)
+        assert 10 * np.log10(255.0**2 / max(np.mean((a - b) ** 2), 1e-12)) > 40
+    r = invoke("-q", "render", tmp_path / "c", "--mosaic", world, "--poses", asl_csv, "--alt-ref", "asl")
+    assert r.exit_code == 1 and "needs --dem" in r.output

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import overwrite_option, workers_option
+from .options import dem_options, overwrite_option, workers_option
 
 
 @click.group()
@@ -99,13 +99,14 @@ Examples:
               help="Domain gap: exposure/colour shift, blur, noise, haze, shadows (seeded per image).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @workers_option("threads rendering views")
+@dem_options
 @overwrite_option
-def render(dataset, mosaic, poses_path, size, style, seed, workers, overwrite):
+def render(dataset, mosaic, poses_path, size, style, seed, workers, dem, alt_ref, overwrite):
     """Render drone views of MOSAIC for the poses into DATASET/drone/images/ (skips finished images)."""
     from ..log import log_summary
     from ..synth.render_run import render_poses
 
     r = render_poses(dataset, mosaic, poses_path, size=size, style=style, seed=seed, workers=workers,
-                     overwrite=overwrite)
+                     overwrite=overwrite, dem=dem, alt_ref=alt_ref)
     log_summary("render", r)
     click.echo(str(r.out))

@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import InputError
 from ..log import get_logger
 from ..tables.images import require_regular
+from .crs import lonlat_to_dataset
 
 ALT_REFS = ("agl", "asl", "takeoff")
 MAX_DEM_PIXELS = 64_000_000  # a DEM window past this is read at a coarser resolution (with a warning)
@@ -215,7 +216,8 @@ class Hits:
         return self.reason == None  # noqa: E711 (object array)
 
 
-def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range: float) -> Hits:
+def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range: float,
+              bisections: int = BISECTIONS) -> Hits:
     """The first point where each ray meets the terrain.
 
     Args:
@@ -223,6 +225,7 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
         dirs: (M, 3) ray directions (any length), world frame (x east, y north, z up).
         terrain: the surface.
         max_range: metres; a ray that has not met the ground this far from its camera (horizontally) misses.
+        bisections: halvings of the bracket the first step below the ground leaves.
 
     Returns:
         Hits; a ray pointing up or level, one that passes ``max_range``, or one that leaves the terrain's
@@ -266,7 +269,7 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
     reason[active] = "a ray did not meet the ground within the steps allowed (grazing the terrain)"
     idx = np.flatnonzero(found & (reason == None))  # noqa: E711
     a, b = lo[idx], hi[idx]
-    for _ in range(BISECTIONS):
+    for _ in range(bisections):
         mid = (a + b) / 2
         below = clearance_at(o[idx], d[idx], mid, terrain) <= 0
         b = np.where(below, mid, b)
@@ -317,3 +320,29 @@ def camera_heights(x, y, alt, alt_ref, terrain: Terrain, takeoff_z=None) -> tupl
                                                      "takeoff_elevation column, or takeoff_x, takeoff_y on the DEM")
     why[np.isnan(ground) & (why == None)] = "the DEM does not cover the camera's position"  # noqa: E711
     return z, why
+
+
+def takeoff_heights(takeoff: dict | None, rows: np.ndarray, terrain: Terrain, crs_wkt: str | None,
+                    source: str) -> np.ndarray:
+    """The ground height of each row's take-off point.
+
+    Args:
+        takeoff: the pose file's takeoff_* columns by suffix (elevation, x, y, lat, lon), or None.
+        rows: the rows wanted.
+        terrain: the ground.
+        crs_wkt: the terrain's CRS (for takeoff_lat, takeoff_lon).
+        source: the pose file, for errors.
+
+    Returns:
+        (len(rows),) takeoff_elevation, else the terrain at takeoff_x, y (or takeoff_lat, lon); NaN where the
+        file says nothing of it.
+    """
+    t = takeoff or {}
+    if "elevation" in t:
+        return t["elevation"][rows]
+    if {"x", "y"} <= set(t):
+        return terrain.height(t["x"][rows], t["y"][rows])
+    if {"lat", "lon"} <= set(t):
+        x, y = lonlat_to_dataset(t["lon"][rows], t["lat"][rows], crs_wkt, source)
+        return terrain.height(x, y)
+    return np.full(len(rows), np.nan)

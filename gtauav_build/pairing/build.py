@@ -25,7 +25,7 @@ from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, EDGE_SAMPLES, TerrainFootprints, corner_polygons, footprints, terrain_footprints
-from ..geo.terrain import ALT_REFS, camera_heights, open_dem
+from ..geo.terrain import ALT_REFS, camera_heights, open_dem, takeoff_heights
 from ..log import get_logger
 from ..tables.format import TABLES, write_dataset_table
 from ..tables.geoparquet import read_table
@@ -515,7 +515,7 @@ def _terrain_footprints(poses: Poses, run: _Run, fx, fy, cx, cy) -> TerrainFootp
         if not len(rows):
             continue
         z, why = camera_heights(poses.x[rows], poses.y[rows], poses.alt[rows], refs[rows], terrain,
-                                _takeoff_heights(poses, rows, terrain, info.crs_wkt))
+                                takeoff_heights(poses.takeoff, rows, terrain, info.crs_wkt, str(poses.source)))
         out.cam_z[rows], out.ground_z[rows] = z, terrain.height(poses.x[rows], poses.y[rows])
         out.reason[rows] = why
         go = rows[why == None]  # noqa: E711
@@ -524,20 +524,6 @@ def _terrain_footprints(poses: Poses, run: _Run, fx, fy, cx, cy) -> TerrainFootp
                                 terrain, run.options.max_range)
         out.corners[go], out.outline[go], out.ok[go], out.reason[go] = fp.corners, fp.outline, fp.ok, fp.reason
     return out
-
-
-def _takeoff_heights(poses: Poses, rows: np.ndarray, terrain, crs_wkt) -> np.ndarray:
-    """The ground height of each row's take-off point: takeoff_elevation, else the terrain at takeoff_x, y (or
-    takeoff_lat, lon); NaN where the file says nothing of it."""
-    t = poses.takeoff or {}
-    if "elevation" in t:
-        return t["elevation"][rows]
-    if {"x", "y"} <= set(t):
-        return terrain.height(t["x"][rows], t["y"][rows])
-    if {"lat", "lon"} <= set(t):
-        x, y = lonlat_to_dataset(t["lon"][rows], t["lat"][rows], crs_wkt, str(poses.source))
-        return terrain.height(x, y)
-    return np.full(len(rows), np.nan)
 
 
 def _split_rule(run: _Run) -> Split:

@@ -18,11 +18,13 @@ import numpy as np
 
 from ..errors import InputError, UsageError
 from ..geo.camera import pixel_rays, rotation
+from ..geo.terrain import Terrain, cast_rays
 from ..tiles.source import Mosaic
 
 # the in-memory copy of the mosaic is at most this many bytes (a larger mosaic is read decimated)
 TEXTURE_BUDGET = 1 << 30
 RENDER_VERSION = 1  # raise when a change to the renderer changes its pixels: views record it, reruns redraw
+RENDER_BISECTIONS = 24  # a view's rays on terrain: a step's bracket shrinks 2^24-fold, far below a texture pixel
 
 
 @dataclass
@@ -79,23 +81,53 @@ def ground_points(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height) ->
     return np.stack([x + t * d[..., 0], y + t * d[..., 1]], -1)
 
 
-def render_view(tex: Texture, pose: dict, width: int, height: int) -> np.ndarray:
+def terrain_points(pose: dict, width: int, height: int, terrain: Terrain, max_range: float = 1e5) -> np.ndarray:
+    """Where every pixel centre of one view meets a terrain (geo/terrain.py).
+
+    Args:
+        pose: x, y, cam_z (the camera's height in the terrain's datum), roll, pitch, yaw, fx, fy, cx, cy.
+        width, height: the view's size.
+        terrain: the ground.
+        max_range: metres; rays meeting the ground farther away count as misses.
+
+    Returns:
+        (height, width, 2) ground x, y; NaN where the ray misses the ground or leaves the terrain.
+    """
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    d = pixel_rays(u, v, pose["fx"], pose["fy"], pose["cx"], pose["cy"]) @ rotation(
+        [pose["roll"]], [pose["pitch"]], [pose["yaw"]])[0].T
+    o = np.broadcast_to(np.array([pose["x"], pose["y"], pose["cam_z"]], np.float64), d.shape)
+    hits = cast_rays(o.reshape(-1, 3), d.reshape(-1, 3), terrain, max_range, bisections=RENDER_BISECTIONS)
+    return hits.xy.reshape(height, width, 2)
+
+
+def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terrain | None = None) -> np.ndarray:
     """One drone view of the texture.
 
     Args:
         tex: the mosaic's Texture.
-        pose: x, y, alt, roll, pitch, yaw, fx, fy, cx, cy (intrinsics for this size).
+        pose: x, y, alt, roll, pitch, yaw, fx, fy, cx, cy (intrinsics for this size); with ``terrain`` also
+            cam_z, the camera's height in its datum.
         width, height: the view's size.
+        terrain: the ground each pixel's ray meets (None: flat ground, z = 0 under a camera ``alt`` up).
 
     Returns:
         RGB uint8 (height, width, 3).
+
+    Raises:
+        UsageError: a size below one pixel.
+        InputError: part of the view looks above the horizon, off the terrain or outside the mosaic.
     """
     if width < 1 or height < 1:
         raise UsageError(f"image size {width}x{height}: both sides must be at least 1 pixel")
-    g = ground_points(pose["x"], pose["y"], pose["alt"], pose["roll"], pose["pitch"], pose["yaw"],
-                      pose["fx"], pose["fy"], pose["cx"], pose["cy"], width, height)
+    if terrain is None:
+        g = ground_points(pose["x"], pose["y"], pose["alt"], pose["roll"], pose["pitch"], pose["yaw"],
+                          pose["fx"], pose["fy"], pose["cx"], pose["cy"], width, height)
+    else:
+        g = terrain_points(pose, width, height, terrain)
     if not np.isfinite(g).all():
-        raise InputError(f"pose of {pose.get('image', '?')}: part of the view looks above the horizon")
+        raise InputError(f"pose of {pose.get('image', '?')}: part of the view looks above the horizon"
+                         + (" or leaves the DEM" if terrain is not None else ""))
     minx, miny, maxx, maxy = tex.bounds
     if g[..., 0].min() < minx or g[..., 0].max() > maxx or g[..., 1].min() < miny or g[..., 1].max() > maxy:
         raise InputError(f"pose of {pose.get('image', '?')}: the view reaches outside the mosaic {tex.bounds}")

@@ -26,6 +26,7 @@ from ..cores import default_workers
 from ..errors import InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import lonlat_to_dataset
+from ..geo.terrain import camera_heights, open_dem, takeoff_heights
 from ..log import get_logger, progress_enabled
 from ..pairing.poses import CameraDefaults, load_poses
 from ..tables.atomic import atomic_path, remove_stale_temporaries
@@ -41,7 +42,7 @@ log = get_logger("render")
 @locked("dataset")
 def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple[int, int] | None = None,
                  style: str = "none", seed: int = 0, workers: int | None = None, overwrite: bool = False,
-                 camera: CameraDefaults | None = None) -> RenderSummary:
+                 camera: CameraDefaults | None = None, dem: Path | None = None, alt_ref: str = "agl") -> RenderSummary:
     """`gtauav render`: draw every usable pose's view into DATASET/drone/images.
 
     Views already drawn from the same pose and settings are kept (drone/renders.parquet); files gtauav did not draw
@@ -57,6 +58,8 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         workers: threads drawing views (default: one per core, at most 8).
         overwrite: redraw every view, and draw over files gtauav did not draw.
         camera: defaults for the camera columns the file lacks.
+        dem: a DEM/DSM: each pixel's ray meets it instead of flat ground (geo/terrain.py).
+        alt_ref: the altitude reference of rows without an alt_ref column (asl and takeoff need ``dem``).
 
     Returns:
         The RenderSummary; refused rows and failed views are in it and in drone/render_rejects.csv.
@@ -80,9 +83,12 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         crs_wkt = mosaic.crs_wkt
     if poses.lat is not None:  # lon/lat poses (e.g. from `poses from-images`) into the mosaic's CRS, as pair does
         poses.x[ok], poses.y[ok] = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], crs_wkt, str(poses_path))
-    jobs, escaping = _inside(_view_jobs(poses, ok, size), out_dir)
+    terrain, cam_z = _on_terrain(poses, dem, alt_ref, crs_wkt, tex.bounds)
+    jobs, escaping = _inside(_view_jobs(poses, np.flatnonzero(poses.ok), size, cam_z), out_dir)
     common = {"mosaic": {k: v for k, v in file_fingerprint(mosaic_path).items() if k != "mtime_ns"},
               "style": style, "renderer": RENDER_VERSION}
+    if dem is not None:  # only then, so views drawn on flat ground keep their records
+        common |= {"dem": {k: v for k, v in file_fingerprint(dem).items() if k != "mtime_ns"}, "alt_ref": alt_ref}
     settings = {j[0]["image"]: _digest({**common, "size": [j[1], j[2]], "style_seed": seed * 1_000_003 + j[3]})
                 for j in jobs}
     todo, redrawn, unrecorded = _views_to_draw(jobs, out_dir, read_records(dataset), digests, settings, overwrite)
@@ -90,7 +96,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     journal.pending(j[0]["image"] for j in todo)
     failed = [(j[0]["image"], f"{out_dir / j[0]['image']} leads outside {out_dir} (a symlink); not written")
               for j in escaping]
-    failed += _draw(todo, tex, style, seed, out_dir, workers,
+    failed += _draw(todo, tex, terrain, style, seed, out_dir, workers,
                     lambda job: journal.done(job[0]["image"], digests[job[3]], settings[job[0]["image"]],
                                              out_dir / job[0]["image"]))
     journal.close()
@@ -115,13 +121,32 @@ def _inside(jobs: list, out_dir: Path) -> tuple[list, list]:
     return [j for j, ok in zip(jobs, inside) if ok], [j for j, ok in zip(jobs, inside) if not ok]
 
 
-def _draw(todo: list, tex: Texture, style: str, seed: int, out_dir: Path, workers: int | None, done) -> list:
-    """Render and write each job's view (``workers`` threads), calling ``done(job)`` as each is written; returns
-    the (image, reason) of the views that could not be written."""
+def _on_terrain(poses, dem: Path | None, alt_ref: str, crs_wkt: str | None, bounds) -> tuple:
+    """(the DEM's terrain over the mosaic and each row's camera height in its datum, or (None, None) without a
+    DEM); rows whose height cannot be known, or whose alt_ref needs a DEM that is not given, are refused."""
+    refs = poses.alt_refs(alt_ref)
+    if dem is None:
+        poses.refuse(refs != "agl", lambda i: f"alt_ref {refs[i]} needs --dem")
+        return None, None
+    terrain = open_dem(dem, crs_wkt, bounds)
+    rows = np.flatnonzero(poses.ok)
+    z, why = camera_heights(poses.x[rows], poses.y[rows], poses.alt[rows], refs[rows], terrain,
+                            takeoff_heights(poses.takeoff, rows, terrain, crs_wkt, str(poses.source)))
+    cam_z = np.full(len(poses), np.nan)
+    cam_z[rows] = z
+    poses.refuse(np.isin(np.arange(len(poses)), rows[why != None]),  # noqa: E711
+                 lambda i: why[np.searchsorted(rows, i)])
+    return terrain, cam_z
+
+
+def _draw(todo: list, tex: Texture, terrain, style: str, seed: int, out_dir: Path, workers: int | None,
+          done) -> list:
+    """Render and write each job's view (``workers`` threads; on ``terrain`` when given), calling ``done(job)``
+    as each is written; returns the (image, reason) of the views that could not be written."""
 
     def work(job):
         pose, w, h, row = job
-        img = apply_style(render_view(tex, pose, w, h), style, seed * 1_000_003 + row)
+        img = apply_style(render_view(tex, pose, w, h, terrain), style, seed * 1_000_003 + row)
         with atomic_path(out_dir / pose["image"]) as tmp:
             if not cv2.imwrite(str(tmp), img[..., ::-1]):
                 raise InputError(f"{out_dir / pose['image']}: OpenCV could not write this image type")
@@ -162,8 +187,9 @@ class RenderSummary:
                 f"{self.refused_rows} pose rows refused, {self.failed} failed; {self.seconds:.1f} s"]
 
 
-def _view_jobs(poses, ok, size) -> list[tuple[dict, int, int, int]]:
-    """(pose with intrinsics at the output size, width, height, row) of every usable row."""
+def _view_jobs(poses, ok, size, cam_z=None) -> list[tuple[dict, int, int, int]]:
+    """(pose with intrinsics at the output size, and the camera's height on terrain, width, height, row) of every
+    usable row."""
     jobs = []
     for i in ok:
         w, h = size if size is not None else (int(poses.width[i]), int(poses.height[i]))
@@ -171,6 +197,8 @@ def _view_jobs(poses, ok, size) -> list[tuple[dict, int, int, int]]:
                                             poses.vfov[i], poses.width[i], poses.height[i], w, h)
         pose = dict(image=poses.image[i], x=poses.x[i], y=poses.y[i], alt=poses.alt[i], roll=poses.roll[i],
                     pitch=poses.pitch[i], yaw=poses.yaw[i], fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy))
+        if cam_z is not None:
+            pose["cam_z"] = float(cam_z[i])
         jobs.append((pose, w, h, int(i)))
     return jobs
 
