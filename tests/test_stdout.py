@@ -47,5 +47,5 @@ def test_the_check_catches_a_log_line_a_summary_or_nothing_on_stdout(tmp_path, s
 def test_synth_map_prints_the_world_it_wrote(tmp_path):
     from .conftest import invoke
 
-    r = invoke("synth", "map", tmp_path / "w.tif", "--size", "64", "--seed", "1")
-    assert r.exit_code == 0 and r.stdout.strip() == str(tmp_path / "w.tif")
+    r = invoke("synth", "map", tmp_path / "w.tif", "--size", "64", "--seed", "1", "--dem", tmp_path / "d.tif")
+    assert r.exit_code == 0 and r.stdout.split() == [str(tmp_path / "w.tif"), str(tmp_path / "d.tif")]

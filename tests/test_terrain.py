@@ -326,3 +326,19 @@ def test_render_on_a_plateau_sees_what_flat_ground_from_lower_down_sees(tmp_path
         assert 10 * np.log10(255.0**2 / max(np.mean((a - b) ** 2), 1e-12)) > 40
     r = invoke("-q", "render", tmp_path / "c", "--mosaic", world, "--poses", asl_csv, "--alt-ref", "asl")
     assert r.exit_code == 1 and "needs --dem" in r.output
+
+
+def test_synthetic_relief_is_a_function_of_position_and_seed(tmp_path):
+    import rasterio
+
+    from gtauav_build.synth.relief import relief, write_dem
+
+    whole = write_dem(tmp_path / "a.tif", 400.0, 400.0, (500000.0, 4500000.0), "EPSG:32633", seed=3, res=4.0)
+    part = write_dem(tmp_path / "b.tif", 100.0, 100.0, (500200.0, 4499800.0), "EPSG:32633", seed=3, res=4.0)
+    with rasterio.open(whole) as a, rasterio.open(part) as b:
+        za, zb = a.read(1), b.read(1)
+    np.testing.assert_array_equal(za[50:75, 50:75], zb)
+    z = relief(np.random.default_rng(0).uniform(0, 1e5, 10_000), np.random.default_rng(1).uniform(0, 1e5, 10_000),
+               seed=3, relief_m=120.0, base=10.0)
+    assert z.min() >= 10.0 and z.max() <= 130.0 and z.max() - z.min() > 60.0
+    assert not np.array_equal(relief(np.arange(5.0), 0, 3), relief(np.arange(5.0), 0, 4))

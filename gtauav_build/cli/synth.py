@@ -17,6 +17,7 @@ def synth() -> None:
 @synth.command("map", epilog="""\b
 Example:
   gtauav synth map world.tif --size 8192 --gsd 0.5 --seed 0
+  gtauav synth map world.tif --size 2048 --dem world-dem.tif --relief 120
 """)
 @click.argument("out", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--size", type=click.IntRange(64, 200_000), default=8192, show_default=True, help="Side in pixels.")
@@ -25,14 +26,23 @@ Example:
 @click.option("--crs", default="EPSG:32633", show_default=True, help="CRS of the GeoTIFF ('none' for a local frame).")
 @click.option("--origin", type=float, nargs=2, default=(500000.0, 4500000.0), show_default=True,
               metavar="X Y", help="North-west corner, metres.")
+@click.option("--dem", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the world's terrain here: seeded hills as a float32 GeoTIFF (docs/terrain.md).")
+@click.option("--relief", type=click.FloatRange(0, 5000), default=120.0, show_default=True,
+              help="--dem: metres from the terrain's lowest possible point to its highest.")
 @overwrite_option
-def synth_map(out, size, gsd, seed, crs, origin, overwrite):
+def synth_map(out, size, gsd, seed, crs, origin, dem, relief, overwrite):
     """A georeferenced procedural orthomosaic (roads, blocks, fields, forest, water)."""
     from ..synth.mosaic import write_mosaic
+    from ..synth.relief import write_dem
 
-    write_mosaic(out, size=size, gsd=gsd, seed=seed, crs=None if crs.lower() == "none" else crs, origin=tuple(origin),
-                 overwrite=overwrite)
+    crs = None if crs.lower() == "none" else crs
+    write_mosaic(out, size=size, gsd=gsd, seed=seed, crs=crs, origin=tuple(origin), overwrite=overwrite)
     click.echo(str(out))
+    if dem is not None:
+        write_dem(dem, size * gsd, size * gsd, tuple(origin), crs, seed=seed, res=max(gsd * 4, 1.0), relief_m=relief,
+                  overwrite=overwrite)
+        click.echo(str(dem))
 
 
 @synth.command("poses", epilog="""\b
