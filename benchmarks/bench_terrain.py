@@ -90,8 +90,8 @@ def main() -> None:
     ap.add_argument("--relief", type=float, default=120.0)
     args = ap.parse_args()
     mx, p99 = accuracy(300, args.relief)
-    print(f"vertex error against dense sampling, 300 rays on {args.relief:g} m relief: max {mx * 100:.2f} cm, "
-          f"99th percentile {p99 * 100:.2f} cm (target: 10 cm)")
+    print(f"vertex error against dense sampling, 300 rays on {args.relief:g} m relief: max {mx * 1000:.4f} mm, "
+          f"99th percentile {p99 * 1000:.4f} mm (target: 100 mm)")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         world = write_mosaic(tmp / "world.tif", size=2048, gsd=0.5, seed=0)
