@@ -342,3 +342,29 @@ def test_synthetic_relief_is_a_function_of_position_and_seed(tmp_path):
                seed=3, relief_m=120.0, base=10.0)
     assert z.min() >= 10.0 and z.max() <= 130.0 and z.max() - z.min() > 60.0
     assert not np.array_equal(relief(np.arange(5.0), 0, 3), relief(np.arange(5.0), 0, 4))
+
+
+def test_a_view_is_drawn_again_when_only_its_camera_height_on_the_dem_changes(tmp_path):
+    from gtauav_build.synth.mosaic import write_mosaic
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+
+    from .conftest import invoke
+
+    world = write_mosaic(tmp_path / "w.tif", size=256, gsd=0.5, seed=2)
+    poses = sample_poses((500020.0, 4499892.0, 500108.0, 4499980.0), 2, seed=1,
+                         ranges=PoseRanges(alt=(30, 30), width=48, height=36))
+    write_poses_csv(tmp_path / "p.csv", poses)
+    text = (tmp_path / "p.csv").read_text().splitlines()
+
+    def with_alt_ref(value):  # the row's own alt_ref column: the pose digest and --alt-ref stay the same
+        (tmp_path / "p.csv").write_text("\n".join([text[0] + ",alt_ref"] + [r + "," + value for r in text[1:]]) + "\n")
+
+    dem = _write_dem(tmp_path / "dem.tif", np.full((60, 60), 10.0), 499990.0, 4500010.0, 2.5)
+    args = ["-q", "render", tmp_path / "ds", "--mosaic", world, "--poses", tmp_path / "p.csv", "--dem", dem]
+    with_alt_ref("agl")
+    assert invoke(*args).exit_code == 0
+    view = tmp_path / "ds" / "drone" / "images" / poses["image"][0]
+    before = view.read_bytes()
+    assert invoke(*args).exit_code == 0 and view.read_bytes() == before  # kept
+    with_alt_ref("asl")  # 30 m above the datum: 20 m above this ground
+    assert invoke(*args).exit_code == 0 and view.read_bytes() != before

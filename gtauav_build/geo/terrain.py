@@ -47,6 +47,10 @@ class Terrain:
         """z at points (x, y), arrays of one shape."""
         raise NotImplementedError
 
+    def top(self) -> float | None:
+        """No point of the surface is higher than this (None: not known)."""
+        return None
+
 
 @dataclass
 class FlatTerrain(Terrain):
@@ -58,6 +62,10 @@ class FlatTerrain(Terrain):
     def height(self, x, y) -> np.ndarray:
         """``z`` everywhere."""
         return np.full(np.broadcast(np.asarray(x), np.asarray(y)).shape, float(self.z))
+
+    def top(self) -> float:
+        """``z``."""
+        return float(self.z)
 
 
 @dataclass
@@ -107,6 +115,13 @@ class GridTerrain(Terrain):
         top = z[ri, ci] * (1 - fc) + z[ri, c1] * fc
         bottom = z[r1, ci] * (1 - fc) + z[r1, c1] * fc
         return np.where(inside, top * (1 - fr) + bottom * fr, np.nan)
+
+    def top(self) -> float | None:
+        """The highest cell (bilinear interpolation never passes it)."""
+        if not hasattr(self, "_top"):
+            finite = self.z[np.isfinite(self.z)]
+            self._top = float(finite.max()) if finite.size else None
+        return self._top
 
 
 def open_dem(path: Path, crs_wkt: str | None, bounds: tuple[float, float, float, float],
@@ -245,6 +260,14 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
     reason[np.isnan(c) & (reason == None)] = "the DEM does not cover the camera's position"  # noqa: E711
     reason[(c <= 0) & (reason == None)] = "the camera is at or below the ground (DEM)"  # noqa: E711
     active = reason == None  # noqa: E711
+    top = terrain.top()
+    if top is not None:  # no ground above the highest point: the march starts where the ray comes down to it
+        with np.errstate(divide="ignore", invalid="ignore"):
+            skip = np.where(active & (d[:, 2] < 0), (o[:, 2] - top) / -d[:, 2], 0.0)
+        t = np.clip(skip, 0.0, t_max)
+        c = np.where(t > 0, clearance_at(o, d, t, terrain), c)
+        reason[active & np.isnan(c)] = "the footprint leaves the DEM's coverage"
+        active &= ~np.isnan(c)
     lo, hi = np.zeros(m), np.zeros(m)
     found = np.zeros(m, bool)
     side = terrain.res / 2 if np.isfinite(terrain.res) else np.inf

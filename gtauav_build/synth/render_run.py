@@ -89,8 +89,9 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
               "style": style, "renderer": RENDER_VERSION}
     if dem is not None:  # only then, so views drawn on flat ground keep their records
         common |= {"dem": {k: v for k, v in file_fingerprint(dem).items() if k != "mtime_ns"}, "alt_ref": alt_ref}
-    settings = {j[0]["image"]: _digest({**common, "size": [j[1], j[2]], "style_seed": seed * 1_000_003 + j[3]})
-                for j in jobs}
+    # on a DEM the camera's height (from the row's alt_ref and take-off point) decides the view too
+    settings = {j[0]["image"]: _digest({**common, "size": [j[1], j[2]], "style_seed": seed * 1_000_003 + j[3],
+                                        **({"cam_z": j[0]["cam_z"]} if "cam_z" in j[0] else {})}) for j in jobs}
     todo, redrawn, unrecorded = _views_to_draw(jobs, out_dir, read_records(dataset), digests, settings, overwrite)
     journal = Journal(dataset)
     journal.pending(j[0]["image"] for j in todo)
