@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from ..cores import default_workers
-from .options import overwrite_option, parse_name_list, workers_option, zooms_callback
+from .options import overwrite_option, parse_name_list, renamed, workers_option, zooms_callback
 
 
 @click.group("import")
@@ -42,6 +42,7 @@ Examples:
   gtauav import visloc /data/UAV-VisLoc DATASET --split cross-area --test-maps 03,08 --hfov 70
   gtauav import visloc /data/UAV-VisLoc DATASET --flights 01,02,03 --zooms 3-5 --yaw-column Phi2
 """)
+@renamed("--test-flights", "--test-maps")
 @click.argument("root", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--flights", default=None, metavar="NN,NN", help="Import only these flight folders (default: all).")

@@ -130,7 +130,7 @@ def renamed(old: str, new: str, since: str = "0.2", **option):
                 from ..log import get_logger
 
                 ctx = click.get_current_context()
-                get_logger(ctx.info_name).warning(f"{old} is deprecated and goes in gtauav {since}; it is {new} now")
+                get_logger(ctx.info_name).warning(f"{old} is deprecated; it is {new} (the old spelling goes in {since})")
                 if ctx.get_parameter_source(dest) == click.core.ParameterSource.COMMANDLINE and kwargs[dest] != value:
                     raise click.UsageError(f"{new} {kwargs[dest]} and {old} {value}: give {new} only")
                 kwargs[dest] = value
