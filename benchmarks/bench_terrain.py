@@ -11,7 +11,8 @@
    For each: pairs whose class (positive / semi-positive / none) differs from the flat pairing's, as a share
    of the pairs either has, and the mean |IoU change| over those pairs (a missing pair counts as IoU 0: below
    --semi it is not stored).
-3. Time of `pair` flat against `pair --dem` (run alone).
+3. Time of `pair` flat against `pair --dem`, and of rendering 512 x 384 views flat against on the DEM (one
+   thread; `render` runs --workers threads of it). Run alone.
 
     python benchmarks/bench_terrain.py [--poses 600] [--relief 120]
 """
@@ -41,17 +42,20 @@ from gtauav_build.tiles.source import open_mosaic  # noqa: E402
 ORIGIN = (500000.0, 4500000.0)
 
 
-def accuracy(n: int, relief_m: float) -> tuple[float, float]:
+def accuracy(n: int, relief_m: float, grid=None) -> tuple[float, float]:
+    """Vertex errors of cast_rays against dense sampling: on the analytic relief (the marcher with its
+    45-degree rule), or on ``grid``, a DEM of it (sphere tracing with the grid's slope bound)."""
     rng = np.random.default_rng(0)
-    o = np.stack([rng.uniform(0, 1000, n) + ORIGIN[0], ORIGIN[1] - rng.uniform(0, 1000, n),
+    lo, hi, steep = (0, 1000, 30) if grid is None else (300, 700, 60)  # on the DEM: footprints stay on it
+    o = np.stack([rng.uniform(lo, hi, n) + ORIGIN[0], ORIGIN[1] - rng.uniform(lo, hi, n),
                   rng.uniform(80, 300, n) + relief_m], -1)
-    az, down = rng.uniform(0, 2 * np.pi, n), rng.uniform(np.radians(30), np.radians(90), n)
+    az, down = rng.uniform(0, 2 * np.pi, n), rng.uniform(np.radians(steep), np.radians(90), n)
     d = np.stack([np.cos(down) * np.cos(az), np.cos(down) * np.sin(az), -np.sin(down)], -1)
 
     def f(x, y):
-        return relief(x, y, 0, relief_m)
+        return relief(x, y, 0, relief_m) if grid is None else grid.height(x, y)
 
-    hits = cast_rays(o, d, FunctionTerrain(f, res=2.0), max_range=1e5)
+    hits = cast_rays(o, d, FunctionTerrain(f, res=2.0) if grid is None else grid, max_range=1e5)
     err = []
     for i in range(n):
         ts = np.arange(0.0, 2000.0, 0.0125)
@@ -64,6 +68,33 @@ def accuracy(n: int, relief_m: float) -> tuple[float, float]:
             lo, hi = (lo, mid) if q[2] - f(q[0], q[1]) <= 0 else (mid, hi)
         err.append(np.hypot(*((o[i] + hi * d[i])[:2] - hits.xy[i])))
     return float(np.max(err)), float(np.percentile(err, 99))
+
+
+def render_speed(world: Path, dem: Path, n: int = 10) -> tuple[float, float]:
+    """Views per second at 512 x 384, one thread: flat ground, and the same poses 150 m above the DEM."""
+    from pyproj import CRS
+
+    from gtauav_build.geo.camera import intrinsics_from_fov
+    from gtauav_build.geo.terrain import open_dem
+    from gtauav_build.synth.render import Texture, render_view
+
+    with open_mosaic(world) as m:
+        tex, bounds = Texture.from_mosaic(m), m.bounds
+    terrain = open_dem(dem, CRS("EPSG:32633").to_wkt(), bounds)
+    fx, fy, cx, cy = (float(v) for v in intrinsics_from_fov(60.0, 46.8, 512, 384))
+    rng = np.random.default_rng(0)
+    poses = []
+    for _ in range(n):
+        x, y = (bounds[0] + bounds[2]) / 2 + rng.uniform(-150, 150), (bounds[1] + bounds[3]) / 2 + rng.uniform(-150, 150)
+        poses.append(dict(x=x, y=y, alt=150.0, cam_z=float(terrain.height(x, y)) + 150.0, roll=0.0,
+                          pitch=rng.uniform(-90, -60), yaw=rng.uniform(-180, 180), fx=fx, fy=fy, cx=cx, cy=cy))
+    t0 = time.perf_counter()
+    for p in poses:
+        render_view(tex, p, 512, 384)
+    t1 = time.perf_counter()
+    for p in poses:
+        render_view(tex, p, 512, 384, terrain)
+    return n / (t1 - t0), n / (time.perf_counter() - t1)
 
 
 def labels(ds: Path) -> dict:
@@ -89,13 +120,19 @@ def main() -> None:
     ap.add_argument("--poses", type=int, default=600)
     ap.add_argument("--relief", type=float, default=120.0)
     args = ap.parse_args()
-    mx, p99 = accuracy(300, args.relief)
-    print(f"vertex error against dense sampling, 300 rays on {args.relief:g} m relief: max {mx * 1000:.4f} mm, "
-          f"99th percentile {p99 * 1000:.4f} mm (target: 100 mm)")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         world = write_mosaic(tmp / "world.tif", size=2048, gsd=0.5, seed=0)
         dem = write_dem(tmp / "dem.tif", 1024.0, 1024.0, ORIGIN, "EPSG:32633", seed=0, res=2.0, relief_m=args.relief)
+        from pyproj import CRS
+
+        from gtauav_build.geo.terrain import open_dem
+
+        grid = open_dem(dem, CRS("EPSG:32633").to_wkt(), (ORIGIN[0], ORIGIN[1] - 1024, ORIGIN[0] + 1024, ORIGIN[1]))
+        for name, g in (("the analytic relief", None), ("its 2 m DEM", grid)):
+            mx, p99 = accuracy(300, args.relief, g)
+            print(f"vertex error against dense sampling, 300 rays on {name} ({args.relief:g} m): max {mx * 1000:.2e} "
+                  f"mm, 99th percentile {p99 * 1000:.2e} mm (target: 100 mm)")
         ds = tmp / "ds"
         with open_mosaic(world) as m:
             build_pyramid(m, ds, TileOptions(zooms=[2, 3, 4], offsets=[0, 128]))
@@ -118,11 +155,14 @@ def main() -> None:
             w.writeheader()
             w.writerows(rows)
         takeoff, _, n_takeoff = pair(ds, dji_csv, dem=dem)
+        flat_vs, dem_vs = render_speed(world, dem)
     for name, got, n in (("dem-agl", agl, n_agl), ("dem-takeoff", takeoff, n_takeoff)):
         share, change, union = compare(flat, got)
         print(f"{name}: {100 * share:.1f}% of {union} pairs change class against flat ground; mean |IoU change| "
               f"{change:.3f}; {n} of {args.poses} poses placed (flat: {n_flat})")
     print(f"pair: flat {t_flat:.2f} s, --dem {t_dem:.2f} s ({t_dem / t_flat:.1f}x) for {args.poses} poses")
+    print(f"render 512 x 384, one thread: flat {flat_vs:.1f} views/s, on the DEM {dem_vs:.2f} views/s "
+          "(target 20 views/s on 2 cores)")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""The README's first command, end to end on the quick configuration (fine-tuned 8 epochs instead of
-20, to keep the suite short: fine-tuned R@1 26% against zero-shot 11% when measured, 31% at 20)."""
+"""The README's first command, end to end on the quick configuration (fine-tuned 5 epochs instead of
+20, to keep the suite short: fine-tuned R@1 16.67% and AP 27.99% against zero-shot 11.11% and 16.71%
+when measured; 31.48% R@1 at 20)."""
 
 import json
 
@@ -12,7 +13,7 @@ from .conftest import invoke
 @pytest.mark.slow
 def test_quick_demo_runs_the_pipeline_and_fine_tuning_helps(tmp_path):
     out = tmp_path / "demo"
-    r = invoke(*["-q", "demo", "--out", str(out), "--quick", "--epochs", "8"])
+    r = invoke(*["-q", "demo", "--out", str(out), "--quick", "--epochs", "5"])
     assert r.exit_code == 0, r.output
     s = json.loads((out / "summary.json").read_text())
     ds = out / "dataset"

@@ -36,6 +36,8 @@ ALT_REFS = ("agl", "asl", "takeoff")
 MAX_DEM_PIXELS = 64_000_000  # a DEM window past this is read at a coarser resolution (with a warning)
 BISECTIONS = 40  # a bracket of one step shrinks 2^40-fold: far below a millimetre
 MAX_STEPS = 4000
+DEGREE_M = 111_320.0  # metres in a degree of latitude
+TOLERANCE = 1e-4  # metres: a ray this close above the ground on a terrain of known slope has met it
 
 
 class Terrain:
@@ -49,6 +51,10 @@ class Terrain:
 
     def top(self) -> float | None:
         """No point of the surface is higher than this (None: not known)."""
+        return None
+
+    def max_slope(self) -> float | None:
+        """No slope of the surface is steeper than this, metres per metre (None: not known)."""
         return None
 
 
@@ -67,6 +73,10 @@ class FlatTerrain(Terrain):
         """``z``."""
         return float(self.z)
 
+    def max_slope(self) -> float:
+        """0."""
+        return 0.0
+
 
 @dataclass
 class FunctionTerrain(Terrain):
@@ -74,6 +84,11 @@ class FunctionTerrain(Terrain):
 
     f: object
     res: float = 1.0
+    slope: float | None = None  # a bound on the slope, when known: then rays take longer safe steps
+
+    def max_slope(self) -> float | None:
+        """``slope``."""
+        return self.slope
 
     def height(self, x, y) -> np.ndarray:
         """f(x, y)."""
@@ -97,6 +112,7 @@ class GridTerrain(Terrain):
     res: float = 1.0  # cell size in metres on the ground (the ray marcher's step)
     to_grid: object = None  # (x, y) of the dataset -> (x, y) of the grid; None when they are one CRS
     source: str = "DEM"
+    cell_m: tuple[float, float] | None = None  # the cells' shortest ground width and height, metres
 
     def height(self, x, y) -> np.ndarray:
         """Bilinear heights; NaN where a needed cell is off the grid or has no data."""
@@ -107,9 +123,10 @@ class GridTerrain(Terrain):
         r = (self.y0 - y) / self.cell_y - 0.5
         rows, cols = self.z.shape
         inside = (c >= -0.5) & (r >= -0.5) & (c <= cols - 0.5) & (r <= rows - 0.5)  # the outer half cells: the edge's
-        ci = np.clip(np.floor(np.nan_to_num(c)), 0, max(cols - 2, 0)).astype(np.int64)
-        ri = np.clip(np.floor(np.nan_to_num(r)), 0, max(rows - 2, 0)).astype(np.int64)
-        fc, fr = np.clip(np.nan_to_num(c) - ci, 0.0, 1.0), np.clip(np.nan_to_num(r) - ri, 0.0, 1.0)
+        c, r = np.where(inside, c, 0.0), np.where(inside, r, 0.0)  # NaN and far points index nothing
+        ci = np.clip(np.floor(c), 0, max(cols - 2, 0)).astype(np.int64)
+        ri = np.clip(np.floor(r), 0, max(rows - 2, 0)).astype(np.int64)
+        fc, fr = np.clip(c - ci, 0.0, 1.0), np.clip(r - ri, 0.0, 1.0)
         c1, r1 = np.minimum(ci + 1, cols - 1), np.minimum(ri + 1, rows - 1)
         z = self.z
         top = z[ri, ci] * (1 - fc) + z[ri, c1] * fc
@@ -122,6 +139,16 @@ class GridTerrain(Terrain):
             finite = self.z[np.isfinite(self.z)]
             self._top = float(finite.max()) if finite.size else None
         return self._top
+
+    def max_slope(self) -> float:
+        """The steepest gradient bilinear interpolation can have: the largest height step between neighbouring
+        cells along each axis over the cell's ground size, combined (1% added for the projection's scale)."""
+        if not hasattr(self, "_slope"):
+            wx, wy = self.cell_m or (self.cell_x, self.cell_y)
+            gx = np.nanmax(np.abs(np.diff(self.z, axis=1)), initial=0.0) / wx
+            gy = np.nanmax(np.abs(np.diff(self.z, axis=0)), initial=0.0) / wy
+            self._slope = 1.01 * float(np.hypot(gx, gy))
+        return self._slope
 
 
 def open_dem(path: Path, crs_wkt: str | None, bounds: tuple[float, float, float, float],
@@ -183,8 +210,10 @@ def open_dem(path: Path, crs_wkt: str | None, bounds: tuple[float, float, float,
         get_logger("terrain").warning(f"{path}: read {shrink:.1f}x coarser than its own cells (the area would "
                                       f"hold {rows * cols / 1e6:.0f} Mpx of it)")
     heights = np.ma.filled(z.astype(np.float64), np.nan)
-    return GridTerrain(heights, float(wt.c), float(wt.f), cell_x, cell_y, res=min(cell_x, cell_y) * metres,
-                       to_grid=to_grid, source=str(path))
+    lat = max(abs(wt.f), abs(wt.f - cell_y * shape[0]))  # a geographic grid: its cells narrow towards the poles
+    wide = metres * (np.cos(np.radians(min(lat, 89.0))) if metres == DEGREE_M else 1.0)
+    return GridTerrain(heights, float(wt.c), float(wt.f), cell_x, cell_y, res=min(cell_x * wide, cell_y * metres),
+                       to_grid=to_grid, source=str(path), cell_m=(cell_x * wide, cell_y * metres))
 
 
 def _transformer(crs_wkt, dem_crs, bounds):
@@ -198,8 +227,8 @@ def _transformer(crs_wkt, dem_crs, bounds):
         return None, 1.0
     t = Transformer.from_crs(here, dst, always_xy=True)
     metres = 1.0
-    if dst.is_geographic:  # a degree of latitude, the shorter side of a cell
-        metres = 111_320.0
+    if dst.is_geographic:  # a degree of latitude (a degree of longitude is shorter by cos(lat))
+        metres = DEGREE_M
     elif dst.axis_info and dst.axis_info[0].unit_conversion_factor:
         metres = dst.axis_info[0].unit_conversion_factor
     return t.transform, metres
@@ -232,7 +261,7 @@ class Hits:
 
 
 def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range: float,
-              bisections: int = BISECTIONS) -> Hits:
+              bisections: int = BISECTIONS, tol: float = TOLERANCE) -> Hits:
     """The first point where each ray meets the terrain.
 
     Args:
@@ -241,6 +270,7 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
         terrain: the surface.
         max_range: metres; a ray that has not met the ground this far from its camera (horizontally) misses.
         bisections: halvings of the bracket the first step below the ground leaves.
+        tol: metres; on a terrain whose slope is bounded, a ray this close above it has met it.
 
     Returns:
         Hits; a ray pointing up or level, one that passes ``max_range``, or one that leaves the terrain's
@@ -271,35 +301,42 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
     lo, hi = np.zeros(m), np.zeros(m)
     found = np.zeros(m, bool)
     side = terrain.res / 2 if np.isfinite(terrain.res) else np.inf
+    slope = terrain.max_slope()
     for _ in range(MAX_STEPS):
         idx = np.flatnonzero(active)
         if not len(idx):
             break
-        # safe for slopes up to 1 (45 degrees); at most half a cell sideways; never a vanishing step
-        step = c[idx] / (-d[idx, 2] + hxy[idx])
-        step = np.minimum(step, side / np.maximum(hxy[idx], 1e-12))
-        step = np.maximum(step, 1e-3)
+        if slope is not None:
+            # sphere tracing: with slopes bounded by `slope` the ground is at least this far along the ray
+            step = c[idx] / (-d[idx, 2] + slope * hxy[idx])
+        else:  # safe for slopes up to 1 (45 degrees); at most half a cell sideways; never a vanishing step
+            step = np.minimum(c[idx] / (-d[idx, 2] + hxy[idx]), side / np.maximum(hxy[idx], 1e-12))
+            step = np.maximum(step, 1e-3)
         t_new = np.minimum(t[idx] + step, t_max[idx])
         c_new = clearance_at(o[idx], d[idx], t_new, terrain)
         lost = np.isnan(c_new)
         reason[idx[lost]] = "the footprint leaves the DEM's coverage"
-        down = ~lost & (c_new <= 0)
-        lo[idx[down]], hi[idx[down]], found[idx[down]] = t[idx[down]], t_new[down], True
+        down = ~lost & (c_new <= (tol if slope is not None else 0.0))
+        # a bracket to bisect; a ray that came down to within tol from above has met the ground where it is
+        lo[idx[down]] = np.where(c_new[down] > 0, t_new[down], t[idx[down]])
+        hi[idx[down]], found[idx[down]] = t_new[down], True
         far = ~lost & ~down & (t_new >= t_max[idx])
         reason[idx[far]] = "a ray meets the ground farther than --max-range from the camera"
         t[idx], c[idx] = t_new, c_new
         active[idx[lost | down | far]] = False
     reason[active] = "a ray did not meet the ground within the steps allowed (grazing the terrain)"
     idx = np.flatnonzero(found & (reason == None))  # noqa: E711
-    a, b = lo[idx], hi[idx]
+    br = idx[lo[idx] < hi[idx]]  # the rays that stepped below the ground: bisect their bracket
+    a, b = lo[br], hi[br]
     for _ in range(bisections):
         mid = (a + b) / 2
-        below = clearance_at(o[idx], d[idx], mid, terrain) <= 0
+        below = clearance_at(o[br], d[br], mid, terrain) <= 0
         b = np.where(below, mid, b)
         a = np.where(below, a, mid)
+    hi[br] = b
     xy = np.full((m, 2), np.nan)
     z = np.full(m, np.nan)
-    p = o[idx] + b[:, None] * d[idx]
+    p = o[idx] + hi[idx, None] * d[idx]
     xy[idx], z[idx] = p[:, :2], p[:, 2]
     return Hits(xy, z, reason)
 

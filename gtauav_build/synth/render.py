@@ -25,6 +25,7 @@ from ..tiles.source import Mosaic
 TEXTURE_BUDGET = 1 << 30
 RENDER_VERSION = 1  # raise when a change to the renderer changes its pixels: views record it, reruns redraw
 RENDER_BISECTIONS = 24  # a view's rays on terrain: a step's bracket shrinks 2^24-fold, far below a texture pixel
+RENDER_TOLERANCE = 0.01  # metres above the ground at which a view's ray has met it (texture pixels are decimetres)
 
 
 @dataclass
@@ -97,7 +98,8 @@ def terrain_points(pose: dict, width: int, height: int, terrain: Terrain, max_ra
     d = pixel_rays(u, v, pose["fx"], pose["fy"], pose["cx"], pose["cy"]) @ rotation(
         [pose["roll"]], [pose["pitch"]], [pose["yaw"]])[0].T
     o = np.broadcast_to(np.array([pose["x"], pose["y"], pose["cam_z"]], np.float64), d.shape)
-    hits = cast_rays(o.reshape(-1, 3), d.reshape(-1, 3), terrain, max_range, bisections=RENDER_BISECTIONS)
+    hits = cast_rays(o.reshape(-1, 3), d.reshape(-1, 3), terrain, max_range, bisections=RENDER_BISECTIONS,
+                     tol=RENDER_TOLERANCE)
     return hits.xy.reshape(height, width, 2)
 
 
