@@ -285,19 +285,8 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
     reason[d[:, 2] >= 0] = "a ray points above the horizon"
     t_max = np.where(hxy > 0, max_range / np.maximum(hxy, 1e-300), np.inf)
 
-    t = np.zeros(m)
-    c = clearance_at(o, d, t, terrain)
-    reason[np.isnan(c) & (reason == None)] = "the DEM does not cover the camera's position"  # noqa: E711
-    reason[(c <= 0) & (reason == None)] = "the camera is at or below the ground (DEM)"  # noqa: E711
+    t, c = _start(o, d, t_max, terrain, reason)
     active = reason == None  # noqa: E711
-    top = terrain.top()
-    if top is not None:  # no ground above the highest point: the march starts where the ray comes down to it
-        with np.errstate(divide="ignore", invalid="ignore"):
-            skip = np.where(active & (d[:, 2] < 0), (o[:, 2] - top) / -d[:, 2], 0.0)
-        t = np.clip(skip, 0.0, t_max)
-        c = np.where(t > 0, clearance_at(o, d, t, terrain), c)
-        reason[active & np.isnan(c)] = "the footprint leaves the DEM's coverage"
-        active &= ~np.isnan(c)
     lo, hi = np.zeros(m), np.zeros(m)
     found = np.zeros(m, bool)
     side = terrain.res / 2 if np.isfinite(terrain.res) else np.inf
@@ -327,18 +316,41 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
     reason[active] = "a ray did not meet the ground within the steps allowed (grazing the terrain)"
     idx = np.flatnonzero(found & (reason == None))  # noqa: E711
     br = idx[lo[idx] < hi[idx]]  # the rays that stepped below the ground: bisect their bracket
-    a, b = lo[br], hi[br]
-    for _ in range(bisections):
-        mid = (a + b) / 2
-        below = clearance_at(o[br], d[br], mid, terrain) <= 0
-        b = np.where(below, mid, b)
-        a = np.where(below, a, mid)
-    hi[br] = b
+    hi[br] = _bisect(o[br], d[br], lo[br], hi[br], terrain, bisections)
     xy = np.full((m, 2), np.nan)
     z = np.full(m, np.nan)
     p = o[idx] + hi[idx, None] * d[idx]
     xy[idx], z[idx] = p[:, :2], p[:, 2]
     return Hits(xy, z, reason)
+
+
+def _start(o, d, t_max, terrain: Terrain, reason) -> tuple[np.ndarray, np.ndarray]:
+    """Where each ray's march starts and its clearance there: the camera, or where the ray comes down to the
+    terrain's highest point (no ground above it). Rays from a camera off the terrain or below it, or that
+    leave the terrain before the start, get their reason."""
+    t = np.zeros(len(o))
+    c = clearance_at(o, d, t, terrain)
+    reason[np.isnan(c) & (reason == None)] = "the DEM does not cover the camera's position"  # noqa: E711
+    reason[(c <= 0) & (reason == None)] = "the camera is at or below the ground (DEM)"  # noqa: E711
+    active = reason == None  # noqa: E711
+    top = terrain.top()
+    if top is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            skip = np.where(active & (d[:, 2] < 0), (o[:, 2] - top) / -d[:, 2], 0.0)
+        t = np.clip(skip, 0.0, t_max)
+        c = np.where(t > 0, clearance_at(o, d, t, terrain), c)
+        reason[active & np.isnan(c)] = "the footprint leaves the DEM's coverage"
+    return t, c
+
+
+def _bisect(o, d, a, b, terrain: Terrain, n: int) -> np.ndarray:
+    """The far end of each bracket [a, b] (clearance above at a, at or below at b) after ``n`` halvings."""
+    for _ in range(n):
+        mid = (a + b) / 2
+        below = clearance_at(o, d, mid, terrain) <= 0
+        b = np.where(below, mid, b)
+        a = np.where(below, a, mid)
+    return b
 
 
 def clearance_at(o: np.ndarray, d: np.ndarray, t: np.ndarray, terrain: Terrain) -> np.ndarray:
