@@ -452,3 +452,31 @@ def test_localize_on_several_maps_reports_each_estimate_in_its_map(imported, tmp
             qlon, qlat = qtr.transform(row["true_x"], row["true_y"])
             assert row["error_m"] == pytest.approx(geod.inv(qlon, qlat, lon, lat)[2], rel=1e-9)
             assert row["error_m"] == pytest.approx(row["retrieval_error_m"], rel=1e-9)
+
+
+def test_heights_above_sea_level_on_a_dem_pair_as_heights_above_its_ground(tmp_path):
+    """UAV-VisLoc's heights are above sea level: over a DEM at 120 m everywhere, `--dem` must pair as
+    `--ground-elevation 120` does on flat ground."""
+    import rasterio
+    from rasterio.transform import from_origin
+
+    root = make_release(tmp_path / "UAV-VisLoc")
+    dem = tmp_path / "dem.tif"
+    with rasterio.open(dem, "w", driver="GTiff", width=1500, height=600, count=1, dtype="float32", crs="EPSG:4326",
+                       transform=from_origin(102.5, 30.0, 0.01, 0.01)) as dst:
+        dst.write(np.full((600, 1500), 120.0, np.float32), 1)
+    flat, on = tmp_path / "flat", tmp_path / "on"
+    assert invoke("-q", "import", "visloc", root, flat, "--ground-elevation", "120").exit_code == 0
+    r = invoke("-q", "import", "visloc", root, on, "--dem", dem)
+    assert r.exit_code == 0, r.output
+
+    def pairs(ds):
+        t = pq.read_table(ds / "pairs.parquet").to_pydict()
+        return {(q, k): v for q, k, v in zip(t["query_id"], t["tile_id"], t["iou"])}
+
+    a, b = pairs(flat), pairs(on)
+    assert a and a.keys() == b.keys() and max(abs(a[k] - b[k]) for k in a) < 1e-6
+    q = pq.read_table(on / "queries.parquet", columns=["alt_ref", "ground_z"]).to_pydict()
+    assert set(q["alt_ref"]) == {"asl"} and np.allclose(q["ground_z"], 120.0)
+    r = invoke("-q", "import", "visloc", root, tmp_path / "both", "--dem", dem, "--ground-elevation", "5")
+    assert r.exit_code == 2 and "not both" in r.output

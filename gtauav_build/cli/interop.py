@@ -66,10 +66,13 @@ Examples:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--pos", type=float, default=0.39, show_default=True)
 @click.option("--semi", type=float, default=0.14, show_default=True)
+@click.option("--dem", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="A DEM (GeoTIFF or VRT, any CRS) covering every flight's map: the CSV's heights are read as above "
+                   "its datum (sea level) and footprints lie on it (docs/terrain.md); not with --ground-elevation.")
 @workers_option("threads tiling and encoding")
 @overwrite_option
 def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_column, ground_elevation, split,
-                  test_maps, test_fraction, seed, pos, semi, workers, overwrite):
+                  test_maps, test_fraction, seed, pos, semi, dem, workers, overwrite):
     """UAV-VisLoc (NN/NN.csv, NN/satelliteNN.tif, NN/drone/) as a DATASET with one map per flight.
 
     Tiles each map (warped to its UTM zone), writes DATASET/visloc_poses.csv,
@@ -82,7 +85,7 @@ def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_colum
     opts = VisLocOptions(zooms=zooms, tile_size=tile_size, fmt=fmt, hfov=hfov, yaw_column=yaw_column,
                          ground_elevation=ground_elevation, flights=parse_name_list(flights), split=split,
                          test_flights=parse_name_list(test_maps), test_fraction=test_fraction, seed=seed, pos=pos,
-                         semi=semi, workers=workers or default_workers())
+                         semi=semi, workers=workers or default_workers(), dem=dem)
     log_summary("import", run(root, dataset, opts, overwrite=overwrite))
     click.echo(str(Path(dataset) / "pairs.parquet"))
 

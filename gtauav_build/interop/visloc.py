@@ -40,6 +40,8 @@ from pyarrow import csv as pacsv
 from ..cores import default_workers
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
+from ..geo.crs import lonlat_to_dataset
+from ..geo.terrain import open_dem
 from ..log import get_logger
 from ..pairing.build import PairOptions, build_pairs
 from ..tables.atomic import atomic_path
@@ -77,6 +79,7 @@ class VisLocOptions:
     pos: float = 0.39
     semi: float = 0.14
     workers: int = field(default_factory=default_workers)  # threads tiling each map
+    dem: Path | None = None  # heights read as above the DEM's datum (sea level), footprints on the DEM
     offsets: list[int] = field(default_factory=lambda: [0])
 
     def validate(self) -> None:
@@ -87,10 +90,14 @@ class VisLocOptions:
             raise UsageError(f"--hfov {self.hfov}: must lie in (0, 180) degrees")
         if self.test_flights is not None and self.split != "cross-area":
             raise UsageError("--test-maps needs --split cross-area")
+        if self.dem is not None and self.ground_elevation:
+            raise UsageError("give --dem (heights above its datum, the ground from the DEM) or --ground-elevation "
+                             "(flat ground), not both")
 
     def record(self, root: Path) -> dict:
         """The options as dataset.json records them (with the release's resolved path)."""
-        return {"root": str(Path(root).resolve())} | {k: v for k, v in vars(self).items() if k != "workers"}
+        return {"root": str(Path(root).resolve())} | {k: str(v) if isinstance(v, Path) else v
+                                                      for k, v in vars(self).items() if k != "workers"}
 
 
 def flight_of_mapname(mapname: str) -> str:
@@ -220,7 +227,8 @@ def read_flight(flight: Flight, opts: VisLocOptions) -> tuple[list[dict], list[d
             continue
         poses.append({
             "image": name, "map": flight.name,
-            "lat": values["lat"], "lon": values["lon"], "alt": values["height"] - opts.ground_elevation,
+            "lat": values["lat"], "lon": values["lon"],
+            "alt": values["height"] - opts.ground_elevation, **({"alt_ref": "asl"} if opts.dem else {}),
             "roll": 0.0, "pitch": -90.0, "yaw": values[opts.yaw_column] if opts.yaw_column != "none" else 0.0,
             "hfov": hfov, "vfov": vfov, "width": w, "height": h, "camera_source": source,
             "date": r[col["date"]].strip() if "date" in col and col["date"] < len(r) else "",
@@ -292,13 +300,14 @@ def import_visloc(root: Path, dataset: Path, opts: VisLocOptions, overwrite: boo
     poses_path = dataset / POSES_FILE
     _write_csv(poses_path, poses)
     pair_opts = PairOptions(pos=opts.pos, semi=opts.semi, split=opts.split, test_fraction=opts.test_fraction,
-                            test_maps=opts.test_flights, seed=opts.seed)
+                            test_maps=opts.test_flights, seed=opts.seed, dem=opts.dem)
     summary = build_pairs(dataset, poses_path, pair_opts, overwrite=True)
     _append_rejects(dataset, refused)
     commit_section(dataset, "import", {
         "conventions": {
             "position": "lat, lon: the drone's position (= the nadir image centre)",
-            "alt": f"height - {opts.ground_elevation:g} m (taken as metres above the ground)",
+            "alt": ("height, above the DEM's datum (alt_ref asl; the ground from the DEM)" if opts.dem else
+                    f"height - {opts.ground_elevation:g} m (taken as metres above the ground)"),
             "yaw": f"{opts.yaw_column} (degrees clockwise from north)" if opts.yaw_column != "none" else "0",
             "pitch_roll": "-90, 0 (nadir); Omega, Kappa, Phi2 kept in visloc_poses.csv, not used",
             "camera": "EXIF focal length, else --hfov",
@@ -321,8 +330,9 @@ def _tile_flight(dataset: Path, f: "Flight", poses: list[dict], corners, opts: V
     with open_warped_mosaic(f.satellite, corners) as mosaic:
         zooms = opts.zooms
         if zooms is None:
-            side = np.median([2 * p["alt"] * math.sqrt(math.tan(math.radians(p["hfov"]) / 2)
-                                                       * math.tan(math.radians(p["vfov"]) / 2)) for p in poses])
+            above = _above_ground(poses, mosaic, opts.dem)
+            side = np.median([2 * a * math.sqrt(math.tan(math.radians(p["hfov"]) / 2)
+                                                * math.tan(math.radians(p["vfov"]) / 2)) for a, p in zip(above, poses)])
             zooms = auto_zooms(max(mosaic.width_m, mosaic.height_m), float(side))
         tile_opts = TileOptions(zooms=zooms, tile_size=opts.tile_size, offsets=opts.offsets, fmt=opts.fmt,
                                 workers=opts.workers)
@@ -331,6 +341,19 @@ def _tile_flight(dataset: Path, f: "Flight", poses: list[dict], corners, opts: V
     log.info(f"map {f.name}: {summary.total} tiles at zooms {zooms}"
              + (" (up to date)" if summary.up_to_date else f" in {summary.seconds:.1f} s"))
     return True
+
+
+def _above_ground(poses: list[dict], mosaic, dem: Path | None) -> np.ndarray:
+    """Each pose's height above the ground under it: its alt on flat ground, alt less the DEM's height there
+    with --dem (for the zoom estimate only; pairing casts the footprints on the DEM itself)."""
+    alt = np.array([p["alt"] for p in poses], np.float64)
+    if dem is None:
+        return alt
+    terrain = open_dem(dem, mosaic.crs_wkt, mosaic.bounds)
+    x, y = lonlat_to_dataset(np.array([p["lon"] for p in poses]), np.array([p["lat"] for p in poses]),
+                             mosaic.crs_wkt, "visloc poses")
+    above = alt - terrain.height(x, y)
+    return np.where(np.isfinite(above) & (above > 0), above, alt)
 
 
 @dataclass
