@@ -272,6 +272,8 @@ def test_pair_on_terrain_with_every_altitude_reference(tiled):
     assert got.keys() == want.keys() and max(abs(got[k] - want[k]) for k in want) < 1e-6
     q = pq.read_table(ds / "queries.parquet", columns=["alt_ref", "cam_z", "ground_z"]).to_pydict()
     assert set(q["alt_ref"]) == {"asl", "takeoff"} and set(q["cam_z"]) == {300.0} and set(q["ground_z"]) == {100.0}
+    r = invoke("validate", ds, "--no-decode")  # the 32-gon footprints and their IoUs check out
+    assert r.exit_code == 0 and "0 error(s)" in r.stdout, r.stdout
     # without a DEM those rows cannot be placed: refused, with the reason
     r = invoke("-q", "pair", ds, "--poses", mixed, "--overwrite")
     assert r.exit_code == 1 and "needs --dem" in r.output

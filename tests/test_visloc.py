@@ -478,5 +478,7 @@ def test_heights_above_sea_level_on_a_dem_pair_as_heights_above_its_ground(tmp_p
     assert a and a.keys() == b.keys() and max(abs(a[k] - b[k]) for k in a) < 1e-6
     q = pq.read_table(on / "queries.parquet", columns=["alt_ref", "ground_z"]).to_pydict()
     assert set(q["alt_ref"]) == {"asl"} and np.allclose(q["ground_z"], 120.0)
+    r = invoke("validate", on, "--no-decode")  # outlines back in each map's metres: IoUs check out
+    assert r.exit_code == 0 and "0 error(s)" in r.stdout, r.stdout
     r = invoke("-q", "import", "visloc", root, tmp_path / "both", "--dem", dem, "--ground-elevation", "5")
     assert r.exit_code == 2 and "not both" in r.output

@@ -42,7 +42,7 @@ REQUIRED = {
     "pairs": ["query_id", "tile_id", "iou", "label"],
 }
 ALSO_READ = {"tiles": ["map"], "pairs": [],  # where present
-             "queries": ["map", "pose_digest"] + [f"corner_{c}_{a}" for c in CORNER_NAMES for a in "xy"]}
+             "queries": ["map", "pose_digest", "cam_z"] + [f"corner_{c}_{a}" for c in CORNER_NAMES for a in "xy"]}
 
 
 @dataclass
@@ -283,7 +283,9 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
     multi = man.get("tiles", {}).get("kind") == "multi-map"
     qmap = np.asarray(qd["map"], dtype=object) if multi else np.full(len(qids), None, dtype=object)
     # the geometry column of a multi-map dataset is lon/lat; the checks below need each map's metres
-    fps = corner_polygons(corners_from_columns(qd)) if multi else read_geometry(q, "footprint")
+    fps = read_geometry(q, "footprint")
+    if multi:  # the corners are the footprint on flat ground; on a DEM it is the outline, taken back to metres
+        fps = _in_map_metres(fps, qmap, man) if "cam_z" in qd else corner_polygons(corners_from_columns(qd))
     imported = "imported_from" in pairing.get("arguments", {})
     if imported:
         rep.add("info", "geometry", "imported dataset without footprints: footprint and IoU checks skipped")
@@ -295,6 +297,23 @@ def _check_queries(rep, dataset, man, tables, tiles, decode, threshold):
     _check_images(rep, dataset, qd, decode, threshold)
     if pairing.get("split", {}).get("kind") == "cross-area" and not imported:
         _check_split_overlap(rep, np.asarray(qd["split"]), qids, qmap, fps)
+
+
+def _in_map_metres(fps, qmap, man) -> np.ndarray:
+    """Lon/lat footprints of a dataset of several maps, each in its own map's metres."""
+    maps = man["tiles"]["maps"]
+    out = np.array(fps, dtype=object)
+    for name in set(qmap.tolist()):
+        sel = np.flatnonzero(qmap == name)
+        t = _lonlat_to(maps[name]["crs_wkt"])
+        out[sel] = shapely.transform(fps[sel], lambda xy, t=t: np.column_stack(t(xy[:, 0], xy[:, 1])))
+    return out
+
+
+def _lonlat_to(crs_wkt: str):
+    from pyproj import CRS, Transformer
+
+    return Transformer.from_crs(CRS.from_user_input("OGC:CRS84"), CRS.from_wkt(crs_wkt), always_xy=True).transform
 
 
 def _check_footprints(rep, man, qids, qmap, fps) -> None:
@@ -361,9 +380,15 @@ def _check_split_overlap(rep, split, qids, qmap, fps) -> None:
 def _check_labels(rep, p, qi, ti, fps, tiles, pairing, chunk: int = 1 << 18):
     """Each pair's IoU recomputed from the footprints and tile bounds (in chunks: bounded memory), and
     each label against the recorded thresholds."""
-    corners = np.full((len(fps), 4, 2), np.nan)
-    quad = shapely.get_num_coordinates(fps) == 5  # four corners and the closing one (None has 0)
-    corners[quad] = shapely.get_coordinates(fps[quad]).reshape(-1, 5, 2)[:, :4]
+    # footprints as vertex arrays: quadrilaterals on flat ground, 32-gons on a DEM (the ring's closing vertex
+    # dropped); a query without one (None) gets NaN, so its pairs are named
+    counts = shapely.get_num_coordinates(fps)
+    k = max(int(counts.max(initial=5)) - 1, 4)
+    corners = np.full((len(fps), k, 2), np.nan)
+    for n in set(counts.tolist()) - {0}:
+        sel = counts == n
+        ring = shapely.get_coordinates(fps[sel]).reshape(-1, n, 2)[:, :-1]
+        corners[sel] = np.concatenate([ring, np.repeat(ring[:, -1:], k - (n - 1), axis=1)], axis=1)  # repeat: no area
     areas = np.abs(polygon_area(corners))
     boxes = np.stack([np.asarray(tiles[c]) for c in ("minx", "miny", "maxx", "maxy")], -1)
     stored = np.asarray(p["iou"])
