@@ -69,3 +69,11 @@ def test_a_writer_with_a_column_the_format_lacks_is_stopped(tmp_path):
     assert not (tmp_path / "rejects.parquet").exists()
     write_dataset_table(tmp_path, "rejects", {**row, "row": np.array([1], np.int16)})  # cast to the format's int64
     assert pq.read_schema(tmp_path / "rejects.parquet").field("row").type == pa.int64()
+
+
+def test_a_column_name_means_one_kind_of_value_in_every_table():
+    kinds = {}
+    for name, fmt in TABLES.items():
+        for column, c in fmt.fields().items():
+            kind = "text" if pa.types.is_string(c.type) else "number"
+            assert kinds.setdefault(column, (kind, name))[0] == kind, f"{column}: {kind} in {name}, not in {kinds[column][1]}"

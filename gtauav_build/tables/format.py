@@ -9,6 +9,7 @@ column tables are :func:`markdown_table`'s output, and a test keeps them equal.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import re
 from dataclasses import dataclass
@@ -130,14 +131,12 @@ FLAGS = TableFormat("flags.parquet", (
 TABLES = {"tiles": TILES, "queries": QUERIES, "pairs": PAIRS, "rejects": REJECTS, "flags": FLAGS}
 
 
+@functools.cache
 def column_kinds() -> dict[str, str]:
-    """Every known column name -> "number" or "text", over all tables (one name has one kind everywhere)."""
-    kinds: dict[str, str] = {}
-    for table in TABLES.values():
-        for name, c in table.fields().items():
-            kind = "text" if pa.types.is_string(c.type) else "number"
-            assert kinds.setdefault(name, kind) == kind, f"column {name} is both text and a number"
-    return kinds
+    """Every known column name -> "number" or "text", over all tables (tests/test_format.py checks that one name
+    has one kind everywhere)."""
+    return {name: "text" if pa.types.is_string(c.type) else "number"
+            for table in TABLES.values() for name, c in table.fields().items()}
 
 
 def write_dataset_table(dataset, name: str, columns: dict, geometry=None, crs_wkt: str | None = None,
