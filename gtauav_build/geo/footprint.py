@@ -107,8 +107,9 @@ def outline_pixels(width, height, per_edge: int = EDGE_SAMPLES) -> tuple[np.ndar
     w = np.asarray(width, np.float64)[..., None]
     h = np.asarray(height, np.float64)[..., None]
     s = np.arange(per_edge) / per_edge
-    u = np.concatenate([s * w, w + 0 * s, (1 - s) * w, 0 * s + 0 * w], -1)
-    v = np.concatenate([0 * s + 0 * h, s * h, h + 0 * s, (1 - s) * h], -1)
+    one, zero = np.ones_like(s), np.zeros_like(s)
+    u = np.concatenate([s * w, one * w, (1 - s) * w, zero * w], -1)
+    v = np.concatenate([zero * h, s * h, one * h, (1 - s) * h], -1)
     return u, v
 
 

@@ -7,11 +7,12 @@ sampled bilinearly at points taken to its CRS with pyproj (never resampled
 through GDAL's warper, whose approximate transformer moves a plane's heights
 by centimetres).
 
-Rays are marched from the camera: each step is as long as the ray's clearance
-above the ground allows for slopes up to 45 degrees, and never advances more
-than half a DEM cell horizontally, so no feature the DEM resolves is stepped
-over. The first step that ends below the ground brackets the hit, which
-bisection then fixes to well under a millimetre.
+A ray's march starts where it comes down to the terrain's highest point. On a
+DEM it is sphere-traced: the grid bounds its own slope, so a step as long as
+the clearance over (descent + slope x sideways speed) never passes below the
+ground, and a ray within TOLERANCE of it has met it. A surface with no known
+slope bound is stepped as its clearance allows for slopes up to 45 degrees, at
+most half a cell sideways, and the first step below the ground is bisected.
 
 The camera's height follows each pose's altitude reference (``alt_ref``):
 ``agl`` above the ground under the camera (the default, and the only one flat

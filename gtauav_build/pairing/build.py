@@ -25,7 +25,7 @@ from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, EDGE_SAMPLES, TerrainFootprints, corner_polygons, footprints, terrain_footprints
-from ..geo.terrain import ALT_REFS, camera_heights, open_dem, takeoff_heights
+from ..geo.terrain import ALT_REFS, open_dem
 from ..log import get_logger
 from ..tables.format import TABLES, write_dataset_table
 from ..tables.geoparquet import read_table
@@ -437,9 +437,7 @@ def _read_poses(run: _Run, flags) -> Poses:
     _assign_maps(poses, run)
     _positions(poses, run.groups)
     if run.terrains is None:
-        refs = poses.alt_refs(run.options.alt_ref)
-        poses.refuse(refs != "agl", lambda i: f"alt_ref {refs[i]} needs --dem: a height above a datum or the take-off "
-                     "point says nothing of the ground's height under the camera")
+        poses.refuse_datums_without_dem(run.options.alt_ref)
     if flags:
         stems = np.array([Path(n).stem in flags["query"] for n in poses.image])
         poses.refuse(stems, "flagged by `gtauav validate` (low texture); --drop-flagged leaves it out")
@@ -509,13 +507,11 @@ def _terrain_footprints(poses: Poses, run: _Run, fx, fy, cx, cy) -> TerrainFootp
     n, k = len(poses), 4 * EDGE_SAMPLES
     out = TerrainFootprints(np.full((n, 4, 2), np.nan), np.zeros(n, bool), np.full(n, None, dtype=object),
                             outline=np.full((n, k, 2), np.nan), cam_z=np.full(n, np.nan), ground_z=np.full(n, np.nan))
-    refs = poses.alt_refs(run.options.alt_ref)
     for g, (info, terrain) in enumerate(zip([t.info for t in run.groups], run.terrains)):
         rows = np.flatnonzero(poses.ok & (poses.group == g))
         if not len(rows):
             continue
-        z, why = camera_heights(poses.x[rows], poses.y[rows], poses.alt[rows], refs[rows], terrain,
-                                takeoff_heights(poses.takeoff, rows, terrain, info.crs_wkt, str(poses.source)))
+        z, why = poses.camera_heights(rows, terrain, info.crs_wkt, run.options.alt_ref)
         out.cam_z[rows], out.ground_z[rows] = z, terrain.height(poses.x[rows], poses.y[rows])
         out.reason[rows] = why
         go = rows[why == None]  # noqa: E711

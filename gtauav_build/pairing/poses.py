@@ -25,7 +25,7 @@ from pyarrow import json as pajson
 from ..dataset import unsafe_name
 from ..errors import InputError
 from ..geo.camera import resolve_intrinsics
-from ..geo.terrain import ALT_REFS
+from ..geo.terrain import ALT_REFS, camera_heights, takeoff_heights
 from ..tables.images import require_regular
 
 ANGLE_RANGES = {"roll": (-90.0, 90.0), "pitch": (-180.0, 90.0), "yaw": (-360.0, 360.0)}
@@ -74,6 +74,30 @@ class Poses:
         if self.alt_ref is None:
             return np.full(len(self), default, dtype=object)
         return np.where(self.alt_ref == "", default, self.alt_ref).astype(object)
+
+    def refuse_datums_without_dem(self, default: str) -> None:
+        """Refuse the rows whose altitude reference (their alt_ref, else ``default``) is asl or takeoff: on flat
+        ground nothing says how high the ground under them is."""
+        refs = self.alt_refs(default)
+        self.refuse(refs != "agl", lambda i: f"alt_ref {refs[i]} needs --dem: a height above a datum or the "
+                    "take-off point says nothing of the ground's height under the camera")
+
+    def camera_heights(self, rows: np.ndarray, terrain, crs_wkt: str | None, default: str) -> tuple:
+        """The camera heights of ``rows`` in the terrain's datum, from their altitude references and take-off
+        points (geo/terrain.py).
+
+        Args:
+            rows: the rows (positions already in the terrain's CRS).
+            terrain: the ground.
+            crs_wkt: its CRS (for takeoff_lat, takeoff_lon).
+            default: the altitude reference of rows without an alt_ref.
+
+        Returns:
+            (z, why) for ``rows``: heights, and None or why a row's height cannot be known.
+        """
+        takeoff_z = takeoff_heights(self.takeoff, rows, terrain, crs_wkt, str(self.source))
+        return camera_heights(self.x[rows], self.y[rows], self.alt[rows], self.alt_refs(default)[rows], terrain,
+                              takeoff_z)
 
     def __len__(self) -> int:
         return len(self.image)

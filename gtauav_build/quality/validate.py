@@ -22,6 +22,7 @@ import shapely
 
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, one_line
+from ..geo.crs import lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
 from ..localize.refine import read_localized
 from ..pairing.iou import polygon_area, quad_box_iou
@@ -305,15 +306,10 @@ def _in_map_metres(fps, qmap, man) -> np.ndarray:
     out = np.array(fps, dtype=object)
     for name in set(qmap.tolist()):
         sel = np.flatnonzero(qmap == name)
-        t = _lonlat_to(maps[name]["crs_wkt"])
-        out[sel] = shapely.transform(fps[sel], lambda xy, t=t: np.column_stack(t(xy[:, 0], xy[:, 1])))
+        crs = maps[name]["crs_wkt"]
+        out[sel] = shapely.transform(fps[sel], lambda xy, crs=crs: np.column_stack(
+            lonlat_to_dataset(xy[:, 0], xy[:, 1], crs, "queries.parquet")))
     return out
-
-
-def _lonlat_to(crs_wkt: str):
-    from pyproj import CRS, Transformer
-
-    return Transformer.from_crs(CRS.from_user_input("OGC:CRS84"), CRS.from_wkt(crs_wkt), always_xy=True).transform
 
 
 def _check_footprints(rep, man, qids, qmap, fps) -> None:

@@ -26,7 +26,7 @@ from ..cores import default_workers
 from ..errors import InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import lonlat_to_dataset
-from ..geo.terrain import camera_heights, open_dem, takeoff_heights
+from ..geo.terrain import open_dem
 from ..log import get_logger, progress_enabled
 from ..pairing.poses import CameraDefaults, load_poses
 from ..tables.atomic import atomic_path, remove_stale_temporaries
@@ -125,18 +125,14 @@ def _inside(jobs: list, out_dir: Path) -> tuple[list, list]:
 def _on_terrain(poses, dem: Path | None, alt_ref: str, crs_wkt: str | None, bounds) -> tuple:
     """(the DEM's terrain over the mosaic and each row's camera height in its datum, or (None, None) without a
     DEM); rows whose height cannot be known, or whose alt_ref needs a DEM that is not given, are refused."""
-    refs = poses.alt_refs(alt_ref)
     if dem is None:
-        poses.refuse(refs != "agl", lambda i: f"alt_ref {refs[i]} needs --dem")
+        poses.refuse_datums_without_dem(alt_ref)
         return None, None
     terrain = open_dem(dem, crs_wkt, bounds)
     rows = np.flatnonzero(poses.ok)
-    z, why = camera_heights(poses.x[rows], poses.y[rows], poses.alt[rows], refs[rows], terrain,
-                            takeoff_heights(poses.takeoff, rows, terrain, crs_wkt, str(poses.source)))
-    cam_z = np.full(len(poses), np.nan)
-    cam_z[rows] = z
-    poses.refuse(np.isin(np.arange(len(poses)), rows[why != None]),  # noqa: E711
-                 lambda i: why[np.searchsorted(rows, i)])
+    cam_z, why = np.full(len(poses), np.nan), np.full(len(poses), None, dtype=object)
+    cam_z[rows], why[rows] = poses.camera_heights(rows, terrain, crs_wkt, alt_ref)
+    poses.refuse(why != None, lambda i: why[i])  # noqa: E711
     return terrain, cam_z
 
 
