@@ -103,6 +103,42 @@ def workers_option(what: str):
                         help=f"How many {what} run at once (default: one per core, at most 8).")
 
 
+def dask_options(f):
+    """--dask, --dask-scheduler-file and --dask-dashboard: run the command's jobs on a Dask cluster
+    (docs/scale-out.md); the same outputs, byte for byte, as without."""
+    f = click.option("--dask-dashboard", is_flag=True,
+                     help="With --dask local: serve Dask's dashboard on :8787 while the command runs.")(f)
+    f = click.option("--dask-scheduler-file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                     envvar="GTAUAV_DASK_SCHEDULER_FILE",
+                     help="Connect to the Dask scheduler that wrote this file (dask scheduler --scheduler-file; "
+                          "env GTAUAV_DASK_SCHEDULER_FILE).")(f)
+    return click.option("--dask", "dask", default=None, envvar="GTAUAV_DASK", metavar="local[:N]|tcp://HOST:8786",
+                        help="Run the jobs on Dask: local[:N] starts N worker processes here, an address joins a "
+                             "running cluster (env GTAUAV_DASK). Needs pip install 'gtauav[dask]'.")(f)
+
+
+def executor_from(dask: str | None, scheduler_file: Path | None, dashboard: bool, workers: int | None = None,
+                  processes: bool = False):
+    """The executor (a context manager) that --dask / --dask-scheduler-file / --workers ask for.
+
+    Args:
+        dask: --dask.
+        scheduler_file: --dask-scheduler-file.
+        dashboard: --dask-dashboard.
+        workers: --workers, for the local pool without a cluster.
+        processes: a local pool of processes, not threads.
+
+    Returns:
+        cluster/executor.py's open_executor(...) context.
+    """
+    from ..cluster.executor import open_executor
+
+    if dashboard and not (dask or "").startswith("local"):
+        raise click.UsageError("--dask-dashboard serves a local cluster's dashboard: give --dask local[:N] with it")
+    return open_executor(dask, str(scheduler_file) if scheduler_file else None, workers, processes,
+                         dashboard=dashboard)
+
+
 def dem_options(f):
     """--dem and --alt-ref: footprints (or views) on a terrain, and what each pose's altitude is measured from."""
     f = click.option("--alt-ref", type=click.Choice(["agl", "asl", "takeoff"]), default="agl", show_default=True,

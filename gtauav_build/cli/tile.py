@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from ..cores import default_workers
-from .options import Finite, overwrite_option, workers_option, zooms_callback
+from .options import Finite, dask_options, executor_from, overwrite_option, workers_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -16,6 +16,7 @@ Examples:
   gtauav tile ortho.tif DATASET --zooms 2,3,4 --format jpg --min-valid 0.5
   gtauav tile lonlat.tif DATASET --zooms 3-5 --warp          # degrees: warped to UTM while tiling
   gtauav tile ortho.tif DATASET --zooms auto --poses poses.csv   # levels from the footprints the poses imply
+  gtauav tile big.tif DATASET --zooms 8-14 --dask local:2        # in stripes on Dask (docs/scale-out.md)
 \b
 --zooms auto picks the levels at which the poses' footprints get positives (IoU > --pos) and,
 without --offset, cuts four grids (offsets 0, T/4, T/2, 3T/4): docs/tiling.md says why.
@@ -49,9 +50,10 @@ without --offset, cuts four grids (offsets 0, T/4, T/2, 3T/4): docs/tiling.md sa
               help="Cut zooms more than 4 levels past the mosaic's resolution, or over 2 million tiles, or a "
                    "mosaic whose header declares over 1000 times more pixel bytes than the file holds.")
 @workers_option("threads encoding tiles")
+@dask_options
 @overwrite_option
 def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid, bounds, crs, warp, force, workers,
-         overwrite):
+         dask, dask_scheduler_file, dask_dashboard, overwrite):
     """Cut MOSAIC (GeoTIFF, or PNG/JPEG with --bounds) into DATASET/satellite/ and tiles.parquet.
 
     Tiles are named {zoom}_{offset}_{x}_{y}.{ext} (x column from west, y row from
@@ -78,7 +80,12 @@ def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid,
         def choose(grid, crs_wkt):
             return advise_zooms(poses, grid, crs_wkt, options.offsets, pos, None if auto else zooms, log)
 
-    summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite,
-                          choose_zooms=choose)
+    if dask or dask_scheduler_file:  # stripes on the cluster: the same tiles, byte for byte
+        with executor_from(dask, dask_scheduler_file, dask_dashboard) as executor:
+            summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite,
+                                  choose_zooms=choose, executor=executor)
+    else:
+        summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite,
+                              choose_zooms=choose)
     log_summary("tile", summary)
     click.echo(str(Path(dataset) / "tiles.parquet"))

@@ -64,18 +64,29 @@ class LevelBuffer:
     grid: TileGrid
     offsets: list[int]
     sink: TileSink | None
+    row_range: tuple[int, int] | None = None  # only the tiles whose first row lies in [r0, r1) (tiles/stripes.py)
     rows: int = 0
     cols: int = 0
     start: int = 0  # level row of the buffer's first row
     rgb: np.ndarray | None = None
     alpha: np.ndarray | None = None
     next_y: dict[int, int] = field(default_factory=dict)
+    stop_y: dict[int, int] = field(default_factory=dict)  # per offset: the tile row after the last one to cut
     counts: dict[int, tuple[int, int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.rows, self.cols = self.grid.level_shape(self.zoom)
-        self.next_y = {o: 0 for o in self.offsets}
         self.counts = {o: self.grid.tile_counts(self.zoom, o) for o in self.offsets}
+        t = self.grid.tile_size
+        r0, r1 = self.row_range or (0, self.rows)
+        self.start = r0  # the first row pushed is level row r0
+        self.next_y = {o: max(0, -(-(r0 - o) // t)) for o in self.offsets}
+        self.stop_y = {o: min(self.counts[o][1], max(0, -(-(r1 - o) // t))) for o in self.offsets}
+
+    @property
+    def done(self) -> bool:
+        """Every tile row it is to cut has been cut (or it cuts none)."""
+        return self.sink is None or all(self.next_y[o] >= self.stop_y[o] for o in self.offsets)
 
     @property
     def end(self) -> int:
@@ -102,12 +113,12 @@ class LevelBuffer:
         t = self.grid.tile_size
         finished = self.end >= self.rows
         for o in self.offsets:
-            nx, ny = self.counts[o]
-            while self.next_y[o] < ny and (o + (self.next_y[o] + 1) * t <= self.end or finished):
+            nx = self.counts[o][0]
+            while self.next_y[o] < self.stop_y[o] and (o + (self.next_y[o] + 1) * t <= self.end or finished):
                 self._emit_row(o, self.next_y[o], nx)
                 self.next_y[o] += 1
         keep_from = min(
-            (o + self.next_y[o] * t for o in self.offsets if self.next_y[o] < self.counts[o][1]),
+            (o + self.next_y[o] * t for o in self.offsets if self.next_y[o] < self.stop_y[o]),
             default=self.end,
         )
         drop = max(0, keep_from - self.start)
@@ -172,16 +183,42 @@ def root_bands(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int) -> Ite
         (rgb, alpha or None) per band; a band whose source window would pass BLOCK_SOURCE_PIXELS (a root level far
         coarser than the mosaic) is computed in smaller blocks with the same pixels.
     """
+    rows = grid.level_shape(zoom)[0]
+    for j in range(-(-rows // band_rows)):
+        yield root_band(mosaic, grid, zoom, band_rows, j)
+
+
+def root_band(mosaic: Mosaic, grid: TileGrid, zoom: int, band_rows: int, j: int) -> tuple:
+    """Band ``j`` (level rows [j * band_rows, (j + 1) * band_rows)) of a level resampled from the source: the same
+    pixels whichever process computes it, and whatever bands were computed before.
+
+    Args:
+        mosaic: the source.
+        grid: the tile grid.
+        zoom: the level.
+        band_rows: level rows per band.
+        j: the band.
+
+    Returns:
+        (rgb, alpha or None).
+    """
     rows, cols = grid.level_shape(zoom)
     g = grid.gsd(zoom)
     sx, sy = g / mosaic.res_x, g / mosaic.res_y
     margin = 1 if min(sx, sy) < 1 else 0
     pq = rational_scale(sx) if abs(sx - sy) <= 1e-12 * sx else None
-    for r in range(0, rows, band_rows):
-        n = min(band_rows, rows - r)
-        step = _block_rows(n, sx, sy, pq[1] if pq else 1)
-        yield _join([_band(mosaic, rr, min(step, r + n - rr), cols, sx, sy, margin, pq)
-                     for rr in range(r, r + n, step)], axis=0)
+    r = j * band_rows
+    n = min(band_rows, rows - r)
+    step = _block_rows(n, sx, sy, pq[1] if pq else 1)
+    return _join([_band(mosaic, rr, min(step, r + n - rr), cols, sx, sy, margin, pq)
+                  for rr in range(r, r + n, step)], axis=0)
+
+
+def chain_band_rows(tile_size: int, chain_length: int) -> int:
+    """Root rows per band of a chain: at least a tile, and a multiple of 2^(levels - 1), so every band halves
+    evenly down to the chain's last level (an odd band would be padded with an invalid row mid-level)."""
+    unit = 2 ** (chain_length - 1)
+    return -(-tile_size // unit) * unit
 
 
 def _block_rows(n: int, sx: float, sy: float, q: int) -> int:
@@ -283,7 +320,7 @@ def stream_levels(
     wanted = set(zooms)
     for chain in plan_chains(grid, mosaic, zooms):
         buffers = [LevelBuffer(z, grid, offsets, sink if z in wanted else None) for z in chain]
-        band_rows = max(grid.tile_size, 2 ** (len(chain) - 1))
+        band_rows = chain_band_rows(grid.tile_size, len(chain))
         for rgb, alpha in prefetch(root_bands(mosaic, grid, chain[0], band_rows)):
             buffers[0].push(rgb, alpha)
             for buf in buffers[1:]:

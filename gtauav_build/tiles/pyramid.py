@@ -28,7 +28,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-import cv2
 import numpy as np
 import shapely
 from tqdm import tqdm
@@ -36,18 +35,18 @@ from tqdm import tqdm
 from ..cores import default_workers
 from ..errors import DatasetError, UsageError
 from ..log import get_logger, progress_enabled
-from ..tables.atomic import atomic_path, remove_stale_temporaries
+from ..tables.atomic import remove_stale_temporaries
 from ..tables.format import TABLES, write_dataset_table
 from ..tables.lock import locked
 from ..tables.manifest import begin_section, commit_section, file_fingerprint, mark_stale, read_manifest
+from .encode import FORMATS, SATELLITE_DIR, TileEncoder
 from .grid import TileGrid, tile_name
 from .levels import stream_levels
-from .source import Mosaic, open_mosaic, open_warped_mosaic
+from .source import Mosaic, MosaicSpec
+from .stripes import WORK_DIR, cut_in_stripes, remove_work
 
 log = get_logger("tile")
 
-FORMATS = {"png": ".png", "jpg": ".jpg", "webp": ".webp"}
-SATELLITE_DIR = "satellite"
 TILES_TABLE = TABLES["tiles"].file
 
 
@@ -82,6 +81,10 @@ class TileOptions:
         if self.workers < 1:
             raise UsageError(f"--workers {self.workers}: must be at least 1")
 
+    def encoder(self) -> TileEncoder:
+        """The encoding settings, as workers are sent them."""
+        return TileEncoder(self.fmt, self.png_compression, self.jpeg_quality, self.min_valid)
+
     def record(self) -> dict:
         """The arguments that decide the output (workers do not)."""
         return {
@@ -104,6 +107,8 @@ class TileSummary:
     seconds: float
     up_to_date: bool = False
     dataset: Path | None = None
+    # (cut, kept from an earlier run, cut again after a worker was lost) when cut in stripes on an executor
+    stripes: tuple[int, int, int] | None = None
 
     @property
     def total(self) -> int:
@@ -117,7 +122,9 @@ class TileSummary:
         per = ", ".join(f"z{z}: {c}" for z, c in self.tiles_per_zoom.items())
         return [f"{self.total} tiles ({per}); wrote {self.written}, kept {self.reused} from an earlier run, "
                 f"skipped {self.skipped_empty} empty and {self.skipped_low_valid} below --min-valid; "
-                f"{self.seconds:.1f} s"]
+                + (f"{self.stripes[0]} stripes cut ({self.stripes[2]} again after a lost worker), {self.stripes[1]} kept "
+                   "from an earlier run; " if self.stripes else "")
+                + f"{self.seconds:.1f} s"]
 
 
 MAX_LEVELS_PAST_NATIVE = 4  # 16x upsampling: beyond that a level shows nothing the mosaic has
@@ -227,6 +234,7 @@ def _prepare(dataset: Path, mosaic: Mosaic, options: TileOptions, overwrite: boo
     if overwrite and existing:
         log.info(f"--overwrite: removing {sat} and {table}")
         shutil.rmtree(sat, ignore_errors=True)
+        shutil.rmtree(dataset / WORK_DIR, ignore_errors=True)
         table.unlink(missing_ok=True)
         if manifest.get("pairing"):  # its pairs name the old tiles: readers must refuse them from now on
             mark_stale(dataset, "pairing", "the tiles were rebuilt with --overwrite")
@@ -242,27 +250,6 @@ def _prepare(dataset: Path, mosaic: Mosaic, options: TileOptions, overwrite: boo
     return False
 
 
-def _encode(path: Path, rgb: np.ndarray, alpha: np.ndarray, options: TileOptions) -> None:
-    bgr = rgb[..., ::-1]
-    full = alpha is None or bool(alpha.min() >= 1.0 - 1e-6)
-    if options.fmt != "jpg" and not full:
-        a = np.clip(alpha * 255 + 0.5, 0, 255).astype(np.uint8)
-        img = np.dstack([bgr, a])
-    else:
-        img = np.ascontiguousarray(bgr)
-    if options.fmt == "png":
-        # zlib level 1 with the SUB filter: ~40% faster than OpenCV's adaptive
-        # filters at about the same size on aerial imagery (benchmarks/bench_tile.py)
-        params = [cv2.IMWRITE_PNG_COMPRESSION, options.png_compression, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
-    elif options.fmt == "jpg":
-        params = [cv2.IMWRITE_JPEG_QUALITY, options.jpeg_quality]
-    else:
-        params = [cv2.IMWRITE_WEBP_QUALITY, 101]  # > 100: lossless
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), img, params):
-            raise DatasetError(f"{path}: OpenCV could not encode the tile")
-
-
 def _cut_levels(mosaic: Mosaic, grid: TileGrid, options: TileOptions, sat: Path) -> tuple[list, dict, Counter]:
     """Stream every level and offset of the mosaic, encoding each tile with enough valid pixels into ``sat``
     (``options.workers`` threads; a tile already there is kept). Returns the table rows (zoom, offset, x, y,
@@ -275,6 +262,7 @@ def _cut_levels(mosaic: Mosaic, grid: TileGrid, options: TileOptions, sat: Path)
     jobs = [(z, o) for z in sorted(set(options.zooms)) for o in sorted(set(options.offsets))]
     total_tiles = sum(math.prod(grid.tile_counts(z, o)) for z, o in jobs)
     bar = tqdm(total=total_tiles, unit="tile", desc="tiling", disable=not progress_enabled(), leave=False)
+    encode = options.encoder()
     pending = threading.BoundedSemaphore(32 * options.workers)  # tiles queued for encoding, bounded in memory
     errors: list[BaseException] = []
 
@@ -298,7 +286,7 @@ def _cut_levels(mosaic: Mosaic, grid: TileGrid, options: TileOptions, sat: Path)
             tally["reused"] += 1
             return
         pending.acquire()
-        pool.submit(_encode, sat / name, rgb, alpha, options).add_done_callback(done)
+        pool.submit(encode, sat / name, rgb, alpha).add_done_callback(done)
         tally["written"] += 1
 
     with ThreadPoolExecutor(max_workers=options.workers) as pool:
@@ -316,6 +304,8 @@ def build_pyramid(
     options: TileOptions,
     overwrite: bool = False,
     command_args: dict | None = None,
+    executor=None,
+    spec: MosaicSpec | None = None,
 ) -> TileSummary:
     """Tile ``mosaic`` into ``dataset`` (resume rules in the module doc).
 
@@ -325,6 +315,8 @@ def build_pyramid(
         options: levels, tile size, offsets, format, workers.
         overwrite: replace tiles made with other arguments (and mark the pairing stale).
         command_args: the command line's arguments, recorded in dataset.json.
+        executor: cut in stripes on this cluster/executor.py Executor (tiles/stripes.py), not streamed here.
+        spec: how the executor's workers open ``mosaic`` (needed with ``executor``).
 
     Returns:
         The run's TileSummary.
@@ -344,7 +336,11 @@ def build_pyramid(
         return TileSummary(counts, 0, sum(counts.values()), 0, 0, time.perf_counter() - t_start, up_to_date=True,
                            dataset=dataset)
 
-    rows, counts, tally = _cut_levels(mosaic, grid, options, dataset / SATELLITE_DIR)
+    if executor is None:
+        rows, counts, tally = _cut_levels(mosaic, grid, options, dataset / SATELLITE_DIR)
+    else:
+        rows, counts, tally = cut_in_stripes(executor, spec, mosaic, grid, options.zooms, options.offsets,
+                                             options.encoder(), dataset)
     if not rows:
         raise DatasetError(
             f"{mosaic.path}: no tile at zooms {options.zooms} has valid pixels"
@@ -359,12 +355,15 @@ def build_pyramid(
         "tile_count": len(rows),
         "command": command_args or {},
     })
-    return TileSummary(counts, tally["written"], tally["reused"], tally["empty"], tally["low"], seconds, dataset=dataset)
+    remove_work(dataset)  # the markers fed the table: a rerun now finds the section complete
+    return TileSummary(counts, tally["written"], tally["reused"], tally["empty"], tally["low"], seconds, dataset=dataset,
+                       stripes=(tally["stripes_run"], tally["stripes_kept"], tally["stripes_rerun"]) if executor else None)
 
 
 def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple | None = None,
                 crs: str | None = None, warp: bool = False, overwrite: bool = False,
-                choose_zooms: Callable[[TileGrid, str | None], list[int]] | None = None) -> TileSummary:
+                choose_zooms: Callable[[TileGrid, str | None], list[int]] | None = None,
+                executor=None) -> TileSummary:
     """`gtauav tile`: open a mosaic and tile it into ``dataset``.
 
     Args:
@@ -376,20 +375,21 @@ def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple
         warp: warp a mosaic in degrees to metres while tiling.
         overwrite: replace tiles made with other arguments.
         choose_zooms: (grid, crs_wkt) -> levels, when the levels are picked once the grid is known (--zooms auto).
+        executor: cut in stripes on this Executor (--dask), the same tiles as streaming them here.
 
     Returns:
         The run's TileSummary.
     """
     if warp and bounds:
         raise UsageError("--warp reads the file's own georeferencing; leave out --bounds")
-    opened = open_warped_mosaic(mosaic, dst_crs=crs) if warp else open_mosaic(
-        mosaic, bounds=tuple(bounds) if bounds else None, crs=crs)
-    with opened as src:
+    spec = MosaicSpec(str(mosaic), tuple(bounds) if bounds else None, crs, warp)
+    with spec.open() as src:
         if choose_zooms is not None:
             options = replace(options, zooms=choose_zooms(grid_for(src, options.tile_size), src.crs_wkt))
         record = {"mosaic": str(mosaic), **options.record(), "bounds": list(bounds) if bounds else None, "crs": crs,
                   "warp": warp}
-        return build_pyramid(src, dataset, options, overwrite=overwrite, command_args=record)
+        return build_pyramid(src, dataset, options, overwrite=overwrite, command_args=record, executor=executor,
+                             spec=replace(spec, path=str(Path(mosaic).resolve())))  # workers' cwd may differ
 
 
 def write_tiles_table(dataset: Path, grid: TileGrid, rows: list[tuple], crs_wkt: str | None) -> None:

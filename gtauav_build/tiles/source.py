@@ -21,6 +21,7 @@ from ..tables.images import require_regular
 # GDAL's block cache holds decoded strips shared by neighbouring windows; a
 # fixed size keeps peak memory bounded whatever the mosaic's size.
 GDAL_CACHE_MB = 64
+GDAL_THREADS = "ALL_CPUS"  # decoding threads; a cluster worker sets 1 (cluster/executor.py WorkerSetup)
 
 
 @dataclass
@@ -130,6 +131,23 @@ class Mosaic:
         self.close()
 
 
+@dataclass(frozen=True)
+class MosaicSpec:
+    """How to open a mosaic, as plain data a task can carry to another process or machine (an open rasterio
+    dataset cannot be pickled); the same spec opens the same pixels wherever it is opened."""
+
+    path: str
+    bounds: tuple[float, float, float, float] | None = None
+    crs: str | None = None
+    warp: bool = False
+
+    def open(self) -> Mosaic:
+        """Open it (close the Mosaic when done)."""
+        if self.warp:
+            return open_warped_mosaic(Path(self.path), dst_crs=self.crs)
+        return open_mosaic(Path(self.path), bounds=self.bounds, crs=self.crs)
+
+
 def utm_epsg(west: float, south: float, east: float, north: float) -> int | None:
     """The WGS 84 UTM zone of a lon/lat box's centre.
 
@@ -177,7 +195,7 @@ def _open_file(path: Path):
         raise InputError(f"{path}: mosaic not found")
     require_regular(path, "mosaic")  # a FIFO would block GDAL forever
     stack = contextlib.ExitStack()  # the GDAL environment stays entered while the mosaic is open
-    stack.enter_context(rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB, GDAL_PAM_ENABLED="NO", GDAL_NUM_THREADS="ALL_CPUS"))
+    stack.enter_context(rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB, GDAL_PAM_ENABLED="NO", GDAL_NUM_THREADS=GDAL_THREADS))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NotGeoreferencedWarning)

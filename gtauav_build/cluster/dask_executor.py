@@ -1,0 +1,151 @@
+"""The Dask executor: tasks on a dask.distributed cluster, local or remote (docs/scale-out.md).
+
+Imported only when --dask (or --dask-scheduler-file, or GTAUAV_DASK) is given;
+nothing else in gtauav needs Dask. A local cluster is N worker processes of
+one thread each: every task this toolkit sends holds the GIL for part of its
+time, and one thread per process is what the libraries were pinned for.
+"""
+
+from __future__ import annotations
+
+import logging
+import uuid
+
+from ..errors import UsageError
+from ..log import get_logger
+from .executor import IN_FLIGHT_PER_SLOT, Executor, WorkerSetup, failed
+
+log = get_logger("dask")
+CONNECT_TIMEOUT = "30s"
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError as exc:
+        raise UsageError("--dask needs dask.distributed, which is not installed: pip install 'gtauav[dask]'") from exc
+    return distributed
+
+
+def _worker_plugin(setup: WorkerSetup):
+    distributed = _distributed()
+
+    class GtauavWorkerSetup(distributed.WorkerPlugin):
+        """Pins each worker's library threads before its first task (WorkerSetup.apply)."""
+
+        name = "gtauav-worker-setup"
+
+        def __init__(self, config: WorkerSetup):
+            self.config = config
+
+        def setup(self, worker) -> None:
+            """Called by Dask on every worker, now and as workers join."""
+            self.config.apply()
+
+    return GtauavWorkerSetup(setup)
+
+
+def parse_local(spec: str) -> int | None:
+    """N of ``local:N`` (None for ``local``: one worker per core, at most 8); raise UsageError on anything else."""
+    if spec == "local":
+        return None
+    count = spec.removeprefix("local:")
+    if not count.isdigit() or int(count) < 1:
+        raise UsageError(f"--dask {spec!r}: write local, local:N (N >= 1 workers) or a scheduler address such as "
+                         "tcp://HOST:8786")
+    return int(count)
+
+
+class DaskExecutor(Executor):
+    """Runs tasks on a dask.distributed Client (see Executor.imap)."""
+
+    def __init__(self, client, cluster=None):
+        self.client, self.cluster = client, cluster
+        self.slots = max(1, sum(client.nthreads().values()))
+        self.where = f"Dask ({len(client.nthreads())} workers, {self.slots} threads at {client.scheduler.address})"
+
+    @classmethod
+    def connect(cls, spec: str | None, scheduler_file: str | None, setup: WorkerSetup,
+                dashboard: bool = False) -> "DaskExecutor":
+        """Start a local cluster or connect to a scheduler, and set up its workers.
+
+        Args:
+            spec: ``local``, ``local:N`` or a scheduler address.
+            scheduler_file: a scheduler file, instead of ``spec``.
+            setup: the WorkerSetup every worker applies.
+            dashboard: serve a local cluster's dashboard on :8787.
+
+        Returns:
+            The DaskExecutor.
+
+        Raises:
+            UsageError: both given, a bad ``local:N``, no scheduler at the address, or Dask not installed.
+        """
+        distributed = _distributed()
+        if spec and scheduler_file:
+            raise UsageError("give --dask or --dask-scheduler-file, not both")
+        cluster = None
+        try:
+            if scheduler_file:
+                client = distributed.Client(scheduler_file=scheduler_file, timeout=CONNECT_TIMEOUT)
+            elif spec.startswith("local"):
+                from ..cores import default_workers
+
+                n = parse_local(spec) or default_workers()
+                cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                                   dashboard_address=":8787" if dashboard else None,
+                                                   silence_logs=logging.CRITICAL)
+                client = distributed.Client(cluster)
+            else:
+                client = distributed.Client(spec, timeout=CONNECT_TIMEOUT)
+        except OSError as exc:  # no scheduler there (TimeoutError is an OSError)
+            if cluster is not None:
+                cluster.close()
+            where = scheduler_file or spec
+            raise UsageError(f"--dask {where}: no Dask scheduler answered ({exc}); start one with `dask scheduler` "
+                             "or use --dask local:N") from exc
+        client.register_plugin(_worker_plugin(setup))
+        executor = cls(client, cluster)
+        log.info(f"running on {executor.where}" + (f"; dashboard {client.dashboard_link}" if dashboard else ""))
+        return executor
+
+    def imap(self, fn, tasks, in_flight=None, label=str):
+        """Run ``fn`` over ``tasks`` on the cluster (see Executor.imap)."""
+        distributed = _distributed()
+        limit = in_flight or IN_FLIGHT_PER_SLOT * self.slots
+        token = uuid.uuid4().hex[:8]
+        todo = iter(enumerate(tasks))
+        index: dict[str, int] = {}
+        queue = distributed.as_completed()
+
+        def submit_next() -> None:
+            for i, task in todo:
+                fut = self.client.submit(fn, task, key=f"{getattr(fn, '__name__', 'task')}-{i}-{token}", pure=False)
+                index[fut.key] = i
+                queue.add(fut)
+                return
+
+        for _ in range(limit):
+            submit_next()
+        try:
+            for fut in queue:
+                i = index.pop(fut.key)
+                if fut.status == "error":
+                    exc = fut.exception()
+                    raise failed(tasks[i], exc, label) from exc
+                result = fut.result()
+                fut.release()  # collected: a worker lost from now on owes nothing for it
+                del fut
+                yield i, result
+                submit_next()
+        finally:
+            left = list(queue.futures) if hasattr(queue, "futures") else []
+            queue.clear()
+            if left:
+                self.client.cancel(left)
+
+    def close(self) -> None:
+        """Disconnect; a local cluster's workers are ended."""
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()

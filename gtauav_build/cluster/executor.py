@@ -1,0 +1,195 @@
+"""One interface for running a command's jobs: serially, in a local pool, or on a Dask cluster.
+
+Every executor maps a function over a list of tasks and yields (index, result)
+as results arrive, with a bounded number of tasks in flight, and drops each
+result's future as soon as it is handed over (a Dask worker that dies later
+then owes nothing that was already collected). A task that raises stops the
+run: what is still queued is cancelled, and the caller gets one TaskFailed
+line naming the task and the worker's error.
+
+Functions and tasks sent to processes or a cluster must be picklable:
+module-level functions and plain data (paths, dataclasses), never an open file.
+A worker opens what it reads from such a spec and keeps it (cluster/cache.py).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, Callable, Iterator, Sequence
+
+from ..cores import default_workers
+from ..errors import GtauavError, UsageError, one_line
+
+IN_FLIGHT_PER_SLOT = 2  # tasks queued per worker thread: enough to keep it busy, few enough to bound memory
+
+
+class TaskFailed(GtauavError):
+    """A task raised on a worker; the run stopped and committed nothing."""
+
+
+@dataclass(frozen=True)
+class WorkerSetup:
+    """How a worker process is set up before its first task: the threads each library may start.
+
+    A worker runs one task per thread, so its libraries get ``threads`` threads each (Dask's nanny pins only
+    OpenMP, MKL and OpenBLAS; GDAL, OpenCV and torch start one thread per core otherwise, and N workers on N
+    cores would run N x N threads).
+    """
+
+    threads: int = 1
+    gdal_cache_mb: int = 64
+
+    def apply(self) -> None:
+        """Pin this process's libraries (idempotent)."""
+        from ..tiles import source
+
+        os.environ["GDAL_NUM_THREADS"] = str(self.threads)
+        os.environ["GDAL_CACHEMAX"] = str(self.gdal_cache_mb)
+        os.environ["GDAL_DISABLE_READDIR_ON_OPEN"] = "EMPTY_DIR"  # no directory listing per file opened
+        for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            os.environ[name] = str(self.threads)
+        source.GDAL_THREADS = str(self.threads)
+        import cv2
+
+        cv2.setNumThreads(self.threads)
+        import sys
+
+        if "torch" in sys.modules:  # never imported for it: a tile worker has no use for torch
+            sys.modules["torch"].set_num_threads(self.threads)
+
+
+class Executor:
+    """Runs tasks; ``slots`` is how many run at once."""
+
+    slots: int = 1
+    where: str = "this process"
+
+    def imap(self, fn: Callable[[Any], Any], tasks: Sequence, in_flight: int | None = None,
+             label: Callable[[Any], str] = str) -> Iterator[tuple[int, Any]]:
+        """Run ``fn(task)`` for every task; yield (task index, result) as each finishes.
+
+        Args:
+            fn: a module-level function (picklable for processes and clusters).
+            tasks: the tasks (picklable likewise).
+            in_flight: the most tasks submitted and not yet collected (default 2 per slot).
+            label: names a task in the error of one that fails.
+
+        Yields:
+            (index into ``tasks``, result), in completion order.
+
+        Raises:
+            TaskFailed: the first task that raised, with the worker's error in one line; the rest are cancelled.
+        """
+        for i, task in enumerate(tasks):
+            try:
+                result = fn(task)
+            except Exception as exc:
+                raise failed(task, exc, label) from exc
+            yield i, result
+
+    def close(self) -> None:
+        """Release the executor's workers."""
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def failed(task, exc: BaseException, label: Callable[[Any], str] = str) -> TaskFailed:
+    """The one-line error of a task that raised ``exc`` (a gtauav error's own message; any other with its type)."""
+    what = one_line(exc) if isinstance(exc, GtauavError) else f"{type(exc).__name__}: {one_line(exc)}"
+    return TaskFailed(f"{label(task)}: {what}")
+
+
+def _process_init(setup: WorkerSetup) -> None:
+    from ..orphans import die_with_parent
+
+    die_with_parent()
+    setup.apply()
+
+
+class PoolExecutor(Executor):
+    """A local pool of ``workers`` threads (GIL-releasing work: OpenCV, rasterio, numpy) or processes (spawned,
+    set up by ``setup``, dying with this process)."""
+
+    def __init__(self, workers: int, processes: bool = False, setup: WorkerSetup | None = None):
+        self.slots = workers
+        self.where = f"{workers} local {'processes' if processes else 'threads'}"
+        if processes:
+            # spawn, not fork: a forked child of a process with OpenMP / OpenCV threads can hang on their locks
+            self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_process_init, initargs=(setup or WorkerSetup(),))
+        else:
+            self.pool = ThreadPoolExecutor(workers)
+
+    def imap(self, fn, tasks, in_flight=None, label=str):
+        """Run ``fn`` over ``tasks`` in the pool (see Executor.imap)."""
+        limit = in_flight or IN_FLIGHT_PER_SLOT * self.slots
+        todo = iter(enumerate(tasks))
+        running: dict[Future, int] = {}
+        try:
+            while True:
+                for i, task in todo:
+                    running[self.pool.submit(fn, task)] = i
+                    if len(running) >= limit:
+                        break
+                if not running:
+                    return
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    i = running.pop(fut)
+                    if fut.exception() is not None:
+                        raise failed(tasks[i], fut.exception(), label) from fut.exception()
+                    yield i, fut.result()
+        finally:
+            for fut in running:
+                fut.cancel()
+
+    def close(self) -> None:
+        """Wait for the running tasks and end the pool."""
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+DASK_ENV = "GTAUAV_DASK"
+
+
+@contextmanager
+def open_executor(dask: str | None = None, scheduler_file: str | None = None, workers: int | None = None,
+                  processes: bool = False, setup: WorkerSetup | None = None,
+                  dashboard: bool = False) -> Iterator[Executor]:
+    """The executor a command's options ask for.
+
+    Args:
+        dask: ``local``, ``local:N`` (a cluster of N single-thread worker processes on this machine) or a
+            scheduler's address (``tcp://HOST:8786``); None for no cluster.
+        scheduler_file: a Dask scheduler file (``dask scheduler --scheduler-file``), instead of ``dask``.
+        workers: without a cluster, the local pool's size (default one per core, at most 8; 1 runs serially).
+        processes: a local pool of processes rather than threads.
+        setup: how worker processes are set up.
+        dashboard: start a local cluster's dashboard (on :8787).
+
+    Yields:
+        The Executor, closed (its local workers ended) on leaving.
+
+    Raises:
+        UsageError: both a scheduler and a scheduler file, a bad ``local:N``, or Dask not installed.
+    """
+    if dask or scheduler_file:
+        from .dask_executor import DaskExecutor
+
+        executor: Executor = DaskExecutor.connect(dask, scheduler_file, setup or WorkerSetup(), dashboard)
+    else:
+        n = workers or default_workers()
+        if n < 1:
+            raise UsageError(f"--workers {n}: must be at least 1")
+        executor = Executor() if n == 1 else PoolExecutor(n, processes, setup)
+    try:
+        yield executor
+    finally:
+        executor.close()
