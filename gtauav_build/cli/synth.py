@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import dem_options, overwrite_option, workers_option
+from .options import dask_options, dem_options, executor_from, overwrite_option, workers_option
 
 
 @click.group()
@@ -100,6 +100,7 @@ def _size(ctx, param, value):
 Examples:
   gtauav render DATASET --mosaic world.tif --poses poses.csv
   gtauav render DATASET --mosaic world.tif --poses poses.csv --size 256x192 --style mild --seed 1
+  gtauav render DATASET --mosaic world.tif --poses poses.csv --dask tcp://head:8786   # on a Dask cluster
 """)
 @click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--mosaic", type=click.Path(dir_okay=False, path_type=Path), required=True)
@@ -109,14 +110,17 @@ Examples:
               help="Domain gap: exposure/colour shift, blur, noise, haze, shadows (seeded per image).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @workers_option("threads rendering views")
+@dask_options
 @dem_options
 @overwrite_option
-def render(dataset, mosaic, poses_path, size, style, seed, workers, dem, alt_ref, overwrite):
+def render(dataset, mosaic, poses_path, size, style, seed, workers, dask, dask_scheduler_file, dask_dashboard, dem,
+           alt_ref, overwrite):
     """Render drone views of MOSAIC for the poses into DATASET/drone/images/ (skips finished images)."""
     from ..log import log_summary
     from ..synth.render_run import render_poses
 
-    r = render_poses(dataset, mosaic, poses_path, size=size, style=style, seed=seed, workers=workers,
-                     overwrite=overwrite, dem=dem, alt_ref=alt_ref)
+    with executor_from(dask, dask_scheduler_file, dask_dashboard, workers) as executor:
+        r = render_poses(dataset, mosaic, poses_path, size=size, style=style, seed=seed, workers=workers,
+                         overwrite=overwrite, dem=dem, alt_ref=alt_ref, executor=executor)
     log_summary("render", r)
     click.echo(str(r.out))

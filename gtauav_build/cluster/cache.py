@@ -15,6 +15,8 @@ from typing import Any, Callable, Hashable
 KEEP = 4  # open things per thread: a few mosaics, or a texture and its DEM
 
 _local = threading.local()
+_shared: dict = {}  # read-only things every thread of the process may use at once (numpy textures, DEM grids)
+_shared_lock = threading.Lock()
 
 
 def cached(key: Hashable, open_it: Callable[[], Any]) -> Any:
@@ -40,9 +42,30 @@ def cached(key: Hashable, open_it: Callable[[], Any]) -> Any:
     return value
 
 
+def shared(key: Hashable, open_it: Callable[[], Any]) -> Any:
+    """Like :func:`cached`, but one per process for every thread: only for what is never written after it is
+    opened (a texture's arrays, a DEM's grid). At most KEEP are kept.
+
+    Args:
+        key: what identifies it; hashable.
+        open_it: builds it, once per process (under a lock: threads asking at once wait for the first).
+
+    Returns:
+        The kept object.
+    """
+    with _shared_lock:
+        if key not in _shared:
+            while len(_shared) >= KEEP:
+                _shared.pop(next(iter(_shared)))
+            _shared[key] = open_it()
+        return _shared[key]
+
+
 def clear() -> None:
     """Close and forget what this thread keeps (tests)."""
     store = getattr(_local, "store", None) or {}
     for value in store.values():
         getattr(value, "close", lambda: None)()
     store.clear()
+    with _shared_lock:
+        _shared.clear()

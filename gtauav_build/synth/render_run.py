@@ -12,8 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -22,7 +21,8 @@ import pyarrow as pa
 from pyarrow import csv
 from tqdm import tqdm
 
-from ..cores import default_workers
+from ..cluster.cache import shared
+from ..cluster.executor import open_executor
 from ..errors import InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import lonlat_to_dataset
@@ -37,12 +37,14 @@ from ..tiles.source import open_mosaic
 from .render import RENDER_VERSION, STYLES, Texture, apply_style, render_view
 
 log = get_logger("render")
+VIEWS_PER_CHUNK = 16  # views per task: a task's overhead on a cluster is a few milliseconds, a view about 20
 
 
 @locked("dataset")
 def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple[int, int] | None = None,
                  style: str = "none", seed: int = 0, workers: int | None = None, overwrite: bool = False,
-                 camera: CameraDefaults | None = None, dem: Path | None = None, alt_ref: str = "agl") -> RenderSummary:
+                 camera: CameraDefaults | None = None, dem: Path | None = None, alt_ref: str = "agl",
+                 executor=None) -> RenderSummary:
     """`gtauav render`: draw every usable pose's view into DATASET/drone/images.
 
     Views already drawn from the same pose and settings are kept (drone/renders.parquet); files gtauav did not draw
@@ -60,6 +62,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         camera: defaults for the camera columns the file lacks.
         dem: a DEM/DSM: each pixel's ray meets it instead of flat ground (geo/terrain.py).
         alt_ref: the altitude reference of rows without an alt_ref column (asl and takeoff need ``dem``).
+        executor: draw the views on this cluster/executor.py Executor (--dask); default ``workers`` local threads.
 
     Returns:
         The RenderSummary; refused rows and failed views are in it and in drone/render_rejects.csv.
@@ -79,11 +82,13 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     remove_stale_temporaries(out_dir)
     ok = np.flatnonzero(poses.ok)
     with open_mosaic(mosaic_path) as mosaic:
-        tex = Texture.from_mosaic(mosaic)
         crs_wkt = mosaic.crs_wkt
+    source = ViewSource.of(mosaic_path, dem, crs_wkt)
+    tex = source.texture()  # kept: local threads draw from this one
     if poses.lat is not None:  # lon/lat poses (e.g. from `poses from-images`) into the mosaic's CRS, as pair does
         poses.x[ok], poses.y[ok] = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], crs_wkt, str(poses_path))
-    terrain, cam_z = _on_terrain(poses, dem, alt_ref, crs_wkt, tex.bounds)
+    source = replace(source, bounds=tuple(tex.bounds))
+    _, cam_z = _on_terrain(poses, source, alt_ref)
     jobs, escaping = _inside(_view_jobs(poses, np.flatnonzero(poses.ok), size, cam_z), out_dir)
     common = {"mosaic": {k: v for k, v in file_fingerprint(mosaic_path).items() if k != "mtime_ns"},
               "style": style, "renderer": RENDER_VERSION}
@@ -97,9 +102,10 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     journal.pending(j[0]["image"] for j in todo)
     failed = [(j[0]["image"], f"{out_dir / j[0]['image']} leads outside {out_dir} (a symlink); not written")
               for j in escaping]
-    failed += _draw(todo, tex, terrain, style, seed, out_dir, workers,
-                    lambda job: journal.done(job[0]["image"], digests[job[3]], settings[job[0]["image"]],
-                                             out_dir / job[0]["image"]))
+    with executor or open_executor(workers=workers) as running:  # local threads unless given one (--dask)
+        failed += _draw(todo, source, style, seed, out_dir, running,
+                        lambda job: journal.done(job[0]["image"], digests[job[3]], settings[job[0]["image"]],
+                                                 out_dir / job[0]["image"]))
     journal.close()
     write_records(dataset, read_records(dataset))
     seconds = time.perf_counter() - t0
@@ -122,42 +128,104 @@ def _inside(jobs: list, out_dir: Path) -> tuple[list, list]:
     return [j for j, ok in zip(jobs, inside) if ok], [j for j, ok in zip(jobs, inside) if not ok]
 
 
-def _on_terrain(poses, dem: Path | None, alt_ref: str, crs_wkt: str | None, bounds) -> tuple:
+def _on_terrain(poses, source: ViewSource, alt_ref: str) -> tuple:
     """(the DEM's terrain over the mosaic and each row's camera height in its datum, or (None, None) without a
     DEM); rows whose height cannot be known, or whose alt_ref needs a DEM that is not given, are refused."""
-    if dem is None:
+    if source.dem is None:
         poses.refuse_datums_without_dem(alt_ref)
         return None, None
-    terrain = open_dem(dem, crs_wkt, bounds)
+    terrain = source.terrain()
     rows = np.flatnonzero(poses.ok)
     cam_z, why = np.full(len(poses), np.nan), np.full(len(poses), None, dtype=object)
-    cam_z[rows], why[rows] = poses.camera_heights(rows, terrain, crs_wkt, alt_ref)
+    cam_z[rows], why[rows] = poses.camera_heights(rows, terrain, source.crs_wkt, alt_ref)
     poses.refuse(why != None, lambda i: why[i])  # noqa: E711
     return terrain, cam_z
 
 
-def _draw(todo: list, tex: Texture, terrain, style: str, seed: int, out_dir: Path, workers: int | None,
-          done) -> list:
-    """Render and write each job's view (``workers`` threads; on ``terrain`` when given), calling ``done(job)``
-    as each is written; returns the (image, reason) of the views that could not be written."""
+@dataclass(frozen=True)
+class ViewSource:
+    """What a view is drawn from, as plain data a worker opens once (cluster/cache.py): the mosaic's texture and,
+    with a DEM, its terrain over the mosaic."""
 
-    def work(job):
-        pose, w, h, row = job
-        img = apply_style(render_view(tex, pose, w, h, terrain), style, seed * 1_000_003 + row)
-        with atomic_path(out_dir / pose["image"]) as tmp:
-            if not cv2.imwrite(str(tmp), img[..., ::-1]):
-                raise InputError(f"{out_dir / pose['image']}: OpenCV could not write this image type")
+    mosaic: str
+    dem: str | None = None
+    crs_wkt: str | None = None
+    bounds: tuple | None = None
+    stamp: tuple = ()  # the files' sizes and mtimes: a file changed since is read again
 
+    @classmethod
+    def of(cls, mosaic: Path, dem: Path | None, crs_wkt: str | None) -> "ViewSource":
+        """The source of a run's views (absolute paths: a worker's working directory may differ)."""
+        files = [Path(mosaic)] + ([Path(dem)] if dem else [])
+        stamp = tuple((f.stat().st_size, f.stat().st_mtime_ns) for f in files)
+        return cls(str(Path(mosaic).resolve()), str(Path(dem).resolve()) if dem else None, crs_wkt, None, stamp)
+
+    def texture(self) -> Texture:
+        """The mosaic's texture, read once per worker process."""
+        def read():
+            with open_mosaic(Path(self.mosaic)) as mosaic:
+                return Texture.from_mosaic(mosaic)
+        return shared(("texture", self.mosaic, self.stamp[:1]), read)
+
+    def terrain(self):
+        """The DEM over the mosaic (None without one), read once per worker process."""
+        if self.dem is None:
+            return None
+        return shared(("dem", self), lambda: open_dem(Path(self.dem), self.crs_wkt, self.bounds))
+
+
+@dataclass(frozen=True)
+class DrawChunk:
+    """A few views to draw: their jobs (pose, width, height, row), where from, in what style, to which folder."""
+
+    source: ViewSource
+    jobs: tuple
+    style: str
+    seed: int
+    out_dir: str
+
+    def label(self) -> str:
+        """How an error names it."""
+        return f"rendering views {self.jobs[0][0]['image']}..{self.jobs[-1][0]['image']}"
+
+
+def draw_chunk(chunk: DrawChunk) -> list[str | None]:
+    """Draw and write a chunk's views (on a worker); each view's reason when it could not be written, else None.
+
+    Args:
+        chunk: the DrawChunk.
+
+    Returns:
+        One entry per job, in order.
+    """
+    tex, terrain, out_dir = chunk.source.texture(), chunk.source.terrain(), Path(chunk.out_dir)
+    reasons = []
+    for pose, w, h, row in chunk.jobs:
+        try:  # a view off the mosaic, or a file OpenCV cannot write, is that view's failure, not the run's
+            img = apply_style(render_view(tex, pose, w, h, terrain), chunk.style, chunk.seed * 1_000_003 + row)
+            with atomic_path(out_dir / pose["image"]) as tmp:
+                if not cv2.imwrite(str(tmp), img[..., ::-1]):
+                    raise InputError(f"{out_dir / pose['image']}: OpenCV could not write this image type")
+            reasons.append(None)
+        except InputError as exc:
+            reasons.append(str(exc))
+    return reasons
+
+
+def _draw(todo: list, source: ViewSource, style: str, seed: int, out_dir: Path, executor, done) -> list:
+    """Render and write each job's view on ``executor`` in chunks, calling ``done(job)`` as each is written;
+    returns the (image, reason) of the views that could not be written."""
+    size = max(1, min(VIEWS_PER_CHUNK, len(todo) // (4 * executor.slots)))
+    chunks = [DrawChunk(source, tuple(todo[i:i + size]), style, seed, str(out_dir)) for i in range(0, len(todo), size)]
     failed = []
-    with ThreadPoolExecutor(max_workers=workers or default_workers()) as pool, \
-            tqdm(total=len(todo), unit="view", desc="rendering", disable=not progress_enabled(), leave=False) as bar:
-        for job, fut in [(j, pool.submit(work, j)) for j in todo]:
-            try:
-                fut.result()
-                done(job)
-            except InputError as exc:
-                failed.append((job[0]["image"], str(exc)))
-            bar.update(1)
+    with tqdm(total=len(todo), unit="view", desc="rendering", disable=not progress_enabled(), leave=False) as bar:
+        for i, reasons in executor.imap(draw_chunk, chunks, label=DrawChunk.label):
+            for job, why in zip(chunks[i].jobs, reasons):
+                if why is None:
+                    done(job)
+                else:
+                    failed.append((job[0]["image"], why))
+            bar.update(len(reasons))
     return failed
 
 

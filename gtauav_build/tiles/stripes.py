@@ -307,6 +307,8 @@ def cut_in_stripes(executor, spec: MosaicSpec, mosaic: Mosaic, grid: TileGrid, z
             todo = [t for t in batch if t.name not in kept]
             for _ in executor.imap(run_stripe, todo, label=StripeTask.label):
                 bar.update(1)
+    # a worker killed mid-write leaves a temporary; every worker is done now, and this process holds the lock
+    remove_stale_temporaries(Path(dataset) / encode.folder)
     attempts = Counter(e.name.split(".attempt-")[0] for e in os.scandir(work) if ".attempt-" in e.name)
     rerun = sum(max(0, n - 1) for name, n in attempts.items() if name not in kept)
     if rerun:
