@@ -204,3 +204,41 @@ def test_dask_local_cluster_tiles_and_renders_the_same_bytes(matrix, tmp_path, m
     assert digests(tmp_path / "a") == digests(tmp_path / "c")
     # cut again: at most the stripes the dead worker held, running or finished but not yet collected (2 measured)
     assert summary.stripes[2] <= 3, summary.lines()
+
+
+@pytest.mark.slow
+def test_dask_embeds_and_matches_as_one_process_does(small_dataset, tmp_path, monkeypatch):
+    """eval and index embed in shards on the cluster (a model built in memory reaches the workers as a checkpoint
+    file); localize matches there. Embeddings, rankings and positions equal the single process's."""
+    from gtauav_build.evaluate import shards
+
+    monkeypatch.setattr(shards, "SHARD_BATCHES", 1)  # several shards of the 160 queries and the gallery
+    model = ["--backbone", "resnet18", "--img-size", "32", "--batch-size", "32"]
+    for name, extra in (("one", []), ("dask", ["--dask", "local:2"])):
+        r = invoke("-q", "eval", small_dataset, *model, "--out", tmp_path / f"eval-{name}", *extra)
+        assert r.exit_code == 0, r.output
+        r = invoke("-q", "index", small_dataset, *model, "--out", tmp_path / f"index-{name}", *extra)
+        assert r.exit_code == 0, r.output
+    for a, b in (("eval-one/per_query.parquet", "eval-dask/per_query.parquet"),
+                 ("index-one/embeddings.npy", "index-dask/embeddings.npy")):
+        assert hashlib.sha256((tmp_path / a).read_bytes()).digest() == hashlib.sha256((tmp_path / b).read_bytes()).digest()
+    assert not (tmp_path / "eval-dask" / shards.WORK_DIR).exists() and not (tmp_path / "index-dask" / shards.WORK_DIR).exists()
+
+    emb = tmp_path / "emb"  # localize from fixed embeddings: what differs is only where the matching runs
+    emb.mkdir()
+    queries = pq.read_table(small_dataset / "queries.parquet").column("query_id").to_pylist()
+    tiles = pq.read_table(small_dataset / "tiles.parquet").column("tile_id").to_pylist()
+    best = {}  # each query retrieves its best positive first, so most are matched and placed
+    for p in pq.read_table(small_dataset / "pairs.parquet").to_pylist():
+        if p["label"] == "positive" and p["iou"] > best.get(p["query_id"], (0, ""))[0]:
+            best[p["query_id"]] = (p["iou"], p["tile_id"])
+    g = np.load(tmp_path / "index-one" / "embeddings.npy")
+    np.save(emb / "gallery.npy", g)
+    np.save(emb / "queries.npy", g[[tiles.index(best[q][1]) if q in best else 0 for q in queries]])
+    for name, extra in (("one", ["--workers", "2"]), ("dask", ["--dask", "local:2"])):
+        r = invoke("-q", "localize", small_dataset, "--embeddings", emb, "--out", tmp_path / f"loc-{name}",
+                   "--top-k", "2", *extra)
+        assert r.exit_code == 0, r.output
+    rows = [pq.read_table(tmp_path / f"loc-{n}" / "localized.parquet").drop(["seconds"]) for n in ("one", "dask")]
+    assert sum(rows[0].column("localized").to_pylist()) >= 4  # some were matched and placed (8 of 32 measured)
+    assert rows[0].equals(rows[1])

@@ -9,6 +9,8 @@ import click
 from ..tables.labels import LABEL_SETS
 from .options import (
     Finite,
+    cluster_from,
+    dask_options,
     device_callback,
     model_from_options,
     model_source_options,
@@ -48,10 +50,11 @@ Examples:
               help="Images per batch when embedding.")
 @click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available, else cpu).")
 @precision_option
+@dask_options
 @overwrite_option
 def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, queries_from, positives,
              gallery, gallery_zooms, query_location,
-             sdm_scale, batch_size, device, precision, overwrite):
+             sdm_scale, batch_size, device, precision, dask, dask_scheduler_file, dask_dashboard, overwrite):
     """Recall@K, AP, SDM@K, Dis@K and metre-level accuracy of retrieval on DATASET."""
     from ..evaluate.run import EvalOptions
     from ..evaluate.run import evaluate as run
@@ -61,7 +64,9 @@ def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
                        query_location=query_location, sdm_scale=sdm_scale, batch_size=batch_size, device=device,
                        precision=precision)
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
-    result = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, overwrite=overwrite, model=model)
+    with cluster_from(dask, dask_scheduler_file, dask_dashboard) as executor:  # embedding there, in shards
+        result = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, overwrite=overwrite, model=model,
+                     executor=executor)
     m = result["metrics"]
     get_logger("eval").info(
         f"{m['queries']} queries, {m['gallery']} tiles: R@1 {100 * m['recall@1']:.2f}%  R@5 {100 * m['recall@5']:.2f}%  "

@@ -7,6 +7,8 @@ from pathlib import Path
 import click
 
 from .options import (
+    cluster_from,
+    dask_options,
     device_callback,
     model_from_options,
     model_source_options,
@@ -62,10 +64,12 @@ Examples:
               help="Images per batch when embedding.")
 @click.option("--device", default=None, callback=device_callback, help="torch device for embedding (default: cuda when available).")
 @precision_option
+@dask_options
 @overwrite_option
 def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,
              min_inliers, ratio, reproj_px, scale_tolerance, scale_margin, queries_from, queries, gallery, gallery_zooms,
-             query_location, workers, batch_size, device, precision, overwrite):
+             query_location, workers, batch_size, device, precision, dask, dask_scheduler_file, dask_dashboard,
+             overwrite):
     """Refine each query's retrieval to a position in metres by matching it against its top-K tiles."""
     from ..evaluate.run import EvalOptions
     from ..localize.match import MatchOptions
@@ -81,7 +85,9 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
         match=MatchOptions(matcher=matcher, transform=transform, ratio=ratio, min_inliers=min_inliers,
                            reproj_px=reproj_px, scale_tolerance=scale_tolerance, scale_margin=scale_margin),
     )
-    r = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, model=model, overwrite=overwrite)
+    with cluster_from(dask, dask_scheduler_file, dask_dashboard) as executor:  # embedding and matching there
+        r = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, model=model, overwrite=overwrite,
+                executor=executor)
     f, t1 = r["refined"], r["top1_positive"]["refined"]
     get_logger("localize").info(
         f"{r['localized']} of {r['queries']} queries localized; median error {f['median_m']:.1f} m, "

@@ -6,7 +6,16 @@ from pathlib import Path
 
 import click
 
-from .options import Finite, device_callback, model_from_options, model_options, overwrite_option, precision_option
+from .options import (
+    Finite,
+    cluster_from,
+    dask_options,
+    device_callback,
+    model_from_options,
+    model_options,
+    overwrite_option,
+    precision_option,
+)
 
 INDEX_EXAMPLES = """\b
 Examples:
@@ -35,16 +44,18 @@ the exit code is 1 only when no photo was located.
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True)
 @click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available).")
 @precision_option
+@dask_options
 @overwrite_option
 def index(dataset, checkpoint, backbone, pretrained, hub, weights, img_size, seed, out, search, batch_size, device,
-          precision, overwrite):
+          precision, dask, dask_scheduler_file, dask_dashboard, overwrite):
     """Embed every tile of DATASET once into a gallery index that `gtauav locate` searches."""
     from ..locate.index import build_index
     from ..log import get_logger
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
-    rec = build_index(dataset, out, model=model, checkpoint=checkpoint, search=search, overwrite=overwrite,
-                      batch_size=batch_size, device=device, precision=precision)
+    with cluster_from(dask, dask_scheduler_file, dask_dashboard) as executor:  # embedding there, in shards
+        rec = build_index(dataset, out, model=model, checkpoint=checkpoint, search=search, overwrite=overwrite,
+                          batch_size=batch_size, device=device, precision=precision, executor=executor)
     get_logger("index").info(f"{rec['tiles']} tiles, {rec['embedding_dim']}-d, search {rec['search']}; "
                              f"embedded in {rec['seconds_embed']:.1f} s")
     click.echo(str(Path(out) / "index.json"))

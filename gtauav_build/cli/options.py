@@ -139,6 +139,18 @@ def executor_from(dask: str | None, scheduler_file: Path | None, dashboard: bool
                          dashboard=dashboard)
 
 
+def cluster_from(dask: str | None, scheduler_file: Path | None, dashboard: bool):
+    """A context yielding the Dask executor that --dask / --dask-scheduler-file ask for, or None without them
+    (the command then runs on this machine as it always has)."""
+    import contextlib
+
+    if not (dask or scheduler_file):
+        if dashboard:
+            raise click.UsageError("--dask-dashboard serves a local cluster's dashboard: give --dask local[:N] with it")
+        return contextlib.nullcontext(None)
+    return executor_from(dask, scheduler_file, dashboard)
+
+
 def dem_options(f):
     """--dem and --alt-ref: footprints (or views) on a terrain, and what each pose's altitude is measured from."""
     f = click.option("--alt-ref", type=click.Choice(["agl", "asl", "takeoff"]), default="agl", show_default=True,

@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from ..cores import default_workers
-from .options import Finite, dask_options, executor_from, overwrite_option, workers_option, zooms_callback
+from .options import Finite, cluster_from, dask_options, overwrite_option, workers_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -80,12 +80,8 @@ def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid,
         def choose(grid, crs_wkt):
             return advise_zooms(poses, grid, crs_wkt, options.offsets, pos, None if auto else zooms, log)
 
-    if dask or dask_scheduler_file:  # stripes on the cluster: the same tiles, byte for byte
-        with executor_from(dask, dask_scheduler_file, dask_dashboard) as executor:
-            summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite,
-                                  choose_zooms=choose, executor=executor)
-    else:
+    with cluster_from(dask, dask_scheduler_file, dask_dashboard) as executor:  # stripes there: the same bytes
         summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite,
-                              choose_zooms=choose)
+                              choose_zooms=choose, executor=executor)
     log_summary("tile", summary)
     click.echo(str(Path(dataset) / "tiles.parquet"))

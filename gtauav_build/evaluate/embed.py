@@ -23,7 +23,7 @@ def pick_device(device: str | None) -> torch.device:
 
 
 def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None = None, model=None,
-                  precision: str = "auto"):
+                  precision: str = "auto", executor=None, work: Path | None = None):
     """Embeddings of an evaluation set's queries and gallery tiles, and what produced them.
 
     Args:
@@ -33,6 +33,8 @@ def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None
         device: the torch device (default: cuda when available).
         model: an Encoder in memory, instead of a checkpoint.
         precision: autocast of the backbone.
+        executor: embed in shards on this cluster/executor.py Executor (evaluate/shards.py), not here.
+        work: the shards' folder with ``executor`` (removed once both views are merged).
 
     Returns:
         (query embeddings, gallery embeddings, the model's record for the report).
@@ -45,11 +47,24 @@ def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None
         info = {}
     info = {"backbone": model.config["backbone"], "img_size": model.config["img_size"],
             "init": model.config.get("init", {"kind": "unrecorded"}), **info}
-    model.to(dev)
     ds = Dataset(es.dataset)
     drone = [ds.image(n) for n in es.query_images]
     tiles = [ds.tile_image(p) for p in es.tile_paths]
+    if executor is None:
+        model.to(dev)
+
+        def embed(paths, view, progress):
+            return embed_images(model, paths, view, batch_size, dev, progress, precision)
+    else:
+        from .shards import embed_on
+
+        def embed(paths, view, progress):
+            return embed_on(executor, model, checkpoint, paths, view, batch_size, device, precision, work, progress)
     with tqdm(total=len(drone) + len(tiles), desc="embedding", unit="img", disable=not progress_enabled(), leave=False) as bar:
-        qe = embed_images(model, drone, "drone", batch_size, dev, bar.update, precision)
-        ge = embed_images(model, tiles, "satellite", batch_size, dev, bar.update, precision)
+        qe = embed(drone, "drone", bar.update)
+        ge = embed(tiles, "satellite", bar.update)
+    if executor is not None:
+        from .shards import remove_work
+
+        remove_work(work)
     return qe.astype(np.float32), ge.astype(np.float32), info

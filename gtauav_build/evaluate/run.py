@@ -24,6 +24,7 @@ from ..tables.lock import locked
 from . import metrics as M
 from .embeddings import load_embeddings
 from .report import write_report
+from .shards import WORK_DIR as SHARDS_DIR  # an executor's embedding shards in the report folder, until merged
 
 log = get_logger("eval")
 
@@ -237,7 +238,7 @@ class Ranked:
 
 
 def rank(dataset: Path, opts: EvalOptions, embeddings: Path | None = None, checkpoint: Path | None = None,
-         model=None, top_n: int | None = None) -> Ranked:
+         model=None, top_n: int | None = None, executor=None, work: Path | None = None) -> Ranked:
     """Select queries and gallery, embed (or load embeddings) and rank the gallery for every query.
 
     Args:
@@ -247,22 +248,24 @@ def rank(dataset: Path, opts: EvalOptions, embeddings: Path | None = None, check
         checkpoint: a `gtauav train` checkpoint.
         model: an Encoder in memory.
         top_n: the best tiles kept per query (at least what the report's metrics read).
+        executor: embed on this cluster/executor.py Executor (--dask), in shards kept in ``work`` until merged.
+        work: the shards' folder.
 
     Returns:
         Ranked: the EvalSet, the PerQuery results and what produced the embeddings.
     """
     if sum(x is not None for x in (embeddings, checkpoint, model)) != 1:
         raise UsageError("give exactly one of --checkpoint, --embeddings and --backbone")
-    return rank_set(select(dataset, opts), opts, embeddings, checkpoint, model, top_n)
+    return rank_set(select(dataset, opts), opts, embeddings, checkpoint, model, top_n, executor, work)
 
 
 def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, checkpoint: Path | None = None,
-             model=None, top_n: int | None = None) -> Ranked:
+             model=None, top_n: int | None = None, executor=None, work: Path | None = None) -> Ranked:
     """:func:`rank` of an evaluation set already selected.
 
     Args:
         es: the EvalSet.
-        opts, embeddings, checkpoint, model, top_n: as :func:`rank` (one source of embeddings).
+        opts, embeddings, checkpoint, model, top_n, executor, work: as :func:`rank` (one source of embeddings).
 
     Returns:
         Ranked.
@@ -281,7 +284,7 @@ def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, che
         from .embed import embed_dataset  # torch: only when a model is scored
 
         qe, ge, info = embed_dataset(checkpoint, es, batch_size=opts.batch_size, device=opts.device, model=model,
-                                     precision=opts.precision)
+                                     precision=opts.precision, executor=executor, work=work)
         source = {"checkpoint": str(checkpoint), **info} if checkpoint is not None else {"untrained": True, **info}
     t_embed = time.perf_counter() - t0
 
@@ -314,6 +317,7 @@ def evaluate(
     checkpoint: Path | None = None,
     overwrite: bool = False,
     model=None,
+    executor=None,
 ) -> dict:
     """`gtauav eval`: score one source of embeddings on a dataset, with a report.
 
@@ -325,6 +329,7 @@ def evaluate(
         checkpoint: a `gtauav train` checkpoint; or
         model: an Encoder built in memory (e.g. a pretrained backbone scored zero-shot).
         overwrite: replace a report in ``out``.
+        executor: embed on this cluster/executor.py Executor (--dask), shards in OUT/.embedding until merged.
 
     Returns:
         metrics.json's content.
@@ -338,7 +343,8 @@ def evaluate(
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the report")
     t0 = time.perf_counter()
-    ranked = rank(dataset, opts, embeddings=embeddings, checkpoint=checkpoint, model=model)
+    ranked = rank(dataset, opts, embeddings=embeddings, checkpoint=checkpoint, model=model, executor=executor,
+                  work=out / SHARDS_DIR)
     es, per, ge_count, source, t_embed = ranked.es, ranked.per, ranked.gallery_size, ranked.source, ranked.seconds_embed
     overall, bands, by_zoom, (curve_m, curve) = _breakdowns(es, per, ge_count, opts)
     result = {

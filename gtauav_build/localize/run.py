@@ -7,17 +7,17 @@ the tile's georeferencing (localize/estimate.py); the accepted match with the
 most inliers wins. A query with no accepted match is reported as not
 localized, its position falling back to the top-1 tile centre, flagged.
 Tile features are computed once per tile and cached (LRU) in each worker;
-queries go to a process pool in chunks sorted by their top-1 tile so that a
-worker meets the same tiles again.
+queries go to a process pool (or a Dask cluster, --dask) in chunks sorted by
+their top-1 tile so that a worker meets the same tiles again.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+import uuid
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -26,13 +26,14 @@ import pyarrow as pa
 import shapely
 from tqdm import tqdm
 
+from ..cluster.cache import cached
+from ..cluster.executor import open_executor
 from ..cores import default_workers
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
-from ..evaluate.run import EvalOptions, altitude_bands, rank
+from ..evaluate.run import SHARDS_DIR, EvalOptions, altitude_bands, rank
 from ..geo.crs import ground_distance, lonlat_by_map
 from ..log import get_logger, progress_enabled
-from ..orphans import die_with_parent
 from ..tables.atomic import write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.images import header_size
@@ -102,25 +103,40 @@ class QueryResult:
     attitude: Attitude | None = None  # what the chosen match says of the camera (heading; roll, pitch, position)
 
 
-# one detector and tile cache per worker process
-_worker: dict = {}
+@dataclass(frozen=True)
+class MatchChunk:
+    """Queries for one task, with what a worker needs to match them; ``run`` keys the worker's tile cache to
+    this localize run (a cache from another run could hold other tiles under the same paths)."""
+
+    jobs: tuple
+    where: str
+    match: MatchOptions
+    cache_tiles: int
+    run: str
+
+    def label(self) -> str:
+        """How an error names it."""
+        return f"localizing queries {self.jobs[0].image}..{self.jobs[-1].image}"
 
 
-def _init_worker(match: MatchOptions, cache_tiles: int, threads: int | None) -> None:
-    import cv2
+def match_chunk(chunk: MatchChunk) -> tuple[list[QueryResult], tuple[str, int, int]]:
+    """Results of a chunk, and the worker thread's (id, cumulative tile-cache hits, misses).
 
-    if threads is not None:  # a pool worker
-        cv2.setNumThreads(threads)
-        die_with_parent()
-    det = Detector(match)
-    _worker.update(detector=det, cache=FeatureCache(det, cache_tiles))
+    Args:
+        chunk: the MatchChunk.
 
+    Returns:
+        (results, (worker id, hits, misses)).
+    """
+    import threading
 
-def _run_chunk(jobs: list[QueryJob], where: str) -> tuple[list[QueryResult], tuple[int, int, int]]:
-    """Results of a chunk and the worker's (pid, cumulative cache hits, misses)."""
-    det, cache = _worker["detector"], _worker["cache"]
-    out = [localize_one(job, det, cache, where) for job in jobs]
-    return out, (os.getpid(), cache.hits, cache.misses)
+    def start():
+        det = Detector(chunk.match)
+        return det, FeatureCache(det, chunk.cache_tiles)
+
+    det, cache = cached(("localize", chunk.run), start)  # one detector and tile cache per worker thread and run
+    out = [localize_one(job, det, cache, chunk.where) for job in chunk.jobs]
+    return out, (f"{os.getpid()}-{threading.get_ident()}", cache.hits, cache.misses)
 
 
 def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) -> QueryResult:
@@ -213,13 +229,14 @@ def _workers(requested: int | None, n_queries: int) -> int:
     return max(1, min(default_workers(), n_queries // CHUNK or 1))
 
 
-def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str) -> tuple[list[QueryResult], dict]:
-    """Localize every job, in this process or with a pool of ``opts.workers`` processes.
+def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str, executor=None) -> tuple[list[QueryResult], dict]:
+    """Localize every job on ``executor``, or in this process, or in a pool of ``opts.workers`` processes.
 
     Args:
         jobs: the queries.
         opts: the LocalizeOptions.
         where: 'footprint' or 'camera'.
+        executor: a cluster/executor.py Executor (--dask); None: the local pool.
 
     Returns:
         (results in job order, cache counts).
@@ -227,33 +244,23 @@ def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str) -> tuple[
     workers = _workers(opts.workers, len(jobs))
     # chunks of queries that share a top-1 tile go to the same worker, whose cache then holds its tiles
     order = sorted(range(len(jobs)), key=lambda i: (jobs[i].candidates[0].path, i))
-    chunks = [[jobs[i] for i in order[s:s + CHUNK]] for s in range(0, len(order), CHUNK)]
+    run = uuid.uuid4().hex
+    chunks = [MatchChunk(tuple(jobs[i] for i in order[s:s + CHUNK]), where, opts.match, opts.cache_tiles, run)
+              for s in range(0, len(order), CHUNK)]
     results: list[QueryResult | None] = [None] * len(jobs)
-    totals: dict[int, tuple[int, int]] = {}  # worker pid -> its cumulative (hits, misses)
-    bar = tqdm(total=len(jobs), desc="localizing", unit="query", disable=not progress_enabled(), leave=False)
-
-    def collect(res, counts):
-        pid, h, m = counts
-        totals[pid] = max(totals.get(pid, (0, 0)), (h, m), key=sum)
-        for r in res:
-            results[r.index] = r
-        bar.update(len(res))
-
-    if workers == 1:
-        _init_worker(opts.match, opts.cache_tiles, None)
-        for chunk in chunks:
-            collect(*_run_chunk(chunk, where))
-    else:
-        # spawn, not fork: a forked child of a process with OpenMP / OpenCV threads can hang on their locks
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(opts.match, opts.cache_tiles, 1)) as pool:
-            for f in [pool.submit(_run_chunk, chunk, where) for chunk in chunks]:
-                collect(*f.result())
-    bar.close()
+    totals: dict[str, tuple[int, int]] = {}  # worker -> its cumulative (hits, misses)
+    running = nullcontext(executor) if executor is not None else open_executor(workers=workers, processes=True)
+    with running as ex, tqdm(total=len(jobs), desc="localizing", unit="query", disable=not progress_enabled(),
+                             leave=False) as bar:
+        for _, (res, (worker, h, m)) in ex.imap(match_chunk, chunks, label=MatchChunk.label):
+            totals[worker] = max(totals.get(worker, (0, 0)), (h, m), key=sum)
+            for r in res:
+                results[r.index] = r
+            bar.update(len(res))
+        slots = ex.slots
     hits = sum(h for h, _ in totals.values())
     misses = sum(m for _, m in totals.values())
-    return results, {"workers": workers, "tile_feature_hits": hits, "tile_feature_misses": misses}
+    return results, {"workers": slots, "tile_feature_hits": hits, "tile_feature_misses": misses}
 
 
 def error_stats(err: np.ndarray, accuracy_m=ACCURACY_M) -> dict:
@@ -271,7 +278,7 @@ def error_stats(err: np.ndarray, accuracy_m=ACCURACY_M) -> dict:
 
 @locked("out", reads=("dataset",))
 def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path | None = None,
-             checkpoint: Path | None = None, model=None, overwrite: bool = False) -> dict:
+             checkpoint: Path | None = None, model=None, overwrite: bool = False, executor=None) -> dict:
     """`gtauav localize`: refine each scored query's retrieval to metres.
 
     Args:
@@ -282,6 +289,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
         checkpoint: a `gtauav train` checkpoint; or
         model: an Encoder in memory.
         overwrite: replace a report in ``out``.
+        executor: embed and match on this cluster/executor.py Executor (--dask); default this machine.
 
     Returns:
         metrics.json's content.
@@ -293,7 +301,8 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the localization report")
     t0 = time.perf_counter()
-    ranked = rank(ds, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k)
+    ranked = rank(ds, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k,
+                  executor=executor, work=out / SHARDS_DIR)
     k = min(opts.top_k, ranked.gallery_size)
     notes = []
     if k < opts.top_k:
@@ -303,7 +312,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     t_table = ds.read("tiles", ["minx", "miny", "maxx", "maxy"])
     jobs = _jobs(ds, q_table, t_table, ranked, k)
     t1 = time.perf_counter()
-    results, pool_info = match_all(jobs, opts, opts.ranking.query_location)
+    results, pool_info = match_all(jobs, opts, opts.ranking.query_location, executor)
     t_match = time.perf_counter() - t1
 
     e = _estimates(ds, ranked, results, q_table, t_table)

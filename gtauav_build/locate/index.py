@@ -86,7 +86,8 @@ def weights_digest(model) -> str:
 
 @locked("out", reads=("dataset",))
 def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, search: str = "auto",
-                overwrite: bool = False, batch_size: int = 64, device: str | None = None, precision: str = "auto") -> dict:
+                overwrite: bool = False, batch_size: int = 64, device: str | None = None, precision: str = "auto",
+                executor=None) -> dict:
     """`gtauav index`: embed every tile of a dataset and write the search index.
 
     Args:
@@ -99,6 +100,8 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
         batch_size: tiles per batch.
         device: the torch device.
         precision: autocast of the backbone.
+        executor: embed in shards on this cluster/executor.py Executor (--dask), kept in OUT/.embedding until
+            merged into embeddings.npy.
 
     Returns:
         index.json's content.
@@ -125,11 +128,18 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
     elif hasattr(model, "build"):
         model = model.build()
     t0 = time.perf_counter()
-    dev = pick_device(device)
-    model.to(dev)
-    emb = embed_images(model, paths, "satellite", batch_size, dev, precision=precision)
+    if executor is None:
+        dev = pick_device(device)
+        model.to(dev)
+        emb = embed_images(model, paths, "satellite", batch_size, dev, precision=precision)
+    else:
+        from ..evaluate.shards import WORK_DIR, embed_on, remove_work
+
+        emb = embed_on(executor, model, checkpoint, paths, "satellite", batch_size, device, precision, out / WORK_DIR)
     model_id = {**model_identity(model, checkpoint), "weights_digest": weights_digest(model)}
     record = write_index(out, ds, tiles, emb, model_id, search, overwrite=True)
+    if executor is not None:
+        remove_work(out / WORK_DIR)
     record["seconds_embed"] = time.perf_counter() - t0
     return record
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -102,7 +103,8 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     journal.pending(j[0]["image"] for j in todo)
     failed = [(j[0]["image"], f"{out_dir / j[0]['image']} leads outside {out_dir} (a symlink); not written")
               for j in escaping]
-    with executor or open_executor(workers=workers) as running:  # local threads unless given one (--dask)
+    # local threads unless given an executor (--dask), which its owner closes
+    with nullcontext(executor) if executor is not None else open_executor(workers=workers) as running:
         failed += _draw(todo, source, style, seed, out_dir, running,
                         lambda job: journal.done(job[0]["image"], digests[job[3]], settings[job[0]["image"]],
                                                  out_dir / job[0]["image"]))
