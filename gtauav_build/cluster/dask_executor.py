@@ -11,6 +11,9 @@ from __future__ import annotations
 import logging
 import uuid
 
+import distributed
+
+from ..cores import default_workers
 from ..errors import UsageError
 from ..log import get_logger
 from .executor import IN_FLIGHT_PER_SLOT, Executor, WorkerSetup, failed
@@ -19,30 +22,17 @@ log = get_logger("dask")
 CONNECT_TIMEOUT = "30s"
 
 
-def _distributed():
-    try:
-        import distributed
-    except ImportError as exc:
-        raise UsageError("--dask needs dask.distributed, which is not installed: pip install 'gtauav[dask]'") from exc
-    return distributed
+class GtauavWorkerSetup(distributed.WorkerPlugin):
+    """Pins each worker's library threads before its first task (WorkerSetup.apply)."""
 
+    name = "gtauav-worker-setup"
 
-def _worker_plugin(setup: WorkerSetup):
-    distributed = _distributed()
+    def __init__(self, config: WorkerSetup):
+        self.config = config
 
-    class GtauavWorkerSetup(distributed.WorkerPlugin):
-        """Pins each worker's library threads before its first task (WorkerSetup.apply)."""
-
-        name = "gtauav-worker-setup"
-
-        def __init__(self, config: WorkerSetup):
-            self.config = config
-
-        def setup(self, worker) -> None:
-            """Called by Dask on every worker, now and as workers join."""
-            self.config.apply()
-
-    return GtauavWorkerSetup(setup)
+    def setup(self, worker) -> None:
+        """Called by Dask on every worker, now and as workers join."""
+        self.config.apply()
 
 
 def parse_local(spec: str) -> int | None:
@@ -81,7 +71,6 @@ class DaskExecutor(Executor):
         Raises:
             UsageError: both given, a bad ``local:N``, no scheduler at the address, or Dask not installed.
         """
-        distributed = _distributed()
         if spec and scheduler_file:
             raise UsageError("give --dask or --dask-scheduler-file, not both")
         cluster = None
@@ -89,8 +78,6 @@ class DaskExecutor(Executor):
             if scheduler_file:
                 client = distributed.Client(scheduler_file=scheduler_file, timeout=CONNECT_TIMEOUT)
             elif spec.startswith("local"):
-                from ..cores import default_workers
-
                 n = parse_local(spec) or default_workers()
                 cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                                    dashboard_address=":8787" if dashboard else None,
@@ -104,14 +91,20 @@ class DaskExecutor(Executor):
             where = scheduler_file or spec
             raise UsageError(f"--dask {where}: no Dask scheduler answered ({exc}); start one with `dask scheduler` "
                              "or use --dask local:N") from exc
-        client.register_plugin(_worker_plugin(setup))
+        client.register_plugin(GtauavWorkerSetup(setup))
         executor = cls(client, cluster)
         log.info(f"running on {executor.where}" + (f"; dashboard {client.dashboard_link}" if dashboard else ""))
         return executor
 
     def imap(self, fn, tasks, in_flight=None, label=str):
-        """Run ``fn`` over ``tasks`` on the cluster (see Executor.imap)."""
-        distributed = _distributed()
+        """Run ``fn`` over ``tasks`` on the cluster.
+
+        Args:
+            fn, tasks, in_flight, label: as :meth:`Executor.imap`.
+
+        Yields:
+            (index, result) as each finishes.
+        """
         limit = in_flight or IN_FLIGHT_PER_SLOT * self.slots
         token = uuid.uuid4().hex[:8]
         todo = iter(enumerate(tasks))

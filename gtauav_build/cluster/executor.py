@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 from ..cores import default_workers
 from ..errors import GtauavError, UsageError, one_line
+from ..orphans import die_with_parent
 
 IN_FLIGHT_PER_SLOT = 2  # tasks queued per worker thread: enough to keep it busy, few enough to bound memory
 
@@ -44,20 +46,15 @@ class WorkerSetup:
     gdal_cache_mb: int = 64
 
     def apply(self) -> None:
-        """Pin this process's libraries (idempotent)."""
-        from ..tiles import source
-
+        """Pin this process's libraries (idempotent); tiles/source.py opens rasters with GDAL_NUM_THREADS."""
         os.environ["GDAL_NUM_THREADS"] = str(self.threads)
         os.environ["GDAL_CACHEMAX"] = str(self.gdal_cache_mb)
         os.environ["GDAL_DISABLE_READDIR_ON_OPEN"] = "EMPTY_DIR"  # no directory listing per file opened
         for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
             os.environ[name] = str(self.threads)
-        source.GDAL_THREADS = str(self.threads)
         import cv2
 
         cv2.setNumThreads(self.threads)
-        import sys
-
         if "torch" in sys.modules:  # never imported for it: a tile worker has no use for torch
             sys.modules["torch"].set_num_threads(self.threads)
 
@@ -102,14 +99,21 @@ class Executor:
 
 
 def failed(task, exc: BaseException, label: Callable[[Any], str] = str) -> TaskFailed:
-    """The one-line error of a task that raised ``exc`` (a gtauav error's own message; any other with its type)."""
+    """The one-line error of a task that raised.
+
+    Args:
+        task: the task.
+        exc: what it raised (a gtauav error keeps its own message; any other is named by its type).
+        label: names the task.
+
+    Returns:
+        The TaskFailed to raise.
+    """
     what = one_line(exc) if isinstance(exc, GtauavError) else f"{type(exc).__name__}: {one_line(exc)}"
     return TaskFailed(f"{label(task)}: {what}")
 
 
 def _process_init(setup: WorkerSetup) -> None:
-    from ..orphans import die_with_parent
-
     die_with_parent()
     setup.apply()
 
@@ -129,7 +133,14 @@ class PoolExecutor(Executor):
             self.pool = ThreadPoolExecutor(workers)
 
     def imap(self, fn, tasks, in_flight=None, label=str):
-        """Run ``fn`` over ``tasks`` in the pool (see Executor.imap)."""
+        """Run ``fn`` over ``tasks`` in the pool.
+
+        Args:
+            fn, tasks, in_flight, label: as :meth:`Executor.imap`.
+
+        Yields:
+            (index, result) as each finishes.
+        """
         limit = in_flight or IN_FLIGHT_PER_SLOT * self.slots
         todo = iter(enumerate(tasks))
         running: dict[Future, int] = {}
@@ -181,8 +192,11 @@ def open_executor(dask: str | None = None, scheduler_file: str | None = None, wo
         UsageError: both a scheduler and a scheduler file, a bad ``local:N``, or Dask not installed.
     """
     if dask or scheduler_file:
-        from .dask_executor import DaskExecutor
-
+        try:
+            from .dask_executor import DaskExecutor
+        except ImportError as exc:
+            raise UsageError("--dask needs dask.distributed, which is not installed: pip install 'gtauav[dask]'") \
+                from exc
         executor: Executor = DaskExecutor.connect(dask, scheduler_file, setup or WorkerSetup(), dashboard)
     else:
         n = workers or default_workers()

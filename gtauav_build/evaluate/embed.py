@@ -13,6 +13,7 @@ from ..dataset import Dataset
 from ..learn.data import embed_images
 from ..learn.model import load_checkpoint
 from ..log import progress_enabled
+from .shards import embed_on, remove_work
 
 
 def pick_device(device: str | None) -> torch.device:
@@ -56,15 +57,11 @@ def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None
         def embed(paths, view, progress):
             return embed_images(model, paths, view, batch_size, dev, progress, precision)
     else:
-        from .shards import embed_on
-
         def embed(paths, view, progress):
             return embed_on(executor, model, checkpoint, paths, view, batch_size, device, precision, work, progress)
     with tqdm(total=len(drone) + len(tiles), desc="embedding", unit="img", disable=not progress_enabled(), leave=False) as bar:
         qe = embed(drone, "drone", bar.update)
         ge = embed(tiles, "satellite", bar.update)
     if executor is not None:
-        from .shards import remove_work
-
         remove_work(work)
     return qe.astype(np.float32), ge.astype(np.float32), info

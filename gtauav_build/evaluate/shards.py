@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -143,6 +144,4 @@ def embed_on(executor, model, checkpoint: Path | None, paths: list[Path], view: 
 
 def remove_work(work: Path) -> None:
     """Delete the shards once the embeddings they made are used."""
-    import shutil
-
     shutil.rmtree(work, ignore_errors=True)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 import uuid
 from contextlib import nullcontext
@@ -128,8 +129,6 @@ def match_chunk(chunk: MatchChunk) -> tuple[list[QueryResult], tuple[str, int, i
     Returns:
         (results, (worker id, hits, misses)).
     """
-    import threading
-
     def start():
         det = Detector(chunk.match)
         return det, FeatureCache(det, chunk.cache_tiles)

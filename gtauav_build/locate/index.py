@@ -34,6 +34,7 @@ import pyarrow as pa
 
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
+from ..evaluate.shards import WORK_DIR, embed_on, remove_work
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
@@ -133,8 +134,6 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
         model.to(dev)
         emb = embed_images(model, paths, "satellite", batch_size, dev, precision=precision)
     else:
-        from ..evaluate.shards import WORK_DIR, embed_on, remove_work
-
         emb = embed_on(executor, model, checkpoint, paths, "satellite", batch_size, device, precision, out / WORK_DIR)
     model_id = {**model_identity(model, checkpoint), "weights_digest": weights_digest(model)}
     record = write_index(out, ds, tiles, emb, model_id, search, overwrite=True)

@@ -157,7 +157,16 @@ class ViewSource:
 
     @classmethod
     def of(cls, mosaic: Path, dem: Path | None, crs_wkt: str | None) -> "ViewSource":
-        """The source of a run's views (absolute paths: a worker's working directory may differ)."""
+        """The source of a run's views.
+
+        Args:
+            mosaic: the orthomosaic.
+            dem: the DEM, or None.
+            crs_wkt: the mosaic's CRS.
+
+        Returns:
+            The ViewSource (absolute paths: a worker's working directory may differ), bounds still unset.
+        """
         files = [Path(mosaic)] + ([Path(dem)] if dem else [])
         stamp = tuple((f.stat().st_size, f.stat().st_mtime_ns) for f in files)
         return cls(str(Path(mosaic).resolve()), str(Path(dem).resolve()) if dem else None, crs_wkt, None, stamp)

@@ -30,13 +30,16 @@ class TileEncoder:
         """The tile files' extension, without the dot."""
         return FORMATS[self.fmt].lstrip(".")
 
-    def __call__(self, path: Path, rgb: np.ndarray, alpha: np.ndarray | None) -> None:
+    def __call__(self, path: Path, rgb: np.ndarray, alpha: np.ndarray | None) -> int:
         """Encode one tile to ``path`` through a temporary file and a rename.
 
         Args:
             path: the tile's file.
             rgb: (T, T, 3) uint8.
             alpha: (T, T) valid fraction per pixel, or None when every pixel is valid.
+
+        Returns:
+            The file's size in bytes.
 
         Raises:
             DatasetError: OpenCV could not encode it.
@@ -60,3 +63,4 @@ class TileEncoder:
         with atomic_path(path) as tmp:
             if not cv2.imwrite(str(tmp), img, params):
                 raise DatasetError(f"{path}: OpenCV could not encode the tile")
+            return tmp.stat().st_size

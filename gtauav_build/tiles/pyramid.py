@@ -109,6 +109,7 @@ class TileSummary:
     dataset: Path | None = None
     # (cut, kept from an earlier run, cut again after a worker was lost) when cut in stripes on an executor
     stripes: tuple[int, int, int] | None = None
+    stripe_work: dict | None = None  # the stripes' summed tiles, bands read and owned, bytes written, seconds
 
     @property
     def total(self) -> int:
@@ -357,7 +358,8 @@ def build_pyramid(
     })
     remove_work(dataset)  # the markers fed the table: a rerun now finds the section complete
     return TileSummary(counts, tally["written"], tally["reused"], tally["empty"], tally["low"], seconds, dataset=dataset,
-                       stripes=(tally["stripes_run"], tally["stripes_kept"], tally["stripes_rerun"]) if executor else None)
+                       stripes=(tally["stripes_run"], tally["stripes_kept"], tally["stripes_rerun"]) if executor else None,
+                       stripe_work=tally.get("work"))
 
 
 def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple | None = None,

@@ -8,6 +8,7 @@ UTM zone to warp to. Rotated or sheared geotransforms are refused likewise.
 from __future__ import annotations
 
 import contextlib
+import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +22,6 @@ from ..tables.images import require_regular
 # GDAL's block cache holds decoded strips shared by neighbouring windows; a
 # fixed size keeps peak memory bounded whatever the mosaic's size.
 GDAL_CACHE_MB = 64
-GDAL_THREADS = "ALL_CPUS"  # decoding threads; a cluster worker sets 1 (cluster/executor.py WorkerSetup)
 
 
 @dataclass
@@ -186,6 +186,11 @@ def parse_crs(text: str | None) -> str | None:
     return crs.to_wkt()
 
 
+def _gdal_threads() -> str:
+    """GDAL's decoding threads: every core, unless the environment says otherwise (a cluster worker: 1)."""
+    return os.environ.get("GDAL_NUM_THREADS", "ALL_CPUS")
+
+
 def _open_file(path: Path):
     """(rasterio dataset, the ExitStack that holds it and this module's GDAL environment: close it to close both)."""
     import rasterio
@@ -195,7 +200,7 @@ def _open_file(path: Path):
         raise InputError(f"{path}: mosaic not found")
     require_regular(path, "mosaic")  # a FIFO would block GDAL forever
     stack = contextlib.ExitStack()  # the GDAL environment stays entered while the mosaic is open
-    stack.enter_context(rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB, GDAL_PAM_ENABLED="NO", GDAL_NUM_THREADS=GDAL_THREADS))
+    stack.enter_context(rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB, GDAL_PAM_ENABLED="NO", GDAL_NUM_THREADS=_gdal_threads()))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NotGeoreferencedWarning)

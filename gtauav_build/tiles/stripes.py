@@ -22,16 +22,17 @@ from the markers, in the order the streaming tiler emits its rows.
 from __future__ import annotations
 
 import os
+import time
 import uuid
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from ..cluster.cache import cached
-from ..log import get_logger
-from ..tables.atomic import atomic_path
+from ..log import get_logger, progress_enabled
+from ..tables.atomic import atomic_path, remove_stale_temporaries
 from .grid import TileGrid, tile_name
 from .levels import LevelBuffer, chain_band_rows, plan_chains, root_band
 from .resample import halve
@@ -126,8 +127,22 @@ def plan_phases(grid: TileGrid, mosaic: Mosaic, zooms: list[int]) -> list[Phase]
     return phases
 
 
-def stripe_tasks(phase: Phase, mosaic: MosaicSpec, grid: TileGrid, zooms, offsets, encode, dataset: Path):
-    """The StripeTasks of a phase."""
+def stripe_tasks(phase: Phase, mosaic: MosaicSpec, grid: TileGrid, zooms, offsets, encode,
+                 dataset: Path) -> list[StripeTask]:
+    """The StripeTasks of a phase.
+
+    Args:
+        phase: the Phase.
+        mosaic: how workers open the mosaic.
+        grid: the tile grid.
+        zooms: the levels to cut (the chain's others only pass through).
+        offsets: the grid offsets.
+        encode: the TileEncoder.
+        dataset: the dataset directory.
+
+    Returns:
+        One task per stripe, first band first.
+    """
     return [StripeTask(mosaic, grid, phase, ab, tuple(sorted(set(zooms))), tuple(sorted(set(offsets))), encode,
                        str(dataset)) for ab in phase.stripes()]
 
@@ -137,17 +152,31 @@ def _intermediate(dataset: str, phase: Phase, level: int, bands: tuple[int, int]
 
 
 class _Bands:
-    """Band j of a phase's first level: resampled from the mosaic, or read from the previous phase's files."""
+    """Band j of a phase's first level: resampled from the mosaic, or read from the previous phase's files.
+
+    The mosaic is opened for the stripe and closed after it (a stripe is seconds of work, opening a GeoTIFF a
+    millisecond): an open Mosaic holds its rasterio.Env entered on its thread, and one kept open between tasks
+    would interleave with the Envs other code on that thread enters and leaves.
+    """
 
     def __init__(self, task: StripeTask):
         self.task, self.phase = task, task.phase
         self.files: dict[int, dict] = {}
+        self.mosaic = None
+
+    def __enter__(self) -> "_Bands":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.mosaic is not None:
+            self.mosaic.close()
 
     def __call__(self, j: int) -> tuple:
         p = self.phase
         if p.first == 0:
-            mosaic = cached(self.task.mosaic, self.task.mosaic.open)
-            return root_band(mosaic, self.task.grid, p.chain[0], p.band_rows, j)
+            if self.mosaic is None:
+                self.mosaic = self.task.mosaic.open()
+            return root_band(self.mosaic, self.task.grid, p.chain[0], p.band_rows, j)
         s = p.previous_stripe_bands
         a = j // s * s
         if a not in self.files:
@@ -161,28 +190,30 @@ class _Bands:
         return rgb, alpha
 
 
-def run_stripe(task: StripeTask) -> int:
+def run_stripe(task: StripeTask) -> dict:
     """Cut one stripe's tiles into DATASET/satellite/ (each renamed into place), write its next level's bands if
-    a later phase needs them, then its marker. Returns the tiles it cut (kept or not).
+    a later phase needs them, then its marker.
 
     Args:
         task: the StripeTask.
 
     Returns:
-        How many tiles of the grid it covered, empty ones included (for progress).
+        What it did: tiles covered (empty ones too), bands read (its own and the halo's), bands owned, bytes
+        written (tiles and the next level's bands), seconds.
     """
+    t0 = time.perf_counter()
     p, (a, b) = task.phase, task.bands
     # one file per attempt: a task run again after its worker was lost shows as two (cut_in_stripes counts them)
     (Path(task.dataset) / WORK_DIR / f"{task.name}.attempt-{uuid.uuid4().hex[:12]}").touch()
     rows: list[tuple] = []
-    band = [a]
+    band, written = [a], [0]
 
     def sink(zoom, offset, x, y, rgb, alpha):
         frac = 1.0 if alpha is None else float(alpha.mean())
         rows.append((band[0], zoom, offset, x, y, frac))
         if frac > 0.0 and frac >= task.encode.min_valid:
-            task.encode(Path(task.dataset) / task.encode.folder / tile_name(zoom, offset, x, y, task.encode.ext),
-                        rgb, alpha)
+            written[0] += task.encode(Path(task.dataset) / task.encode.folder /
+                                      tile_name(zoom, offset, x, y, task.encode.ext), rgb, alpha)
 
     buffers = []
     for k in range(p.first, p.stop):
@@ -190,25 +221,27 @@ def run_stripe(task: StripeTask) -> int:
         r1 = b * n if b < p.bands else 1 << 62
         buffers.append(LevelBuffer(p.chain[k], task.grid, list(task.offsets),
                                    sink if p.chain[k] in task.zooms else None, row_range=(a * n, r1)))
-    source, carried = _Bands(task), []
-    for j in range(a, p.bands):
-        if j >= b and all(buf.done for buf in buffers):
-            break
-        band[0] = j
-        rgb, alpha = source(j)
-        for i, buf in enumerate(buffers):
-            if i:
-                rgb, alpha = halve(rgb, alpha)
-            buf.push(rgb, alpha)
-        if p.stop < len(p.chain) and j < b:
-            carried.append(halve(rgb, alpha))
+    carried, read = [], 0
+    with _Bands(task) as source:
+        for j in range(a, p.bands):
+            if j >= b and all(buf.done for buf in buffers):
+                break
+            band[0], read = j, read + 1
+            rgb, alpha = source(j)
+            for i, buf in enumerate(buffers):
+                if i:
+                    rgb, alpha = halve(rgb, alpha)
+                buf.push(rgb, alpha)
+            if p.stop < len(p.chain) and j < b:
+                carried.append(halve(rgb, alpha))
     if carried:
-        _write_level(_intermediate(task.dataset, p, p.stop, (a, b)), carried)
+        written[0] += _write_level(_intermediate(task.dataset, p, p.stop, (a, b)), carried)
     _write_marker(task, rows)
-    return len(rows)
+    return {"tiles": len(rows), "bands_read": read, "bands_owned": b - a, "bytes_written": written[0],
+            "seconds": time.perf_counter() - t0}
 
 
-def _write_level(path: Path, bands: list[tuple]) -> None:
+def _write_level(path: Path, bands: list[tuple]) -> int:
     """A stripe's bands of the next phase's first level: exact pixels and which bands had an alpha."""
     has_alpha = np.array([al is not None for _, al in bands])
     rgb = np.concatenate([c for c, _ in bands])
@@ -216,6 +249,7 @@ def _write_level(path: Path, bands: list[tuple]) -> None:
              if has_alpha.any() else np.zeros((0,), np.float32))
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, rgb=rgb, alpha=alpha, has_alpha=has_alpha, band_rows=np.array([len(c) for c, _ in bands]))
+    return path.stat().st_size
 
 
 def _write_marker(task: StripeTask, rows: list[tuple]) -> None:
@@ -287,11 +321,6 @@ def cut_in_stripes(executor, spec: MosaicSpec, mosaic: Mosaic, grid: TileGrid, z
     Raises:
         TaskFailed: a stripe failed; its marker is not written and nothing is committed.
     """
-    from tqdm import tqdm
-
-    from ..log import progress_enabled
-    from ..tables.atomic import remove_stale_temporaries
-
     work = Path(dataset) / WORK_DIR
     work.mkdir(exist_ok=True)
     remove_stale_temporaries(work)
@@ -301,12 +330,16 @@ def cut_in_stripes(executor, spec: MosaicSpec, mosaic: Mosaic, grid: TileGrid, z
              for r in range(max(rank.values()) + 1)]
     kept = {t.name for ts in tasks for t in ts if t.marker().exists()}
     total = sum(len(ts) for ts in tasks)
+    work_done: Counter = Counter()  # summed over the stripes run: what benchmarks/bench_scale_out.py models
     with tqdm(total=total, initial=len(kept), unit="stripe", desc="tiling", disable=not progress_enabled(),
               leave=False) as bar:
         for batch in tasks:  # a phase reads the files the phase before it wrote
             todo = [t for t in batch if t.name not in kept]
-            for _ in executor.imap(run_stripe, todo, label=StripeTask.label):
+            t0 = time.perf_counter()
+            for _, did in executor.imap(run_stripe, todo, label=StripeTask.label):
+                work_done.update(did)
                 bar.update(1)
+            work_done["wall_in_phases"] += time.perf_counter() - t0
     # a worker killed mid-write leaves a temporary; every worker is done now, and this process holds the lock
     remove_stale_temporaries(Path(dataset) / encode.folder)
     attempts = Counter(e.name.split(".attempt-")[0] for e in os.scandir(work) if ".attempt-" in e.name)
@@ -322,5 +355,6 @@ def cut_in_stripes(executor, spec: MosaicSpec, mosaic: Mosaic, grid: TileGrid, z
     per_zoom = {z: int(np.sum(rows["zoom"][written] == z)) for z in sorted(set(zooms))}
     counts = {"written": int(np.sum(written & ~rows["kept"])), "reused": int(np.sum(written & rows["kept"])),
               "empty": int(np.sum(rows["frac"] <= 0)), "low": int(np.sum((rows["frac"] > 0) & ~written)),
-              "stripes_run": total - len(kept), "stripes_kept": len(kept), "stripes_rerun": rerun}
+              "stripes_run": total - len(kept), "stripes_kept": len(kept), "stripes_rerun": rerun,
+              "work": dict(work_done)}
     return table, per_zoom, counts
