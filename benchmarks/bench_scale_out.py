@@ -108,7 +108,7 @@ def render_case(out: Path, views: int) -> None:
         write_mosaic(world, size=4096, gsd=0.5, seed=1)
     poses = out / f"render-poses-{views}.csv"
     write_poses_csv(poses, sample_poses((500000, 4497952, 502048, 4500000), views, seed=4,
-                                        ranges=PoseRanges(alt=(60, 150), width=512, height=384)))
+                                        ranges=PoseRanges(alt=(60, 150), width=512, height=384)), overwrite=True)
     one, two = out / "render-one", out / "render-dask"
     for d in (one, two):
         shutil.rmtree(d, ignore_errors=True)
@@ -205,11 +205,11 @@ def model(case: dict, bandwidth: float) -> None:
     work = per_px * region_px
     io = bytes_per_px * region_px / 1e6
     serial = t_serial / case["tiles"] * (region_px / 65536)  # the coordinator's part grows with the tile count
-    for b in (bandwidth, 5000.0):
+    for b, what in ((bandwidth, "this machine's disk"), (5000.0, "an assumed parallel file system")):
         t = serial + max(work / cores, io / b)
-        print(f"  10,000 km2 at 0.3 m, offsets 0+128 ({region_px:.2e} px): {work / 3600:.0f} core-h of work, "
-              f"{io / 1e6:.1f} TB written; on 16 nodes x 32 cores with B = {b:.0f} MB/s: "
-              f"T = {serial / 60:.0f} min + max({work / cores / 3600:.1f} h, {io / b / 3600:.1f} h) = {t / 3600:.1f} h "
+        print(f"  10,000 km2 at 0.3 m, offsets 0+128 ({region_px:.2e} px): {work / 3600:.1f} core-h of work, "
+              f"{io / 1e6:.2f} TB written; on 16 nodes x 32 cores with B = {b:.0f} MB/s ({what}): "
+              f"T = {serial / 60:.1f} + max({work / cores / 60:.1f}, {io / b / 60:.1f}) = {t / 60:.0f} min "
               "(a model, not a measurement)")
 
 

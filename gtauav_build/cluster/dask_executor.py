@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import uuid
 
+import dask
 import distributed
 
 from ..cores import default_workers
@@ -33,6 +34,19 @@ class GtauavWorkerSetup(distributed.WorkerPlugin):
     def setup(self, worker) -> None:
         """Called by Dask on every worker, now and as workers join."""
         self.config.apply()
+
+
+def local_worker_environ() -> dict:
+    """The environment a local cluster's nannies give their workers: Dask's own, less MALLOC_TRIM_THRESHOLD_.
+
+    Dask sets it to 64 KiB so that workers hand freed memory back at once; every numpy array past that size
+    is then mapped and unmapped anew, and rendering ran 30% slower in a worker than in a plain process
+    (benchmarks/bench_scale_out.py: 20.5 s against 15.9 s for 1,000 views). Our tasks free their arrays as
+    they end, so glibc's own adaptive threshold serves them better.
+    """
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    return env
 
 
 def parse_local(spec: str) -> int | None:
@@ -79,9 +93,10 @@ class DaskExecutor(Executor):
                 client = distributed.Client(scheduler_file=scheduler_file, timeout=CONNECT_TIMEOUT)
             elif spec.startswith("local"):
                 n = parse_local(spec) or default_workers()
-                cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                                   dashboard_address=":8787" if dashboard else None,
-                                                   silence_logs=logging.CRITICAL)
+                with dask.config.set({"distributed.nanny.pre-spawn-environ": local_worker_environ()}):
+                    cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                                       dashboard_address=":8787" if dashboard else None,
+                                                       silence_logs=logging.CRITICAL)
                 client = distributed.Client(cluster)
             else:
                 client = distributed.Client(spec, timeout=CONNECT_TIMEOUT)

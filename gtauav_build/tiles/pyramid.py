@@ -107,7 +107,7 @@ class TileSummary:
     seconds: float
     up_to_date: bool = False
     dataset: Path | None = None
-    # (cut, kept from an earlier run, cut again after a worker was lost) when cut in stripes on an executor
+    # (cut, kept from an earlier run, begun again: a worker lost or a run stopped) when cut in stripes
     stripes: tuple[int, int, int] | None = None
     stripe_work: dict | None = None  # the stripes' summed tiles, bands read and owned, bytes written, seconds
 
@@ -123,7 +123,7 @@ class TileSummary:
         per = ", ".join(f"z{z}: {c}" for z, c in self.tiles_per_zoom.items())
         return [f"{self.total} tiles ({per}); wrote {self.written}, kept {self.reused} from an earlier run, "
                 f"skipped {self.skipped_empty} empty and {self.skipped_low_valid} below --min-valid; "
-                + (f"{self.stripes[0]} stripes cut ({self.stripes[2]} again after a lost worker), {self.stripes[1]} kept "
+                + (f"{self.stripes[0]} stripes cut ({self.stripes[2]} begun again), {self.stripes[1]} kept "
                    "from an earlier run; " if self.stripes else "")
                 + f"{self.seconds:.1f} s"]
 

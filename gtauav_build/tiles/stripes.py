@@ -40,7 +40,7 @@ from .source import Mosaic, MosaicSpec
 
 log = get_logger("tile")
 WORK_DIR = ".tiling"  # in the dataset: markers and intermediate levels, removed when the tiles are committed
-STRIPE_PIXELS = 1 << 25  # level pixels a stripe reads at its phase's first level: a few seconds of work
+STRIPE_PIXELS = 1 << 23  # level pixels a stripe reads at its phase's first level: about a second of work
 MIN_STRIPE_TILE_ROWS = 4  # a phase stops before a level where its stripes would hold fewer tile rows
 ROW_FIELDS = ("band", "level", "zoom", "offset", "x", "y", "frac")  # a marker's arrays; the first two order rows
 
@@ -203,7 +203,7 @@ def run_stripe(task: StripeTask) -> dict:
     """
     t0 = time.perf_counter()
     p, (a, b) = task.phase, task.bands
-    # one file per attempt: a task run again after its worker was lost shows as two (cut_in_stripes counts them)
+    # one file per attempt: a stripe begun again (its worker lost, or the run stopped) shows as two; counted below
     (Path(task.dataset) / WORK_DIR / f"{task.name}.attempt-{uuid.uuid4().hex[:12]}").touch()
     rows: list[tuple] = []
     band, written = [a], [0]
@@ -345,7 +345,8 @@ def cut_in_stripes(executor, spec: MosaicSpec, mosaic: Mosaic, grid: TileGrid, z
     attempts = Counter(e.name.split(".attempt-")[0] for e in os.scandir(work) if ".attempt-" in e.name)
     rerun = sum(max(0, n - 1) for name, n in attempts.items() if name not in kept)
     if rerun:
-        log.warning(f"{rerun} stripe(s) were cut again after their worker was lost; no tile changed")
+        log.warning(f"{rerun} stripe(s) were begun again (a worker lost, or an earlier run stopped mid-stripe); "
+                    "no tile changed")
     rows = read_markers([t.marker() for ts in tasks for t in ts], {str(t.marker()) for ts in tasks for t in ts
                                                                      if t.name in kept})
     written = (rows["frac"] > 0) & (rows["frac"] >= encode.min_valid)
