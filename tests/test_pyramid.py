@@ -117,6 +117,21 @@ def test_edge_tiles_valid_fraction_and_nothing_empty(tmp_path):
     assert alpha[:40].min() == 1.0 and alpha[40:].max() == 0.0
 
 
+def test_a_tile_size_that_is_no_power_of_two_keeps_coarse_levels_whole(tmp_path):
+    """A 480 px mosaic in 60 px tiles: level 3 is the mosaic itself, level 0 one tile of it shrunk 8x. Every
+    pixel of that tile lies on the mosaic, so it is whole; bands of 60 rows used to halve to 7.5 rows and pad
+    an invalid row into the level once per band."""
+    src = write_geotiff(tmp_path / "m.tif", smooth_rgb(480, 480), res=(1.0, 1.0))
+    run_tile(src, tmp_path / "ds", zooms=[0, 1, 2, 3], tile_size=60)
+    t = {(r["zoom"], r["x"], r["y"]): r for r in pq.read_table(tmp_path / "ds" / "tiles.parquet").to_pylist()}
+    assert len(t) == 1 + 4 + 16 + 64 and all(r["valid_fraction"] == 1.0 for r in t.values())
+    rgb, alpha = read_tile(tmp_path / "ds" / t[(0, 0, 0)]["path"])
+    assert alpha is None or alpha.min() == 1.0
+    ref = cv2.resize(smooth_rgb(480, 480), (60, 60), interpolation=cv2.INTER_AREA).astype(int)
+    diff = np.abs(rgb.astype(int) - ref)
+    assert diff.max() <= 2 and diff.mean() < 0.5  # an 8x8 area mean, up to three levels of uint8 rounding
+
+
 def test_alpha_band_masks_and_empty_tiles_are_not_written(tmp_path):
     rgb = smooth_rgb(256, 256)
     alpha = np.full((256, 256), 255, np.uint8)

@@ -57,13 +57,19 @@ def matrix(tmp_path_factory):
     return mosaics(tmp_path_factory.mktemp("matrix"))
 
 
+def small_stripes(monkeypatch, pixels):
+    """Stripes of a band or two: halos across several stripes, and several phases per chain."""
+    monkeypatch.setattr(stripes, "STRIPE_PIXELS", pixels)
+    monkeypatch.setattr(stripes, "FIRST_LEVEL_TILE_ROWS", 1)
+
+
 SETTINGS = [dict(zooms=[0, 1, 2, 3], offsets=[0]), dict(zooms=[1, 2, 3, 4], offsets=[0, 32])]
 
 
 @pytest.mark.parametrize("name", ["nodata", "alpha", "integer", "fraction", "degrees"])
 def test_stripes_write_the_streaming_tilers_bytes(matrix, name, tmp_path, monkeypatch):
     """Small stripes (several phases, halos across stripes, intermediate levels) on a serial executor."""
-    monkeypatch.setattr(stripes, "STRIPE_PIXELS", 1 << 14)
+    small_stripes(monkeypatch, 1 << 14)
     path, kw = matrix[name]
     for i, setting in enumerate(SETTINGS):
         opts = dict(tile_size=64, **setting)
@@ -75,7 +81,7 @@ def test_stripes_write_the_streaming_tilers_bytes(matrix, name, tmp_path, monkey
 
 
 def test_jpeg_and_webp_tiles_and_min_valid_are_the_same_too(matrix, tmp_path, monkeypatch):
-    monkeypatch.setattr(stripes, "STRIPE_PIXELS", 1 << 14)
+    small_stripes(monkeypatch, 1 << 14)
     path, _ = matrix["nodata"]
     for fmt in ("jpg", "webp"):
         opts = dict(zooms=[2, 3], tile_size=64, offsets=[0, 16], fmt=fmt, min_valid=0.5)
@@ -99,7 +105,7 @@ class StopsAfter(Executor):
 
 
 def test_an_interrupted_coordinator_reruns_only_the_missing_stripes(matrix, tmp_path, monkeypatch):
-    monkeypatch.setattr(stripes, "STRIPE_PIXELS", 1 << 14)
+    small_stripes(monkeypatch, 1 << 14)
     path, _ = matrix["nodata"]
     opts = dict(zooms=[1, 2, 3], tile_size=64, offsets=[0, 32])
     tile_mosaic(tmp_path / "a", path, TileOptions(**opts))
@@ -113,7 +119,7 @@ def test_an_interrupted_coordinator_reruns_only_the_missing_stripes(matrix, tmp_
 
 
 def test_a_failing_stripe_is_one_line_and_commits_nothing(matrix, tmp_path, monkeypatch):
-    monkeypatch.setattr(stripes, "STRIPE_PIXELS", 1 << 14)
+    small_stripes(monkeypatch, 1 << 14)
     real, calls = stripes.run_stripe, []
 
     def flaky(task):
@@ -164,7 +170,7 @@ def test_dask_local_cluster_tiles_and_renders_the_same_bytes(matrix, tmp_path, m
     process's. A worker killed mid-run is replaced; no byte changes, and only its stripe is cut again."""
     from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
 
-    monkeypatch.setattr(stripes, "STRIPE_PIXELS", 1 << 13)
+    small_stripes(monkeypatch, 1 << 13)
     path, _ = matrix["integer"]
     args = ["--zooms", "0-4", "--tile-size", "64", "--offset", "0", "--offset", "32"]
     assert invoke("-q", "tile", path, tmp_path / "a", *args).exit_code == 0

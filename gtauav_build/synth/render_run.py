@@ -109,6 +109,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
                         lambda job: journal.done(job[0]["image"], digests[job[3]], settings[job[0]["image"]],
                                                  out_dir / job[0]["image"]))
     journal.close()
+    remove_stale_temporaries(out_dir)  # a worker killed mid-write leaves one; all are done, and we hold the lock
     write_records(dataset, read_records(dataset))
     seconds = time.perf_counter() - t0
     for name, why in failed[:5]:

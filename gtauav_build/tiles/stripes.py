@@ -42,6 +42,9 @@ log = get_logger("tile")
 WORK_DIR = ".tiling"  # in the dataset: markers and intermediate levels, removed when the tiles are committed
 STRIPE_PIXELS = 1 << 23  # level pixels a stripe reads at its phase's first level: about a second of work
 MIN_STRIPE_TILE_ROWS = 4  # a phase stops before a level where its stripes would hold fewer tile rows
+# a stripe holds at least this many tile rows of its phase's first level: the halo an offset grid needs (the
+# next band, computed whole) then adds at most 1/8 to what it reads (with stripes of one band it was 1/1)
+FIRST_LEVEL_TILE_ROWS = 8
 ROW_FIELDS = ("band", "level", "zoom", "offset", "x", "y", "frac")  # a marker's arrays; the first two order rows
 
 
@@ -97,9 +100,10 @@ class StripeTask:
 
 
 def plan_phases(grid: TileGrid, mosaic: Mosaic, zooms: list[int]) -> list[Phase]:
-    """Every chain's phases: stripes of about STRIPE_PIXELS, a phase ending before a level where its stripes
-    would hold fewer than MIN_STRIPE_TILE_ROWS tile rows. Depends only on the mosaic's size and the levels (a
-    rerun finds the same stripes, whatever executor it runs on).
+    """Every chain's phases: stripes of about STRIPE_PIXELS and at least FIRST_LEVEL_TILE_ROWS tile rows, a
+    phase ending before a level where its stripes would hold fewer than MIN_STRIPE_TILE_ROWS tile rows.
+    Depends only on the mosaic's size and the levels (a rerun finds the same stripes, whatever executor it
+    runs on).
 
     Args:
         grid: the tile grid.
@@ -116,7 +120,9 @@ def plan_phases(grid: TileGrid, mosaic: Mosaic, zooms: list[int]) -> list[Phase]
         first, previous = 0, 0
         while first < len(chain):
             cols = grid.level_shape(chain[first])[1]
-            size = min(bands, max(1, round(STRIPE_PIXELS / ((band_rows >> first) * cols))))
+            rows = band_rows >> first
+            least = -(-FIRST_LEVEL_TILE_ROWS * grid.tile_size // rows)
+            size = min(bands, max(least, round(STRIPE_PIXELS / (rows * cols))))
             stop = first + 1
             if size >= bands:
                 stop = len(chain)  # one stripe holds the whole chain: no intermediate level
