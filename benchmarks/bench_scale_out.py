@@ -91,8 +91,9 @@ def tile_case(out: Path, size: int, zooms: list[int]) -> dict:
           f"ratio {t_dask / t_one:.2f}x the single process")
     print(f"  sha256 of all {a.total} tiles and tiles.parquet equal: {same}")
     print(f"  {b.stripes[0]} stripes; per stripe: {w['seconds'] / b.stripes[0]:.2f} s of a worker, "
-          f"reads {w['bands_read'] / w['bands_owned']:.3f}x its own bands (halo), writes "
-          f"{w['bytes_written'] / b.stripes[0] / 1e6:.1f} MB; task overhead {overhead:.1f} ms")
+          f"computes {w['bands_read'] / w['bands_owned']:.3f}x its own bands (the halo), reads "
+          f"{w['bytes_read'] / b.stripes[0] / 1e6:.1f} MB and writes {w['bytes_written'] / b.stripes[0] / 1e6:.1f} MB; "
+          f"task overhead {overhead:.1f} ms")
     return {"size": size, "t_one": t_one, "t_dask": t_dask, "t_start": t_start, "work": w, "stripes": b.stripes[0],
             "tiles": a.total, "px": px, "same": same, "overhead_ms": overhead, "src": src, "zooms": zooms}
 
@@ -197,8 +198,8 @@ def model(case: dict, bandwidth: float) -> None:
     print(f"model: T_serial {t_serial:.2f} s (coordinator: plan, markers, table, commit), W/r {core_s:.1f} "
           f"core-s ({per_px * 1e9:.1f} core-s per Gpx cut), {bytes_per_px:.3f} bytes written per px cut, "
           f"B_storage {bandwidth:.0f} MB/s here")
-    print(f"  T(2) predicted {predicted_2:.1f} s, measured {case['t_dask']:.1f} s "
-          f"(phase barriers and the coarse tail run below 2 cores)")
+    print(f"  T(2) predicted {predicted_2:.1f} s, measured {case['t_dask']:.1f} s (the rest: phases waiting for "
+          "their last stripe)")
     # 10,000 km2 at 0.3 m: 1.1e11 px at the finest level, 4/3 of it with the coarser levels, times the offsets
     region_px = 1e10 / 0.09 * 4 / 3 * 2
     cores = 16 * 32

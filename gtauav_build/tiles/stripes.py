@@ -205,9 +205,9 @@ def run_stripe(task: StripeTask) -> dict:
 
     Returns:
         What it did: tiles covered (empty ones too), bands read (its own and the halo's), bands owned, bytes
-        written (tiles and the next level's bands), seconds.
+        written (tiles and the next level's bands), bytes read (the mosaic or the previous level's bands), seconds.
     """
-    t0 = time.perf_counter()
+    t0, read0 = time.perf_counter(), _bytes_read()
     p, (a, b) = task.phase, task.bands
     # one file per attempt: a stripe begun again (its worker lost, or the run stopped) shows as two; counted below
     (Path(task.dataset) / WORK_DIR / f"{task.name}.attempt-{uuid.uuid4().hex[:12]}").touch()
@@ -244,7 +244,16 @@ def run_stripe(task: StripeTask) -> dict:
         written[0] += _write_level(_intermediate(task.dataset, p, p.stop, (a, b)), carried)
     _write_marker(task, rows)
     return {"tiles": len(rows), "bands_read": read, "bands_owned": b - a, "bytes_written": written[0],
-            "seconds": time.perf_counter() - t0}
+            "bytes_read": _bytes_read() - read0, "seconds": time.perf_counter() - t0}
+
+
+def _bytes_read() -> int:
+    """Bytes this thread has read through system calls so far (Linux; 0 elsewhere): what a stripe reads."""
+    try:
+        with open("/proc/thread-self/io") as fh:
+            return next(int(line.split()[1]) for line in fh if line.startswith("rchar:"))
+    except (OSError, StopIteration):
+        return 0
 
 
 def _write_level(path: Path, bands: list[tuple]) -> int:
