@@ -193,11 +193,12 @@ def model(case: dict, bandwidth: float) -> None:
     core_s = w["seconds"]  # W / r, core-seconds
     t_serial = case["t_dask"] - w["wall_in_phases"]
     per_px = core_s / case["px"]
-    bytes_per_px = w["bytes_written"] / case["px"]
-    predicted_2 = t_serial + max(core_s / 2, w["bytes_written"] / 1e6 / bandwidth)
+    moved = w["bytes_written"] + w["bytes_read"]  # both cross the storage: the mosaic in, tiles and levels out
+    bytes_per_px = moved / case["px"]
+    predicted_2 = t_serial + max(core_s / 2, moved / 1e6 / bandwidth)
     print(f"model: T_serial {t_serial:.2f} s (coordinator: plan, markers, table, commit), W/r {core_s:.1f} "
-          f"core-s ({per_px * 1e9:.1f} core-s per Gpx cut), {bytes_per_px:.3f} bytes written per px cut, "
-          f"B_storage {bandwidth:.0f} MB/s here")
+          f"core-s ({per_px * 1e9:.1f} core-s per Gpx cut), {bytes_per_px:.3f} bytes read and written per px cut "
+          f"({w['bytes_read'] / case['px']:.3f} read), B_storage {bandwidth:.0f} MB/s here (written with fsync)")
     print(f"  T(2) predicted {predicted_2:.1f} s, measured {case['t_dask']:.1f} s (the rest: phases waiting for "
           "their last stripe)")
     # 10,000 km2 at 0.3 m: 1.1e11 px at the finest level, 4/3 of it with the coarser levels, times the offsets
@@ -209,7 +210,7 @@ def model(case: dict, bandwidth: float) -> None:
     for b, what in ((bandwidth, "this machine's disk"), (5000.0, "an assumed parallel file system")):
         t = serial + max(work / cores, io / b)
         print(f"  10,000 km2 at 0.3 m, offsets 0+128 ({region_px:.2e} px): {work / 3600:.1f} core-h of work, "
-              f"{io / 1e6:.2f} TB written; on 16 nodes x 32 cores with B = {b:.0f} MB/s ({what}): "
+              f"{io / 1e6:.2f} TB read and written; on 16 nodes x 32 cores with B = {b:.0f} MB/s ({what}): "
               f"T = {serial / 60:.1f} + max({work / cores / 60:.1f}, {io / b / 60:.1f}) = {t / 60:.0f} min "
               "(a model, not a measurement)")
 

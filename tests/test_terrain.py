@@ -71,6 +71,41 @@ def test_sinusoidal_hills_match_dense_sampling():
     assert np.abs(hits.xy - want).max() < 0.1
 
 
+def ridge_grid() -> GridTerrain:
+    """Gentle ground with one narrow, steep ridge (slope 3 beside 0.02): the local slope bound varies 200-fold."""
+    xs = np.arange(-300.0, 300.0, 2.0) + 1.0
+    x, y = np.meshgrid(xs, xs[::-1])
+    z = 0.02 * x + 12.0 * np.clip(1 - np.abs(x - 40.0) / 2.0, 0, None) * (np.abs(y) < 150)
+    return GridTerrain(z, -300.0, 300.0, 2.0, 2.0, res=2.0)
+
+
+def test_the_local_slope_bound_holds_within_its_reach():
+    """Independent of the marcher: for random pairs of points no farther apart than the reach, the height
+    changes by no more than the bound at the first point times their distance."""
+    grid = ridge_grid()
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-290, 290, (20000, 2))
+    s, reach = grid.slope_near(p[:, 0], p[:, 1])
+    ang, r = rng.uniform(0, 2 * np.pi, len(p)), reach * np.sqrt(rng.uniform(0, 1, len(p)))
+    q = np.clip(p + np.stack([np.cos(ang), np.sin(ang)], -1) * r[:, None], -299, 299)
+    dh = np.abs(grid.height(q[:, 0], q[:, 1]) - grid.height(p[:, 0], p[:, 1]))
+    dist = np.hypot(*(q - p).T)
+    assert (dh <= s * dist + 1e-9).all()
+    assert s.min() < 0.05 and s.max() > 2  # local: gentle far from the ridge, steep beside it
+
+
+def test_rays_over_a_steep_ridge_on_a_dem_match_dense_sampling():
+    grid = ridge_grid()
+    o, d = _rays(80, 4)
+    o[:, 2] += 20
+    d[:, :2] *= 3  # grazing rays, which cross the ridge or graze it
+    want = _brute_force(o, d, grid.height, t_end=3000.0)
+    hits = cast_rays(o, d, grid, max_range=1e5)
+    ok = ~np.isnan(want).any(1)
+    assert ok.sum() >= 20 and (hits.ok == ok).all()  # the others leave the DEM (28 of 80 meet it)
+    assert np.abs(hits.xy[ok] - want[ok]).max() < 0.1
+
+
 def test_a_cliff_is_met_on_its_face_or_its_top():
     h = 50.0
 

@@ -10,7 +10,10 @@ by centimetres).
 A ray's march starts where it comes down to the terrain's highest point. On a
 DEM it is sphere-traced: the grid bounds its own slope, so a step as long as
 the clearance over (descent + slope x sideways speed) never passes below the
-ground, and a ray within TOLERANCE of it has met it. A surface with no known
+ground, and a ray within TOLERANCE of it has met it. The bound is local where
+the DEM is in the dataset's CRS: the steepest slope of the 3 x 3 blocks of
+SLOPE_BLOCK cells around the ray, for a step that stays within one block
+sideways; a ray over gentle ground then takes the steps of gentle ground. A surface with no known
 slope bound is stepped as its clearance allows for slopes up to 45 degrees, at
 most half a cell sideways, and the first step below the ground is bisected.
 
@@ -39,6 +42,7 @@ BISECTIONS = 40  # a bracket of one step shrinks 2^40-fold: far below a millimet
 MAX_STEPS = 4000
 DEGREE_M = 111_320.0  # metres in a degree of latitude
 TOLERANCE = 1e-4  # metres: a ray this close above the ground on a terrain of known slope has met it
+SLOPE_BLOCK = 16  # DEM cells a side of the blocks whose own slope bound the ray marcher uses
 
 
 class Terrain:
@@ -140,6 +144,46 @@ class GridTerrain(Terrain):
             finite = self.z[np.isfinite(self.z)]
             self._top = float(finite.max()) if finite.size else None
         return self._top
+
+    def slope_near(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """A slope bound that holds within ``reach`` metres (sideways) of each point, or None when the grid is in
+        another CRS (the global :meth:`max_slope` serves then).
+
+        Args:
+            x, y: points of the dataset's CRS (the grid's own).
+
+        Returns:
+            (the steepest gradient of the 3 x 3 blocks of SLOPE_BLOCK cells around each point's block, the
+            reach: one block's ground width).
+        """
+        if self.to_grid is not None:
+            return None
+        blocks = self._block_slopes()
+        c = ((np.asarray(x) - self.x0) / self.cell_x - 0.5) // SLOPE_BLOCK  # the cell square's block
+        r = ((self.y0 - np.asarray(y)) / self.cell_y - 0.5) // SLOPE_BLOCK
+        ci = np.clip(np.nan_to_num(c), 0, blocks.shape[1] - 1).astype(np.int64)
+        ri = np.clip(np.nan_to_num(r), 0, blocks.shape[0] - 1).astype(np.int64)
+        return blocks[ri, ci], SLOPE_BLOCK * min(self.cell_x, self.cell_y)
+
+    def _block_slopes(self) -> np.ndarray:
+        """Per block of SLOPE_BLOCK x SLOPE_BLOCK interpolation squares (between cell centres), the steepest
+        bilinear gradient of it and its 8 neighbours (1% added, as in max_slope)."""
+        if not hasattr(self, "_blocks"):
+            z = self.z
+            gx = np.abs(np.diff(z, axis=1)) / self.cell_x
+            gy = np.abs(np.diff(z, axis=0)) / self.cell_y
+            gx = np.fmax(gx[:-1], gx[1:]) if len(gx) > 1 else gx  # a square's steepest edge along each axis
+            gy = np.fmax(gy[:, :-1], gy[:, 1:]) if gy.shape[1] > 1 else gy
+            square = np.nan_to_num(1.01 * np.hypot(gx[: gy.shape[0], : gx.shape[1]],
+                                                  gy[: gx.shape[0], : gx.shape[1]]), nan=0.0)
+            b = SLOPE_BLOCK
+            rows, cols = -(-square.shape[0] // b), -(-square.shape[1] // b)
+            padded = np.zeros((rows * b, cols * b))
+            padded[: square.shape[0], : square.shape[1]] = square
+            block = padded.reshape(rows, b, cols, b).max(axis=(1, 3))
+            grown = np.pad(block, 1, mode="edge")
+            self._blocks = np.max([grown[i:i + rows, j:j + cols] for i in range(3) for j in range(3)], axis=0)
+        return self._blocks
 
     def max_slope(self) -> float:
         """The steepest gradient bilinear interpolation can have: the largest height step between neighbouring
@@ -298,7 +342,7 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
             break
         if slope is not None:
             # sphere tracing: with slopes bounded by `slope` the ground is at least this far along the ray
-            step = c[idx] / (-d[idx, 2] + slope * hxy[idx])
+            step = _sphere_step(o[idx], d[idx], t[idx], c[idx], hxy[idx], terrain, slope)
         else:  # safe for slopes up to 1 (45 degrees); at most half a cell sideways; never a vanishing step
             step = np.minimum(c[idx] / (-d[idx, 2] + hxy[idx]), side / np.maximum(hxy[idx], 1e-12))
             step = np.maximum(step, 1e-3)
@@ -323,6 +367,20 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
     p = o[idx] + hi[idx, None] * d[idx]
     xy[idx], z[idx] = p[:, :2], p[:, 2]
     return Hits(xy, z, reason)
+
+
+def _sphere_step(o, d, t, c, hxy, terrain: Terrain, slope: float) -> np.ndarray:
+    """How far each ray may go from o + t d, clearance ``c``, without passing below the ground: c over (descent +
+    slope x sideways speed), with the terrain's slope near the ray where it has one (and a step that stays
+    within its reach sideways), else its steepest anywhere."""
+    near = getattr(terrain, "slope_near", lambda x, y: None)
+    p = o + t[:, None] * d
+    local = near(p[:, 0], p[:, 1])
+    if local is None:
+        return c / (-d[:, 2] + slope * hxy)
+    s, reach = local
+    with np.errstate(divide="ignore"):
+        return np.minimum(c / (-d[:, 2] + s * hxy), np.where(hxy > 0, reach / hxy, np.inf))
 
 
 def _start(o, d, t_max, terrain: Terrain, reason) -> tuple[np.ndarray, np.ndarray]:
