@@ -93,6 +93,7 @@ def cache_worker(rank, size, port, out):
                               torch.device("cpu"), size, None, chunk=3)
     if rank == 0:
         torch.save({"loss": loss, "n": n, "grad": model.lin.weight.grad.clone()}, out)
+    del net  # its reducer holds the group: destroyed after the group, gloo's threads aborted the process (SIGABRT)
     dist.barrier()
     dist.destroy_process_group()
 
