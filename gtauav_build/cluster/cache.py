@@ -1,9 +1,9 @@
-"""What a worker opens once and keeps: mosaics, textures, DEMs, matchers, keyed by their picklable spec.
+"""What a worker opens once and keeps: textures, DEM grids, models (per process), matchers (per thread).
 
-A rasterio dataset cannot be pickled and must not be shared between threads
-(GDAL handles and rasterio.Env are per thread), so each worker thread keeps its
-own, opened on first use from the spec the task carries. The few most recently
-used are kept; the rest are closed.
+Tasks carry plain specs; a worker builds what a spec names on first use and
+keeps it for the tasks after. :func:`shared` keeps read-only things once per
+process; :func:`cached` keeps one per thread, for what holds per-thread state
+(a feature detector and its tile cache). The few most recently used are kept.
 """
 
 from __future__ import annotations
@@ -19,12 +19,13 @@ _shared: dict = {}  # read-only things every thread of the process may use at on
 _shared_lock = threading.Lock()
 
 
-def cached(key: Hashable, open_it: Callable[[], Any]) -> Any:
+def cached(key: Hashable, open_it: Callable[[], Any], still_good: Callable[[Any], bool] = lambda value: True) -> Any:
     """The thing ``open_it()`` opens, opened once per worker thread for ``key`` and kept.
 
     Args:
-        key: what identifies it (e.g. a MosaicSpec); hashable.
-        open_it: opens it; called only when this thread has none for ``key``.
+        key: what identifies it; hashable.
+        open_it: opens it; called only when this thread has none for ``key``, or the kept one is stale.
+        still_good: whether the kept one may serve (e.g. it belongs to this run); if not, it is replaced.
 
     Returns:
         The kept object. The least recently used beyond KEEP is closed (its ``close()``, if any).
@@ -32,9 +33,11 @@ def cached(key: Hashable, open_it: Callable[[], Any]) -> Any:
     store: OrderedDict = getattr(_local, "store", None)
     if store is None:
         store = _local.store = OrderedDict()
-    if key in store:
+    if key in store and still_good(store[key]):
         store.move_to_end(key)
         return store[key]
+    if key in store:
+        getattr(store.pop(key), "close", lambda: None)()
     value = store[key] = open_it()
     while len(store) > KEEP:
         _, old = store.popitem(last=False)
@@ -59,6 +62,14 @@ def shared(key: Hashable, open_it: Callable[[], Any]) -> Any:
                 _shared.pop(next(iter(_shared)))
             _shared[key] = open_it()
         return _shared[key]
+
+
+def forget(*keys: Hashable) -> None:
+    """Drop what :func:`shared` keeps under ``keys`` (a coordinator done with a texture it built for its own
+    threads gives the memory back)."""
+    with _shared_lock:
+        for key in keys:
+            _shared.pop(key, None)
 
 
 def clear() -> None:

@@ -167,9 +167,6 @@ class PoolExecutor(Executor):
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-DASK_ENV = "GTAUAV_DASK"
-
-
 @contextmanager
 def open_executor(dask: str | None = None, scheduler_file: str | None = None, workers: int | None = None,
                   processes: bool = False, setup: WorkerSetup | None = None,

@@ -131,9 +131,10 @@ def match_chunk(chunk: MatchChunk) -> tuple[list[QueryResult], tuple[str, int, i
     """
     def start():
         det = Detector(chunk.match)
-        return det, FeatureCache(det, chunk.cache_tiles)
+        return chunk.run, det, FeatureCache(det, chunk.cache_tiles)
 
-    det, cache = cached(("localize", chunk.run), start)  # one detector and tile cache per worker thread and run
+    # one detector and tile cache per worker thread, replaced when another run's chunk arrives
+    _, det, cache = cached("localize", start, lambda kept: kept[0] == chunk.run)
     out = [localize_one(job, det, cache, chunk.where) for job in chunk.jobs]
     return out, (f"{os.getpid()}-{threading.get_ident()}", cache.hits, cache.misses)
 

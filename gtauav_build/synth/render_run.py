@@ -22,7 +22,7 @@ import pyarrow as pa
 from pyarrow import csv
 from tqdm import tqdm
 
-from ..cluster.cache import shared
+from ..cluster.cache import forget, shared
 from ..cluster.executor import open_executor
 from ..errors import InputError, UsageError
 from ..geo.camera import resolve_intrinsics
@@ -109,6 +109,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
                         lambda job: journal.done(job[0]["image"], digests[job[3]], settings[job[0]["image"]],
                                                  out_dir / job[0]["image"]))
     journal.close()
+    source.release()
     remove_stale_temporaries(out_dir)  # a worker killed mid-write leaves one; all are done, and we hold the lock
     write_records(dataset, read_records(dataset))
     seconds = time.perf_counter() - t0
@@ -169,7 +170,7 @@ class ViewSource:
             The ViewSource (absolute paths: a worker's working directory may differ), bounds still unset.
         """
         files = [Path(mosaic)] + ([Path(dem)] if dem else [])
-        stamp = tuple((f.stat().st_size, f.stat().st_mtime_ns) for f in files)
+        stamp = tuple((f.stat().st_size, f.stat().st_mtime_ns) if f.exists() else None for f in files)
         return cls(str(Path(mosaic).resolve()), str(Path(dem).resolve()) if dem else None, crs_wkt, None, stamp)
 
     def texture(self) -> Texture:
@@ -177,7 +178,14 @@ class ViewSource:
         def read():
             with open_mosaic(Path(self.mosaic)) as mosaic:
                 return Texture.from_mosaic(mosaic)
-        return shared(("texture", self.mosaic, self.stamp[:1]), read)
+        return shared(self._texture_key(), read)
+
+    def _texture_key(self) -> tuple:
+        return "texture", self.mosaic, self.stamp[:1]
+
+    def release(self) -> None:
+        """Give back what this process keeps of it (the coordinator, once its own threads are done)."""
+        forget(self._texture_key(), ("dem", self))
 
     def terrain(self):
         """The DEM over the mosaic (None without one), read once per worker process."""
