@@ -132,10 +132,14 @@ class GridTerrain(Terrain):
         ci = np.clip(np.floor(c), 0, max(cols - 2, 0)).astype(np.int64)
         ri = np.clip(np.floor(r), 0, max(rows - 2, 0)).astype(np.int64)
         fc, fr = np.clip(c - ci, 0.0, 1.0), np.clip(r - ri, 0.0, 1.0)
-        c1, r1 = np.minimum(ci + 1, cols - 1), np.minimum(ri + 1, rows - 1)
-        z = self.z
-        top = z[ri, ci] * (1 - fc) + z[ri, c1] * fc
-        bottom = z[r1, ci] * (1 - fc) + z[r1, c1] * fc
+        # flat indices into the grid: one gather each for the four corners (2-d fancy indexing is slower)
+        z = self.z.reshape(-1)
+        i00 = ri * cols + ci
+        i01 = i00 + (cols > 1)
+        i10 = i00 + cols * (rows > 1)
+        i11 = i10 + (cols > 1)
+        top = z.take(i00) * (1 - fc) + z.take(i01) * fc
+        bottom = z.take(i10) * (1 - fc) + z.take(i11) * fc
         return np.where(inside, top * (1 - fr) + bottom * fr, np.nan)
 
     def top(self) -> float | None:
