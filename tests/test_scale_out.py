@@ -184,7 +184,8 @@ def test_dask_local_cluster_tiles_and_renders_the_same_bytes(matrix, tmp_path, m
         r = invoke("-q", "render", ds, "--mosaic", path, "--poses", poses, "--style", "mild", *extra)
         assert r.exit_code == 0, r.output
     views = [digests(d, "drone/images", "drone/renders.parquet") for d in (tmp_path / "a", tmp_path / "b")]
-    assert views[0].pop("renders.parquet") and views[1].pop("renders.parquet")
+    for v in views:  # compared below without the file times
+        del v["renders.parquet"]
     assert len(views[0]) == 40 and views[0] == views[1]
     # the records equal too, but for each file's modification time (which two runs never share)
     records = [pq.read_table(d / "drone" / "renders.parquet").drop(["file_mtime_ns"]) for d in (tmp_path / "a",

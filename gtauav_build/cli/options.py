@@ -144,11 +144,9 @@ def cluster_from(dask: str | None, scheduler_file: Path | None, dashboard: bool)
     (the command then runs on this machine as it always has)."""
     import contextlib
 
-    if not (dask or scheduler_file):
-        if dashboard:
-            raise click.UsageError("--dask-dashboard serves a local cluster's dashboard: give --dask local[:N] with it")
+    if not (dask or scheduler_file or dashboard):
         return contextlib.nullcontext(None)
-    return executor_from(dask, scheduler_file, dashboard)
+    return executor_from(dask, scheduler_file, dashboard)  # which refuses a dashboard without a local cluster
 
 
 def dem_options(f):

@@ -17,7 +17,7 @@ import distributed
 from ..cores import default_workers
 from ..errors import UsageError
 from ..log import get_logger
-from .executor import IN_FLIGHT_PER_SLOT, Executor, WorkerSetup, failed
+from .executor import IN_FLIGHT_PER_SLOT, Executor, WorkerSetup, bounded_map
 
 log = get_logger("dask")
 CONNECT_TIMEOUT = "30s"
@@ -120,37 +120,14 @@ class DaskExecutor(Executor):
         Yields:
             (index, result) as each finishes.
         """
-        limit = in_flight or IN_FLIGHT_PER_SLOT * self.slots
         token = uuid.uuid4().hex[:8]
-        todo = iter(enumerate(tasks))
-        index: dict[str, int] = {}
-        queue = distributed.as_completed()
-
-        def submit_next() -> None:
-            for i, task in todo:
-                fut = self.client.submit(fn, task, key=f"{getattr(fn, '__name__', 'task')}-{i}-{token}", pure=False)
-                index[fut.key] = i
-                queue.add(fut)
-                return
-
-        for _ in range(limit):
-            submit_next()
-        try:
-            for fut in queue:
-                i = index.pop(fut.key)
-                if fut.status == "error":
-                    exc = fut.exception()
-                    raise failed(tasks[i], exc, label) from exc
-                result = fut.result()
-                fut.release()  # collected: a worker lost from now on owes nothing for it
-                del fut
-                yield i, result
-                submit_next()
-        finally:
-            left = list(queue.futures) if hasattr(queue, "futures") else []
-            queue.clear()
-            if left:
-                self.client.cancel(left)
+        name = getattr(fn, "__name__", "task")
+        return bounded_map(
+            lambda i, task: self.client.submit(fn, task, key=f"{name}-{i}-{token}", pure=False),
+            lambda futs: distributed.wait(futs, return_when="FIRST_COMPLETED").done, tasks,
+            in_flight or IN_FLIGHT_PER_SLOT * self.slots, label,
+            release=lambda fut: fut.release(),  # collected: a worker lost from now on owes nothing for it
+            cancel=self.client.cancel)
 
     def close(self) -> None:
         """Disconnect; a local cluster's workers are ended."""

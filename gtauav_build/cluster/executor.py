@@ -17,7 +17,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import sys
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
@@ -113,6 +113,48 @@ def failed(task, exc: BaseException, label: Callable[[Any], str] = str) -> TaskF
     return TaskFailed(f"{label(task)}: {what}")
 
 
+def bounded_map(submit: Callable[[int, Any], Any], wait_first: Callable[[list], Any], tasks: Sequence, limit: int,
+                label: Callable[[Any], str], release: Callable[[Any], None] = lambda fut: None,
+                cancel: Callable[[list], None] = lambda futs: [f.cancel() for f in futs]) -> Iterator[tuple[int, Any]]:
+    """The loop of every pool: at most ``limit`` futures in flight, results yielded as they finish.
+
+    Args:
+        submit: (index, task) -> a future.
+        wait_first: futures -> those of them that are done (at least one).
+        tasks: the tasks.
+        limit: the most futures submitted and not yet collected.
+        label: names a task in the error of one that fails.
+        release: called on each future once its result is collected (a cluster lets go of it).
+        cancel: called on the futures still running when the loop ends early.
+
+    Yields:
+        (index, result) as each finishes.
+
+    Raises:
+        TaskFailed: the first task that raised.
+    """
+    todo = iter(enumerate(tasks))
+    running: dict = {}
+    try:
+        while True:
+            for i, task in todo:
+                running[submit(i, task)] = i
+                if len(running) >= limit:
+                    break
+            if not running:
+                return
+            for fut in wait_first(list(running)):
+                i = running.pop(fut)
+                if fut.exception() is not None:
+                    raise failed(tasks[i], fut.exception(), label) from fut.exception()
+                result = fut.result()
+                release(fut)
+                yield i, result
+    finally:
+        if running:
+            cancel(list(running))
+
+
 def _process_init(setup: WorkerSetup) -> None:
     die_with_parent()
     setup.apply()
@@ -141,26 +183,9 @@ class PoolExecutor(Executor):
         Yields:
             (index, result) as each finishes.
         """
-        limit = in_flight or IN_FLIGHT_PER_SLOT * self.slots
-        todo = iter(enumerate(tasks))
-        running: dict[Future, int] = {}
-        try:
-            while True:
-                for i, task in todo:
-                    running[self.pool.submit(fn, task)] = i
-                    if len(running) >= limit:
-                        break
-                if not running:
-                    return
-                finished, _ = wait(running, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    i = running.pop(fut)
-                    if fut.exception() is not None:
-                        raise failed(tasks[i], fut.exception(), label) from fut.exception()
-                    yield i, fut.result()
-        finally:
-            for fut in running:
-                fut.cancel()
+        return bounded_map(lambda i, task: self.pool.submit(fn, task),
+                           lambda futs: wait(futs, return_when=FIRST_COMPLETED).done, tasks,
+                           in_flight or IN_FLIGHT_PER_SLOT * self.slots, label)
 
     def close(self) -> None:
         """Wait for the running tasks and end the pool."""

@@ -158,9 +158,9 @@ class GridTerrain(Terrain):
 
         Returns:
             (the steepest gradient of the 3 x 3 blocks of SLOPE_BLOCK cells around each point's block, the
-            reach: one block's ground width).
+            reach: one block's ground width); None also for a grid of a single row or column.
         """
-        if self.to_grid is not None:
+        if self.to_grid is not None or min(self.z.shape) < 2:
             return None
         blocks = self._block_slopes()
         c = ((np.asarray(x) - self.x0) / self.cell_x - 0.5) // SLOPE_BLOCK  # the cell square's block
@@ -176,10 +176,9 @@ class GridTerrain(Terrain):
             z = self.z
             gx = np.abs(np.diff(z, axis=1)) / self.cell_x
             gy = np.abs(np.diff(z, axis=0)) / self.cell_y
-            gx = np.fmax(gx[:-1], gx[1:]) if len(gx) > 1 else gx  # a square's steepest edge along each axis
-            gy = np.fmax(gy[:, :-1], gy[:, 1:]) if gy.shape[1] > 1 else gy
-            square = np.nan_to_num(1.01 * np.hypot(gx[: gy.shape[0], : gx.shape[1]],
-                                                  gy[: gx.shape[0], : gx.shape[1]]), nan=0.0)
+            gx = np.fmax(gx[:-1], gx[1:])  # a square's steepest edge along each axis
+            gy = np.fmax(gy[:, :-1], gy[:, 1:])
+            square = np.nan_to_num(1.01 * np.hypot(gx, gy), nan=0.0)
             b = SLOPE_BLOCK
             rows, cols = -(-square.shape[0] // b), -(-square.shape[1] // b)
             padded = np.zeros((rows * b, cols * b))

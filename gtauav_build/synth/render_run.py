@@ -89,7 +89,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     if poses.lat is not None:  # lon/lat poses (e.g. from `poses from-images`) into the mosaic's CRS, as pair does
         poses.x[ok], poses.y[ok] = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], crs_wkt, str(poses_path))
     source = replace(source, bounds=tuple(tex.bounds))
-    _, cam_z = _on_terrain(poses, source, alt_ref)
+    cam_z = _camera_heights(poses, source, alt_ref)
     jobs, escaping = _inside(_view_jobs(poses, np.flatnonzero(poses.ok), size, cam_z), out_dir)
     common = {"mosaic": {k: v for k, v in file_fingerprint(mosaic_path).items() if k != "mtime_ns"},
               "style": style, "renderer": RENDER_VERSION}
@@ -132,18 +132,18 @@ def _inside(jobs: list, out_dir: Path) -> tuple[list, list]:
     return [j for j, ok in zip(jobs, inside) if ok], [j for j, ok in zip(jobs, inside) if not ok]
 
 
-def _on_terrain(poses, source: ViewSource, alt_ref: str) -> tuple:
-    """(the DEM's terrain over the mosaic and each row's camera height in its datum, or (None, None) without a
-    DEM); rows whose height cannot be known, or whose alt_ref needs a DEM that is not given, are refused."""
+def _camera_heights(poses, source: ViewSource, alt_ref: str) -> np.ndarray | None:
+    """Each row's camera height in the DEM's datum (None without a DEM); rows whose height cannot be known, or
+    whose alt_ref needs a DEM that is not given, are refused."""
     if source.dem is None:
         poses.refuse_datums_without_dem(alt_ref)
-        return None, None
+        return None
     terrain = source.terrain()
     rows = np.flatnonzero(poses.ok)
     cam_z, why = np.full(len(poses), np.nan), np.full(len(poses), None, dtype=object)
     cam_z[rows], why[rows] = poses.camera_heights(rows, terrain, source.crs_wkt, alt_ref)
     poses.refuse(why != None, lambda i: why[i])  # noqa: E711
-    return terrain, cam_z
+    return cam_z
 
 
 @dataclass(frozen=True)

@@ -167,7 +167,7 @@ class _Bands:
 
     def __init__(self, task: StripeTask):
         self.task, self.phase = task, task.phase
-        self.files: dict[int, dict] = {}
+        self.file_start, self.file = None, {}  # the previous phase's stripe file now open, and where it starts
         self.mosaic = None
 
     def __enter__(self) -> "_Bands":
@@ -185,11 +185,11 @@ class _Bands:
             return root_band(self.mosaic, self.task.grid, p.chain[0], p.band_rows, j)
         s = p.previous_stripe_bands
         a = j // s * s
-        if a not in self.files:
+        if a != self.file_start:
             path = _intermediate(self.task.dataset, p, p.first, (a, min(a + s, p.bands)))
             with np.load(path, allow_pickle=False) as f:  # plain arrays only: nothing in it can run code
-                self.files = {a: {k: f[k] for k in f.files}}
-        f = self.files[a]
+                self.file_start, self.file = a, {k: f[k] for k in f.files}
+        f = self.file
         start = int(f["band_rows"][: j - a].sum())
         rgb = f["rgb"][start: start + f["band_rows"][j - a]]
         alpha = f["alpha"][start: start + len(rgb)] if f["has_alpha"][j - a] else None
