@@ -11,8 +11,8 @@
    For each: pairs whose class (positive / semi-positive / none) differs from the flat pairing's, as a share
    of the pairs either has, and the mean |IoU change| over those pairs (a missing pair counts as IoU 0: below
    --semi it is not stored).
-3. Time of `pair` flat against `pair --dem`, and of rendering 512 x 384 views flat against on the DEM (one
-   thread; `render` runs --workers threads of it). Run alone.
+3. Time of `pair` flat against `pair --dem`, and of rendering 512 x 384 views flat against on the DEM, on one
+   thread and on two (`render --workers 2`'s threads). Run alone.
 
     python benchmarks/bench_terrain.py [--poses 600] [--relief 120]
 """
@@ -70,8 +70,11 @@ def accuracy(n: int, relief_m: float, grid=None) -> tuple[float, float]:
     return float(np.max(err)), float(np.percentile(err, 99))
 
 
-def render_speed(world: Path, dem: Path, n: int = 10) -> tuple[float, float]:
-    """Views per second at 512 x 384, one thread: flat ground, and the same poses 150 m above the DEM."""
+def render_speed(world: Path, dem: Path, n: int = 20) -> dict:
+    """Views per second at 512 x 384 on 1 and 2 threads (render's --workers): flat ground, and the same poses
+    150 m above the DEM."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from pyproj import CRS
 
     from gtauav_build.geo.camera import intrinsics_from_fov
@@ -88,13 +91,15 @@ def render_speed(world: Path, dem: Path, n: int = 10) -> tuple[float, float]:
         x, y = (bounds[0] + bounds[2]) / 2 + rng.uniform(-150, 150), (bounds[1] + bounds[3]) / 2 + rng.uniform(-150, 150)
         poses.append(dict(x=x, y=y, alt=150.0, cam_z=float(terrain.height(x, y)) + 150.0, roll=0.0,
                           pitch=rng.uniform(-90, -60), yaw=rng.uniform(-180, 180), fx=fx, fy=fy, cx=cx, cy=cy))
-    t0 = time.perf_counter()
-    for p in poses:
-        render_view(tex, p, 512, 384)
-    t1 = time.perf_counter()
-    for p in poses:
-        render_view(tex, p, 512, 384, terrain)
-    return n / (t1 - t0), n / (time.perf_counter() - t1)
+    render_view(tex, poses[0], 512, 384, terrain)  # the march is compiled (or loaded from numba's cache) here
+    rates = {}
+    for workers in (1, 2):
+        for name, ground in (("flat", None), ("dem", terrain)):
+            with ThreadPoolExecutor(workers) as pool:
+                t0 = time.perf_counter()
+                list(pool.map(lambda p: render_view(tex, p, 512, 384, ground), poses))
+                rates[name, workers] = n / (time.perf_counter() - t0)
+    return rates
 
 
 def labels(ds: Path) -> dict:
@@ -155,15 +160,15 @@ def main() -> None:
             w.writeheader()
             w.writerows(rows)
         takeoff, _, n_takeoff = pair(ds, dji_csv, dem=dem)
-        flat_vs, dem_vs = render_speed(world, dem)
+        rates = render_speed(world, dem)
     for name, got, n in (("dem-agl", agl, n_agl), ("dem-takeoff", takeoff, n_takeoff)):
         share, change, union = compare(flat, got)
         print(f"{name}: {100 * share:.1f}% of {union} pairs change class against flat ground; mean |IoU change| "
               f"{change:.3f}; {n} of {args.poses} poses placed (flat: {n_flat})")
     print(f"pair: flat {t_flat:.2f} s, --dem {t_dem:.2f} s ({t_dem / t_flat:.1f}x) for {args.poses} poses")
-    print(f"render 512 x 384, one thread: flat {flat_vs:.1f} views/s, on the DEM {dem_vs:.2f} views/s "
-          "(target 20 views/s on 2 cores)")
-
+    for w in (1, 2):
+        print(f"render 512 x 384, {w} thread{'s' * (w > 1)}: flat {rates['flat', w]:.1f} views/s, on the DEM "
+              f"{rates['dem', w]:.1f} views/s" + (" (target 20 views/s on 2 cores)" if w == 2 else ""))
 
 if __name__ == "__main__":
     main()

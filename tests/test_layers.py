@@ -75,11 +75,11 @@ def test_no_import_cycle():
 
 def test_imports_inside_functions_are_only_the_heavy_ones():
     """Imports sit at the top of a module; only torch, timm, rasterio, pyproj, OpenCV, Pillow,
-    matplotlib and dask.distributed (and the package's modules that load one of them on import) wait for the function that
+    matplotlib, numba and dask.distributed (and the package's modules that load one of them on import) wait for the function that
     needs them, so `gtauav pair` or `gtauav tile` never loads torch. A module that is not one of those
     is imported in a fresh interpreter to see what it loads."""
     heavy = ("torch", "timm", "rasterio", "pyproj", "cv2", "PIL", "matplotlib", "safetensors", "sklearn", "faiss",
-             "distributed")  # the last is an optional extra: loaded only with --dask
+             "numba", "distributed")  # the last is an optional extra: loaded only with --dask
     lazy = set()
     for f in ROOT.rglob("*.py"):
         parts = f.relative_to(ROOT).with_suffix("").parts

@@ -4,6 +4,7 @@ sampling along each ray on sinusoidal hills, the geometry of a cliff; DEM files 
 import numpy as np
 import pytest
 
+from gtauav_build.geo import terrain as terrain_module
 from gtauav_build.geo.camera import intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints, outline_pixels, terrain_footprints
 from gtauav_build.geo.terrain import FlatTerrain, FunctionTerrain, GridTerrain, camera_heights, cast_rays, open_dem
@@ -104,6 +105,25 @@ def test_rays_over_a_steep_ridge_on_a_dem_match_dense_sampling():
     ok = ~np.isnan(want).any(1)
     assert ok.sum() >= 20 and (hits.ok == ok).all()  # the others leave the DEM (28 of 80 meet it)
     assert np.abs(hits.xy[ok] - want[ok]).max() < 0.1
+
+
+def test_the_compiled_march_gives_the_numpy_marchs_points_and_reasons(monkeypatch):
+    """geo/march_grid.py against terrain._march on the same grid (a ridge with a hole of no data), rays from off
+    the grid, below it, pointing up, leaving it, going out of range: the same points to the bit, the same ends."""
+    grid = ridge_grid()
+    grid.z[40:46, 10:30] = np.nan
+    rng = np.random.default_rng(5)
+    n = 4000
+    o = np.stack([rng.uniform(-320, 320, n), rng.uniform(-320, 320, n), rng.uniform(-10, 300, n)], -1)
+    az, down = rng.uniform(0, 2 * np.pi, n), rng.uniform(np.radians(-5), np.radians(90), n)
+    d = np.stack([np.cos(down) * np.cos(az), np.cos(down) * np.sin(az), -np.sin(down)], -1)
+    compiled = cast_rays(o, d, grid, max_range=400.0, bisections=24, tol=0.01)
+    monkeypatch.setattr(terrain_module, "_compiled_grid", lambda t: False)
+    plain = cast_rays(o, d, grid, max_range=400.0, bisections=24, tol=0.01)
+    assert compiled.reason.tolist() == plain.reason.tolist()
+    assert np.array_equal(compiled.xy, plain.xy, equal_nan=True) and np.array_equal(compiled.z, plain.z, equal_nan=True)
+    ends = set(plain.reason.tolist())
+    assert len(ends) == 6 and compiled.ok.sum() > 1000  # every end but grazing, and many hits
 
 
 def test_a_cliff_is_met_on_its_face_or_its_top():

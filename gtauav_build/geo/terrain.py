@@ -294,18 +294,32 @@ def _grid_bounds(bounds, to_grid):
     return float(np.min(gx)), float(np.min(gy)), float(np.max(gx)), float(np.max(gy))
 
 
+# how a ray's march ended (geo/march_grid.py uses the same codes)
+HIT, LOST, FAR, GRAZING, UP, UNCOVERED, BELOW = range(7)
+REASONS = np.array([None, "the footprint leaves the DEM's coverage",
+                    "a ray meets the ground farther than --max-range from the camera",
+                    "a ray did not meet the ground within the steps allowed (grazing the terrain)",
+                    "a ray points above the horizon", "the DEM does not cover the camera's position",
+                    "the camera is at or below the ground (DEM)"], dtype=object)
+
+
 @dataclass
 class Hits:
-    """Where rays meet the terrain: ground points (M, 2), their heights (M,), and why a ray has none."""
+    """Where rays meet the terrain: ground points (M, 2), their heights (M,), and how each ray's march ended."""
 
     xy: np.ndarray
     z: np.ndarray
-    reason: np.ndarray  # (M,) object: None where the ray hit
+    status: np.ndarray  # (M,) int8: HIT, or the code of why the ray has no ground point
 
     @property
     def ok(self) -> np.ndarray:
         """Rays that hit."""
-        return self.reason == None  # noqa: E711 (object array)
+        return self.status == HIT
+
+    @property
+    def reason(self) -> np.ndarray:
+        """(M,) object: None where the ray hit, else why not."""
+        return REASONS[self.status]
 
 
 def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range: float,
@@ -328,15 +342,44 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
     d = np.asarray(dirs, np.float64).reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     m = len(o)
-    reason = np.full(m, None, dtype=object)
     hxy = np.hypot(d[:, 0], d[:, 1])
-    reason[d[:, 2] >= 0] = "a ray points above the horizon"
-    t_max = np.where(hxy > 0, max_range / np.maximum(hxy, 1e-300), np.inf)
+    with np.errstate(divide="ignore"):
+        t_max = np.where(hxy > 0, max_range / hxy, np.inf)
+    if _compiled_grid(terrain):
+        from .march_grid import cast
 
-    t, c = _start(o, d, t_max, terrain, reason)
-    active = reason == None  # noqa: E711
+        xyz, status = cast(o, d, t_max, hxy, terrain, tol, bisections, MAX_STEPS)
+        return Hits(xyz[:, :2], xyz[:, 2], status)
+    status = np.where(d[:, 2] >= 0, UP, HIT).astype(np.int8)
+    t, c = _start(o, d, t_max, terrain, status)
+    t_hit = np.zeros(m)
+    idx = np.flatnonzero(status == HIT)
+    t_hit[idx], status[idx] = _march(o[idx], d[idx], t[idx], c[idx], t_max[idx], hxy[idx], terrain, tol, bisections)
+    ok = status == HIT
+    xy = np.full((m, 2), np.nan)
+    z = np.full(m, np.nan)
+    p = o[ok] + t_hit[ok, None] * d[ok]
+    xy[ok], z[ok] = p[:, :2], p[:, 2]
+    return Hits(xy, z, status)
+
+
+def _compiled_grid(terrain: Terrain) -> bool:
+    """Whether geo/march_grid.py's compiled march serves: a DEM grid in the dataset's CRS, 2 x 2 cells or more."""
+    return isinstance(terrain, GridTerrain) and terrain.to_grid is None and min(terrain.z.shape) >= 2
+
+
+def _march(o, d, t, c, t_max, hxy, terrain: Terrain, tol: float, bisections: int):
+    """March rays from their start (distance t, clearance c) to the ground.
+
+    Returns:
+        (t_hit, status): each ray's distance to its ground point, and how its march ended (HIT, LOST, FAR,
+        GRAZING).
+    """
+    m = len(o)
+    t, c = t.copy(), c.copy()
+    status = np.full(m, GRAZING, np.int8)
+    active = np.ones(m, bool)
     lo, hi = np.zeros(m), np.zeros(m)
-    found = np.zeros(m, bool)
     side = terrain.res / 2 if np.isfinite(terrain.res) else np.inf
     slope = terrain.max_slope()
     for _ in range(MAX_STEPS):
@@ -352,24 +395,18 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
         t_new = np.minimum(t[idx] + step, t_max[idx])
         c_new = clearance_at(o[idx], d[idx], t_new, terrain)
         lost = np.isnan(c_new)
-        reason[idx[lost]] = "the footprint leaves the DEM's coverage"
+        status[idx[lost]] = LOST
         down = ~lost & (c_new <= (tol if slope is not None else 0.0))
         # a bracket to bisect; a ray that came down to within tol from above has met the ground where it is
         lo[idx[down]] = np.where(c_new[down] > 0, t_new[down], t[idx[down]])
-        hi[idx[down]], found[idx[down]] = t_new[down], True
+        hi[idx[down]], status[idx[down]] = t_new[down], HIT
         far = ~lost & ~down & (t_new >= t_max[idx])
-        reason[idx[far]] = "a ray meets the ground farther than --max-range from the camera"
+        status[idx[far]] = FAR
         t[idx], c[idx] = t_new, c_new
         active[idx[lost | down | far]] = False
-    reason[active] = "a ray did not meet the ground within the steps allowed (grazing the terrain)"
-    idx = np.flatnonzero(found & (reason == None))  # noqa: E711
-    br = idx[lo[idx] < hi[idx]]  # the rays that stepped below the ground: bisect their bracket
+    br = np.flatnonzero((status == HIT) & (lo < hi))  # the rays that stepped below the ground: bisect their bracket
     hi[br] = _bisect(o[br], d[br], lo[br], hi[br], terrain, bisections)
-    xy = np.full((m, 2), np.nan)
-    z = np.full(m, np.nan)
-    p = o[idx] + hi[idx, None] * d[idx]
-    xy[idx], z[idx] = p[:, :2], p[:, 2]
-    return Hits(xy, z, reason)
+    return hi, status
 
 
 def _sphere_step(o, d, t, c, hxy, terrain: Terrain, slope: float) -> np.ndarray:
@@ -386,22 +423,22 @@ def _sphere_step(o, d, t, c, hxy, terrain: Terrain, slope: float) -> np.ndarray:
         return np.minimum(c / (-d[:, 2] + s * hxy), np.where(hxy > 0, reach / hxy, np.inf))
 
 
-def _start(o, d, t_max, terrain: Terrain, reason) -> tuple[np.ndarray, np.ndarray]:
+def _start(o, d, t_max, terrain: Terrain, status) -> tuple[np.ndarray, np.ndarray]:
     """Where each ray's march starts and its clearance there: the camera, or where the ray comes down to the
     terrain's highest point (no ground above it). Rays from a camera off the terrain or below it, or that
-    leave the terrain before the start, get their reason."""
+    leave the terrain before the start, get their code in ``status``."""
     t = np.zeros(len(o))
     c = clearance_at(o, d, t, terrain)
-    reason[np.isnan(c) & (reason == None)] = "the DEM does not cover the camera's position"  # noqa: E711
-    reason[(c <= 0) & (reason == None)] = "the camera is at or below the ground (DEM)"  # noqa: E711
-    active = reason == None  # noqa: E711
+    status[np.isnan(c) & (status == HIT)] = UNCOVERED
+    status[(c <= 0) & (status == HIT)] = BELOW
+    active = status == HIT
     top = terrain.top()
     if top is not None:
         with np.errstate(divide="ignore", invalid="ignore"):
             skip = np.where(active & (d[:, 2] < 0), (o[:, 2] - top) / -d[:, 2], 0.0)
         t = np.clip(skip, 0.0, t_max)
         c = np.where(t > 0, clearance_at(o, d, t, terrain), c)
-        reason[active & np.isnan(c)] = "the footprint leaves the DEM's coverage"
+        status[active & np.isnan(c)] = LOST
     return t, c
 
 
