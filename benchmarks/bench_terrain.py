@@ -71,8 +71,8 @@ def accuracy(n: int, relief_m: float, grid=None) -> tuple[float, float]:
 
 
 def render_speed(world: Path, dem: Path, n: int = 20) -> dict:
-    """Views per second at 512 x 384 on 1 and 2 threads (render's --workers): flat ground, and the same poses
-    150 m above the DEM."""
+    """Views per second at 512 x 384 on 1 and 2 threads (render's --workers): flat ground, the same poses 150 m
+    above the DEM, and on the DEM in sunlight (azimuth 135, elevation 45: shading and cast shadows)."""
     from concurrent.futures import ThreadPoolExecutor
 
     from pyproj import CRS
@@ -80,6 +80,7 @@ def render_speed(world: Path, dem: Path, n: int = 20) -> dict:
     from gtauav_build.geo.camera import intrinsics_from_fov
     from gtauav_build.geo.terrain import open_dem
     from gtauav_build.synth.render import Texture, render_view
+    from gtauav_build.synth.sunlight import Sun
 
     with open_mosaic(world) as m:
         tex, bounds = Texture.from_mosaic(m), m.bounds
@@ -94,10 +95,10 @@ def render_speed(world: Path, dem: Path, n: int = 20) -> dict:
     render_view(tex, poses[0], 512, 384, terrain)  # the march is compiled (or loaded from numba's cache) here
     rates = {}
     for workers in (1, 2):
-        for name, ground in (("flat", None), ("dem", terrain)):
+        for name, ground, sun in (("flat", None, None), ("dem", terrain, None), ("sun", terrain, Sun(135.0, 45.0))):
             with ThreadPoolExecutor(workers) as pool:
                 t0 = time.perf_counter()
-                list(pool.map(lambda p: render_view(tex, p, 512, 384, ground), poses))
+                list(pool.map(lambda p: render_view(tex, p, 512, 384, ground, sun), poses))
                 rates[name, workers] = n / (time.perf_counter() - t0)
     return rates
 
@@ -168,7 +169,8 @@ def main() -> None:
     print(f"pair: flat {t_flat:.2f} s, --dem {t_dem:.2f} s ({t_dem / t_flat:.1f}x) for {args.poses} poses")
     for w in (1, 2):
         print(f"render 512 x 384, {w} thread{'s' * (w > 1)}: flat {rates['flat', w]:.1f} views/s, on the DEM "
-              f"{rates['dem', w]:.1f} views/s" + (" (target 20 views/s on 2 cores)" if w == 2 else ""))
+              f"{rates['dem', w]:.1f} views/s, on the DEM in sunlight {rates['sun', w]:.1f} views/s"
+              + (" (target 20 views/s on 2 cores)" if w == 2 else ""))
 
 if __name__ == "__main__":
     main()

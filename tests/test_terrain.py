@@ -126,6 +126,64 @@ def test_the_compiled_march_gives_the_numpy_marchs_points_and_reasons(monkeypatc
     assert len(ends) == 6 and compiled.ok.sum() > 1000  # every end but grazing, and many hits
 
 
+def test_compiled_heights_are_numpys_bilinear_heights(monkeypatch):
+    rng = np.random.default_rng(6)
+    grids = []
+    for rows, cols in ((2, 2), (2, 7), (9, 2), (40, 30)):
+        z = rng.normal(0, 20, (rows, cols))
+        z[rng.uniform(size=z.shape) < 0.1] = np.nan
+        grids.append(GridTerrain(z, 3.0, 50.0, 1.5, 2.5))
+    # inside, on the edges and outside: 1 m around each grid
+    pts = [(rng.uniform(2.0, 4.0 + 1.5 * g.z.shape[1], 3000), rng.uniform(49.0 - 2.5 * g.z.shape[0], 51.0, 3000))
+           for g in grids]
+    compiled = [g.height(x, y) for g, (x, y) in zip(grids, pts)]
+    monkeypatch.setattr(terrain_module, "_compiled_grid", lambda t: False)
+    for g, (x, y), got in zip(grids, pts, compiled):
+        want = g.height(x, y)
+        assert np.array_equal(got, want, equal_nan=True) and 0 < np.isfinite(want).sum() < len(x)
+
+
+def _shadowed_by_sampling(p, s, f, top, lift=0.1, step=0.01):
+    """Independent of the marcher: sample each ray toward the sun every centimetre until it is above ``top``."""
+    out = np.zeros(len(p), bool)
+    for i, q in enumerate(p + [0, 0, lift]):
+        ts = np.arange(0.0, max((top - q[2]) / s[2], 0.0) + step, step)
+        r = q + ts[:, None] * s
+        out[i] = (r[:, 2] - f(r[:, 0], r[:, 1]) <= 1e-4).any()
+    return out
+
+
+def test_shadows_behind_a_ridge_match_dense_sampling(monkeypatch):
+    grid = ridge_grid()
+    rng = np.random.default_rng(7)
+    xy = np.stack([rng.uniform(-100, 100, 300), rng.uniform(-140, 140, 300)], -1)
+    p = np.concatenate([xy, grid.height(xy[:, 0], xy[:, 1])[:, None]], 1)
+    s = np.array([np.cos(np.radians(15)), 0.1, np.sin(np.radians(15))])  # low, from the east, a little north
+    s /= np.linalg.norm(s)
+    want = _shadowed_by_sampling(p, s, grid.height, grid.top())
+    compiled = terrain_module.shadowed(p, s, grid)
+    monkeypatch.setattr(terrain_module, "_compiled_grid", lambda t: False)
+    plain = terrain_module.shadowed(p, s, grid)
+    assert 30 < want.sum() < 270  # west of the ridge, within ~45 m of it: shadow
+    assert (compiled == want).all() and (plain == want).all()
+
+
+def test_a_wall_casts_the_shadow_its_height_and_the_suns_elevation_give():
+    """By hand: a 50 m wall at x = 0 and the sun in the east at 45 degrees shade the ground west of it up to 50 m
+    away (less the ray's 0.1 m lift); on the grid the wall is a bilinear ramp one 1 m cell wide."""
+    xs = np.arange(-100.0, 20.0, 1.0) + 0.5
+    z = np.where(xs[None, :] > 0, 50.0, 0.0) * np.ones((40, 1))
+    grid = GridTerrain(z, -100.0, 20.0, 1.0, 1.0)
+    x = np.arange(-60.0, -2.0, 0.25)
+    p = np.stack([x, np.zeros_like(x), np.zeros_like(x)], -1)
+    s = np.array([1.0, 0.0, 1.0]) / np.sqrt(2)
+    dark = terrain_module.shadowed(p, s, grid)
+    assert dark[x > -48.5].all() and not dark[x < -50.5].any()
+    wall = FunctionTerrain(lambda x, y: np.where(x >= 0, 50.0, 0.0), res=0.5)  # a true wall, the 45-degree march
+    dark = terrain_module.shadowed(p, s, wall)
+    assert dark[x > -49.8].all() and not dark[x < -50.0].any()
+
+
 def test_a_cliff_is_met_on_its_face_or_its_top():
     h = 50.0
 
@@ -425,3 +483,80 @@ def test_a_view_is_drawn_again_when_only_its_camera_height_on_the_dem_changes(tm
     assert invoke(*args).exit_code == 0 and view.read_bytes() == before  # kept
     with_alt_ref("asl")  # 30 m above the datum: 20 m above this ground
     assert invoke(*args).exit_code == 0 and view.read_bytes() != before
+
+
+def test_sunlight_by_hand():
+    """The shading factor against its closed forms: open flat ground keeps its colour, ground in a block's
+    shadow keeps the sky's share, a plane facing toward or away from the sun brightens or darkens by its cosine."""
+    from gtauav_build.synth.sunlight import AMBIENT, Sun, shading
+
+    sun = Sun(90.0, 45.0)  # in the east, 45 degrees up
+    a, s = AMBIENT, np.sin(np.radians(45))
+    flat = a + (1 - a) * s
+    xs = np.arange(-60.0, 60.0, 1.0) + 0.5
+    block = GridTerrain(np.where((xs >= 0) & (xs <= 20), 10.0, 0.0)[None, :] * np.ones((40, 1)), -60.0, 20.0, 1.0, 1.0)
+    got = shading(block, np.array([[-5.0, 0, 0], [-15.0, 0, 0], [10.0, 0, 10.0], [40.0, 0, 0]]), sun)
+    assert got == pytest.approx([a / flat, 1.0, 1.0, 1.0], abs=1e-6)
+    for g, facing in ((0.5, -1), (-0.5, 1)):  # z = g x: a slope down toward the east faces the sun
+        plane = GridTerrain(g * xs[None, :] * np.ones((40, 1)), -60.0, 20.0, 1.0, 1.0)
+        cos = (s + facing * 0.5 * s) / np.sqrt(1.25)
+        assert shading(plane, np.array([[0.3, 0.2, g * 0.3]]), sun)[0] == pytest.approx((a + (1 - a) * cos) / flat, abs=1e-6)
+    assert (shading(FlatTerrain(3.0), np.array([[1.0, 2, 3], [5.0, -4, 3]]), Sun(10.0, 20.0)) == 1.0).all()
+
+
+def test_render_lights_views_by_each_views_sun(tmp_path):
+    import pyarrow.parquet as pq
+
+    from gtauav_build.synth.mosaic import write_mosaic
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+
+    from .conftest import invoke
+
+    world = write_mosaic(tmp_path / "w.tif", size=256, gsd=0.5, seed=2)
+    poses = sample_poses((500020.0, 4499892.0, 500108.0, 4499980.0), 3, seed=1,
+                         ranges=PoseRanges(alt=(30, 30), width=48, height=36))
+    write_poses_csv(tmp_path / "p.csv", poses)
+    z = np.zeros((60, 60))
+    z[20:30, 30:34] = 12.0  # a tower that casts a shadow
+    dem = _write_dem(tmp_path / "dem.tif", z, 499990.0, 4500010.0, 2.5)
+    args = ["-q", "render", tmp_path / "ds", "--mosaic", world, "--poses", tmp_path / "p.csv"]
+    refused = invoke(*args, "--sun", "90,30")
+    assert refused.exit_code != 0 and "needs --dem" in refused.output
+    assert invoke(*args, "--dem", dem).exit_code == 0  # --sun random, seeded by --seed and the row
+    table = pq.read_table(tmp_path / "ds" / "drone" / "renders.parquet").to_pydict()
+    first = list(zip(table["sun_azimuth"], table["sun_elevation"]))
+    assert len(set(first)) == 3 and all(20 <= e <= 70 for _, e in first)
+    views = sorted((tmp_path / "ds" / "drone" / "images").iterdir())
+    before = [v.read_bytes() for v in views]
+    assert invoke(*args, "--dem", dem, "--sun", "90,30").exit_code == 0
+    assert all(v.read_bytes() != b for v, b in zip(views, before))  # another sun: drawn again
+    table = pq.read_table(tmp_path / "ds" / "drone" / "renders.parquet").to_pydict()
+    assert set(zip(table["sun_azimuth"], table["sun_elevation"])) == {(90.0, 30.0)}
+
+
+def test_a_true_ortho_darkens_a_towers_shadow_by_the_skys_share(tmp_path):
+    """synth ortho: a 20 m tower with the sun in the south at 45 degrees shades the ground north of it for 20 m;
+    there each colour is times AMBIENT / (AMBIENT + (1 - AMBIENT) sin 45), elsewhere on flat ground unchanged."""
+    import rasterio
+
+    from gtauav_build.synth.mosaic import write_mosaic
+    from gtauav_build.synth.sunlight import AMBIENT
+
+    from .conftest import invoke
+
+    world = write_mosaic(tmp_path / "w.tif", size=128, gsd=0.5, seed=3)  # 64 m a side from (500000, 4500000)
+    z = np.zeros((32, 32))
+    z[20:24, 14:18] = 20.0  # 2 m cells: the tower covers x 28-36 m, y 40-48 m south of the north edge
+    dem = _write_dem(tmp_path / "dem.tif", z, 500000.0, 4500000.0, 2.0)
+    out = tmp_path / "sat.tif"
+    assert invoke("-q", "synth", "ortho", world, out, "--dem", dem, "--sun", "180,45").exit_code == 0
+    with rasterio.open(world) as a, rasterio.open(out) as b:
+        assert (a.transform, a.crs, a.count) == (b.transform, b.crs, b.count)
+        before, after = a.read().astype(float), b.read().astype(float)
+    ratio = AMBIENT / (AMBIENT + (1 - AMBIENT) * np.sin(np.radians(45)))
+    rows, cols = np.mgrid[0:128, 0:128]
+    x, y = (cols + 0.5) * 0.5, (rows + 0.5) * 0.5  # metres east of the west edge, south of the north edge
+    shadow = (x > 31) & (x < 33) & (y > 22) & (y < 37)  # north of the tower, clear of its ramps and the lift
+    open_ground = (y > 50) | (x < 20) | (x > 44)
+    assert np.abs(after[:, shadow] - before[:, shadow] * ratio).max() <= 1.0
+    assert (after[:, open_ground] == before[:, open_ground]).all()

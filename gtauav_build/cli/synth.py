@@ -45,6 +45,34 @@ def synth_map(out, size, gsd, seed, crs, origin, dem, relief, overwrite):
         click.echo(str(dem))
 
 
+@synth.command("ortho", epilog="""\b
+Example:
+  gtauav synth map world.tif --size 2048 --dem world-dem.tif
+  gtauav synth ortho world.tif world-sat.tif --dem world-dem.tif --sun 200,55
+  gtauav tile world-sat.tif DATASET            # the satellite side, lit by another sun than the drone views
+""")
+@click.argument("mosaic", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.argument("out", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--dem", type=click.Path(dir_okay=False, exists=True, path_type=Path), required=True,
+              help="The mosaic's terrain (any CRS, covering it).")
+@click.option("--sun", required=True, metavar="AZ,EL|random",
+              help="The sun: azimuth (degrees clockwise from north) and elevation above the horizon, or 'random' "
+                   "(drawn from --seed).")
+@click.option("--seed", type=int, default=0, show_default=True, help="--sun random: which sun.")
+@overwrite_option
+def synth_ortho(mosaic, out, dem, sun, seed, overwrite):
+    """A true orthophoto of MOSAIC under another sun: every pixel shaded and shadowed on the DEM."""
+    from ..errors import UsageError
+    from ..synth.ortho import write_true_ortho
+    from ..synth.sunlight import parse_sun, view_sun
+
+    spec = parse_sun(sun)
+    if spec is None:
+        raise UsageError("--sun none: give AZ,EL or random (an ortho without sunlight is MOSAIC itself)")
+    write_true_ortho(mosaic, dem, out, view_sun(spec, seed, 0), overwrite=overwrite)
+    click.echo(str(out))
+
+
 @synth.command("poses", epilog="""\b
 Example:
   gtauav synth poses --mosaic world.tif --n 2000 --seed 0 --out poses.csv
@@ -101,6 +129,7 @@ Examples:
   gtauav render DATASET --mosaic world.tif --poses poses.csv
   gtauav render DATASET --mosaic world.tif --poses poses.csv --size 256x192 --style mild --seed 1
   gtauav render DATASET --mosaic world.tif --poses poses.csv --dask tcp://head:8786   # on a Dask cluster
+  gtauav render DATASET --mosaic world.tif --poses poses.csv --dem world-dem.tif --sun 135,40
 """)
 @click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--mosaic", type=click.Path(dir_okay=False, path_type=Path), required=True)
@@ -112,15 +141,19 @@ Examples:
 @workers_option("threads rendering views")
 @dask_options
 @dem_options
+@click.option("--sun", default=None, metavar="AZ,EL|random|none",
+              help="With --dem: light each view by a sun at azimuth AZ (degrees clockwise from north) and elevation EL "
+                   "above the horizon, shading slopes and casting shadows; 'random' (the default with --dem) draws "
+                   "one per view from --seed and its row.")
 @overwrite_option
 def render(dataset, mosaic, poses_path, size, style, seed, workers, dask, dask_scheduler_file, dask_dashboard, dem,
-           alt_ref, overwrite):
+           alt_ref, sun, overwrite):
     """Render drone views of MOSAIC for the poses into DATASET/drone/images/ (skips finished images)."""
     from ..log import log_summary
     from ..synth.render_run import render_poses
 
     with executor_from(dask, dask_scheduler_file, dask_dashboard, workers) as executor:
         r = render_poses(dataset, mosaic, poses_path, size=size, style=style, seed=seed, workers=workers,
-                         overwrite=overwrite, dem=dem, alt_ref=alt_ref, executor=executor)
+                         overwrite=overwrite, dem=dem, alt_ref=alt_ref, executor=executor, sun=sun)
     log_summary("render", r)
     click.echo(str(r.out))

@@ -121,6 +121,10 @@ class GridTerrain(Terrain):
 
     def height(self, x, y) -> np.ndarray:
         """Bilinear heights; NaN where a needed cell is off the grid or has no data."""
+        if _compiled_grid(self):
+            from .march_grid import heights
+
+            return heights(self, x, y)
         x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
         if self.to_grid is not None:
             x, y = (np.asarray(a, np.float64).reshape(x.shape) for a in self.to_grid(x, y))
@@ -390,7 +394,7 @@ def _march(o, d, t, c, t_max, hxy, terrain: Terrain, tol: float, bisections: int
             # sphere tracing: with slopes bounded by `slope` the ground is at least this far along the ray
             step = _sphere_step(o[idx], d[idx], t[idx], c[idx], hxy[idx], terrain, slope)
         else:  # safe for slopes up to 1 (45 degrees); at most half a cell sideways; never a vanishing step
-            step = np.minimum(c[idx] / (-d[idx, 2] + hxy[idx]), side / np.maximum(hxy[idx], 1e-12))
+            step = np.minimum(_ahead(c[idx], -d[idx, 2] + hxy[idx]), side / np.maximum(hxy[idx], 1e-12))
             step = np.maximum(step, 1e-3)
         t_new = np.minimum(t[idx] + step, t_max[idx])
         c_new = clearance_at(o[idx], d[idx], t_new, terrain)
@@ -417,10 +421,57 @@ def _sphere_step(o, d, t, c, hxy, terrain: Terrain, slope: float) -> np.ndarray:
     p = o + t[:, None] * d
     local = near(p[:, 0], p[:, 1])
     if local is None:
-        return c / (-d[:, 2] + slope * hxy)
+        return _ahead(c, -d[:, 2] + slope * hxy)
     s, reach = local
     with np.errstate(divide="ignore"):
-        return np.minimum(c / (-d[:, 2] + s * hxy), np.where(hxy > 0, reach / hxy, np.inf))
+        return np.minimum(_ahead(c, -d[:, 2] + s * hxy), np.where(hxy > 0, reach / hxy, np.inf))
+
+
+def _ahead(c, rate):
+    """How far a ray of clearance c may go when its clearance shrinks at most ``rate`` per metre: unbounded where
+    it cannot shrink (a ray rising faster than the ground can, toward the sun)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(rate > 0, c / rate, np.inf)
+
+
+def shadowed(points: np.ndarray, towards: np.ndarray, terrain: Terrain, lift: float = 0.1,
+             max_range: float = 5000.0) -> np.ndarray:
+    """Whether the terrain stands between each point and a far light (the sun).
+
+    Args:
+        points: (M, 3) points on the terrain.
+        towards: (3,) the direction to the light, upward.
+        terrain: the surface.
+        lift: metres above each point its ray starts (far above the march's tolerance, so no point shades
+            itself; a slope facing away from the light is dark by its own shading).
+        max_range: metres along the ray, on a terrain whose top is not known: past them it is lit.
+
+    Returns:
+        (M,) bool: True where the ray toward the light meets the ground before it rises above the terrain's top.
+        A ray that leaves the terrain's coverage is lit (nothing known stands there).
+
+    Raises:
+        ValueError: a light at or below the horizon.
+    """
+    o = np.asarray(points, np.float64).reshape(-1, 3) + [0.0, 0.0, lift]
+    s = np.asarray(towards, np.float64) / np.linalg.norm(towards)
+    if s[2] <= 0:
+        raise ValueError(f"the light must be above the horizon: {towards}")
+    top = terrain.top()
+    if _compiled_grid(terrain) and top is not None:
+        from .march_grid import blocked
+
+        return blocked(o, s, terrain, TOLERANCE, MAX_STEPS) == HIT
+    c = o[:, 2] - terrain.height(o[:, 0], o[:, 1])
+    out = c <= TOLERANCE  # below the ground even with the lift: a pit the light does not reach
+    idx = np.flatnonzero(c > TOLERANCE)  # NaN: off the terrain, lit
+    # past the terrain's top the ray is above every point of it
+    t_max = np.full(len(idx), max_range) if top is None else np.maximum((top - o[idx, 2]) / s[2], 0.0)
+    d = np.broadcast_to(s, (len(idx), 3))
+    status = _march(o[idx], d, np.zeros(len(idx)), c[idx], t_max, np.full(len(idx), np.hypot(s[0], s[1])), terrain,
+                    TOLERANCE, 0)[1]
+    out[idx] = status == HIT
+    return out
 
 
 def _start(o, d, t_max, terrain: Terrain, status) -> tuple[np.ndarray, np.ndarray]:

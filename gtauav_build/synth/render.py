@@ -20,6 +20,7 @@ from ..errors import InputError, UsageError
 from ..geo.camera import pixel_rays, rotation
 from ..geo.terrain import Terrain, cast_rays
 from ..tiles.source import Mosaic
+from .sunlight import Sun, shade_image, shading
 
 # the in-memory copy of the mosaic is at most this many bytes (a larger mosaic is read decimated)
 TEXTURE_BUDGET = 1 << 30
@@ -83,7 +84,7 @@ def ground_points(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height) ->
 
 
 def terrain_points(pose: dict, width: int, height: int, terrain: Terrain, max_range: float = 1e5) -> np.ndarray:
-    """Where every pixel centre of one view meets a terrain (geo/terrain.py).
+    """Where every pixel centre of one view meets a terrain (geo/terrain.py), in 3D.
 
     Args:
         pose: x, y, cam_z (the camera's height in the terrain's datum), roll, pitch, yaw, fx, fy, cx, cy.
@@ -92,7 +93,7 @@ def terrain_points(pose: dict, width: int, height: int, terrain: Terrain, max_ra
         max_range: metres; rays meeting the ground farther away count as misses.
 
     Returns:
-        (height, width, 2) ground x, y; NaN where the ray misses the ground or leaves the terrain.
+        (height, width, 3) ground x, y, z; NaN where the ray misses the ground or leaves the terrain.
     """
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
     d = pixel_rays(u, v, pose["fx"], pose["fy"], pose["cx"], pose["cy"]) @ rotation(
@@ -100,10 +101,11 @@ def terrain_points(pose: dict, width: int, height: int, terrain: Terrain, max_ra
     o = np.broadcast_to(np.array([pose["x"], pose["y"], pose["cam_z"]], np.float64), d.shape)
     hits = cast_rays(o.reshape(-1, 3), d.reshape(-1, 3), terrain, max_range, bisections=RENDER_BISECTIONS,
                      tol=RENDER_TOLERANCE)
-    return hits.xy.reshape(height, width, 2)
+    return np.concatenate([hits.xy, hits.z[:, None]], 1).reshape(height, width, 3)
 
 
-def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terrain | None = None) -> np.ndarray:
+def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terrain | None = None,
+                sun: Sun | None = None) -> np.ndarray:
     """One drone view of the texture.
 
     Args:
@@ -112,6 +114,7 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
             cam_z, the camera's height in its datum.
         width, height: the view's size.
         terrain: the ground each pixel's ray meets (None: flat ground, z = 0 under a camera ``alt`` up).
+        sun: with ``terrain``, shade the view under this sun, cast shadows included (synth/sunlight.py).
 
     Returns:
         RGB uint8 (height, width, 3).
@@ -125,8 +128,10 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     if terrain is None:
         g = ground_points(pose["x"], pose["y"], pose["alt"], pose["roll"], pose["pitch"], pose["yaw"],
                           pose["fx"], pose["fy"], pose["cx"], pose["cy"], width, height)
+        xyz = None
     else:
-        g = terrain_points(pose, width, height, terrain)
+        xyz = terrain_points(pose, width, height, terrain)
+        g = xyz[..., :2]
     if not np.isfinite(g).all():
         raise InputError(f"pose of {pose.get('image', '?')}: part of the view looks above the horizon"
                          + (" or leaves the DEM" if terrain is not None else ""))
@@ -141,7 +146,10 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     k = 2**level
     map_x = ((g[..., 0] - tex.x0) / (tex.res_x * k) - 0.5).astype(np.float32)
     map_y = ((tex.y0 - g[..., 1]) / (tex.res_y * k) - 0.5).astype(np.float32)
-    return cv2.remap(tex.levels[level], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    img = cv2.remap(tex.levels[level], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    if sun is None or xyz is None:
+        return img
+    return shade_image(img, shading(terrain, xyz.reshape(-1, 3), sun).reshape(height, width))
 
 
 STYLES = {

@@ -36,6 +36,7 @@ from ..tables.manifest import file_fingerprint
 from ..tables.renders import Journal, drawn_as, read_records, write_records
 from ..tiles.source import open_mosaic
 from .render import RENDER_VERSION, STYLES, Texture, apply_style, render_view
+from .sunlight import Sun, parse_sun, view_sun
 
 log = get_logger("render")
 VIEWS_PER_CHUNK = 16  # views per task: a task's overhead on a cluster is a few milliseconds, a view about 20
@@ -45,7 +46,7 @@ VIEWS_PER_CHUNK = 16  # views per task: a task's overhead on a cluster is a few 
 def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple[int, int] | None = None,
                  style: str = "none", seed: int = 0, workers: int | None = None, overwrite: bool = False,
                  camera: CameraDefaults | None = None, dem: Path | None = None, alt_ref: str = "agl",
-                 executor=None) -> RenderSummary:
+                 executor=None, sun: str | None = None) -> RenderSummary:
     """`gtauav render`: draw every usable pose's view into DATASET/drone/images.
 
     Views already drawn from the same pose and settings are kept (drone/renders.parquet); files gtauav did not draw
@@ -64,6 +65,8 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         dem: a DEM/DSM: each pixel's ray meets it instead of flat ground (geo/terrain.py).
         alt_ref: the altitude reference of rows without an alt_ref column (asl and takeoff need ``dem``).
         executor: draw the views on this cluster/executor.py Executor (--dask); default ``workers`` local threads.
+        sun: with ``dem``, light each view (synth/sunlight.py): "AZ,EL" in degrees, "random" (seeded by ``seed`` and
+            the row; the default with a DEM) or "none".
 
     Returns:
         The RenderSummary; refused rows and failed views are in it and in drone/render_rejects.csv.
@@ -71,10 +74,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     Raises:
         InputError: no view rendered or kept.
     """
-    if style not in STYLES:
-        raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")
-    if size is not None and (size[0] < 1 or size[1] < 1):
-        raise UsageError(f"--size {size[0]}x{size[1]}: both sides must be at least 1 pixel")
+    sun_spec = _check_options(style, size, sun, dem)
     t0 = time.perf_counter()
     poses = load_poses(poses_path, camera)
     digests = poses.digests()  # of the rows as read, before any CRS conversion (pair takes them there too)
@@ -91,13 +91,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     source = replace(source, bounds=tuple(tex.bounds))
     cam_z = _camera_heights(poses, source, alt_ref)
     jobs, escaping = _inside(_view_jobs(poses, np.flatnonzero(poses.ok), size, cam_z), out_dir)
-    common = {"mosaic": {k: v for k, v in file_fingerprint(mosaic_path).items() if k != "mtime_ns"},
-              "style": style, "renderer": RENDER_VERSION}
-    if dem is not None:  # only then, so views drawn on flat ground keep their records
-        common |= {"dem": {k: v for k, v in file_fingerprint(dem).items() if k != "mtime_ns"}, "alt_ref": alt_ref}
-    # on a DEM the camera's height (from the row's alt_ref and take-off point) decides the view too
-    settings = {j[0]["image"]: _digest({**common, "size": [j[1], j[2]], "style_seed": seed * 1_000_003 + j[3],
-                                        **({"cam_z": j[0]["cam_z"]} if "cam_z" in j[0] else {})}) for j in jobs}
+    settings, suns = _view_settings(jobs, mosaic_path, style, seed, dem, alt_ref, sun_spec)
     todo, redrawn, unrecorded = _views_to_draw(jobs, out_dir, read_records(dataset), digests, settings, overwrite)
     journal = Journal(dataset)
     journal.pending(j[0]["image"] for j in todo)
@@ -105,9 +99,9 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
               for j in escaping]
     # local threads unless given an executor (--dask), which its owner closes
     with nullcontext(executor) if executor is not None else open_executor(workers=workers) as running:
-        failed += _draw(todo, source, style, seed, out_dir, running,
+        failed += _draw(todo, source, style, seed, out_dir, running, sun_spec,
                         lambda job: journal.done(job[0]["image"], digests[job[3]], settings[job[0]["image"]],
-                                                 out_dir / job[0]["image"]))
+                                                 out_dir / job[0]["image"], suns[job[0]["image"]]))
     journal.close()
     source.release()
     remove_stale_temporaries(out_dir)  # a worker killed mid-write leaves one; all are done, and we hold the lock
@@ -123,6 +117,32 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         raise InputError(f"no view rendered: {summary.refused_rows} pose rows refused, {summary.failed} views failed, "
                          f"e.g. {summary.reasons[0][1] if summary.reasons else 'no poses'}; every reason in {rejects}")
     return summary
+
+
+def _check_options(style: str, size, sun: str | None, dem) -> Sun | str | None:
+    """Refuse an unknown style, an empty size or a sun without a DEM; the sun spec views are lit by."""
+    if style not in STYLES:
+        raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")
+    if size is not None and (size[0] < 1 or size[1] < 1):
+        raise UsageError(f"--size {size[0]}x{size[1]}: both sides must be at least 1 pixel")
+    if sun is not None and dem is None:
+        raise UsageError(f"--sun {sun}: needs --dem (flat ground is lit alike everywhere, and casts no shadow)")
+    return parse_sun("random" if sun is None else sun) if dem is not None else None
+
+
+def _view_settings(jobs, mosaic_path: Path, style: str, seed: int, dem, alt_ref: str, sun_spec) -> tuple[dict, dict]:
+    """Each view's settings digest (what it is drawn from and how: a change redraws it) and its sun."""
+    common = {"mosaic": {k: v for k, v in file_fingerprint(mosaic_path).items() if k != "mtime_ns"},
+              "style": style, "renderer": RENDER_VERSION}
+    if dem is not None:  # only then, so views drawn on flat ground keep their records
+        common |= {"dem": {k: v for k, v in file_fingerprint(dem).items() if k != "mtime_ns"}, "alt_ref": alt_ref}
+    # on a DEM the camera's height (from the row's alt_ref and take-off point) and the sun decide the view too
+    suns = {j[0]["image"]: view_sun(sun_spec, seed, j[3]) for j in jobs}
+    settings = {j[0]["image"]: _digest({**common, "size": [j[1], j[2]], "style_seed": seed * 1_000_003 + j[3],
+                                        **({"cam_z": j[0]["cam_z"]} if "cam_z" in j[0] else {}),
+                                        **({"sun": _sun_list(suns[j[0]["image"]])} if dem is not None else {})})
+                for j in jobs}
+    return settings, suns
 
 
 def _inside(jobs: list, out_dir: Path) -> tuple[list, list]:
@@ -203,6 +223,7 @@ class DrawChunk:
     style: str
     seed: int
     out_dir: str
+    sun: Sun | str | None = None  # parse_sun's: each view's own is view_sun(sun, seed, row)
 
     def label(self) -> str:
         """How an error names it."""
@@ -222,7 +243,8 @@ def draw_chunk(chunk: DrawChunk) -> list[str | None]:
     reasons = []
     for pose, w, h, row in chunk.jobs:
         try:  # a view off the mosaic, or a file OpenCV cannot write, is that view's failure, not the run's
-            img = apply_style(render_view(tex, pose, w, h, terrain), chunk.style, chunk.seed * 1_000_003 + row)
+            img = render_view(tex, pose, w, h, terrain, view_sun(chunk.sun, chunk.seed, row))
+            img = apply_style(img, chunk.style, chunk.seed * 1_000_003 + row)
             with atomic_path(out_dir / pose["image"]) as tmp:
                 if not cv2.imwrite(str(tmp), img[..., ::-1]):
                     raise InputError(f"{out_dir / pose['image']}: OpenCV could not write this image type")
@@ -232,11 +254,12 @@ def draw_chunk(chunk: DrawChunk) -> list[str | None]:
     return reasons
 
 
-def _draw(todo: list, source: ViewSource, style: str, seed: int, out_dir: Path, executor, done) -> list:
+def _draw(todo: list, source: ViewSource, style: str, seed: int, out_dir: Path, executor, sun, done) -> list:
     """Render and write each job's view on ``executor`` in chunks, calling ``done(job)`` as each is written;
     returns the (image, reason) of the views that could not be written."""
     size = max(1, min(VIEWS_PER_CHUNK, len(todo) // (4 * executor.slots)))
-    chunks = [DrawChunk(source, tuple(todo[i:i + size]), style, seed, str(out_dir)) for i in range(0, len(todo), size)]
+    chunks = [DrawChunk(source, tuple(todo[i:i + size]), style, seed, str(out_dir), sun)
+              for i in range(0, len(todo), size)]
     failed = []
     with tqdm(total=len(todo), unit="view", desc="rendering", disable=not progress_enabled(), leave=False) as bar:
         for i, reasons in executor.imap(draw_chunk, chunks, label=DrawChunk.label):
@@ -315,6 +338,11 @@ def _views_to_draw(jobs, out_dir: Path, records: dict, digests, settings: dict, 
         log.warning(f"{unrecorded} view(s) in {out_dir} have no render record (copied in, or drawn by an older "
                     "gtauav): kept as they are; pass --overwrite to draw them from these poses")
     return todo, redrawn, unrecorded
+
+
+def _sun_list(sun: Sun | None) -> list | None:
+    """A view's sun as its settings and record hold it: [azimuth, elevation] in degrees, or None."""
+    return None if sun is None else [round(sun.azimuth, 6), round(sun.elevation, 6)]
 
 
 def _digest(settings: dict) -> str:

@@ -30,15 +30,17 @@ PENDING = -1  # file_size of a view a run meant to write and did not record (fil
 
 
 def read_records(dataset: Path) -> dict[str, dict]:
-    """image name -> {pose_digest, settings_digest, file_size, file_mtime_ns}: renders.parquet with the journal
+    """image name -> {pose_digest, settings_digest, file_size, file_mtime_ns, sun}: renders.parquet with the journal
     of an unfinished run folded in (a pending view has file_size PENDING)."""
     dataset = Path(dataset)
     records: dict[str, dict] = {}
     if (dataset / RENDERS).exists():
         t = read_table(dataset / RENDERS, ["image", "pose_digest", "settings_digest", "file_size", "file_mtime_ns"],
                        what="renders table").to_pydict()
+        suns = _suns(t)
         for i, name in enumerate(t["image"]):
             records[name] = {k: t[k][i] for k in ("pose_digest", "settings_digest", "file_size", "file_mtime_ns")}
+            records[name]["sun"] = suns[i] if suns else None
     journal = dataset / JOURNAL
     if journal.exists():
         with open(journal, errors="replace") as fh:
@@ -51,10 +53,10 @@ def read_records(dataset: Path) -> dict[str, dict]:
                     continue
                 for name in entry.get("pending") or ():
                     records[str(name)] = {"pose_digest": "", "settings_digest": "", "file_size": PENDING,
-                                          "file_mtime_ns": PENDING}
+                                          "file_mtime_ns": PENDING, "sun": None}
                 if isinstance(entry.get("image"), str):
                     records[entry["image"]] = {k: entry.get(k) for k in
-                                               ("pose_digest", "settings_digest", "file_size", "file_mtime_ns")}
+                                               ("pose_digest", "settings_digest", "file_size", "file_mtime_ns", "sun")}
     return records
 
 
@@ -96,8 +98,27 @@ def write_records(dataset: Path, records: dict[str, dict]) -> None:
         "settings_digest": np.array([records[n]["settings_digest"] for n in names], dtype=str),
         "file_size": np.array([records[n]["file_size"] for n in names], dtype=np.int64),
         "file_mtime_ns": np.array([records[n]["file_mtime_ns"] for n in names], dtype=np.int64),
+        "sun_azimuth": np.array([_sun(records[n], 0) for n in names], dtype=np.float64),
+        "sun_elevation": np.array([_sun(records[n], 1) for n in names], dtype=np.float64),
     })
     (dataset / JOURNAL).unlink(missing_ok=True)
+
+
+def _sun(record: dict, k: int) -> float:
+    """A record's sun azimuth (k = 0) or elevation (1), degrees; NaN for a view drawn without one."""
+    sun = record.get("sun")
+    try:
+        return float(sun[k])
+    except (TypeError, ValueError, IndexError):
+        return float("nan")
+
+
+def _suns(t: dict) -> list | None:
+    """The [azimuth, elevation] of each record of renders.parquet's columns ``t`` (None where NaN), or None for a
+    table written before views had a sun."""
+    if "sun_azimuth" not in t or "sun_elevation" not in t:
+        return None
+    return [None if a is None or a != a else [a, e] for a, e in zip(t["sun_azimuth"], t["sun_elevation"])]
 
 
 class Journal:
@@ -112,7 +133,7 @@ class Journal:
         """Name every view the run is about to write, before it writes any."""
         self._write({"pending": [str(n) for n in names]})
 
-    def done(self, name: str, pose_digest: str, settings_digest: str, path: Path) -> None:
+    def done(self, name: str, pose_digest: str, settings_digest: str, path: Path, sun=None) -> None:
         """Record a view just written.
 
         Args:
@@ -120,10 +141,12 @@ class Journal:
             pose_digest: the digest of the pose row it shows.
             settings_digest: the digest of the render settings it was drawn with.
             path: its file, whose size and modification time are recorded as they are now.
+            sun: the synth/sunlight.py Sun it was lit by, or None.
         """
         size, mtime = file_stamp(path)
         self._write({"image": name, "pose_digest": pose_digest, "settings_digest": settings_digest,
-                     "file_size": size, "file_mtime_ns": mtime})
+                     "file_size": size, "file_mtime_ns": mtime,
+                     "sun": None if sun is None else [sun.azimuth, sun.elevation]})
 
     def _write(self, entry: dict) -> None:
         self._fh.write(json.dumps(entry) + "\n")

@@ -1,0 +1,124 @@
+"""Sunlight on terrain: Lambertian shading and cast shadows from a sun's azimuth and elevation (docs/terrain.md).
+
+An orthomosaic already holds the light of its own capture on flat ground, so the
+shading is relative to flat ground: a pixel's colour is multiplied by
+
+    (AMBIENT + (1 - AMBIENT) * lit * max(0, n . s)) / (AMBIENT + (1 - AMBIENT) * s_z)
+
+where n is the terrain's normal there, s the unit vector toward the sun and lit
+0 where the terrain stands between the point and the sun (geo/terrain.shadowed).
+Flat open ground keeps its colour exactly; slopes facing the sun brighten, those
+facing away darken, and shadows keep the sky's AMBIENT share of the light.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import UsageError
+from ..geo.terrain import Terrain, shadowed
+
+AMBIENT = 0.35  # the share of a surface's light that comes from the sky, not the sun (it lights shadows too)
+RANDOM_ELEVATION = (20.0, 70.0)  # degrees: `--sun random` draws from this range, any azimuth
+
+
+@dataclass(frozen=True)
+class Sun:
+    """The sun seen from the ground: azimuth in degrees clockwise from north, elevation above the horizon."""
+
+    azimuth: float
+    elevation: float
+
+    def towards(self) -> np.ndarray:
+        """The unit vector from the ground to the sun (x east, y north, z up)."""
+        az, el = math.radians(self.azimuth), math.radians(self.elevation)
+        return np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
+
+
+def parse_sun(text: str | None) -> Sun | str | None:
+    """`--sun`: "AZ,EL" in degrees, "random" (seeded per view) or "none".
+
+    Args:
+        text: the option's value (None: none).
+
+    Returns:
+        A Sun, "random", or None.
+
+    Raises:
+        UsageError: anything else, or an elevation outside (0, 90].
+    """
+    if text is None or text.strip().lower() == "none":
+        return None
+    if text.strip().lower() == "random":
+        return "random"
+    try:
+        az, el = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--sun {text!r}: give AZIMUTH,ELEVATION in degrees (e.g. 135,40), random or none") from None
+    if not 0 < el <= 90 or not math.isfinite(az):
+        raise UsageError(f"--sun {text!r}: the elevation must be above the horizon, in (0, 90] degrees")
+    return Sun(az % 360.0, el)
+
+
+def view_sun(spec: Sun | str | None, seed: int, row: int) -> Sun | None:
+    """The sun of one view: ``spec`` itself, or for "random" a draw that depends only on the seed and the row.
+
+    Args:
+        spec: parse_sun's result.
+        seed: the run's seed.
+        row: the view's pose row.
+
+    Returns:
+        The Sun, or None (no shading).
+    """
+    if spec != "random":
+        return spec
+    rng = np.random.default_rng([seed, row, 0x5A17])
+    return Sun(float(rng.uniform(0.0, 360.0)), float(rng.uniform(*RANDOM_ELEVATION)))
+
+
+def facing(terrain: Terrain, x: np.ndarray, y: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """n . s at points (x, y): the cosine between the terrain's unit normal, from central differences half a
+    sample apart, and the unit vector ``s``.
+
+    Args:
+        terrain: the surface.
+        x, y: (M,) points.
+        s: (3,) a unit vector.
+
+    Returns:
+        (M,); the normal is straight up where a difference reaches off the terrain (NaN).
+    """
+    e = 0.5 * (terrain.res if math.isfinite(terrain.res) else 1.0)
+    gx = np.nan_to_num((terrain.height(x + e, y) - terrain.height(x - e, y)) / (2 * e))
+    gy = np.nan_to_num((terrain.height(x, y + e) - terrain.height(x, y - e)) / (2 * e))
+    return (s[2] - gx * s[0] - gy * s[1]) / np.sqrt(1.0 + gx * gx + gy * gy)  # n = (-gx, -gy, 1) / |.|
+
+
+def shading(terrain: Terrain, xyz: np.ndarray, sun: Sun) -> np.ndarray:
+    """The factor each point's colour is multiplied by under ``sun`` (the module docstring's formula).
+
+    Args:
+        terrain: the surface.
+        xyz: (M, 3) points on it (NaN rows: factor 1).
+        sun: the sun.
+
+    Returns:
+        (M,) float32 factors: 1 on open flat ground.
+    """
+    s = sun.towards()
+    out = np.ones(len(xyz), np.float32)
+    ok = np.isfinite(xyz[:, 2])
+    p = xyz[ok]
+    direct = np.maximum(facing(terrain, p[:, 0], p[:, 1], s), 0.0)
+    direct[shadowed(p, s, terrain)] = 0.0
+    out[ok] = (AMBIENT + (1 - AMBIENT) * direct) / (AMBIENT + (1 - AMBIENT) * s[2])
+    return out
+
+
+def shade_image(img: np.ndarray, factor: np.ndarray) -> np.ndarray:
+    """uint8 (H, W, C) times (H, W) factors, rounded and clipped to 0-255."""
+    return np.clip(img.astype(np.float32) * factor[..., None] + 0.5, 0, 255).astype(np.uint8)
