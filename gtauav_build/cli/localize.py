@@ -24,6 +24,7 @@ Examples:
   gtauav localize DATASET --checkpoint RUN/best.pt --out loc/
   gtauav localize DATASET --embeddings emb/ --out loc/ --top-k 10 --matcher akaze
   gtauav localize DATASET --checkpoint RUN/best.pt --out loc/ --query-location camera
+  gtauav localize DATASET --checkpoint RUN/best.pt --out loc/ --dem dem.tif     # the camera's 3D pose (PnP)
   gtauav localize DATASET --backbone tf_efficientnet_lite0 --pretrained --queries-from all --top-k 20 --out loc/
   gtauav show localization DATASET 000042 --localized loc/ --out q.png
 """
@@ -64,11 +65,14 @@ Examples:
               help="Images per batch when embedding.")
 @click.option("--device", default=None, callback=device_callback, help="torch device for embedding (default: cuda when available).")
 @precision_option
+@click.option("--dem", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="A DEM/DSM GeoTIFF (any CRS): lift each match's tile pixels onto it and solve the camera's 3D pose "
+                   "(OpenCV solvePnPRansac) instead of a flat-ground homography (docs/localization.md).")
 @dask_options
 @overwrite_option
 def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,
              min_inliers, ratio, reproj_px, scale_tolerance, scale_margin, queries_from, queries, gallery, gallery_zooms,
-             query_location, workers, batch_size, device, precision, dask, dask_scheduler_file, dask_dashboard,
+             query_location, workers, batch_size, device, precision, dem, dask, dask_scheduler_file, dask_dashboard,
              overwrite):
     """Refine each query's retrieval to a position in metres by matching it against its top-K tiles."""
     from ..evaluate.run import EvalOptions
@@ -79,7 +83,7 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     opts = LocalizeOptions(
-        top_k=top_k, workers=workers,
+        top_k=top_k, workers=workers, dem=dem,
         ranking=EvalOptions(split=queries_from, queries=queries, gallery=gallery, gallery_zooms=gallery_zooms,
                             query_location=query_location, batch_size=batch_size, device=device, precision=precision),
         match=MatchOptions(matcher=matcher, transform=transform, ratio=ratio, min_inliers=min_inliers,

@@ -133,13 +133,14 @@ class QueryCamera:
 
 @dataclass
 class Attitude:
-    """What an image-to-ground map says of the camera: its heading, and with intrinsics its roll,
-    pitch and position (x, y, height above the ground plane)."""
+    """What a match says of the camera: its heading, and with intrinsics its roll, pitch and position (x, y,
+    height above the ground plane; with PnP on a DEM, above the DEM under it, and z in the DEM's datum)."""
 
     heading: float  # degrees clockwise from grid north, in [0, 360)
     roll: float | None = None
     pitch: float | None = None
-    position: np.ndarray | None = None  # (3,) metres
+    position: np.ndarray | None = None  # (3,) metres: x, y and the height above the ground under the camera
+    z: float | None = None  # the camera's height in the DEM's datum (localize --dem's PnP)
 
 
 def angles_of(r: np.ndarray) -> tuple[float, float, float]:

@@ -259,6 +259,9 @@ class Match:
     src: np.ndarray  # (inliers, 2) drone pixels
     dst: np.ndarray  # (inliers, 2) tile pixels
     reason: str | None = None
+    # every correspondence that passed the ratio test (inliers or not): PnP on relief (localize/pnp.py) picks its own
+    all_src: np.ndarray | None = None
+    all_dst: np.ndarray | None = None
 
 
 def fit(detector: Detector, drone: Features, tile: Features) -> Match:
@@ -295,7 +298,7 @@ def fit(detector: Detector, drone: Features, tile: Features) -> Match:
     n = int(keep.sum())
     if n < opts.min_inliers:
         return Match(len(ia), n, None, empty, empty, f"{n} inliers, fewer than --min-inliers {opts.min_inliers}")
-    return Match(len(ia), n, h.astype(np.float64), src[keep], dst[keep])
+    return Match(len(ia), n, h.astype(np.float64), src[keep], dst[keep], all_src=src, all_dst=dst)
 
 
 def fit_view(view: DroneView, tile: Features, tile_ground_px: float) -> Match:
@@ -321,6 +324,7 @@ def fit_view(view: DroneView, tile: Features, tile_ground_px: float) -> Match:
             back = np.linalg.inv(to_scaled)
             m.transform = m.transform @ to_scaled
             m.src = (np.c_[m.src, np.ones(len(m.src))] @ back.T)[:, :2].astype(np.float32)
+            m.all_src = (np.c_[m.all_src, np.ones(len(m.all_src))] @ back.T)[:, :2].astype(np.float32)
         if best is None or (m.transform is not None, m.inliers) > (best.transform is not None, best.inliers):
             best = m
     return best

@@ -42,11 +42,13 @@ from ..tables.lock import locked
 from ..tiles.maps import lonlat_wkt
 from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
 from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view
+from .pnp import TerrainSource, pnp_estimate
 from .report import write_report
 
 log = get_logger("localize")
 
 ACCURACY_M = (1, 5, 10, 25, 50)
+CAMERA_ACCURACY_M = (1, 2, 5, 10)  # the camera's 3D error (#26: within 2 m with PnP)
 CHUNK = 16  # queries per pool task
 
 
@@ -60,6 +62,7 @@ class LocalizeOptions:
     match: MatchOptions = field(default_factory=MatchOptions)
     workers: int | None = None  # None: one per free core (at most 8)
     cache_tiles: int = 4096  # tile feature sets kept per worker
+    dem: Path | None = None  # lift tile pixels onto this DEM/DSM and solve the camera's pose (localize/pnp.py)
 
     def validate(self) -> None:
         """Refuse option values localize cannot use, with the flag named."""
@@ -102,6 +105,9 @@ class QueryResult:
     seconds: float
     image_to_ground: list[float] | None
     attitude: Attitude | None = None  # what the chosen match says of the camera (heading; roll, pitch, position)
+    method: str = "homography"  # or "pnp": the estimate came from PnP on the DEM
+    pnp_inliers: int = 0
+    pnp_reason: str | None = None  # with --dem, why PnP gave nothing (the homography's estimate stands)
 
 
 @dataclass(frozen=True)
@@ -114,6 +120,7 @@ class MatchChunk:
     match: MatchOptions
     cache_tiles: int
     run: str
+    terrain: TerrainSource | None = None
 
     def label(self) -> str:
         """How an error names it."""
@@ -135,11 +142,12 @@ def match_chunk(chunk: MatchChunk) -> tuple[list[QueryResult], tuple[str, int, i
 
     # one detector and tile cache per worker thread, replaced when another run's chunk arrives
     _, det, cache = cached("localize", start, lambda kept: kept[0] == chunk.run)
-    out = [localize_one(job, det, cache, chunk.where) for job in chunk.jobs]
+    terrain = None if chunk.terrain is None else chunk.terrain.terrain()
+    out = [localize_one(job, det, cache, chunk.where, terrain) for job in chunk.jobs]
     return out, (f"{os.getpid()}-{threading.get_ident()}", cache.hits, cache.misses)
 
 
-def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) -> QueryResult:
+def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, terrain=None) -> QueryResult:
     """Match one query against its candidate tiles and keep the accepted match with the most inliers.
 
     Args:
@@ -147,6 +155,7 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) 
         det: the matcher.
         cache: tile features, shared by the queries of one worker.
         where: 'footprint' or 'camera'.
+        terrain: a DEM: the chosen match's pixels are lifted onto it and the camera's pose solved (PnP).
 
     Returns:
         QueryResult: the estimate and the reason when no candidate is accepted.
@@ -187,16 +196,23 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str) 
             reasons.append(f"rank {c.rank}: {est.reason}")
             continue
         if best is None or m.inliers > best[1].inliers:
-            best = (i, m, est)
+            best = (i, m, est, tf.shape)
     if best is None and 0 <= view.most_features() < det.opts.min_inliers:
         return refused(f"the drone image has fewer than --min-inliers {det.opts.min_inliers} features at every "
                        "tile's scale: too little texture", "too little texture")
     if best is None:
         return refused("no top-K tile matched: " + "; ".join(reasons), "no tile matched")
-    i, m, est = best
-    att = attitude_from(est.image_to_ground, cam)
-    return QueryResult(job.index, True, (float(est.xy[0]), float(est.xy[1])), i, m.inliers, m.matches, None, None,
-                       time.perf_counter() - t0, est.image_to_ground.ravel().tolist(), att)
+    i, m, est, tile_shape = best
+    xy, att, pnp = est.xy, attitude_from(est.image_to_ground, cam), None
+    if terrain is not None:
+        pnp = pnp_estimate(m, job.candidates[i].bounds, tile_shape, size[::-1], cam, terrain, det.opts.reproj_px,
+                           det.opts.min_inliers, where)
+        if pnp.xy is not None:
+            xy, att = pnp.xy, pnp.attitude
+    return QueryResult(job.index, True, (float(xy[0]), float(xy[1])), i, m.inliers, m.matches, None, None,
+                       time.perf_counter() - t0, est.image_to_ground.ravel().tolist(), att,
+                       "pnp" if pnp is not None and pnp.xy is not None else "homography",
+                       0 if pnp is None else pnp.inliers, None if pnp is None else pnp.reason)
 
 
 def _column(q, name, rows, default=np.nan):
@@ -229,7 +245,8 @@ def _workers(requested: int | None, n_queries: int) -> int:
     return max(1, min(default_workers(), n_queries // CHUNK or 1))
 
 
-def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str, executor=None) -> tuple[list[QueryResult], dict]:
+def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str, executor=None,
+              terrain: TerrainSource | None = None) -> tuple[list[QueryResult], dict]:
     """Localize every job on ``executor``, or in this process, or in a pool of ``opts.workers`` processes.
 
     Args:
@@ -237,6 +254,7 @@ def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str, executor=
         opts: the LocalizeOptions.
         where: 'footprint' or 'camera'.
         executor: a cluster/executor.py Executor (--dask); None: the local pool.
+        terrain: with --dem, the DEM each worker opens for PnP.
 
     Returns:
         (results in job order, cache counts).
@@ -245,7 +263,7 @@ def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str, executor=
     # chunks of queries that share a top-1 tile go to the same worker, whose cache then holds its tiles
     order = sorted(range(len(jobs)), key=lambda i: (jobs[i].candidates[0].path, i))
     run = uuid.uuid4().hex
-    chunks = [MatchChunk(tuple(jobs[i] for i in order[s:s + CHUNK]), where, opts.match, opts.cache_tiles, run)
+    chunks = [MatchChunk(tuple(jobs[i] for i in order[s:s + CHUNK]), where, opts.match, opts.cache_tiles, run, terrain)
               for s in range(0, len(order), CHUNK)]
     results: list[QueryResult | None] = [None] * len(jobs)
     totals: dict[str, tuple[int, int]] = {}  # worker -> its cumulative (hits, misses)
@@ -312,7 +330,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     t_table = ds.read("tiles", ["minx", "miny", "maxx", "maxy"])
     jobs = _jobs(ds, q_table, t_table, ranked, k)
     t1 = time.perf_counter()
-    results, pool_info = match_all(jobs, opts, opts.ranking.query_location, executor)
+    results, pool_info = match_all(jobs, opts, opts.ranking.query_location, executor, _terrain_source(ds, opts.dem))
     t_match = time.perf_counter() - t1
 
     e = _estimates(ds, ranked, results, q_table, t_table)
@@ -326,6 +344,17 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     write_report(out, result, e.err, e.retrieval_err, e.ok)
     write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
     return result
+
+
+def _terrain_source(ds: Dataset, dem: Path | None) -> TerrainSource | None:
+    """--dem's TerrainSource over the dataset's map (one map: a DEM is in one dataset CRS)."""
+    if dem is None:
+        return None
+    if ds.is_multi_map:
+        raise UsageError(f"--dem: {ds.path} holds {len(ds.maps())} maps in their own CRSs; localize one map's dataset "
+                         "on its DEM at a time")
+    m = ds.maps()[0]
+    return TerrainSource.of(dem, m.crs_wkt, m.grid.bounds)
 
 
 @dataclass
@@ -343,6 +372,7 @@ class _Estimates:
     top1_positive: np.ndarray
     pose_yaw: np.ndarray  # the yaw the query's metadata gives (NaN when unknown)
     heading_gap: np.ndarray  # degrees between the matched heading and pose_yaw (NaN when either is unknown)
+    camera_err: np.ndarray  # metres in 3D between the camera the match gives and the pose's (NaN when unknown)
 
 
 def _estimates(ds: Dataset, ranked, results: list[QueryResult], q_table, t_table) -> _Estimates:
@@ -365,7 +395,26 @@ def _estimates(ds: Dataset, ranked, results: list[QueryResult], q_table, t_table
     heading = np.array([np.nan if r.attitude is None else r.attitude.heading for r in results])
     return _Estimates(ok, chosen, xy, est_map, lonlat_by_map(xy, est_map, crs_of),
                       ground_distance(xy, est_map, es.query_xy, q_map, crs_of), per.top_dist[:, 0],
-                      per.top_positive[:, 0], yaw, heading_gap(heading, yaw))
+                      per.top_positive[:, 0], yaw, heading_gap(heading, yaw),
+                      _camera_errors(results, q_table, es.query_rows))
+
+
+def _camera_errors(results: list[QueryResult], q, rows) -> np.ndarray:
+    """Each localized query's camera error in 3D against its pose: PnP's (x, y, z in the DEM's datum) against
+    (cam_x, cam_y, cam_z); a homography's (x, y, height above its ground plane) against (cam_x, cam_y, the
+    height above the ground under the camera). NaN where the match or the dataset does not give both."""
+    cx, cy, cz = (_column(q, c, rows) for c in ("cam_x", "cam_y", "cam_z"))
+    gz, alt = _column(q, "ground_z", rows), _column(q, "alt", rows)
+    height = np.where(np.isfinite(cz) & np.isfinite(gz), cz - gz, alt)
+    err = np.full(len(results), np.nan)
+    for i, r in enumerate(results):
+        a = r.attitude
+        if a is None or a.position is None:
+            continue
+        got = (a.position[0], a.position[1], a.z) if r.method == "pnp" else tuple(a.position)
+        want = (cx[i], cy[i], cz[i] if r.method == "pnp" else height[i])
+        err[i] = float(np.linalg.norm(np.subtract(got, want)))
+    return err
 
 
 def _metrics(ds: Dataset, ranked, results, e: _Estimates, opts: LocalizeOptions, k: int, notes, pool_info) -> dict:
@@ -403,6 +452,7 @@ def _metrics(ds: Dataset, ranked, results, e: _Estimates, opts: LocalizeOptions,
                     "ratio": retrieval_dis1 / refined_dis1 if refined_dis1 > 0 else None},
         "by_altitude": by_alt,
         "heading": _heading_summary(es.query_ids, e),
+        "camera": _camera_summary(results, e, opts),
         "matching": pool_info,
         "notes": notes,
     }
@@ -422,10 +472,27 @@ def _attitude_columns(results: list[QueryResult], e: _Estimates) -> dict:
         "camera_x": col(lambda a: None if a.position is None else a.position[0]),
         "camera_y": col(lambda a: None if a.position is None else a.position[1]),
         "camera_height_m": col(lambda a: None if a.position is None else a.position[2]),
+        "camera_z": col(lambda a: a.z),
+        "camera_error_m": pa.array(e.camera_err, mask=~np.isfinite(e.camera_err), type=pa.float64()),
         "pose_yaw": e.pose_yaw,
         "heading_gap_deg": pa.array(e.heading_gap, mask=~known, type=pa.float64()),
         "heading_disagrees": pa.array(e.heading_gap > HEADING_TOLERANCE, mask=~known, type=pa.bool_()),
     }
+
+
+def _camera_summary(results: list[QueryResult], e: _Estimates, opts: LocalizeOptions) -> dict:
+    """The camera's 3D error by how it was solved; with --dem, how many PnP solved and why the others did not."""
+    method = np.array([r.method for r in results], dtype=object)
+    known = np.isfinite(e.camera_err)
+    out = {m: error_stats(e.camera_err[known & (method == m)], CAMERA_ACCURACY_M) for m in ("homography", "pnp")}
+    if opts.dem is not None:
+        refused: dict[str, int] = {}
+        for r in results:
+            if r.localized and r.pnp_reason:
+                key = r.pnp_reason.split(":")[0] if r.pnp_reason.startswith("PnP:") else r.pnp_reason
+                refused[key] = refused.get(key, 0) + 1
+        out |= {"dem": str(opts.dem), "pnp_solved": int((method == "pnp").sum()), "pnp_refused": refused}
+    return out
 
 
 def _heading_summary(query_ids, e: _Estimates) -> dict:
@@ -449,6 +516,8 @@ def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates, k:
         "tile_id": es.tile_ids[e.chosen],
         "tile_rank": np.array([r.chosen + 1 if r.localized else 1 for r in results], dtype=np.int32),
         "inliers": np.array([r.inliers for r in results], dtype=np.int32),
+        "method": pa.array([r.method if r.localized else None for r in results], type=pa.string()),
+        "pnp_inliers": np.array([r.pnp_inliers for r in results], dtype=np.int32),
         "matches": np.array([r.matches for r in results], dtype=np.int32),
         "true_x": es.query_xy[:, 0], "true_y": es.query_xy[:, 1],
         "error_m": e.err,
