@@ -18,6 +18,7 @@ def synth() -> None:
 Example:
   gtauav synth map world.tif --size 8192 --gsd 0.5 --seed 0
   gtauav synth map world.tif --size 2048 --dem world-dem.tif --relief 120
+  gtauav synth map world.tif --size 2048 --world 2 --dsm world-dsm.tif --dem world-dem.tif   # in 3D
 """)
 @click.argument("out", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--size", type=click.IntRange(64, 200_000), default=8192, show_default=True, help="Side in pixels.")
@@ -30,13 +31,28 @@ Example:
               help="Also write the world's terrain here: seeded hills as a float32 GeoTIFF (docs/terrain.md).")
 @click.option("--relief", type=click.FloatRange(0, 5000), default=120.0, show_default=True,
               help="--dem: metres from the terrain's lowest possible point to its highest.")
+@click.option("--world", "generation", type=click.Choice(["1", "2"]), default="1", show_default=True,
+              help="1: the flat first world (square blocks on a grid of roads); 2: hills, a river, irregular fields, "
+                   "curving roads, villages of buildings and trees in 3D (docs/synthetic.md).")
+@click.option("--dsm", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="--world 2: also write its surface (terrain, roofs, tree crowns) here, on the mosaic's grid.")
 @overwrite_option
-def synth_map(out, size, gsd, seed, crs, origin, dem, relief, overwrite):
+def synth_map(out, size, gsd, seed, crs, origin, dem, relief, generation, dsm, overwrite):
     """A georeferenced procedural orthomosaic (roads, blocks, fields, forest, water)."""
+    from ..errors import UsageError
     from ..synth.mosaic import write_mosaic
     from ..synth.relief import write_dem
 
     crs = None if crs.lower() == "none" else crs
+    if generation == "2":
+        from ..synth.world_files import write_world
+
+        for path in write_world(out, size=size, gsd=gsd, seed=seed, crs=crs, origin=tuple(origin), relief_m=relief,
+                                dsm=dsm, dem=dem, overwrite=overwrite):
+            click.echo(str(path))
+        return
+    if dsm is not None:
+        raise UsageError("--dsm needs --world 2 (the first world has no buildings or trees in 3D)")
     write_mosaic(out, size=size, gsd=gsd, seed=seed, crs=crs, origin=tuple(origin), overwrite=overwrite)
     click.echo(str(out))
     if dem is not None:

@@ -20,6 +20,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from .geoparquet import read_table, write_table
 from .manifest import file_stamp
@@ -98,27 +99,30 @@ def write_records(dataset: Path, records: dict[str, dict]) -> None:
         "settings_digest": np.array([records[n]["settings_digest"] for n in names], dtype=str),
         "file_size": np.array([records[n]["file_size"] for n in names], dtype=np.int64),
         "file_mtime_ns": np.array([records[n]["file_mtime_ns"] for n in names], dtype=np.int64),
-        "sun_azimuth": np.array([_sun(records[n], 0) for n in names], dtype=np.float64),
-        "sun_elevation": np.array([_sun(records[n], 1) for n in names], dtype=np.float64),
+        "sun_azimuth": _suns_column(records, names, 0),
+        "sun_elevation": _suns_column(records, names, 1),
     })
     (dataset / JOURNAL).unlink(missing_ok=True)
 
 
-def _sun(record: dict, k: int) -> float:
-    """A record's sun azimuth (k = 0) or elevation (1), degrees; NaN for a view drawn without one."""
-    sun = record.get("sun")
-    try:
-        return float(sun[k])
-    except (TypeError, ValueError, IndexError):
-        return float("nan")
+def _suns_column(records: dict, names: list, k: int) -> pa.Array:
+    """The records' sun azimuths (k = 0) or elevations (1), degrees; null for a view drawn without a sun."""
+    values = []
+    for n in names:
+        sun = records[n].get("sun")
+        try:
+            values.append(float(sun[k]))
+        except (TypeError, ValueError, IndexError):
+            values.append(None)
+    return pa.array(values, type=pa.float64())
 
 
 def _suns(t: dict) -> list | None:
-    """The [azimuth, elevation] of each record of renders.parquet's columns ``t`` (None where NaN), or None for a
+    """The [azimuth, elevation] of each record of renders.parquet's columns ``t`` (None where null), or None for a
     table written before views had a sun."""
     if "sun_azimuth" not in t or "sun_elevation" not in t:
         return None
-    return [None if a is None or a != a else [a, e] for a, e in zip(t["sun_azimuth"], t["sun_elevation"])]
+    return [None if a is None or e is None else [a, e] for a, e in zip(t["sun_azimuth"], t["sun_elevation"])]
 
 
 class Journal:
