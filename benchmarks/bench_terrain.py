@@ -12,7 +12,8 @@
    of the pairs either has, and the mean |IoU change| over those pairs (a missing pair counts as IoU 0: below
    --semi it is not stored).
 3. Time of `pair` flat against `pair --dem`, and of rendering 512 x 384 views flat against on the DEM, on one
-   thread and on two (`render --workers 2`'s threads). Run alone.
+   thread and on two (`render --workers 2`'s threads); the same on the second-generation world's DSM (houses and
+   trees in 3D, 0.5 m cells). Run alone.
 
     python benchmarks/bench_terrain.py [--poses 600] [--relief 120]
 """
@@ -70,9 +71,9 @@ def accuracy(n: int, relief_m: float, grid=None) -> tuple[float, float]:
     return float(np.max(err)), float(np.percentile(err, 99))
 
 
-def render_speed(world: Path, dem: Path, n: int = 20) -> dict:
-    """Views per second at 512 x 384 on 1 and 2 threads (render's --workers): flat ground, the same poses 150 m
-    above the DEM, and on the DEM in sunlight (azimuth 135, elevation 45: shading and cast shadows)."""
+def render_speed(world: Path, dem: Path, n: int = 20, flat: bool = True) -> dict:
+    """Views per second at 512 x 384 on 1 and 2 threads (render's --workers): flat ground (``flat``), the same
+    poses 150 m above the DEM (or DSM), and on it in sunlight (azimuth 135, elevation 45: shading and shadows)."""
     from concurrent.futures import ThreadPoolExecutor
 
     from pyproj import CRS
@@ -95,7 +96,8 @@ def render_speed(world: Path, dem: Path, n: int = 20) -> dict:
     render_view(tex, poses[0], 512, 384, terrain)  # the march is compiled (or loaded from numba's cache) here
     rates = {}
     for workers in (1, 2):
-        for name, ground, sun in (("flat", None, None), ("dem", terrain, None), ("sun", terrain, Sun(135.0, 45.0))):
+        for name, ground, sun in (("flat", None, None), ("dem", terrain, None), ("sun", terrain, Sun(135.0, 45.0)))[
+                not flat:]:
             with ThreadPoolExecutor(workers) as pool:
                 t0 = time.perf_counter()
                 list(pool.map(lambda p: render_view(tex, p, 512, 384, ground, sun), poses))
@@ -162,6 +164,11 @@ def main() -> None:
             w.writerows(rows)
         takeoff, _, n_takeoff = pair(ds, dji_csv, dem=dem)
         rates = render_speed(world, dem)
+        from gtauav_build.synth.world_files import write_world
+
+        world2, dsm2 = tmp / "world2.tif", tmp / "dsm2.tif"
+        write_world(world2, size=2048, gsd=0.5, seed=1, dsm=dsm2)
+        rates2 = render_speed(world2, dsm2, flat=False)
     for name, got, n in (("dem-agl", agl, n_agl), ("dem-takeoff", takeoff, n_takeoff)):
         share, change, union = compare(flat, got)
         print(f"{name}: {100 * share:.1f}% of {union} pairs change class against flat ground; mean |IoU change| "
@@ -171,6 +178,9 @@ def main() -> None:
         print(f"render 512 x 384, {w} thread{'s' * (w > 1)}: flat {rates['flat', w]:.1f} views/s, on the DEM "
               f"{rates['dem', w]:.1f} views/s, on the DEM in sunlight {rates['sun', w]:.1f} views/s"
               + (" (target 20 views/s on 2 cores)" if w == 2 else ""))
+    for w in (1, 2):
+        print(f"render 512 x 384, {w} thread{'s' * (w > 1)}, on the second world's DSM (seed 1, 0.5 m cells: "
+              f"houses, trees): {rates2['dem', w]:.1f} views/s, in sunlight {rates2['sun', w]:.1f} views/s")
 
 if __name__ == "__main__":
     main()

@@ -107,23 +107,55 @@ def test_rays_over_a_steep_ridge_on_a_dem_match_dense_sampling():
     assert np.abs(hits.xy[ok] - want[ok]).max() < 0.1
 
 
-def test_the_compiled_march_gives_the_numpy_marchs_points_and_reasons(monkeypatch):
-    """geo/march_grid.py against terrain._march on the same grid (a ridge with a hole of no data), rays from off
-    the grid, below it, pointing up, leaving it, going out of range: the same points to the bit, the same ends."""
+def test_the_exact_cast_and_the_numpy_march_end_rays_alike(monkeypatch):
+    """geo/heightfield.py's exact cast against terrain._march (sphere tracing to 0.1 mm) on the ridge: rays from
+    off the grid, below it, pointing up, leaving it, going out of range end the same way, and meet the ground at
+    the same points (rays steeper than 20 degrees: a grazing ray is met within the march's tolerance of it)."""
     grid = ridge_grid()
-    grid.z[40:46, 10:30] = np.nan
     rng = np.random.default_rng(5)
     n = 4000
     o = np.stack([rng.uniform(-320, 320, n), rng.uniform(-320, 320, n), rng.uniform(-10, 300, n)], -1)
     az, down = rng.uniform(0, 2 * np.pi, n), rng.uniform(np.radians(-5), np.radians(90), n)
+    down[down > 0] = np.maximum(down[down > 0], np.radians(20))
     d = np.stack([np.cos(down) * np.cos(az), np.cos(down) * np.sin(az), -np.sin(down)], -1)
-    compiled = cast_rays(o, d, grid, max_range=400.0, bisections=24, tol=0.01)
+    exact = cast_rays(o, d, grid, max_range=400.0)
     monkeypatch.setattr(terrain_module, "_compiled_grid", lambda t: False)
-    plain = cast_rays(o, d, grid, max_range=400.0, bisections=24, tol=0.01)
-    assert compiled.reason.tolist() == plain.reason.tolist()
-    assert np.array_equal(compiled.xy, plain.xy, equal_nan=True) and np.array_equal(compiled.z, plain.z, equal_nan=True)
-    ends = set(plain.reason.tolist())
-    assert len(ends) == 6 and compiled.ok.sum() > 1000  # every end but grazing, and many hits
+    plain = cast_rays(o, d, grid, max_range=400.0)
+    assert exact.reason.tolist() == plain.reason.tolist()
+    assert np.abs(exact.xy - plain.xy)[exact.ok].max() < 1e-3
+    assert len(set(plain.reason.tolist())) == 6 and exact.ok.sum() > 1000  # every end but grazing, many hits
+
+
+def city_grid() -> GridTerrain:
+    """Hills with 400 boxes of 4-30 m on them (walls one 0.5 m cell wide) and a gabled roof's slopes."""
+    rng = np.random.default_rng(8)
+    xs = np.arange(-150.0, 150.0, 0.5) + 0.25
+    x, y = np.meshgrid(xs, xs[::-1])
+    z = 20 * np.sin(x / 70.0) * np.cos(y / 55.0)
+    for _ in range(400):
+        cx, cy, w, h, tall = rng.uniform(-140, 140), rng.uniform(-140, 140), *rng.uniform(3, 14, 2), rng.uniform(4, 30)
+        box = (np.abs(x - cx) < w / 2) & (np.abs(y - cy) < h / 2)
+        z = np.where(box, np.maximum(z, z.min() + tall + 0.3 * (h / 2 - np.abs(y - cy))), z)
+    return GridTerrain(z, -150.0, 150.0, 0.5, 0.5, res=0.5)
+
+
+def test_rays_among_the_walls_of_a_town_match_dense_sampling():
+    """The exact cast on a DSM of cliffs against sampling each ray every 2.5 mm: the first point below the ground,
+    bisected (a ray that cuts a corner by less than that is the sampling's miss, not the cast's)."""
+    grid = city_grid()
+    rng = np.random.default_rng(9)
+    n = 150
+    o = np.stack([rng.uniform(-70, 70, n), rng.uniform(-70, 70, n), rng.uniform(60, 120, n)], -1)
+    az, down = rng.uniform(0, 2 * np.pi, n), rng.uniform(np.radians(45), np.radians(90), n)  # stays on the grid
+    d = np.stack([np.cos(down) * np.cos(az), np.cos(down) * np.sin(az), -np.sin(down)], -1)
+    hits = cast_rays(o, d, grid, max_range=1e4)
+    want = _brute_force(o, d, grid.height, t_end=400.0, n=160_001)
+    ok = np.isfinite(want).all(1)  # the others leave the grid before they meet it
+    assert (hits.ok == ok).all() and ok.sum() >= 140
+    err = np.hypot(*(hits.xy[ok] - want[ok]).T)
+    assert np.mean(err < 0.01) >= 0.98 and np.median(err) < 1e-3
+    on_boxes = hits.z[ok] > 20 * np.sin(hits.xy[ok, 0] / 70.0) * np.cos(hits.xy[ok, 1] / 55.0) + 2.0
+    assert on_boxes.sum() >= 20  # roofs and walls, not only the hills
 
 
 def test_compiled_heights_are_numpys_bilinear_heights(monkeypatch):

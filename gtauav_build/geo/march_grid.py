@@ -1,11 +1,11 @@
-"""The sphere-tracing march of geo/terrain.py, compiled (numba) for the case that dominates rendering: a DEM
-grid in the dataset's own CRS.
+"""Rays on a DEM grid in the dataset's own CRS, compiled (numba): the case that dominates pairing, rendering
+and shading.
 
-Each ray runs its own loop to its own end, so nothing is spent on the bookkeeping of which rays are still
-marching (numpy's version spends most of its time there). The arithmetic is terrain.py's, operation for
-operation: GridTerrain.height's bilinear interpolation, the block slope bound, and _march's step, end tests and
-bisection; tests/test_terrain.py checks that the two give the same points. The kernel releases the GIL, so
-render's threads march their views side by side. Only terrain.py imports this module, and only for such a grid.
+Each ray starts as terrain._start starts it (the same ends for rays pointing up, from a camera off the grid or
+below it, and the same skip down to the grid's highest cell), then geo/heightfield.py meets it with the grid
+exactly; heights are GridTerrain.height's bilinear interpolation, operation for operation (tests/test_terrain.py
+checks both against numpy's). The kernels release the GIL, so render's threads cast their views side by side.
+Only terrain.py imports this module, and only for such a grid.
 """
 
 from __future__ import annotations
@@ -15,10 +15,11 @@ import math
 import numba
 import numpy as np
 
-from .terrain import BELOW, FAR, GRAZING, HIT, LOST, SLOPE_BLOCK, UNCOVERED, UP
+from .heightfield import domain_exit, first_hit
+from .terrain import BELOW, FAR, HIT, LOST, UNCOVERED, UP
 
-_jit = numba.njit(cache=True, nogil=True)
-_inline = numba.njit(cache=True, nogil=True, inline="always")  # the per-step functions, in their callers
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero checks in the loop
+_inline = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")  # the per-step functions, in their callers
 
 
 @_inline
@@ -35,14 +36,6 @@ def _height_at(z, c, r):
     top = z[i, j] * (1 - fc) + z[i, j + 1] * fc
     bottom = z[i + 1, j] * (1 - fc) + z[i + 1, j + 1] * fc
     return top * (1 - fr) + bottom * fr
-
-
-@_inline
-def _block_slope(blocks, c, r):
-    """GridTerrain.slope_near's bound at cell-centre coordinates (c, r)."""
-    bc = 0.0 if math.isnan(c) else c // SLOPE_BLOCK
-    br = 0.0 if math.isnan(r) else r // SLOPE_BLOCK
-    return blocks[int(min(max(br, 0.0), blocks.shape[0] - 1.0)), int(min(max(bc, 0.0), blocks.shape[1] - 1.0))]
 
 
 @_jit
@@ -67,87 +60,56 @@ def _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max):
     return t, c, c_col, c_row, HIT
 
 
-@_inline
-def _trace(z, x0, y0, cell_x, cell_y, blocks, reach, tol, max_steps, ox, oy, oz, dx, dy, dz, h, t, c, c_col, c_row,
-           t_max):
-    """terrain._march's steps for one ray with the local slope bound, each point's cell coordinates used twice:
-    (how it ended, and the bracket [lo, hi] of its ground point where it is HIT)."""
-    for _ in range(max_steps):
-        rate = -dz + _block_slope(blocks, c_col, c_row) * h  # how fast the clearance can shrink per metre
-        step = c / rate if rate > 0 else math.inf
-        if h > 0:
-            step = min(step, reach / h)
-        t_new = min(t + step, t_max)
-        c_col, c_row = (ox + t_new * dx - x0) / cell_x - 0.5, (y0 - (oy + t_new * dy)) / cell_y - 0.5
-        c_new = (oz + t_new * dz) - _height_at(z, c_col, c_row)
-        if math.isnan(c_new):
-            return LOST, 0.0, 0.0
-        if c_new <= tol:  # within tol from above: met where it is; below: a bracket to bisect
-            return HIT, (t_new if c_new > 0 else t), t_new
-        if t_new >= t_max:
-            return FAR, 0.0, 0.0
-        t, c = t_new, c_new
-    return GRAZING, 0.0, 0.0
-
-
 @_jit
-def _march(o, d, t_max, hxy, z, x0, y0, cell_x, cell_y, blocks, top, reach, tol, bisections, max_steps, out_xyz,
-           status):
+def _march(o, d, t_max, z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, out_xyz, status):
+    rows, cols = z.shape
     for k in range(o.shape[0]):
         ox, oy, oz, dx, dy, dz = o[k, 0], o[k, 1], o[k, 2], d[k, 0], d[k, 1], d[k, 2]
-        t, c, c_col, c_row, state = _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max[k])
+        t, _, _, _, state = _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max[k])
         if state == HIT:
-            state, lo, hi = _trace(z, x0, y0, cell_x, cell_y, blocks, reach, tol, max_steps, ox, oy, oz, dx, dy, dz,
-                                   hxy[k], t, c, c_col, c_row, t_max[k])
+            c0, r0, dc, dr = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5, dx / cell_x, -dy / cell_y
+            t_grid = domain_exit(rows, cols, c0, r0, dc, dr)
+            state, t = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, min(t_max[k], t_grid))
+            if state == FAR and t_grid < t_max[k]:
+                state = LOST  # it left the grid before --max-range
         status[k] = state
-        if state != HIT:
-            continue
-        if lo < hi:
-            a, b = lo, hi
-            for _ in range(bisections):
-                mid = (a + b) / 2
-                m_col, m_row = (ox + mid * dx - x0) / cell_x - 0.5, (y0 - (oy + mid * dy)) / cell_y - 0.5
-                if (oz + mid * dz) - _height_at(z, m_col, m_row) <= 0:
-                    b = mid
-                else:
-                    a = mid
-            hi = b
-        out_xyz[k, 0], out_xyz[k, 1], out_xyz[k, 2] = ox + hi * dx, oy + hi * dy, oz + hi * dz
+        if state == HIT:
+            out_xyz[k, 0], out_xyz[k, 1], out_xyz[k, 2] = ox + t * dx, oy + t * dy, oz + t * dz
 
 
 @_jit
-def _blocked(o, s, top, z, x0, y0, cell_x, cell_y, blocks, reach, tol, max_steps, status):
+def _blocked(o, s, top, z, x0, y0, cell_x, cell_y, pyr, offsets, lrows, lcols, tol, status):
+    rows, cols = z.shape
     dx, dy, dz = s[0], s[1], s[2]
-    h = math.hypot(dx, dy)
     for k in range(o.shape[0]):
         ox, oy, oz = o[k, 0], o[k, 1], o[k, 2]
-        c_col, c_row = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5
-        c = oz - _height_at(z, c_col, c_row)
+        c0, r0, dc, dr = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5, dx / cell_x, -dy / cell_y
+        c = oz - _height_at(z, c0, r0)
         if math.isnan(c):
             status[k] = LOST
         elif c <= tol:
             status[k] = HIT
         else:
-            status[k] = _trace(z, x0, y0, cell_x, cell_y, blocks, reach, tol, max_steps, ox, oy, oz, dx, dy, dz, h,
-                               0.0, c, c_col, c_row, max((top - oz) / dz, 0.0))[0]
+            t_end = min(max((top - oz) / dz, 0.0), domain_exit(rows, cols, c0, r0, dc, dr))
+            status[k] = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, 0.0, t_end)[0]
 
 
-def blocked(o, towards, grid, tol: float, max_steps: int) -> np.ndarray:
-    """How rays from points toward a far light end, as terrain.shadowed marches them: HIT where one meets
-    ``grid`` before it rises above the grid's top (or starts within ``tol`` of it), LOST where it starts off it.
+def blocked(o, towards, grid, tol: float) -> np.ndarray:
+    """How rays from points toward a far light end: HIT where one meets ``grid`` before it rises above the grid's
+    top (or starts within ``tol`` of it), LOST where it starts off the grid.
 
     Args:
         o: (M, 3) origins.
         towards: (3,) the unit direction to the light, upward.
         grid: the GridTerrain (the dataset's CRS, 2 x 2 cells or more), its top known.
-        tol, max_steps: as cast_rays'.
+        tol: metres: an origin this close above the ground is in its shadow.
 
     Returns:
         (M,) int8 terrain codes.
     """
     status = np.zeros(len(o), np.int8)
     _blocked(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(towards, np.float64), float(grid.top()),
-             *_grid_args(grid), _reach(grid), float(tol), int(max_steps), status)
+             *_grid_args(grid), float(tol), status)
     return status
 
 
@@ -174,34 +136,28 @@ def heights(grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def _grid_args(grid) -> tuple:
-    """The grid as the kernels take it: heights, west and north edges, cell sizes, block slopes."""
+    """The grid as the kernels take it: heights, west and north edges, cell sizes, maximum pyramid."""
     return (np.ascontiguousarray(grid.z, np.float64), float(grid.x0), float(grid.y0), float(grid.cell_x),
-            float(grid.cell_y), grid._block_slopes())
+            float(grid.cell_y), *grid.max_pyramid())
 
 
-def _reach(grid) -> float:
-    return float(SLOPE_BLOCK * min(grid.cell_x, grid.cell_y))
-
-
-def cast(o, d, t_max, hxy, grid, tol: float, bisections: int, max_steps: int):
-    """Rays met with ``grid`` (a GridTerrain in the dataset's CRS, 2 x 2 cells or more), as terrain.cast_rays.
+def cast(o, d, t_max, grid):
+    """Rays met with ``grid`` (a GridTerrain in the dataset's CRS, 2 x 2 cells or more), as terrain.cast_rays:
+    exactly, on the bilinear patches (geo/heightfield.py).
 
     Args:
         o, d: (M, 3) origins and unit directions.
         t_max: (M,) the farthest each ray may go.
-        hxy: (M,) each direction's horizontal length.
         grid: the terrain.
-        tol, bisections, max_steps: as cast_rays'.
 
     Returns:
-        (xyz, status): each ray's ground point (NaN where status is not HIT), and how its march ended (terrain's
-        codes).
+        (xyz, status): each ray's ground point (NaN where status is not HIT), and how it ended (terrain's codes).
     """
     m = len(o)
     xyz, status = np.full((m, 3), np.nan), np.zeros(m, np.int8)
     top = grid.top()
     f64 = np.float64
-    _march(np.ascontiguousarray(o, f64), np.ascontiguousarray(d, f64), np.ascontiguousarray(t_max, f64),
-           np.ascontiguousarray(hxy, f64), *_grid_args(grid), np.nan if top is None else float(top), _reach(grid),
-           float(tol), int(bisections), int(max_steps), xyz, status)
+    z, x0, y0, cx, cy, pyr, offsets, lrows, lcols = _grid_args(grid)
+    _march(np.ascontiguousarray(o, f64), np.ascontiguousarray(d, f64), np.ascontiguousarray(t_max, f64), z, x0, y0,
+           cx, cy, np.nan if top is None else float(top), pyr, offsets, lrows, lcols, xyz, status)
     return xyz, status

@@ -8,14 +8,14 @@ through GDAL's warper, whose approximate transformer moves a plane's heights
 by centimetres).
 
 A ray's march starts where it comes down to the terrain's highest point. On a
-DEM it is sphere-traced: the grid bounds its own slope, so a step as long as
-the clearance over (descent + slope x sideways speed) never passes below the
-ground, and a ray within TOLERANCE of it has met it. The bound is local where
-the DEM is in the dataset's CRS: the steepest slope of the 3 x 3 blocks of
-SLOPE_BLOCK cells around the ray, for a step that stays within one block
-sideways; a ray over gentle ground then takes the steps of gentle ground. A surface with no known
-slope bound is stepped as its clearance allows for slopes up to 45 degrees, at
-most half a cell sideways, and the first step below the ground is bisected.
+DEM in the dataset's CRS it is then met with the bilinear surface exactly
+(geo/march_grid.py, geo/heightfield.py: a walk down a pyramid of maximum heights
+and each patch solved in closed form). Elsewhere (a DEM in another CRS) it is
+sphere-traced: the grid bounds its own slope, so a step as long as the clearance
+over (descent + slope x sideways speed) never passes below the ground, and a ray
+within TOLERANCE of it has met it. A surface with no known slope bound is
+stepped as its clearance allows for slopes up to 45 degrees, at most half a cell
+sideways, and the first step below the ground is bisected.
 
 The camera's height follows each pose's altitude reference (``alt_ref``):
 ``agl`` above the ground under the camera (the default, and the only one flat
@@ -192,6 +192,14 @@ class GridTerrain(Terrain):
             self._blocks = np.max([grown[i:i + rows, j:j + cols] for i in range(3) for j in range(3)], axis=0)
         return self._blocks
 
+    def max_pyramid(self) -> tuple:
+        """geo/heightfield.py's pyramid of maximum heights (built once)."""
+        if not hasattr(self, "_pyramid"):
+            from .heightfield import max_pyramid
+
+            self._pyramid = max_pyramid(self.z)
+        return self._pyramid
+
     def max_slope(self) -> float:
         """The steepest gradient bilinear interpolation can have: the largest height step between neighbouring
         cells along each axis over the cell's ground size, combined (1% added for the projection's scale)."""
@@ -352,7 +360,7 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
     if _compiled_grid(terrain):
         from .march_grid import cast
 
-        xyz, status = cast(o, d, t_max, hxy, terrain, tol, bisections, MAX_STEPS)
+        xyz, status = cast(o, d, t_max, terrain)  # exact: tol and bisections are the march's
         return Hits(xyz[:, :2], xyz[:, 2], status)
     status = np.where(d[:, 2] >= 0, UP, HIT).astype(np.int8)
     t, c = _start(o, d, t_max, terrain, status)
@@ -461,7 +469,7 @@ def shadowed(points: np.ndarray, towards: np.ndarray, terrain: Terrain, lift: fl
     if _compiled_grid(terrain) and top is not None:
         from .march_grid import blocked
 
-        return blocked(o, s, terrain, TOLERANCE, MAX_STEPS) == HIT
+        return blocked(o, s, terrain, TOLERANCE) == HIT
     c = o[:, 2] - terrain.height(o[:, 0], o[:, 1])
     out = c <= TOLERANCE  # below the ground even with the lift: a pit the light does not reach
     idx = np.flatnonzero(c > TOLERANCE)  # NaN: off the terrain, lit

@@ -20,7 +20,7 @@ from ..errors import InputError, UsageError
 from ..geo.camera import pixel_rays, rotation
 from ..geo.terrain import Terrain, cast_rays
 from ..tiles.source import Mosaic
-from .sunlight import Sun, shade_image, shading
+from .sunlight import Sun, shade_image, view_shading
 
 # the in-memory copy of the mosaic is at most this many bytes (a larger mosaic is read decimated)
 TEXTURE_BUDGET = 1 << 30
@@ -149,7 +149,7 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     img = cv2.remap(tex.levels[level], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     if sun is None or xyz is None:
         return img
-    return shade_image(img, shading(terrain, xyz.reshape(-1, 3), sun).reshape(height, width))
+    return shade_image(img, view_shading(terrain, xyz, sun))
 
 
 STYLES = {

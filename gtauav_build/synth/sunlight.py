@@ -98,13 +98,14 @@ def facing(terrain: Terrain, x: np.ndarray, y: np.ndarray, s: np.ndarray) -> np.
     return (s[2] - gx * s[0] - gy * s[1]) / np.sqrt(1.0 + gx * gx + gy * gy)  # n = (-gx, -gy, 1) / |.|
 
 
-def shading(terrain: Terrain, xyz: np.ndarray, sun: Sun) -> np.ndarray:
+def shading(terrain: Terrain, xyz: np.ndarray, sun: Sun, lit: np.ndarray | None = None) -> np.ndarray:
     """The factor each point's colour is multiplied by under ``sun`` (the module docstring's formula).
 
     Args:
         terrain: the surface.
         xyz: (M, 3) points on it (NaN rows: factor 1).
         sun: the sun.
+        lit: (M,) the share of each point the sun reaches, when already known; else each point's own shadow ray.
 
     Returns:
         (M,) float32 factors: 1 on open flat ground.
@@ -114,9 +115,39 @@ def shading(terrain: Terrain, xyz: np.ndarray, sun: Sun) -> np.ndarray:
     ok = np.isfinite(xyz[:, 2])
     p = xyz[ok]
     direct = np.maximum(facing(terrain, p[:, 0], p[:, 1], s), 0.0)
-    direct[shadowed(p, s, terrain)] = 0.0
+    direct *= (~shadowed(p, s, terrain)) if lit is None else lit[ok]
     out[ok] = (AMBIENT + (1 - AMBIENT) * direct) / (AMBIENT + (1 - AMBIENT) * s[2])
     return out
+
+
+def view_shading(terrain: Terrain, xyz: np.ndarray, sun: Sun) -> np.ndarray:
+    """:func:`shading` of a view's ground points, its shadows cast from every other pixel of every other row.
+
+    The sunlit share between those pixels is interpolated bilinearly (a quarter of the shadow rays; a shadow's
+    edge softens over two pixels, and a shadow narrower than that can fade).
+
+    Args:
+        terrain: the surface.
+        xyz: (H, W, 3) each pixel's ground point (NaN: factor 1).
+        sun: the sun.
+
+    Returns:
+        (H, W) float32 factors.
+    """
+    import cv2
+
+    h, w = xyz.shape[:2]
+    coarse = xyz[::2, ::2]
+    flat = coarse.reshape(-1, 3)
+    lit = np.ones(len(flat), np.float32)
+    ok = np.isfinite(flat[:, 2])
+    lit[ok] = ~shadowed(flat[ok], sun.towards(), terrain)
+    # coarse sample (i, j) sits on pixel (2i, 2j): sample the grid there, exactly, for every pixel
+    map_x = np.broadcast_to((np.arange(w, dtype=np.float32) / 2)[None, :], (h, w))
+    map_y = np.broadcast_to((np.arange(h, dtype=np.float32) / 2)[:, None], (h, w))
+    share = cv2.remap(lit.reshape(coarse.shape[:2]), np.ascontiguousarray(map_x), np.ascontiguousarray(map_y),
+                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return shading(terrain, xyz.reshape(-1, 3), sun, share.reshape(-1)).reshape(h, w)
 
 
 def shade_image(img: np.ndarray, factor: np.ndarray) -> np.ndarray:
