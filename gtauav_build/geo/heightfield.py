@@ -162,7 +162,15 @@ def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end):
 
 @_jit
 def domain_exit(rows, cols, c0, r0, dc, dr):
-    """Where (t) a ray leaves the grid's coverage (c in [-0.5, cols - 0.5], r in [-0.5, rows - 0.5])."""
+    """Where a ray leaves the grid's coverage, c in [-0.5, cols - 0.5] and r in [-0.5, rows - 0.5].
+
+    Args:
+        rows, cols: the grid's size.
+        c0, r0, dc, dr: the ray's cell-centre coordinates at t = 0 and their rates per metre.
+
+    Returns:
+        t, metres along the ray (inf for a vertical ray).
+    """
     t = math.inf
     if dc > 0:
         t = min(t, (cols - 0.5 - c0) / dc)
