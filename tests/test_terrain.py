@@ -451,7 +451,6 @@ def test_render_on_a_plateau_sees_what_flat_ground_from_lower_down_sees(tmp_path
     import cv2
 
     from gtauav_build.synth.mosaic import write_mosaic
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
 
     from .conftest import invoke
 
@@ -592,3 +591,29 @@ def test_a_true_ortho_darkens_a_towers_shadow_by_the_skys_share(tmp_path):
     open_ground = (y > 50) | (x < 20) | (x > 44)
     assert np.abs(after[:, shadow] - before[:, shadow] * ratio).max() <= 1.0
     assert (after[:, open_ground] == before[:, open_ground]).all()
+
+
+def test_render_on_a_dsm_measures_altitudes_from_the_dem(tmp_path):
+    """Rays meet --dsm; --dem measures the altitudes. A tower off the views, under their cameras' x, y only in the
+    DSM, leaves a view drawn with --dem alone unchanged when --dsm adds it; from the DSM alone, the camera would
+    stand 30 m higher above the tower, and its view changes."""
+    from gtauav_build.synth.mosaic import write_mosaic
+
+    from .conftest import invoke
+
+    world = write_mosaic(tmp_path / "w.tif", size=512, gsd=0.5, seed=2)  # 256 m from (500000, 4500000)
+    x, y = 500128.0, 4499872.0  # the mosaic's centre; looking north, 50-70 degrees down
+    (tmp_path / "p.csv").write_text("image,x,y,alt,roll,pitch,yaw,hfov,vfov,width,height\n"
+                                    f"v.png,{x},{y},40,0,-60,0,26,20,48,36\n")
+    ground = np.full((120, 120), 5.0)
+    tower = ground.copy()
+    col, row = int((x - 499990.0) / 2.5), int((4500010.0 - y) / 2.5)
+    tower[row - 1:row + 2, col - 1:col + 2] = 35.0  # under the camera, which looks 50-70 degrees down: past it
+    dem = _write_dem(tmp_path / "dem.tif", ground, 499990.0, 4500010.0, 2.5)
+    dsm = _write_dem(tmp_path / "dsm.tif", tower, 499990.0, 4500010.0, 2.5)
+    args = ["-q", "render", "--mosaic", world, "--poses", tmp_path / "p.csv", "--sun", "none"]
+    views = {}
+    for name, extra in (("dem", ["--dem", dem]), ("both", ["--dem", dem, "--dsm", dsm]), ("dsm", ["--dsm", dsm])):
+        assert invoke(args[0], args[1], tmp_path / name, *args[2:], *extra).exit_code == 0
+        views[name] = (tmp_path / name / "drone" / "images" / "v.png").read_bytes()
+    assert views["both"] == views["dem"] and views["dsm"] != views["dem"]

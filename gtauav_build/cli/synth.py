@@ -146,6 +146,7 @@ Examples:
   gtauav render DATASET --mosaic world.tif --poses poses.csv --size 256x192 --style mild --seed 1
   gtauav render DATASET --mosaic world.tif --poses poses.csv --dask tcp://head:8786   # on a Dask cluster
   gtauav render DATASET --mosaic world.tif --poses poses.csv --dem world-dem.tif --sun 135,40
+  gtauav render DATASET --mosaic world.tif --poses poses.csv --dsm dsm.tif --dem dem.tif   # houses, trees in 3D
 """)
 @click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--mosaic", type=click.Path(dir_okay=False, path_type=Path), required=True)
@@ -157,19 +158,22 @@ Examples:
 @workers_option("threads rendering views")
 @dask_options
 @dem_options
+@click.option("--dsm", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="A DSM GeoTIFF (terrain with roofs and trees): each pixel's ray meets it, so buildings and trees "
+                   "lean and hide what stands behind them; --dem, when given, still measures the altitudes.")
 @click.option("--sun", default=None, metavar="AZ,EL|random|none",
-              help="With --dem: light each view by a sun at azimuth AZ (degrees clockwise from north) and elevation EL "
-                   "above the horizon, shading slopes and casting shadows; 'random' (the default with --dem) draws "
-                   "one per view from --seed and its row.")
+              help="With --dem or --dsm: light each view by a sun at azimuth AZ (degrees clockwise from north) and "
+                   "elevation EL above the horizon, shading slopes and casting shadows; 'random' (the default with "
+                   "--dem or --dsm) draws one per view from --seed and its row.")
 @overwrite_option
 def render(dataset, mosaic, poses_path, size, style, seed, workers, dask, dask_scheduler_file, dask_dashboard, dem,
-           alt_ref, sun, overwrite):
+           alt_ref, dsm, sun, overwrite):
     """Render drone views of MOSAIC for the poses into DATASET/drone/images/ (skips finished images)."""
     from ..log import log_summary
     from ..synth.render_run import render_poses
 
     with executor_from(dask, dask_scheduler_file, dask_dashboard, workers) as executor:
         r = render_poses(dataset, mosaic, poses_path, size=size, style=style, seed=seed, workers=workers,
-                         overwrite=overwrite, dem=dem, alt_ref=alt_ref, executor=executor, sun=sun)
+                         overwrite=overwrite, dem=dem, alt_ref=alt_ref, executor=executor, sun=sun, dsm=dsm)
     log_summary("render", r)
     click.echo(str(r.out))

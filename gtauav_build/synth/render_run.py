@@ -46,7 +46,7 @@ VIEWS_PER_CHUNK = 16  # views per task: a task's overhead on a cluster is a few 
 def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple[int, int] | None = None,
                  style: str = "none", seed: int = 0, workers: int | None = None, overwrite: bool = False,
                  camera: CameraDefaults | None = None, dem: Path | None = None, alt_ref: str = "agl",
-                 executor=None, sun: str | None = None) -> RenderSummary:
+                 executor=None, sun: str | None = None, dsm: Path | None = None) -> RenderSummary:
     """`gtauav render`: draw every usable pose's view into DATASET/drone/images.
 
     Views already drawn from the same pose and settings are kept (drone/renders.parquet); files gtauav did not draw
@@ -62,10 +62,13 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         workers: threads drawing views (default: one per core, at most 8).
         overwrite: redraw every view, and draw over files gtauav did not draw.
         camera: defaults for the camera columns the file lacks.
-        dem: a DEM/DSM: each pixel's ray meets it instead of flat ground (geo/terrain.py).
-        alt_ref: the altitude reference of rows without an alt_ref column (asl and takeoff need ``dem``).
+        dem: the ground (a DEM): each pixel's ray meets it instead of flat ground (geo/terrain.py), and the
+            poses' altitudes are measured from it.
+        alt_ref: the altitude reference of rows without an alt_ref column (asl and takeoff need a DEM or DSM).
         executor: draw the views on this cluster/executor.py Executor (--dask); default ``workers`` local threads.
-        sun: with ``dem``, light each view (synth/sunlight.py): "AZ,EL" in degrees, "random" (seeded by ``seed`` and
+        dsm: the surface (terrain, roofs, trees): each pixel's ray meets it rather than ``dem``, which still
+            measures the altitudes (without ``dem``, the DSM does).
+        sun: with a DEM or DSM, light each view (synth/sunlight.py): "AZ,EL" in degrees, "random" (seeded by ``seed`` and
             the row; the default with a DEM) or "none".
 
     Returns:
@@ -74,7 +77,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     Raises:
         InputError: no view rendered or kept.
     """
-    sun_spec = _check_options(style, size, sun, dem)
+    sun_spec = _check_options(style, size, sun, dem or dsm)
     t0 = time.perf_counter()
     poses = load_poses(poses_path, camera)
     digests = poses.digests()  # of the rows as read, before any CRS conversion (pair takes them there too)
@@ -84,14 +87,14 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     ok = np.flatnonzero(poses.ok)
     with open_mosaic(mosaic_path) as mosaic:
         crs_wkt = mosaic.crs_wkt
-    source = ViewSource.of(mosaic_path, dem, crs_wkt)
+    source = ViewSource.of(mosaic_path, dem, crs_wkt, dsm)
     tex = source.texture()  # kept: local threads draw from this one
     if poses.lat is not None:  # lon/lat poses (e.g. from `poses from-images`) into the mosaic's CRS, as pair does
         poses.x[ok], poses.y[ok] = lonlat_to_dataset(poses.lon[ok], poses.lat[ok], crs_wkt, str(poses_path))
     source = replace(source, bounds=tuple(tex.bounds))
     cam_z = _camera_heights(poses, source, alt_ref)
     jobs, escaping = _inside(_view_jobs(poses, np.flatnonzero(poses.ok), size, cam_z), out_dir)
-    settings, suns = _view_settings(jobs, mosaic_path, style, seed, dem, alt_ref, sun_spec)
+    settings, suns = _view_settings(jobs, mosaic_path, style, seed, (dem, dsm), alt_ref, sun_spec)
     todo, redrawn, unrecorded = _views_to_draw(jobs, out_dir, read_records(dataset), digests, settings, overwrite)
     journal = Journal(dataset)
     journal.pending(j[0]["image"] for j in todo)
@@ -126,16 +129,23 @@ def _check_options(style: str, size, sun: str | None, dem) -> Sun | str | None:
     if size is not None and (size[0] < 1 or size[1] < 1):
         raise UsageError(f"--size {size[0]}x{size[1]}: both sides must be at least 1 pixel")
     if sun is not None and dem is None:
-        raise UsageError(f"--sun {sun}: needs --dem (flat ground is lit alike everywhere, and casts no shadow)")
+        raise UsageError(f"--sun {sun}: needs --dem or --dsm (flat ground is lit alike everywhere, and casts no "
+                         "shadow)")
     return parse_sun("random" if sun is None else sun) if dem is not None else None
 
 
-def _view_settings(jobs, mosaic_path: Path, style: str, seed: int, dem, alt_ref: str, sun_spec) -> tuple[dict, dict]:
-    """Each view's settings digest (what it is drawn from and how: a change redraws it) and its sun."""
+def _view_settings(jobs, mosaic_path: Path, style: str, seed: int, surfaces, alt_ref: str,
+                   sun_spec) -> tuple[dict, dict]:
+    """Each view's settings digest (what it is drawn from and how: a change redraws it) and its sun; ``surfaces``
+    is (dem, dsm), either None."""
     common = {"mosaic": {k: v for k, v in file_fingerprint(mosaic_path).items() if k != "mtime_ns"},
               "style": style, "renderer": RENDER_VERSION}
-    if dem is not None:  # only then, so views drawn on flat ground keep their records
-        common |= {"dem": {k: v for k, v in file_fingerprint(dem).items() if k != "mtime_ns"}, "alt_ref": alt_ref}
+    dem, dsm = surfaces
+    if dem is not None or dsm is not None:  # only then, so views drawn on flat ground keep their records
+        common |= {"alt_ref": alt_ref}
+        common |= {name: {k: v for k, v in file_fingerprint(f).items() if k != "mtime_ns"}
+                   for name, f in (("dem", dem), ("dsm", dsm)) if f is not None}
+    dem = dem or dsm
     # on a DEM the camera's height (from the row's alt_ref and take-off point) and the sun decide the view too
     suns = {j[0]["image"]: view_sun(sun_spec, seed, j[3]) for j in jobs}
     settings = {j[0]["image"]: _digest({**common, "size": [j[1], j[2]], "style_seed": seed * 1_000_003 + j[3],
@@ -153,12 +163,12 @@ def _inside(jobs: list, out_dir: Path) -> tuple[list, list]:
 
 
 def _camera_heights(poses, source: ViewSource, alt_ref: str) -> np.ndarray | None:
-    """Each row's camera height in the DEM's datum (None without a DEM); rows whose height cannot be known, or
-    whose alt_ref needs a DEM that is not given, are refused."""
-    if source.dem is None:
+    """Each row's camera height in the DEM's datum, measured from the DEM (or the DSM without one); None on flat
+    ground. Rows whose height cannot be known, or whose alt_ref needs a DEM that is not given, are refused."""
+    if source.dem is None and source.dsm is None:
         poses.refuse_datums_without_dem(alt_ref)
         return None
-    terrain = source.terrain()
+    terrain = source.ground()
     rows = np.flatnonzero(poses.ok)
     cam_z, why = np.full(len(poses), np.nan), np.full(len(poses), None, dtype=object)
     cam_z[rows], why[rows] = poses.camera_heights(rows, terrain, source.crs_wkt, alt_ref)
@@ -169,29 +179,32 @@ def _camera_heights(poses, source: ViewSource, alt_ref: str) -> np.ndarray | Non
 @dataclass(frozen=True)
 class ViewSource:
     """What a view is drawn from, as plain data a worker opens once (cluster/cache.py): the mosaic's texture and,
-    with a DEM, its terrain over the mosaic."""
+    with a DEM or DSM, the surfaces over the mosaic."""
 
     mosaic: str
     dem: str | None = None
     crs_wkt: str | None = None
     bounds: tuple | None = None
     stamp: tuple = ()  # the files' sizes and mtimes: a file changed since is read again
+    dsm: str | None = None
 
     @classmethod
-    def of(cls, mosaic: Path, dem: Path | None, crs_wkt: str | None) -> "ViewSource":
+    def of(cls, mosaic: Path, dem: Path | None, crs_wkt: str | None, dsm: Path | None = None) -> "ViewSource":
         """The source of a run's views.
 
         Args:
             mosaic: the orthomosaic.
             dem: the DEM, or None.
             crs_wkt: the mosaic's CRS.
+            dsm: the DSM, or None.
 
         Returns:
             The ViewSource (absolute paths: a worker's working directory may differ), bounds still unset.
         """
-        files = [Path(mosaic)] + ([Path(dem)] if dem else [])
+        files = [Path(f) for f in (mosaic, dem, dsm) if f]
         stamp = tuple((f.stat().st_size, f.stat().st_mtime_ns) if f.exists() else None for f in files)
-        return cls(str(Path(mosaic).resolve()), str(Path(dem).resolve()) if dem else None, crs_wkt, None, stamp)
+        absolute = [str(Path(f).resolve()) if f else None for f in (dem, dsm)]
+        return cls(str(Path(mosaic).resolve()), absolute[0], crs_wkt, None, stamp, absolute[1])
 
     def texture(self) -> Texture:
         """The mosaic's texture, read once per worker process."""
@@ -205,13 +218,21 @@ class ViewSource:
 
     def release(self) -> None:
         """Give back what this process keeps of it (the coordinator, once its own threads are done)."""
-        forget(self._texture_key(), ("dem", self))
+        forget(self._texture_key(), ("surface", self, self.dsm or self.dem), ("surface", self, self.dem or self.dsm))
 
     def terrain(self):
-        """The DEM over the mosaic (None without one), read once per worker process."""
-        if self.dem is None:
+        """The surface each pixel's ray meets: the DSM, else the DEM (None without either), read once per worker
+        process."""
+        return self._surface(self.dsm or self.dem)
+
+    def ground(self):
+        """The surface the altitudes are measured from: the DEM, else the DSM."""
+        return self._surface(self.dem or self.dsm)
+
+    def _surface(self, path: str | None):
+        if path is None:
             return None
-        return shared(("dem", self), lambda: open_dem(Path(self.dem), self.crs_wkt, self.bounds))
+        return shared(("surface", self, path), lambda: open_dem(Path(path), self.crs_wkt, self.bounds))
 
 
 @dataclass(frozen=True)

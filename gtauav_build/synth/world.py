@@ -224,7 +224,7 @@ def _tree(u, v, seed, density, forest):
             if r >= 1:
                 continue
             tall = (9.0 + 11.0 * _bits(h, 3)) if forest else (6.0 + 8.0 * _bits(h, 3))
-            crown = tall - 0.45 * radius * r * r
+            crown = tall - 0.55 * tall * (1.0 - math.sqrt(1.0 - r * r))  # a half-ellipsoid over 45% of the tree
             if crown > top:
                 top, shade = crown, (0.8 + 0.35 * _bits(h, 2)) * (1.08 - 0.3 * r * r)
     return top, shade
