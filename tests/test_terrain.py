@@ -451,6 +451,7 @@ def test_render_on_a_plateau_sees_what_flat_ground_from_lower_down_sees(tmp_path
     import cv2
 
     from gtauav_build.synth.mosaic import write_mosaic
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
 
     from .conftest import invoke
 
@@ -594,9 +595,9 @@ def test_a_true_ortho_darkens_a_towers_shadow_by_the_skys_share(tmp_path):
 
 
 def test_render_on_a_dsm_measures_altitudes_from_the_dem(tmp_path):
-    """Rays meet --dsm; --dem measures the altitudes. A tower off the views, under their cameras' x, y only in the
-    DSM, leaves a view drawn with --dem alone unchanged when --dsm adds it; from the DSM alone, the camera would
-    stand 30 m higher above the tower, and its view changes."""
+    """Rays meet --dsm; --dem measures the altitudes. A tower under the camera but out of its view, in the DSM
+    only, leaves the view drawn with --dem alone unchanged when --dsm adds it; from the DSM alone the camera would
+    stand 30 m higher, above the tower, and its view changes."""
     from gtauav_build.synth.mosaic import write_mosaic
 
     from .conftest import invoke
