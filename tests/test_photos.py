@@ -236,3 +236,26 @@ def test_photos_without_attitude_as_nadir_along_the_track_and_linked_into_a_data
     r = invoke("poses", "from-images", folder, "--out", tmp_path / "q.csv", "--dataset", tmp_path / "ds",
                "--ground-elevation", "20")
     assert r.exit_code == 1 and "--assume-nadir" in r.output  # without it, no attitude: refused
+
+
+def test_with_a_takeoff_point_altitudes_keep_their_datum_for_a_dem(tmp_path):
+    """--takeoff: DJI's RelativeAltitude stays above the take-off point (alt_ref takeoff), a GPSAltitude-only photo
+    stays above sea level (asl), and the pose loader reads both with the take-off point, as pair --dem does."""
+    from gtauav_build.pairing.poses import load_poses
+
+    folder = tmp_path / "f"
+    folder.mkdir()
+    write_photo(folder / "dji.jpg", (400, 300), gps=(10.0, 20.0, 152.34), camera={41989: 24}, xmp=GIMBAL)
+    write_photo(folder / "msl.jpg", (400, 300), gps=(10.001, 20.0, 180.0), camera={41989: 24},
+                xmp={k: v for k, v in GIMBAL.items() if "Altitude" not in k})
+    out = tmp_path / "poses.csv"
+    assert invoke("poses", "from-images", folder, "--out", out, "--takeoff", "9.999,19.998").exit_code == 0
+    got = rows(out)
+    assert (got["dji.jpg"]["alt"], got["dji.jpg"]["alt_ref"]) == (120.5, "takeoff")
+    assert (got["msl.jpg"]["alt"], got["msl.jpg"]["alt_ref"]) == (180.0, "asl")
+    assert {(r["takeoff_lat"], r["takeoff_lon"]) for r in got.values()} == {(9.999, 19.998)}
+    poses = load_poses(out)
+    assert sorted(poses.alt_ref.tolist()) == ["asl", "takeoff"] and set(poses.takeoff) >= {"lat", "lon"}
+    both = invoke("poses", "from-images", folder, "--out", out, "--takeoff", "9.999,19.998", "--ground-elevation", 3,
+                  "--overwrite")
+    assert both.exit_code == 2 and "--ground-elevation" in both.output

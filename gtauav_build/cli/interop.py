@@ -95,11 +95,27 @@ def poses() -> None:
     """Pose files from other sources."""
 
 
+def _lat_lon(text: str | None, ground_elevation) -> tuple[float, float] | None:
+    """--takeoff LAT,LON, checked."""
+    if text is None:
+        return None
+    if ground_elevation is not None:
+        raise click.UsageError("--takeoff and --ground-elevation: give one (with --takeoff a DEM gives the ground)")
+    try:
+        lat, lon = (float(v) for v in text.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{text!r}: give LAT,LON in degrees, e.g. 47.3769,8.5417", param_hint="--takeoff") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise click.BadParameter(f"{text!r}: latitude in [-90, 90], longitude in [-180, 180]", param_hint="--takeoff")
+    return lat, lon
+
+
 @poses.command("from-images", epilog="""\b
 Examples:
   gtauav poses from-images flight/ --out poses.csv --ground-elevation 12.5
   gtauav poses from-images survey/ --out poses.csv --recursive --sensor-aspect 3:2   # 1-inch 3:2 sensor
   gtauav poses from-images flight/ --out poses.csv --dataset DATASET --assume-nadir   # photos become its drone images
+  gtauav poses from-images flight/ --out poses.csv --takeoff 47.3769,8.5417   # then pair --dem: hills, valleys
 \b
 Photos that give no pose are listed with their reason in OUT's stem + .rejects.csv
 and on stderr; the others are written. The exit code is 1 only when no photo gave a pose.
@@ -109,6 +125,10 @@ and on stderr; the others are written. The exit code is 1 only when no photo gav
 @click.option("--ground-elevation", type=float, default=None,
               help="The ground's height in the photo's altitude reference (m): relative to the take-off point for "
                    "DJI's RelativeAltitude (default 0), above sea level for EXIF GPSAltitude (required then).")
+@click.option("--takeoff", default=None, metavar="LAT,LON",
+              help="The take-off point: altitudes stay as measured, with alt_ref takeoff (DJI's RelativeAltitude) or "
+                   "asl (EXIF GPSAltitude) and the point, so that `pair --dem` and `render --dem` place each photo "
+                   "on the terrain (docs/terrain.md); not with --ground-elevation.")
 @click.option("--hfov", type=float, default=None, help="Fallback when a photo has no focal length.")
 @click.option("--vfov", type=float, default=None, help="With --hfov (default: from hfov and the aspect).")
 @click.option("--sensor-aspect", default="4:3", show_default=True, callback=lambda c, p, v: _aspect(v),
@@ -120,15 +140,17 @@ and on stderr; the others are written. The exit code is 1 only when no photo gav
 @click.option("--dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Also make the written photos DATASET's drone images (hard links where possible, else copies).")
 @overwrite_option
-def from_images(folder, out, ground_elevation, hfov, vfov, sensor_aspect, recursive, assume_nadir, dataset, overwrite):
+def from_images(folder, out, ground_elevation, takeoff, hfov, vfov, sensor_aspect, recursive, assume_nadir, dataset,
+                overwrite):
     """Poses from drone photos: EXIF or DJI XMP position, DJI gimbal attitude, camera from XMP/EXIF."""
     from ..interop.photos import write_poses_from_images
     from ..log import get_logger
 
     log = get_logger("poses")
+    point = _lat_lon(takeoff, ground_elevation)
     res = write_poses_from_images(folder, out, overwrite=overwrite, dataset=dataset, ground_elevation=ground_elevation,
                                   hfov=hfov, vfov=vfov, sensor_aspect=sensor_aspect, recursive=recursive,
-                                  assume_nadir=assume_nadir)
+                                  assume_nadir=assume_nadir, takeoff=point)
     if res["relative_altitude"] and not ground_elevation:
         log.warning("alt is DJI's RelativeAltitude: height above the take-off point, not above the "
                     "ground under the drone; give --ground-elevation where the terrain is not flat")

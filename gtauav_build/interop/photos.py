@@ -237,13 +237,20 @@ def _aspect_name(a: float) -> str:
     return f"{a:.3f}:1"
 
 
-def photo_height(photo: Photo, ground_elevation: float | None) -> tuple[float | None, str | None, str | None]:
-    """(height above the ground, its reference, the problem when there is none) from the photo's tags."""
+def photo_height(photo: Photo, ground_elevation: float | None,
+                 datums: bool = False) -> tuple[float | None, str | None, str | None]:
+    """(height, its reference, the problem when there is none) from the photo's tags: above the ground, or with
+    ``datums`` as measured, its reference "takeoff" (DJI's RelativeAltitude) or "asl" (EXIF GPSAltitude) for a
+    DEM to place (docs/terrain.md)."""
     rel = xmp_number(photo.xmp, "RelativeAltitude")
+    msl = exif_position(photo.gps)[2]
+    if datums:
+        if rel is None and msl is None:
+            return None, None, "no height (neither DJI XMP RelativeAltitude nor EXIF GPSAltitude)"
+        return (rel, "takeoff", None) if rel is not None else (msl, "asl", None)
     if rel is not None:
         return rel - (ground_elevation or 0.0), ("take-off point" if not ground_elevation else
                                                  f"take-off point minus ground elevation {ground_elevation:g} m"), None
-    msl = exif_position(photo.gps)[2]
     if msl is None:
         return None, None, "no height (neither DJI XMP RelativeAltitude nor EXIF GPSAltitude)"
     if ground_elevation is None:
@@ -269,7 +276,7 @@ def photo_attitude(photo: Photo, assume_nadir: bool = False) -> tuple[dict | Non
 
 
 def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_aspect,
-               assume_nadir: bool = False) -> dict:
+               assume_nadir: bool = False, datums: bool = False) -> dict:
     """One pose row of a photo.
 
     Args:
@@ -279,6 +286,7 @@ def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_
         sensor_aspect: the sensor's aspect ratio.
         assume_nadir: a photo without attitude looks straight down (its yaw is filled in from the flight track
             later: NaN here).
+        datums: keep the altitude as measured and say what from (alt_reference "takeoff" or "asl").
 
     Returns:
         The row: lat, lon, alt, roll, pitch, yaw, flight_yaw, hfov, vfov, width, height, and where the altitude,
@@ -295,7 +303,7 @@ def photo_pose(photo: Photo, ground_elevation: float | None, hfov, vfov, sensor_
         position = "exif gps"
     if lat is None or lon is None:
         problems.append("no GPS position (neither EXIF GPSLatitude/GPSLongitude nor DJI XMP GpsLatitude/GpsLongitude)")
-    alt, reference, problem = photo_height(photo, ground_elevation)
+    alt, reference, problem = photo_height(photo, ground_elevation, datums)
     angles, attitude, problem2 = photo_attitude(photo, assume_nadir)
     problems += [p for p in (problem, problem2) if p]
     try:
@@ -368,13 +376,17 @@ def find_photos(folder: Path, recursive: bool = False) -> list[Path]:
 
 def poses_from_images(folder: Path, ground_elevation: float | None = None, hfov: float | None = None,
                       vfov: float | None = None, sensor_aspect: float = 4 / 3, recursive: bool = False,
-                      assume_nadir: bool = False) -> tuple[dict[str, list], list[dict]]:
+                      assume_nadir: bool = False, takeoff: tuple[float, float] | None = None
+                      ) -> tuple[dict[str, list], list[dict]]:
     """Pose rows of a folder of photos (GPS and attitude from EXIF / XMP).
 
     Args:
         folder: the photos.
         ground_elevation, hfov, vfov, sensor_aspect, assume_nadir: as :func:`photo_pose`.
         recursive: look in subfolders too.
+        takeoff: (lat, lon) of the take-off point: each altitude is kept as measured, with an alt_ref column
+            (takeoff for RelativeAltitude, asl for GPSAltitude) and takeoff_lat, takeoff_lon, so that `pair --dem`
+            and `render --dem` place it on the terrain.
 
     Returns:
         (pose columns, refusals): one row per usable photo, in capture order (EXIF DateTimeOriginal, then name),
@@ -386,14 +398,18 @@ def poses_from_images(folder: Path, ground_elevation: float | None = None, hfov:
         name = path.relative_to(folder).as_posix()
         try:
             photo = read_photo(path)
-            row = photo_pose(photo, ground_elevation, hfov, vfov, sensor_aspect, assume_nadir)
+            row = photo_pose(photo, ground_elevation, hfov, vfov, sensor_aspect, assume_nadir, takeoff is not None)
         except InputError as exc:
             refused.append({"image": name, "reason": str(exc)})
             continue
         found.append((capture_time(photo), name, {"image": name, **row}))
     rows = [r for _, _, r in sorted(found, key=lambda f: (f[0], f[1]))]
     _fill_track_yaws(rows)
-    return {k: [r[k] for r in rows] for k in COLUMNS}, refused
+    cols = {k: [r[k] for r in rows] for k in COLUMNS}
+    if takeoff is not None:
+        cols |= {"alt_ref": list(cols["alt_reference"]), "takeoff_lat": [float(takeoff[0])] * len(rows),
+                 "takeoff_lon": [float(takeoff[1])] * len(rows)}
+    return cols, refused
 
 
 def link_photos(folder: Path, names: list[str], dataset: Path, overwrite: bool = False) -> dict[str, int]:
