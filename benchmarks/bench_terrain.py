@@ -2,7 +2,7 @@
 
 1. Accuracy: rays cast on the synthetic relief (synth/relief.py) against an independent reference that samples
    each ray every 1.25 cm and bisects the first sign change; max and 99th percentile vertex error.
-2. Labels: the quick demo's world (2048 px at 0.5 m) with a 120 m relief DEM, 600 poses at 80-200 m, tiled at
+2. Labels: the quick demo's first world (2048 px at 0.5 m) with a 120 m relief DEM, 600 poses at 80-200 m, tiled at
    zooms 2-4 with offsets 0 and 128, paired three ways:
    - flat: today's rule, alt above flat ground;
    - dem-agl: alt above the ground under each camera, footprints on the DEM;
@@ -10,7 +10,8 @@
      against the flat pairing that reads the same numbers as heights above the ground.
    For each: pairs whose class (positive / semi-positive / none) differs from the flat pairing's, as a share
    of the pairs either has, and the mean |IoU change| over those pairs (a missing pair counts as IoU 0: below
-   --semi it is not stored).
+   --semi it is not stored). The same for the second world (seed 1: 60 m of hills and a river valley), alt
+   above the ground under each camera.
 3. Time of `pair` flat against `pair --dem`, and of rendering 512 x 384 views flat against on the DEM, on one
    thread and on two (`render --workers 2`'s threads); the same on the second-generation world's DSM (houses and
    trees in 3D, 0.5 m cells). Run alone.
@@ -166,13 +167,25 @@ def main() -> None:
         rates = render_speed(world, dem)
         from gtauav_build.synth.world_files import write_world
 
-        world2, dsm2 = tmp / "world2.tif", tmp / "dsm2.tif"
-        write_world(world2, size=2048, gsd=0.5, seed=1, dsm=dsm2)
+        world2, dsm2, dem2 = tmp / "world2.tif", tmp / "dsm2.tif", tmp / "dem2.tif"
+        write_world(world2, size=2048, gsd=0.5, seed=1, dsm=dsm2, dem=dem2)
         rates2 = render_speed(world2, dsm2, flat=False)
+        # the demo's second world: its poses paired on flat ground and on its DEM
+        ds2 = tmp / "ds2"
+        with open_mosaic(world2) as m:
+            build_pyramid(m, ds2, TileOptions(zooms=[2, 3, 4], offsets=[0, 128]))
+        p2 = sample_poses(bounds, args.poses, seed=0, ranges=PoseRanges(alt=(80.0, 200.0), width=192, height=144))
+        write_poses_csv(tmp / "poses2.csv", p2)
+        flat2, _, n_flat2 = pair(ds2, tmp / "poses2.csv")
+        dem2_pairs, _, n_dem2 = pair(ds2, tmp / "poses2.csv", dem=dem2)
     for name, got, n in (("dem-agl", agl, n_agl), ("dem-takeoff", takeoff, n_takeoff)):
         share, change, union = compare(flat, got)
         print(f"{name}: {100 * share:.1f}% of {union} pairs change class against flat ground; mean |IoU change| "
               f"{change:.3f}; {n} of {args.poses} poses placed (flat: {n_flat})")
+    share, change, union = compare(flat2, dem2_pairs)
+    print(f"second world (seed 1, 60 m of relief and a valley), the quick demo's poses, --dem against flat ground: "
+          f"{100 * share:.1f}% of {union} pairs change class; mean |IoU change| {change:.3f}; {n_dem2} of "
+          f"{args.poses} poses placed (flat: {n_flat2})")
     print(f"pair: flat {t_flat:.2f} s, --dem {t_dem:.2f} s ({t_dem / t_flat:.1f}x) for {args.poses} poses")
     for w in (1, 2):
         print(f"render 512 x 384, {w} thread{'s' * (w > 1)}: flat {rates['flat', w]:.1f} views/s, on the DEM "

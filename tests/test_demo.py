@@ -1,6 +1,6 @@
-"""The README's first command, end to end on the quick configuration (fine-tuned 5 epochs instead of
-20, to keep the suite short: fine-tuned R@1 16.67% and AP 27.99% against zero-shot 11.11% and 16.71%
-when measured; 31.48% R@1 at 20)."""
+"""The README's first command, end to end on the quick configuration: the second-generation world, views
+rendered in 3D on its DSM under their own suns, the satellite side its true ortho under another (fine-tuned 5
+epochs instead of 20, to keep the suite short; the README has the figures at 20)."""
 
 import json
 
@@ -18,8 +18,12 @@ def test_quick_demo_runs_the_pipeline_and_fine_tuning_helps(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     ds = out / "dataset"
     assert s["dataset"]["tiles"] == pq.read_table(ds / "tiles.parquet").num_rows == len(list((ds / "satellite").iterdir()))
-    assert s["dataset"]["queries"] == pq.read_table(ds / "queries.parquet").num_rows == 600
-    assert len(list((ds / "drone" / "images").iterdir())) == 600
+    # a view whose rays leave the map (over a valley, the ground lies farther down) is refused, with its reason
+    refused = (ds / "drone" / "render_rejects.csv").read_text().count("\n") - 1 if (ds / "drone" / "render_rejects.csv").exists() else 0
+    views = len(list((ds / "drone" / "images").iterdir()))
+    assert views + refused == 600 and views >= 590
+    # and pairing refuses a pose whose footprint runs off the DEM (its reason in rejects.parquet)
+    assert s["dataset"]["queries"] == pq.read_table(ds / "queries.parquet").num_rows >= views - 5
     assert s["dataset"]["pairs"] == pq.read_table(ds / "pairs.parquet").num_rows
     models = s["models"]
     assert list(models) == ["random_init", "zero_shot", "fine_tuned"]
@@ -32,10 +36,12 @@ def test_quick_demo_runs_the_pipeline_and_fine_tuning_helps(tmp_path):
     for metric in ("recall@1", "ap"):
         assert models["fine_tuned"][metric] > models["zero_shot"][metric] > models["random_init"][metric]
     assert all(h in r.output for h in ("R@1", "random init", "zero-shot", "fine-tuned", "localization"))
-    # localization refines the fine-tuned ranking: metres where the top-1 tile is right, a lower Dis@1 overall
+    # localization refines the fine-tuned ranking: metres where a view matches, a lower Dis@1 overall (small views
+    # of fields and forest under another sun mostly do not match: the share localized is reported as it falls)
     loc = s["localization"]
     rows = pq.read_table(out / "localization" / "localized.parquet").to_pylist()
     assert loc["queries"] == len(rows) == models["fine_tuned"]["queries"]
-    assert loc["top1_positive_median_m"] < 5.0
+    placed = sorted(r["error_m"] for r in rows if r["localized"])
+    assert len(placed) >= 10 and placed[len(placed) // 2] < 5.0
     assert loc["dis@1_retrieval_m"] == pytest.approx(models["fine_tuned"]["dis@1"])
-    assert loc["dis@1_refined_m"] < loc["dis@1_retrieval_m"] / 2
+    assert loc["dis@1_refined_m"] < loc["dis@1_retrieval_m"]

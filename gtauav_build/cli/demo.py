@@ -14,8 +14,11 @@ import click
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--epochs", type=click.IntRange(1, 1000), default=None,
               help="Fine-tuning epochs (default: the recipe's 20, which the README's figures come from).")
+@click.option("--world", type=click.Choice(["1", "2"]), default="2", show_default=True,
+              help="2: the second-generation world, its views rendered in 3D under their own suns and the satellite "
+                   "side a true ortho under another; 1: the flat first world (the figures before 0.2).")
 @click.option("--overwrite", is_flag=True, help="Rebuild from scratch instead of resuming.")
-def demo(out, quick, seed, epochs, overwrite):
+def demo(out, quick, seed, epochs, world, overwrite):
     """Build a small synthetic world and run the pipeline on it.
 
     \b
@@ -24,6 +27,6 @@ def demo(out, quick, seed, epochs, overwrite):
     """
     from ..synth.demo import run_demo
 
-    summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite, epochs=epochs)
+    summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite, epochs=epochs, world=int(world))
     for line in summary["lines"]:
         click.echo(line)

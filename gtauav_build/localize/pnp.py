@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from ..cluster.cache import shared
-from ..geo.camera import image_corners, pixel_rays
+from ..geo.camera import image_corners, pixel_rays, rotation
 from ..geo.terrain import Terrain, cast_rays, open_dem
 from .estimate import Attitude, angles_of, apply, edges_to_file, tile_to_ground
 
@@ -40,7 +40,8 @@ class CameraPose:
 
 
 def solve_pose(src: np.ndarray, dst: np.ndarray, tile_bounds, tile_shape, photo_shape, k: np.ndarray,
-               model_size, terrain: Terrain, reproj_px: float, min_inliers: int) -> CameraPose:
+               model_size, terrain: Terrain, reproj_px: float, min_inliers: int,
+               guess: Attitude | None = None) -> CameraPose:
     """The camera pose that matched pixels imply, with the tile's pixels lifted onto the terrain.
 
     Args:
@@ -54,6 +55,9 @@ def solve_pose(src: np.ndarray, dst: np.ndarray, tile_bounds, tile_shape, photo_
         terrain: the ground (a DEM or DSM in the dataset's CRS).
         reproj_px: RANSAC's inlier threshold, in model pixels.
         min_inliers: fewer inliers refuse the pose.
+        guess: the homography's attitude and position (height above its ground plane): a second start, refined
+            on the points it projects within ``reproj_px``; of the two solutions the one with more inliers wins
+            (RANSAC over EPnP is unsteady on small near-nadir views of nearly flat ground).
 
     Returns:
         The CameraPose.
@@ -70,11 +74,21 @@ def solve_pose(src: np.ndarray, dst: np.ndarray, tile_bounds, tile_shape, photo_
     obj, img = (world - origin).astype(np.float64), pixels[keep].astype(np.float64)
     ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, k, None, iterationsCount=PNP_ITERATIONS,
                                              reprojectionError=reproj_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-    n = 0 if inl is None else len(inl)
-    if not ok or n < min_inliers:
+    candidates = []
+    if ok and inl is not None and len(inl) >= min_inliers:
+        candidates.append(_refined(obj, img, k, rvec, tvec, inl.ravel(), reproj_px))
+    if guess is not None and guess.position is not None and guess.roll is not None:
+        r_cw = rotation([guess.roll], [guess.pitch], [guess.heading])[0]
+        start = np.array([guess.position[0], guess.position[1], origin[2] + guess.position[2]]) - origin
+        rv, tv = cv2.Rodrigues(r_cw.T)[0], (-r_cw.T @ start).reshape(3, 1)
+        near = np.flatnonzero(_errors(obj, img, k, rv, tv) <= reproj_px)
+        if len(near) >= MIN_POINTS:
+            candidates.append(_refined(obj, img, k, rv, tv, near, reproj_px))
+    best = max(candidates, key=lambda c: (len(c[2]), -c[3]), default=None)
+    n = 0 if best is None else len(best[2])
+    if best is None or n < min_inliers:
         return CameraPose(None, None, n, f"PnP: {n} inliers of {len(obj)}, fewer than --min-inliers {min_inliers}")
-    inl = inl.ravel()
-    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], k, None, rvec, tvec)
+    rvec, tvec, inl, _ = best
     r_wc = cv2.Rodrigues(rvec)[0]
     position = -r_wc.T @ tvec.ravel() + origin
     if np.mean((obj[inl] @ r_wc.T + tvec.ravel())[:, 2] > 0) < 0.5:
@@ -82,6 +96,21 @@ def solve_pose(src: np.ndarray, dst: np.ndarray, tile_bounds, tile_shape, photo_
     if not position[2] > terrain.height(position[0], position[1]):  # NaN (off the DEM) passes
         return CameraPose(None, None, n, "PnP: the solved camera is below the ground")
     return CameraPose(position, r_wc.T, n)
+
+
+def _errors(obj, img, k, rvec, tvec) -> np.ndarray:
+    """Each point's reprojection error, model pixels."""
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, k, None)
+    return np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+
+
+def _refined(obj, img, k, rvec, tvec, inl, reproj_px):
+    """Levenberg-Marquardt on the inliers from (rvec, tvec), then the inliers again: (rvec, tvec, inliers,
+    their median error)."""
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], k, None, rvec.copy(), tvec.copy())
+    err = _errors(obj, img, k, rvec, tvec)
+    keep = np.flatnonzero(err <= reproj_px)
+    return rvec, tvec, keep, float(np.median(err[keep])) if len(keep) else np.inf
 
 
 def footprint_centre(pose: CameraPose, k: np.ndarray, model_size, terrain: Terrain,
@@ -151,7 +180,7 @@ class PnPResult:
 
 
 def pnp_estimate(m, tile_bounds, tile_shape, photo_shape, cam, terrain: Terrain, reproj_px: float,
-                 min_inliers: int, where: str) -> PnPResult:
+                 min_inliers: int, where: str, guess: Attitude | None = None) -> PnPResult:
     """The query's point and camera from its chosen match on the terrain.
 
     Args:
@@ -164,6 +193,7 @@ def pnp_estimate(m, tile_bounds, tile_shape, photo_shape, cam, terrain: Terrain,
         reproj_px: the homography's inlier threshold in tile pixels; PnP's is the same on the ground.
         min_inliers: fewer PnP inliers give nothing.
         where: 'footprint' (the mean of the corners' ground points on the terrain) or 'camera' (below it).
+        guess: the homography's attitude (estimate.attitude_from): a second start for PnP.
 
     Returns:
         The PnPResult.
@@ -177,7 +207,7 @@ def pnp_estimate(m, tile_bounds, tile_shape, photo_shape, cam, terrain: Terrain,
     model_per_photo = cam.width / photo_shape[1]
     pose = solve_pose(m.all_src[near], m.all_dst[near], tile_bounds, tile_shape, photo_shape, k,
                       (cam.width, cam.height), terrain, reproj_px * model_per_photo / max(tile_per_photo, 1e-9),
-                      min_inliers)
+                      min_inliers, guess)
     if pose.position is None:
         return PnPResult(None, None, pose.inliers, pose.reason)
     if where == "camera":

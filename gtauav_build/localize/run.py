@@ -206,7 +206,7 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
     xy, att, pnp = est.xy, attitude_from(est.image_to_ground, cam), None
     if terrain is not None:
         pnp = pnp_estimate(m, job.candidates[i].bounds, tile_shape, size[::-1], cam, terrain, det.opts.reproj_px,
-                           det.opts.min_inliers, where)
+                           det.opts.min_inliers, where, att)
         if pnp.xy is not None:
             xy, att = pnp.xy, pnp.attitude
     return QueryResult(job.index, True, (float(xy[0]), float(xy[1])), i, m.inliers, m.matches, None, None,

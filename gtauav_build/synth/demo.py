@@ -1,6 +1,8 @@
 """The demo: a synthetic world through every stage, and what training adds, in three rows.
 
-world (procedural GeoTIFF) -> tile -> poses -> render (mild domain gap) -> pair
+world (the second generation's: its view from above, DSM and DEM; `--world 1` the flat first one)
+-> the satellite side: its true ortho under one sun, tiled -> poses -> drone views rendered in 3D on the DSM,
+each under its own seeded sun (mild domain gap) -> pairs on the DEM
 -> fine-tune an ImageNet EfficientNet-Lite0 (packaged weights, no network;
 weighted-InfoNCE, mutually exclusive batches, stem and early stages frozen)
 -> eval of three models with eval's own code: the same network with random
@@ -43,6 +45,7 @@ class DemoConfig:
     lr: float
     freeze: int  # stem + this many stages frozen
     train_pairs: str
+    world: int = 2  # the synthetic world's generation (synth/world.py; 1: synth/mosaic.py, flat)
 
 
 # The CPU recipe of docs/training.md: at equal time, many short epochs on the positive pairs beat
@@ -53,11 +56,14 @@ FULL = DemoConfig(size=4096, gsd=0.5, zooms=(3, 4, 5), poses=2000, alt=(80.0, 30
 QUICK = DemoConfig(size=2048, gsd=0.5, zooms=(2, 3, 4), poses=600, alt=(80.0, 200.0), view=(192, 144),
                    img_size=96, epochs=20, batch_size=32, lr=1e-3, freeze=2, train_pairs="positive")
 HEADLINE = ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")
+RELIEF = 60.0  # metres of hills in the second world
+SATELLITE_SUN = (160.0, 50.0)  # azimuth, elevation: the satellite's capture (the drone views draw their own)
 LOCALIZE_TOP_K = 20  # docs/localization.md: K = 20 localizes 80% of the quick demo's queries at 0.23 s each
 MODELS = {"random_init": "random init", "zero_shot": "zero-shot", "fine_tuned": "fine-tuned"}
 
 
-def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = False, epochs: int | None = None) -> dict:
+def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = False, epochs: int | None = None,
+             world: int = 2) -> dict:
     """The whole pipeline on a synthetic world in ``out``.
 
     Args:
@@ -66,6 +72,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         seed: world, poses, split and training seed.
         overwrite: redo every stage.
         epochs: shortens (or lengthens) the fine-tuning; None keeps the recipe's (the README's figures).
+        world: 2, the second-generation world in 3D (the default), or 1, the flat first one.
 
     Returns:
         summary.json's content, plus ``lines``: the result table the CLI prints.
@@ -80,8 +87,14 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         if epochs < 1:
             raise UsageError(f"--epochs {epochs}: must be at least 1")
         cfg = replace(cfg, epochs=epochs)
+    if world not in (1, 2):
+        raise UsageError(f"--world {world}: choose 1 or 2")
+    cfg = replace(cfg, world=world)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if not overwrite and _built_world(out) not in (None, world):
+        log.info(f"{out} holds a demo of world {_built_world(out)}; building world {world} anew")
+        overwrite = True
     dataset, tiles = _build_dataset(out, cfg, seed, overwrite)
     counts = Dataset(dataset).section("pairing")["counts"]
     run = out / "run"
@@ -89,7 +102,9 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     log.info("[6/7] evaluating: random init, zero-shot, fine-tuned")
     results = _evaluate_models(dataset, out, run, cfg, seed)
     log.info(f"[7/7] localizing: the fine-tuned model's top {LOCALIZE_TOP_K} tiles matched against each view")
-    # the queries eval scores (those with a positive), as the README's figures have always been
+    # the queries eval scores (those with a positive), as the README's figures have always been; a homography
+    # even on the second world: PnP on the DSM places the camera, but on views of 192 x 144 from nearly straight
+    # down it puts the point under it farther off than the homography does (docs/localization.md)
     loc_opts = LocalizeOptions(top_k=LOCALIZE_TOP_K, ranking=EvalOptions(queries="with-positive"))
     loc = localize(dataset, out / "localization", loc_opts, checkpoint=run / "last.pt", overwrite=True)
     summary = _summary(out, dataset, run, cfg, seed, tiles.total, counts, results, loc)
@@ -97,28 +112,64 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     return {**summary, "lines": _lines(out, cfg, summary)}
 
 
+def _built_world(out: Path) -> int | None:
+    """The world generation of the demo finished in ``out`` (None: none finished; 1 for a summary from before
+    the second world)."""
+    try:
+        return int(json.loads((out / "summary.json").read_text())["config"].get("world", 1))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
+def _surfaces(out: Path, cfg: DemoConfig, seed: int) -> tuple[Path, Path]:
+    """The second world's DSM and DEM files."""
+    return out / f"world-seed{seed}-{cfg.size}px-dsm.tif", out / f"world-seed{seed}-{cfg.size}px-dem.tif"
+
+
+def _world(out: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> tuple[Path, Path]:
+    """Stage 1: the world's view from above (what views are rendered from) and the satellite side (what is
+    tiled): one file on the first world; on the second, its true ortho under SATELLITE_SUN, beside the DSM
+    and DEM."""
+    from .ortho import write_true_ortho
+    from .sunlight import Sun
+    from .world_files import write_world
+
+    mosaic_path = out / f"world-seed{seed}-{cfg.size}px.tif"
+    if cfg.world == 1:
+        if overwrite or not mosaic_path.exists():
+            log.info(f"[1/7] generating a {cfg.size} x {cfg.size} px synthetic world (seed {seed})")
+            write_mosaic(mosaic_path, size=cfg.size, gsd=cfg.gsd, seed=seed, overwrite=True)
+        return mosaic_path, mosaic_path
+    dsm, dem = _surfaces(out, cfg, seed)
+    satellite = out / f"world-seed{seed}-{cfg.size}px-satellite.tif"
+    if overwrite or not all(p.exists() for p in (mosaic_path, dsm, dem, satellite)):
+        log.info(f"[1/7] generating a {cfg.size} x {cfg.size} px world in 3D (seed {seed}) and its true ortho")
+        write_world(mosaic_path, size=cfg.size, gsd=cfg.gsd, seed=seed, relief_m=RELIEF, dsm=dsm, dem=dem,
+                    overwrite=True)
+        write_true_ortho(mosaic_path, dsm, satellite, Sun(*SATELLITE_SUN), overwrite=True)
+    return mosaic_path, satellite
+
+
 def _build_dataset(out: Path, cfg: DemoConfig, seed: int, overwrite: bool):
     """Stages 1-4: world, tiles, poses, rendered views, pairs; returns the dataset and the tiling summary."""
     from ..tiles.pyramid import TileOptions, build_pyramid
     from .render_run import render_poses
 
-    mosaic_path = out / f"world-seed{seed}-{cfg.size}px.tif"
-    if overwrite or not mosaic_path.exists():
-        log.info(f"[1/7] generating a {cfg.size} x {cfg.size} px synthetic world (seed {seed})")
-        write_mosaic(mosaic_path, size=cfg.size, gsd=cfg.gsd, seed=seed, overwrite=True)
+    mosaic_path, satellite = _world(out, cfg, seed, overwrite)
+    dsm, dem = _surfaces(out, cfg, seed) if cfg.world == 2 else (None, None)
     dataset = out / "dataset"
     log.info("[2/7] tiling")
-    with open_mosaic(mosaic_path) as src:
+    with open_mosaic(satellite) as src:
         tiles = build_pyramid(src, dataset, TileOptions(zooms=list(cfg.zooms), offsets=[0, 128]), overwrite=overwrite)
         bounds = src.bounds
     poses_path = out / "poses.csv"
     if overwrite or not poses_path.exists():
         ranges = PoseRanges(alt=cfg.alt, width=cfg.view[0], height=cfg.view[1])
         write_poses_csv(poses_path, sample_poses(bounds, cfg.poses, seed=seed, ranges=ranges), overwrite=True)
-    log.info("[3/7] rendering drone views")
-    render_poses(dataset, mosaic_path, poses_path, style="mild", seed=seed, overwrite=overwrite)
+    log.info("[3/7] rendering drone views" + (" in 3D, each under its own sun" if dsm else ""))
+    render_poses(dataset, mosaic_path, poses_path, style="mild", seed=seed, overwrite=overwrite, dem=dem, dsm=dsm)
     log.info("[4/7] pairing")
-    build_pairs(dataset, poses_path, PairOptions(seed=seed), overwrite=True)
+    build_pairs(dataset, poses_path, PairOptions(seed=seed, dem=dem), overwrite=True)
     return dataset, tiles
 
 
@@ -185,7 +236,7 @@ def _lines(out: Path, cfg: DemoConfig, summary: dict) -> list[str]:
     """The result table `gtauav demo` prints."""
     d = summary["dataset"]
     lines = [
-        f"world {cfg.size} px at {cfg.gsd} m; {d['tiles']} tiles; {d['queries']} queries "
+        f"world {cfg.world}, {cfg.size} px at {cfg.gsd} m; {d['tiles']} tiles; {d['queries']} queries "
         f"({d['queries_per_split']['test']} test); {d['pairs']} pairs "
         f"({d['positive_pairs']} positive, {d['semipositive_pairs']} semi-positive)",
         "",
@@ -195,8 +246,8 @@ def _lines(out: Path, cfg: DemoConfig, summary: dict) -> list[str]:
         lines.append(f"{MODELS[name]:<12} {m['queries']:>7} {100 * m['recall@1']:>6.2f}% {100 * m['recall@5']:>6.2f}% "
                      f"{100 * m['ap']:>6.2f}% {100 * m['sdm@3']:>6.2f}% {m['dis@1']:>7.1f} m")
     lo = summary["localization"]
-    lines += ["", f"localization (fine-tuned, top {LOCALIZE_TOP_K} tiles matched): {100 * lo['localized_share']:.1f}% of "
-                  f"queries localized; median error {lo['median_m']:.1f} m (top-1 positive: "
+    lines += ["", f"localization (fine-tuned, top {LOCALIZE_TOP_K} tiles matched): "
+                  f"{100 * lo['localized_share']:.1f}% of queries localized; median error {lo['median_m']:.1f} m (top-1 positive: "
                   f"{lo['top1_positive_median_m'] or float('nan'):.2f} m); Dis@1 {lo['dis@1_refined_m']:.1f} m "
                   f"refined vs {lo['dis@1_retrieval_m']:.1f} m retrieval only"]
     lines += ["", f"{BACKBONE}, ImageNet weights packaged with the project; fine-tuned {cfg.epochs} epochs "
