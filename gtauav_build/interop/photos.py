@@ -239,9 +239,17 @@ def _aspect_name(a: float) -> str:
 
 def photo_height(photo: Photo, ground_elevation: float | None,
                  datums: bool = False) -> tuple[float | None, str | None, str | None]:
-    """(height, its reference, the problem when there is none) from the photo's tags: above the ground, or with
-    ``datums`` as measured, its reference "takeoff" (DJI's RelativeAltitude) or "asl" (EXIF GPSAltitude) for a
-    DEM to place (docs/terrain.md)."""
+    """A photo's height from its tags.
+
+    Args:
+        photo: the photo's metadata.
+        ground_elevation: the ground's height in the altitude's reference (None: 0 for RelativeAltitude).
+        datums: keep the height as measured, for a DEM to place (docs/terrain.md).
+
+    Returns:
+        (height, its reference, None), or (None, None, the problem): above the ground, or with ``datums`` as
+        measured, its reference "takeoff" (DJI's RelativeAltitude) or "asl" (EXIF GPSAltitude).
+    """
     rel = xmp_number(photo.xmp, "RelativeAltitude")
     msl = exif_position(photo.gps)[2]
     if datums:

@@ -25,7 +25,9 @@ from ..pairing.build import PairOptions, build_pairs
 from ..tables.atomic import write_text_atomic
 from ..tiles.source import open_mosaic
 from .mosaic import write_mosaic
+from .ortho import write_true_ortho
 from .poses import PoseRanges, sample_poses, write_poses_csv
+from .sunlight import Sun
 
 log = get_logger("demo")
 
@@ -130,9 +132,7 @@ def _world(out: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> tuple[Path
     """Stage 1: the world's view from above (what views are rendered from) and the satellite side (what is
     tiled): one file on the first world; on the second, its true ortho under SATELLITE_SUN, beside the DSM
     and DEM."""
-    from .ortho import write_true_ortho
-    from .sunlight import Sun
-    from .world_files import write_world
+    from .world_files import write_world  # numba: only for the second world
 
     mosaic_path = out / f"world-seed{seed}-{cfg.size}px.tif"
     if cfg.world == 1:
