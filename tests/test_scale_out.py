@@ -213,15 +213,24 @@ def test_dask_local_cluster_tiles_and_renders_the_same_bytes(matrix, tmp_path, m
     assert summary.stripes[2] <= 3, summary.lines()
 
 
+@pytest.fixture
+def cluster_address():
+    """One local cluster of 2 workers, which several commands connect to (workers load torch once, not per
+    command)."""
+    with open_executor("local:2") as ex:
+        yield ex.client.scheduler.address
+
+
 @pytest.mark.slow
-def test_dask_embeds_and_matches_as_one_process_does(small_dataset, tmp_path, monkeypatch):
+def test_dask_embeds_and_matches_as_one_process_does(small_dataset, tmp_path, monkeypatch, cluster_address):
     """eval and index embed in shards on the cluster (a model built in memory reaches the workers as a checkpoint
     file); localize matches there. Embeddings, rankings and positions equal the single process's."""
     from gtauav_build.evaluate import shards
 
     monkeypatch.setattr(shards, "SHARD_BATCHES", 1)  # several shards of the 160 queries and the gallery
     model = ["--backbone", "resnet18", "--img-size", "32", "--batch-size", "32"]
-    for name, extra in (("one", []), ("dask", ["--dask", "local:2"])):
+    address = cluster_address
+    for name, extra in (("one", []), ("dask", ["--dask", address])):
         r = invoke("-q", "eval", small_dataset, *model, "--out", tmp_path / f"eval-{name}", *extra)
         assert r.exit_code == 0, r.output
         r = invoke("-q", "index", small_dataset, *model, "--out", tmp_path / f"index-{name}", *extra)
@@ -242,7 +251,7 @@ def test_dask_embeds_and_matches_as_one_process_does(small_dataset, tmp_path, mo
     g = np.load(tmp_path / "index-one" / "embeddings.npy")
     np.save(emb / "gallery.npy", g)
     np.save(emb / "queries.npy", g[[tiles.index(best[q][1]) if q in best else 0 for q in queries]])
-    for name, extra in (("one", ["--workers", "2"]), ("dask", ["--dask", "local:2"])):
+    for name, extra in (("one", ["--workers", "2"]), ("dask", ["--dask", address])):
         r = invoke("-q", "localize", small_dataset, "--embeddings", emb, "--out", tmp_path / f"loc-{name}",
                    "--top-k", "2", *extra)
         assert r.exit_code == 0, r.output

@@ -17,8 +17,10 @@ import click
 @click.option("--world", type=click.Choice(["1", "2"]), default="2", show_default=True,
               help="2: the second-generation world, its views rendered in 3D under their own suns and the satellite "
                    "side a true ortho under another; 1: the flat first world (the figures before 0.2).")
+@click.option("--top-k", type=click.IntRange(1, 1000), default=20, show_default=True,
+              help="Tiles the localization matches against each view (the README's figures: 20).")
 @click.option("--overwrite", is_flag=True, help="Rebuild from scratch instead of resuming.")
-def demo(out, quick, seed, epochs, world, overwrite):
+def demo(out, quick, seed, epochs, world, top_k, overwrite):
     """Build a small synthetic world and run the pipeline on it.
 
     \b
@@ -27,6 +29,6 @@ def demo(out, quick, seed, epochs, world, overwrite):
     """
     from ..synth.demo import run_demo
 
-    summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite, epochs=epochs, world=int(world))
+    summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite, epochs=epochs, world=int(world), top_k=top_k)
     for line in summary["lines"]:
         click.echo(line)

@@ -60,12 +60,12 @@ QUICK = DemoConfig(size=2048, gsd=0.5, zooms=(2, 3, 4), poses=600, alt=(80.0, 20
 HEADLINE = ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")
 RELIEF = 60.0  # metres of hills in the second world
 SATELLITE_SUN = (160.0, 50.0)  # azimuth, elevation: the satellite's capture (the drone views draw their own)
-LOCALIZE_TOP_K = 20  # docs/localization.md: K = 20 localizes 80% of the quick demo's queries at 0.23 s each
+LOCALIZE_TOP_K = 20  # the README's figures: the tiles localize matches against each view (`demo --top-k`)
 MODELS = {"random_init": "random init", "zero_shot": "zero-shot", "fine_tuned": "fine-tuned"}
 
 
 def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = False, epochs: int | None = None,
-             world: int = 2) -> dict:
+             world: int = 2, top_k: int = LOCALIZE_TOP_K) -> dict:
     """The whole pipeline on a synthetic world in ``out``.
 
     Args:
@@ -75,6 +75,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         overwrite: redo every stage.
         epochs: shortens (or lengthens) the fine-tuning; None keeps the recipe's (the README's figures).
         world: 2, the second-generation world in 3D (the default), or 1, the flat first one.
+        top_k: the fine-tuned model's tiles localize matches against each view.
 
     Returns:
         summary.json's content, plus ``lines``: the result table the CLI prints.
@@ -103,11 +104,11 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     _fine_tune(dataset, run, cfg, seed, overwrite)
     log.info("[6/7] evaluating: random init, zero-shot, fine-tuned")
     results = _evaluate_models(dataset, out, run, cfg, seed)
-    log.info(f"[7/7] localizing: the fine-tuned model's top {LOCALIZE_TOP_K} tiles matched against each view")
+    log.info(f"[7/7] localizing: the fine-tuned model's top {top_k} tiles matched against each view")
     # the queries eval scores (those with a positive), as the README's figures have always been; a homography
     # even on the second world: PnP on the DSM places the camera, but on views of 192 x 144 from nearly straight
     # down it puts the point under it farther off than the homography does (docs/localization.md)
-    loc_opts = LocalizeOptions(top_k=LOCALIZE_TOP_K, ranking=EvalOptions(queries="with-positive"))
+    loc_opts = LocalizeOptions(top_k=top_k, ranking=EvalOptions(queries="with-positive"))
     loc = localize(dataset, out / "localization", loc_opts, checkpoint=run / "last.pt", overwrite=True)
     summary = _summary(out, dataset, run, cfg, seed, tiles.total, counts, results, loc)
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
@@ -221,7 +222,7 @@ def _summary(out: Path, dataset: Path, run: Path, cfg: DemoConfig, seed: int, n_
         "dataset": {"path": str(dataset), "tiles": n_tiles, "queries": counts["queries"], "pairs": counts["pairs"],
                     "positive_pairs": counts["positive_pairs"], "semipositive_pairs": counts["semipositive_pairs"],
                     "queries_per_split": counts["queries_per_split"]},
-        "localization": {"top_k": LOCALIZE_TOP_K, "queries": loc["queries"], "localized_share": loc["localized_share"],
+        "localization": {"top_k": loc["settings"]["top_k"], "queries": loc["queries"], "localized_share": loc["localized_share"],
                          "top1_positive_median_m": loc["top1_positive"]["refined"].get("median_m"),
                          "median_m": loc["refined"]["median_m"], "dis@1_refined_m": loc["dis@1_m"]["refined"],
                          "dis@1_retrieval_m": loc["dis@1_m"]["retrieval"],
@@ -246,7 +247,7 @@ def _lines(out: Path, cfg: DemoConfig, summary: dict) -> list[str]:
         lines.append(f"{MODELS[name]:<12} {m['queries']:>7} {100 * m['recall@1']:>6.2f}% {100 * m['recall@5']:>6.2f}% "
                      f"{100 * m['ap']:>6.2f}% {100 * m['sdm@3']:>6.2f}% {m['dis@1']:>7.1f} m")
     lo = summary["localization"]
-    lines += ["", f"localization (fine-tuned, top {LOCALIZE_TOP_K} tiles matched): "
+    lines += ["", f"localization (fine-tuned, top {lo['top_k']} tiles matched): "
                   f"{100 * lo['localized_share']:.1f}% of queries localized; median error {lo['median_m']:.1f} m (top-1 positive: "
                   f"{lo['top1_positive_median_m'] or float('nan'):.2f} m); Dis@1 {lo['dis@1_refined_m']:.1f} m "
                   f"refined vs {lo['dis@1_retrieval_m']:.1f} m retrieval only"]
