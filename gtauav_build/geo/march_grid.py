@@ -40,24 +40,20 @@ def _height_at(z, c, r):
 
 @_jit
 def _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max):
-    """terrain._start for one ray: (t, clearance, cell column and row there, HIT or why the ray ends here)."""
-    c_col, c_row = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5
-    c = oz - _height_at(z, c_col, c_row)
+    """terrain._start for one ray: (where its walk starts, HIT or why the ray ends here)."""
+    c = oz - _height_at(z, (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5)
     if dz >= 0:
-        return 0.0, c, c_col, c_row, UP
+        return 0.0, UP
     if math.isnan(c):
-        return 0.0, c, c_col, c_row, UNCOVERED
+        return 0.0, UNCOVERED
     if c <= 0:
-        return 0.0, c, c_col, c_row, BELOW
+        return 0.0, BELOW
     t = 0.0
     if not math.isnan(top):  # where the ray comes down to the grid's highest cell
         t = min(max((oz - top) / -dz, 0.0), t_max)
-        if t > 0:
-            c_col, c_row = (ox + t * dx - x0) / cell_x - 0.5, (y0 - (oy + t * dy)) / cell_y - 0.5
-            c = (oz + t * dz) - _height_at(z, c_col, c_row)
-            if math.isnan(c):
-                return t, c, c_col, c_row, LOST
-    return t, c, c_col, c_row, HIT
+        if t > 0 and math.isnan(_height_at(z, (ox + t * dx - x0) / cell_x - 0.5, (y0 - (oy + t * dy)) / cell_y - 0.5)):
+            return t, LOST
+    return t, HIT
 
 
 @_jit
@@ -65,7 +61,7 @@ def _march(o, d, t_max, z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lco
     rows, cols = z.shape
     for k in range(o.shape[0]):
         ox, oy, oz, dx, dy, dz = o[k, 0], o[k, 1], o[k, 2], d[k, 0], d[k, 1], d[k, 2]
-        t, _, _, _, state = _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max[k])
+        t, state = _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max[k])
         if state == HIT:
             c0, r0, dc, dr = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5, dx / cell_x, -dy / cell_y
             t_grid = domain_exit(rows, cols, c0, r0, dc, dr)
