@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import threading
 import time
 import uuid
@@ -489,7 +490,7 @@ def _camera_summary(results: list[QueryResult], e: _Estimates, opts: LocalizeOpt
         refused: dict[str, int] = {}
         for r in results:
             if r.localized and r.pnp_reason:
-                key = r.pnp_reason.split(":")[0] if r.pnp_reason.startswith("PnP:") else r.pnp_reason
+                key = re.sub(r"\d+", "N", r.pnp_reason)  # by kind: "PnP: N inliers of N, fewer than ..."
                 refused[key] = refused.get(key, 0) + 1
         out |= {"dem": str(opts.dem), "pnp_solved": int((method == "pnp").sum()), "pnp_refused": refused}
     return out

@@ -122,16 +122,17 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     return summary
 
 
-def _check_options(style: str, size, sun: str | None, dem) -> Sun | str | None:
-    """Refuse an unknown style, an empty size or a sun without a DEM; the sun spec views are lit by."""
+def _check_options(style: str, size, sun: str | None, surface) -> Sun | str | None:
+    """Refuse an unknown style, an empty size or a sun without a DEM or DSM (``surface``); the sun spec views are
+    lit by."""
     if style not in STYLES:
         raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")
     if size is not None and (size[0] < 1 or size[1] < 1):
         raise UsageError(f"--size {size[0]}x{size[1]}: both sides must be at least 1 pixel")
-    if sun is not None and dem is None:
+    if sun is not None and surface is None:
         raise UsageError(f"--sun {sun}: needs --dem or --dsm (flat ground is lit alike everywhere, and casts no "
                          "shadow)")
-    return parse_sun("random" if sun is None else sun) if dem is not None else None
+    return parse_sun("random" if sun is None else sun) if surface is not None else None
 
 
 def _view_settings(jobs, mosaic_path: Path, style: str, seed: int, surfaces, alt_ref: str,
@@ -141,16 +142,16 @@ def _view_settings(jobs, mosaic_path: Path, style: str, seed: int, surfaces, alt
     common = {"mosaic": {k: v for k, v in file_fingerprint(mosaic_path).items() if k != "mtime_ns"},
               "style": style, "renderer": RENDER_VERSION}
     dem, dsm = surfaces
-    if dem is not None or dsm is not None:  # only then, so views drawn on flat ground keep their records
+    on_terrain = dem is not None or dsm is not None
+    if on_terrain:  # only then, so views drawn on flat ground keep their records
         common |= {"alt_ref": alt_ref}
         common |= {name: {k: v for k, v in file_fingerprint(f).items() if k != "mtime_ns"}
                    for name, f in (("dem", dem), ("dsm", dsm)) if f is not None}
-    dem = dem or dsm
-    # on a DEM the camera's height (from the row's alt_ref and take-off point) and the sun decide the view too
+    # on terrain the camera's height (from the row's alt_ref and take-off point) and the sun decide the view too
     suns = {j[0]["image"]: view_sun(sun_spec, seed, j[3]) for j in jobs}
     settings = {j[0]["image"]: _digest({**common, "size": [j[1], j[2]], "style_seed": seed * 1_000_003 + j[3],
                                         **({"cam_z": j[0]["cam_z"]} if "cam_z" in j[0] else {}),
-                                        **({"sun": _sun_list(suns[j[0]["image"]])} if dem is not None else {})})
+                                        **({"sun": _sun_list(suns[j[0]["image"]])} if on_terrain else {})})
                 for j in jobs}
     return settings, suns
 
