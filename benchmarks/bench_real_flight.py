@@ -1,6 +1,7 @@
-"""A DJI-like flight at full camera resolution: localize today against matching the photo as it is.
+"""A DJI-like flight at full camera resolution: localize's matchers, and matching the photo as it is.
 
     python benchmarks/bench_real_flight.py                 # builds the world in bench-flight/ once (about 2 min)
+    python benchmarks/bench_real_flight.py --matchers sift,xfeat,xfeat-lg --skip-old
     python benchmarks/bench_real_flight.py --work DIR --photos 18 --top-k 20
     python benchmarks/bench_real_flight.py --skip-old --locate   # and the same photos located with no GPS
 
@@ -12,10 +13,9 @@ return leg's metadata yaw is flipped by 180 degrees (as 6 of 18 photos of a real
 Phantom 3 flight were). Steps, each with the CLI:
 `gtauav render --size 4000x2250`, `gtauav tile --zooms auto --poses`, `gtauav pair
 --test-fraction 1`, then `gtauav localize --queries-from all --query-location camera`
-ranked zero-shot by the packaged ImageNet EfficientNet-Lite0, twice:
-
-- matched at the tile's scale (this code);
-- the photo matched as it is (the previous code: DroneView.scales patched to full size).
+ranked zero-shot by the packaged ImageNet EfficientNet-Lite0, once per --matchers name
+(warped onto the ground at the tile's scale: this code), and once with SIFT on the photo
+as it is (the code before the tile's scale: DroneView.scales patched to full size).
 
 Printed per run: localized share among the photos with a positive in their top K,
 median and worst error of the localized ones (to the point under the camera),
@@ -138,9 +138,11 @@ def build(work: Path, n: int) -> Path:
     return ds
 
 
-def localize(ds: Path, out: Path, k: int, old: bool) -> dict:
+def localize(ds: Path, out: Path, k: int, old: bool, matcher: str = "sift") -> dict:
     args = [str(ds), "--backbone", "tf_efficientnet_lite0", "--pretrained", "--queries-from", "all", "--top-k", str(k),
-            "--query-location", "camera", "--out", str(out), "--overwrite"]
+            "--query-location", "camera", "--out", str(out), "--overwrite", "--matcher", matcher]
+    if old:  # as the code before the tile's scale matched: no warp, no second pass, a homography
+        args += ["--no-ground-warp", "--no-second-pass", "--transform", "homography"]
     cmd = [sys.executable, "-c", OLD, "-q", "localize", *args] if old else GTAUAV + ["-q", "localize", *args]
     wall, peak = run_measured(cmd)
     rows = pq.read_table(out / "localized.parquet").to_pylist()
@@ -199,18 +201,20 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("bench-flight"))
     ap.add_argument("--photos", type=int, default=18)
     ap.add_argument("--top-k", type=int, default=20)
+    ap.add_argument("--matchers", default="sift,xfeat", help="localize --matcher of each run, comma-separated.")
     ap.add_argument("--skip-old", action="store_true", help="Only this code (the full-size run takes minutes).")
     ap.add_argument("--locate", action="store_true", help="Also `gtauav index` and `gtauav locate` the photos, "
                     "positions stripped, whole gallery and --sequence.")
     a = ap.parse_args()
     ds = build(a.work, a.photos)
-    runs = [("tile's scale (this code)", False)] + ([] if a.skip_old else [("photo as it is (before)", True)])
+    runs = [(f"{m}, tile's scale", False, m) for m in a.matchers.split(",")]
+    runs += [] if a.skip_old else [("sift, photo as it is (before)", True, "sift")]
     print(f"{a.photos} photos {W} x {H}, tiles 10x coarser, top-{a.top_k}, zero-shot EfficientNet-Lite0")
     print(f"{'matching':<26} {'localized':>14} {'median':>8} {'worst':>8} {'flips flagged':>14} {'false':>6} "
           f"{'wall':>7} {'peak RSS':>9}")
     res = {}
-    for label, old in runs:
-        r = localize(ds, a.work / ("loc-old" if old else "loc"), a.top_k, old)
+    for label, old, matcher in runs:
+        r = localize(ds, a.work / ("loc-old" if old else f"loc-{matcher}"), a.top_k, old, matcher)
         res[label] = r
         med = "-" if r["median_m"] is None else f"{r['median_m']:.2f} m"
         worst = "-" if r["max_m"] is None else f"{r['max_m']:.2f} m"
@@ -218,10 +222,10 @@ def main() -> None:
               f"{r['flipped_flagged']:>14} {r['false_flags']:>6} {r['wall_s']:>6.1f}s {r['peak_mb']:>7.0f} MB")
     for label, r in res.items():
         print(f"{label}: {r['photos']} rows, {r['with_error']} with an error, {r['localized_all']} localized in all")
-    if len(res) == 2:
-        new, old = res[runs[0][0]], res[runs[1][0]]
-        print(f"ratio (before / this code): wall {old['wall_s'] / new['wall_s']:.1f}x, "
-              f"peak memory {old['peak_mb'] / new['peak_mb']:.1f}x")
+    for label, old, _ in runs[1:]:
+        base, r = res[runs[0][0]], res[label]
+        print(f"ratio ({label} / {runs[0][0]}): wall {r['wall_s'] / base['wall_s']:.2f}x, "
+              f"peak memory {r['peak_mb'] / base['peak_mb']:.2f}x")
     if a.locate:
         locate_runs(ds, a.work, a.top_k)
 

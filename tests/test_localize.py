@@ -61,7 +61,7 @@ def _nearest_tile(tiles, xy, zoom):
 
 
 def _match(world, gray, cam, tile, where):
-    det = Detector(MatchOptions())
+    det = Detector(MatchOptions(matcher="sift"))  # fit() on unwarped, turned views: a rotation-invariant matcher
     tgray = cv2.imread(str(world["ds"] / tile["path"]), cv2.IMREAD_GRAYSCALE)
     m = fit(det, det.detect(gray), det.detect(tgray))
     if m.transform is None:
@@ -230,7 +230,10 @@ def test_a_ranking_of_far_tiles_is_not_localized(paired, tmp_path):
 
     emb = _embeddings(paired, tmp_path / "emb", farthest)
     out = tmp_path / "loc"
-    r = invoke("-q", "localize", paired, "--embeddings", emb, "--out", out, "--top-k", "1", "--workers", "1")
+    # SIFT's ratio test refuses the first world's repeated grid of blocks; XFeat's mutual nearest neighbours place
+    # 4 of these 30 views on a far tile that repeats theirs (docs/localization.md)
+    r = invoke("-q", "localize", paired, "--embeddings", emb, "--out", out, "--top-k", "1", "--workers", "1",
+               "--matcher", "sift")
     assert r.exit_code == 0, r.output
     rows = pq.read_table(out / "localized.parquet").to_pylist()
     assert rows and not any(r["localized"] for r in rows)

@@ -70,7 +70,7 @@ def test_pnp_refuses_matches_that_are_noise():
 
 def test_localize_on_a_dem_solves_the_cameras_3d_pose(tmp_path):
     """End to end: views rendered on a hilly DEM, paired on it, ranked by an oracle (each query's IoU with every
-    tile) and localized with --dem: PnP places the camera in 3D within 2 m of its pose."""
+    tile) and localized with --dem: PnP places the camera in 3D within 2.5 m of its pose with XFeat, 2 m with SIFT."""
     import json
 
     import pyarrow.parquet as pq
@@ -95,6 +95,13 @@ def test_localize_on_a_dem_solves_the_cameras_3d_pose(tmp_path):
     np.save(tmp_path / "emb" / "gallery.npy", np.eye(len(tiles), dtype=np.float32))
     args = ["-q", "localize", ds, "--embeddings", tmp_path / "emb", "--queries-from", "all", "--query-location",
             "camera", "--top-k", 2, "--workers", 1]
+    # XFeat (the default) on relief: its matches, placed by correlation, put every camera within 2.5 m (0.2-2.0 m)
+    assert invoke(*args, "--out", tmp_path / "loc-xfeat", "--dem", dem).exit_code == 0
+    t = pq.read_table(tmp_path / "loc-xfeat" / "localized.parquet").to_pydict()
+    assert t["method"].count("pnp") >= 4
+    assert all(e < 2.5 for m, e in zip(t["method"], t["camera_error_m"]) if m == "pnp"), t["camera_error_m"]
+    # SIFT's sub-pixel keypoints: within 2 m (0.1-0.8 m)
+    args += ["--matcher", "sift"]
     assert invoke(*args, "--out", tmp_path / "loc", "--dem", dem).exit_code == 0
     t = pq.read_table(tmp_path / "loc" / "localized.parquet").to_pydict()
     pnp = [m == "pnp" for m in t["method"]]

@@ -100,7 +100,7 @@ def test_full_size_photos_localize_and_the_flipped_heading_is_named(flight):
         row = rows[q]
         assert row["localized"], row["reason"]
         assert math.hypot(row["x"] - CENTRE[0], row["y"] - CENTRE[1]) < 3.0, row
-        assert math.hypot(row["camera_x"] - CENTRE[0], row["camera_y"] - CENTRE[1]) < 3.0
+        assert math.hypot(row["camera_x"] - CENTRE[0], row["camera_y"] - CENTRE[1]) < 3.0, row
         assert row["camera_height_m"] == pytest.approx(ALT, rel=0.05)
         gap = abs((row["heading_deg"] - true_heading + 180) % 360 - 180)
         assert gap < 3.0 and abs(row["pitch_deg"] + 90) < 3.0 and abs(row["roll_deg"]) < 3.0, row

@@ -69,3 +69,32 @@ def test_synth_map_world_2_writes_its_dsm_and_dem_on_one_georeferencing(tmp_path
         assert (b.read(1) >= c.read(1, out_shape=(300, 300), resampling=rasterio.enums.Resampling.nearest) - 1.0).all()
     refused = invoke("-q", "synth", "map", tmp_path / "x.tif", "--size", 64, "--dsm", tmp_path / "d.tif")
     assert refused.exit_code != 0 and "--world 2" in refused.output
+    r = invoke("-q", "synth", "map", tmp_path / "winter.tif", "--size", 300, "--gsd", 0.5, "--world", 2, "--seed", 1,
+               "--season", "winter")
+    assert r.exit_code == 0, r.output
+    with rasterio.open(tmp_path / "winter.tif") as a:
+        want = world_window(0, 0, 300, 300, 0.5, seed=1, relief_m=120.0, season="winter")[0]
+        assert np.array_equal(a.read(), np.moveaxis(want, -1, 0))
+    refused = invoke("-q", "synth", "map", tmp_path / "y.tif", "--size", 64, "--season", "snow")
+    assert refused.exit_code != 0 and "--world 2" in refused.output
+
+
+def test_seasons_change_the_land_cover_and_keep_the_surfaces_to_the_bit(village):
+    """Another season is the same world: DSM and DEM equal to the bit, the colours its own (leaf-off crowns
+    lose their green, harvested fields their crops, snow whitens open ground, the spring's river spreads)."""
+    rgb, dsm, dem = village
+    crowns = (dsm - dem > 2) & (rgb[..., 1] > rgb[..., 0] + 15)
+    water = (np.abs(rgb.astype(int) - (40, 64, 80)).max(-1) < 30) & (dsm == dem)
+    seasons = {s: world_window(C0, R0, 600, 600, 0.5, seed=1, season=s) for s in ("autumn", "winter", "snow", "spring")}
+    for name, (colour, top, ground) in seasons.items():
+        assert np.array_equal(top, dsm) and np.array_equal(ground, dem), name
+        assert np.mean(np.abs(colour.astype(int) - rgb).max(-1) > 20) > 0.2, name  # a fifth of the view changes
+    winter = seasons["winter"][0].astype(int)
+    assert np.mean(winter[crowns][:, 1] > winter[crowns][:, 0] + 15) < 0.2  # few crowns stay green in winter
+    snow = seasons["snow"][0].astype(int)
+    assert np.mean(snow.min(-1) > 200) > 0.4  # most of the ground lies under snow
+    spring = seasons["spring"][0].astype(int)
+    spring_water = (np.abs(spring - (40, 64, 80)).max(-1) < 30)
+    assert spring_water.sum() > 1.1 * water.sum()  # the flood
+    with pytest.raises(KeyError):
+        world_window(C0, R0, 4, 4, 0.5, seed=1, season="monsoon")

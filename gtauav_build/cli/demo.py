@@ -17,10 +17,14 @@ import click
 @click.option("--world", type=click.Choice(["1", "2"]), default="2", show_default=True,
               help="2: the second-generation world, its views rendered in 3D under their own suns and the satellite "
                    "side a true ortho under another; 1: the flat first world (the figures before 0.2).")
+@click.option("--satellite-season", type=click.Choice(["summer", "autumn", "winter", "snow", "spring"]),
+              default="summer", show_default=True,
+              help="--world 2: draw the satellite side in this season (the views stay in summer): a cross-season "
+                   "benchmark.")
 @click.option("--top-k", type=click.IntRange(1, 1000), default=20, show_default=True,
               help="Tiles the localization matches against each view (the README's figures: 20).")
 @click.option("--overwrite", is_flag=True, help="Rebuild from scratch instead of resuming.")
-def demo(out, quick, seed, epochs, world, top_k, overwrite):
+def demo(out, quick, seed, epochs, world, satellite_season, top_k, overwrite):
     """Build a small synthetic world and run the pipeline on it.
 
     \b
@@ -29,6 +33,7 @@ def demo(out, quick, seed, epochs, world, top_k, overwrite):
     """
     from ..synth.demo import run_demo
 
-    summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite, epochs=epochs, world=int(world), top_k=top_k)
+    summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite, epochs=epochs, world=int(world), top_k=top_k,
+                       satellite_season=satellite_season)
     for line in summary["lines"]:
         click.echo(line)

@@ -6,10 +6,12 @@ from pathlib import Path
 
 import click
 
+from ..localize.registry import DEFAULT_MATCHER
 from .options import (
     cluster_from,
     dask_options,
     device_callback,
+    matcher_options,
     model_from_options,
     model_source_options,
     overwrite_option,
@@ -37,13 +39,15 @@ Examples:
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
 @click.option("--top-k", type=click.IntRange(1, None), default=5, show_default=True,
               help="Retrieved tiles matched per query (the whole gallery when it has fewer).")
-@click.option("--matcher", type=click.Choice(["sift", "orb", "akaze"]), default="sift", show_default=True,
-              help="OpenCV local features.")
-@click.option("--transform", type=click.Choice(["homography", "affine", "similarity"]), default="homography",
-              show_default=True, help="Model fitted to the matches (docs/localization.md has the measured choice).")
-@click.option("--min-inliers", type=click.IntRange(4, None), default=12, show_default=True,
-              help="Fewer inliers than this: the tile does not localize the query.")
-@click.option("--ratio", type=click.FloatRange(0.01, 1.0), default=0.8, show_default=True, help="Lowe's ratio test.")
+@matcher_options(DEFAULT_MATCHER)
+@click.option("--transform", type=click.Choice(["auto", "homography", "affine", "similarity"]), default="auto",
+              show_default=True, help="Model fitted to the matches; auto: a similarity on a view the pose warped onto "
+                                      "the ground, a homography on others (docs/localization.md has the measured choice).")
+@click.option("--min-inliers", type=click.IntRange(4, None), default=None,
+              help="Fewer inliers than this: the tile does not localize the query (default: the matcher's own, "
+                   "12 for sift, 35 for xfeat; docs/localization.md).")
+@click.option("--ratio", type=click.FloatRange(0.01, 1.0), default=None,
+              help="Lowe's ratio test (default: the matcher's own, 0.8 for sift; none for xfeat and LightGlue).")
 @click.option("--reproj-px", type=click.FloatRange(0.1, 50), default=3.0, show_default=True,
               help="Robust-fit inlier threshold, tile pixels.")
 @click.option("--scale-tolerance", type=click.FloatRange(1.0, 100, min_open=True), default=2.0, show_default=True,
@@ -63,14 +67,16 @@ Examples:
 @workers_option("processes matching queries")
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
               help="Images per batch when embedding.")
-@click.option("--device", default=None, callback=device_callback, help="torch device for embedding (default: cuda when available).")
+@click.option("--device", default=None, callback=device_callback,
+              help="torch device for embedding and the learned matchers (default: cuda when available).")
 @precision_option
 @click.option("--dem", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
               help="A DEM/DSM GeoTIFF (any CRS): lift each match's tile pixels onto it and solve the camera's 3D pose "
                    "(OpenCV solvePnPRansac) instead of a flat-ground homography (docs/localization.md).")
 @dask_options
 @overwrite_option
-def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, transform,
+def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights, img_size, seed, out, top_k, matcher, ground_warp,
+             second_pass, transform,
              min_inliers, ratio, reproj_px, scale_tolerance, scale_margin, queries_from, queries, gallery, gallery_zooms,
              query_location, workers, batch_size, device, precision, dem, dask, dask_scheduler_file, dask_dashboard,
              overwrite):
@@ -87,7 +93,8 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
         ranking=EvalOptions(split=queries_from, queries=queries, gallery=gallery, gallery_zooms=gallery_zooms,
                             query_location=query_location, batch_size=batch_size, device=device, precision=precision),
         match=MatchOptions(matcher=matcher, transform=transform, ratio=ratio, min_inliers=min_inliers,
-                           reproj_px=reproj_px, scale_tolerance=scale_tolerance, scale_margin=scale_margin),
+                           reproj_px=reproj_px, scale_tolerance=scale_tolerance, scale_margin=scale_margin,
+                           ground_warp=ground_warp, second_pass=second_pass, device=device),
     )
     with cluster_from(dask, dask_scheduler_file, dask_dashboard) as executor:  # embedding and matching there
         r = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, model=model, overwrite=overwrite,

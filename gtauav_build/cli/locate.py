@@ -6,11 +6,13 @@ from pathlib import Path
 
 import click
 
+from ..localize.registry import DEFAULT_MATCHER
 from .options import (
     Finite,
     cluster_from,
     dask_options,
     device_callback,
+    matcher_options,
     model_from_options,
     model_options,
     overwrite_option,
@@ -88,13 +90,17 @@ def _near(ctx, param, value):
               help="The ground's height in the photo's altitude reference (as `poses from-images`).")
 @click.option("--assume-nadir", is_flag=True, help="Photos that record no attitude look straight down.")
 @click.option("--hfov", type=Finite(1, 179), default=None, help="For photos that record no focal length.")
-@click.option("--min-inliers", type=click.IntRange(4, None), default=12, show_default=True)
+@click.option("--min-inliers", type=click.IntRange(4, None), default=None,
+              help="Fewer inliers than this: the tile does not locate the photo (default: the matcher's own).")
+@matcher_options(DEFAULT_MATCHER)
 @click.option("--recursive", is_flag=True, help="Look for photos in subfolders too.")
-@click.option("--device", default=None, callback=device_callback, help="torch device for embedding the photos.")
+@click.option("--device", default=None, callback=device_callback,
+              help="torch device for embedding the photos and the learned matchers.")
 @precision_option
 @overwrite_option
 def locate(index_dir, photos, out, checkpoint, backbone, pretrained, hub, weights, img_size, seed, top_k, near, radius,
-           sequence, altitude, ground_elevation, assume_nadir, hfov, min_inliers, recursive, device, precision, overwrite):
+           sequence, altitude, ground_elevation, assume_nadir, hfov, min_inliers, matcher, ground_warp, second_pass,
+           recursive, device, precision, overwrite):
     """Find PHOTOS (files or folders) that have no position on the map of INDEX."""
     from ..localize.match import MatchOptions
     from ..locate.run import LocateOptions
@@ -102,7 +108,9 @@ def locate(index_dir, photos, out, checkpoint, backbone, pretrained, hub, weight
     from ..log import get_logger
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
-    opts = LocateOptions(top_k=top_k, match=MatchOptions(min_inliers=min_inliers), altitude=altitude,
+    match = MatchOptions(matcher=matcher, min_inliers=min_inliers, ground_warp=ground_warp, second_pass=second_pass,
+                         device=device)
+    opts = LocateOptions(top_k=top_k, match=match, altitude=altitude,
                          ground_elevation=ground_elevation, assume_nadir=assume_nadir, hfov=hfov, near=near,
                          radius=radius, sequence=sequence, device=device, precision=precision)
     s = run(index_dir, list(photos), out, opts, model=model, checkpoint=checkpoint, overwrite=overwrite,

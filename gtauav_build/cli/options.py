@@ -91,6 +91,36 @@ def precision_option(f):
                                                 "bf16 on GPUs that have it, fp32 on the CPU.")(f)
 
 
+def _matcher_callback(ctx, param, value):
+    from ..errors import UsageError
+    from ..localize.registry import spec_of
+
+    try:
+        spec_of(value)
+    except UsageError as exc:
+        raise click.BadParameter(str(exc).removeprefix("--matcher ")) from None
+    return value
+
+
+def matcher_options(default: str):
+    """--matcher (a name of localize/features.py's registry), --ground-warp and --second-pass: how localize, locate
+    and the benchmarks match a view against a tile (docs/localization.md)."""
+    from ..localize.registry import MATCHERS
+
+    def decorate(f):
+        f = click.option("--second-pass/--no-second-pass", default=True, show_default=True,
+                         help="Warp the view by its first match into the tile's frame and match again (kept when it "
+                              "gains inliers).")(f)
+        f = click.option("--ground-warp/--no-ground-warp", default=True, show_default=True,
+                         help="Warp a view whose pose gives attitude and height onto the ground at the tile's "
+                              "resolution, north up, before matching.")(f)
+        names = "; ".join(f"{s.name}: {s.summary}" + (f" (the '{s.extra}' extra)" if s.extra else "")
+                          for s in MATCHERS.values())
+        return click.option("--matcher", default=default, show_default=True, callback=_matcher_callback,
+                            metavar="|".join(MATCHERS), help=f"Local features and their matcher. {names}.")(f)
+    return decorate
+
+
 def overwrite_option(f):
     """The --overwrite flag every writing command takes."""
     return click.option("--overwrite", is_flag=True, help="Replace existing outputs instead of refusing.")(f)

@@ -19,6 +19,7 @@ Example:
   gtauav synth map world.tif --size 8192 --gsd 0.5 --seed 0
   gtauav synth map world.tif --size 2048 --dem world-dem.tif --relief 120
   gtauav synth map world.tif --size 2048 --world 2 --dsm world-dsm.tif --dem world-dem.tif   # in 3D
+  gtauav synth map winter.tif --size 2048 --world 2 --season winter   # the same world in winter (leaf-off)
 """)
 @click.argument("out", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--size", type=click.IntRange(64, 200_000), default=8192, show_default=True, help="Side in pixels.")
@@ -36,8 +37,11 @@ Example:
                    "curving roads, villages of buildings and trees in 3D (docs/synthetic.md).")
 @click.option("--dsm", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="--world 2: also write its surface (terrain, roofs, tree crowns) here, on the mosaic's grid.")
+@click.option("--season", type=click.Choice(["summer", "autumn", "winter", "snow", "spring"]), default="summer",
+              show_default=True, help="--world 2: the land cover as this season draws it (the satellite side of a "
+                                      "cross-season benchmark); the DSM and DEM are the same in every season.")
 @overwrite_option
-def synth_map(out, size, gsd, seed, crs, origin, dem, relief, generation, dsm, overwrite):
+def synth_map(out, size, gsd, seed, crs, origin, dem, relief, generation, dsm, season, overwrite):
     """A georeferenced procedural orthomosaic (roads, blocks, fields, forest, water)."""
     from ..errors import UsageError
     from ..synth.mosaic import write_mosaic
@@ -48,11 +52,13 @@ def synth_map(out, size, gsd, seed, crs, origin, dem, relief, generation, dsm, o
         from ..synth.world_files import write_world
 
         for path in write_world(out, size=size, gsd=gsd, seed=seed, crs=crs, origin=tuple(origin), relief_m=relief,
-                                dsm=dsm, dem=dem, overwrite=overwrite):
+                                dsm=dsm, dem=dem, overwrite=overwrite, season=season):
             click.echo(str(path))
         return
     if dsm is not None:
         raise UsageError("--dsm needs --world 2 (the first world has no buildings or trees in 3D)")
+    if season != "summer":
+        raise UsageError("--season needs --world 2 (the first world has one season)")
     write_mosaic(out, size=size, gsd=gsd, seed=seed, crs=crs, origin=tuple(origin), overwrite=overwrite)
     click.echo(str(out))
     if dem is not None:

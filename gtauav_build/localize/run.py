@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from ..cluster.cache import cached
 from ..cluster.executor import open_executor
-from ..cores import default_workers
+from ..cores import default_workers, usable_cores
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..evaluate.run import SHARDS_DIR, EvalOptions, altitude_bands, rank
@@ -42,7 +42,7 @@ from ..tables.images import header_size
 from ..tables.lock import locked
 from ..tiles.maps import lonlat_wkt
 from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
-from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view
+from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view, read_gray, rematch, sharpen
 from .pnp import TerrainSource, pnp_estimate
 from .report import write_report
 
@@ -51,6 +51,7 @@ log = get_logger("localize")
 ACCURACY_M = (1, 5, 10, 25, 50)
 CAMERA_ACCURACY_M = (1, 2, 5, 10)  # the camera's 3D error (#26: within 2 m with PnP)
 CHUNK = 16  # queries per pool task
+SEEDS = 3  # the first pass's strongest matches of a query that the second pass refines
 
 
 @dataclass
@@ -122,6 +123,7 @@ class MatchChunk:
     cache_tiles: int
     run: str
     terrain: TerrainSource | None = None
+    threads: int | None = None  # torch threads of a learned matcher in this worker (the cores shared out)
 
     def label(self) -> str:
         """How an error names it."""
@@ -138,7 +140,7 @@ def match_chunk(chunk: MatchChunk) -> tuple[list[QueryResult], tuple[str, int, i
         (results, (worker id, hits, misses)).
     """
     def start():
-        det = Detector(chunk.match)
+        det = Detector(chunk.match, chunk.threads)
         return chunk.run, det, FeatureCache(det, chunk.cache_tiles)
 
     # one detector and tile cache per worker thread, replaced when another run's chunk arrives
@@ -179,31 +181,30 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
         return refused("--query-location camera needs the query's attitude and intrinsics, which the dataset "
                        "does not record; use --query-location footprint", "no attitude")
     model_px = cam.ground_pixel()
-    view = DroneView(Path(job.image), det, None if model_px is None else model_px * cam.width / size[0])
+    view = DroneView(Path(job.image), det, None if model_px is None else model_px * cam.width / size[0], cam)
     best, reasons = None, []
-    for i, c in enumerate(job.candidates):
-        tf = cache.get(Path(c.path))
-        if tf is None:
-            reasons.append(f"rank {c.rank}: tile image {c.path} is missing or unreadable")
-            continue
-        m = fit_view(view, tf, (c.bounds[2] - c.bounds[0]) / tf.shape[1])
+    for stage in range(view.stages()):  # the pose's heading first; its flip only when that matched no tile
+        seeds, reasons = _seeds(job, view, cache, size, cam, where, det, stage)
         if view.undecodable:
-            return refused(m.reason, "drone image unreadable")
-        if m.transform is None:
-            reasons.append(f"rank {c.rank}: {m.reason}")
-            continue
-        est = locate(m.transform, c.bounds, tf.shape, size[::-1], cam, where, det.opts.scale_tolerance)
-        if est.xy is None:
-            reasons.append(f"rank {c.rank}: {est.reason}")
-            continue
-        if best is None or m.inliers > best[1].inliers:
-            best = (i, m, est, tf.shape)
-    if best is None and 0 <= view.most_features() < det.opts.min_inliers:
-        return refused(f"the drone image has fewer than --min-inliers {det.opts.min_inliers} features at every "
+            return refused(f"drone image {view.path} cannot be decoded", "drone image unreadable")
+        best = _confirmed(seeds, job, view, size, cam, where, det, reasons)
+        if best is not None:
+            break
+    if best is None and view.small and view.most_features() <= 0:
+        return refused(f"the drone image is {view.small}", "image too small")
+    if best is None and 0 <= view.most_features() < det.seed_inliers:
+        return refused(f"the drone image has fewer than {det.seed_inliers} features at every "
                        "tile's scale: too little texture", "too little texture")
     if best is None:
         return refused("no top-K tile matched: " + "; ".join(reasons), "no tile matched")
-    i, m, est, tile_shape = best
+    i, m, est, tile_shape, _ = best
+    if det.spec.learned:  # whole-pixel keypoints: the chosen match placed to a fraction of a pixel
+        tile_gray = read_gray(Path(job.candidates[i].path))
+        fine = m if tile_gray is None else sharpen(view, m, tile_gray)
+        est_fine = est if fine is m else locate(fine.transform, job.candidates[i].bounds, tile_shape, size[::-1], cam,
+                                                where, det.opts.scale_tolerance)
+        if est_fine.xy is not None:
+            m, est = fine, est_fine
     xy, att, pnp = est.xy, attitude_from(est.image_to_ground, cam), None
     if terrain is not None:
         pnp = pnp_estimate(m, job.candidates[i].bounds, tile_shape, size[::-1], cam, terrain, det.opts.reproj_px,
@@ -214,6 +215,53 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
                        time.perf_counter() - t0, est.image_to_ground.ravel().tolist(), att,
                        "pnp" if pnp is not None and pnp.xy is not None else "homography",
                        0 if pnp is None else pnp.inliers, None if pnp is None else pnp.reason)
+
+
+def _seeds(job: QueryJob, view: DroneView, cache: FeatureCache, size, cam: QueryCamera, where: str, det: Detector,
+           stage: int) -> tuple[list, list[str]]:
+    """The first pass over the job's candidates: every accepted match (Detector.seed_inliers) as (candidate index,
+    match, estimate, tile shape, tile features), most inliers first, and the reasons the others were refused."""
+    seeds, reasons = [], []
+    for i, c in enumerate(job.candidates):
+        tf = cache.get(Path(c.path))
+        if tf is None:
+            reasons.append(f"rank {c.rank}: tile image {c.path} is missing or unreadable")
+            continue
+        m = fit_view(view, tf, (c.bounds[2] - c.bounds[0]) / tf.shape[1], stage)
+        if view.undecodable:
+            return [], reasons
+        if m.transform is None:
+            reasons.append(f"rank {c.rank}: {m.reason}")
+            continue
+        est = locate(m.transform, c.bounds, tf.shape, size[::-1], cam, where, det.opts.scale_tolerance)
+        if est.xy is None:
+            reasons.append(f"rank {c.rank}: {est.reason}")
+            continue
+        seeds.append((i, m, est, tf.shape, tf))
+    seeds.sort(key=lambda s: -s[1].inliers)
+    return seeds, reasons
+
+
+def _confirmed(seeds: list, job: QueryJob, view: DroneView, size, cam: QueryCamera, where: str, det: Detector,
+               reasons: list[str]) -> tuple | None:
+    """The seed with the most inliers after the second pass (the SEEDS strongest refined: each warped by its
+    match into its tile's frame and matched again) that reaches --min-inliers; None when none does."""
+    best = None
+    for i, m, est, shape, tf in seeds[:SEEDS] if det.opts.second_pass else seeds:
+        if det.opts.second_pass:
+            again = rematch(view, m, tf)
+            if again is not m:
+                est2 = locate(again.transform, job.candidates[i].bounds, shape, size[::-1], cam, where,
+                              det.opts.scale_tolerance)
+                if est2.xy is not None:
+                    m, est = again, est2
+        if m.inliers < det.opts.min_inliers:
+            reasons.append(f"rank {job.candidates[i].rank}: {m.inliers} inliers after the second pass, fewer than "
+                           f"--min-inliers {det.opts.min_inliers}")
+            continue
+        if best is None or m.inliers > best[1].inliers:
+            best = (i, m, est, shape, tf)
+    return best
 
 
 def _column(q, name, rows, default=np.nan):
@@ -264,8 +312,9 @@ def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str, executor=
     # chunks of queries that share a top-1 tile go to the same worker, whose cache then holds its tiles
     order = sorted(range(len(jobs)), key=lambda i: (jobs[i].candidates[0].path, i))
     run = uuid.uuid4().hex
-    chunks = [MatchChunk(tuple(jobs[i] for i in order[s:s + CHUNK]), where, opts.match, opts.cache_tiles, run, terrain)
-              for s in range(0, len(order), CHUNK)]
+    threads = max(1, usable_cores() // workers) if executor is None else None  # torch's, side by side
+    chunks = [MatchChunk(tuple(jobs[i] for i in order[s:s + CHUNK]), where, opts.match, opts.cache_tiles, run, terrain,
+                         threads) for s in range(0, len(order), CHUNK)]
     results: list[QueryResult | None] = [None] * len(jobs)
     totals: dict[str, tuple[int, int]] = {}  # worker -> its cumulative (hits, misses)
     running = nullcontext(executor) if executor is not None else open_executor(workers=workers, processes=True)

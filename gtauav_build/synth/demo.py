@@ -48,6 +48,7 @@ class DemoConfig:
     freeze: int  # stem + this many stages frozen
     train_pairs: str
     world: int = 2  # the synthetic world's generation (synth/world.py; 1: synth/mosaic.py, flat)
+    satellite_season: str = "summer"  # the season the satellite side is drawn in (synth/world.py's SEASONS)
 
 
 # The CPU recipe of docs/training.md: at equal time, many short epochs on the positive pairs beat
@@ -65,7 +66,7 @@ MODELS = {"random_init": "random init", "zero_shot": "zero-shot", "fine_tuned": 
 
 
 def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = False, epochs: int | None = None,
-             world: int = 2, top_k: int = LOCALIZE_TOP_K) -> dict:
+             world: int = 2, top_k: int = LOCALIZE_TOP_K, satellite_season: str = "summer") -> dict:
     """The whole pipeline on a synthetic world in ``out``.
 
     Args:
@@ -76,6 +77,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         epochs: shortens (or lengthens) the fine-tuning; None keeps the recipe's (the README's figures).
         world: 2, the second-generation world in 3D (the default), or 1, the flat first one.
         top_k: the fine-tuned model's tiles localize matches against each view.
+        satellite_season: with world 2, the season of the satellite side (the views stay in summer).
 
     Returns:
         summary.json's content, plus ``lines``: the result table the CLI prints.
@@ -92,11 +94,13 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
         cfg = replace(cfg, epochs=epochs)
     if world not in (1, 2):
         raise UsageError(f"--world {world}: choose 1 or 2")
-    cfg = replace(cfg, world=world)
+    if world == 1 and satellite_season != "summer":
+        raise UsageError("--satellite-season needs --world 2 (the first world has one season)")
+    cfg = replace(cfg, world=world, satellite_season=satellite_season)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if not overwrite and _built_world(out) not in (None, world):
-        log.info(f"{out} holds a demo of world {_built_world(out)}; building world {world} anew")
+    if not overwrite and _built_world(out) not in (None, (world, satellite_season)):
+        log.info(f"{out} holds another demo ({_built_world(out)}); building world {world} ({satellite_season}) anew")
         overwrite = True
     dataset, tiles = _build_dataset(out, cfg, seed, overwrite)
     counts = Dataset(dataset).section("pairing")["counts"]
@@ -115,11 +119,12 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     return {**summary, "lines": _lines(out, cfg, summary)}
 
 
-def _built_world(out: Path) -> int | None:
-    """The world generation of the demo finished in ``out`` (None: none finished; 1 for a summary from before
-    the second world)."""
+def _built_world(out: Path) -> tuple[int, str] | None:
+    """The world generation and satellite season of the demo finished in ``out`` (None: none finished; world 1
+    for a summary from before the second world, summer before seasons)."""
     try:
-        return int(json.loads((out / "summary.json").read_text())["config"].get("world", 1))
+        config = json.loads((out / "summary.json").read_text())["config"]
+        return int(config.get("world", 1)), str(config.get("satellite_season", "summer"))
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
 
@@ -142,12 +147,19 @@ def _world(out: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> tuple[Path
             write_mosaic(mosaic_path, size=cfg.size, gsd=cfg.gsd, seed=seed, overwrite=True)
         return mosaic_path, mosaic_path
     dsm, dem = _surfaces(out, cfg, seed)
-    satellite = out / f"world-seed{seed}-{cfg.size}px-satellite.tif"
+    season = cfg.satellite_season
+    satellite = out / f"world-seed{seed}-{cfg.size}px-satellite{'' if season == 'summer' else '-' + season}.tif"
     if overwrite or not all(p.exists() for p in (mosaic_path, dsm, dem, satellite)):
-        log.info(f"[1/7] generating a {cfg.size} x {cfg.size} px world in 3D (seed {seed}) and its true ortho")
+        log.info(f"[1/7] generating a {cfg.size} x {cfg.size} px world in 3D (seed {seed}) and its true ortho"
+                 + ("" if season == "summer" else f" in {season}"))
         write_world(mosaic_path, size=cfg.size, gsd=cfg.gsd, seed=seed, relief_m=RELIEF, dsm=dsm, dem=dem,
                     overwrite=True)
-        write_true_ortho(mosaic_path, dsm, satellite, Sun(*SATELLITE_SUN), overwrite=True)
+        seen_from_above = mosaic_path
+        if season != "summer":  # the same world's land cover in another season, its surfaces the same
+            seen_from_above = out / f"world-seed{seed}-{cfg.size}px-{season}.tif"
+            write_world(seen_from_above, size=cfg.size, gsd=cfg.gsd, seed=seed, relief_m=RELIEF, overwrite=True,
+                        season=season)
+        write_true_ortho(seen_from_above, dsm, satellite, Sun(*SATELLITE_SUN), overwrite=True)
     return mosaic_path, satellite
 
 
@@ -237,7 +249,9 @@ def _lines(out: Path, cfg: DemoConfig, summary: dict) -> list[str]:
     """The result table `gtauav demo` prints."""
     d = summary["dataset"]
     lines = [
-        f"world {cfg.world}, {cfg.size} px at {cfg.gsd} m; {d['tiles']} tiles; {d['queries']} queries "
+        f"world {cfg.world}, {cfg.size} px at {cfg.gsd} m"
+        + ("" if cfg.satellite_season == "summer" else f", satellite side in {cfg.satellite_season}")
+        + f"; {d['tiles']} tiles; {d['queries']} queries "
         f"({d['queries_per_split']['test']} test); {d['pairs']} pairs "
         f"({d['positive_pairs']} positive, {d['semipositive_pairs']} semi-positive)",
         "",

@@ -12,7 +12,12 @@ generated window by window at any size and resolution, and agree with one anothe
   heading, hedged at its borders; forest and town where two coarse noise fields say so;
 - town: Voronoi blocks bounded by streets; buildings on lots along each block's own heading, each its own
   size, storeys, flat or gabled roof and colour;
-- trees: crowns on jittered sites (dense in forest, scattered elsewhere), each its own radius, height, shade.
+- trees: crowns on jittered sites (dense in forest, scattered elsewhere), each its own radius, height, shade;
+- seasons (SEASONS): the same world's land cover as another season draws it (the satellite side of a cross-season
+  benchmark): summer as above; autumn with harvested or ploughed parcels and turning leaves; winter leaf-off
+  (branches over the ground under them), ploughed or sown parcels and dull grass; snow: winter under snow on open
+  ground and roofs; spring with young crops, rapeseed in flower and the river in flood. Only colours change: the DSM
+  and DEM are the summer's in every season.
 
 The smooth fields (river and road distances, where town and forest are) are evaluated on a global 4 m lattice
 and interpolated bilinearly: still a pure function of position, at a sixtieth of the cost. The generator is
@@ -43,6 +48,13 @@ CROPS = np.array([(122, 142, 62), (172, 160, 92), (96, 122, 56), (142, 112, 72),
                   (150, 150, 80)], np.float64)
 FLAT_ROOFS = np.array([(120, 120, 124), (176, 172, 166), (84, 84, 90), (150, 146, 136)], np.float64)
 GABLE_ROOFS = np.array([(152, 72, 58), (128, 84, 64), (100, 96, 100), (170, 110, 80)], np.float64)
+
+SEASONS = {"summer": 0, "autumn": 1, "winter": 2, "snow": 3, "spring": 4}
+STUBBLE, PLOUGHED, LITTER, BARK = (186.0, 166.0, 116.0), (112.0, 86.0, 62.0), (96.0, 74.0, 48.0), (104.0, 94.0, 86.0)
+AUTUMN_LEAVES = np.array([(176, 112, 48), (150, 122, 58), (128, 70, 40), (70, 92, 46)], np.float64)
+SPRING_CROPS = np.array([(118, 158, 64), (212, 200, 62), (126, 104, 76), (100, 140, 58)], np.float64)
+SNOW = (232.0, 234.0, 240.0)
+FLOOD = 1.3  # the river's width in spring, times its summer width
 
 _jit = numba.njit(cache=True, nogil=True)
 
@@ -210,9 +222,9 @@ def _building(u, v, seed, block, bu, bv, urban, lat, i0, j0):
 
 @_jit
 def _tree(u, v, seed, density, forest):
-    """The tallest crown over a point: (height above the ground, 0 for none; its shade factor)."""
+    """The tallest crown over a point: (height above the ground, 0 for none; its shade factor; its tree's hash)."""
     iu, iv = math.floor(u / TREE_SITE), math.floor(v / TREE_SITE)
-    top, shade = 0.0, 1.0
+    top, shade, tree = 0.0, 1.0, np.uint64(0)
     for du in range(-1, 2):
         for dv in range(-1, 2):
             cu, cv = np.int64(iu + du), np.int64(iv + dv)
@@ -226,8 +238,8 @@ def _tree(u, v, seed, density, forest):
             tall = (9.0 + 11.0 * _bits(h, 3)) if forest else (6.0 + 8.0 * _bits(h, 3))
             crown = tall - 0.55 * tall * (1.0 - math.sqrt(1.0 - r * r))  # a half-ellipsoid over 45% of the tree
             if crown > top:
-                top, shade = crown, (0.8 + 0.35 * _bits(h, 2)) * (1.08 - 0.3 * r * r)
-    return top, shade
+                top, shade, tree = crown, (0.8 + 0.35 * _bits(h, 2)) * (1.08 - 0.3 * r * r), h
+    return top, shade, tree
 
 
 @_jit
@@ -242,8 +254,9 @@ def _ground(u, v, relief_m, waves, river, width):
 
 
 @_jit
-def _fields_colour(u, v, seed, angle):
-    """A point's field parcel: its crop in rows along the parcel's heading, or a hedge; (r, g, b, on a hedge)."""
+def _fields_colour(u, v, seed, angle, season):
+    """A point's field parcel: its crop in rows along the parcel's heading (as ``season`` finds it), or a hedge;
+    (r, g, b, on a hedge)."""
     a = (u * math.cos(angle) + v * math.sin(angle)) / 1.7  # parcels stretched along the first roads' heading
     b = -u * math.sin(angle) + v * math.cos(angle)
     a += 30.0 * (_noise(u, v, 300.0, seed, 503, 1) - 0.5)
@@ -254,14 +267,35 @@ def _fields_colour(u, v, seed, angle):
     if _bits(cell, 3) < 0.15:
         return GRASS[0], GRASS[1], GRASS[2], False
     c = CROPS[int(_bits(cell, 4) * len(CROPS))]
+    pick = _bits(cell, 6)
+    if season == 1:  # harvested: stubble, or ploughed soil
+        c = np.array(STUBBLE) if pick < 0.55 else np.array(PLOUGHED)
+    elif season >= 2 and season <= 3:  # ploughed, or winter wheat sown in rows
+        c = np.array(PLOUGHED) * (0.9 + 0.2 * _bits(cell, 7)) if pick < 0.6 else np.array((92.0, 112.0, 70.0))
+    elif season == 4:
+        c = SPRING_CROPS[int(pick * len(SPRING_CROPS))]
     heading = math.pi * _bits(cell, 5)
     k = 0.92 + 0.07 * math.sin(2 * math.pi * (u * math.cos(heading) + v * math.sin(heading)) / 3.0)
     return c[0] * k, c[1] * k, c[2] * k, False
 
 
 @_jit
-def _point(u, v, seed, relief_m, waves, lat, i0, j0, angles):
-    """Everything of one ground point: (r, g, b of the view from above, DSM height, DEM height)."""
+def _leaves(u, v, seed, season, shade, tree, r, g, b):
+    """A crown's colour as ``season`` finds it (``tree`` its hash), over ground coloured (r, g, b)."""
+    leaf = 0.9 + 0.2 * _noise(u, v, 60.0, seed, 902, 1)
+    if season == 1:  # each tree turns its own colour
+        c = AUTUMN_LEAVES[int(_bits(tree, 6) * len(AUTUMN_LEAVES))]
+        return c[0] * leaf * shade, c[1] * leaf * shade, c[2] * leaf * shade
+    if season == 2 or season == 3:  # leaf-off: branches over what lies below
+        k = 0.45 * shade
+        return k * BARK[0] + (1 - k) * r, k * BARK[1] + (1 - k) * g, k * BARK[2] + (1 - k) * b
+    lg = 1.18 if season == 4 else 1.0
+    return LEAF[0] * leaf * shade, LEAF[1] * leaf * shade * lg, LEAF[2] * leaf * shade
+
+
+@_jit
+def _point(u, v, seed, relief_m, waves, lat, i0, j0, angles, season):
+    """Everything of one ground point: (r, g, b of the view from above in ``season``, DSM height, DEM height)."""
     river, width = _lerp_field(lat, i0, j0, u, v, 0), _lerp_field(lat, i0, j0, u, v, 1)
     road, urban, wild = _lerp_field(lat, i0, j0, u, v, 2), _lerp_field(lat, i0, j0, u, v, 3), \
         _lerp_field(lat, i0, j0, u, v, 4)
@@ -270,11 +304,12 @@ def _point(u, v, seed, relief_m, waves, lat, i0, j0, angles):
     if river < width / 2:  # water: flat, no objects
         k = 0.92 + 0.16 * detail
         return WATER[0] * k, WATER[1] * k, WATER[2] * k, dem, dem
-    town, density, hedge = urban > TOWN, 0.03, False
+    flooded = season == 4 and river < FLOOD * width / 2  # the spring's flood: water over the banks, the DSM kept
+    town, density, hedge, paved = urban > TOWN, 0.03, False, False
     forest = wild < FOREST and not town
     height, r, g, b = 0.0, GRASS[0], GRASS[1], GRASS[2]
     if road < ROAD_WIDTH / 2:
-        r, g, b, density = ROAD[0], ROAD[1], ROAD[2], 0.0
+        r, g, b, density, paved = ROAD[0], ROAD[1], ROAD[2], 0.0, True
     elif river < width / 2 + 4.0:
         r, g, b = SHORE
     elif town:
@@ -282,30 +317,40 @@ def _point(u, v, seed, relief_m, waves, lat, i0, j0, angles):
         k = 0.85 + 0.3 * detail
         r, g, b, density = YARD[0] * k, YARD[1] * k, YARD[2] * k, 0.12
         if gap < STREET_WIDTH:
-            r, g, b, density = STREET[0], STREET[1], STREET[2], 0.0
+            r, g, b, density, paved = STREET[0], STREET[1], STREET[2], 0.0, True
         else:
             height, br, bg, bb = _building(u, v, seed, block, bu, bv, urban, lat, i0, j0)
             if height > 0:
                 r, g, b = br, bg, bb
     elif forest:
         r, g, b, density = FLOOR[0], FLOOR[1], FLOOR[2], 0.9
+        if season >= 1 and season <= 3:
+            r, g, b = LITTER
     else:
-        r, g, b, hedge = _fields_colour(u, v, seed, angles[0])
+        r, g, b, hedge = _fields_colour(u, v, seed, angles[0], season)
         density = 0.45 if hedge else 0.03
-    crown, shade = _tree(u, v, seed, density, forest)
+    if season >= 1 and season <= 3 and r == GRASS[0] and g == GRASS[1]:  # grass past its season
+        r, g, b = 124.0, 122.0, 88.0
+    if season == 3 and not paved:  # snow on open ground and roofs (roads and streets cleared)
+        k = 0.94 + 0.06 * detail
+        r, g, b = SNOW[0] * k, SNOW[1] * k, SNOW[2] * k
+    crown, shade, tree = _tree(u, v, seed, density, forest)
     if crown > height:
-        leaf = 0.9 + 0.2 * _noise(u, v, 60.0, seed, 902, 1)
-        r, g, b, height = LEAF[0] * leaf * shade, LEAF[1] * leaf * shade, LEAF[2] * leaf * shade, crown
+        r, g, b = _leaves(u, v, seed, season, shade, tree, r, g, b)
+        height = crown
+    if flooded and height == 0.0:
+        k = 0.92 + 0.16 * detail
+        return WATER[0] * k, WATER[1] * k, WATER[2] * k, dem, dem
     grain = 0.95 + 0.1 * _bits(_mix(np.int64(math.floor(u * 4)), np.int64(math.floor(v * 4)), seed, 903), 0)
     k = (0.88 + 0.24 * detail) * grain
     return r * k, g * k, b * k, dem + height, dem
 
 
 @_jit
-def _window(us, vs, seed, relief_m, waves, lat, i0, j0, angles, colour, rgb, dsm, dem):
+def _window(us, vs, seed, relief_m, waves, lat, i0, j0, angles, colour, rgb, dsm, dem, season):
     for j in range(len(vs)):
         for i in range(len(us)):
-            r, g, b, top, ground = _point(us[i], vs[j], seed, relief_m, waves, lat, i0, j0, angles)
+            r, g, b, top, ground = _point(us[i], vs[j], seed, relief_m, waves, lat, i0, j0, angles, season)
             if colour:
                 rgb[j, i, 0] = min(max(r + 0.5, 0.0), 255.0)
                 rgb[j, i, 1] = min(max(g + 0.5, 0.0), 255.0)
@@ -321,7 +366,7 @@ def road_angles(seed: int) -> np.ndarray:
 
 
 def world_window(col0: int, row0: int, width: int, height: int, step: float, seed: int = 0,
-                 relief_m: float = 60.0, colour: bool = True):
+                 relief_m: float = 60.0, colour: bool = True, season: str = "summer"):
     """A window of the world sampled at the centres of a grid of ``step`` metres from its north-west corner.
 
     Args:
@@ -331,6 +376,7 @@ def world_window(col0: int, row0: int, width: int, height: int, step: float, see
         seed: the world.
         relief_m: the hills' relief, metres.
         colour: also the view from above (the albedo a renderer shades).
+        season: a name of SEASONS: the land cover's colours (the DSM and DEM do not change).
 
     Returns:
         (RGB uint8 (height, width, 3) or None, DSM (height, width) float64, DEM (height, width) float64), heights
@@ -347,5 +393,6 @@ def world_window(col0: int, row0: int, width: int, height: int, step: float, see
     waves = np.array(_waves(seed), np.float64)
     rgb = np.zeros((height, width, 3), np.uint8) if colour else np.zeros((1, 1, 3), np.uint8)
     dsm, dem = np.empty((height, width)), np.empty((height, width))
-    _window(us, vs, int(seed), float(relief_m), waves, lat, i0, j0, angles, bool(colour), rgb, dsm, dem)
+    _window(us, vs, int(seed), float(relief_m), waves, lat, i0, j0, angles, bool(colour), rgb, dsm, dem,
+            SEASONS[season])
     return (rgb if colour else None), dsm, dem

@@ -34,7 +34,8 @@ def _profile(width: int, height: int, res: float, origin, crs, count: int, dtype
 
 def write_world(path: Path, size: int = 2048, gsd: float = 0.5, seed: int = 0, crs: str | None = "EPSG:32633",
                 origin: tuple[float, float] = (500000.0, 4500000.0), relief_m: float = 60.0,
-                dsm: Path | None = None, dem: Path | None = None, overwrite: bool = False) -> list[Path]:
+                dsm: Path | None = None, dem: Path | None = None, overwrite: bool = False,
+                season: str = "summer") -> list[Path]:
     """Write the world's view from above, and its DSM and DEM when paths are given.
 
     Args:
@@ -48,6 +49,7 @@ def write_world(path: Path, size: int = 2048, gsd: float = 0.5, seed: int = 0, c
         dsm: the DSM's file (float32, metres, on the RGB's grid), or None.
         dem: the DEM's file (float32, cells DEM_CELLS pixels wide), or None.
         overwrite: replace existing files.
+        season: the land cover's season (synth/world.py's SEASONS); the DSM and DEM are the same in every season.
 
     Returns:
         The files written.
@@ -70,7 +72,7 @@ def write_world(path: Path, size: int = 2048, gsd: float = 0.5, seed: int = 0, c
             rasterio.open(tmp_dsm, "w", **_profile(size, size, gsd, origin, crs, 1, "float32")))
         for r0 in range(0, size, STRIP):
             h = min(STRIP, size - r0)
-            rgb, top, _ = world_window(0, r0, size, h, gsd, seed, relief_m)
+            rgb, top, _ = world_window(0, r0, size, h, gsd, seed, relief_m, season=season)
             out_rgb.write(np.moveaxis(rgb, -1, 0), window=Window(0, r0, size, h))
             if out_dsm is not None:
                 out_dsm.write(top.astype(np.float32), 1, window=Window(0, r0, size, h))
