@@ -135,6 +135,8 @@ def build(work: Path, n: int) -> Path:
                     ["pair", ds, "--poses", meta, "--test-fraction", "1"]):
             t, _ = run_measured(GTAUAV + ["-q"] + [str(c) for c in cmd])
             print(f"gtauav {cmd[0]}: {t:.0f} s")
+            if cmd[0] == "render":  # the photos stand as a camera wrote them: no record of the pose they were drawn
+                (ds / "drone" / "renders.parquet").unlink()  # from (pair would refuse the flipped yaws' rows)
     return ds
 
 

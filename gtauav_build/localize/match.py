@@ -40,6 +40,7 @@ from .ground_view import ground_warp, refine_by_correlation, turn_about_centre, 
 from .registry import DEFAULT_MATCHER, MATCHERS, spec_of
 
 TRANSFORMS = ("auto", "homography", "affine", "similarity")
+LEARNED_FEATURES = 2048  # keypoints a learned extractor keeps per image (mutual nearest neighbours cost their product)
 SEED_INLIERS = 12  # a first-pass match with this many inliers is refined by the second pass
 UPSAMPLE = 1.5  # a warped view is drawn at most this many times finer than the photo's pixels on the ground
 
@@ -99,7 +100,7 @@ class Detector:
             from .learned import build_learned  # torch: only for the learned matchers
 
             self.extractor, self.matcher = build_learned(self.spec.extractor, self.spec.matcher, self.spec.name,
-                                                         opts.device, min(opts.max_features, 4096), threads,
+                                                         opts.device, min(opts.max_features, LEARNED_FEATURES), threads,
                                                          opts.ratio)
         else:
             self.extractor = OpenCVExtractor(opts.matcher, opts.max_features, opts.contrast, opts.equalize)
@@ -246,7 +247,8 @@ class DroneView:
 
     def stages(self) -> int:
         """How many rounds of attempts there are: two when the pose's heading may be flipped (a learned matcher
-        and a known heading: the flip is tried only when the pose's heading matched no tile), else one."""
+        and a known heading: localize tries the flip when the pose's heading matched no tile, or only weakly),
+        else one."""
         known = self.camera is not None and np.isfinite(self.camera.yaw)
         return 2 if self.warpable() and known and not self.detector.rotation_invariant else 1
 
@@ -501,19 +503,22 @@ def _in_tile_frame(view: DroneView, m: Match, tile_shape: tuple[int, int]):
     return None if inside.mean() < 0.05 else (image, inside, decoded_to_tile @ to_decoded)
 
 
-def sharpen(view: DroneView, m: Match, tile_gray: np.ndarray) -> Match:
-    """The chosen match placed to a fraction of a pixel: the photo drawn through it into the tile's frame, each of
-    its correspondences moved to where local correlation puts it (ground_view.refine_by_correlation), the
-    transform fitted again. Learned keypoints sit on whole pixels; this is what brings PnP on relief within metres.
+def sharpen(view: DroneView, m: Match, tile_gray: np.ndarray, model: str, correlate: bool) -> Match:
+    """The chosen match's final geometry: the photo drawn through it into the tile's frame, its correspondences
+    (with ``correlate``, each moved to where local correlation puts it: ground_view.refine_by_correlation) fitted
+    again with ``model``. Learned keypoints sit on whole pixels, and a similarity holds no relief: this is what
+    brings PnP on hills within metres and the footprint centre nearer its truth.
 
     Args:
         view: the drone view.
         m: the chosen match (in the photo's pixels).
         tile_gray: the tile's image.
+        model: the transform of the final fit ('homography' for --transform auto).
+        correlate: place the correspondences by correlation first (for keypoints on whole pixels).
 
     Returns:
         The refined match (its ``inliers`` and ``matches`` are still the matching's), or ``m`` when too few
-        correspondences correlate.
+        correspondences fit.
     """
     warped = _in_tile_frame(view, m, tile_gray.shape[:2])
     if warped is None or m.all_src is None or not len(m.all_src):
@@ -521,10 +526,12 @@ def sharpen(view: DroneView, m: Match, tile_gray: np.ndarray) -> Match:
     image, _, file_to_tile = warped
     det = view.detector
     src, _ = apply(file_to_tile, m.all_src.astype(np.float64))
-    dst, kept = refine_by_correlation(image, tile_gray, src, m.all_dst)
+    if correlate:
+        dst, kept = refine_by_correlation(image, tile_gray, src, m.all_dst)
+    else:
+        dst, kept = m.all_dst.astype(np.float64), np.ones(len(src), bool)
     if kept.sum() < det.seed_inliers:
         return m
-    model = det.opts.transform if det.opts.transform != "auto" else "similarity"
     fine = robust_fit(src[kept].astype(np.float32), dst[kept].astype(np.float32), model, det.opts.reproj_px,
                       det.seed_inliers)
     if fine.transform is None:

@@ -52,6 +52,9 @@ ACCURACY_M = (1, 5, 10, 25, 50)
 CAMERA_ACCURACY_M = (1, 2, 5, 10)  # the camera's 3D error (#26: within 2 m with PnP)
 CHUNK = 16  # queries per pool task
 SEEDS = 3  # the first pass's strongest matches of a query that the second pass refines
+# a match with this many times --min-inliers is strong: the flipped heading is not tried (a wrong heading's match on
+# a view that looks alike turned round, a grid of blocks, held 48-77 inliers; true ones 150-470: bench_real_flight)
+STRONG = 3
 
 
 @dataclass
@@ -183,12 +186,15 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
     model_px = cam.ground_pixel()
     view = DroneView(Path(job.image), det, None if model_px is None else model_px * cam.width / size[0], cam)
     best, reasons = None, []
-    for stage in range(view.stages()):  # the pose's heading first; its flip only when that matched no tile
-        seeds, reasons = _seeds(job, view, cache, size, cam, where, det, stage)
+    for stage in range(view.stages()):  # the pose's heading; its flip when that matched no tile, or only weakly
+        seeds, stage_reasons = _seeds(job, view, cache, size, cam, where, det, stage)
         if view.undecodable:
             return refused(f"drone image {view.path} cannot be decoded", "drone image unreadable")
-        best = _confirmed(seeds, job, view, size, cam, where, det, reasons)
-        if best is not None:
+        got = _confirmed(seeds, job, view, size, cam, where, det, stage_reasons)
+        reasons = reasons or stage_reasons
+        if got is not None and (best is None or got[1].inliers > best[1].inliers):
+            best = got
+        if best is not None and best[1].inliers >= STRONG * det.opts.min_inliers:
             break
     if best is None and view.small and view.most_features() <= 0:
         return refused(f"the drone image is {view.small}", "image too small")
@@ -198,9 +204,10 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
     if best is None:
         return refused("no top-K tile matched: " + "; ".join(reasons), "no tile matched")
     i, m, est, tile_shape, _ = best
-    if det.spec.learned:  # whole-pixel keypoints: the chosen match placed to a fraction of a pixel
+    final = det.opts.transform if det.opts.transform != "auto" else "similarity"
+    if det.spec.learned or final != "similarity":  # the final geometry (learned keypoints placed by correlation)
         tile_gray = read_gray(Path(job.candidates[i].path))
-        fine = m if tile_gray is None else sharpen(view, m, tile_gray)
+        fine = m if tile_gray is None else sharpen(view, m, tile_gray, final, det.spec.learned)
         est_fine = est if fine is m else locate(fine.transform, job.candidates[i].bounds, tile_shape, size[::-1], cam,
                                                 where, det.opts.scale_tolerance)
         if est_fine.xy is not None:

@@ -11,7 +11,7 @@ import numpy as np
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..localize.estimate import QueryCamera, apply, tile_to_ground
-from ..localize.match import Detector, DroneView, MatchOptions, fit_view, read_gray
+from ..localize.match import Detector, DroneView, MatchOptions, fit_view, read_gray, rematch
 from ..localize.refine import read_localized
 from .canvas import save_png
 
@@ -48,7 +48,7 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
     row = _row(localized, query_id)
     settings = json.loads((Path(localized) / "metrics.json").read_text())["settings"]
     opts = MatchOptions(**{k: settings[k] for k in MatchOptions.__dataclass_fields__ if k in settings})
-    q = next(r for r in ds.read("queries", ["query_id", "image"]).to_pylist() if r["query_id"] == query_id)
+    q = next(r for r in ds.read("queries").to_pylist() if r["query_id"] == query_id)
     t = next(r for r in ds.read("tiles", ["tile_id", "path", "minx", "miny", "maxx", "maxy"]).to_pylist()
              if r["tile_id"] == row["tile_id"])
     drone_path, tile_path = ds.image(q["image"]), ds.tile_image(t["path"])
@@ -69,9 +69,12 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
         cam = QueryCamera.from_row(q)
         w = cam.width or drone.shape[1]
         px = cam.ground_pixel()
-        view = DroneView(drone_path, det, None if px is None else px * w / drone.shape[1])
+        view = DroneView(drone_path, det, None if px is None else px * w / drone.shape[1], cam)  # warped as there
         tile_feats = det.detect(read_gray(tile_path))
-        m = fit_view(view, tile_feats, (t["maxx"] - t["minx"]) / tile.shape[1])
+        gsd = (t["maxx"] - t["minx"]) / tile.shape[1]
+        m = max((fit_view(view, tile_feats, gsd, stage) for stage in range(view.stages())),  # the heading that fits
+                key=lambda f: (f.transform is not None, f.inliers))
+        m = rematch(view, m, tile_feats) if opts.second_pass else m
         if m.transform is not None:
             inliers = m.inliers
             for (u, v), (s, r) in zip(m.src, m.dst):
