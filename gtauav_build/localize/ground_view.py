@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from ..geo.camera import rotation
-from .estimate import QueryCamera, edges_to_file
+from .estimate import QueryCamera, apply, edges_to_file
 
 MAX_SIDE = 1536  # pixels: a warped view larger than this is drawn coarser (its gsd grows)
 MAX_RANGE = 8.0  # a footprint corner farther than this many heights from the nadir: the view is not warped
@@ -53,11 +53,9 @@ def ground_homography(cam: QueryCamera, yaw: float) -> np.ndarray | None:
 def footprint_box(p: np.ndarray, cam: QueryCamera) -> tuple[float, float, float, float] | None:
     """The ground bounding box (minx, miny, maxx, maxy) of the image's corners through P^-1; None when a corner
     looks above the horizon or farther than MAX_RANGE heights."""
-    corners = np.c_[cam.corners(), np.ones(4)]
-    g = corners @ np.linalg.inv(p).T
-    if not (np.all(g[:, 2] > 0) or np.all(g[:, 2] < 0)):
+    xy, w = apply(np.linalg.inv(p), cam.corners())
+    if not (np.all(w > 0) or np.all(w < 0)):
         return None
-    xy = g[:, :2] / g[:, 2:]
     if not np.isfinite(xy).all() or np.hypot(xy[:, 0], xy[:, 1]).max() > MAX_RANGE * cam.alt:
         return None
     return float(xy[:, 0].min()), float(xy[:, 1].min()), float(xy[:, 0].max()), float(xy[:, 1].max())

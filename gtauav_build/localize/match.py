@@ -120,7 +120,7 @@ class Detector:
     def detect(self, gray: np.ndarray, inside: np.ndarray | None = None) -> Features:
         """Features of a grey image; with ``inside`` (a boolean mask), only the keypoints on it. An image smaller
         than the extractor takes gives no features."""
-        if min(gray.shape[:2]) < self.extractor.min_side:
+        if self.too_small(gray.shape):
             return Features(np.empty((0, 2), np.float32), None, gray.shape[:2])
         f = self.extractor.extract(gray)
         if inside is not None and len(f):
@@ -426,10 +426,8 @@ def _in_file_pixels(m: Match, file_to_view: np.ndarray) -> Match:
     if m.transform is not None:
         back = np.linalg.inv(file_to_view)
         m.transform = m.transform @ file_to_view
-        m.src = (np.c_[m.src, np.ones(len(m.src))] @ back.T)
-        m.src = (m.src[:, :2] / m.src[:, 2:]).astype(np.float32)
-        m.all_src = (np.c_[m.all_src, np.ones(len(m.all_src))] @ back.T)
-        m.all_src = (m.all_src[:, :2] / m.all_src[:, 2:]).astype(np.float32)
+        m.src = apply(back, m.src)[0].astype(np.float32)
+        m.all_src = apply(back, m.all_src)[0].astype(np.float32)
     return m
 
 
@@ -506,14 +504,14 @@ def _in_tile_frame(view: DroneView, m: Match, tile_shape: tuple[int, int]):
 def sharpen(view: DroneView, m: Match, tile_gray: np.ndarray, model: str, correlate: bool) -> Match:
     """The chosen match's final geometry: the photo drawn through it into the tile's frame, its correspondences
     (with ``correlate``, each moved to where local correlation puts it: ground_view.refine_by_correlation) fitted
-    again with ``model``. Learned keypoints sit on whole pixels, and a similarity holds no relief: this is what
-    brings PnP on hills within metres and the footprint centre nearer its truth.
+    again with ``model``. Learned keypoints sit on whole pixels: this is what brings PnP on hills within
+    metres.
 
     Args:
         view: the drone view.
         m: the chosen match (in the photo's pixels).
         tile_gray: the tile's image.
-        model: the transform of the final fit ('homography' for --transform auto).
+        model: the transform of the final fit (localize fits a similarity for --transform auto).
         correlate: place the correspondences by correlation first (for keypoints on whole pixels).
 
     Returns:

@@ -56,11 +56,6 @@ DOWNLOAD_ONLY = {
 }
 
 
-def matcher_names() -> tuple[str, ...]:
-    """Every name ``--matcher`` accepts, in the registry's order."""
-    return tuple(MATCHERS)
-
-
 def spec_of(name: str) -> MatcherSpec:
     """The registry entry of ``--matcher NAME``, or a one-line refusal that says what to use."""
     if name in DOWNLOAD_ONLY:
