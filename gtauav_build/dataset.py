@@ -67,16 +67,18 @@ class Dataset:
     def image(self, name: str) -> Path:
         """A drone image by its queries.image name; a name that leads out of drone/images is a DatasetError."""
         if why := unsafe_name(str(name)):
-            raise DatasetError(f"{self.table_path('queries')}: image {name!r} {why}; the table was not written by "
+            raise DatasetError(f"{self.table_path('queries')}: image {str(name)!r} {why}; the table was not written by "
                                "gtauav, or was edited: pair again")
         return self.drone_images / name
 
-    def tile_image(self, path: str) -> Path:
+    def tile_image(self, path: str, table: Path | None = None) -> Path:
         """A tile image by its tiles.path (relative to the dataset, maps/NN/... in multi-map datasets); a path
-        that leads out of the dataset is a DatasetError, so no table can make a reader open files elsewhere."""
+        that leads out of the dataset is a DatasetError naming ``table`` (default the dataset's tile table), so
+        no table can make a reader open files elsewhere."""
         if why := unsafe_name(str(path)):
-            raise DatasetError(f"{self.table_path('tiles')}: tile path {path!r} {why}; the table was not written "
-                               "by gtauav, or was edited: tile again")
+            raise DatasetError(f"{table or self.table_path('tiles')}: tile path {str(path)!r} {why}; the table was "
+                               "not written by gtauav, or was edited: "
+                               + ("tile again" if table is None else "rebuild it with `gtauav index`"))
         return self.path / path
 
     def refuse_as_output(self, out: Path) -> None:

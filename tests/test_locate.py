@@ -161,3 +161,138 @@ def test_exact_search_against_a_full_sort():
     subset = np.arange(0, 5000, 7)
     sub_ref = subset[np.argsort(-(q @ g[subset].T), axis=1, kind="stable")[:, :5]]
     np.testing.assert_array_equal(index.search(q, 5, subset)[1], sub_ref)
+
+
+def _one_line_refusal(r, code, needle):
+    assert r.exit_code == code and needle in r.output, r.output
+    assert "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1, r.output
+
+
+def test_an_index_or_fixes_go_only_where_nothing_else_lives(built, tmp_path):
+    """#37 items 1 and 6: `index --out` into a dataset replaced its tiles.parquet; `locate --out` into the
+    dataset or the index wrote fixes there."""
+    other = tmp_path / "D2x"
+    shutil.copytree(built["ds"], other)
+    before = (other / "tiles.parquet").read_bytes()
+    for out in (other, built["ds"], built["ds"] / "satellite"):
+        r = invoke("-q", "index", built["ds"], *MODEL, "--out", out, "--overwrite")
+        assert r.exit_code == 2 and "--out" in r.output and "Traceback" not in r.output, r.output
+    assert (other / "tiles.parquet").read_bytes() == before and not (other / "index.json").exists()
+    photo = built["photos"] / "P1.JPG"
+    for out in (built["ds"], built["ds"] / "drone", built["index"], built["index"] / "fixes", other):
+        r = invoke("-q", "locate", built["index"], photo, "--out", out)
+        assert r.exit_code == 2 and "--out" in r.output, r.output
+        assert not (out / "summary.json").exists() and not (out / "fixes.csv").exists()
+
+
+PROBE = """import sys
+from gtauav_build.tables.lock import writer_lock
+try:
+    with writer_lock(sys.argv[1]):
+        print("took it")
+except Exception as exc:
+    print("refused:", exc)
+"""
+
+
+def test_locate_holds_its_dataset_while_it_matches(built, tmp_path, monkeypatch):
+    """#37 item 2: a writer (`tile --overwrite`) of the index's dataset is refused while locate runs."""
+    import subprocess
+    import sys
+
+    from gtauav_build.locate import run
+
+    seen = []
+    real = run._match
+
+    def probing(*args, **kwargs):
+        if not seen:
+            seen.append(subprocess.run([sys.executable, "-c", PROBE, str(built["ds"])], capture_output=True,
+                                       text=True).stdout)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(run, "_match", probing)
+    r = invoke("-q", "locate", built["index"], built["photos"] / "P1.JPG", "--out", tmp_path / "fx")
+    assert r.exit_code == 0, r.output
+    assert seen and seen[0].startswith("refused:") and "being read by" in seen[0], seen
+    after = subprocess.run([sys.executable, "-c", PROBE, str(built["ds"])], capture_output=True, text=True).stdout
+    assert after.startswith("took it")  # and released at the end
+
+
+def test_forged_or_damaged_index_files_are_one_line_each(built, tmp_path):
+    """#37 items 3, 4, 5 and 14: sizes, names and values read from an index are checked before use."""
+    import numpy as np
+    import pyarrow as pa
+
+    photo = built["photos"] / "P1.JPG"
+    emb = np.load(built["index"] / "embeddings.npy")
+    record = json.loads((built["index"] / "index.json").read_text())
+
+    def forged(name, edit_record=None, files=None):
+        idx = tmp_path / name
+        shutil.copytree(built["index"], idx)
+        if edit_record is not None:
+            (idx / "index.json").write_text(json.dumps(edit_record(json.loads(json.dumps(record)))))
+        for fname, write in (files or {}).items():
+            write(idx / fname)
+        return invoke("-q", "locate", idx, photo, "--out", tmp_path / f"fx-{name}")
+
+    def model(**kw):
+        return lambda rec: {**rec, "model": {**rec["model"], **kw}}
+
+    _one_line_refusal(forged("huge", model(img_size=30000)), 1, "model.img_size is 30000, but must be at most 2048")
+    r = forged("net", model(backbone="no_such_net"))
+    _one_line_refusal(r, 1, "index.json: its model (backbone 'no_such_net'")
+    assert "--backbone no_such_net" not in r.output
+    nan, inf = emb.copy(), emb.copy()
+    nan[:] = np.nan
+    inf[3, 5] = np.inf
+    _one_line_refusal(forged("nan", files={"embeddings.npy": lambda p: np.save(p, nan)}), 1,
+                      "embeddings.npy: row 1 (tile 1 of tiles.parquet) holds NaN or infinite values")
+    _one_line_refusal(forged("inf", files={"embeddings.npy": lambda p: np.save(p, inf)}), 1,
+                      "embeddings.npy: row 4 (tile 4 of tiles.parquet) holds NaN or infinite values")
+    good = (built["index"] / "embeddings.npy").read_bytes()
+    _one_line_refusal(forged("cut", files={"embeddings.npy": lambda p: p.write_bytes(good[: len(good) // 2])}), 1,
+                      "embeddings.npy: not a readable embedding array")
+
+    def declared(p):  # a real .npy header declaring 4e10 rows, then a few bytes
+        with open(p, "wb") as fh:
+            np.lib.format.write_array_header_1_0(fh, {"descr": "<f4", "fortran_order": False,
+                                                      "shape": (40_000_000_000, emb.shape[1])})
+            fh.write(b"\0" * 64)
+
+    _one_line_refusal(forged("rows", files={"embeddings.npy": declared}), 1, "embeddings.npy: not a readable")
+    _one_line_refusal(forged("object", files={"embeddings.npy": lambda p: np.save(
+        p, np.array([{"a": 1}] * len(emb), dtype=object), allow_pickle=True)}), 1, "embeddings.npy: not a readable")
+    hnsw = {**record, "search": "hnsw", "hnsw": {"M": 32, "efConstruction": 80, "efSearch": 128}}
+    _one_line_refusal(forged("noise", lambda rec: hnsw, {"hnsw.faiss": lambda p: p.write_bytes(
+        np.random.default_rng(0).bytes(5000))}), 1, "hnsw.faiss: not a readable faiss index")
+    import faiss
+
+    from gtauav_build.locate.index import build_hnsw
+
+    faiss.write_index(build_hnsw(emb), str(tmp_path / "real.faiss"))
+    whole = (tmp_path / "real.faiss").read_bytes()
+    _one_line_refusal(forged("short", lambda rec: hnsw, {"hnsw.faiss": lambda p: p.write_bytes(whole[:len(whole) // 2])}),
+                      1, "hnsw.faiss: not a readable faiss index")
+    assert forged("hnsw", lambda rec: hnsw, {"hnsw.faiss": lambda p: p.write_bytes(whole)}).exit_code == 0
+
+    def escaping(p):  # a tile path that leads out of the dataset: the index's table is named, not the dataset's
+        import pyarrow.parquet as pq
+        t = pq.read_table(p)
+        paths = t.column("path").to_pylist()
+        pq.write_table(t.set_column(t.column_names.index("path"), "path", pa.array(["../../x.png"] + paths[1:])), p)
+
+    r = forged("path", files={"tiles.parquet": escaping})
+    _one_line_refusal(r, 1, f"{tmp_path / 'path' / 'tiles.parquet'}: tile path '../../x.png' climbs out")
+
+
+def test_photos_and_options_locate_cannot_use(built, tmp_path):
+    """#37 item 14: a FIFO as a photo, --radius with nothing to centre it on."""
+    import os
+
+    os.mkfifo(tmp_path / "pipe.jpg")
+    r = invoke("-q", "locate", built["index"], tmp_path / "pipe.jpg", "--out", tmp_path / "fx")
+    _one_line_refusal(r, 1, "pipe.jpg: not a regular file (a FIFO, socket or device)")
+    r = invoke("-q", "locate", built["index"], built["photos"] / "P1.JPG", "--out", tmp_path / "fx", "--radius", "300")
+    _one_line_refusal(r, 2, "--radius 300: metres around --near LAT,LON")

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import click
 
+from ..learn import MAX_IMG_SIZE
+
 MAX_ZOOM = 30  # 2^30 tiles across: finer than a millimetre on the whole Earth
 
 
@@ -268,7 +270,7 @@ BACKBONE = [
     click.option("--hub", is_flag=True, help="With --pretrained: timm's hub weights for other names (needs a network)."),
     click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
                  help="With --backbone: a local state dict (.pth / .safetensors, timm key names)."),
-    click.option("--img-size", type=click.IntRange(16, 2048), default=128, show_default=True,
+    click.option("--img-size", type=click.IntRange(16, MAX_IMG_SIZE), default=128, show_default=True,
                  help="With --backbone: the square input size."),
     click.option("--seed", type=int, default=0, show_default=True, help="With --backbone and no weights: the random init."),
 ]

@@ -18,6 +18,7 @@ from ..errors import DatasetError, GtauavError, InputError, UsageError
 from ..geo.crs import lonlat_by_map
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
+from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
 from ..tables.labels import label_set
 from ..tables.lock import locked
@@ -340,6 +341,7 @@ def evaluate(
     opts.validate()
     out = Path(out)
     Dataset.of(dataset).refuse_as_output(out)
+    refuse_output(out, "report")
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the report")
     t0 = time.perf_counter()

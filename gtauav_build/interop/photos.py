@@ -56,6 +56,7 @@ import math
 import os
 import re
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,7 +66,7 @@ from pyarrow import csv
 
 from ..errors import DatasetError, InputError
 from ..tables.atomic import atomic_path, refuse_existing
-from ..tables.images import require_regular
+from ..tables.images import check_decodable, require_regular
 from ..tables.lock import writer_lock
 
 XMP_FIELD = r'{p}:{name}\s*=\s*"([^"]*)"|<{p}:{name}>([^<]*)</{p}:{name}>'
@@ -135,13 +136,16 @@ def read_photo(path: Path) -> Photo:
     path = Path(path)
     require_regular(path, "photo")  # a FIFO would block Pillow forever
     try:
-        with Image.open(path) as im:
-            w, h = im.size
-            exif = im.getexif()
-            sub = dict(exif.get_ifd(EXIF_IFD)) if exif else {}
-            gps = dict(exif.get_ifd(GPS_IFD)) if exif else {}
-            im.draft("RGB", (max(1, w // 8), max(1, h // 8)))  # JPEG: decode reduced, just to know it decodes
-            im.load()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the size check below is ours
+            with Image.open(path) as im:
+                w, h = im.size
+                check_decodable(path, (w, h), str(im.format or ""), 8)
+                exif = im.getexif()
+                sub = dict(exif.get_ifd(EXIF_IFD)) if exif else {}
+                gps = dict(exif.get_ifd(GPS_IFD)) if exif else {}
+                im.draft("RGB", (max(1, w // 8), max(1, h // 8)))  # JPEG: decode reduced, just to know it decodes
+                im.load()
         with open(path, "rb") as fh:
             data = fh.read(XMP_SCAN_BYTES)
     except (OSError, UnidentifiedImageError, Image.DecompressionBombError, SyntaxError, ValueError) as exc:

@@ -19,6 +19,7 @@ from ..errors import InputError, UsageError, one_line
 from ..log import get_logger
 from ..tables.atomic import atomic_path
 from ..tables.schema import check
+from . import MAX_IMG_SIZE
 from .release import load_parts, release_parts
 from .weights import PACKAGED, load_packaged, no_source_message, read_state_file
 
@@ -279,7 +280,7 @@ CHECKPOINT_CONFIG = {  # what a checkpoint's config must hold for a model to be 
     "required": ["backbone", "img_size", "mean", "std"],
     "properties": {
         "backbone": {"type": "string", "minLength": 1},
-        "img_size": {"type": "integer", "minimum": 8, "maximum": 4096},
+        "img_size": {"type": "integer", "minimum": 8, "maximum": MAX_IMG_SIZE},
         "mean": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
         "std": {"type": "array", "items": {"type": "number", "exclusiveMinimum": 0}, "minItems": 3, "maxItems": 3},
         "temperature": {"type": "number", "exclusiveMinimum": 0},

@@ -66,6 +66,9 @@ def apply_recipe(name: str | None, given: dict, explicit: set[str]) -> tuple[dic
         else:
             out[key] = value
             lines.append(f"{key} = {value!r} (recipe {name})")
+    if "pretrained" in explicit and not out.get("pretrained") and "hub" not in explicit and out.get("hub"):
+        out["hub"] = False  # the recipe's hub is where its pretrained weights come from: none are wanted
+        lines.append("hub = False (--no-pretrained given: no weights to fetch)")
     if "label_smoothing" not in explicit:
         out["label_smoothing"] = INFONCE_SMOOTHING if out.get("loss") == "infonce" else 0.0
         lines.append(f"label_smoothing = {out['label_smoothing']!r} (recipe {name}: 0.1 for InfoNCE, as the official "

@@ -37,6 +37,7 @@ from ..evaluate.run import SHARDS_DIR, EvalOptions, altitude_bands, rank
 from ..geo.crs import ground_distance, lonlat_by_map
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
+from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
 from ..tables.images import header_size
 from ..tables.lock import locked
@@ -373,6 +374,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     ds = Dataset.of(dataset)
     out = Path(out)
     ds.refuse_as_output(out)
+    refuse_output(out, "report")
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the localization report")
     t0 = time.perf_counter()

@@ -33,12 +33,15 @@ import numpy as np
 import pyarrow as pa
 
 from ..dataset import Dataset
-from ..errors import DatasetError, UsageError
+from ..errors import DatasetError, UsageError, one_line
 from ..evaluate.shards import WORK_DIR, embed_on, remove_work
+from ..learn import MAX_IMG_SIZE
 from ..tables.atomic import atomic_path, write_text_atomic
+from ..tables.folders import refuse_output
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, file_sha256
+from ..tables.schema import check
 from ..version import __version__
 
 FORMAT = "gtauav-index/1"
@@ -112,11 +115,13 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
     from ..learn.model import load_checkpoint
 
     out = Path(out)
+    ds = Dataset.of(dataset)
+    ds.refuse_as_output(out)
+    refuse_output(out, "index")
     if (out / "index.json").exists() and not overwrite:
         raise DatasetError(f"{out}/index.json exists; pass --overwrite to replace the index")
     if (model is None) == (checkpoint is None):
         raise UsageError("give exactly one of --checkpoint and --backbone")
-    ds = Dataset.of(dataset)
     ds.require("tiles")
     tiles = ds.read("tiles", TILE_COLUMNS + (["map"] if ds.is_multi_map else []))
     tiles = tiles.select([c for c in TILE_COLUMNS + ["map"] if c in tiles.column_names])
@@ -290,13 +295,40 @@ def write_index(out: Path, ds: Dataset, tiles: pa.Table, embeddings: np.ndarray,
     return record
 
 
-def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
-    """An index folder, checked: its format, and (``check_dataset``) that the dataset's tiles are the ones
-    it was built from. One-line errors naming what differs and the fix."""
+INDEX_RECORD = {  # what index.json must hold; every size in it bounded before anything is allocated by it
+    "type": "object",
+    "required": ["format", "dataset", "dataset_fingerprint", "model", "embedding_dim", "tiles", "search", "maps",
+                 "multi_map"],
+    "properties": {
+        "dataset": {"type": "string", "minLength": 1},
+        "dataset_fingerprint": {"type": "object"},
+        "model": {"type": "object", "required": ["backbone", "img_size"], "properties": {
+            "backbone": {"type": "string", "minLength": 1},
+            "img_size": {"type": "integer", "minimum": 8, "maximum": MAX_IMG_SIZE},
+            "checkpoint": {"type": "string", "minLength": 1}, "init": {"type": "object"}}},
+        "embedding_dim": {"type": "integer", "minimum": 1, "maximum": 65536},
+        "tiles": {"type": "integer", "minimum": 1},
+        "search": {"enum": ["exact", "hnsw"]},
+        "hnsw": {"type": ["object", "null"], "properties": {
+            "efSearch": {"type": "integer", "minimum": 1, "maximum": 65536}}},
+        "maps": {"type": "object", "minProperties": 1, "additionalProperties": {
+            "type": "object", "required": ["crs_wkt"], "properties": {"crs_wkt": {"type": ["string", "null"]}}}},
+        "multi_map": {"type": "boolean"},
+    },
+}
+MAX_RECORD_BYTES = 1 << 24
+FINITE_CHUNK = 65536  # embedding rows checked at once (memory-mapped: a gallery is never read whole)
+
+
+def read_index_record(path: Path) -> dict:
+    """INDEX/index.json, checked against INDEX_RECORD: one-line errors naming the key, its value and the fix."""
     path = Path(path)
     rec_path = path / "index.json"
     if not rec_path.is_file():
         raise DatasetError(f"{path}: not a gtauav index (no index.json); build one with `gtauav index DATASET --out {path}`")
+    if rec_path.stat().st_size > MAX_RECORD_BYTES:  # ours are a few kB; a larger one is not ours
+        raise DatasetError(f"{rec_path}: {rec_path.stat().st_size} bytes, not an index record; "
+                           f"rebuild the index with `gtauav index DATASET --out {path} --overwrite`")
     try:
         record = json.loads(rec_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -304,6 +336,18 @@ def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
     if not isinstance(record, dict) or record.get("format") != FORMAT:
         raise DatasetError(f"{rec_path}: format {record.get('format') if isinstance(record, dict) else None!r}, "
                            f"not {FORMAT!r}; rebuild it with `gtauav index`")
+    check(record, INDEX_RECORD, str(rec_path), f"rebuild the index with `gtauav index DATASET --out {path} --overwrite`",
+          DatasetError)
+    return record
+
+
+def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
+    """An index folder, checked: its record, its files (readable, of the recorded shape, finite) and
+    (``check_dataset``) that the dataset's tiles are the ones it was built from. One-line errors naming
+    what differs and the fix."""
+    path = Path(path)
+    record = read_index_record(path)
+    rebuild = f"rebuild it with `gtauav index DATASET --out {path} --overwrite`"
     if check_dataset:
         ds = Dataset(record["dataset"])
         if not ds.manifest_path.exists():
@@ -312,15 +356,52 @@ def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
         if now != record["dataset_fingerprint"]:
             raise DatasetError(f"{path}: stale: the tiles of {ds.path} changed since the index was built; rebuild it "
                                f"with `gtauav index {ds.path} ... --out {path} --overwrite`")
-    emb = np.load(path / "embeddings.npy", mmap_mode="r", allow_pickle=False)
+    emb = _open_embeddings(path / "embeddings.npy", rebuild)
     tiles = read_table(path / "tiles.parquet", TILE_COLUMNS, what="index tile table")
-    if emb.ndim != 2 or emb.shape != (tiles.num_rows, record["embedding_dim"]):
-        raise DatasetError(f"{path}: embeddings.npy is {emb.shape}, not ({tiles.num_rows}, {record['embedding_dim']}); "
-                           "rebuild the index")
-    ann = None
-    if record.get("search") == "hnsw":
-        import faiss
-
-        ann = faiss.read_index(str(path / "hnsw.faiss"))
-        ann.hnsw.efSearch = record["hnsw"]["efSearch"]
+    want = (record["tiles"], record["embedding_dim"])
+    if emb.shape != want or tiles.num_rows != record["tiles"]:
+        raise DatasetError(f"{path}: embeddings.npy is {emb.shape[0]} x {emb.shape[1]} and tiles.parquet has "
+                           f"{tiles.num_rows} rows, but index.json records {want[0]} x {want[1]}; {rebuild}")
+    ann = _open_hnsw(path / "hnsw.faiss", record, rebuild) if record["search"] == "hnsw" else None
     return GalleryIndex(path, record, tiles, emb, ann)
+
+
+def _open_embeddings(file: Path, rebuild: str) -> np.ndarray:
+    """embeddings.npy memory-mapped and checked: a 2-d float32 array that fits its file, every value finite."""
+    try:
+        emb = np.load(file, mmap_mode="r", allow_pickle=False)
+    except FileNotFoundError:
+        raise DatasetError(f"{file}: missing; {rebuild}") from None
+    except (ValueError, OSError, EOFError) as exc:  # truncated, a header past the file, an object array
+        raise DatasetError(f"{file}: not a readable embedding array ({one_line(exc, 160)}); {rebuild}") from None
+    if not isinstance(emb, np.ndarray) or emb.ndim != 2 or emb.dtype != np.float32:
+        raise DatasetError(f"{file}: holds {getattr(emb, 'dtype', type(emb).__name__)} of shape "
+                           f"{getattr(emb, 'shape', '?')}, not a 2-d float32 array; {rebuild}")
+    for s in range(0, len(emb), FINITE_CHUNK):
+        bad = ~np.isfinite(emb[s:s + FINITE_CHUNK]).all(axis=1)
+        if bad.any():
+            row = s + int(np.argmax(bad))
+            raise DatasetError(f"{file}: row {row + 1} (tile {row + 1} of tiles.parquet) holds NaN or infinite "
+                               f"values; {rebuild}")
+    return emb
+
+
+def _open_hnsw(file: Path, record: dict, rebuild: str):
+    """The HNSW graph, checked: faiss can read it, and it holds the index's tiles at its dimension."""
+    try:
+        import faiss
+    except ImportError:
+        raise UsageError(f"{file.parent}: its search is hnsw, which needs faiss: pip install faiss-cpu "
+                         "(or gtauav[index])") from None
+    if not file.is_file():
+        raise DatasetError(f"{file}: missing; {rebuild}")
+    try:
+        ann = faiss.read_index(str(file))
+    except RuntimeError as exc:  # faiss reports a damaged file as a RuntimeError with a C++ trace
+        raise DatasetError(f"{file}: not a readable faiss index ({one_line(str(exc).splitlines()[-1], 120)}); "
+                           f"{rebuild}") from None
+    if not hasattr(ann, "hnsw") or ann.ntotal != record["tiles"] or ann.d != record["embedding_dim"]:
+        raise DatasetError(f"{file}: an index of {ann.ntotal} vectors of {ann.d} dimensions, not the HNSW graph of "
+                           f"{record['tiles']} x {record['embedding_dim']} index.json records; {rebuild}")
+    ann.hnsw.efSearch = (record.get("hnsw") or {}).get("efSearch", HNSW_EF_SEARCH)
+    return ann

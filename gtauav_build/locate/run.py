@@ -29,6 +29,7 @@ import shapely
 from pyarrow import csv
 from tqdm import tqdm
 
+from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
@@ -40,10 +41,11 @@ from ..localize.run import Candidate, QueryJob, localize_one
 from ..log import progress_enabled
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
+from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
-from ..tables.lock import locked
+from ..tables.lock import locked, reader_lock
 from ..tiles.maps import lonlat_wkt
-from .index import GalleryIndex, model_identity, open_index, same_model, weights_digest
+from .index import GalleryIndex, model_identity, open_index, read_index_record, same_model, weights_digest
 
 DEFAULT_RADIUS = 500.0  # metres around the previous fix (--sequence) when --radius is not given
 
@@ -75,6 +77,9 @@ class LocateOptions:
             raise UsageError(f"--radius {self.radius}: must be a positive number of metres")
         if self.near is not None and self.radius is None:
             raise UsageError("--near needs --radius M (metres around it to search)")
+        if self.radius is not None and self.near is None and not self.sequence:
+            raise UsageError(f"--radius {self.radius:g}: metres around --near LAT,LON or, with --sequence, around the "
+                             "previous fix; give one of them, or leave --radius out")
         if self.altitude is not None and not self.altitude > 0:
             raise UsageError(f"--altitude {self.altitude}: must be a positive height above the ground (m)")
         if self.near is not None and not (abs(self.near[0]) <= 90 and abs(self.near[1]) <= 180):
@@ -102,6 +107,8 @@ def collect_photos(inputs: list[Path], recursive: bool = False) -> list[Photo]:
             paths += find_photos(p, recursive)
         elif p.is_file():
             paths.append(p)
+        elif p.exists():  # a FIFO or a device would block or stream without end
+            raise InputError(f"{p}: not a regular file (a FIFO, socket or device); give photo files or folders")
         else:
             raise InputError(f"{p}: no such photo or folder")
     if not paths:
@@ -152,7 +159,7 @@ class _Gallery:
                      else np.full(t.num_rows, None, dtype=object))
         self.xy = np.stack([t.column("center_x").to_numpy(), t.column("center_y").to_numpy()], -1)
         self.bounds = np.stack([t.column(c).to_numpy() for c in ("minx", "miny", "maxx", "maxy")], -1)
-        self.paths = [str(index.dataset.tile_image(p)) for p in t.column("path").to_pylist()]
+        self.paths = [str(index.dataset.tile_image(p, index.path / "tiles.parquet")) for p in t.column("path").to_pylist()]
         self.crs = {(None if not index.record["multi_map"] else name): m["crs_wkt"]
                     for name, m in index.record["maps"].items()}
 
@@ -193,7 +200,12 @@ def _model(index: GalleryIndex, model, checkpoint: Path | None):
             if not checkpoint.is_file():
                 raise DatasetError(f"{index.path}: its model {checkpoint} is gone; give --checkpoint")
         elif rec.get("init", {}).get("kind") == "packaged":
-            model = build_model(rec["backbone"], rec["img_size"], pretrained=True)
+            try:
+                model = build_model(rec["backbone"], rec["img_size"], pretrained=True)
+            except UsageError as exc:  # the names come from index.json, not from an option the user gave
+                raise DatasetError(f"{index.path}/index.json: its model (backbone {rec['backbone']!r}, input "
+                                   f"{rec['img_size']} px) cannot be rebuilt here ({str(exc).partition(': ')[2][:160]}); "
+                                   "give the index's model with --checkpoint or --backbone, or rebuild the index") from None
         else:
             raise UsageError(f"{index.path}: built with a {rec.get('init', {}).get('kind')} {rec['backbone']}; give the "
                              "same model options as `gtauav index` had (--backbone, --weights or --checkpoint)")
@@ -289,8 +301,17 @@ def locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions,
     """
     opts.validate()
     out = Path(out)
+    refuse_output(out, "fixes", inputs=(("index", index_path),))
+    ds = Dataset(read_index_record(index_path)["dataset"])
+    ds.refuse_as_output(out)
     if (out / "summary.json").exists() and not overwrite:
         raise DatasetError(f"{out}/summary.json exists; pass --overwrite to replace these fixes")
+    with reader_lock(ds.path):  # its tiles are matched until the end: no `tile --overwrite` meanwhile
+        return _locate(index_path, inputs, out, opts, model, checkpoint, recursive)
+
+
+def _locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions, model, checkpoint,
+            recursive: bool) -> dict:
     t0 = time.perf_counter()
     index = open_index(index_path)
     gallery = _Gallery(index)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import stat
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -53,8 +54,10 @@ def header_size(path: Path) -> tuple[int, int, str]:
 
     require_regular(path)
     try:
-        with Image.open(path) as im:  # Pillow's own bomb check is ours to make (below): sizes only here
-            return im.size[0], im.size[1], str(im.format or "")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the bomb check is ours (check_decodable)
+            with Image.open(path) as im:
+                return im.size[0], im.size[1], str(im.format or "")
     except Image.DecompressionBombError as exc:
         raise InputError(f"{path}: its header declares too many pixels to decode ({exc})") from None
     except (OSError, UnidentifiedImageError, ValueError, SyntaxError) as exc:

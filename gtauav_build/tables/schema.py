@@ -110,4 +110,8 @@ def _expected(err) -> str:
                                          for k in kinds)
     if err.validator in ("minimum", "exclusiveMinimum"):
         return f"must be {'at least' if err.validator == 'minimum' else 'above'} {err.validator_value}"
+    if err.validator in ("maximum", "exclusiveMaximum"):
+        return f"must be {'at most' if err.validator == 'maximum' else 'below'} {err.validator_value}"
+    if err.validator == "enum":
+        return "must be one of " + ", ".join(json.dumps(v) for v in err.validator_value)
     return err.message
