@@ -278,3 +278,95 @@ def test_device_and_pose_names_refused_at_the_door(built, tmp_path):
         ds / "rejects.parquet").to_pylist()}
     assert "names no file" in reasons["."] and "names no file" in reasons["sub/"] and "names no file" in reasons[".png"]
     assert "control character" in reasons["a\x00b.png"] and "ok.png" not in reasons
+
+
+def _refused(r, code, *needles):
+    assert r.exit_code == code, r.output
+    assert "Traceback" not in r.output and all(n in r.output for n in needles), r.output
+
+
+def test_views_redrawn_from_another_pose_file_make_the_pairs_stale(built, tmp_path):
+    """#37 item 7: `render` with poses_b after `pair` with poses redrew every paired view; eval scored them
+    against the first flight's labels (R@1 0%) and validate said nothing."""
+    ds = tmp_path / "ds"
+    shutil.copytree(built, ds, symlinks=True)
+    other = tmp_path / "poses_b.csv"
+    write_poses_csv(other, sample_poses((1000, 4744, 1256, 5000), 12, seed=3,
+                                        ranges=PoseRanges(alt=(50, 80), width=64, height=48)))
+    assert invoke("-q", "render", ds, "--mosaic", built.parent / "m.tif", "--poses", other).exit_code == 0
+    for args in (["eval", ds, "--out", tmp_path / "ev", "--backbone", "resnet18", "--img-size", "32"],
+                 ["train", ds, "--out", tmp_path / "run", "--backbone", "resnet18", "--img-size", "32"],
+                 ["localize", ds, "--out", tmp_path / "loc", "--backbone", "resnet18", "--img-size", "32"]):
+        _refused(invoke("-q", *args), 1, "its pairs are stale", "redrawn from other poses",
+                 f"--poses {other} --overwrite")
+    r = invoke("validate", ds)
+    assert "rendered from another pose than their query's" in r.output
+    assert invoke("-q", "pair", ds, "--poses", other, "--overwrite").exit_code == 0  # pairing the views' poses mends it
+    assert not [f for f in validate(ds).errors if f.check == "files"]
+
+
+def _sparse(path, side, dtype, count):
+    import rasterio
+    from rasterio.transform import from_origin
+
+    with rasterio.open(path, "w", driver="GTiff", width=side, height=side, count=count, dtype=dtype,
+                       crs="EPSG:32633", transform=from_origin(0, 6000, 0.05, 0.05), tiled=True,
+                       compress="deflate", sparse_ok=True) as dst:
+        dst.write(np.ones((count, 256, 256), dtype), window=((0, 256), (0, 256)))
+    return path
+
+
+def test_forged_sparse_rasters_are_refused_by_every_reader(built, tmp_path):
+    """#37 item 8: a sparse GeoTIFF declaring 30 GB as render --mosaic, or 25 GB as pair --dem or --dsm, hung in
+    the downsampled read; tile already refused such a file."""
+    mosaic = _sparse(tmp_path / "mosaic.tif", 100_000, "uint8", 3)
+    dem = _sparse(tmp_path / "dem.tif", 80_000, "float32", 1)
+    ds = tmp_path / "ds"
+    shutil.copytree(built, ds, symlinks=True)
+    poses = built.parent / "poses.csv"
+    _refused(invoke("-q", "render", ds, "--mosaic", mosaic, "--poses", poses, "--overwrite"), 2,
+             f"{mosaic}: this mosaic's header declares 100000 x 100000 pixels", "forged, or mostly empty")
+    for args in (["pair", ds, "--poses", poses, "--dem", dem, "--overwrite"],
+                 ["render", ds, "--mosaic", built.parent / "m.tif", "--poses", poses, "--dsm", dem]):
+        _refused(invoke("-q", *args), 2, f"{dem}: this elevation model's header declares 80000 x 80000")
+
+
+def test_a_dem_without_heights_is_refused_before_any_work(built, tmp_path):
+    """#37 item 9: localize --dem on an all-NaN DEM fell back to the homography for every query without a word,
+    and pair blamed the DEM's coverage."""
+    import rasterio
+    from rasterio.transform import from_origin
+
+    dem = tmp_path / "nan.tif"
+    with rasterio.open(dem, "w", driver="GTiff", width=64, height=64, count=1, dtype="float32", crs="EPSG:32633",
+                       transform=from_origin(900, 5100, 8.0, 8.0)) as dst:
+        dst.write(np.full((1, 64, 64), np.nan, np.float32))
+    ds = tmp_path / "ds"
+    shutil.copytree(built, ds, symlinks=True)
+    _refused(invoke("-q", "pair", ds, "--poses", built.parent / "poses.csv", "--dem", dem, "--overwrite"), 1,
+             f"{dem}: has no heights over the area needed")
+    _refused(invoke("-q", "localize", built, "--out", tmp_path / "loc", "--backbone", "resnet18", "--img-size", "32",
+                    "--dem", dem), 1, f"{dem}: has no heights over the area needed")
+    assert not (tmp_path / "loc" / "metrics.json").exists()
+
+
+def test_a_report_is_read_back_only_against_its_own_dataset(built, tmp_path):
+    """#37 item 10: `poses refine` took another dataset's localize report (same image names, other poses)."""
+    ds = tmp_path / "ds"
+    shutil.copytree(built, ds, symlinks=True)
+    report = tmp_path / "loc"
+    r = invoke("-q", "localize", ds, "--out", report, "--backbone", "resnet18", "--img-size", "32", "--matcher", "sift",
+               "--top-k", "3")
+    assert r.exit_code in (0, 1) and (report / "metrics.json").exists(), r.output
+    assert invoke("-q", "poses", "refine", ds, "--localized", report, "--out", tmp_path / "ok.csv").exit_code == 0
+    other = tmp_path / "other"  # the same world and image names, paired with other poses
+    shutil.copytree(built, other, symlinks=True)
+    poses_b = tmp_path / "poses_b.csv"
+    write_poses_csv(poses_b, sample_poses((1000, 4744, 1256, 5000), 12, seed=4,
+                                          ranges=PoseRanges(alt=(50, 80), width=64, height=48)))
+    assert invoke("-q", "render", other, "--mosaic", built.parent / "m.tif", "--poses", poses_b).exit_code == 0
+    assert invoke("-q", "pair", other, "--poses", poses_b, "--overwrite").exit_code == 0
+    _refused(invoke("-q", "poses", "refine", other, "--localized", report, "--out", tmp_path / "bad.csv"), 1,
+             f"{report}: a localize report on {ds}", f"not on {other}")
+    assert not (tmp_path / "bad.csv").exists()
+    _refused(invoke("-q", "validate", other, "--localized", report), 1, "a localize report on")

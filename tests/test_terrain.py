@@ -245,7 +245,7 @@ def test_rays_that_miss_go_out_of_range_or_off_the_dem_say_so():
     assert hits.ok.tolist() == [True, False, False, False, False]
     assert "above the horizon" in hits.reason[1]
     assert "leaves the DEM" in hits.reason[2]
-    assert "does not cover the camera" in hits.reason[3]
+    assert "no height at the camera's position" in hits.reason[3]
     assert "at or below the ground" in hits.reason[4]
     far = cast_rays(o[:1] + [0, 0, 0], np.array([[1.0, 0, -0.01]]), FlatTerrain(0.0), max_range=500)
     assert "farther than --max-range" in far.reason[0]

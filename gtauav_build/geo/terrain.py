@@ -33,7 +33,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..log import get_logger
-from ..tables.images import require_regular
+from ..tables.images import check_declared_raster, require_regular
 from .crs import lonlat_to_dataset
 
 ALT_REFS = ("agl", "asl", "takeoff")
@@ -238,6 +238,7 @@ def open_dem(path: Path, crs_wkt: str | None, bounds: tuple[float, float, float,
     path = Path(path)
     require_regular(path, "elevation model")
     with rasterio.open(path) as src:
+        check_declared_raster(path, src.width, src.height, 1, np.dtype(src.dtypes[0]).itemsize, "elevation model")
         if (src.crs is None) != (crs_wkt is None):
             raise InputError(f"{path}: {'has no CRS' if src.crs is None else 'has a CRS'} but the dataset "
                              f"{'has one' if crs_wkt else 'is in a local metric frame'}; give a DEM in the "
@@ -270,6 +271,9 @@ def open_dem(path: Path, crs_wkt: str | None, bounds: tuple[float, float, float,
         get_logger("terrain").warning(f"{path}: read {shrink:.1f}x coarser than its own cells (the area would "
                                       f"hold {rows * cols / 1e6:.0f} Mpx of it)")
     heights = np.ma.filled(z.astype(np.float64), np.nan)
+    if not np.isfinite(heights).any():
+        raise InputError(f"{path}: has no heights over the area needed (every cell there is NaN or nodata); give a "
+                         "DEM with heights over the map")
     lat = max(abs(wt.f), abs(wt.f - cell_y * shape[0]))  # a geographic grid: its cells narrow towards the poles
     wide = metres * (np.cos(np.radians(min(lat, 89.0))) if metres == DEGREE_M else 1.0)
     return GridTerrain(heights, float(wt.c), float(wt.f), cell_x, cell_y, res=min(cell_x * wide, cell_y * metres),
@@ -311,7 +315,8 @@ HIT, LOST, FAR, GRAZING, UP, UNCOVERED, BELOW = range(7)
 REASONS = np.array([None, "the footprint leaves the DEM's coverage",
                     "a ray meets the ground farther than --max-range from the camera",
                     "a ray did not meet the ground within the steps allowed (grazing the terrain)",
-                    "a ray points above the horizon", "the DEM does not cover the camera's position",
+                    "a ray points above the horizon",
+                    "the DEM has no height at the camera's position (outside it, or NaN or nodata there)",
                     "the camera is at or below the ground (DEM)"], dtype=object)
 
 
@@ -548,7 +553,8 @@ def camera_heights(x, y, alt, alt_ref, terrain: Terrain, takeoff_z=None) -> tupl
     why = np.full(len(alt), None, dtype=object)
     why[(ref == "takeoff") & np.isnan(takeoff_z)] = ("alt_ref takeoff needs the take-off point: a "
                                                      "takeoff_elevation column, or takeoff_x, takeoff_y on the DEM")
-    why[np.isnan(ground) & (why == None)] = "the DEM does not cover the camera's position"  # noqa: E711
+    why[np.isnan(ground) & (why == None)] = ("the DEM has no height at the camera's position (outside it, or NaN "  # noqa: E711
+                                             "or nodata there)")
     return z, why
 
 

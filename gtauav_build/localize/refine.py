@@ -26,14 +26,37 @@ from ..tables.geoparquet import read_table
 CAMERA_COLUMNS = ("alt", "roll", "pitch", "fx", "fy", "cx", "cy", "width", "height")
 
 
-def read_localized(folder: Path) -> tuple[pa.Table, dict]:
-    """localized.parquet and metrics.json of a finished `gtauav localize` report; else a one-line error."""
+def read_localized(folder: Path, dataset=None) -> tuple[pa.Table, dict]:
+    """localized.parquet and metrics.json of a finished `gtauav localize` report, checked to be a report on
+    ``dataset`` (its queries table as it is now) when given; else a one-line error."""
     folder = Path(folder)
     path = folder / "localized.parquet"
     if not (folder / "metrics.json").exists() or not path.exists():
         raise DatasetError(f"{folder}: no finished `gtauav localize` report there (metrics.json, localized.parquet)")
-    return read_table(path, ["query_id", "localized", "x", "y"], what="localized table"), json.loads(
-        (folder / "metrics.json").read_text())
+    try:
+        metrics = json.loads((folder / "metrics.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{folder}/metrics.json: not valid JSON ({exc}); rerun `gtauav localize`") from None
+    if not isinstance(metrics, dict) or "localized" not in metrics:
+        raise DatasetError(f"{folder}/metrics.json: not a `gtauav localize` report (an eval report?); give the "
+                           "folder `gtauav localize --out` wrote")
+    if dataset is not None:
+        _same_dataset(folder, metrics, Dataset.of(dataset))
+    return read_table(path, ["query_id", "localized", "x", "y"], what="localized table"), metrics
+
+
+def _same_dataset(folder: Path, metrics: dict, ds: Dataset) -> None:
+    """Refuse a report made on another dataset, or on this one before its queries were paired again."""
+    recorded = metrics.get("dataset_fingerprint")
+    if recorded is None:  # a report from before fingerprints: only a path naming another dataset tells
+        named = Path(str(metrics.get("dataset", "")))
+        same = not (named / "dataset.json").is_file() or named.resolve() == ds.path.resolve()
+    else:
+        same = recorded == ds.fingerprints(("queries",))
+    if not same:
+        raise DatasetError(f"{folder}: a localize report on {metrics.get('dataset')!s}"
+                           + ("" if recorded is None else " (or on this dataset before it was paired again)")
+                           + f", not on {ds.path} as it is now; run `gtauav localize {ds.path} --out NEW` and give that")
 
 
 def refine_poses(dataset: Path, localized: Path, out: Path, overwrite: bool = False) -> dict:
@@ -53,7 +76,7 @@ def refine_poses(dataset: Path, localized: Path, out: Path, overwrite: bool = Fa
     ds.require("pairing")
     out = Path(out)
     refuse_existing(out, overwrite)
-    loc, metrics = read_localized(localized)
+    loc, metrics = read_localized(localized, ds)
     multi = ds.is_multi_map
     q = ds.read("queries", ["query_id", "image", "cam_x", "cam_y", "yaw", *CAMERA_COLUMNS, *(["map"] if multi else [])])
     rows = {r["query_id"]: r for r in loc.to_pylist()}

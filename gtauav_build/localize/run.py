@@ -378,6 +378,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     if (out / "metrics.json").exists() and not overwrite:
         raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the localization report")
     t0 = time.perf_counter()
+    terrain = _terrain_source(ds, opts.dem)  # read and checked before anything is embedded
     ranked = rank(ds, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k,
                   executor=executor, work=out / SHARDS_DIR)
     k = min(opts.top_k, ranked.gallery_size)
@@ -389,7 +390,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     t_table = ds.read("tiles", ["minx", "miny", "maxx", "maxy"])
     jobs = _jobs(ds, q_table, t_table, ranked, k)
     t1 = time.perf_counter()
-    results, pool_info = match_all(jobs, opts, opts.ranking.query_location, executor, _terrain_source(ds, opts.dem))
+    results, pool_info = match_all(jobs, opts, opts.ranking.query_location, executor, terrain)
     t_match = time.perf_counter() - t1
 
     e = _estimates(ds, ranked, results, q_table, t_table)
@@ -413,7 +414,9 @@ def _terrain_source(ds: Dataset, dem: Path | None) -> TerrainSource | None:
         raise UsageError(f"--dem: {ds.path} holds {len(ds.maps())} maps in their own CRSs; localize one map's dataset "
                          "on its DEM at a time")
     m = ds.maps()[0]
-    return TerrainSource.of(dem, m.crs_wkt, m.grid.bounds)
+    source = TerrainSource.of(dem, m.crs_wkt, m.grid.bounds)
+    source.terrain()  # here, once: a DEM that cannot serve (coverage, no heights, a forged size) is refused now
+    return source
 
 
 @dataclass
@@ -492,6 +495,7 @@ def _metrics(ds: Dataset, ranked, results, e: _Estimates, opts: LocalizeOptions,
     refined_dis1, retrieval_dis1 = float(err.mean()), float(r_err.mean())
     return {
         "dataset": str(ds.path),
+        "dataset_fingerprint": ds.fingerprints(("queries",)),  # refine and validate check a report is this one's
         "model": ranked.source,
         "settings": {"top_k": k, "split": opts.ranking.split, "queries": opts.ranking.queries,
                      "gallery": opts.ranking.gallery,

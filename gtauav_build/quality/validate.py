@@ -157,13 +157,13 @@ def validate(dataset: Path, decode: bool = True, texture_threshold: float = 6.0,
     if "queries" in tables:
         _check_queries(rep, dataset, man, tables, tiles, decode, texture_threshold)
     if localized is not None:
-        _check_headings(rep, localized)
+        _check_headings(rep, dataset, localized)
     return rep
 
 
-def _check_headings(rep: Report, localized: Path) -> None:
+def _check_headings(rep: Report, dataset: Path, localized: Path) -> None:
     """A warning naming the photos whose match faces elsewhere than their yaw says (a flipped heading)."""
-    table, metrics = read_localized(localized)
+    table, metrics = read_localized(localized, dataset)
     if "heading_disagrees" not in table.column_names:
         rep.add("warning", "heading", f"{localized}: written by an older `gtauav localize` without headings; rerun it")
         return

@@ -14,6 +14,7 @@ import numpy as np
 from ..errors import InputError
 from ..geo.terrain import open_dem
 from ..tables.atomic import atomic_path, refuse_existing
+from ..tables.images import check_declared_raster
 from ..tiles.source import open_mosaic
 from .sunlight import Sun, shade_image, shading
 
@@ -43,6 +44,7 @@ def write_true_ortho(mosaic_path: Path, dem_path: Path, out: Path, sun: Sun, ove
     out = Path(out)
     refuse_existing(out, overwrite)
     with open_mosaic(mosaic_path) as mosaic:
+        check_declared_raster(mosaic.path, mosaic.width, mosaic.height, len(mosaic.color_bands), 1, "mosaic")
         terrain = open_dem(dem_path, mosaic.crs_wkt, mosaic.bounds)
         colour = [b - 1 for b in mosaic.color_bands]
         x0, y0, rx, ry = mosaic.x0, mosaic.y0, mosaic.res_x, mosaic.res_y

@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import InputError, UsageError
 from ..geo.camera import pixel_rays, rotation
 from ..geo.terrain import Terrain, cast_rays
+from ..tables.images import check_declared_raster
 from ..tiles.source import Mosaic
 from .sunlight import Sun, shade_image, view_shading
 
@@ -43,6 +44,7 @@ class Texture:
     @classmethod
     def from_mosaic(cls, mosaic: Mosaic, budget: int = TEXTURE_BUDGET) -> "Texture":
         """The mosaic's pixels, downsampled to fit ``budget`` bytes, as a texture to render from."""
+        check_declared_raster(mosaic.path, mosaic.width, mosaic.height, len(mosaic.color_bands), 1, "mosaic")
         scale = max(1, math.ceil(math.sqrt(mosaic.width * mosaic.height * 3 / budget)))
         if scale == 1:
             rgb, _ = mosaic.read(0, mosaic.height, 0, mosaic.width)

@@ -24,16 +24,17 @@ from tqdm import tqdm
 
 from ..cluster.cache import forget, shared
 from ..cluster.executor import open_executor
-from ..errors import InputError, UsageError
+from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import lonlat_to_dataset
 from ..geo.terrain import open_dem
 from ..log import get_logger, progress_enabled
 from ..pairing.poses import CameraDefaults, load_poses
 from ..tables.atomic import atomic_path, remove_stale_temporaries
+from ..tables.geoparquet import read_table
 from ..tables.lock import locked
-from ..tables.manifest import file_fingerprint
-from ..tables.renders import Journal, drawn_as, read_records, write_records
+from ..tables.manifest import file_fingerprint, mark_stale, read_manifest
+from ..tables.renders import Journal, drawn_as, read_records, view_mismatch, write_records
 from ..tiles.source import open_mosaic
 from .render import RENDER_VERSION, STYLES, Texture, apply_style, render_view
 from .sunlight import Sun, parse_sun, view_sun
@@ -109,6 +110,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     source.release()
     remove_stale_temporaries(out_dir)  # a worker killed mid-write leaves one; all are done, and we hold the lock
     write_records(dataset, read_records(dataset))
+    _stale_pairs(Path(dataset), poses_path)
     seconds = time.perf_counter() - t0
     for name, why in failed[:5]:
         log.warning(f"not rendered: {why}")
@@ -120,6 +122,30 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         raise InputError(f"no view rendered: {summary.refused_rows} pose rows refused, {summary.failed} views failed, "
                          f"e.g. {summary.reasons[0][1] if summary.reasons else 'no poses'}; every reason in {rejects}")
     return summary
+
+
+def _stale_pairs(dataset: Path, poses_path: Path) -> None:
+    """Mark the pairing stale when views it paired now show other poses than its queries' (another pose file
+    rendered after `gtauav pair`): eval, train and localize then refuse it instead of scoring views against
+    another flight's labels."""
+    queries = dataset / "queries.parquet"
+    if not queries.exists():
+        return
+    try:
+        q = read_table(queries, ["image", "pose_digest"], what="queries table").to_pydict()
+    except DatasetError:
+        return  # a table written before pose digests, or damaged: pair and validate say so
+    records = read_records(dataset)
+    other = [n for n, d in zip(q["image"], q["pose_digest"])
+             if view_mismatch(records.get(n), dataset / "drone" / "images" / n, d) == "other pose"]
+    if other:
+        paired = (read_manifest(dataset).get("pairing") or {}).get("arguments", {}).get("poses", "its pose file")
+        mark_stale(dataset, "pairing", f"{len(other)} of its drone views, e.g. {other[0]}, were redrawn from other "
+                   f"poses ({poses_path}) after pairing with {paired}",
+                   f"pair with the poses the views show (`gtauav pair {dataset} --poses {poses_path} --overwrite`), "
+                   f"or render {paired} again")
+        log.warning(f"{dataset}: {len(other)} paired view(s) now show the poses of {poses_path}; the pairs are stale "
+                    "until `gtauav pair` runs with that file")
 
 
 def _check_options(style: str, size, sun: str | None, surface) -> Sun | str | None:

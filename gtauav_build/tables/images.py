@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, UsageError
 
 MAX_DECODED_PIXELS = 150_000_000  # 450 MB as colour: above any drone camera (DJI's 48 Mpx), far below the RAM
 REDUCTIONS = (8, 4, 2)
@@ -45,6 +45,36 @@ def require_regular(path: Path, what: str = "image") -> None:
     if not stat.S_ISREG(mode):
         kind = "a FIFO" if stat.S_ISFIFO(mode) else "a folder" if stat.S_ISDIR(mode) else "not a regular file"
         raise InputError(f"{path}: is {kind}, not an {what} file; put the {what} itself there")
+
+
+MAX_DECLARED_RATIO = 1000  # declared pixel bytes per file byte: more than deflate reaches on anything but nodata
+MIN_CHECKED_BYTES = 1 << 28  # rasters declaring less than 256 MB of pixels are read whatever their file
+
+
+def check_declared_raster(path: Path, width: int, height: int, bands: int, itemsize: int, what: str = "raster",
+                          fix: str = "crop it to the area you need (gdal_translate -projwin)") -> None:
+    """Refuse a GeoTIFF (mosaic, DEM, DSM) whose header declares far more pixels than its bytes can hold: a
+    forged header, or a sparse file that is mostly empty, whose downsampled read would visit millions of
+    empty blocks (hours) and whose whole read would need terabytes.
+
+    Args:
+        path: the file (a VRT's pixels live in other files: not checked).
+        width, height, bands, itemsize: what its header declares.
+        what: the file's role, for the message.
+        fix: what to do, appended to the message.
+
+    Raises:
+        UsageError: naming the file, the declared size, the file's size and ``fix``.
+    """
+    path = Path(path)
+    if path.suffix.lower() == ".vrt" or not path.is_file():
+        return
+    declared = int(width) * int(height) * int(bands) * int(itemsize)
+    size = path.stat().st_size
+    if declared > MAX_DECLARED_RATIO * max(size, 1) and declared > MIN_CHECKED_BYTES:
+        raise UsageError(f"{path}: this {what}'s header declares {width} x {height} pixels "
+                         f"({declared / 1e9:.1f} GB) in a {size / 1e6:.1f} MB file, more than {MAX_DECLARED_RATIO}:1 "
+                         f"that no real raster compresses to; it is forged, or mostly empty: {fix}")
 
 
 def header_size(path: Path) -> tuple[int, int, str]:

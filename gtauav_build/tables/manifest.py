@@ -125,8 +125,9 @@ def require_paired(dataset: Path, manifest: dict | None = None) -> dict:
     status = pairing.get("status")
     if status == "stale" or pairing.get("tiles_version") != tiles.get("version"):
         why = pairing.get("stale_reason") or "the tiles were rebuilt after pairing"
-        raise DatasetError(f"{dataset}: its pairs are stale ({why}); rerun `gtauav pair {dataset} --poses "
-                           f"{pairing.get('arguments', {}).get('poses', 'FILE')} --overwrite`")
+        fix = pairing.get("stale_fix") or (f"rerun `gtauav pair {dataset} --poses "
+                                           f"{pairing.get('arguments', {}).get('poses', 'FILE')} --overwrite`")
+        raise DatasetError(f"{dataset}: its pairs are stale ({why}); {fix}")
     if status != "complete":
         raise DatasetError(f"{dataset}: pairing was interrupted; rerun `gtauav pair {dataset} --poses FILE --overwrite`")
     return manifest
@@ -187,14 +188,16 @@ def commit_section(dataset: Path, name: str, fields: dict | None = None) -> dict
     return section
 
 
-def mark_stale(dataset: Path, name: str, reason: str) -> None:
+def mark_stale(dataset: Path, name: str, reason: str, fix: str | None = None) -> None:
     """Mark a section "stale", so readers refuse it and say why.
 
     Args:
         dataset: the dataset directory.
         name: the section (e.g. "pairing" once its tiles are rebuilt); absent sections are left alone.
         reason: why, as readers will print it.
+        fix: what mends it, when it is not rerunning the section's own command as it was.
     """
     section = read_manifest(dataset).get(name)
     if section:
-        update_section(dataset, name, {**section, "status": "stale", "stale_reason": reason})
+        update_section(dataset, name, {**section, "status": "stale", "stale_reason": reason,
+                                       **({"stale_fix": fix} if fix else {})})

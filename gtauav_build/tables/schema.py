@@ -45,7 +45,7 @@ MANIFEST = {
         },
         "pairing": {
             "type": "object",
-            "properties": {"status": TEXT, "tiles_version": TEXT_OR_NULL, "stale_reason": TEXT,
+            "properties": {"status": TEXT, "tiles_version": TEXT_OR_NULL, "stale_reason": TEXT, "stale_fix": TEXT,
                            "arguments": {"type": "object"}, "thresholds": {"type": "object"},
                            "split": {"type": "object"}, "counts": {"type": "object"}},
         },

@@ -37,6 +37,7 @@ from ..errors import DatasetError, UsageError
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import remove_stale_temporaries
 from ..tables.format import TABLES, write_dataset_table
+from ..tables.images import check_declared_raster
 from ..tables.lock import locked
 from ..tables.manifest import begin_section, commit_section, file_fingerprint, mark_stale, read_manifest
 from .encode import FORMATS, SATELLITE_DIR, TileEncoder
@@ -130,22 +131,11 @@ class TileSummary:
 
 MAX_LEVELS_PAST_NATIVE = 4  # 16x upsampling: beyond that a level shows nothing the mosaic has
 MAX_TILES = 2_000_000
-MAX_DECLARED_RATIO = 1000  # declared pixel bytes per file byte: more than deflate reaches on anything but nodata
-
-
 def check_declared_size(mosaic: Mosaic) -> None:
-    """Refuse a mosaic file whose header declares far more pixels than its bytes can hold (a forged header,
-    or a sparse file that is mostly empty): tiling it would read terabytes of nothing."""
-    path = Path(mosaic.path)
-    if path.suffix.lower() == ".vrt" or not path.is_file():
-        return  # a VRT's pixels live in other files
-    declared = mosaic.width * mosaic.height * len(mosaic.color_bands)
-    size = path.stat().st_size
-    if declared > MAX_DECLARED_RATIO * max(size, 1) and declared > 1 << 28:
-        raise UsageError(f"{path}: its header declares {mosaic.width} x {mosaic.height} pixels "
-                         f"({declared / 1e9:.1f} GB of pixels) in a {size / 1e6:.1f} MB file, more than "
-                         f"{MAX_DECLARED_RATIO}:1 that no real mosaic compresses to; it is forged, or mostly empty "
-                         "(crop it with --bounds); pass --force to tile it anyway")
+    """Refuse a mosaic file whose header declares far more pixels than its bytes can hold (tables/images.py):
+    tiling it would read terabytes of nothing."""
+    check_declared_raster(mosaic.path, mosaic.width, mosaic.height, len(mosaic.color_bands), 1, "mosaic",
+                          "crop it with --bounds, or pass --force to tile it anyway")
 
 
 def check_levels(mosaic: Mosaic, grid: TileGrid, options: TileOptions) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -18,13 +17,14 @@ from .canvas import save_png
 INLIER, OUTLINE, TRUTH, ESTIMATE, TEXT = (0, 200, 0), (0, 255, 255), (0, 220, 0), (0, 0, 255), (255, 255, 255)
 
 
-def _row(localized: Path, query_id: str) -> dict:
-    rows = read_localized(localized)[0].to_pylist()
+def _row(dataset, localized: Path, query_id: str) -> tuple[dict, dict]:
+    table, metrics = read_localized(localized, dataset)
+    rows = table.to_pylist()
     row = next((r for r in rows if r["query_id"] == query_id), None)
     if row is None:
         raise UsageError(f"{Path(localized) / 'localized.parquet'}: no query {query_id!r} "
                          f"(e.g. {', '.join(r['query_id'] for r in rows[:3])})")
-    return row
+    return row, metrics
 
 
 def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, height: int = 480) -> dict:
@@ -45,8 +45,8 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
         {"out": the PNG's path, ...}.
     """
     ds = Dataset.of(dataset)
-    row = _row(localized, query_id)
-    settings = json.loads((Path(localized) / "metrics.json").read_text())["settings"]
+    row, metrics = _row(dataset, localized, query_id)
+    settings = metrics["settings"]
     opts = MatchOptions(**{k: settings[k] for k in MatchOptions.__dataclass_fields__ if k in settings})
     q = next(r for r in ds.read("queries").to_pylist() if r["query_id"] == query_id)
     t = next(r for r in ds.read("tiles", ["tile_id", "path", "minx", "miny", "maxx", "maxy"]).to_pylist()

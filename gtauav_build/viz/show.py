@@ -127,7 +127,7 @@ def show_query(dataset: Path, query_id: str, out: Path, height: int = 480, local
     left[:4] = TOP_EDGE  # the same colour on the drone image's top edge
     gap = np.full((height, 8, 3), 255, np.uint8)
     picture = np.hstack([left, gap, right])
-    heading = None if localized is None else _heading_caption(localized, query_id, rows[idx].get("yaw"))
+    heading = None if localized is None else _heading_caption(dataset, localized, query_id, rows[idx].get("yaw"))
     if heading is not None:
         band = np.zeros((28, picture.shape[1], 3), np.uint8)
         colour = (0, 0, 255) if "DISAGREES" in heading else (255, 255, 255)
@@ -138,9 +138,9 @@ def show_query(dataset: Path, query_id: str, out: Path, height: int = 480, local
             "crop_gsd": canvas.gsd / scale, "heading": heading}
 
 
-def _heading_caption(localized: Path, query_id: str, yaw) -> str:
+def _heading_caption(dataset, localized: Path, query_id: str, yaw) -> str:
     """What a localize report says of the query's heading, in one line."""
-    row = next((r for r in read_localized(localized)[0].to_pylist() if r["query_id"] == query_id), None)
+    row = next((r for r in read_localized(localized, dataset)[0].to_pylist() if r["query_id"] == query_id), None)
     if row is None or not row["localized"] or row.get("heading_deg") is None:
         return f"{query_id}: not localized in {localized}, no matched heading"
     text = f"{query_id}: the match faces {row['heading_deg']:.0f} deg"
