@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from gtauav_build.pairing.build import PairOptions, build_pairs  # noqa: E402
-from gtauav_build.synth.poses import sample_poses, write_poses_csv  # noqa: E402
+from gtauav_build.synth.poses import sample_poses, write_poses  # noqa: E402
 from gtauav_build.tables.manifest import update_section  # noqa: E402
 from gtauav_build.tiles.grid import TileGrid  # noqa: E402
 from gtauav_build.tiles.pyramid import write_tiles_table  # noqa: E402
@@ -113,7 +113,7 @@ def main() -> None:
         grid = make_index(ds)
         poses = sample_poses((0.0, 0.0, SIZE_M, SIZE_M), args.poses, seed=0)
         csv = Path(tmp) / "poses.csv"
-        write_poses_csv(csv, poses)
+        write_poses(csv, poses)
         summary = build_pairs(ds, csv, PairOptions())
         total = summary.seconds
         print(f"{args.poses} poses x {len(ZOOMS)} levels ({sum(4**z for z in ZOOMS)} tiles): "

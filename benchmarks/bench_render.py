@@ -24,7 +24,7 @@ def main():
     ap.add_argument("--n", type=int, default=300)
     args = ap.parse_args()
     from gtauav_build.synth.mosaic import write_mosaic
-    from gtauav_build.synth.poses import sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import sample_poses, write_poses
     from gtauav_build.synth.render import Texture
     from gtauav_build.synth.render_run import render_poses
     from gtauav_build.tiles.source import open_mosaic
@@ -40,7 +40,7 @@ def main():
     load = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
         poses = Path(tmp) / "poses.csv"
-        write_poses_csv(poses, sample_poses(bounds, args.n, seed=0))
+        write_poses(poses, sample_poses(bounds, args.n, seed=0))
         r = render_poses(Path(tmp) / "ds", mosaic, poses, style="mild", workers=2)
     render_s = r["seconds"] - load
     print(f"{r.rendered} views 512x384 from 8192 px: {render_s:.2f} s after a {load:.2f} s mosaic load "

@@ -101,14 +101,14 @@ def tile_case(out: Path, size: int, zooms: list[int]) -> dict:
 def render_case(out: Path, views: int) -> None:
     from gtauav_build.cluster.executor import open_executor
     from gtauav_build.synth.mosaic import write_mosaic
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
     from gtauav_build.synth.render_run import render_poses
 
     world = out / "render-world.tif"
     if not world.exists():
         write_mosaic(world, size=4096, gsd=0.5, seed=1)
     poses = out / f"render-poses-{views}.csv"
-    write_poses_csv(poses, sample_poses((500000, 4497952, 502048, 4500000), views, seed=4,
+    write_poses(poses, sample_poses((500000, 4497952, 502048, 4500000), views, seed=4,
                                         ranges=PoseRanges(alt=(60, 150), width=512, height=384)), overwrite=True)
     one, two = out / "render-one", out / "render-dask"
     for d in (one, two):

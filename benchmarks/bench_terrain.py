@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gtauav_build.geo.terrain import FunctionTerrain, cast_rays  # noqa: E402
 from gtauav_build.pairing.build import PairOptions, build_pairs  # noqa: E402
 from gtauav_build.synth.mosaic import write_mosaic  # noqa: E402
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv  # noqa: E402
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses  # noqa: E402
 from gtauav_build.synth.relief import relief, write_dem  # noqa: E402
 from gtauav_build.tiles.pyramid import TileOptions, build_pyramid  # noqa: E402
 from gtauav_build.tiles.source import open_mosaic  # noqa: E402
@@ -148,7 +148,7 @@ def main() -> None:
             bounds = m.bounds
         p = sample_poses(bounds, args.poses, seed=0, ranges=PoseRanges(alt=(80.0, 200.0), width=192, height=144))
         flat_csv = tmp / "poses.csv"
-        write_poses_csv(flat_csv, p)
+        write_poses(flat_csv, p)
         flat, t_flat, n_flat = pair(ds, flat_csv)
         agl, t_dem, n_agl = pair(ds, flat_csv, dem=dem)
         # DJI: the same numbers measured from a take-off point in the map's lowest corner of the four
@@ -175,7 +175,7 @@ def main() -> None:
         with open_mosaic(world2) as m:
             build_pyramid(m, ds2, TileOptions(zooms=[2, 3, 4], offsets=[0, 128]))
         p2 = sample_poses(bounds, args.poses, seed=0, ranges=PoseRanges(alt=(80.0, 200.0), width=192, height=144))
-        write_poses_csv(tmp / "poses2.csv", p2)
+        write_poses(tmp / "poses2.csv", p2)
         flat2, _, n_flat2 = pair(ds2, tmp / "poses2.csv")
         dem2_pairs, _, n_dem2 = pair(ds2, tmp / "poses2.csv", dem=dem2)
     for name, got, n in (("dem-agl", agl, n_agl), ("dem-takeoff", takeoff, n_takeoff)):

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_pair import SIZE_M, make_index  # noqa: E402
 
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv  # noqa: E402
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses  # noqa: E402
 
 MEASURE = """
 import resource, sys, time
@@ -57,7 +57,7 @@ def main() -> None:
         ds, poses = Path(tmp) / "ds", Path(tmp) / "poses.csv"
         make_index(ds)
         t0 = time.perf_counter()
-        write_poses_csv(poses, sample_poses((0.0, 0.0, SIZE_M, SIZE_M), args.poses, seed=args.seed,
+        write_poses(poses, sample_poses((0.0, 0.0, SIZE_M, SIZE_M), args.poses, seed=args.seed,
                                             ranges=PoseRanges(alt=(80, 650))))
         print(f"{args.poses:,} poses written in {time.perf_counter() - t0:.1f} s")
         pair = run("-q", "pair", ds, "--poses", poses)

@@ -100,14 +100,14 @@ def make_mosaic(tmp_path):
 def small_dataset(tmp_path_factory):
     """A rendered, paired 1024 px world with 160 poses (train tests, ablation)."""
     from gtauav_build.synth.mosaic import write_mosaic
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 
     tmp = tmp_path_factory.mktemp("train")
     world = write_mosaic(tmp / "world.tif", size=1024, gsd=0.5, seed=3)
     ds = tmp / "ds"
     assert invoke("-q", "tile", world, ds, "--zooms", "2-3", "--tile-size", "128", "--offset", "0", "--offset", "64").exit_code == 0
     poses = tmp / "poses.csv"
-    write_poses_csv(poses, sample_poses((500000, 4499488, 500512, 4500000), 160, seed=1,
+    write_poses(poses, sample_poses((500000, 4499488, 500512, 4500000), 160, seed=1,
                                         ranges=PoseRanges(alt=(45, 110), width=96, height=72)))
     assert invoke("-q", "render", ds, "--mosaic", world, "--poses", poses).exit_code == 0
     assert invoke("-q", "pair", ds, "--poses", poses).exit_code == 0

@@ -8,7 +8,7 @@ import pytest
 
 from gtauav_build.dataset import Dataset
 from gtauav_build.errors import DatasetError, UsageError
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 from gtauav_build.tiles.grid import TileGrid
 
 from .conftest import invoke, smooth_rgb, write_geotiff
@@ -47,7 +47,7 @@ def test_stage_states_say_what_to_run(tiled, tmp_path):
     with pytest.raises(DatasetError, match="run `gtauav validate"):
         ds.read_flags()
     poses = tmp_path / "poses.csv"
-    write_poses_csv(poses, sample_poses((1000, 4488, 1512, 5000), 40, seed=1, ranges=PoseRanges(alt=(60, 150))))
+    write_poses(poses, sample_poses((1000, 4488, 1512, 5000), 40, seed=1, ranges=PoseRanges(alt=(60, 150))))
     assert invoke("-q", "pair", tiled, "--poses", poses).exit_code == 0
     assert ds.reload()["pairing"]["status"] == "complete" and ds.require("pairing") is ds.manifest
     # the manifest is read once: a change on disk shows after reload()

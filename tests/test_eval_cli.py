@@ -7,7 +7,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
 from gtauav_build.tiles.source import open_mosaic
 
@@ -22,7 +22,7 @@ def paired(tmp_path_factory):
     with open_mosaic(src) as m:
         build_pyramid(m, ds, TileOptions(zooms=[2, 3, 4], tile_size=64, offsets=[0, 32]))
     poses = tmp / "poses.csv"
-    write_poses_csv(poses, sample_poses((1000, 3976, 2024, 5000), 300, seed=2, ranges=PoseRanges(alt=(60, 250))))
+    write_poses(poses, sample_poses((1000, 3976, 2024, 5000), 300, seed=2, ranges=PoseRanges(alt=(60, 250))))
     assert invoke("-q", "pair", ds, "--poses", poses).exit_code == 0
     return ds
 

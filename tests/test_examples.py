@@ -15,7 +15,7 @@ from PIL.TiffImagePlugin import IFDRational as R
 
 from gtauav_build.geo.camera import intrinsics_from_fov
 from gtauav_build.synth.mosaic import write_mosaic
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 from gtauav_build.synth.render import Texture, render_view
 from gtauav_build.tiles.source import open_mosaic
 
@@ -86,7 +86,7 @@ def test_score_embeddings_with_the_python_api(tmp_path):
     ds = tmp_path / "ds"
     assert invoke("-q", "tile", mosaic, ds, "--zooms", "1-2", "--offset", "0", "--offset", "128").exit_code == 0
     poses = tmp_path / "poses.csv"
-    write_poses_csv(poses, sample_poses((500000, 4499488, 500512, 4500000), 80, seed=3,
+    write_poses(poses, sample_poses((500000, 4499488, 500512, 4500000), 80, seed=3,
                                         ranges=PoseRanges(alt=(90, 140), width=160, height=120)))
     assert invoke("-q", "render", ds, "--mosaic", mosaic, "--poses", poses).exit_code == 0
     out = run_example("score_embeddings.py", ds, poses)

@@ -15,7 +15,7 @@ import pytest
 from gtauav_build.errors import InputError
 from gtauav_build.learn.data import ImageCache
 from gtauav_build.quality.validate import validate
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 from gtauav_build.tables.images import MAX_DECODED_PIXELS, read_image
 
 from .conftest import invoke, smooth_rgb, write_geotiff
@@ -52,7 +52,7 @@ def built(tmp_path_factory):
     ds = tmp / "ds"
     assert invoke("-q", "tile", src, ds, "--zooms", "1-2", "--tile-size", "64").exit_code == 0
     poses = tmp / "poses.csv"
-    write_poses_csv(poses, sample_poses((1000, 4744, 1256, 5000), 12, seed=2,
+    write_poses(poses, sample_poses((1000, 4744, 1256, 5000), 12, seed=2,
                                         ranges=PoseRanges(alt=(50, 80), width=64, height=48)))
     assert invoke("-q", "render", ds, "--mosaic", src, "--poses", poses).exit_code == 0
     assert invoke("-q", "pair", ds, "--poses", poses).exit_code == 0
@@ -291,7 +291,7 @@ def test_views_redrawn_from_another_pose_file_make_the_pairs_stale(built, tmp_pa
     ds = tmp_path / "ds"
     shutil.copytree(built, ds, symlinks=True)
     other = tmp_path / "poses_b.csv"
-    write_poses_csv(other, sample_poses((1000, 4744, 1256, 5000), 12, seed=3,
+    write_poses(other, sample_poses((1000, 4744, 1256, 5000), 12, seed=3,
                                         ranges=PoseRanges(alt=(50, 80), width=64, height=48)))
     assert invoke("-q", "render", ds, "--mosaic", built.parent / "m.tif", "--poses", other).exit_code == 0
     for args in (["eval", ds, "--out", tmp_path / "ev", "--backbone", "resnet18", "--img-size", "32"],
@@ -362,7 +362,7 @@ def test_a_report_is_read_back_only_against_its_own_dataset(built, tmp_path):
     other = tmp_path / "other"  # the same world and image names, paired with other poses
     shutil.copytree(built, other, symlinks=True)
     poses_b = tmp_path / "poses_b.csv"
-    write_poses_csv(poses_b, sample_poses((1000, 4744, 1256, 5000), 12, seed=4,
+    write_poses(poses_b, sample_poses((1000, 4744, 1256, 5000), 12, seed=4,
                                           ranges=PoseRanges(alt=(50, 80), width=64, height=48)))
     assert invoke("-q", "render", other, "--mosaic", built.parent / "m.tif", "--poses", poses_b).exit_code == 0
     assert invoke("-q", "pair", other, "--poses", poses_b, "--overwrite").exit_code == 0
@@ -370,3 +370,102 @@ def test_a_report_is_read_back_only_against_its_own_dataset(built, tmp_path):
              f"{report}: a localize report on {ds}", f"not on {other}")
     assert not (tmp_path / "bad.csv").exists()
     _refused(invoke("-q", "validate", other, "--localized", report), 1, "a localize report on")
+
+
+def test_weights_files_that_would_break_the_model_are_refused_when_loaded(tmp_path):
+    """#37 item 11: a 7 x 7 logit_scale, a NaN conv weight, a file of which only BatchNorm's counters fit."""
+    import timm
+    import torch
+
+    from gtauav_build.learn.model import build_model
+
+    state = timm.create_model("mobilenetv3_small_100", pretrained=False).state_dict()
+    conv = next(k for k, v in state.items() if v.dim() == 4)
+    cases = {
+        "scale.pth": ({**{f"model.{k}": v for k, v in state.items()}, "logit_scale": torch.ones(7, 7)},
+                      "its logit_scale is a 7 x 7 tensor, not one number"),
+        "nan.pth": ({**state, conv: torch.full_like(state[conv], float("nan"))},
+                    f"tensor {conv} holds NaN or infinite values"),
+        "counters.pth": ({k: v for k, v in state.items() if k.endswith("num_batches_tracked")}, "fits timm's"),
+    }
+    for name, (sd, needle) in cases.items():
+        torch.save(sd, tmp_path / name)
+        with pytest.raises(InputError, match=re.escape(needle)):
+            build_model("mobilenetv3_small_100", 32, weights=tmp_path / name)
+    torch.save(state, tmp_path / "good.pth")  # the same file, whole, loads
+    assert build_model("mobilenetv3_small_100", 32, weights=tmp_path / "good.pth").config["init"]["kind"] == "file"
+
+
+def test_export_never_writes_over_its_input_or_a_runs_checkpoints(tmp_path):
+    """#37 item 12: `export checkpoint RUN/best.pt --out RUN/best.pt --overwrite` destroyed its own input."""
+    from gtauav_build.learn.model import build_model, save_checkpoint
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "log.jsonl").write_text('{"epoch": 1}\n')
+    model = build_model("mobilenetv3_small_100", 32)
+    save_checkpoint(run / "best.pt", model, {})
+    save_checkpoint(run / "last.pt", model, {})
+    before = (run / "best.pt").read_bytes(), (run / "last.pt").read_bytes()
+    link = tmp_path / "same.pt"
+    link.symlink_to(run / "best.pt")
+    for out, needle in ((run / "best.pt", "that is the checkpoint being exported"),
+                        (link, "that is the checkpoint being exported"),
+                        (run / "last.pt", "that is a training run's own checkpoint")):
+        _refused(invoke("export", "checkpoint", run / "best.pt", "--out", out, "--overwrite"), 2, needle)
+    assert ((run / "best.pt").read_bytes(), (run / "last.pt").read_bytes()) == before
+    assert invoke("-q", "export", "checkpoint", run / "best.pt", "--out", tmp_path / "release.pth").exit_code == 0
+
+
+def test_dask_scheduler_files_that_are_missing_or_not_ones(built, tmp_path):
+    """#37 item 13: a missing scheduler file hung (distributed waits for it to appear); garbage gave an
+    AssertionError traceback."""
+    import json
+    import time
+
+    missing = tmp_path / "nowhere.json"
+    t0 = time.monotonic()
+    _refused(invoke("eval", built, "--out", tmp_path / "ev", "--backbone", "resnet18", "--img-size", "32",
+                    "--dask-scheduler-file", missing), 2, f"--dask-scheduler-file {missing}: no such file")
+    assert time.monotonic() - t0 < 20
+    for text, needle in (("\x00\x01garbage", "not JSON"), (json.dumps({"type": "Scheduler"}), "holds no scheduler address"),
+                         (json.dumps([1, 2]), "holds no scheduler address")):
+        (tmp_path / "s.json").write_text(text)
+        _refused(invoke("eval", built, "--out", tmp_path / "ev", "--backbone", "resnet18", "--img-size", "32",
+                        "--dask-scheduler-file", tmp_path / "s.json"), 2, needle)
+
+
+def test_messages_name_what_is_wrong(tmp_path, recwarn):
+    """#37 item 14: the recipe's hub without --pretrained, Pillow's raw warnings on a 169 Mpx photo, and a
+    geographic CRS tag on a raster in metres."""
+    from gtauav_build.interop.photos import read_photo
+    from gtauav_build.learn.model import check_init
+    from gtauav_build.learn.recipes import apply_recipe
+
+    opts, lines = apply_recipe("game4loc-cross", {"pretrained": False, "hub": False}, {"pretrained"})
+    assert opts["pretrained"] is False and opts["hub"] is False and any("hub = False" in line for line in lines)
+    check_init(opts["backbone"], opts["pretrained"], None, opts["hub"])  # no "--hub goes with --pretrained"
+    big = forged_png(tmp_path / "big.png", 13000, 13000)  # 169 Mpx: Pillow warns, under its own error limit
+    with pytest.raises(InputError, match="13000 x 13000 pixels .169 Mpx. would decode to more than"):
+        read_photo(big)
+    assert not [w for w in recwarn if "DecompressionBomb" in type(w.message).__name__]
+    metres = write_geotiff(tmp_path / "tagged.tif", smooth_rgb(64, 64, 1), x0=500000.0, y0=4500000.0, crs="EPSG:4326")
+    for extra in ([], ["--warp"]):
+        _refused(invoke("tile", metres, tmp_path / f"ds{len(extra)}", "--zooms", "1", *extra), 1,
+                 "cannot be degrees (latitudes past 90): the CRS tag is wrong", "gdal_edit.py -a_srs")
+
+
+def test_pose_files_are_written_in_the_format_their_name_says(built, tmp_path):
+    """#37 item 15: `synth poses --out P.parquet` wrote CSV text into it, which pair then refused as corrupt."""
+    from gtauav_build.pairing.poses import load_poses
+
+    for name in ("p.parquet", "p.jsonl", "p.csv"):
+        assert invoke("-q", "synth", "poses", "--mosaic", built.parent / "m.tif", "--out", tmp_path / name,
+                      "--n", "4", "--seed", "1").exit_code == 0
+    rows = [load_poses(tmp_path / n) for n in ("p.parquet", "p.jsonl", "p.csv")]
+    assert all(len(p) == 4 and p.ok.all() for p in rows)
+    assert all(np.array_equal(rows[0].x, p.x) and list(rows[0].image) == list(p.image) for p in rows)
+    assert (tmp_path / "p.parquet").read_bytes()[:4] == b"PAR1"
+    _refused(invoke("synth", "poses", "--mosaic", built.parent / "m.tif", "--out", tmp_path / "p.txt", "--n", "4"), 2,
+             "name it .csv, .parquet or .jsonl")
+    assert not (tmp_path / "p.txt").exists()

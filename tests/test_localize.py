@@ -137,11 +137,11 @@ def test_errors_across_maps_are_geodesic():
 
 @pytest.fixture(scope="module")
 def paired(world):
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 
     poses = world["tmp"] / "poses.csv"
     bounds = (ORIGIN[0], ORIGIN[1] - 512, ORIGIN[0] + 512, ORIGIN[1])
-    write_poses_csv(poses, sample_poses(bounds, 60, seed=4, ranges=PoseRanges(alt=(100, 150), width=W, height=H)))
+    write_poses(poses, sample_poses(bounds, 60, seed=4, ranges=PoseRanges(alt=(100, 150), width=W, height=H)))
     ds = world["ds"]
     assert invoke("-q", "render", ds, "--mosaic", world["mosaic"], "--poses", poses).exit_code == 0
     r = invoke("-q", "pair", ds, "--poses", poses, "--split", "same-area", "--test-fraction", "0.5")

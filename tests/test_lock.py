@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from gtauav_build.errors import DatasetError
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 from gtauav_build.tables.lock import locked, reader_lock, writer_lock
 from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
 from gtauav_build.tiles.source import open_mosaic
@@ -32,7 +32,7 @@ def tiled(tmp_path):
     with open_mosaic(src) as m:
         build_pyramid(m, ds, TileOptions(zooms=[1, 2, 3], tile_size=64))
     poses = tmp_path / "poses.csv"
-    write_poses_csv(poses, sample_poses((1000, 4488, 1512, 5000), 40, seed=1, ranges=PoseRanges(alt=(60, 120))))
+    write_poses(poses, sample_poses((1000, 4488, 1512, 5000), 40, seed=1, ranges=PoseRanges(alt=(60, 120))))
     return ds, poses
 
 

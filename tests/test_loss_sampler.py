@@ -121,7 +121,7 @@ def test_sampler_exclusive_and_covers_gta_like_graph(seed, batch):
 
 
 def test_sampler_on_a_real_pair_table(tmp_path):
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
     from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
     from gtauav_build.tiles.source import open_mosaic
 
@@ -131,7 +131,7 @@ def test_sampler_on_a_real_pair_table(tmp_path):
     ds = tmp_path / "ds"
     with open_mosaic(src) as m:
         build_pyramid(m, ds, TileOptions(zooms=[2, 3, 4], tile_size=64, offsets=[0, 32]))
-    write_poses_csv(tmp_path / "p.csv", sample_poses((1000, 3976, 2024, 5000), 400, seed=3, ranges=PoseRanges(alt=(60, 250))))
+    write_poses(tmp_path / "p.csv", sample_poses((1000, 3976, 2024, 5000), 400, seed=3, ranges=PoseRanges(alt=(60, 250))))
     assert invoke(*["-q", "pair", str(ds), "--poses", str(tmp_path / "p.csv")]).exit_code == 0
     p = pq.read_table(ds / "pairs.parquet").to_pylist()
     queries, tiles = [r["query_id"] for r in p], [r["tile_id"] for r in p]

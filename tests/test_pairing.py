@@ -14,7 +14,7 @@ from gtauav_build.geo.camera import intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
 from gtauav_build.pairing.iou import polygon_area, quad_box_intersection_area, quad_box_iou
 from gtauav_build.pairing.pairs import pair_footprints
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
 from gtauav_build.tiles.source import open_mosaic
 
@@ -238,7 +238,7 @@ def sampled(tiled, tmp_path, n=300, seed=0):
     man = json.loads((tiled / "dataset.json").read_text())
     p = sample_poses(man["tiles"]["mosaic"]["bounds"], n, seed=seed, ranges=PoseRanges(alt=(60, 300)))
     path = tmp_path / f"poses{seed}.csv"
-    write_poses_csv(path, p)
+    write_poses(path, p)
     return path
 
 

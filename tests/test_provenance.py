@@ -5,7 +5,7 @@ import json
 import pyarrow.parquet as pq
 import pytest
 
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 from gtauav_build.tables.manifest import file_fingerprint
 
 from .conftest import invoke, smooth_rgb, write_geotiff
@@ -17,7 +17,7 @@ def paired(tmp_path):
     ds = tmp_path / "ds"
     assert invoke("-q", "tile", src, ds, "--zooms", "1-3", "--tile-size", "64").exit_code == 0
     poses = tmp_path / "poses.csv"
-    write_poses_csv(poses, sample_poses((1000, 4488, 1512, 5000), 40, seed=1, ranges=PoseRanges(alt=(60, 120))))
+    write_poses(poses, sample_poses((1000, 4488, 1512, 5000), 40, seed=1, ranges=PoseRanges(alt=(60, 120))))
     assert invoke("-q", "pair", ds, "--poses", poses).exit_code == 0
     return src, ds, poses
 

@@ -168,7 +168,7 @@ def test_dask_options_are_checked():
 def test_dask_local_cluster_tiles_and_renders_the_same_bytes(matrix, tmp_path, monkeypatch):
     """One local cluster of 2 worker processes, through the CLI: tiles, tiles.parquet and views equal the single
     process's. A worker killed mid-run is replaced; no byte changes, and only its stripe is cut again."""
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 
     small_stripes(monkeypatch, 1 << 13)
     path, _ = matrix["integer"]
@@ -178,7 +178,7 @@ def test_dask_local_cluster_tiles_and_renders_the_same_bytes(matrix, tmp_path, m
     assert digests(tmp_path / "a") == digests(tmp_path / "b")
 
     poses = tmp_path / "poses.csv"
-    write_poses_csv(poses, sample_poses((1000, 4488, 1512, 5000), 40, seed=2,
+    write_poses(poses, sample_poses((1000, 4488, 1512, 5000), 40, seed=2,
                                         ranges=PoseRanges(alt=(40, 90), width=64, height=48)))
     for ds, extra in ((tmp_path / "a", []), (tmp_path / "b", ["--dask", "local:2"])):
         r = invoke("-q", "render", ds, "--mosaic", path, "--poses", poses, "--style", "mild", *extra)

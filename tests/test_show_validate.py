@@ -12,7 +12,7 @@ import shapely
 
 from gtauav_build.quality.validate import validate
 from gtauav_build.synth.mosaic import write_mosaic
-from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 from gtauav_build.viz.show import TEST, TOP_EDGE, TRAIN, show_map, show_query
 
 from .conftest import invoke
@@ -24,7 +24,7 @@ def built(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("built")
     world = write_mosaic(tmp / "world.tif", size=1024, gsd=0.5, seed=4)
     poses = tmp / "poses.csv"
-    write_poses_csv(poses, sample_poses((500000, 4499488, 500512, 4500000), 60, seed=2,
+    write_poses(poses, sample_poses((500000, 4499488, 500512, 4500000), 60, seed=2,
                                         ranges=PoseRanges(alt=(45, 90), width=96, height=72)))
     out = {}
     for kind in ("same-area", "cross-area"):

@@ -381,14 +381,14 @@ def test_pair_on_terrain_with_every_altitude_reference(tiled):
     pairs must be those of `agl 200` on flat ground; a flat DEM at 0 gives the flat pairs."""
     import pyarrow.parquet as pq
 
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 
     from .conftest import invoke
 
     tmp, ds = tiled
     poses = sample_poses((1100, 4600, 1400, 4900), 30, seed=5, ranges=PoseRanges(alt=(200, 200)))
     flat_csv = tmp / "flat.csv"
-    write_poses_csv(flat_csv, poses, overwrite=True)
+    write_poses(flat_csv, poses, overwrite=True)
     assert invoke("-q", "pair", ds, "--poses", flat_csv, "--overwrite").exit_code == 0
     want = _pairs_of(ds)
     assert len(want) > 20
@@ -451,7 +451,7 @@ def test_render_on_a_plateau_sees_what_flat_ground_from_lower_down_sees(tmp_path
     import cv2
 
     from gtauav_build.synth.mosaic import write_mosaic
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 
     from .conftest import invoke
 
@@ -459,10 +459,10 @@ def test_render_on_a_plateau_sees_what_flat_ground_from_lower_down_sees(tmp_path
     bounds = (500000.0 + 40, 4499744.0 + 40, 500256.0 - 40, 4500000.0 - 40)
     poses = sample_poses(bounds, 4, seed=1, ranges=PoseRanges(alt=(60, 60), width=96, height=72))
     flat_csv = tmp_path / "flat.csv"
-    write_poses_csv(flat_csv, poses)
+    write_poses(flat_csv, poses)
     poses["alt"] = poses["alt"] + 100.0
     asl_csv = tmp_path / "asl.csv"
-    write_poses_csv(asl_csv, poses)
+    write_poses(asl_csv, poses)
     dem = _write_dem(tmp_path / "dem.tif", np.full((120, 120), 100.0), 499990.0, 4500010.0, 2.5)
     assert invoke("-q", "render", tmp_path / "a", "--mosaic", world, "--poses", flat_csv).exit_code == 0
     r = invoke("-q", "render", tmp_path / "b", "--mosaic", world, "--poses", asl_csv, "--dem", dem, "--alt-ref", "asl")
@@ -493,14 +493,14 @@ def test_synthetic_relief_is_a_function_of_position_and_seed(tmp_path):
 
 def test_a_view_is_drawn_again_when_only_its_camera_height_on_the_dem_changes(tmp_path):
     from gtauav_build.synth.mosaic import write_mosaic
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 
     from .conftest import invoke
 
     world = write_mosaic(tmp_path / "w.tif", size=256, gsd=0.5, seed=2)
     poses = sample_poses((500020.0, 4499892.0, 500108.0, 4499980.0), 2, seed=1,
                          ranges=PoseRanges(alt=(30, 30), width=48, height=36))
-    write_poses_csv(tmp_path / "p.csv", poses)
+    write_poses(tmp_path / "p.csv", poses)
     text = (tmp_path / "p.csv").read_text().splitlines()
 
     def with_alt_ref(value):  # the row's own alt_ref column: the pose digest and --alt-ref stay the same
@@ -540,14 +540,14 @@ def test_render_lights_views_by_each_views_sun(tmp_path):
     import pyarrow.parquet as pq
 
     from gtauav_build.synth.mosaic import write_mosaic
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses_csv
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
 
     from .conftest import invoke
 
     world = write_mosaic(tmp_path / "w.tif", size=256, gsd=0.5, seed=2)
     poses = sample_poses((500020.0, 4499892.0, 500108.0, 4499980.0), 3, seed=1,
                          ranges=PoseRanges(alt=(30, 30), width=48, height=36))
-    write_poses_csv(tmp_path / "p.csv", poses)
+    write_poses(tmp_path / "p.csv", poses)
     z = np.zeros((60, 60))
     z[20:30, 30:34] = 12.0  # a tower that casts a shadow
     dem = _write_dem(tmp_path / "dem.tif", z, 499990.0, 4500010.0, 2.5)

@@ -43,17 +43,8 @@ Example:
 @overwrite_option
 def checkpoint(checkpoint, fmt, out, overwrite):
     """A `gtauav train` checkpoint in another code's layout (prints the file and the timm model to build)."""
-    import torch
+    from ..learn.model import export_release
 
-    from ..learn.model import load_checkpoint
-    from ..learn.release import to_release
-    from ..tables.atomic import atomic_path
-
-    if out.exists() and not overwrite:
-        raise click.UsageError(f"--out {out} exists; pass --overwrite to replace it")
-    model, _ = load_checkpoint(checkpoint)
-    with atomic_path(out) as tmp:
-        torch.save(to_release(model), tmp)
-    cfg = model.config
+    cfg = export_release(checkpoint, out, overwrite)
     click.echo(f"{out}  (timm {cfg['backbone']}, img_size {cfg['img_size']}, "
                f"{'separate' if cfg.get('separate_weights') else 'shared'} weights)")

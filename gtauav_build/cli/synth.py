@@ -118,7 +118,7 @@ Example:
 @overwrite_option
 def synth_poses(mosaic, n, seed, out, alt, pitch, roll, yaw, hfov, vfov, width, height, layout, overlap, overwrite):
     """Seeded poses whose whole footprint lies inside MOSAIC (uniform, or along flight lines)."""
-    from ..synth.poses import PoseRanges, sample_flight_lines, sample_poses, write_poses_csv
+    from ..synth.poses import PoseRanges, sample_flight_lines, sample_poses, write_poses
     from ..tables.atomic import refuse_existing
     from ..tiles.source import open_mosaic
 
@@ -130,7 +130,7 @@ def synth_poses(mosaic, n, seed, out, alt, pitch, roll, yaw, hfov, vfov, width, 
         poses = sample_flight_lines(bounds, n, seed=seed, ranges=ranges, overlap=overlap)
     else:
         poses = sample_poses(bounds, n, seed=seed, ranges=ranges)
-    write_poses_csv(out, poses, overwrite=overwrite)
+    write_poses(out, poses, overwrite=overwrite)
     click.echo(str(out))
 
 

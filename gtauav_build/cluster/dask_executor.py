@@ -8,14 +8,16 @@ time, and one thread per process is what the libraries were pinned for.
 
 from __future__ import annotations
 
+import json
 import logging
 import uuid
+from pathlib import Path
 
 import dask
 import distributed
 
 from ..cores import default_workers
-from ..errors import UsageError
+from ..errors import UsageError, one_line
 from ..log import get_logger
 from .executor import IN_FLIGHT_PER_SLOT, Executor, WorkerSetup, bounded_map
 
@@ -60,6 +62,26 @@ def parse_local(spec: str) -> int | None:
     return int(count)
 
 
+def scheduler_address(path: str) -> str:
+    """The address in a scheduler file (`dask scheduler --scheduler-file`: JSON with "address"); a UsageError
+    for a file that is missing, not a regular file, too large or not such JSON."""
+    p = Path(path)
+    if not p.exists():
+        raise UsageError(f"--dask-scheduler-file {p}: no such file; start the scheduler with `dask scheduler "
+                         f"--scheduler-file {p}` first (it writes the file), or check the path")
+    if not p.is_file() or p.stat().st_size > 1 << 20:
+        raise UsageError(f"--dask-scheduler-file {p}: not a scheduler file (a regular JSON file of a few hundred bytes)")
+    try:
+        info = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"--dask-scheduler-file {p}: not JSON ({exc}); give the file `dask scheduler "
+                         "--scheduler-file` wrote") from None
+    if not isinstance(info, dict) or not isinstance(info.get("address"), str) or "://" not in info["address"]:
+        raise UsageError(f"--dask-scheduler-file {p}: holds no scheduler address (\"address\": \"tcp://...\"); "
+                         "give the file `dask scheduler --scheduler-file` wrote")
+    return info["address"]
+
+
 class DaskExecutor(Executor):
     """Runs tasks on a dask.distributed Client (see Executor.imap)."""
 
@@ -89,8 +111,8 @@ class DaskExecutor(Executor):
             raise UsageError("give --dask or --dask-scheduler-file, not both")
         cluster = None
         try:
-            if scheduler_file:
-                client = distributed.Client(scheduler_file=scheduler_file, timeout=CONNECT_TIMEOUT)
+            if scheduler_file:  # read here: distributed would wait without end for a missing file to appear
+                client = distributed.Client(scheduler_address(scheduler_file), timeout=CONNECT_TIMEOUT)
             elif spec.startswith("local"):
                 n = parse_local(spec) or default_workers()
                 with dask.config.set({"distributed.nanny.pre-spawn-environ": local_worker_environ()}):
@@ -103,9 +125,9 @@ class DaskExecutor(Executor):
         except OSError as exc:  # no scheduler there (TimeoutError is an OSError)
             if cluster is not None:
                 cluster.close()
-            where = scheduler_file or spec
-            raise UsageError(f"--dask {where}: no Dask scheduler answered ({exc}); start one with `dask scheduler` "
-                             "or use --dask local:N") from exc
+            where = f"--dask-scheduler-file {scheduler_file}" if scheduler_file else f"--dask {spec}"
+            raise UsageError(f"{where}: no Dask scheduler answered within {CONNECT_TIMEOUT} ({one_line(exc, 160)}); "
+                             "start one with `dask scheduler`, or use --dask local:N") from None
         client.register_plugin(GtauavWorkerSetup(setup))
         executor = cls(client, cluster)
         log.info(f"running on {executor.where}" + (f"; dashboard {client.dashboard_link}" if dashboard else ""))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
 import pickle
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from ..log import get_logger
 from ..tables.atomic import atomic_path
 from ..tables.schema import check
 from . import MAX_IMG_SIZE
-from .release import load_parts, release_parts
+from .release import load_parts, non_finite, release_parts, to_release
 from .weights import PACKAGED, load_packaged, no_source_message, read_state_file
 
 log = get_logger("train")
@@ -267,6 +268,10 @@ def load_checkpoint(path: Path, map_location="cpu") -> tuple[Encoder, dict]:
         raise InputError(f"{path}: its config names backbone {ckpt['config']['backbone']!r}, which this timm "
                          f"cannot build ({str(exc).partition(': ')[2][:160]}); update timm, or give another "
                          "checkpoint") from None
+    bad = non_finite(ckpt["state_dict"]) if isinstance(ckpt["state_dict"], dict) else None
+    if bad is not None:
+        raise InputError(f"{path}: tensor {bad} holds NaN or infinite values (a run that diverged); give an "
+                         "earlier checkpoint, e.g. best.pt")
     try:
         model.load_state_dict(ckpt["state_dict"])
     except (RuntimeError, TypeError) as exc:
@@ -289,3 +294,27 @@ CHECKPOINT_CONFIG = {  # what a checkpoint's config must hold for a model to be 
         "embedding_dim": {"type": "integer", "minimum": 1},
     },
 }
+
+
+RUN_CHECKPOINTS = ("best.pt", "last.pt")
+
+
+def export_release(checkpoint: Path, out: Path, overwrite: bool = False) -> dict:
+    """`gtauav export checkpoint`: a checkpoint in the official layout (release.to_release) at ``out``.
+
+    Never over its own input, nor over a training run's checkpoints (a run's best.pt or last.pt): a UsageError
+    naming --out. Returns the model's config."""
+    checkpoint, out = Path(checkpoint), Path(out)
+    if out.exists() and checkpoint.exists() and os.path.samefile(out, checkpoint):
+        raise UsageError(f"--out {out}: that is the checkpoint being exported; write the release beside it, "
+                         f"e.g. --out {checkpoint.with_suffix('.pth').name}")
+    if out.name in RUN_CHECKPOINTS and (out.parent / "log.jsonl").is_file():
+        raise UsageError(f"--out {out}: that is a training run's own checkpoint ({out.parent} holds log.jsonl); "
+                         "give the release another name, e.g. --out release.pth")
+    if out.exists() and not overwrite:
+        raise UsageError(f"--out {out} exists; pass --overwrite to replace it")
+    model, _ = load_checkpoint(checkpoint)
+    with atomic_path(out) as tmp:
+        torch.save(to_release(model), tmp)
+    return model.config
+

@@ -52,12 +52,26 @@ def release_parts(state: dict) -> ReleaseParts:
     return ReleaseParts(layout, drone, sat or None, scale, other, stripped)
 
 
-def _place(part: dict, backbone: torch.nn.Module) -> tuple[int, list[str], list[str]]:
+def non_finite(state: dict) -> str | None:
+    """The first key of ``state`` whose floating tensor holds NaN or inf (None when every one is finite)."""
+    return next((k for k, v in state.items() if torch.is_tensor(v) and v.is_floating_point()
+                 and not bool(torch.isfinite(v).all())), None)
+
+
+def _place(part: dict, backbone: torch.nn.Module, path) -> tuple[int, list[str], list[str]]:
+    """Load the tensors of ``part`` that fit ``backbone`` by name and shape: (how many weights fit, the
+    backbone's tensors left as they were, the part's unused keys). Counters (BatchNorm's num_batches_tracked)
+    are loaded but not counted: a file of which only they fit gives the model nothing."""
     own = backbone.state_dict()
     fitting = {k: v for k, v in part.items() if k in own and tuple(own[k].shape) == tuple(v.shape)}
+    bad = non_finite(fitting)
+    if bad is not None:
+        raise InputError(f"{path}: tensor {bad} holds NaN or infinite values; every embedding would be NaN: give "
+                         "weights that trained without diverging")
     backbone.load_state_dict(fitting, strict=False)
     missing = [k for k in own if k not in fitting and not k.endswith("num_batches_tracked")]
-    return len(fitting), missing, [k for k in part if k not in fitting]
+    weights = sum(not k.endswith("num_batches_tracked") for k in fitting)
+    return weights, missing, [k for k in part if k not in fitting]
 
 
 def load_parts(parts: ReleaseParts, model, name: str, path) -> dict:
@@ -80,11 +94,18 @@ def load_parts(parts: ReleaseParts, model, name: str, path) -> dict:
         if net is None:
             continue
         part = parts.satellite if view == "satellite" and parts.satellite is not None else parts.drone
-        placed[view], missing[view], unused[view] = _place(part, net)
+        placed[view], missing[view], unused[view] = _place(part, net, path)
     if not placed["drone"]:
         raise InputError(f"{path}: none of its {len(parts.drone)} backbone tensors ({parts.layout} layout) fits timm's "
                          f"{name} by name and shape; give a state dict of this backbone (timm key names, or a "
                          "Game4Loc / Sample4Geo checkpoint of it)")
+    scale = parts.logit_scale
+    fix = "drop the key, or give the checkpoint its training wrote"
+    if scale is not None and scale.numel() != 1:
+        raise InputError(f"{path}: its logit_scale is a {' x '.join(map(str, scale.shape))} tensor, not one number "
+                         f"(log(1 / temperature)); {fix}")
+    if scale is not None and not bool(torch.isfinite(scale).all()):
+        raise InputError(f"{path}: its logit_scale is {float(scale)}, not a finite number; {fix}")
     if parts.logit_scale is not None:
         with torch.no_grad():
             model.logit_scale.copy_(parts.logit_scale.reshape(()).to(model.logit_scale.dtype))

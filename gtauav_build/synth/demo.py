@@ -26,7 +26,7 @@ from ..tables.atomic import write_text_atomic
 from ..tiles.source import open_mosaic
 from .mosaic import write_mosaic
 from .ortho import write_true_ortho
-from .poses import PoseRanges, sample_poses, write_poses_csv
+from .poses import PoseRanges, sample_poses, write_poses
 from .sunlight import Sun
 
 log = get_logger("demo")
@@ -178,7 +178,7 @@ def _build_dataset(out: Path, cfg: DemoConfig, seed: int, overwrite: bool):
     poses_path = out / "poses.csv"
     if overwrite or not poses_path.exists():
         ranges = PoseRanges(alt=cfg.alt, width=cfg.view[0], height=cfg.view[1])
-        write_poses_csv(poses_path, sample_poses(bounds, cfg.poses, seed=seed, ranges=ranges), overwrite=True)
+        write_poses(poses_path, sample_poses(bounds, cfg.poses, seed=seed, ranges=ranges), overwrite=True)
     log.info("[3/7] rendering drone views" + (" in 3D, each under its own sun" if dsm else ""))
     render_poses(dataset, mosaic_path, poses_path, style="mild", seed=seed, overwrite=overwrite, dem=dem, dsm=dsm)
     log.info("[4/7] pairing")

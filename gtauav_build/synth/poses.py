@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 from pyarrow import csv
 
 from ..errors import UsageError
@@ -141,17 +144,35 @@ def sample_flight_lines(
     return _finish(out, n, r)
 
 
-def write_poses_csv(path, poses: dict[str, np.ndarray], overwrite: bool = False) -> None:
-    """The poses as CSV in docs/poses.md's columns, atomically.
+POSE_FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet", ".jsonl": "jsonl", ".ndjson": "jsonl"}
+
+
+def write_poses(path, poses: dict[str, np.ndarray], overwrite: bool = False) -> None:
+    """The poses in docs/poses.md's columns, atomically, in the format the name says (CSV, Parquet or JSON
+    Lines: the extensions pair reads them by).
 
     Args:
-        path: the file.
+        path: the file (.csv, .parquet / .pq, .jsonl / .ndjson).
         poses: column name -> array.
         overwrite: replace an existing file.
-    """
-    refuse_existing(path, overwrite)
 
+    Raises:
+        UsageError: a name whose format is not one of these (it could not be read back).
+    """
+    path = Path(path)
+    kind = POSE_FORMATS.get(path.suffix.lower())
+    if kind is None:
+        raise UsageError(f"--out {path}: pose files are written (and read) by their extension; name it .csv, "
+                         ".parquet or .jsonl")
+    refuse_existing(path, overwrite)
     order = ["image", "x", "y", "alt", "roll", "pitch", "yaw", "hfov", "vfov", "width", "height"]
     table = pa.table({k: poses[k] for k in order if k in poses})
     with atomic_path(path) as tmp:
-        csv.write_csv(table, tmp)
+        if kind == "csv":
+            csv.write_csv(table, tmp)
+        elif kind == "parquet":
+            pq.write_table(table, tmp)
+        else:
+            with open(tmp, "w") as fh:
+                for row in table.to_pylist():
+                    fh.write(json.dumps(row) + "\n")

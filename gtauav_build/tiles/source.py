@@ -281,6 +281,7 @@ def open_warped_mosaic(
     try:
         src_crs, src_transform = _warp_source(ds, path, file_crs, lonlat_bounds, mismatch_px, from_bounds)
         w, s, e, n = array_bounds(ds.height, ds.width, src_transform)
+        refuse_impossible_degrees(path, file_crs.name if file_crs is not None else "WGS 84", (w, s, e, n))
         if e - w > MAX_WARP_DEGREES or n - s > MAX_WARP_DEGREES:
             raise CRSError(f"{path}: spans {e - w:.1f} x {n - s:.1f} degrees (lon {w:.1f}..{e:.1f}, lat {s:.1f}..{n:.1f}); "
                            f"one projected grid in metres cannot hold more than about {MAX_WARP_DEGREES} degrees "
@@ -460,12 +461,26 @@ def _placement(ds, path: Path, bounds) -> tuple[float, float, float, float]:
     return t.c, t.f, t.a, -t.e
 
 
+def refuse_impossible_degrees(path: Path, crs_name: str, extent: tuple) -> None:
+    """A file tagged geographic whose bounds (west, south, east, north) cannot be degrees (latitudes past 90,
+    longitudes past 360) has a wrong CRS tag, most often metres tagged WGS 84: a CRSError saying so and how to
+    give the right one, rather than suggesting a warp of nonsense coordinates."""
+    west, south, east, north = (float(v) for v in extent)
+    if max(abs(south), abs(north)) <= 90 and max(abs(west), abs(east)) <= 360:
+        return
+    raise CRSError(f"{path}: tagged with a geographic CRS ({crs_name}, degrees), but its bounds [{west:.6g}, "
+                   f"{south:.6g}, {east:.6g}, {north:.6g}] cannot be degrees (latitudes past 90): the CRS tag is wrong "
+                   "(these look like metres). Set the CRS it was made in, e.g. `gdal_edit.py -a_srs EPSG:32633 "
+                   f"{path}` or `rio edit-info --crs EPSG:32633 {path}` with its real EPSG code")
+
+
 def _file_crs(ds, path: Path, user_crs: str | None, extent: tuple) -> str:
     """The file's own CRS as WKT: metric, and the one --crs names when given."""
     from pyproj import CRS
 
     file_crs = CRS.from_wkt(ds.crs.to_wkt())
     if file_crs.is_geographic:
+        refuse_impossible_degrees(path, file_crs.name, extent)
         raise CRSError(
             f"{path}: the CRS is geographic ({file_crs.name}, degrees); tiles need metres. "
             f"Give --warp to warp it while tiling, or warp it first: "

@@ -12,6 +12,7 @@ from ..errors import DatasetError, UsageError
 from ..localize.estimate import QueryCamera, apply, tile_to_ground
 from ..localize.match import Detector, DroneView, MatchOptions, fit_view, read_gray, rematch
 from ..localize.refine import read_localized
+from ..tables.lock import locked
 from .canvas import save_png
 
 INLIER, OUTLINE, TRUTH, ESTIMATE, TEXT = (0, 200, 0), (0, 255, 255), (0, 220, 0), (0, 0, 255), (255, 255, 255)
@@ -27,6 +28,7 @@ def _row(dataset, localized: Path, query_id: str) -> tuple[dict, dict]:
     return row, metrics
 
 
+@locked(reads=("dataset",))  # no writer replaces what is drawn meanwhile
 def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, height: int = 480) -> dict:
     """`gtauav show localization`: one query's match as a PNG.
 

@@ -9,10 +9,11 @@ import cv2
 import numpy as np
 
 from ..dataset import Dataset
-from ..errors import DatasetError, UsageError
+from ..errors import DatasetError, InputError, UsageError
 from ..localize.estimate import apply
 from ..localize.match import image_size
 from ..tables.geoparquet import read_table
+from ..tables.images import read_image
 from .canvas import save_png, stitch
 
 OUTLINE, FIX, TILE, TEXT = (0, 255, 255), (0, 0, 255), (0, 200, 0), (255, 255, 255)
@@ -41,8 +42,9 @@ def show_locate(fixes: Path, image: str, out: Path, height: int = 480) -> dict:
     row = next((r for r in rows if r["image"] == image or Path(r["image"]).name == image), None)
     if row is None:
         raise UsageError(f"{fixes}/fixes.parquet: no photo {image!r} (e.g. {', '.join(Path(r['image']).name for r in rows[:3])})")
-    photo = cv2.imread(str(row["image"]), cv2.IMREAD_REDUCED_COLOR_4)
-    if photo is None:
+    try:  # the table names the file: read it as any image we did not write (no FIFO, bounded decode)
+        photo = read_image(Path(row["image"]), min_side=height)
+    except InputError:
         photo = np.full((height, height * 4 // 3, 3), 60, np.uint8)
     left = cv2.resize(photo, (int(round(photo.shape[1] * height / photo.shape[0])), height), interpolation=cv2.INTER_AREA)
     caption = f"{Path(row['image']).name}: NOT LOCATED: {row['reason']}"

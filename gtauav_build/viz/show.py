@@ -14,6 +14,7 @@ from ..errors import DatasetError, UsageError
 from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
 from ..localize.refine import read_localized
 from ..tables.atomic import atomic_path, write_text_atomic
+from ..tables.lock import locked
 from .canvas import legend, save_png, scale_bar, stitch
 
 # BGR colours of the pictures (docs/inspect.md)
@@ -37,6 +38,7 @@ def _queries(ds: Dataset):
     return q.select(keep).to_pylist(), geoms
 
 
+@locked(reads=("dataset",))  # no writer replaces what is drawn meanwhile
 def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | None = None) -> dict:
     """`gtauav show map`: the mosaic (or one map) with every footprint and the test area, as a PNG.
 
@@ -73,6 +75,7 @@ def show_map(dataset: Path, out: Path, max_side: int = 1600, map_name: str | Non
     return {"out": str(out), "gsd": canvas.gsd, "scale_bar_m": bar, "footprints": len(rows)}
 
 
+@locked(reads=("dataset",))  # no writer replaces what is drawn meanwhile
 def show_query(dataset: Path, query_id: str, out: Path, height: int = 480, localized: Path | None = None) -> dict:
     """`gtauav show query`: one query's drone image beside the mosaic around its footprint and pair tiles.
 
@@ -150,6 +153,7 @@ def _heading_caption(dataset, localized: Path, query_id: str, yaw) -> str:
     return text + f", the pose's yaw {float(yaw) % 360:.0f} deg: {verdict} ({row['heading_gap_deg']:.0f} deg apart)"
 
 
+@locked(reads=("dataset",))  # no writer replaces what is drawn meanwhile
 def show_stats(dataset: Path, out: Path) -> dict:
     """Histograms of the dataset (altitude, angles, IoU, positives per query, pairs per level) as PNGs."""
     import matplotlib
