@@ -43,7 +43,8 @@ def test_a_game4loc_checkpoint_loads_with_every_backbone_tensor_placed(tmp_path)
     model = build_model(NAME, SIZE, weights=wrapped)
     init = model.config["init"]
     assert init["layout"] == "game4loc-shared" and init["prefix_stripped"] == "module."
-    assert init["tensors"] == {"drone": len(official.model.state_dict())} and sum(init["missing"].values()) == 0
+    weights = [k for k in official.model.state_dict() if not k.endswith("num_batches_tracked")]  # counters not counted
+    assert init["tensors"] == {"drone": len(weights)} and sum(init["missing"].values()) == 0
     assert _same(model.drone, official.model) and float(model.logit_scale.detach()) == pytest.approx(3.3)
     # separate weights: model1 is the drone's, model2 the satellite's; the model follows the file
     separate = DesModel(NAME, share_weights=False)

@@ -174,6 +174,83 @@ def from_images(folder, out, ground_elevation, takeoff, hfov, vfov, sensor_aspec
     click.echo(str(out))
 
 
+@poses.command("from-srt", epilog="""\b
+Example:
+  gtauav poses from-srt DJI_0042.SRT --out telemetry.csv
+\b
+Every record of a DJI subtitle file (Mavic 3 / Mini 3 / Air 2S bracketed, Phantom 4 /
+Mavic Mini comma, Mavic Pro HOME/GPS/BAROMETER lines; docs/video.md): time_s, lat, lon,
+rel_alt, abs_alt, gimbal and airframe angles where given, focal_len, datetime, the subtitle
+index, the format, and a note where a record's time goes back or its position jumps.
+Records cut short go to OUT's stem + .rejects.csv; the exit code is 1 only when none is usable.
+""")
+@click.argument("srt", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The telemetry CSV.")
+@overwrite_option
+def from_srt(srt, out, overwrite):
+    """Telemetry from a DJI video's subtitle (.SRT) file, one row per record."""
+    from ..interop.srt import read_srt, write_telemetry
+    from ..log import get_logger
+
+    log = get_logger("poses")
+    tel = read_srt(srt)
+    rejects = write_telemetry(tel, out, overwrite=overwrite)
+    noted = sum(bool(r.get("note")) for r in tel.rows)
+    formats = sorted({r["format"] for r in tel.rows if r.get("format")})
+    log.info(f"{len(tel.rows)} records ({', '.join(formats) or 'unknown'} format), "
+             f"{tel.rows[-1]['time_s'] - tel.rows[0]['time_s']:.1f} s" + (f"; {noted} with a note" if noted else ""))
+    for index, why in tel.refused[:10]:
+        log.warning(f"refused subtitle {index}: {why}")
+    if rejects is not None:
+        log.warning(f"{len(tel.refused)} record(s) refused; every reason in {rejects}")
+    click.echo(str(out))
+
+
+@poses.command("from-video", epilog="""\b
+Examples:
+  gtauav poses from-video DJI_0042.MP4 --out frames.csv                       # its DJI_0042.SRT, a frame a second
+  gtauav poses from-video DJI_0042.MP4 --out frames.csv --every 0.5 --dataset DATASET
+  gtauav poses from-video flight.mp4 --srt flight.SRT --frames 200 --hfov 71 --assume-nadir
+\b
+Frames are written as JPEGs (--images, default OUT's folder / VIDEO-STEM_frames), each with
+the telemetry interpolated to its time (docs/video.md); `gtauav pair --poses OUT` reads the file.
+""")
+@click.argument("video", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The pose CSV.")
+@click.option("--srt", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="The telemetry (default: VIDEO's stem + .SRT beside it).")
+@click.option("--every", type=click.FloatRange(0, None, min_open=True), default=None,
+              help="Seconds between frames (default 1).")
+@click.option("--frames", "count", type=click.IntRange(1, None), default=None, help="Frames spread evenly instead.")
+@click.option("--hfov", type=click.FloatRange(1, 179), default=None,
+              help="The video's horizontal field of view (a video mode crops the sensor; default: the SRT's "
+                   "35 mm equivalent focal length).")
+@click.option("--ground-elevation", type=float, default=0.0, show_default=True,
+              help="The ground's height above the take-off point (m).")
+@click.option("--assume-nadir", is_flag=True,
+              help="Frames whose telemetry has no gimbal angles look straight down, with the track's heading.")
+@click.option("--images", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Folder for the frames (default: OUT's folder / VIDEO-STEM_frames).")
+@click.option("--dataset", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Also make the frames DATASET's drone images (hard links where possible, else copies).")
+@overwrite_option
+def from_video(video, out, srt, every, count, hfov, ground_elevation, assume_nadir, images, dataset, overwrite):
+    """Frames of a drone video with the pose its DJI telemetry gives at each frame's time."""
+    from ..interop.video import poses_from_video
+    from ..log import get_logger
+
+    log = get_logger("poses")
+    res = poses_from_video(video, out, srt=srt, every=every, count=count, hfov=hfov, ground_elevation=ground_elevation,
+                           assume_nadir=assume_nadir, images=images, dataset=dataset, overwrite=overwrite)
+    log.info(f"{res['written']} frames of {res['duration']:.1f} s at {res['fps']:g} fps, telemetry {res['srt']}; "
+             f"frames in {res['frames_folder']}")
+    for frame, why in res["refused"][:10]:
+        log.warning(f"refused frame {frame}: {why}")
+    if res["refused"]:
+        log.warning(f"{len(res['refused'])} frame(s) refused; every reason in {res['rejects']}")
+    click.echo(str(out))
+
+
 @poses.command("refine", epilog="""\b
 Example:
   gtauav localize DATASET --backbone tf_efficientnet_lite0 --pretrained --queries-from all --top-k 20 --out loc/

@@ -183,3 +183,39 @@ def render(dataset, mosaic, poses_path, size, style, seed, workers, dask, dask_s
                          overwrite=overwrite, dem=dem, alt_ref=alt_ref, executor=executor, sun=sun, dsm=dsm)
     log_summary("render", r)
     click.echo(str(r.out))
+
+
+@synth.command("flight", epilog="""\b
+Examples:
+  gtauav synth flight --mosaic world.tif --out flight.mp4                     # 2 min, 30 fps, a figure of eight
+  gtauav synth flight --mosaic world.tif --out survey.mp4 --path lines --tilt 0 --seconds 60
+\b
+Writes FLIGHT.mp4, FLIGHT.SRT (DJI Mavic 3 Enterprise telemetry, one subtitle a frame) and
+FLIGHT.truth.csv (every frame's pose, unrounded); `gtauav poses from-video FLIGHT.mp4` reads them.
+""")
+@click.option("--mosaic", type=click.Path(dir_okay=False, exists=True, path_type=Path), required=True)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The video (.mp4).")
+@click.option("--seconds", type=click.FloatRange(0, 3600, min_open=True), default=120.0, show_default=True)
+@click.option("--fps", type=click.FloatRange(0, 120, min_open=True), default=30.0, show_default=True)
+@click.option("--size", callback=_size, default="640x360", show_default=True, help="WIDTHxHEIGHT of the frames.")
+@click.option("--alt", type=click.FloatRange(1, 5000), default=120.0, show_default=True, help="Metres above the ground.")
+@click.option("--speed", type=click.FloatRange(0, 50, min_open=True), default=8.0, show_default=True,
+              help="Ground speed, m/s.")
+@click.option("--tilt", type=click.FloatRange(0, 60), default=20.0, show_default=True,
+              help="The gimbal's tilt from nadir towards the heading, degrees.")
+@click.option("--hfov", type=click.FloatRange(1, 150), default=70.0, show_default=True)
+@click.option("--path", "path_kind", type=click.Choice(["curve", "lines"]), default="curve", show_default=True,
+              help="A figure of eight, or survey lines joined by turns.")
+@click.option("--style", type=click.Choice(["none", "mild", "strong"]), default="mild", show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@overwrite_option
+def synth_flight(mosaic, out, seconds, fps, size, alt, speed, tilt, hfov, path_kind, style, seed, overwrite):
+    """A rendered drone video over MOSAIC with its DJI .SRT telemetry and its truth."""
+    from ..synth.flight import FlightPlan
+    from ..synth.flight import synth_flight as run
+
+    plan = FlightPlan(seconds=seconds, fps=fps, size=size, alt=alt, speed=speed, tilt=tilt, hfov=hfov,
+                      path=path_kind, style=style, seed=seed)
+    res = run(mosaic, out, plan, overwrite=overwrite)
+    for key in ("video", "srt", "truth"):
+        click.echo(str(res[key]))

@@ -302,8 +302,17 @@ RUN_CHECKPOINTS = ("best.pt", "last.pt")
 def export_release(checkpoint: Path, out: Path, overwrite: bool = False) -> dict:
     """`gtauav export checkpoint`: a checkpoint in the official layout (release.to_release) at ``out``.
 
-    Never over its own input, nor over a training run's checkpoints (a run's best.pt or last.pt): a UsageError
-    naming --out. Returns the model's config."""
+    Args:
+        checkpoint: a `gtauav train` checkpoint.
+        out: the .pth to write: never the input itself, nor a training run's best.pt or last.pt.
+        overwrite: replace another file at ``out``.
+
+    Returns:
+        The model's config.
+
+    Raises:
+        UsageError: naming --out.
+    """
     checkpoint, out = Path(checkpoint), Path(out)
     if out.exists() and checkpoint.exists() and os.path.samefile(out, checkpoint):
         raise UsageError(f"--out {out}: that is the checkpoint being exported; write the release beside it, "

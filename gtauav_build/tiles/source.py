@@ -462,9 +462,17 @@ def _placement(ds, path: Path, bounds) -> tuple[float, float, float, float]:
 
 
 def refuse_impossible_degrees(path: Path, crs_name: str, extent: tuple) -> None:
-    """A file tagged geographic whose bounds (west, south, east, north) cannot be degrees (latitudes past 90,
-    longitudes past 360) has a wrong CRS tag, most often metres tagged WGS 84: a CRSError saying so and how to
-    give the right one, rather than suggesting a warp of nonsense coordinates."""
+    """Refuse a file tagged geographic whose bounds cannot be degrees: its CRS tag is wrong (most often metres
+    tagged WGS 84), and a warp of those numbers would be nonsense.
+
+    Args:
+        path: the raster, for the message.
+        crs_name: its tagged CRS's name.
+        extent: (west, south, east, north) in the tagged units.
+
+    Raises:
+        CRSError: saying the tag is wrong and how to set the right one.
+    """
     west, south, east, north = (float(v) for v in extent)
     if max(abs(south), abs(north)) <= 90 and max(abs(west), abs(east)) <= 360:
         return

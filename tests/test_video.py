@@ -1,0 +1,182 @@
+"""Drone video in (#36): DJI .SRT telemetry in the formats the drones write, frames with the pose their
+time's telemetry gives, on a flight rendered with its truth."""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+from pyarrow import csv
+
+from gtauav_build.errors import InputError
+from gtauav_build.interop.srt import parse_srt, read_srt
+
+from .conftest import invoke
+
+# As the drones write them (public samples and descriptions: DJI_SRT_Parser's air2s.srt and sample2.SRT,
+# forum posts of Mavic 3 and Phantom 4 files); values chosen here.
+MAVIC3 = (
+    "1\r\n00:00:00,000 --> 00:00:00,033\r\n<font size=\"28\">FrameCnt: 1, DiffTime: 33ms\r\n2023-05-10 14:23:45.123\r\n"
+    "[iso: 100] [shutter: 1/1000.0] [fnum: 1.7] [ev: 0] [color_md: default] [focal_len: 24.00] [latitude: 46.518234] "
+    "[longitude: 6.632145] [rel_alt: 85.300 abs_alt: 512.421] [ct: 5500] </font>\r\n\r\n"
+    "2\r\n00:00:00,033 --> 00:00:00,066\r\n<font size=\"28\">FrameCnt: 2, DiffTime: 33ms\r\n2023-05-10 14:23:45.156\r\n"
+    "[iso: 100] [shutter: 1/1000.0] [fnum: 1.7] [ev: 0] [color_md: default] [focal_len: 24.00] [latitude: 46.518236] "
+    "[longtitude: 6.632149] [rel_alt: 85.400 abs_alt: 512.521] [ct: 5500] </font>\r\n\r\n"
+    "3\r\n00:00:00,066 --> 00:00:00,100\r\n<font size=\"28\">FrameCnt: 3, DiffTime: 34ms\r\n2023-05-10 14:23:45.190\r\n"
+    "[iso: 100] [shutter: 1/1000.0] [fnum: 1.7] [ev: 0] [color_md: default] [focal_len: 24.00] [latitude: 46.5182"
+)  # the third subtitle cut short, as a file copied off a drone whose battery died
+AIR2S = (
+    "1\n00:00:00,000 --> 00:00:00,033\n<font size=\"36\">SrtCnt : 1, DiffTime : 33ms\n2022-08-07 13:40:40,774,808\n"
+    "[iso : 100] [shutter : 1/80.0] [fnum : 280] [ev : 0] [ct : 5744] [color_md : default] [focal_len : 240] "
+    "[latitude: 41.424724] [longitude: 2.234156] [altitude: 117.000000] </font>\n\n"
+)
+PHANTOM4 = (
+    "1\n00:00:00,000 --> 00:00:01,000\n2019-06-01 10:00:00\nF/2.8, SS 320, ISO 100, EV 0, DZOOM 1.000, GPS (-122.3912, "
+    "37.7717, 19), D 24.12m, H 85.80m, H.S 2.10m/s, V.S 0.00m/s, F.PRY (-3.5°, 1.2°, 45.3°), G.PRY (-90.0°, 0.0°, "
+    "-179.6°)\n\n"
+)
+MAVICPRO = (
+    "1\n00:00:01,000 --> 00:00:02,000\nHOME(131.1660,-25.2088) 2017.07.29 15:18:50\nGPS(131.1660,-25.2088,14) "
+    "BAROMETER:4.6\nISO:100 Shutter:60 EV: Fnum:2.2 \n\n"
+    "2\n00:00:02,000 --> 00:00:03,000\nHOME(131.1660,-25.2088) 2017.07.29 15:18:51\nGPS(131.1661,-25.2088,15) Hb:5.1\n"
+    "ISO:100 Shutter:60 EV: Fnum:2.2 \n\n"
+)
+
+
+def test_each_dji_format_is_read_as_the_drone_meant_it():
+    tel = parse_srt("\ufeff" + MAVIC3, "m3.SRT")  # a byte-order mark and Windows line ends
+    assert [r["index"] for r in tel.rows] == [1, 2] and tel.refused[0][0] == 3 and "cut short" in tel.refused[0][1]
+    a, b = tel.rows
+    assert (a["lat"], a["lon"], a["rel_alt"], a["abs_alt"], a["focal_len"]) == (46.518234, 6.632145, 85.3, 512.421, 24.0)
+    assert b["lon"] == 6.632149 and b["time_s"] == 0.033 and a["datetime"] == "2023-05-10T14:23:45.123"
+    (r,) = parse_srt(AIR2S, "air2s.srt").rows  # "altitude", spaces before the colons, focal_len in tenths
+    assert (r["lat"], r["lon"], r["altitude"], r["focal_len"]) == (41.424724, 2.234156, 117.0, 24.0)
+    assert "rel_alt" not in r and r["datetime"] == "2022-08-07T13:40:40.774"
+    (r,) = parse_srt(PHANTOM4, "p4.srt").rows  # GPS (lon, lat, satellites); H above home; G.PRY the gimbal's
+    assert (r["lat"], r["lon"], r["satellites"], r["rel_alt"]) == (37.7717, -122.3912, 19.0, 85.8)
+    assert (r["gimbal_pitch"], r["gimbal_roll"], r["gimbal_yaw"], r["drone_yaw"]) == (-90.0, 0.0, -179.6, 45.3)
+    assert r["format"] == "comma"
+    rows = parse_srt(MAVICPRO, "mp.srt").rows  # HOME / GPS (lon, lat), BAROMETER or Hb
+    assert [(r["lat"], r["lon"], r["rel_alt"], r["format"]) for r in rows] == [
+        (-25.2088, 131.166, 4.6, "mavic-pro"), (-25.2088, 131.1661, 5.1, "mavic-pro")]
+    assert rows[0]["time_s"] == 1.0 and rows[1]["datetime"] == "2017-07-29T15:18:51.000"
+
+
+def test_order_time_and_mixed_files_are_decided_as_documented():
+    # latitude first, told by a second value past 90: every record of the file is read that way
+    swapped = MAVICPRO.replace("HOME(131.1660,-25.2088)", "HOME(-25.2088,131.1660)").replace(
+        "GPS(131.1660,-25.2088,14)", "GPS(-25.2088,131.1660,14)").replace("GPS(131.1661,-25.2088,15)",
+                                                                         "GPS(-25.2088,131.1661,15)")
+    assert [(r["lat"], r["lon"]) for r in parse_srt(swapped, "s.srt").rows] == [(-25.2088, 131.166), (-25.2088, 131.1661)]
+    # no time codes: the date-time counts from the first record
+    bare = "\n\n".join(b.split("\n", 2)[2] for b in MAVICPRO.strip().split("\n\n"))
+    assert [r["time_s"] for r in parse_srt(bare, "b.srt").rows] == [0.0, 1.0]
+    # two families in one file (no blank line between them), and a record that jumps 9000 km
+    mixed = MAVIC3.split("3\r\n00:00:00,066")[0] + PHANTOM4.replace("00:00:00,000 --> 00:00:01,000",
+                                                                    "00:00:05,000 --> 00:00:06,000").replace("1\n", "3\n", 1)
+    tel = parse_srt(mixed, "mixed.srt")
+    assert [r["format"] for r in tel.rows] == ["bracketed", "bracketed", "comma"]
+    assert "position jumps" in tel.rows[2]["note"] and len(tel.usable().rows) == 2
+    back = MAVIC3.replace("00:00:00,033 --> 00:00:00,066", "00:00:00,000 --> 00:00:00,033")
+    assert "time goes back" in parse_srt(back, "back.srt").rows[1]["note"]
+
+
+def test_from_srt_writes_every_record_and_refuses_files_without_one(tmp_path):
+    (tmp_path / "m3.SRT").write_bytes(b"\xef\xbb\xbf" + MAVIC3.encode())
+    r = invoke("-q", "poses", "from-srt", tmp_path / "m3.SRT", "--out", tmp_path / "t.csv")
+    assert r.exit_code == 0, r.output
+    t = csv.read_csv(tmp_path / "t.csv").to_pydict()
+    assert t["index"] == [1, 2] and t["lat"] == [46.518234, 46.518236] and t["format"] == ["bracketed"] * 2
+    rej = csv.read_csv(tmp_path / "t.rejects.csv").to_pydict()
+    assert rej["index"] == [3] and "cut short" in rej["reason"][0]
+    (tmp_path / "empty.SRT").write_text("1\n00:00:00,000 --> 00:00:01,000\nno telemetry here\n")
+    r = invoke("poses", "from-srt", tmp_path / "empty.SRT", "--out", tmp_path / "e.csv")
+    assert r.exit_code == 1 and "no usable telemetry record" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "e.csv").exists()
+    with pytest.raises(InputError, match="binary data"):
+        (tmp_path / "bin.SRT").write_bytes(b"\x00\x01\x02" * 100)
+        read_srt(tmp_path / "bin.SRT")
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    from gtauav_build.synth.mosaic import write_mosaic
+
+    tmp = tmp_path_factory.mktemp("flight")
+    world = write_mosaic(tmp / "world.tif", size=1024, gsd=0.5, seed=5)
+    r = invoke("-q", "synth", "flight", "--mosaic", world, "--out", tmp / "fl.mp4", "--seconds", "6", "--fps", "10",
+               "--size", "320x180", "--alt", "60", "--tilt", "25")
+    assert r.exit_code == 0, r.output
+    return {"tmp": tmp, "world": world, "video": tmp / "fl.mp4", "srt": tmp / "fl.SRT", "truth": tmp / "fl.truth.csv"}
+
+
+def test_frames_get_the_pose_of_their_time(flight):
+    """#36 target: each frame's pose is the truth at its time (0.1 m, 0.1 degrees), the SRT beside the video
+    found by itself; the file pairs as it is."""
+    out = flight["tmp"] / "frames.csv"
+    r = invoke("-q", "poses", "from-video", flight["video"], "--out", out, "--every", "0.3")
+    assert r.exit_code == 0, r.output
+    rows = csv.read_csv(out).to_pylist()
+    truth = {t["frame"]: t for t in csv.read_csv(flight["truth"]).to_pylist()}
+    assert [r["frame"] for r in rows] == [3 * k for k in range(20)]
+    from gtauav_build.geo.crs import lonlat_to_dataset
+    from gtauav_build.tiles.source import open_mosaic
+
+    with open_mosaic(flight["world"]) as m:
+        x, y = lonlat_to_dataset(np.array([r["lon"] for r in rows]), np.array([r["lat"] for r in rows]), m.crs_wkt, "t")
+    for i, r in enumerate(rows):
+        t = truth[r["frame"]]
+        assert math.hypot(x[i] - t["x"], y[i] - t["y"]) < 0.1 and abs(r["alt"] - t["alt"]) < 0.01
+        for k in ("roll", "pitch", "yaw", "hfov"):
+            assert abs((r[k] - t[k] + 180) % 360 - 180) < 0.1, (k, r[k], t[k])
+        assert r["hfov_source"].startswith("srt focal_len") and (flight["tmp"] / "fl_frames" / r["image"]).is_file()
+    ds = flight["tmp"] / "ds"
+    assert invoke("-q", "tile", flight["world"], ds, "--zooms", "1-2").exit_code == 0
+    r = invoke("-q", "poses", "from-video", flight["video"], "--out", flight["tmp"] / "f2.csv", "--frames", "5",
+               "--dataset", ds, "--hfov", "70")
+    assert r.exit_code == 0, r.output
+    assert len(list((ds / "drone" / "images").iterdir())) == 5
+    r = invoke("-q", "pair", ds, "--poses", flight["tmp"] / "f2.csv")
+    assert r.exit_code == 0, r.output
+
+
+def test_videos_and_telemetry_that_cannot_serve(flight, tmp_path, monkeypatch):
+    """#36 bad input: a video OpenCV cannot open, an SRT that ends before the video, times that go back and a GPS
+    glitch, a frame rate of zero: one line each, nothing half-written."""
+    (tmp_path / "not.mp4").write_text("this is no video\n")
+    (tmp_path / "not.SRT").write_text(MAVIC3)
+    r = invoke("poses", "from-video", tmp_path / "not.mp4", "--out", tmp_path / "p.csv")
+    assert r.exit_code == 1 and "OpenCV cannot open it as a video" in r.output and not (tmp_path / "p.csv").exists()
+    blocks = flight["srt"].read_bytes().decode().split("\r\n\r\n")
+    half = tmp_path / "half.SRT"  # the first 3 s of 6
+    half.write_bytes(("\r\n\r\n".join(blocks[:30]) + "\r\n\r\n").encode())
+    r = invoke("-q", "poses", "from-video", flight["video"], "--srt", half, "--out", tmp_path / "h.csv", "--every", "1",
+               "--images", tmp_path / "hf")
+    assert r.exit_code == 0, r.output
+    assert [r["frame"] for r in csv.read_csv(tmp_path / "h.csv").to_pylist()] == [0, 10, 20]
+    rej = csv.read_csv(tmp_path / "h.rejects.csv").to_pydict()
+    assert rej["frame"] == [30, 40, 50] and "outside the telemetry (0.00-2.90 s)" in rej["reason"][0]
+    def shifted(block, dlat):
+        m = re.search(r"\[latitude: ([-\d.]+)\]", block)
+        return block.replace(m.group(0), f"[latitude: {float(m.group(1)) + dlat:.6f}]")
+
+    bad = list(blocks)
+    bad[10] = shifted(bad[10], 0.02)  # subtitle 11 jumps 2.2 km in 0.1 s
+    bad[15] = bad[15].replace(bad[15].split("\r\n")[1], "00:00:00,200 --> 00:00:00,300")  # 16 goes back in time
+    (tmp_path / "bad.SRT").write_bytes("\r\n\r\n".join(bad).encode())
+    r = invoke("-q", "poses", "from-video", flight["video"], "--srt", tmp_path / "bad.SRT", "--out", tmp_path / "b.csv",
+               "--every", "0.5", "--images", tmp_path / "bf")
+    assert r.exit_code == 0, r.output
+    got = {r["frame"]: r for r in csv.read_csv(tmp_path / "b.csv").to_pylist()}
+    truth = {t["frame"]: t for t in csv.read_csv(flight["truth"]).to_pylist()}
+    assert len(got) == 12 and abs(got[10]["lat"] - truth[10]["lat"]) < 2e-6  # left out, its neighbours interpolated
+    assert abs(got[15]["lat"] - truth[15]["lat"]) < 2e-6
+    import cv2
+
+    real_get = cv2.VideoCapture.get
+    monkeypatch.setattr(cv2.VideoCapture, "get", lambda self, prop: 0.0 if prop == cv2.CAP_PROP_FPS else
+                        real_get(self, prop))
+    r = invoke("poses", "from-video", flight["video"], "--out", tmp_path / "z.csv")
+    assert r.exit_code == 1 and "its frame rate is 0" in r.output and not (tmp_path / "z.csv").exists()
