@@ -102,10 +102,10 @@ def test_from_srt_writes_every_record_and_refuses_files_without_one(tmp_path):
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
-    from gtauav_build.synth.mosaic import write_mosaic
+    from gtauav_build.synth.world_files import write_world
 
     tmp = tmp_path_factory.mktemp("flight")
-    world = write_mosaic(tmp / "world.tif", size=1024, gsd=0.5, seed=5)
+    world = write_world(tmp / "world.tif", size=1024, gsd=0.5, seed=5)[0]  # the second world, seen from above
     r = invoke("-q", "synth", "flight", "--mosaic", world, "--out", tmp / "fl.mp4", "--seconds", "6", "--fps", "10",
                "--size", "320x180", "--alt", "60", "--tilt", "25")
     assert r.exit_code == 0, r.output
@@ -180,3 +180,36 @@ def test_videos_and_telemetry_that_cannot_serve(flight, tmp_path, monkeypatch):
                         real_get(self, prop))
     r = invoke("poses", "from-video", flight["video"], "--out", tmp_path / "z.csv")
     assert r.exit_code == 1 and "its frame rate is 0" in r.output and not (tmp_path / "z.csv").exists()
+
+
+def test_track_places_every_frame_of_the_flight_on_the_map(flight):
+    """#36 item 3 end to end: keyframes on the map, flow between them, the filter; every frame placed near its
+    truth; the files QGIS and map tools open; the picture."""
+    import json
+
+    ds, index = flight["tmp"] / "tds", flight["tmp"] / "tindex"
+    assert invoke("-q", "tile", flight["world"], ds, "--zooms", "1-3").exit_code == 0
+    r = invoke("-q", "index", ds, "--backbone", "tf_efficientnet_lite0", "--pretrained", "--img-size", "64",
+               "--out", index)
+    assert r.exit_code == 0, r.output
+    out = flight["tmp"] / "track"
+    r = invoke("-q", "track", index, flight["video"], "--out", out, "--fps", "10")
+    assert r.exit_code == 0, r.output
+    rows = csv.read_csv(out / "track.csv").to_pylist()
+    truth = {t["frame"]: t for t in csv.read_csv(flight["truth"]).to_pylist()}
+    assert len(rows) == 60 and all(r["x"] is not None for r in rows)
+    err = np.array([math.hypot(r["x"] - truth[r["frame"]]["x"], r["y"] - truth[r["frame"]]["y"]) for r in rows])
+    assert (err < 5).mean() >= 0.95 and err.max() < 20, np.round(err, 1)
+    assert {r["source"] for r in rows} >= {"map", "flow"} and not any(r["jump"] for r in rows)
+    heading = np.array([abs((r["heading_deg"] - truth[r["frame"]]["yaw"] + 180) % 360 - 180) for r in rows])
+    assert np.median(heading) < 3
+    s = json.loads((out / "summary.json").read_text())
+    assert s["placed"] == 60 and s["map_fixes"] >= 3
+    gpx = (out / "track.gpx").read_text()
+    assert gpx.count("<trkpt ") == 60 and 'xmlns="http://www.topografix.com/GPX/1/1"' in gpx
+    geo = json.loads((out / "track.geojson").read_text())
+    assert geo["features"][0]["geometry"]["type"] == "LineString"
+    r = invoke("-q", "show", "track", out, "--out", flight["tmp"] / "track.png")
+    assert r.exit_code == 0 and (flight["tmp"] / "track.png").read_bytes()[:4] == b"\x89PNG"
+    r = invoke("-q", "locate", index, flight["tmp"] / "fl_frames", "--out", out)  # a track folder holds no fixes
+    assert r.exit_code == 2 and "holds a track" in r.output

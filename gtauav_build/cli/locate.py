@@ -122,3 +122,59 @@ def locate(index_dir, photos, out, checkpoint, backbone, pretrained, hub, weight
     if not s["located"]:
         first = next(iter(s["not_located"].values()), "no photo")
         raise click.ClickException(f"no photo located, e.g. {first}")
+
+
+TRACK_EXAMPLES = """\b
+Examples:
+  gtauav track INDEX DJI_0042.MP4 --out track/                      # its DJI_0042.SRT beside it
+  gtauav track INDEX flight.mp4 --out track/ --fps 10 --key-every 2 --start 40.6485,15.0030
+  gtauav show track track/ --out track.png
+\b
+A position for every processed frame (track.csv / track.parquet / track.gpx / track.geojson):
+keyframes placed on the map as `locate` places a photo, the frames between them carried by
+optical flow, both fused by a Kalman filter (docs/video.md). The telemetry's heights, gimbal
+angles and focal length are read; its positions never are.
+"""
+
+
+@click.command("track", epilog=TRACK_EXAMPLES)
+@click.argument("index_dir", metavar="INDEX", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.argument("video", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Folder for the track.")
+@click.option("--srt", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="The video's telemetry (default: its stem + .SRT beside it).")
+@model_options
+@click.option("--fps", type=Finite(0, 120, min_open=True), default=10.0, show_default=True,
+              help="Frames processed per second of video.")
+@click.option("--key-every", type=Finite(0, None, min_open=True), default=2.0, show_default=True,
+              help="Seconds between map fixes.")
+@click.option("--drift-bound", type=Finite(0, None, min_open=True), default=6.0, show_default=True,
+              help="Metres of estimated flow drift after which the next frame is matched to the map.")
+@click.option("--top-k", type=click.IntRange(1, 1000), default=6, show_default=True, help="Tiles matched per keyframe.")
+@click.option("--start", callback=_near, default=None, help="LAT,LON of the first frame, when known.")
+@click.option("--altitude", type=Finite(0, None, min_open=True), default=None,
+              help="Height above the ground (m) where the telemetry gives none.")
+@click.option("--assume-nadir", is_flag=True, help="Frames whose telemetry has no gimbal attitude look straight down.")
+@click.option("--hfov", type=Finite(1, 179), default=None, help="The video's field of view (default: the SRT's).")
+@matcher_options(DEFAULT_MATCHER)
+@click.option("--device", default=None, callback=device_callback, help="torch device for the learned matchers.")
+@overwrite_option
+def track(index_dir, video, out, srt, checkpoint, backbone, pretrained, hub, weights, img_size, seed, fps, key_every,
+          drift_bound, top_k, start, altitude, assume_nadir, hfov, matcher, ground_warp, second_pass, device, overwrite):
+    """A position for every frame of VIDEO on the map of INDEX, without GPS."""
+    from ..localize.match import MatchOptions
+    from ..locate.track import TrackOptions
+    from ..locate.track import track as run
+    from ..log import get_logger
+
+    model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
+    match = MatchOptions(matcher=matcher, ground_warp=ground_warp, second_pass=second_pass, device=device)
+    opts = TrackOptions(fps=fps, key_every=key_every, drift_bound=drift_bound, top_k=top_k, match=match, hfov=hfov,
+                        altitude=altitude, assume_nadir=assume_nadir, start=start, device=device)
+    s = run(index_dir, video, out, opts, srt=srt, model=model, checkpoint=checkpoint, overwrite=overwrite)
+    get_logger("track").info(f"{s['placed']} of {s['frames']} frames placed ({s['map_fixes']} map fixes, {s['flow']} by "
+                             f"flow, {s['none']} predicted); {s['jumps']} jump(s); {s['frames_per_second']:.1f} frames/s")
+    click.echo(str(Path(out) / "track.csv"))
+    if not s["placed"]:
+        raise click.ClickException("no frame placed: no keyframe matched the map")
+

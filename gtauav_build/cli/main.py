@@ -40,6 +40,7 @@ def _register() -> None:
     cli.add_command(localize.localize)
     cli.add_command(locate.index)
     cli.add_command(locate.locate)
+    cli.add_command(locate.track)
     cli.add_command(export.export)
     cli.add_command(interop.import_)
     cli.add_command(interop.poses)

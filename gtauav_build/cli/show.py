@@ -72,3 +72,17 @@ def show_locate(fixes, image, out):
     from ..viz.locate import show_locate as run
 
     click.echo(run(fixes, image, out)["out"])
+
+
+@show.command("track", epilog="\b\nExample:\n  gtauav show track track/ --out track.png")
+@click.argument("track_dir", metavar="TRACK", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@click.option("--truth", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="frame, x, y of the true path (default: VIDEO-STEM.truth.csv beside the video, when there).")
+def show_track(track_dir, out, truth):
+    """A track over its map: map fixes (red), optical flow (yellow), predictions (magenta), the truth (cyan)."""
+    from ..viz.track import show_track as run
+
+    res = run(track_dir, out, truth)
+    click.echo(res["out"])
+

@@ -1,7 +1,8 @@
 """What a folder holds, told by the file each command commits last, and where an output may go.
 
 A command writes its folder's files first and its marker last (dataset.json, index.json,
-metrics.json, summary.json, a run's log.jsonl), so the marker says what the folder is. An
+metrics.json, summary.json, a run's log.jsonl; a track folder is told by its track.csv), so the
+marker says what the folder is. An
 output folder may hold only its own kind: `index --out` pointed at a dataset would replace
 its tiles.parquet, `locate --out` into an index would mix fixes with its files.
 """
@@ -13,7 +14,7 @@ from pathlib import Path
 from ..errors import UsageError
 
 MARKERS = (("dataset", "dataset.json"), ("index", "index.json"), ("training run", "log.jsonl"),
-           ("training run", "last.pt"), ("report", "metrics.json"), ("fixes", "summary.json"))
+           ("training run", "last.pt"), ("report", "metrics.json"), ("track", "track.csv"), ("fixes", "summary.json"))
 
 
 def folder_kind(folder: Path) -> tuple[str, str] | None:

@@ -1,0 +1,518 @@
+"""`gtauav track`: a position for every frame of a drone video, without GPS, on an index's map.
+
+Per processed frame (``--fps`` of them a second of video; docs/video.md):
+
+1. **Flow.** Corners tracked from the previous frame with pyramidal Lucas-Kanade (forward and
+   back, the pairs that return within a pixel kept), a homography fitted with RANSAC; the frame's
+   image-to-ground map is the previous one composed with it (ground-plane homographies chained
+   from frame to frame).
+2. **Map.** At a keyframe (the first, then every ``--key-every`` seconds, or sooner when the
+   chain's drift estimate passes ``--drift-bound`` metres, or when the flow is lost) the frame is
+   matched against the map as `locate` matches a photo (localize/run.py, the best matcher
+   installed): among the tiles around the predicted footprint, or with no prediction yet the
+   index's retrieval. A fix re-anchors the chain.
+3. **Filter.** A constant-velocity Kalman filter on the point under the camera: each flow step is a
+   measurement of the velocity (its noise grows with the step), each map fix one of the position,
+   gated (a fix more than 4 sigma from the prediction is refused unless the filter is lost), then
+   smoothed backwards (Rauch-Tung-Striebel) over the whole flight.
+
+The telemetry beside the video (DJI .SRT, interop/srt.py) gives each frame's height above the
+take-off point, gimbal attitude and focal length; its latitudes and longitudes are never read
+(``--altitude``, ``--assume-nadir`` and ``--hfov`` stand in for what it lacks). OUT holds
+track.parquet (GeoParquet points) and track.csv (frame, time_s, lat, lon, x, y, heading_deg,
+source map | flow | none, uncertainty_m, jump), track.gpx, track.geojson, keyframes/ and
+summary.json (written last).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import shapely
+from pyarrow import csv
+from tqdm import tqdm
+
+from ..dataset import Dataset
+from ..errors import InputError, UsageError
+from ..geo.camera import intrinsics_from_fov
+from ..geo.crs import lonlat_to_dataset
+from ..geo.footprint import footprints
+from ..interop.srt import read_srt
+from ..interop.video import chosen_frames, interpolate, open_video, read_frames
+from ..localize.estimate import QueryCamera, apply, attitude_from, nadir_pixel
+from ..localize.match import Detector, FeatureCache, MatchOptions
+from ..localize.run import Candidate, QueryJob, localize_one
+from ..log import get_logger, progress_enabled
+from ..pairing.iou import polygon_area
+from ..tables.atomic import atomic_path, write_text_atomic
+from ..tables.folders import refuse_output
+from ..tables.geoparquet import write_table
+from ..tables.lock import locked, reader_lock
+from ..tiles.maps import lonlat_wkt
+from .index import open_index, read_index_record
+from .run import _Gallery, _model
+
+log = get_logger("track")
+FLOW_SIDE = 480  # pixels of the longer side the flow runs at
+MIN_FLOW = 20  # tracked corners a homography needs
+MAP_SIGMA = 2.0  # metres: a map fix's error, about (benchmarks/bench_track.py measures the track's)
+ACCEL_SIGMA = 1.5  # m/s^2: how fast a drone changes its velocity
+GATE = 4.0  # sigmas: a map fix farther from the prediction is refused (unless the filter is lost)
+LOST = 50.0  # metres of uncertainty past which any map fix is taken
+RETRIEVAL_K = 20  # tiles matched when nothing predicts where the frame is (the first keyframe), as locate
+
+
+@dataclass
+class TrackOptions:
+    """`gtauav track`'s settings."""
+
+    fps: float = 10.0  # frames processed per second of video
+    key_every: float = 2.0  # seconds between map fixes
+    drift_bound: float = 6.0  # metres: an earlier keyframe when the chain's drift estimate passes it
+    top_k: int = 6  # tiles matched at a keyframe
+    match: MatchOptions = field(default_factory=MatchOptions)
+    hfov: float | None = None
+    altitude: float | None = None
+    assume_nadir: bool = False
+    start: tuple[float, float] | None = None  # (lat, lon) of the first frame, when known
+    max_speed: float = 40.0  # m/s: a step faster than this is flagged as a jump
+    device: str | None = None
+
+    def validate(self) -> None:
+        """Refuse values track cannot use, naming the option."""
+        self.match.validate()
+        for name in ("fps", "key_every", "drift_bound", "max_speed"):
+            if not getattr(self, name) > 0:
+                raise UsageError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be positive")
+        if self.top_k < 1:
+            raise UsageError(f"--top-k {self.top_k}: must be at least 1")
+
+
+@dataclass
+class Frame:
+    """One processed frame: its camera, and what the tracker made of it."""
+
+    index: int
+    time: float
+    camera: QueryCamera
+    g: np.ndarray | None = None  # image-to-ground map (pixel edges -> metres)
+    source: str = "none"
+    raw: np.ndarray | None = None  # the point under the camera, from g
+    fix: np.ndarray | None = None  # a map fix, when one was taken
+    inliers: int = 0
+    reason: str | None = None
+    kf_step: int | None = None  # the filter's step that holds this frame
+    h: np.ndarray | None = None  # the flow's homography from this frame's pixels to the previous frame's
+    back: int = 0  # frames this one was carried back from the first fix (0: not carried back)
+
+
+class Kalman:
+    """Constant velocity in the plane: state (x, y, vx, vy); flow steps measure the velocity, map fixes the
+    position; every step kept for the backwards (RTS) smoothing."""
+
+    def __init__(self):
+        self.x: np.ndarray | None = None
+        self.p = np.diag([1e6, 1e6, 100.0, 100.0])
+        self.steps: list[tuple] = []  # (F, predicted x, predicted P, filtered x, filtered P)
+
+    def predict(self, dt: float) -> None:
+        """Move the state ``dt`` seconds on (a new step)."""
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        q = ACCEL_SIGMA ** 2 * np.array([[dt ** 4 / 4, 0, dt ** 3 / 2, 0], [0, dt ** 4 / 4, 0, dt ** 3 / 2],
+                                          [dt ** 3 / 2, 0, dt ** 2, 0], [0, dt ** 3 / 2, 0, dt ** 2]])
+        xp = f @ self.x
+        pp = f @ self.p @ f.T + q
+        self.steps.append([f, xp, pp, None, None])
+        self.x, self.p = xp, pp
+
+    def update(self, z: np.ndarray, rows: slice, sigma: float) -> None:
+        """Fuse a measurement ``z`` of the state's ``rows`` (0:2 the position, 2:4 the velocity), noise ``sigma``."""
+        h = np.zeros((2, 4))
+        h[0, rows.start], h[1, rows.start + 1] = 1.0, 1.0
+        s = h @ self.p @ h.T + sigma ** 2 * np.eye(2)
+        k = self.p @ h.T @ np.linalg.inv(s)
+        self.x = self.x + k @ (z - h @ self.x)
+        self.p = (np.eye(4) - k @ h) @ self.p
+
+    def gate(self, z: np.ndarray, sigma: float) -> float:
+        """The Mahalanobis distance of a position ``z`` from the prediction."""
+        s = self.p[:2, :2] + sigma ** 2 * np.eye(2)
+        d = z - self.x[:2]
+        return float(math.sqrt(d @ np.linalg.solve(s, d)))
+
+    def close(self) -> None:
+        """Record the filtered state of the current step."""
+        self.steps[-1][3], self.steps[-1][4] = self.x.copy(), self.p.copy()
+
+    def smoothed(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(state, covariance) of every step, smoothed backwards (Rauch-Tung-Striebel)."""
+        out = [(self.steps[-1][3], self.steps[-1][4])]
+        for i in range(len(self.steps) - 2, -1, -1):
+            _, _, _, xf, pf = self.steps[i]
+            f, xp, pp = self.steps[i + 1][:3]
+            c = pf @ f.T @ np.linalg.inv(pp)
+            xs, ps = out[-1]
+            out.append((xf + c @ (xs - xp), pf + c @ (ps - pp) @ c.T))
+        return out[::-1]
+
+
+@locked("out", reads=("index_path",))
+def track(index_path: Path, video: Path, out: Path, opts: TrackOptions, srt: Path | None = None, model=None,
+          checkpoint: Path | None = None, overwrite: bool = False) -> dict:
+    """`gtauav track`: a trajectory for every processed frame of VIDEO (module docstring).
+
+    Args:
+        index_path: a `gtauav index` folder; reader locks are held on it and its dataset.
+        video: the drone video.
+        out: the track folder.
+        opts: the TrackOptions.
+        srt: its telemetry (default: the .SRT beside it); only heights, attitude and focal length are read.
+        model: the index's model in memory; or
+        checkpoint: its checkpoint (default: what the index recorded).
+        overwrite: replace a track in ``out``.
+
+    Returns:
+        summary.json's content.
+    """
+    opts.validate()
+    out = Path(out)
+    refuse_output(out, "track", inputs=(("index", index_path),))
+    if (out / "track.csv").exists() and not overwrite:
+        raise InputError(f"{out}/track.csv exists; pass --overwrite to replace this track")
+    ds = Dataset(read_index_record(index_path)["dataset"])
+    ds.refuse_as_output(out)
+    with reader_lock(ds.path):
+        return _track(index_path, Path(video), out, opts, srt, model, checkpoint)
+
+
+def _track(index_path, video, out, opts, srt, model, checkpoint) -> dict:
+    t0 = time.perf_counter()
+    index = open_index(index_path)
+    gallery = _Gallery(index)
+    srt = srt or next((p for p in (video.with_suffix(".SRT"), video.with_suffix(".srt")) if p.is_file()), None)
+    cap, info = open_video(video)
+    idx = chosen_frames(info, every=1.0 / opts.fps)
+    cams = _cameras(info, idx, srt, opts)
+    det = Detector(opts.match)
+    cache = FeatureCache(det)
+    keys = out / "keyframes"
+    keys.mkdir(parents=True, exist_ok=True)
+    tracker = _Tracker(gallery, index, det, cache, opts, keys, lambda: _model(index, model, checkpoint))
+    bar = tqdm(total=len(idx), desc="tracking", unit="frame", disable=not progress_enabled(), leave=False)
+    frames: list[Frame] = []
+    try:
+        for (k, image), when in zip(read_frames(cap, info, idx), idx / info.fps):
+            frames.append(tracker.step(Frame(k, float(when), cams[k]), image))
+            bar.update()
+    finally:
+        cap.release()
+        bar.close()
+    _backfill(frames)
+    rows = _rows(frames, tracker.kf, opts)
+    seconds = time.perf_counter() - t0
+    summary = _summary(index, video, srt, frames, rows, opts, seconds, info)
+    (out / "summary.json").unlink(missing_ok=True)
+    _write(out, rows, gallery)
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _cameras(info, idx, srt, opts: TrackOptions) -> dict[int, QueryCamera]:
+    """Each frame's camera from the telemetry (height, gimbal, focal length) and the options."""
+    values = {}
+    if srt is not None:
+        tel = read_srt(srt).usable()
+        values, _ = interpolate(tel, idx / info.fps)
+    n = len(idx)
+    get = lambda k: values.get(k, np.full(n, np.nan))  # noqa: E731
+    height = np.where(np.isfinite(get("rel_alt")), get("rel_alt"), get("altitude"))
+    if opts.altitude is not None:
+        height = np.where(np.isfinite(height), height, opts.altitude)
+    pitch, roll, yaw = get("gimbal_pitch"), get("gimbal_roll"), get("gimbal_yaw")
+    if opts.assume_nadir:
+        pitch, roll = np.where(np.isfinite(pitch), pitch, -90.0), np.where(np.isfinite(roll), roll, 0.0)
+    focal = get("focal_len")
+    if opts.hfov is None and not np.isfinite(focal).any():
+        raise UsageError(f"{info.path}: its telemetry gives no focal length; give the video's --hfov")
+    if not np.isfinite(height).any():
+        raise UsageError(f"{info.path}: no telemetry gives the height above the ground; give --altitude M")
+    if not np.isfinite(pitch).any():
+        raise UsageError(f"{info.path}: no telemetry gives the gimbal's attitude; --assume-nadir takes the camera as "
+                         "looking straight down")
+    w, h = info.width, info.height
+    diag = math.hypot(36.0, 24.0) * w / math.hypot(w, h)
+    cams = {}
+    for i, k in enumerate(idx.tolist()):
+        hfov = opts.hfov if opts.hfov is not None else math.degrees(2 * math.atan(diag / (2 * focal[i])))
+        vfov = math.degrees(2 * math.atan(math.tan(math.radians(hfov) / 2) * h / w))
+        fx, fy, cx, cy = (float(v) for v in intrinsics_from_fov(hfov, vfov, w, h))
+        r, p, y = (float(a[i]) for a in (roll, pitch, yaw))
+        area = math.nan
+        if np.isfinite([height[i], r, p]).all():
+            fp = footprints([0.0], [0.0], [height[i]], [r], [p], [0.0], fx, fy, cx, cy, w, h, 1e5)
+            area = float(abs(polygon_area(fp.corners))[0]) if fp.ok[0] else math.nan
+        cams[k] = QueryCamera(w, h, fx, fy, cx, cy, r, p, y if np.isfinite(y) else math.nan, area, float(height[i]))
+    return cams
+
+
+class _Tracker:
+    """The frame-to-frame state: the previous frame's grey image and corners, its image-to-ground map, the
+    chain's drift, the Kalman filter, the keyframe schedule."""
+
+    def __init__(self, gallery: _Gallery, index, det, cache, opts: TrackOptions, keys: Path, model):
+        self.gallery, self.index, self.det, self.cache, self.opts, self.keys = gallery, index, det, cache, opts, keys
+        self.model, self._model = None, model
+        self.kf = Kalman()
+        self.prev = None  # (grey, scale) of the previous frame
+        self.g = None
+        self.drift = 0.0
+        self.last_key = -math.inf
+        self.last_time = None
+        self.prior = None
+        self._prev_raw = None  # the previous frame's point under the camera, from its map
+        if opts.start is not None:
+            wkt = next(iter(gallery.crs.values()))
+            x, y = lonlat_to_dataset(np.array([opts.start[1]]), np.array([opts.start[0]]), wkt, "--start")
+            self.prior = np.array([x[0], y[0]])
+
+    def step(self, fr: Frame, image: np.ndarray) -> Frame:
+        import cv2
+
+        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        scale = min(1.0, FLOW_SIDE / max(grey.shape))
+        small = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else grey
+        dt = 0.0 if self.last_time is None else fr.time - self.last_time
+        if self.prev is not None:
+            h = fr.h = _flow(self.prev, small, scale)
+            if h is not None and self.g is not None:
+                g = self.g @ h
+                moved, before = self._under(g, fr.camera), self._under(self.g, fr.camera)
+                if moved is not None:
+                    self.drift += 0.02 * (0.0 if before is None else float(np.hypot(*(moved - before)))) + 0.05
+                    fr.g, fr.source, fr.raw = g, "flow", moved
+        if self.kf.x is not None:
+            self.kf.predict(max(dt, 1e-3))
+        since = fr.time - self.last_key
+        need_key = (since >= self.opts.key_every - 1e-6 or self.drift > self.opts.drift_bound
+                    or (fr.g is None and since >= self.opts.key_every / 4 - 1e-6))  # lost: try again soon
+        if need_key:
+            self._key(fr, image)
+        self._filter(fr, dt)
+        self.prev, self.last_time = small, fr.time
+        if fr.g is not None:
+            self.g = fr.g
+        return fr
+
+    def _under(self, g: np.ndarray, cam: QueryCamera) -> np.ndarray | None:
+        return _under(g, cam)
+
+    def _key(self, fr: Frame, image: np.ndarray) -> None:
+        import cv2
+
+        path = self.keys / f"{fr.index:06d}.jpg"
+        cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        rows = self._candidates(fr, path)
+        cam = fr.camera if np.isfinite(fr.camera.yaw) else QueryCamera(**{**asdict(fr.camera), "yaw": 0.0})
+        cands = [Candidate(r + 1, self.gallery.paths[g], tuple(float(v) for v in self.gallery.bounds[g]))
+                 for r, g in enumerate(rows)]
+        res = localize_one(QueryJob(0, str(path), cam, cands), self.det, self.cache, "camera")
+        self.last_key = fr.time
+        if not res.localized:
+            fr.reason = res.reason
+            return
+        xy = np.array(res.xy)
+        lost = self.kf.x is None or math.sqrt(max(np.linalg.eigvalsh(self.kf.p[:2, :2]))) > LOST
+        if not lost and self.kf.gate(xy, MAP_SIGMA) > GATE:
+            fr.reason = f"map fix {self.kf.gate(xy, MAP_SIGMA):.1f} sigma from the prediction: refused"
+            return
+        fr.fix, fr.inliers, fr.source, fr.raw = xy, res.inliers, "map", xy
+        fr.g = np.asarray(res.image_to_ground, np.float64).reshape(3, 3)
+        self.drift = 0.0
+
+    def _candidates(self, fr: Frame, path: Path) -> np.ndarray:
+        """Tile rows to match: around the predicted footprint, or the index's retrieval with no prediction."""
+        centre = None
+        if fr.g is not None:
+            centre = apply(fr.g, np.array([[fr.camera.width / 2, fr.camera.height / 2]]))[0][0]
+        elif self.kf.x is not None:
+            centre = self.kf.x[:2]
+        elif self.prior is not None:
+            centre = self.prior
+        if centre is None or not np.isfinite(centre).all():
+            if self.model is None:
+                self.model = self._model()
+            from ..evaluate.embed import pick_device
+            from ..learn.data import embed_images
+
+            dev = pick_device(self.opts.device)
+            self.model.to(dev)
+            emb = embed_images(self.model, [path], "drone", 1, dev).astype(np.float32)
+            return self.index.search(emb, max(self.opts.top_k, RETRIEVAL_K))[1][0]
+        side = math.sqrt(fr.camera.footprint_area) if np.isfinite(fr.camera.footprint_area) else 100.0
+        extent = self.gallery.bounds[:, 2] - self.gallery.bounds[:, 0]
+        dist = np.hypot(*(self.gallery.xy - centre).T)
+        score = dist / extent + np.abs(np.log2(extent / side))
+        score[dist > extent] = np.inf  # the tile must hold the centre (or nearly)
+        order = np.argsort(score, kind="stable")[: self.opts.top_k]
+        return order[np.isfinite(score[order])]
+
+    def _filter(self, fr: Frame, dt: float) -> None:
+        kf = self.kf
+        if kf.x is None:
+            if fr.raw is None:
+                return
+            kf.x = np.array([fr.raw[0], fr.raw[1], 0.0, 0.0])
+            kf.p = np.diag([MAP_SIGMA ** 2, MAP_SIGMA ** 2, 100.0, 100.0])
+            kf.steps.append([np.eye(4), kf.x.copy(), kf.p.copy(), None, None])
+        elif fr.source == "map":
+            kf.update(fr.fix, slice(0, 2), MAP_SIGMA)
+        elif fr.source == "flow" and dt > 0 and self._prev_raw is not None:
+            v = (fr.raw - self._prev_raw) / dt
+            kf.update(v, slice(2, 4), (0.02 * float(np.hypot(*(fr.raw - self._prev_raw))) + 0.05) / dt)
+        kf.close()
+        fr.kf_step = len(kf.steps) - 1
+        self._prev_raw = fr.raw
+
+
+def _under(g: np.ndarray, cam: QueryCamera) -> np.ndarray | None:
+    """The point under the camera on the ground, through the image-to-ground map ``g``."""
+    p = nadir_pixel(cam.roll, cam.pitch, cam.yaw if np.isfinite(cam.yaw) else 0.0, cam.fx, cam.fy, cam.cx, cam.cy)
+    if p is None:
+        return None
+    pt, w = apply(g, p[None])
+    return pt[0] if np.isfinite(pt).all() and w[0] > 0 else None
+
+
+def _flow(prev, small: np.ndarray, scale: float) -> np.ndarray | None:
+    """The homography taking this frame's pixels (full size, pixel edges) to the previous frame's, from corners
+    tracked forward and back; None when too few survive."""
+    import cv2
+
+    p0 = cv2.goodFeaturesToTrack(prev, maxCorners=500, qualityLevel=0.003, minDistance=7, blockSize=7)
+    if p0 is None or len(p0) < MIN_FLOW:
+        return None
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, small, p0, None, winSize=(21, 21), maxLevel=3)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(small, prev, p1, None, winSize=(21, 21), maxLevel=3)
+    good = (st[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm((back - p0)[:, 0], axis=1) < 1.0)
+    if good.sum() < MIN_FLOW:
+        return None
+    h, inl = cv2.findHomography(p1[good, 0], p0[good, 0], cv2.RANSAC, 2.0)
+    if h is None or inl.sum() < MIN_FLOW:
+        return None
+    s = np.diag([scale, scale, 1.0])  # full-size pixel edges -> the small image's pixel centres and back
+    s[0, 2] = s[1, 2] = 0.5 * scale - 0.5
+    return np.linalg.inv(s) @ h @ s
+
+
+def _backfill(frames: list[Frame]) -> None:
+    """Frames before the first map fix, carried back from it by their flow (the filter starts at the fix)."""
+    first = next((i for i, f in enumerate(frames) if f.kf_step is not None), None)
+    if first is None:
+        return
+    g = frames[first].g
+    for i in range(first - 1, -1, -1):
+        h = frames[i + 1].h
+        if g is None or h is None:
+            return
+        g = g @ np.linalg.inv(h)
+        frames[i].g, frames[i].source, frames[i].back = g, "flow", first - i
+
+
+def _rows(frames: list[Frame], kf: Kalman, opts: TrackOptions) -> list[dict]:
+    """One output row per frame: the smoothed position, its uncertainty, the source and a jump flag."""
+    smooth = kf.smoothed() if kf.steps else []
+    rows, last = [], None
+    for fr in frames:
+        step = fr.kf_step
+        if step is None and fr.back and (under := _under(fr.g, fr.camera)) is not None:
+            first = smooth[0][1] if smooth else np.eye(4)
+            sigma = float(math.sqrt(max(np.linalg.eigvalsh(first[:2, :2])))) + 0.1 * fr.back
+            att = attitude_from(fr.g, fr.camera)
+            rows.append({"frame": fr.index, "time_s": fr.time, "x": float(under[0]), "y": float(under[1]),
+                         "heading_deg": None if att is None else att.heading, "source": "flow",
+                         "uncertainty_m": sigma, "inliers": 0, "jump": False, "reason": fr.reason})
+            continue
+        if step is None:
+            rows.append({"frame": fr.index, "time_s": fr.time, "x": None, "y": None, "heading_deg": None,
+                         "source": "none", "uncertainty_m": None, "inliers": fr.inliers, "jump": False,
+                         "reason": fr.reason or "nothing placed this frame yet"})
+            continue
+        x, p = smooth[step]
+        sigma = float(math.sqrt(max(np.linalg.eigvalsh(p[:2, :2]))))
+        att = attitude_from(fr.g, fr.camera) if fr.g is not None else None
+        heading = att.heading if att is not None else (float(math.degrees(math.atan2(x[2], x[3]))) % 360.0)
+        jump = last is not None and math.hypot(x[0] - last[1][0], x[1] - last[1][1]) > opts.max_speed * max(
+            fr.time - last[0], 1e-3) + 3 * sigma
+        rows.append({"frame": fr.index, "time_s": fr.time, "x": float(x[0]), "y": float(x[1]), "heading_deg": heading,
+                     "source": fr.source, "uncertainty_m": sigma, "inliers": fr.inliers, "jump": bool(jump),
+                     "reason": fr.reason})
+        last = (fr.time, x)
+    return rows
+
+
+def _summary(index, video, srt, frames, rows, opts, seconds, info) -> dict:
+    placed = [r for r in rows if r["x"] is not None]
+    return {"index": str(index.path), "video": str(video), "telemetry": None if srt is None else str(srt),
+            "frames": len(rows), "placed": len(placed), "map_fixes": sum(r["source"] == "map" for r in rows),
+            "flow": sum(r["source"] == "flow" for r in rows), "none": sum(r["source"] == "none" for r in rows),
+            "jumps": sum(r["jump"] for r in rows),
+            "median_uncertainty_m": float(np.median([r["uncertainty_m"] for r in placed])) if placed else None,
+            "seconds": seconds, "frames_per_second": len(rows) / max(seconds, 1e-9),
+            "video_seconds": info.duration,
+            "settings": {**{k: v for k, v in asdict(opts).items() if k != "match"}, **asdict(opts.match)}}
+
+
+def _write(out: Path, rows: list[dict], gallery: _Gallery) -> None:
+    """track.csv, track.parquet (GeoParquet points in lon/lat), track.gpx and track.geojson."""
+    map_name = next(iter(gallery.crs))  # a track stays on one map (None for a single-map index)
+    lonlat = [gallery.lonlat(map_name, r["x"], r["y"]) if r["x"] is not None else (None, None) for r in rows]
+    cols = {k: [r[k] for r in rows] for k in ("frame", "time_s")}
+    cols["lat"], cols["lon"] = [ll[1] for ll in lonlat], [ll[0] for ll in lonlat]
+    cols.update({k: [r[k] for r in rows] for k in ("x", "y", "heading_deg", "source", "uncertainty_m", "inliers",
+                                                    "jump", "reason")})
+    types = {"lat": pa.float64(), "lon": pa.float64(), "x": pa.float64(), "y": pa.float64(),
+             "heading_deg": pa.float64(), "uncertainty_m": pa.float64(), "reason": pa.string()}
+    table = {k: pa.array(v, type=types.get(k)) for k, v in cols.items()}
+    with atomic_path(out / "track.csv") as tmp:
+        csv.write_csv(pa.table(table), tmp)
+    geo = any(ll[0] is not None for ll in lonlat)
+    points = np.array([shapely.Point(ll) if ll[0] is not None else None for ll in lonlat], dtype=object) if geo else \
+        np.array([shapely.Point(r["x"], r["y"]) if r["x"] is not None else None for r in rows], dtype=object)
+    write_table(out / "track.parquet", table, geometry=points, geometry_column="position",
+                crs_wkt=lonlat_wkt() if geo else None)
+    if geo:
+        _gpx(out / "track.gpx", rows, lonlat)
+        _geojson(out / "track.geojson", rows, lonlat)
+
+
+def _gpx(path: Path, rows, lonlat) -> None:
+    pts = "".join(f'      <trkpt lat="{ll[1]:.8f}" lon="{ll[0]:.8f}"><time>{_iso(r["time_s"])}</time>'
+                  f'<desc>{r["source"]} +-{r["uncertainty_m"]:.1f} m</desc></trkpt>\n'
+                  for r, ll in zip(rows, lonlat) if ll[0] is not None)
+    text = ('<?xml version="1.0" encoding="UTF-8"?>\n<gpx version="1.1" creator="gtauav track" '
+            'xmlns="http://www.topografix.com/GPX/1/1">\n  <trk><name>gtauav track</name>\n    <trkseg>\n'
+            f"{pts}    </trkseg>\n  </trk>\n</gpx>\n")
+    write_text_atomic(path, text)
+
+
+def _iso(seconds: float) -> str:
+    """Seconds from the video's start as a GPX time (the video's own clock is not known: from the epoch)."""
+    whole = int(seconds)
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(whole)) + f".{int(round((seconds - whole) * 1000)):03d}Z"
+
+
+def _geojson(path: Path, rows, lonlat) -> None:
+    coords = [[ll[0], ll[1]] for ll in lonlat if ll[0] is not None]
+    features = [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": coords},
+                 "properties": {"name": "track"}}]
+    features += [{"type": "Feature", "geometry": {"type": "Point", "coordinates": [ll[0], ll[1]]},
+                  "properties": {k: r[k] for k in ("frame", "time_s", "source", "uncertainty_m", "jump")}}
+                 for r, ll in zip(rows, lonlat) if ll[0] is not None]
+    write_text_atomic(path, json.dumps({"type": "FeatureCollection", "features": features}) + "\n")
