@@ -341,6 +341,15 @@ def read_index_record(path: Path) -> dict:
     return record
 
 
+def output_beside(index_path: Path, out: Path, kind: str) -> Dataset:
+    """The index's dataset, once ``out`` is checked to be a folder of its own for a ``kind`` (fixes, track):
+    not another kind's folder, not inside the index, not the dataset or one of its own folders."""
+    refuse_output(out, kind, inputs=(("index", index_path),))
+    ds = Dataset(read_index_record(index_path)["dataset"])
+    ds.refuse_as_output(out)
+    return ds
+
+
 def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
     """An index folder, checked: its record, its files (readable, of the recorded shape, finite) and
     (``check_dataset``) that the dataset's tiles are the ones it was built from. One-line errors naming

@@ -29,7 +29,6 @@ import shapely
 from pyarrow import csv
 from tqdm import tqdm
 
-from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
@@ -41,11 +40,10 @@ from ..localize.run import Candidate, QueryJob, localize_one
 from ..log import progress_enabled
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
-from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked, reader_lock
 from ..tiles.maps import lonlat_wkt
-from .index import GalleryIndex, model_identity, open_index, read_index_record, same_model, weights_digest
+from .index import GalleryIndex, model_identity, open_index, output_beside, same_model, weights_digest
 
 DEFAULT_RADIUS = 500.0  # metres around the previous fix (--sequence) when --radius is not given
 
@@ -301,9 +299,7 @@ def locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions,
     """
     opts.validate()
     out = Path(out)
-    refuse_output(out, "fixes", inputs=(("index", index_path),))
-    ds = Dataset(read_index_record(index_path)["dataset"])
-    ds.refuse_as_output(out)
+    ds = output_beside(index_path, out, "fixes")
     if (out / "summary.json").exists() and not overwrite:
         raise DatasetError(f"{out}/summary.json exists; pass --overwrite to replace these fixes")
     with reader_lock(ds.path):  # its tiles are matched until the end: no `tile --overwrite` meanwhile

@@ -38,7 +38,6 @@ import shapely
 from pyarrow import csv
 from tqdm import tqdm
 
-from ..dataset import Dataset
 from ..errors import InputError, UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..geo.crs import lonlat_to_dataset
@@ -51,11 +50,10 @@ from ..localize.run import Candidate, QueryJob, localize_one
 from ..log import get_logger, progress_enabled
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
-from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked, reader_lock
 from ..tiles.maps import lonlat_wkt
-from .index import open_index, read_index_record
+from .index import open_index, output_beside
 from .run import _Gallery, _model
 
 log = get_logger("track")
@@ -183,11 +181,9 @@ def track(index_path: Path, video: Path, out: Path, opts: TrackOptions, srt: Pat
     """
     opts.validate()
     out = Path(out)
-    refuse_output(out, "track", inputs=(("index", index_path),))
+    ds = output_beside(index_path, out, "track")
     if (out / "track.csv").exists() and not overwrite:
         raise InputError(f"{out}/track.csv exists; pass --overwrite to replace this track")
-    ds = Dataset(read_index_record(index_path)["dataset"])
-    ds.refuse_as_output(out)
     with reader_lock(ds.path):
         return _track(index_path, Path(video), out, opts, srt, model, checkpoint)
 
