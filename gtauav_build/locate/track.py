@@ -214,6 +214,8 @@ def _track(index_path, video, out, opts, srt, model, checkpoint) -> dict:
     rows = _rows(frames, tracker.kf, opts)
     seconds = time.perf_counter() - t0
     summary = _summary(index, video, srt, frames, rows, opts, seconds, info)
+    summary.update(keyframes=tracker.keyframes, seconds_flow=tracker.seconds["flow"], seconds_map=tracker.seconds["map"],
+                   seconds_per_keyframe=tracker.seconds["map"] / max(tracker.keyframes, 1))
     (out / "summary.json").unlink(missing_ok=True)
     _write(out, rows, gallery)
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
@@ -273,6 +275,8 @@ class _Tracker:
         self.last_time = None
         self.prior = None
         self._prev_raw = None  # the previous frame's point under the camera, from its map
+        self.seconds = {"flow": 0.0, "map": 0.0}
+        self.keyframes = 0
         if opts.start is not None:
             wkt = next(iter(gallery.crs.values()))
             x, y = lonlat_to_dataset(np.array([opts.start[1]]), np.array([opts.start[0]]), wkt, "--start")
@@ -285,6 +289,7 @@ class _Tracker:
         scale = min(1.0, FLOW_SIDE / max(grey.shape))
         small = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else grey
         dt = 0.0 if self.last_time is None else fr.time - self.last_time
+        t0 = time.perf_counter()
         if self.prev is not None:
             h = fr.h = _flow(self.prev, small, scale)
             if h is not None and self.g is not None:
@@ -293,13 +298,17 @@ class _Tracker:
                 if moved is not None:
                     self.drift += 0.02 * (0.0 if before is None else float(np.hypot(*(moved - before)))) + 0.05
                     fr.g, fr.source, fr.raw = g, "flow", moved
+        self.seconds["flow"] += time.perf_counter() - t0
         if self.kf.x is not None:
             self.kf.predict(max(dt, 1e-3))
         since = fr.time - self.last_key
         need_key = (since >= self.opts.key_every - 1e-6 or self.drift > self.opts.drift_bound
                     or (fr.g is None and since >= self.opts.key_every / 4 - 1e-6))  # lost: try again soon
         if need_key:
+            t0 = time.perf_counter()
             self._key(fr, image)
+            self.seconds["map"] += time.perf_counter() - t0
+            self.keyframes += 1
         self._filter(fr, dt)
         self.prev, self.last_time = small, fr.time
         if fr.g is not None:
