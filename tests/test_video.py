@@ -211,5 +211,5 @@ def test_track_places_every_frame_of_the_flight_on_the_map(flight):
     assert geo["features"][0]["geometry"]["type"] == "LineString"
     r = invoke("-q", "show", "track", out, "--out", flight["tmp"] / "track.png")
     assert r.exit_code == 0 and (flight["tmp"] / "track.png").read_bytes()[:4] == b"\x89PNG"
-    r = invoke("-q", "locate", index, flight["tmp"] / "fl_frames", "--out", out)  # a track folder holds no fixes
+    r = invoke("-q", "locate", index, out / "keyframes", "--out", out)  # a track folder holds no fixes
     assert r.exit_code == 2 and "holds a track" in r.output

@@ -152,6 +152,8 @@ angles and focal length are read; its positions never are.
               help="Metres of estimated flow drift after which the next frame is matched to the map.")
 @click.option("--top-k", type=click.IntRange(1, 1000), default=6, show_default=True, help="Tiles matched per keyframe.")
 @click.option("--start", callback=_near, default=None, help="LAT,LON of the first frame, when known.")
+@click.option("--near", callback=_near, default=None, help="LAT,LON: the flight is within --radius of it.")
+@click.option("--radius", type=Finite(0, None, min_open=True), default=None, help="Metres around --near.")
 @click.option("--altitude", type=Finite(0, None, min_open=True), default=None,
               help="Height above the ground (m) where the telemetry gives none.")
 @click.option("--assume-nadir", is_flag=True, help="Frames whose telemetry has no gimbal attitude look straight down.")
@@ -160,7 +162,8 @@ angles and focal length are read; its positions never are.
 @click.option("--device", default=None, callback=device_callback, help="torch device for the learned matchers.")
 @overwrite_option
 def track(index_dir, video, out, srt, checkpoint, backbone, pretrained, hub, weights, img_size, seed, fps, key_every,
-          drift_bound, top_k, start, altitude, assume_nadir, hfov, matcher, ground_warp, second_pass, device, overwrite):
+          drift_bound, top_k, start, near, radius, altitude, assume_nadir, hfov, matcher, ground_warp, second_pass, device,
+          overwrite):
     """A position for every frame of VIDEO on the map of INDEX, without GPS."""
     from ..localize.match import MatchOptions
     from ..locate.track import TrackOptions
@@ -170,7 +173,8 @@ def track(index_dir, video, out, srt, checkpoint, backbone, pretrained, hub, wei
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     match = MatchOptions(matcher=matcher, ground_warp=ground_warp, second_pass=second_pass, device=device)
     opts = TrackOptions(fps=fps, key_every=key_every, drift_bound=drift_bound, top_k=top_k, match=match, hfov=hfov,
-                        altitude=altitude, assume_nadir=assume_nadir, start=start, device=device)
+                        altitude=altitude, assume_nadir=assume_nadir, start=start, near=near, radius=radius,
+                        device=device)
     s = run(index_dir, video, out, opts, srt=srt, model=model, checkpoint=checkpoint, overwrite=overwrite)
     get_logger("track").info(f"{s['placed']} of {s['frames']} frames placed ({s['map_fixes']} map fixes, {s['flow']} by "
                              f"flow, {s['none']} predicted); {s['jumps']} jump(s); {s['frames_per_second']:.1f} frames/s")

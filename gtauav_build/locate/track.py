@@ -79,6 +79,8 @@ class TrackOptions:
     altitude: float | None = None
     assume_nadir: bool = False
     start: tuple[float, float] | None = None  # (lat, lon) of the first frame, when known
+    near: tuple[float, float] | None = None  # (lat, lon): retrieval only among the tiles within ``radius`` of it
+    radius: float | None = None
     max_speed: float = 40.0  # m/s: a step faster than this is flagged as a jump
     device: str | None = None
 
@@ -90,6 +92,8 @@ class TrackOptions:
                 raise UsageError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be positive")
         if self.top_k < 1:
             raise UsageError(f"--top-k {self.top_k}: must be at least 1")
+        if (self.near is None) != (self.radius is None):
+            raise UsageError("--near LAT,LON and --radius M go together (metres around it where the flight is)")
 
 
 @dataclass
@@ -108,6 +112,7 @@ class Frame:
     kf_step: int | None = None  # the filter's step that holds this frame
     h: np.ndarray | None = None  # the flow's homography from this frame's pixels to the previous frame's
     back: int = 0  # frames this one was carried back from the first fix (0: not carried back)
+    offset: np.ndarray | None = None  # a re-anchoring's: how far the track before this fix was off
 
 
 class Kalman:
@@ -118,6 +123,7 @@ class Kalman:
         self.x: np.ndarray | None = None
         self.p = np.diag([1e6, 1e6, 100.0, 100.0])
         self.steps: list[tuple] = []  # (F, predicted x, predicted P, filtered x, filtered P)
+        self.starts = [0]  # the first step of each segment (a re-anchoring starts one)
 
     def predict(self, dt: float) -> None:
         """Move the state ``dt`` seconds on (a new step)."""
@@ -149,16 +155,26 @@ class Kalman:
         """Record the filtered state of the current step."""
         self.steps[-1][3], self.steps[-1][4] = self.x.copy(), self.p.copy()
 
+    def restart(self, xy: np.ndarray) -> None:
+        """Start a new segment at the current step from a position (a re-anchoring): the velocity is kept, the
+        smoothing does not cross the boundary."""
+        self.x = np.array([xy[0], xy[1], self.x[2], self.x[3]])
+        self.p = np.diag([MAP_SIGMA ** 2, MAP_SIGMA ** 2, self.p[2, 2], self.p[3, 3]])
+        self.starts.append(len(self.steps) - 1)
+
     def smoothed(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(state, covariance) of every step, smoothed backwards (Rauch-Tung-Striebel)."""
-        out = [(self.steps[-1][3], self.steps[-1][4])]
-        for i in range(len(self.steps) - 2, -1, -1):
-            _, _, _, xf, pf = self.steps[i]
-            f, xp, pp = self.steps[i + 1][:3]
-            c = pf @ f.T @ np.linalg.inv(pp)
-            xs, ps = out[-1]
-            out.append((xf + c @ (xs - xp), pf + c @ (ps - pp) @ c.T))
-        return out[::-1]
+        """(state, covariance) of every step, smoothed backwards (Rauch-Tung-Striebel) within each segment."""
+        out: list = [None] * len(self.steps)
+        ends = self.starts[1:] + [len(self.steps)]
+        for start, end in zip(self.starts, ends):
+            out[end - 1] = (self.steps[end - 1][3], self.steps[end - 1][4])
+            for i in range(end - 2, start - 1, -1):
+                _, _, _, xf, pf = self.steps[i]
+                f, xp, pp = self.steps[i + 1][:3]
+                c = pf @ f.T @ np.linalg.inv(pp)
+                xs, ps = out[i + 1]
+                out[i] = (xf + c @ (xs - xp), pf + c @ (ps - pp) @ c.T)
+        return out
 
 
 @locked("out", reads=("index_path",))
@@ -211,7 +227,7 @@ def _track(index_path, video, out, opts, srt, model, checkpoint) -> dict:
         cap.release()
         bar.close()
     _backfill(frames)
-    rows = _rows(frames, tracker.kf, opts)
+    rows = _rows(frames, tracker.kf, opts, tracker.shifts)
     seconds = time.perf_counter() - t0
     summary = _summary(index, video, srt, frames, rows, opts, seconds, info)
     summary.update(keyframes=tracker.keyframes, seconds_flow=tracker.seconds["flow"], seconds_map=tracker.seconds["map"],
@@ -276,6 +292,10 @@ class _Tracker:
         self.prior = None
         self._prev_raw = None  # the previous frame's point under the camera, from its map
         self.seconds = {"flow": 0.0, "map": 0.0}
+        self.pending = None  # (time, offset from the track, inliers) of the last keyframe's refused fix
+        self.confirmed = opts.start is not None  # two fixes by retrieval agree (or the user gave the start)
+        self.fix_inliers: list[int] = []  # of the accepted map fixes
+        self.shifts: list[tuple] = []  # (first step, end step, offset): segments moved by a re-anchoring
         self.keyframes = 0
         if opts.start is not None:
             wkt = next(iter(gallery.crs.values()))
@@ -323,7 +343,7 @@ class _Tracker:
 
         path = self.keys / f"{fr.index:06d}.jpg"
         cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
-        rows = self._candidates(fr, path)
+        rows = self._candidates(fr, path, retrieval=not self.confirmed and self.prior is None)
         cam = fr.camera if np.isfinite(fr.camera.yaw) else QueryCamera(**{**asdict(fr.camera), "yaw": 0.0})
         cands = [Candidate(r + 1, self.gallery.paths[g], tuple(float(v) for v in self.gallery.bounds[g]))
                  for r, g in enumerate(rows)]
@@ -334,17 +354,48 @@ class _Tracker:
             return
         xy = np.array(res.xy)
         lost = self.kf.x is None or math.sqrt(max(np.linalg.eigvalsh(self.kf.p[:2, :2]))) > LOST
-        if not lost and self.kf.gate(xy, MAP_SIGMA) > GATE:
-            fr.reason = f"map fix {self.kf.gate(xy, MAP_SIGMA):.1f} sigma from the prediction: refused"
-            return
+        if not self.confirmed and self.kf.x is not None:  # a second fix found by retrieval alone: the same place?
+            offset = xy - (fr.raw if fr.raw is not None else self.kf.x[:2])
+            if float(np.hypot(*offset)) < 3.0 + 0.05 * float(np.hypot(*(xy - self.kf.x[:2]))):
+                self.confirmed = True
+            else:  # not the place the first fix said: start again from this one (and move the track before)
+                fr.offset = offset
+                fr.reason = (f"the first fixes disagree by {float(np.hypot(*offset)):.0f} m: the track starts again "
+                             "from this one, confirmed when the next keyframe agrees")
+            lost = True
+        if not lost and (sigmas := self.kf.gate(xy, MAP_SIGMA)) > GATE:
+            offset = xy - (fr.raw if fr.raw is not None else self.kf.x[:2])
+            if not self._agrees(fr, offset, res.inliers):
+                self.pending = (fr.time, offset, res.inliers)
+                fr.reason = f"map fix {sigmas:.1f} sigma from the prediction: refused"
+                return
+            fr.offset = offset  # two fixes in a row agree with each other, not with the track: the track was off
+            fr.reason = (f"re-anchored: this fix and the previous keyframe's agree, {float(np.hypot(*offset)):.0f} m "
+                         "from the track; the track before was moved by as much")
+        self.pending = None
+        self.fix_inliers.append(res.inliers)
         fr.fix, fr.inliers, fr.source, fr.raw = xy, res.inliers, "map", xy
         fr.g = np.asarray(res.image_to_ground, np.float64).reshape(3, 3)
         self.drift = 0.0
 
-    def _candidates(self, fr: Frame, path: Path) -> np.ndarray:
-        """Tile rows to match: around the predicted footprint, or the index's retrieval with no prediction."""
+    def _agrees(self, fr: Frame, offset: np.ndarray, inliers: int) -> bool:
+        """Whether a refused fix confirms the previous keyframe's refused fix: both off the track by the same
+        offset (within 3 m and 5%), within three keyframe intervals, each at least as strong as the median fix
+        the track was built on."""
+        if self.pending is None:
+            return False
+        when, before, strength = self.pending
+        floor = float(np.median(self.fix_inliers)) if self.fix_inliers else 0.0
+        return (fr.time - when <= 3 * self.opts.key_every + 1e-6 and min(inliers, strength) >= floor
+                and float(np.hypot(*(offset - before))) < 3.0 + 0.05 * float(np.hypot(*offset)))
+
+    def _candidates(self, fr: Frame, path: Path, retrieval: bool = False) -> np.ndarray:
+        """Tile rows to match: around the predicted footprint, or the index's retrieval with no prediction (or
+        until two fixes confirm where the flight is: a repetitive map can mislead the first)."""
         centre = None
-        if fr.g is not None:
+        if retrieval:
+            pass
+        elif fr.g is not None:
             centre = apply(fr.g, np.array([[fr.camera.width / 2, fr.camera.height / 2]]))[0][0]
         elif self.kf.x is not None:
             centre = self.kf.x[:2]
@@ -359,7 +410,11 @@ class _Tracker:
             dev = pick_device(self.opts.device)
             self.model.to(dev)
             emb = embed_images(self.model, [path], "drone", 1, dev).astype(np.float32)
-            return self.index.search(emb, max(self.opts.top_k, RETRIEVAL_K))[1][0]
+            subset = None if self.opts.near is None else self.gallery.near_lonlat(*self.opts.near, self.opts.radius)
+            if subset is not None and not len(subset):
+                raise UsageError(f"--near {self.opts.near[0]},{self.opts.near[1]} --radius {self.opts.radius:g}: no "
+                                 "tile of the index lies there")
+            return self.index.search(emb, max(self.opts.top_k, RETRIEVAL_K), subset)[1][0]
         side = math.sqrt(fr.camera.footprint_area) if np.isfinite(fr.camera.footprint_area) else 100.0
         extent = self.gallery.bounds[:, 2] - self.gallery.bounds[:, 0]
         dist = np.hypot(*(self.gallery.xy - centre).T)
@@ -376,6 +431,9 @@ class _Tracker:
             kf.x = np.array([fr.raw[0], fr.raw[1], 0.0, 0.0])
             kf.p = np.diag([MAP_SIGMA ** 2, MAP_SIGMA ** 2, 100.0, 100.0])
             kf.steps.append([np.eye(4), kf.x.copy(), kf.p.copy(), None, None])
+        elif fr.source == "map" and fr.offset is not None:
+            self.shifts.append((kf.starts[-1], len(kf.steps) - 1, fr.offset))  # the segment so far, moved
+            kf.restart(fr.fix)
         elif fr.source == "map":
             kf.update(fr.fix, slice(0, 2), MAP_SIGMA)
         elif fr.source == "flow" and dt > 0 and self._prev_raw is not None:
@@ -430,13 +488,19 @@ def _backfill(frames: list[Frame]) -> None:
         frames[i].g, frames[i].source, frames[i].back = g, "flow", first - i
 
 
-def _rows(frames: list[Frame], kf: Kalman, opts: TrackOptions) -> list[dict]:
-    """One output row per frame: the smoothed position, its uncertainty, the source and a jump flag."""
+def _rows(frames: list[Frame], kf: Kalman, opts: TrackOptions, shifts: list[tuple]) -> list[dict]:
+    """One output row per frame: the smoothed position (moved where a re-anchoring found its segment off), its
+    uncertainty, the source and a jump flag."""
     smooth = kf.smoothed() if kf.steps else []
+
+    def moved(step: int) -> np.ndarray:  # frames carried back before the first step belong to the first segment
+        return sum((off for start, end, off in shifts if start <= max(step, 0) < end), np.zeros(2))
+
     rows, last = [], None
     for fr in frames:
         step = fr.kf_step
         if step is None and fr.back and (under := _under(fr.g, fr.camera)) is not None:
+            under = under + moved(-1)
             first = smooth[0][1] if smooth else np.eye(4)
             sigma = float(math.sqrt(max(np.linalg.eigvalsh(first[:2, :2])))) + 0.1 * fr.back
             att = attitude_from(fr.g, fr.camera)
@@ -450,6 +514,7 @@ def _rows(frames: list[Frame], kf: Kalman, opts: TrackOptions) -> list[dict]:
                          "reason": fr.reason or "nothing placed this frame yet"})
             continue
         x, p = smooth[step]
+        x = np.concatenate([x[:2] + moved(step), x[2:]])
         sigma = float(math.sqrt(max(np.linalg.eigvalsh(p[:2, :2]))))
         att = attitude_from(fr.g, fr.camera) if fr.g is not None else None
         heading = att.heading if att is not None else (float(math.degrees(math.atan2(x[2], x[3]))) % 360.0)

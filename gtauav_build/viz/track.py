@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from pyarrow import csv
 
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError
@@ -79,8 +80,6 @@ def _draw(ds: Dataset, track_dir: Path, summary: dict, out: Path, truth, max_sid
 
 def _truth(path: Path, frames: list[int]) -> np.ndarray:
     """(len(frames), 2) truth positions of the frames (NaN where the truth has none)."""
-    from pyarrow import csv
-
     t = csv.read_csv(path).to_pydict()
     if not {"frame", "x", "y"} <= set(t):
         raise InputError(f"{path}: a truth table needs frame, x, y columns (as `gtauav synth flight` writes)")
