@@ -213,3 +213,48 @@ def test_track_places_every_frame_of_the_flight_on_the_map(flight):
     assert r.exit_code == 0 and (flight["tmp"] / "track.png").read_bytes()[:4] == b"\x89PNG"
     r = invoke("-q", "locate", index, out / "keyframes", "--out", out)  # a track folder holds no fixes
     assert r.exit_code == 2 and "holds a track" in r.output
+
+
+def test_the_smoothed_track_is_the_batch_least_squares_solution():
+    """The Kalman filter and its RTS smoothing against the closed form: the minimiser of the whole flight's
+    quadratic cost (prior, constant-velocity process with white acceleration, position and velocity
+    measurements), solved at once."""
+    from gtauav_build.locate.track import ACCEL_SIGMA, Kalman
+
+    rng = np.random.default_rng(3)
+    n, dt = 12, 0.1
+    m0, p0 = np.array([5.0, -2.0, 1.0, 0.5]), np.diag([4.0, 4.0, 1.0, 1.0])
+    meas = []  # (step, rows, z, sigma): positions at a few steps, velocities elsewhere
+    for k in range(n):
+        rows = slice(0, 2) if k % 4 == 0 else slice(2, 4)
+        meas.append((k, rows, rng.normal(size=2) * 3, 1.5 if rows.start == 0 else 0.4))
+    kf = Kalman()
+    kf.x, kf.p = m0.copy(), p0.copy()
+    kf.steps.append([np.eye(4), m0.copy(), p0.copy(), None, None])
+    for k, rows, z, s in meas:
+        if k:
+            kf.predict(dt)
+        kf.update(z, rows, s)
+        kf.close()
+    smoothed = np.array([x for x, _ in kf.smoothed()])
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt
+    one = np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])  # per axis: position, velocity
+    q = ACCEL_SIGMA ** 2 * np.kron(one, np.eye(2))  # ordered x, y, vx, vy
+    a, b = np.zeros((4 * n, 4 * n)), np.zeros(4 * n)
+
+    def add(jac: dict, r: np.ndarray, w: np.ndarray):  # a residual r - sum_j J_j x_j, weight w
+        for i, ji in jac.items():
+            b[4 * i:4 * i + 4] += ji.T @ w @ r
+            for j, jj in jac.items():
+                a[4 * i:4 * i + 4, 4 * j:4 * j + 4] += ji.T @ w @ jj
+
+    add({0: np.eye(4)}, m0, np.linalg.inv(p0))
+    for k in range(1, n):
+        add({k: np.eye(4), k - 1: -f}, np.zeros(4), np.linalg.inv(q))
+    for k, rows, z, s in meas:
+        h = np.zeros((2, 4))
+        h[0, rows.start], h[1, rows.start + 1] = 1, 1
+        add({k: h}, z, np.eye(2) / s ** 2)
+    batch = np.linalg.solve(a, b).reshape(n, 4)
+    np.testing.assert_allclose(smoothed, batch, atol=1e-8)

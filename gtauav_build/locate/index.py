@@ -342,8 +342,20 @@ def read_index_record(path: Path) -> dict:
 
 
 def output_beside(index_path: Path, out: Path, kind: str) -> Dataset:
-    """The index's dataset, once ``out`` is checked to be a folder of its own for a ``kind`` (fixes, track):
-    not another kind's folder, not inside the index, not the dataset or one of its own folders."""
+    """The index's dataset, once ``out`` is checked to be a folder of its own.
+
+    Args:
+        index_path: the index read.
+        out: the output folder: not another kind's folder, not inside the index, not the dataset or one of
+            its own folders.
+        kind: what will be written there (fixes, track).
+
+    Returns:
+        The Dataset the index was built from.
+
+    Raises:
+        UsageError: naming --out.
+    """
     refuse_output(out, kind, inputs=(("index", index_path),))
     ds = Dataset(read_index_record(index_path)["dataset"])
     ds.refuse_as_output(out)

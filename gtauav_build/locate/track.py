@@ -60,7 +60,7 @@ log = get_logger("track")
 FLOW_SIDE = 480  # pixels of the longer side the flow runs at
 MIN_FLOW = 20  # tracked corners a homography needs
 MAP_SIGMA = 2.0  # metres: a map fix's error, about (benchmarks/bench_track.py measures the track's)
-ACCEL_SIGMA = 1.5  # m/s^2: how fast a drone changes its velocity
+ACCEL_SIGMA = 1.5  # m/s^1.5: the spectral density of the acceleration noise (a drone's changes of velocity)
 GATE = 4.0  # sigmas: a map fix farther from the prediction is refused (unless the filter is lost)
 LOST = 50.0  # metres of uncertainty past which any map fix is taken
 RETRIEVAL_K = 20  # tiles matched when nothing predicts where the frame is (the first keyframe), as locate
@@ -129,15 +129,22 @@ class Kalman:
         """Move the state ``dt`` seconds on (a new step)."""
         f = np.eye(4)
         f[0, 2] = f[1, 3] = dt
-        q = ACCEL_SIGMA ** 2 * np.array([[dt ** 4 / 4, 0, dt ** 3 / 2, 0], [0, dt ** 4 / 4, 0, dt ** 3 / 2],
-                                          [dt ** 3 / 2, 0, dt ** 2, 0], [0, dt ** 3 / 2, 0, dt ** 2]])
+        # continuous white-noise acceleration, discretised (Bar-Shalom): full rank, so every step is smoothable
+        q = ACCEL_SIGMA ** 2 * np.array([[dt ** 3 / 3, 0, dt ** 2 / 2, 0], [0, dt ** 3 / 3, 0, dt ** 2 / 2],
+                                          [dt ** 2 / 2, 0, dt, 0], [0, dt ** 2 / 2, 0, dt]])
         xp = f @ self.x
         pp = f @ self.p @ f.T + q
         self.steps.append([f, xp, pp, None, None])
         self.x, self.p = xp, pp
 
     def update(self, z: np.ndarray, rows: slice, sigma: float) -> None:
-        """Fuse a measurement ``z`` of the state's ``rows`` (0:2 the position, 2:4 the velocity), noise ``sigma``."""
+        """Fuse a measurement into the state.
+
+        Args:
+            z: the measured pair.
+            rows: which of the state it measures: slice(0, 2) the position, slice(2, 4) the velocity.
+            sigma: its standard deviation (each of the pair).
+        """
         h = np.zeros((2, 4))
         h[0, rows.start], h[1, rows.start + 1] = 1.0, 1.0
         s = h @ self.p @ h.T + sigma ** 2 * np.eye(2)
