@@ -213,6 +213,17 @@ def test_track_places_every_frame_of_the_flight_on_the_map(flight):
     assert r.exit_code == 0 and (flight["tmp"] / "track.png").read_bytes()[:4] == b"\x89PNG"
     r = invoke("-q", "locate", index, out / "keyframes", "--out", out)  # a track folder holds no fixes
     assert r.exit_code == 2 and "holds a track" in r.output
+    # a folder of frames with their pose file (positions never read: they are blanked here)
+    frames, poses = flight["tmp"] / "fv", flight["tmp"] / "fv.csv"
+    assert invoke("-q", "poses", "from-video", flight["video"], "--out", poses, "--every", "0.2", "--images",
+                  frames).exit_code == 0
+    text = csv.read_csv(poses)
+    csv.write_csv(text.drop(["lat", "lon"]), poses)
+    r = invoke("-q", "track", index, frames, "--poses", poses, "--fps", "5", "--out", flight["tmp"] / "ftrack")
+    assert r.exit_code == 0, r.output
+    rows = csv.read_csv(flight["tmp"] / "ftrack" / "track.csv").to_pylist()
+    err = [math.hypot(r["x"] - truth[2 * r["frame"]]["x"], r["y"] - truth[2 * r["frame"]]["y"]) for r in rows]
+    assert len(rows) == 30 and max(err) < 5, np.round(err, 1)
 
 
 def test_the_smoothed_track_is_the_batch_least_squares_solution():

@@ -128,6 +128,7 @@ TRACK_EXAMPLES = """\b
 Examples:
   gtauav track INDEX DJI_0042.MP4 --out track/                      # its DJI_0042.SRT beside it
   gtauav track INDEX flight.mp4 --out track/ --fps 10 --key-every 2 --start 40.6485,15.0030
+  gtauav track INDEX frames/ --poses frames.csv --fps 2 --out track/     # frames of `poses from-video`
   gtauav show track track/ --out track.png
 \b
 A position for every processed frame (track.csv / track.parquet / track.gpx / track.geojson):
@@ -139,8 +140,11 @@ angles and focal length are read; its positions never are.
 
 @click.command("track", epilog=TRACK_EXAMPLES)
 @click.argument("index_dir", metavar="INDEX", type=click.Path(file_okay=False, exists=True, path_type=Path))
-@click.argument("video", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.argument("video", metavar="VIDEO|FRAMES", type=click.Path(exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Folder for the track.")
+@click.option("--poses", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="FRAMES: their pose file (`poses from-video`): heights, attitude, field of view, times; never "
+                   "its positions.")
 @click.option("--srt", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
               help="The video's telemetry (default: its stem + .SRT beside it).")
 @model_options
@@ -161,10 +165,10 @@ angles and focal length are read; its positions never are.
 @matcher_options(DEFAULT_MATCHER)
 @click.option("--device", default=None, callback=device_callback, help="torch device for the learned matchers.")
 @overwrite_option
-def track(index_dir, video, out, srt, checkpoint, backbone, pretrained, hub, weights, img_size, seed, fps, key_every,
+def track(index_dir, video, out, poses, srt, checkpoint, backbone, pretrained, hub, weights, img_size, seed, fps, key_every,
           drift_bound, top_k, start, near, radius, altitude, assume_nadir, hfov, matcher, ground_warp, second_pass, device,
           overwrite):
-    """A position for every frame of VIDEO on the map of INDEX, without GPS."""
+    """A position for every frame of VIDEO (or of a folder of FRAMES) on the map of INDEX, without GPS."""
     from ..localize.match import MatchOptions
     from ..locate.track import TrackOptions
     from ..locate.track import track as run
@@ -175,7 +179,7 @@ def track(index_dir, video, out, srt, checkpoint, backbone, pretrained, hub, wei
     opts = TrackOptions(fps=fps, key_every=key_every, drift_bound=drift_bound, top_k=top_k, match=match, hfov=hfov,
                         altitude=altitude, assume_nadir=assume_nadir, start=start, near=near, radius=radius,
                         device=device)
-    s = run(index_dir, video, out, opts, srt=srt, model=model, checkpoint=checkpoint, overwrite=overwrite)
+    s = run(index_dir, video, out, opts, srt=srt, model=model, checkpoint=checkpoint, overwrite=overwrite, poses=poses)
     get_logger("track").info(f"{s['placed']} of {s['frames']} frames placed ({s['map_fixes']} map fixes, {s['flow']} by "
                              f"flow, {s['none']} predicted); {s['jumps']} jump(s); {s['frames_per_second']:.1f} frames/s")
     click.echo(str(Path(out) / "track.csv"))

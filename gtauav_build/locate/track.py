@@ -186,18 +186,20 @@ class Kalman:
 
 @locked("out", reads=("index_path",))
 def track(index_path: Path, video: Path, out: Path, opts: TrackOptions, srt: Path | None = None, model=None,
-          checkpoint: Path | None = None, overwrite: bool = False) -> dict:
+          checkpoint: Path | None = None, overwrite: bool = False, poses: Path | None = None) -> dict:
     """`gtauav track`: a trajectory for every processed frame of VIDEO (module docstring).
 
     Args:
         index_path: a `gtauav index` folder; reader locks are held on it and its dataset.
-        video: the drone video.
+        video: the drone video, or a folder of its frames (in name order, ``opts.fps`` a second).
         out: the track folder.
         opts: the TrackOptions.
         srt: its telemetry (default: the .SRT beside it); only heights, attitude and focal length are read.
         model: the index's model in memory; or
         checkpoint: its checkpoint (default: what the index recorded).
         overwrite: replace a track in ``out``.
+        poses: for a folder of frames, their pose file (`poses from-video`): heights, attitude, field of view
+            and times; its positions are never read.
 
     Returns:
         summary.json's content.
@@ -208,35 +210,32 @@ def track(index_path: Path, video: Path, out: Path, opts: TrackOptions, srt: Pat
     if (out / "track.csv").exists() and not overwrite:
         raise InputError(f"{out}/track.csv exists; pass --overwrite to replace this track")
     with reader_lock(ds.path):
-        return _track(index_path, Path(video), out, opts, srt, model, checkpoint)
+        return _track(index_path, Path(video), out, opts, srt, model, checkpoint, poses)
 
 
-def _track(index_path, video, out, opts, srt, model, checkpoint) -> dict:
+def _track(index_path, source, out, opts, srt, model, checkpoint, poses) -> dict:
     t0 = time.perf_counter()
     index = open_index(index_path)
     gallery = _Gallery(index)
-    srt = srt or next((p for p in (video.with_suffix(".SRT"), video.with_suffix(".srt")) if p.is_file()), None)
-    cap, info = open_video(video)
-    idx = chosen_frames(info, every=1.0 / opts.fps)
-    cams = _cameras(info, idx, srt, opts)
+    frames_in = _folder_frames(source, poses, opts) if source.is_dir() else _video_frames(source, srt, opts)
     det = Detector(opts.match)
     cache = FeatureCache(det)
     keys = out / "keyframes"
     keys.mkdir(parents=True, exist_ok=True)
     tracker = _Tracker(gallery, index, det, cache, opts, keys, lambda: _model(index, model, checkpoint))
-    bar = tqdm(total=len(idx), desc="tracking", unit="frame", disable=not progress_enabled(), leave=False)
+    bar = tqdm(total=frames_in.count, desc="tracking", unit="frame", disable=not progress_enabled(), leave=False)
     frames: list[Frame] = []
     try:
-        for (k, image), when in zip(read_frames(cap, info, idx), idx / info.fps):
-            frames.append(tracker.step(Frame(k, float(when), cams[k]), image))
+        for k, when, cam, image in frames_in:
+            frames.append(tracker.step(Frame(k, float(when), cam), image))
             bar.update()
     finally:
-        cap.release()
+        frames_in.close()
         bar.close()
     _backfill(frames)
     rows = _rows(frames, tracker.kf, opts, tracker.shifts)
     seconds = time.perf_counter() - t0
-    summary = _summary(index, video, srt, frames, rows, opts, seconds, info)
+    summary = _summary(index, source, frames_in.telemetry, rows, opts, seconds, frames_in.duration)
     summary.update(keyframes=tracker.keyframes, seconds_flow=tracker.seconds["flow"], seconds_map=tracker.seconds["map"],
                    seconds_per_keyframe=tracker.seconds["map"] / max(tracker.keyframes, 1))
     (out / "summary.json").unlink(missing_ok=True)
@@ -245,41 +244,102 @@ def _track(index_path, video, out, opts, srt, model, checkpoint) -> dict:
     return summary
 
 
-def _cameras(info, idx, srt, opts: TrackOptions) -> dict[int, QueryCamera]:
-    """Each frame's camera from the telemetry (height, gimbal, focal length) and the options."""
+@dataclass
+class _Frames:
+    """Frames to track, in order: (index, time in s, camera, BGR image) from a video or a folder."""
+
+    items: object  # the iterator
+    count: int
+    duration: float
+    telemetry: Path | None
+    close: object = lambda: None
+
+    def __iter__(self):
+        return iter(self.items)
+
+
+def _video_frames(video: Path, srt: Path | None, opts: TrackOptions) -> _Frames:
+    """A video's frames at --fps, each with the camera its telemetry (the .SRT beside it) gives."""
+    srt = srt or next((p for p in (video.with_suffix(".SRT"), video.with_suffix(".srt")) if p.is_file()), None)
+    cap, info = open_video(video)
+    idx = chosen_frames(info, every=1.0 / opts.fps)
     values = {}
     if srt is not None:
-        tel = read_srt(srt).usable()
-        values, _ = interpolate(tel, idx / info.fps)
+        values, _ = interpolate(read_srt(srt).usable(), idx / info.fps)
     n = len(idx)
     get = lambda k: values.get(k, np.full(n, np.nan))  # noqa: E731
     height = np.where(np.isfinite(get("rel_alt")), get("rel_alt"), get("altitude"))
+    w, h = info.width, info.height
+    diag = math.hypot(36.0, 24.0) * w / math.hypot(w, h)  # a 35 mm equivalent on the frame's diagonal
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hfov = np.degrees(2 * np.arctan(diag / (2 * get("focal_len"))))
+    cams = _cameras(info.path, w, h, height, get("gimbal_roll"), get("gimbal_pitch"), get("gimbal_yaw"), hfov, opts)
+    items = ((k, t, cams[i], image) for i, ((k, image), t) in enumerate(zip(read_frames(cap, info, idx), idx / info.fps)))
+    return _Frames(items, n, info.duration, srt, cap.release)
+
+
+def _folder_frames(folder: Path, poses: Path | None, opts: TrackOptions) -> _Frames:
+    """A folder's images in name order, --fps of them a second, each with the camera of its row in ``poses``
+    (a pose file such as `poses from-video` writes: image, alt, roll, pitch, yaw, hfov, and time_s when
+    there; never its positions) or of the options."""
+    from ..interop.photos import find_photos
+    from ..tables.images import header_size, read_image
+
+    paths = sorted(find_photos(folder, False), key=lambda p: p.name)
+    if not paths:
+        raise InputError(f"{folder}: no images")
+    w, h, _ = header_size(paths[0])
+    n = len(paths)
+    col = {k: np.full(n, np.nan) for k in ("alt", "roll", "pitch", "yaw", "hfov", "time_s")}
+    if poses is not None:
+        table = csv.read_csv(poses).to_pydict()
+        if "image" not in table:
+            raise InputError(f"{poses}: no image column; give the pose file `poses from-video` wrote for these frames")
+        row = {str(name): i for i, name in enumerate(table["image"])}
+        for k in col:
+            if k in table:
+                col[k] = np.array([np.nan if row.get(p.name) is None or table[k][row[p.name]] is None
+                                   else float(table[k][row[p.name]]) for p in paths])
+    times = np.where(np.isfinite(col["time_s"]), col["time_s"], np.arange(n) / opts.fps)
+    cams = _cameras(folder, w, h, col["alt"], col["roll"], col["pitch"], col["yaw"], col["hfov"], opts)
+
+    def items():
+        for i, p in enumerate(paths):
+            image = read_image(p)
+            if image.shape[:2] != (h, w):
+                raise InputError(f"{p}: {image.shape[1]} x {image.shape[0]}, but the first frame is {w} x {h}; "
+                                 "frames of one flight share a size")
+            yield i, times[i], cams[i], image
+
+    return _Frames(items(), n, float(times[-1] - times[0]), poses)
+
+
+def _cameras(source: Path, w: int, h: int, height, roll, pitch, yaw, hfov, opts: TrackOptions) -> list[QueryCamera]:
+    """Each frame's camera from what its telemetry or pose gives (NaN where nothing does) and the options
+    (--altitude, --assume-nadir, --hfov fill what is missing); a UsageError naming what no frame has."""
     if opts.altitude is not None:
         height = np.where(np.isfinite(height), height, opts.altitude)
-    pitch, roll, yaw = get("gimbal_pitch"), get("gimbal_roll"), get("gimbal_yaw")
     if opts.assume_nadir:
         pitch, roll = np.where(np.isfinite(pitch), pitch, -90.0), np.where(np.isfinite(roll), roll, 0.0)
-    focal = get("focal_len")
-    if opts.hfov is None and not np.isfinite(focal).any():
-        raise UsageError(f"{info.path}: its telemetry gives no focal length; give the video's --hfov")
+    if opts.hfov is not None:
+        hfov = np.where(np.isfinite(hfov), hfov, opts.hfov) if source.is_dir() else np.full(len(height), opts.hfov)
+    if not np.isfinite(hfov).any():
+        raise UsageError(f"{source}: no telemetry gives the focal length; give the video's --hfov")
     if not np.isfinite(height).any():
-        raise UsageError(f"{info.path}: no telemetry gives the height above the ground; give --altitude M")
+        raise UsageError(f"{source}: no telemetry gives the height above the ground; give --altitude M")
     if not np.isfinite(pitch).any():
-        raise UsageError(f"{info.path}: no telemetry gives the gimbal's attitude; --assume-nadir takes the camera as "
+        raise UsageError(f"{source}: no telemetry gives the gimbal's attitude; --assume-nadir takes the camera as "
                          "looking straight down")
-    w, h = info.width, info.height
-    diag = math.hypot(36.0, 24.0) * w / math.hypot(w, h)
-    cams = {}
-    for i, k in enumerate(idx.tolist()):
-        hfov = opts.hfov if opts.hfov is not None else math.degrees(2 * math.atan(diag / (2 * focal[i])))
-        vfov = math.degrees(2 * math.atan(math.tan(math.radians(hfov) / 2) * h / w))
-        fx, fy, cx, cy = (float(v) for v in intrinsics_from_fov(hfov, vfov, w, h))
+    cams = []
+    for i in range(len(height)):
+        vfov = math.degrees(2 * math.atan(math.tan(math.radians(hfov[i]) / 2) * h / w))
+        fx, fy, cx, cy = (float(v) for v in intrinsics_from_fov(hfov[i], vfov, w, h))
         r, p, y = (float(a[i]) for a in (roll, pitch, yaw))
         area = math.nan
         if np.isfinite([height[i], r, p]).all():
             fp = footprints([0.0], [0.0], [height[i]], [r], [p], [0.0], fx, fy, cx, cy, w, h, 1e5)
             area = float(abs(polygon_area(fp.corners))[0]) if fp.ok[0] else math.nan
-        cams[k] = QueryCamera(w, h, fx, fy, cx, cy, r, p, y if np.isfinite(y) else math.nan, area, float(height[i]))
+        cams.append(QueryCamera(w, h, fx, fy, cx, cy, r, p, y if np.isfinite(y) else math.nan, area, float(height[i])))
     return cams
 
 
@@ -534,7 +594,7 @@ def _rows(frames: list[Frame], kf: Kalman, opts: TrackOptions, shifts: list[tupl
     return rows
 
 
-def _summary(index, video, srt, frames, rows, opts, seconds, info) -> dict:
+def _summary(index, video, srt, rows, opts, seconds, duration) -> dict:
     placed = [r for r in rows if r["x"] is not None]
     return {"index": str(index.path), "video": str(video), "telemetry": None if srt is None else str(srt),
             "frames": len(rows), "placed": len(placed), "map_fixes": sum(r["source"] == "map" for r in rows),
@@ -542,7 +602,7 @@ def _summary(index, video, srt, frames, rows, opts, seconds, info) -> dict:
             "jumps": sum(r["jump"] for r in rows),
             "median_uncertainty_m": float(np.median([r["uncertainty_m"] for r in placed])) if placed else None,
             "seconds": seconds, "frames_per_second": len(rows) / max(seconds, 1e-9),
-            "video_seconds": info.duration,
+            "video_seconds": duration,
             "settings": {**{k: v for k, v in asdict(opts).items() if k != "match"}, **asdict(opts.match)}}
 
 
