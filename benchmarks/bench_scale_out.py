@@ -64,7 +64,7 @@ def task_overhead(executor, n: int = 400) -> float:
 
 
 def tile_case(out: Path, size: int, zooms: list[int]) -> dict:
-    from gtauav_build.cluster.executor import open_executor
+    from gtauav_build.cluster.pools import open_executor
     from gtauav_build.tiles.pyramid import TileOptions, tile_mosaic
 
     src = mosaic(out, size, seed=0)
@@ -99,7 +99,7 @@ def tile_case(out: Path, size: int, zooms: list[int]) -> dict:
 
 
 def render_case(out: Path, views: int) -> None:
-    from gtauav_build.cluster.executor import open_executor
+    from gtauav_build.cluster.pools import open_executor
     from gtauav_build.synth.mosaic import write_mosaic
     from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
     from gtauav_build.synth.render_run import render_poses
@@ -132,7 +132,7 @@ def render_case(out: Path, views: int) -> None:
 
 def worker_fault(out: Path, case: dict) -> None:
     """A worker SIGKILLed once a few stripes are done: the run finishes, every byte as before."""
-    from gtauav_build.cluster.executor import open_executor
+    from gtauav_build.cluster.pools import open_executor
     from gtauav_build.tiles.pyramid import TileOptions, tile_mosaic
     from gtauav_build.tiles.stripes import WORK_DIR
 

@@ -142,3 +142,47 @@ def test_public_functions_of_more_than_two_parameters_document_them():
                 if len(params) > 2 and "Args:" not in (ast.get_docstring(fn) or ""):
                     missing.append(f"{f.relative_to(ROOT)}:{fn.lineno} {fn.name}")
     assert not missing, missing
+
+
+def module_imports() -> dict[str, set[str]]:
+    """Module (dotted, within the package) -> the package modules it imports, relative imports only, those
+    inside functions too."""
+    modules = {".".join(f.relative_to(ROOT).with_suffix("").parts) for f in ROOT.rglob("*.py")}
+    edges: dict[str, set[str]] = {}
+    for f in ROOT.rglob("*.py"):
+        parts = list(f.relative_to(ROOT).with_suffix("").parts)
+        name = ".".join(parts)
+        package = parts[:-1] if parts[-1] != "__init__" else parts[:-1]
+        for node in ast.walk(ast.parse(f.read_text())):
+            if not (isinstance(node, ast.ImportFrom) and node.level):
+                continue
+            base = package[: len(package) - (node.level - 1)] if node.level > 1 else package
+            target = base + [m for m in (node.module or "").split(".") if m]
+            for alias in node.names:  # `from . import x` names a module; `from .m import f` the module m
+                full = ".".join(target + [alias.name])
+                dep = full if full in modules else ".".join(target)
+                dep = dep if dep in modules else dep + ".__init__"
+                if dep in modules and dep != name:
+                    edges.setdefault(name, set()).add(dep)
+    return edges
+
+
+def test_no_import_cycle_inside_a_room():
+    """#38: no two modules of one part import each other, even through others or inside functions (a cycle
+    hidden in a function is still one: its order of initialisation decides whether the import works)."""
+    edges = module_imports()
+    cycles, state = [], {}
+
+    def visit(node, path):
+        state[node] = 1
+        for nxt in sorted(edges.get(node, ())):
+            if state.get(nxt) == 1:
+                cycles.append(" -> ".join(path[path.index(nxt):] + [node, nxt]) if nxt in path else f"{node} -> {nxt}")
+            elif nxt not in state:
+                visit(nxt, path + [node])
+        state[node] = 2
+
+    for node in sorted(edges):
+        if node not in state:
+            visit(node, [])
+    assert not cycles, cycles

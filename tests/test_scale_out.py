@@ -18,7 +18,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from gtauav_build.cluster.executor import Executor, TaskFailed, open_executor
+from gtauav_build.cluster.executor import Executor, TaskFailed
+from gtauav_build.cluster.pools import open_executor
 from gtauav_build.errors import DatasetError
 from gtauav_build.tables.manifest import read_manifest
 from gtauav_build.tiles import stripes

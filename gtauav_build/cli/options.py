@@ -163,7 +163,7 @@ def executor_from(dask: str | None, scheduler_file: Path | None, dashboard: bool
     Returns:
         cluster/executor.py's open_executor(...) context.
     """
-    from ..cluster.executor import open_executor
+    from ..cluster.pools import open_executor
 
     if dashboard and not (dask or "").startswith("local"):
         raise click.UsageError("--dask-dashboard serves a local cluster's dashboard: give --dask local[:N] with it")

@@ -6,21 +6,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from ..dataset import Dataset
-from ..learn.data import embed_images
+from ..learn.data import embed_images, pick_device
 from ..learn.model import load_checkpoint
 from ..log import progress_enabled
 from .shards import embed_on, remove_work
-
-
-def pick_device(device: str | None) -> torch.device:
-    """The torch device: the one asked for, else CUDA when available, else the CPU."""
-    if device:
-        return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None = None, model=None,

@@ -75,8 +75,7 @@ def embed_shard(task: EmbedShard) -> int:
     Returns:
         How many images it embedded.
     """
-    from ..learn.data import embed_images
-    from .embed import pick_device
+    from ..learn.data import embed_images, pick_device
 
     dev = pick_device(task.device)
     model = task.model.load().to(dev)

@@ -22,7 +22,7 @@ import math
 import numba
 import numpy as np
 
-from .terrain import FAR, HIT, LOST
+from .ray_status import FAR, HIT, LOST
 
 SHIFT = 3  # a pyramid node holds 2^SHIFT x 2^SHIFT nodes of the level below
 BRANCH = 1 << SHIFT

@@ -16,7 +16,7 @@ import numba
 import numpy as np
 
 from .heightfield import domain_exit, first_hit
-from .terrain import BELOW, FAR, HIT, LOST, UNCOVERED, UP
+from .ray_status import BELOW, FAR, HIT, LOST, UNCOVERED, UP
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero checks in the loop
 _inline = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")  # the per-step functions, in their callers

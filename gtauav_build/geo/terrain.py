@@ -35,6 +35,7 @@ from ..errors import InputError
 from ..log import get_logger
 from ..tables.images import check_declared_raster, require_regular
 from .crs import lonlat_to_dataset
+from .ray_status import BELOW, FAR, GRAZING, HIT, LOST, REASONS, UNCOVERED, UP
 
 ALT_REFS = ("agl", "asl", "takeoff")
 MAX_DEM_PIXELS = 64_000_000  # a DEM window past this is read at a coarser resolution (with a warning)
@@ -310,14 +311,6 @@ def _grid_bounds(bounds, to_grid):
     return float(np.min(gx)), float(np.min(gy)), float(np.max(gx)), float(np.max(gy))
 
 
-# how a ray's march ended (geo/march_grid.py uses the same codes)
-HIT, LOST, FAR, GRAZING, UP, UNCOVERED, BELOW = range(7)
-REASONS = np.array([None, "the footprint leaves the DEM's coverage",
-                    "a ray meets the ground farther than --max-range from the camera",
-                    "a ray did not meet the ground within the steps allowed (grazing the terrain)",
-                    "a ray points above the horizon",
-                    "the DEM has no height at the camera's position (outside it, or NaN or nodata there)",
-                    "the camera is at or below the ground (DEM)"], dtype=object)
 
 
 @dataclass

@@ -167,6 +167,13 @@ def _quiet_worker(_):
     torch.set_num_threads(1)
 
 
+def pick_device(device: str | None) -> torch.device:
+    """The torch device: the one asked for, else CUDA when available, else the CPU."""
+    if device:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
 def embed_images(model, paths, view: str, batch_size: int, device, progress=None, precision: str = "auto") -> np.ndarray:
     """L2-normalised embeddings of image files, in batches.
 

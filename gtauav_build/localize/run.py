@@ -29,7 +29,7 @@ import shapely
 from tqdm import tqdm
 
 from ..cluster.cache import cached
-from ..cluster.executor import open_executor
+from ..cluster.pools import open_executor
 from ..cores import default_workers, usable_cores
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError

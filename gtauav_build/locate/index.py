@@ -110,8 +110,7 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
     Returns:
         index.json's content.
     """
-    from ..evaluate.embed import pick_device
-    from ..learn.data import embed_images
+    from ..learn.data import embed_images, pick_device
     from ..learn.model import load_checkpoint
 
     out = Path(out)

@@ -221,8 +221,7 @@ def _model(index: GalleryIndex, model, checkpoint: Path | None):
 
 
 def _embed(model, photos: list[Photo], opts: LocateOptions) -> np.ndarray:
-    from ..evaluate.embed import pick_device
-    from ..learn.data import embed_images
+    from ..learn.data import embed_images, pick_device
 
     dev = pick_device(opts.device)
     model.to(dev)

@@ -42,6 +42,7 @@ from ..errors import InputError, UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..geo.crs import lonlat_to_dataset
 from ..geo.footprint import footprints
+from ..interop.photos import find_photos
 from ..interop.srt import read_srt
 from ..interop.video import chosen_frames, interpolate, open_video, read_frames
 from ..localize.estimate import QueryCamera, apply, attitude_from, nadir_pixel
@@ -51,6 +52,7 @@ from ..log import get_logger, progress_enabled
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
+from ..tables.images import header_size, read_image
 from ..tables.lock import locked, reader_lock
 from ..tiles.maps import lonlat_wkt
 from .index import open_index, output_beside
@@ -282,9 +284,6 @@ def _folder_frames(folder: Path, poses: Path | None, opts: TrackOptions) -> _Fra
     """A folder's images in name order, --fps of them a second, each with the camera of its row in ``poses``
     (a pose file such as `poses from-video` writes: image, alt, roll, pitch, yaw, hfov, and time_s when
     there; never its positions) or of the options."""
-    from ..interop.photos import find_photos
-    from ..tables.images import header_size, read_image
-
     paths = sorted(find_photos(folder, False), key=lambda p: p.name)
     if not paths:
         raise InputError(f"{folder}: no images")
@@ -471,8 +470,7 @@ class _Tracker:
         if centre is None or not np.isfinite(centre).all():
             if self.model is None:
                 self.model = self._model()
-            from ..evaluate.embed import pick_device
-            from ..learn.data import embed_images
+            from ..learn.data import embed_images, pick_device
 
             dev = pick_device(self.opts.device)
             self.model.to(dev)

@@ -23,7 +23,7 @@ from pyarrow import csv
 from tqdm import tqdm
 
 from ..cluster.cache import forget, shared
-from ..cluster.executor import open_executor
+from ..cluster.pools import open_executor
 from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import lonlat_to_dataset
