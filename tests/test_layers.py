@@ -55,22 +55,27 @@ def test_imports_point_down_or_sideways():
     assert not wrong, wrong
 
 
-def test_no_import_cycle():
-    edges = package_imports()
-    state: dict[str, int] = {}
+def cycles(edges: dict[str, set[str]]) -> list[str]:
+    """Every back edge a depth-first walk of ``edges`` meets, as the cycle it closes ("a -> b -> a")."""
+    found, state = [], {}
 
     def visit(node, path):
         state[node] = 1
         for nxt in sorted(edges.get(node, ())):
             if state.get(nxt) == 1:
-                raise AssertionError(" -> ".join(path + [node, nxt]))
-            if nxt not in state:
+                found.append(" -> ".join(path[path.index(nxt):] + [node, nxt]) if nxt in path else f"{node} -> {nxt}")
+            elif nxt not in state:
                 visit(nxt, path + [node])
         state[node] = 2
 
     for node in sorted(edges):
         if node not in state:
             visit(node, [])
+    return found
+
+
+def test_no_import_cycle():
+    assert not cycles(package_imports())
 
 
 def test_imports_inside_functions_are_only_the_heavy_ones():
@@ -170,19 +175,5 @@ def module_imports() -> dict[str, set[str]]:
 def test_no_import_cycle_inside_a_room():
     """#38: no two modules of one part import each other, even through others or inside functions (a cycle
     hidden in a function is still one: its order of initialisation decides whether the import works)."""
-    edges = module_imports()
-    cycles, state = [], {}
-
-    def visit(node, path):
-        state[node] = 1
-        for nxt in sorted(edges.get(node, ())):
-            if state.get(nxt) == 1:
-                cycles.append(" -> ".join(path[path.index(nxt):] + [node, nxt]) if nxt in path else f"{node} -> {nxt}")
-            elif nxt not in state:
-                visit(nxt, path + [node])
-        state[node] = 2
-
-    for node in sorted(edges):
-        if node not in state:
-            visit(node, [])
-    assert not cycles, cycles
+    found = cycles(module_imports())
+    assert not found, found
