@@ -153,3 +153,30 @@ def test_sampler_len_and_iteration_build_an_epoch_once(monkeypatch):
     assert len(s) == len(first) and calls == [0, 1]
     first[0].append(-1)  # a caller changing its copy does not change the epoch's batches
     assert -1 not in list(iter(s))[0]
+
+
+def test_geo_batches_stay_exclusive_and_gather_neighbours():
+    """#39 item 2: batches of geographic neighbours (Sample4Geo's GPS sampling) keep mutual exclusivity, use
+    each pair at most once, are seeded, and are far tighter on the ground than the plain sampler's."""
+    rng = np.random.default_rng(4)
+    pos_t = rng.uniform(0, 30, (900, 2))
+    queries, tiles, where = [], [], []
+    for i in range(1500):  # as gta_like_graph, keeping each pair's place
+        c = rng.uniform(0, 30, 2)
+        near = np.argsort(np.linalg.norm(pos_t - c, axis=1))[: rng.integers(2, 9)]
+        queries += [i] * len(near)
+        tiles += near.tolist()
+        where += [pos_t[j] for j in near]
+    where = np.array(where)
+    plain = MutuallyExclusiveBatchSampler(queries, tiles, batch_size=32, seed=1)
+    geo = MutuallyExclusiveBatchSampler(queries, tiles, batch_size=32, seed=1, positions=where)
+    b_plain, b_geo = plain.batches(0), geo.batches(0)
+    n = check_batches(queries, tiles, b_geo)
+    assert n / len(queries) >= 0.9 and all(len(b) == 32 for b in b_geo)
+
+    def spread(batches):  # the median over batches of the members' mean distance to their centre
+        return float(np.median([np.linalg.norm(where[b] - where[b].mean(0), axis=1).mean() for b in batches]))
+
+    assert spread(b_geo) < 0.5 * spread(b_plain), (spread(b_geo), spread(b_plain))
+    assert geo.batches(1) != b_geo and geo.batches(0) == b_geo
+    assert MutuallyExclusiveBatchSampler(queries, tiles, 32, seed=1, positions=where).batches(0) == b_geo

@@ -76,6 +76,20 @@ def test_bad_training_input(small_dataset, tmp_path):
     # more than the mutually exclusive sampler can put in one batch: the message says why and what to do
     r = invoke("train", small_dataset, "--out", tmp_path / "big", "--batch-size", "100000")
     assert r.exit_code == 1 and "mutually exclusive sampling" in r.output and "lower --batch-size" in r.output
+    r = invoke("train", small_dataset, "--out", tmp_path / "big", "--batch-size", "100000", "--sampling", "geo")
+    assert r.exit_code == 1 and "mutually exclusive sampling" in r.output and "lower --batch-size" in r.output
+
+
+def test_geo_sampling_trains_on_batches_of_neighbours(small_dataset, tmp_path):
+    """#39 item 2 end to end: --sampling geo gives the run its batches from the pairs' places on the ground."""
+    from gtauav_build.learn.train import _batch_plan, _load_pairs
+
+    opts = TrainOptions(img_size=32, epochs=1, batch_size=8, eval_every=0, seed=0, sampling="geo", max_steps=2)
+    pairs, _, _ = _load_pairs(small_dataset, opts)
+    sampler, batches_of = _batch_plan(pairs, opts)
+    assert sampler.positions is not None and len(batches_of(0)) > 0
+    result = train(small_dataset, tmp_path / "geo", opts)
+    assert result.steps == 2 and (tmp_path / "geo" / "last.pt").exists()
 
 
 @pytest.mark.slow

@@ -7,7 +7,7 @@ more epochs, not less compute. Every run is scored with eval's own code.
 
 Factors (baseline first):
     loss      wi5 (weighted-InfoNCE, k = 5), wi1, wi20, infonce, triplet
-    sampling  mes (mutually exclusive), random
+    sampling  mes (mutually exclusive), geo (mutually exclusive batches of geographic neighbours), random
     pairs     pos+semi (positive + semi-positive), pos (positive only)
 
 Effect of a config = baseline minus config, paired by seed (the same seed
@@ -57,7 +57,7 @@ FACTORS: dict[str, dict[str, dict]] = {
         "infonce": {"loss": "infonce"},
         "triplet": {"loss": "triplet"},
     },
-    "sampling": {"mes": {"sampling": "mutually-exclusive"}, "random": {"sampling": "random"}},
+    "sampling": {"mes": {"sampling": "mutually-exclusive"}, "geo": {"sampling": "geo"}, "random": {"sampling": "random"}},
     "pairs": {"pos+semi": {"train_pairs": "positive+semipositive"}, "pos": {"train_pairs": "positive"}},
 }
 BASELINE = {"loss": "wi5", "sampling": "mes", "pairs": "pos+semi"}
@@ -66,6 +66,8 @@ QUICK_GRID = ["loss=infonce", "sampling=random"]
 CLAIMS = {  # config -> the paper's claim that the baseline beats it
     "loss=infonce": "weighted-InfoNCE (k = 5) beats plain InfoNCE (Table 2)",
     "sampling=random": "mutually exclusive sampling beats random batches (Table 2)",
+    "sampling=geo": "mutually exclusive batches lose nothing without geographic neighbours (Sample4Geo's GPS "
+                    "sampling; reversed means the neighbours help)",
     "loss=wi1": "k = 5 beats k = 1 (Table 5)",
     "loss=wi20": "k = 5 beats k = 20 (Table 5)",
     "loss=triplet": "weighted-InfoNCE beats the triplet loss",

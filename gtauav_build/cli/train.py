@@ -45,7 +45,7 @@ Examples:
               help="Initial (learnable) temperature.")
 @click.option("--train-pairs", type=click.Choice(list(LABEL_SETS)),
               default="positive+semipositive", show_default=True)
-@click.option("--sampling", type=click.Choice(["mutually-exclusive", "random"]), default="mutually-exclusive",
+@click.option("--sampling", type=click.Choice(["mutually-exclusive", "geo", "random"]), default="mutually-exclusive",
               show_default=True)
 @click.option("--epochs", type=click.IntRange(1), default=5, show_default=True)
 @click.option("--batch-size", type=click.IntRange(2), default=64, show_default=True, help="Global batch size.")

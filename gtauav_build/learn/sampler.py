@@ -8,6 +8,12 @@ are closed for that batch. Each epoch shuffles the pairs (seed + epoch) and
 fills batches greedily, one after another, from the pairs still unused; every
 pair is used at most once an epoch, and what cannot fill a last batch is
 reported as unplaced.
+
+With ``positions`` (geo-neighbour batches, Sample4Geo's GPS sampling), each
+batch starts from the next unused pair of the epoch's shuffle and is filled, as
+above, from the unused pairs nearest to it first: its members are each other's
+hardest negatives on the ground (nearby places look alike), while still no two
+share a positive.
 """
 
 from __future__ import annotations
@@ -20,9 +26,11 @@ class MutuallyExclusiveBatchSampler:
 
     queries, tiles: per pair, integer (or hashable) ids of its drone image and tile.
     edges: optional (query, tile) id pairs that count as related (default: the pairs themselves).
+    positions: optional (pairs, 2) ground positions (metres): batches of geographic neighbours.
     """
 
-    def __init__(self, queries, tiles, batch_size: int, seed: int = 0, edges=None, drop_last: bool = True):
+    def __init__(self, queries, tiles, batch_size: int, seed: int = 0, edges=None, drop_last: bool = True,
+                 positions=None):
         q = np.asarray(queries)
         t = np.asarray(tiles)
         if len(q) != len(t):
@@ -45,6 +53,7 @@ class MutuallyExclusiveBatchSampler:
         for a, b in zip(qi[ok], ti[ok]):
             self.q_nbrs[a].append(b)
             self.t_nbrs[b].append(a)
+        self.positions = None if positions is None else np.asarray(positions, np.float64).reshape(len(q), 2)
         self.unplaced_share = 0.0
         self._cached: tuple | None = None  # (epoch, batches, unplaced share)
 
@@ -70,8 +79,13 @@ class MutuallyExclusiveBatchSampler:
     def _build(self, epoch: int) -> list[list[int]]:
         rng = np.random.default_rng([self.seed, epoch])
         remaining = list(rng.permutation(len(self.q_codes)))
+        shuffled = np.empty(len(remaining), np.int64)
+        shuffled[remaining] = np.arange(len(remaining))  # each pair's place in the epoch's shuffle
         out: list[list[int]] = []
         while len(remaining) >= self.batch_size or (remaining and not self.drop_last):
+            if self.positions is not None:  # the nearest unused pairs to the batch's first, nearest first
+                d = np.linalg.norm(self.positions[remaining] - self.positions[remaining[0]], axis=1)
+                remaining = [remaining[i] for i in np.argsort(d, kind="stable")]
             closed_q, closed_t = set(), set()
             batch, rest = [], []
             for i, p in enumerate(remaining):
@@ -92,7 +106,7 @@ class MutuallyExclusiveBatchSampler:
             if not batch:
                 break
             out.append(batch)
-            remaining = rest
+            remaining = rest if self.positions is None else sorted(rest, key=shuffled.__getitem__)
         self.unplaced_share = len(remaining) / max(1, len(self.q_codes))
         return out
 

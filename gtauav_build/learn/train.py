@@ -73,11 +73,17 @@ def _load_pairs(dataset: Path, opts: TrainOptions):
     ds.require("pairing")
     pairs = ds.read("pairs", ["query_id", "tile_id", "iou", "label", "split"]).to_pylist()
     q = {r["query_id"]: r["image"] for r in ds.read("queries", ["query_id", "image"]).to_pylist()}
-    t = {r["tile_id"]: r["path"] for r in ds.read("tiles", ["tile_id", "path"]).to_pylist()}
+    tile_rows = ds.read("tiles", ["tile_id", "path", "center_x", "center_y", *(["map"] if ds.is_multi_map else [])]
+                        ).to_pylist()
+    t = {r["tile_id"]: r["path"] for r in tile_rows}
+    maps = {m.name: i for i, m in enumerate(ds.maps())}
+    centre = {r["tile_id"]: (r["center_x"] + 1e9 * maps.get(r.get("map"), 0), r["center_y"]) for r in tile_rows}
     labels = label_set(opts.train_pairs, "--train-pairs")
     train = [p for p in pairs if p["split"] == "train" and p["label"] in labels]
     if not train:
         raise DatasetError(f"{dataset}: no training pair ({opts.train_pairs}) in the train split")
+    for p in train:  # where the pair is on the ground (its tile's centre; maps of a multi-map dataset kept apart)
+        p["x"], p["y"] = centre[p["tile_id"]]
     drone = [ds.image(q[p["query_id"]]) for p in train]
     missing = sorted({str(p) for p in drone if not p.exists()})
     if missing:
@@ -200,7 +206,7 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
 
 def _no_batch(dataset: Path, n_pairs: int, opts: TrainOptions) -> str:
     why = (" with mutually exclusive sampling (no drone image or tile twice in a batch, and no member paired "
-           "with another's tile)" if opts.sampling == "mutually-exclusive" else "")
+           "with another's tile)" if opts.sampling in ("mutually-exclusive", "geo") else "")
     return (f"{dataset}: {n_pairs} training pairs cannot fill one batch of {opts.batch_size}{why}; "
             "lower --batch-size, pair more poses, or use --train-pairs positive+semipositive")
 
@@ -250,13 +256,14 @@ def _check_memory_options(opts: TrainOptions) -> None:
 
 def _batch_plan(pairs: list[dict], opts: TrainOptions):
     """(the mutually exclusive sampler or None, batches_of(epoch) -> lists of pair indices)."""
-    if opts.sampling == "mutually-exclusive":
+    if opts.sampling in ("mutually-exclusive", "geo"):
+        where = [(p["x"], p["y"]) for p in pairs] if opts.sampling == "geo" else None
         sampler = MutuallyExclusiveBatchSampler([p["query_id"] for p in pairs], [p["tile_id"] for p in pairs],
-                                                opts.batch_size, seed=opts.seed)
+                                                opts.batch_size, seed=opts.seed, positions=where)
         return sampler, sampler.batches
     if opts.sampling == "random":
         return None, lambda e: _random_batches(len(pairs), opts.batch_size, opts.seed, e)
-    raise UsageError(f"--sampling {opts.sampling!r}: choose mutually-exclusive or random")
+    raise UsageError(f"--sampling {opts.sampling!r}: choose mutually-exclusive, geo or random")
 
 
 def _unplaced(sampler, epoch: int) -> float:
