@@ -15,7 +15,7 @@ Examples:
   gtauav bench ablation DATASET --out ABL --jobs 4                       # one run per GPU, 4 at a time
 \b
 Factors and values (baseline first): loss wi5|wi1|wi20|infonce|triplet,
-sampling mes|random, pairs pos+semi|pos.
+sampling mes|geo|random, pairs pos+semi|pos.
 """
 
 
