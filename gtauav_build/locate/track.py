@@ -350,7 +350,7 @@ class _Tracker:
         self.gallery, self.index, self.det, self.cache, self.opts, self.keys = gallery, index, det, cache, opts, keys
         self.model, self._model = None, model
         self.kf = Kalman()
-        self.prev = None  # (grey, scale) of the previous frame
+        self.prev = None  # the previous frame, grey, at the flow's scale
         self.g = None
         self.drift = 0.0
         self.last_key = -math.inf
@@ -369,6 +369,7 @@ class _Tracker:
             self.prior = np.array([x[0], y[0]])
 
     def step(self, fr: Frame, image: np.ndarray) -> Frame:
+        """Place one frame: flow from the previous one, a map fix when one is due, the filter."""
         import cv2
 
         grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
@@ -380,7 +381,7 @@ class _Tracker:
             h = fr.h = _flow(self.prev, small, scale)
             if h is not None and self.g is not None:
                 g = self.g @ h
-                moved, before = self._under(g, fr.camera), self._under(self.g, fr.camera)
+                moved, before = _under(g, fr.camera), _under(self.g, fr.camera)
                 if moved is not None:
                     self.drift += 0.02 * (0.0 if before is None else float(np.hypot(*(moved - before)))) + 0.05
                     fr.g, fr.source, fr.raw = g, "flow", moved
@@ -399,10 +400,11 @@ class _Tracker:
         self.prev, self.last_time = small, fr.time
         if fr.g is not None:
             self.g = fr.g
+        elif self.g is not None and self.kf.x is not None:  # no flow, no fix: the chain moves as the filter predicts
+            shift = np.eye(3)
+            shift[:2, 2] = self.kf.x[2:] * dt
+            self.g = shift @ self.g
         return fr
-
-    def _under(self, g: np.ndarray, cam: QueryCamera) -> np.ndarray | None:
-        return _under(g, cam)
 
     def _key(self, fr: Frame, image: np.ndarray) -> None:
         import cv2
