@@ -126,6 +126,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None, help="timed steps per row (default 10 on a GPU, 3 on the CPU)")
     ap.add_argument("--peak-tflops", type=float, default=None, help="the GPU's dense peak at bf16/fp16")
     ap.add_argument("--train-pairs", type=int, default=None, help="estimate 5 epochs over this many pairs")
+    ap.add_argument("--precisions", default=None, help="comma list (default: fp32,bf16,fp16 on a GPU, fp32,bf16 on CPU)")
+    ap.add_argument("--modes", default="plain,checkpointing,cache", help="comma list of memory modes")
     ap.add_argument("--row", default=None, help=argparse.SUPPRESS)  # internal: one row as JSON
     args = ap.parse_args()
     gpu = args.device.startswith("cuda")
@@ -138,7 +140,8 @@ def main() -> None:
         args.precision, args.mode = args.row.split(":")
         print(json.dumps(one_row(args)))
         return
-    precisions = ("fp32", "bf16", "fp16") if gpu else ("fp32", "bf16")
+    precisions = tuple(args.precisions.split(",")) if args.precisions else (("fp32", "bf16", "fp16") if gpu else
+                                                                            ("fp32", "bf16"))
     flops = forward_flops(args.backbone, args.img_size)
     peak_table = None
     if gpu:
@@ -152,7 +155,7 @@ def main() -> None:
     print(f"{'precision':9s} {'mode':14s} {'img/s':>8s} {'s/step':>7s} {'peak GiB':>9s} {'MFU':>6s}")
     best = None
     for precision in precisions:
-        for mode in ("plain", "checkpointing", "cache"):
+        for mode in args.modes.split(","):
             cmd = [sys.executable, __file__, "--device", args.device, "--backbone", args.backbone, "--img-size",
                    str(args.img_size), "--batch", str(args.batch), "--chunk", str(args.chunk), "--steps",
                    str(args.steps), "--row", f"{precision}:{mode}"]

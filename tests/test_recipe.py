@@ -143,3 +143,18 @@ def test_bf16_embeddings_are_normalised_fp32_and_close_to_fp32(tmp_path):
     half = embed_images(model, paths, "drone", 2, cpu, precision="bf16")
     assert half.dtype == np.float32 and np.allclose(np.linalg.norm(half, axis=1), 1, atol=1e-5)
     assert (full * half).sum(1).min() > 0.99 and not np.array_equal(full, half)  # bf16 really ran
+
+
+def test_the_gpu_check_runs_at_toy_sizes():
+    """#39 item 4: benchmarks/gpu_check.py runs anywhere with --tiny, so it cannot rot before a GPU runs it."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "gpu_check.py"), "--tiny", "--device", "cpu",
+                          "--matchers", "xfeat"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    text = out.stdout
+    assert "gpu_check on cpu" in text and "fp32      plain" in text and "fp32      cache" in text, text
+    assert "eval embedding, fp32:" in text and "xfeat " in text, text
