@@ -16,7 +16,7 @@ from .conftest import invoke
 def test_grid_parsing_and_errors():
     assert A.parse_grid(None, quick=True) == ["baseline", "loss=infonce", "sampling=random"]
     assert A.parse_grid(None, quick=False) == ["baseline", "loss=wi1", "loss=wi20", "loss=infonce", "loss=triplet",
-                                               "sampling=random", "pairs=pos"]
+                                               "sampling=geo", "sampling=random", "pairs=pos"]
     # the baseline's own value is the baseline, and repeats collapse
     assert A.parse_grid("loss=wi5,pairs=pos,pairs=pos", quick=False) == ["baseline", "pairs=pos"]
     with pytest.raises(UsageError, match="FACTOR one of loss, sampling, pairs"):
