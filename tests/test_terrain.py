@@ -175,6 +175,32 @@ def test_compiled_heights_are_numpys_bilinear_heights(monkeypatch):
         assert np.array_equal(got, want, equal_nan=True) and 0 < np.isfinite(want).sum() < len(x)
 
 
+def test_a_views_rays_made_in_the_kernel_are_numpys_pixel_rays(monkeypatch):
+    """cast_view on a grid makes each pixel's ray inside the compiled march; the numpy path (pixel_rays turned by
+    the rotation, then cast_rays' march) meets the town at the same points and ends the same rays, and the
+    compiled surface_facing equals the numpy central differences."""
+    from gtauav_build.geo.camera import rotation
+    from gtauav_build.geo.terrain import cast_view, surface_facing
+
+    grid = city_grid()
+    rot = rotation([3.0], [-80.0], [37.0])[0]
+    intr = tuple(float(v) for v in intrinsics_from_fov(60.0, 45.0, 96, 64))
+    compiled = cast_view(rot, (10.0, -20.0, 100.0), intr, 96, 64, grid, 1e4)
+    s = np.array([0.4, -0.5, 0.768])
+    s /= np.linalg.norm(s)
+    ok = compiled.ok
+    cos = surface_facing(grid, compiled.xy[ok, 0], compiled.xy[ok, 1], s)
+    monkeypatch.setattr(terrain_module, "_compiled_grid", lambda t: False)
+    plain = cast_view(rot, (10.0, -20.0, 100.0), intr, 96, 64, grid, 1e4)
+    assert compiled.reason.tolist() == plain.reason.tolist() and ok.all()
+    assert np.abs(compiled.xy - plain.xy).max() < 1e-3  # the numpy march stops within its 0.1 mm tolerance
+    x, y, e = compiled.xy[ok, 0], compiled.xy[ok, 1], 0.25
+    gx = np.nan_to_num((grid.height(x + e, y) - grid.height(x - e, y)) / (2 * e))
+    gy = np.nan_to_num((grid.height(x, y + e) - grid.height(x, y - e)) / (2 * e))
+    assert np.array_equal(cos, (s[2] - gx * s[0] - gy * s[1]) / np.sqrt(1 + gx * gx + gy * gy))
+    assert (cos < 0.5).any() and (cos > 0.9).any()  # walls and roofs as well as open ground
+
+
 def _shadowed_by_sampling(p, s, f, top, lift=0.1, step=0.01):
     """Independent of the marcher: sample each ray toward the sun every centimetre until it is above ``top``."""
     out = np.zeros(len(p), bool)

@@ -56,21 +56,76 @@ def _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max):
     return t, HIT
 
 
+@_inline
+def _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, ox, oy, oz, dx, dy, dz, t_max, out_xyz,
+              status, k):
+    """One ray (unit direction) met with the grid: its status and ground point into row k of the outputs."""
+    rows, cols = z.shape
+    t, state = _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max)
+    if state == HIT:
+        c0, r0, dc, dr = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5, dx / cell_x, -dy / cell_y
+        t_grid = domain_exit(rows, cols, c0, r0, dc, dr)
+        state, t = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, min(t_max, t_grid))
+        if state == FAR and t_grid < t_max:
+            state = LOST  # it left the grid before --max-range
+    status[k] = state
+    if state == HIT:
+        out_xyz[k, 0], out_xyz[k, 1], out_xyz[k, 2] = ox + t * dx, oy + t * dy, oz + t * dz
+
+
 @_jit
 def _march(o, d, t_max, z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, out_xyz, status):
-    rows, cols = z.shape
     for k in range(o.shape[0]):
-        ox, oy, oz, dx, dy, dz = o[k, 0], o[k, 1], o[k, 2], d[k, 0], d[k, 1], d[k, 2]
-        t, state = _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max[k])
-        if state == HIT:
-            c0, r0, dc, dr = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5, dx / cell_x, -dy / cell_y
-            t_grid = domain_exit(rows, cols, c0, r0, dc, dr)
-            state, t = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, min(t_max[k], t_grid))
-            if state == FAR and t_grid < t_max[k]:
-                state = LOST  # it left the grid before --max-range
-        status[k] = state
-        if state == HIT:
-            out_xyz[k, 0], out_xyz[k, 1], out_xyz[k, 2] = ox + t * dx, oy + t * dy, oz + t * dz
+        _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, o[k, 0], o[k, 1], o[k, 2], d[k, 0],
+                  d[k, 1], d[k, 2], t_max[k], out_xyz, status, k)
+
+
+@_jit
+def _view(rot, origin, intrinsics, width, height, max_range, z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows,
+          lcols, out_xyz, status):
+    """Every pixel centre's ray of one view: camera-frame ((u - cx) / fx, (v - cy) / fy, 1) turned by ``rot``,
+    normalised, its reach max_range over its horizontal speed, cast as _march casts it."""
+    fx, fy, cx, cy = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
+    for v in range(height):
+        rv = (v + 0.5 - cy) / fy
+        for u in range(width):
+            ru = (u + 0.5 - cx) / fx
+            ex = ru * rot[0, 0] + rv * rot[0, 1] + rot[0, 2]
+            ey = ru * rot[1, 0] + rv * rot[1, 1] + rot[1, 2]
+            ez = ru * rot[2, 0] + rv * rot[2, 1] + rot[2, 2]
+            n = math.sqrt(ex * ex + ey * ey + ez * ez)
+            dx, dy, dz = ex / n, ey / n, ez / n
+            hxy = math.hypot(dx, dy)
+            t_max = max_range / hxy if hxy > 0 else math.inf
+            _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, origin[0], origin[1], origin[2], dx,
+                      dy, dz, t_max, out_xyz, status, v * width + u)
+
+
+def view_points(grid, rot: np.ndarray, origin, intrinsics, width: int, height: int, max_range: float):
+    """Where every pixel centre of one view meets ``grid`` (a GridTerrain in the dataset's CRS, 2 x 2 cells or
+    more): cast's march with the rays made in the kernel (no per-pixel arrays of directions).
+
+    Args:
+        grid: the terrain.
+        rot: (3, 3) the camera -> world rotation (geo/camera.rotation).
+        origin: the camera's (x, y, z).
+        intrinsics: (fx, fy, cx, cy) in pixels of this view's size.
+        width, height: the view's size.
+        max_range: metres sideways past which a ray misses.
+
+    Returns:
+        (xyz, status): (height * width, 3) ground points in row-major pixel order (NaN where status is not HIT),
+        and how each ray ended.
+    """
+    m = width * height
+    xyz, status = np.full((m, 3), np.nan), np.zeros(m, np.int8)
+    top = grid.top()
+    f64 = np.float64
+    z, x0, y0, cx, cy, pyr, offsets, lrows, lcols = _grid_args(grid)
+    _view(np.ascontiguousarray(rot, f64), np.asarray(origin, f64), np.asarray(intrinsics, f64), int(width),
+          int(height), float(max_range), z, x0, y0, cx, cy, np.nan if top is None else float(top), pyr, offsets, lrows,
+          lcols, xyz, status)
+    return xyz, status
 
 
 @_jit
@@ -129,6 +184,37 @@ def heights(grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     out = np.empty(x.size)
     _heights(*_grid_args(grid)[:5], np.ascontiguousarray(x).reshape(-1), np.ascontiguousarray(y).reshape(-1), out)
     return out.reshape(x.shape)
+
+
+@_jit
+def _facing(z, x0, y0, cell_x, cell_y, x, y, s, e, out):
+    for k in range(x.shape[0]):
+        xa, xb, ya, yb = x[k] + e, x[k] - e, y[k] + e, y[k] - e
+        r, c = (y0 - y[k]) / cell_y - 0.5, (x[k] - x0) / cell_x - 0.5
+        gx = (_height_at(z, (xa - x0) / cell_x - 0.5, r) - _height_at(z, (xb - x0) / cell_x - 0.5, r)) / (2 * e)
+        gy = (_height_at(z, c, (y0 - ya) / cell_y - 0.5) - _height_at(z, c, (y0 - yb) / cell_y - 0.5)) / (2 * e)
+        gx = 0.0 if math.isnan(gx) else gx
+        gy = 0.0 if math.isnan(gy) else gy
+        out[k] = (s[2] - gx * s[0] - gy * s[1]) / math.sqrt(1.0 + gx * gx + gy * gy)
+
+
+def facing(grid, x: np.ndarray, y: np.ndarray, s: np.ndarray, e: float) -> np.ndarray:
+    """terrain.surface_facing on a grid in the dataset's CRS, compiled: n . s from central differences ``e`` either
+    side of each point, operation for operation as the numpy form.
+
+    Args:
+        grid: the GridTerrain.
+        x, y: (M,) points.
+        s: (3,) a unit vector.
+        e: metres either side.
+
+    Returns:
+        (M,) cosines (the normal straight up where a difference reaches off the grid).
+    """
+    out = np.empty(len(x))
+    _facing(*_grid_args(grid)[:5], np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64),
+            np.ascontiguousarray(s, np.float64), float(e), out)
+    return out
 
 
 def _grid_args(grid) -> tuple:

@@ -34,6 +34,7 @@ import numpy as np
 from ..errors import InputError
 from ..log import get_logger
 from ..tables.images import check_declared_raster, require_regular
+from .camera import pixel_rays
 from .crs import lonlat_to_dataset
 from .ray_status import BELOW, FAR, GRAZING, HIT, LOST, REASONS, UNCOVERED, UP
 
@@ -371,6 +372,55 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, terrain: Terrain, max_range
     p = o[ok] + t_hit[ok, None] * d[ok]
     xy[ok], z[ok] = p[:, :2], p[:, 2]
     return Hits(xy, z, status)
+
+
+def cast_view(rot: np.ndarray, origin, intrinsics, width: int, height: int, terrain: Terrain, max_range: float,
+              bisections: int = BISECTIONS, tol: float = TOLERANCE) -> Hits:
+    """:func:`cast_rays` of every pixel centre (u + 1/2, v + 1/2) of one view, in row-major order.
+
+    Args:
+        rot: (3, 3) the camera -> world rotation (geo/camera.rotation).
+        origin: the camera's (x, y, z).
+        intrinsics: (fx, fy, cx, cy), pixels of this view's size.
+        width, height: the view's size.
+        terrain: the surface.
+        max_range, bisections, tol: as cast_rays.
+
+    Returns:
+        Hits of width * height rays. On a DEM grid in the dataset's CRS the rays are made inside the compiled march
+        (no per-pixel direction arrays); they equal geo/camera.pixel_rays turned by ``rot`` to the last bit or two.
+    """
+    if _compiled_grid(terrain):
+        from .march_grid import view_points
+
+        xyz, status = view_points(terrain, rot, origin, intrinsics, width, height, max_range)
+        return Hits(xyz[:, :2], xyz[:, 2], status)
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    d = pixel_rays(u, v, *intrinsics) @ np.asarray(rot, np.float64).T
+    o = np.broadcast_to(np.asarray(origin, np.float64), d.shape)
+    return cast_rays(o.reshape(-1, 3), d.reshape(-1, 3), terrain, max_range, bisections, tol)
+
+
+def surface_facing(terrain: Terrain, x: np.ndarray, y: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """n . s at points (x, y): the cosine between the terrain's unit normal, from central differences half a
+    sample apart, and the unit vector ``s``.
+
+    Args:
+        terrain: the surface.
+        x, y: (M,) points.
+        s: (3,) a unit vector.
+
+    Returns:
+        (M,); the normal is straight up where a difference reaches off the terrain (NaN).
+    """
+    e = 0.5 * (terrain.res if np.isfinite(terrain.res) else 1.0)
+    if _compiled_grid(terrain):
+        from .march_grid import facing
+
+        return facing(terrain, x, y, s, e)
+    gx = np.nan_to_num((terrain.height(x + e, y) - terrain.height(x - e, y)) / (2 * e))
+    gy = np.nan_to_num((terrain.height(x, y + e) - terrain.height(x, y - e)) / (2 * e))
+    return (s[2] - gx * s[0] - gy * s[1]) / np.sqrt(1.0 + gx * gx + gy * gy)  # n = (-gx, -gy, 1) / |.|
 
 
 def _compiled_grid(terrain: Terrain) -> bool:

@@ -14,11 +14,12 @@ import math
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from ..errors import InputError, UsageError
 from ..geo.camera import pixel_rays, rotation
-from ..geo.terrain import Terrain, cast_rays
+from ..geo.terrain import Terrain, cast_view
 from ..tables.images import check_declared_raster
 from ..tiles.source import Mosaic
 from .sunlight import Sun, shade_image, view_shading
@@ -97,12 +98,9 @@ def terrain_points(pose: dict, width: int, height: int, terrain: Terrain, max_ra
     Returns:
         (height, width, 3) ground x, y, z; NaN where the ray misses the ground or leaves the terrain.
     """
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    d = pixel_rays(u, v, pose["fx"], pose["fy"], pose["cx"], pose["cy"]) @ rotation(
-        [pose["roll"]], [pose["pitch"]], [pose["yaw"]])[0].T
-    o = np.broadcast_to(np.array([pose["x"], pose["y"], pose["cam_z"]], np.float64), d.shape)
-    hits = cast_rays(o.reshape(-1, 3), d.reshape(-1, 3), terrain, max_range, bisections=RENDER_BISECTIONS,
-                     tol=RENDER_TOLERANCE)
+    rot = rotation([pose["roll"]], [pose["pitch"]], [pose["yaw"]])[0]
+    hits = cast_view(rot, (pose["x"], pose["y"], pose["cam_z"]), (pose["fx"], pose["fy"], pose["cx"], pose["cy"]),
+                     width, height, terrain, max_range, bisections=RENDER_BISECTIONS, tol=RENDER_TOLERANCE)
     return np.concatenate([hits.xy, hits.z[:, None]], 1).reshape(height, width, 3)
 
 
@@ -134,16 +132,16 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     else:
         xyz = terrain_points(pose, width, height, terrain)
         g = xyz[..., :2]
-    if not np.isfinite(g).all():
+    spacing = np.empty(height * (width - 1) + (height - 1) * width)
+    finite, lo_x, lo_y, hi_x, hi_y = _ground_extent(np.ascontiguousarray(g), spacing)
+    if not finite:
         raise InputError(f"pose of {pose.get('image', '?')}: part of the view looks above the horizon"
                          + (" or leaves the DEM" if terrain is not None else ""))
     minx, miny, maxx, maxy = tex.bounds
-    if g[..., 0].min() < minx or g[..., 0].max() > maxx or g[..., 1].min() < miny or g[..., 1].max() > maxy:
+    if lo_x < minx or hi_x > maxx or lo_y < miny or hi_y > maxy:
         raise InputError(f"pose of {pose.get('image', '?')}: the view reaches outside the mosaic {tex.bounds}")
     # the view's ground pixel size: median spacing of neighbouring pixel centres
-    du = np.linalg.norm(np.diff(g, axis=1), axis=-1)
-    dv = np.linalg.norm(np.diff(g, axis=0), axis=-1)
-    view_gsd = float(np.median(np.concatenate([du.ravel(), dv.ravel()]))) if du.size and dv.size else tex.res_x
+    view_gsd = float(np.median(spacing)) if width > 1 and height > 1 else tex.res_x
     level = int(np.clip(math.floor(math.log2(max(view_gsd / max(tex.res_x, tex.res_y), 1.0))), 0, len(tex.levels) - 1))
     k = 2**level
     map_x = ((g[..., 0] - tex.x0) / (tex.res_x * k) - 0.5).astype(np.float32)
@@ -152,6 +150,32 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     if sun is None or xyz is None:
         return img
     return shade_image(img, view_shading(terrain, xyz, sun))
+
+
+@numba.njit(cache=True, nogil=True)
+def _ground_extent(g, spacing):
+    """Whether every ground point is finite, their bounds (min x, min y, max x, max y), and into ``spacing`` the
+    distances between horizontal neighbours (row by row) then vertical ones: the view's ground pixel sizes."""
+    h, w = g.shape[0], g.shape[1]
+    lo_x, lo_y, hi_x, hi_y = np.inf, np.inf, -np.inf, -np.inf
+    for i in range(h):
+        for j in range(w):
+            x, y = g[i, j, 0], g[i, j, 1]
+            if not (np.isfinite(x) and np.isfinite(y)):
+                return False, lo_x, lo_y, hi_x, hi_y
+            lo_x, hi_x, lo_y, hi_y = min(lo_x, x), max(hi_x, x), min(lo_y, y), max(hi_y, y)
+    k = 0
+    for i in range(h):
+        for j in range(w - 1):
+            a, b = g[i, j + 1, 0] - g[i, j, 0], g[i, j + 1, 1] - g[i, j, 1]
+            spacing[k] = np.sqrt(a * a + b * b)
+            k += 1
+    for i in range(h - 1):
+        for j in range(w):
+            a, b = g[i + 1, j, 0] - g[i, j, 0], g[i + 1, j, 1] - g[i, j, 1]
+            spacing[k] = np.sqrt(a * a + b * b)
+            k += 1
+    return True, lo_x, lo_y, hi_x, hi_y
 
 
 STYLES = {

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import UsageError
-from ..geo.terrain import Terrain, shadowed
+from ..geo.terrain import Terrain, shadowed, surface_facing
 
 AMBIENT = 0.35  # the share of a surface's light that comes from the sky, not the sun (it lights shadows too)
 RANDOM_ELEVATION = (20.0, 70.0)  # degrees: `--sun random` draws from this range, any azimuth
@@ -80,24 +80,6 @@ def view_sun(spec: Sun | str | None, seed: int, row: int) -> Sun | None:
     return Sun(float(rng.uniform(0.0, 360.0)), float(rng.uniform(*RANDOM_ELEVATION)))
 
 
-def facing(terrain: Terrain, x: np.ndarray, y: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """n . s at points (x, y): the cosine between the terrain's unit normal, from central differences half a
-    sample apart, and the unit vector ``s``.
-
-    Args:
-        terrain: the surface.
-        x, y: (M,) points.
-        s: (3,) a unit vector.
-
-    Returns:
-        (M,); the normal is straight up where a difference reaches off the terrain (NaN).
-    """
-    e = 0.5 * (terrain.res if math.isfinite(terrain.res) else 1.0)
-    gx = np.nan_to_num((terrain.height(x + e, y) - terrain.height(x - e, y)) / (2 * e))
-    gy = np.nan_to_num((terrain.height(x, y + e) - terrain.height(x, y - e)) / (2 * e))
-    return (s[2] - gx * s[0] - gy * s[1]) / np.sqrt(1.0 + gx * gx + gy * gy)  # n = (-gx, -gy, 1) / |.|
-
-
 def shading(terrain: Terrain, xyz: np.ndarray, sun: Sun, lit: np.ndarray | None = None) -> np.ndarray:
     """The factor each point's colour is multiplied by under ``sun`` (the module docstring's formula).
 
@@ -114,7 +96,7 @@ def shading(terrain: Terrain, xyz: np.ndarray, sun: Sun, lit: np.ndarray | None 
     out = np.ones(len(xyz), np.float32)
     ok = np.isfinite(xyz[:, 2])
     p = xyz[ok]
-    direct = np.maximum(facing(terrain, p[:, 0], p[:, 1], s), 0.0)
+    direct = np.maximum(surface_facing(terrain, p[:, 0], p[:, 1], s), 0.0)
     direct *= (~shadowed(p, s, terrain)) if lit is None else lit[ok]
     out[ok] = (AMBIENT + (1 - AMBIENT) * direct) / (AMBIENT + (1 - AMBIENT) * s[2])
     return out
