@@ -433,8 +433,35 @@ def test_the_label_rule_at_its_edges():
     rule = Thresholds(0.39, 0.14)
     assert rule.label([0.39000001, 0.39, 0.14000001, 0.14, 0.0]).tolist() == [
         "positive", "semipositive", "semipositive", "none", "none"]
+    from gtauav_build.tables.labels import LABELS
+
+    assert [LABELS[c] for c in rule.codes([0.39000001, 0.39, 0.14000001, 0.14, 0.0])] == rule.label(
+        [0.39000001, 0.39, 0.14000001, 0.14, 0.0]).tolist()
     assert label_set("positive+semipositive", "--positives") == {"positive", "semipositive"}
     with pytest.raises(UsageError, match="--train-pairs 'pos': choose positive or positive\\+semipositive"):
         label_set("pos", "--train-pairs")
     with pytest.raises(UsageError, match="--semi 0.5 and --pos 0.39"):
         Thresholds(0.39, 0.5).check()
+
+
+def test_pairing_in_blocks_writes_the_same_bytes(tiled, tmp_path, monkeypatch):
+    """Footprints are paired, and their polygons made, PAIR_BLOCK at a time (bounded memory for millions of
+    poses): with blocks of 7 footprints every table is the same file, byte for byte, as in one block."""
+    import hashlib
+    import shutil
+
+    from gtauav_build.pairing import build
+
+    rows = [good_row(i, yaw=37.0 * i, alt=90.0 + 7 * i) for i in range(60)]
+    poses = poses_file(tmp_path, rows)
+    digests = []
+    for block in (1 << 17, 7):
+        ds = tmp_path / f"ds{block}"
+        shutil.copytree(tiled, ds)
+        monkeypatch.setattr(build, "PAIR_BLOCK", block)
+        monkeypatch.setattr(build._pair_groups, "__defaults__", (block,))
+        s = build.build_pairs(ds, poses, build.PairOptions(), overwrite=True)
+        digests.append([hashlib.sha256((ds / f"{t}.parquet").read_bytes()).hexdigest()
+                        for t in ("queries", "pairs", "rejects")])
+        assert sum(s.pairs_by_label_zoom.values()) > 60
+    assert digests[0] == digests[1]

@@ -28,8 +28,8 @@ from ..geo.footprint import CORNER_NAMES, EDGE_SAMPLES, TerrainFootprints, corne
 from ..geo.terrain import ALT_REFS, open_dem
 from ..log import get_logger
 from ..tables.format import TABLES, write_dataset_table
-from ..tables.geoparquet import read_table
-from ..tables.labels import POSITIVE, SEMIPOSITIVE, Thresholds
+from ..tables.geoparquet import encode_geometry, read_table
+from ..tables.labels import LABELS, POSITIVE, SEMIPOSITIVE, Thresholds
 from ..tables.lock import locked
 from ..tables.manifest import begin_section, commit_section
 from ..tables.renders import read_records, view_mismatch
@@ -40,6 +40,7 @@ from .pairs import PairArrays, TileIndex, pair_footprints
 from .poses import CameraDefaults, Poses, load_poses
 
 log = get_logger("pair")
+PAIR_BLOCK = 1 << 17  # footprints paired (and polygons made) at a time: bounded memory, the same pairs
 
 
 @dataclass
@@ -252,34 +253,36 @@ def in_map_share(corners: np.ndarray, group: np.ndarray, groups: list[TileGroup]
     """
     share = np.ones(len(corners))
     for k, g in enumerate(groups):
-        sel = group == k
-        if not sel.any():
-            continue
         box = shapely.box(*g.info.grid.bounds)
-        polys = corner_polygons(corners[sel])
-        part = shapely.area(shapely.intersection(polys, box)) / np.abs(polygon_area(corners[sel]))
-        share[sel] = np.where(shapely.covers(box, polys), 1.0, np.clip(part, 0.0, 1.0))
+        for sel in _blocks(np.flatnonzero(group == k), PAIR_BLOCK):  # a polygon a row: GEOS objects, by block
+            polys = corner_polygons(corners[sel])
+            part = shapely.area(shapely.intersection(polys, box)) / np.abs(polygon_area(corners[sel]))
+            share[sel] = np.where(shapely.covers(box, polys), 1.0, np.clip(part, 0.0, 1.0))
     return share
 
 
-def _pair_groups(accepted: "Accepted", groups: list[TileGroup], semi: float, zooms) -> PairArrays:
-    """pair_footprints per map (footprints only meet their own map's tiles), in table rows."""
+def _pair_groups(accepted: "Accepted", groups: list[TileGroup], semi: float, zooms, block: int = PAIR_BLOCK) -> PairArrays:
+    """pair_footprints per map (footprints only meet their own map's tiles), ``block`` footprints at a time (its
+    candidates are the memory: a million at once held 1.4 GB of them), in table rows."""
     out_q, out_t, out_iou, candidates = [], [], [], 0
     for k, g in enumerate(groups):
-        local = np.flatnonzero(accepted.group == k)
-        if not len(local):
-            continue
-        found = pair_footprints(accepted.ring[local], accepted.areas[local], g.index, semi, zooms)
-        out_q.append(local[found.query])
-        out_t.append(g.rows[found.tile])
-        out_iou.append(found.iou)
-        candidates += found.candidates
+        for local in _blocks(np.flatnonzero(accepted.group == k), block):
+            found = pair_footprints(accepted.ring[local], accepted.areas[local], g.index, semi, zooms)
+            out_q.append(local[found.query])
+            out_t.append(g.rows[found.tile])
+            out_iou.append(found.iou)
+            candidates += found.candidates
     if not out_q:
         empty = np.zeros(0, np.int64)
         return PairArrays(empty, empty, np.zeros(0), candidates)
     query, tile, iou = np.concatenate(out_q), np.concatenate(out_t), np.concatenate(out_iou)
     order = np.lexsort((tile, -iou, query))
     return PairArrays(query[order], tile[order], iou[order], candidates)
+
+
+def _blocks(rows: np.ndarray, block: int) -> list[np.ndarray]:
+    """``rows`` in consecutive pieces of at most ``block``."""
+    return [rows[s:s + block] for s in range(0, len(rows), block)]
 
 
 @dataclass
@@ -392,13 +395,16 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
 
 def _summary(run: _Run, poses: Poses, accepted: Accepted, pairs: PairArrays, split: Split, counts: dict,
              stages: _Stages) -> PairSummary:
-    labels = Thresholds(run.options.pos, run.options.semi).label(pairs.iou)  # every pair passed semi
+    codes = Thresholds(run.options.pos, run.options.semi).codes(pairs.iou)  # every pair passed semi
+    zoom = run.tiles.zoom[pairs.tile]
+    kinds, sizes = np.unique(np.stack([codes.astype(np.int64), zoom]), axis=1, return_counts=True)
+    by_label_zoom = Counter({(LABELS[c], int(z)): int(k) for (c, z), k in zip(kinds.T.tolist(), sizes.tolist())})
     return PairSummary(
         queries_in=len(poses),
         accepted=len(accepted.rows),
         refused=Counter(_reason_kind(r) for r in poses.reason[~poses.ok]),
         refused_examples=_refusal_examples(poses),
-        pairs_by_label_zoom=Counter(zip(labels.tolist(), run.tiles.zoom[pairs.tile].tolist())),
+        pairs_by_label_zoom=by_label_zoom,
         without_positive=counts["without_positive"],
         per_split=counts["queries_per_split"],
         dropped_cross_boundary=split.dropped,
@@ -616,15 +622,16 @@ class _TileColumns:
 
 
 def _footprint_geometry(corners: np.ndarray, group: np.ndarray, run: _Run):
-    """Footprint polygons in the dataset's geometry CRS: a map's own CRS, or lon/lat for a dataset of several
-    maps, whose maps' metres are converted to it (docs/formats.md)."""
+    """Footprint polygons in the dataset's geometry CRS, as WKB (made PAIR_BLOCK at a time): a map's own CRS, or
+    lon/lat for a dataset of several maps, whose maps' metres are converted to it (docs/formats.md)."""
     crs_wkt = run.ds.geometry_crs
     out = corners.copy()
     for k, g in enumerate(run.groups):
         sel = group == k
         if sel.any() and g.info.crs_wkt != crs_wkt:
             out[sel, :, 0], out[sel, :, 1] = dataset_to_lonlat(corners[sel, :, 0], corners[sel, :, 1], g.info.crs_wkt)
-    return corner_polygons(out), crs_wkt
+    blocks = (corner_polygons(out[rows]) for rows in _blocks(np.arange(len(out)), PAIR_BLOCK))
+    return encode_geometry(blocks), crs_wkt
 
 
 def _write_tables(run: _Run, poses: Poses, accepted: Accepted, split: Split, pairs: PairArrays) -> dict:
@@ -633,25 +640,25 @@ def _write_tables(run: _Run, poses: Poses, accepted: Accepted, split: Split, pai
     n = len(keep)
     query_id = np.array([Path(poses.image[i]).stem for i in keep], dtype=object)
     side = np.where(split.test, "test", "train")
-    label = Thresholds(run.options.pos, run.options.semi).label(pairs.iou)
-    n_pos = np.bincount(pairs.query[label == POSITIVE], minlength=n)
-    n_semi = np.bincount(pairs.query[label == SEMIPOSITIVE], minlength=n)
+    codes = Thresholds(run.options.pos, run.options.semi).codes(pairs.iou)
+    n_pos = np.bincount(pairs.query[codes == LABELS.index(POSITIVE)], minlength=n)
+    n_semi = np.bincount(pairs.query[codes == LABELS.index(SEMIPOSITIVE)], minlength=n)
     poly, crs_wkt = _footprint_geometry(accepted.ring, accepted.group, run)
     write_dataset_table(run.ds.path, "queries", _query_columns(run, poses, accepted, query_id, side, n_pos, n_semi),
                         geometry=poly, crs_wkt=crs_wkt)
+    del poly
 
     tiles = run.tiles
-    tile_ids = np.asarray(run.tile_table.column("tile_id").to_pylist(), dtype=object)
     centers = tiles.centers[pairs.tile]
     write_dataset_table(run.ds.path, "pairs", {
-        "query_id": query_id[pairs.query],
-        "tile_id": tile_ids[pairs.tile],
+        "query_id": _take_strings(query_id, pairs.query),
+        "tile_id": run.tile_table.column("tile_id").combine_chunks().take(pa.array(pairs.tile)),
         "zoom": tiles.zoom[pairs.tile],
         "offset": tiles.offset[pairs.tile],
         "iou": pairs.iou,
-        "label": label,
+        "label": _take_strings(LABELS, codes),
         "distance": np.hypot(location[pairs.query, 0] - centers[:, 0], location[pairs.query, 1] - centers[:, 1]),
-        "split": side[pairs.query],
+        "split": _take_strings(("train", "test"), split.test.astype(np.int8)[pairs.query]),
     })
     refused = np.flatnonzero(~poses.ok)
     write_dataset_table(run.ds.path, "rejects", {
@@ -664,11 +671,16 @@ def _write_tables(run: _Run, poses: Poses, accepted: Accepted, split: Split, pai
         "queries": n,
         "refused": int(len(refused)),
         "pairs": int(len(pairs.query)),
-        "positive_pairs": int((label == POSITIVE).sum()),
-        "semipositive_pairs": int((label == SEMIPOSITIVE).sum()),
+        "positive_pairs": int((codes == LABELS.index(POSITIVE)).sum()),
+        "semipositive_pairs": int((codes == LABELS.index(SEMIPOSITIVE)).sum()),
         "queries_per_split": {s: int((side == s).sum()) for s in ("train", "test")},
         "without_positive": {s: int(((side == s) & ~has_pos).sum()) for s in ("train", "test")},
     }
+
+
+def _take_strings(values, index: np.ndarray) -> pa.Array:
+    """values[index] as an Arrow string array: the strings copied into one buffer, no Python object a row."""
+    return pa.array([str(v) for v in values], pa.string()).take(pa.array(index))
 
 
 def _query_columns(run: _Run, poses: Poses, accepted: Accepted, query_id, side, n_pos, n_semi) -> dict:

@@ -8,8 +8,9 @@ which GeoParquet defines as "unknown CRS" (an absent key would mean WGS84).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -31,33 +32,60 @@ def crs_projjson(crs_wkt: str | None) -> dict | None:
     return CRS.from_wkt(crs_wkt).to_json_dict()
 
 
-def geo_metadata(geometries: np.ndarray, column: str, crs_wkt: str | None) -> dict:
+@dataclass
+class EncodedGeometry:
+    """A geometry column written as WKB already, with what its GeoParquet metadata needs."""
+
+    wkb: pa.Array  # binary, a row per geometry (null where missing)
+    types: list[int]  # shapely type ids present
+    bbox: list[float] | None  # minx, miny, maxx, maxy over them (None: none present)
+
+
+def encode_geometry(blocks: Iterable[np.ndarray]) -> EncodedGeometry:
+    """Shapely geometries as WKB, given a block at a time so that only one block of GEOS objects is alive (a
+    million footprint polygons at once held 0.9 GB).
+
+    Args:
+        blocks: arrays of shapely geometries (None allowed), in row order.
+
+    Returns:
+        The EncodedGeometry: the same bytes as shapely.to_wkb of all rows at once.
+    """
+    chunks, types, boxes = [], set(), []
+    for geometries in blocks:
+        chunks.append(pa.array(shapely.to_wkb(geometries).tolist(), type=pa.binary()))
+        present = geometries[~shapely.is_missing(geometries)]  # nulls (e.g. imported queries) carry no shape
+        types |= set(shapely.get_type_id(present).tolist())
+        if len(present):
+            b = shapely.bounds(present)
+            boxes.append([np.nanmin(b[:, 0]), np.nanmin(b[:, 1]), np.nanmax(b[:, 2]), np.nanmax(b[:, 3])])
+    box = np.array(boxes)
+    bbox = ([float(np.nanmin(box[:, 0])), float(np.nanmin(box[:, 1])), float(np.nanmax(box[:, 2])),
+             float(np.nanmax(box[:, 3]))] if len(boxes) else None)
+    wkb = pa.concat_arrays(chunks) if chunks else pa.array([], pa.binary())
+    return EncodedGeometry(wkb, sorted(types), bbox)
+
+
+def geo_metadata(geometries, column: str, crs_wkt: str | None) -> dict:
     """GeoParquet 1.1 "geo" metadata for a WKB geometry column.
 
     Args:
-        geometries: shapely geometries (None allowed), for the bounding box and geometry types.
+        geometries: shapely geometries (None allowed), or their EncodedGeometry: for the bounding box and types.
         column: the geometry column's name (the primary column).
         crs_wkt: its CRS, or None for a local metric frame ("crs": null).
 
     Returns:
         The metadata as a dict, ready for json.dumps.
     """
-    geometries = geometries[~shapely.is_missing(geometries)]  # nulls (e.g. imported queries) carry no shape
-    types = sorted({t for t in shapely.get_type_id(geometries).tolist()})
+    enc = geometries if isinstance(geometries, EncodedGeometry) else encode_geometry([geometries])
     names = {0: "Point", 1: "LineString", 3: "Polygon", 6: "MultiPolygon"}
-    if len(geometries):
-        bounds = shapely.bounds(geometries)
-        bbox = [float(np.nanmin(bounds[:, 0])), float(np.nanmin(bounds[:, 1])),
-                float(np.nanmax(bounds[:, 2])), float(np.nanmax(bounds[:, 3]))]
-    else:
-        bbox = None
     meta = {
         "encoding": "WKB",
-        "geometry_types": [names.get(t, "Unknown") for t in types],
+        "geometry_types": [names.get(t, "Unknown") for t in enc.types],
         "crs": crs_projjson(crs_wkt),
     }
-    if bbox is not None:
-        meta["bbox"] = bbox
+    if enc.bbox is not None:
+        meta["bbox"] = enc.bbox
     return {"version": GEOPARQUET_VERSION, "primary_column": column, "columns": {column: meta}}
 
 
@@ -76,7 +104,8 @@ def write_table(
     Args:
         path: the file to replace.
         columns: name -> values (numpy, list or pyarrow arrays).
-        geometry: shapely geometries, stored as WKB in ``geometry_column`` with GeoParquet metadata.
+        geometry: shapely geometries (or their EncodedGeometry), stored as WKB in ``geometry_column`` with
+            GeoParquet metadata.
         geometry_column: its name.
         crs_wkt: the geometry's CRS (None: a local metric frame).
         schema: the pyarrow schema to write with, when the columns' own types are not the ones wanted.
@@ -84,7 +113,8 @@ def write_table(
     """
     arrays = dict(columns)
     if geometry is not None:
-        arrays[geometry_column] = pa.array(shapely.to_wkb(geometry).tolist(), type=pa.binary())
+        geometry = geometry if isinstance(geometry, EncodedGeometry) else encode_geometry([geometry])
+        arrays[geometry_column] = geometry.wkb
     table = pa.table(arrays) if schema is None else pa.table(arrays, schema=schema)
     metadata = dict(table.schema.metadata or {})
     if geometry is not None:

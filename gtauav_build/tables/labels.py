@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import UsageError
 
 POSITIVE, SEMIPOSITIVE = "positive", "semipositive"
+LABELS = (POSITIVE, SEMIPOSITIVE, "none")  # Thresholds.codes' order
 LABEL_SETS = {"positive": frozenset({POSITIVE}), "positive+semipositive": frozenset({POSITIVE, SEMIPOSITIVE})}
 
 
@@ -33,6 +34,11 @@ class Thresholds:
         """Each IoU's label: positive, semipositive, or none (not a pair)."""
         iou = np.asarray(iou)
         return np.where(iou > self.pos, POSITIVE, np.where(iou > self.semi, SEMIPOSITIVE, "none"))
+
+    def codes(self, iou) -> np.ndarray:
+        """Each IoU's label as its index in LABELS (int8): one byte a pair, for tables of millions of pairs."""
+        iou = np.asarray(iou)
+        return np.where(iou > self.pos, 0, np.where(iou > self.semi, 1, 2)).astype(np.int8)  # LABELS' order
 
     def describe(self) -> dict:
         """The rule as dataset.json's pairing.thresholds records it."""
