@@ -13,7 +13,7 @@ import gtauav_build
 
 ROOT = Path(gtauav_build.__file__).parent
 LAYERS = [
-    {"errors", "log", "version", "orphans", "cores"},
+    {"errors", "log", "version", "orphans", "cores", "memory"},
     {"tables", "geo", "cluster"},
     {"tiles"},
     {"dataset"},

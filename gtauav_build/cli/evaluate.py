@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from ..learn import EMBED_BATCH
 from ..tables.labels import LABEL_SETS
 from .options import (
     Finite,
@@ -46,7 +47,7 @@ Examples:
               help="Measure distances from the footprint centre (GTA-UAV) or the point under the camera.")
 @click.option("--sdm-scale", type=Finite(0, None, min_open=True), default=0.001, show_default=True,
               help="s in exp(-s d), per metre.")
-@click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
+@click.option("--batch-size", type=click.IntRange(1, 4096), default=EMBED_BATCH, show_default=True,
               help="Images per batch when embedding.")
 @click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available, else cpu).")
 @precision_option

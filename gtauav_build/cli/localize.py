@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from ..learn import EMBED_BATCH
 from ..localize.registry import DEFAULT_MATCHER
 from .options import (
     cluster_from,
@@ -65,7 +66,7 @@ Examples:
 @click.option("--query-location", type=click.Choice(["footprint", "camera"]), default="footprint", show_default=True,
               help="Estimate the footprint centre (as eval measures it) or the point under the camera.")
 @workers_option("processes matching queries")
-@click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True,
+@click.option("--batch-size", type=click.IntRange(1, 4096), default=EMBED_BATCH, show_default=True,
               help="Images per batch when embedding.")
 @click.option("--device", default=None, callback=device_callback,
               help="torch device for embedding and the learned matchers (default: cuda when available).")

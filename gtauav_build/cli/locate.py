@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from ..learn import EMBED_BATCH
 from ..localize.registry import DEFAULT_MATCHER
 from .options import (
     Finite,
@@ -43,7 +44,7 @@ the exit code is 1 only when no photo was located.
 @click.option("--search", type=click.Choice(["auto", "exact", "hnsw"]), default="auto", show_default=True,
               help="exact (faiss's flat index when installed, else numpy) or an HNSW graph (faiss); auto: exact "
                    "below 4 million tiles (docs/locate.md has the measurements).")
-@click.option("--batch-size", type=click.IntRange(1, 4096), default=64, show_default=True)
+@click.option("--batch-size", type=click.IntRange(1, 4096), default=EMBED_BATCH, show_default=True)
 @click.option("--device", default=None, callback=device_callback, help="torch device (default: cuda when available).")
 @precision_option
 @dask_options

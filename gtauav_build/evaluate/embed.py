@@ -9,13 +9,14 @@ import numpy as np
 from tqdm import tqdm
 
 from ..dataset import Dataset
+from ..learn import EMBED_BATCH
 from ..learn.data import embed_images, pick_device
 from ..learn.model import load_checkpoint
 from ..log import progress_enabled
 from .shards import embed_on, remove_work
 
 
-def embed_dataset(checkpoint: Path, es, batch_size: int = 64, device: str | None = None, model=None,
+def embed_dataset(checkpoint: Path, es, batch_size: int = EMBED_BATCH, device: str | None = None, model=None,
                   precision: str = "auto", executor=None, work: Path | None = None):
     """Embeddings of an evaluation set's queries and gallery tiles, and what produced them.
 

@@ -16,6 +16,7 @@ from tqdm import tqdm
 from ..dataset import Dataset
 from ..errors import DatasetError, GtauavError, InputError, UsageError
 from ..geo.crs import lonlat_by_map
+from ..learn import EMBED_BATCH
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
 from ..tables.folders import refuse_output
@@ -50,7 +51,7 @@ class EvalOptions:
     sdm_scale: float = 0.001
     accuracy_m: tuple = M.DEFAULT_ACCURACY_M
     examples: int = 6
-    batch_size: int = 64
+    batch_size: int = EMBED_BATCH
     device: str | None = None
     precision: str = "auto"  # of the embedding (learn/step.py): auto is bf16 on GPUs that have it, fp32 on the CPU
     queries: str = "with-positive"

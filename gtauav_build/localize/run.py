@@ -36,6 +36,7 @@ from ..errors import DatasetError, InputError, UsageError
 from ..evaluate.run import SHARDS_DIR, EvalOptions, altitude_bands, rank
 from ..geo.crs import ground_distance, lonlat_by_map
 from ..log import get_logger, progress_enabled
+from ..memory import give_back_freed
 from ..tables.atomic import write_text_atomic
 from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
@@ -381,6 +382,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     terrain = _terrain_source(ds, opts.dem)  # read and checked before anything is embedded
     ranked = rank(ds, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k,
                   executor=executor, work=out / SHARDS_DIR)
+    give_back_freed()  # the embedding's activations: matching starts from the model's own memory
     k = min(opts.top_k, ranked.gallery_size)
     notes = []
     if k < opts.top_k:

@@ -35,7 +35,7 @@ import pyarrow as pa
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError, one_line
 from ..evaluate.shards import WORK_DIR, embed_on, remove_work
-from ..learn import MAX_IMG_SIZE
+from ..learn import EMBED_BATCH, MAX_IMG_SIZE
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.folders import refuse_output
 from ..tables.geoparquet import read_table, write_table
@@ -90,7 +90,7 @@ def weights_digest(model) -> str:
 
 @locked("out", reads=("dataset",))
 def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, search: str = "auto",
-                overwrite: bool = False, batch_size: int = 64, device: str | None = None, precision: str = "auto",
+                overwrite: bool = False, batch_size: int = EMBED_BATCH, device: str | None = None, precision: str = "auto",
                 executor=None) -> dict:
     """`gtauav index`: embed every tile of a dataset and write the search index.
 

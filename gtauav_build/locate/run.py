@@ -34,10 +34,12 @@ from ..geo.camera import intrinsics_from_fov
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import footprints
 from ..interop.photos import camera, capture_time, find_photos, photo_attitude, photo_height, read_photo
+from ..learn import EMBED_BATCH
 from ..localize.estimate import QueryCamera
 from ..localize.match import Detector, FeatureCache, MatchOptions
 from ..localize.run import Candidate, QueryJob, localize_one
 from ..log import progress_enabled
+from ..memory import give_back_freed
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
@@ -62,7 +64,7 @@ class LocateOptions:
     near: tuple[float, float] | None = None  # (lat, lon)
     radius: float | None = None  # metres, around --near or (with sequence) the previous fix
     sequence: bool = False
-    batch_size: int = 32
+    batch_size: int = EMBED_BATCH
     precision: str = "auto"  # of the photos' embedding; the index records its own
     device: str | None = None
 
@@ -319,6 +321,7 @@ def _locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions
     if usable:
         model = _model(index, model, checkpoint)
         emb = _embed(model, usable, opts)
+        give_back_freed()  # the embedding's activations: matching starts from the model's own memory
         t_embed = time.perf_counter() - t0
         det = Detector(opts.match)
         cache = FeatureCache(det)
