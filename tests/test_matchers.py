@@ -217,3 +217,28 @@ def test_lightglue_matchers_load_their_shipped_weights_and_match_a_shift(matcher
     assert len(ia) > 30, len(ia)
     d = b.points[ib] - a.points[ia]
     assert np.median(np.abs(d - [9.0, -5.0]), axis=0).max() < 1.0, np.median(d, axis=0)
+
+
+def test_the_tile_feature_cache_keeps_sift_as_bytes_and_stays_within_its_budget(world):
+    """SIFT's float32 descriptors (whole numbers 0-255) come back from the cache equal, though kept as bytes; ORB's
+    own bytes are kept as they are; the cache evicts the least recently used tiles past its byte budget."""
+    from gtauav_build.localize.match import FeatureCache, read_gray
+
+    paths = [world["ds"] / t["path"] for t in world["tiles"][:6]]
+    sift = Detector(MatchOptions(matcher="sift"), threads=1)
+    want = sift.detect(read_gray(paths[0]))
+    cache = FeatureCache(sift)
+    first, again = cache.get(paths[0]), cache.get(paths[0])
+    assert want.descriptors.dtype == np.float32 and len(want) > 50
+    assert np.array_equal(again.descriptors, want.descriptors) and again.descriptors.dtype == np.float32
+    assert np.array_equal(first.points, want.points) and cache.hits == 1
+    assert cache.bytes < want.descriptors.nbytes  # kept as a quarter of the bytes (points beside them)
+    orb = Detector(MatchOptions(matcher="orb"), threads=1)
+    cached = FeatureCache(orb)
+    cached.get(paths[0])
+    assert cached.get(paths[0]).descriptors.dtype == np.uint8
+    small = FeatureCache(sift, budget=int(2.5 * cache.bytes))
+    for p in paths:
+        small.get(p)
+    assert small.bytes <= 2.5 * cache.bytes and 1 <= len(small._items) < len(paths)
+    assert str(paths[-1]) in small._items and str(paths[0]) not in small._items

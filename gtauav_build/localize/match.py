@@ -151,6 +151,7 @@ def read_gray(path: Path) -> np.ndarray | None:
         return None
 
 
+TILE_CACHE_BYTES = 256 << 20  # a worker's tile features; past it the least recently used go (SIFT: ~1 MB a tile)
 REDUCED_GRAY = {r: imread_flag("gray", r) for r in (8, 4, 2)}  # the largest reduction first
 
 
@@ -327,11 +328,14 @@ def _step(k: float) -> float:
 
 
 class FeatureCache:
-    """Tile features computed once and kept for the ``capacity`` most recently used tiles."""
+    """Tile features computed once and kept for the ``capacity`` most recently used tiles, within ``budget`` bytes
+    (so memory stays flat however many photos a run matches). Descriptors that are whole numbers in 0-255 stored
+    as float32 (SIFT's) are kept as bytes and given back as the same float32 values."""
 
-    def __init__(self, detector: Detector, capacity: int = 4096):
-        self.detector, self.capacity = detector, capacity
-        self._items: OrderedDict[str, Features | None] = OrderedDict()
+    def __init__(self, detector: Detector, capacity: int = 4096, budget: int = TILE_CACHE_BYTES):
+        self.detector, self.capacity, self.budget = detector, capacity, budget
+        self._items: OrderedDict[str, tuple[Features | None, int, bool]] = OrderedDict()  # features, bytes, compacted
+        self.bytes = 0
         self.hits = self.misses = 0
 
     def get(self, path: Path) -> Features | None:
@@ -340,14 +344,38 @@ class FeatureCache:
         if key in self._items:
             self.hits += 1
             self._items.move_to_end(key)
-            return self._items[key]
+            kept, _, compacted = self._items[key]
+            return _expanded(kept) if compacted else kept
         self.misses += 1
         gray = read_gray(path)
         feats = None if gray is None else self.detector.detect(gray)
-        self._items[key] = feats
-        if len(self._items) > self.capacity:
-            self._items.popitem(last=False)
+        kept = _compact(feats)
+        size = _nbytes(kept)
+        self._items[key] = (kept, size, kept is not feats)
+        self.bytes += size
+        while len(self._items) > 1 and (len(self._items) > self.capacity or self.bytes > self.budget):
+            self.bytes -= self._items.popitem(last=False)[1][1]
         return feats
+
+
+def _nbytes(feats: Features | None) -> int:
+    """The bytes of a feature set's arrays."""
+    if feats is None:
+        return 0
+    return sum(a.nbytes for a in (feats.points, feats.descriptors, feats.scores) if a is not None)
+
+
+def _compact(feats: Features | None) -> Features | None:
+    """float32 descriptors that are whole numbers in 0-255 as uint8 (a quarter of the bytes, nothing lost)."""
+    d = None if feats is None else feats.descriptors
+    if d is None or d.dtype != np.float32 or not len(d) or d.min() < 0 or d.max() > 255 or not np.array_equal(d, np.rint(d)):
+        return feats
+    return Features(feats.points, d.astype(np.uint8), feats.shape, feats.scores)
+
+
+def _expanded(feats: Features) -> Features:
+    """_compact's inverse: the descriptors as the extractor gave them."""
+    return Features(feats.points, feats.descriptors.astype(np.float32), feats.shape, feats.scores)
 
 
 @dataclass
