@@ -128,11 +128,11 @@ def overwrite_option(f):
     return click.option("--overwrite", is_flag=True, help="Replace existing outputs instead of refusing.")(f)
 
 
-def workers_option(what: str):
+def workers_option(what: str, default: str = "one per core, at most 8"):
     """--workers, one meaning in every command: how many of its jobs (``what``) run at once; default one per
-    core, at most 8 (gtauav_build/cores.py)."""
+    core, at most 8 (gtauav_build/cores.py), unless ``default`` says otherwise."""
     return click.option("--workers", type=click.IntRange(1, 64), default=None,
-                        help=f"How many {what} run at once (default: one per core, at most 8).")
+                        help=f"How many {what} run at once (default: {default}).")
 
 
 def dask_options(f):

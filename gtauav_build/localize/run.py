@@ -46,6 +46,7 @@ from ..tiles.maps import lonlat_wkt
 from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
 from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view, read_gray, rematch, sharpen
 from .pnp import TerrainSource, pnp_estimate
+from .registry import spec_of
 from .report import write_report
 
 log = get_logger("localize")
@@ -297,9 +298,14 @@ def _jobs(ds: Dataset, q, t, ranked, k: int) -> list[QueryJob]:
     return jobs
 
 
-def _workers(requested: int | None, n_queries: int) -> int:
+def _workers(requested: int | None, n_queries: int, matcher: str) -> int:
+    """--workers, or by default one process per core with a chunk of queries each; one (this process, its torch
+    threads on every core) for a learned matcher, whose every further process imports torch again (0.5 GB; threads
+    instead ran 13% slower than one process)."""
     if requested is not None:
         return requested
+    if spec_of(matcher).learned:
+        return 1
     return max(1, min(default_workers(), n_queries // CHUNK or 1))
 
 
@@ -317,7 +323,7 @@ def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str, executor=
     Returns:
         (results in job order, cache counts).
     """
-    workers = _workers(opts.workers, len(jobs))
+    workers = _workers(opts.workers, len(jobs), opts.match.matcher)
     # chunks of queries that share a top-1 tile go to the same worker, whose cache then holds its tiles
     order = sorted(range(len(jobs)), key=lambda i: (jobs[i].candidates[0].path, i))
     run = uuid.uuid4().hex
