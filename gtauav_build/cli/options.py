@@ -128,11 +128,11 @@ def overwrite_option(f):
     return click.option("--overwrite", is_flag=True, help="Replace existing outputs instead of refusing.")(f)
 
 
-def workers_option(what: str, default: str = "one per core, at most 8"):
+def workers_option(what: str, note: str = ""):
     """--workers, one meaning in every command: how many of its jobs (``what``) run at once; default one per
-    core, at most 8 (gtauav_build/cores.py), unless ``default`` says otherwise."""
+    core, at most 8 (gtauav_build/cores.py); ``note``: where the command's default differs, and why."""
     return click.option("--workers", type=click.IntRange(1, 64), default=None,
-                        help=f"How many {what} run at once (default: {default}).")
+                        help=f"How many {what} run at once (default: one per core, at most 8){note}.")
 
 
 def dask_options(f):
