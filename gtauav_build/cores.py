@@ -1,7 +1,7 @@
 """How many workers a command runs by default: one per core this process may use, at most 8.
 
 Every command's --workers means the same: how many of its jobs run at once
-(threads for tile, render and import; processes for localize's matching).
+(threads for tile, render, import and localize's matching).
 """
 
 from __future__ import annotations

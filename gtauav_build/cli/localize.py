@@ -65,7 +65,7 @@ Examples:
 @click.option("--gallery-zooms", callback=zooms_callback, default=None, help="Only tiles of these levels.")
 @click.option("--query-location", type=click.Choice(["footprint", "camera"]), default="footprint", show_default=True,
               help="Estimate the footprint centre (as eval measures it) or the point under the camera.")
-@workers_option("processes matching queries", "; with a learned matcher one, this process, whose torch\nthreads use every core")
+@workers_option("threads matching queries", "; with a learned matcher one, whose torch threads use\nevery core")
 @click.option("--batch-size", type=click.IntRange(1, 4096), default=EMBED_BATCH, show_default=True,
               help="Images per batch when embedding.")
 @click.option("--device", default=None, callback=device_callback,

@@ -299,9 +299,9 @@ def _jobs(ds: Dataset, q, t, ranked, k: int) -> list[QueryJob]:
 
 
 def _workers(requested: int | None, n_queries: int, matcher: str) -> int:
-    """--workers, or by default one process per core with a chunk of queries each; one (this process, its torch
-    threads on every core) for a learned matcher, whose every further process imports torch again (0.5 GB; threads
-    instead ran 13% slower than one process)."""
+    """--workers, or by default one thread per core with a chunk of queries each (OpenCV frees the GIL: 180
+    full-size photos matched in 57 s on two threads, 77 s in two spawned processes, and 52 MB less); one for a
+    learned matcher, whose torch threads use every core (two threads of it ran 188 s, one 168 s)."""
     if requested is not None:
         return requested
     if spec_of(matcher).learned:
@@ -311,7 +311,7 @@ def _workers(requested: int | None, n_queries: int, matcher: str) -> int:
 
 def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str, executor=None,
               terrain: TerrainSource | None = None) -> tuple[list[QueryResult], dict]:
-    """Localize every job on ``executor``, or in this process, or in a pool of ``opts.workers`` processes.
+    """Localize every job on ``executor``, or in this process, or on a pool of ``opts.workers`` threads.
 
     Args:
         jobs: the queries.
@@ -332,7 +332,7 @@ def match_all(jobs: list[QueryJob], opts: LocalizeOptions, where: str, executor=
                          threads) for s in range(0, len(order), CHUNK)]
     results: list[QueryResult | None] = [None] * len(jobs)
     totals: dict[str, tuple[int, int]] = {}  # worker -> its cumulative (hits, misses)
-    running = nullcontext(executor) if executor is not None else open_executor(workers=workers, processes=True)
+    running = nullcontext(executor) if executor is not None else open_executor(workers=workers)
     with running as ex, tqdm(total=len(jobs), desc="localizing", unit="query", disable=not progress_enabled(),
                              leave=False) as bar:
         for _, (res, (worker, h, m)) in ex.imap(match_chunk, chunks, label=MatchChunk.label):
