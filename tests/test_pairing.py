@@ -452,16 +452,20 @@ def test_pairing_in_blocks_writes_the_same_bytes(tiled, tmp_path, monkeypatch):
 
     from gtauav_build.pairing import build
 
-    rows = [good_row(i, yaw=37.0 * i, alt=90.0 + 7 * i) for i in range(60)]
+    rows = [good_row(i, yaw=(37.0 * i) % 360 - 180, alt=90.0 + (7 * i) % 120) for i in range(60)]
     poses = poses_file(tmp_path, rows)
-    digests = []
+    digests, calls = [], []
+    pair_footprints = build.pair_footprints
+    monkeypatch.setattr(build, "pair_footprints", lambda *a, **k: calls.append(len(a[0])) or pair_footprints(*a, **k))
     for block in (1 << 17, 7):
         ds = tmp_path / f"ds{block}"
         shutil.copytree(tiled, ds)
         monkeypatch.setattr(build, "PAIR_BLOCK", block)
-        monkeypatch.setattr(build._pair_groups, "__defaults__", (block,))
+        calls.clear()
         s = build.build_pairs(ds, poses, build.PairOptions(), overwrite=True)
         digests.append([hashlib.sha256((ds / f"{t}.parquet").read_bytes()).hexdigest()
                         for t in ("queries", "pairs", "rejects")])
         assert sum(s.pairs_by_label_zoom.values()) > 60
+        n = s.accepted
+        assert n > 14 and calls == ([n] if block > n else [7] * (n // 7) + [n % 7] * (n % 7 > 0))  # really in blocks
     assert digests[0] == digests[1]

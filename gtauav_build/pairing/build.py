@@ -261,12 +261,12 @@ def in_map_share(corners: np.ndarray, group: np.ndarray, groups: list[TileGroup]
     return share
 
 
-def _pair_groups(accepted: "Accepted", groups: list[TileGroup], semi: float, zooms, block: int = PAIR_BLOCK) -> PairArrays:
-    """pair_footprints per map (footprints only meet their own map's tiles), ``block`` footprints at a time (its
+def _pair_groups(accepted: "Accepted", groups: list[TileGroup], semi: float, zooms) -> PairArrays:
+    """pair_footprints per map (footprints only meet their own map's tiles), PAIR_BLOCK footprints at a time (their
     candidates are the memory: a million at once held 1.4 GB of them), in table rows."""
     out_q, out_t, out_iou, candidates = [], [], [], 0
     for k, g in enumerate(groups):
-        for local in _blocks(np.flatnonzero(accepted.group == k), block):
+        for local in _blocks(np.flatnonzero(accepted.group == k), PAIR_BLOCK):
             found = pair_footprints(accepted.ring[local], accepted.areas[local], g.index, semi, zooms)
             out_q.append(local[found.query])
             out_t.append(g.rows[found.tile])

@@ -32,8 +32,7 @@ class Thresholds:
 
     def label(self, iou) -> np.ndarray:
         """Each IoU's label: positive, semipositive, or none (not a pair)."""
-        iou = np.asarray(iou)
-        return np.where(iou > self.pos, POSITIVE, np.where(iou > self.semi, SEMIPOSITIVE, "none"))
+        return np.asarray(LABELS)[self.codes(iou)]
 
     def codes(self, iou) -> np.ndarray:
         """Each IoU's label as its index in LABELS (int8): one byte a pair, for tables of millions of pairs."""
