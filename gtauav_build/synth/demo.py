@@ -186,15 +186,24 @@ def _build_dataset(out: Path, cfg: DemoConfig, seed: int, overwrite: bool):
     return dataset, tiles
 
 
-def _fine_tune(dataset: Path, run: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> None:
-    """Stage 5: fine-tune into ``run``, resuming a run of the same settings and keeping a finished one."""
-    import torch
-
-    from ..learn.train import TrainOptions, train
+def train_options(cfg: DemoConfig, seed: int, **changes):
+    """The demo's fine-tuning recipe as TrainOptions (benchmarks/bench_precision.py trains it too); ``changes``
+    replace fields (e.g. ``precision="bf16"``)."""
+    from ..learn.train import TrainOptions
 
     opts = TrainOptions(backbone=BACKBONE, pretrained=True, freeze=cfg.freeze, img_size=cfg.img_size,
                         epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr, temperature=0.1, seed=seed,
                         train_pairs=cfg.train_pairs, eval_every=0)
+    return replace(opts, **changes)
+
+
+def _fine_tune(dataset: Path, run: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> None:
+    """Stage 5: fine-tune into ``run``, resuming a run of the same settings and keeping a finished one."""
+    import torch
+
+    from ..learn.train import train
+
+    opts = train_options(cfg, seed)
     last = torch.load(run / "last.pt", map_location="cpu", weights_only=True) if (run / "last.pt").exists() else None
     same = last is not None and not overwrite and last["config"].get("train") == asdict(opts)
     if last is not None and not same and not overwrite:

@@ -1,0 +1,106 @@
+"""Does training in bf16 or fp16 hold up against fp32? Paired seeds on the quick demo's recipe (#39).
+
+    gtauav demo --quick --out Q --epochs 1          # the quick demo's dataset (Q/dataset)
+    python benchmarks/bench_precision.py Q/dataset --out PREC --seeds 0,1,2,3,4
+
+Each (precision, seed) trains the demo's own recipe (synth/demo.py `train_options`: EfficientNet-Lite0,
+96 px, --freeze 2, 20 epochs on the positive pairs) and is scored by eval's code on RUN/last.pt, in fp32,
+as the demo scores it. Runs are kept under PREC/runs/<precision>-s<seed>/ and a rerun skips finished ones.
+
+Printed: R@1 and AP per seed; fp32's own spread over seeds (the yardstick); per reduced precision, the
+gap to fp32 paired by seed (fp32 minus it, so positive means fp32 is better) with its standard error,
+the worst seed, and the verdict of the issue's targets (mean gap at most 1.5 points, no seed more than 4
+points below its fp32 pair). Accuracy does not depend on load; the seconds do: run alone to quote them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+MAX_MEAN_GAP, MAX_SEED_GAP = 1.5, 4.0  # points of R@1 / AP (#39's targets)
+
+
+def one_run(dataset: Path, out: Path, precision: str, seed: int) -> dict:
+    """Train and score one (precision, seed), or read its result.json when it is done."""
+    from gtauav_build.evaluate.run import EvalOptions, evaluate
+    from gtauav_build.learn.train import read_history, train
+    from gtauav_build.synth.demo import QUICK, train_options
+    from gtauav_build.tables.atomic import write_text_atomic
+
+    folder = out / "runs" / f"{precision}-s{seed}"
+    done = folder / "result.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    opts = train_options(QUICK, seed, precision=precision)
+    history = read_history(folder)
+    if not (history and history[-1]["epoch"] == opts.epochs - 1):
+        train(dataset, folder, opts, resume=(folder / "last.pt").exists())
+        history = read_history(folder)
+    res = evaluate(dataset, folder / "eval", EvalOptions(), checkpoint=folder / "last.pt", overwrite=True)
+    row = {"precision": precision, "seed": seed, "recall@1": res["metrics"]["recall@1"], "ap": res["metrics"]["ap"],
+           "queries": res["metrics"]["queries"], "train_seconds": sum(h.get("seconds", 0.0) for h in history),
+           "final_loss": history[-1]["loss"], "temperature": history[-1]["temperature"]}
+    write_text_atomic(done, json.dumps(row, indent=2) + "\n")
+    return row
+
+
+def verdict(gaps: dict) -> str:
+    """The issue's targets on one metric's paired gaps (points)."""
+    ok = gaps["mean"] <= MAX_MEAN_GAP and gaps["worst"] <= MAX_SEED_GAP
+    return "holds" if ok else "does not hold"
+
+
+def gaps_of(base: np.ndarray, other: np.ndarray) -> dict:
+    """fp32 minus ``other`` per seed, in points: mean, its standard error, the worst seed."""
+    from gtauav_build.bench.ablation import effect
+
+    e = effect(100 * base, 100 * other, "recall@1")  # a metric where higher is better: base - other
+    return {**e, "worst": float(np.max(100 * (base - other)))}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--seeds", default="0,1,2,3,4")
+    ap.add_argument("--precisions", default="fp32,bf16,fp16")
+    args = ap.parse_args()
+    from gtauav_build.log import configure
+
+    configure()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    precisions = [p.strip() for p in args.precisions.split(",")]
+    rows = {(p, s): one_run(args.dataset, args.out, p, s) for s in seeds for p in precisions}
+
+    print(f"\n{'seed':>4} " + " ".join(f"{p + ' R@1':>10} {p + ' AP':>9} {p + ' s':>8}" for p in precisions))
+    for s in seeds:
+        print(f"{s:>4} " + " ".join(f"{100 * rows[p, s]['recall@1']:>9.2f}% {100 * rows[p, s]['ap']:>8.2f}% "
+                                    f"{rows[p, s]['train_seconds']:>8.0f}" for p in precisions))
+    summary = {"dataset": str(args.dataset), "seeds": seeds, "runs": [rows[k] for k in rows], "gaps": {}}
+    for metric in ("recall@1", "ap"):
+        ref = np.array([rows["fp32", s][metric] for s in seeds])
+        print(f"\n{metric}: fp32 {100 * ref.mean():.2f}% mean, {100 * ref.std(ddof=1):.2f} points sd over seeds "
+              "(the yardstick)" if len(seeds) > 1 else f"\n{metric}: fp32 {100 * ref.mean():.2f}%")
+        for p in precisions:
+            if p == "fp32":
+                continue
+            other = np.array([rows[p, s][metric] for s in seeds])
+            g = gaps_of(ref, other)
+            summary["gaps"][f"{p} {metric}"] = {**g, "target": verdict(g)}
+            print(f"  {p}: {100 * other.mean():.2f}% mean; gap to fp32 {g['mean']:+.2f} +- {g['se']:.2f} points "
+                  f"(se), worst seed {g['worst']:+.2f}; {g['verdict']} beyond 2 se; target "
+                  f"(<= {MAX_MEAN_GAP}, worst <= {MAX_SEED_GAP}): {verdict(g)}")
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
