@@ -75,7 +75,7 @@ def main() -> int:
     args = ap.parse_args()
     from gtauav_build.log import configure
 
-    configure()
+    configure(0)
     seeds = [int(s) for s in args.seeds.split(",")]
     precisions = [p.strip() for p in args.precisions.split(",")]
     rows = {(p, s): one_run(args.dataset, args.out, p, s) for s in seeds for p in precisions}
