@@ -16,7 +16,7 @@ from .conftest import invoke
 def test_grid_parsing_and_errors():
     assert A.parse_grid(None, quick=True) == ["baseline", "loss=infonce", "sampling=random"]
     assert A.parse_grid(None, quick=False) == ["baseline", "loss=wi1", "loss=wi20", "loss=infonce", "loss=triplet",
-                                               "sampling=geo", "sampling=random", "pairs=pos"]
+                                               "sampling=geo", "sampling=mined", "sampling=random", "pairs=pos"]
     # the baseline's own value is the baseline, and repeats collapse
     assert A.parse_grid("loss=wi5,pairs=pos,pairs=pos", quick=False) == ["baseline", "pairs=pos"]
     with pytest.raises(UsageError, match="FACTOR one of loss, sampling, pairs"):
@@ -27,7 +27,7 @@ def test_grid_parsing_and_errors():
         A.parse_seeds("0,one")
     with pytest.raises(UsageError, match="distinct"):
         A.parse_seeds("1,1")
-    assert A.config_settings("loss=infonce") == {"loss": "infonce", "sampling": "mutually-exclusive",
+    assert A.config_settings("loss=infonce") == {"loss": "infonce", "sampler": "mes",
                                                  "train_pairs": "positive+semipositive"}
     assert A.config_settings("baseline")["k"] == 5.0 and A.config_settings("loss=wi20")["k"] == 20.0
 
@@ -60,7 +60,7 @@ def test_ablation_grid_writes_tables_and_resumes(small_dataset, tmp_path, monkey
     counts = A.train_pair_counts(small_dataset)
     for r in runs:
         assert r["steps"] >= 1 and r["epochs"] == max(1, round(3 * 16 / counts["positive+semipositive"]))
-        assert r["sampling"] == ("random" if r["config"] == "sampling=random" else "mutually-exclusive")
+        assert r["sampler"] == ("random" if r["config"] == "sampling=random" else "mes")
         assert 0 <= r["recall@1"] <= 1 and r["images_per_s"] > 0
         scored = json.loads((A.run_dir(out, r["config"], r["seed"]) / "eval" / "metrics.json").read_text())
         assert scored["metrics"]["ap"] == r["ap"]

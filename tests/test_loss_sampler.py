@@ -180,3 +180,63 @@ def test_geo_batches_stay_exclusive_and_gather_neighbours():
     assert spread(b_geo) < 0.5 * spread(b_plain), (spread(b_geo), spread(b_plain))
     assert geo.batches(1) != b_geo and geo.batches(0) == b_geo
     assert MutuallyExclusiveBatchSampler(queries, tiles, 32, seed=1, positions=where).batches(0) == b_geo
+
+
+def test_mined_batches_are_groups_of_an_anchor_and_its_hard_tiles():
+    """#39 item 2: with no pair closing another (one tile per drone image), a mined batch is, group after
+    group, an anchor from the epoch's shuffle then the pairs of its hard tiles in order (worked out here from
+    the rule, not from the sampler), until the batch is full; a used pair is skipped."""
+    n, batch = 40, 8  # groups of 2 = batch // 4
+    queries, tiles = list(range(n)), [100 + i for i in range(n)]  # drone image i <-> tile 100 + i only
+    hard = np.array([[(i + 1) % n, (i + 2) % n, -1] for i in range(n)])  # codes: the next two drone images' tiles
+    s = MutuallyExclusiveBatchSampler(queries, tiles, batch_size=batch, seed=3)
+    s.set_hard_tiles(0, hard)
+    order = np.random.default_rng([3, 0]).permutation(n)
+    want, used, current = [], set(), []
+    for a in order:  # the rule by hand: anchor, then its first hard tile's pair not used yet
+        if a in used:
+            continue
+        current.append(int(a))
+        used.add(a)
+        nxt = next((j for j in hard[a] if j >= 0 and j not in used), None)
+        if nxt is not None and len(current) < batch:
+            current.append(int(nxt))
+            used.add(nxt)
+        if len(current) == batch:
+            want.append(current)
+            current = []
+    assert s.batches(0) == want and s.group == 2
+    assert s.unplaced_share == pytest.approx(len(current) / n)
+    assert s.batches(1) != want  # no table for epoch 1: plain mutually exclusive batches
+
+
+def test_mined_batches_keep_exclusivity_on_a_gta_like_graph():
+    queries, tiles = gta_like_graph(5)
+    s = MutuallyExclusiveBatchSampler(queries, tiles, batch_size=32, seed=0)
+    rng = np.random.default_rng(0)
+    hard = np.stack([rng.permutation(len(s.t_nbrs))[:40] for _ in range(len(s.q_nbrs))])
+    s.set_hard_tiles(0, hard)
+    b = s.batches(0)
+    n = check_batches(queries, tiles, b)  # no image twice, no member paired with another's tile, no pair twice
+    assert all(len(x) == 32 for x in b) and n / len(queries) >= 0.8
+    # members after each anchor are pairs of that anchor's hard tiles
+    tile_code = s.t_codes
+    from_hard = sum(tile_code[p] in set(hard[s.q_codes[x[0]]]) for x in b for p in x[1:s.group])
+    assert from_hard >= 0.8 * len(b) * (s.group - 1)
+    with pytest.raises(ValueError, match="one row per query"):
+        s.set_hard_tiles(1, hard[:-1])
+
+
+def test_hard_tiles_are_the_nearest_unrelated_tiles_by_brute_force():
+    from gtauav_build.learn.mining import hard_tiles
+
+    rng = np.random.default_rng(2)
+    q = rng.normal(size=(30, 8)).astype(np.float32)
+    t = rng.normal(size=(12, 8)).astype(np.float32)
+    related = [sorted(rng.choice(12, rng.integers(0, 4), replace=False).tolist()) for _ in range(30)]
+    related[0] = list(range(11))  # one tile left: the rest of the row is -1
+    got = hard_tiles(q, t, related, keep=5)
+    for i in range(30):
+        sims = [(-float(np.dot(q[i], t[j])), j) for j in range(12) if j not in related[i]]
+        want = [j for _, j in sorted(sims)][:5]
+        assert got[i].tolist() == want + [-1] * (5 - len(want))

@@ -1,10 +1,13 @@
 """A short seeded training run lowers the loss and beats the untrained model on train-set recall."""
 
 import json
+from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
+from gtauav_build.errors import DatasetError
 from gtauav_build.evaluate import metrics as M
 from gtauav_build.evaluate.embed import embed_dataset
 from gtauav_build.evaluate.run import EvalOptions, select
@@ -76,20 +79,57 @@ def test_bad_training_input(small_dataset, tmp_path):
     # more than the mutually exclusive sampler can put in one batch: the message says why and what to do
     r = invoke("train", small_dataset, "--out", tmp_path / "big", "--batch-size", "100000")
     assert r.exit_code == 1 and "mutually exclusive sampling" in r.output and "lower --batch-size" in r.output
-    r = invoke("train", small_dataset, "--out", tmp_path / "big", "--batch-size", "100000", "--sampling", "geo")
-    assert r.exit_code == 1 and "mutually exclusive sampling" in r.output and "lower --batch-size" in r.output
+    r = invoke("train", small_dataset, "--out", tmp_path / "big", "--batch-size", "100000", "--sampler", "mined")
+    assert r.exit_code == 1 and "mutually exclusive sampling" in r.output and "--sampler mined" in r.output
+    # the old spelling still works, with a warning, and means the same
+    r = invoke("train", small_dataset, "--out", tmp_path / "big", "--batch-size", "100000", "--sampling",
+               "mutually-exclusive")
+    assert r.exit_code == 1 and "--sampling is deprecated; it is --sampler" in r.output and "--sampler mes" in r.output
 
 
 def test_geo_sampling_trains_on_batches_of_neighbours(small_dataset, tmp_path):
-    """#39 item 2 end to end: --sampling geo gives the run its batches from the pairs' places on the ground."""
+    """#39 item 2 end to end: --sampler geo gives the run its batches from the pairs' places on the ground."""
     from gtauav_build.learn.train import _batch_plan, _load_pairs
 
-    opts = TrainOptions(img_size=32, epochs=1, batch_size=8, eval_every=0, seed=0, sampling="geo", max_steps=2)
+    opts = TrainOptions(img_size=32, epochs=1, batch_size=8, eval_every=0, seed=0, sampler="geo", max_steps=2)
     pairs, _, _ = _load_pairs(small_dataset, opts)
     sampler, batches_of = _batch_plan(pairs, opts)
     assert sampler.positions is not None and len(batches_of(0)) > 0
     result = train(small_dataset, tmp_path / "geo", opts)
     assert result.steps == 2 and (tmp_path / "geo" / "last.pt").exists()
+
+
+def test_mined_sampling_mines_each_epoch_resumes_and_refuses_other_weights(small_dataset, tmp_path, monkeypatch):
+    """#39 item 2 end to end: --sampler mined mines every epoch's hard tiles from the model of the epoch's start
+    (RUN/mined.npz: the epoch, those weights' digest); a resume within an epoch reuses its table without
+    embedding again; a table mined by other weights than last.pt's is refused."""
+    import gtauav_build.learn.train as T
+    from gtauav_build.learn.mining import model_digest, saved_table
+
+    run = tmp_path / "mined"
+    opts = TrainOptions(img_size=32, epochs=1, batch_size=8, eval_every=0, seed=0, sampler="mined", max_steps=1)
+    built = {}
+    real_mine = T.mine
+    monkeypatch.setattr(T, "mine", lambda model, *a: built.setdefault("digest", model_digest(model)) and real_mine(model, *a))
+    train(small_dataset, run, opts)
+    with np.load(run / "mined.npz") as f:
+        assert int(f["epoch"]) == 0 and str(f["digest"]) == built["digest"]
+        table = np.array(f["hard"])
+    torch.manual_seed(0)  # the run's first model, built again: its digest is the one that mined epoch 1
+    assert built["digest"] == model_digest(build_model(opts.backbone, 32))
+    model, _ = load_checkpoint(run / "last.pt")
+    now = model_digest(model)
+    # a run cut short after mining epoch 2: the resume takes the saved table and embeds nothing
+    from gtauav_build.learn.mining import save_table
+
+    save_table(run, 1, now, table)
+    monkeypatch.setattr(T, "mine", lambda *a: pytest.fail("mined again"))
+    train(small_dataset, run, replace(opts, epochs=2, max_steps=2), resume=True)
+    assert saved_table(run, 1, now) is not None
+    # the same, but last.pt is not the model that mined: refused
+    save_table(run, 2, "0" * 64, table)
+    with pytest.raises(DatasetError, match="mined by other weights"):
+        train(small_dataset, run, replace(opts, epochs=3, max_steps=3), resume=True)
 
 
 @pytest.mark.slow

@@ -7,7 +7,8 @@ more epochs, not less compute. Every run is scored with eval's own code.
 
 Factors (baseline first):
     loss      wi5 (weighted-InfoNCE, k = 5), wi1, wi20, infonce, triplet
-    sampling  mes (mutually exclusive), geo (mutually exclusive batches of geographic neighbours), random
+    sampling  mes (mutually exclusive), geo (mutually exclusive batches of geographic neighbours), mined
+              (mutually exclusive batches of the model's hard negatives, mined each epoch), random
     pairs     pos+semi (positive + semi-positive), pos (positive only)
 
 Effect of a config = baseline minus config, paired by seed (the same seed
@@ -57,7 +58,7 @@ FACTORS: dict[str, dict[str, dict]] = {
         "infonce": {"loss": "infonce"},
         "triplet": {"loss": "triplet"},
     },
-    "sampling": {"mes": {"sampling": "mutually-exclusive"}, "geo": {"sampling": "geo"}, "random": {"sampling": "random"}},
+    "sampling": {v: {"sampler": v} for v in ("mes", "geo", "mined", "random")},
     "pairs": {"pos+semi": {"train_pairs": "positive+semipositive"}, "pos": {"train_pairs": "positive"}},
 }
 BASELINE = {"loss": "wi5", "sampling": "mes", "pairs": "pos+semi"}
@@ -68,6 +69,8 @@ CLAIMS = {  # config -> the paper's claim that the baseline beats it
     "sampling=random": "mutually exclusive sampling beats random batches (Table 2)",
     "sampling=geo": "mutually exclusive batches lose nothing without geographic neighbours (Sample4Geo's GPS "
                     "sampling; reversed means the neighbours help)",
+    "sampling=mined": "mutually exclusive batches lose nothing without mined hard negatives (Sample4Geo's "
+                      "similarity sampling; reversed means the hard negatives help)",
     "loss=wi1": "k = 5 beats k = 1 (Table 5)",
     "loss=wi20": "k = 5 beats k = 20 (Table 5)",
     "loss=triplet": "weighted-InfoNCE beats the triplet loss",

@@ -14,7 +14,8 @@ Examples:
   gtauav train DATASET --out RUN
   gtauav train DATASET --out RUN --backbone tf_efficientnet_lite0 --pretrained --freeze 3   # ImageNet, offline
   gtauav train DATASET --out RUN --backbone convnext_atto --img-size 128 --epochs 10 --batch-size 64
-  gtauav train DATASET --out RUN --loss infonce --sampling random
+  gtauav train DATASET --out RUN --loss infonce --sampler random
+  gtauav train DATASET --out RUN --sampler mined          # batches of the model's hard negatives, mined each epoch
   gtauav train DATASET --out RUN --resume
   gtauav train DATASET --out RUN --recipe game4loc-cross               # the paper's settings (a GPU, a network)
   gtauav train DATASET --out RUN --recipe game4loc-cross --batch-size 256 --grad-cache 32   # 256 on a small GPU
@@ -24,6 +25,8 @@ Examples:
 
 @click.command(epilog=EXAMPLES)
 @renamed("--workers", "--loader-workers", type=click.IntRange(0))
+@renamed("--sampling", "--sampler", type=click.Choice(["mutually-exclusive", "geo", "random"]),
+         callback=lambda ctx, param, value: {"mutually-exclusive": "mes"}.get(value, value))
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Run folder.")
 @click.option("--backbone", default="mobilenetv3_small_100", show_default=True, help="Any timm model name.")
@@ -45,8 +48,10 @@ Examples:
               help="Initial (learnable) temperature.")
 @click.option("--train-pairs", type=click.Choice(list(LABEL_SETS)),
               default="positive+semipositive", show_default=True)
-@click.option("--sampling", type=click.Choice(["mutually-exclusive", "geo", "random"]), default="mutually-exclusive",
-              show_default=True)
+@click.option("--sampler", type=click.Choice(["mes", "geo", "mined", "random"]), default="mes", show_default=True,
+              help="Batches: mes, mutually exclusive (no drone image or tile twice, no member paired with "
+                   "another's tile); geo, mes batches of geographic neighbours; mined, mes batches of the "
+                   "tiles the model confuses, mined at each epoch's start; random, plain shuffled batches.")
 @click.option("--epochs", type=click.IntRange(1), default=5, show_default=True)
 @click.option("--batch-size", type=click.IntRange(2), default=64, show_default=True, help="Global batch size.")
 @click.option("--lr", type=Finite(0, None, min_open=True), default=1e-4, show_default=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import torch
 import torch.distributed as dist
 
@@ -51,3 +52,10 @@ def local_slice(batch: list[int]) -> list[int]:
     rank, size = world()
     per = len(batch) // size
     return batch[rank * per : (rank + 1) * per]
+
+
+def broadcast_array(a, device: torch.device):
+    """Rank 0's copy of the integer array ``a`` (every process holds one of the same shape) on every process."""
+    t = torch.as_tensor(np.ascontiguousarray(a), dtype=torch.int64, device=device)
+    dist.broadcast(t, src=0)
+    return t.cpu().numpy().astype(a.dtype)

@@ -31,7 +31,7 @@ _GAME4LOC = {
     "clip": 100.0,
     "warmup_epochs": 0.1,
     "precision": "auto",
-    "sampling": "mutually-exclusive",
+    "sampler": "mes",
     "train_pairs": "positive+semipositive",
 }
 RECIPES = {

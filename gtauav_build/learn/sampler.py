@@ -14,9 +14,19 @@ batch starts from the next unused pair of the epoch's shuffle and is filled, as
 above, from the unused pairs nearest to it first: its members are each other's
 hardest negatives on the ground (nearby places look alike), while still no two
 share a positive.
+
+With hard tiles (mined batches, Sample4Geo's similarity sampling), each batch is made of groups: an anchor,
+the next unused pair of the epoch's shuffle, then, for each of the tiles the model finds nearest to the
+anchor's drone image without being related to it (nearest first), the earliest unused pair of that tile in
+the shuffle, until the group holds ``group`` pairs; the next anchor follows. Every member of a group is a
+pair whose tile the anchor's drone image was closest to confusing, and the exclusivity rules hold as above.
+The hard tiles come from the model at the epoch's start (learn/mining.py), so an epoch's batches are a
+function of (seed, epoch, that table).
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 
@@ -54,6 +64,9 @@ class MutuallyExclusiveBatchSampler:
             self.q_nbrs[a].append(b)
             self.t_nbrs[b].append(a)
         self.positions = None if positions is None else np.asarray(positions, np.float64).reshape(len(q), 2)
+        self.query_ids, self.tile_ids = q_uni, t_uni  # the ids behind the codes (code = index here)
+        self.hard: dict[int, np.ndarray] = {}  # epoch -> (queries, m) hard tile codes, -1 where none
+        self.group = max(2, batch_size // 4)  # pairs per mined group: an anchor and its hardest negatives
         self.unplaced_share = 0.0
         self._cached: tuple | None = None  # (epoch, batches, unplaced share)
 
@@ -66,12 +79,22 @@ class MutuallyExclusiveBatchSampler:
         """The epoch whose batches iteration yields (torch's batch_sampler protocol)."""
         self.epoch = epoch
 
+    def set_hard_tiles(self, epoch: int, hard: np.ndarray) -> None:
+        """Mine ``epoch``'s batches with ``hard``: per query code (``query_ids`` order), tile codes nearest
+        first, -1 where a row runs out."""
+        hard = np.asarray(hard)
+        if hard.ndim != 2 or len(hard) != len(self.q_nbrs):
+            raise ValueError(f"hard tiles: need one row per query ({len(self.q_nbrs)}), got shape {hard.shape}")
+        self.hard[epoch] = hard
+        if self._cached is not None and self._cached[0] == epoch:
+            self._cached = None
+
     def batches(self, epoch: int | None = None) -> list[list[int]]:
         """The batches of ``epoch`` (default: ``self.epoch``), built once per epoch and kept: they are a
-        function of (seed, epoch), so ``len()`` and iteration never rebuild them."""
+        function of (seed, epoch) and the epoch's hard tiles, so ``len()`` and iteration never rebuild them."""
         epoch = self.epoch if epoch is None else epoch
         if self._cached is None or self._cached[0] != epoch:
-            built = self._build(epoch)  # sets unplaced_share
+            built = self._build_mined(epoch) if epoch in self.hard else self._build(epoch)  # sets unplaced_share
             self._cached = (epoch, built, self.unplaced_share)
         self.unplaced_share = self._cached[2]
         return [list(b) for b in self._cached[1]]
@@ -110,8 +133,72 @@ class MutuallyExclusiveBatchSampler:
         self.unplaced_share = len(remaining) / max(1, len(self.q_codes))
         return out
 
+    def _build_mined(self, epoch: int) -> list[list[int]]:
+        """Batches of groups: an anchor from the shuffle, then the earliest unused pair of each of its hard
+        tiles (nearest first) until the group is full; the exclusivity rules as in :meth:`_build`."""
+        order = np.random.default_rng([self.seed, epoch]).permutation(len(self.q_codes))
+        of_tile: list[deque] = [deque() for _ in range(len(self.t_nbrs))]  # each tile's pairs, shuffle order
+        for p in order:
+            of_tile[self.t_codes[p]].append(int(p))
+        hard, used, out, start = self.hard[epoch], np.zeros(len(order), bool), [], 0
+        while True:
+            while start < len(order) and used[order[start]]:
+                start += 1
+            batch = _Batch(self, used)
+            for p in order[start:]:  # anchors in shuffle order
+                if len(batch) == self.batch_size:
+                    break
+                if used[p] or not batch.add(p):
+                    continue
+                room = min(self.group - 1, self.batch_size - len(batch))  # the anchor's hard negatives
+                for tile in hard[self.q_codes[p]]:
+                    if room == 0 or tile < 0:
+                        break
+                    queue = of_tile[tile]
+                    while queue and used[queue[0]]:
+                        queue.popleft()
+                    if any(batch.add(c) for c in queue if not used[c]):  # the earliest one the batch can take
+                        room -= 1
+            full = len(batch) == self.batch_size
+            if full or (batch.members and not self.drop_last):
+                out.append(batch.members)
+            else:
+                used[batch.members] = False  # a last partial batch is not kept: its pairs stay unplaced
+            if not full:
+                break
+        self.unplaced_share = float((~used).sum()) / max(1, len(order))
+        return out
+
     def __iter__(self):
         return iter(self.batches())
 
     def __len__(self) -> int:
         return len(self.batches())  # cached per epoch
+
+
+class _Batch:
+    """One batch being filled under the exclusivity rules: no drone image or tile twice, and no member's
+    drone image related to another member's tile."""
+
+    def __init__(self, sampler: MutuallyExclusiveBatchSampler, used: np.ndarray):
+        self.s = sampler
+        self.used = used
+        self.members: list[int] = []
+        self.closed_q: set = set()
+        self.closed_t: set = set()
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+    def add(self, p: int) -> bool:
+        """Place pair ``p`` (marking it used) when the rules allow; whether it was placed."""
+        qc, tc = self.s.q_codes[p], self.s.t_codes[p]
+        if qc in self.closed_q or tc in self.closed_t:
+            return False
+        self.members.append(int(p))
+        self.used[p] = True
+        self.closed_q.add(qc)
+        self.closed_q.update(self.s.t_nbrs[tc])
+        self.closed_t.add(tc)
+        self.closed_t.update(self.s.q_nbrs[qc])
+        return True

@@ -24,14 +24,19 @@ from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
 from ..tables.labels import label_set
 from ..tables.lock import locked
+from . import EMBED_BATCH
 from . import distributed as D
 from .data import EpochBatches, PairBatches, pair_loader
 from .loss import make_loss
+from .mining import mine, model_digest, save_table, saved_table
 from .model import DEFAULT_BACKBONE, build_model, check_init, load_checkpoint, save_checkpoint, set_grad_checkpointing
 from .sampler import MutuallyExclusiveBatchSampler
 from .step import PRECISIONS, cached_backward, make_scaler, optimizer_step, plain_backward, resolve_precision
 
 log = get_logger("train")
+
+SAMPLERS = ("mes", "geo", "mined", "random")  # --sampler (docs/training.md)
+MES_SAMPLERS = ("mes", "geo", "mined")  # mutually exclusive batches
 
 
 @dataclass
@@ -48,7 +53,7 @@ class TrainOptions:
     k: float = 5.0
     temperature: float = 1.0
     train_pairs: str = "positive+semipositive"
-    sampling: str = "mutually-exclusive"
+    sampler: str = "mes"  # mes | geo | mined | random (learn/sampler.py, learn/mining.py)
     epochs: int = 5
     batch_size: int = 64
     lr: float = 1e-4
@@ -187,6 +192,8 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
 
     history, step, best = [], state.step, state.best
     for epoch in range(state.start_epoch, opts.epochs):
+        if opts.sampler == "mined":
+            _mine_epoch(out, sampler, model, (drone, tiles), opts, epoch, device, rank, size)
         epochs.set_epoch(epoch)
         record, step = _train_epoch(net, model, loader, loss_fn, optim, sched, opts, epoch, step, device, rank, size)
         record["unplaced_pair_share"] = _unplaced(sampler, epoch)
@@ -206,7 +213,7 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
 
 def _no_batch(dataset: Path, n_pairs: int, opts: TrainOptions) -> str:
     why = (" with mutually exclusive sampling (no drone image or tile twice in a batch, and no member paired "
-           "with another's tile)" if opts.sampling in ("mutually-exclusive", "geo") else "")
+           f"with another's tile; --sampler {opts.sampler})" if opts.sampler in MES_SAMPLERS else "")
     return (f"{dataset}: {n_pairs} training pairs cannot fill one batch of {opts.batch_size}{why}; "
             "lower --batch-size, pair more poses, or use --train-pairs positive+semipositive")
 
@@ -246,6 +253,8 @@ def _check_start(out: Path, opts: TrainOptions, resume: bool, overwrite: bool) -
 
 def _check_memory_options(opts: TrainOptions) -> None:
     """One-line refusals of precision, gradient-cache and label-smoothing values that cannot work."""
+    if opts.sampler not in SAMPLERS:
+        raise UsageError(f"--sampler {opts.sampler!r}: choose one of {', '.join(SAMPLERS)}")
     if opts.precision not in PRECISIONS:
         raise UsageError(f"--precision {opts.precision!r}: choose one of {', '.join(PRECISIONS)}")
     if opts.grad_cache < 0:
@@ -256,14 +265,31 @@ def _check_memory_options(opts: TrainOptions) -> None:
 
 def _batch_plan(pairs: list[dict], opts: TrainOptions):
     """(the mutually exclusive sampler or None, batches_of(epoch) -> lists of pair indices)."""
-    if opts.sampling in ("mutually-exclusive", "geo"):
-        where = [(p["x"], p["y"]) for p in pairs] if opts.sampling == "geo" else None
+    if opts.sampler in MES_SAMPLERS:
+        where = [(p["x"], p["y"]) for p in pairs] if opts.sampler == "geo" else None
         sampler = MutuallyExclusiveBatchSampler([p["query_id"] for p in pairs], [p["tile_id"] for p in pairs],
                                                 opts.batch_size, seed=opts.seed, positions=where)
         return sampler, sampler.batches
-    if opts.sampling == "random":
+    if opts.sampler == "random":
         return None, lambda e: _random_batches(len(pairs), opts.batch_size, opts.seed, e)
-    raise UsageError(f"--sampling {opts.sampling!r}: choose mutually-exclusive, geo or random")
+    raise UsageError(f"--sampler {opts.sampler!r}: choose one of {', '.join(SAMPLERS)}")
+
+
+def _mine_epoch(out: Path, sampler, model, paths: tuple, opts: TrainOptions, epoch: int, device, rank: int,
+                size: int) -> None:
+    """Give the sampler ``epoch``'s hard tiles: RUN/mined.npz's when it holds this epoch's from these weights
+    (a resume within the epoch), else mined now by the model (rank 0's table, for every process) and saved."""
+    digest = model_digest(model)
+    hard = saved_table(out, epoch, digest)
+    if hard is None:
+        log.info(f"epoch {epoch + 1}: mining each drone image's nearest wrong tiles")
+        hard = mine(model, sampler, *paths, device, resolve_precision(opts.precision, device), EMBED_BATCH)
+        model.train()
+        if size > 1:
+            hard = D.broadcast_array(hard, device)
+        if rank == 0:
+            save_table(out, epoch, digest, hard)
+    sampler.set_hard_tiles(epoch, hard)
 
 
 def _unplaced(sampler, epoch: int) -> float:
