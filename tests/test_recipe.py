@@ -158,3 +158,34 @@ def test_the_gpu_check_runs_at_toy_sizes():
     text = out.stdout
     assert "gpu_check on cpu" in text and "fp32      plain" in text and "fp32      cache" in text, text
     assert "eval embedding, fp32:" in text and "xfeat " in text, text
+
+
+def test_auto_precision_keeps_batchnorm_models_in_fp32_on_a_gpu(monkeypatch):
+    """#39 item 1: auto picks bf16 on a GPU only for a model without BatchNorm, where bf16 holds the
+    embedding close to fp32's; a BatchNorm backbone (the quick demo's EfficientNet-Lite0) stays fp32."""
+    from gtauav_build.learn.model import build_model
+    from gtauav_build.learn.step import resolve_precision
+
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
+    gpu, cpu = torch.device("cuda", 0), torch.device("cpu")
+    bn, ln = build_model("tf_efficientnet_lite0", 32), build_model("vit_tiny_patch16_224", 32)
+    assert resolve_precision("auto", gpu, ln) == "bf16" and resolve_precision("auto", gpu, bn) == "fp32"
+    assert resolve_precision("auto", cpu, ln) == "fp32" and resolve_precision("bf16", gpu, bn) == "bf16"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: False)
+    assert resolve_precision("auto", gpu, ln) == "fp16"
+
+    # the reason, measured: in train mode bf16 moves a BatchNorm net's embedding several times more than a
+    # LayerNorm net's (random weights, seeded images; docs/training.md gives the demo's figures)
+    torch.manual_seed(0)
+    x = torch.rand(16, 3, 64, 64)
+
+    def drift(name):
+        torch.manual_seed(0)
+        model = build_model(name, 64).train()
+        with torch.no_grad():
+            full = model.encode(x)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                half = model.encode(x).float()
+        return float((half - full).norm() / full.norm())
+
+    assert drift("tf_efficientnet_lite0") > 3 * drift("vit_tiny_patch16_224")

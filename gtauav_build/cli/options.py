@@ -90,7 +90,8 @@ def precision_option(f):
     """--precision of the embedding (eval, localize, index, locate)."""
     return click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto",
                         show_default=True, help="Autocast precision of the embedding (normalised in fp32); auto: "
-                                                "bf16 on GPUs that have it, fp32 on the CPU.")(f)
+                                                "bf16 on GPUs that have it, fp32 on the CPU and for backbones "
+                                                "with BatchNorm.")(f)
 
 
 def _matcher_callback(ctx, param, value):

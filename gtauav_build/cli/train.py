@@ -77,7 +77,8 @@ Examples:
               help="Linear warm-up, in (fractional) epochs, before the cosine decay.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto", show_default=True,
               help="Autocast precision of the backbones (the loss is fp32 always); auto: bf16 on GPUs that have "
-                   "it, fp32 on the CPU; fp16 scales the loss.")
+                   "it, fp32 on the CPU and for backbones with BatchNorm (bf16 moves their embeddings by 10-17%, "
+                   "docs/training.md); fp16 scales the loss.")
 @click.option("--grad-checkpointing", is_flag=True,
               help="timm's activation checkpointing: less memory for about a third more compute.")
 @click.option("--grad-cache", type=click.IntRange(0), default=0, show_default=True, metavar="CHUNK",

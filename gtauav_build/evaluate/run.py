@@ -53,7 +53,7 @@ class EvalOptions:
     examples: int = 6
     batch_size: int = EMBED_BATCH
     device: str | None = None
-    precision: str = "auto"  # of the embedding (learn/step.py): auto is bf16 on GPUs that have it, fp32 on the CPU
+    precision: str = "auto"  # of the embedding (learn/step.py): auto is bf16 on GPUs that have it, fp32 on the CPU and for BatchNorm
     queries: str = "with-positive"
 
     def validate(self):

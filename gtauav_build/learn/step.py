@@ -32,13 +32,23 @@ from . import distributed as D
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """'auto' as bf16 on a GPU that supports it (fp16 on an older one), fp32 on the CPU; others as given."""
+def resolve_precision(precision: str, device: torch.device, model: torch.nn.Module | None = None) -> str:
+    """'auto' as bf16 on a GPU that supports it (fp16 on an older one) for a model without BatchNorm, fp32 on
+    the CPU and for a BatchNorm model (``model`` None counts as one without); others as given.
+
+    Why BatchNorm models stay fp32 (docs/training.md, "Precision"): on the quick demo's EfficientNet-Lite0
+    a bf16 forward moves the embedding by 10-17% (relative L2) from fp32's in train mode and fp16 by 1.4-2%,
+    where ViT-Tiny and ConvNeXt-Atto (LayerNorm) move by 0.6% and 0.4% in bf16."""
     if precision != "auto":
         return precision
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-    return "fp32"
+    if device.type != "cuda" or (model is not None and has_batchnorm(model)):
+        return "fp32"
+    return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+
+
+def has_batchnorm(model: torch.nn.Module) -> bool:
+    """Whether any module of ``model`` is a BatchNorm layer."""
+    return any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules())
 
 
 def autocast(precision: str, device: torch.device):

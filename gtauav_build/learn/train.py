@@ -67,7 +67,7 @@ class TrainOptions:
     loader_workers: int = 0  # DataLoader worker processes; 0 loads in this process (benchmarks/bench_train.py --loader)
     max_steps: int | None = None  # stop early (tests, smoke runs)
     label_smoothing: float = 0.0  # mixes each InfoNCE target row with the uniform one (the official InfoNCE: 0.1)
-    precision: str = "auto"  # fp32 | bf16 | fp16 | auto (bf16 on GPUs that have it, fp32 on the CPU)
+    precision: str = "auto"  # fp32 | bf16 | fp16 | auto (bf16 on GPUs that have it unless the model has BatchNorm)
     grad_checkpointing: bool = False  # timm's activation checkpointing: less memory, about a third more compute
     grad_cache: int = 0  # embed the batch in chunks of this many pairs (gradient cache); 0 = the whole batch at once
     recipe: str | None = None  # the named recipe the defaults came from (recipes.py), recorded with the run
@@ -283,7 +283,7 @@ def _mine_epoch(out: Path, sampler, model, paths: tuple, opts: TrainOptions, epo
     hard = saved_table(out, epoch, digest)
     if hard is None:
         log.info(f"epoch {epoch + 1}: mining each drone image's nearest wrong tiles")
-        hard = mine(model, sampler, *paths, device, resolve_precision(opts.precision, device), EMBED_BATCH)
+        hard = mine(model, sampler, *paths, device, resolve_precision(opts.precision, device, model), EMBED_BATCH)
         model.train()
         if size > 1:
             hard = D.broadcast_array(hard, device)
@@ -363,7 +363,7 @@ def _train_epoch(net, model, loader, loss_fn, optim, sched, opts, epoch, step, d
     t0, seen, losses = time.perf_counter(), 0, []
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{opts.epochs}", unit="batch",
                disable=not progress_enabled() or rank != 0, leave=False)
-    precision = resolve_precision(opts.precision, device)
+    precision = resolve_precision(opts.precision, device, model)
     scaler = make_scaler(precision, device)
     for d, t, iou in bar:
         d = d.to(device, memory_format=torch.channels_last, non_blocking=True)
