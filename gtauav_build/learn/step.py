@@ -38,7 +38,13 @@ def resolve_precision(precision: str, device: torch.device, model: torch.nn.Modu
 
     Why BatchNorm models stay fp32 (docs/training.md, "Precision"): on the quick demo's EfficientNet-Lite0
     a bf16 forward moves the embedding by 10-17% (relative L2) from fp32's in train mode and fp16 by 1.4-2%,
-    where ViT-Tiny and ConvNeXt-Atto (LayerNorm) move by 0.6% and 0.4% in bf16."""
+    where ViT-Tiny and ConvNeXt-Atto (LayerNorm) move by 0.6% and 0.4% in bf16.
+
+    Args:
+        precision: auto, fp32, bf16 or fp16.
+        device: the torch device.
+        model: the model that will run under it (auto looks for BatchNorm), or None.
+    """
     if precision != "auto":
         return precision
     if device.type != "cuda" or (model is not None and has_batchnorm(model)):
