@@ -64,8 +64,7 @@ class MutuallyExclusiveBatchSampler:
             self.q_nbrs[a].append(b)
             self.t_nbrs[b].append(a)
         self.positions = None if positions is None else np.asarray(positions, np.float64).reshape(len(q), 2)
-        self.query_ids, self.tile_ids = q_uni, t_uni  # the ids behind the codes (code = index here)
-        self.hard: dict[int, np.ndarray] = {}  # epoch -> (queries, m) hard tile codes, -1 where none
+        self.hard: dict[int, np.ndarray] = {}  # the latest epoch -> (queries, m) hard tile codes, -1 where none
         self.group = max(2, batch_size // 4)  # pairs per mined group: an anchor and its hardest negatives
         self.unplaced_share = 0.0
         self._cached: tuple | None = None  # (epoch, batches, unplaced share)
@@ -80,12 +79,13 @@ class MutuallyExclusiveBatchSampler:
         self.epoch = epoch
 
     def set_hard_tiles(self, epoch: int, hard: np.ndarray) -> None:
-        """Mine ``epoch``'s batches with ``hard``: per query code (``query_ids`` order), tile codes nearest
-        first, -1 where a row runs out."""
+        """Mine ``epoch``'s batches with ``hard``: per query code (the sorted query ids' order), tile codes
+        nearest first, -1 where a row runs out. Only the latest epoch's table is kept (a run's memory does
+        not grow with its epochs)."""
         hard = np.asarray(hard)
         if hard.ndim != 2 or len(hard) != len(self.q_nbrs):
             raise ValueError(f"hard tiles: need one row per query ({len(self.q_nbrs)}), got shape {hard.shape}")
-        self.hard[epoch] = hard
+        self.hard = {epoch: hard}
         if self._cached is not None and self._cached[0] == epoch:
             self._cached = None
 
