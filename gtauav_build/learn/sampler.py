@@ -105,20 +105,14 @@ class MutuallyExclusiveBatchSampler:
         shuffled = np.empty(len(remaining), np.int64)
         shuffled[remaining] = np.arange(len(remaining))  # each pair's place in the epoch's shuffle
         out: list[list[int]] = []
+        used = np.zeros(len(remaining), bool)  # _Batch marks its members; the unused stay in ``remaining``
         while len(remaining) >= self.batch_size or (remaining and not self.drop_last):
             if self.positions is not None:  # the nearest unused pairs to the batch's first, nearest first
                 d = np.linalg.norm(self.positions[remaining] - self.positions[remaining[0]], axis=1)
                 remaining = [remaining[i] for i in np.argsort(d, kind="stable")]
-            closed_q, closed_t = set(), set()
-            batch, rest = [], []
+            batch, rest = _Batch(self, used), []
             for i, p in enumerate(remaining):
-                qc, tc = self.q_codes[p], self.t_codes[p]
-                if qc not in closed_q and tc not in closed_t:
-                    batch.append(int(p))
-                    closed_q.add(qc)
-                    closed_q.update(self.t_nbrs[tc])
-                    closed_t.add(tc)
-                    closed_t.update(self.q_nbrs[qc])
+                if batch.add(p):
                     if len(batch) == self.batch_size:
                         rest.extend(remaining[i + 1 :])
                         break
@@ -126,9 +120,9 @@ class MutuallyExclusiveBatchSampler:
                     rest.append(p)
             if len(batch) < self.batch_size and self.drop_last:
                 break
-            if not batch:
+            if not batch.members:
                 break
-            out.append(batch)
+            out.append(batch.members)
             remaining = rest if self.positions is None else sorted(rest, key=shuffled.__getitem__)
         self.unplaced_share = len(remaining) / max(1, len(self.q_codes))
         return out
