@@ -53,7 +53,7 @@ def build(work: Path, n: int) -> dict[str, Path]:
     world, winter, dsm, dem = (work / n_ for n_ in ("world.tif", "winter.tif", "dsm.tif", "dem.tif"))
     sat, sat_winter = work / "sat.tif", work / "sat-winter.tif"
     if not sat_winter.exists():
-        run("synth", "map", world, "--size", 2048, "--gsd", 0.5, "--world", 2, "--dsm", dsm, "--dem", dem,
+        run("synth", "map", world, "--size", 2048, "--gsd", 0.5, "--world", 2, "--dsm-out", dsm, "--dem-out", dem,
             "--relief", 60, "--seed", 1, "--overwrite")
         run("synth", "map", winter, "--size", 2048, "--gsd", 0.5, "--world", 2, "--relief", 60, "--seed", 1,
             "--season", "winter", "--overwrite")

@@ -55,12 +55,12 @@ def make_index(ds: Path) -> TileGrid:
 
 def official_style(poses: dict, grid: TileGrid, n: int, semi: float) -> float:
     """ms per image: shapely polygons, one tile at a time, 13 x 13 around the drone per level."""
-    from gtauav_build.geo.camera import intrinsics_from_fov
+    from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
     from gtauav_build.geo.footprint import footprints
 
     fx, fy, cx, cy = intrinsics_from_fov(poses["hfov"][:n], poses["vfov"][:n], poses["width"][:n], poses["height"][:n])
     fp = footprints(poses["x"][:n], poses["y"][:n], poses["alt"][:n], poses["roll"][:n], poses["pitch"][:n],
-                    poses["yaw"][:n], fx, fy, cx, cy, poses["width"][:n], poses["height"][:n], 1e7)
+                    poses["yaw"][:n], Intrinsics(fx, fy, cx, cy, poses["width"][:n], poses["height"][:n]), 1e7)
     t0 = time.perf_counter()
     for i in range(n):
         poly = shapely.Polygon(fp.corners[i])

@@ -146,11 +146,11 @@ def main() -> None:
         world, dem, dsm, sat, poses, ds = (w / n for n in ("world.tif", "dem.tif", "dsm.tif", "sat.tif", "poses.csv",
                                                            "ds"))
         if v2:
-            run("synth", "map", world, "--size", 2048, "--gsd", 0.5, "--world", 2, "--dsm", dsm, "--dem", dem,
+            run("synth", "map", world, "--size", 2048, "--gsd", 0.5, "--world", 2, "--dsm-out", dsm, "--dem-out", dem,
                 "--relief", relief, "--seed", 1, "--overwrite")
             run("synth", "ortho", world, sat, "--dem", dsm, "--sun", "160,50", "--overwrite")
         else:
-            run("synth", "map", world, "--size", 2048, "--gsd", 0.5, "--dem", dem, "--relief", relief, "--overwrite")
+            run("synth", "map", world, "--size", 2048, "--gsd", 0.5, "--dem-out", dem, "--relief", relief, "--overwrite")
         surface = dsm if v2 else dem
         run("synth", "poses", "--mosaic", world, "--n", args.poses, "--seed", 0, "--out", poses, "--alt", 100, 150,
             "--pitch", -90, -60, "--overwrite")

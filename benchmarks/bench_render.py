@@ -26,7 +26,7 @@ def main():
     from gtauav_build.synth.mosaic import write_mosaic
     from gtauav_build.synth.poses import sample_poses, write_poses
     from gtauav_build.synth.render import Texture
-    from gtauav_build.synth.render_run import render_poses
+    from gtauav_build.synth.render_run import RenderOptions, render_poses
     from gtauav_build.tiles.source import open_mosaic
 
     mosaic = ROOT / "bench-out" / "mosaic-8192-seed0.tif"
@@ -41,7 +41,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         poses = Path(tmp) / "poses.csv"
         write_poses(poses, sample_poses(bounds, args.n, seed=0))
-        r = render_poses(Path(tmp) / "ds", mosaic, poses, style="mild", workers=2)
+        r = render_poses(Path(tmp) / "ds", mosaic, poses, RenderOptions(style="mild", workers=2))
     render_s = r["seconds"] - load
     print(f"{r.rendered} views 512x384 from 8192 px: {render_s:.2f} s after a {load:.2f} s mosaic load "
           f"-> {r.rendered / render_s:.0f} views/s (style mild, PNG written)")

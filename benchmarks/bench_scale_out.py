@@ -102,7 +102,7 @@ def render_case(out: Path, views: int) -> None:
     from gtauav_build.cluster.pools import open_executor
     from gtauav_build.synth.mosaic import write_mosaic
     from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
-    from gtauav_build.synth.render_run import render_poses
+    from gtauav_build.synth.render_run import RenderOptions, render_poses
 
     world = out / "render-world.tif"
     if not world.exists():
@@ -114,7 +114,7 @@ def render_case(out: Path, views: int) -> None:
     for d in (one, two):
         shutil.rmtree(d, ignore_errors=True)
     t0 = time.perf_counter()
-    a = render_poses(one, world, poses, workers=2)
+    a = render_poses(one, world, poses, RenderOptions(workers=2))
     t_one = time.perf_counter() - t0
     t0 = time.perf_counter()
     with open_executor("local:2") as ex:

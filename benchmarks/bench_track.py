@@ -42,7 +42,7 @@ def build(work: Path, seconds: float, baseline: float) -> dict[str, Path]:
     world, dsm, dem, sat = (work / n for n in ("world.tif", "dsm.tif", "dem.tif", "sat.tif"))
     ds, index = work / "ds", work / "index"
     if not (index / "index.json").exists():
-        run("synth", "map", world, "--size", 2048, "--gsd", 0.5, "--world", 2, "--dsm", dsm, "--dem", dem,
+        run("synth", "map", world, "--size", 2048, "--gsd", 0.5, "--world", 2, "--dsm-out", dsm, "--dem-out", dem,
             "--relief", 60, "--seed", 1, "--overwrite")
         run("synth", "ortho", world, sat, "--dem", dsm, "--sun", "160,50", "--overwrite")
         run("tile", sat, ds, "--zooms", "1-4", "--overwrite")

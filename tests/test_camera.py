@@ -8,14 +8,14 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gtauav_build.geo.camera import intrinsics_from_fov, rotation
+from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov, rotation
 from gtauav_build.geo.footprint import footprints, project_pixels
 
 
 def fp(x=0.0, y=0.0, alt=100.0, roll=0.0, pitch=-90.0, yaw=0.0, hfov=60.0, vfov=45.0, w=640, h=480, max_range=1e6):
     fx, fy, cx, cy = intrinsics_from_fov(hfov, vfov, w, h)
     return footprints(np.atleast_1d(x), np.atleast_1d(y), np.atleast_1d(alt), np.atleast_1d(roll),
-                      np.atleast_1d(pitch), np.atleast_1d(yaw), fx, fy, cx, cy, w, h, max_range)
+                      np.atleast_1d(pitch), np.atleast_1d(yaw), Intrinsics(fx, fy, cx, cy, w, h), max_range)
 
 
 def optical_axis_hit(alt=100.0, roll=0.0, pitch=-90.0, yaw=0.0):

@@ -205,7 +205,7 @@ def test_localize_on_an_imported_dataset_gives_reasons(tmp_path):
     ds, emb = _imported_with_embeddings(tmp_path)
     for where, needle in (("footprint", "too little texture"), ("camera", "attitude and intrinsics")):
         out = tmp_path / where
-        r = invoke("-q", "localize", ds, "--embeddings", emb, "--out", out, "--query-location", where)
+        r = invoke("-q", "localize", ds, "--embeddings", emb, "--out", out, "--query-location", where, "--top-k", 5)
         assert r.exit_code == 0, r.output
         rows = pq.read_table(out / "localized.parquet").to_pylist()
         assert len(rows) == 1 and rows[0]["fallback"] and needle in rows[0]["reason"]

@@ -177,3 +177,29 @@ def test_no_import_cycle_inside_a_room():
     hidden in a function is still one: its order of initialisation decides whether the import works)."""
     found = cycles(module_imports())
     assert not found, found
+
+
+def _is_command_or_kernel(fn) -> bool:
+    """A click command (its parameters are its options) or a compiled kernel (numba passes arrays, not objects)."""
+    names = [ast.unparse(d.func if isinstance(d, ast.Call) else d) for d in fn.decorator_list]
+    return any(n.endswith(".command") or n.split(".")[-1] in ("_jit", "_inline", "njit", "jit") for n in names)
+
+
+def test_no_function_takes_more_than_12_parameters():
+    """#38: a long signature is a missing options object (docs/api.md); click commands and numba kernels are
+    exempt."""
+    wide = []
+    for f, fn in _functions():
+        a = fn.args
+        n = len([p for p in a.posonlyargs + a.args + a.kwonlyargs if p.arg not in ("self", "cls")])
+        if n > 12 and not _is_command_or_kernel(fn):
+            wide.append(f"{f}:{fn.lineno} {fn.name} ({n} parameters)")
+    assert not wide, wide
+
+
+def test_the_label_thresholds_are_written_once():
+    """#38: GTA-UAV's 0.39 / 0.14 are tables/labels.py's Thresholds defaults; options and dataclasses read them."""
+    spelled = [f"{f}:{node.lineno}" for f in sorted(ROOT.rglob("*.py")) if f.relative_to(ROOT) != Path("tables/labels.py")
+               for node in ast.walk(ast.parse(f.read_text()))
+               if isinstance(node, ast.Constant) and not isinstance(node.value, bool) and node.value in (0.39, 0.14)]
+    assert not spelled, spelled

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from gtauav_build.geo.camera import intrinsics_from_fov
+from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
 from gtauav_build.localize.estimate import QueryCamera, apply, locate, nadir_pixel, tile_to_ground
 from gtauav_build.localize.match import Detector, MatchOptions, fit
@@ -47,7 +47,7 @@ def _view(tex, x, y, alt, roll, pitch, yaw, seed=0):
     fx, fy, cx, cy = intrinsics_from_fov(HFOV, VFOV, W, H)
     pose = dict(x=x, y=y, alt=alt, roll=roll, pitch=pitch, yaw=yaw, fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy))
     img = apply_style(render_view(tex, pose, W, H), "mild", seed)
-    fp = footprints([x], [y], [alt], [roll], [pitch], [yaw], fx, fy, cx, cy, W, H, max_range=1e6)
+    fp = footprints([x], [y], [alt], [roll], [pitch], [yaw], Intrinsics(fx, fy, cx, cy, W, H), max_range=1e6)
     c = fp.corners[0]
     area = 0.5 * abs(float(np.dot(c[:, 0], np.roll(c[:, 1], -1)) - np.dot(np.roll(c[:, 0], -1), c[:, 1])))
     cam = QueryCamera(W, H, float(fx), float(fy), float(cx), float(cy), roll, pitch, yaw, area)
@@ -308,7 +308,7 @@ def test_attitude_from_the_ground_map_of_a_known_pose(x, y, alt, roll, pitch, ya
     from gtauav_build.localize.estimate import attitude_from
 
     w, h, f = 400, 300, 350.0
-    fp = footprints([x], [y], [alt], [roll], [pitch], [yaw], f, f, w / 2, h / 2, w, h, max_range=1e6)
+    fp = footprints([x], [y], [alt], [roll], [pitch], [yaw], Intrinsics(f, f, w / 2, h / 2, w, h), max_range=1e6)
     g = _homography_4pt([(0, 0), (w, 0), (w, h), (0, h)], fp.corners[0])
     cam = QueryCamera(w, h, f, f, w / 2, h / 2, math.nan, math.nan, math.nan, math.nan)
     att = attitude_from(g, cam)

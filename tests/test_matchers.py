@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from gtauav_build.errors import InputError, UsageError
-from gtauav_build.geo.camera import intrinsics_from_fov, rotation
+from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov, rotation
 from gtauav_build.geo.footprint import footprints, project_pixels
 from gtauav_build.localize import learned
 from gtauav_build.localize.estimate import QueryCamera, locate
@@ -130,7 +130,7 @@ def _render(world, name, x, y, alt, roll, pitch, yaw):
     img = apply_style(render_view(world["tex"], pose, W, H), "mild", 1)
     path = world["tmp"] / f"{name}.png"
     cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    fp = footprints([x], [y], [alt], [roll], [pitch], [yaw], fx, fy, cx, cy, W, H, max_range=1e6)
+    fp = footprints([x], [y], [alt], [roll], [pitch], [yaw], Intrinsics(fx, fy, cx, cy, W, H), max_range=1e6)
     c = fp.corners[0]
     area = 0.5 * abs(float(np.dot(c[:, 0], np.roll(c[:, 1], -1)) - np.dot(np.roll(c[:, 0], -1), c[:, 1])))
     return path, QueryCamera(W, H, fx, fy, cx, cy, roll, pitch, yaw, area, alt), fp.location[0]

@@ -60,3 +60,47 @@ def test_one_meaning_per_option_name_across_commands():
                 assert set(p.type.choices) == {"same-area", "cross-area"}, name
             if "--workers" in getattr(p, "opts", []) and not p.hidden:
                 assert p.default is None and "at once (default: one per core, at most 8)" in p.help, name
+
+
+# Options whose name is shared by commands that give it different defaults, each with the reason (#38: the same
+# default for the same option everywhere, or a different name). A new divergence fails the test below.
+DIFFERENT_DEFAULTS = {
+    "--alt": "synth poses draws a survey's altitude range, synth flight one video's height",
+    "--batch-size": "train's is the training batch, the others' the embedding batch (docs/training.md)",
+    "--format": "tile and import visloc write tiles (a DJI photo map is JPEG), export checkpoint a weights format",
+    "--fps": "synth flight's is the video's frame rate, track's the frames it processes per second",
+    "--hfov": "synth poses' stills and synth flight's video are drawn by two cameras (docs/synthetic.md)",
+    "--size": "synth map's is the mosaic's side, synth flight's the frames' WIDTHxHEIGHT",
+    "--style": "render's views are clean unless asked, synth flight's video looks like a real one",
+    "--world": "synth map keeps the first world for old scripts; the demo shows the 3D one",
+}
+
+
+def _options():
+    import click
+
+    from gtauav_build.cli.main import cli
+
+    def walk(cmd, path):
+        if isinstance(cmd, click.Group):
+            for name, sub in cmd.commands.items():
+                yield from walk(sub, [*path, name])
+            return
+        for p in cmd.params:
+            if isinstance(p, click.Option) and not p.hidden and not p.required and not p.is_flag:
+                for name in p.opts:
+                    yield name, " ".join(path), p.default
+
+    return list(walk(cli, []))
+
+
+def test_an_option_name_has_one_default_in_every_command():
+    """Among the commands that default it to a value (None means 'from the data' and is not a default)."""
+    defaults = {}
+    for name, command, default in _options():
+        if default is not None:
+            defaults.setdefault(name, {}).setdefault(str(default), []).append(command)
+    split = {name: d for name, d in defaults.items() if len(d) > 1 and name not in DIFFERENT_DEFAULTS}
+    assert not split, split
+    assert {name for name, d in defaults.items() if len(d) > 1} == set(DIFFERENT_DEFAULTS)  # no stale reason
+    assert {str(d) for n, _, d in _options() if n == "--top-k"} == {"20"}

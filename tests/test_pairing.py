@@ -10,7 +10,7 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gtauav_build.geo.camera import intrinsics_from_fov
+from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
 from gtauav_build.pairing.iou import polygon_area, quad_box_intersection_area, quad_box_iou
 from gtauav_build.pairing.pairs import pair_footprints
@@ -26,7 +26,7 @@ def random_footprints(n, seed, extent=1000.0, alt=(30, 300)):
     fx, fy, cx, cy = intrinsics_from_fov(60.0, 46.8, 512, 384)
     f = footprints(rng.uniform(0, extent, n), rng.uniform(0, extent, n), rng.uniform(*alt, n),
                    rng.uniform(-10, 10, n), rng.uniform(-100, -80, n), rng.uniform(-180, 180, n),
-                   fx, fy, cx, cy, 512, 384, 1e6)
+                   Intrinsics(fx, fy, cx, cy, 512, 384), 1e6)
     return f.corners
 
 
@@ -142,7 +142,7 @@ def test_pairs_equal_brute_force_reference(tiled):
     fx, fy, cx, cy = intrinsics_from_fov(60.0, 46.8, 512, 384)
     f = footprints(rng.uniform(900, 2100, n), rng.uniform(3900, 5100, n), rng.uniform(40, 500, n),
                    rng.uniform(-10, 10, n), rng.uniform(-100, -80, n), rng.uniform(-180, 180, n),
-                   fx, fy, cx, cy, 512, 384, 1e6)
+                   Intrinsics(fx, fy, cx, cy, 512, 384), 1e6)
     corners = f.corners
     areas = np.abs(polygon_area(corners))
     got = pair_footprints(corners, areas, index, 0.14)

@@ -78,7 +78,7 @@ def test_localize_on_a_dem_solves_the_cameras_3d_pose(tmp_path):
     from .conftest import invoke
 
     world, dem, poses, ds = tmp_path / "w.tif", tmp_path / "dem.tif", tmp_path / "p.csv", tmp_path / "ds"
-    assert invoke("-q", "synth", "map", world, "--size", 768, "--gsd", 0.5, "--dem", dem, "--relief", 60).exit_code == 0
+    assert invoke("-q", "synth", "map", world, "--size", 768, "--gsd", 0.5, "--dem-out", dem, "--relief", 60).exit_code == 0
     assert invoke("-q", "synth", "poses", "--mosaic", world, "--n", 6, "--seed", 3, "--out", poses, "--alt", 70, 90,
                   "--pitch", -90, -70).exit_code == 0
     assert invoke("-q", "render", ds, "--mosaic", world, "--poses", poses, "--dem", dem, "--sun", "none").exit_code == 0

@@ -10,7 +10,7 @@ import shapely
 from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
-from gtauav_build.geo.camera import intrinsics_from_fov
+from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
 from gtauav_build.synth.render import Texture, render_view
 
@@ -65,7 +65,7 @@ def test_view_corners_land_on_the_pair_footprint(seed):
                      rng.uniform(-180, 180), w, h)
     img = render_view(coordinate_texture(), pose, w, h)
     fp = footprints([pose["x"]], [pose["y"]], [pose["alt"]], [pose["roll"]], [pose["pitch"]], [pose["yaw"]],
-                    pose["fx"], pose["fy"], pose["cx"], pose["cy"], w, h, 1e6).corners[0]
+                    Intrinsics(pose["fx"], pose["fy"], pose["cx"], pose["cy"], w, h), 1e6).corners[0]
     poly = shapely.Polygon(fp)
     corner_px = [(0, 0), (0, w - 1), (h - 1, w - 1), (h - 1, 0)]  # TL, TR, BR, BL pixels
     for k, (r, c) in enumerate(corner_px):
@@ -215,8 +215,8 @@ def test_synth_poses_layouts_keep_footprints_inside(tmp_path):
     fx, fy, cx, cy = intrinsics_from_fov(ranges.hfov, ranges.vfov, ranges.width, ranges.height)
     for p in (sample_poses(bounds, 300, seed=1, ranges=ranges), sample_flight_lines(bounds, 300, seed=1, ranges=ranges)):
         assert len(p["x"]) == 300
-        c = footprints(p["x"], p["y"], p["alt"], p["roll"], p["pitch"], p["yaw"], fx, fy, cx, cy,
-                       ranges.width, ranges.height, 1e7).corners
+        c = footprints(p["x"], p["y"], p["alt"], p["roll"], p["pitch"], p["yaw"], Intrinsics(fx, fy, cx, cy,
+                       ranges.width, ranges.height), 1e7).corners
         assert c[..., 0].min() >= 0 and c[..., 0].max() <= 3000 and c[..., 1].min() >= 0 and c[..., 1].max() <= 2000
         assert p["alt"].min() >= 80 * 0.95 and p["alt"].max() <= 300 * 1.05  # lines jitter altitude by 1%
         assert -100 <= p["pitch"].min() and p["pitch"].max() <= -80

@@ -47,5 +47,9 @@ def test_the_check_catches_a_log_line_a_summary_or_nothing_on_stdout(tmp_path, s
 def test_synth_map_prints_the_world_it_wrote(tmp_path):
     from .conftest import invoke
 
-    r = invoke("synth", "map", tmp_path / "w.tif", "--size", "64", "--seed", "1", "--dem", tmp_path / "d.tif")
+    r = invoke("synth", "map", tmp_path / "w.tif", "--size", "64", "--seed", "1", "--dem-out", tmp_path / "d.tif")
     assert r.exit_code == 0 and r.stdout.split() == [str(tmp_path / "w.tif"), str(tmp_path / "d.tif")]
+    # --dem is the terrain a command reads (#38); synth map's old spelling of its output still works, with a warning
+    r = invoke("synth", "map", tmp_path / "v.tif", "--size", "64", "--seed", "1", "--dem", tmp_path / "e.tif")
+    assert r.exit_code == 0 and r.stdout.split() == [str(tmp_path / "v.tif"), str(tmp_path / "e.tif")]
+    assert "--dem is deprecated; it is --dem-out" in r.stderr

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gtauav_build.geo import terrain as terrain_module
-from gtauav_build.geo.camera import intrinsics_from_fov
+from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints, outline_pixels, terrain_footprints
 from gtauav_build.geo.terrain import FlatTerrain, FunctionTerrain, GridTerrain, camera_heights, cast_rays, open_dem
 from gtauav_build.pairing.iou import polygon_area, quad_box_iou
@@ -297,10 +297,10 @@ def _pose_arrays(n=30, seed=2):
 
 def test_on_flat_ground_the_outline_is_todays_quadrilateral():
     p, alt = _pose_arrays()
-    quad = footprints(p["x"], p["y"], alt, p["roll"], p["pitch"], p["yaw"], p["fx"], p["fy"], p["cx"], p["cy"],
-                      p["width"], p["height"], 1e5)
-    poly = terrain_footprints(p["x"], p["y"], alt, p["roll"], p["pitch"], p["yaw"], p["fx"], p["fy"], p["cx"],
-                              p["cy"], p["width"], p["height"], FlatTerrain(0.0), 1e5)
+    quad = footprints(p["x"], p["y"], alt, p["roll"], p["pitch"], p["yaw"], Intrinsics(p["fx"], p["fy"], p["cx"], p["cy"],
+                      p["width"], p["height"]), 1e5)
+    poly = terrain_footprints(p["x"], p["y"], alt, p["roll"], p["pitch"], p["yaw"], Intrinsics(p["fx"], p["fy"], p["cx"],
+                              p["cy"], p["width"], p["height"]), FlatTerrain(0.0), 1e5)
     assert quad.ok.all() and poly.ok.all()
     assert np.abs(poly.corners - quad.corners).max() < 1e-3
     np.testing.assert_allclose(np.abs(polygon_area(poly.outline)), np.abs(polygon_area(quad.corners)), rtol=1e-6)
@@ -313,11 +313,11 @@ def test_on_a_hill_the_footprint_shrinks_as_the_ground_rises():
     """A nadir camera 300 m above take-off over a 100 m plateau is 200 m above the ground: 2/3 the side."""
     p, _ = _pose_arrays(1)
     p.update(roll=np.zeros(1), pitch=np.full(1, -90.0))
-    flat = footprints(p["x"], p["y"], np.full(1, 300.0), p["roll"], p["pitch"], p["yaw"], p["fx"], p["fy"], p["cx"],
-                      p["cy"], p["width"], p["height"], 1e5)
+    flat = footprints(p["x"], p["y"], np.full(1, 300.0), p["roll"], p["pitch"], p["yaw"], Intrinsics(p["fx"], p["fy"], p["cx"],
+                      p["cy"], p["width"], p["height"]), 1e5)
     plateau = FlatTerrain(100.0)
-    poly = terrain_footprints(p["x"], p["y"], np.full(1, 300.0), p["roll"], p["pitch"], p["yaw"], p["fx"], p["fy"],
-                              p["cx"], p["cy"], p["width"], p["height"], plateau, 1e5)
+    poly = terrain_footprints(p["x"], p["y"], np.full(1, 300.0), p["roll"], p["pitch"], p["yaw"], Intrinsics(p["fx"], p["fy"],
+                              p["cx"], p["cy"], p["width"], p["height"]), plateau, 1e5)
     ratio = np.sqrt(np.abs(polygon_area(poly.outline)) / np.abs(polygon_area(flat.corners)))
     assert ratio[0] == pytest.approx(2 / 3, rel=1e-6)
 

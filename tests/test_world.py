@@ -59,7 +59,7 @@ def test_synth_map_world_2_writes_its_dsm_and_dem_on_one_georeferencing(tmp_path
     import rasterio
 
     out = [tmp_path / n for n in ("w.tif", "dsm.tif", "dem.tif")]
-    r = invoke("-q", "synth", "map", out[0], "--size", 300, "--gsd", 0.5, "--world", 2, "--dsm", out[1], "--dem",
+    r = invoke("-q", "synth", "map", out[0], "--size", 300, "--gsd", 0.5, "--world", 2, "--dsm-out", out[1], "--dem-out",
                out[2], "--seed", 1)
     assert r.exit_code == 0 and r.output.split() == [str(p) for p in out]
     with rasterio.open(out[0]) as a, rasterio.open(out[1]) as b, rasterio.open(out[2]) as c:
@@ -67,7 +67,7 @@ def test_synth_map_world_2_writes_its_dsm_and_dem_on_one_georeferencing(tmp_path
         assert c.res == (2.0, 2.0) and abs(c.bounds.right - a.bounds.right) < 2.0
         assert np.array_equal(a.read(), np.moveaxis(world_window(0, 0, 300, 300, 0.5, seed=1, relief_m=120.0)[0], -1, 0))
         assert (b.read(1) >= c.read(1, out_shape=(300, 300), resampling=rasterio.enums.Resampling.nearest) - 1.0).all()
-    refused = invoke("-q", "synth", "map", tmp_path / "x.tif", "--size", 64, "--dsm", tmp_path / "d.tif")
+    refused = invoke("-q", "synth", "map", tmp_path / "x.tif", "--size", 64, "--dsm-out", tmp_path / "d.tif")
     assert refused.exit_code != 0 and "--world 2" in refused.output
     r = invoke("-q", "synth", "map", tmp_path / "winter.tif", "--size", 300, "--gsd", 0.5, "--world", 2, "--seed", 1,
                "--season", "winter")

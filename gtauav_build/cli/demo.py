@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from .options import top_k_option
+
 
 @click.command()
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("demo-run"), show_default=True,
@@ -21,8 +23,7 @@ import click
               default="summer", show_default=True,
               help="--world 2: draw the satellite side in this season (the views stay in summer): a cross-season "
                    "benchmark.")
-@click.option("--top-k", type=click.IntRange(1, 1000), default=20, show_default=True,
-              help="Tiles the localization matches against each view (the README's figures: 20).")
+@top_k_option("view by the localization (the README's figures: the default)")
 @click.option("--overwrite", is_flag=True, help="Rebuild from scratch instead of resuming.")
 def demo(out, quick, seed, epochs, world, satellite_season, top_k, overwrite):
     """Build a small synthetic world and run the pipeline on it.

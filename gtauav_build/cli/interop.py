@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from ..cores import default_workers
-from .options import overwrite_option, parse_name_list, renamed, workers_option, zooms_callback
+from .options import overwrite_option, parse_name_list, renamed, threshold_options, workers_option, zooms_callback
 
 
 @click.group("import")
@@ -64,8 +64,7 @@ Examples:
                    "them (default: --test-fraction of them, chosen by --seed).")
 @click.option("--test-fraction", type=float, default=0.2, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--pos", type=float, default=0.39, show_default=True)
-@click.option("--semi", type=float, default=0.14, show_default=True)
+@threshold_options
 @click.option("--dem", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
               help="A DEM (GeoTIFF or VRT, any CRS) covering every flight's map: the CSV's heights are read as above "
                    "its datum (sea level) and footprints lie on it (docs/terrain.md); not with --ground-elevation.")

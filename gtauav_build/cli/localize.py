@@ -18,6 +18,7 @@ from .options import (
     overwrite_option,
     precision_option,
     renamed,
+    top_k_option,
     workers_option,
     zooms_callback,
 )
@@ -38,8 +39,7 @@ Examples:
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @model_source_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Report folder.")
-@click.option("--top-k", type=click.IntRange(1, None), default=5, show_default=True,
-              help="Retrieved tiles matched per query (the whole gallery when it has fewer).")
+@top_k_option("query")
 @matcher_options(DEFAULT_MATCHER)
 @click.option("--transform", type=click.Choice(["auto", "homography", "affine", "similarity"]), default="auto",
               show_default=True, help="Model fitted to the matches; auto: a similarity on a view the pose warped onto "

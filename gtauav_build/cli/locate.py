@@ -18,6 +18,8 @@ from .options import (
     model_options,
     overwrite_option,
     precision_option,
+    renamed,
+    top_k_option,
 )
 
 INDEX_EXAMPLES = """\b
@@ -79,7 +81,7 @@ def _near(ctx, param, value):
 @click.argument("photos", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Folder for the fixes.")
 @model_options
-@click.option("--top-k", type=click.IntRange(1, 1000), default=20, show_default=True, help="Tiles matched per photo.")
+@top_k_option("photo")
 @click.option("--near", callback=_near, default=None, help="LAT,LON: only tiles within --radius of it.")
 @click.option("--radius", type=Finite(0, None, min_open=True), default=None,
               help="Metres around --near, or around the previous fix with --sequence (default 500 there).")
@@ -140,6 +142,7 @@ angles and focal length are read; its positions never are.
 
 
 @click.command("track", epilog=TRACK_EXAMPLES)
+@renamed("--top-k", "--keyframe-top-k", type=click.IntRange(1, None))
 @click.argument("index_dir", metavar="INDEX", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.argument("video", metavar="VIDEO|FRAMES", type=click.Path(exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Folder for the track.")
@@ -155,7 +158,7 @@ angles and focal length are read; its positions never are.
               help="Seconds between map fixes.")
 @click.option("--drift-bound", type=Finite(0, None, min_open=True), default=6.0, show_default=True,
               help="Metres of estimated flow drift after which the next frame is matched to the map.")
-@click.option("--top-k", type=click.IntRange(1, 1000), default=6, show_default=True, help="Tiles matched per keyframe.")
+@top_k_option("keyframe (near the footprint the track predicts)", "--keyframe-top-k", 6)
 @click.option("--start", callback=_near, default=None, help="LAT,LON of the first frame, when known.")
 @click.option("--near", callback=_near, default=None, help="LAT,LON: the flight is within --radius of it.")
 @click.option("--radius", type=Finite(0, None, min_open=True), default=None, help="Metres around --near.")
@@ -167,7 +170,8 @@ angles and focal length are read; its positions never are.
 @click.option("--device", default=None, callback=device_callback, help="torch device for the learned matchers.")
 @overwrite_option
 def track(index_dir, video, out, poses, srt, checkpoint, backbone, pretrained, hub, weights, img_size, seed, fps, key_every,
-          drift_bound, top_k, start, near, radius, altitude, assume_nadir, hfov, matcher, ground_warp, second_pass, device,
+          drift_bound, keyframe_top_k, start, near, radius, altitude, assume_nadir, hfov, matcher, ground_warp,
+          second_pass, device,
           overwrite):
     """A position for every frame of VIDEO (or of a folder of FRAMES) on the map of INDEX, without GPS."""
     from ..localize.match import MatchOptions
@@ -177,8 +181,8 @@ def track(index_dir, video, out, poses, srt, checkpoint, backbone, pretrained, h
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     match = MatchOptions(matcher=matcher, ground_warp=ground_warp, second_pass=second_pass, device=device)
-    opts = TrackOptions(fps=fps, key_every=key_every, drift_bound=drift_bound, top_k=top_k, match=match, hfov=hfov,
-                        altitude=altitude, assume_nadir=assume_nadir, start=start, near=near, radius=radius,
+    opts = TrackOptions(fps=fps, key_every=key_every, drift_bound=drift_bound, top_k=keyframe_top_k, match=match,
+                        hfov=hfov, altitude=altitude, assume_nadir=assume_nadir, start=start, near=near, radius=radius,
                         device=device)
     s = run(index_dir, video, out, opts, srt=srt, model=model, checkpoint=checkpoint, overwrite=overwrite, poses=poses)
     get_logger("track").info(f"{s['placed']} of {s['frames']} frames placed ({s['map_fixes']} map fixes, {s['flow']} by "

@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from ..learn import MAX_IMG_SIZE
+from ..tables.labels import Thresholds
 
 MAX_ZOOM = 30  # 2^30 tiles across: finer than a millimetre on the whole Earth
 
@@ -122,6 +123,28 @@ def matcher_options(default: str):
         return click.option("--matcher", default=default, show_default=True, callback=_matcher_callback,
                             metavar="|".join(MATCHERS), help=f"Local features and their matcher. {names}.")(f)
     return decorate
+
+
+def pos_option(help_text: str = "IoU above this: positive pair."):
+    """--pos, the positive threshold, with the label rule's default (tables/labels.py Thresholds)."""
+    return click.option("--pos", type=Finite(0, 1), default=Thresholds.pos, show_default=True, help=help_text)
+
+
+def threshold_options(f):
+    """--pos and --semi, the label rule's thresholds (tables/labels.py Thresholds, its defaults: GTA-UAV's)."""
+    f = click.option("--semi", type=Finite(0, 1), default=Thresholds.semi, show_default=True,
+                     help="IoU above this (up to --pos): semi-positive.")(f)
+    return pos_option()(f)
+
+
+TOP_K = 20  # retrieved tiles matched per image: the README's figures, in localize, locate and the demo alike
+
+
+def top_k_option(per: str, option: str = "--top-k", default: int = TOP_K):
+    """--top-k: how many of the best-ranked tiles are matched per ``per`` (the whole gallery when it has fewer).
+    ``option`` and ``default``: a command whose rule differs (track's keyframes) takes another name and default."""
+    return click.option(option, type=click.IntRange(1, None), default=default, show_default=True,
+                        help=f"Retrieved tiles matched per {per}; the whole gallery when it has fewer.")
 
 
 def overwrite_option(f):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import dem_options, overwrite_option, parse_name_list, zooms_callback
+from .options import dem_options, overwrite_option, parse_name_list, threshold_options, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -23,8 +23,7 @@ Examples:
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--poses", "poses_path", type=click.Path(dir_okay=False, path_type=Path), required=True,
               help="CSV, Parquet or JSON Lines with one row per drone image (docs/poses.md).")
-@click.option("--pos", type=float, default=0.39, show_default=True, help="IoU above this: positive pair.")
-@click.option("--semi", type=float, default=0.14, show_default=True, help="IoU above this (up to --pos): semi-positive.")
+@threshold_options
 @click.option("--zooms", callback=zooms_callback, default=None, help="Pair only these levels (default: all tiled).")
 @click.option("--split", type=click.Choice(["same-area", "cross-area"]), default="same-area", show_default=True)
 @click.option("--test-fraction", type=float, default=0.2, show_default=True, help="same-area: share of test queries.")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import dask_options, dem_options, executor_from, overwrite_option, workers_option
+from .options import dask_options, dem_options, executor_from, overwrite_option, renamed, workers_option
 
 
 @click.group()
@@ -17,10 +17,12 @@ def synth() -> None:
 @synth.command("map", epilog="""\b
 Example:
   gtauav synth map world.tif --size 8192 --gsd 0.5 --seed 0
-  gtauav synth map world.tif --size 2048 --dem world-dem.tif --relief 120
-  gtauav synth map world.tif --size 2048 --world 2 --dsm world-dsm.tif --dem world-dem.tif   # in 3D
+  gtauav synth map world.tif --size 2048 --dem-out world-dem.tif --relief 120
+  gtauav synth map world.tif --size 2048 --world 2 --dsm-out world-dsm.tif --dem-out world-dem.tif   # in 3D
   gtauav synth map winter.tif --size 2048 --world 2 --season winter   # the same world in winter (leaf-off)
 """)
+@renamed("--dem", "--dem-out", type=click.Path(dir_okay=False, path_type=Path))
+@renamed("--dsm", "--dsm-out", type=click.Path(dir_okay=False, path_type=Path))
 @click.argument("out", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--size", type=click.IntRange(64, 200_000), default=8192, show_default=True, help="Side in pixels.")
 @click.option("--gsd", type=click.FloatRange(min=0.01), default=0.5, show_default=True, help="Metres per pixel.")
@@ -28,20 +30,20 @@ Example:
 @click.option("--crs", default="EPSG:32633", show_default=True, help="CRS of the GeoTIFF ('none' for a local frame).")
 @click.option("--origin", type=float, nargs=2, default=(500000.0, 4500000.0), show_default=True,
               metavar="X Y", help="North-west corner, metres.")
-@click.option("--dem", type=click.Path(dir_okay=False, path_type=Path), default=None,
+@click.option("--dem-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the world's terrain here: seeded hills as a float32 GeoTIFF (docs/terrain.md).")
 @click.option("--relief", type=click.FloatRange(0, 5000), default=120.0, show_default=True,
-              help="--dem: metres from the terrain's lowest possible point to its highest.")
+              help="--dem-out: metres from the terrain's lowest possible point to its highest.")
 @click.option("--world", "generation", type=click.Choice(["1", "2"]), default="1", show_default=True,
               help="1: the flat first world (square blocks on a grid of roads); 2: hills, a river, irregular fields, "
                    "curving roads, villages of buildings and trees in 3D (docs/synthetic.md).")
-@click.option("--dsm", type=click.Path(dir_okay=False, path_type=Path), default=None,
+@click.option("--dsm-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="--world 2: also write its surface (terrain, roofs, tree crowns) here, on the mosaic's grid.")
 @click.option("--season", type=click.Choice(["summer", "autumn", "winter", "snow", "spring"]), default="summer",
               show_default=True, help="--world 2: the land cover as this season draws it (the satellite side of a "
                                       "cross-season benchmark); the DSM and DEM are the same in every season.")
 @overwrite_option
-def synth_map(out, size, gsd, seed, crs, origin, dem, relief, generation, dsm, season, overwrite):
+def synth_map(out, size, gsd, seed, crs, origin, dem_out, relief, generation, dsm_out, season, overwrite):
     """A georeferenced procedural orthomosaic (roads, blocks, fields, forest, water)."""
     from ..errors import UsageError
     from ..synth.mosaic import write_mosaic
@@ -52,24 +54,24 @@ def synth_map(out, size, gsd, seed, crs, origin, dem, relief, generation, dsm, s
         from ..synth.world_files import write_world
 
         for path in write_world(out, size=size, gsd=gsd, seed=seed, crs=crs, origin=tuple(origin), relief_m=relief,
-                                dsm=dsm, dem=dem, overwrite=overwrite, season=season):
+                                dsm=dsm_out, dem=dem_out, overwrite=overwrite, season=season):
             click.echo(str(path))
         return
-    if dsm is not None:
-        raise UsageError("--dsm needs --world 2 (the first world has no buildings or trees in 3D)")
+    if dsm_out is not None:
+        raise UsageError("--dsm-out needs --world 2 (the first world has no buildings or trees in 3D)")
     if season != "summer":
         raise UsageError("--season needs --world 2 (the first world has one season)")
     write_mosaic(out, size=size, gsd=gsd, seed=seed, crs=crs, origin=tuple(origin), overwrite=overwrite)
     click.echo(str(out))
-    if dem is not None:
-        write_dem(dem, size * gsd, size * gsd, tuple(origin), crs, seed=seed, res=max(gsd * 4, 1.0), relief_m=relief,
+    if dem_out is not None:
+        write_dem(dem_out, size * gsd, size * gsd, tuple(origin), crs, seed=seed, res=max(gsd * 4, 1.0), relief_m=relief,
                   overwrite=overwrite)
-        click.echo(str(dem))
+        click.echo(str(dem_out))
 
 
 @synth.command("ortho", epilog="""\b
 Example:
-  gtauav synth map world.tif --size 2048 --dem world-dem.tif
+  gtauav synth map world.tif --size 2048 --dem-out world-dem.tif
   gtauav synth ortho world.tif world-sat.tif --dem world-dem.tif --sun 200,55
   gtauav tile world-sat.tif DATASET            # the satellite side, lit by another sun than the drone views
 """)
@@ -176,11 +178,12 @@ def render(dataset, mosaic, poses_path, size, style, seed, workers, dask, dask_s
            alt_ref, dsm, sun, overwrite):
     """Render drone views of MOSAIC for the poses into DATASET/drone/images/ (skips finished images)."""
     from ..log import log_summary
-    from ..synth.render_run import render_poses
+    from ..synth.render_run import RenderOptions, render_poses
 
+    options = RenderOptions(size=size, style=style, seed=seed, workers=workers, dem=dem, dsm=dsm, alt_ref=alt_ref,
+                            sun=sun)
     with executor_from(dask, dask_scheduler_file, dask_dashboard, workers) as executor:
-        r = render_poses(dataset, mosaic, poses_path, size=size, style=style, seed=seed, workers=workers,
-                         overwrite=overwrite, dem=dem, alt_ref=alt_ref, executor=executor, sun=sun, dsm=dsm)
+        r = render_poses(dataset, mosaic, poses_path, options, overwrite=overwrite, executor=executor)
     log_summary("render", r)
     click.echo(str(r.out))
 

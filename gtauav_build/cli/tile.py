@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from ..cores import default_workers
-from .options import Finite, cluster_from, dask_options, overwrite_option, workers_option, zooms_callback
+from .options import cluster_from, dask_options, overwrite_option, pos_option, workers_option, zooms_callback
 
 EXAMPLES = """\b
 Examples:
@@ -32,8 +32,7 @@ without --offset, cuts four grids (offsets 0, T/4, T/2, 3T/4): docs/tiling.md sa
 @click.option("--poses", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
               help="A pose file: with --zooms auto the levels come from its footprints; with explicit --zooms, how "
                    "many poses get a positive is checked and a better choice named.")
-@click.option("--pos", type=Finite(0, 1), default=0.39, show_default=True,
-              help="With --poses: the IoU a positive needs (as `gtauav pair --pos`).")
+@pos_option("With --poses: the IoU a positive needs (as `gtauav pair --pos`).")
 @click.option("--tile-size", type=int, default=256, show_default=True, help="Tile side in pixels.")
 @click.option("--offset", "offsets", type=int, multiple=True,
               help="Shift the grid by PX level pixels east and south (repeatable; default 0).")

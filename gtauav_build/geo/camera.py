@@ -16,6 +16,8 @@ right-handed rotations about east, north and up.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 # camera axes (right, down, forward) -> world (east, down = -up, north)
@@ -51,6 +53,17 @@ def rotation(roll, pitch, yaw) -> np.ndarray:
     """
     r, p, y = (np.radians(np.asarray(v, dtype=np.float64)) for v in (roll, pitch, yaw))
     return _rz(-y) @ _ry(r) @ _rx(p) @ R0
+
+
+class Intrinsics(NamedTuple):
+    """Pinhole intrinsics of N images in pixels: each field (N,) or a scalar shared by all."""
+
+    fx: object
+    fy: object
+    cx: object
+    cy: object
+    width: object
+    height: object
 
 
 def intrinsics_from_fov(hfov, vfov, width, height):

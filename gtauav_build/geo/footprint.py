@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from .camera import image_corners, pixel_rays, rotation
+from .camera import Intrinsics, image_corners, pixel_rays, rotation
 from .terrain import cast_rays
 
 # a ray that descends less steeply than this never meets the ground in practice
@@ -59,19 +59,19 @@ def project_pixels(cam_xyz, rot, fx, fy, cx, cy, u, v):
     return ground, dz
 
 
-def footprints(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height, max_range: float) -> Footprints:
+def footprints(x, y, alt, roll, pitch, yaw, lens: Intrinsics, max_range: float) -> Footprints:
     """Ground footprints (the 4 image corners projected to flat ground) of N poses.
 
     Args:
         x, y, alt: (N,) camera position in metres (alt above the ground).
         roll, pitch, yaw: (N,) attitude in degrees (docs/conventions.md).
-        fx, fy, cx, cy: (N,) intrinsics in pixels.
-        width, height: (N,) image size in pixels.
+        lens: the geo.camera.Intrinsics (fx, fy, cx, cy, width, height in pixels; each (N,) or a scalar).
         max_range: metres; a corner landing farther from the camera (horizontally) refuses the pose.
 
     Returns:
         Footprints: corners (N, 4, 2) in tl, tr, br, bl order, ok (N,) and the reason of each refused pose.
     """
+    fx, fy, cx, cy, width, height = lens
     x, y, alt = (np.asarray(a, np.float64) for a in (x, y, alt))
     fx, fy, cx, cy = (np.asarray(a, np.float64) * np.ones_like(x) for a in (fx, fy, cx, cy))
     rot = rotation(roll, pitch, yaw)
@@ -127,7 +127,7 @@ class TerrainFootprints(Footprints):
         return self.outline
 
 
-def terrain_footprints(x, y, cam_z, roll, pitch, yaw, fx, fy, cx, cy, width, height, terrain, max_range: float,
+def terrain_footprints(x, y, cam_z, roll, pitch, yaw, lens: Intrinsics, terrain, max_range: float,
                        per_edge: int = EDGE_SAMPLES) -> TerrainFootprints:
     """Footprints where the rays through points along each image edge meet a terrain.
 
@@ -135,8 +135,7 @@ def terrain_footprints(x, y, cam_z, roll, pitch, yaw, fx, fy, cx, cy, width, hei
         x, y: (N,) camera positions, metres.
         cam_z: (N,) camera heights in the terrain's datum (terrain.camera_heights).
         roll, pitch, yaw: (N,) attitude, degrees.
-        fx, fy, cx, cy: (N,) intrinsics in pixels.
-        width, height: (N,) image size.
+        lens: the geo.camera.Intrinsics (each field (N,) or a scalar).
         terrain: the geo.terrain.Terrain.
         max_range: metres; a boundary ray meeting the ground farther from the camera refuses the pose.
         per_edge: boundary points per edge, corners included.
@@ -145,6 +144,7 @@ def terrain_footprints(x, y, cam_z, roll, pitch, yaw, fx, fy, cx, cy, width, hei
         TerrainFootprints: outline (N, K, 2), corners (N, 4, 2), ok and the reason of each refused pose (the
         first of its rays' reasons).
     """
+    fx, fy, cx, cy, width, height = lens
     x, y, cam_z = (np.asarray(a, np.float64) for a in (x, y, cam_z))
     n = len(x)
     fx, fy, cx, cy = (np.asarray(a, np.float64) * np.ones_like(x) for a in (fx, fy, cx, cy))

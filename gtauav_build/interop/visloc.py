@@ -47,6 +47,7 @@ from ..pairing.build import PairOptions, build_pairs
 from ..tables.atomic import atomic_path
 from ..tables.format import TABLES, write_dataset_table
 from ..tables.geoparquet import read_table
+from ..tables.labels import Thresholds
 from ..tables.lock import locked
 from ..tables.manifest import MANIFEST_NAME, begin_section, commit_section, read_manifest
 from ..tiles.maps import MAPS_DIR, combine_maps, map_dir
@@ -76,8 +77,8 @@ class VisLocOptions:
     test_flights: list[str] | None = None
     test_fraction: float = 0.2
     seed: int = 0
-    pos: float = 0.39
-    semi: float = 0.14
+    pos: float = Thresholds.pos
+    semi: float = Thresholds.semi
     workers: int = field(default_factory=default_workers)  # threads tiling each map
     dem: Path | None = None  # heights read as above the DEM's datum (sea level), footprints on the DEM
     offsets: list[int] = field(default_factory=lambda: [0])

@@ -63,7 +63,7 @@ STRONG = 3
 @dataclass
 class LocalizeOptions:
     """`gtauav localize`'s settings: top-K, the ranking (eval's options), matching, workers."""
-    top_k: int = 5
+    top_k: int = 20  # as cli/options.py TOP_K
     # split, which queries (every one by default: a query without a positive is localized and measured too),
     # gallery, query location, embedding batch
     ranking: EvalOptions = field(default_factory=lambda: EvalOptions(queries="all"))

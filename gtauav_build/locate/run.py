@@ -30,7 +30,7 @@ from pyarrow import csv
 from tqdm import tqdm
 
 from ..errors import DatasetError, InputError, UsageError
-from ..geo.camera import intrinsics_from_fov
+from ..geo.camera import Intrinsics, intrinsics_from_fov
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import footprints
 from ..interop.photos import camera, capture_time, find_photos, photo_attitude, photo_height, read_photo
@@ -142,7 +142,8 @@ def read_camera(photo: Photo, opts: LocateOptions) -> None:
     area = math.nan
     known = np.isfinite([fx, angles["roll"], angles["pitch"]]).all() and alt is not None
     if known:  # the footprint the pose predicts: a match of another scale is refused (estimate.py)
-        fp = footprints([0.0], [0.0], [alt], [angles["roll"]], [angles["pitch"]], [0.0], fx, fy, cx, cy, w, h, 1e5)
+        fp = footprints([0.0], [0.0], [alt], [angles["roll"]], [angles["pitch"]], [0.0], Intrinsics(fx, fy, cx, cy, w, h),
+                        1e5)
         area = float(abs(polygon_area(fp.corners))[0]) if fp.ok[0] else math.nan
     photo.camera = QueryCamera(w, h, fx, fy, cx, cy, angles["roll"], angles["pitch"], angles["yaw"], area,
                                math.nan if alt is None else alt)

@@ -39,7 +39,7 @@ from pyarrow import csv
 from tqdm import tqdm
 
 from ..errors import InputError, UsageError
-from ..geo.camera import intrinsics_from_fov
+from ..geo.camera import Intrinsics, intrinsics_from_fov
 from ..geo.crs import lonlat_to_dataset
 from ..geo.footprint import footprints
 from ..interop.photos import find_photos
@@ -336,7 +336,7 @@ def _cameras(source: Path, w: int, h: int, height, roll, pitch, yaw, hfov, opts:
         r, p, y = (float(a[i]) for a in (roll, pitch, yaw))
         area = math.nan
         if np.isfinite([height[i], r, p]).all():
-            fp = footprints([0.0], [0.0], [height[i]], [r], [p], [0.0], fx, fy, cx, cy, w, h, 1e5)
+            fp = footprints([0.0], [0.0], [height[i]], [r], [p], [0.0], Intrinsics(fx, fy, cx, cy, w, h), 1e5)
             area = float(abs(polygon_area(fp.corners))[0]) if fp.ok[0] else math.nan
         cams.append(QueryCamera(w, h, fx, fy, cx, cy, r, p, y if np.isfinite(y) else math.nan, area, float(height[i])))
     return cams

@@ -22,7 +22,7 @@ import shapely
 
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
-from ..geo.camera import resolve_intrinsics
+from ..geo.camera import Intrinsics, resolve_intrinsics
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, EDGE_SAMPLES, TerrainFootprints, corner_polygons, footprints, terrain_footprints
 from ..geo.terrain import ALT_REFS, open_dem
@@ -46,8 +46,8 @@ PAIR_BLOCK = 1 << 17  # footprints paired (and polygons made) at a time: bounded
 @dataclass
 class PairOptions:
     """`gtauav pair`'s settings (docs/formats.md); the manifest records them."""
-    pos: float = 0.39
-    semi: float = 0.14
+    pos: float = Thresholds.pos
+    semi: float = Thresholds.semi
     zooms: list[int] | None = None
     split: str = "same-area"
     test_fraction: float = 0.2
@@ -477,8 +477,8 @@ def _footprints(poses: Poses, run: _Run):
         safe = lambda a, fill: np.where(ok, a, fill)  # noqa: E731 (keep refused rows finite)
         fp = footprints(
             safe(poses.x, 0.0), safe(poses.y, 0.0), safe(poses.alt, 1.0), safe(poses.roll, 0.0),
-            safe(poses.pitch, -90.0), safe(poses.yaw, 0.0), safe(fx, 1.0), safe(fy, 1.0), safe(cx, 0.5),
-            safe(cy, 0.5), safe(poses.width, 1.0), safe(poses.height, 1.0), run.options.max_range,
+            safe(poses.pitch, -90.0), safe(poses.yaw, 0.0), Intrinsics(safe(fx, 1.0), safe(fy, 1.0), safe(cx, 0.5),
+            safe(cy, 0.5), safe(poses.width, 1.0), safe(poses.height, 1.0)), run.options.max_range,
         )
     poses.refuse(ok & ~fp.ok, lambda i: fp.reason[i])
     ok = np.flatnonzero(poses.ok)
@@ -522,8 +522,8 @@ def _terrain_footprints(poses: Poses, run: _Run, fx, fy, cx, cy) -> TerrainFootp
         out.reason[rows] = why
         go = rows[why == None]  # noqa: E711
         fp = terrain_footprints(poses.x[go], poses.y[go], z[why == None], poses.roll[go], poses.pitch[go],  # noqa: E711
-                                poses.yaw[go], fx[go], fy[go], cx[go], cy[go], poses.width[go], poses.height[go],
-                                terrain, run.options.max_range)
+                                poses.yaw[go], Intrinsics(fx[go], fy[go], cx[go], cy[go], poses.width[go],
+                                                          poses.height[go]), terrain, run.options.max_range)
         out.corners[go], out.outline[go], out.ok[go], out.reason[go] = fp.corners, fp.outline, fp.ok, fp.reason
     return out
 

@@ -24,9 +24,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from ..geo.camera import resolve_intrinsics
+from ..geo.camera import Intrinsics, resolve_intrinsics
 from ..geo.crs import lonlat_to_dataset
 from ..geo.footprint import footprints
+from ..tables.labels import Thresholds
 from ..tiles.grid import TileGrid
 from .iou import polygon_area
 from .pairs import TileIndex, pair_footprints
@@ -84,8 +85,8 @@ def footprints_on_map(poses_path, grid: TileGrid, crs_wkt: str | None):
         p.x[ok], p.y[ok] = lonlat_to_dataset(p.lon[ok], p.lat[ok], crs_wkt, str(poses_path))
     fx, fy, cx, cy = resolve_intrinsics(p.fx, p.fy, p.cx, p.cy, p.hfov, p.vfov, p.width, p.height)
     rows = np.flatnonzero(ok)
-    fp = footprints(p.x[rows], p.y[rows], p.alt[rows], p.roll[rows], p.pitch[rows], p.yaw[rows], fx[rows], fy[rows],
-                    cx[rows], cy[rows], p.width[rows], p.height[rows], 10000.0)
+    fp = footprints(p.x[rows], p.y[rows], p.alt[rows], p.roll[rows], p.pitch[rows], p.yaw[rows],
+                    Intrinsics(fx[rows], fy[rows], cx[rows], cy[rows], p.width[rows], p.height[rows]), 10000.0)
     minx, miny, maxx, maxy = grid.bounds
     c = fp.corners
     inside = fp.ok & (c[..., 0] >= minx).all(1) & (c[..., 0] <= maxx).all(1) & (c[..., 1] >= miny).all(1) \
@@ -140,8 +141,8 @@ def positives_by_level(corners, areas, grid: TileGrid, offsets: list[int], pos: 
     return out
 
 
-def choose_zooms(poses_path, grid: TileGrid, crs_wkt: str | None, offsets: list[int], pos: float = 0.39,
-                 on_map: tuple | None = None) -> LevelChoice:
+def choose_zooms(poses_path, grid: TileGrid, crs_wkt: str | None, offsets: list[int],
+                 pos: float = Thresholds.pos, on_map: tuple | None = None) -> LevelChoice:
     """The levels at which every pose on the map gets a positive at ``pos`` (module docstring).
 
     Args:

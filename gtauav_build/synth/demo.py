@@ -166,7 +166,7 @@ def _world(out: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> tuple[Path
 def _build_dataset(out: Path, cfg: DemoConfig, seed: int, overwrite: bool):
     """Stages 1-4: world, tiles, poses, rendered views, pairs; returns the dataset and the tiling summary."""
     from ..tiles.pyramid import TileOptions, build_pyramid
-    from .render_run import render_poses
+    from .render_run import RenderOptions, render_poses
 
     mosaic_path, satellite = _world(out, cfg, seed, overwrite)
     dsm, dem = _surfaces(out, cfg, seed) if cfg.world == 2 else (None, None)
@@ -180,7 +180,8 @@ def _build_dataset(out: Path, cfg: DemoConfig, seed: int, overwrite: bool):
         ranges = PoseRanges(alt=cfg.alt, width=cfg.view[0], height=cfg.view[1])
         write_poses(poses_path, sample_poses(bounds, cfg.poses, seed=seed, ranges=ranges), overwrite=True)
     log.info("[3/7] rendering drone views" + (" in 3D, each under its own sun" if dsm else ""))
-    render_poses(dataset, mosaic_path, poses_path, style="mild", seed=seed, overwrite=overwrite, dem=dem, dsm=dsm)
+    render_poses(dataset, mosaic_path, poses_path, RenderOptions(style="mild", seed=seed, dem=dem, dsm=dsm),
+                 overwrite=overwrite)
     log.info("[4/7] pairing")
     build_pairs(dataset, poses_path, PairOptions(seed=seed, dem=dem), overwrite=True)
     return dataset, tiles

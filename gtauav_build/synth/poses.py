@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 from pyarrow import csv
 
 from ..errors import UsageError
-from ..geo.camera import intrinsics_from_fov
+from ..geo.camera import Intrinsics, intrinsics_from_fov
 from ..geo.footprint import footprints
 from ..tables.atomic import atomic_path, refuse_existing
 
@@ -34,8 +34,8 @@ def _inside(bounds, s: dict, r: PoseRanges) -> np.ndarray:
     """Which candidate poses see ground only, all of it inside ``bounds``."""
     minx, miny, maxx, maxy = bounds
     fx, fy, cx, cy = intrinsics_from_fov(r.hfov, r.vfov, r.width, r.height)
-    fp = footprints(s["x"], s["y"], s["alt"], s["roll"], s["pitch"], s["yaw"], fx, fy, cx, cy,
-                    r.width, r.height, max_range=1e7)
+    fp = footprints(s["x"], s["y"], s["alt"], s["roll"], s["pitch"], s["yaw"],
+                    Intrinsics(fx, fy, cx, cy, r.width, r.height), max_range=1e7)
     c = fp.corners
     return fp.ok & (c[..., 0].min(1) >= minx) & (c[..., 0].max(1) <= maxx) & \
         (c[..., 1].min(1) >= miny) & (c[..., 1].max(1) <= maxy)

@@ -43,11 +43,34 @@ log = get_logger("render")
 VIEWS_PER_CHUNK = 16  # views per task: a task's overhead on a cluster is a few milliseconds, a view about 20
 
 
+@dataclass
+class RenderOptions:
+    """`gtauav render`'s settings.
+
+    size: (width, height) of every view, overriding the file's. style: the domain gap (synth/render.py STYLES).
+    seed: the style's seed (each view's own depends on its row). workers: threads drawing views (default: one
+    per core, at most 8). camera: defaults for the camera columns the file lacks. dem: the ground (a DEM): each
+    pixel's ray meets it instead of flat ground (geo/terrain.py), and the poses' altitudes are measured from it.
+    dsm: the surface (terrain, roofs, trees): each pixel's ray meets it rather than ``dem``, which still measures
+    the altitudes (without ``dem``, the DSM does). alt_ref: the altitude reference of rows without an alt_ref
+    column (asl and takeoff need a DEM or DSM). sun: with a DEM or DSM, light each view (synth/sunlight.py):
+    "AZ,EL" in degrees, "random" (seeded by ``seed`` and the row; the default with a DEM) or "none".
+    """
+
+    size: tuple[int, int] | None = None
+    style: str = "none"
+    seed: int = 0
+    workers: int | None = None
+    camera: CameraDefaults | None = None
+    dem: Path | None = None
+    dsm: Path | None = None
+    alt_ref: str = "agl"
+    sun: str | None = None
+
+
 @locked("dataset")
-def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple[int, int] | None = None,
-                 style: str = "none", seed: int = 0, workers: int | None = None, overwrite: bool = False,
-                 camera: CameraDefaults | None = None, dem: Path | None = None, alt_ref: str = "agl",
-                 executor=None, sun: str | None = None, dsm: Path | None = None) -> RenderSummary:
+def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, options: RenderOptions | None = None,
+                 overwrite: bool = False, executor=None) -> RenderSummary:
     """`gtauav render`: draw every usable pose's view into DATASET/drone/images.
 
     Views already drawn from the same pose and settings are kept (drone/renders.parquet); files gtauav did not draw
@@ -57,20 +80,10 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
         dataset: the dataset directory; its writer lock is held throughout.
         mosaic_path: the orthomosaic to render from.
         poses_path: the pose file.
-        size: (width, height) of every view, overriding the file's.
-        style: the domain gap (synth/render.py STYLES).
-        seed: the style's seed (each view's own depends on its row).
-        workers: threads drawing views (default: one per core, at most 8).
+        options: the RenderOptions (default: every default).
         overwrite: redraw every view, and draw over files gtauav did not draw.
-        camera: defaults for the camera columns the file lacks.
-        dem: the ground (a DEM): each pixel's ray meets it instead of flat ground (geo/terrain.py), and the
-            poses' altitudes are measured from it.
-        alt_ref: the altitude reference of rows without an alt_ref column (asl and takeoff need a DEM or DSM).
-        executor: draw the views on this cluster/executor.py Executor (--dask); default ``workers`` local threads.
-        dsm: the surface (terrain, roofs, trees): each pixel's ray meets it rather than ``dem``, which still
-            measures the altitudes (without ``dem``, the DSM does).
-        sun: with a DEM or DSM, light each view (synth/sunlight.py): "AZ,EL" in degrees, "random" (seeded by ``seed`` and
-            the row; the default with a DEM) or "none".
+        executor: draw the views on this cluster/executor.py Executor (--dask); default ``options.workers`` local
+            threads.
 
     Returns:
         The RenderSummary; refused rows and failed views are in it and in drone/render_rejects.csv.
@@ -78,9 +91,11 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     Raises:
         InputError: no view rendered or kept.
     """
-    sun_spec = _check_options(style, size, sun, dem or dsm)
+    o = options or RenderOptions()
+    size, style, seed, dem, dsm, alt_ref = o.size, o.style, o.seed, o.dem, o.dsm, o.alt_ref
+    sun_spec = _check_options(style, size, o.sun, dem or dsm)
     t0 = time.perf_counter()
-    poses = load_poses(poses_path, camera)
+    poses = load_poses(poses_path, o.camera)
     digests = poses.digests()  # of the rows as read, before any CRS conversion (pair takes them there too)
     out_dir = Path(dataset) / "drone" / "images"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -102,7 +117,7 @@ def render_poses(dataset: Path, mosaic_path: Path, poses_path: Path, size: tuple
     failed = [(j[0]["image"], f"{out_dir / j[0]['image']} leads outside {out_dir} (a symlink); not written")
               for j in escaping]
     # local threads unless given an executor (--dask), which its owner closes
-    with nullcontext(executor) if executor is not None else open_executor(workers=workers) as running:
+    with nullcontext(executor) if executor is not None else open_executor(workers=o.workers) as running:
         failed += _draw(todo, source, style, seed, out_dir, running, sun_spec,
                         lambda job: journal.done(job[0]["image"], digests[job[3]], settings[job[0]["image"]],
                                                  out_dir / job[0]["image"], suns[job[0]["image"]]))
