@@ -9,6 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from gtauav_build.tables.format import TABLES, Columns, markdown_table, write_dataset_table
+from gtauav_build.tables.reports import markdown_folders
 
 from .conftest import invoke
 from .test_interop import gta_root
@@ -25,6 +26,11 @@ def test_brace_names_expand_as_written():
 @pytest.mark.parametrize("name", sorted(TABLES))
 def test_the_docs_hold_the_formats_column_table(name):
     assert markdown_table(name) in DOCS.read_text(), f"docs/formats.md: regenerate the {name} table"
+
+
+def test_the_docs_hold_every_run_folder():
+    """docs/formats.md's "Run folders" is tables/reports.py's markdown_folders(), word for word."""
+    assert markdown_folders() in DOCS.read_text(), "docs/formats.md: regenerate the run folders from markdown_folders()"
 
 
 def _check_written(path: Path, name: str, geometry: bool) -> set:

@@ -5,6 +5,7 @@ function is still a cycle.
 """
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -203,3 +204,65 @@ def test_the_label_thresholds_are_written_once():
                for node in ast.walk(ast.parse(f.read_text()))
                if isinstance(node, ast.Constant) and not isinstance(node.value, bool) and node.value in (0.39, 0.14)]
     assert not spelled, spelled
+
+
+def _code_strings(tree):
+    """(line, text) of every string constant that code builds: docstrings, help= / epilog= text and the CLI's
+    *EXAMPLES* pages left out (they teach the names, they do not open the files)."""
+    prose = set()
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(node, (ast.Module, ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and body:
+            if isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+                prose.add(id(body[0].value))
+        text = None
+        if isinstance(node, ast.keyword) and node.arg in ("help", "epilog"):
+            text = node.value
+        elif isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and "EXAMPLES" in t.id for t in node.targets):
+            text = node.value
+        if text is not None:
+            prose.update(id(sub) for sub in ast.walk(text))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in prose:
+            yield node.lineno, node.value
+
+
+def _spelled(names, owners, whole_only: bool) -> list[str]:
+    """Where a string in code spells one of ``names`` outside the ``owners`` modules: anywhere in the string, or
+    (``whole_only``) as the whole string."""
+    word = re.compile(r"(?<![\w.-])(" + "|".join(map(re.escape, names)) + r")(?![\w-])")
+    found = []
+    for f in sorted(ROOT.rglob("*.py")):
+        rel = f.relative_to(ROOT).as_posix()
+        if rel in owners:
+            continue
+        for line, text in _code_strings(ast.parse(f.read_text())):
+            hit = (text.strip("/") in names) if whole_only else word.search(text)
+            if hit:
+                found.append(f"{rel}:{line}: {text[:60]!r}")
+    return found
+
+
+def test_run_file_names_are_spelled_only_by_their_owner():
+    """#38: every file of a run folder (metrics.json, localized.parquet, index.json, ...) is named once, in
+    tables/reports.py; writers, readers and the CLI's echoes take the name from there."""
+    from gtauav_build.tables.reports import RUN_FOLDERS
+
+    names = {n for folder in RUN_FOLDERS.values() for n in folder.names if "." in n}
+    names -= {"tiles.parquet"}  # the index's copy of the dataset's tiles table: the dataset test below covers it
+    assert {"metrics.json", "localized.parquet", "fixes.parquet", "index.json", "runs.parquet"} <= names
+    found = _spelled(sorted(names), {"tables/reports.py"}, whole_only=False)
+    assert not found, f"spell these with tables/reports.py's constants: {found}"
+
+
+def test_dataset_table_paths_are_spelled_only_by_the_format():
+    """#38: a path to a dataset table (pairs.parquet, drone/renders.parquet, dataset.json) is built from
+    tables/format.py (Dataset.table_path) or tables/manifest.py, never from a literal. Error messages may still
+    name a table in their prose."""
+    from gtauav_build.tables.format import TABLES
+    from gtauav_build.tables.manifest import MANIFEST_NAME
+
+    names = {fmt.file for fmt in TABLES.values()} | {Path(fmt.file).name for fmt in TABLES.values()} | {MANIFEST_NAME}
+    owners = {"tables/format.py", "tables/manifest.py", "tables/reports.py"}  # reports.py: the index's tiles.parquet
+    found = _spelled(names, owners, whole_only=True)
+    assert not found, f"build these paths with Dataset.table_path / tables/format.py: {found}"

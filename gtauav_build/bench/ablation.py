@@ -47,6 +47,7 @@ from ..orphans import die_with_parent
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
+from ..tables.reports import ABLATION_PNG, GRID_JSON, RUNS, RUNS_PARQUET, SUMMARY_JSON, SUMMARY_MD
 
 log = get_logger("bench")
 
@@ -172,11 +173,11 @@ def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int],
         raise DatasetError(f"{dataset}: {counts['positive']} positive train pairs cannot fill one batch of "
                            f"{recipe.batch_size}; build a dataset with more train poses")
     data = ds.fingerprints(("pairs", "queries"))
-    grid_file = out / "grid.json"
+    grid_file = out / GRID_JSON
     if grid_file.exists() and not overwrite:
         _check_same_grid(json.loads(grid_file.read_text()), out, dataset, recipe, data)
-    if overwrite and (out / "runs").exists():
-        shutil.rmtree(out / "runs")
+    if overwrite and (out / RUNS).exists():
+        shutil.rmtree(out / RUNS)
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(grid_file, json.dumps(
         {"dataset": str(dataset), "configs": configs, "seeds": seeds, "recipe": asdict(recipe),
@@ -224,7 +225,7 @@ def run_dir(out: Path, config: str, seed: int) -> Path:
     Returns:
         OUT/runs/<config>-s<seed>.
     """
-    return Path(out) / "runs" / f"{config.replace('=', '-')}-s{seed}"
+    return Path(out) / RUNS / f"{config.replace('=', '-')}-s{seed}"
 
 
 def _devices(jobs: int) -> list[str]:
@@ -269,7 +270,7 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
     epochs = max(1, round(recipe.steps * recipe.batch_size / n_pairs))
     if epochs * (n_pairs // recipe.batch_size) > 1.5 * recipe.steps:
         log.warning(f"{config}: one epoch of {n_pairs} pairs is {n_pairs // recipe.batch_size} steps, more than the "
-                    f"budget of {recipe.steps}; the run takes whole epochs (summary.md gives the steps each took)")
+                    f"budget of {recipe.steps}; the run takes whole epochs ({SUMMARY_MD} gives the steps each took)")
     opts = TrainOptions(backbone=recipe.backbone, pretrained=recipe.pretrained, freeze=recipe.freeze,
                         img_size=recipe.img_size, batch_size=recipe.batch_size, lr=recipe.lr,
                         temperature=recipe.temperature, epochs=epochs, seed=seed, eval_every=0,
@@ -332,19 +333,19 @@ def summarize(out: Path, rows: list[dict], configs: list[str], seeds: list[int],
         summary.json's content.
     """
     keys = list(dict.fromkeys(k for r in rows for k in r))
-    write_table(out / "runs.parquet", {k: [r.get(k) for r in rows] for k in keys})
+    write_table(out / RUNS_PARQUET, {k: [r.get(k) for r in rows] for k in keys})
     by = {(r["config"], r["seed"]): r for r in rows}
     table = {c: {m: np.array([by[c, s][m] for s in seeds], float) for m in METRICS} for c in configs}
     effects = {c: {m: effect(table["baseline"][m], table[c][m], m) for m in METRICS} for c in configs[1:]}
-    write_text_atomic(out / "summary.md", _markdown(rows, table, effects, configs, seeds, recipe))
-    _plot(out / "ablation.png", table, configs)
+    write_text_atomic(out / SUMMARY_MD, _markdown(rows, table, effects, configs, seeds, recipe))
+    _plot(out / ABLATION_PNG, table, configs)
     summary = {"configs": configs, "seeds": seeds, "budget_steps": recipe.steps,
                "steps": {c: sorted({r["steps"] for r in rows if r["config"] == c}) for c in configs},
                "mean": {c: {m: float(v.mean()) for m, v in t.items()} for c, t in table.items()},
                "std": {c: {m: float(v.std(ddof=1)) if len(v) > 1 else None for m, v in t.items()}
                        for c, t in table.items()},
                "effects": effects, "claims": {c: CLAIMS[c] for c in configs[1:]}}
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(out / SUMMARY_JSON, json.dumps(summary, indent=2) + "\n")
     return summary
 
 

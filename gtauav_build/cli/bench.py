@@ -43,6 +43,7 @@ def ablation(dataset, out, grid, seeds, quick, steps, jobs, overwrite):
     from dataclasses import replace
 
     from ..bench.ablation import CLAIMS, FULL, QUICK, parse_grid, parse_seeds, run_ablation
+    from ..tables.reports import SUMMARY_MD
 
     configs = parse_grid(grid, quick)
     seed_list = parse_seeds(seeds)
@@ -54,4 +55,4 @@ def ablation(dataset, out, grid, seeds, quick, steps, jobs, overwrite):
         e = summary["effects"][config]
         click.echo(f"{CLAIMS[config]}: R@1 {100 * e['recall@1']['mean']:+.1f} ({e['recall@1']['verdict']}), "
                    f"AP {100 * e['ap']['mean']:+.1f} ({e['ap']['verdict']})")
-    click.echo(str(Path(out) / "summary.md"))
+    click.echo(str(Path(out) / SUMMARY_MD))

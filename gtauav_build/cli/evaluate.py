@@ -60,6 +60,7 @@ def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
     from ..evaluate.run import EvalOptions
     from ..evaluate.run import evaluate as run
     from ..log import get_logger
+    from ..tables.reports import REPORT_MD
 
     opts = EvalOptions(split=queries_from, positives=positives, gallery=gallery, gallery_zooms=gallery_zooms,
                        query_location=query_location, sdm_scale=sdm_scale, batch_size=batch_size, device=device,
@@ -73,4 +74,4 @@ def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
         f"{m['queries']} queries, {m['gallery']} tiles: R@1 {100 * m['recall@1']:.2f}%  R@5 {100 * m['recall@5']:.2f}%  "
         f"AP {100 * m['ap']:.2f}%  SDM@3 {100 * m['sdm@3']:.2f}%  Dis@1 {m['dis@1']:.1f} m"
     )
-    click.echo(str(Path(out) / "report.md"))
+    click.echo(str(Path(out) / REPORT_MD))

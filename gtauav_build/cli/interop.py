@@ -29,11 +29,12 @@ Example:
 @overwrite_option
 def import_game4loc(root, dataset, kind, map_px, map_gsd, overwrite):
     """The official GTA-UAV layout (drone/images, satellite/, *-drone2sate-*.json) as a DATASET."""
+    from ..dataset import Dataset
     from ..interop.game4loc_import import import_game4loc as run
     from ..log import log_summary
 
     log_summary("import", run(root, dataset, kind=kind, map_px=map_px, map_gsd=map_gsd, overwrite=overwrite))
-    click.echo(str(Path(dataset) / "pairs.parquet"))
+    click.echo(str(Dataset(dataset).table_path("pairs")))
 
 
 @import_.command("visloc", epilog="""\b
@@ -77,6 +78,7 @@ def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_colum
     Tiles each map (warped to its UTM zone), writes DATASET/visloc_poses.csv,
     links the photos and pairs them; `gtauav train` and `gtauav eval` then run on it.
     """
+    from ..dataset import Dataset
     from ..interop.visloc import VisLocOptions
     from ..interop.visloc import import_visloc as run
     from ..log import log_summary
@@ -86,7 +88,7 @@ def import_visloc(root, dataset, flights, zooms, tile_size, fmt, hfov, yaw_colum
                          test_flights=parse_name_list(test_maps), test_fraction=test_fraction, seed=seed, pos=pos,
                          semi=semi, workers=workers or default_workers(), dem=dem)
     log_summary("import", run(root, dataset, opts, overwrite=overwrite))
-    click.echo(str(Path(dataset) / "pairs.parquet"))
+    click.echo(str(Dataset(dataset).table_path("pairs")))
 
 
 @click.group()

@@ -87,6 +87,7 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
     from ..localize.run import LocalizeOptions
     from ..localize.run import localize as run
     from ..log import get_logger
+    from ..tables.reports import REPORT_MD
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     opts = LocalizeOptions(
@@ -107,4 +108,4 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
         f"{r['dis@1_m']['retrieval']:.1f} m retrieval only"
         + (f"; top-1 positive: median {t1['median_m']:.1f} m" if t1.get("queries") else "")
     )
-    click.echo(str(Path(out) / "report.md"))
+    click.echo(str(Path(out) / REPORT_MD))

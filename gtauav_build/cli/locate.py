@@ -56,6 +56,7 @@ def index(dataset, checkpoint, backbone, pretrained, hub, weights, img_size, see
     """Embed every tile of DATASET once into a gallery index that `gtauav locate` searches."""
     from ..locate.index import build_index
     from ..log import get_logger
+    from ..tables.reports import INDEX_JSON
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     with cluster_from(dask, dask_scheduler_file, dask_dashboard) as executor:  # embedding there, in shards
@@ -63,7 +64,7 @@ def index(dataset, checkpoint, backbone, pretrained, hub, weights, img_size, see
                           batch_size=batch_size, device=device, precision=precision, executor=executor)
     get_logger("index").info(f"{rec['tiles']} tiles, {rec['embedding_dim']}-d, search {rec['search']}; "
                              f"embedded in {rec['seconds_embed']:.1f} s")
-    click.echo(str(Path(out) / "index.json"))
+    click.echo(str(Path(out) / INDEX_JSON))
 
 
 def _near(ctx, param, value):
@@ -109,6 +110,7 @@ def locate(index_dir, photos, out, checkpoint, backbone, pretrained, hub, weight
     from ..locate.run import LocateOptions
     from ..locate.run import locate as run
     from ..log import get_logger
+    from ..tables.reports import FIXES_CSV
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     match = MatchOptions(matcher=matcher, min_inliers=min_inliers, ground_warp=ground_warp, second_pass=second_pass,
@@ -121,7 +123,7 @@ def locate(index_dir, photos, out, checkpoint, backbone, pretrained, hub, weight
     inl = "-" if s["median_inliers"] is None else f"{s['median_inliers']:.0f}"
     get_logger("locate").info(f"located {s['located']} of {s['photos']} photos; median inliers {inl}; "
                               f"{s['seconds']['per_photo']:.2f} s per photo")
-    click.echo(str(Path(out) / "fixes.csv"))
+    click.echo(str(Path(out) / FIXES_CSV))
     if not s["located"]:
         first = next(iter(s["not_located"].values()), "no photo")
         raise click.ClickException(f"no photo located, e.g. {first}")
@@ -178,6 +180,7 @@ def track(index_dir, video, out, poses, srt, checkpoint, backbone, pretrained, h
     from ..locate.track import TrackOptions
     from ..locate.track import track as run
     from ..log import get_logger
+    from ..tables.reports import TRACK_CSV
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
     match = MatchOptions(matcher=matcher, ground_warp=ground_warp, second_pass=second_pass, device=device)
@@ -187,7 +190,7 @@ def track(index_dir, video, out, poses, srt, checkpoint, backbone, pretrained, h
     s = run(index_dir, video, out, opts, srt=srt, model=model, checkpoint=checkpoint, overwrite=overwrite, poses=poses)
     get_logger("track").info(f"{s['placed']} of {s['frames']} frames placed ({s['map_fixes']} map fixes, {s['flow']} by "
                              f"flow, {s['none']} predicted); {s['jumps']} jump(s); {s['frames_per_second']:.1f} frames/s")
-    click.echo(str(Path(out) / "track.csv"))
+    click.echo(str(Path(out) / TRACK_CSV))
     if not s["placed"]:
         raise click.ClickException("no frame placed: no keyframe matched the map")
 

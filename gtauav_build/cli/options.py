@@ -87,12 +87,17 @@ def device_callback(ctx, param, value):
     return value
 
 
+def precision_choice(help_text: str):
+    """--precision, one choice list and default (learn/step.py resolve_precision reads them); ``help_text``: what
+    the command autocasts."""
+    return click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto",
+                        show_default=True, help=help_text)
+
+
 def precision_option(f):
     """--precision of the embedding (eval, localize, index, locate)."""
-    return click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto",
-                        show_default=True, help="Autocast precision of the embedding (normalised in fp32); auto: "
-                                                "bf16 on GPUs that have it, fp32 on the CPU and for backbones "
-                                                "with BatchNorm.")(f)
+    return precision_choice("Autocast precision of the embedding (normalised in fp32); auto: bf16 on GPUs that "
+                            "have it, fp32 on the CPU and for backbones with BatchNorm.")(f)
 
 
 def _matcher_callback(ctx, param, value):
@@ -287,15 +292,34 @@ CHECKPOINT = click.option("--checkpoint", type=click.Path(dir_okay=False, exists
 EMBEDDINGS = click.option("--embeddings", type=click.Path(file_okay=False, exists=True, path_type=Path), default=None,
                           help="Folder with queries/gallery embeddings (.parquet with id + embedding, or .npy in table "
                                "order).")
+def hub_option(off_switch: bool = False):
+    """--hub: timm's hub weights; ``off_switch`` adds --no-hub (train, whose recipe can turn the hub on)."""
+    return click.option("--hub/--no-hub" if off_switch else "--hub", default=False,
+                        help="With --pretrained: timm's hub weights for other names (needs a network).")
+
+
+WEIGHTS_HELP = "a local state dict (.pth / .safetensors, timm key names); keys left random are reported"
+
+
+def weights_option(help_prefix: str):
+    """--weights, the backbone's local state dict (train and every command that builds a backbone)."""
+    return click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                        help=f"{help_prefix}{WEIGHTS_HELP}.")
+
+
+def img_size_option(help_text: str):
+    """--img-size, the square input size of a backbone (train and every command that builds one)."""
+    return click.option("--img-size", type=click.IntRange(16, MAX_IMG_SIZE), default=128, show_default=True,
+                        help=help_text)
+
+
 BACKBONE = [
     click.option("--backbone", default=None,
                  help="A timm backbone with no training: random init, or with --pretrained / --weights."),
     click.option("--pretrained", is_flag=True, help="With --backbone: its packaged ImageNet weights (no network)."),
-    click.option("--hub", is_flag=True, help="With --pretrained: timm's hub weights for other names (needs a network)."),
-    click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
-                 help="With --backbone: a local state dict (.pth / .safetensors, timm key names)."),
-    click.option("--img-size", type=click.IntRange(16, MAX_IMG_SIZE), default=128, show_default=True,
-                 help="With --backbone: the square input size."),
+    hub_option(),
+    weights_option("With --backbone: "),
+    img_size_option("With --backbone: the square input size."),
     click.option("--seed", type=int, default=0, show_default=True, help="With --backbone and no weights: the random init."),
 ]
 MODEL_SOURCE = [CHECKPOINT, EMBEDDINGS, *BACKBONE]

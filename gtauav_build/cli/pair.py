@@ -53,6 +53,7 @@ def pair(dataset, poses_path, pos, semi, zooms, split, test_fraction, test_regio
     Writes DATASET/queries.parquet, pairs.parquet and rejects.parquet.
     Positive: IoU > --pos; semi-positive: --semi < IoU <= --pos (strict, as in the paper).
     """
+    from ..dataset import Dataset
     from ..log import log_summary
     from ..pairing.build import PairOptions, build_pairs
     from ..pairing.poses import CameraDefaults
@@ -64,4 +65,4 @@ def pair(dataset, poses_path, pos, semi, zooms, split, test_fraction, test_regio
                        camera=CameraDefaults(hfov, vfov, width, height), dem=dem, alt_ref=alt_ref)
     summary = build_pairs(dataset, poses_path, opts, overwrite=overwrite)
     log_summary("pair", summary)
-    click.echo(str(Path(dataset) / "pairs.parquet"))
+    click.echo(str(Dataset(dataset).table_path("pairs")))

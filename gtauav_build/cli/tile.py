@@ -60,6 +60,7 @@ def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid,
     nothing after a finished one.
     """
     from ..log import get_logger, log_summary
+    from ..tables.format import TABLES
     from ..tiles.pyramid import TileOptions, tile_mosaic
 
     log = get_logger("tile")
@@ -83,4 +84,4 @@ def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid,
         summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite,
                               choose_zooms=choose, executor=executor)
     log_summary("tile", summary)
-    click.echo(str(Path(dataset) / "tiles.parquet"))
+    click.echo(str(Path(dataset) / TABLES["tiles"].file))

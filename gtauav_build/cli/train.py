@@ -7,7 +7,16 @@ from pathlib import Path
 import click
 
 from ..tables.labels import LABEL_SETS
-from .options import Finite, device_callback, renamed
+from .options import (
+    Finite,
+    device_callback,
+    hub_option,
+    img_size_option,
+    overwrite_option,
+    precision_choice,
+    renamed,
+    weights_option,
+)
 
 EXAMPLES = """\b
 Examples:
@@ -30,15 +39,13 @@ Examples:
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Run folder.")
 @click.option("--backbone", default="mobilenetv3_small_100", show_default=True, help="Any timm model name.")
-@click.option("--img-size", type=click.IntRange(16, 2048), default=128, show_default=True)
+@img_size_option("The square input size.")
 @click.option("--separate-weights", is_flag=True, help="One backbone per view instead of shared weights.")
 @click.option("--pretrained/--no-pretrained", default=False,
               help="Start from ImageNet weights that install with the project (no network): "
                    "tf_efficientnet_lite0 (lite1, lite2 with the `pretrained` extra).")
-@click.option("--hub/--no-hub", default=False,
-              help="With --pretrained: timm's hub weights for other names (needs a network).")
-@click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Local backbone weights (.safetensors / .pth, timm key names); keys left random are reported.")
+@hub_option(off_switch=True)
+@weights_option("Backbone weights to start from: ")
 @click.option("--freeze", type=click.IntRange(-1), default=-1, show_default=True,
               help="Freeze the stem and the first N stages (-1: train every layer); faster on CPU.")
 @click.option("--loss", type=click.Choice(["weighted-infonce", "infonce", "triplet"]), default="weighted-infonce",
@@ -75,10 +82,9 @@ Examples:
               help="Gradient norm clipping.")
 @click.option("--warmup-epochs", type=Finite(0, None), default=0.5, show_default=True,
               help="Linear warm-up, in (fractional) epochs, before the cosine decay.")
-@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto", show_default=True,
-              help="Autocast precision of the backbones (the loss is fp32 always); auto: bf16 on GPUs that have "
-                   "it, fp32 on the CPU and for backbones with BatchNorm (bf16 moves their embeddings by 10-17%, "
-                   "docs/training.md); fp16 scales the loss.")
+@precision_choice("Autocast precision of the backbones (the loss is fp32 always); auto: bf16 on GPUs that have it, "
+                  "fp32 on the CPU and for backbones with BatchNorm (bf16 moves their embeddings by 10-17%, "
+                  "docs/training.md); fp16 scales the loss.")
 @click.option("--grad-checkpointing", is_flag=True,
               help="timm's activation checkpointing: less memory for about a third more compute.")
 @click.option("--grad-cache", type=click.IntRange(0), default=0, show_default=True, metavar="CHUNK",
@@ -86,7 +92,7 @@ Examples:
                    "of a small one, with the same gradient. Exact for LayerNorm models (ViT, ConvNeXt) and frozen "
                    "BatchNorm; train-mode BatchNorm sees the chunk's statistics instead of the batch's. 0: off.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
-@click.option("--overwrite", is_flag=True, help="Start over in an --out that holds a run.")
+@overwrite_option
 def train(dataset, out, recipe, resume, overwrite, no_augment, weights, **options):
     """Train a retrieval encoder on DATASET's train pairs; checkpoints in --out (last.pt, best.pt)."""
     import functools

@@ -25,12 +25,13 @@ Examples:
               help="A `gtauav localize` report: also name the photos whose matched heading disagrees with their yaw.")
 def validate(dataset, report, no_decode, texture_threshold, localized):
     """Files, geometry, labels, content and splits of DATASET; exit 1 when an error-level finding exists."""
+    from ..dataset import Dataset
     from ..quality.validate import validate_and_record
 
     rep, path = validate_and_record(dataset, report, decode=not no_decode, texture_threshold=texture_threshold,
                                     localized=localized)
     for line in rep.lines():
         click.echo(line)
-    click.echo(f"report: {path}; flags: {Path(dataset) / 'flags.parquet'}")
+    click.echo(f"report: {path}; flags: {Dataset(dataset).table_path('flags')}")
     if rep.errors:
         sys.exit(1)

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..dataset import Dataset
 from ..tables.atomic import atomic_path, write_text_atomic
+from ..tables.reports import METRICS_JSON, PER_QUERY, PLOTS, REPORT_MD
 
 HEADLINE = ["recall@1", "recall@5", "recall@10", "recall@1%", "ap", "sdm@1", "sdm@3", "sdm@5", "dis@1", "dis@3", "dis@5"]
 
@@ -66,13 +67,13 @@ def write_report(out: Path, result: dict, es, per, opts) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    plots = out / "plots"
+    plots = out / PLOTS
     plots.mkdir(parents=True, exist_ok=True)
     _plot_accuracy(result["accuracy_curve"], plots / "accuracy_vs_distance.png")
     if result["by_altitude"]:
         _plot_altitude(result["by_altitude"], plots / "by_altitude.png")
     example_note = _examples(plots / "examples.png", es, per, opts.examples)
-    write_text_atomic(out / "report.md", _report_text(result, example_note))
+    write_text_atomic(out / REPORT_MD, _report_text(result, example_note))
 
 
 def _plot_accuracy(c: dict, path: Path) -> None:
@@ -148,7 +149,7 @@ def _report_text(result: dict, example_note: str) -> str:
 
 {example_note}
 
-Definitions: docs/metrics.md. All numbers: metrics.json; per query: per_query.parquet.
+Definitions: docs/metrics.md. All numbers: {METRICS_JSON}; per query: {PER_QUERY}.
 """
 
 

@@ -23,6 +23,7 @@ from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
 from ..tables.labels import label_set
 from ..tables.lock import locked
+from ..tables.reports import METRICS_JSON, PER_QUERY
 from . import metrics as M
 from .embeddings import load_embeddings
 from .report import write_report
@@ -343,8 +344,8 @@ def evaluate(
     out = Path(out)
     Dataset.of(dataset).refuse_as_output(out)
     refuse_output(out, "report")
-    if (out / "metrics.json").exists() and not overwrite:
-        raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the report")
+    if (out / METRICS_JSON).exists() and not overwrite:
+        raise DatasetError(f"{out / METRICS_JSON} exists; pass --overwrite to replace the report")
     t0 = time.perf_counter()
     ranked = rank(dataset, opts, embeddings=embeddings, checkpoint=checkpoint, model=model, executor=executor,
                   work=out / SHARDS_DIR)
@@ -370,12 +371,12 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     # metrics.json is the report's commit marker, written last: it goes first (once the new report is
     # computed), so an interrupted --overwrite never leaves one model's metrics beside another's tables
-    (out / "metrics.json").unlink(missing_ok=True)
-    if (out / "per_query.parquet").exists():
+    (out / METRICS_JSON).unlink(missing_ok=True)
+    if (out / PER_QUERY).exists():
         log.info(f"{out}: replacing the report there (an earlier one, or one that was interrupted)")
-    _write_per_query(out / "per_query.parquet", es, per)
+    _write_per_query(out / PER_QUERY, es, per)
     write_report(out, result, es, per, opts)
-    write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
+    write_text_atomic(out / METRICS_JSON, json.dumps(result, indent=2) + "\n")
     return result
 
 

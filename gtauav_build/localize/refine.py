@@ -11,7 +11,6 @@ yaw_source say which rows changed.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,8 @@ from pyarrow import csv
 from ..dataset import Dataset
 from ..errors import DatasetError
 from ..tables.atomic import atomic_path, refuse_existing
-from ..tables.geoparquet import read_table
+from ..tables.manifest import MANIFEST_NAME
+from ..tables.reports import LOCALIZE_REPORT, LOCALIZED, METRICS_JSON, Report
 
 CAMERA_COLUMNS = ("alt", "roll", "pitch", "fx", "fy", "cx", "cy", "width", "height")
 
@@ -29,20 +29,14 @@ CAMERA_COLUMNS = ("alt", "roll", "pitch", "fx", "fy", "cx", "cy", "width", "heig
 def read_localized(folder: Path, dataset=None) -> tuple[pa.Table, dict]:
     """localized.parquet and metrics.json of a finished `gtauav localize` report, checked to be a report on
     ``dataset`` (its queries table as it is now) when given; else a one-line error."""
-    folder = Path(folder)
-    path = folder / "localized.parquet"
-    if not (folder / "metrics.json").exists() or not path.exists():
-        raise DatasetError(f"{folder}: no finished `gtauav localize` report there (metrics.json, localized.parquet)")
-    try:
-        metrics = json.loads((folder / "metrics.json").read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{folder}/metrics.json: not valid JSON ({exc}); rerun `gtauav localize`") from None
-    if not isinstance(metrics, dict) or "localized" not in metrics:
-        raise DatasetError(f"{folder}/metrics.json: not a `gtauav localize` report (an eval report?); give the "
+    report = Report(folder, LOCALIZE_REPORT, needs=(LOCALIZED,))
+    metrics = report.record()
+    if "localized" not in metrics:
+        raise DatasetError(f"{report / METRICS_JSON}: not a `gtauav localize` report (an eval report?); give the "
                            "folder `gtauav localize --out` wrote")
     if dataset is not None:
-        _same_dataset(folder, metrics, Dataset.of(dataset))
-    return read_table(path, ["query_id", "localized", "x", "y"], what="localized table"), metrics
+        _same_dataset(Path(folder), metrics, Dataset.of(dataset))
+    return report.table(LOCALIZED, ["query_id", "localized", "x", "y"]), metrics
 
 
 def _same_dataset(folder: Path, metrics: dict, ds: Dataset) -> None:
@@ -50,7 +44,7 @@ def _same_dataset(folder: Path, metrics: dict, ds: Dataset) -> None:
     recorded = metrics.get("dataset_fingerprint")
     if recorded is None:  # a report from before fingerprints: only a path naming another dataset tells
         named = Path(str(metrics.get("dataset", "")))
-        same = not (named / "dataset.json").is_file() or named.resolve() == ds.path.resolve()
+        same = not (named / MANIFEST_NAME).is_file() or named.resolve() == ds.path.resolve()
     else:
         same = recorded == ds.fingerprints(("queries",))
     if not same:

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..evaluate.report import _save, describe_init
 from ..tables.atomic import write_text_atomic
+from ..tables.reports import LOCALIZED, METRICS_JSON, PLOTS, REPORT_MD
 
 STATS = [("median_m", "median"), ("p75_m", "p75"), ("p90_m", "p90"), ("mean_m", "mean (Dis@1)")]
 
@@ -75,10 +76,10 @@ def write_report(out: Path, result: dict, err: np.ndarray, retrieval_err: np.nda
         retrieval_err: (Q,) retrieval-only error per query.
         ok: (Q,) whether each query was localized.
     """
-    plots = out / "plots"
+    plots = out / PLOTS
     plots.mkdir(parents=True, exist_ok=True)
     _cdf_plot(plots / "error_cdf.png", err, retrieval_err, ok)
-    write_text_atomic(out / "report.md", _report_text(result))
+    write_text_atomic(out / REPORT_MD, _report_text(result))
 
 
 def _altitude_rows(result: dict) -> list[tuple]:
@@ -108,7 +109,7 @@ def _report_text(result: dict) -> str:
   {s['transform']} fit ({s['reproj_px']} px); a match needs {s['min_inliers']} inliers, a view from above
   and a footprint area within {s['scale_tolerance']:g}x of the pose's; errors from the query's {s['query_location']} location.
 - {result['queries']} queries ({s['split']} split), {result['localized']} localized ({100 * result['localized_share']:.1f}%);
-  the others fall back to their top-1 tile centre, flagged in localized.parquet.
+  the others fall back to their top-1 tile centre, flagged in {LOCALIZED}.
 {''.join(f'- note: {n}' + chr(10) for n in result['notes'])}
 ## Refined against retrieval-only
 
@@ -125,7 +126,7 @@ Dis@1 (mean error of the position): refined {_m(d1['refined'])}, retrieval only 
 
 {chr(10).join(f'- {v} queries: {k}' for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])) or 'Every query localized.'}
 
-Per-query reasons: the `reason` column of localized.parquet.
+Per-query reasons: the `reason` column of {LOCALIZED}.
 
 ## Headings
 
@@ -141,5 +142,5 @@ Ranking {sec['rank']:.1f} s; matching {sec['match']:.1f} s = {sec['per_query_wal
 ({result['matching']['workers']} worker(s); median {sec['per_query_median_in_worker']:.3f} s per query in a worker);
 tile features computed {result['matching']['tile_feature_misses']} times, reused {result['matching']['tile_feature_hits']} times.
 
-All numbers: metrics.json; per query: localized.parquet; conventions: docs/localization.md.
+All numbers: {METRICS_JSON}; per query: {LOCALIZED}; conventions: docs/localization.md.
 """

@@ -42,6 +42,7 @@ from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
 from ..tables.images import header_size
 from ..tables.lock import locked
+from ..tables.reports import LOCALIZED, METRICS_JSON
 from ..tiles.maps import lonlat_wkt
 from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
 from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view, read_gray, rematch, sharpen
@@ -382,8 +383,8 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     out = Path(out)
     ds.refuse_as_output(out)
     refuse_output(out, "report")
-    if (out / "metrics.json").exists() and not overwrite:
-        raise DatasetError(f"{out}/metrics.json exists; pass --overwrite to replace the localization report")
+    if (out / METRICS_JSON).exists() and not overwrite:
+        raise DatasetError(f"{out / METRICS_JSON} exists; pass --overwrite to replace the localization report")
     t0 = time.perf_counter()
     terrain = _terrain_source(ds, opts.dem)  # read and checked before anything is embedded
     ranked = rank(ds, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k,
@@ -407,10 +408,10 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
                          "per_query_median_in_worker": float(np.median([r.seconds for r in results])) if results else None,
                          "total": time.perf_counter() - t0}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").unlink(missing_ok=True)  # the commit marker goes first and comes back last
-    _write_localized(out / "localized.parquet", ds, ranked, results, e, k)
+    (out / METRICS_JSON).unlink(missing_ok=True)  # the commit marker goes first and comes back last
+    _write_localized(out / LOCALIZED, ds, ranked, results, e, k)
     write_report(out, result, e.err, e.retrieval_err, e.ok)
-    write_text_atomic(out / "metrics.json", json.dumps(result, indent=2) + "\n")
+    write_text_atomic(out / METRICS_JSON, json.dumps(result, indent=2) + "\n")
     return result
 
 

@@ -41,6 +41,7 @@ from ..tables.folders import refuse_output
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, file_sha256
+from ..tables.reports import INDEX_EMBEDDINGS, INDEX_HNSW, INDEX_JSON, INDEX_TILES
 from ..tables.schema import check
 from ..version import __version__
 
@@ -117,8 +118,8 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
     ds = Dataset.of(dataset)
     ds.refuse_as_output(out)
     refuse_output(out, "index")
-    if (out / "index.json").exists() and not overwrite:
-        raise DatasetError(f"{out}/index.json exists; pass --overwrite to replace the index")
+    if (out / INDEX_JSON).exists() and not overwrite:
+        raise DatasetError(f"{out / INDEX_JSON} exists; pass --overwrite to replace the index")
     if (model is None) == (checkpoint is None):
         raise UsageError("give exactly one of --checkpoint and --backbone")
     ds.require("tiles")
@@ -263,24 +264,24 @@ def write_index(out: Path, ds: Dataset, tiles: pa.Table, embeddings: np.ndarray,
         index.json's content.
     """
     out = Path(out)
-    if (out / "index.json").exists() and not overwrite:
-        raise DatasetError(f"{out}/index.json exists; pass --overwrite to replace the index")
+    if (out / INDEX_JSON).exists() and not overwrite:
+        raise DatasetError(f"{out / INDEX_JSON} exists; pass --overwrite to replace the index")
     if search not in ("auto", "exact", "hnsw"):
         raise UsageError(f"--search {search!r}: choose auto, exact or hnsw")
     kind = ("hnsw" if len(embeddings) >= ANN_FROM else "exact") if search == "auto" else search
     out.mkdir(parents=True, exist_ok=True)
-    (out / "index.json").unlink(missing_ok=True)
+    (out / INDEX_JSON).unlink(missing_ok=True)
     t0 = time.perf_counter()
-    with atomic_path(out / "embeddings.npy") as tmp:
+    with atomic_path(out / INDEX_EMBEDDINGS) as tmp:
         with open(tmp, "wb") as fh:
             np.save(fh, np.ascontiguousarray(embeddings, np.float32))
-    write_table(out / "tiles.parquet", {c: tiles.column(c) for c in tiles.column_names})
-    (out / "hnsw.faiss").unlink(missing_ok=True)
+    write_table(out / INDEX_TILES, {c: tiles.column(c) for c in tiles.column_names})
+    (out / INDEX_HNSW).unlink(missing_ok=True)
     if kind == "hnsw":
         import faiss
 
         graph = build_hnsw(embeddings)
-        with atomic_path(out / "hnsw.faiss") as tmp:
+        with atomic_path(out / INDEX_HNSW) as tmp:
             faiss.write_index(graph, str(tmp))
     record = {
         "format": FORMAT, "version": __version__, "dataset": str(ds.path.resolve()),
@@ -290,7 +291,7 @@ def write_index(out: Path, ds: Dataset, tiles: pa.Table, embeddings: np.ndarray,
         "maps": {str(m.name): {"crs_wkt": m.crs_wkt} for m in ds.maps()}, "multi_map": ds.is_multi_map,
         "seconds_write": time.perf_counter() - t0,
     }
-    write_text_atomic(out / "index.json", json.dumps(record, indent=2) + "\n")
+    write_text_atomic(out / INDEX_JSON, json.dumps(record, indent=2) + "\n")
     return record
 
 
@@ -322,9 +323,9 @@ FINITE_CHUNK = 65536  # embedding rows checked at once (memory-mapped: a gallery
 def read_index_record(path: Path) -> dict:
     """INDEX/index.json, checked against INDEX_RECORD: one-line errors naming the key, its value and the fix."""
     path = Path(path)
-    rec_path = path / "index.json"
+    rec_path = path / INDEX_JSON
     if not rec_path.is_file():
-        raise DatasetError(f"{path}: not a gtauav index (no index.json); build one with `gtauav index DATASET --out {path}`")
+        raise DatasetError(f"{path}: not a gtauav index (no {INDEX_JSON}); build one with `gtauav index DATASET --out {path}`")
     if rec_path.stat().st_size > MAX_RECORD_BYTES:  # ours are a few kB; a larger one is not ours
         raise DatasetError(f"{rec_path}: {rec_path.stat().st_size} bytes, not an index record; "
                            f"rebuild the index with `gtauav index DATASET --out {path} --overwrite`")
@@ -376,13 +377,13 @@ def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
         if now != record["dataset_fingerprint"]:
             raise DatasetError(f"{path}: stale: the tiles of {ds.path} changed since the index was built; rebuild it "
                                f"with `gtauav index {ds.path} ... --out {path} --overwrite`")
-    emb = _open_embeddings(path / "embeddings.npy", rebuild)
-    tiles = read_table(path / "tiles.parquet", TILE_COLUMNS, what="index tile table")
+    emb = _open_embeddings(path / INDEX_EMBEDDINGS, rebuild)
+    tiles = read_table(path / INDEX_TILES, TILE_COLUMNS, what="index tile table")
     want = (record["tiles"], record["embedding_dim"])
     if emb.shape != want or tiles.num_rows != record["tiles"]:
-        raise DatasetError(f"{path}: embeddings.npy is {emb.shape[0]} x {emb.shape[1]} and tiles.parquet has "
-                           f"{tiles.num_rows} rows, but index.json records {want[0]} x {want[1]}; {rebuild}")
-    ann = _open_hnsw(path / "hnsw.faiss", record, rebuild) if record["search"] == "hnsw" else None
+        raise DatasetError(f"{path}: {INDEX_EMBEDDINGS} is {emb.shape[0]} x {emb.shape[1]} and {INDEX_TILES} has "
+                           f"{tiles.num_rows} rows, but {INDEX_JSON} records {want[0]} x {want[1]}; {rebuild}")
+    ann = _open_hnsw(path / INDEX_HNSW, record, rebuild) if record["search"] == "hnsw" else None
     return GalleryIndex(path, record, tiles, emb, ann)
 
 
@@ -422,6 +423,6 @@ def _open_hnsw(file: Path, record: dict, rebuild: str):
                            f"{rebuild}") from None
     if not hasattr(ann, "hnsw") or ann.ntotal != record["tiles"] or ann.d != record["embedding_dim"]:
         raise DatasetError(f"{file}: an index of {ann.ntotal} vectors of {ann.d} dimensions, not the HNSW graph of "
-                           f"{record['tiles']} x {record['embedding_dim']} index.json records; {rebuild}")
+                           f"{record['tiles']} x {record['embedding_dim']} {INDEX_JSON} records; {rebuild}")
     ann.hnsw.efSearch = (record.get("hnsw") or {}).get("efSearch", HNSW_EF_SEARCH)
     return ann

@@ -44,6 +44,7 @@ from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked, reader_lock
+from ..tables.reports import FIXES_CSV, FIXES_PARQUET, INDEX_JSON, INDEX_TILES, SUMMARY_JSON
 from ..tiles.maps import lonlat_wkt
 from .index import GalleryIndex, model_identity, open_index, output_beside, same_model, weights_digest
 
@@ -160,7 +161,7 @@ class _Gallery:
                      else np.full(t.num_rows, None, dtype=object))
         self.xy = np.stack([t.column("center_x").to_numpy(), t.column("center_y").to_numpy()], -1)
         self.bounds = np.stack([t.column(c).to_numpy() for c in ("minx", "miny", "maxx", "maxy")], -1)
-        self.paths = [str(index.dataset.tile_image(p, index.path / "tiles.parquet")) for p in t.column("path").to_pylist()]
+        self.paths = [str(index.dataset.tile_image(p, index.path / INDEX_TILES)) for p in t.column("path").to_pylist()]
         self.crs = {(None if not index.record["multi_map"] else name): m["crs_wkt"]
                     for name, m in index.record["maps"].items()}
 
@@ -204,7 +205,7 @@ def _model(index: GalleryIndex, model, checkpoint: Path | None):
             try:
                 model = build_model(rec["backbone"], rec["img_size"], pretrained=True)
             except UsageError as exc:  # the names come from index.json, not from an option the user gave
-                raise DatasetError(f"{index.path}/index.json: its model (backbone {rec['backbone']!r}, input "
+                raise DatasetError(f"{index.path / INDEX_JSON}: its model (backbone {rec['backbone']!r}, input "
                                    f"{rec['img_size']} px) cannot be rebuilt here ({str(exc).partition(': ')[2][:160]}); "
                                    "give the index's model with --checkpoint or --backbone, or rebuild the index") from None
         else:
@@ -302,8 +303,8 @@ def locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions,
     opts.validate()
     out = Path(out)
     ds = output_beside(index_path, out, "fixes")
-    if (out / "summary.json").exists() and not overwrite:
-        raise DatasetError(f"{out}/summary.json exists; pass --overwrite to replace these fixes")
+    if (out / SUMMARY_JSON).exists() and not overwrite:
+        raise DatasetError(f"{out / SUMMARY_JSON} exists; pass --overwrite to replace these fixes")
     with reader_lock(ds.path):  # its tiles are matched until the end: no `tile --overwrite` meanwhile
         return _locate(index_path, inputs, out, opts, model, checkpoint, recursive)
 
@@ -352,9 +353,9 @@ def _locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions
     ordered = [fixes[id(p)] for p in photos]
     summary = _summary(index, ordered, opts, t_embed, time.perf_counter() - t0)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").unlink(missing_ok=True)
+    (out / SUMMARY_JSON).unlink(missing_ok=True)
     _write_fixes(out, ordered, gallery)
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(out / SUMMARY_JSON, json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -403,12 +404,12 @@ def _write_fixes(out: Path, fixes: list[Fix], gallery: _Gallery) -> None:
              "image_to_ground": pa.list_(pa.float64())}
     table = {k: pa.array(v, type=types.get(k)) for k, v in cols.items()}
     flat = {k: v for k, v in table.items() if k not in ("candidates", "image_to_ground")}  # CSV has no lists
-    with atomic_path(out / "fixes.csv") as tmp:
+    with atomic_path(out / FIXES_CSV) as tmp:
         csv.write_csv(pa.table(flat), tmp)
     if any(wkt is not None for wkt in gallery.crs.values()):
         points = np.array([shapely.Point(ll) if ll[0] is not None else None for ll in lonlat], dtype=object)
-        write_table(out / "fixes.parquet", table, geometry=points, geometry_column="position", crs_wkt=lonlat_wkt())
+        write_table(out / FIXES_PARQUET, table, geometry=points, geometry_column="position", crs_wkt=lonlat_wkt())
     else:  # a local metric frame: the points in its metres, no CRS
         points = np.array([shapely.Point(f.x, f.y) if f.localized else None for f in fixes], dtype=object)
-        write_table(out / "fixes.parquet", table, geometry=points, geometry_column="position", crs_wkt=None)
+        write_table(out / FIXES_PARQUET, table, geometry=points, geometry_column="position", crs_wkt=None)
 

@@ -54,6 +54,7 @@ from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.images import header_size, read_image
 from ..tables.lock import locked, reader_lock
+from ..tables.reports import SUMMARY_JSON, TRACK_CSV, TRACK_GEOJSON, TRACK_GPX, TRACK_PARQUET
 from ..tiles.maps import lonlat_wkt
 from .index import open_index, output_beside
 from .run import _Gallery, _model
@@ -209,8 +210,8 @@ def track(index_path: Path, video: Path, out: Path, opts: TrackOptions, srt: Pat
     opts.validate()
     out = Path(out)
     ds = output_beside(index_path, out, "track")
-    if (out / "track.csv").exists() and not overwrite:
-        raise InputError(f"{out}/track.csv exists; pass --overwrite to replace this track")
+    if (out / TRACK_CSV).exists() and not overwrite:
+        raise InputError(f"{out / TRACK_CSV} exists; pass --overwrite to replace this track")
     with reader_lock(ds.path):
         return _track(index_path, Path(video), out, opts, srt, model, checkpoint, poses)
 
@@ -240,9 +241,9 @@ def _track(index_path, source, out, opts, srt, model, checkpoint, poses) -> dict
     summary = _summary(index, source, frames_in.telemetry, rows, opts, seconds, frames_in.duration)
     summary.update(keyframes=tracker.keyframes, seconds_flow=tracker.seconds["flow"], seconds_map=tracker.seconds["map"],
                    seconds_per_keyframe=tracker.seconds["map"] / max(tracker.keyframes, 1))
-    (out / "summary.json").unlink(missing_ok=True)
+    (out / SUMMARY_JSON).unlink(missing_ok=True)
     _write(out, rows, gallery)
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(out / SUMMARY_JSON, json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -617,16 +618,16 @@ def _write(out: Path, rows: list[dict], gallery: _Gallery) -> None:
     types = {"lat": pa.float64(), "lon": pa.float64(), "x": pa.float64(), "y": pa.float64(),
              "heading_deg": pa.float64(), "uncertainty_m": pa.float64(), "reason": pa.string()}
     table = {k: pa.array(v, type=types.get(k)) for k, v in cols.items()}
-    with atomic_path(out / "track.csv") as tmp:
+    with atomic_path(out / TRACK_CSV) as tmp:
         csv.write_csv(pa.table(table), tmp)
     geo = any(ll[0] is not None for ll in lonlat)
     points = np.array([shapely.Point(ll) if ll[0] is not None else None for ll in lonlat], dtype=object) if geo else \
         np.array([shapely.Point(r["x"], r["y"]) if r["x"] is not None else None for r in rows], dtype=object)
-    write_table(out / "track.parquet", table, geometry=points, geometry_column="position",
+    write_table(out / TRACK_PARQUET, table, geometry=points, geometry_column="position",
                 crs_wkt=lonlat_wkt() if geo else None)
     if geo:
-        _gpx(out / "track.gpx", rows, lonlat)
-        _geojson(out / "track.geojson", rows, lonlat)
+        _gpx(out / TRACK_GPX, rows, lonlat)
+        _geojson(out / TRACK_GEOJSON, rows, lonlat)
 
 
 def _gpx(path: Path, rows, lonlat) -> None:

@@ -308,7 +308,7 @@ def _in_map_metres(fps, qmap, man) -> np.ndarray:
         sel = np.flatnonzero(qmap == name)
         crs = maps[name]["crs_wkt"]
         out[sel] = shapely.transform(fps[sel], lambda xy, crs=crs: np.column_stack(
-            lonlat_to_dataset(xy[:, 0], xy[:, 1], crs, "queries.parquet")))
+            lonlat_to_dataset(xy[:, 0], xy[:, 1], crs, TABLES["queries"].file)))
     return out
 
 

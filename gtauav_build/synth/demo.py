@@ -23,6 +23,7 @@ from ..evaluate.run import EvalOptions, evaluate
 from ..log import get_logger
 from ..pairing.build import PairOptions, build_pairs
 from ..tables.atomic import write_text_atomic
+from ..tables.reports import REPORT_MD, SUMMARY_JSON
 from ..tiles.source import open_mosaic
 from .mosaic import write_mosaic
 from .ortho import write_true_ortho
@@ -115,7 +116,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     loc_opts = LocalizeOptions(top_k=top_k, ranking=EvalOptions(queries="with-positive"))
     loc = localize(dataset, out / "localization", loc_opts, checkpoint=run / "last.pt", overwrite=True)
     summary = _summary(out, dataset, run, cfg, seed, tiles.total, counts, results, loc)
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(out / SUMMARY_JSON, json.dumps(summary, indent=2) + "\n")
     return {**summary, "lines": _lines(out, cfg, summary)}
 
 
@@ -123,7 +124,7 @@ def _built_world(out: Path) -> tuple[int, str] | None:
     """The world generation and satellite season of the demo finished in ``out`` (None: none finished; world 1
     for a summary from before the second world, summer before seasons)."""
     try:
-        config = json.loads((out / "summary.json").read_text())["config"]
+        config = json.loads((out / SUMMARY_JSON).read_text())["config"]
         return int(config.get("world", 1)), str(config.get("satellite_season", "summer"))
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
@@ -248,8 +249,8 @@ def _summary(out: Path, dataset: Path, run: Path, cfg: DemoConfig, seed: int, n_
                          "top1_positive_median_m": loc["top1_positive"]["refined"].get("median_m"),
                          "median_m": loc["refined"]["median_m"], "dis@1_refined_m": loc["dis@1_m"]["refined"],
                          "dis@1_retrieval_m": loc["dis@1_m"]["retrieval"],
-                         "report": str(out / "localization" / "report.md")},
-        "reports": {k: str(out / f"report-{k}" / "report.md") for k in results},
+                         "report": str(out / "localization" / REPORT_MD)},
+        "reports": {k: str(out / f"report-{k}" / REPORT_MD) for k in results},
         "config": asdict(cfg),
         "seed": seed,
     }
@@ -277,5 +278,5 @@ def _lines(out: Path, cfg: DemoConfig, summary: dict) -> list[str]:
                   f"refined vs {lo['dis@1_retrieval_m']:.1f} m retrieval only"]
     lines += ["", f"{BACKBONE}, ImageNet weights packaged with the project; fine-tuned {cfg.epochs} epochs "
                   f"in {summary['train_seconds'] / 60:.1f} min",
-              f"reports: {out}/report-*/report.md, {out}/localization/report.md; numbers: {out / 'summary.json'}"]
+              f"reports: {out}/report-*/{REPORT_MD}, {out / 'localization' / REPORT_MD}; numbers: {out / SUMMARY_JSON}"]
     return lines

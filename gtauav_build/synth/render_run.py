@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from ..cluster.cache import forget, shared
 from ..cluster.pools import open_executor
+from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import resolve_intrinsics
 from ..geo.crs import lonlat_to_dataset
@@ -143,7 +144,7 @@ def _stale_pairs(dataset: Path, poses_path: Path) -> None:
     """Mark the pairing stale when views it paired now show other poses than its queries' (another pose file
     rendered after `gtauav pair`): eval, train and localize then refuse it instead of scoring views against
     another flight's labels."""
-    queries = dataset / "queries.parquet"
+    queries = Dataset(dataset).table_path("queries")
     if not queries.exists():
         return
     try:

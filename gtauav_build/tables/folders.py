@@ -12,9 +12,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import UsageError
+from .manifest import MANIFEST_NAME
+from .reports import INDEX_JSON, METRICS_JSON, SUMMARY_JSON, TRACK_CSV
 
-MARKERS = (("dataset", "dataset.json"), ("index", "index.json"), ("training run", "log.jsonl"),
-           ("training run", "last.pt"), ("report", "metrics.json"), ("track", "track.csv"), ("fixes", "summary.json"))
+MARKERS = (("dataset", MANIFEST_NAME), ("index", INDEX_JSON), ("training run", "log.jsonl"),
+           ("training run", "last.pt"), ("report", METRICS_JSON), ("track", TRACK_CSV), ("fixes", SUMMARY_JSON))
 
 
 def folder_kind(folder: Path) -> tuple[str, str] | None:

@@ -128,7 +128,18 @@ FLAGS = TableFormat("flags.parquet", (
     Columns("file_size, file_mtime_ns", I64, "the image's size and modification time when flagged (-1: no file)"),
 ))
 
-TABLES = {"tiles": TILES, "queries": QUERIES, "pairs": PAIRS, "rejects": REJECTS, "flags": FLAGS}
+RENDERS = TableFormat("drone/renders.parquet", (
+    Columns("image", STR, "the view's file in drone/images/"),
+    Columns("pose_digest", STR, "16-hex digest of the pose row it was drawn from, as read (position, attitude, "
+                                "intrinsics as fractions of the image)"),
+    Columns("settings_digest", STR, "16-hex digest of what drew it: mosaic fingerprint, style, style seed, size, "
+                                    "renderer version; on a DEM also its fingerprint, the camera's height, the sun"),
+    Columns("file_size, file_mtime_ns", I64, "the view's size and modification time just after it was written"),
+    Columns("sun_azimuth, sun_elevation", F64, "degrees: the sun that lit it; null for a view drawn without --dem "
+                                               "(a table written before views had a sun lacks them)"),
+))
+
+TABLES = {"tiles": TILES, "queries": QUERIES, "pairs": PAIRS, "rejects": REJECTS, "flags": FLAGS, "renders": RENDERS}
 
 
 @functools.cache

@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from .geoparquet import read_table, write_table
+from .format import TABLES, write_dataset_table
+from .geoparquet import read_table
 from .manifest import file_stamp
 
-RENDERS = Path("drone") / "renders.parquet"
+RENDERS = Path(TABLES["renders"].file)
 JOURNAL = Path("drone") / "renders.journal.jsonl"
 PENDING = -1  # file_size of a view a run meant to write and did not record (file_stamp's "absent" too)
 
@@ -93,7 +94,7 @@ def write_records(dataset: Path, records: dict[str, dict]) -> None:
     dataset = Path(dataset)
     images = dataset / "drone" / "images"
     names = sorted(n for n, r in records.items() if r["file_size"] != PENDING and (images / n).exists())
-    write_table(dataset / RENDERS, {
+    write_dataset_table(dataset, "renders", {
         "image": np.array(names, dtype=str),
         "pose_digest": np.array([records[n]["pose_digest"] for n in names], dtype=str),
         "settings_digest": np.array([records[n]["settings_digest"] for n in names], dtype=str),

@@ -13,6 +13,7 @@ from ..localize.estimate import QueryCamera, apply, tile_to_ground
 from ..localize.match import Detector, DroneView, MatchOptions, fit_view, read_gray, rematch
 from ..localize.refine import read_localized
 from ..tables.lock import locked
+from ..tables.reports import LOCALIZED
 from .canvas import save_png
 
 INLIER, OUTLINE, TRUTH, ESTIMATE, TEXT = (0, 200, 0), (0, 255, 255), (0, 220, 0), (0, 0, 255), (255, 255, 255)
@@ -23,7 +24,7 @@ def _row(dataset, localized: Path, query_id: str) -> tuple[dict, dict]:
     rows = table.to_pylist()
     row = next((r for r in rows if r["query_id"] == query_id), None)
     if row is None:
-        raise UsageError(f"{Path(localized) / 'localized.parquet'}: no query {query_id!r} "
+        raise UsageError(f"{Path(localized) / LOCALIZED}: no query {query_id!r} "
                          f"(e.g. {', '.join(r['query_id'] for r in rows[:3])})")
     return row, metrics
 

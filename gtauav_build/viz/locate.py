@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..dataset import Dataset
-from ..errors import DatasetError, InputError, UsageError
+from ..errors import InputError, UsageError
 from ..localize.estimate import apply
 from ..localize.match import image_size
-from ..tables.geoparquet import read_table
 from ..tables.images import read_image
+from ..tables.reports import FIXES, FIXES_PARQUET, Report
 from .canvas import save_png, stitch
 
 OUTLINE, FIX, TILE, TEXT = (0, 255, 255), (0, 0, 255), (0, 200, 0), (255, 255, 255)
@@ -34,14 +33,12 @@ def show_locate(fixes: Path, image: str, out: Path, height: int = 480) -> dict:
     Returns:
         {"out": the PNG's path, ...}.
     """
-    fixes = Path(fixes)
-    if not (fixes / "summary.json").is_file():
-        raise DatasetError(f"{fixes}: no finished `gtauav locate` run there (summary.json, fixes.parquet)")
-    summary = json.loads((fixes / "summary.json").read_text())
-    rows = read_table(fixes / "fixes.parquet", ["image", "localized"], what="fixes table").to_pylist()
+    report = Report(fixes, FIXES, needs=(FIXES_PARQUET,))
+    summary = report.record()
+    rows = report.table(FIXES_PARQUET, ["image", "localized"]).to_pylist()
     row = next((r for r in rows if r["image"] == image or Path(r["image"]).name == image), None)
     if row is None:
-        raise UsageError(f"{fixes}/fixes.parquet: no photo {image!r} (e.g. {', '.join(Path(r['image']).name for r in rows[:3])})")
+        raise UsageError(f"{report / FIXES_PARQUET}: no photo {image!r} (e.g. {', '.join(Path(r['image']).name for r in rows[:3])})")
     try:  # the table names the file: read it as any image we did not write (no FIFO, bounded decode)
         photo = read_image(Path(row["image"]), min_side=height)
     except InputError:

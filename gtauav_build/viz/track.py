@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -10,9 +9,9 @@ import numpy as np
 from pyarrow import csv
 
 from ..dataset import Dataset
-from ..errors import DatasetError, InputError
-from ..tables.geoparquet import read_table
+from ..errors import InputError
 from ..tables.lock import locked
+from ..tables.reports import INDEX, TRACK, TRACK_PARQUET, Report
 from .canvas import Canvas, legend, save_png, scale_bar, stitch
 
 COLOURS = {"map": (0, 0, 255), "flow": (0, 220, 255), "none": (255, 0, 255)}  # BGR: red, yellow, magenta
@@ -33,20 +32,17 @@ def show_track(track_dir: Path, out: Path, truth: Path | None = None, max_side: 
     Returns:
         {"out", "frames", "error_median_m"} (the error where a truth was drawn).
     """
-    track_dir = Path(track_dir)
-    if not (track_dir / "summary.json").is_file():
-        raise DatasetError(f"{track_dir}: no finished `gtauav track` there (summary.json, track.parquet)")
-    summary = json.loads((track_dir / "summary.json").read_text())
-    index = json.loads((Path(summary["index"]) / "index.json").read_text())
-    return _draw(Dataset(index["dataset"]), track_dir, summary, out, truth, max_side)
+    report = Report(track_dir, TRACK, needs=(TRACK_PARQUET,))
+    summary = report.record()
+    index = Report(summary["index"], INDEX).record()
+    return _draw(Dataset(index["dataset"]), report, summary, out, truth, max_side)
 
 
 @locked(reads=("ds",))
-def _draw(ds: Dataset, track_dir: Path, summary: dict, out: Path, truth, max_side: int) -> dict:
-    rows = [r for r in read_table(track_dir / "track.parquet", ["frame", "x", "y", "source"], what="track").to_pylist()
-            if r["x"] is not None]
+def _draw(ds: Dataset, track: Report, summary: dict, out: Path, truth, max_side: int) -> dict:
+    rows = [r for r in track.table(TRACK_PARQUET, ["frame", "x", "y", "source"]).to_pylist() if r["x"] is not None]
     if not rows:
-        raise InputError(f"{track_dir}: the track placed no frame; nothing to draw")
+        raise InputError(f"{track.path}: the track placed no frame; nothing to draw")
     xy = np.array([[r["x"], r["y"]] for r in rows])
     truth = Path(truth) if truth is not None else Path(summary["video"]).with_name(
         Path(summary["video"]).stem + ".truth.csv")
