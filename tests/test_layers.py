@@ -18,7 +18,7 @@ LAYERS = [
     {"tables", "geo", "cluster"},
     {"tiles"},
     {"dataset"},
-    {"pairing", "learn"},
+    {"pairing", "learn", "encode"},
     {"evaluate"},
     {"localize", "locate", "synth", "interop", "quality", "viz"},
     {"bench"},

@@ -226,7 +226,7 @@ def cluster_address():
 def test_dask_embeds_and_matches_as_one_process_does(small_dataset, tmp_path, monkeypatch, cluster_address):
     """eval and index embed in shards on the cluster (a model built in memory reaches the workers as a checkpoint
     file); localize matches there. Embeddings, rankings and positions equal the single process's."""
-    from gtauav_build.evaluate import shards
+    from gtauav_build.encode import shards
 
     monkeypatch.setattr(shards, "SHARD_BATCHES", 1)  # several shards of the 160 queries and the gallery
     model = ["--backbone", "resnet18", "--img-size", "32", "--batch-size", "32"]

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from gtauav_build.dataset import Dataset
+from gtauav_build.encode.embed import embed
 from gtauav_build.errors import DatasetError
 from gtauav_build.evaluate import metrics as M
-from gtauav_build.evaluate.embed import embed_dataset
 from gtauav_build.evaluate.run import EvalOptions, select
 from gtauav_build.learn.model import build_model, load_checkpoint
 from gtauav_build.learn.train import TrainOptions, train
@@ -19,7 +20,9 @@ from .conftest import invoke
 
 def recall_on_train(model, ds):
     es = select(ds, EvalOptions(split="train", positives="positive+semipositive"))
-    qe, ge, _ = embed_dataset(None, es, model=model, device="cpu")
+    d = Dataset(ds)
+    qe = embed(model, [d.image(n) for n in es.query_images], "drone", device="cpu")
+    ge = embed(model, [d.tile_image(p) for p in es.tile_paths], "satellite", device="cpu")
     per = M.rank_queries(None, es.positives, es.query_xy, es.tile_xy, query_emb=qe, gallery_emb=ge)
     return M.summarize(per, len(ge))
 

@@ -57,6 +57,7 @@ def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
              gallery, gallery_zooms, query_location,
              sdm_scale, batch_size, device, precision, dask, dask_scheduler_file, dask_dashboard, overwrite):
     """Recall@K, AP, SDM@K, Dis@K and metre-level accuracy of retrieval on DATASET."""
+    from ..cluster.executor import SERIAL
     from ..evaluate.run import EvalOptions
     from ..evaluate.run import evaluate as run
     from ..log import get_logger
@@ -66,7 +67,7 @@ def evaluate(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
                        query_location=query_location, sdm_scale=sdm_scale, batch_size=batch_size, device=device,
                        precision=precision)
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
-    with cluster_from(dask, dask_scheduler_file, dask_dashboard) as executor:  # embedding there, in shards
+    with cluster_from(dask, dask_scheduler_file, dask_dashboard, here=SERIAL) as executor:  # else: shards there
         result = run(dataset, out, opts, embeddings=embeddings, checkpoint=checkpoint, overwrite=overwrite, model=model,
                      executor=executor)
     m = result["metrics"]

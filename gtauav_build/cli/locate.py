@@ -54,12 +54,13 @@ the exit code is 1 only when no photo was located.
 def index(dataset, checkpoint, backbone, pretrained, hub, weights, img_size, seed, out, search, batch_size, device,
           precision, dask, dask_scheduler_file, dask_dashboard, overwrite):
     """Embed every tile of DATASET once into a gallery index that `gtauav locate` searches."""
+    from ..cluster.executor import SERIAL
     from ..locate.index import build_index
     from ..log import get_logger
     from ..tables.reports import INDEX_JSON
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)
-    with cluster_from(dask, dask_scheduler_file, dask_dashboard) as executor:  # embedding there, in shards
+    with cluster_from(dask, dask_scheduler_file, dask_dashboard, here=SERIAL) as executor:  # else: shards there
         rec = build_index(dataset, out, model=model, checkpoint=checkpoint, search=search, overwrite=overwrite,
                           batch_size=batch_size, device=device, precision=precision, executor=executor)
     get_logger("index").info(f"{rec['tiles']} tiles, {rec['embedding_dim']}-d, search {rec['search']}; "

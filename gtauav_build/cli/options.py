@@ -200,13 +200,14 @@ def executor_from(dask: str | None, scheduler_file: Path | None, dashboard: bool
                          dashboard=dashboard)
 
 
-def cluster_from(dask: str | None, scheduler_file: Path | None, dashboard: bool):
-    """A context yielding the Dask executor that --dask / --dask-scheduler-file ask for, or None without them
-    (the command then runs on this machine as it always has)."""
+def cluster_from(dask: str | None, scheduler_file: Path | None, dashboard: bool, here=None):
+    """A context yielding the Dask executor that --dask / --dask-scheduler-file ask for, or ``here`` without
+    them: None where the command opens its own local pool (tile, localize), SERIAL where it embeds in this
+    process (eval, index)."""
     import contextlib
 
     if not (dask or scheduler_file or dashboard):
-        return contextlib.nullcontext(None)
+        return contextlib.nullcontext(here)
     return executor_from(dask, scheduler_file, dashboard)  # which refuses a dashboard without a local cluster
 
 
@@ -346,7 +347,7 @@ def model_from_options(backbone, pretrained, hub, weights, img_size, seed):
         if pretrained or weights or hub:
             raise click.UsageError("--pretrained, --hub and --weights go with --backbone NAME")
         return None
-    from ..evaluate.run import LazyModel
+    from ..encode.source import LazyModel
 
     def build():
         import torch

@@ -93,6 +93,14 @@ class Executor:
         self.close()
 
 
+class SerialExecutor(Executor):
+    """Runs each task here, in turn: the executor a command uses when none is asked for (work that has a
+    faster way to run in this process, such as embedding without shards, takes it)."""
+
+
+SERIAL = SerialExecutor()  # holds nothing: one is enough
+
+
 def failed(task, exc: BaseException, label: Callable[[Any], str] = str) -> TaskFailed:
     """The one-line error of a task that raised.
 

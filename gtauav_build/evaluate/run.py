@@ -13,7 +13,11 @@ import pyarrow as pa
 import shapely
 from tqdm import tqdm
 
+from ..cluster.executor import SERIAL, Executor, SerialExecutor
 from ..dataset import Dataset
+from ..encode.shards import WORK_DIR as SHARDS_DIR  # an executor's embedding shards in the report folder, until merged
+from ..encode.shards import remove_work
+from ..encode.source import ModelSource
 from ..errors import DatasetError, GtauavError, InputError, UsageError
 from ..geo.crs import lonlat_by_map
 from ..learn import EMBED_BATCH
@@ -27,17 +31,8 @@ from ..tables.reports import METRICS_JSON, PER_QUERY
 from . import metrics as M
 from .embeddings import load_embeddings
 from .report import write_report
-from .shards import WORK_DIR as SHARDS_DIR  # an executor's embedding shards in the report folder, until merged
 
 log = get_logger("eval")
-
-
-class LazyModel:
-    """A model built only when it is needed, once the queries, positives and images have been checked
-    (the CLI's --backbone: building and loading weights takes seconds and hundreds of MB)."""
-
-    def __init__(self, build):
-        self.build = build
 
 
 @dataclass
@@ -241,7 +236,7 @@ class Ranked:
 
 
 def rank(dataset: Path, opts: EvalOptions, embeddings: Path | None = None, checkpoint: Path | None = None,
-         model=None, top_n: int | None = None, executor=None, work: Path | None = None) -> Ranked:
+         model=None, top_n: int | None = None, executor: Executor = SERIAL, work: Path | None = None) -> Ranked:
     """Select queries and gallery, embed (or load embeddings) and rank the gallery for every query.
 
     Args:
@@ -257,38 +252,35 @@ def rank(dataset: Path, opts: EvalOptions, embeddings: Path | None = None, check
     Returns:
         Ranked: the EvalSet, the PerQuery results and what produced the embeddings.
     """
-    if sum(x is not None for x in (embeddings, checkpoint, model)) != 1:
-        raise UsageError("give exactly one of --checkpoint, --embeddings and --backbone")
-    return rank_set(select(dataset, opts), opts, embeddings, checkpoint, model, top_n, executor, work)
+    source = ModelSource.one_of(checkpoint, embeddings, model)
+    return rank_set(select(dataset, opts), opts, source, top_n, executor, work)
 
 
-def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, checkpoint: Path | None = None,
-             model=None, top_n: int | None = None, executor=None, work: Path | None = None) -> Ranked:
+def rank_set(es: EvalSet, opts: EvalOptions, source: ModelSource, top_n: int | None = None,
+             executor: Executor = SERIAL, work: Path | None = None) -> Ranked:
     """:func:`rank` of an evaluation set already selected.
 
     Args:
         es: the EvalSet.
-        opts, embeddings, checkpoint, model, top_n, executor, work: as :func:`rank` (one source of embeddings).
+        opts: as :func:`rank`.
+        source: the model or the embeddings folder.
+        top_n, executor, work: as :func:`rank`.
 
     Returns:
         Ranked.
     """
     t0 = time.perf_counter()
-    if embeddings is not None:
-        qe = load_embeddings(embeddings, "queries", es.all_query_ids)[es.query_rows]
-        ge = load_embeddings(embeddings, "gallery", es.all_tile_ids)[es.tile_rows]
+    if source.embeddings is not None:
+        qe = load_embeddings(source.embeddings, "queries", es.all_query_ids)[es.query_rows]
+        ge = load_embeddings(source.embeddings, "gallery", es.all_tile_ids)[es.tile_rows]
         if qe.shape[1] != ge.shape[1]:
-            raise DatasetError(f"{embeddings}: query embeddings are {qe.shape[1]}-d but gallery ones {ge.shape[1]}-d")
-        source = {"embeddings": str(embeddings)}
+            raise DatasetError(f"{source.embeddings}: query embeddings are {qe.shape[1]}-d but gallery ones "
+                               f"{ge.shape[1]}-d")
+        record = {"embeddings": str(source.embeddings)}
     else:
         require_images(es)  # before any model is built or loaded
-        if isinstance(model, LazyModel):
-            model = model.build()
-        from .embed import embed_dataset  # torch: only when a model is scored
-
-        qe, ge, info = embed_dataset(checkpoint, es, batch_size=opts.batch_size, device=opts.device, model=model,
-                                     precision=opts.precision, executor=executor, work=work)
-        source = {"checkpoint": str(checkpoint), **info} if checkpoint is not None else {"untrained": True, **info}
+        qe, ge, info = _embed_set(es, source, opts, executor, work)
+        record = {"checkpoint": str(source.checkpoint), **info} if source.checkpoint else {"untrained": True, **info}
     t_embed = time.perf_counter() - t0
 
     bar = tqdm(total=len(qe), desc="scoring", unit="query", disable=not progress_enabled(), leave=False)
@@ -296,7 +288,23 @@ def rank_set(es: EvalSet, opts: EvalOptions, embeddings: Path | None = None, che
     per = M.rank_queries(None, es.positives, es.query_xy, es.tile_xy, query_emb=qe, gallery_emb=ge,
                          top_n=n, progress=bar.update, distance=es.distance, allow_no_positive=opts.queries == "all")
     bar.close()
-    return Ranked(es, per, source, t_embed)
+    return Ranked(es, per, record, t_embed)
+
+
+def _embed_set(es: EvalSet, source: ModelSource, opts: EvalOptions, executor: Executor, work: Path | None):
+    """The queries' and the gallery's embeddings (encode/embed.py) and the model's record for the report."""
+    from ..encode.embed import embed  # torch: only when a model is scored
+
+    model, info = source.resolve()
+    ds = Dataset(es.dataset)
+    views = (("drone", [ds.image(n) for n in es.query_images]), ("satellite", [ds.tile_image(p) for p in es.tile_paths]))
+    with tqdm(total=sum(len(p) for _, p in views), desc="embedding", unit="img", disable=not progress_enabled(),
+              leave=False) as bar:
+        qe, ge = (embed(model, paths, view, executor, opts.batch_size, opts.device, opts.precision, source.checkpoint,
+                        work, bar.update) for view, paths in views)
+    if not isinstance(executor, SerialExecutor):
+        remove_work(work)
+    return qe, ge, info
 
 
 def require_images(es: EvalSet) -> None:
@@ -320,7 +328,7 @@ def evaluate(
     checkpoint: Path | None = None,
     overwrite: bool = False,
     model=None,
-    executor=None,
+    executor: Executor = SERIAL,
 ) -> dict:
     """`gtauav eval`: score one source of embeddings on a dataset, with a report.
 
@@ -431,5 +439,5 @@ def quick_metrics(dataset: Path, model, device) -> dict:
         es = select(dataset, opts)
     except GtauavError as exc:
         return {"error": str(exc)}
-    r = rank_set(es, opts, model=model)
+    r = rank_set(es, opts, ModelSource(model=model))
     return {k: v for k, v in M.summarize(r.per, r.gallery_size).items() if k in ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")}

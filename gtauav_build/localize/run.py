@@ -29,6 +29,7 @@ import shapely
 from tqdm import tqdm
 
 from ..cluster.cache import cached
+from ..cluster.executor import SERIAL
 from ..cluster.pools import open_executor
 from ..cores import default_workers, usable_cores
 from ..dataset import Dataset
@@ -373,7 +374,8 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
         checkpoint: a `gtauav train` checkpoint; or
         model: an Encoder in memory.
         overwrite: replace a report in ``out``.
-        executor: embed and match on this cluster/executor.py Executor (--dask); default this machine.
+        executor: embed and match on this cluster/executor.py Executor (--dask); None: embed in this process
+            and match on a local pool.
 
     Returns:
         metrics.json's content.
@@ -388,7 +390,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     t0 = time.perf_counter()
     terrain = _terrain_source(ds, opts.dem)  # read and checked before anything is embedded
     ranked = rank(ds, opts.ranking, embeddings=embeddings, checkpoint=checkpoint, model=model, top_n=opts.top_k,
-                  executor=executor, work=out / SHARDS_DIR)
+                  executor=executor or SERIAL, work=out / SHARDS_DIR)
     give_back_freed()  # the embedding's activations: matching starts from the model's own memory
     k = min(opts.top_k, ranked.gallery_size)
     notes = []

@@ -32,9 +32,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from ..cluster.executor import SERIAL, Executor
 from ..dataset import Dataset
+from ..encode.shards import WORK_DIR, remove_work
+from ..encode.source import ModelSource
 from ..errors import DatasetError, UsageError, one_line
-from ..evaluate.shards import WORK_DIR, embed_on, remove_work
 from ..learn import EMBED_BATCH, MAX_IMG_SIZE
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.folders import refuse_output
@@ -92,7 +94,7 @@ def weights_digest(model) -> str:
 @locked("out", reads=("dataset",))
 def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, search: str = "auto",
                 overwrite: bool = False, batch_size: int = EMBED_BATCH, device: str | None = None, precision: str = "auto",
-                executor=None) -> dict:
+                executor: Executor = SERIAL) -> dict:
     """`gtauav index`: embed every tile of a dataset and write the search index.
 
     Args:
@@ -105,14 +107,13 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
         batch_size: tiles per batch.
         device: the torch device.
         precision: autocast of the backbone.
-        executor: embed in shards on this cluster/executor.py Executor (--dask), kept in OUT/.embedding until
-            merged into embeddings.npy.
+        executor: SERIAL embeds here; another cluster/executor.py Executor (--dask) in shards, kept in
+            OUT/.embedding until merged into embeddings.npy.
 
     Returns:
         index.json's content.
     """
-    from ..learn.data import embed_images, pick_device
-    from ..learn.model import load_checkpoint
+    from ..encode.embed import embed
 
     out = Path(out)
     ds = Dataset.of(dataset)
@@ -120,8 +121,7 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
     refuse_output(out, "index")
     if (out / INDEX_JSON).exists() and not overwrite:
         raise DatasetError(f"{out / INDEX_JSON} exists; pass --overwrite to replace the index")
-    if (model is None) == (checkpoint is None):
-        raise UsageError("give exactly one of --checkpoint and --backbone")
+    source = ModelSource.one_of(checkpoint, model=model, accepts=("checkpoint", "model"))
     ds.require("tiles")
     tiles = ds.read("tiles", TILE_COLUMNS + (["map"] if ds.is_multi_map else []))
     tiles = tiles.select([c for c in TILE_COLUMNS + ["map"] if c in tiles.column_names])
@@ -129,21 +129,12 @@ def build_index(dataset, out: Path, model=None, checkpoint: Path | None = None, 
     missing = [str(p) for p in paths if not p.is_file()]
     if missing:
         raise DatasetError(f"{len(missing)} tile image(s) missing, e.g. {missing[0]}; rerun `gtauav tile`")
-    if checkpoint is not None:
-        model, _ = load_checkpoint(checkpoint)
-    elif hasattr(model, "build"):
-        model = model.build()
+    model, _ = source.resolve()
     t0 = time.perf_counter()
-    if executor is None:
-        dev = pick_device(device)
-        model.to(dev)
-        emb = embed_images(model, paths, "satellite", batch_size, dev, precision=precision)
-    else:
-        emb = embed_on(executor, model, checkpoint, paths, "satellite", batch_size, device, precision, out / WORK_DIR)
+    emb = embed(model, paths, "satellite", executor, batch_size, device, precision, checkpoint, out / WORK_DIR)
     model_id = {**model_identity(model, checkpoint), "weights_digest": weights_digest(model)}
     record = write_index(out, ds, tiles, emb, model_id, search, overwrite=True)
-    if executor is not None:
-        remove_work(out / WORK_DIR)
+    remove_work(out / WORK_DIR)
     record["seconds_embed"] = time.perf_counter() - t0
     return record
 

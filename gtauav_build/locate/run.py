@@ -29,6 +29,8 @@ import shapely
 from pyarrow import csv
 from tqdm import tqdm
 
+from ..cluster.executor import SERIAL
+from ..encode.source import ModelSource
 from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import Intrinsics, intrinsics_from_fov
 from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
@@ -193,7 +195,7 @@ class _Gallery:
 def _model(index: GalleryIndex, model, checkpoint: Path | None):
     """The model the index was built with: the one given (checked against the index's record) or rebuilt
     from the record (a checkpoint, or a packaged pretrained backbone)."""
-    from ..learn.model import build_model, load_checkpoint
+    from ..learn.model import build_model
 
     rec = index.record["model"]
     if model is None and checkpoint is None:
@@ -211,10 +213,7 @@ def _model(index: GalleryIndex, model, checkpoint: Path | None):
         else:
             raise UsageError(f"{index.path}: built with a {rec.get('init', {}).get('kind')} {rec['backbone']}; give the "
                              "same model options as `gtauav index` had (--backbone, --weights or --checkpoint)")
-    if checkpoint is not None:
-        model, _ = load_checkpoint(checkpoint)
-    elif hasattr(model, "build"):
-        model = model.build()
+    model, _ = (ModelSource(checkpoint=checkpoint) if checkpoint is not None else ModelSource(model=model)).resolve()
     asked = model_identity(model, checkpoint)
     why = same_model(rec, asked) or (None if rec.get("weights_digest") == weights_digest(model) else
                                      "weights that differ from the index's (another seed or weights file)")
@@ -225,12 +224,9 @@ def _model(index: GalleryIndex, model, checkpoint: Path | None):
 
 
 def _embed(model, photos: list[Photo], opts: LocateOptions) -> np.ndarray:
-    from ..learn.data import embed_images, pick_device
+    from ..encode.embed import embed
 
-    dev = pick_device(opts.device)
-    model.to(dev)
-    return embed_images(model, [p.path for p in photos], "drone", opts.batch_size, dev,
-                        precision=opts.precision).astype(np.float32)
+    return embed(model, [p.path for p in photos], "drone", SERIAL, opts.batch_size, opts.device, opts.precision)
 
 
 @dataclass

@@ -473,11 +473,9 @@ class _Tracker:
         if centre is None or not np.isfinite(centre).all():
             if self.model is None:
                 self.model = self._model()
-            from ..learn.data import embed_images, pick_device
+            from ..encode.embed import embed
 
-            dev = pick_device(self.opts.device)
-            self.model.to(dev)
-            emb = embed_images(self.model, [path], "drone", 1, dev).astype(np.float32)
+            emb = embed(self.model, [path], "drone", batch_size=1, device=self.opts.device)
             subset = None if self.opts.near is None else self.gallery.near_lonlat(*self.opts.near, self.opts.radius)
             if subset is not None and not len(subset):
                 raise UsageError(f"--near {self.opts.near[0]},{self.opts.near[1]} --radius {self.opts.radius:g}: no "
