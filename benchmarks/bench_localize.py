@@ -25,9 +25,9 @@ sys.path.insert(0, str(ROOT))
 
 from gtauav_build.dataset import Dataset  # noqa: E402
 from gtauav_build.evaluate.run import EvalOptions, rank  # noqa: E402
-from gtauav_build.localize import run as L  # noqa: E402
-from gtauav_build.localize.match import MatchOptions  # noqa: E402
 from gtauav_build.log import configure  # noqa: E402
+from gtauav_build.matching import run as L  # noqa: E402
+from gtauav_build.matching.match import MatchOptions  # noqa: E402
 
 
 def one(ds, ckpt, out, k, match, workers=None):

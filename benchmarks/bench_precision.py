@@ -3,7 +3,7 @@
     gtauav demo --quick --out Q --epochs 1          # the quick demo's dataset (Q/dataset)
     python benchmarks/bench_precision.py Q/dataset --out PREC --seeds 0,1,2,3,4
 
-Each (precision, seed) trains the demo's own recipe (synth/demo.py `train_options`: EfficientNet-Lite0,
+Each (precision, seed) trains the demo's own recipe (pipeline/demo.py `train_options`: EfficientNet-Lite0,
 96 px, --freeze 2, 20 epochs on the positive pairs) and is scored by eval's code on RUN/last.pt, in fp32,
 as the demo scores it. Runs are kept under PREC/runs/<precision>-s<seed>/ and a rerun skips finished ones.
 
@@ -32,7 +32,7 @@ def one_run(dataset: Path, out: Path, precision: str, seed: int) -> dict:
     """Train and score one (precision, seed), or read its result.json when it is done."""
     from gtauav_build.evaluate.run import EvalOptions, evaluate
     from gtauav_build.learn.train import read_history, train
-    from gtauav_build.synth.demo import QUICK, train_options
+    from gtauav_build.pipeline.demo import QUICK, train_options
     from gtauav_build.tables.atomic import write_text_atomic
 
     folder = out / "runs" / f"{precision}-s{seed}"

@@ -47,7 +47,7 @@ GSD = 0.05
 SIZE = 10240
 ORIGIN = (500000.0, 4500000.0)
 GTAUAV = [sys.executable, "-m", "gtauav_build.cli"]
-OLD = ("import sys; from gtauav_build.localize.match import DroneView; DroneView.scales = lambda self, *a: [1.0]; "
+OLD = ("import sys; from gtauav_build.matching.match import DroneView; DroneView.scales = lambda self, *a: [1.0]; "
        "from gtauav_build.cli.main import cli; sys.argv = ['gtauav'] + sys.argv[1:]; cli()")
 
 

@@ -95,7 +95,7 @@ def loader_comparison(dataset: Path, workers: list[int], epochs: int) -> None:
     import tempfile
 
     from gtauav_build.learn.train import TrainOptions, train
-    from gtauav_build.synth.demo import BACKBONE, QUICK
+    from gtauav_build.pipeline.demo import BACKBONE, QUICK
 
     print(f"device: cpu, {torch.get_num_threads()} threads; {dataset}; {BACKBONE} (ImageNet), --freeze {QUICK.freeze}, "
           f"{QUICK.img_size} px, batch {QUICK.batch_size}, {QUICK.train_pairs} pairs, {epochs} epochs")

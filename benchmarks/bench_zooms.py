@@ -32,7 +32,7 @@ import shapely  # noqa: E402
 from gtauav_build.geo.camera import intrinsics_from_fov  # noqa: E402
 from gtauav_build.geo.footprint import footprints  # noqa: E402
 from gtauav_build.pairing.iou import polygon_area  # noqa: E402
-from gtauav_build.pairing.levels import _greedy, positives_by_level  # noqa: E402
+from gtauav_build.pairing.zoom_choice import _greedy, positives_by_level  # noqa: E402
 from gtauav_build.tiles.grid import TileGrid  # noqa: E402
 
 

@@ -47,9 +47,9 @@ def texture(rng, h: int, w: int) -> np.ndarray:
 
 def matcher_seconds(name: str, device: str, tiny: bool) -> float | None:
     """Median seconds of one view-tile match with ``name`` on ``device``; None when it is not installed."""
-    from gtauav_build.localize.learned import check_weights
-    from gtauav_build.localize.match import Detector, MatchOptions
-    from gtauav_build.localize.registry import spec_of
+    from gtauav_build.matching.learned import check_weights
+    from gtauav_build.matching.match import Detector, MatchOptions
+    from gtauav_build.matching.registry import spec_of
 
     spec = spec_of(name)
     if spec.learned:

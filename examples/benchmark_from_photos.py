@@ -24,7 +24,7 @@ from gtauav_build.errors import GtauavError, UsageError
 from gtauav_build.interop.photos import write_poses_from_images
 from gtauav_build.log import get_logger
 from gtauav_build.pairing.build import PairOptions, build_pairs
-from gtauav_build.pairing.levels import advise_zooms, recommended_offsets
+from gtauav_build.pairing.zoom_choice import advise_zooms, recommended_offsets
 from gtauav_build.tiles.pyramid import TileOptions, tile_mosaic
 
 

@@ -20,8 +20,8 @@ LAYERS = [
     {"dataset"},
     {"pairing", "learn", "encode"},
     {"evaluate"},
-    {"localize", "locate", "synth", "interop", "quality", "viz"},
-    {"bench"},
+    {"matching", "locate", "synth", "interop", "quality", "viz"},
+    {"bench", "pipeline"},
     {"cli"},
 ]
 LAYER = {name: i for i, names in enumerate(LAYERS) for name in names}
@@ -266,3 +266,16 @@ def test_dataset_table_paths_are_spelled_only_by_the_format():
     owners = {"tables/format.py", "tables/manifest.py", "tables/reports.py"}  # reports.py: the index's tiles.parquet
     found = _spelled(names, owners, whole_only=True)
     assert not found, f"build these paths with Dataset.table_path / tables/format.py: {found}"
+
+
+def test_each_top_level_command_has_its_own_cli_module():
+    """#38: `gtauav X` lives in cli/X.py (eval in evaluate.py, import in importer.py: Python's words), one
+    command or group a module; the modules no command names are the CLI's shared parts."""
+    from gtauav_build.cli.main import cli
+
+    module_of = {"eval": "evaluate", "import": "importer"}
+    homes = {name: cmd.callback.__module__ for name, cmd in cli.commands.items()}
+    wrong = {name: home for name, home in homes.items() if home != f"gtauav_build.cli.{module_of.get(name, name)}"}
+    assert not wrong, wrong
+    shared = {f.stem for f in (ROOT / "cli").glob("*.py")} - {h.rsplit(".", 1)[1] for h in homes.values()}
+    assert shared == {"__init__", "__main__", "main", "options"}, shared

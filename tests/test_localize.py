@@ -18,8 +18,8 @@ import pytest
 
 from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
-from gtauav_build.localize.estimate import QueryCamera, apply, locate, nadir_pixel, tile_to_ground
-from gtauav_build.localize.match import Detector, MatchOptions, fit
+from gtauav_build.matching.estimate import QueryCamera, apply, locate, nadir_pixel, tile_to_ground
+from gtauav_build.matching.match import Detector, MatchOptions, fit
 from gtauav_build.synth.mosaic import write_mosaic
 from gtauav_build.synth.render import Texture, apply_style, render_view
 from gtauav_build.tiles.source import open_mosaic
@@ -270,7 +270,7 @@ def test_bad_input_is_a_reason_per_query(paired, tmp_path):
 
 
 def test_ground_pixel_and_scaled_coordinates_by_hand():
-    from gtauav_build.localize.match import file_to_scaled
+    from gtauav_build.matching.match import file_to_scaled
 
     # nadir, 100 m up, f = 2000 px: 5 cm a pixel; 30 degrees off nadir the slant range is 100 / cos 30 and the
     # along-track pixel 1 / cos 30 longer still: the geometric mean is r / (f sqrt(cos 30))
@@ -305,7 +305,7 @@ def _homography_4pt(src, dst):
 def test_attitude_from_the_ground_map_of_a_known_pose(x, y, alt, roll, pitch, yaw):
     """The camera model's own footprint corners (tests/test_camera.py checks them against closed forms) give
     the image -> ground map; decomposing it returns the pose, at UTM magnitudes too."""
-    from gtauav_build.localize.estimate import attitude_from
+    from gtauav_build.matching.estimate import attitude_from
 
     w, h, f = 400, 300, 350.0
     fp = footprints([x], [y], [alt], [roll], [pitch], [yaw], Intrinsics(f, f, w / 2, h / 2, w, h), max_range=1e6)

@@ -18,13 +18,13 @@ import pytest
 from gtauav_build.errors import InputError, UsageError
 from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov, rotation
 from gtauav_build.geo.footprint import footprints, project_pixels
-from gtauav_build.localize import learned
-from gtauav_build.localize.estimate import QueryCamera, locate
-from gtauav_build.localize.features import mutual_nearest
-from gtauav_build.localize.ground_view import footprint_box, ground_homography, ground_warp, turn_about_centre
-from gtauav_build.localize.match import Detector, DroneView, MatchOptions, fit_view, rematch
-from gtauav_build.localize.registry import MATCHERS, spec_of
-from gtauav_build.localize.run import Candidate, QueryJob, localize_one
+from gtauav_build.matching import learned
+from gtauav_build.matching.estimate import QueryCamera, locate
+from gtauav_build.matching.features import mutual_nearest
+from gtauav_build.matching.ground_view import footprint_box, ground_homography, ground_warp, turn_about_centre
+from gtauav_build.matching.match import Detector, DroneView, MatchOptions, fit_view, rematch
+from gtauav_build.matching.registry import MATCHERS, spec_of
+from gtauav_build.matching.run import Candidate, QueryJob, localize_one
 from gtauav_build.synth.render import apply_style, render_view
 
 from . import test_localize
@@ -173,7 +173,7 @@ def test_a_flipped_heading_is_tried_both_ways_by_a_learned_matcher(world):
     job = QueryJob(0, str(path), flipped, [Candidate(1, str(world["ds"] / tile["path"]),
                                                      (tile["minx"], tile["miny"], tile["maxx"], tile["maxy"]))])
     det = Detector(MatchOptions(matcher="xfeat"), threads=1)
-    from gtauav_build.localize.match import FeatureCache
+    from gtauav_build.matching.match import FeatureCache
 
     res = localize_one(job, det, FeatureCache(det), "footprint")
     assert res.localized, res.reason
@@ -188,7 +188,7 @@ def test_an_image_smaller_than_the_extractor_takes_is_one_reason(world):
     cam = QueryCamera(20, 15, *(float(v) for v in intrinsics_from_fov(HFOV, VFOV, 20, 15)), 0.0, -90.0, 0.0,
                       math.nan)  # no height: not warped (a warp would draw it at the tile's scale)
     det = Detector(MatchOptions(matcher="xfeat"), threads=1)
-    from gtauav_build.localize.match import FeatureCache
+    from gtauav_build.matching.match import FeatureCache
 
     job = QueryJob(0, str(tiny), cam, [Candidate(1, str(world["ds"] / tile["path"]),
                                                  (tile["minx"], tile["miny"], tile["maxx"], tile["maxy"]))])
@@ -222,7 +222,7 @@ def test_lightglue_matchers_load_their_shipped_weights_and_match_a_shift(matcher
 def test_the_tile_feature_cache_keeps_sift_as_bytes_and_stays_within_its_budget(world):
     """SIFT's float32 descriptors (whole numbers 0-255) come back from the cache equal, though kept as bytes; ORB's
     own bytes are kept as they are; the cache evicts the least recently used tiles past its byte budget."""
-    from gtauav_build.localize.match import FeatureCache, read_gray
+    from gtauav_build.matching.match import FeatureCache, read_gray
 
     paths = [world["ds"] / t["path"] for t in world["tiles"][:6]]
     sift = Detector(MatchOptions(matcher="sift"), threads=1)

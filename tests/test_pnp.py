@@ -1,4 +1,4 @@
-"""localize --dem: the camera pose from matches lifted onto the terrain (localize/pnp.py), against the pose the
+"""localize --dem: the camera pose from matches lifted onto the terrain (matching/pnp.py), against the pose the
 correspondences were made from (OpenCV's projection is independent of our ray casting)."""
 
 import numpy as np
@@ -6,8 +6,8 @@ import pytest
 
 from gtauav_build.geo.camera import intrinsics_from_fov, pixel_rays, rotation
 from gtauav_build.geo.terrain import GridTerrain, cast_rays
-from gtauav_build.localize.estimate import angles_of, apply, edges_to_file, tile_to_ground
-from gtauav_build.localize.pnp import footprint_centre, solve_pose
+from gtauav_build.matching.estimate import angles_of, apply, edges_to_file, tile_to_ground
+from gtauav_build.matching.pnp import footprint_centre, solve_pose
 
 X0, Y0 = 500000.0, 4500000.0
 
@@ -52,7 +52,7 @@ def test_pnp_recovers_the_pose_the_matches_were_made_from(roll, pitch, yaw):
     assert abs(p - pitch) < 0.2 and (pitch == -90.0 or (abs(r - roll) < 0.2 and abs((w - yaw + 180) % 360 - 180) < 0.2))
     # the footprint's centre on the terrain, seen from the solved pose, against the true pose's
     true_r = rotation([roll], [pitch], [yaw])[0]
-    from gtauav_build.localize.pnp import CameraPose
+    from gtauav_build.matching.pnp import CameraPose
 
     want = footprint_centre(CameraPose(np.array([pose["x"], pose["y"], pose["z"]]), true_r), k, (640, 480), terrain)
     assert np.linalg.norm(footprint_centre(got, k, (640, 480), terrain) - want) < 1.0

@@ -110,7 +110,7 @@ def test_halve_is_area_average_with_odd_padding(h, w):
 @pytest.mark.parametrize("scale", [1.5, 0.75, 2.5, 0.5])
 def test_opencv_block_equals_exact_resampling(tmp_path, scale):
     """The OpenCV path for rational scales gives the exact (numpy) resampling, to rounding."""
-    from gtauav_build.tiles.levels import _opencv_block, rational_scale
+    from gtauav_build.tiles.level_stream import _opencv_block, rational_scale
     from gtauav_build.tiles.resample import resample_window, source_span
     from gtauav_build.tiles.source import open_mosaic
 

@@ -32,7 +32,7 @@ def demo(out, quick, seed, epochs, world, satellite_season, top_k, overwrite):
     Example:
       gtauav demo --out demo-run --quick
     """
-    from ..synth.demo import run_demo
+    from ..pipeline.demo import run_demo
 
     summary = run_demo(out, quick=quick, seed=seed, overwrite=overwrite, epochs=epochs, world=int(world), top_k=top_k,
                        satellite_season=satellite_season)

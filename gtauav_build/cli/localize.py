@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from ..learn import EMBED_BATCH
-from ..localize.registry import DEFAULT_MATCHER
+from ..matching.registry import DEFAULT_MATCHER
 from .options import (
     cluster_from,
     dask_options,
@@ -83,10 +83,10 @@ def localize(dataset, checkpoint, embeddings, backbone, pretrained, hub, weights
              overwrite):
     """Refine each query's retrieval to a position in metres by matching it against its top-K tiles."""
     from ..evaluate.run import EvalOptions
-    from ..localize.match import MatchOptions
-    from ..localize.run import LocalizeOptions
-    from ..localize.run import localize as run
     from ..log import get_logger
+    from ..matching.match import MatchOptions
+    from ..matching.run import LocalizeOptions
+    from ..matching.run import localize as run
     from ..tables.reports import REPORT_MD
 
     model = model_from_options(backbone, pretrained, hub, weights, img_size, seed)

@@ -29,21 +29,39 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import bench, demo, evaluate, export, interop, localize, locate, pair, show, synth, tile, train, validate
+    from . import (
+        bench,
+        demo,
+        evaluate,
+        export,
+        importer,
+        index,
+        localize,
+        locate,
+        pair,
+        poses,
+        render,
+        show,
+        synth,
+        tile,
+        track,
+        train,
+        validate,
+    )
 
     cli.add_command(tile.tile)
     cli.add_command(pair.pair)
     cli.add_command(synth.synth)
-    cli.add_command(synth.render)
+    cli.add_command(render.render)
     cli.add_command(train.train)
     cli.add_command(evaluate.evaluate)
     cli.add_command(localize.localize)
-    cli.add_command(locate.index)
+    cli.add_command(index.index)
     cli.add_command(locate.locate)
-    cli.add_command(locate.track)
+    cli.add_command(track.track)
     cli.add_command(export.export)
-    cli.add_command(interop.import_)
-    cli.add_command(interop.poses)
+    cli.add_command(importer.import_)
+    cli.add_command(poses.poses)
     cli.add_command(show.show)
     cli.add_command(validate.validate)
     cli.add_command(demo.demo)

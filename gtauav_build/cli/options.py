@@ -102,7 +102,7 @@ def precision_option(f):
 
 def _matcher_callback(ctx, param, value):
     from ..errors import UsageError
-    from ..localize.registry import spec_of
+    from ..matching.registry import spec_of
 
     try:
         spec_of(value)
@@ -112,9 +112,9 @@ def _matcher_callback(ctx, param, value):
 
 
 def matcher_options(default: str):
-    """--matcher (a name of localize/features.py's registry), --ground-warp and --second-pass: how localize, locate
+    """--matcher (a name of matching/features.py's registry), --ground-warp and --second-pass: how localize, locate
     and the benchmarks match a view against a tile (docs/localization.md)."""
-    from ..localize.registry import MATCHERS
+    from ..matching.registry import MATCHERS
 
     def decorate(f):
         f = click.option("--second-pass/--no-second-pass", default=True, show_default=True,
@@ -358,3 +358,27 @@ def model_from_options(backbone, pretrained, hub, weights, img_size, seed):
         return build_model(backbone, img_size, pretrained=pretrained, weights=weights, hub=hub)
 
     return LazyModel(build)
+
+
+def lat_lon_callback(ctx, param, value):
+    """LAT,LON in degrees (--near, --start) as a (lat, lon) pair."""
+    if value is None:
+        return None
+    try:
+        lat, lon = (float(v) for v in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: give LAT,LON in degrees, e.g. 46.52,6.63") from None
+    return lat, lon
+
+
+def size_callback(ctx, param, value):
+    """WIDTHxHEIGHT (--size of render and synth flight) as a (width, height) pair."""
+    if value is None:
+        return None
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: give WIDTHxHEIGHT, e.g. 512x384") from None
+    if w < 1 or h < 1:
+        raise click.BadParameter(f"{value!r}: both sides must be at least 1 pixel")
+    return w, h

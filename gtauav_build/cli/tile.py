@@ -68,14 +68,14 @@ def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid,
     if auto and poses is None:
         raise click.UsageError("--zooms auto needs --poses FILE (the levels come from the poses' footprints)")
     if auto and not offsets:
-        from ..pairing.levels import recommended_offsets
+        from ..pairing.zoom_choice import recommended_offsets
 
         offsets = recommended_offsets(tile_size)
     options = TileOptions(zooms=[0] if auto else zooms, tile_size=tile_size, offsets=list(offsets) or [0], fmt=fmt,
                           min_valid=min_valid, workers=workers or default_workers(), force=force)
     choose = None
     if poses is not None:
-        from ..pairing.levels import advise_zooms
+        from ..pairing.zoom_choice import advise_zooms
 
         def choose(grid, crs_wkt):
             return advise_zooms(poses, grid, crs_wkt, options.offsets, pos, None if auto else zooms, log)

@@ -5,7 +5,7 @@ height (DJI's RelativeAltitude, else EXIF GPSAltitude with --ground-elevation, e
 --altitude) and attitude (DJI gimbal or Pix4D XMP, else --assume-nadir) from its metadata;
 its embedding by the index's model; the top-K tiles of the index (all of them, or those
 within --radius of --near, or with --sequence first those near the previous photo's fix);
-then localize's matching, at the tile's scale (localize/match.py). The fix is the point under
+then localize's matching, at the tile's scale (matching/match.py). The fix is the point under
 the camera when the photo gives its attitude (the vertical through the matched homography),
 else the camera position the homography implies (decomposed with the intrinsics), else the
 view's centre; with the heading the match implies.
@@ -37,10 +37,10 @@ from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
 from ..geo.footprint import footprints
 from ..interop.photos import camera, capture_time, find_photos, photo_attitude, photo_height, read_photo
 from ..learn import EMBED_BATCH
-from ..localize.estimate import QueryCamera
-from ..localize.match import Detector, FeatureCache, MatchOptions
-from ..localize.run import Candidate, QueryJob, localize_one
 from ..log import progress_enabled
+from ..matching.estimate import QueryCamera
+from ..matching.match import Detector, FeatureCache, MatchOptions
+from ..matching.run import Candidate, QueryJob, localize_one
 from ..memory import give_back_freed
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic

@@ -8,7 +8,7 @@ Per processed frame (``--fps`` of them a second of video; docs/video.md):
    from frame to frame).
 2. **Map.** At a keyframe (the first, then every ``--key-every`` seconds, or sooner when the
    chain's drift estimate passes ``--drift-bound`` metres, or when the flow is lost) the frame is
-   matched against the map as `locate` matches a photo (localize/run.py, the best matcher
+   matched against the map as `locate` matches a photo (matching/run.py, the best matcher
    installed): among the tiles around the predicted footprint, or with no prediction yet the
    index's retrieval. A fix re-anchors the chain.
 3. **Filter.** A constant-velocity Kalman filter on the point under the camera: each flow step is a
@@ -45,10 +45,10 @@ from ..geo.footprint import footprints
 from ..interop.photos import find_photos
 from ..interop.srt import read_srt
 from ..interop.video import chosen_frames, interpolate, open_video, read_frames
-from ..localize.estimate import QueryCamera, apply, attitude_from, nadir_pixel
-from ..localize.match import Detector, FeatureCache, MatchOptions
-from ..localize.run import Candidate, QueryJob, localize_one
 from ..log import get_logger, progress_enabled
+from ..matching.estimate import QueryCamera, apply, attitude_from, nadir_pixel
+from ..matching.match import Detector, FeatureCache, MatchOptions
+from ..matching.run import Candidate, QueryJob, localize_one
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table

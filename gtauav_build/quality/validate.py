@@ -24,7 +24,7 @@ from ..dataset import Dataset
 from ..errors import DatasetError, InputError, one_line
 from ..geo.crs import lonlat_to_dataset
 from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
-from ..localize.refine import read_localized
+from ..matching.refine import read_localized
 from ..pairing.iou import polygon_area, quad_box_iou
 from ..tables.atomic import write_text_atomic
 from ..tables.flags import write_flags

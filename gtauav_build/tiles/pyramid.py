@@ -1,6 +1,6 @@
 """Cut a mosaic into a zoom-level tile pyramid, in bounded memory, resumably.
 
-The levels stream band by band (tiles/levels.py): each chain of levels reads
+The levels stream band by band (tiles/level_stream.py): each chain of levels reads
 the source once, in full-width bands, and every level keeps only a rolling
 buffer of rows, cutting a row of tiles for every offset as soon as it holds
 one; memory is a few bands per level whatever the mosaic's size. Encoding
@@ -42,7 +42,7 @@ from ..tables.lock import locked
 from ..tables.manifest import begin_section, commit_section, file_fingerprint, mark_stale, read_manifest
 from .encode import FORMATS, SATELLITE_DIR, TileEncoder
 from .grid import TileGrid, tile_name
-from .levels import stream_levels
+from .level_stream import stream_levels
 from .source import Mosaic, MosaicSpec
 from .stripes import WORK_DIR, cut_in_stripes, remove_work
 

@@ -1,6 +1,6 @@
 """Tiling in stripes of bands, one task each: the streaming tiler's tiles, byte for byte, on any executor.
 
-The streaming tiler (levels.py) reads each chain's root level in bands of B
+The streaming tiler (level_stream.py) reads each chain's root level in bands of B
 rows, and level k of the chain gets band j's rows by halving band j k times.
 So band j of every level is a pure function of j, and of nothing computed
 before it. Here a chain's bands are cut into stripes (ranges of band
@@ -34,7 +34,7 @@ from tqdm import tqdm
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import atomic_path, remove_stale_temporaries
 from .grid import TileGrid, tile_name
-from .levels import LevelBuffer, chain_band_rows, plan_chains, root_band
+from .level_stream import LevelBuffer, chain_band_rows, plan_chains, root_band
 from .resample import halve
 from .source import Mosaic, MosaicSpec
 

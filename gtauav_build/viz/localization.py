@@ -9,9 +9,9 @@ import numpy as np
 
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
-from ..localize.estimate import QueryCamera, apply, tile_to_ground
-from ..localize.match import Detector, DroneView, MatchOptions, fit_view, read_gray, rematch
-from ..localize.refine import read_localized
+from ..matching.estimate import QueryCamera, apply, tile_to_ground
+from ..matching.match import Detector, DroneView, MatchOptions, fit_view, read_gray, rematch
+from ..matching.refine import read_localized
 from ..tables.lock import locked
 from ..tables.reports import LOCALIZED
 from .canvas import save_png

@@ -9,8 +9,8 @@ import numpy as np
 
 from ..dataset import Dataset
 from ..errors import InputError, UsageError
-from ..localize.estimate import apply
-from ..localize.match import image_size
+from ..matching.estimate import apply
+from ..matching.match import image_size
 from ..tables.images import read_image
 from ..tables.reports import FIXES, FIXES_PARQUET, Report
 from .canvas import save_png, stitch

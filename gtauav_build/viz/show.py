@@ -12,7 +12,7 @@ import shapely
 from ..dataset import Dataset
 from ..errors import DatasetError, UsageError
 from ..geo.footprint import CORNER_NAMES, corner_polygons, corners_from_columns
-from ..localize.refine import read_localized
+from ..matching.refine import read_localized
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.lock import locked
 from .canvas import legend, save_png, scale_bar, stitch

@@ -1,10 +1,10 @@
 """Feature matching of a drone view against one satellite tile.
 
-A match is local features and their matching (localize/features.py's registry:
+A match is local features and their matching (matching/features.py's registry:
 OpenCV's SIFT, ORB or AKAZE with Lowe's ratio test, or a learned extractor and
 matcher such as XFeat), and a robust fit of the drone-pixel -> tile-pixel transform (MAGSAC++ for a
 homography, RANSAC for the affine and similarity models). What a match is
-worth as a position is decided by localize/estimate.py.
+worth as a position is decided by matching/estimate.py.
 
 Scale: SIFT follows a scale change of a few octaves at best, and a photo at
 full camera resolution can be 10x finer on the ground than a tile (1.7 cm
@@ -15,7 +15,7 @@ big JPEG reduced (1/2, 1/4, 1/8 in the DCT) rather than at full size. The
 fitted transform is returned in the photo's own pixels.
 
 A view whose pose gives its attitude and height is first warped onto the ground
-at the tile's resolution, north up (localize/ground_view.py); the second pass
+at the tile's resolution, north up (matching/ground_view.py); the second pass
 (:func:`rematch`) warps it by its first match into the tile's frame and matches
 again. Both warps are composed into the transform.
 
@@ -48,11 +48,11 @@ UPSAMPLE = 1.5  # a warped view is drawn at most this many times finer than the 
 @dataclass(frozen=True)
 class MatchOptions:
     """Feature matching settings: matcher, Lowe ratio, transform, inliers needed, tolerances, the view's warp."""
-    matcher: str = DEFAULT_MATCHER  # a name of localize/registry.py
+    matcher: str = DEFAULT_MATCHER  # a name of matching/registry.py
     # auto: a similarity on a view warped by the pose (the warp holds the perspective), else a homography
     transform: str = "auto"
     ratio: float | None = None  # Lowe's ratio test, best / second-best descriptor distance (None: the matcher's)
-    min_inliers: int | None = None  # None: the matcher's own (localize/registry.py)
+    min_inliers: int | None = None  # None: the matcher's own (matching/registry.py)
     reproj_px: float = 3.0  # robust-fit threshold, tile pixels
     max_features: int = 4000  # per image
     scale_tolerance: float = 2.0  # matched footprint area vs the pose's, either way (estimate.py)
@@ -66,7 +66,7 @@ class MatchOptions:
     device: str | None = None  # torch device of the learned matchers (default: cuda when available)
 
     def __post_init__(self):
-        for name in ("min_inliers", "ratio"):  # not given: the matcher's own (localize/registry.py)
+        for name in ("min_inliers", "ratio"):  # not given: the matcher's own (matching/registry.py)
             if getattr(self, name) is None and self.matcher in MATCHERS:
                 object.__setattr__(self, name, getattr(MATCHERS[self.matcher], name))
 
@@ -92,7 +92,7 @@ class MatchOptions:
 
 
 class Detector:
-    """One ``--matcher``: its extractor and matcher (localize/features.py), built once per worker thread."""
+    """One ``--matcher``: its extractor and matcher (matching/features.py), built once per worker thread."""
 
     def __init__(self, opts: MatchOptions, threads: int | None = None):
         self.opts, self.spec = opts, spec_of(opts.matcher)
@@ -215,7 +215,7 @@ class DroneView:
     ``ground_px`` is the photo's ground sampling distance in metres per *file* pixel (None when the
     pose does not say). With a ``camera`` that gives attitude and height (and ``ground_warp``), the photo is
     warped onto the ground at the tile's resolution, north up, before its features are extracted
-    (localize/ground_view.py). Features are computed once per attempt and kept.
+    (matching/ground_view.py). Features are computed once per attempt and kept.
     """
 
     def __init__(self, path: Path, detector: Detector, ground_px: float | None, camera: QueryCamera | None = None):
@@ -388,7 +388,7 @@ class Match:
     src: np.ndarray  # (inliers, 2) drone pixels
     dst: np.ndarray  # (inliers, 2) tile pixels
     reason: str | None = None
-    # every correspondence that passed the ratio test (inliers or not): PnP on relief (localize/pnp.py) picks its own
+    # every correspondence that passed the ratio test (inliers or not): PnP on relief (matching/pnp.py) picks its own
     all_src: np.ndarray | None = None
     all_dst: np.ndarray | None = None
 

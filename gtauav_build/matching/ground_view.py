@@ -15,7 +15,7 @@ y1 - (r + 1/2) gsd): the 3 x 3 ``A``. So ortho pixels -> file pixels is
     T = E P A
 
 with E from the camera model's pixel edges to the decoded file's OpenCV pixels
-(localize/estimate.py's edges_to_file). A match fitted on the warped image
+(matching/estimate.py's edges_to_file). A match fitted on the warped image
 (ortho -> tile pixels, H_o) is the photo's own match composed: H = H_o T^-1,
 and every output stays in the photo's pixels.
 

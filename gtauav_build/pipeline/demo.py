@@ -22,13 +22,13 @@ from ..errors import UsageError
 from ..evaluate.run import EvalOptions, evaluate
 from ..log import get_logger
 from ..pairing.build import PairOptions, build_pairs
+from ..synth.mosaic import write_mosaic
+from ..synth.ortho import write_true_ortho
+from ..synth.poses import PoseRanges, sample_poses, write_poses
+from ..synth.sunlight import Sun
 from ..tables.atomic import write_text_atomic
 from ..tables.reports import REPORT_MD, SUMMARY_JSON
 from ..tiles.source import open_mosaic
-from .mosaic import write_mosaic
-from .ortho import write_true_ortho
-from .poses import PoseRanges, sample_poses, write_poses
-from .sunlight import Sun
 
 log = get_logger("demo")
 
@@ -86,7 +86,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     Raises:
         UsageError: ``epochs`` below 1.
     """
-    from ..localize.run import LocalizeOptions, localize
+    from ..matching.run import LocalizeOptions, localize
 
     cfg = QUICK if quick else FULL
     if epochs is not None:
@@ -139,7 +139,7 @@ def _world(out: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> tuple[Path
     """Stage 1: the world's view from above (what views are rendered from) and the satellite side (what is
     tiled): one file on the first world; on the second, its true ortho under SATELLITE_SUN, beside the DSM
     and DEM."""
-    from .world_files import write_world  # numba: only for the second world
+    from ..synth.world_files import write_world  # numba: only for the second world
 
     mosaic_path = out / f"world-seed{seed}-{cfg.size}px.tif"
     if cfg.world == 1:
@@ -166,8 +166,8 @@ def _world(out: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> tuple[Path
 
 def _build_dataset(out: Path, cfg: DemoConfig, seed: int, overwrite: bool):
     """Stages 1-4: world, tiles, poses, rendered views, pairs; returns the dataset and the tiling summary."""
+    from ..synth.render_run import RenderOptions, render_poses
     from ..tiles.pyramid import TileOptions, build_pyramid
-    from .render_run import RenderOptions, render_poses
 
     mosaic_path, satellite = _world(out, cfg, seed, overwrite)
     dsm, dem = _surfaces(out, cfg, seed) if cfg.world == 2 else (None, None)

@@ -184,7 +184,7 @@ def pnp_estimate(m, tile_bounds, tile_shape, photo_shape, cam, terrain: Terrain,
     """The query's point and camera from its chosen match on the terrain.
 
     Args:
-        m: the chosen localize/match.py Match (its transform and every ratio-test correspondence).
+        m: the chosen matching/match.py Match (its transform and every ratio-test correspondence).
         tile_bounds: the tile's ground bounds.
         tile_shape: the tile image's (h, w).
         photo_shape: the photo file's (h, w).

@@ -2,8 +2,8 @@
 against its top-K retrieved tiles.
 
 The ranking is eval's own (evaluate.run.rank). Per query, every one of the
-top-K tiles is matched (localize/match.py) and turned into a position through
-the tile's georeferencing (localize/estimate.py); the accepted match with the
+top-K tiles is matched (matching/match.py) and turned into a position through
+the tile's georeferencing (matching/estimate.py); the accepted match with the
 most inliers wins. A query with no accepted match is reported as not
 localized, its position falling back to the top-1 tile centre, flagged.
 Tile features are computed once per tile and cached (LRU) in each worker;
@@ -72,7 +72,7 @@ class LocalizeOptions:
     match: MatchOptions = field(default_factory=MatchOptions)
     workers: int | None = None  # None: one per free core (at most 8)
     cache_tiles: int = 4096  # tile feature sets kept per worker
-    dem: Path | None = None  # lift tile pixels onto this DEM/DSM and solve the camera's pose (localize/pnp.py)
+    dem: Path | None = None  # lift tile pixels onto this DEM/DSM and solve the camera's pose (matching/pnp.py)
 
     def validate(self) -> None:
         """Refuse option values localize cannot use, with the flag named."""

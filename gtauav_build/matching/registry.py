@@ -1,11 +1,11 @@
-"""The ``--matcher`` names: one extractor with one matcher each (localize/features.py's protocols).
+"""The ``--matcher`` names: one extractor with one matcher each (matching/features.py's protocols).
 
 - ``sift``, ``orb``, ``akaze``: OpenCV's detectors with Lowe's ratio test (torch-free);
 - ``xfeat``: XFeat (CVPR 2024) with mutual nearest neighbours on cosine similarity;
 - ``xfeat-lg``: XFeat with LighterGlue (a small LightGlue trained on XFeat's features);
 - ``aliked-lg``, ``disk-lg``: ALIKED or DISK with LightGlue (the ``matchers`` extra).
 
-The learned ones (localize/learned.py) load weights that a registry package
+The learned ones (matching/learned.py) load weights that a registry package
 ships inside its wheel, checked by SHA-256; nothing is downloaded. Names whose
 weights only exist as downloads (LightGlue on SuperPoint or on SIFT) are refused
 in one line. This module loads nothing heavy: the CLI builds its options from it.

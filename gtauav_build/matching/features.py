@@ -3,7 +3,7 @@
 An :class:`Extractor` turns an 8-bit grey image into keypoints, descriptors and
 scores; a :class:`Matcher` turns two such sets into index pairs with scores (as
 kornia and LightGlue separate a detector from a matcher). Which pair a
-``--matcher`` name means: localize/registry.py; the learned ones: localize/learned.py.
+``--matcher`` name means: matching/registry.py; the learned ones: matching/learned.py.
 
 Keypoints are in OpenCV pixel coordinates (the centre of pixel (0, 0) is (0, 0)).
 """

@@ -1,1 +1,0 @@
-"""Metre-level localization: retrieval refined by matching drone views against their top tiles."""
