@@ -8,8 +8,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from gtauav_build.tables.format import TABLES, Columns, markdown_table, write_dataset_table
-from gtauav_build.tables.reports import markdown_folders
+from gtauav_build.errors import DatasetError
+from gtauav_build.tables.format import TABLES, Columns, format_markdown, markdown_table, write_dataset_table
+from gtauav_build.tables.reports import FIXES, LOCALIZED_TABLE, Report, check_written, markdown_folders
 
 from .conftest import invoke
 from .test_interop import gta_root
@@ -31,6 +32,22 @@ def test_the_docs_hold_the_formats_column_table(name):
 def test_the_docs_hold_every_run_folder():
     """docs/formats.md's "Run folders" is tables/reports.py's markdown_folders(), word for word."""
     assert markdown_folders() in DOCS.read_text(), "docs/formats.md: regenerate the run folders from markdown_folders()"
+    localization = (DOCS.parent / "localization.md").read_text()
+    assert format_markdown(LOCALIZED_TABLE) in localization, "docs/localization.md: regenerate localized.parquet's table"
+
+
+def test_a_report_table_of_other_types_is_refused_naming_the_column(tmp_path):
+    """A fixes.parquet whose inliers are text (another tool's file, or an older writer's) is refused when read,
+    and a writer that writes a column the format lacks is stopped."""
+    out = tmp_path / "fixes"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    pq.write_table(pa.table({"image": ["a.jpg"], "localized": [True], "inliers": ["many"]}), out / "fixes.parquet")
+    with pytest.raises(DatasetError, match="column inliers is string, the format says int64; rerun `gtauav locate`"):
+        Report(out, FIXES).table("fixes.parquet")
+    with pytest.raises(ValueError, match="column is_good is not in the format.*column lat is missing"):
+        pq.write_table(pa.table({"image": ["a.jpg"], "is_good": [1]}), out / "fixes.parquet")
+        check_written(out / "fixes.parquet")
 
 
 def _check_written(path: Path, name: str, geometry: bool) -> set:

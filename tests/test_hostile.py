@@ -114,7 +114,7 @@ def test_tile_refuses_a_forged_mosaic_header_and_absurd_zooms(tmp_path):
 def test_a_coarse_root_is_read_in_bounded_blocks_with_the_same_pixels(tmp_path, monkeypatch):
     """A root level far coarser than the mosaic reads the source in blocks under BLOCK_SOURCE_PIXELS; the
     tiles are the ones the unsplit read gives (rational and irrational scales)."""
-    from gtauav_build.tiles import levels
+    from gtauav_build.tiles import level_stream as levels
     from gtauav_build.tiles.grid import TileGrid
     from gtauav_build.tiles.source import open_mosaic
 

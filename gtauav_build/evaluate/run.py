@@ -27,7 +27,7 @@ from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
 from ..tables.labels import label_set
 from ..tables.lock import locked
-from ..tables.reports import METRICS_JSON, PER_QUERY
+from ..tables.reports import METRICS_JSON, PER_QUERY, check_written
 from . import metrics as M
 from .embeddings import load_embeddings
 from .report import write_report
@@ -420,6 +420,7 @@ def _write_per_query(path: Path, es: EvalSet, per) -> None:
         "top_is_positive": pa.array([r[:top10].tolist() for r in per.top_positive], type=pa.list_(pa.bool_())),
         "top1_distance_m": per.top_dist[:, 0],
     })
+    check_written(path)
 
 
 def quick_metrics(dataset: Path, model, device) -> dict:

@@ -46,7 +46,7 @@ from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked, reader_lock
-from ..tables.reports import FIXES_CSV, FIXES_PARQUET, INDEX_JSON, INDEX_TILES, SUMMARY_JSON
+from ..tables.reports import FIXES_CSV, FIXES_PARQUET, FIXES_TABLE, INDEX_JSON, INDEX_TILES, SUMMARY_JSON, check_written
 from ..tiles.maps import lonlat_wkt
 from .index import GalleryIndex, model_identity, open_index, output_beside, same_model, weights_digest
 
@@ -393,12 +393,8 @@ def _write_fixes(out: Path, fixes: list[Fix], gallery: _Gallery) -> None:
         "candidates": [[str(gallery.ids[r]) for r in f.candidates] for f in fixes],
         "image_to_ground": [f.image_to_ground for f in fixes],
     }
-    types = {"lat": pa.float64(), "lon": pa.float64(), "x": pa.float64(), "y": pa.float64(), "map": pa.string(),
-             "heading_deg": pa.float64(), "roll_deg": pa.float64(), "pitch_deg": pa.float64(), "height_m": pa.float64(),
-             "tile_id": pa.string(), "search": pa.string(), "height_source": pa.string(),
-             "attitude_source": pa.string(), "reason": pa.string(), "candidates": pa.list_(pa.string()),
-             "image_to_ground": pa.list_(pa.float64())}
-    table = {k: pa.array(v, type=types.get(k)) for k, v in cols.items()}
+    types = FIXES_TABLE.fields()  # the declared types: a column of nothing but nulls keeps its type
+    table = {k: pa.array(v, type=types[k].type) for k, v in cols.items()}
     flat = {k: v for k, v in table.items() if k not in ("candidates", "image_to_ground")}  # CSV has no lists
     with atomic_path(out / FIXES_CSV) as tmp:
         csv.write_csv(pa.table(flat), tmp)
@@ -408,4 +404,5 @@ def _write_fixes(out: Path, fixes: list[Fix], gallery: _Gallery) -> None:
     else:  # a local metric frame: the points in its metres, no CRS
         points = np.array([shapely.Point(f.x, f.y) if f.localized else None for f in fixes], dtype=object)
         write_table(out / FIXES_PARQUET, table, geometry=points, geometry_column="position", crs_wkt=None)
+    check_written(out / FIXES_PARQUET)
 

@@ -54,7 +54,7 @@ from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.images import header_size, read_image
 from ..tables.lock import locked, reader_lock
-from ..tables.reports import SUMMARY_JSON, TRACK_CSV, TRACK_GEOJSON, TRACK_GPX, TRACK_PARQUET
+from ..tables.reports import SUMMARY_JSON, TRACK_CSV, TRACK_GEOJSON, TRACK_GPX, TRACK_PARQUET, TRACK_TABLE, check_written
 from ..tiles.maps import lonlat_wkt
 from .index import open_index, output_beside
 from .run import _Gallery, _model
@@ -613,9 +613,8 @@ def _write(out: Path, rows: list[dict], gallery: _Gallery) -> None:
     cols["lat"], cols["lon"] = [ll[1] for ll in lonlat], [ll[0] for ll in lonlat]
     cols.update({k: [r[k] for r in rows] for k in ("x", "y", "heading_deg", "source", "uncertainty_m", "inliers",
                                                     "jump", "reason")})
-    types = {"lat": pa.float64(), "lon": pa.float64(), "x": pa.float64(), "y": pa.float64(),
-             "heading_deg": pa.float64(), "uncertainty_m": pa.float64(), "reason": pa.string()}
-    table = {k: pa.array(v, type=types.get(k)) for k, v in cols.items()}
+    types = TRACK_TABLE.fields()  # the declared types: a column of nothing but nulls keeps its type
+    table = {k: pa.array(v, type=types[k].type) for k, v in cols.items()}
     with atomic_path(out / TRACK_CSV) as tmp:
         csv.write_csv(pa.table(table), tmp)
     geo = any(ll[0] is not None for ll in lonlat)
@@ -623,6 +622,7 @@ def _write(out: Path, rows: list[dict], gallery: _Gallery) -> None:
         np.array([shapely.Point(r["x"], r["y"]) if r["x"] is not None else None for r in rows], dtype=object)
     write_table(out / TRACK_PARQUET, table, geometry=points, geometry_column="position",
                 crs_wkt=lonlat_wkt() if geo else None)
+    check_written(out / TRACK_PARQUET)
     if geo:
         _gpx(out / TRACK_GPX, rows, lonlat)
         _geojson(out / TRACK_GEOJSON, rows, lonlat)

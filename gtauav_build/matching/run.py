@@ -43,7 +43,7 @@ from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
 from ..tables.images import header_size
 from ..tables.lock import locked
-from ..tables.reports import LOCALIZED, METRICS_JSON
+from ..tables.reports import LOCALIZED, METRICS_JSON, check_written
 from ..tiles.maps import lonlat_wkt
 from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
 from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view, read_gray, rematch, sharpen
@@ -609,3 +609,4 @@ def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates, k:
     else:
         points, crs = shapely.points(e.xy), ds.maps()[0].crs_wkt
     write_table(path, cols, geometry=points, geometry_column="position", crs_wkt=crs)
+    check_written(path)

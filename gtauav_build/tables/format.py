@@ -199,9 +199,19 @@ def _as(values, type_: pa.DataType) -> pa.Array:
 
 def markdown_table(name: str) -> str:
     """The column table of ``name`` as docs/formats.md holds it."""
-    fmt = TABLES[name]
+    return format_markdown(TABLES[name])
+
+
+def format_markdown(fmt: TableFormat) -> str:
+    """A table format's columns as a markdown table: column, type, meaning."""
     rows = ["| column | type | meaning |", "|---|---|---|"]
     for c in fmt.columns + ((fmt.geometry,) if fmt.geometry else ()):
-        kind = "binary (WKB)" if c is fmt.geometry else TYPE_NAMES.get(c.type, str(c.type))
+        kind = "binary (WKB)" if c is fmt.geometry else _type_name(c.type)
         rows.append(f"| {c.names} | {kind} | {c.when + ': ' if c.when else ''}{c.meaning} |")
     return "\n".join(rows)
+
+
+def _type_name(type_: pa.DataType) -> str:
+    if pa.types.is_list(type_):
+        return f"list of {_type_name(type_.value_type)}"
+    return TYPE_NAMES.get(type_, str(type_))

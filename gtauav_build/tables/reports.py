@@ -13,7 +13,11 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import pyarrow as pa
+import pyarrow.parquet as pq
+
 from ..errors import DatasetError
+from .format import F32, F64, I32, I64, STR, Columns, TableFormat, format_markdown
 from .geoparquet import read_table
 
 METRICS_JSON = "metrics.json"
@@ -37,6 +41,91 @@ RUNS_PARQUET = "runs.parquet"
 SUMMARY_MD = "summary.md"
 ABLATION_PNG = "ablation.png"
 RUNS = "runs"
+
+
+BOOL, WKB = pa.bool_(), pa.binary()
+F64_LIST, F32_LIST, STR_LIST, BOOL_LIST = pa.list_(F64), pa.list_(F32), pa.list_(STR), pa.list_(BOOL)
+SEVERAL_MAPS = "only in datasets of several maps"
+
+# The report tables' columns (what each writer writes; Report.table checks a file against them on reading).
+PER_QUERY_TABLE = TableFormat(PER_QUERY, (
+    Columns("query_id", STR, "the query"),
+    Columns("alt", F64, "its altitude (m)"),
+    Columns("first_positive_rank", I64, "1-based rank of its first positive tile"),
+    Columns("ap", F64, "its average precision"),
+    Columns("top_tile_ids", STR_LIST, "the 10 best tiles, best first"),
+    Columns("top_scores", F32_LIST, "their cosine similarities"),
+    Columns("top_distances_m", F64_LIST, "metres from each to the query's reference point"),
+    Columns("top_is_positive", BOOL_LIST, "whether each is a positive"),
+    Columns("top1_distance_m", F64, "metres from the top-1 tile to the query (Dis@1 per query)"),
+))
+LOCALIZED_TABLE = TableFormat(LOCALIZED, (
+    Columns("query_id", STR, "the query"),
+    Columns("map", STR, "the estimate's map", SEVERAL_MAPS),
+    Columns("localized, fallback", BOOL, "whether a tile match gave the position; fallback = not localized"),
+    Columns("x, y", F64, "estimate in metres of the chosen tile's map CRS (fallback: top-1 tile centre)"),
+    Columns("lon, lat", F64, "the same in WGS 84 (null in a local metric frame)"),
+    Columns("tile_id", STR, "the chosen tile (fallback: the top-1)"),
+    Columns("tile_rank", I32, "its 1-based retrieval rank"),
+    Columns("inliers", I32, "inliers of the fit"),
+    Columns("method", STR, "`homography` or `pnp` (null when not localized)"),
+    Columns("pnp_inliers", I32, "PnP's inliers (0 without --dem)"),
+    Columns("matches", I32, "correspondences after the ratio test"),
+    Columns("true_x, true_y", F64, "the query's reference point (footprint centre or camera point)"),
+    Columns("error_m", F64, "metres from the estimate to the truth (geodesic when they lie in different maps)"),
+    Columns("retrieval_error_m", F64, "metres from the top-1 tile centre to the truth (eval's Dis@1 per query)"),
+    Columns("top1_positive", BOOL, "whether the top-1 tile is a positive"),
+    Columns("positive_in_top_k", BOOL, "whether any of the K tiles tried is a positive (false for a query without "
+                                       "any)"),
+    Columns("alt", F64, "the query's altitude"),
+    Columns("reason", STR, "why the query was not localized (null when it was)"),
+    Columns("seconds", F64, "time spent on the query in its worker"),
+    Columns("image_to_ground", F64_LIST, "G row-major (9 values): camera-model pixel-edge coordinates -> metres"),
+    Columns("heading_deg, roll_deg, pitch_deg", F64, "the camera attitude the chosen match implies (roll and "
+                                                     "pitch need intrinsics)"),
+    Columns("camera_x, camera_y, camera_height_m", F64, "the camera's position the match implies (needs "
+            "intrinsics): height above the ground plane, or with PnP above the DEM under it"),
+    Columns("camera_z", F64, "with PnP: the camera's height in the DEM's datum"),
+    Columns("camera_error_m", F64, "the camera's 3D error against its pose: PnP's (x, y, z) against (cam_x, cam_y, "
+            "cam_z); a homography's (x, y, height) against the height above the ground under the camera"),
+    Columns("pose_yaw", F64, "the pose metadata's yaw"),
+    Columns("heading_gap_deg", F64, "its distance to heading_deg"),
+    Columns("heading_disagrees", BOOL, "whether that gap exceeds 30 degrees"),
+), geometry=Columns("position", WKB, "the estimate, a point in the dataset's CRS (lon/lat in a dataset of "
+                                     "several maps)"))
+FIXES_TABLE = TableFormat(FIXES_PARQUET, (
+    Columns("image", STR, "the photo's file"),
+    Columns("localized", BOOL, "whether a tile match placed it"),
+    Columns("lat, lon", F64, "WGS 84 (null where not located, or in a local metric frame)"),
+    Columns("x, y", F64, "metres in the map's CRS"),
+    Columns("map", STR, "the map it was placed on (null in a dataset of one map)"),
+    Columns("heading_deg, roll_deg, pitch_deg", F64, "the camera's attitude the match implies"),
+    Columns("height_m", F64, "the height above the ground it was matched at"),
+    Columns("inliers", I64, "inliers of the fit"),
+    Columns("tile_id", STR, "the chosen tile"),
+    Columns("tile_rank", I64, "its 1-based retrieval rank"),
+    Columns("search", STR, "where it searched: the whole gallery, near --near, near the previous fix"),
+    Columns("height_source, attitude_source", STR, "where the height and the attitude came from (EXIF, XMP, "
+                                                   "--altitude, ...)"),
+    Columns("reason", STR, "why it was not located (null when it was)"),
+    Columns("seconds", F64, "time spent on it"),
+    Columns("candidates", STR_LIST, "the tiles tried, in rank order (not in the CSV)"),
+    Columns("image_to_ground", F64_LIST, "the chosen match's 3 x 3, row-major (not in the CSV)"),
+), geometry=Columns("position", WKB, "a point in lon/lat (the map's metres in a local frame), null where not "
+                                     "located"))
+TRACK_TABLE = TableFormat(TRACK_PARQUET, (
+    Columns("frame", I64, "the frame's number in the video"),
+    Columns("time_s", F64, "seconds from the video's start"),
+    Columns("lat, lon", F64, "WGS 84 (null in a local metric frame)"),
+    Columns("x, y", F64, "metres in the map's CRS"),
+    Columns("heading_deg", F64, "from the frame's image-to-ground map"),
+    Columns("source", STR, "map, flow, or none (only the filter predicted it)"),
+    Columns("uncertainty_m", F64, "the smoothed position's largest standard deviation"),
+    Columns("inliers", I64, "of a map fix"),
+    Columns("jump", BOOL, "the step moved farther than 40 m/s allows, plus 3 sigma"),
+    Columns("reason", STR, "why a keyframe's fix was refused"),
+), geometry=Columns("position", WKB, "a point in lon/lat (the map's metres in a local frame)"))
+REPORT_TABLES = {t.file: t for t in (PER_QUERY_TABLE, LOCALIZED_TABLE, FIXES_TABLE, TRACK_TABLE)}
 
 
 @dataclass(frozen=True)
@@ -68,6 +157,9 @@ class RunFolder:
         rows = [f"### {self.kind} (`{self.command}`)", "", "| file | holds |", "|---|---|"]
         for f in self.files:
             rows.append(f"| {f.name} | {f.meaning}{' (written last)' if f.name == self.marker else ''} |")
+        for f in self.files:
+            if f.name in REPORT_TABLES:
+                rows += ["", f"{f.name}:", "", format_markdown(REPORT_TABLES[f.name])]
         return "\n".join(rows)
 
 
@@ -159,6 +251,41 @@ class Report:
             raise DatasetError(f"{path}: not a {self.kind.kind} record; rerun `{self.kind.command}`")
         return rec
 
-    def table(self, name: str, columns: list[str] | None = None):
-        """One of the folder's tables (tables/geoparquet.py read_table: the columns checked, named in errors)."""
-        return read_table(self / name, columns, what=f"{self.kind.kind} table")
+    def table(self, name: str, columns: tuple[str, ...] | list[str] = ()) -> pa.Table:
+        """One of the folder's tables (tables/geoparquet.py read_table: the columns asked for must be there),
+        its declared columns checked for their types: a DatasetError naming the column and the fix."""
+        table = read_table(self / name, columns, what=f"{self.kind.kind} table")
+        fmt = REPORT_TABLES.get(name)
+        if fmt is not None:
+            wrong = declared_mismatch(table.schema, fmt)
+            if wrong:
+                raise DatasetError(f"{self / name}: {wrong}; rerun `{self.kind.command}`")
+        return table
+
+
+def declared_mismatch(schema: pa.Schema, fmt: TableFormat, complete: bool = False) -> str | None:
+    """What in ``schema`` differs from the declared format, in words, or None.
+
+    Args:
+        schema: the file's schema.
+        fmt: its declared TableFormat.
+        complete: a table just written: a column the format lacks, or a required one missing, counts too
+            (else only a declared column of another type does).
+    """
+    fields = fmt.fields()
+    geometry = fmt.geometry.names if fmt.geometry is not None else None
+    typed = [f"column {f.name} is {f.type}, the format says {fields[f.name].type}" for f in schema
+             if f.name in fields and f.type != fields[f.name].type]
+    if complete:
+        typed += [f"column {n} is not in the format (tables/reports.py)" for n in schema.names
+                  if n not in fields and n != geometry]
+        typed += [f"column {n} is missing" for n in fmt.required() if n not in schema.names]
+    return "; ".join(typed) or None
+
+
+def check_written(path: Path) -> None:
+    """A report table just written holds exactly its declared columns and types (REPORT_TABLES); a ValueError
+    otherwise, which is a bug in its writer, not bad input."""
+    wrong = declared_mismatch(pq.read_schema(path), REPORT_TABLES[Path(path).name], complete=True)
+    if wrong:
+        raise ValueError(f"{path}: {wrong}")
