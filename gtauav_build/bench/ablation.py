@@ -47,7 +47,7 @@ from ..orphans import die_with_parent
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
-from ..tables.reports import ABLATION_PNG, GRID_JSON, RUNS, RUNS_PARQUET, SUMMARY_JSON, SUMMARY_MD
+from ..tables.reports import ABLATION_PNG, GRID_JSON, LAST_PT, RUNS, RUNS_PARQUET, SUMMARY_JSON, SUMMARY_MD
 
 log = get_logger("bench")
 
@@ -277,9 +277,9 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
                         device=None if device == "cpu" else device)
     opts = replace(opts, **settings)
     t0 = time.perf_counter()
-    train(dataset, folder, opts, resume=(folder / "last.pt").exists())
+    train(dataset, folder, opts, resume=(folder / LAST_PT).exists())
     history = read_history(folder)
-    res = evaluate(dataset, folder / "eval", EvalOptions(device=opts.device), checkpoint=folder / "last.pt",
+    res = evaluate(dataset, folder / "eval", EvalOptions(device=opts.device), checkpoint=folder / LAST_PT,
                    overwrite=True)
     row = {"config": config, "seed": seed, "epochs": epochs, "steps": history[-1]["step"],
            **{k: v for k, v in settings.items()},

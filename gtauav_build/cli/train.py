@@ -102,6 +102,7 @@ def train(dataset, out, recipe, resume, overwrite, no_augment, weights, **option
     from ..learn.train import TrainOptions
     from ..learn.train import train as run
     from ..log import get_logger, log_summary
+    from ..tables.reports import BEST_PT
 
     ctx = click.get_current_context()
     explicit = {n for n in options if ctx.get_parameter_source(n) == click.core.ParameterSource.COMMANDLINE}
@@ -112,4 +113,4 @@ def train(dataset, out, recipe, resume, overwrite, no_augment, weights, **option
     result = run(dataset, out, opts, resume=resume, overwrite=overwrite,
                  evaluator=functools.partial(quick_metrics, dataset))
     log_summary("train", result)
-    click.echo(str(Path(result.out) / "best.pt"))
+    click.echo(str(Path(result.out) / BEST_PT))

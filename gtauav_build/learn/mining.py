@@ -20,9 +20,9 @@ import torch
 
 from ..errors import DatasetError
 from ..tables.atomic import atomic_path
+from ..tables.reports import LAST_PT, MINED
 from .data import embed_images
 
-MINED_FILE = "mined.npz"
 HARD_TILES = 64  # hard tiles kept per drone image (a group takes the first that its batch can hold)
 SIM_ROWS = 1024  # drone images whose similarities are sorted at once (memory: rows x tiles floats)
 
@@ -96,7 +96,7 @@ def saved_table(run: Path, epoch: int, digest: str) -> np.ndarray | None:
     Raises:
         DatasetError: the table is ``epoch``'s but was mined by other weights than ``digest``'s.
     """
-    path = Path(run) / MINED_FILE
+    path = Path(run) / MINED
     if not path.exists():
         return None
     with np.load(path, allow_pickle=False) as f:
@@ -104,7 +104,7 @@ def saved_table(run: Path, epoch: int, digest: str) -> np.ndarray | None:
             return None
         if str(f["digest"]) != digest:
             raise DatasetError(f"{path}: epoch {epoch + 1}'s batches were mined by other weights than the "
-                               "last.pt resumed now (was last.pt replaced?); resume with the run's own last.pt, "
+                               f"{LAST_PT} resumed now (was {LAST_PT} replaced?); resume with the run's own {LAST_PT}, "
                                "or start over with --overwrite")
         return np.array(f["hard"])
 
@@ -118,6 +118,6 @@ def save_table(run: Path, epoch: int, digest: str, hard: np.ndarray) -> None:
         digest: :func:`model_digest` of the weights that mined it.
         hard: the table (:func:`hard_tiles`).
     """
-    with atomic_path(Path(run) / MINED_FILE) as tmp:
+    with atomic_path(Path(run) / MINED) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, epoch=np.int64(epoch), digest=np.str_(digest), hard=hard.astype(np.int32))

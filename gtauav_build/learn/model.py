@@ -19,6 +19,7 @@ from torch import nn
 from ..errors import InputError, UsageError, one_line
 from ..log import get_logger
 from ..tables.atomic import atomic_path
+from ..tables.reports import BEST_PT, LAST_PT, TRAIN_LOG
 from ..tables.schema import check
 from . import MAX_IMG_SIZE
 from .release import load_parts, non_finite, release_parts, to_release
@@ -271,7 +272,7 @@ def load_checkpoint(path: Path, map_location="cpu") -> tuple[Encoder, dict]:
     bad = non_finite(ckpt["state_dict"]) if isinstance(ckpt["state_dict"], dict) else None
     if bad is not None:
         raise InputError(f"{path}: tensor {bad} holds NaN or infinite values (a run that diverged); give an "
-                         "earlier checkpoint, e.g. best.pt")
+                         f"earlier checkpoint, e.g. {BEST_PT}")
     try:
         model.load_state_dict(ckpt["state_dict"])
     except (RuntimeError, TypeError) as exc:
@@ -296,7 +297,7 @@ CHECKPOINT_CONFIG = {  # what a checkpoint's config must hold for a model to be 
 }
 
 
-RUN_CHECKPOINTS = ("best.pt", "last.pt")
+RUN_CHECKPOINTS = (BEST_PT, LAST_PT)
 
 
 def export_release(checkpoint: Path, out: Path, overwrite: bool = False) -> dict:
@@ -317,8 +318,8 @@ def export_release(checkpoint: Path, out: Path, overwrite: bool = False) -> dict
     if out.exists() and checkpoint.exists() and os.path.samefile(out, checkpoint):
         raise UsageError(f"--out {out}: that is the checkpoint being exported; write the release beside it, "
                          f"e.g. --out {checkpoint.with_suffix('.pth').name}")
-    if out.name in RUN_CHECKPOINTS and (out.parent / "log.jsonl").is_file():
-        raise UsageError(f"--out {out}: that is a training run's own checkpoint ({out.parent} holds log.jsonl); "
+    if out.name in RUN_CHECKPOINTS and (out.parent / TRAIN_LOG).is_file():
+        raise UsageError(f"--out {out}: that is a training run's own checkpoint ({out.parent} holds {TRAIN_LOG}); "
                          "give the release another name, e.g. --out release.pth")
     if out.exists() and not overwrite:
         raise UsageError(f"--out {out} exists; pass --overwrite to replace it")

@@ -24,6 +24,7 @@ from ..log import get_logger, progress_enabled
 from ..tables.atomic import write_text_atomic
 from ..tables.labels import label_set
 from ..tables.lock import locked
+from ..tables.reports import BEST_PT, LAST_PT, TRAIN_LOG
 from . import EMBED_BATCH
 from . import distributed as D
 from .data import EpochBatches, PairBatches, pair_loader
@@ -124,7 +125,7 @@ class TrainSummary:
         out = [f"{self.train_pairs} training pairs, {self.steps} steps, {len(self.history)} epoch(s) this run"]
         failed = sum(1 for h in self.history if (h.get("eval") or {}).get("error"))
         if failed:
-            out.append(f"{failed} evaluation(s) failed (log.jsonl says why); best.pt followed the loss there")
+            out.append(f"{failed} evaluation(s) failed ({TRAIN_LOG} says why); {BEST_PT} followed the loss there")
         if last.get("loss") is not None:
             out.append(f"last epoch: loss {last['loss']:.4f}, {last['images_per_s']:.0f} img/s")
         return out
@@ -144,7 +145,7 @@ class _State:
 @locked("out", reads=("dataset",))
 def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, overwrite: bool = False,
           evaluator: Callable | None = None) -> TrainSummary:
-    """Train on DATASET's train pairs into ``out`` (last.pt, best.pt, history.jsonl).
+    """Train on DATASET's train pairs into ``out`` (last.pt, best.pt, log.jsonl).
 
     Args:
         dataset: the paired dataset; a reader lock is held on it.
@@ -201,7 +202,7 @@ def train(dataset: Path, out: Path, opts: TrainOptions, resume: bool = False, ov
             record["eval"] = evaluator(model, device)
             model.train()
             if (record["eval"] or {}).get("error"):
-                log.warning(f"epoch {epoch + 1}: the evaluation failed ({record['eval']['error']}); best.pt "
+                log.warning(f"epoch {epoch + 1}: the evaluation failed ({record['eval']['error']}); {BEST_PT} "
                             "follows the training loss for this epoch")
         if rank == 0:
             best = _commit_epoch(out, model, optim, sched, record, best)
@@ -241,14 +242,14 @@ def _check_start(out: Path, opts: TrainOptions, resume: bool, overwrite: bool) -
     if opts.loader_workers < 0:
         raise UsageError(f"--loader-workers {opts.loader_workers}: must be 0 (load in this process) or more")
     _check_memory_options(opts)
-    if (out / "last.pt").exists() and not (resume or overwrite):
+    if (out / LAST_PT).exists() and not (resume or overwrite):
         raise DatasetError(f"{out} holds a run; pass --resume to continue it or --overwrite to start over")
-    if resume and not (out / "last.pt").exists():
-        left = [p.name for p in (out / "best.pt", out / "log.jsonl") if p.exists()]
+    if resume and not (out / LAST_PT).exists():
+        left = [p.name for p in (out / BEST_PT, out / TRAIN_LOG) if p.exists()]
         if left and not overwrite:  # never delete what an interrupted or foreign run left, on a resume
-            raise DatasetError(f"{out}: nothing to resume (no last.pt) but {' and '.join(left)} are there, left as "
+            raise DatasetError(f"{out}: nothing to resume (no {LAST_PT}) but {' and '.join(left)} are there, left as "
                                "they are; pass --overwrite to start over")
-        log.info(f"{out}: nothing to resume (no last.pt); training from the start")
+        log.info(f"{out}: nothing to resume (no {LAST_PT}); training from the start")
 
 
 def _check_memory_options(opts: TrainOptions) -> None:
@@ -324,8 +325,8 @@ def _check_resume(out: Path, config: dict, opts: TrainOptions, data: dict) -> No
 
 def _start(out: Path, opts: TrainOptions, resume: bool) -> _State:
     """The model of RUN/last.pt and where it stopped (``resume``), else a new model."""
-    if resume and (out / "last.pt").exists():
-        model, ckpt = load_checkpoint(out / "last.pt")
+    if resume and (out / LAST_PT).exists():
+        model, ckpt = load_checkpoint(out / LAST_PT)
         log.info(f"resuming {out} after epoch {ckpt['epoch']} (step {ckpt['step']})")
         return _State(model, ckpt, ckpt["epoch"] + 1, ckpt["step"], ckpt.get("best", -math.inf))
     model = build_model(opts.backbone, opts.img_size, opts.separate_weights, opts.pretrained,
@@ -348,9 +349,9 @@ def _optimizer(model, opts: TrainOptions, steps_per_epoch: int, ckpt: dict | Non
 def _prepare_log(out: Path, state: _State) -> None:
     """A fresh start leaves nothing of an earlier run; a resume keeps the log lines of the epochs
     last.pt holds, not those of an epoch cut short."""
-    log_path = out / "log.jsonl"
+    log_path = out / TRAIN_LOG
     if state.ckpt is None:
-        for old in (log_path, out / "best.pt", out / "last.pt"):
+        for old in (log_path, out / BEST_PT, out / LAST_PT):
             old.unlink(missing_ok=True)
         return
     kept = [r for r in read_history(out) if r["epoch"] < state.start_epoch]
@@ -398,10 +399,10 @@ def _commit_epoch(out: Path, model, optim, sched, record: dict, best: float) -> 
              "scheduler": sched.state_dict(), "best": max(best, score)}
     if score > best:
         best = score
-        save_checkpoint(out / "best.pt", model, extra)
-    with open(out / "log.jsonl", "a") as fh:
+        save_checkpoint(out / BEST_PT, model, extra)
+    with open(out / TRAIN_LOG, "a") as fh:
         fh.write(json.dumps(record) + "\n")
-    save_checkpoint(out / "last.pt", model, extra)
+    save_checkpoint(out / LAST_PT, model, extra)
     log.info(f"epoch {record['epoch'] + 1}: loss {record['loss']:.4f}, {record['images_per_s']:.0f} img/s"
              + (f", test R@1 {100 * record['eval']['recall@1']:.1f}%" if record["best_by"] == "recall@1" else ""))
     return best
@@ -410,7 +411,7 @@ def _commit_epoch(out: Path, model, optim, sched, record: dict, best: float) -> 
 def read_history(run: Path) -> list[dict]:
     """RUN/log.jsonl, one record per epoch (the last one written, so a resumed run counts each epoch once)."""
     records = {}
-    path = Path(run) / "log.jsonl"
+    path = Path(run) / TRAIN_LOG
     for line in path.read_text().splitlines() if path.exists() else []:
         rec = json.loads(line)
         records[rec["epoch"]] = rec

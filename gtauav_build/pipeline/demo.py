@@ -27,7 +27,7 @@ from ..synth.ortho import write_true_ortho
 from ..synth.poses import PoseRanges, sample_poses, write_poses
 from ..synth.sunlight import Sun
 from ..tables.atomic import write_text_atomic
-from ..tables.reports import REPORT_MD, SUMMARY_JSON
+from ..tables.reports import LAST_PT, REPORT_MD, SUMMARY_JSON
 from ..tiles.source import open_mosaic
 
 log = get_logger("demo")
@@ -114,7 +114,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, overwrite: bool = Fa
     # even on the second world: PnP on the DSM places the camera, but on views of 192 x 144 from nearly straight
     # down it puts the point under it farther off than the homography does (docs/localization.md)
     loc_opts = LocalizeOptions(top_k=top_k, ranking=EvalOptions(queries="with-positive"))
-    loc = localize(dataset, out / "localization", loc_opts, checkpoint=run / "last.pt", overwrite=True)
+    loc = localize(dataset, out / "localization", loc_opts, checkpoint=run / LAST_PT, overwrite=True)
     summary = _summary(out, dataset, run, cfg, seed, tiles.total, counts, results, loc)
     write_text_atomic(out / SUMMARY_JSON, json.dumps(summary, indent=2) + "\n")
     return {**summary, "lines": _lines(out, cfg, summary)}
@@ -206,7 +206,7 @@ def _fine_tune(dataset: Path, run: Path, cfg: DemoConfig, seed: int, overwrite: 
     from ..learn.train import train
 
     opts = train_options(cfg, seed)
-    last = torch.load(run / "last.pt", map_location="cpu", weights_only=True) if (run / "last.pt").exists() else None
+    last = torch.load(run / LAST_PT, map_location="cpu", weights_only=True) if (run / LAST_PT).exists() else None
     same = last is not None and not overwrite and last["config"].get("train") == asdict(opts)
     if last is not None and not same and not overwrite:
         log.info(f"{run} was trained with other settings; training anew")
@@ -228,7 +228,7 @@ def _evaluate_models(dataset: Path, out: Path, run: Path, cfg: DemoConfig, seed:
             torch.manual_seed(seed)
             model = build_model(BACKBONE, cfg.img_size, pretrained=name == "zero_shot")
         res = evaluate(dataset, out / f"report-{name}", EvalOptions(), overwrite=True, model=model,
-                       checkpoint=run / "last.pt" if model is None else None)
+                       checkpoint=run / LAST_PT if model is None else None)
         results[name] = {k: res["metrics"][k] for k in ("queries", "gallery", *HEADLINE)}
     return results
 

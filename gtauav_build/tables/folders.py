@@ -13,10 +13,10 @@ from pathlib import Path
 
 from ..errors import UsageError
 from .manifest import MANIFEST_NAME
-from .reports import INDEX_JSON, METRICS_JSON, SUMMARY_JSON, TRACK_CSV
+from .reports import INDEX_JSON, LAST_PT, METRICS_JSON, SUMMARY_JSON, TRACK_CSV, TRAIN_LOG
 
-MARKERS = (("dataset", MANIFEST_NAME), ("index", INDEX_JSON), ("training run", "log.jsonl"),
-           ("training run", "last.pt"), ("report", METRICS_JSON), ("track", TRACK_CSV), ("fixes", SUMMARY_JSON))
+MARKERS = (("dataset", MANIFEST_NAME), ("index", INDEX_JSON), ("training run", TRAIN_LOG),
+           ("training run", LAST_PT), ("report", METRICS_JSON), ("track", TRACK_CSV), ("fixes", SUMMARY_JSON))
 
 
 def folder_kind(folder: Path) -> tuple[str, str] | None:

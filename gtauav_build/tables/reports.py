@@ -41,6 +41,10 @@ RUNS_PARQUET = "runs.parquet"
 SUMMARY_MD = "summary.md"
 ABLATION_PNG = "ablation.png"
 RUNS = "runs"
+LAST_PT = "last.pt"
+BEST_PT = "best.pt"
+TRAIN_LOG = "log.jsonl"
+MINED = "mined.npz"
 
 
 BOOL, WKB = pa.bool_(), pa.binary()
@@ -206,8 +210,16 @@ ABLATION = RunFolder("ablation bench", "gtauav bench ablation", SUMMARY_JSON, (
 DEMO = RunFolder("demo", "gtauav demo", SUMMARY_JSON, (
     RunFile(SUMMARY_JSON, "the demo's figures and config (a rerun with another config is refused)"),
 ))
+TRAINING_RUN = RunFolder("training run", "gtauav train", LAST_PT, (
+    RunFile(LAST_PT, "the model with the optimizer's and the scheduler's state after the last epoch (`--resume` "
+                     "goes on from it)"),
+    RunFile(BEST_PT, "the model of the best epoch: by the evaluation's R@1, or by the loss without one"),
+    RunFile(TRAIN_LOG, "one JSON line per epoch: loss, images/s, the evaluation's figures"),
+    RunFile(MINED, "with --sampler mined: the last epoch's hard tiles and the digest of the weights that "
+                                "mined them (a resume with other weights is refused)"),
+), told_by=TRAIN_LOG)
 RUN_FOLDERS = {"eval": EVAL_REPORT, "localize": LOCALIZE_REPORT, "index": INDEX, "fixes": FIXES, "track": TRACK,
-               "ablation": ABLATION, "demo": DEMO}
+               "ablation": ABLATION, "demo": DEMO, "training": TRAINING_RUN}
 
 
 def markdown_folders() -> str:
