@@ -58,3 +58,5 @@ def test_embedding_here_and_on_an_executor_give_the_same_bytes(model, tmp_path):
     np.testing.assert_allclose(np.linalg.norm(here, axis=1), 1.0, rtol=1e-5)
     assert here.tobytes() == sharded.tobytes()
     assert len(list((tmp_path / "work").glob("drone-*.npy"))) == 1  # 5 images, 8 batches of 2 a shard: one shard
+    with pytest.raises(TypeError, match="give cluster.executor.SERIAL"):
+        embed(model, paths, "drone", None)

@@ -30,6 +30,8 @@ def embed(model, paths: list[Path], view: str, executor: Executor = SERIAL, batc
         work: the shards' folder, needed with an executor other than SERIAL (the caller removes it once used).
         progress: called with the number of images done.
     """
+    if not isinstance(executor, Executor):  # None meant "here" before encode/ (#38): say what to give instead
+        raise TypeError(f"executor: {executor!r} is no Executor; give cluster.executor.SERIAL to embed here")
     if isinstance(executor, SerialExecutor):
         dev = pick_device(device)
         model.to(dev)
