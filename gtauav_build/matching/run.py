@@ -403,6 +403,7 @@ def localize(dataset: Path, out: Path, opts: LocalizeOptions, embeddings: Path |
     t1 = time.perf_counter()
     results, pool_info = match_all(jobs, opts, opts.ranking.query_location, executor, terrain)
     t_match = time.perf_counter() - t1
+    give_back_freed()  # the matchers' images and tile features: the report's plots start from what is left
 
     e = _estimates(ds, ranked, results, q_table, t_table)
     result = _metrics(ds, ranked, results, e, opts, k, notes, pool_info)
