@@ -45,8 +45,8 @@ def test_a_report_table_of_other_types_is_refused_naming_the_column(tmp_path):
     pq.write_table(pa.table({"image": ["a.jpg"], "localized": [True], "inliers": ["many"]}), out / "fixes.parquet")
     with pytest.raises(DatasetError, match="column inliers is string, the format says int64; rerun `gtauav locate`"):
         Report(out, FIXES).table("fixes.parquet")
+    pq.write_table(pa.table({"image": ["a.jpg"], "is_good": [1]}), out / "fixes.parquet")
     with pytest.raises(ValueError, match="column is_good is not in the format.*column lat is missing"):
-        pq.write_table(pa.table({"image": ["a.jpg"], "is_good": [1]}), out / "fixes.parquet")
         check_written(out / "fixes.parquet")
 
 

@@ -45,17 +45,22 @@ def test_an_old_spelling_works_for_a_release_with_a_warning(caplog):
     assert "--split" not in CliRunner().invoke(cmd, ["--help"]).stdout
 
 
-def test_one_meaning_per_option_name_across_commands():
-    """--split is the same-area/cross-area rule wherever it is shown; --workers counts jobs at once everywhere."""
+def _command(name: str):
+    """The click command `gtauav NAME` (words of a group and its command)."""
     from gtauav_build.cli.main import cli
 
+    cmd = cli
+    for word in name.split():
+        cmd = cmd.commands[word]
+    return cmd
+
+
+def test_one_meaning_per_option_name_across_commands():
+    """--split is the same-area/cross-area rule wherever it is shown; --workers counts jobs at once everywhere."""
     from .test_stdout import leaf_commands
 
     for name in leaf_commands():
-        cmd = cli
-        for word in name.split():
-            cmd = cmd.commands[word]
-        for p in cmd.params:
+        for p in _command(name).params:
             if "--split" in getattr(p, "opts", []) and not p.hidden:
                 assert set(p.type.choices) == {"same-area", "cross-area"}, name
             if "--workers" in getattr(p, "opts", []) and not p.hidden:
@@ -76,31 +81,19 @@ DIFFERENT_DEFAULTS = {
 }
 
 
-def _options():
-    import click
-
-    from gtauav_build.cli.main import cli
-
-    def walk(cmd, path):
-        if isinstance(cmd, click.Group):
-            for name, sub in cmd.commands.items():
-                yield from walk(sub, [*path, name])
-            return
-        for p in cmd.params:
-            if isinstance(p, click.Option) and not p.hidden and not p.required and not p.is_flag:
-                for name in p.opts:
-                    yield name, " ".join(path), p.default
-
-    return list(walk(cli, []))
-
-
 def test_an_option_name_has_one_default_in_every_command():
     """Among the commands that default it to a value (None means 'from the data' and is not a default)."""
+    import click
+
+    from .test_stdout import leaf_commands
+
+    options = [(opt, command, p.default) for command in leaf_commands() for p in _command(command).params
+               if isinstance(p, click.Option) and not p.hidden and not p.required and not p.is_flag for opt in p.opts]
     defaults = {}
-    for name, command, default in _options():
+    for name, command, default in options:
         if default is not None:
             defaults.setdefault(name, {}).setdefault(str(default), []).append(command)
     split = {name: d for name, d in defaults.items() if len(d) > 1 and name not in DIFFERENT_DEFAULTS}
     assert not split, split
     assert {name for name, d in defaults.items() if len(d) > 1} == set(DIFFERENT_DEFAULTS)  # no stale reason
-    assert {str(d) for n, _, d in _options() if n == "--top-k"} == {"20"}
+    assert {str(d) for n, _, d in options if n == "--top-k"} == {"20"}

@@ -300,8 +300,8 @@ def _embed_set(es: EvalSet, source: ModelSource, opts: EvalOptions, executor: Ex
     views = (("drone", [ds.image(n) for n in es.query_images]), ("satellite", [ds.tile_image(p) for p in es.tile_paths]))
     with tqdm(total=sum(len(p) for _, p in views), desc="embedding", unit="img", disable=not progress_enabled(),
               leave=False) as bar:
-        qe, ge = (embed(model, paths, view, executor, opts.batch_size, opts.device, opts.precision, source.checkpoint,
-                        work, bar.update) for view, paths in views)
+        qe, ge = [embed(model, paths, view, executor, opts.batch_size, opts.device, opts.precision, source.checkpoint,
+                        work, bar.update) for view, paths in views]
     if not isinstance(executor, SerialExecutor):
         remove_work(work)
     return qe, ge, info

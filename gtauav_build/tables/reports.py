@@ -142,14 +142,13 @@ class RunFile:
 
 @dataclass(frozen=True)
 class RunFolder:
-    """A kind of folder a command writes: its files, the one committed last (``marker``: a folder without it
-    is unfinished) and the one that tells its kind (``told_by``; tables/folders.py)."""
+    """A kind of folder a command writes: its files and the one committed last (``marker``: a folder without it
+    is unfinished)."""
 
     kind: str
     command: str
     marker: str
     files: tuple[RunFile, ...]
-    told_by: str | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -173,14 +172,14 @@ EVAL_REPORT = RunFolder("evaluation report", "gtauav eval", METRICS_JSON, (
     RunFile(REPORT_MD, "the figures as a page"),
     RunFile(PER_QUERY, "one row per scored query: its rank of the first positive, AP, distances"),
     RunFile(PLOTS + "/", "recall curve and retrieval examples"),
-), told_by=METRICS_JSON)
+))
 LOCALIZE_REPORT = RunFolder("localization report", "gtauav localize", METRICS_JSON, (
     RunFile(METRICS_JSON, "the localization's figures and settings (docs/localization.md)"),
     RunFile(REPORT_MD, "the figures as a page"),
     RunFile(LOCALIZED, "one GeoParquet point per query: the position, the tile matched, inliers, the reason "
                        "when refused"),
     RunFile(PLOTS + "/", "error plots"),
-), told_by=METRICS_JSON)
+))
 INDEX = RunFolder("index", "gtauav index", INDEX_JSON, (
     RunFile(INDEX_JSON, "the format, the dataset and its fingerprint, the model, the search (docs/locate.md)"),
     RunFile(INDEX_TILES, "tile_id, map, zoom, path, bounds and centre of every tile, in the embeddings' order"),
@@ -198,7 +197,7 @@ TRACK = RunFolder("track", "gtauav track", SUMMARY_JSON, (
     RunFile(TRACK_PARQUET, "the same rows as GeoParquet points (lon/lat)"),
     RunFile(TRACK_GPX, "the track for GPS tools"),
     RunFile(TRACK_GEOJSON, "the track as a line and points"),
-), told_by=TRACK_CSV)
+))
 ABLATION = RunFolder("ablation bench", "gtauav bench ablation", SUMMARY_JSON, (
     RunFile(SUMMARY_JSON, "mean, spread and effect of every configuration against the baseline, with claims"),
     RunFile(GRID_JSON, "the grid, recipe and data it was begun on (a rerun resumes only the same grid)"),
@@ -215,9 +214,9 @@ TRAINING_RUN = RunFolder("training run", "gtauav train", LAST_PT, (
                      "goes on from it)"),
     RunFile(BEST_PT, "the model of the best epoch: by the evaluation's R@1, or by the loss without one"),
     RunFile(TRAIN_LOG, "one JSON line per epoch: loss, images/s, the evaluation's figures"),
-    RunFile(MINED, "with --sampler mined: the last epoch's hard tiles and the digest of the weights that "
-                                "mined them (a resume with other weights is refused)"),
-), told_by=TRAIN_LOG)
+    RunFile(MINED, "with --sampler mined: the last epoch's hard tiles and the digest of the weights that mined "
+                   "them (a resume with other weights is refused)"),
+))
 RUN_FOLDERS = {"eval": EVAL_REPORT, "localize": LOCALIZE_REPORT, "index": INDEX, "fixes": FIXES, "track": TRACK,
                "ablation": ABLATION, "demo": DEMO, "training": TRAINING_RUN}
 
