@@ -21,7 +21,8 @@ from gtauav_build.geo.footprint import footprints
 from gtauav_build.matching.estimate import QueryCamera, apply, locate, nadir_pixel, tile_to_ground
 from gtauav_build.matching.match import Detector, MatchOptions, fit
 from gtauav_build.synth.mosaic import write_mosaic
-from gtauav_build.synth.render import Texture, apply_style, render_view
+from gtauav_build.synth.render import Texture, render_view
+from gtauav_build.synth.style import apply_style
 from gtauav_build.tiles.source import open_mosaic
 
 from .conftest import invoke

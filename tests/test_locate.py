@@ -17,7 +17,8 @@ import pytest
 from pyarrow import csv
 
 from gtauav_build.synth.mosaic import write_mosaic
-from gtauav_build.synth.render import Texture, apply_style, render_view
+from gtauav_build.synth.render import Texture, render_view
+from gtauav_build.synth.style import apply_style
 from gtauav_build.tiles.source import open_mosaic
 
 from .conftest import invoke

@@ -25,7 +25,8 @@ from gtauav_build.matching.ground_view import footprint_box, ground_homography, 
 from gtauav_build.matching.match import Detector, DroneView, MatchOptions, fit_view, rematch
 from gtauav_build.matching.registry import MATCHERS, spec_of
 from gtauav_build.matching.run import Candidate, QueryJob, localize_one
-from gtauav_build.synth.render import apply_style, render_view
+from gtauav_build.synth.render import render_view
+from gtauav_build.synth.style import apply_style
 
 from . import test_localize
 from .conftest import invoke

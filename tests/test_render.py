@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
 from gtauav_build.synth.render import Texture, render_view
+from gtauav_build.synth.style import NOISE_ROWS, STYLES, apply_style
 
 from .conftest import invoke, smooth_rgb, write_geotiff
 
@@ -198,13 +199,36 @@ def test_render_takes_lonlat_poses_and_fails_when_nothing_renders(tmp_path):
     assert "render_rejects.csv" in r.output
 
 
-def test_styles_are_seeded():
-    from gtauav_build.synth.render import apply_style
+def _numpy_style(img, p, seed):
+    """The style's steps in numpy's float32 arithmetic, one array pass each: the reference apply_style's compiled
+    passes must give byte for byte."""
+    rng = np.random.default_rng(seed)
+    out = img.astype(np.float32)
+    out *= 1.0 + rng.uniform(-p["exposure"], p["exposure"])
+    out *= 1.0 + rng.uniform(-p["colour"], p["colour"], size=3)
+    h, w = out.shape[:2]
+    field = cv2.resize(rng.uniform(0, 1, (4, 4)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    out *= (1.0 - p["shadows"] * np.clip(field, 0, 1))[..., None]
+    haze = rng.uniform(0, p["haze"])
+    out = out * (1 - haze) + 210.0 * haze
+    sigma = rng.uniform(0, p["blur"])
+    if sigma > 0.05:
+        out = cv2.GaussianBlur(out, (0, 0), sigma)
+    out += rng.normal(0, p["noise"], out.shape)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
+
+def test_styles_are_seeded_and_numpys_float32_steps_to_the_byte():
     img = smooth_rgb(48, 64)
     a, b, c = apply_style(img, "mild", 1), apply_style(img, "mild", 1), apply_style(img, "mild", 2)
     assert (a == b).all() and not (a == c).all()
     assert (apply_style(img, "none", 1) == img).all()
+    # taller than the rows of noise drawn at a time, with and without the blur (seed 33's sigma, its 22nd draw, is
+    # under 0.05)
+    tall = np.random.default_rng(0).integers(0, 256, (NOISE_ROWS + 37, 50, 3), dtype=np.uint8)
+    for style, seed in [("mild", 1), ("strong", 2), ("mild", 33)]:
+        assert np.array_equal(apply_style(tall, style, seed), _numpy_style(tall, STYLES[style], seed)), (style, seed)
+    assert np.random.default_rng(33).random(22)[21] * STYLES["mild"]["blur"] <= 0.05
 
 
 def test_synth_poses_layouts_keep_footprints_inside(tmp_path):

@@ -32,7 +32,8 @@ from ..geo.crs import dataset_to_lonlat
 from ..log import progress_enabled
 from ..tables.atomic import atomic_path, refuse_existing
 from ..tiles.source import open_mosaic
-from .render import Texture, apply_style, render_view
+from .render import Texture, render_view
+from .style import apply_style
 
 DIAGONAL_35MM = math.hypot(36.0, 24.0)
 START = datetime(2026, 6, 21, 10, 0, 0)  # the flight's clock: a fixed date, so files are reproducible

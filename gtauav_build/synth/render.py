@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 from ..errors import InputError, UsageError
-from ..geo.camera import pixel_rays, rotation
+from ..geo.camera import rotation
 from ..geo.terrain import Terrain, cast_view
 from ..tables.images import check_declared_raster
 from ..tiles.source import Mosaic
@@ -77,13 +77,29 @@ def ground_points(x, y, alt, roll, pitch, yaw, fx, fy, cx, cy, width, height) ->
     Returns:
         (height, width, 2) ground x, y; NaN where the ray misses the ground.
     """
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    rays = pixel_rays(u, v, fx, fy, cx, cy)
-    r = rotation([roll], [pitch], [yaw])[0]
-    d = rays @ r.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(d[..., 2] < 0, -alt / d[..., 2], np.nan)
-    return np.stack([x + t * d[..., 0], y + t * d[..., 1]], -1)
+    out = np.empty((int(height), int(width), 2))
+    rot = np.ascontiguousarray(rotation([roll], [pitch], [yaw])[0])
+    _flat_ground(rot, float(x), float(y), float(alt), float(fx), float(fy), float(cx), float(cy), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _flat_ground(rot, x, y, alt, fx, fy, cx, cy, out):
+    """ground_points' kernel: each pixel centre's camera ray ((u - cx) / fx, (v - cy) / fy, 1) turned by ``rot``
+    (not normalised: only its direction counts) and met with z = 0 under a camera ``alt`` up; compiled because a
+    4000 x 2250 view's per-pixel arrays took most of its rendering in numpy."""
+    for v in range(out.shape[0]):
+        rv = (v + 0.5 - cy) / fy
+        for u in range(out.shape[1]):
+            ru = (u + 0.5 - cx) / fx
+            dx = ru * rot[0, 0] + rv * rot[0, 1] + rot[0, 2]
+            dy = ru * rot[1, 0] + rv * rot[1, 1] + rot[1, 2]
+            dz = ru * rot[2, 0] + rv * rot[2, 1] + rot[2, 2]
+            if dz < 0:
+                t = -alt / dz
+                out[v, u, 0], out[v, u, 1] = x + t * dx, y + t * dy
+            else:
+                out[v, u, 0], out[v, u, 1] = np.nan, np.nan
 
 
 def terrain_points(pose: dict, width: int, height: int, terrain: Terrain, max_range: float = 1e5) -> np.ndarray:
@@ -141,11 +157,11 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     if lo_x < minx or hi_x > maxx or lo_y < miny or hi_y > maxy:
         raise InputError(f"pose of {pose.get('image', '?')}: the view reaches outside the mosaic {tex.bounds}")
     # the view's ground pixel size: median spacing of neighbouring pixel centres
-    view_gsd = float(np.median(spacing)) if width > 1 and height > 1 else tex.res_x
+    view_gsd = float(np.median(spacing, overwrite_input=True)) if width > 1 and height > 1 else tex.res_x
     level = int(np.clip(math.floor(math.log2(max(view_gsd / max(tex.res_x, tex.res_y), 1.0))), 0, len(tex.levels) - 1))
     k = 2**level
-    map_x = ((g[..., 0] - tex.x0) / (tex.res_x * k) - 0.5).astype(np.float32)
-    map_y = ((tex.y0 - g[..., 1]) / (tex.res_y * k) - 0.5).astype(np.float32)
+    map_x, map_y = np.empty((height, width), np.float32), np.empty((height, width), np.float32)
+    _texture_coords(g, tex.x0, tex.y0, tex.res_x * k, tex.res_y * k, map_x, map_y)
     img = cv2.remap(tex.levels[level], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     if sun is None or xyz is None:
         return img
@@ -178,44 +194,11 @@ def _ground_extent(g, spacing):
     return True, lo_x, lo_y, hi_x, hi_y
 
 
-STYLES = {
-    "none": {},
-    "mild": {"exposure": 0.15, "colour": 0.06, "blur": 0.6, "noise": 3.0, "haze": 0.08, "shadows": 0.15},
-    "strong": {"exposure": 0.3, "colour": 0.12, "blur": 1.2, "noise": 6.0, "haze": 0.2, "shadows": 0.3},
-}
-
-
-def apply_style(img: np.ndarray, style: str, seed: int) -> np.ndarray:
-    """A controllable domain gap between drone and satellite views.
-
-    Args:
-        img: RGB uint8.
-        style: one of STYLES ("none" returns the image unchanged).
-        seed: the image's own seed (its exposure, colour, shadow and haze draws).
-
-    Returns:
-        The styled image.
-
-    Raises:
-        UsageError: an unknown style.
-    """
-    p = STYLES.get(style)
-    if p is None:
-        raise UsageError(f"--style {style!r}: choose one of {', '.join(STYLES)}")
-    if not p:
-        return img
-    rng = np.random.default_rng(seed)
-    out = img.astype(np.float32)
-    out *= 1.0 + rng.uniform(-p["exposure"], p["exposure"])
-    out *= 1.0 + rng.uniform(-p["colour"], p["colour"], size=3)
-    h, w = out.shape[:2]
-    # soft cloud-like shadows: a smooth random field, darkening up to `shadows`
-    field = cv2.resize(rng.uniform(0, 1, (4, 4)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
-    out *= (1.0 - p["shadows"] * np.clip(field, 0, 1))[..., None]
-    haze = rng.uniform(0, p["haze"])
-    out = out * (1 - haze) + 210.0 * haze
-    sigma = rng.uniform(0, p["blur"])
-    if sigma > 0.05:
-        out = cv2.GaussianBlur(out, (0, 0), sigma)
-    out += rng.normal(0, p["noise"], out.shape)
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+@numba.njit(cache=True, nogil=True)
+def _texture_coords(g, x0, y0, res_x, res_y, map_x, map_y):
+    """Each ground point's column and row in a texture level of pixels ``res_x`` by ``res_y`` (pixel centres at
+    whole numbers, as cv2.remap samples), computed in float64 and rounded to float32 as numpy's steps were."""
+    for i in range(g.shape[0]):
+        for j in range(g.shape[1]):
+            map_x[i, j] = np.float32((g[i, j, 0] - x0) / res_x - 0.5)
+            map_y[i, j] = np.float32((y0 - g[i, j, 1]) / res_y - 0.5)

@@ -37,7 +37,8 @@ from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, mark_stale, read_manifest
 from ..tables.renders import Journal, drawn_as, read_records, view_mismatch, write_records
 from ..tiles.source import open_mosaic
-from .render import RENDER_VERSION, STYLES, Texture, apply_style, render_view
+from .render import RENDER_VERSION, Texture, render_view
+from .style import STYLES, apply_style
 from .sunlight import Sun, parse_sun, view_sun
 
 log = get_logger("render")
@@ -48,7 +49,7 @@ VIEWS_PER_CHUNK = 16  # views per task: a task's overhead on a cluster is a few 
 class RenderOptions:
     """`gtauav render`'s settings.
 
-    size: (width, height) of every view, overriding the file's. style: the domain gap (synth/render.py STYLES).
+    size: (width, height) of every view, overriding the file's. style: the domain gap (synth/style.py STYLES).
     seed: the style's seed (each view's own depends on its row). workers: threads drawing views (default: one
     per core, at most 8). camera: defaults for the camera columns the file lacks. dem: the ground (a DEM): each
     pixel's ray meets it instead of flat ground (geo/terrain.py), and the poses' altitudes are measured from it.
