@@ -5,6 +5,7 @@ function is still a cycle.
 """
 
 import ast
+import json
 import re
 import subprocess
 import sys
@@ -79,11 +80,47 @@ def test_no_import_cycle():
     assert not cycles(package_imports())
 
 
+# Forked per module from one interpreter that has loaded these light libraries (and no heavy one) once: what a
+# module loads on import is then what it brings beyond them, as in a fresh interpreter, without a fresh numpy and
+# pyarrow for each of the modules probed; a child answers at its first heavy import, before loading it.
+PROBE = """
+import importlib, json, os, sys
+heavy = tuple(json.loads(sys.argv[1]))
+for light in ("numpy", "pyarrow", "pyarrow.parquet", "pyarrow.compute", "shapely", "click", "tqdm", "scipy"):
+    importlib.import_module(light)
+assert not any(k in sys.modules for k in heavy), "a light library loaded a heavy one"
+loads = {}
+for name in sys.argv[2:]:
+    read, write = os.pipe()
+    if os.fork() == 0:
+        os.close(read)
+
+        class Tripwire:  # the first heavy import answers: no need to load torch to know that it would be loaded
+            def find_spec(self, fullname, path=None, target=None):
+                if fullname.split(".")[0] in heavy:
+                    os.write(write, b"1")
+                    os._exit(0)
+
+        sys.meta_path.insert(0, Tripwire())
+        importlib.import_module(name)
+        os.write(write, b"1" if any(k in sys.modules for k in heavy) else b"0")
+        os._exit(0)
+    os.close(write)
+    with os.fdopen(read, "rb") as answer:
+        got = answer.read()
+    _, status = os.waitpid(-1, 0)
+    if status or got not in (b"0", b"1"):
+        sys.exit(f"importing {name} failed")
+    loads[name] = got == b"1"
+print(json.dumps(loads))
+"""
+
+
 def test_imports_inside_functions_are_only_the_heavy_ones():
     """Imports sit at the top of a module; only torch, timm, rasterio, pyproj, OpenCV, Pillow,
     matplotlib, numba and dask.distributed (and the package's modules that load one of them on import) wait for the function that
     needs them, so `gtauav pair` or `gtauav tile` never loads torch. A module that is not one of those
-    is imported in a fresh interpreter to see what it loads."""
+    is imported (PROBE) to see what it loads."""
     heavy = ("torch", "timm", "rasterio", "pyproj", "cv2", "PIL", "matplotlib", "safetensors", "sklearn", "faiss",
              "numba", "distributed")  # the last is an optional extra: loaded only with --dask
     lazy = set()
@@ -99,12 +136,11 @@ def test_imports_inside_functions_are_only_the_heavy_ones():
                 elif isinstance(node, ast.ImportFrom):
                     base = ["gtauav_build", *parts[:-1]][: len(parts) + 1 - node.level] if node.level else []
                     lazy.add((".".join(base + ([node.module] if node.module else [])), f.name))
-    probe = ("import importlib, sys; importlib.import_module(sys.argv[1]); "
-             f"print(any(k in sys.modules for k in {heavy!r}))")
-    loads = {}
-    for m in sorted({m for m, _ in lazy if m.split(".")[0] not in heavy}):
-        r = subprocess.run([sys.executable, "-c", probe, m], capture_output=True, text=True, check=True)
-        loads[m] = r.stdout.strip() == "True"
+    probed = sorted({m for m, _ in lazy if m.split(".")[0] not in heavy})
+    r = subprocess.run([sys.executable, "-c", PROBE, json.dumps(heavy), *probed], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    loads = json.loads(r.stdout)
+    assert sorted(loads) == probed
     light = sorted((f, m) for m, f in lazy if m in loads and not loads[m])
     assert not light, f"imports inside functions that load nothing heavy (move them to the top): {light}"
 

@@ -258,7 +258,8 @@ def test_bad_input_is_a_reason_per_query(paired, tmp_path):
     blank = np.full((H, W, 3), 128, np.uint8)  # no texture at all
     cv2.imwrite(str(copy / "drone" / "images" / tests[2]["image"]), blank)
     out = tmp_path / "loc"
-    r = invoke("-q", "localize", copy, "--embeddings", emb, "--out", out, "--top-k", "100000", "--workers", "1")
+    r = invoke("-q", "localize", copy, "--embeddings", emb, "--out", out, "--top-k", "100000", "--workers", "1",
+               "--matcher", "sift")  # the quick matcher: a blank view has no features for any of them
     assert r.exit_code == 0, r.output
     rows = {x["query_id"]: x for x in pq.read_table(out / "localized.parquet").to_pylist()}
     assert "does not exist" in rows[tests[0]["query_id"]]["reason"]

@@ -116,7 +116,7 @@ def test_train_cli_records_the_recipe_and_trains_with_a_gradient_cache(small_dat
     run = tmp_path / "run"
     r = invoke("train", small_dataset, "--out", run, "--recipe", "game4loc-cross", "--backbone", "mobilenetv3_small_050",
                "--no-pretrained", "--no-hub", "--img-size", "32", "--batch-size", "16", "--epochs", "1",
-               "--grad-cache", "5", "--eval-every", "0", "--precision", "bf16")
+               "--grad-cache", "5", "--eval-every", "0", "--precision", "bf16", "--train-pairs", "positive")
     assert r.exit_code == 0, r.output
     train = torch.load(run / "last.pt", weights_only=True)["config"]["train"]
     assert train["recipe"] == "game4loc-cross" and train["clip"] == 100.0 and train["warmup_epochs"] == 0.1

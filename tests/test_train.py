@@ -29,7 +29,9 @@ def recall_on_train(model, ds):
 
 @pytest.mark.slow
 def test_training_lowers_loss_and_beats_untrained(small_dataset, tmp_path):
-    opts = TrainOptions(img_size=64, epochs=6, batch_size=16, lr=2e-3, temperature=0.1, eval_every=0, seed=0)
+    # the positive pairs, 8 short epochs: on this seed R@5 0.40 -> 0.54, AP 0.15 -> 0.20, the loss 3.0 -> 2.3
+    opts = TrainOptions(img_size=64, epochs=8, batch_size=16, lr=2e-3, temperature=0.1, eval_every=0, seed=0,
+                        train_pairs="positive")
     torch.manual_seed(0)
     untrained = build_model(opts.backbone, opts.img_size, temperature=opts.temperature)
     before = recall_on_train(untrained, small_dataset)
@@ -50,7 +52,8 @@ def test_training_lowers_loss_and_beats_untrained(small_dataset, tmp_path):
 
 @pytest.mark.slow
 def test_resume_continues_with_the_same_batches(small_dataset, tmp_path):
-    base = dict(img_size=48, batch_size=16, lr=1e-3, eval_every=0, seed=1, augment=True)
+    # the positive pairs only: 8 batches an epoch instead of 40, the same resume
+    base = dict(img_size=48, batch_size=16, lr=1e-3, eval_every=0, seed=1, augment=True, train_pairs="positive")
     full = train(small_dataset, tmp_path / "full", TrainOptions(epochs=2, **base))
     train(small_dataset, tmp_path / "part", TrainOptions(epochs=1, **base))
     # an interrupted two-epoch run: its last.pt says epoch 0 finished
@@ -170,7 +173,7 @@ def test_eval_model_options_need_a_backbone(small_dataset, tmp_path):
 
 @pytest.mark.slow
 def test_best_pt_exists_without_eval_and_resume_keeps_the_log_consistent(small_dataset, tmp_path):
-    base = dict(img_size=48, batch_size=16, lr=1e-3, eval_every=0, seed=2)
+    base = dict(img_size=48, batch_size=16, lr=1e-3, eval_every=0, seed=2, train_pairs="positive")
     run = tmp_path / "run"
     train(small_dataset, run, TrainOptions(epochs=1, **base))
     assert (run / "best.pt").exists()  # by training loss, which starts far above 1
@@ -194,7 +197,8 @@ def test_best_pt_exists_without_eval_and_resume_keeps_the_log_consistent(small_d
 def test_worker_processes_train_exactly_as_in_process(small_dataset, tmp_path):
     # the same batches and the same per-(epoch, pair) augmentation, whoever builds them: epoch 2
     # proves the epoch reaches persistent workers (its augmentation differs from epoch 1's)
-    base = dict(img_size=48, batch_size=16, lr=1e-3, eval_every=0, seed=3, epochs=2, augment=True)
+    base = dict(img_size=48, batch_size=16, lr=1e-3, eval_every=0, seed=3, epochs=2, augment=True,
+                train_pairs="positive")
     a = train(small_dataset, tmp_path / "inproc", TrainOptions(loader_workers=0, **base))
     b = train(small_dataset, tmp_path / "workers", TrainOptions(loader_workers=2, **base))
     assert [h["loss"] for h in a.history] == [h["loss"] for h in b.history]
