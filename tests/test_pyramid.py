@@ -276,3 +276,11 @@ def test_cli_refuses_other_arguments_without_overwrite(tmp_path):
     r = invoke("-q", "tile", src, ds, "--zooms", "0-2", "--tile-size", 64, "--overwrite")
     assert r.exit_code == 0
     assert len(pq.read_table(ds / "tiles.parquet")) == 1 + 4 + 16
+
+
+def test_an_executor_that_is_none_is_refused_naming_serial(tmp_path):
+    """#38: None never means "here" (SERIAL streams here, another Executor cuts stripes there)."""
+    src = write_geotiff(tmp_path / "m.tif", smooth_rgb(128, 128))
+    with open_mosaic(src) as m, pytest.raises(TypeError, match="SERIAL"):
+        build_pyramid(m, tmp_path / "ds", TileOptions(zooms=[1], tile_size=T), executor=None)
+    assert not (tmp_path / "ds" / "tiles.parquet").exists()

@@ -202,8 +202,9 @@ def executor_from(dask: str | None, scheduler_file: Path | None, dashboard: bool
 
 def cluster_from(dask: str | None, scheduler_file: Path | None, dashboard: bool, here=None):
     """A context yielding the Dask executor that --dask / --dask-scheduler-file ask for, or ``here`` without
-    them: None where the command opens its own local pool (tile, localize), SERIAL where it embeds in this
-    process (eval, index)."""
+    them: SERIAL where the command works in this process (tile streams its levels, eval and index embed), None
+    where it opens its own local pool of --workers (localize, and render through executor_from): None never
+    means "here"."""
     import contextlib
 
     if not (dask or scheduler_file or dashboard):

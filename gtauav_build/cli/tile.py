@@ -80,7 +80,9 @@ def tile(mosaic, dataset, zooms, poses, pos, tile_size, offsets, fmt, min_valid,
         def choose(grid, crs_wkt):
             return advise_zooms(poses, grid, crs_wkt, options.offsets, pos, None if auto else zooms, log)
 
-    with cluster_from(dask, dask_scheduler_file, dask_dashboard) as executor:  # stripes there: the same bytes
+    from ..cluster.executor import SERIAL
+
+    with cluster_from(dask, dask_scheduler_file, dask_dashboard, here=SERIAL) as executor:  # stripes there: the same bytes
         summary = tile_mosaic(dataset, mosaic, options, bounds=bounds, crs=crs, warp=warp, overwrite=overwrite,
                               choose_zooms=choose, executor=executor)
     log_summary("tile", summary)

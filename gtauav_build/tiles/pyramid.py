@@ -32,6 +32,7 @@ import numpy as np
 import shapely
 from tqdm import tqdm
 
+from ..cluster.executor import SERIAL, Executor, SerialExecutor
 from ..cores import default_workers
 from ..errors import DatasetError, UsageError
 from ..log import get_logger, progress_enabled
@@ -295,7 +296,7 @@ def build_pyramid(
     options: TileOptions,
     overwrite: bool = False,
     command_args: dict | None = None,
-    executor=None,
+    executor: Executor = SERIAL,
     spec: MosaicSpec | None = None,
 ) -> TileSummary:
     """Tile ``mosaic`` into ``dataset`` (resume rules in the module doc).
@@ -306,8 +307,9 @@ def build_pyramid(
         options: levels, tile size, offsets, format, workers.
         overwrite: replace tiles made with other arguments (and mark the pairing stale).
         command_args: the command line's arguments, recorded in dataset.json.
-        executor: cut in stripes on this cluster/executor.py Executor (tiles/stripes.py), not streamed here.
-        spec: how the executor's workers open ``mosaic`` (needed with ``executor``).
+        executor: SERIAL streams the levels here (on ``options.workers`` encoding threads); any other
+            cluster/executor.py Executor cuts them in stripes there (tiles/stripes.py), the same tiles.
+        spec: how the executor's workers open ``mosaic`` (needed with an executor other than SERIAL).
 
     Returns:
         The run's TileSummary.
@@ -316,6 +318,9 @@ def build_pyramid(
         UsageError, DatasetError: one line naming the option or what is in the way.
     """
     options.validate()
+    if not isinstance(executor, Executor):  # None meant "here" before #38: say what to give instead
+        raise TypeError(f"executor: {executor!r} is no Executor; give cluster.executor.SERIAL to tile here")
+    here = isinstance(executor, SerialExecutor)
     dataset = Path(dataset)
     t_start = time.perf_counter()
     grid = grid_for(mosaic, options.tile_size)
@@ -327,7 +332,7 @@ def build_pyramid(
         return TileSummary(counts, 0, sum(counts.values()), 0, 0, time.perf_counter() - t_start, up_to_date=True,
                            dataset=dataset)
 
-    if executor is None:
+    if here:
         rows, counts, tally = _cut_levels(mosaic, grid, options, dataset / SATELLITE_DIR)
     else:
         rows, counts, tally = cut_in_stripes(executor, spec, mosaic, grid, options.zooms, options.offsets,
@@ -348,14 +353,14 @@ def build_pyramid(
     })
     remove_work(dataset)  # the markers fed the table: a rerun now finds the section complete
     return TileSummary(counts, tally["written"], tally["reused"], tally["empty"], tally["low"], seconds, dataset=dataset,
-                       stripes=(tally["stripes_run"], tally["stripes_kept"], tally["stripes_rerun"]) if executor else None,
+                       stripes=None if here else (tally["stripes_run"], tally["stripes_kept"], tally["stripes_rerun"]),
                        stripe_work=tally.get("work"))
 
 
 def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple | None = None,
                 crs: str | None = None, warp: bool = False, overwrite: bool = False,
                 choose_zooms: Callable[[TileGrid, str | None], list[int]] | None = None,
-                executor=None) -> TileSummary:
+                executor: Executor = SERIAL) -> TileSummary:
     """`gtauav tile`: open a mosaic and tile it into ``dataset``.
 
     Args:
@@ -367,7 +372,8 @@ def tile_mosaic(dataset: Path, mosaic: Path, options: TileOptions, bounds: tuple
         warp: warp a mosaic in degrees to metres while tiling.
         overwrite: replace tiles made with other arguments.
         choose_zooms: (grid, crs_wkt) -> levels, when the levels are picked once the grid is known (--zooms auto).
-        executor: cut in stripes on this Executor (--dask), the same tiles as streaming them here.
+        executor: SERIAL streams the levels here; another Executor (--dask) cuts them in stripes there, the same
+            tiles.
 
     Returns:
         The run's TileSummary.
