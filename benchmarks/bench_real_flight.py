@@ -4,6 +4,7 @@
     python benchmarks/bench_real_flight.py --matchers sift,xfeat,xfeat-lg --skip-old
     python benchmarks/bench_real_flight.py --work DIR --photos 18 --top-k 20
     python benchmarks/bench_real_flight.py --skip-old --locate   # and the same photos located with no GPS
+    python benchmarks/bench_real_flight.py --skip-old --matchers sift --copies 10   # memory at 180 photos
 
 The world is a 10,240 px synthetic orthophoto at 5 cm a pixel (512 m). A flight of
 --photos nadir photos, 4000 x 2250 (a Phantom 3's 16:9 frame, 20 mm equivalent),
@@ -21,6 +22,10 @@ Printed per run: localized share among the photos with a positive in their top K
 median and worst error of the localized ones (to the point under the camera),
 flipped headings flagged (of the flipped ones) and false flags, wall time, and
 the peak resident memory of the whole process tree (sampled every 50 ms).
+With --copies K, localize runs on a dataset of the same photos linked K times each under other names
+(DJI_0001_c2.JPG, ...) and paired again, so that memory can be compared at 18 and 18 K photos of one flight
+(the survey line itself leaves the 512 m map beyond 60 photos); only the count localized, wall time and peak
+memory are printed for it.
 Run it alone on idle cores.
 """
 
@@ -140,9 +145,41 @@ def build(work: Path, n: int) -> Path:
     return ds
 
 
-def localize(ds: Path, out: Path, k: int, old: bool, matcher: str = "sift") -> dict:
-    args = [str(ds), "--backbone", "tf_efficientnet_lite0", "--pretrained", "--queries-from", "all", "--top-k", str(k),
+def copies(ds: Path, work: Path, k: int) -> Path:
+    """The dataset with each photo linked ``k`` times under other names, paired again (tiles shared by links)."""
+    import csv
+    import shutil
+
+    many = work / f"ds-x{k}"
+    if (many / "queries.parquet").exists():
+        return many
+    shutil.rmtree(many, ignore_errors=True)
+    shutil.copytree(ds, many, copy_function=os.link)
+    rows = list(csv.DictReader(open(work / "poses.csv")))
+    images = many / "drone" / "images"
+    with open(work / f"poses_x{k}.csv", "w", newline="") as f:
+        out = csv.DictWriter(f, fieldnames=list(rows[0]))
+        out.writeheader()
+        for r in rows:
+            out.writerow(r)
+            for c in range(2, k + 1):
+                name = f"{Path(r['image']).stem}_c{c}.JPG"
+                os.link(images / r["image"], images / name)
+                out.writerow({**r, "image": name})
+    t, _ = run_measured(GTAUAV + ["-q", "pair", str(many), "--poses", str(work / f"poses_x{k}.csv"), "--test-fraction",
+                                  "1", "--overwrite"])
+    print(f"gtauav pair ({len(rows) * k} photos): {t:.0f} s")
+    return many
+
+
+def localize_args(ds: Path, out: Path, k: int, matcher: str) -> list[str]:
+    """`gtauav localize`'s arguments: zero-shot ranking of every photo, the camera's position as the truth."""
+    return [str(ds), "--backbone", "tf_efficientnet_lite0", "--pretrained", "--queries-from", "all", "--top-k", str(k),
             "--query-location", "camera", "--out", str(out), "--overwrite", "--matcher", matcher]
+
+
+def localize(ds: Path, out: Path, k: int, old: bool, matcher: str = "sift") -> dict:
+    args = localize_args(ds, out, k, matcher)
     if old:  # as the code before the tile's scale matched: no warp, no second pass, a homography
         args += ["--no-ground-warp", "--no-second-pass", "--transform", "homography"]
     cmd = [sys.executable, "-c", OLD, "-q", "localize", *args] if old else GTAUAV + ["-q", "localize", *args]
@@ -205,6 +242,8 @@ def main() -> None:
     ap.add_argument("--top-k", type=int, default=20)
     ap.add_argument("--matchers", default="sift,xfeat", help="localize --matcher of each run, comma-separated.")
     ap.add_argument("--skip-old", action="store_true", help="Only this code (the full-size run takes minutes).")
+    ap.add_argument("--copies", type=int, default=1, help="Also localize the photos linked this many times each "
+                    "under other names (memory against the number of photos).")
     ap.add_argument("--locate", action="store_true", help="Also `gtauav index` and `gtauav locate` the photos, "
                     "positions stripped, whole gallery and --sequence.")
     a = ap.parse_args()
@@ -228,6 +267,14 @@ def main() -> None:
         base, r = res[runs[0][0]], res[label]
         print(f"ratio ({label} / {runs[0][0]}): wall {r['wall_s'] / base['wall_s']:.2f}x, "
               f"peak memory {r['peak_mb'] / base['peak_mb']:.2f}x")
+    if a.copies > 1:
+        many = copies(ds, a.work, a.copies)
+        for m in a.matchers.split(","):
+            out = a.work / f"loc-{m}-x{a.copies}"
+            wall, peak = run_measured(GTAUAV + ["-q", "localize", *localize_args(many, out, a.top_k, m)])
+            rows = pq.read_table(out / "localized.parquet").to_pylist()
+            print(f"{m}, {len(rows)} photos (each {a.copies} times): {sum(r['localized'] for r in rows)} localized, "
+                  f"{wall:.1f} s, peak {peak:.0f} MB")
     if a.locate:
         locate_runs(ds, a.work, a.top_k)
 
