@@ -53,3 +53,21 @@ def test_synth_map_prints_the_world_it_wrote(tmp_path):
     r = invoke("synth", "map", tmp_path / "v.tif", "--size", "64", "--seed", "1", "--dem", tmp_path / "e.tif")
     assert r.exit_code == 0 and r.stdout.split() == [str(tmp_path / "v.tif"), str(tmp_path / "e.tif")]
     assert "--dem is deprecated; it is --dem-out" in r.stderr
+
+
+def test_the_executable_ends_with_clicks_exit_codes_and_its_output_flushed(tmp_path):
+    """cli/main.py main() ends the process without the interpreter's teardown (os._exit): the exit code is still
+    click's (0, 2 for usage, 1 for data) and what was printed reaches the pipe."""
+    import subprocess
+    import sys
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "gtauav_build.cli", *args], capture_output=True, text=True,
+                              timeout=120)
+
+    ok = run("--version")
+    assert ok.returncode == 0 and ok.stdout.startswith("gtauav, version")
+    usage = run("tile", "--bogus")
+    assert usage.returncode == 2 and "No such option '--bogus'" in usage.stderr and not usage.stdout
+    data = run("validate", str(tmp_path))
+    assert data.returncode == 1 and "dataset.json not found" in data.stderr

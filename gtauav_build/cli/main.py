@@ -69,3 +69,35 @@ def _register() -> None:
 
 
 _register()
+
+
+def main() -> None:
+    """The `gtauav` executable: the command group, then an exit that skips the interpreter's teardown.
+
+    Once a command is done (its files committed, atexit handlers run, output flushed), tearing down the modules
+    of a process that loaded torch pages in its libraries' destructors: `import torch` alone ends 120 MB above its
+    peak (531 -> 652 MB resident), localize on 180 photos 1,130 MB where its work peaked at 1,010. Nothing is
+    left to do by then, so the process ends there (os._exit), as a C program returning from main would.
+    """
+    import atexit
+    import os
+    import sys
+    import threading
+
+    try:
+        cli(prog_name="gtauav")
+        code = 0
+    except SystemExit as done:  # click ends every run with one
+        code = done.code if isinstance(done.code, int) else (0 if done.code is None else 1)
+        if done.code is not None and not isinstance(done.code, int):
+            print(done.code, file=sys.stderr)
+    for thread in threading.enumerate():  # what a normal exit waits for first
+        if thread is not threading.main_thread() and not thread.daemon:
+            thread.join()
+    atexit._run_exitfuncs()  # then logging's flush, temporary folders: what a normal exit runs next
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (gtauav ... | head): nothing more can reach it
+            code = code or 1
+    os._exit(code)
