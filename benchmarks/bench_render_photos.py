@@ -41,8 +41,8 @@ print(time.perf_counter() - t0)
 def measure(tree: Path, world: Path, poses: Path, out: Path) -> dict:
     """Wall time of `gtauav render` run from ``tree``'s code, its texture load, and the digest of what it wrote."""
     shutil.rmtree(out, ignore_errors=True)
-    env_path = f"import sys; sys.path.insert(0, {str(tree)!r}); from gtauav_build.cli.main import cli; cli()"
-    cmd = [sys.executable, "-c", env_path, "-q", "render", str(out), "--mosaic", str(world), "--poses", str(poses),
+    this_tree = f"import sys; sys.path.insert(0, {str(tree)!r}); from gtauav_build.cli.main import cli; cli()"
+    cmd = [sys.executable, "-c", this_tree, "-q", "render", str(out), "--mosaic", str(world), "--poses", str(poses),
            "--style", "mild"]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)

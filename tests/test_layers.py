@@ -92,7 +92,8 @@ assert not any(k in sys.modules for k in heavy), "a light library loaded a heavy
 loads = {}
 for name in sys.argv[2:]:
     read, write = os.pipe()
-    if os.fork() == 0:
+    child = os.fork()
+    if child == 0:
         os.close(read)
 
         class Tripwire:  # the first heavy import answers: no need to load torch to know that it would be loaded
@@ -108,7 +109,7 @@ for name in sys.argv[2:]:
     os.close(write)
     with os.fdopen(read, "rb") as answer:
         got = answer.read()
-    _, status = os.waitpid(-1, 0)
+    _, status = os.waitpid(child, 0)
     if status or got not in (b"0", b"1"):
         sys.exit(f"importing {name} failed")
     loads[name] = got == b"1"

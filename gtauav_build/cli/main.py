@@ -84,13 +84,14 @@ def main() -> None:
     import sys
     import threading
 
+    code = 0
     try:
         cli(prog_name="gtauav")
-        code = 0
-    except SystemExit as done:  # click ends every run with one
-        code = done.code if isinstance(done.code, int) else (0 if done.code is None else 1)
-        if done.code is not None and not isinstance(done.code, int):
-            print(done.code, file=sys.stderr)
+    except SystemExit as done:  # click ends every run with one (a message, not a number: printed, as Python does)
+        code = done.code or 0
+        if not isinstance(code, int):
+            print(code, file=sys.stderr)
+            code = 1
     for thread in threading.enumerate():  # what a normal exit waits for first
         if thread is not threading.main_thread() and not thread.daemon:
             thread.join()

@@ -101,6 +101,19 @@ class SerialExecutor(Executor):
 SERIAL = SerialExecutor()  # holds nothing: one is enough
 
 
+def runs_here(executor, doing: str) -> bool:
+    """Whether ``executor`` is a SerialExecutor (the work has its own way to run in this process) rather than
+    another Executor; anything else is a TypeError that names SERIAL (None meant "here" before #38).
+
+    Args:
+        executor: what the caller was given.
+        doing: the work, as the error says it ("embed", "tile").
+    """
+    if not isinstance(executor, Executor):
+        raise TypeError(f"executor: {executor!r} is no Executor; give cluster.executor.SERIAL to {doing} here")
+    return isinstance(executor, SerialExecutor)
+
+
 def failed(task, exc: BaseException, label: Callable[[Any], str] = str) -> TaskFailed:
     """The one-line error of a task that raised.
 

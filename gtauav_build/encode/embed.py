@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cluster.executor import SERIAL, Executor, SerialExecutor
+from ..cluster.executor import SERIAL, Executor, runs_here
 from ..learn import EMBED_BATCH
 from ..learn.data import embed_images, pick_device
 from .shards import embed_on
@@ -30,9 +30,7 @@ def embed(model, paths: list[Path], view: str, executor: Executor = SERIAL, batc
         work: the shards' folder, needed with an executor other than SERIAL (the caller removes it once used).
         progress: called with the number of images done.
     """
-    if not isinstance(executor, Executor):  # None meant "here" before encode/ (#38): say what to give instead
-        raise TypeError(f"executor: {executor!r} is no Executor; give cluster.executor.SERIAL to embed here")
-    if isinstance(executor, SerialExecutor):
+    if runs_here(executor, "embed"):
         dev = pick_device(device)
         model.to(dev)
         return embed_images(model, paths, view, batch_size, dev, progress, precision).astype(np.float32, copy=False)

@@ -32,7 +32,7 @@ import numpy as np
 import shapely
 from tqdm import tqdm
 
-from ..cluster.executor import SERIAL, Executor, SerialExecutor
+from ..cluster.executor import SERIAL, Executor, runs_here
 from ..cores import default_workers
 from ..errors import DatasetError, UsageError
 from ..log import get_logger, progress_enabled
@@ -318,9 +318,7 @@ def build_pyramid(
         UsageError, DatasetError: one line naming the option or what is in the way.
     """
     options.validate()
-    if not isinstance(executor, Executor):  # None meant "here" before #38: say what to give instead
-        raise TypeError(f"executor: {executor!r} is no Executor; give cluster.executor.SERIAL to tile here")
-    here = isinstance(executor, SerialExecutor)
+    here = runs_here(executor, "tile")
     dataset = Path(dataset)
     t_start = time.perf_counter()
     grid = grid_for(mosaic, options.tile_size)
