@@ -2,7 +2,8 @@
 
 glibc's malloc keeps freed blocks of a long phase (embedding's activations, a million
 polygons) in the process, fragmented, so the resident size of the next phase stacks on
-them. malloc_trim returns what can be returned; elsewhere this does nothing.
+them. malloc_trim returns what can be returned (elsewhere it does nothing), and Arrow's
+memory pool is asked to return its unused pages too.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import gc
+import sys
 
 
 def give_back_freed() -> None:
@@ -23,3 +25,6 @@ def give_back_freed() -> None:
     trim = getattr(libc, "malloc_trim", None)
     if trim is not None:
         trim(0)
+    pyarrow = sys.modules.get("pyarrow")  # Arrow's own pool (mimalloc) keeps its freed pages as well
+    if pyarrow is not None:
+        pyarrow.default_memory_pool().release_unused()

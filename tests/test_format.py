@@ -100,3 +100,79 @@ def test_a_column_name_means_one_kind_of_value_in_every_table():
         for column, c in fmt.fields().items():
             kind = "text" if pa.types.is_string(c.type) else "number"
             assert kinds.setdefault(column, (kind, name))[0] == kind, f"{column}: {kind} in {name}, not in {kinds[column][1]}"
+
+
+@pytest.mark.parametrize("rows", [0, 3, 11, 40])
+def test_a_table_streamed_in_pieces_is_the_file_written_at_once(tmp_path, monkeypatch, rows):
+    """DatasetTableStream (pairing ten million poses) holds rows back to whole row groups: with row groups of 8 and
+    pieces of 5, 0 and 7 rows, queries (WKB and GeoParquet metadata) and rejects are the bytes of
+    write_dataset_table, and the file has the row groups pq.write_table gives."""
+    import hashlib
+
+    import shapely
+
+    from gtauav_build.tables import geoparquet
+    from gtauav_build.tables.format import DatasetTableStream
+    from gtauav_build.tables.geoparquet import encode_geometry
+
+    monkeypatch.setattr(geoparquet, "ROW_GROUP", 8)
+    rng = np.random.default_rng(rows)
+    x, y = rng.random(rows) * 100, rng.random(rows) * 100
+    polys = shapely.box(x, y, x + 1, y + 1) if rows else np.array([], dtype=object)
+    rejects = {"row": np.arange(rows) + 1, "image": np.array([f"im{i}.jpg" for i in range(rows)], dtype=object),
+               "reason": np.array(["alt is NaN" if i % 3 else f"yaw {i}" for i in range(rows)], dtype=object),
+               "source": np.full(rows, "poses.csv")}
+    whole, pieces = tmp_path / "whole", tmp_path / "pieces"
+    write_dataset_table(whole, "rejects", rejects)
+    tiles = tile_columns(rows)
+    write_dataset_table(whole, "tiles", tiles, geometry=polys, crs_wkt=None)
+    cuts = np.cumsum([0, 5, 0, 7] * (rows // 12 + 1))
+    cuts = np.unique(np.clip(np.append(cuts, rows), 0, rows))
+    geometry = encode_geometry([polys])
+    with DatasetTableStream(pieces, "rejects") as a, DatasetTableStream(pieces, "tiles", geometry) as b:
+        for lo, hi in zip(np.r_[0, cuts[:-1]], cuts) if rows else [(0, 0)]:
+            a.write({k: v[lo:hi] for k, v in rejects.items()})
+            b.write({k: v[lo:hi] for k, v in tiles.items()}, encode_geometry([polys[lo:hi]]).wkb)
+        assert not (pieces / "rejects.parquet").exists()  # renamed into place only at the end
+    for name in ("rejects", "tiles"):
+        digest = [hashlib.sha256((d / f"{name}.parquet").read_bytes()).hexdigest() for d in (whole, pieces)]
+        assert digest[0] == digest[1], name
+        assert pq.ParquetFile(pieces / f"{name}.parquet").metadata.num_row_groups == max(1, -(-rows // 8))
+
+
+def tile_columns(rows: int) -> dict:
+    """A tile table's columns for ``rows`` made-up tiles."""
+    i = np.arange(rows)
+    return {"tile_id": np.array([f"4_0_{k}_0" for k in i], dtype=object), "zoom": np.full(rows, 4),
+            "offset": np.zeros(rows, int), "x": i, "y": np.zeros(rows, int),
+            "path": np.array([f"satellite/4_0_{k}_0.png" for k in i], dtype=object),
+            "minx": i * 1.0, "miny": i * 0.0, "maxx": i + 1.0, "maxy": i * 0.0 + 1, "center_x": i + 0.5,
+            "center_y": i * 0.0 + 0.5, "gsd": np.full(rows, 0.25), "valid_fraction": np.full(rows, 1.0)}
+
+
+def test_a_stream_left_by_an_error_leaves_nothing(tmp_path):
+    from gtauav_build.tables.format import DatasetTableStream
+
+    with pytest.raises(RuntimeError), DatasetTableStream(tmp_path, "rejects") as out:
+        out.write({"row": [1], "image": ["a.jpg"], "reason": ["r"], "source": ["p.csv"]})
+        raise RuntimeError("interrupted")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("k", [4, 33])
+def test_footprint_wkb_is_shapelys_to_the_byte(k):
+    """polygon_wkb writes the queries' footprints from their coordinates (4 corners on flat ground, an outline on
+    terrain): the bytes, types and bounding box of shapely's polygons encoded by encode_geometry, -0.0 and UTM-size
+    coordinates included."""
+    import shapely
+
+    from gtauav_build.tables.geoparquet import encode_geometry, polygon_wkb
+
+    rng = np.random.default_rng(k)
+    rings = rng.normal(0, 500, (50, k, 2)) + [[[6.5e5, 5.3e6]]]
+    rings[3, 1] = [-0.0, 0.0]
+    ours = polygon_wkb(rings)
+    ref = encode_geometry([shapely.polygons(np.concatenate([rings, rings[:, :1]], axis=1))])
+    assert ours.wkb.to_pylist() == ref.wkb.to_pylist()
+    assert (ours.types, ours.bbox) == (ref.types, ref.bbox)
+    assert polygon_wkb(np.zeros((0, k, 2))).wkb.to_pylist() == [] and polygon_wkb(np.zeros((0, k, 2))).bbox is None

@@ -444,28 +444,83 @@ def test_the_label_rule_at_its_edges():
         Thresholds(0.39, 0.5).check()
 
 
-def test_pairing_in_blocks_writes_the_same_bytes(tiled, tmp_path, monkeypatch):
-    """Footprints are paired, and their polygons made, PAIR_BLOCK at a time (bounded memory for millions of
-    poses): with blocks of 7 footprints every table is the same file, byte for byte, as in one block."""
+def pairing_digests(ds, summary) -> list:
+    """The three tables' bytes, dataset.json's pairing section, and the summary's lines but the timing."""
     import hashlib
+
+    section = {k: v for k, v in json.loads((ds / "dataset.json").read_text())["pairing"].items()
+               if k not in ("finished", "started", "seconds")}
+    return ([hashlib.sha256((ds / f"{t}.parquet").read_bytes()).hexdigest() for t in ("queries", "pairs", "rejects")]
+            + [section, summary.lines()[:-1]])
+
+
+@pytest.mark.parametrize("split", ["same-area", "cross-area"])
+def test_pairing_in_blocks_writes_the_same_bytes(tiled, tmp_path, monkeypatch, split):
+    """Footprints are paired, and their polygons made, PAIR_BLOCK at a time, and a pose file is read, judged and
+    paired POSE_BLOCK rows at a time past ONE_PASS rows (bounded memory for ten million poses): with blocks of 7
+    footprints and of 16 pose rows, every table is the same file, byte for byte, as in one block, and the manifest and summary agree
+    (refusals in several blocks, a query id repeated across blocks, the same-area draw over blocks)."""
     import shutil
 
     from gtauav_build.pairing import build
 
     rows = [good_row(i, yaw=(37.0 * i) % 360 - 180, alt=90.0 + (7 * i) % 120) for i in range(60)]
+    rows[3]["alt"], rows[40]["pitch"], rows[21]["x"] = -1.0, 120.0, 99999.0
+    rows[50]["image"] = rows[2]["image"].replace(".png", ".jpg")  # the query id of a row in another block
     poses = poses_file(tmp_path, rows)
     digests, calls = [], []
     pair_footprints = build.pair_footprints
     monkeypatch.setattr(build, "pair_footprints", lambda *a, **k: calls.append(len(a[0])) or pair_footprints(*a, **k))
-    for block in (1 << 17, 7):
-        ds = tmp_path / f"ds{block}"
+    for block, one_pass in ((1 << 17, 1 << 20), (7, 1 << 20), (7, 30)):
+        ds = tmp_path / f"ds{block}-{one_pass}"
         shutil.copytree(tiled, ds)
         monkeypatch.setattr(build, "PAIR_BLOCK", block)
+        monkeypatch.setattr(build, "ONE_PASS", one_pass)
+        monkeypatch.setattr(build, "POSE_BLOCK", min(one_pass, 16))
         calls.clear()
-        s = build.build_pairs(ds, poses, build.PairOptions(), overwrite=True)
-        digests.append([hashlib.sha256((ds / f"{t}.parquet").read_bytes()).hexdigest()
-                        for t in ("queries", "pairs", "rejects")])
+        s = build.build_pairs(ds, poses, build.PairOptions(split=split), overwrite=True)
+        digests.append(pairing_digests(ds, s))
         assert sum(s.pairs_by_label_zoom.values()) > 60
         n = s.accepted
-        assert n > 14 and calls == ([n] if block > n else [7] * (n // 7) + [n % 7] * (n % 7 > 0))  # really in blocks
-    assert digests[0] == digests[1]
+        if one_pass > len(rows):
+            assert n > 7 and calls == ([n] if block > n else [7] * (n // 7) + [n % 7] * (n % 7 > 0))  # in blocks
+        else:
+            assert len(calls) >= 4 and max(calls) <= 7
+    assert digests[0] == digests[1] == digests[2]
+    rejects = {r["row"]: r["reason"] for r in pq.read_table(ds / "rejects.parquet").to_pylist()}
+    assert {4, 22, 41, 51} <= set(rejects) and (split == "cross-area" or len(rejects) == 4)
+    assert "has the query id 'img002' of row 3's 'img002.png'" in rejects[51]
+    assert split == "same-area" or sum("straddles" in r for r in rejects.values()) > 20
+
+
+def test_a_pose_file_that_changes_its_types_midway_is_read_whole(tmp_path, monkeypatch):
+    """A CSV or JSON Lines file is streamed with the types of its first block; a later block that does not fit them
+    (JSON integers turning fractional, a word in a number column) is read as the whole-file reader reads it, so the
+    values and the errors are the same in blocks as at once."""
+    import pyarrow as pa
+    from pyarrow import json as pajson
+
+    from gtauav_build.errors import InputError
+    from gtauav_build.pairing import poses as poses_module
+    from gtauav_build.pairing.poses import read_pose_blocks, read_pose_table
+
+    monkeypatch.setattr(poses_module, "STREAM_BYTES", 512)
+    rows = [good_row(i) for i in range(80)]
+    rows[70]["width"] = 512.5
+    jsonl = tmp_path / "p.jsonl"
+    jsonl.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert pajson.open_json(jsonl, read_options=pajson.ReadOptions(block_size=512)).schema.field("width").type == pa.int64()
+    blocks = list(read_pose_blocks(jsonl, 16))
+    assert [b.num_rows for b in blocks] == [16] * 5
+    width = np.concatenate([b.column("width").to_numpy().astype(float) for b in blocks])
+    assert width[70] == 512.5 and width[69] == 512
+    bad = tmp_path / "bad.csv"
+    lines = [",".join(rows[0])] + [",".join(str(v) for v in r.values()) for r in rows]
+    lines[76] = lines[76].replace(",750.0,", ",ten,")  # row 76's yaw
+    bad.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError) as whole:
+        poses_module.poses_from_table(read_pose_table(bad), bad)
+    with pytest.raises(InputError) as streamed:
+        for k, block in enumerate(read_pose_blocks(bad, 16)):
+            poses_module.poses_from_table(block, bad, first_row=16 * k)
+    assert str(streamed.value) == str(whole.value) and "row 76, column 'yaw': 'ten' is not a number" in str(whole.value)

@@ -141,17 +141,30 @@ def test_an_interrupted_eval_overwrite_leaves_no_mixed_report(paired, tmp_path, 
 
 
 def test_an_interrupted_pair_is_refused_by_readers_and_redone(paired, tmp_path, monkeypatch):
-    import gtauav_build.pairing.build as build
+    import os
+
+    import gtauav_build.pairing.outputs as outputs
 
     _, ds, poses = paired
-    real = build.write_dataset_table
+    before = {f: (ds / f).read_bytes() for f in ("queries.parquet", "pairs.parquet", "dataset.json")}
 
-    def die_at_pairs(dataset, name, *a, **k):
-        if name == "pairs":
-            raise KeyboardInterrupt  # killed after the new queries, before the new pairs
-        return real(dataset, name, *a, **k)
+    def die_writing(*a, **k):
+        raise KeyboardInterrupt  # killed while the tables stream to their temporaries
 
-    monkeypatch.setattr(build, "write_dataset_table", die_at_pairs)
+    monkeypatch.setattr(outputs.PairTables, "add_queries", die_writing)
+    assert invoke("-q", "pair", ds, "--poses", poses, "--overwrite").exit_code != 0
+    monkeypatch.undo()
+    assert {f: (ds / f).read_bytes() for f in before} == before  # nothing replaced, no temporary left
+    assert not [f for f in os.listdir(ds) if ".part-" in f]
+
+    real = os.replace
+
+    def die_at_pairs(src, dst):
+        if str(dst).endswith("pairs.parquet"):
+            raise KeyboardInterrupt  # killed between the tables' renames
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", die_at_pairs)
     assert invoke("-q", "pair", ds, "--poses", poses, "--overwrite").exit_code != 0
     monkeypatch.undo()
     r = invoke("eval", ds, "--embeddings", tmp_path, "--out", tmp_path / "rep")

@@ -9,7 +9,7 @@ written atomically.
 
 from __future__ import annotations
 
-import re
+import itertools
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -23,24 +23,28 @@ import shapely
 from ..dataset import Dataset
 from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import Intrinsics, resolve_intrinsics
-from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
-from ..geo.footprint import CORNER_NAMES, EDGE_SAMPLES, TerrainFootprints, corner_polygons, footprints, terrain_footprints
+from ..geo.crs import lonlat_to_dataset
+from ..geo.footprint import EDGE_SAMPLES, TerrainFootprints, corner_polygons, footprints, terrain_footprints
 from ..geo.terrain import ALT_REFS, open_dem
 from ..log import get_logger
-from ..tables.format import TABLES, write_dataset_table
-from ..tables.geoparquet import encode_geometry, read_table
-from ..tables.labels import LABELS, POSITIVE, SEMIPOSITIVE, Thresholds
+from ..memory import give_back_freed
+from ..tables.format import TABLES
+from ..tables.geoparquet import EncodedGeometry, read_table
+from ..tables.labels import Thresholds
 from ..tables.lock import locked
 from ..tables.manifest import begin_section, commit_section
 from ..tables.renders import read_records, view_mismatch
 from ..tiles.maps import MapInfo
 from . import splits
 from .iou import polygon_area
+from .outputs import Accepted, PairTables, Target, TileColumns, footprint_geometry, merge_geometry
 from .pairs import PairArrays, TileIndex, pair_footprints
-from .poses import CameraDefaults, Poses, load_poses
+from .poses import CameraDefaults, Poses, check_required, find_duplicates, image_names, poses_from_table, read_pose_blocks
 
 log = get_logger("pair")
 PAIR_BLOCK = 1 << 17  # footprints paired (and polygons made) at a time: bounded memory, the same pairs
+ONE_PASS = 1 << 20  # a pose file of up to this many rows is read, judged and paired at once
+POSE_BLOCK = 1 << 18  # the rows of a longer file read at a time, twice (judged, then paired): its memory
 
 
 @dataclass
@@ -202,7 +206,7 @@ class _Run:
     options: PairOptions
     groups: list[TileGroup]
     tile_table: object
-    tiles: "_TileColumns"
+    tiles: TileColumns
     poses_path: Path
     terrains: list | None = None  # per map, with --dem
 
@@ -261,7 +265,7 @@ def in_map_share(corners: np.ndarray, group: np.ndarray, groups: list[TileGroup]
     return share
 
 
-def _pair_groups(accepted: "Accepted", groups: list[TileGroup], semi: float, zooms) -> PairArrays:
+def _pair_groups(accepted: Accepted, groups: list[TileGroup], semi: float, zooms) -> PairArrays:
     """pair_footprints per map (footprints only meet their own map's tiles), PAIR_BLOCK footprints at a time (their
     candidates are the memory: a million at once held 1.4 GB of them), in table rows."""
     out_q, out_t, out_iou, candidates = [], [], [], 0
@@ -286,33 +290,15 @@ def _blocks(rows: np.ndarray, block: int) -> list[np.ndarray]:
 
 
 @dataclass
-class Accepted:
-    """The accepted poses: their rows in the pose file and their footprints on the ground."""
-
-    rows: np.ndarray  # indices into the pose file's rows
-    corners: np.ndarray  # (n, 4, 2) footprint corners, map CRS
-    areas: np.ndarray
-    in_map: np.ndarray  # share of each footprint on its map
-    group: np.ndarray  # each query's map, by its number
-    ring: np.ndarray  # (n, K, 2) the footprint polygons: the corners on flat ground, the outline on terrain
-    heights: tuple | None = None  # (camera z, ground z under it) on terrain
-
-    @property
-    def location(self) -> np.ndarray:
-        """Footprint centres: the mean of the corners (queries.loc_x, loc_y)."""
-        return self.corners.mean(axis=1)
-
-
-@dataclass
 class Split:
     """How queries divide into train and test: the rule (a test region or test maps) and, once the
-    queries are paired, each query's side and the train pairs dropped for reaching into the test area."""
+    queries are paired, the train pairs dropped for reaching into the test area."""
 
     kind: str
     region: object | None = None  # shapely geometry of the test area (cross-area, single map)
     description: str | None = None
     test_maps: list[str] | None = None
-    test: np.ndarray | None = None  # per accepted query
+    tile_test: np.ndarray | None = None  # per tile: centred in the test region
     dropped: int = 0
 
     def record(self, seed: int) -> dict:
@@ -338,6 +324,10 @@ class _Stages:
 def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite: bool = False) -> PairSummary:
     """Pair the poses in ``poses_path`` with the tiles of ``dataset`` (docs/formats.md for the tables).
 
+    A pose file of more than ONE_PASS rows is read POSE_BLOCK rows at a time, twice: once to judge every row (the
+    same-area split draws from the number accepted, GeoParquet's metadata needs every footprint's bounds), then
+    to pair and write the tables block by block; memory is bounded by a block, the tables are the same bytes.
+
     Args:
         dataset: the tiled dataset (a path or a Dataset); its writer lock is held throughout.
         poses_path: the pose file (docs/poses.md).
@@ -356,61 +346,171 @@ def build_pairs(dataset: Path, poses_path: Path, options: PairOptions, overwrite
     stages = _Stages()
     flags = ds.read_flags() if options.drop_flagged else None
     groups, manifest, tile_table = load_tile_groups(ds, exclude=flags["tile"] if flags else None)
-    run = _Run(ds, options, groups, tile_table, _TileColumns(tile_table), Path(poses_path), _terrains(options, groups))
+    run = _Run(ds, options, groups, tile_table, TileColumns(tile_table), Path(poses_path), _terrains(options, groups))
     record = options.record(poses_path)
     _check_arguments(run, record, overwrite)
     stages("load tiles")
 
-    poses = _read_poses(run, flags)
+    blocks = _PoseBlocks(run, flags, _split_rule(run))
     stages("read poses")
-    fp, in_map = _footprints(poses, run)
-    stages("footprints")
-
-    split = _split_rule(run)
-    _refuse_straddlers(poses, fp, split)
-    accepted = _accept(poses, fp, in_map, run)
-    pairs = _pair_groups(accepted, groups, options.semi, options.zooms)
-    stages("pairing")
-    _assign_sides(split, accepted, pairs, run)
-    if not len(pairs.query):
-        raise DatasetError(
-            f"{ds.path}: no footprint overlaps any tile with IoU > {options.semi}; check the poses' "
-            "positions, the camera, and --zooms (footprints far larger or smaller than every tile level never pair)"
-        )
-    stages("split")
-
-    inputs = {"poses": poses_path, **({"dem": options.dem} if options.dem else {})}
-    begin_section(ds.path, "pairing", {"arguments": record}, inputs=inputs)
-    counts = _write_tables(run, poses, accepted, split, pairs)
+    judged = blocks.judge_all()
+    stages("judge poses")
+    with PairTables(_target(run), judged.geometry) as out:
+        _pair_blocks(blocks, judged, out)
+        out.close()
+        stages("pair and write")
+        if not out.counts["pairs"]:
+            raise DatasetError(
+                f"{ds.path}: no footprint overlaps any tile with IoU > {options.semi}; check the poses' "
+                "positions, the camera, and --zooms (footprints far larger or smaller than every tile level never "
+                "pair)")
+        inputs = {"poses": poses_path, **({"dem": options.dem} if options.dem else {})}
+        begin_section(ds.path, "pairing", {"arguments": record}, inputs=inputs)
+    # the three tables are renamed into place as the block ends; the section says "complete" after
     commit_section(ds.path, "pairing", {
         "thresholds": Thresholds(options.pos, options.semi).describe(),
-        "split": split.record(options.seed),
-        "counts": counts,
-        "dropped_cross_boundary_pairs": split.dropped,
+        "split": blocks.split.record(options.seed),
+        "counts": out.manifest_counts(),
+        "dropped_cross_boundary_pairs": blocks.split.dropped,
     })
     ds.reload()  # a Dataset the caller passed in sees the new section
-    stages("write")
-    return _summary(run, poses, accepted, pairs, split, counts, stages)
+    stages("commit")
+    return _summary(out, blocks.split, stages)
 
 
-def _summary(run: _Run, poses: Poses, accepted: Accepted, pairs: PairArrays, split: Split, counts: dict,
-             stages: _Stages) -> PairSummary:
-    codes = Thresholds(run.options.pos, run.options.semi).codes(pairs.iou)  # every pair passed semi
-    zoom = run.tiles.zoom[pairs.tile]
-    kinds, sizes = np.unique(np.stack([codes.astype(np.int64), zoom]), axis=1, return_counts=True)
-    by_label_zoom = Counter({(LABELS[c], int(z)): int(k) for (c, z), k in zip(kinds.T.tolist(), sizes.tolist())})
+def _summary(out: PairTables, split: Split, stages: _Stages) -> PairSummary:
+    counts = out.manifest_counts()
     return PairSummary(
-        queries_in=len(poses),
-        accepted=len(accepted.rows),
-        refused=Counter(_reason_kind(r) for r in poses.reason[~poses.ok]),
-        refused_examples=_refusal_examples(poses),
-        pairs_by_label_zoom=by_label_zoom,
+        queries_in=counts["queries_in"],
+        accepted=counts["queries"],
+        refused=out.refused,
+        refused_examples=out.refused_examples,
+        pairs_by_label_zoom=out.by_label_zoom,
         without_positive=counts["without_positive"],
         per_split=counts["queries_per_split"],
         dropped_cross_boundary=split.dropped,
         seconds=time.perf_counter() - stages.t0,
         stage_seconds=stages.seconds,
     )
+
+
+def _target(run: _Run) -> Target:
+    """What PairTables needs of the run."""
+    return Target(run.ds.path, run.ds.geometry_crs, [g.info.crs_wkt for g in run.groups],
+                  run.names if run.multi else None, run.tiles, Thresholds(run.options.pos, run.options.semi),
+                  run.options.alt_ref)
+
+
+def _pair_blocks(blocks: "_PoseBlocks", judged: "_Judged", out: PairTables) -> None:
+    """Pair each block's accepted poses and write them (pass two)."""
+    run, split = blocks.run, blocks.split
+    test = (splits.same_area(judged.accepted, run.options.test_fraction, run.options.seed)
+            if split.kind == "same-area" else None)
+    start = 0
+    for k, (poses, fp, in_map) in enumerate(blocks):
+        accepted = _accept(poses, fp, in_map)
+        del fp, in_map  # what pairing needs of them is in accepted
+        if len(accepted.rows) != judged.per_block[k]:
+            raise InputError(f"{run.poses_path}: the file changed while it was paired (rows {poses.first_row + 1}-"
+                             f"{poses.first_row + len(poses)}); pair it again")
+        pairs = _pair_groups(accepted, run.groups, run.options.semi, run.options.zooms)
+        side = _assign_sides(split, accepted, pairs, run, None if test is None else test[start:start + len(accepted.rows)])
+        written = out.add_pairs(poses, accepted, side, pairs)
+        del pairs
+        give_back_freed()  # the pairs and their columns, before the queries' columns are made
+        out.add_queries(poses, accepted, side, written)
+        start += len(accepted.rows)
+        del accepted, poses
+        give_back_freed()  # the block: the next one starts from the tables' buffers
+
+
+@dataclass
+class _Judged:
+    """What the first pass learns of the whole file: accepted rows per block, and the accepted footprints'
+    geometry types and bounds."""
+
+    per_block: list[int]
+    geometry: EncodedGeometry
+
+    @property
+    def accepted(self) -> int:
+        """Accepted rows in all."""
+        return sum(self.per_block)
+
+
+class _PoseBlocks:
+    """The pose file a block of POSE_BLOCK rows at a time, each block read, checked against the whole file's
+    query ids, given its footprints and judged. A file of up to ONE_PASS rows is one block, judged once and kept
+    for pairing; a longer one is judged again when paired (memory bounded by a block, twice the judging)."""
+
+    def __init__(self, run: _Run, flags, split: Split):
+        self.run, self.flags, self.split = run, flags, split
+        reader = read_pose_blocks(run.poses_path, POSE_BLOCK)
+        head, rows = [], 0
+        for block in reader:
+            head.append(block)
+            rows += block.num_rows
+            if rows > ONE_PASS:
+                break
+        self.duplicates = None  # one block: its own
+        self._table = None if rows > ONE_PASS else pa.concat_tables(head)  # the one block, until judged
+        self._judged = None  # the one block judged, until paired
+        if rows > ONE_PASS:  # the file's repeated query ids first (its names alone, in Arrow)
+            check_required(head[0], run.poses_path)
+            self.duplicates = find_duplicates(image_names(b) for b in itertools.chain(head, reader))
+
+    def __iter__(self):
+        """(poses, footprints, in-map shares) of each block, in row order. The one block of a short file is judged
+        once, kept, and handed over when paired (this object keeps no reference to it then)."""
+        if self._judged is not None:
+            yield self._hand_over()
+            return
+        one = self._table is not None
+        tables = [self._table] if one else read_pose_blocks(self.run.poses_path, POSE_BLOCK)
+        self._table, start = None, 0
+        for table in tables:
+            judged = self._judge(table, start)
+            self._judged = judged if one else None
+            yield judged
+            start += table.num_rows
+
+    def _hand_over(self) -> tuple:
+        judged, self._judged = self._judged, None
+        return judged
+
+    def _judge(self, table: pa.Table, first_row: int) -> tuple:
+        poses = _read_poses(self.run, self.flags, table, first_row, self.duplicates)
+        fp, in_map = _footprints(poses, self.run)
+        _refuse_straddlers(poses, fp, self.split)
+        return poses, fp, in_map
+
+    def judge_all(self) -> _Judged:
+        """Pass one: every block judged; --strict, a file without rows and a file without an accepted row are
+        refused here, before anything is written."""
+        per_block, geometry, rows, refused, first = [], [], 0, [], None
+        for poses, fp, in_map in self:
+            accepted = _accept(poses, fp, in_map)
+            per_block.append(len(accepted.rows))
+            geometry.append(footprint_geometry(accepted.ring, accepted.group, _target(self.run)))
+            geometry[-1].wkb = None
+            rows += len(poses)
+            first = poses.reason[0] if first is None and len(poses) else first
+            refused += [(poses.first_row + i, poses.image[i], poses.reason[i])
+                        for i in np.flatnonzero(~poses.ok)[:5 - len(refused)]]
+        self._refuse_empty(rows, sum(per_block), refused, first)
+        give_back_freed()  # the judging's polygons: pairing starts from the kept block alone
+        return _Judged(per_block, merge_geometry(geometry))
+
+    def _refuse_empty(self, rows: int, accepted: int, refused: list, first_reason) -> None:
+        """--strict with a refused row, a file of no rows, a file of no accepted row: errors naming rows."""
+        path = self.run.poses_path
+        if self.run.options.strict and accepted < rows:
+            detail = "; ".join(f"row {i + 1} ({image or '?'}): {reason}" for i, image, reason in refused)
+            raise InputError(f"{path}: --strict and {rows - accepted} row(s) refused: {detail}")
+        if not rows:
+            raise InputError(f"{path}: has a header but no pose rows")
+        if not accepted:
+            raise InputError(f"{path}: every row was refused; first reason: {first_reason}")
 
 
 def _check_arguments(run: _Run, record: dict, overwrite: bool) -> None:
@@ -434,10 +534,10 @@ def _check_arguments(run: _Run, record: dict, overwrite: bool) -> None:
             raise UsageError(f"--zooms {options.zooms}: level(s) {missing} were not tiled (tiled: {have})")
 
 
-def _read_poses(run: _Run, flags) -> Poses:
-    """The pose file with positions in each row's map CRS; rows off their map, flagged, or whose rendered view
-    was drawn from another pose are refused."""
-    poses = load_poses(run.poses_path, run.options.camera)
+def _read_poses(run: _Run, flags, table: pa.Table, first_row: int, duplicates) -> Poses:
+    """A block of the pose file with positions in each row's map CRS; rows off their map, flagged, or whose
+    rendered view was drawn from another pose are refused."""
+    poses = poses_from_table(table, run.poses_path, run.options.camera, first_row, duplicates)
     poses.digest = poses.digests()  # of the rows as read, as render records them
     _refuse_other_renders(run.ds, poses)
     _assign_maps(poses, run)
@@ -445,7 +545,7 @@ def _read_poses(run: _Run, flags) -> Poses:
     if run.terrains is None:
         poses.refuse_datums_without_dem(run.options.alt_ref)
     if flags:
-        stems = np.array([Path(n).stem in flags["query"] for n in poses.image])
+        stems = np.array([Path(n).stem in flags["query"] for n in poses.image], dtype=bool)
         poses.refuse(stems, "flagged by `gtauav validate` (low texture); --drop-flagged leaves it out")
     return poses
 
@@ -566,145 +666,37 @@ def _refuse_straddlers(poses: Poses, fp, split: Split) -> None:
     poses.refuse(straddle, "footprint straddles the cross-area boundary (it would overlap both splits)")
 
 
-def _accept(poses: Poses, fp, in_map, run: _Run) -> Accepted:
-    """The poses not refused (with --strict, any refusal is an error)."""
+def _accept(poses: Poses, fp, in_map) -> Accepted:
+    """The block's poses not refused, with their footprints."""
     keep = np.flatnonzero(poses.ok)
-    if run.options.strict and len(keep) < len(poses):
-        first = np.flatnonzero(~poses.ok)[:5]
-        detail = "; ".join(f"row {i + 1} ({poses.image[i] or '?'}): {poses.reason[i]}" for i in first)
-        raise InputError(f"{run.poses_path}: --strict and {len(poses) - len(keep)} row(s) refused: {detail}")
-    if not len(poses):
-        raise InputError(f"{run.poses_path}: has a header but no pose rows")
-    if not len(keep):
-        raise InputError(f"{run.poses_path}: every row was refused; first reason: {poses.reason[0]}")
-    ring = fp.ring[keep]
-    return Accepted(keep, fp.corners[keep], np.abs(polygon_area(ring)), in_map[keep], poses.group[keep], ring,
+    corners = fp.corners[keep]
+    ring = corners if fp.ring is fp.corners else fp.ring[keep]  # flat ground: the corners are the polygon
+    return Accepted(keep, corners, np.abs(polygon_area(ring)), in_map[keep], poses.group[keep], ring,
                     None if fp.ring is fp.corners else (fp.cam_z[keep], fp.ground_z[keep]))
 
 
-def _assign_sides(split: Split, accepted: Accepted, pairs: PairArrays, run: _Run) -> None:
-    """Each query's side; cross-area by region drops the train pairs whose tile is centred in the test area."""
+def _assign_sides(split: Split, accepted: Accepted, pairs: PairArrays, run: _Run, same_area) -> np.ndarray:
+    """A block's test queries (``same_area``: the same-area draw's share of them); cross-area by region drops the
+    train pairs whose tile is centred in the test area.
+
+    Args:
+        split: the rule; its ``dropped`` counts the pairs dropped.
+        accepted: the block's accepted poses.
+        pairs: their pairs (filtered here).
+        run: the dataset's maps and tiles.
+        same_area: the block's slice of the same-area split, or None for a cross-area one.
+
+    Returns:
+        (len(accepted.rows),) bool: test queries.
+    """
     if split.test_maps is not None:
-        split.test = np.isin(np.asarray(run.names, dtype=object)[accepted.group], split.test_maps)
-    elif split.region is None:
-        split.test = splits.same_area(len(accepted.rows), run.options.test_fraction, run.options.seed)
-    else:
-        split.test = splits.footprint_sides(split.region, accepted.ring) > 0
-        tile_test = splits.in_region(split.region, run.tiles.centers)
-        leak = ~split.test[pairs.query] & tile_test[pairs.tile]
-        split.dropped = int(leak.sum())
-        pairs.query, pairs.tile, pairs.iou = pairs.query[~leak], pairs.tile[~leak], pairs.iou[~leak]
-
-
-def _refusal_examples(poses: Poses, per_kind: int = 3) -> dict[str, list[str]]:
-    """A few refused rows of each reason kind, named by row and image with their values."""
-    out: dict[str, list[str]] = {}
-    for i in np.flatnonzero(~poses.ok):
-        kind = out.setdefault(_reason_kind(poses.reason[i]), [])
-        if len(kind) < per_kind:
-            kind.append(f"row {i + 1} ({poses.image[i] or 'no image name'}): {poses.reason[i]}")
-    return out
-
-
-def _reason_kind(reason: str) -> str:
-    """Group reasons for the summary: drop the row-specific numbers."""
-    return re.sub(r"-?\d+(\.\d+)?", "#", reason)
-
-
-class _TileColumns:
-    """zoom, offset and centre of every row of the tile table (all maps)."""
-
-    def __init__(self, table):
-        self.zoom = table.column("zoom").to_numpy().astype(np.int64)
-        self.offset = table.column("offset").to_numpy().astype(np.int64)
-        b = {c: table.column(c).to_numpy() for c in ("minx", "miny", "maxx", "maxy")}
-        self.centers = np.stack([(b["minx"] + b["maxx"]) / 2, (b["miny"] + b["maxy"]) / 2], -1)
-
-
-def _footprint_geometry(corners: np.ndarray, group: np.ndarray, run: _Run):
-    """Footprint polygons in the dataset's geometry CRS, as WKB (made PAIR_BLOCK at a time): a map's own CRS, or
-    lon/lat for a dataset of several maps, whose maps' metres are converted to it (docs/formats.md)."""
-    crs_wkt = run.ds.geometry_crs
-    out = corners.copy()
-    for k, g in enumerate(run.groups):
-        sel = group == k
-        if sel.any() and g.info.crs_wkt != crs_wkt:
-            out[sel, :, 0], out[sel, :, 1] = dataset_to_lonlat(corners[sel, :, 0], corners[sel, :, 1], g.info.crs_wkt)
-    blocks = (corner_polygons(out[rows]) for rows in _blocks(np.arange(len(out)), PAIR_BLOCK))
-    return encode_geometry(blocks), crs_wkt
-
-
-def _write_tables(run: _Run, poses: Poses, accepted: Accepted, split: Split, pairs: PairArrays) -> dict:
-    """queries, pairs and rejects (each atomically); returns the counts for the manifest."""
-    keep, location = accepted.rows, accepted.location
-    n = len(keep)
-    query_id = np.array([Path(poses.image[i]).stem for i in keep], dtype=object)
-    side = np.where(split.test, "test", "train")
-    codes = Thresholds(run.options.pos, run.options.semi).codes(pairs.iou)
-    n_pos = np.bincount(pairs.query[codes == LABELS.index(POSITIVE)], minlength=n)
-    n_semi = np.bincount(pairs.query[codes == LABELS.index(SEMIPOSITIVE)], minlength=n)
-    poly, crs_wkt = _footprint_geometry(accepted.ring, accepted.group, run)
-    write_dataset_table(run.ds.path, "queries", _query_columns(run, poses, accepted, query_id, side, n_pos, n_semi),
-                        geometry=poly, crs_wkt=crs_wkt)
-    del poly
-
-    tiles = run.tiles
-    centers = tiles.centers[pairs.tile]
-    write_dataset_table(run.ds.path, "pairs", {
-        "query_id": _take_strings(query_id, pairs.query),
-        "tile_id": run.tile_table.column("tile_id").combine_chunks().take(pa.array(pairs.tile)),
-        "zoom": tiles.zoom[pairs.tile],
-        "offset": tiles.offset[pairs.tile],
-        "iou": pairs.iou,
-        "label": _take_strings(LABELS, codes),
-        "distance": np.hypot(location[pairs.query, 0] - centers[:, 0], location[pairs.query, 1] - centers[:, 1]),
-        "split": _take_strings(("train", "test"), split.test.astype(np.int8)[pairs.query]),
-    })
-    refused = np.flatnonzero(~poses.ok)
-    write_dataset_table(run.ds.path, "rejects", {
-        "row": refused + 1, "image": poses.image[refused], "reason": poses.reason[refused],
-        "source": np.full(len(refused), str(poses.source)),
-    })
-    has_pos = n_pos > 0
-    return {
-        "queries_in": len(poses),
-        "queries": n,
-        "refused": int(len(refused)),
-        "pairs": int(len(pairs.query)),
-        "positive_pairs": int((codes == LABELS.index(POSITIVE)).sum()),
-        "semipositive_pairs": int((codes == LABELS.index(SEMIPOSITIVE)).sum()),
-        "queries_per_split": {s: int((side == s).sum()) for s in ("train", "test")},
-        "without_positive": {s: int(((side == s) & ~has_pos).sum()) for s in ("train", "test")},
-    }
-
-
-def _take_strings(values, index: np.ndarray) -> pa.Array:
-    """values[index] as an Arrow string array: the strings copied into one buffer, no Python object a row."""
-    return pa.array([str(v) for v in values], pa.string()).take(pa.array(index))
-
-
-def _query_columns(run: _Run, poses: Poses, accepted: Accepted, query_id, side, n_pos, n_semi) -> dict:
-    """queries.parquet's columns (tables/format.py QUERIES) for the accepted poses."""
-    keep = accepted.rows
-    fx, fy, cx, cy = resolve_intrinsics(poses.fx[keep], poses.fy[keep], poses.cx[keep], poses.cy[keep],
-                                        poses.hfov[keep], poses.vfov[keep], poses.width[keep], poses.height[keep])
-    cols = {"query_id": query_id, "image": poses.image[keep], "row": keep + 1, "pose_digest": poses.digest[keep]}
-    if run.multi:
-        cols["map"] = np.asarray(run.names, dtype=object)[accepted.group]
-    for name in ("x", "y"):
-        cols[f"cam_{name}"] = getattr(poses, name)[keep]
-    for name in ("alt", "roll", "pitch", "yaw", "hfov", "vfov"):
-        cols[name] = getattr(poses, name)[keep]
-    cols.update(fx=fx, fy=fy, cx=cx, cy=cy, width=poses.width[keep].astype(np.int64),
-                height=poses.height[keep].astype(np.int64), loc_x=accepted.location[:, 0],
-                loc_y=accepted.location[:, 1], footprint_area=accepted.areas, in_map_share=accepted.in_map,
-                split=side, n_positive=n_pos, n_semipositive=n_semi)
-    if poses.lat is not None:
-        cols["lat"], cols["lon"] = poses.lat[keep], poses.lon[keep]
-    if accepted.heights is not None:
-        cols["alt_ref"] = poses.alt_refs(run.options.alt_ref)[keep]
-        cols["cam_z"], cols["ground_z"] = accepted.heights
-    for k, name in enumerate(CORNER_NAMES):
-        cols[f"corner_{name}_x"] = accepted.corners[:, k, 0]
-        cols[f"corner_{name}_y"] = accepted.corners[:, k, 1]
-    return cols
+        return np.isin(np.asarray(run.names, dtype=object)[accepted.group], split.test_maps)
+    if split.region is None:
+        return same_area
+    test = splits.footprint_sides(split.region, accepted.ring) > 0
+    if split.tile_test is None:
+        split.tile_test = splits.in_region(split.region, run.tiles.centers)
+    leak = ~test[pairs.query] & split.tile_test[pairs.tile]
+    split.dropped += int(leak.sum())
+    pairs.query, pairs.tile, pairs.iou = pairs.query[~leak], pairs.tile[~leak], pairs.iou[~leak]
+    return test

@@ -15,9 +15,11 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from pyarrow import csv
 from pyarrow import json as pajson
@@ -68,6 +70,7 @@ class Poses:
     group: np.ndarray | None = None  # each row's map, by its number in the dataset (pairing sets it)
     alt_ref: np.ndarray | None = None  # agl / asl / takeoff per row ("" where the file leaves it to --alt-ref)
     takeoff: dict | None = None  # takeoff_elevation / _x / _y / _lat / _lon columns the file gives
+    first_row: int = 0  # the file's row index of this block's first row (pairing reads big files in blocks)
 
     def alt_refs(self, default: str) -> np.ndarray:
         """Each row's altitude reference: its alt_ref, else ``default``."""
@@ -130,26 +133,93 @@ class Poses:
 
 def read_pose_table(path: Path) -> pa.Table:
     """A pose file (CSV, Parquet or JSON Lines) as a pyarrow Table; an unreadable file is an InputError."""
+    path, suffix = _pose_file(path)
+    try:
+        if suffix == ".csv":
+            return csv.read_csv(path, convert_options=csv.ConvertOptions(column_types=TEXT_COLUMNS))
+        if suffix in (".parquet", ".pq"):
+            return pq.read_table(path)
+        return pajson.read_json(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise InputError(f"{path}: cannot parse as {suffix.lstrip('.')} ({exc})") from exc
+
+
+TEXT_COLUMNS = {"image": pa.string(), "map": pa.string()}  # names stay text: a map called "01" is not the number 1
+STREAM_BYTES = 1 << 20  # bytes of a text pose file parsed at a time when streamed (Arrow's default block)
+NUMBER_COLUMNS = ("x", "y", "lat", "lon", "alt", "roll", "pitch", "yaw", "fx", "fy", "cx", "cy", "hfov", "vfov", "width",
+                  "height", "takeoff_elevation", "takeoff_x", "takeoff_y", "takeoff_lat", "takeoff_lon")
+
+
+def _pose_file(path: Path) -> tuple[Path, str]:
+    """The pose file and its suffix, once it is known to be a regular file of a known format."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: poses file not found")
     require_regular(path, "poses")  # a FIFO would block the reader forever
     suffix = path.suffix.lower()
+    if suffix not in (".csv", ".parquet", ".pq", ".jsonl", ".ndjson", ".json"):
+        raise InputError(f"{path}: unknown poses format {suffix!r}; use .csv, .parquet or .jsonl")
+    return path, suffix
+
+
+def read_pose_blocks(path: Path, rows: int) -> Iterator[pa.Table]:
+    """The pose file as tables of ``rows`` rows each (the last one shorter; one empty table when the file has no
+    rows), streamed: only a block or two is in memory at a time.
+
+    Args:
+        path: the pose file (CSV, Parquet or JSON Lines).
+        rows: the rows of a block.
+
+    Yields:
+        pyarrow Tables whose columns hold the values :func:`read_pose_table` gives. A streamed text file fixes its
+        column types on its first block; where a later value does not fit them (a typo, a JSON integer column
+        turning fractional), the file is read whole from there on, as read_pose_table reads it.
+    """
+    path, suffix = _pose_file(path)
+    done = 0
     try:
-        if suffix == ".csv":
-            # names stay text: a map called "01" must not become the number 1
-            text = csv.ConvertOptions(column_types={"image": pa.string(), "map": pa.string()})
-            return csv.read_csv(path, convert_options=text)
-        if suffix in (".parquet", ".pq"):
-            return pq.read_table(path)
-        if suffix in (".jsonl", ".ndjson", ".json"):
-            return pajson.read_json(path)
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise InputError(f"{path}: cannot parse as {suffix.lstrip('.')} ({exc})") from exc
-    raise InputError(f"{path}: unknown poses format {suffix!r}; use .csv, .parquet or .jsonl")
+        for block in _regrouped(_batches(path, suffix), rows):
+            done += block.num_rows
+            yield block
+        return
+    except (pa.ArrowInvalid, OSError):
+        pass  # types fixed on the first block do not hold further on
+    whole = read_pose_table(path)
+    for start in range(done, whole.num_rows, rows):
+        yield whole.slice(start, rows)
 
 
-def _float_column(table: pa.Table, name: str, path: Path) -> np.ndarray:
+def _batches(path: Path, suffix: str) -> tuple[pa.Schema, Iterator[pa.RecordBatch]]:
+    """The file's schema and its record batches, read as they come."""
+    if suffix in (".parquet", ".pq"):
+        file = pq.ParquetFile(path)
+        return file.schema_arrow, file.iter_batches()
+    if suffix == ".csv":  # numbers as float64 (what pairing casts them to), so that later blocks fit the first's types
+        types = TEXT_COLUMNS | {c: pa.float64() for c in NUMBER_COLUMNS}
+        reader = csv.open_csv(path, read_options=csv.ReadOptions(block_size=STREAM_BYTES),
+                              convert_options=csv.ConvertOptions(column_types=types))
+    else:
+        reader = pajson.open_json(path, read_options=pajson.ReadOptions(block_size=STREAM_BYTES))
+    return reader.schema, iter(reader)
+
+
+def _regrouped(source: tuple[pa.Schema, Iterator[pa.RecordBatch]], rows: int) -> Iterator[pa.Table]:
+    """Record batches regrouped into tables of ``rows`` rows (at least one table, empty for an empty file)."""
+    schema, batches = source
+    pending, have, yielded = [], 0, False
+    for batch in batches:
+        pending.append(batch)
+        have += batch.num_rows
+        while have >= rows:
+            table = pa.Table.from_batches(pending, schema)
+            yield table.slice(0, rows)
+            yielded = True
+            pending, have = table.slice(rows).to_batches(), have - rows
+    if have or not yielded:
+        yield pa.Table.from_batches(pending, schema)
+
+
+def _float_column(table: pa.Table, name: str, path: Path, first_row: int = 0) -> np.ndarray:
     col = table.column(name)
     try:
         return np.asarray(col.cast(pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64)
@@ -159,7 +229,7 @@ def _float_column(table: pa.Table, name: str, path: Path) -> np.ndarray:
             try:
                 float(v) if v is not None else None
             except (TypeError, ValueError):
-                raise InputError(f"{path}: row {i + 1}, column {name!r}: {v!r} is not a number") from None
+                raise InputError(f"{path}: row {first_row + i + 1}, column {name!r}: {v!r} is not a number") from None
         raise
 
 
@@ -169,31 +239,102 @@ TAKEOFF_COLUMNS = ("elevation", "x", "y", "lat", "lon")  # takeoff_*: where alt_
 def load_poses(path: Path, defaults: CameraDefaults | None = None) -> Poses:
     """Read the file, check the columns, and return per-row arrays (rows not yet judged)."""
     path = Path(path)
-    table = read_pose_table(path)
+    return poses_from_table(read_pose_table(path), path, defaults)
+
+
+def poses_from_table(table: pa.Table, path: Path, defaults: CameraDefaults | None = None, first_row: int = 0,
+                     duplicates: "Duplicates | None" = None) -> Poses:
+    """The rows of ``table`` (the whole pose file, or a block of it) as checked per-row arrays.
+
+    Args:
+        table: the rows, as read from ``path``.
+        path: the pose file, for messages.
+        defaults: the camera values of rows that leave them out.
+        first_row: the file's row index of the table's first row (messages and rejects name file rows).
+        duplicates: the file's repeated query ids (:func:`find_duplicates` of all its rows); None finds them in
+            ``table`` alone (the whole file).
+
+    Returns:
+        The Poses, refused rows carrying their reasons.
+    """
     n = table.num_rows
-    _need(table, path, ["image", "alt", "roll", "pitch", "yaw"])
-    x, y, lat, lon = _position_columns(table, path)
-    camera, use_intrinsics = _camera_columns(table, path, defaults or CameraDefaults())
-
-    def text(name):
-        return np.asarray(["" if v is None else str(v) for v in table.column(name).to_pylist()], dtype=object)
-
+    check_required(table, path)
+    x, y, lat, lon = _position_columns(table, path, first_row)
+    camera, use_intrinsics = _camera_columns(table, path, defaults or CameraDefaults(), first_row)
+    floats = {c: _float_column(table, c, path, first_row) for c in ("alt", "roll", "pitch", "yaw")}
     poses = Poses(
         source=path,
-        image=text("image"),
+        image=image_names(table),
         x=x if x is not None else np.full(n, np.nan),
         y=y if y is not None else np.full(n, np.nan),
-        **{c: _float_column(table, c, path) for c in ("alt", "roll", "pitch", "yaw")},
+        **floats,
         **camera,
         lat=lat, lon=lon,
         reason=np.full(n, None, dtype=object),
-        map=text("map") if "map" in table.column_names else None,
-        alt_ref=np.char.lower(text("alt_ref").astype(str)).astype(object) if "alt_ref" in table.column_names else None,
-        takeoff={c: _float_column(table, f"takeoff_{c}", path) for c in TAKEOFF_COLUMNS
+        map=_text(table, "map") if "map" in table.column_names else None,
+        alt_ref=(np.char.lower(_text(table, "alt_ref").astype(str)).astype(object)
+                 if "alt_ref" in table.column_names else None),
+        takeoff={c: _float_column(table, f"takeoff_{c}", path, first_row) for c in TAKEOFF_COLUMNS
                  if f"takeoff_{c}" in table.column_names} or None,
+        first_row=first_row,
     )
-    check_rows(poses, use_intrinsics)
+    check_rows(poses, use_intrinsics, duplicates if duplicates is not None else find_duplicates(poses.image))
     return poses
+
+
+def _text(table: pa.Table, name: str) -> np.ndarray:
+    """A column as text, "" where empty."""
+    return np.asarray(["" if v is None else str(v) for v in table.column(name).to_pylist()], dtype=object)
+
+
+def image_names(table: pa.Table) -> np.ndarray:
+    """The image column as text ("" where empty)."""
+    return _text(table, "image")
+
+
+@dataclass
+class Duplicates:
+    """Rows whose query id (the image name without its extension) an earlier row already has, in row order:
+    the row, the earlier row, and that row's image name. Rows are the file's, from 0."""
+
+    rows: np.ndarray
+    first: np.ndarray
+    first_image: np.ndarray
+
+    def within(self, start: int, stop: int) -> dict[int, tuple[int, str]]:
+        """The duplicates among rows start..stop-1: local row -> (the earlier row, its image)."""
+        lo, hi = np.searchsorted(self.rows, [start, stop])
+        return {int(r) - start: (int(f), str(im)) for r, f, im in
+                zip(self.rows[lo:hi], self.first[lo:hi], self.first_image[lo:hi])}
+
+
+def find_duplicates(blocks) -> Duplicates:
+    """The rows that repeat an earlier row's query id, over the whole file given a block at a time.
+
+    Args:
+        blocks: the file's image names (:func:`image_names`), one array per block, in row order; a single array is
+            one block.
+
+    Returns:
+        The Duplicates; an empty name is never one (it is refused for being empty).
+    """
+    blocks = [blocks] if isinstance(blocks, np.ndarray) else blocks
+    images, stems = [], []
+    for names in blocks:  # Arrow's buffers: ten million names as Python strings would hold 0.7 GB
+        images.append(pa.array(names.tolist(), pa.string()))
+        stems.append(pa.array([Path(name).stem for name in names], pa.string()))
+    codes = pc.dictionary_encode(pa.chunked_array(stems, pa.string())).chunks
+    codes = np.concatenate([c.indices.to_numpy() for c in codes]) if codes else np.zeros(0, np.int32)
+    _, first_of_code = np.unique(codes, return_index=True)
+    first = first_of_code[codes]
+    names = pa.chunked_array(images, pa.string())
+    rows = np.flatnonzero((first != np.arange(len(codes))) & pc.not_equal(names, "").to_numpy(zero_copy_only=False))
+    return Duplicates(rows, first[rows], np.asarray(names.take(pa.array(first[rows])).to_pylist(), dtype=object))
+
+
+def check_required(table: pa.Table, path: Path) -> None:
+    """The columns every pose file needs (a missing one concerns every row: an InputError naming them)."""
+    _need(table, path, ["image", "alt", "roll", "pitch", "yaw"])
 
 
 def _need(table, path: Path, cols: list[str], hint: str = "") -> None:
@@ -204,24 +345,24 @@ def _need(table, path: Path, cols: list[str], hint: str = "") -> None:
         )
 
 
-def _position_columns(table, path: Path) -> tuple:
+def _position_columns(table, path: Path, first_row: int) -> tuple:
     """(x, y, lat, lon): metres in the map's CRS, or WGS84 degrees; the pair not given is None."""
     names = set(table.column_names)
     if {"x", "y"} <= names:
-        return _float_column(table, "x", path), _float_column(table, "y", path), None, None
+        return _float_column(table, "x", path, first_row), _float_column(table, "y", path, first_row), None, None
     if {"lat", "lon"} <= names:
-        return None, None, _float_column(table, "lat", path), _float_column(table, "lon", path)
+        return None, None, _float_column(table, "lat", path, first_row), _float_column(table, "lon", path, first_row)
     _need(table, path, ["x", "y"], " (or lat, lon)")
     raise AssertionError("unreachable")
 
 
-def _camera_columns(table, path: Path, defaults: CameraDefaults) -> tuple[dict, bool]:
+def _camera_columns(table, path: Path, defaults: CameraDefaults, first_row: int) -> tuple[dict, bool]:
     """fx, fy, cx, cy, hfov, vfov, width, height per row (columns, else the --hfov ... defaults), and whether
     the file gives intrinsics (then the fields of view are NaN, else the intrinsics are)."""
     names, n = set(table.column_names), table.num_rows
 
     def camera(name, default):
-        values = _float_column(table, name, path) if name in names else np.full(n, np.nan)
+        values = _float_column(table, name, path, first_row) if name in names else np.full(n, np.nan)
         if default is not None:
             values = np.where(np.isnan(values), float(default), values)
         return values
@@ -252,25 +393,25 @@ def _fmt(v) -> str:
 MAX_IMAGE_SIDE = 100_000  # pixels; larger sides are typos (and would not fit in memory when rendered)
 
 
-def check_rows(p: Poses, use_intrinsics: bool) -> None:
-    """Refuse rows with unusable values (position checks come later, in the dataset CRS)."""
+def check_rows(p: Poses, use_intrinsics: bool, duplicates: Duplicates) -> None:
+    """Refuse rows with unusable values (position checks come later, in the dataset CRS).
+
+    Args:
+        p: the rows (a block of the file, or all of it).
+        use_intrinsics: the file gives fx, fy, cx, cy (else fields of view).
+        duplicates: the file's repeated query ids (:func:`find_duplicates`).
+    """
     p.refuse(p.image == "", "image name is empty")
     why = {i: w for i, n in enumerate(p.image) if n and (w := unsafe_name(n, "drone/images/"))}
     p.refuse(np.isin(np.arange(len(p)), list(why)), lambda i: f"image name {p.image[i]!r} {why[i]}")
-    first: dict[str, int] = {}
-    dup: dict[int, int] = {}
-    for i, name in enumerate(p.image):
-        stem = Path(name).stem  # the query id
-        if name and stem in first:
-            dup[i] = first[stem]
-        else:
-            first.setdefault(stem, i)
+    dup = duplicates.within(p.first_row, p.first_row + len(p))
     mask = np.zeros(len(p), bool)
     mask[list(dup)] = True
-    p.refuse(mask, lambda i: (f"duplicate image name {p.image[i]!r} (first at row {dup[i] + 1})"
-                              if p.image[i] == p.image[dup[i]] else
-                              f"image {p.image[i]!r} has the query id {Path(p.image[i]).stem!r} of row {dup[i] + 1}'s "
-                              f"{p.image[dup[i]]!r} (a query id is the name without its extension); rename one"))
+    p.refuse(mask, lambda i: (f"duplicate image name {p.image[i]!r} (first at row {dup[i][0] + 1})"
+                              if p.image[i] == dup[i][1] else
+                              f"image {p.image[i]!r} has the query id {Path(p.image[i]).stem!r} of row "
+                              f"{dup[i][0] + 1}'s {dup[i][1]!r} (a query id is the name without its extension); "
+                              "rename one"))
     pos = (p.lat, p.lon) if p.lat is not None else (p.x, p.y)
     labels = ("lat", "lon") if p.lat is not None else ("x", "y")
     for arr, label in zip(pos, labels):

@@ -9,6 +9,7 @@ column tables are :func:`markdown_table`'s output, and a test keeps them equal.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import itertools
 import re
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from .geoparquet import write_table
+from .geoparquet import EncodedGeometry, TableStream, file_metadata, write_table
 
 
 @dataclass(frozen=True)
@@ -170,14 +171,7 @@ def write_dataset_table(dataset, name: str, columns: dict, geometry=None, crs_wk
             not bad input).
     """
     fmt = TABLES[name]
-    fields = fmt.fields()
-    unknown = [c for c in columns if c not in fields]
-    missing = [c for c in fmt.required() if c not in columns]
-    if unknown or missing:
-        raise ValueError(f"{fmt.file}: columns {unknown} are not in the format and {missing} are missing "
-                         "(tables/format.py)")
-    order = {c: i for i, c in enumerate(fields)}
-    cast = {c: _as(values, fields[c].type) for c, values in sorted(columns.items(), key=lambda kv: order[kv[0]])}
+    cast = _cast_columns(fmt, columns)
     path = Path(dataset) / fmt.file
     if fmt.geometry is not None:
         write_table(path, cast, geometry=geometry, geometry_column=fmt.geometry.names, crs_wkt=crs_wkt,
@@ -185,6 +179,70 @@ def write_dataset_table(dataset, name: str, columns: dict, geometry=None, crs_wk
     else:
         write_table(path, cast, extra_metadata=extra_metadata)
     return path
+
+
+def _cast_columns(fmt: "TableFormat", columns: dict, consume: bool = False) -> dict:
+    """The columns in the format's order, each cast to its type; a column the format does not know, or a required
+    one missing, is a ValueError (a bug in the writer, not bad input). ``consume`` empties ``columns`` as it goes,
+    so that each input can be freed once cast (a block of a million queries is 0.4 GB of columns)."""
+    fields = fmt.fields()
+    unknown = [c for c in columns if c not in fields]
+    missing = [c for c in fmt.required() if c not in columns]
+    if unknown or missing:
+        raise ValueError(f"{fmt.file}: columns {unknown} are not in the format and {missing} are missing "
+                         "(tables/format.py)")
+    order = {c: i for i, c in enumerate(fields)}
+    if not consume:
+        return {c: _as(values, fields[c].type) for c, values in sorted(columns.items(), key=lambda kv: order[kv[0]])}
+    return {c: _as(columns.pop(c), fields[c].type) for c in sorted(columns, key=order.get)}
+
+
+class DatasetTableStream:
+    """Table ``name`` of a dataset written a piece at a time, for tables too big to hold at once: the same file,
+    byte for byte, as :func:`write_dataset_table` of all the pieces together (geoparquet.TableStream).
+
+    Args:
+        dataset: the dataset directory.
+        name: one of :data:`TABLES`.
+        geometry: for a table with a geometry column, the EncodedGeometry's types and bounding box over all the
+            rows to come (GeoParquet's metadata precedes them); its wkb is not used.
+        crs_wkt: the geometry's CRS.
+
+    Use as a context manager (the file is renamed into place when the block ends without an error); each
+    :meth:`write` takes the columns as write_dataset_table does, and the geometry's WKB with a geometry column.
+    """
+
+    def __init__(self, dataset, name: str, geometry: EncodedGeometry | None = None, crs_wkt: str | None = None):
+        self.fmt = TABLES[name]
+        self.path = Path(dataset) / self.fmt.file
+        self.geometry, self.crs_wkt = geometry, crs_wkt
+        self._stream: TableStream | None = None
+        self._stack = contextlib.ExitStack()
+
+    def __enter__(self) -> "DatasetTableStream":
+        return self
+
+    def write(self, columns: dict, wkb: pa.Array | None = None) -> None:
+        """Add rows: column name -> values (all of one length; the dict is emptied as each is cast), and their
+        geometry as WKB."""
+        arrays = _cast_columns(self.fmt, columns, consume=True)
+        if self.fmt.geometry is not None:
+            arrays[self.fmt.geometry.names] = wkb
+        table = pa.table(arrays)
+        if self._stream is None:
+            column = self.fmt.geometry.names if self.fmt.geometry is not None else "geometry"
+            schema = table.schema.with_metadata(file_metadata(table.schema, self.geometry, column, self.crs_wkt,
+                                                              None))
+            self._stream = self._stack.enter_context(TableStream(self.path, schema))
+        self._stream.write(table)
+
+    def close(self) -> None:
+        """Finish the temporary file (the rename comes when the block ends)."""
+        if self._stream is not None:
+            self._stream.close()
+
+    def __exit__(self, kind, error, trace) -> bool:
+        return self._stack.__exit__(kind, error, trace)
 
 
 def _as(values, type_: pa.DataType) -> pa.Array:

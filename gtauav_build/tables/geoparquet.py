@@ -21,6 +21,7 @@ from ..errors import InputError, one_line
 from .atomic import atomic_path
 
 GEOPARQUET_VERSION = "1.1.0"
+ROW_GROUP = 1 << 20  # rows in a row group: pyarrow's own default, spelled here so that TableStream keeps it
 
 
 def crs_projjson(crs_wkt: str | None) -> dict | None:
@@ -64,6 +65,34 @@ def encode_geometry(blocks: Iterable[np.ndarray]) -> EncodedGeometry:
              float(np.nanmax(box[:, 3]))] if len(boxes) else None)
     wkb = pa.concat_arrays(chunks) if chunks else pa.array([], pa.binary())
     return EncodedGeometry(wkb, sorted(types), bbox)
+
+
+POLYGON = 3  # the WKB (and shapely) type id of a polygon
+
+
+def polygon_wkb(rings: np.ndarray) -> EncodedGeometry:
+    """Simple polygons (one ring each, all with as many vertices) as WKB, written straight from the coordinates:
+    the bytes shapely.to_wkb gives their shapely.polygons, without a GEOS or Python object a polygon (a million
+    footprints in 93 MB instead of 0.4 GB of intermediates, and faster).
+
+    Args:
+        rings: (n, k, 2) each polygon's vertices in order, finite; the ring is closed here.
+
+    Returns:
+        The EncodedGeometry: little-endian WKB (byte order, type, one ring, k + 1 points, x y pairs), the types
+        present and the bounding box (the coordinates' extremes, as GEOS's envelope).
+    """
+    n, k = rings.shape[:2]
+    record = np.dtype([("order", "u1"), ("type", "<u4"), ("rings", "<u4"), ("points", "<u4"),
+                       ("xy", "<f8", (k + 1, 2))])
+    out = np.empty(n, record)
+    out["order"], out["type"], out["rings"], out["points"] = 1, POLYGON, 1, k + 1
+    out["xy"][:, :k], out["xy"][:, k] = rings, rings[:, 0]
+    offsets = np.arange(n + 1, dtype=np.int32) * record.itemsize
+    wkb = pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), pa.py_buffer(out)])
+    bbox = ([float(np.nanmin(rings[..., 0])), float(np.nanmin(rings[..., 1])), float(np.nanmax(rings[..., 0])),
+             float(np.nanmax(rings[..., 1]))] if n else None)
+    return EncodedGeometry(wkb, [POLYGON] if n else [], bbox)
 
 
 def geo_metadata(geometries, column: str, crs_wkt: str | None) -> dict:
@@ -116,14 +145,83 @@ def write_table(
         geometry = geometry if isinstance(geometry, EncodedGeometry) else encode_geometry([geometry])
         arrays[geometry_column] = geometry.wkb
     table = pa.table(arrays) if schema is None else pa.table(arrays, schema=schema)
-    metadata = dict(table.schema.metadata or {})
+    table = table.replace_schema_metadata(file_metadata(table.schema, geometry, geometry_column, crs_wkt,
+                                                        extra_metadata))
+    with atomic_path(Path(path)) as tmp:
+        pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP)
+
+
+def file_metadata(schema: pa.Schema, geometry: EncodedGeometry | None, geometry_column: str, crs_wkt: str | None,
+                  extra_metadata: Mapping[str, str] | None) -> dict:
+    """The Parquet file's key-value metadata: the schema's own, GeoParquet's "geo" and ``extra_metadata``.
+
+    Args:
+        schema: the table's schema.
+        geometry: the geometry column's summary (types, bounding box), or None without one.
+        geometry_column: its name.
+        crs_wkt: its CRS.
+        extra_metadata: key -> text to add.
+
+    Returns:
+        bytes -> bytes, for replace_schema_metadata.
+    """
+    metadata = dict(schema.metadata or {})
     if geometry is not None:
         metadata[b"geo"] = json.dumps(geo_metadata(geometry, geometry_column, crs_wkt)).encode()
     for key, value in (extra_metadata or {}).items():
         metadata[key.encode()] = value.encode()
-    table = table.replace_schema_metadata(metadata)
-    with atomic_path(Path(path)) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+    return metadata
+
+
+class TableStream:
+    """A Parquet table (zstd) written a piece at a time and renamed into place at the end, with the bytes
+    write_table gives all the pieces at once: rows are held back until they fill a row group, and each row group
+    is written from one contiguous copy (as write_table slices one table).
+
+    Use as a context manager: :meth:`close` finishes the temporary file; leaving the block renames it onto the
+    target, or removes it on an error.
+    """
+
+    def __init__(self, path: Path, schema: pa.Schema):
+        self.path, self.schema = Path(path), schema
+        self._atomic = atomic_path(self.path)
+        self._writer = None
+        self._pending: list[pa.Table] = []
+        self._rows = self._groups = 0
+
+    def __enter__(self) -> "TableStream":
+        self._writer = pq.ParquetWriter(self._atomic.__enter__(), self.schema, compression="zstd")
+        return self
+
+    def write(self, table: pa.Table) -> None:
+        """Add rows (a table of the stream's columns)."""
+        self._pending.append(table)
+        self._rows += table.num_rows
+        while self._rows >= ROW_GROUP:
+            rows = pa.concat_tables(self._pending).combine_chunks()
+            self._write_group(rows.slice(0, ROW_GROUP))
+            self._pending, self._rows = [rows.slice(ROW_GROUP)], rows.num_rows - ROW_GROUP
+
+    def _write_group(self, table: pa.Table) -> None:
+        self._writer.write_table(table.combine_chunks(), row_group_size=ROW_GROUP)
+        self._groups += 1
+
+    def close(self) -> None:
+        """Write the last rows (an empty table gets its one empty row group, as write_table gives it) and the
+        footer."""
+        if self._writer is None:
+            return
+        if self._rows or not self._groups:
+            self._write_group(pa.concat_tables(self._pending) if self._pending else self.schema.empty_table())
+        self._writer.close()
+        self._writer, self._pending = None, []
+
+    def __exit__(self, kind, error, trace) -> bool:
+        if kind is None:
+            self.close()
+        elif self._writer is not None:
+            self._writer.close()
+        return self._atomic.__exit__(kind, error, trace)
 
 
 def read_table(path: Path, required: Sequence[str] = (), what: str = "table") -> pa.Table:
