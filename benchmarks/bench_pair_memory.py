@@ -3,7 +3,8 @@
     python benchmarks/bench_pair_memory.py [--poses 1000000] [--format parquet|csv] [--baseline REV]
         [--pose-block ROWS]
 
-Each run is a fresh process (its peak resident memory is the kernel's ru_maxrss of that child, from wait4), pairing the
+Each run is a fresh process (its peak resident memory is its own high-water mark, VmHWM, read as it ends: wait4's
+ru_maxrss would count the pages of the process that forked it), pairing the
 same seeded poses with the default options on the 21,760-tile index of bench_pair.py. With --baseline, the
 same is run on the code of a git revision (a temporary worktree of it), after ours, and the ratio printed, with
 whether the three tables are the same bytes (sha256). --pose-block streams our code's pairing in two passes of that many
@@ -15,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -43,22 +43,33 @@ for name in ("queries", "pairs", "rejects"):
     with open(ds / f"{name}.parquet", "rb") as f:
         while chunk := f.read(1 << 24):
             digest.update(chunk)
+hwm = [int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM")][0]
 print(json.dumps({"seconds": seconds, "accepted": s.accepted, "pairs": sum(s.pairs_by_label_zoom.values()),
-                  "sha256": digest.hexdigest()[:16], "stages": s.stage_seconds}))
+                  "sha256": digest.hexdigest()[:16], "stages": s.stage_seconds, "peak_gb": hwm / 1e6}))
 """
 
 
+MAKE_POSES = """
+import sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+sys.path.insert(0, sys.argv[1] + "/benchmarks")
+from bench_pair import SIZE_M
+from gtauav_build.synth.poses import sample_poses, write_poses
+write_poses(Path(sys.argv[2]), sample_poses((0.0, 0.0, SIZE_M, SIZE_M), int(sys.argv[3]), seed=0))
+"""  # in its own process: ten million poses are gigabytes, which the pairing processes must not inherit
+
+
 def run(tree: Path, ds: Path, poses: Path, pose_block: int | None) -> dict:
-    """Pair in a child process on the code under ``tree``: its figures and its own peak RSS in GB (wait4)."""
+    """Pair in a child process on the code under ``tree``: its figures and its own peak RSS in GB (VmHWM)."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen([sys.executable, "-c", CHILD, str(tree), str(ds), str(poses), str(pose_block or "")],
                                 stdout=out, stderr=err, text=True)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
+        proc.wait()
         out.seek(0), err.seek(0)
         if proc.returncode:
             sys.exit(f"pairing failed on {tree}:\n{err.read()[-3000:]}")
-        return {**json.loads(out.read().strip().splitlines()[-1]), "peak_gb": usage.ru_maxrss / 1e6}
+        return json.loads(out.read().strip().splitlines()[-1])
 
 
 def main() -> None:
@@ -68,16 +79,10 @@ def main() -> None:
     ap.add_argument("--baseline", help="a git revision to compare with (e.g. HEAD~3)")
     ap.add_argument("--pose-block", type=int, help="pose rows our code reads and pairs at a time (POSE_BLOCK)")
     args = ap.parse_args()
-    sys.path.insert(0, str(ROOT))
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from bench_pair import SIZE_M
-
-    from gtauav_build.synth.poses import sample_poses, write_poses
-
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         poses = tmp / f"poses.{args.format}"
-        write_poses(poses, sample_poses((0.0, 0.0, SIZE_M, SIZE_M), args.poses, seed=0))
+        subprocess.run([sys.executable, "-c", MAKE_POSES, str(ROOT), str(poses), str(args.poses)], check=True)
         trees = [("this code", ROOT)]
         if args.baseline:
             old = tmp / "baseline"

@@ -11,6 +11,7 @@ A Dataset is path-like (``os.fspath``), so functions that take a path take it to
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from .errors import DatasetError, UsageError
@@ -182,19 +183,22 @@ class Dataset:
         return read_flags(self.path, self.section("tiles").get("version"))
 
 
+_CONTROL = re.compile("[\x00-\x1f\x7f]")  # control characters (a regex: a million names in a second)
+
+
 def unsafe_name(name: str, inside: str = "the dataset") -> str | None:
     """Why a name read from a table or a pose file may not be used as a path inside a dataset (None when
     it may): control characters, no file name, absolute, or climbing out with '..'. Checked on the text, so
     links inside the dataset
     (photos linked in by `poses from-images --dataset`) still work."""
-    if any(ord(ch) < 32 or ord(ch) == 127 for ch in name):
+    if _CONTROL.search(name):
         return "holds a control character (NUL, newline, ...); give a plain file name"
     last = name.replace("\\", "/").rsplit("/", 1)[-1]
     if last in ("", ".", "..") or last.startswith("."):
         return "names no file (a folder, '.', or a hidden name starting with '.'); give a file name such as 000001.png"
     if name.startswith(("/", "\\")) or (len(name) > 1 and name[1] == ":"):
         return f"is an absolute path; give a name inside {inside}"
-    if any(part == ".." for part in name.replace("\\", "/").split("/")):
+    if ".." in name and any(part == ".." for part in name.replace("\\", "/").split("/")):
         return f"climbs out of the dataset with '..'; give a name inside {inside}"
     return None
 

@@ -524,3 +524,40 @@ def test_a_pose_file_that_changes_its_types_midway_is_read_whole(tmp_path, monke
         for k, block in enumerate(read_pose_blocks(bad, 16)):
             poses_module.poses_from_table(block, bad, first_row=16 * k)
     assert str(streamed.value) == str(whole.value) and "row 76, column 'yaw': 'ten' is not a number" in str(whole.value)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.text(alphabet="ab./\\ \x00é", max_size=8), max_size=20))
+def test_query_ids_are_pathlibs_stems(names):
+    """poses.query_ids computes a plain name's stem directly (a million names a second); it is pathlib's stem for
+    every name, folders, dots and empty ones included."""
+    from pathlib import Path
+
+    from gtauav_build.pairing.poses import query_ids
+
+    assert query_ids(names) == [Path(n).stem for n in names]
+
+
+def test_repeated_query_ids_are_found_by_text_not_by_hash(monkeypatch):
+    """find_duplicates keeps 64-bit hashes of the query ids and compares the rows that share one by their text:
+    with every hash forced equal, the duplicates (and each one's first row and image) are those of the plain
+    dictionary walk check_rows did, given in blocks or at once."""
+    from pathlib import Path
+
+    from gtauav_build.pairing import poses as poses_module
+
+    names = np.array(["a.png", "b.png", "", "a.jpg", "c.png", "b.png", "", "c", "x/a.png", "d.png"], dtype=object)
+    first, expected = {}, []
+    for i, name in enumerate(names):  # the walk check_rows did before the file came in blocks
+        stem = Path(name).stem
+        if name and stem in first:
+            expected.append((i, first[stem], names[first[stem]]))
+        else:
+            first.setdefault(stem, i)
+    blocks = [names[:4], names[4:7], names[7:]]
+    found = [poses_module.find_duplicates(names), poses_module.find_duplicates(iter(blocks), lambda: blocks)]
+    monkeypatch.setattr(poses_module, "hash", lambda text: 7, raising=False)  # every id collides
+    found.append(poses_module.find_duplicates(iter(blocks), lambda: blocks))
+    for d in found:
+        assert list(zip(d.rows.tolist(), d.first.tolist(), d.first_image.tolist())) == expected
+    assert [r for r, _, _ in expected] == [3, 5, 7, 8]

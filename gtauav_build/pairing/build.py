@@ -257,8 +257,12 @@ def in_map_share(corners: np.ndarray, group: np.ndarray, groups: list[TileGroup]
     """
     share = np.ones(len(corners))
     for k, g in enumerate(groups):
-        box = shapely.box(*g.info.grid.bounds)
-        for sel in _blocks(np.flatnonzero(group == k), PAIR_BLOCK):  # a polygon a row: GEOS objects, by block
+        minx, miny, maxx, maxy = g.info.grid.bounds
+        box = shapely.box(minx, miny, maxx, maxy)
+        x, y = corners[..., 0], corners[..., 1]
+        # the box covers a polygon exactly when it holds every vertex (a box is convex): GEOS only for the rest
+        inside = ((x >= minx) & (x <= maxx) & (y >= miny) & (y <= maxy)).all(axis=1)
+        for sel in _blocks(np.flatnonzero((group == k) & ~inside), PAIR_BLOCK):  # GEOS objects, by block
             polys = corner_polygons(corners[sel])
             part = shapely.area(shapely.intersection(polys, box)) / np.abs(polygon_area(corners[sel]))
             share[sel] = np.where(shapely.covers(box, polys), 1.0, np.clip(part, 0.0, 1.0))
@@ -455,9 +459,11 @@ class _PoseBlocks:
         self.duplicates = None  # one block: its own
         self._table = None if rows > ONE_PASS else pa.concat_tables(head)  # the one block, until judged
         self._judged = None  # the one block judged, until paired
-        if rows > ONE_PASS:  # the file's repeated query ids first (its names alone, in Arrow)
+        if rows > ONE_PASS:  # the file's repeated query ids first
             check_required(head[0], run.poses_path)
-            self.duplicates = find_duplicates(image_names(b) for b in itertools.chain(head, reader))
+            self.duplicates = find_duplicates(
+                (image_names(b) for b in itertools.chain(head, reader)),
+                lambda: (image_names(b) for b in read_pose_blocks(run.poses_path, POSE_BLOCK)))
 
     def __iter__(self):
         """(poses, footprints, in-map shares) of each block, in row order. The one block of a short file is judged

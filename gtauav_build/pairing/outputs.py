@@ -23,7 +23,7 @@ from ..tables.format import DatasetTableStream
 from ..tables.geoparquet import EncodedGeometry, polygon_wkb
 from ..tables.labels import LABELS, POSITIVE, SEMIPOSITIVE, Thresholds
 from .pairs import PairArrays
-from .poses import Poses
+from .poses import Poses, query_ids
 
 
 @dataclass
@@ -143,7 +143,7 @@ class PairTables:
             What add_queries needs of the pairs: query ids, positives and semi-positives per query.
         """
         n = len(accepted.rows)
-        query_id = np.array([Path(poses.image[i]).stem for i in accepted.rows], dtype=object)
+        query_id = np.array(query_ids(poses.image[accepted.rows]), dtype=object)
         codes = self.target.thresholds.codes(pairs.iou)
         n_pos = np.bincount(pairs.query[codes == LABELS.index(POSITIVE)], minlength=n)
         n_semi = np.bincount(pairs.query[codes == LABELS.index(SEMIPOSITIVE)], minlength=n)

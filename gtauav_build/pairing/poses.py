@@ -19,7 +19,6 @@ from typing import Iterator
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from pyarrow import csv
 from pyarrow import json as pajson
@@ -192,7 +191,7 @@ def read_pose_blocks(path: Path, rows: int) -> Iterator[pa.Table]:
 def _batches(path: Path, suffix: str) -> tuple[pa.Schema, Iterator[pa.RecordBatch]]:
     """The file's schema and its record batches, read as they come."""
     if suffix in (".parquet", ".pq"):
-        file = pq.ParquetFile(path)
+        file = pq.ParquetFile(path, pre_buffer=False)  # pre-buffered, a row group's read-ahead held 0.5 GB more
         return file.schema_arrow, file.iter_batches()
     if suffix == ".csv":  # numbers as float64 (what pairing casts them to), so that later blocks fit the first's types
         types = TEXT_COLUMNS | {c: pa.float64() for c in NUMBER_COLUMNS}
@@ -308,28 +307,62 @@ class Duplicates:
                 zip(self.rows[lo:hi], self.first[lo:hi], self.first_image[lo:hi])}
 
 
-def find_duplicates(blocks) -> Duplicates:
+def query_ids(names) -> list[str]:
+    """Each image name's query id: ``Path(name).stem``, computed directly for a plain file name (no folder, not
+    '.'), which is pathlib's rule for one component, and by pathlib for the rest."""
+    out = []
+    for name in names:
+        if "/" in name or name == ".":
+            out.append(Path(name).stem)
+        else:
+            i = name.rfind(".")
+            out.append(name[:i] if 0 < i < len(name) - 1 else name)
+    return out
+
+
+def find_duplicates(blocks, again=None) -> Duplicates:
     """The rows that repeat an earlier row's query id, over the whole file given a block at a time.
+
+    Each query id is kept as its 64-bit hash only (ten million names as strings held 1.7 GB at their peak); the
+    rows whose hash another row shares are then read again and compared by their text, in row order, so a hash
+    collision never makes a duplicate.
 
     Args:
         blocks: the file's image names (:func:`image_names`), one array per block, in row order; a single array is
             one block.
+        again: a function giving the same blocks anew, for the second look (not needed for a single array).
 
     Returns:
         The Duplicates; an empty name is never one (it is refused for being empty).
     """
-    blocks = [blocks] if isinstance(blocks, np.ndarray) else blocks
-    images, stems = [], []
-    for names in blocks:  # Arrow's buffers: ten million names as Python strings would hold 0.7 GB
-        images.append(pa.array(names.tolist(), pa.string()))
-        stems.append(pa.array([Path(name).stem for name in names], pa.string()))
-    codes = pc.dictionary_encode(pa.chunked_array(stems, pa.string())).chunks
-    codes = np.concatenate([c.indices.to_numpy() for c in codes]) if codes else np.zeros(0, np.int32)
-    _, first_of_code = np.unique(codes, return_index=True)
-    first = first_of_code[codes]
-    names = pa.chunked_array(images, pa.string())
-    rows = np.flatnonzero((first != np.arange(len(codes))) & pc.not_equal(names, "").to_numpy(zero_copy_only=False))
-    return Duplicates(rows, first[rows], np.asarray(names.take(pa.array(first[rows])).to_pylist(), dtype=object))
+    if isinstance(blocks, np.ndarray):
+        blocks, again = [blocks], (lambda names=blocks: [names])
+    hashes = [np.fromiter((hash(q) for q in query_ids(names)), np.int64, len(names)) for names in blocks]
+    hashes = np.concatenate(hashes) if hashes else np.zeros(0, np.int64)
+    order = np.argsort(hashes)
+    hashes = hashes[order]
+    same = hashes[1:] == hashes[:-1]  # neighbours in hash order that share one
+    del hashes
+    shared = np.sort(order[np.r_[same, False] | np.r_[False, same]]) if len(order) > 1 else order[:0]
+    del order, same
+    if not len(shared):
+        return Duplicates(shared, shared, np.zeros(0, dtype=object))
+    names, start = {}, 0
+    for block in again():
+        for r in shared[np.searchsorted(shared, start):np.searchsorted(shared, start + len(block))]:
+            names[int(r)] = str(block[r - start])
+        start += len(block)
+    first: dict[str, int] = {}
+    rows, firsts = [], []
+    for r, name in names.items():  # in row order, as check_rows always read them
+        stem = query_ids([name])[0]
+        if name and stem in first:
+            rows.append(r)
+            firsts.append(first[stem])
+        else:
+            first.setdefault(stem, r)
+    return Duplicates(np.array(rows, np.int64), np.array(firsts, np.int64),
+                      np.array([names[f] for f in firsts], dtype=object))
 
 
 def check_required(table: pa.Table, path: Path) -> None:

@@ -198,12 +198,27 @@ class TableStream:
         self._pending.append(table)
         self._rows += table.num_rows
         while self._rows >= ROW_GROUP:
-            rows = pa.concat_tables(self._pending).combine_chunks()
-            self._write_group(rows.slice(0, ROW_GROUP))
-            self._pending, self._rows = [rows.slice(ROW_GROUP)], rows.num_rows - ROW_GROUP
+            group, need = [], ROW_GROUP
+            while need:
+                piece = self._pending.pop(0)
+                if piece.num_rows > need:  # the rest waits for the next group
+                    self._pending.insert(0, piece.slice(need))
+                    piece = piece.slice(0, need)
+                group.append(piece)
+                need -= piece.num_rows
+            self._rows -= ROW_GROUP
+            self._write_group(group)
 
-    def _write_group(self, table: pa.Table) -> None:
-        self._writer.write_table(table.combine_chunks(), row_group_size=ROW_GROUP)
+    def _write_group(self, pieces: list[pa.Table]) -> None:
+        """One row group from ``pieces`` (which this takes over), copied into one contiguous table a column at a
+        time, each column of the pieces let go once copied: a row group of a million queries is 0.5 GB, and two
+        of it at once was the pairing's peak."""
+        columns = []
+        for field in self.schema:
+            chunks = [chunk for piece in pieces for chunk in piece.column(field.name).chunks]
+            columns.append(pa.concat_arrays(chunks) if chunks else pa.array([], field.type))
+            pieces[:] = [piece.drop_columns([field.name]) for piece in pieces]  # in place: the caller's list too
+        self._writer.write_table(pa.Table.from_arrays(columns, schema=self.schema), row_group_size=ROW_GROUP)
         self._groups += 1
 
     def close(self) -> None:
@@ -212,7 +227,8 @@ class TableStream:
         if self._writer is None:
             return
         if self._rows or not self._groups:
-            self._write_group(pa.concat_tables(self._pending) if self._pending else self.schema.empty_table())
+            pending, self._pending = self._pending, []
+            self._write_group(pending)
         self._writer.close()
         self._writer, self._pending = None, []
 
