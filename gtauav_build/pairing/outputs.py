@@ -157,7 +157,14 @@ class PairTables:
         return query_id, n_pos, n_semi
 
     def add_queries(self, poses: Poses, accepted: Accepted, test: np.ndarray, written: tuple) -> None:
-        """Write one block's queries, after its pairs (``written``: what :meth:`add_pairs` returned)."""
+        """Write one block's queries, after its pairs.
+
+        Args:
+            poses: the block's rows.
+            accepted: its accepted poses and their footprints.
+            test: (len(accepted.rows),) which of them are test queries.
+            written: what :meth:`add_pairs` returned for the block.
+        """
         query_id, n_pos, n_semi = written
         side = np.where(test, "test", "train")
         poly = footprint_geometry(accepted.ring, accepted.group, self.target).wkb
