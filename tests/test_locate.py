@@ -287,6 +287,14 @@ def test_forged_or_damaged_index_files_are_one_line_each(built, tmp_path):
     r = forged("path", files={"tiles.parquet": escaping})
     _one_line_refusal(r, 1, f"{tmp_path / 'path' / 'tiles.parquet'}: tile path '../../x.png' climbs out")
 
+    def text_bounds(p):  # a tile table whose bounds are text: its declared types (tables/reports.py) are checked
+        import pyarrow.parquet as pq
+        t = pq.read_table(p)
+        pq.write_table(t.set_column(t.column_names.index("minx"), "minx", t.column("minx").cast(pa.string())), p)
+
+    _one_line_refusal(forged("types", files={"tiles.parquet": text_bounds}), 1,
+                      "tiles.parquet: column minx is string, the format says double")
+
 
 def test_photos_and_options_locate_cannot_use(built, tmp_path):
     """#37 item 14: a FIFO as a photo, --radius with nothing to centre it on."""

@@ -43,7 +43,8 @@ from ..tables.folders import refuse_output
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, file_sha256
-from ..tables.reports import INDEX_EMBEDDINGS, INDEX_HNSW, INDEX_JSON, INDEX_TILES
+from ..tables.reports import (INDEX_EMBEDDINGS, INDEX_HNSW, INDEX_JSON, INDEX_TILES, INDEX_TILES_TABLE,
+                              check_written, declared_mismatch)
 from ..tables.schema import check
 from ..version import __version__
 
@@ -51,7 +52,7 @@ FORMAT = "gtauav-index/1"
 ANN_FROM = 4_000_000  # tiles: from here on an HNSW graph (5 GB of 320-d float32 to scan), below it exact search
 HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
 FLAT_FROM = 16  # queries at once from which faiss's flat index beats numpy (one query: numpy 55 ms, faiss 135 ms)
-TILE_COLUMNS = ["tile_id", "zoom", "path", "minx", "miny", "maxx", "maxy", "center_x", "center_y"]
+TILE_COLUMNS = INDEX_TILES_TABLE.required()  # tiles.parquet's columns (tables/reports.py), map aside
 
 
 def dataset_fingerprint(ds: Dataset) -> dict:
@@ -266,7 +267,9 @@ def write_index(out: Path, ds: Dataset, tiles: pa.Table, embeddings: np.ndarray,
     with atomic_path(out / INDEX_EMBEDDINGS) as tmp:
         with open(tmp, "wb") as fh:
             np.save(fh, np.ascontiguousarray(embeddings, np.float32))
-    write_table(out / INDEX_TILES, {c: tiles.column(c) for c in tiles.column_names})
+    fields = INDEX_TILES_TABLE.fields()
+    write_table(out / INDEX_TILES, {c: tiles.column(c).cast(fields[c].type) for c in tiles.column_names})
+    check_written(out / INDEX_TILES)
     (out / INDEX_HNSW).unlink(missing_ok=True)
     if kind == "hnsw":
         import faiss
@@ -370,6 +373,9 @@ def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
                                f"with `gtauav index {ds.path} ... --out {path} --overwrite`")
     emb = _open_embeddings(path / INDEX_EMBEDDINGS, rebuild)
     tiles = read_table(path / INDEX_TILES, TILE_COLUMNS, what="index tile table")
+    wrong = declared_mismatch(tiles.schema, INDEX_TILES_TABLE)
+    if wrong:
+        raise DatasetError(f"{path / INDEX_TILES}: {wrong}; {rebuild}")
     want = (record["tiles"], record["embedding_dim"])
     if emb.shape != want or tiles.num_rows != record["tiles"]:
         raise DatasetError(f"{path}: {INDEX_EMBEDDINGS} is {emb.shape[0]} x {emb.shape[1]} and {INDEX_TILES} has "

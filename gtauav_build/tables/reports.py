@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import DatasetError
-from .format import F32, F64, I32, I64, STR, Columns, TableFormat, format_markdown
+from .format import F32, F64, I16, I32, I64, STR, Columns, TableFormat, format_markdown
 from .geoparquet import read_table
 
 METRICS_JSON = "metrics.json"
@@ -129,7 +129,15 @@ TRACK_TABLE = TableFormat(TRACK_PARQUET, (
     Columns("jump", BOOL, "the step moved farther than 40 m/s allows, plus 3 sigma"),
     Columns("reason", STR, "why a keyframe's fix was refused"),
 ), geometry=Columns("position", WKB, "a point in lon/lat (the map's metres in a local frame)"))
-REPORT_TABLES = {t.file: t for t in (PER_QUERY_TABLE, LOCALIZED_TABLE, FIXES_TABLE, TRACK_TABLE)}
+INDEX_TILES_TABLE = TableFormat(INDEX_TILES, (
+    Columns("tile_id", STR, "the dataset's tile id"),
+    Columns("zoom", I16, "its level"),
+    Columns("path", STR, "its image, relative to the dataset"),
+    Columns("minx, miny, maxx, maxy", F64, "its ground bounds, metres of its map's CRS"),
+    Columns("center_x, center_y", F64, "their centre"),
+    Columns("map", STR, "its map", when=SEVERAL_MAPS),
+))
+REPORT_TABLES = {t.file: t for t in (PER_QUERY_TABLE, LOCALIZED_TABLE, FIXES_TABLE, TRACK_TABLE, INDEX_TILES_TABLE)}
 
 
 @dataclass(frozen=True)
