@@ -43,8 +43,7 @@ from ..tables.folders import refuse_output
 from ..tables.geoparquet import read_table, write_table
 from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, file_sha256
-from ..tables.reports import (INDEX_EMBEDDINGS, INDEX_HNSW, INDEX_JSON, INDEX_TILES, INDEX_TILES_TABLE,
-                              check_written, declared_mismatch)
+from ..tables.reports import INDEX_EMBEDDINGS, INDEX_HNSW, INDEX_JSON, INDEX_TILES, INDEX_TILES_TABLE, check_written, declared_mismatch
 from ..tables.schema import check
 from ..version import __version__
 
