@@ -85,6 +85,8 @@ def polygon_wkb(rings: np.ndarray) -> EncodedGeometry:
     n, k = rings.shape[:2]
     record = np.dtype([("order", "u1"), ("type", "<u4"), ("rings", "<u4"), ("points", "<u4"),
                        ("xy", "<f8", (k + 1, 2))])
+    if n * record.itemsize >= 1 << 31:  # Arrow's binary offsets are 32-bit
+        raise ValueError(f"{n} polygons of {k} vertices exceed 2 GB of WKB; encode them in blocks")
     out = np.empty(n, record)
     out["order"], out["type"], out["rings"], out["points"] = 1, POLYGON, 1, k + 1
     out["xy"][:, :k], out["xy"][:, k] = rings, rings[:, 0]
