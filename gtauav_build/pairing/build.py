@@ -29,7 +29,7 @@ from ..geo.terrain import ALT_REFS, open_dem
 from ..log import get_logger
 from ..memory import give_back_freed
 from ..tables.format import TABLES
-from ..tables.geoparquet import EncodedGeometry, read_table
+from ..tables.geoparquet import EncodedGeometry, merge_geometry, read_table
 from ..tables.labels import Thresholds
 from ..tables.lock import locked
 from ..tables.manifest import begin_section, commit_section
@@ -37,9 +37,9 @@ from ..tables.renders import read_records, view_mismatch
 from ..tiles.maps import MapInfo
 from . import splits
 from .iou import polygon_area
-from .outputs import Accepted, PairTables, Target, TileColumns, footprint_geometry, merge_geometry
+from .outputs import Accepted, PairTables, Target, TileColumns, footprint_geometry
 from .pairs import PairArrays, TileIndex, pair_footprints
-from .poses import CameraDefaults, Poses, check_required, find_duplicates, image_names, poses_from_table, read_pose_blocks
+from .poses import CameraDefaults, Poses, check_required, find_duplicates, image_names, poses_from_table, query_ids, read_pose_blocks
 
 log = get_logger("pair")
 PAIR_BLOCK = 1 << 17  # footprints paired (and polygons made) at a time: bounded memory, the same pairs
@@ -493,19 +493,19 @@ class _PoseBlocks:
     def judge_all(self) -> _Judged:
         """Pass one: every block judged; --strict, a file without rows and a file without an accepted row are
         refused here, before anything is written."""
-        per_block, geometry, rows, refused, first = [], [], 0, [], None
+        per_block, rows, refused, first = [], 0, [], None
+        geometry = EncodedGeometry(None, [], None)  # the accepted footprints' types and bounds so far
         for poses, fp, in_map in self:
             accepted = _accept(poses, fp, in_map)
             per_block.append(len(accepted.rows))
-            geometry.append(footprint_geometry(accepted.ring, accepted.group, _target(self.run)))
-            geometry[-1].wkb = None
+            geometry = merge_geometry([geometry, footprint_geometry(accepted.ring, accepted.group, _target(self.run))])
             rows += len(poses)
             first = poses.reason[0] if first is None and len(poses) else first
             refused += [(poses.first_row + i, poses.image[i], poses.reason[i])
                         for i in np.flatnonzero(~poses.ok)[:5 - len(refused)]]
         self._refuse_empty(rows, sum(per_block), refused, first)
         give_back_freed()  # the judging's polygons: pairing starts from the kept block alone
-        return _Judged(per_block, merge_geometry(geometry))
+        return _Judged(per_block, geometry)
 
     def _refuse_empty(self, rows: int, accepted: int, refused: list, first_reason) -> None:
         """--strict with a refused row, a file of no rows, a file of no accepted row: errors naming rows."""
@@ -551,7 +551,7 @@ def _read_poses(run: _Run, flags, table: pa.Table, first_row: int, duplicates) -
     if run.terrains is None:
         poses.refuse_datums_without_dem(run.options.alt_ref)
     if flags:
-        stems = np.array([Path(n).stem in flags["query"] for n in poses.image], dtype=bool)
+        stems = np.array([q in flags["query"] for q in query_ids(poses.image)], dtype=bool)
         poses.refuse(stems, "flagged by `gtauav validate` (low texture); --drop-flagged leaves it out")
     return poses
 

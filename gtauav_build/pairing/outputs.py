@@ -89,21 +89,12 @@ def footprint_geometry(ring: np.ndarray, group: np.ndarray, target: Target) -> E
     return polygon_wkb(out)
 
 
-def merge_geometry(parts: list[EncodedGeometry]) -> EncodedGeometry:
-    """The types and bounding box of several blocks' geometry together (no WKB): what GeoParquet's metadata says
-    of the whole column."""
-    boxes = np.array([p.bbox for p in parts if p.bbox is not None])
-    bbox = ([float(np.nanmin(boxes[:, 0])), float(np.nanmin(boxes[:, 1])), float(np.nanmax(boxes[:, 2])),
-             float(np.nanmax(boxes[:, 3]))] if len(boxes) else None)
-    return EncodedGeometry(None, sorted({t for p in parts for t in p.types}), bbox)
-
-
 class PairTables:
     """The three tables of one pairing run, a block of poses at a time, and what the summary counts.
 
     Args:
         target: the dataset and its tiles.
-        geometry: the queries' footprints over the whole run (:func:`merge_geometry`; GeoParquet's metadata).
+        geometry: the queries' footprints over the whole run (geoparquet.merge_geometry; GeoParquet's metadata).
     """
 
     def __init__(self, target: Target, geometry: EncodedGeometry):
@@ -188,16 +179,15 @@ class PairTables:
     def _count(self, poses: Poses, codes, pairs: PairArrays, test, n_pos) -> None:
         """The manifest's counts and the summary's, over the blocks so far."""
         c, refused = self.counts, int((~poses.ok).sum())
-        side = np.where(test, "test", "train")
         c["queries_in"] += len(poses)
-        c["queries"] += len(side)
+        c["queries"] += len(test)
         c["refused"] += refused
         c["pairs"] += int(len(pairs.query))
         c["positive_pairs"] += int((codes == LABELS.index(POSITIVE)).sum())
         c["semipositive_pairs"] += int((codes == LABELS.index(SEMIPOSITIVE)).sum())
-        for s in ("train", "test"):
-            c[f"queries_{s}"] += int((side == s).sum())
-            c[f"without_positive_{s}"] += int(((side == s) & (n_pos == 0)).sum())
+        for s, members in (("train", ~test), ("test", test)):
+            c[f"queries_{s}"] += int(members.sum())
+            c[f"without_positive_{s}"] += int((members & (n_pos == 0)).sum())
         zoom = self.target.tiles.zoom[pairs.tile]
         kinds, sizes = np.unique(np.stack([codes.astype(np.int64), zoom]), axis=1, return_counts=True)
         self.by_label_zoom.update({(LABELS[k], int(z)): int(m) for (k, z), m in zip(kinds.T.tolist(), sizes.tolist())})

@@ -192,9 +192,8 @@ def _cast_columns(fmt: "TableFormat", columns: dict, consume: bool = False) -> d
         raise ValueError(f"{fmt.file}: columns {unknown} are not in the format and {missing} are missing "
                          "(tables/format.py)")
     order = {c: i for i, c in enumerate(fields)}
-    if not consume:
-        return {c: _as(values, fields[c].type) for c, values in sorted(columns.items(), key=lambda kv: order[kv[0]])}
-    return {c: _as(columns.pop(c), fields[c].type) for c in sorted(columns, key=order.get)}
+    take = columns.pop if consume else columns.__getitem__
+    return {c: _as(take(c), fields[c].type) for c in sorted(columns, key=order.get)}
 
 
 class DatasetTableStream:

@@ -60,11 +60,24 @@ def encode_geometry(blocks: Iterable[np.ndarray]) -> EncodedGeometry:
         if len(present):
             b = shapely.bounds(present)
             boxes.append([np.nanmin(b[:, 0]), np.nanmin(b[:, 1]), np.nanmax(b[:, 2]), np.nanmax(b[:, 3])])
-    box = np.array(boxes)
-    bbox = ([float(np.nanmin(box[:, 0])), float(np.nanmin(box[:, 1])), float(np.nanmax(box[:, 2])),
-             float(np.nanmax(box[:, 3]))] if len(boxes) else None)
     wkb = pa.concat_arrays(chunks) if chunks else pa.array([], pa.binary())
-    return EncodedGeometry(wkb, sorted(types), bbox)
+    return EncodedGeometry(wkb, sorted(types), _union_box(boxes))
+
+
+def _union_box(boxes: list) -> list[float] | None:
+    """The box around boxes (minx, miny, maxx, maxy each); None for none."""
+    if not len(boxes):
+        return None
+    box = np.array(boxes)
+    return [float(np.nanmin(box[:, 0])), float(np.nanmin(box[:, 1])), float(np.nanmax(box[:, 2])),
+            float(np.nanmax(box[:, 3]))]
+
+
+def merge_geometry(parts: list[EncodedGeometry]) -> EncodedGeometry:
+    """The types and bounding box of several blocks' geometry together (no WKB): what GeoParquet's metadata says
+    of the whole column when the blocks are written one after another."""
+    return EncodedGeometry(None, sorted({t for p in parts for t in p.types}),
+                           _union_box([p.bbox for p in parts if p.bbox is not None]))
 
 
 POLYGON = 3  # the WKB (and shapely) type id of a polygon
