@@ -12,8 +12,8 @@ from scipy.spatial.transform import Rotation
 
 from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
-from gtauav_build.synth.render import Texture, render_view
-from gtauav_build.synth.style import NOISE_ROWS, STYLES, apply_style
+from gtauav_build.synth.render import Texture, _ground_extent, _level_thresholds, _median_level, render_view, texture_level
+from gtauav_build.synth.style import STYLES, apply_style
 
 from .conftest import invoke, smooth_rgb, write_geotiff
 
@@ -223,12 +223,38 @@ def test_styles_are_seeded_and_numpys_float32_steps_to_the_byte():
     a, b, c = apply_style(img, "mild", 1), apply_style(img, "mild", 1), apply_style(img, "mild", 2)
     assert (a == b).all() and not (a == c).all()
     assert (apply_style(img, "none", 1) == img).all()
-    # taller than the rows of noise drawn at a time, with and without the blur (seed 33's sigma, its 22nd draw, is
-    # under 0.05)
-    tall = np.random.default_rng(0).integers(0, 256, (NOISE_ROWS + 37, 50, 3), dtype=np.uint8)
+    # the noise drawn inside the compiled pass is numpy's rng.normal over the whole image, with and without the blur
+    # (seed 33's sigma, its 22nd draw, is under 0.05)
+    tall = np.random.default_rng(0).integers(0, 256, (293, 50, 3), dtype=np.uint8)
     for style, seed in [("mild", 1), ("strong", 2), ("mild", 33)]:
         assert np.array_equal(apply_style(tall, style, seed), _numpy_style(tall, STYLES[style], seed)), (style, seed)
     assert np.random.default_rng(33).random(22)[21] * STYLES["mild"]["blur"] <= 0.05
+
+
+def _level_by_sorting(g, res, levels):
+    """The texture level from numpy's median of every neighbour spacing: the reference render's counts must meet."""
+    right, down = g[:, 1:] - g[:, :-1], g[1:] - g[:-1]
+    spacing = np.concatenate([np.sqrt((right ** 2).sum(-1)).ravel(), np.sqrt((down ** 2).sum(-1)).ravel()])
+    return texture_level(float(np.median(spacing)), res, levels)
+
+
+def test_texture_level_from_counts_is_numpys_median_to_the_threshold():
+    res, levels = 0.05, 6
+    th = _level_thresholds(res, levels)
+    assert texture_level(th[2], res, levels) == 3 and texture_level(np.nextafter(th[2], 0), res, levels) == 2
+    rng = np.random.default_rng(4)
+    cases = []
+    for _ in range(400):  # spacings drawn from the thresholds themselves, a step either side, and anywhere
+        h, w = rng.integers(2, 7, 2)
+        pick = np.concatenate([th, np.nextafter(th, 0), np.nextafter(th, 1), rng.uniform(0, 4, 4)])
+        cases.append(np.stack([np.cumsum(rng.choice(pick, (h, w)), 1), np.cumsum(rng.choice(pick, (h, w)), 0)], -1))
+    # an even count whose middle pair straddles a threshold (0.1): their mean decides
+    cases.append(np.array([[[0.0, 0.0], [0.08, 0.0]], [[0.0, 0.11], [0.08, 0.11]]]))
+    cases.append(np.array([[[0.0, 0.0], [0.09, 0.0]], [[0.0, 0.1125], [0.09, 0.1125]]]))
+    for g in cases:
+        finite, *_, count, below, above = _ground_extent(np.ascontiguousarray(g), th)
+        assert finite and _median_level(count, below, above, res, levels) == _level_by_sorting(g, res, levels)
+    assert [_level_by_sorting(g, res, levels) for g in cases[-2:]] == [0, 1]
 
 
 def test_synth_poses_layouts_keep_footprints_inside(tmp_path):

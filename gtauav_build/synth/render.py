@@ -10,6 +10,7 @@ sampling never skips source pixels by more than 2x.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -148,17 +149,16 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     else:
         xyz = terrain_points(pose, width, height, terrain)
         g = xyz[..., :2]
-    spacing = np.empty(height * (width - 1) + (height - 1) * width)
-    finite, lo_x, lo_y, hi_x, hi_y = _ground_extent(np.ascontiguousarray(g), spacing)
+    thresholds = _level_thresholds(max(tex.res_x, tex.res_y), len(tex.levels))
+    finite, lo_x, lo_y, hi_x, hi_y, count, below, above = _ground_extent(np.ascontiguousarray(g), thresholds)
     if not finite:
         raise InputError(f"pose of {pose.get('image', '?')}: part of the view looks above the horizon"
                          + (" or leaves the DEM" if terrain is not None else ""))
     minx, miny, maxx, maxy = tex.bounds
     if lo_x < minx or hi_x > maxx or lo_y < miny or hi_y > maxy:
         raise InputError(f"pose of {pose.get('image', '?')}: the view reaches outside the mosaic {tex.bounds}")
-    # the view's ground pixel size: median spacing of neighbouring pixel centres
-    view_gsd = float(np.median(spacing, overwrite_input=True)) if width > 1 and height > 1 else tex.res_x
-    level = int(np.clip(math.floor(math.log2(max(view_gsd / max(tex.res_x, tex.res_y), 1.0))), 0, len(tex.levels) - 1))
+    level = _median_level(count, below, above, max(tex.res_x, tex.res_y), len(tex.levels)) if width > 1 and height > 1 \
+        else 0
     k = 2**level
     map_x, map_y = np.empty((height, width), np.float32), np.empty((height, width), np.float32)
     _texture_coords(g, tex.x0, tex.y0, tex.res_x * k, tex.res_y * k, map_x, map_y)
@@ -168,30 +168,83 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     return shade_image(img, view_shading(terrain, xyz, sun))
 
 
+def texture_level(gsd: float, res: float, levels: int) -> int:
+    """The texture level a view of ground pixel ``gsd`` samples: the coarsest whose pixels (2^k x ``res``) are no
+    larger than the view's.
+
+    Args:
+        gsd: the view's ground pixel size (the median spacing of neighbouring pixel centres), metres.
+        res: the texture's coarser pixel side at level 0, metres.
+        levels: how many levels the texture has.
+
+    Returns:
+        The level, 0 to levels - 1.
+    """
+    return int(np.clip(math.floor(math.log2(max(gsd / res, 1.0))), 0, levels - 1))
+
+
+@functools.lru_cache(maxsize=64)
+def _level_thresholds(res: float, levels: int) -> np.ndarray:
+    """For k = 1 .. levels - 1 the smallest float64 spacing whose texture_level is k or more (bisection on the
+    ordered bit patterns of positive doubles; texture_level never falls as the spacing grows)."""
+    out = []
+    for k in range(1, levels):
+        lo, hi = 0, np.float64(np.inf).view(np.int64).item()  # texture_level(lo) < k <= texture_level(hi)
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if texture_level(np.int64(mid).view(np.float64).item(), res, levels) >= k:
+                hi = mid
+            else:
+                lo = mid
+        out.append(np.int64(hi).view(np.float64).item())
+    return np.array(out, np.float64)
+
+
+def _median_level(count, below, above, res: float, levels: int) -> int:
+    """texture_level of the median of a view's pixel spacings, from _ground_extent's counts between the thresholds:
+    exactly np.median's (the two middle values' mean when there are an even number), without sorting them."""
+    n = int(count.sum())
+    level = 0
+    for k in range(1, levels):
+        under = int(count[:k].sum())  # spacings below threshold k
+        if n % 2 == 0 and under == n // 2:  # the middle pair straddles the threshold: their mean decides
+            median = (float(below[:k].max()) + float(above[k:].min())) / 2
+            reaches = texture_level(median, res, levels) >= k
+        else:
+            reaches = under <= n // 2 - (n % 2 == 0)  # both middle values (or the one) at or past the threshold
+        if not reaches:
+            break
+        level = k
+    return level
+
+
 @numba.njit(cache=True, nogil=True)
-def _ground_extent(g, spacing):
-    """Whether every ground point is finite, their bounds (min x, min y, max x, max y), and into ``spacing`` the
-    distances between horizontal neighbours (row by row) then vertical ones: the view's ground pixel sizes."""
+def _ground_extent(g, thresholds):
+    """Whether every ground point is finite, their bounds (min x, min y, max x, max y), and for the distances between
+    horizontal and vertical neighbours (the view's ground pixel sizes) how many fall between consecutive
+    ``thresholds`` (bin j: at least j of them reached), each bin's largest and smallest."""
     h, w = g.shape[0], g.shape[1]
     lo_x, lo_y, hi_x, hi_y = np.inf, np.inf, -np.inf, -np.inf
+    bins = len(thresholds) + 1
+    count, below, above = np.zeros(bins, np.int64), np.full(bins, -np.inf), np.full(bins, np.inf)
     for i in range(h):
         for j in range(w):
             x, y = g[i, j, 0], g[i, j, 1]
             if not (np.isfinite(x) and np.isfinite(y)):
-                return False, lo_x, lo_y, hi_x, hi_y
+                return False, lo_x, lo_y, hi_x, hi_y, count, below, above
             lo_x, hi_x, lo_y, hi_y = min(lo_x, x), max(hi_x, x), min(lo_y, y), max(hi_y, y)
-    k = 0
     for i in range(h):
-        for j in range(w - 1):
-            a, b = g[i, j + 1, 0] - g[i, j, 0], g[i, j + 1, 1] - g[i, j, 1]
-            spacing[k] = np.sqrt(a * a + b * b)
-            k += 1
-    for i in range(h - 1):
         for j in range(w):
-            a, b = g[i + 1, j, 0] - g[i, j, 0], g[i + 1, j, 1] - g[i, j, 1]
-            spacing[k] = np.sqrt(a * a + b * b)
-            k += 1
-    return True, lo_x, lo_y, hi_x, hi_y
+            for di, dj in ((0, 1), (1, 0)):
+                if i + di < h and j + dj < w:
+                    a, b = g[i + di, j + dj, 0] - g[i, j, 0], g[i + di, j + dj, 1] - g[i, j, 1]
+                    s = np.sqrt(a * a + b * b)
+                    k = 0
+                    while k < bins - 1 and s >= thresholds[k]:
+                        k += 1
+                    count[k] += 1
+                    below[k], above[k] = max(below[k], s), min(above[k], s)
+    return True, lo_x, lo_y, hi_x, hi_y, count, below, above
 
 
 @numba.njit(cache=True, nogil=True)

@@ -3,8 +3,10 @@ sensor noise on a rendered view.
 
 The arithmetic is numpy's float32 arithmetic step for step (a float32 image, the draws as numpy makes them),
 compiled in two passes around OpenCV's blur: on a 4000 x 2250 view the ten numpy passes over its 27 million
-values and the noise's 216 MB took as long as drawing the view. tests/test_render.py checks the bytes against
-the numpy steps.
+values and the noise's 216 MB took as long as drawing the view. The noise is drawn inside the second pass from
+the view's own numpy Generator (numba's Generator is numpy's algorithm and advances the same state: the same
+draws, without writing 27 million of them to memory and reading them back). tests/test_render.py checks the
+bytes against the numpy steps.
 """
 
 from __future__ import annotations
@@ -20,7 +22,6 @@ STYLES = {
     "mild": {"exposure": 0.15, "colour": 0.06, "blur": 0.6, "noise": 3.0, "haze": 0.08, "shadows": 0.15},
     "strong": {"exposure": 0.3, "colour": 0.12, "blur": 1.2, "noise": 6.0, "haze": 0.2, "shadows": 0.3},
 }
-NOISE_ROWS = 256  # rows of noise drawn at a time (the same draws as one of the whole image, in 1/9 the memory)
 _f32 = np.float32
 
 
@@ -56,13 +57,7 @@ def apply_style(img: np.ndarray, style: str, seed: int) -> np.ndarray:
     if sigma > 0.05:
         cv2.GaussianBlur(out, (0, 0), sigma, dst=out)
     styled = np.empty(img.shape, np.uint8)
-    # normal(0, s) is s times the standard normal draws, drawn in order a block of rows at a time into one buffer
-    draws = np.empty((min(NOISE_ROWS, h), *img.shape[1:]))
-    for top in range(0, h, NOISE_ROWS):
-        rows = slice(top, min(top + NOISE_ROWS, h))
-        z = draws[: rows.stop - top]
-        rng.standard_normal(out=z)
-        _noisy(out[rows], z, float(p["noise"]), styled[rows])
+    _noisy(out, rng, float(p["noise"]), styled)  # normal(0, s) is s times the standard normal draws, in order
     return styled
 
 
@@ -82,12 +77,12 @@ def _lit(img, field, exposure, colour, shadows, keep, haze, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _noisy(out, z, scale, styled):
-    """Sensor noise, ``scale`` times the standard normal draws ``z``, added (in float64, rounded to float32), then
-    rounded to uint8 as numpy's clip and cast do."""
+def _noisy(out, rng, scale, styled):
+    """Sensor noise, ``scale`` times ``rng``'s standard normal draws in C order (rng.standard_normal(out.shape)'s),
+    added (in float64, rounded to float32), then rounded to uint8 as numpy's clip and cast do."""
     half, lo, hi = _f32(0.5), _f32(0.0), _f32(255.0)
     for i in range(out.shape[0]):
         for j in range(out.shape[1]):
             for c in range(3):
-                x = _f32(np.float64(out[i, j, c]) + (0.0 + scale * z[i, j, c])) + half
+                x = _f32(np.float64(out[i, j, c]) + (0.0 + scale * rng.standard_normal())) + half
                 styled[i, j, c] = np.uint8(min(max(x, lo), hi))
