@@ -7,6 +7,7 @@ import pytest
 from gtauav_build.geo import terrain as terrain_module
 from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints, outline_pixels, terrain_footprints
+from gtauav_build.geo.ray_status import HIT, LOST, UP
 from gtauav_build.geo.terrain import FlatTerrain, FunctionTerrain, GridTerrain, camera_heights, cast_rays, open_dem
 from gtauav_build.pairing.iou import polygon_area, quad_box_iou
 
@@ -199,6 +200,48 @@ def test_a_views_rays_made_in_the_kernel_are_numpys_pixel_rays(monkeypatch):
     gy = np.nan_to_num((grid.height(x, y + e) - grid.height(x, y - e)) / (2 * e))
     assert np.array_equal(cos, (s[2] - gx * s[0] - gy * s[1]) / np.sqrt(1 + gx * gx + gy * gy))
     assert (cos < 0.5).any() and (cos > 0.9).any()  # walls and roofs as well as open ground
+
+
+def test_a_views_blocks_start_from_their_bound_and_meet_the_same_points_to_the_bit():
+    """Each block of pixels' rays starts its walk from the block's bound (march_grid._block_floor): the same
+    points and endings, to the bit, as every ray walked from the grid's top, on the town, over a hole of no data,
+    from a camera looking past the horizon and from one beside the grid."""
+    from gtauav_build.geo.camera import rotation
+    from gtauav_build.geo.march_grid import view_points
+
+    town = city_grid()
+    holed = city_grid()
+    holed.z[200:260, 300:330] = np.nan
+    intr = tuple(float(v) for v in intrinsics_from_fov(70.0, 52.0, 90, 61))  # blocks cut short at both edges
+    started_low, seen = 0, set()
+    for grid, origin, roll, pitch, yaw in [(town, (10.0, -20.0, 100.0), 3.0, -80.0, 37.0),
+                                           (town, (-60.0, 40.0, 45.0), 0.0, -25.0, 200.0),  # past the horizon
+                                           (town, (0.0, 0.0, 160.0), -5.0, -90.0, 0.0),
+                                           (holed, (20.0, 30.0, 90.0), 0.0, -70.0, 120.0),
+                                           (town, (-165.0, 10.0, 80.0), 0.0, -60.0, 90.0)]:  # beside the grid
+        rot = rotation([roll], [pitch], [yaw])[0]
+        fast = view_points(grid, rot, origin, intr, 90, 61, 1e4)
+        plain = view_points(grid, rot, origin, intr, 90, 61, 1e4, bounds=False)
+        assert np.array_equal(fast[0], plain[0], equal_nan=True) and np.array_equal(fast[1], plain[1])
+        started_low += (fast[1] == HIT).sum()
+        seen |= set(fast[1].tolist())
+    assert started_low > 20_000 and {LOST, UP} <= seen  # most rays met the ground
+    # the bound itself: no ray of a block meets the ground above its floor
+    from gtauav_build.geo.march_grid import _block_floor, _grid_args
+
+    z, x0, y0, cx, cy, pyr, offsets, lrows, lcols = _grid_args(town)
+    rot = np.ascontiguousarray(rotation([3.0], [-80.0], [37.0])[0])
+    xyz, status = view_points(town, rot, (10.0, -20.0, 100.0), intr, 90, 61, 1e4)
+    xyz = xyz.reshape(61, 90, 3)
+    floors = []
+    for v0 in range(0, 61, 8):
+        for u0 in range(0, 90, 8):
+            f = _block_floor(rot, np.array([10.0, -20.0, 100.0]), np.array(intr), u0, v0, min(u0 + 8, 90) - 1,
+                             min(v0 + 8, 61) - 1, float(town.top()), x0, y0, cx, cy, pyr, offsets, lrows, lcols,
+                             *z.shape)
+            assert np.isnan(f) or (xyz[v0:v0 + 8, u0:u0 + 8, 2] <= f).all()
+            floors.append(f)
+    assert np.isfinite(floors).mean() > 0.9 and np.nanmedian(floors) < town.top() - 5
 
 
 def _shadowed_by_sampling(p, s, f, top, lift=0.1, step=0.01):

@@ -119,8 +119,11 @@ def _square(c0, dc, t, n):
 
 
 @_jit
-def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end):
-    """The first meeting of a ray with the grid between t and t_end, walking the maximum pyramid.
+def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end, level):
+    """The first meeting of a ray with the grid between t and t_end, walking the maximum pyramid from ``level``.
+
+    Any starting level gives the same answer (a node the ray clears holds only squares it clears); the top is the
+    usual start, a lower one saves the descent where the ray is known to be near the ground.
 
     Args:
         z: the heights.
@@ -128,6 +131,7 @@ def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end):
         c0, r0, dc, dr: the ray's cell-centre coordinates at t = 0 and their rates per metre.
         oz, dz: its height at t = 0 and rate.
         t, t_end: where to look, metres along the ray (t_end within the grid's coverage).
+        level: the pyramid level to start at (len(offsets) - 1: the top).
 
     Returns:
         (HIT, t_hit), (LOST, t) at a patch of no data, or (FAR, t_end) when it meets nothing before t_end.
@@ -136,7 +140,6 @@ def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end):
     top = len(offsets) - 1
     inv_c = 1.0 / dc if dc != 0 else 0.0
     inv_r = 1.0 / dr if dr != 0 else 0.0
-    level = top
     kc, kr = _square(c0, dc, t, cols), _square(r0, dr, t, rows)
     while t < t_end:
         shift = SHIFT * level
@@ -181,3 +184,59 @@ def domain_exit(rows, cols, c0, r0, dc, dr):
     elif dr < 0:
         t = min(t, (-0.5 - r0) / dr)
     return t
+
+
+@_jit
+def square_entry(c0, r0, dc, dr, t, rows, cols):
+    """Where the ray entered the square it is in just past t: the later of its two axes' crossings, each computed
+    as _node_exit computes the previous square's exit (so a walk started there meets that square's patch with the
+    very t a walk arriving from behind would).
+
+    Args:
+        c0, r0, dc, dr: the ray's cell-centre coordinates at t = 0 and their rates per metre.
+        t: metres along the ray.
+        rows, cols: the grid's size.
+
+    Returns:
+        t of the entry, metres (-inf for a vertical ray in the square it starts in).
+    """
+    kc, kr = _square(c0, dc, t, cols), _square(r0, dr, t, rows)
+    inv_c = 1.0 / dc if dc != 0 else 0.0
+    inv_r = 1.0 / dr if dr != 0 else 0.0
+    ec = (kc - 1 - c0) * inv_c if dc > 0 else ((kc - c0) * inv_c if dc < 0 else -math.inf)
+    er = (kr - 1 - r0) * inv_r if dr > 0 else ((kr - r0) * inv_r if dr < 0 else -math.inf)
+    return max(ec, er)
+
+
+@_jit
+def range_max(pyr, offsets, lrows, lcols, c_lo, c_hi, r_lo, r_hi, rows, cols, most):
+    """An upper bound of the grid over a box: the highest patch corner of the pyramid nodes holding every square
+    that meets it, at the lowest level where the box spans at most ``most`` nodes.
+
+    Args:
+        pyr, offsets, lrows, lcols: max_pyramid's.
+        c_lo, c_hi, r_lo, r_hi: the box in cell-centre coordinates (clamped to the grid).
+        rows, cols: the grid's size.
+        most: the most nodes to read.
+
+    Returns:
+        The height (inf where a patch has no data).
+    """
+    k0, k1 = _clamped(c_lo, cols), _clamped(c_hi, cols)
+    j0, j1 = _clamped(r_lo, rows), _clamped(r_hi, rows)
+    level = 0
+    while level < len(offsets) - 1 and (((k1 >> (SHIFT * level)) - (k0 >> (SHIFT * level)) + 1)
+                                        * ((j1 >> (SHIFT * level)) - (j0 >> (SHIFT * level)) + 1)) > most:
+        level += 1
+    s, base, width = SHIFT * level, offsets[level], lcols[level]
+    out = -math.inf
+    for i in range(j0 >> s, (j1 >> s) + 1):
+        for j in range(k0 >> s, (k1 >> s) + 1):
+            out = max(out, pyr[base + i * width + j])
+    return out
+
+
+@_jit
+def _clamped(c, n):
+    """The square index (0..n) holding coordinate c, clamped to the grid."""
+    return min(max(int(math.floor(min(max(c, -2.0), n + 1.0))) + 1, 0), n)

@@ -4,8 +4,11 @@ and shading.
 Each ray starts as terrain._start starts it (the same ends for rays pointing up, from a camera off the grid or
 below it, and the same skip down to the grid's highest cell), then geo/heightfield.py meets it with the grid
 exactly; heights are GridTerrain.height's bilinear interpolation, operation for operation (tests/test_terrain.py
-checks both against numpy's). The kernels release the GIL, so render's threads cast their views side by side.
-Only terrain.py imports this module, and only for such a grid.
+checks both against numpy's). A view's rays are cast a block of pixels at a time: the block's cone of rays is
+above the grid down to a height its box on the maximum pyramid bounds, so each ray starts its walk where it
+comes down to that height, a level above the ground, instead of descending from the grid's top (the same points
+to the bit; a ray walked 17 pyramid nodes on the second world's DSM, 8 from its block's bound). The kernels
+release the GIL, so render's threads cast their views side by side. Only terrain.py imports this module, and only for such a grid.
 """
 
 from __future__ import annotations
@@ -15,11 +18,15 @@ import math
 import numba
 import numpy as np
 
-from .heightfield import domain_exit, first_hit
+from .heightfield import domain_exit, first_hit, range_max, square_entry
 from .ray_status import BELOW, FAR, HIT, LOST, UNCOVERED, UP
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero checks in the loop
 _inline = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")  # the per-step functions, in their callers
+BLOCK = 8  # a view's rays are cast in blocks of BLOCK x BLOCK pixels that share one bound on where they can land
+BOUND_NODES = 64  # at most this many pyramid nodes read for one bound (a coarser level for a wider box)
+BOUND_ROUNDS = 8  # rounds of a block's bound before it gives up (and its rays start at the grid's top)
+NEAR_LEVEL = 1  # the pyramid level a ray starts its walk at from its block's bound
 
 
 @_inline
@@ -57,15 +64,23 @@ def _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max):
 
 
 @_inline
-def _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, ox, oy, oz, dx, dy, dz, t_max, out_xyz,
-              status, k):
-    """One ray (unit direction) met with the grid: its status and ground point into row k of the outputs."""
+def _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, ox, oy, oz, dx, dy, dz, t_max, floor_z,
+              out_xyz, status, k):
+    """One ray (unit direction) met with the grid: its status and ground point into row k of the outputs. Where
+    ``floor_z`` (not NaN) bounds the ray, the grid is below it wherever the ray is above it: the walk starts at
+    the square the ray is in as it comes down to it, a level above the ground, with that square's entry t (the
+    very t the walk from the top would reach its patch with, so the point is the same to the bit)."""
     rows, cols = z.shape
     t, state = _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max)
     if state == HIT:
         c0, r0, dc, dr = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5, dx / cell_x, -dy / cell_y
         t_grid = domain_exit(rows, cols, c0, r0, dc, dr)
-        state, t = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, min(t_max, t_grid))
+        level = len(offsets) - 1
+        t_floor = (oz - floor_z) / -dz
+        t_floor -= 1e-6 * (1.0 + abs(t_floor))  # a hair short: the square is the one the ray is in, not the next
+        if t_floor > t:
+            t, level = max(t, square_entry(c0, r0, dc, dr, t_floor, rows, cols)), min(NEAR_LEVEL, level)
+        state, t = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, min(t_max, t_grid), level)
         if state == FAR and t_grid < t_max:
             state = LOST  # it left the grid before --max-range
     status[k] = state
@@ -77,31 +92,83 @@ def _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, ox, oy
 def _march(o, d, t_max, z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, out_xyz, status):
     for k in range(o.shape[0]):
         _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, o[k, 0], o[k, 1], o[k, 2], d[k, 0],
-                  d[k, 1], d[k, 2], t_max[k], out_xyz, status, k)
+                  d[k, 1], d[k, 2], t_max[k], np.nan, out_xyz, status, k)
+
+
+@_inline
+def _pixel_ray(rot, intrinsics, u, v):
+    """The unit direction of pixel centre (u + 1/2, v + 1/2): camera-frame ((u - cx) / fx, (v - cy) / fy, 1)
+    turned by ``rot``, normalised."""
+    fx, fy, cx, cy = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
+    rv = (v + 0.5 - cy) / fy
+    ru = (u + 0.5 - cx) / fx
+    ex = ru * rot[0, 0] + rv * rot[0, 1] + rot[0, 2]
+    ey = ru * rot[1, 0] + rv * rot[1, 1] + rot[1, 2]
+    ez = ru * rot[2, 0] + rv * rot[2, 1] + rot[2, 2]
+    n = math.sqrt(ex * ex + ey * ey + ez * ez)
+    return ex / n, ey / n, ez / n
+
+
+@_jit
+def _block_floor(rot, origin, intrinsics, u0, v0, u1, v1, top, x0, y0, cell_x, cell_y, pyr, offsets, lrows, lcols,
+                 rows, cols):
+    """A height below which the rays of pixels u0..u1 x v0..v1 first meet the grid (NaN: none found).
+
+    Every such ray lies in the cone of the four corner pixels' rays (a pixel's camera-frame ray is affine in u
+    and v), so between heights zb and top it lies in the box around the eight points where the corner rays cross
+    those heights. zb is bound when the grid's highest point in that box is at most zb: raised to that highest
+    point until it holds (each round's box holds the last one's)."""
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    corners = np.empty((4, 3))
+    for i, (u, v) in enumerate(((u0, v0), (u1, v0), (u0, v1), (u1, v1))):
+        dx, dy, dz = _pixel_ray(rot, intrinsics, u, v)
+        if not dz < 0:
+            return np.nan
+        corners[i, 0], corners[i, 1], corners[i, 2] = dx, dy, dz
+    zb = top
+    for _ in range(BOUND_ROUNDS):
+        c_lo, c_hi, r_lo, r_hi = math.inf, -math.inf, math.inf, -math.inf
+        for i in range(4):
+            for h in (zb, top):
+                s = (h - oz) / corners[i, 2]
+                c = (ox + s * corners[i, 0] - x0) / cell_x - 0.5
+                r = (y0 - (oy + s * corners[i, 1])) / cell_y - 0.5
+                c_lo, c_hi, r_lo, r_hi = min(c_lo, c), max(c_hi, c), min(r_lo, r), max(r_hi, r)
+        pad = 1e-6 * (1.0 + abs(c_lo) + abs(c_hi) + abs(r_lo) + abs(r_hi))
+        highest = range_max(pyr, offsets, lrows, lcols, c_lo - pad, c_hi + pad, r_lo - pad, r_hi + pad, rows, cols,
+                            BOUND_NODES)
+        if highest <= zb and zb < top:
+            return zb
+        if not highest < top:  # as high as the grid's top (or no data in the box): nothing gained
+            return np.nan
+        zb = max(highest, -1e300)
+    return np.nan
 
 
 @_jit
 def _view(rot, origin, intrinsics, width, height, max_range, z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows,
-          lcols, out_xyz, status):
-    """Every pixel centre's ray of one view: camera-frame ((u - cx) / fx, (v - cy) / fy, 1) turned by ``rot``,
-    normalised, its reach max_range over its horizontal speed, cast as _march casts it."""
-    fx, fy, cx, cy = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
-    for v in range(height):
-        rv = (v + 0.5 - cy) / fy
-        for u in range(width):
-            ru = (u + 0.5 - cx) / fx
-            ex = ru * rot[0, 0] + rv * rot[0, 1] + rot[0, 2]
-            ey = ru * rot[1, 0] + rv * rot[1, 1] + rot[1, 2]
-            ez = ru * rot[2, 0] + rv * rot[2, 1] + rot[2, 2]
-            n = math.sqrt(ex * ex + ey * ey + ez * ez)
-            dx, dy, dz = ex / n, ey / n, ez / n
-            hxy = math.hypot(dx, dy)
-            t_max = max_range / hxy if hxy > 0 else math.inf
-            _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, origin[0], origin[1], origin[2], dx,
-                      dy, dz, t_max, out_xyz, status, v * width + u)
+          lcols, bounds, out_xyz, status):
+    """Every pixel centre's ray of one view (_pixel_ray), its reach max_range over its horizontal speed, cast as
+    _march casts it, a BLOCK x BLOCK block of pixels at a time from the block's floor when ``bounds``."""
+    rows, cols = z.shape
+    for v0 in range(0, height, BLOCK):
+        for u0 in range(0, width, BLOCK):
+            v1, u1 = min(v0 + BLOCK, height) - 1, min(u0 + BLOCK, width) - 1
+            floor_z = np.nan
+            if bounds and not math.isnan(top):
+                floor_z = _block_floor(rot, origin, intrinsics, u0, v0, u1, v1, top, x0, y0, cell_x, cell_y, pyr,
+                                       offsets, lrows, lcols, rows, cols)
+            for v in range(v0, v1 + 1):
+                for u in range(u0, u1 + 1):
+                    dx, dy, dz = _pixel_ray(rot, intrinsics, u, v)
+                    hxy = math.hypot(dx, dy)
+                    t_max = max_range / hxy if hxy > 0 else math.inf
+                    _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, origin[0], origin[1],
+                              origin[2], dx, dy, dz, t_max, floor_z, out_xyz, status, v * width + u)
 
 
-def view_points(grid, rot: np.ndarray, origin, intrinsics, width: int, height: int, max_range: float):
+def view_points(grid, rot: np.ndarray, origin, intrinsics, width: int, height: int, max_range: float,
+                bounds: bool = True):
     """Where every pixel centre of one view meets ``grid`` (a GridTerrain in the dataset's CRS, 2 x 2 cells or
     more): cast's march with the rays made in the kernel (no per-pixel arrays of directions).
 
@@ -112,6 +179,8 @@ def view_points(grid, rot: np.ndarray, origin, intrinsics, width: int, height: i
         intrinsics: (fx, fy, cx, cy) in pixels of this view's size.
         width, height: the view's size.
         max_range: metres sideways past which a ray misses.
+        bounds: start each block of pixels' rays from its bound (False: every ray from the grid's top, the same
+            points to the bit, slower; for tests).
 
     Returns:
         (xyz, status): (height * width, 3) ground points in row-major pixel order (NaN where status is not HIT),
@@ -124,7 +193,7 @@ def view_points(grid, rot: np.ndarray, origin, intrinsics, width: int, height: i
     z, x0, y0, cx, cy, pyr, offsets, lrows, lcols = _grid_args(grid)
     _view(np.ascontiguousarray(rot, f64), np.asarray(origin, f64), np.asarray(intrinsics, f64), int(width),
           int(height), float(max_range), z, x0, y0, cx, cy, np.nan if top is None else float(top), pyr, offsets, lrows,
-          lcols, xyz, status)
+          lcols, bool(bounds), xyz, status)
     return xyz, status
 
 
@@ -142,7 +211,7 @@ def _blocked(o, s, top, z, x0, y0, cell_x, cell_y, pyr, offsets, lrows, lcols, t
             status[k] = HIT
         else:
             t_end = min(max((top - oz) / dz, 0.0), domain_exit(rows, cols, c0, r0, dc, dr))
-            status[k] = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, 0.0, t_end)[0]
+            status[k] = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, 0.0, t_end, min(NEAR_LEVEL, len(offsets) - 1))[0]
 
 
 def blocked(o, towards, grid, tol: float) -> np.ndarray:
