@@ -605,6 +605,33 @@ def test_sunlight_by_hand():
     assert (shading(FlatTerrain(3.0), np.array([[1.0, 2, 3], [5.0, -4, 3]]), Sun(10.0, 20.0)) == 1.0).all()
 
 
+def test_a_shaded_view_is_numpys_shading_of_its_pixels_to_the_byte():
+    """shade_view's compiled pass against the numpy steps it replaced: shadows from every other pixel of every
+    other row, their sunlit share interpolated, shading's factors, shade_image's rounding; on the town, with
+    pixels that see no ground."""
+    import cv2
+
+    from gtauav_build.geo.camera import rotation
+    from gtauav_build.geo.terrain import cast_view, shadowed
+    from gtauav_build.synth.sunlight import Sun, shade_image, shade_view, shading
+
+    grid, sun = city_grid(), Sun(135.0, 35.0)
+    intr = tuple(float(v) for v in intrinsics_from_fov(80.0, 62.0, 64, 48))
+    hits = cast_view(rotation([0.0], [-30.0], [20.0])[0], (0.0, -100.0, 60.0), intr, 64, 48, grid, 1e4)
+    xyz = np.concatenate([hits.xy, hits.z[:, None]], 1).reshape(48, 64, 3)
+    assert np.isnan(xyz[..., 2]).any() and np.isfinite(xyz[..., 2]).mean() > 0.5  # the sky above the horizon
+    img = np.random.default_rng(3).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    coarse = xyz[::2, ::2].reshape(-1, 3)
+    lit = np.ones(len(coarse), np.float32)
+    ok = np.isfinite(coarse[:, 2])
+    lit[ok] = ~shadowed(coarse[ok], sun.towards(), grid)
+    u, v = np.meshgrid(np.arange(64, dtype=np.float32) / 2, np.arange(48, dtype=np.float32) / 2)
+    share = cv2.remap(lit.reshape(24, 32), u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    want = shade_image(img, shading(grid, xyz.reshape(-1, 3), sun, share.reshape(-1)).reshape(48, 64))
+    got = shade_view(img, grid, xyz, sun)
+    assert np.array_equal(got, want) and (got < img).any() and (got > img).any()  # shadows and sunlit slopes
+
+
 def test_render_lights_views_by_each_views_sun(tmp_path):
     import pyarrow.parquet as pq
 

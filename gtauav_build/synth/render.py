@@ -23,7 +23,7 @@ from ..geo.camera import rotation
 from ..geo.terrain import Terrain, cast_view
 from ..tables.images import check_declared_raster
 from ..tiles.source import Mosaic
-from .sunlight import Sun, shade_image, view_shading
+from .sunlight import Sun, shade_view
 
 # the in-memory copy of the mosaic is at most this many bytes (a larger mosaic is read decimated)
 TEXTURE_BUDGET = 1 << 30
@@ -165,7 +165,7 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     img = cv2.remap(tex.levels[level], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     if sun is None or xyz is None:
         return img
-    return shade_image(img, view_shading(terrain, xyz, sun))
+    return shade_view(img, terrain, xyz, sun)
 
 
 def texture_level(gsd: float, res: float, levels: int) -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ..errors import UsageError
@@ -102,34 +103,60 @@ def shading(terrain: Terrain, xyz: np.ndarray, sun: Sun, lit: np.ndarray | None 
     return out
 
 
-def view_shading(terrain: Terrain, xyz: np.ndarray, sun: Sun) -> np.ndarray:
-    """:func:`shading` of a view's ground points, its shadows cast from every other pixel of every other row.
+def shade_view(img: np.ndarray, terrain: Terrain, xyz: np.ndarray, sun: Sun) -> np.ndarray:
+    """A view's pixels shaded under ``sun``: :func:`shade_image` of :func:`shading`'s factors, its shadows cast from
+    every other pixel of every other row.
 
     The sunlit share between those pixels is interpolated bilinearly (a quarter of the shadow rays; a shadow's
-    edge softens over two pixels, and a shadow narrower than that can fade).
+    edge softens over two pixels, and a shadow narrower than that can fade). The factors and the shading are one
+    compiled pass in numpy's arithmetic (float64 factors rounded to float32, float32 pixels): the same bytes.
 
     Args:
+        img: RGB uint8 (H, W, 3), the unshaded view.
         terrain: the surface.
         xyz: (H, W, 3) each pixel's ground point (NaN: factor 1).
         sun: the sun.
 
     Returns:
-        (H, W) float32 factors.
+        (H, W, 3) uint8.
     """
     import cv2
 
     h, w = xyz.shape[:2]
+    s = sun.towards()
     coarse = xyz[::2, ::2]
     flat = coarse.reshape(-1, 3)
     lit = np.ones(len(flat), np.float32)
     ok = np.isfinite(flat[:, 2])
-    lit[ok] = ~shadowed(flat[ok], sun.towards(), terrain)
+    lit[ok] = ~shadowed(flat[ok], s, terrain)
     # coarse sample (i, j) sits on pixel (2i, 2j): sample the grid there, exactly, for every pixel
     map_x = np.broadcast_to((np.arange(w, dtype=np.float32) / 2)[None, :], (h, w))
     map_y = np.broadcast_to((np.arange(h, dtype=np.float32) / 2)[:, None], (h, w))
     share = cv2.remap(lit.reshape(coarse.shape[:2]), np.ascontiguousarray(map_x), np.ascontiguousarray(map_y),
                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return shading(terrain, xyz.reshape(-1, 3), sun, share.reshape(-1)).reshape(h, w)
+    on = np.isfinite(xyz[..., 2])
+    cos = surface_facing(terrain, xyz[..., 0][on], xyz[..., 1][on], s)
+    out = np.empty_like(img)
+    _shade_pixels(np.ascontiguousarray(img), on, cos, share, AMBIENT, 1 - AMBIENT, AMBIENT + (1 - AMBIENT) * s[2], out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _shade_pixels(img, on, cos, share, ambient, sunlit, flat, out):
+    """shade_image(img, shading(...)) for one view: each pixel with a ground point (``on``, in row-major order
+    with ``cos``) gets (ambient + sunlit * max(cos, 0) * share) / flat in float64, rounded to float32, the others
+    1; the pixels times it in float32, plus a half, clipped and truncated as numpy's astype."""
+    k = 0
+    half, lo, hi = np.float32(0.5), np.float32(0.0), np.float32(255.0)
+    for i in range(img.shape[0]):
+        for j in range(img.shape[1]):
+            f = np.float32(1.0)
+            if on[i, j]:
+                f = np.float32((ambient + sunlit * (max(cos[k], 0.0) * np.float64(share[i, j]))) / flat)
+                k += 1
+            for c in range(img.shape[2]):
+                x = np.float32(img[i, j, c]) * f + half
+                out[i, j, c] = np.uint8(min(max(x, lo), hi))
 
 
 def shade_image(img: np.ndarray, factor: np.ndarray) -> np.ndarray:
