@@ -244,6 +244,40 @@ def test_a_views_blocks_start_from_their_bound_and_meet_the_same_points_to_the_b
     assert np.isfinite(floors).mean() > 0.9 and np.nanmedian(floors) < town.top() - 5
 
 
+def test_the_walks_step_to_the_next_square_is_the_squares_own_rule():
+    """heightfield._next_square steps one square along the axis a ray crosses; wherever it does, it must give
+    what _square computes from t, on rays of every slope (nearly along an axis, across corners) and far out on the
+    grid."""
+    from gtauav_build.geo.heightfield import _next_square, _node_exit, _square, domain_exit
+
+    rng = np.random.default_rng(12)
+    rows = cols = 3000
+    stepped = 0
+    for i in range(30_000):
+        ang = rng.choice([rng.uniform(0, 2 * np.pi), rng.choice([0, 0.5, 1, 1.5]) * np.pi + rng.normal(0, 1e-7)])
+        dc, dr = np.cos(ang) * 2.0, np.sin(ang) * 2.0
+        if i % 3 == 0:  # anywhere
+            c0, r0 = rng.uniform(-0.5, cols - 0.5, 2)
+            t = rng.uniform(0, min(500.0, domain_exit(rows, cols, c0, r0, dc, dr)))  # the walk stays on the grid
+        else:  # through a corner (n, m) at T, or past a column boundary a hair ahead
+            n, m, big_t = rng.integers(200, 2800), rng.integers(200, 2800), rng.uniform(1, 400)
+            c0, r0 = n - big_t * dc, m - big_t * dr
+            if i % 3 == 2:
+                c0 += rng.normal(0, 1e-12) * (1 + big_t)
+            t = big_t * (1 - rng.uniform(0, 1e-6))
+            if not (-0.5 < c0 < cols - 0.5 and -0.5 < r0 < rows - 0.5):
+                continue
+        kc, kr = _square(c0, dc, t, cols), _square(r0, dr, t, rows)
+        ec = _node_exit(kc, 0, c0, 1.0 / dc if dc != 0 else 0.0)
+        er = _node_exit(kr, 0, r0, 1.0 / dr if dr != 0 else 0.0)
+        t_out = min(ec, er)
+        slack_c, slack_r = 1e-12 * (1 + 2 * abs(c0) + 2 * cols), 1e-12 * (1 + 2 * abs(r0) + 2 * rows)
+        got = _next_square(kc, kr, c0, r0, dc, dr, t_out, ec, er, 0, rows, cols, slack_c, slack_r)
+        assert got == (_square(c0, dc, t_out, cols), _square(r0, dr, t_out, rows)), (c0, r0, dc, dr, t)
+        stepped += got != (kc, kr) and abs(er - ec) > 1e-6
+    assert stepped > 5_000
+
+
 def _shadowed_by_sampling(p, s, f, top, lift=0.1, step=0.01):
     """Independent of the marcher: sample each ray toward the sun every centimetre until it is above ``top``."""
     out = np.zeros(len(p), bool)

@@ -119,6 +119,21 @@ def _square(c0, dc, t, n):
 
 
 @_jit
+def _next_square(kc, kr, c0, r0, dc, dr, t, ec, er, shift, rows, cols, slack_c, slack_r):
+    """The squares along each axis just past t, the walk's t_out from square (kc, kr) (ec, er: its exits along c
+    and r): _square's, stepped by one along the axis crossed where that is certain, else computed by _square.
+    Certain: at level 0, by one axis, _square's nudge past the boundary above ``slack_c`` (or ``slack_r``), far
+    above the rounding of that axis's coordinate, and the other axis's coordinate that far from its own boundary
+    (or not moving). Stepping takes _square's float chain off the walk's critical path."""
+    eps = 1e-9 * (1.0 + abs(t))  # _square's nudge
+    if shift == 0 and t == ec and abs(dc) * eps > slack_c and (dr == 0 or (er - t - eps) * abs(dr) > slack_r):
+        return min(max(kc + (1 if dc > 0 else -1), 0), cols), kr
+    if shift == 0 and t == er and abs(dr) * eps > slack_r and (dc == 0 or (ec - t - eps) * abs(dc) > slack_c):
+        return kc, min(max(kr + (1 if dr > 0 else -1), 0), rows)
+    return _square(c0, dc, t, cols), _square(r0, dr, t, rows)
+
+
+@_jit
 def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end, level):
     """The first meeting of a ray with the grid between t and t_end, walking the maximum pyramid from ``level``.
 
@@ -140,10 +155,13 @@ def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end, l
     top = len(offsets) - 1
     inv_c = 1.0 / dc if dc != 0 else 0.0
     inv_r = 1.0 / dr if dr != 0 else 0.0
+    # far above the rounding of a coordinate on this grid (a few units in the last place of its size)
+    slack_c, slack_r = 1e-12 * (1.0 + 2.0 * abs(c0) + 2.0 * cols), 1e-12 * (1.0 + 2.0 * abs(r0) + 2.0 * rows)
     kc, kr = _square(c0, dc, t, cols), _square(r0, dr, t, rows)
     while t < t_end:
         shift = SHIFT * level
-        t_out = min(t_end, _node_exit(kc, shift, c0, inv_c), _node_exit(kr, shift, r0, inv_r))
+        ec, er = _node_exit(kc, shift, c0, inv_c), _node_exit(kr, shift, r0, inv_r)
+        t_out = min(t_end, ec, er)
         t_out = max(t_out, t + 1e-9 * (1.0 + abs(t)))
         clear = oz + dz * (t_out if dz < 0 else t) > pyr[offsets[level] + (kr >> shift) * lcols[level] + (kc >> shift)]
         if not clear and level > 0:
@@ -155,7 +173,7 @@ def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end, l
                 return state, th
         # past this node; look a level wider where the next node has another parent
         t = t_out
-        nc, nr = _square(c0, dc, t, cols), _square(r0, dr, t, rows)
+        nc, nr = _next_square(kc, kr, c0, r0, dc, dr, t, ec, er, shift, rows, cols, slack_c, slack_r)
         up = shift + SHIFT
         if level < top and ((nc >> up) != (kc >> up) or (nr >> up) != (kr >> up)):
             level += 1
