@@ -4,11 +4,11 @@ import json
 import math
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from gtauav_build.bench import ablation as A
 from gtauav_build.errors import UsageError
+from gtauav_build.tables.reports import ABLATION, Report
 
 from .conftest import invoke
 
@@ -54,7 +54,7 @@ def test_ablation_grid_writes_tables_and_resumes(small_dataset, tmp_path, monkey
     out = tmp_path / "abl"
     configs = ["baseline", "sampling=random"]
     summary = A.run_ablation(small_dataset, out, configs, [0, 1], recipe)
-    runs = pq.read_table(out / "runs.parquet").to_pylist()
+    runs = Report(out, ABLATION).table("runs.parquet").to_pylist()  # its declared types (tables/reports.py)
     assert sorted((r["config"], r["seed"]) for r in runs) == [("baseline", 0), ("baseline", 1),
                                                              ("sampling=random", 0), ("sampling=random", 1)]
     counts = A.train_pair_counts(small_dataset)

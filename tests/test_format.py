@@ -10,7 +10,7 @@ import pytest
 
 from gtauav_build.errors import DatasetError
 from gtauav_build.tables.format import TABLES, Columns, format_markdown, markdown_table, write_dataset_table
-from gtauav_build.tables.reports import FIXES, LOCALIZED_TABLE, Report, check_written, markdown_folders
+from gtauav_build.tables.reports import ABLATION, FIXES, LOCALIZED_TABLE, Report, check_written, markdown_folders
 
 from .conftest import invoke
 from .test_interop import gta_root
@@ -48,6 +48,26 @@ def test_a_report_table_of_other_types_is_refused_naming_the_column(tmp_path):
     pq.write_table(pa.table({"image": ["a.jpg"], "is_good": [1]}), out / "fixes.parquet")
     with pytest.raises(ValueError, match="column is_good is not in the format.*column lat is missing"):
         check_written(out / "fixes.parquet")
+
+
+def test_runs_parquet_takes_any_scalar_factor_or_figure_and_nothing_else(tmp_path):
+    """runs.parquet's columns beyond the declared ones are named by the grid (its factors) and by eval (its
+    figures): any name of a scalar type passes, a list does not, and the declared ones keep their types."""
+    out = tmp_path / "abl"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    fixed = {"config": ["baseline", "freeze=3"], "seed": [0, 0], "epochs": [2, 2], "steps": [8, 8],
+             "train_seconds": [1.0, 2.0], "wall_seconds": [3.0, 4.0], "images_per_s": [5.0, 6.0]}
+    pq.write_table(pa.table({**fixed, "freeze": [None, 3], "sampler": ["mes", None], "recall@1": [0.1, 0.2],
+                             "grad_cache": [False, True]}), out / "runs.parquet")
+    check_written(out / "runs.parquet")
+    assert Report(out, ABLATION).table("runs.parquet")["freeze"].to_pylist() == [None, 3]
+    pq.write_table(pa.table({**fixed, "recall@k": [[0.1], [0.2]]}), out / "runs.parquet")
+    with pytest.raises(DatasetError, match="column recall@k is list<.*double>, the format.s .* take string"):
+        Report(out, ABLATION).table("runs.parquet")
+    pq.write_table(pa.table({**fixed, "seed": ["0", "0"]}), out / "runs.parquet")
+    with pytest.raises(ValueError, match="column seed is string, the format says int64"):
+        check_written(out / "runs.parquet")
 
 
 def _check_written(path: Path, name: str, geometry: bool) -> set:

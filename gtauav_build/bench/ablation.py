@@ -47,7 +47,7 @@ from ..orphans import die_with_parent
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
 from ..tables.lock import locked
-from ..tables.reports import ABLATION_PNG, GRID_JSON, LAST_PT, RUNS, RUNS_PARQUET, SUMMARY_JSON, SUMMARY_MD
+from ..tables.reports import ABLATION_PNG, GRID_JSON, LAST_PT, RUNS, RUNS_PARQUET, SUMMARY_JSON, SUMMARY_MD, check_written
 
 log = get_logger("bench")
 
@@ -334,6 +334,7 @@ def summarize(out: Path, rows: list[dict], configs: list[str], seeds: list[int],
     """
     keys = list(dict.fromkeys(k for r in rows for k in r))
     write_table(out / RUNS_PARQUET, {k: [r.get(k) for r in rows] for k in keys})
+    check_written(out / RUNS_PARQUET)
     by = {(r["config"], r["seed"]): r for r in rows}
     table = {c: {m: np.array([by[c, s][m] for s in seeds], float) for m in METRICS} for c in configs}
     effects = {c: {m: effect(table["baseline"][m], table[c][m], m) for m in METRICS} for c in configs[1:]}

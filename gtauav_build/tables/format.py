@@ -42,12 +42,24 @@ class Columns:
 
 
 @dataclass(frozen=True)
+class OpenColumns:
+    """Columns a format names by rule rather than one by one (runs.parquet's grid factors and figures): how the
+    docs name them, the types any of them may have, their meaning."""
+
+    names: str
+    types: tuple[pa.DataType, ...]
+    meaning: str
+
+
+@dataclass(frozen=True)
 class TableFormat:
-    """A dataset table: its file (relative to the dataset), columns, and geometry column (WKB, GeoParquet)."""
+    """A dataset table: its file (relative to the dataset), columns, and geometry column (WKB, GeoParquet);
+    ``open``: the columns it may hold besides (None: none)."""
 
     file: str
     columns: tuple[Columns, ...]
     geometry: Columns | None = None
+    open: OpenColumns | None = None
 
     def fields(self) -> dict[str, Columns]:
         """Every column name (geometry left out) -> its row."""
@@ -265,6 +277,8 @@ def format_markdown(fmt: TableFormat) -> str:
     for c in fmt.columns + ((fmt.geometry,) if fmt.geometry else ()):
         kind = "binary (WKB)" if c is fmt.geometry else _type_name(c.type)
         rows.append(f"| {c.names} | {kind} | {c.when + ': ' if c.when else ''}{c.meaning} |")
+    if fmt.open is not None:
+        rows.append(f"| {fmt.open.names} | {' or '.join(_type_name(t) for t in fmt.open.types)} | {fmt.open.meaning} |")
     return "\n".join(rows)
 
 

@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import DatasetError
-from .format import F32, F64, I16, I32, I64, STR, Columns, TableFormat, format_markdown
+from .format import F32, F64, I16, I32, I64, STR, Columns, OpenColumns, TableFormat, format_markdown
 from .geoparquet import read_table
 
 METRICS_JSON = "metrics.json"
@@ -137,7 +137,19 @@ INDEX_TILES_TABLE = TableFormat(INDEX_TILES, (
     Columns("center_x, center_y", F64, "their centre"),
     Columns("map", STR, "its map", when=SEVERAL_MAPS),
 ))
-REPORT_TABLES = {t.file: t for t in (PER_QUERY_TABLE, LOCALIZED_TABLE, FIXES_TABLE, TRACK_TABLE, INDEX_TILES_TABLE)}
+RUNS_TABLE = TableFormat(RUNS_PARQUET, (
+    Columns("config", STR, "the configuration: `baseline` or `factor=value`"),
+    Columns("seed", I64, "the run's seed"),
+    Columns("epochs", I64, "epochs it trained (whole epochs nearest the step budget)"),
+    Columns("steps", I64, "optimizer steps they took"),
+    Columns("train_seconds", F64, "seconds of training"),
+    Columns("wall_seconds", F64, "seconds of training and evaluation"),
+    Columns("images_per_s", F64, "training's mean rate"),
+), open=OpenColumns("*factor*, *figure*", (STR, I64, F64, BOOL), "each training option a configuration sets "
+                    "(null in runs that keep the recipe's), then each scalar figure of the run's evaluation "
+                    "(its metrics.json: `recall@1`, `ap`, `sdm@3`, `dis@1`, ...)"))
+REPORT_TABLES = {t.file: t for t in (PER_QUERY_TABLE, LOCALIZED_TABLE, FIXES_TABLE, TRACK_TABLE, INDEX_TILES_TABLE,
+                                     RUNS_TABLE)}
 
 
 @dataclass(frozen=True)
@@ -289,13 +301,18 @@ def declared_mismatch(schema: pa.Schema, fmt: TableFormat, complete: bool = Fals
         schema: the file's schema.
         fmt: its declared TableFormat.
         complete: a table just written: a column the format lacks, or a required one missing, counts too
-            (else only a declared column of another type does).
+            (else only a declared column of another type does; a format with open columns takes any other
+            column of their types, and refuses one of another type either way).
     """
     fields = fmt.fields()
     geometry = fmt.geometry.names if fmt.geometry is not None else None
     typed = [f"column {f.name} is {f.type}, the format says {fields[f.name].type}" for f in schema
              if f.name in fields and f.type != fields[f.name].type]
-    if complete:
+    if fmt.open is not None:  # the columns named by rule: any name, one of their types
+        typed += [f"column {f.name} is {f.type}, the format's {fmt.open.names} take "
+                  f"{', '.join(str(t) for t in fmt.open.types)}" for f in schema
+                  if f.name not in fields and f.name != geometry and f.type not in fmt.open.types]
+    elif complete:
         typed += [f"column {n} is not in the format (tables/reports.py)" for n in schema.names
                   if n not in fields and n != geometry]
         typed += [f"column {n} is missing" for n in fmt.required() if n not in schema.names]
