@@ -316,3 +316,47 @@ def test_each_top_level_command_has_its_own_cli_module():
     assert not wrong, wrong
     shared = {f.stem for f in (ROOT / "cli").glob("*.py")} - {h.rsplit(".", 1)[1] for h in homes.values()}
     assert shared == {"__init__", "__main__", "main", "options"}, shared
+
+
+def _kernel_sources_needed(path: Path) -> set[str]:
+    """The package files whose names a module's compiled (numba) functions use: what they compile in."""
+    tree = ast.parse(path.read_text())
+    imported = {}  # name -> the file it comes from
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom) and node.level:
+            base = path.parent
+            for _ in range(node.level - 1):
+                base = base.parent
+            target = base.joinpath(*(node.module or "").split(".")).with_suffix(".py")
+            for alias in node.names:
+                imported[alias.asname or alias.name] = target
+    needed = set()
+    for fn in ast.walk(tree):
+        if isinstance(fn, ast.FunctionDef) and any(re.search(r"_jit|_inline|njit", ast.unparse(d))
+                                                   for d in fn.decorator_list):
+            used = {n.id for n in ast.walk(fn) if isinstance(n, ast.Name)}
+            needed |= {str(imported[n].relative_to(path.parent)) for n in used & imported.keys()
+                       if imported[n].is_file() and imported[n].parent == path.parent}
+    return needed
+
+
+def test_cached_kernels_record_the_files_they_compile_in():
+    """numba's cache is keyed on a function's own file: a module whose cached kernels compile in kernels or
+    constants of a sibling file lists that file in KERNEL_SOURCES with its digest, so a change there changes this
+    file too (else an edit of heightfield.py kept march_grid's old compiled walk, up to 17 m off)."""
+    import hashlib
+    import importlib
+
+    checked = 0
+    for path in sorted(ROOT.rglob("*.py")):
+        if "cache=True" not in path.read_text():
+            continue
+        needed = _kernel_sources_needed(path)
+        module = importlib.import_module("gtauav_build." + ".".join(path.relative_to(ROOT).with_suffix("").parts))
+        recorded = getattr(module, "KERNEL_SOURCES", {})
+        assert needed <= recorded.keys(), f"{path}: KERNEL_SOURCES must list {sorted(needed - recorded.keys())}"
+        for name, digest in recorded.items():
+            now = hashlib.sha256((path.parent / name).read_bytes()).hexdigest()[:16]
+            assert digest == now, f"{path}: KERNEL_SOURCES[{name!r}] is {digest}, the file is now {now}: update it"
+            checked += 1
+    assert checked >= 3

@@ -24,6 +24,11 @@ import numpy as np
 
 from .ray_status import FAR, HIT, LOST
 
+# numba's cache notices only a change to this file: the files whose kernels and constants these kernels compile in,
+# each with its digest (tests/test_layers.py keeps them true), so that a change there changes this file too and
+# its cached kernels compile again instead of keeping the old code
+KERNEL_SOURCES = {"ray_status.py": "4a3d24cecf066434"}
+
 SHIFT = 3  # a pyramid node holds 2^SHIFT x 2^SHIFT nodes of the level below
 BRANCH = 1 << SHIFT
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero checks in the loop

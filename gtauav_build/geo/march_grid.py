@@ -21,6 +21,11 @@ import numpy as np
 from .heightfield import domain_exit, first_hit, range_max, square_entry
 from .ray_status import BELOW, FAR, HIT, LOST, UNCOVERED, UP
 
+# numba's cache notices only a change to this file: the files whose kernels and constants these kernels compile in,
+# each with its digest (tests/test_layers.py keeps them true), so that a change there changes this file too and
+# its cached kernels compile again instead of keeping the old code
+KERNEL_SOURCES = {"heightfield.py": "23a24f9c47670220", "ray_status.py": "4a3d24cecf066434"}
+
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero checks in the loop
 _inline = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")  # the per-step functions, in their callers
 BLOCK = 8  # a view's rays are cast in blocks of BLOCK x BLOCK pixels that share one bound on where they can land
