@@ -68,6 +68,9 @@ def test_runs_parquet_takes_any_scalar_factor_or_figure_and_nothing_else(tmp_pat
     pq.write_table(pa.table({**fixed, "seed": ["0", "0"]}), out / "runs.parquet")
     with pytest.raises(ValueError, match="column seed is string, the format says int64"):
         check_written(out / "runs.parquet")
+    pq.write_table(pa.table({k: v for k, v in fixed.items() if k != "config"}), out / "runs.parquet")
+    with pytest.raises(ValueError, match="column config is missing"):
+        check_written(out / "runs.parquet")
 
 
 def _check_written(path: Path, name: str, geometry: bool) -> set:

@@ -315,6 +315,7 @@ def declared_mismatch(schema: pa.Schema, fmt: TableFormat, complete: bool = Fals
     elif complete:
         typed += [f"column {n} is not in the format (tables/reports.py)" for n in schema.names
                   if n not in fields and n != geometry]
+    if complete:
         typed += [f"column {n} is missing" for n in fmt.required() if n not in schema.names]
     return "; ".join(typed) or None
 
