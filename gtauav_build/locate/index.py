@@ -40,10 +40,10 @@ from ..errors import DatasetError, UsageError, one_line
 from ..learn import EMBED_BATCH, MAX_IMG_SIZE
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.folders import refuse_output
-from ..tables.geoparquet import read_table, write_table
+from ..tables.geoparquet import write_table
 from ..tables.lock import locked
 from ..tables.manifest import file_fingerprint, file_sha256
-from ..tables.reports import INDEX_EMBEDDINGS, INDEX_HNSW, INDEX_JSON, INDEX_TILES, INDEX_TILES_TABLE, check_written, declared_mismatch
+from ..tables.reports import INDEX, INDEX_EMBEDDINGS, INDEX_HNSW, INDEX_JSON, INDEX_TILES, INDEX_TILES_TABLE, Report, check_written
 from ..tables.schema import check
 from ..version import __version__
 
@@ -371,10 +371,7 @@ def open_index(path: Path, check_dataset: bool = True) -> GalleryIndex:
             raise DatasetError(f"{path}: stale: the tiles of {ds.path} changed since the index was built; rebuild it "
                                f"with `gtauav index {ds.path} ... --out {path} --overwrite`")
     emb = _open_embeddings(path / INDEX_EMBEDDINGS, rebuild)
-    tiles = read_table(path / INDEX_TILES, TILE_COLUMNS, what="index tile table")
-    wrong = declared_mismatch(tiles.schema, INDEX_TILES_TABLE)
-    if wrong:
-        raise DatasetError(f"{path / INDEX_TILES}: {wrong}; {rebuild}")
+    tiles = Report(path, INDEX).table(INDEX_TILES, TILE_COLUMNS, fix=rebuild)
     want = (record["tiles"], record["embedding_dim"])
     if emb.shape != want or tiles.num_rows != record["tiles"]:
         raise DatasetError(f"{path}: {INDEX_EMBEDDINGS} is {emb.shape[0]} x {emb.shape[1]} and {INDEX_TILES} has "

@@ -149,7 +149,8 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     else:
         xyz = terrain_points(pose, width, height, terrain)
         g = xyz[..., :2]
-    thresholds = _level_thresholds(max(tex.res_x, tex.res_y), len(tex.levels))
+    res = max(tex.res_x, tex.res_y)
+    thresholds = _level_thresholds(res, len(tex.levels))
     finite, lo_x, lo_y, hi_x, hi_y, count, below, above = _ground_extent(np.ascontiguousarray(g), thresholds)
     if not finite:
         raise InputError(f"pose of {pose.get('image', '?')}: part of the view looks above the horizon"
@@ -157,8 +158,7 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
     minx, miny, maxx, maxy = tex.bounds
     if lo_x < minx or hi_x > maxx or lo_y < miny or hi_y > maxy:
         raise InputError(f"pose of {pose.get('image', '?')}: the view reaches outside the mosaic {tex.bounds}")
-    level = _median_level(count, below, above, max(tex.res_x, tex.res_y), len(tex.levels)) if width > 1 and height > 1 \
-        else 0
+    level = _median_level(count, below, above, res, len(tex.levels)) if width > 1 and height > 1 else 0
     k = 2**level
     map_x, map_y = np.empty((height, width), np.float32), np.empty((height, width), np.float32)
     _texture_coords(g, tex.x0, tex.y0, tex.res_x * k, tex.res_y * k, map_x, map_y)

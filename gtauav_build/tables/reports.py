@@ -282,15 +282,23 @@ class Report:
             raise DatasetError(f"{path}: not a {self.kind.kind} record; rerun `{self.kind.command}`")
         return rec
 
-    def table(self, name: str, columns: tuple[str, ...] | list[str] = ()) -> pa.Table:
-        """One of the folder's tables (tables/geoparquet.py read_table: the columns asked for must be there),
-        its declared columns checked for their types: a DatasetError naming the column and the fix."""
+    def table(self, name: str, columns: tuple[str, ...] | list[str] = (), fix: str | None = None) -> pa.Table:
+        """One of the folder's tables, its declared columns checked for their types.
+
+        Args:
+            name: the table's file name.
+            columns: columns that must be there (tables/geoparquet.py read_table).
+            fix: what the error tells the user to do (None: rerun the command that writes the folder).
+
+        Raises:
+            DatasetError: a declared column of another type, naming it and the fix (a missing one: read_table's error).
+        """
         table = read_table(self / name, columns, what=f"{self.kind.kind} table")
         fmt = REPORT_TABLES.get(name)
         if fmt is not None:
             wrong = declared_mismatch(table.schema, fmt)
             if wrong:
-                raise DatasetError(f"{self / name}: {wrong}; rerun `{self.kind.command}`")
+                raise DatasetError(f"{self / name}: {wrong}; {fix or f'rerun `{self.kind.command}`'}")
         return table
 
 
