@@ -20,7 +20,7 @@ from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov, rotation
 from gtauav_build.geo.footprint import footprints, project_pixels
 from gtauav_build.matching import learned
 from gtauav_build.matching.estimate import QueryCamera, locate
-from gtauav_build.matching.features import mutual_nearest
+from gtauav_build.matching.features import column_argmax, mutual_nearest
 from gtauav_build.matching.ground_view import footprint_box, ground_homography, ground_warp, turn_about_centre
 from gtauav_build.matching.match import Detector, DroneView, MatchOptions, fit_view, rematch
 from gtauav_build.matching.registry import MATCHERS, spec_of
@@ -91,6 +91,19 @@ def test_mutual_nearest_against_a_loop():
     ia, ib, s = mutual_nearest(a, b, 0.2)
     assert set(zip(ia.tolist(), ib.tolist())) == want and len(want) > 3
     np.testing.assert_allclose(s, [a[i] @ b[j] for i, j in zip(ia, ib)], rtol=1e-6)
+
+
+def test_column_argmax_is_numpys_with_ties_and_nans():
+    rng = np.random.default_rng(4)
+    for dtype in (np.float32, np.float64):
+        m = rng.integers(0, 4, size=(300, 257)).astype(dtype)  # many ties: the first maximum wins
+        np.testing.assert_array_equal(column_argmax(m), m.argmax(axis=0))
+        m[rng.random(m.shape) < 0.01] = np.nan  # a column's first NaN wins, as numpy has it
+        m[:, 5] = -np.inf
+        m[7, 5] = np.nan
+        np.testing.assert_array_equal(column_argmax(m), m.argmax(axis=0))
+        one = rng.normal(size=(1, 9)).astype(dtype)
+        np.testing.assert_array_equal(column_argmax(one), np.zeros(9, np.int64))
 
 
 def test_registry_names_and_refusals():
