@@ -2,11 +2,24 @@
 
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
+
+
+@pytest.fixture(autouse=True)
+def _long_lived_objects_frozen():
+    """What the suite's process holds when a test starts (torch, timm, dask, earlier fixtures: half a million
+    objects) is left out of the garbage collections the test makes. Each gc.collect() walks every tracked object,
+    and this process holds far more than a command's: give_back_freed()'s collection after each pairing block
+    took 0.16-0.4 s here (47 of the 114 s four modules ran; 1.1 s frozen). Collected first, so the last test's
+    garbage is not kept; what a test makes is collected as usual."""
+    gc.collect()
+    gc.freeze()
+    yield
 
 
 def invoke(*args):

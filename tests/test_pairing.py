@@ -2,6 +2,8 @@
 
 import json
 import math
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -110,13 +112,19 @@ def test_iou_property_against_shapely(a, b, h, th, cx, cy, x0, y0, s):
     assert quad_box_intersection_area(quad, box)[0] == pytest.approx(ref, rel=1e-9, abs=1e-9)
 
 
-@pytest.fixture
-def tiled(tmp_path):
-    src = write_geotiff(tmp_path / "m.tif", smooth_rgb(512, 512), x0=1000.0, y0=5000.0, res=(2.0, 2.0))
-    ds = tmp_path / "ds"
+@pytest.fixture(scope="module")
+def tiled_once(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiled")
+    src = write_geotiff(root / "m.tif", smooth_rgb(512, 512), x0=1000.0, y0=5000.0, res=(2.0, 2.0))
     with open_mosaic(src) as m:
-        build_pyramid(m, ds, TileOptions(zooms=[1, 2, 3, 4], tile_size=64, offsets=[0, 32]))
-    return ds
+        build_pyramid(m, root / "ds", TileOptions(zooms=[1, 2, 3, 4], tile_size=64, offsets=[0, 32]))
+    return root / "ds"
+
+
+@pytest.fixture
+def tiled(tiled_once, tmp_path):
+    """A tiled dataset of its own for each test (a copy: tiling once for the module)."""
+    return Path(shutil.copytree(tiled_once, tmp_path / "ds"))
 
 
 def brute_force_pairs(ds, corners, semi):
