@@ -14,7 +14,8 @@ known GPUs). Recomputation (checkpointing, the cache's second forward) is not co
 work, as MFU's definition wants. Then eval's embedding images/s per precision, and with
 --train-pairs N the estimated wall time of 5 epochs (the cross-area run) at the fastest setting.
 
-CPU peak memory is the process's peak resident set: each row runs in a fresh process. Run it alone.
+CPU peak memory is the process's peak resident set: each row runs in a fresh process (with --in-process, as
+gpu_check.py --tiny runs it, in this one, and the CPU's peak is not shown). Run it alone.
 """
 
 from __future__ import annotations
@@ -116,7 +117,29 @@ def embed_rate(args, precision: str) -> float:
     return args.batch * args.steps / (time.perf_counter() - t0)
 
 
-def main() -> None:
+def row_in_a_process(args, precision: str, mode: str) -> dict | None:
+    """One row timed in a fresh process (so that the CPU's peak resident set is the row's own); None: it failed."""
+    cmd = [sys.executable, __file__, "--device", args.device, "--backbone", args.backbone, "--img-size",
+           str(args.img_size), "--batch", str(args.batch), "--chunk", str(args.chunk), "--steps",
+           str(args.steps), "--row", f"{precision}:{mode}"]
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    try:
+        return json.loads(out.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        print(f"{precision:9s} {mode:14s} failed: {out.stderr.strip().splitlines()[-1] if out.stderr else '?'}")
+        return None
+
+
+def row_in_process(args, precision: str, mode: str) -> dict:
+    """One row timed in this process: a GPU's peak is still the row's own (reset per row), a CPU's is not (None)."""
+    row = one_row(argparse.Namespace(**{**vars(args), "precision": precision, "mode": mode}))
+    if not args.device.startswith("cuda") and not row["oom"]:
+        row["peak_gib"] = None
+    return row
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The table; ``argv``: the command line's arguments (None: sys.argv's)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--backbone", default=None, help="default: the recipe's ViT-B/16 on a GPU, vit_tiny_patch16_224 on CPU")
@@ -128,8 +151,10 @@ def main() -> None:
     ap.add_argument("--train-pairs", type=int, default=None, help="estimate 5 epochs over this many pairs")
     ap.add_argument("--precisions", default=None, help="comma list (default: fp32,bf16,fp16 on a GPU, fp32,bf16 on CPU)")
     ap.add_argument("--modes", default="plain,checkpointing,cache", help="comma list of memory modes")
+    ap.add_argument("--in-process", action="store_true",
+                    help="time every row in this process instead of a fresh one each (no CPU peak memory then)")
     ap.add_argument("--row", default=None, help=argparse.SUPPRESS)  # internal: one row as JSON
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     gpu = args.device.startswith("cuda")
     args.backbone = args.backbone or ("vit_base_patch16_rope_reg1_gap_256.sbb_in1k" if gpu else "vit_tiny_patch16_224")
     args.img_size = args.img_size or (384 if gpu else 224)
@@ -156,22 +181,17 @@ def main() -> None:
     best = None
     for precision in precisions:
         for mode in args.modes.split(","):
-            cmd = [sys.executable, __file__, "--device", args.device, "--backbone", args.backbone, "--img-size",
-                   str(args.img_size), "--batch", str(args.batch), "--chunk", str(args.chunk), "--steps",
-                   str(args.steps), "--row", f"{precision}:{mode}"]
-            out = subprocess.run(cmd, capture_output=True, text=True)
-            try:
-                row = json.loads(out.stdout.strip().splitlines()[-1])
-            except (IndexError, json.JSONDecodeError):
-                print(f"{precision:9s} {mode:14s} failed: {out.stderr.strip().splitlines()[-1] if out.stderr else '?'}")
+            row = row_in_process(args, precision, mode) if args.in_process else row_in_a_process(args, precision, mode)
+            if row is None:
                 continue
             if row["oom"]:
                 print(f"{precision:9s} {mode:14s} out of memory")
                 continue
             peak = args.peak_tflops if (args.peak_tflops and precision != "fp32") else (peak_table or {}).get(precision)
             mfu = f"{100 * 3 * flops * row['images_per_s'] / (peak * 1e12):5.1f}%" if (gpu and peak) else "    -"
+            peak_gib = "-" if row["peak_gib"] is None else f"{row['peak_gib']:.2f}"
             print(f"{precision:9s} {mode:14s} {row['images_per_s']:8.1f} {row['seconds_per_step']:7.3f} "
-                  f"{row['peak_gib']:9.2f} {mfu}")
+                  f"{peak_gib:>9s} {mfu}")
             if best is None or row["seconds_per_step"] < best[1]:
                 best = (f"{precision} {mode}", row["seconds_per_step"])
     for precision in precisions:

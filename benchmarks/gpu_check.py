@@ -14,6 +14,7 @@ matching), the median of 5 after a warm-up. Every row says the device it ran on.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import subprocess
 import sys
 import time
@@ -26,12 +27,16 @@ sys.path.insert(0, str(ROOT))
 
 
 def recipe(device: str, tiny: bool) -> int:
-    """bench_recipe.py's table on ``device`` (toy sizes with ``tiny``); its exit code."""
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_recipe.py"), "--device", device]
-    if tiny:
-        cmd += ["--backbone", "vit_tiny_patch16_224", "--img-size", "32", "--batch", "4", "--steps", "1",
-                "--precisions", "fp32", "--modes", "plain,cache"]
-    return subprocess.run(cmd).returncode
+    """bench_recipe.py's table on ``device``; its exit code. At toy sizes (``tiny``) in this process, rows and all
+    (the suite runs it: fresh processes would each import torch again)."""
+    if not tiny:
+        return subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_recipe.py"), "--device", device]).returncode
+    spec = importlib.util.spec_from_file_location("bench_recipe", ROOT / "benchmarks" / "bench_recipe.py")
+    bench_recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_recipe)
+    bench_recipe.main(["--device", device, "--backbone", "vit_tiny_patch16_224", "--img-size", "32", "--batch", "4",
+                       "--steps", "1", "--precisions", "fp32", "--modes", "plain,cache", "--in-process"])
+    return 0
 
 
 def texture(rng, h: int, w: int) -> np.ndarray:
