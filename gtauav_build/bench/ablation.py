@@ -279,7 +279,8 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
     t0 = time.perf_counter()
     train(dataset, folder, opts, resume=(folder / LAST_PT).exists())
     history = read_history(folder)
-    res = evaluate(dataset, folder / "eval", EvalOptions(device=opts.device), checkpoint=folder / LAST_PT,
+    # no example figure per run: a grid's runs are compared in summary.md and ablation.png
+    res = evaluate(dataset, folder / "eval", EvalOptions(device=opts.device, examples=0), checkpoint=folder / LAST_PT,
                    overwrite=True)
     row = {"config": config, "seed": seed, "epochs": epochs, "steps": history[-1]["step"],
            **{k: v for k, v in settings.items()},
