@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import re
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -26,10 +29,19 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def run_example(name: str, *args) -> str:
-    r = subprocess.run([sys.executable, str(EXAMPLES / name), *map(str, args)], capture_output=True, text=True,
-                       timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
-    return r.stdout
+    """examples/NAME run as `python examples/NAME ARGS` runs it (its own globals, __name__ "__main__", sys.argv),
+    in this process: a fresh one would import torch again, ~6 s each (the refusal in
+    test_benchmark_from_dji_photos runs in a fresh one). Returns its stdout."""
+    out, argv = io.StringIO(), sys.argv
+    sys.argv = [str(EXAMPLES / name), *map(str, args)]
+    try:
+        with contextlib.redirect_stdout(out):
+            runpy.run_path(str(EXAMPLES / name), run_name="__main__")
+    except SystemExit as exc:
+        assert exc.code in (None, 0), exc.code
+    finally:
+        sys.argv = argv
+    return out.getvalue()
 
 
 def test_benchmark_from_dji_photos(tmp_path):
