@@ -1,6 +1,6 @@
 """The README's first command, end to end on the quick configuration: the second-generation world, views
 rendered in 3D on its DSM under their own suns, the satellite side its true ortho under another (fine-tuned 5
-epochs instead of 20 and localized against 5 tiles instead of 20, to keep the suite short; the README has the
+epochs instead of 20 and localized against 3 tiles instead of 20, to keep the suite short; the README has the
 figures of 20 and 20)."""
 
 import json
@@ -14,7 +14,7 @@ from .conftest import invoke
 @pytest.mark.slow
 def test_quick_demo_runs_the_pipeline_and_fine_tuning_helps(tmp_path):
     out = tmp_path / "demo"
-    r = invoke(*["-q", "demo", "--out", str(out), "--quick", "--epochs", "5", "--top-k", "5"])
+    r = invoke(*["-q", "demo", "--out", str(out), "--quick", "--epochs", "5", "--top-k", "3"])
     assert r.exit_code == 0, r.output
     s = json.loads((out / "summary.json").read_text())
     ds = out / "dataset"
@@ -41,7 +41,7 @@ def test_quick_demo_runs_the_pipeline_and_fine_tuning_helps(tmp_path):
     # of fields and forest under another sun mostly do not match: the share localized is reported as it falls)
     loc = s["localization"]
     rows = pq.read_table(out / "localization" / "localized.parquet").to_pylist()
-    assert loc["queries"] == len(rows) == models["fine_tuned"]["queries"] and loc["top_k"] == 5
+    assert loc["queries"] == len(rows) == models["fine_tuned"]["queries"] and loc["top_k"] == 3
     placed = sorted(r["error_m"] for r in rows if r["localized"])
     assert len(placed) >= 10 and placed[len(placed) // 2] < 5.0
     assert loc["dis@1_retrieval_m"] == pytest.approx(models["fine_tuned"]["dis@1"])
