@@ -106,6 +106,17 @@ def test_column_argmax_is_numpys_with_ties_and_nans():
         np.testing.assert_array_equal(column_argmax(one), np.zeros(9, np.int64))
 
 
+def test_a_learned_matcher_puts_numpys_blas_on_one_thread():
+    """OpenBLAS's spinning threads took the cores from torch's (matching/learned.py one_blas_thread)."""
+    from threadpoolctl import ThreadpoolController
+
+    openblas = ThreadpoolController().select(internal_api="openblas")
+    openblas.limit(limits=2)
+    assert {lib["num_threads"] for lib in openblas.info()} == {2}  # numpy's (and any other loaded)
+    Detector(MatchOptions(matcher="xfeat"), threads=1)
+    assert {lib["num_threads"] for lib in ThreadpoolController().select(internal_api="openblas").info()} == {1}
+
+
 def test_registry_names_and_refusals():
     assert {"sift", "orb", "xfeat", "xfeat-lg", "aliked-lg", "disk-lg"} <= set(MATCHERS)
     with pytest.raises(UsageError, match="never downloads"):

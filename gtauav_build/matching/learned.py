@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from ..errors import InputError, UsageError
 from ..tables.manifest import file_sha256
@@ -216,6 +217,14 @@ def check_weights(name: str) -> None:
         w.path(name)
 
 
+def one_blas_thread() -> None:
+    """numpy's OpenBLAS on one thread in this process, from here on. Its threads spin for a while after each
+    product (the mutual nearest matcher's similarities) and take the cores from torch's OpenMP threads: inside
+    localize an XFeat extraction of a 256 px tile took 42-46 ms against 21-23 ms with one BLAS thread, and the quick
+    demo's localization 53.3-53.4 s against 38.6-42.6 s, the same results. torch's own BLAS (MKL) is left as it is."""
+    ThreadpoolController().select(internal_api="openblas").limit(limits=1)
+
+
 def build_learned(extractor: str, matcher: str, name: str, device: str | None, max_features: int, threads: int | None,
                   ratio: float = 1.0):
     """The extractor and matcher of a learned ``--matcher NAME``, weights checked and loaded.
@@ -235,6 +244,7 @@ def build_learned(extractor: str, matcher: str, name: str, device: str | None, m
 
     if threads is not None:
         torch.set_num_threads(max(1, threads))
+    one_blas_thread()
     ext = (XFeatExtractor(device, max_features, name) if extractor == "xfeat"
            else LightGlueExtractor(extractor, device, max_features, name))
     m = MutualNearestMatcher(ratio=ratio) if matcher == "mnn" else LightGlueMatcher(matcher, device, name)
