@@ -120,11 +120,32 @@ def test_the_exact_cast_and_the_numpy_march_end_rays_alike(monkeypatch):
     down[down > 0] = np.maximum(down[down > 0], np.radians(20))
     d = np.stack([np.cos(down) * np.cos(az), np.cos(down) * np.sin(az), -np.sin(down)], -1)
     exact = cast_rays(o, d, grid, max_range=400.0)
+    grid._all_finite = False  # as if it had a hole: where a ray comes down to the grid's top, heights interpolated
+    assert np.array_equal(cast_rays(o, d, grid, max_range=400.0).status, exact.status)
     monkeypatch.setattr(terrain_module, "_compiled_grid", lambda t: False)
     plain = cast_rays(o, d, grid, max_range=400.0)
     assert exact.reason.tolist() == plain.reason.tolist()
     assert np.abs(exact.xy - plain.xy)[exact.ok].max() < 1e-3
     assert len(set(plain.reason.tolist())) == 6 and exact.ok.sum() > 1000  # every end but grazing, many hits
+
+
+def test_rays_that_come_down_to_the_grids_top_at_its_edge_end_as_numpys(monkeypatch):
+    """A ray that comes down to the grid's highest point off the grid is off it (LOST) before it could meet it;
+    on a grid of finite heights the kernel checks that point's bounds instead of interpolating there: rays
+    crossing the top within a metre either side of the east edge end as with interpolation, and as numpy's."""
+    grid = GridTerrain(np.full((20, 30), 10.0), 0.0, 40.0, 2.0, 2.0, res=2.0)  # flat: met where it is at the top
+    reach = 20.0 + np.linspace(-1.0, 1.0, 400)  # metres east of the camera where each ray is at the top (not 0:
+    # a ray meeting the ground on the edge itself is off it for the kernel, on it for numpy)
+    o = np.tile([40.0, 20.0, 50.0], (len(reach), 1))
+    d = np.stack([reach, np.zeros_like(reach), np.full_like(reach, -40.0)], -1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    bounds = cast_rays(o, d, grid, max_range=1e4)
+    grid._all_finite = False
+    interpolated = cast_rays(o, d, grid, max_range=1e4)
+    monkeypatch.setattr(terrain_module, "_compiled_grid", lambda t: False)
+    plain = cast_rays(o, d, grid, max_range=1e4)
+    assert np.array_equal(bounds.status, interpolated.status) and bounds.reason.tolist() == plain.reason.tolist()
+    assert (bounds.status[:190] == HIT).all() and (bounds.status[210:] == LOST).all()  # the edge at x = 60
 
 
 def city_grid() -> GridTerrain:
@@ -169,11 +190,18 @@ def test_compiled_heights_are_numpys_bilinear_heights(monkeypatch):
     # inside, on the edges and outside: 1 m around each grid
     pts = [(rng.uniform(2.0, 4.0 + 1.5 * g.z.shape[1], 3000), rng.uniform(49.0 - 2.5 * g.z.shape[0], 51.0, 3000))
            for g in grids]
+    s = np.array([0.3, -0.6, 0.742])
+    s /= np.linalg.norm(s)
     compiled = [g.height(x, y) for g, (x, y) in zip(grids, pts)]
+    # surface_facing's compiled kernel skips the bounds of points well inside the grid: near its edges, at holes
+    # and off it, its differences must still be numpy's (NaN where a neighbour is off the grid or unknown)
+    facing = [terrain_module.surface_facing(g, x, y, s) for g, (x, y) in zip(grids, pts)]
     monkeypatch.setattr(terrain_module, "_compiled_grid", lambda t: False)
-    for g, (x, y), got in zip(grids, pts, compiled):
+    for g, (x, y), got, cos in zip(grids, pts, compiled, facing):
         want = g.height(x, y)
         assert np.array_equal(got, want, equal_nan=True) and 0 < np.isfinite(want).sum() < len(x)
+        assert np.array_equal(cos, terrain_module.surface_facing(g, x, y, s))
+        assert (cos == s[2]).sum() > 100 and (cos != s[2]).sum() > 100  # flat where a neighbour is unknown
 
 
 def test_a_views_rays_made_in_the_kernel_are_numpys_pixel_rays(monkeypatch):
@@ -301,6 +329,20 @@ def test_shadows_behind_a_ridge_match_dense_sampling(monkeypatch):
     plain = terrain_module.shadowed(p, s, grid)
     assert 30 < want.sum() < 270  # west of the ridge, within ~45 m of it: shadow
     assert (compiled == want).all() and (plain == want).all()
+
+
+def test_shadows_among_the_walls_of_a_town_match_dense_sampling():
+    """Shadow rays climb out of the node they start in as soon as they are above its parent's highest point
+    (heightfield.first_hit): on the town's walls and roofs, against sampling every centimetre."""
+    grid = city_grid()
+    rng = np.random.default_rng(12)
+    xy = np.stack([rng.uniform(-60, 60, 200), rng.uniform(-60, 60, 200)], -1)
+    p = np.concatenate([xy, grid.height(xy[:, 0], xy[:, 1])[:, None]], 1)
+    s = np.array([np.cos(np.radians(35)) * 0.6, np.cos(np.radians(35)) * -0.8, np.sin(np.radians(35))])
+    want = _shadowed_by_sampling(p, s, grid.height, grid.top())
+    got = terrain_module.shadowed(p, s, grid)
+    assert 40 < want.sum() < 160  # behind the boxes and the hills
+    assert (got == want).mean() >= 0.99  # a ray grazing a corner by less than a centimetre may differ
 
 
 def test_a_wall_casts_the_shadow_its_height_and_the_suns_elevation_give():

@@ -176,11 +176,16 @@ def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end, l
             state, th = _patch_hit(z, kc, kr, c0, r0, dc, dr, oz, dz, t, t_out)
             if state != FAR:
                 return state, th
-        # past this node; look a level wider where the next node has another parent
+        # past this node; look a level wider where the next node has another parent, or where a rising ray is
+        # already above the parent's highest point (the walk is the same from any level: it climbs back out of the
+        # canopy it starts in instead of crossing each of the parent's nodes)
         t = t_out
         nc, nr = _next_square(kc, kr, c0, r0, dc, dr, t, ec, er, shift, rows, cols, slack_c, slack_r)
         up = shift + SHIFT
         if level < top and ((nc >> up) != (kc >> up) or (nr >> up) != (kr >> up)):
+            level += 1
+        elif dz > 0 and level < top and oz + dz * t > pyr[offsets[level + 1] + (nr >> up) * lcols[level + 1]
+                                                          + (nc >> up)]:
             level += 1
         kc, kr = nc, nr
     return FAR, t_end

@@ -24,7 +24,7 @@ from .ray_status import BELOW, FAR, HIT, LOST, UNCOVERED, UP
 # numba's cache notices only a change to this file: the files whose kernels and constants these kernels compile in,
 # each with its digest (tests/test_layers.py keeps them true), so that a change there changes this file too and
 # its cached kernels compile again instead of keeping the old code
-KERNEL_SOURCES = {"heightfield.py": "23a24f9c47670220", "ray_status.py": "4a3d24cecf066434"}
+KERNEL_SOURCES = {"heightfield.py": "09d275258dfe930e", "ray_status.py": "4a3d24cecf066434"}
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero checks in the loop
 _inline = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")  # the per-step functions, in their callers
@@ -40,6 +40,13 @@ def _height_at(z, c, r):
     rows, cols = z.shape
     if not (c >= -0.5 and r >= -0.5 and c <= cols - 0.5 and r <= rows - 0.5):
         return np.nan
+    return _interpolate(z, c, r)
+
+
+@_inline
+def _interpolate(z, c, r):
+    """_height_at at a point (c, r) known to be on the grid."""
+    rows, cols = z.shape
     ci = min(max(math.floor(c), 0.0), cols - 2.0)
     ri = min(max(math.floor(r), 0.0), rows - 2.0)
     fc = min(max(c - ci, 0.0), 1.0)
@@ -50,35 +57,55 @@ def _height_at(z, c, r):
     return top * (1 - fr) + bottom * fr
 
 
-@_jit
-def _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max):
-    """terrain._start for one ray: (where its walk starts, HIT or why the ray ends here)."""
-    c = oz - _height_at(z, (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5)
+@_inline
+def _covered(z, finite, c, r):
+    """Whether _height_at(z, c, r) is a number: on a grid whose heights are all finite (``finite``), whether (c, r)
+    is on it, without interpolating."""
+    if finite:
+        rows, cols = z.shape
+        return c >= -0.5 and r >= -0.5 and c <= cols - 0.5 and r <= rows - 0.5
+    return not math.isnan(_height_at(z, c, r))
+
+
+@_inline
+def _start(z, finite, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max, clearance):
+    """terrain._start for one ray from a camera ``clearance`` above the grid (its oz - _height_at): (where its walk
+    starts, HIT or why the ray ends here)."""
     if dz >= 0:
         return 0.0, UP
-    if math.isnan(c):
+    if math.isnan(clearance):
         return 0.0, UNCOVERED
-    if c <= 0:
+    if clearance <= 0:
         return 0.0, BELOW
     t = 0.0
     if not math.isnan(top):  # where the ray comes down to the grid's highest cell
         t = min(max((oz - top) / -dz, 0.0), t_max)
-        if t > 0 and math.isnan(_height_at(z, (ox + t * dx - x0) / cell_x - 0.5, (y0 - (oy + t * dy)) / cell_y - 0.5)):
+        if t > 0 and not _covered(z, finite, (ox + t * dx - x0) / cell_x - 0.5, (y0 - (oy + t * dy)) / cell_y - 0.5):
             return t, LOST
     return t, HIT
 
 
 @_inline
-def _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, ox, oy, oz, dx, dy, dz, t_max, floor_z,
-              out_xyz, status, k):
-    """One ray (unit direction) met with the grid: its status and ground point into row k of the outputs. Where
-    ``floor_z`` (not NaN) bounds the ray, the grid is below it wherever the ray is above it: the walk starts at
-    the square the ray is in as it comes down to it, a level above the ground, with that square's entry t (the
-    very t the walk from the top would reach its patch with, so the point is the same to the bit)."""
+def _camera(z, x0, y0, cell_x, cell_y, ox, oy, oz):
+    """What every ray from camera (ox, oy, oz) shares: its clearance above the grid (NaN off it), its cell-centre
+    coordinates c0, r0."""
+    c0, r0 = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5
+    return oz - _height_at(z, c0, r0), c0, r0
+
+
+@_inline
+def _cast_one(z, finite, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, ox, oy, oz, camera, dx, dy, dz,
+              t_max, floor_z, out_xyz, status, k):
+    """One ray (unit direction) from a camera (``camera``: _camera's) met with the grid: its status and ground
+    point into row k of the outputs. Where ``floor_z`` (not NaN) bounds the ray, the grid is below it wherever
+    the ray is above it: the walk starts at the square the ray is in as it comes down to it, a level above the
+    ground, with that square's entry t (the very t the walk from the top would reach its patch with, so the point
+    is the same to the bit)."""
     rows, cols = z.shape
-    t, state = _start(z, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max)
+    clearance, c0, r0 = camera
+    t, state = _start(z, finite, x0, y0, cell_x, cell_y, top, ox, oy, oz, dx, dy, dz, t_max, clearance)
     if state == HIT:
-        c0, r0, dc, dr = (ox - x0) / cell_x - 0.5, (y0 - oy) / cell_y - 0.5, dx / cell_x, -dy / cell_y
+        dc, dr = dx / cell_x, -dy / cell_y
         t_grid = domain_exit(rows, cols, c0, r0, dc, dr)
         level = len(offsets) - 1
         t_floor = (oz - floor_z) / -dz
@@ -91,13 +118,17 @@ def _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, ox, oy
     status[k] = state
     if state == HIT:
         out_xyz[k, 0], out_xyz[k, 1], out_xyz[k, 2] = ox + t * dx, oy + t * dy, oz + t * dz
+    else:
+        out_xyz[k, 0], out_xyz[k, 1], out_xyz[k, 2] = np.nan, np.nan, np.nan
 
 
 @_jit
-def _march(o, d, t_max, z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, out_xyz, status):
+def _march(o, d, t_max, z, finite, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, out_xyz, status):
     for k in range(o.shape[0]):
-        _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, o[k, 0], o[k, 1], o[k, 2], d[k, 0],
-                  d[k, 1], d[k, 2], t_max[k], np.nan, out_xyz, status, k)
+        ox, oy, oz = o[k, 0], o[k, 1], o[k, 2]
+        _cast_one(z, finite, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, ox, oy, oz,
+                  _camera(z, x0, y0, cell_x, cell_y, ox, oy, oz), d[k, 0], d[k, 1], d[k, 2], t_max[k], np.nan,
+                  out_xyz, status, k)
 
 
 @_inline
@@ -151,11 +182,12 @@ def _block_floor(rot, origin, intrinsics, u0, v0, u1, v1, top, x0, y0, cell_x, c
 
 
 @_jit
-def _view(rot, origin, intrinsics, width, height, max_range, z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows,
-          lcols, bounds, out_xyz, status):
+def _view(rot, origin, intrinsics, width, height, max_range, z, finite, x0, y0, cell_x, cell_y, top, pyr, offsets,
+          lrows, lcols, bounds, out_xyz, status):
     """Every pixel centre's ray of one view (_pixel_ray), its reach max_range over its horizontal speed, cast as
     _march casts it, a BLOCK x BLOCK block of pixels at a time from the block's floor when ``bounds``."""
     rows, cols = z.shape
+    camera = _camera(z, x0, y0, cell_x, cell_y, origin[0], origin[1], origin[2])
     for v0 in range(0, height, BLOCK):
         for u0 in range(0, width, BLOCK):
             v1, u1 = min(v0 + BLOCK, height) - 1, min(u0 + BLOCK, width) - 1
@@ -168,8 +200,8 @@ def _view(rot, origin, intrinsics, width, height, max_range, z, x0, y0, cell_x, 
                     dx, dy, dz = _pixel_ray(rot, intrinsics, u, v)
                     hxy = math.hypot(dx, dy)
                     t_max = max_range / hxy if hxy > 0 else math.inf
-                    _cast_one(z, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, origin[0], origin[1],
-                              origin[2], dx, dy, dz, t_max, floor_z, out_xyz, status, v * width + u)
+                    _cast_one(z, finite, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, origin[0],
+                              origin[1], origin[2], camera, dx, dy, dz, t_max, floor_z, out_xyz, status, v * width + u)
 
 
 def view_points(grid, rot: np.ndarray, origin, intrinsics, width: int, height: int, max_range: float,
@@ -192,13 +224,13 @@ def view_points(grid, rot: np.ndarray, origin, intrinsics, width: int, height: i
         and how each ray ended.
     """
     m = width * height
-    xyz, status = np.full((m, 3), np.nan), np.zeros(m, np.int8)
+    xyz, status = np.empty((m, 3)), np.empty(m, np.int8)  # the kernel writes every row
     top = grid.top()
     f64 = np.float64
     z, x0, y0, cx, cy, pyr, offsets, lrows, lcols = _grid_args(grid)
     _view(np.ascontiguousarray(rot, f64), np.asarray(origin, f64), np.asarray(intrinsics, f64), int(width),
-          int(height), float(max_range), z, x0, y0, cx, cy, np.nan if top is None else float(top), pyr, offsets, lrows,
-          lcols, bool(bounds), xyz, status)
+          int(height), float(max_range), z, grid.all_finite(), x0, y0, cx, cy, np.nan if top is None else float(top),
+          pyr, offsets, lrows, lcols, bool(bounds), xyz, status)
     return xyz, status
 
 
@@ -216,7 +248,7 @@ def _blocked(o, s, top, z, x0, y0, cell_x, cell_y, pyr, offsets, lrows, lcols, t
             status[k] = HIT
         else:
             t_end = min(max((top - oz) / dz, 0.0), domain_exit(rows, cols, c0, r0, dc, dr))
-            status[k] = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, 0.0, t_end, min(NEAR_LEVEL, len(offsets) - 1))[0]
+            status[k] = first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, 0.0, t_end, 0)[0]
 
 
 def blocked(o, towards, grid, tol: float) -> np.ndarray:
@@ -262,11 +294,21 @@ def heights(grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 @_jit
 def _facing(z, x0, y0, cell_x, cell_y, x, y, s, e, out):
+    rows, cols = z.shape
+    # a point this far inside the grid (cell-centre units) has its four neighbours e either side on it, rounding
+    # of their coordinates included: _height_at's bounds need no checking there
+    mc, mr = e / abs(cell_x) * (1 + 1e-6) + 1e-6, e / abs(cell_y) * (1 + 1e-6) + 1e-6
     for k in range(x.shape[0]):
         xa, xb, ya, yb = x[k] + e, x[k] - e, y[k] + e, y[k] - e
         r, c = (y0 - y[k]) / cell_y - 0.5, (x[k] - x0) / cell_x - 0.5
-        gx = (_height_at(z, (xa - x0) / cell_x - 0.5, r) - _height_at(z, (xb - x0) / cell_x - 0.5, r)) / (2 * e)
-        gy = (_height_at(z, c, (y0 - ya) / cell_y - 0.5) - _height_at(z, c, (y0 - yb) / cell_y - 0.5)) / (2 * e)
+        ca, cb = (xa - x0) / cell_x - 0.5, (xb - x0) / cell_x - 0.5
+        ra, rb = (y0 - ya) / cell_y - 0.5, (y0 - yb) / cell_y - 0.5
+        if c - mc >= -0.5 and r - mr >= -0.5 and c + mc <= cols - 0.5 and r + mr <= rows - 0.5:
+            gx = (_interpolate(z, ca, r) - _interpolate(z, cb, r)) / (2 * e)
+            gy = (_interpolate(z, c, ra) - _interpolate(z, c, rb)) / (2 * e)
+        else:
+            gx = (_height_at(z, ca, r) - _height_at(z, cb, r)) / (2 * e)
+            gy = (_height_at(z, c, ra) - _height_at(z, c, rb)) / (2 * e)
         gx = 0.0 if math.isnan(gx) else gx
         gy = 0.0 if math.isnan(gy) else gy
         out[k] = (s[2] - gx * s[0] - gy * s[1]) / math.sqrt(1.0 + gx * gx + gy * gy)
@@ -310,10 +352,11 @@ def cast(o, d, t_max, grid):
         (xyz, status): each ray's ground point (NaN where status is not HIT), and how it ended (terrain's codes).
     """
     m = len(o)
-    xyz, status = np.full((m, 3), np.nan), np.zeros(m, np.int8)
+    xyz, status = np.empty((m, 3)), np.empty(m, np.int8)  # the kernel writes every row
     top = grid.top()
     f64 = np.float64
     z, x0, y0, cx, cy, pyr, offsets, lrows, lcols = _grid_args(grid)
-    _march(np.ascontiguousarray(o, f64), np.ascontiguousarray(d, f64), np.ascontiguousarray(t_max, f64), z, x0, y0,
-           cx, cy, np.nan if top is None else float(top), pyr, offsets, lrows, lcols, xyz, status)
+    _march(np.ascontiguousarray(o, f64), np.ascontiguousarray(d, f64), np.ascontiguousarray(t_max, f64), z,
+           grid.all_finite(), x0, y0, cx, cy, np.nan if top is None else float(top), pyr, offsets, lrows, lcols, xyz,
+           status)
     return xyz, status

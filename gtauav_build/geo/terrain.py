@@ -155,6 +155,13 @@ class GridTerrain(Terrain):
             self._top = float(finite.max()) if finite.size else None
         return self._top
 
+    def all_finite(self) -> bool:
+        """Whether every height is a number far inside float64's range: then the bilinear height is a number
+        wherever the grid covers a point (computed once)."""
+        if not hasattr(self, "_all_finite"):
+            self._all_finite = bool(np.all(np.abs(self.z) < 1e300))
+        return self._all_finite
+
     def slope_near(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float] | None:
         """A slope bound that holds within ``reach`` metres (sideways) of each point, or None when the grid is in
         another CRS (the global :meth:`max_slope` serves then).
@@ -390,15 +397,30 @@ def cast_view(rot: np.ndarray, origin, intrinsics, width: int, height: int, terr
         Hits of width * height rays. On a DEM grid in the dataset's CRS the rays are made inside the compiled march
         (no per-pixel direction arrays); they equal geo/camera.pixel_rays turned by ``rot`` to the last bit or two.
     """
+    xyz, status = cast_view_xyz(rot, origin, intrinsics, width, height, terrain, max_range, bisections, tol)
+    return Hits(xyz[:, :2], xyz[:, 2], status)
+
+
+def cast_view_xyz(rot: np.ndarray, origin, intrinsics, width: int, height: int, terrain: Terrain, max_range: float,
+                  bisections: int = BISECTIONS, tol: float = TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`cast_view`'s ground points as one (width * height, 3) array of x, y, z (NaN where a ray has none) and
+    its status codes: the array the compiled march writes, not copied.
+
+    Args:
+        rot, origin, intrinsics, width, height, terrain, max_range, bisections, tol: as cast_view.
+
+    Returns:
+        (xyz, status).
+    """
     if _compiled_grid(terrain):
         from .march_grid import view_points
 
-        xyz, status = view_points(terrain, rot, origin, intrinsics, width, height, max_range)
-        return Hits(xyz[:, :2], xyz[:, 2], status)
+        return view_points(terrain, rot, origin, intrinsics, width, height, max_range)
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
     d = pixel_rays(u, v, *intrinsics) @ np.asarray(rot, np.float64).T
     o = np.broadcast_to(np.asarray(origin, np.float64), d.shape)
-    return cast_rays(o.reshape(-1, 3), d.reshape(-1, 3), terrain, max_range, bisections, tol)
+    hits = cast_rays(o.reshape(-1, 3), d.reshape(-1, 3), terrain, max_range, bisections, tol)
+    return np.concatenate([hits.xy, hits.z[:, None]], 1), hits.status
 
 
 def surface_facing(terrain: Terrain, x: np.ndarray, y: np.ndarray, s: np.ndarray) -> np.ndarray:

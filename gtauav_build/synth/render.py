@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import InputError, UsageError
 from ..geo.camera import rotation
-from ..geo.terrain import Terrain, cast_view
+from ..geo.terrain import Terrain, cast_view_xyz
 from ..tables.images import check_declared_raster
 from ..tiles.source import Mosaic
 from .sunlight import Sun, shade_view
@@ -116,9 +116,9 @@ def terrain_points(pose: dict, width: int, height: int, terrain: Terrain, max_ra
         (height, width, 3) ground x, y, z; NaN where the ray misses the ground or leaves the terrain.
     """
     rot = rotation([pose["roll"]], [pose["pitch"]], [pose["yaw"]])[0]
-    hits = cast_view(rot, (pose["x"], pose["y"], pose["cam_z"]), (pose["fx"], pose["fy"], pose["cx"], pose["cy"]),
-                     width, height, terrain, max_range, bisections=RENDER_BISECTIONS, tol=RENDER_TOLERANCE)
-    return np.concatenate([hits.xy, hits.z[:, None]], 1).reshape(height, width, 3)
+    xyz, _ = cast_view_xyz(rot, (pose["x"], pose["y"], pose["cam_z"]), (pose["fx"], pose["fy"], pose["cx"],
+                           pose["cy"]), width, height, terrain, max_range, RENDER_BISECTIONS, RENDER_TOLERANCE)
+    return xyz.reshape(height, width, 3)
 
 
 def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terrain | None = None,
@@ -148,7 +148,7 @@ def render_view(tex: Texture, pose: dict, width: int, height: int, terrain: Terr
         xyz = None
     else:
         xyz = terrain_points(pose, width, height, terrain)
-        g = xyz[..., :2]
+        g = xyz  # the kernels below read x and y only
     res = max(tex.res_x, tex.res_y)
     thresholds = _level_thresholds(res, len(tex.levels))
     finite, lo_x, lo_y, hi_x, hi_y, count, below, above = _ground_extent(np.ascontiguousarray(g), thresholds)
