@@ -136,8 +136,12 @@ def _pixel_ray(rot, intrinsics, u, v):
     """The unit direction of pixel centre (u + 1/2, v + 1/2): camera-frame ((u - cx) / fx, (v - cy) / fy, 1)
     turned by ``rot``, normalised."""
     fx, fy, cx, cy = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
-    rv = (v + 0.5 - cy) / fy
-    ru = (u + 0.5 - cx) / fx
+    return _turned_ray(rot, (u + 0.5 - cx) / fx, (v + 0.5 - cy) / fy)
+
+
+@_inline
+def _turned_ray(rot, ru, rv):
+    """The unit direction of camera-frame ray (ru, rv, 1) turned by ``rot``."""
     ex = ru * rot[0, 0] + rv * rot[0, 1] + rot[0, 2]
     ey = ru * rot[1, 0] + rv * rot[1, 1] + rot[1, 2]
     ez = ru * rot[2, 0] + rv * rot[2, 1] + rot[2, 2]
@@ -188,6 +192,9 @@ def _view(rot, origin, intrinsics, width, height, max_range, z, finite, x0, y0, 
     _march casts it, a BLOCK x BLOCK block of pixels at a time from the block's floor when ``bounds``."""
     rows, cols = z.shape
     camera = _camera(z, x0, y0, cell_x, cell_y, origin[0], origin[1], origin[2])
+    # _pixel_ray's camera-frame coordinates, once per column and row
+    ru = (np.arange(width) + 0.5 - intrinsics[2]) / intrinsics[0]
+    rv = (np.arange(height) + 0.5 - intrinsics[3]) / intrinsics[1]
     for v0 in range(0, height, BLOCK):
         for u0 in range(0, width, BLOCK):
             v1, u1 = min(v0 + BLOCK, height) - 1, min(u0 + BLOCK, width) - 1
@@ -197,7 +204,7 @@ def _view(rot, origin, intrinsics, width, height, max_range, z, finite, x0, y0, 
                                        offsets, lrows, lcols, rows, cols)
             for v in range(v0, v1 + 1):
                 for u in range(u0, u1 + 1):
-                    dx, dy, dz = _pixel_ray(rot, intrinsics, u, v)
+                    dx, dy, dz = _turned_ray(rot, ru[u], rv[v])
                     hxy = math.hypot(dx, dy)
                     t_max = max_range / hxy if hxy > 0 else math.inf
                     _cast_one(z, finite, x0, y0, cell_x, cell_y, top, pyr, offsets, lrows, lcols, origin[0],

@@ -222,7 +222,8 @@ def _median_level(count, below, above, res: float, levels: int) -> int:
 def _ground_extent(g, thresholds):
     """Whether every ground point is finite, their bounds (min x, min y, max x, max y), and for the distances between
     horizontal and vertical neighbours (the view's ground pixel sizes) how many fall between consecutive
-    ``thresholds`` (bin j: at least j of them reached), each bin's largest and smallest."""
+    ``thresholds`` (bin j: at least j of them reached), each bin's largest and smallest (one pass: what it
+    gathers is meaningless, and not used, once a point is not finite)."""
     h, w = g.shape[0], g.shape[1]
     lo_x, lo_y, hi_x, hi_y = np.inf, np.inf, -np.inf, -np.inf
     bins = len(thresholds) + 1
@@ -233,18 +234,22 @@ def _ground_extent(g, thresholds):
             if not (np.isfinite(x) and np.isfinite(y)):
                 return False, lo_x, lo_y, hi_x, hi_y, count, below, above
             lo_x, hi_x, lo_y, hi_y = min(lo_x, x), max(hi_x, x), min(lo_y, y), max(hi_y, y)
-    for i in range(h):
-        for j in range(w):
-            for di, dj in ((0, 1), (1, 0)):
-                if i + di < h and j + dj < w:
-                    a, b = g[i + di, j + dj, 0] - g[i, j, 0], g[i + di, j + dj, 1] - g[i, j, 1]
-                    s = np.sqrt(a * a + b * b)
-                    k = 0
-                    while k < bins - 1 and s >= thresholds[k]:
-                        k += 1
-                    count[k] += 1
-                    below[k], above[k] = max(below[k], s), min(above[k], s)
+            if j + 1 < w:
+                _bin_spacing(g[i, j + 1, 0] - x, g[i, j + 1, 1] - y, thresholds, count, below, above)
+            if i + 1 < h:
+                _bin_spacing(g[i + 1, j, 0] - x, g[i + 1, j, 1] - y, thresholds, count, below, above)
     return True, lo_x, lo_y, hi_x, hi_y, count, below, above
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bin_spacing(a, b, thresholds, count, below, above):
+    """One neighbour distance sqrt(a^2 + b^2) into _ground_extent's bins."""
+    s = np.sqrt(a * a + b * b)
+    k = 0
+    while k < len(thresholds) and s >= thresholds[k]:
+        k += 1
+    count[k] += 1
+    below[k], above[k] = max(below[k], s), min(above[k], s)
 
 
 @numba.njit(cache=True, nogil=True)
