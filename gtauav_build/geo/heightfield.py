@@ -32,6 +32,9 @@ KERNEL_SOURCES = {"ray_status.py": "4a3d24cecf066434"}
 SHIFT = 3  # a pyramid node holds 2^SHIFT x 2^SHIFT nodes of the level below
 BRANCH = 1 << SHIFT
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero checks in the loop
+# the walk and its patch test compiled into their callers: a call per ray and per patch, its arguments spilled,
+# cost a view on a DSM about a tenth of its time
+_inline = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
 
 
 def max_pyramid(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -72,7 +75,7 @@ def _fraction(k, n, c0, dc, t):
     return j, c0 + t * dc - j, dc
 
 
-@_jit
+@_inline
 def _patch_hit(z, kc, kr, c0, r0, dc, dr, oz, dz, t, t_out):
     """Where the ray meets square (kc, kr)'s patch over [t, t_out]: (HIT, t_hit), (LOST, t) at a patch with a
     corner of no data, else (FAR, t_out) for no meeting here."""
@@ -138,7 +141,7 @@ def _next_square(kc, kr, c0, r0, dc, dr, t, ec, er, shift, rows, cols, slack_c, 
     return _square(c0, dc, t, cols), _square(r0, dr, t, rows)
 
 
-@_jit
+@_inline
 def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end, level):
     """The first meeting of a ray with the grid between t and t_end, walking the maximum pyramid from ``level``.
 
