@@ -17,7 +17,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gtauav_build.matching.features import column_argmax, mutual_nearest  # noqa: E402
+from gtauav_build.matching.argmax import column_argmax  # noqa: E402
+from gtauav_build.matching.features import mutual_nearest  # noqa: E402
 
 
 def numpy_form(a, b, min_similarity):

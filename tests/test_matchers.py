@@ -9,7 +9,10 @@ issue, SHA-256 computed here from the wheels).
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -19,8 +22,9 @@ from gtauav_build.errors import InputError, UsageError
 from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov, rotation
 from gtauav_build.geo.footprint import footprints, project_pixels
 from gtauav_build.matching import learned
+from gtauav_build.matching.argmax import column_argmax
 from gtauav_build.matching.estimate import QueryCamera, locate
-from gtauav_build.matching.features import column_argmax, mutual_nearest
+from gtauav_build.matching.features import mutual_nearest
 from gtauav_build.matching.ground_view import footprint_box, ground_homography, ground_warp, turn_about_centre
 from gtauav_build.matching.match import Detector, DroneView, MatchOptions, fit_view, rematch
 from gtauav_build.matching.registry import MATCHERS, spec_of
@@ -31,6 +35,7 @@ from gtauav_build.synth.style import apply_style
 from . import test_localize
 from .conftest import invoke
 
+ROOT = Path(__file__).resolve().parents[1]
 world = test_localize.world  # the same seeded world and tiles as tests/test_localize.py
 
 W, H, HFOV, VFOV = 320, 240, 60.0, 46.8
@@ -91,6 +96,27 @@ def test_mutual_nearest_against_a_loop():
     ia, ib, s = mutual_nearest(a, b, 0.2)
     assert set(zip(ia.tolist(), ib.tolist())) == want and len(want) > 3
     np.testing.assert_allclose(s, [a[i] @ b[j] for i, j in zip(ia, ib)], rtol=1e-6)
+
+
+def test_a_classical_matcher_loads_no_numba():
+    """SIFT's localize process imports the matching modules and matches without numba (65 MB of a process whose
+    peak is bounded at 1 GB): the compiled column argmax is loaded by mutual nearest matching only."""
+    probe = """
+import sys
+import numpy as np
+from gtauav_build.matching import run, registry  # noqa: F401
+from gtauav_build.matching.match import Detector, MatchOptions
+from gtauav_build.matching.features import mutual_nearest
+det = Detector(MatchOptions(matcher="sift"), threads=1)
+img = (np.random.default_rng(0).random((160, 160)) * 255).astype(np.uint8)
+a = det.extractor.extract(img)
+det.matcher.match(a, a)
+assert len(a) > 20 and "numba" not in sys.modules, sorted(m for m in sys.modules if m.startswith("numba"))[:3]
+mutual_nearest(np.eye(3), np.eye(3), 0.5)
+assert "numba" in sys.modules
+"""
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
 
 
 def test_column_argmax_is_numpys_with_ties_and_nans():

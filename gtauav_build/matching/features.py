@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import cv2
-import numba
 import numpy as np
 
 
@@ -113,6 +112,8 @@ def mutual_nearest(a: np.ndarray, b: np.ndarray, min_similarity: float,
     """
     if not len(a) or not len(b):
         return np.empty(0, int), np.empty(0, int), np.empty(0, np.float32)
+    from .argmax import column_argmax  # numba, loaded only by the matchers that need it (65 MB a process)
+
     sim = a @ b.T
     best_b = sim.argmax(axis=1)
     best_a = column_argmax(sim)
@@ -125,23 +126,6 @@ def mutual_nearest(a: np.ndarray, b: np.ndarray, min_similarity: float,
         d1, d2 = np.sqrt(np.maximum(2 - 2 * s, 0)), np.sqrt(np.maximum(2 - 2 * second, 0))
         keep &= d1 < ratio * d2
     return ia[keep], ib[keep], s[keep].astype(np.float32)
-
-
-@numba.njit(cache=True, nogil=True)
-def column_argmax(m: np.ndarray) -> np.ndarray:
-    """``m.argmax(axis=0)`` of a 2-D array with rows, the same indices (the first maximum, the first NaN where a
-    column has one), in one pass along the rows: numpy walks down each column of a row-major array, 3x slower on
-    2048 x 1844 similarities (benchmarks/bench_mutual_nearest.py)."""
-    best = m[0].copy()
-    arg = np.zeros(m.shape[1], np.int64)
-    for i in range(1, m.shape[0]):
-        row = m[i]
-        for j in range(m.shape[1]):
-            x, y = row[j], best[j]
-            up = x > y or (x != x and y == y)  # larger, or the column's first NaN (numpy's rule)
-            best[j] = x if up else y
-            arg[j] = i if up else arg[j]
-    return arg
 
 
 class MutualNearestMatcher:
