@@ -2,6 +2,7 @@
 
 import os
 import socket
+import sys
 
 import pytest
 import torch
@@ -49,6 +50,16 @@ def worker(rank, size, port, out):
         torch.save({"loss": loss.detach(), "grad": model.module.weight.grad.clone()}, out)
     dist.barrier()
     dist.destroy_process_group()
+    _exit_without_teardown()
+
+
+def _exit_without_teardown():
+    """End a spawned rank once its work is done, as `gtauav` ends its process (os._exit): in the interpreter's
+    teardown a gloo thread still joinable aborted a rank now and then ("terminate called without an active
+    exception", SIGABRT: 1 suite run in several), failing a test whose results were already written."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 @pytest.mark.slow
@@ -96,6 +107,7 @@ def cache_worker(rank, size, port, out):
     del net  # its reducer holds the group: destroyed after the group, gloo's threads aborted the process (SIGABRT)
     dist.barrier()
     dist.destroy_process_group()
+    _exit_without_teardown()
 
 
 @pytest.mark.slow
