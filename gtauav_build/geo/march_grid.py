@@ -37,10 +37,14 @@ NEAR_LEVEL = 1  # the pyramid level a ray starts its walk at from its block's bo
 @_inline
 def _height_at(z, c, r):
     """GridTerrain.height at cell-centre coordinates (c, r): column and row, 0 at the first cell's centre."""
+    return _interpolate(z, c, r) if _on_grid(z, c, r) else np.nan
+
+
+@_inline
+def _on_grid(z, c, r):
+    """Whether (c, r) is within the grid's coverage, its outer half cells included (False for NaN)."""
     rows, cols = z.shape
-    if not (c >= -0.5 and r >= -0.5 and c <= cols - 0.5 and r <= rows - 0.5):
-        return np.nan
-    return _interpolate(z, c, r)
+    return c >= -0.5 and r >= -0.5 and c <= cols - 0.5 and r <= rows - 0.5
 
 
 @_inline
@@ -61,10 +65,7 @@ def _interpolate(z, c, r):
 def _covered(z, finite, c, r):
     """Whether _height_at(z, c, r) is a number: on a grid whose heights are all finite (``finite``), whether (c, r)
     is on it, without interpolating."""
-    if finite:
-        rows, cols = z.shape
-        return c >= -0.5 and r >= -0.5 and c <= cols - 0.5 and r <= rows - 0.5
-    return not math.isnan(_height_at(z, c, r))
+    return _on_grid(z, c, r) if finite else not math.isnan(_height_at(z, c, r))
 
 
 @_inline
@@ -311,6 +312,7 @@ def _facing(z, x0, y0, cell_x, cell_y, x, y, s, e, out):
         ca, cb = (xa - x0) / cell_x - 0.5, (xb - x0) / cell_x - 0.5
         ra, rb = (y0 - ya) / cell_y - 0.5, (y0 - yb) / cell_y - 0.5
         if c - mc >= -0.5 and r - mr >= -0.5 and c + mc <= cols - 0.5 and r + mr <= rows - 0.5:
+            # spelled out twice: one helper choosing by a flag measured 1.2x slower (the choice stayed in the loop)
             gx = (_interpolate(z, ca, r) - _interpolate(z, cb, r)) / (2 * e)
             gy = (_interpolate(z, c, ra) - _interpolate(z, c, rb)) / (2 * e)
         else:
