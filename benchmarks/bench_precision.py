@@ -7,6 +7,11 @@ Each (precision, seed) trains the demo's own recipe (pipeline/demo.py `train_opt
 96 px, --freeze 2, 20 epochs on the positive pairs) and is scored by eval's code on RUN/last.pt, in fp32,
 as the demo scores it. Runs are kept under PREC/runs/<precision>-s<seed>/ and a rerun skips finished ones.
 
+--emulate trains bf16 and fp16 with learn/emulate.py (their values, fp32's kernels; runs under
+PREC/runs/<precision>-emulated-s<seed>/): on a CPU without native bf16 or fp16 a step runs about 1.4x
+fp32's time instead of 10x, and the numbers are a GPU's (fp32 accumulation, one rounding) rather than
+those of torch's reference CPU kernel, whose convolution backward rounds along the way.
+
 Printed: R@1 and AP per seed; fp32's own spread over seeds (the yardstick); per reduced precision, the
 gap to fp32 paired by seed (fp32 minus it, so positive means fp32 is better) with its standard error,
 the worst seed, and the verdict of the issue's targets (mean gap at most 1.5 points, no seed more than 4
@@ -28,24 +33,38 @@ sys.path.insert(0, str(ROOT))
 MAX_MEAN_GAP, MAX_SEED_GAP = 1.5, 4.0  # points of R@1 / AP (#39's targets)
 
 
-def one_run(dataset: Path, out: Path, precision: str, seed: int) -> dict:
-    """Train and score one (precision, seed), or read its result.json when it is done."""
+def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool = False) -> dict:
+    """Train and score one (precision, seed), or read its result.json when it is done.
+
+    Args:
+        dataset: the quick demo's dataset.
+        out: the benchmark's folder (runs/ under it).
+        precision: fp32, bf16 or fp16.
+        seed: the training's seed.
+        emulate: train a reduced precision under learn/emulate.py's fp32 kernels (its own run folder).
+    """
+    import contextlib
+
     from gtauav_build.evaluate.run import EvalOptions, evaluate
+    from gtauav_build.learn.emulate import reduced_precision_kernels
     from gtauav_build.learn.train import read_history, train
     from gtauav_build.pipeline.demo import QUICK, train_options
     from gtauav_build.tables.atomic import write_text_atomic
 
-    folder = out / "runs" / f"{precision}-s{seed}"
+    emulate = emulate and precision != "fp32"
+    folder = out / "runs" / f"{precision}{'-emulated' if emulate else ''}-s{seed}"
     done = folder / "result.json"
     if done.exists():
         return json.loads(done.read_text())
     opts = train_options(QUICK, seed, precision=precision)
     history = read_history(folder)
     if not (history and history[-1]["epoch"] == opts.epochs - 1):
-        train(dataset, folder, opts, resume=(folder / "last.pt").exists())
+        with reduced_precision_kernels() if emulate else contextlib.nullcontext():
+            train(dataset, folder, opts, resume=(folder / "last.pt").exists())
         history = read_history(folder)
     res = evaluate(dataset, folder / "eval", EvalOptions(), checkpoint=folder / "last.pt", overwrite=True)
-    row = {"precision": precision, "seed": seed, "recall@1": res["metrics"]["recall@1"], "ap": res["metrics"]["ap"],
+    row = {"precision": precision, "kernels": "emulated" if emulate else "native", "seed": seed,
+           "recall@1": res["metrics"]["recall@1"], "ap": res["metrics"]["ap"],
            "queries": res["metrics"]["queries"], "train_seconds": sum(h.get("seconds", 0.0) for h in history),
            "final_loss": history[-1]["loss"], "temperature": history[-1]["temperature"]}
     write_text_atomic(done, json.dumps(row, indent=2) + "\n")
@@ -72,19 +91,23 @@ def main() -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--precisions", default="fp32,bf16,fp16")
+    ap.add_argument("--emulate", action="store_true",
+                    help="train bf16 / fp16 under learn/emulate.py: their values, fp32's kernels (a CPU without native "
+                         "bf16 or fp16 runs them about 10x slower than fp32; emulated about 1.4x)")
     args = ap.parse_args()
     from gtauav_build.log import configure
 
     configure(0)
     seeds = [int(s) for s in args.seeds.split(",")]
     precisions = [p.strip() for p in args.precisions.split(",")]
-    rows = {(p, s): one_run(args.dataset, args.out, p, s) for s in seeds for p in precisions}
+    rows = {(p, s): one_run(args.dataset, args.out, p, s, args.emulate) for s in seeds for p in precisions}
 
     print(f"\n{'seed':>4} " + " ".join(f"{p + ' R@1':>10} {p + ' AP':>9} {p + ' s':>8}" for p in precisions))
     for s in seeds:
         print(f"{s:>4} " + " ".join(f"{100 * rows[p, s]['recall@1']:>9.2f}% {100 * rows[p, s]['ap']:>8.2f}% "
                                     f"{rows[p, s]['train_seconds']:>8.0f}" for p in precisions))
-    summary = {"dataset": str(args.dataset), "seeds": seeds, "runs": [rows[k] for k in rows], "gaps": {}}
+    summary = {"dataset": str(args.dataset), "seeds": seeds, "emulated": args.emulate, "runs": list(rows.values()),
+               "gaps": {}}
     for metric in ("recall@1", "ap"):
         ref = np.array([rows["fp32", s][metric] for s in seeds])
         print(f"\n{metric}: fp32 {100 * ref.mean():.2f}% mean, {100 * ref.std(ddof=1):.2f} points sd over seeds "
