@@ -1,7 +1,7 @@
 """Does training in bf16 or fp16 hold up against fp32? Paired seeds on the quick demo's recipe (#39).
 
     gtauav demo --quick --out Q --epochs 1          # the quick demo's dataset (Q/dataset)
-    python benchmarks/bench_precision.py Q/dataset --out PREC --seeds 0,1,2,3,4
+    python benchmarks/bench_precision.py Q/dataset --out PREC --seeds 0,1,2,3,4 --emulate --holdout 1000
 
 Each (precision, seed) trains the demo's own recipe (pipeline/demo.py `train_options`: EfficientNet-Lite0,
 96 px, --freeze 2, 20 epochs on the positive pairs) and is scored by eval's code on RUN/last.pt, in fp32,
@@ -11,6 +11,10 @@ as the demo scores it. Runs are kept under PREC/runs/<precision>-s<seed>/ and a 
 PREC/runs/<precision>-emulated-s<seed>/): on a CPU without native bf16 or fp16 a step runs about 1.4x
 fp32's time instead of 10x, and the numbers are a GPU's (fp32 accumulation, one rounding) rather than
 those of torch's reference CPU kernel, whose convolution backward rounds along the way.
+
+--holdout N scores every run on N more queries of the same world too (built once beside DATASET, all in
+the test split): on the demo's 105 test queries one query is a point of R@1, and seeds' gaps of 8 points
+there came to about 1 on 993 held-out queries.
 
 Printed: R@1 and AP per seed; fp32's own spread over seeds (the yardstick); per reduced precision, the
 gap to fp32 paired by seed (fp32 minus it, so positive means fp32 is better) with its standard error,
@@ -31,10 +35,49 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 MAX_MEAN_GAP, MAX_SEED_GAP = 1.5, 4.0  # points of R@1 / AP (#39's targets)
+HOLDOUT_SEED = 1000  # the held-out queries' poses, suns and style draws (the demo's world keeps its own seed)
 
 
-def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool = False) -> dict:
-    """Train and score one (precision, seed), or read its result.json when it is done.
+def holdout_dataset(dataset: Path, n: int) -> Path:
+    """``n`` more queries over the world the quick demo left beside DATASET (Q/world-*.tif), drawn with
+    HOLDOUT_SEED (poses, suns, the style) and all in the test split, over the same tiles: the demo's own test
+    split is about 105 queries, where one query is a point of R@1. Built once into Q/holdout-<n>/dataset.
+    """
+    from gtauav_build.pairing.build import PairOptions, build_pairs
+    from gtauav_build.pipeline.demo import QUICK
+    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
+    from gtauav_build.synth.render_run import RenderOptions, render_poses
+    from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
+    from gtauav_build.tiles.source import open_mosaic
+
+    q = dataset.parent
+    out = q / f"holdout-{n}"
+    if (out / "dataset" / "pairs.parquet").exists():
+        return out / "dataset"
+    views = sorted(q.glob(f"world-seed*-{QUICK.size}px.tif"))
+    if len(views) != 1:
+        raise SystemExit(f"--holdout needs the quick demo's world beside {dataset} (found {len(views)} files)")
+    stem = views[0].with_suffix("")
+    dsm, dem = Path(f"{stem}-dsm.tif"), Path(f"{stem}-dem.tif")
+    second = dsm.exists()  # the second world: views in 3D from the DSM, the satellite side its true ortho
+    satellite = Path(f"{stem}-satellite.tif") if second else views[0]
+    with open_mosaic(satellite) as src:
+        build_pyramid(src, out / "dataset", TileOptions(zooms=list(QUICK.zooms), offsets=[0, 128]), overwrite=True)
+        bounds = src.bounds
+    ranges = PoseRanges(alt=QUICK.alt, width=QUICK.view[0], height=QUICK.view[1])
+    write_poses(out / "poses.csv", sample_poses(bounds, n, seed=HOLDOUT_SEED, ranges=ranges), overwrite=True)
+    render_poses(out / "dataset", views[0], out / "poses.csv",
+                 RenderOptions(style="mild", seed=HOLDOUT_SEED, dem=dem if second else None,
+                               dsm=dsm if second else None), overwrite=True)
+    build_pairs(out / "dataset", out / "poses.csv",
+                PairOptions(seed=HOLDOUT_SEED, dem=dem if second else None, test_fraction=1.0), overwrite=True)
+    return out / "dataset"
+
+
+def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool = False,
+            holdout: Path | None = None) -> dict:
+    """Train and score one (precision, seed), or read its result.json when it is done (scoring it on
+    ``holdout`` too when that is new to it).
 
     Args:
         dataset: the quick demo's dataset.
@@ -42,6 +85,7 @@ def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool =
         precision: fp32, bf16 or fp16.
         seed: the training's seed.
         emulate: train a reduced precision under learn/emulate.py's fp32 kernels (its own run folder).
+        holdout: the held-out queries' dataset (:func:`holdout_dataset`), or None.
     """
     import contextlib
 
@@ -55,7 +99,11 @@ def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool =
     folder = out / "runs" / f"{precision}{'-emulated' if emulate else ''}-s{seed}"
     done = folder / "result.json"
     if done.exists():
-        return json.loads(done.read_text())
+        row = json.loads(done.read_text())
+        if holdout is not None and "holdout_recall@1" not in row:
+            row.update(_holdout_metrics(holdout, folder))
+            write_text_atomic(done, json.dumps(row, indent=2) + "\n")
+        return row
     opts = train_options(QUICK, seed, precision=precision)
     history = read_history(folder)
     if not (history and history[-1]["epoch"] == opts.epochs - 1):
@@ -67,8 +115,17 @@ def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool =
            "recall@1": res["metrics"]["recall@1"], "ap": res["metrics"]["ap"],
            "queries": res["metrics"]["queries"], "train_seconds": sum(h.get("seconds", 0.0) for h in history),
            "final_loss": history[-1]["loss"], "temperature": history[-1]["temperature"]}
+    if holdout is not None:
+        row.update(_holdout_metrics(holdout, folder))
     write_text_atomic(done, json.dumps(row, indent=2) + "\n")
     return row
+
+
+def _holdout_metrics(holdout: Path, folder: Path) -> dict:
+    from gtauav_build.evaluate.run import EvalOptions, evaluate
+
+    res = evaluate(holdout, folder / "eval-holdout", EvalOptions(), checkpoint=folder / "last.pt", overwrite=True)
+    return {f"holdout_{k}": res["metrics"][k] for k in ("recall@1", "ap", "queries")}
 
 
 def verdict(gaps: dict) -> str:
@@ -85,6 +142,33 @@ def gaps_of(base: np.ndarray, other: np.ndarray) -> dict:
     return {**e, "worst": float(np.max(100 * (base - other)))}
 
 
+def _print_runs(rows: dict, seeds: list, precisions: list, metrics: list) -> None:
+    short = {"recall@1": "R@1", "ap": "AP", "holdout_recall@1": "hR@1", "holdout_ap": "hAP"}
+    print(f"\n{'seed':>4} " + " ".join(f"{p + ' ' + short[m]:>13}" for p in precisions for m in metrics)
+          + " " + " ".join(f"{p + ' s':>8}" for p in precisions))
+    for s in seeds:
+        print(f"{s:>4} " + " ".join(f"{100 * rows[p, s][m]:>12.2f}%" for p in precisions for m in metrics)
+              + " " + " ".join(f"{rows[p, s]['train_seconds']:>8.0f}" for p in precisions))
+
+
+def _print_gaps(rows: dict, seeds: list, precisions: list, metric: str) -> dict:
+    """Print and return each reduced precision's paired gap to fp32 on ``metric``."""
+    ref = np.array([rows["fp32", s][metric] for s in seeds])
+    print(f"\n{metric}: fp32 {100 * ref.mean():.2f}% mean, {100 * ref.std(ddof=1):.2f} points sd over seeds "
+          "(the yardstick)" if len(seeds) > 1 else f"\n{metric}: fp32 {100 * ref.mean():.2f}%")
+    out = {}
+    for p in precisions:
+        if p == "fp32":
+            continue
+        other = np.array([rows[p, s][metric] for s in seeds])
+        g = gaps_of(ref, other)
+        out[f"{p} {metric}"] = {**g, "target": verdict(g)}
+        print(f"  {p}: {100 * other.mean():.2f}% mean; gap to fp32 {g['mean']:+.2f} +- {g['se']:.2f} points "
+              f"(se), worst seed {g['worst']:+.2f}; {g['verdict']} beyond 2 se; target "
+              f"(<= {MAX_MEAN_GAP}, worst <= {MAX_SEED_GAP}): {verdict(g)}")
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset", type=Path)
@@ -94,33 +178,23 @@ def main() -> int:
     ap.add_argument("--emulate", action="store_true",
                     help="train bf16 / fp16 under learn/emulate.py: their values, fp32's kernels (a CPU without native "
                          "bf16 or fp16 runs them about 10x slower than fp32; emulated about 1.4x)")
+    ap.add_argument("--holdout", type=int, default=0, metavar="N",
+                    help="also score every run on N more queries of the demo's world, drawn with another seed "
+                         "(built once beside DATASET); the demo's own test split is about 105 queries")
     args = ap.parse_args()
     from gtauav_build.log import configure
 
     configure(0)
     seeds = [int(s) for s in args.seeds.split(",")]
     precisions = [p.strip() for p in args.precisions.split(",")]
-    rows = {(p, s): one_run(args.dataset, args.out, p, s, args.emulate) for s in seeds for p in precisions}
-
-    print(f"\n{'seed':>4} " + " ".join(f"{p + ' R@1':>10} {p + ' AP':>9} {p + ' s':>8}" for p in precisions))
-    for s in seeds:
-        print(f"{s:>4} " + " ".join(f"{100 * rows[p, s]['recall@1']:>9.2f}% {100 * rows[p, s]['ap']:>8.2f}% "
-                                    f"{rows[p, s]['train_seconds']:>8.0f}" for p in precisions))
-    summary = {"dataset": str(args.dataset), "seeds": seeds, "emulated": args.emulate, "runs": list(rows.values()),
-               "gaps": {}}
-    for metric in ("recall@1", "ap"):
-        ref = np.array([rows["fp32", s][metric] for s in seeds])
-        print(f"\n{metric}: fp32 {100 * ref.mean():.2f}% mean, {100 * ref.std(ddof=1):.2f} points sd over seeds "
-              "(the yardstick)" if len(seeds) > 1 else f"\n{metric}: fp32 {100 * ref.mean():.2f}%")
-        for p in precisions:
-            if p == "fp32":
-                continue
-            other = np.array([rows[p, s][metric] for s in seeds])
-            g = gaps_of(ref, other)
-            summary["gaps"][f"{p} {metric}"] = {**g, "target": verdict(g)}
-            print(f"  {p}: {100 * other.mean():.2f}% mean; gap to fp32 {g['mean']:+.2f} +- {g['se']:.2f} points "
-                  f"(se), worst seed {g['worst']:+.2f}; {g['verdict']} beyond 2 se; target "
-                  f"(<= {MAX_MEAN_GAP}, worst <= {MAX_SEED_GAP}): {verdict(g)}")
+    holdout = holdout_dataset(args.dataset, args.holdout) if args.holdout else None
+    rows = {(p, s): one_run(args.dataset, args.out, p, s, args.emulate, holdout) for s in seeds for p in precisions}
+    metrics = ["recall@1", "ap"] + (["holdout_recall@1", "holdout_ap"] if holdout else [])
+    _print_runs(rows, seeds, precisions, metrics)
+    summary = {"dataset": str(args.dataset), "holdout": str(holdout) if holdout else None, "seeds": seeds,
+               "emulated": args.emulate, "runs": list(rows.values()), "gaps": {}}
+    for metric in metrics:
+        summary["gaps"].update(_print_gaps(rows, seeds, precisions, metric))
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return 0
 
