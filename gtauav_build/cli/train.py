@@ -82,9 +82,9 @@ Examples:
               help="Gradient norm clipping.")
 @click.option("--warmup-epochs", type=Finite(0, None), default=0.5, show_default=True,
               help="Linear warm-up, in (fractional) epochs, before the cosine decay.")
-@precision_choice("Autocast precision of the backbones (the loss is fp32 always); auto: bf16 on GPUs that have it, "
-                  "fp32 on the CPU and for backbones with BatchNorm (bf16 moves their embeddings by 10-17%, "
-                  "docs/training.md); fp16 scales the loss.")
+@precision_choice("Autocast precision of the backbones (the loss is fp32 always); auto: bf16 on GPUs that have it "
+                  "(fp16 on others), fp32 on the CPU; fp16 scales the loss. Five paired seeds of the quick demo "
+                  "trained to fp32's accuracy in either (docs/training.md, \"Precision\").")
 @click.option("--grad-checkpointing", is_flag=True,
               help="timm's activation checkpointing: less memory for about a third more compute.")
 @click.option("--grad-cache", type=click.IntRange(0), default=0, show_default=True, metavar="CHUNK",

@@ -185,7 +185,7 @@ def embed_images(model, paths, view: str, batch_size: int, device, progress=None
         device: the torch device.
         progress: called with the number of images done per batch.
         precision: autocast of the backbone (auto: bf16 on GPUs that have it for a model without BatchNorm,
-            fp32 otherwise: learn/step.py resolve_precision); the normalisation runs in fp32.
+            fp32 otherwise: learn/step.py resolve_precision, embedding); the normalisation runs in fp32.
 
     Returns:
         float32 (N, D).

@@ -32,22 +32,26 @@ from . import distributed as D
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
-def resolve_precision(precision: str, device: torch.device, model: torch.nn.Module | None = None) -> str:
-    """'auto' as bf16 on a GPU that supports it (fp16 on an older one) for a model without BatchNorm, fp32 on
-    the CPU and for a BatchNorm model (``model`` None counts as one without); others as given.
+def resolve_precision(precision: str, device: torch.device, model: torch.nn.Module | None = None,
+                      training: bool = False) -> str:
+    """'auto' on a GPU as bf16 where it has it (fp16 on an older one) to train any model and to embed with a model
+    without BatchNorm (``model`` None counts as one without); fp32 on the CPU and to embed with a BatchNorm
+    model; other precisions as given.
 
-    Why BatchNorm models stay fp32 (docs/training.md, "Precision"): on the quick demo's EfficientNet-Lite0
-    a bf16 forward moves the embedding by 10-17% (relative L2) from fp32's in train mode and fp16 by 1.4-2%,
-    where ViT-Tiny and ConvNeXt-Atto (LayerNorm) move by 0.6% and 0.4% in bf16.
+    Why (docs/training.md, "Precision"): trained in bf16 or fp16, the quick demo's EfficientNet-Lite0 (BatchNorm)
+    reaches fp32's accuracy over five paired seeds (bf16's R@1 0.00 +- 0.72 points from fp32's, fp16's -0.43 +-
+    0.42, on 993 held-out queries); embedding with it in bf16 moves its eval-mode embedding by 3.8-4% from fp32's
+    and has not been scored, where ViT-Tiny's and ConvNeXt-Atto's (LayerNorm) move by 0.6% and 0.4%.
 
     Args:
         precision: auto, fp32, bf16 or fp16.
         device: the torch device.
         model: the model that will run under it (auto looks for BatchNorm), or None.
+        training: for training steps (True) or for embedding images (False).
     """
     if precision != "auto":
         return precision
-    if device.type != "cuda" or (model is not None and has_batchnorm(model)):
+    if device.type != "cuda" or (not training and model is not None and has_batchnorm(model)):
         return "fp32"
     return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
 

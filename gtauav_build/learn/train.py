@@ -68,7 +68,7 @@ class TrainOptions:
     loader_workers: int = 0  # DataLoader worker processes; 0 loads in this process (benchmarks/bench_train.py --loader)
     max_steps: int | None = None  # stop early (tests, smoke runs)
     label_smoothing: float = 0.0  # mixes each InfoNCE target row with the uniform one (the official InfoNCE: 0.1)
-    precision: str = "auto"  # fp32 | bf16 | fp16 | auto (bf16 on GPUs that have it unless the model has BatchNorm)
+    precision: str = "auto"  # fp32 | bf16 | fp16 | auto (bf16 on GPUs that have it, fp16 on others; fp32 on the CPU)
     grad_checkpointing: bool = False  # timm's activation checkpointing: less memory, about a third more compute
     grad_cache: int = 0  # embed the batch in chunks of this many pairs (gradient cache); 0 = the whole batch at once
     recipe: str | None = None  # the named recipe the defaults came from (recipes.py), recorded with the run
@@ -364,7 +364,7 @@ def _train_epoch(net, model, loader, loss_fn, optim, sched, opts, epoch, step, d
     t0, seen, losses = time.perf_counter(), 0, []
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{opts.epochs}", unit="batch",
                disable=not progress_enabled() or rank != 0, leave=False)
-    precision = resolve_precision(opts.precision, device, model)
+    precision = resolve_precision(opts.precision, device, model, training=True)
     scaler = make_scaler(precision, device)
     for d, t, iou in bar:
         d = d.to(device, memory_format=torch.channels_last, non_blocking=True)
