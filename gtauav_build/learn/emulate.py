@@ -9,13 +9,15 @@ bf16's accuracy over five paired seeds would take hours per precision.
 ``reduced_precision_kernels()`` is a torch dispatch mode under which a
 convolution or matrix product whose tensors are bf16 (or fp16) is computed by
 fp32's kernels on those same values, and its results rounded back to bf16
-(fp16): what a GPU's tensor cores and oneDNN's bf16 kernels do (reduced-
-precision operands, fp32 accumulation, a reduced-precision result), forward and
+(fp16): what a GPU's tensor cores and oneDNN's bf16 kernels compute (reduced-
+precision operands, fp32 accumulation, one rounding of the result), forward and
 backward. Every other operation runs in the reduced precision as autocast left
-it. The numbers differ from a native kernel's only by the order of the fp32
-sums (tests/test_emulate.py: within one unit in the last place). It is a tool
-for measuring precision, used by benchmarks/bench_precision.py --emulate; a
-real bf16 speed-up needs hardware that has it.
+it. Such kernels differ among themselves only by the order of their fp32 sums
+(tests/test_emulate.py: float64 on the same operands, rounded once, gives the
+same numbers for 99% of the elements). torch's reference CPU kernel is not one
+of them: its convolution backward rounds along the way. It is a tool for
+measuring precision (benchmarks/bench_precision.py --emulate); a real bf16
+speed-up needs hardware that has it.
 """
 
 from __future__ import annotations
