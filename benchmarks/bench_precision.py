@@ -14,7 +14,7 @@ those of torch's reference CPU kernel, whose convolution backward rounds along t
 
 --holdout N scores every run on N more queries of the same world too (built once beside DATASET, all in
 the test split): on the demo's 105 test queries one query is a point of R@1, and seeds' gaps of 8 points
-there came to about 1 on 993 held-out queries.
+there came to about 1 on 892 held-out queries.
 
 Printed: R@1 and AP per seed; fp32's own spread over seeds (the yardstick); per reduced precision, the
 gap to fp32 paired by seed (fp32 minus it, so positive means fp32 is better) with its standard error,

@@ -160,35 +160,14 @@ def test_the_gpu_check_runs_at_toy_sizes():
     assert "eval embedding, fp32:" in text and "xfeat " in text, text
 
 
-def test_auto_precision_trains_in_bf16_on_a_gpu_and_embeds_batchnorm_models_in_fp32(monkeypatch):
-    """#39 item 1: auto trains every model in bf16 on a GPU (fp16 without bf16: five paired seeds of the quick
-    demo's BatchNorm recipe held fp32's accuracy in both); to embed, only a model without BatchNorm goes to bf16
-    (a BatchNorm net's eval-mode embedding moves several times more, and that was not scored); fp32 on the CPU."""
-    from gtauav_build.learn.model import build_model
+def test_auto_precision_is_bf16_on_a_gpu_for_every_backbone_and_fp32_on_the_cpu(monkeypatch):
+    """#39 item 1: five paired seeds of the quick demo's BatchNorm recipe trained and retrieved in bf16 and fp16
+    as in fp32 (docs/training.md), so auto no longer keeps BatchNorm backbones in fp32."""
     from gtauav_build.learn.step import resolve_precision
 
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
     gpu, cpu = torch.device("cuda", 0), torch.device("cpu")
-    bn, ln = build_model("tf_efficientnet_lite0", 32), build_model("vit_tiny_patch16_224", 32)
-    assert resolve_precision("auto", gpu, ln) == "bf16" and resolve_precision("auto", gpu, bn) == "fp32"
-    assert resolve_precision("auto", gpu, bn, training=True) == "bf16"
-    assert resolve_precision("auto", cpu, ln) == "fp32" and resolve_precision("auto", cpu, bn, training=True) == "fp32"
-    assert resolve_precision("bf16", gpu, bn) == "bf16" and resolve_precision("fp32", gpu, ln, training=True) == "fp32"
+    assert resolve_precision("auto", gpu) == "bf16" and resolve_precision("auto", cpu) == "fp32"
+    assert resolve_precision("fp16", cpu) == "fp16" and resolve_precision("fp32", gpu) == "fp32"
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: False)
-    assert resolve_precision("auto", gpu, ln) == "fp16" and resolve_precision("auto", gpu, bn, training=True) == "fp16"
-
-    # why a BatchNorm net embeds in fp32: bf16 moves its embedding far more than a LayerNorm net's (random weights,
-    # seeded images, train mode here; docs/training.md gives the demo's weights in eval mode: 3.8-4% against 0.6%)
-    torch.manual_seed(0)
-    x = torch.rand(16, 3, 64, 64)
-
-    def drift(name):
-        torch.manual_seed(0)
-        model = build_model(name, 64).train()
-        with torch.no_grad():
-            full = model.encode(x)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                half = model.encode(x).float()
-        return float((half - full).norm() / full.norm())
-
-    assert drift("tf_efficientnet_lite0") > 3 * drift("vit_tiny_patch16_224")
+    assert resolve_precision("auto", gpu) == "fp16"

@@ -97,7 +97,7 @@ def precision_choice(help_text: str):
 def precision_option(f):
     """--precision of the embedding (eval, localize, index, locate)."""
     return precision_choice("Autocast precision of the embedding (normalised in fp32); auto: bf16 on GPUs that "
-                            "have it, fp32 on the CPU and for backbones with BatchNorm.")(f)
+                            "have it (fp16 on others), fp32 on the CPU.")(f)
 
 
 def _matcher_callback(ctx, param, value):

@@ -184,13 +184,13 @@ def embed_images(model, paths, view: str, batch_size: int, device, progress=None
         batch_size: images per batch.
         device: the torch device.
         progress: called with the number of images done per batch.
-        precision: autocast of the backbone (auto: bf16 on GPUs that have it for a model without BatchNorm,
-            fp32 otherwise: learn/step.py resolve_precision, embedding); the normalisation runs in fp32.
+        precision: autocast of the backbone (auto: bf16 on GPUs that have it, fp32 on the CPU: learn/step.py
+            resolve_precision); the normalisation runs in fp32.
 
     Returns:
         float32 (N, D).
     """
-    precision = resolve_precision(precision, device, model)
+    precision = resolve_precision(precision, device)
     cache = ImageCache(model.config["img_size"], budget=0)
     out = []
     model.eval()

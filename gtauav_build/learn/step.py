@@ -32,33 +32,19 @@ from . import distributed as D
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
-def resolve_precision(precision: str, device: torch.device, model: torch.nn.Module | None = None,
-                      training: bool = False) -> str:
-    """'auto' on a GPU as bf16 where it has it (fp16 on an older one) to train any model and to embed with a model
-    without BatchNorm (``model`` None counts as one without); fp32 on the CPU and to embed with a BatchNorm
-    model; other precisions as given.
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """'auto' as bf16 on a GPU that has it (fp16 on an older one) and fp32 on the CPU; others as given.
 
-    Why (docs/training.md, "Precision"): trained in bf16 or fp16, the quick demo's EfficientNet-Lite0 (BatchNorm)
-    reaches fp32's accuracy over five paired seeds (bf16's R@1 0.00 +- 0.72 points from fp32's, fp16's -0.43 +-
-    0.42, on 993 held-out queries); embedding with it in bf16 moves its eval-mode embedding by 3.8-4% from fp32's
-    and has not been scored, where ViT-Tiny's and ConvNeXt-Atto's (LayerNorm) move by 0.6% and 0.4%.
-
-    Args:
-        precision: auto, fp32, bf16 or fp16.
-        device: the torch device.
-        model: the model that will run under it (auto looks for BatchNorm), or None.
-        training: for training steps (True) or for embedding images (False).
+    Why for every backbone, BatchNorm ones included (docs/training.md, "Precision"): over five paired seeds of
+    the quick demo's EfficientNet-Lite0 (emulated: learn/emulate.py), training in bf16 held fp32's R@1 on
+    892 held-out queries (+0.00 +- 0.72 points; fp16 -0.43 +- 0.42), and so did embedding in bf16 for
+    retrieval (-0.40 +- 0.40; fp16 +0.11 +- 0.04).
     """
     if precision != "auto":
         return precision
-    if device.type != "cuda" or (not training and model is not None and has_batchnorm(model)):
+    if device.type != "cuda":
         return "fp32"
     return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-
-
-def has_batchnorm(model: torch.nn.Module) -> bool:
-    """Whether any module of ``model`` is a BatchNorm layer."""
-    return any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules())
 
 
 def autocast(precision: str, device: torch.device):

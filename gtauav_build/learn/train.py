@@ -284,7 +284,7 @@ def _mine_epoch(out: Path, sampler, model, paths: tuple, opts: TrainOptions, epo
     hard = saved_table(out, epoch, digest)
     if hard is None:
         log.info(f"epoch {epoch + 1}: mining each drone image's nearest wrong tiles")
-        hard = mine(model, sampler, *paths, device, resolve_precision(opts.precision, device, model), EMBED_BATCH)
+        hard = mine(model, sampler, *paths, device, resolve_precision(opts.precision, device), EMBED_BATCH)
         model.train()
         if size > 1:
             hard = D.broadcast_array(hard, device)
@@ -364,7 +364,7 @@ def _train_epoch(net, model, loader, loss_fn, optim, sched, opts, epoch, step, d
     t0, seen, losses = time.perf_counter(), 0, []
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{opts.epochs}", unit="batch",
                disable=not progress_enabled() or rank != 0, leave=False)
-    precision = resolve_precision(opts.precision, device, model, training=True)
+    precision = resolve_precision(opts.precision, device)
     scaler = make_scaler(precision, device)
     for d, t, iou in bar:
         d = d.to(device, memory_format=torch.channels_last, non_blocking=True)
