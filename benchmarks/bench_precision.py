@@ -39,38 +39,24 @@ HOLDOUT_SEED = 1000  # the held-out queries' poses, suns and style draws (the de
 
 
 def holdout_dataset(dataset: Path, n: int) -> Path:
-    """``n`` more queries over the world the quick demo left beside DATASET (Q/world-*.tif), drawn with
-    HOLDOUT_SEED (poses, suns, the style) and all in the test split, over the same tiles: the demo's own test
-    split is about 105 queries, where one query is a point of R@1. Built once into Q/holdout-<n>/dataset.
+    """``n`` more queries over the world the quick demo left beside DATASET (its seed read from DATASET's
+    pairing), drawn with HOLDOUT_SEED (poses, suns, the style) and all in the test split, over the same tiles:
+    the demo's own test split is about 105 queries, where one query is a point of R@1. Built once into
+    Q/holdout-<n>/dataset by the demo's own :func:`~gtauav_build.pipeline.demo.build_views`.
     """
-    from gtauav_build.pairing.build import PairOptions, build_pairs
-    from gtauav_build.pipeline.demo import QUICK
-    from gtauav_build.synth.poses import PoseRanges, sample_poses, write_poses
-    from gtauav_build.synth.render_run import RenderOptions, render_poses
-    from gtauav_build.tiles.pyramid import TileOptions, build_pyramid
-    from gtauav_build.tiles.source import open_mosaic
+    from dataclasses import replace
+
+    from gtauav_build.dataset import Dataset
+    from gtauav_build.pipeline.demo import QUICK, build_views
 
     q = dataset.parent
     out = q / f"holdout-{n}"
     if (out / "dataset" / "pairs.parquet").exists():
         return out / "dataset"
-    views = sorted(q.glob(f"world-seed*-{QUICK.size}px.tif"))
-    if len(views) != 1:
-        raise SystemExit(f"--holdout needs the quick demo's world beside {dataset} (found {len(views)} files)")
-    stem = views[0].with_suffix("")
-    dsm, dem = Path(f"{stem}-dsm.tif"), Path(f"{stem}-dem.tif")
-    second = dsm.exists()  # the second world: views in 3D from the DSM, the satellite side its true ortho
-    satellite = Path(f"{stem}-satellite.tif") if second else views[0]
-    with open_mosaic(satellite) as src:
-        build_pyramid(src, out / "dataset", TileOptions(zooms=list(QUICK.zooms), offsets=[0, 128]), overwrite=True)
-        bounds = src.bounds
-    ranges = PoseRanges(alt=QUICK.alt, width=QUICK.view[0], height=QUICK.view[1])
-    write_poses(out / "poses.csv", sample_poses(bounds, n, seed=HOLDOUT_SEED, ranges=ranges), overwrite=True)
-    render_poses(out / "dataset", views[0], out / "poses.csv",
-                 RenderOptions(style="mild", seed=HOLDOUT_SEED, dem=dem if second else None,
-                               dsm=dsm if second else None), overwrite=True)
-    build_pairs(out / "dataset", out / "poses.csv",
-                PairOptions(seed=HOLDOUT_SEED, dem=dem if second else None, test_fraction=1.0), overwrite=True)
+    seed = int(Dataset(dataset).section("pairing")["arguments"]["seed"])
+    world = 2 if (q / f"world-seed{seed}-{QUICK.size}px-dsm.tif").exists() else 1  # the second world has a DSM
+    build_views(q, out / "dataset", out / "poses.csv", replace(QUICK, world=world, poses=n), seed, HOLDOUT_SEED,
+                overwrite=False, test_fraction=1.0)
     return out / "dataset"
 
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils._pytree import tree_map
+from torch.utils._pytree import tree_leaves, tree_map
 
 REDUCED = (torch.bfloat16, torch.float16)
 _aten = torch.ops.aten
@@ -40,7 +40,7 @@ class reduced_precision_kernels(TorchDispatchMode):  # noqa: N801 (used as a con
         kwargs = kwargs or {}
         if func not in KERNELS:
             return func(*args, **kwargs)
-        low = {t.dtype for t in _tensors(args) if t.dtype in REDUCED}
+        low = {t.dtype for t in tree_leaves(args) if isinstance(t, torch.Tensor) and t.dtype in REDUCED}
         if len(low) != 1:
             return func(*args, **kwargs)
         dtype = low.pop()
@@ -48,8 +48,3 @@ class reduced_precision_kernels(TorchDispatchMode):  # noqa: N801 (used as a con
         out = func(*wide, **kwargs)
         return tree_map(lambda t: t.to(dtype) if isinstance(t, torch.Tensor) and t.dtype == torch.float32 else t, out)
 
-
-def _tensors(args):
-    found = []
-    tree_map(lambda t: found.append(t) if isinstance(t, torch.Tensor) else None, args)
-    return found

@@ -166,25 +166,46 @@ def _world(out: Path, cfg: DemoConfig, seed: int, overwrite: bool) -> tuple[Path
 
 def _build_dataset(out: Path, cfg: DemoConfig, seed: int, overwrite: bool):
     """Stages 1-4: world, tiles, poses, rendered views, pairs; returns the dataset and the tiling summary."""
+    return build_views(out, out / "dataset", out / "poses.csv", cfg, seed, seed, overwrite)
+
+
+def build_views(world_dir: Path, dataset: Path, poses_path: Path, cfg: DemoConfig, world_seed: int, draw_seed: int,
+                overwrite: bool, test_fraction: float = 0.2):
+    """The demo's world in ``world_dir`` (made unless there), its satellite side tiled into ``dataset``,
+    ``cfg.poses`` poses drawn into ``poses_path``, their views rendered and paired (benchmarks/bench_precision.py
+    builds its held-out queries over the demo's world with it).
+
+    Args:
+        world_dir: the folder of the world's files (the demo's --out).
+        dataset: the dataset folder to build.
+        poses_path: the pose file to write (kept when there, unless ``overwrite``).
+        cfg: the DemoConfig (world, size, zooms, poses, camera).
+        world_seed: the world's seed.
+        draw_seed: the poses', the style's, the suns' and the split's seed.
+        overwrite: make the world, the tiles, the poses and the views anew.
+        test_fraction: the share of poses in the test split (1: every one).
+
+    Returns:
+        (dataset, the tiling summary).
+    """
     from ..synth.render_run import RenderOptions, render_poses
     from ..tiles.pyramid import TileOptions, build_pyramid
 
-    mosaic_path, satellite = _world(out, cfg, seed, overwrite)
-    dsm, dem = _surfaces(out, cfg, seed) if cfg.world == 2 else (None, None)
-    dataset = out / "dataset"
+    mosaic_path, satellite = _world(world_dir, cfg, world_seed, overwrite)
+    dsm, dem = _surfaces(world_dir, cfg, world_seed) if cfg.world == 2 else (None, None)
     log.info("[2/7] tiling")
     with open_mosaic(satellite) as src:
         tiles = build_pyramid(src, dataset, TileOptions(zooms=list(cfg.zooms), offsets=[0, 128]), overwrite=overwrite)
         bounds = src.bounds
-    poses_path = out / "poses.csv"
     if overwrite or not poses_path.exists():
         ranges = PoseRanges(alt=cfg.alt, width=cfg.view[0], height=cfg.view[1])
-        write_poses(poses_path, sample_poses(bounds, cfg.poses, seed=seed, ranges=ranges), overwrite=True)
+        write_poses(poses_path, sample_poses(bounds, cfg.poses, seed=draw_seed, ranges=ranges), overwrite=True)
     log.info("[3/7] rendering drone views" + (" in 3D, each under its own sun" if dsm else ""))
-    render_poses(dataset, mosaic_path, poses_path, RenderOptions(style="mild", seed=seed, dem=dem, dsm=dsm),
+    render_poses(dataset, mosaic_path, poses_path, RenderOptions(style="mild", seed=draw_seed, dem=dem, dsm=dsm),
                  overwrite=overwrite)
     log.info("[4/7] pairing")
-    build_pairs(dataset, poses_path, PairOptions(seed=seed, dem=dem), overwrite=True)
+    build_pairs(dataset, poses_path, PairOptions(seed=draw_seed, dem=dem, test_fraction=test_fraction),
+                overwrite=True)
     return dataset, tiles
 
 
