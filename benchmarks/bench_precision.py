@@ -1,7 +1,8 @@
 """Does training in bf16 or fp16 hold up against fp32? Paired seeds on the quick demo's recipe (#39).
 
     gtauav demo --quick --out Q --epochs 1          # the quick demo's dataset (Q/dataset)
-    python benchmarks/bench_precision.py Q/dataset --out PREC --seeds 0,1,2,3,4 --emulate --holdout 1000
+    python benchmarks/holdout_views.py Q/dataset --views 1000   # 1000 more views of its world: Q/holdout-1000/dataset
+    python benchmarks/bench_precision.py Q/dataset --out PREC --seeds 0,1,2,3,4 --emulate --holdout Q/holdout-1000/dataset
 
 Each (precision, seed) trains the demo's own recipe (pipeline/demo.py `train_options`: EfficientNet-Lite0,
 96 px, --freeze 2, 20 epochs on the positive pairs) and is scored by eval's code on RUN/last.pt, in fp32,
@@ -12,8 +13,8 @@ PREC/runs/<precision>-emulated-s<seed>/): on a CPU without native bf16 or fp16 a
 fp32's time instead of 10x, and the numbers are a GPU's (fp32 accumulation, one rounding) rather than
 those of torch's reference CPU kernel, whose convolution backward rounds along the way.
 
---holdout N scores every run on N more queries of the same world too (built once beside DATASET, all in
-the test split): on the demo's 105 test queries one query is a point of R@1, and seeds' gaps of 8 points
+--holdout HOLD scores every run on HOLD's test queries too (benchmarks/holdout_views.py builds more views of the
+demo's world, all in the test split): on the demo's 105 test queries one query is a point of R@1, and seeds' gaps of 8 points
 there came to about 1 on 892 held-out queries.
 
 Printed: R@1 and AP per seed; fp32's own spread over seeds (the yardstick); per reduced precision, the
@@ -35,29 +36,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 MAX_MEAN_GAP, MAX_SEED_GAP = 1.5, 4.0  # points of R@1 / AP (#39's targets)
-HOLDOUT_SEED = 1000  # the held-out queries' poses, suns and style draws (the demo's world keeps its own seed)
-
-
-def holdout_dataset(dataset: Path, n: int) -> Path:
-    """``n`` more queries over the world the quick demo left beside DATASET (its seed read from DATASET's
-    pairing), drawn with HOLDOUT_SEED (poses, suns, the style) and all in the test split, over the same tiles:
-    the demo's own test split is about 105 queries, where one query is a point of R@1. Built once into
-    Q/holdout-<n>/dataset by the demo's own :func:`~gtauav_build.pipeline.demo.build_views`.
-    """
-    from dataclasses import replace
-
-    from gtauav_build.dataset import Dataset
-    from gtauav_build.pipeline.demo import QUICK, build_views
-
-    q = dataset.parent
-    out = q / f"holdout-{n}"
-    if (out / "dataset" / "pairs.parquet").exists():
-        return out / "dataset"
-    seed = int(Dataset(dataset).section("pairing")["arguments"]["seed"])
-    world = 2 if (q / f"world-seed{seed}-{QUICK.size}px-dsm.tif").exists() else 1  # the second world has a DSM
-    build_views(q, out / "dataset", out / "poses.csv", replace(QUICK, world=world, poses=n), seed, HOLDOUT_SEED,
-                overwrite=False, test_fraction=1.0)
-    return out / "dataset"
 
 
 def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool = False,
@@ -71,7 +49,7 @@ def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool =
         precision: fp32, bf16 or fp16.
         seed: the training's seed.
         emulate: train a reduced precision under learn/emulate.py's fp32 kernels (its own run folder).
-        holdout: the held-out queries' dataset (:func:`holdout_dataset`), or None.
+        holdout: the held-out queries' dataset (benchmarks/holdout_views.py), or None.
     """
     import contextlib
 
@@ -164,16 +142,16 @@ def main() -> int:
     ap.add_argument("--emulate", action="store_true",
                     help="train bf16 / fp16 under learn/emulate.py: their values, fp32's kernels (a CPU without native "
                          "bf16 or fp16 runs them about 10x slower than fp32; emulated about 1.4x)")
-    ap.add_argument("--holdout", type=int, default=0, metavar="N",
-                    help="also score every run on N more queries of the demo's world, drawn with another seed "
-                         "(built once beside DATASET); the demo's own test split is about 105 queries")
+    ap.add_argument("--holdout", type=Path, default=None, metavar="HOLD",
+                    help="also score every run on HOLD's test queries (benchmarks/holdout_views.py: more views of "
+                         "the demo's world); the demo's own test split is about 105 queries")
     args = ap.parse_args()
     from gtauav_build.log import configure
 
     configure(0)
     seeds = [int(s) for s in args.seeds.split(",")]
     precisions = [p.strip() for p in args.precisions.split(",")]
-    holdout = holdout_dataset(args.dataset, args.holdout) if args.holdout else None
+    holdout = args.holdout
     rows = {(p, s): one_run(args.dataset, args.out, p, s, args.emulate, holdout) for s in seeds for p in precisions}
     metrics = ["recall@1", "ap"] + (["holdout_recall@1", "holdout_ap"] if holdout else [])
     _print_runs(rows, seeds, precisions, metrics)

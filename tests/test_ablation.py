@@ -2,6 +2,7 @@
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -76,12 +77,47 @@ def test_ablation_grid_writes_tables_and_resumes(small_dataset, tmp_path, monkey
     # a rerun trains nothing: every run has its result.json
     monkeypatch.setattr(A, "one_run", lambda *a, **k: pytest.fail("a finished run was redone"))
     A.run_ablation(small_dataset, out, configs, [0, 1], recipe)
+    monkeypatch.undo()
+    _held_out_queries_are_scored_not_trained(small_dataset, out, configs, recipe, tmp_path, monkeypatch)
     # a grid whose dataset was paired again since is refused, not mixed (#24 item 6)
     grid = json.loads((out / "grid.json").read_text())
     grid["train_data"]["pairs"]["sampled_sha256"] = "0" * 64  # what another pairing leaves in grid.json's place
     (out / "grid.json").write_text(json.dumps(grid))
     with pytest.raises(UsageError, match="trained on other pairs .pairs.parquet changed"):
         A.run_ablation(small_dataset, out, configs, [0, 1], recipe)
+
+
+def _held_out_queries_are_scored_not_trained(small_dataset, out, configs, recipe, tmp_path, monkeypatch):
+    """--holdout: the same poses paired again, every one a test query, scored by each trained run without
+    training it again; the effects on them are paired by seed like the dataset's own."""
+    import pyarrow.compute as pc
+
+    from gtauav_build.dataset import Dataset
+
+    hold = tmp_path / "hold"
+    shutil.copytree(small_dataset, hold)
+    poses = small_dataset.parent / "poses.csv"
+    assert invoke("-q", "pair", hold, "--poses", poses, "--seed", "5", "--test-fraction", "1",
+                  "--overwrite").exit_code == 0
+    with pytest.raises(UsageError, match="same pairs and queries"):
+        A.run_ablation(small_dataset, out, configs, [0, 1], recipe, holdout=small_dataset)
+    monkeypatch.setattr("gtauav_build.learn.train.train", lambda *a, **k: pytest.fail("a trained run was retrained"))
+    summary = A.run_ablation(small_dataset, out, configs, [0, 1], recipe, holdout=hold)
+    pairs = Dataset(hold).read("pairs", ["query_id", "label", "split"])
+    positive = pc.and_(pc.equal(pairs["label"], "positive"), pc.equal(pairs["split"], "test"))
+    n_held = len(pc.unique(pairs.filter(positive)["query_id"]))  # eval scores the queries with a positive
+    runs = Report(out, ABLATION).table("runs.parquet").to_pylist()
+    assert all(r["holdout_queries"] == n_held > r["queries"] for r in runs)
+    assert summary["holdout_queries"] == n_held and "holdout_data" not in runs[0]
+    by = {(r["config"], r["seed"]): r for r in runs}
+    diff = [by["baseline", s]["holdout_ap"] - by["sampling=random", s]["holdout_ap"] for s in (0, 1)]
+    assert summary["effects"]["sampling=random"]["holdout_ap"]["mean"] == pytest.approx(np.mean(diff))
+    scored = json.loads((A.run_dir(out, "baseline", 1) / "eval-holdout" / "metrics.json").read_text())
+    assert scored["metrics"]["ap"] == by["baseline", 1]["holdout_ap"]
+    assert f"Scored on the held-out queries ({n_held})" in (out / "summary.md").read_text()
+    monkeypatch.setattr(A, "one_run", lambda *a, **k: pytest.fail("a run scored on these queries was redone"))
+    A.run_ablation(small_dataset, out, configs, [0, 1], recipe, holdout=hold)
+    monkeypatch.undo()
 
 
 def test_ablation_cli_refuses_bad_input(small_dataset, tmp_path):

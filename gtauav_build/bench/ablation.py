@@ -18,6 +18,12 @@ better). Verdict per claim: "holds" when the mean effect exceeds twice its
 standard error over seeds, "reversed" when it is below minus twice, else
 "within noise" (always so with one seed).
 
+Held-out queries (``holdout``): a second dataset whose test queries every run
+is scored on too (its figures prefixed ``holdout_``, with their own effects and
+verdicts). A dataset's own test split can be small (the quick demo's is about
+105 queries, where one query is a point of R@1 and equal models differ by
+several points); more queries of the same world tell configs apart sooner.
+
 Resume: DIR/runs/CONFIG-sSEED/ holds the run (train's own resume) and, once
 scored, result.json; a rerun skips scored runs and resumes unfinished ones.
 DIR/grid.json records the recipe and the fingerprints of the pair and query
@@ -78,7 +84,9 @@ CLAIMS = {  # config -> the paper's claim that the baseline beats it
     "pairs=pos": "training on semi-positive pairs too beats positives only",
 }
 METRICS = ("recall@1", "recall@5", "ap", "sdm@3", "dis@1")
-LOWER_IS_BETTER = {"dis@1"}
+HOLDOUT = "holdout_"  # the prefix of a figure scored on the held-out queries
+HOLDOUT_METRICS = tuple(HOLDOUT + m for m in METRICS)
+LOWER_IS_BETTER = {"dis@1", HOLDOUT + "dis@1"}
 
 
 @dataclass
@@ -145,9 +153,9 @@ def train_pair_counts(dataset: Path) -> dict[str, int]:
     return {"positive": pos, "positive+semipositive": int(np.sum(train))}
 
 
-@locked("out", reads=("dataset",))
+@locked("out", reads=("dataset", "holdout"))
 def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int], recipe: Recipe,
-                 jobs: int = 1, overwrite: bool = False) -> dict:
+                 jobs: int = 1, overwrite: bool = False, holdout: Path | None = None) -> dict:
     """`gtauav bench ablation`: train and score every (config, seed) run, resuming finished ones.
 
     Args:
@@ -158,12 +166,15 @@ def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int],
         recipe: the training recipe every run shares.
         jobs: runs at once (each with its share of the cores).
         overwrite: start a grid anew over one of other settings or data.
+        holdout: a second paired dataset whose test queries every run is scored on too (a reader lock is held
+            on it); runs scored before on none or on other held-out queries are scored again, not retrained.
 
     Returns:
         summary.json's content.
 
     Raises:
-        UsageError, DatasetError: a bad grid, or a grid begun on other pairs.
+        UsageError, DatasetError: a bad grid, a grid begun on other pairs, or held-out queries that are the
+            dataset's own or have no positive test pair.
     """
     dataset, out = Path(dataset), Path(out)
     ds = Dataset(dataset)
@@ -173,6 +184,7 @@ def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int],
         raise DatasetError(f"{dataset}: {counts['positive']} positive train pairs cannot fill one batch of "
                            f"{recipe.batch_size}; build a dataset with more train poses")
     data = ds.fingerprints(("pairs", "queries"))
+    held = _holdout_fingerprint(dataset, data, holdout) if holdout is not None else None
     grid_file = out / GRID_JSON
     if grid_file.exists() and not overwrite:
         _check_same_grid(json.loads(grid_file.read_text()), out, dataset, recipe, data)
@@ -181,20 +193,22 @@ def run_ablation(dataset: Path, out: Path, configs: list[str], seeds: list[int],
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(grid_file, json.dumps(
         {"dataset": str(dataset), "configs": configs, "seeds": seeds, "recipe": asdict(recipe),
-         "train_pairs": counts, "train_data": data}, indent=2) + "\n")
+         "train_pairs": counts, "train_data": data,
+         "holdout": {"dataset": str(holdout), "data": held} if held else None}, indent=2) + "\n")
+    scoring = (holdout, held) if held else None
     tasks = [(c, s) for c in configs for s in seeds]
-    todo = [t for t in tasks if not (run_dir(out, *t) / "result.json").exists()]
+    todo = [t for t in tasks if not _scored(run_dir(out, *t), held)]
     log.info(f"{len(tasks)} runs ({len(configs)} configs x {len(seeds)} seeds); {len(tasks) - len(todo)} done already")
     devices = _devices(jobs)
     if len(devices) == 1:
         for i, (config, seed) in enumerate(todo):
             log.info(f"[{i + 1}/{len(todo)}] {config}, seed {seed}")
-            one_run(dataset, out, config, seed, recipe, counts, devices[0])
+            one_run(dataset, out, config, seed, recipe, counts, devices[0], scoring)
     elif todo:
         shares = [todo[i::len(devices)] for i in range(len(devices))]
         with ProcessPoolExecutor(len(devices), mp_context=mp.get_context("spawn"),
                                  initializer=die_with_parent) as pool:
-            futures = [pool.submit(_worker, dataset, out, share, recipe, counts, dev, len(devices))
+            futures = [pool.submit(_worker, dataset, out, share, recipe, counts, dev, len(devices), scoring)
                        for share, dev in zip(shares, devices) if share]
             for f in futures:
                 f.result()
@@ -237,18 +251,46 @@ def _devices(jobs: int) -> list[str]:
     return ["cpu"] * max(1, jobs)
 
 
-def _worker(dataset, out, share, recipe, counts, device, n_jobs):
+def _worker(dataset, out, share, recipe, counts, device, n_jobs, scoring):
     import torch
 
     configure(-1)
     if device == "cpu":
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // n_jobs))
     for config, seed in share:
-        one_run(dataset, out, config, seed, recipe, counts, device)
+        one_run(dataset, out, config, seed, recipe, counts, device, scoring)
 
 
-def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, counts: dict, device: str) -> dict:
-    """Train (or resume) one config and seed, score it with eval, write its result.json.
+def _holdout_fingerprint(dataset: Path, data: dict, holdout: Path) -> dict:
+    """The held-out dataset's pair and query fingerprints, once it is checked to be paired, to have positive
+    test pairs, and not to be ``dataset`` itself (whose fingerprints are ``data``)."""
+    hds = Dataset(holdout)
+    hds.require("pairing")
+    held = hds.fingerprints(("pairs", "queries"))
+    if held == data:
+        raise UsageError(f"--holdout {holdout}: holds the same pairs and queries as {dataset}; give a dataset of "
+                         "other queries (e.g. more views of the same world, docs/ablation.md)")
+    pairs = hds.read("pairs", ["label", "split"])
+    test_pos = np.sum((np.asarray(pairs.column("split").to_pylist(), dtype=object) == "test")
+                      & (np.asarray(pairs.column("label").to_pylist(), dtype=object) == "positive"))
+    if not test_pos:
+        raise DatasetError(f"--holdout {holdout}: no positive pair in its test split, so no query of it can be "
+                           "scored; pair it with test queries (e.g. `gtauav pair --test-fraction 1`)")
+    return held
+
+
+def _scored(folder: Path, held: dict | None) -> bool:
+    """Whether a run's result.json is there and, with held-out queries, was scored on these."""
+    done = folder / "result.json"
+    if not done.exists():
+        return False
+    return held is None or json.loads(done.read_text()).get("holdout_data") == held
+
+
+def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, counts: dict, device: str,
+            scoring: tuple[Path, dict] | None = None) -> dict:
+    """Train (or resume) one config and seed, score it with eval, write its result.json; a trained and scored run
+    is only scored again, on the held-out queries.
 
     Args:
         dataset: the paired dataset.
@@ -258,6 +300,7 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
         recipe: the shared training recipe.
         counts: the dataset's pair counts, recorded with the result.
         device: the torch device.
+        scoring: (the held-out dataset, its fingerprints), or None.
 
     Returns:
         The run's result row (config, seed, steps taken, headline metrics).
@@ -265,6 +308,11 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
     from ..learn.train import TrainOptions, read_history, train
 
     folder = run_dir(out, config, seed)
+    if (folder / "result.json").exists() and scoring is not None:  # trained and scored: held-out queries only
+        row = {k: v for k, v in json.loads((folder / "result.json").read_text()).items() if not k.startswith(HOLDOUT)}
+        row.update(_holdout_row(folder, scoring, None if device == "cpu" else device))
+        write_text_atomic(folder / "result.json", json.dumps(row, indent=2) + "\n")
+        return row
     settings = config_settings(config)
     n_pairs = counts[settings.get("train_pairs", "positive+semipositive")]
     epochs = max(1, round(recipe.steps * recipe.batch_size / n_pairs))
@@ -288,8 +336,19 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
            "train_seconds": sum(h.get("seconds", 0.0) for h in history),
            "wall_seconds": time.perf_counter() - t0,
            "images_per_s": float(np.mean([h["images_per_s"] for h in history if h.get("images_per_s")]))}
+    if scoring is not None:
+        row.update(_holdout_row(folder, scoring, opts.device))
     write_text_atomic(folder / "result.json", json.dumps(row, indent=2) + "\n")
     return row
+
+
+def _holdout_row(folder: Path, scoring: tuple[Path, dict], device: str | None) -> dict:
+    """A run's scalar figures on the held-out queries (prefixed ``holdout_``) and their fingerprints."""
+    holdout, held = scoring
+    res = evaluate(holdout, folder / "eval-holdout", EvalOptions(device=device, examples=0),
+                   checkpoint=folder / LAST_PT, overwrite=True)
+    return {**{HOLDOUT + k: v for k, v in res["metrics"].items() if not isinstance(v, (dict, list))},
+            "holdout_data": held}
 
 
 def effect(base: np.ndarray, other: np.ndarray, metric: str) -> dict:
@@ -333,15 +392,19 @@ def summarize(out: Path, rows: list[dict], configs: list[str], seeds: list[int],
     Returns:
         summary.json's content.
     """
-    keys = list(dict.fromkeys(k for r in rows for k in r))
+    keys = [k for k in dict.fromkeys(k for r in rows for k in r) if k != "holdout_data"]
     write_table(out / RUNS_PARQUET, {k: [r.get(k) for r in rows] for k in keys})
     check_written(out / RUNS_PARQUET)
     by = {(r["config"], r["seed"]): r for r in rows}
-    table = {c: {m: np.array([by[c, s][m] for s in seeds], float) for m in METRICS} for c in configs}
-    effects = {c: {m: effect(table["baseline"][m], table[c][m], m) for m in METRICS} for c in configs[1:]}
+    held = all(HOLDOUT_METRICS[0] in r for r in rows)  # every run scored on the held-out queries
+    metrics = METRICS + (HOLDOUT_METRICS if held else ())
+    table = {c: {m: np.array([by[c, s][m] for s in seeds], float) for m in metrics} for c in configs}
+    effects = {c: {m: effect(table["baseline"][m], table[c][m], m) for m in metrics} for c in configs[1:]}
     write_text_atomic(out / SUMMARY_MD, _markdown(rows, table, effects, configs, seeds, recipe))
     _plot(out / ABLATION_PNG, table, configs)
     summary = {"configs": configs, "seeds": seeds, "budget_steps": recipe.steps,
+               "queries": int(rows[0]["queries"]),
+               "holdout_queries": int(rows[0][HOLDOUT + "queries"]) if held else None,
                "steps": {c: sorted({r["steps"] for r in rows if r["config"] == c}) for c in configs},
                "mean": {c: {m: float(v.mean()) for m, v in t.items()} for c, t in table.items()},
                "std": {c: {m: float(v.std(ddof=1)) if len(v) > 1 else None for m, v in t.items()}
@@ -362,6 +425,10 @@ def _span(values) -> str:
     return str(values[0]) if len(values) == 1 else f"{values[0]}-{values[-1]}"
 
 
+def _metric_label(m: str) -> str:
+    return m.upper() if m == "ap" else m.replace("recall", "R").replace("sdm", "SDM").replace("dis", "Dis")
+
+
 def _markdown(rows, table, effects, configs, seeds, recipe) -> str:
     per_run = np.mean([r["train_seconds"] for r in rows])
     lines = [
@@ -371,27 +438,33 @@ def _markdown(rows, table, effects, configs, seeds, recipe) -> str:
         f"initial temperature {recipe.temperature}, a budget of {recipe.steps} optimizer steps per run in whole "
         f"epochs (at least one): the runs took {_span(r['steps'] for r in rows)} steps. "
         f"Seeds {', '.join(map(str, seeds))}; {len(rows)} runs, {per_run / 60:.1f} min of training each on average, "
-        f"{sum(r['wall_seconds'] for r in rows) / 60:.0f} min in all (training + eval).", "",
-        "Mean ± standard deviation over seeds (R@1, R@5, AP, SDM@3 in %):", "",
-        "| config | epochs | steps | " + " | ".join(m.upper() if m == "ap" else m.replace("recall", "R").replace("sdm", "SDM")
-                                         .replace("dis", "Dis") for m in METRICS) + " |",
-        "|---|---|---|" + "---|" * len(METRICS),
-    ]
+        f"{sum(r['wall_seconds'] for r in rows) / 60:.0f} min in all (training + eval).", ""]
     epochs = {r["config"]: r["epochs"] for r in rows}
-    for c in configs:
-        steps = _span(r["steps"] for r in rows if r["config"] == c)
-        lines.append(f"| {c} | {epochs[c]} | {steps} | " + " | ".join(_pm(table[c][m], m) for m in METRICS) + " |")
-    lines += ["", "Effects: baseline minus config, paired by seed, mean ± standard error "
-              "(positive = the baseline is better; points of %, metres for Dis@1):", ""]
+    held = HOLDOUT_METRICS[0] in table["baseline"]
+    for prefix, name in [("", "the dataset's test queries"), (HOLDOUT, "the held-out queries")][:1 + held]:
+        metrics = [prefix + m for m in METRICS]
+        lines += [f"Scored on {name} ({int(rows[0][prefix + 'queries'])}); mean ± standard deviation over seeds "
+                  "(R@1, R@5, AP, SDM@3 in %):", "",
+                  "| config | epochs | steps | " + " | ".join(_metric_label(m) for m in METRICS) + " |",
+                  "|---|---|---|" + "---|" * len(METRICS)]
+        for c in configs:
+            steps = _span(r["steps"] for r in rows if r["config"] == c)
+            lines.append(f"| {c} | {epochs[c]} | {steps} | " + " | ".join(_pm(table[c][m], m) for m in metrics) + " |")
+        lines.append("")
+    lines += ["Effects: baseline minus config, paired by seed, mean ± standard error "
+              "(positive = the baseline is better; points of %, metres for Dis@1"
+              + ("; `holdout_` on the held-out queries" if held else "") + "):", ""]
     for c in configs[1:]:
         parts = []
-        for m in METRICS:
+        for m in effects[c]:
             e = effects[c][m]
-            scale = 1 if m == "dis@1" else 100
+            scale = 1 if m.endswith("dis@1") else 100
             se = "" if math.isnan(e["se"]) else f" ± {scale * e['se']:.1f}"
             parts.append(f"{m} {scale * e['mean']:+.1f}{se} ({e['verdict']})")
-        lines.append(f"- **{CLAIMS[c]}**: R@1 {effects[c]['recall@1']['verdict']}, AP {effects[c]['ap']['verdict']}. "
-                     + "; ".join(parts))
+        held_verdict = (f"; held out: R@1 {effects[c][HOLDOUT + 'recall@1']['verdict']}, "
+                        f"AP {effects[c][HOLDOUT + 'ap']['verdict']}") if held else ""
+        lines.append(f"- **{CLAIMS[c]}**: R@1 {effects[c]['recall@1']['verdict']}, AP {effects[c]['ap']['verdict']}"
+                     f"{held_verdict}. " + "; ".join(parts))
     lines += ["", "Verdict: holds when the mean effect is above twice its standard error over seeds, reversed when "
               "below minus twice, within noise otherwise (always with one seed).", ""]
     return "\n".join(lines)
@@ -403,16 +476,18 @@ def _plot(path: Path, table, configs) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(4 + 1.4 * len(configs), 3.6))
-    for ax, m in zip(axes, ("recall@1", "ap", "dis@1")):
-        scale = 1 if m == "dis@1" else 100
+    shown = ("recall@1", "ap", "dis@1") + ((HOLDOUT + "recall@1", HOLDOUT + "ap") if HOLDOUT + "ap" in table[configs[0]]
+                                           else ())
+    fig, axes = plt.subplots(1, len(shown), figsize=(1 + (1 + 0.45 * len(configs)) * len(shown), 3.6))
+    for ax, m in zip(axes, shown):
+        scale = 1 if m.endswith("dis@1") else 100
         means = [scale * table[c][m].mean() for c in configs]
         errs = [scale * table[c][m].std(ddof=1) if len(table[c][m]) > 1 else 0 for c in configs]
         ax.bar(range(len(configs)), means, yerr=errs, capsize=4, color=["#4c72b0"] + ["#999999"] * (len(configs) - 1))
         for i, c in enumerate(configs):
             ax.plot([i] * len(table[c][m]), scale * table[c][m], "k.", ms=4)
         ax.set_xticks(range(len(configs)), configs, rotation=30, ha="right", fontsize=8)
-        ax.set_title(f"{m} ({'m' if m == 'dis@1' else '%'})", fontsize=9)
+        ax.set_title(f"{m.replace(HOLDOUT, 'held-out ')} ({'m' if m.endswith('dis@1') else '%'})", fontsize=9)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)

@@ -172,8 +172,8 @@ def _build_dataset(out: Path, cfg: DemoConfig, seed: int, overwrite: bool):
 def build_views(world_dir: Path, dataset: Path, poses_path: Path, cfg: DemoConfig, world_seed: int, draw_seed: int,
                 overwrite: bool, test_fraction: float = 0.2):
     """The demo's world in ``world_dir`` (made unless there), its satellite side tiled into ``dataset``,
-    ``cfg.poses`` poses drawn into ``poses_path``, their views rendered and paired (benchmarks/bench_precision.py
-    builds its held-out queries over the demo's world with it).
+    ``cfg.poses`` poses drawn into ``poses_path``, their views rendered and paired (pipeline/holdout.py
+    builds held-out queries over the demo's world with it).
 
     Args:
         world_dir: the folder of the world's files (the demo's --out).

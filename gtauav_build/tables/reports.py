@@ -147,7 +147,8 @@ RUNS_TABLE = TableFormat(RUNS_PARQUET, (
     Columns("images_per_s", F64, "training's mean rate"),
 ), open=OpenColumns("*factor*, *figure*", (STR, I64, F64, BOOL), "each training option a configuration sets "
                     "(null in runs that keep the recipe's), then each scalar figure of the run's evaluation "
-                    "(its metrics.json: `recall@1`, `ap`, `sdm@3`, `dis@1`, ...)"))
+                    "(its metrics.json: `recall@1`, `ap`, `sdm@3`, `dis@1`, ...; with --holdout, the same prefixed "
+                    "`holdout_` for the held-out queries)"))
 REPORT_TABLES = {t.file: t for t in (PER_QUERY_TABLE, LOCALIZED_TABLE, FIXES_TABLE, TRACK_TABLE, INDEX_TILES_TABLE,
                                      RUNS_TABLE)}
 
@@ -221,7 +222,8 @@ TRACK = RunFolder("track", "gtauav track", SUMMARY_JSON, (
 ABLATION = RunFolder("ablation bench", "gtauav bench ablation", SUMMARY_JSON, (
     RunFile(SUMMARY_JSON, "mean, spread and effect of every configuration against the baseline, with claims"),
     RunFile(GRID_JSON, "the grid, recipe and data it was begun on (a rerun resumes only the same grid)"),
-    RunFile(RUNS + "/", "one training run and report per (configuration, seed)"),
+    RunFile(RUNS + "/", "one training run and report per (configuration, seed); with --holdout, its report on the held-out "
+            "queries in eval-holdout/"),
     RunFile(RUNS_PARQUET, "one row per run: its configuration, seed, steps and figures"),
     RunFile(SUMMARY_MD, "the effects as a table"),
     RunFile(ABLATION_PNG, "the effects as a plot"),
