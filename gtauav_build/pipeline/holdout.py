@@ -36,7 +36,7 @@ def holdout_views(dataset: Path, views: int) -> Path:
     dataset = Path(dataset)
     demo = dataset.parent
     out = demo / f"holdout-{views}"
-    if (out / "dataset" / "pairs.parquet").exists():
+    if Dataset(out / "dataset").section("pairing"):  # built (pairing is its last stage)
         return out / "dataset"
     seed = int(Dataset(dataset).section("pairing")["arguments"]["seed"])
     if (demo / SUMMARY_JSON).exists():
