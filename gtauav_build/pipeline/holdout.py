@@ -36,7 +36,7 @@ def holdout_views(dataset: Path, views: int) -> Path:
     dataset = Path(dataset)
     demo = dataset.parent
     out = demo / f"holdout-{views}"
-    if Dataset(out / "dataset").section("pairing"):  # built (pairing is its last stage)
+    if _paired(out / "dataset"):
         return out / "dataset"
     seed = int(Dataset(dataset).section("pairing")["arguments"]["seed"])
     if (demo / SUMMARY_JSON).exists():
@@ -52,3 +52,11 @@ def holdout_views(dataset: Path, views: int) -> Path:
     build_views(demo, out / "dataset", out / "poses.csv", replace(cfg, poses=views), seed, HOLDOUT_SEED,
                 overwrite=False, test_fraction=1.0)
     return out / "dataset"
+
+
+def _paired(dataset: Path) -> bool:
+    """Whether ``dataset`` was built to its last stage (pairing); False for none or one cut short."""
+    try:
+        return bool(Dataset(dataset).section("pairing"))
+    except DatasetError:  # no manifest yet
+        return False
