@@ -134,8 +134,8 @@ def test_rays_that_come_down_to_the_grids_top_at_its_edge_end_as_numpys(monkeypa
     on a grid of finite heights the kernel checks that point's bounds instead of interpolating there: rays
     crossing the top within a metre either side of the east edge end as with interpolation, and as numpy's."""
     grid = GridTerrain(np.full((20, 30), 10.0), 0.0, 40.0, 2.0, 2.0, res=2.0)  # flat: met where it is at the top
-    reach = 20.0 + np.linspace(-1.0, 1.0, 400)  # metres east of the camera where each ray is at the top (not 0:
-    # a ray meeting the ground on the edge itself is off it for the kernel, on it for numpy)
+    reach = 20.0 + np.linspace(-1.0, 1.0, 401)  # metres east of the camera where each ray is at the top; the
+    # middle one meets the ground on the edge itself, which is ground (the coverage is closed)
     o = np.tile([40.0, 20.0, 50.0], (len(reach), 1))
     d = np.stack([reach, np.zeros_like(reach), np.full_like(reach, -40.0)], -1)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -145,7 +145,8 @@ def test_rays_that_come_down_to_the_grids_top_at_its_edge_end_as_numpys(monkeypa
     monkeypatch.setattr(terrain_module, "_compiled_grid", lambda t: False)
     plain = cast_rays(o, d, grid, max_range=1e4)
     assert np.array_equal(bounds.status, interpolated.status) and bounds.reason.tolist() == plain.reason.tolist()
-    assert (bounds.status[:190] == HIT).all() and (bounds.status[210:] == LOST).all()  # the edge at x = 60
+    assert (bounds.status[:201] == HIT).all() and (bounds.status[201:] == LOST).all()  # the edge at x = 60
+    assert bounds.xy[200, 0] == plain.xy[200, 0] == 60.0
 
 
 def city_grid() -> GridTerrain:

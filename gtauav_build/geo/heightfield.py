@@ -157,7 +157,8 @@ def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end, l
         level: the pyramid level to start at (len(offsets) - 1: the top).
 
     Returns:
-        (HIT, t_hit), (LOST, t) at a patch of no data, or (FAR, t_end) when it meets nothing before t_end.
+        (HIT, t_hit), (LOST, t) at a patch of no data, or (FAR, t_end) when it meets nothing before t_end (nor at
+        it, where t starts there: the ground on the coverage's closed edge is ground).
     """
     rows, cols = z.shape
     top = len(offsets) - 1
@@ -166,6 +167,9 @@ def first_hit(z, pyr, offsets, lrows, lcols, c0, r0, dc, dr, oz, dz, t, t_end, l
     # far above the rounding of a coordinate on this grid (a few units in the last place of its size)
     slack_c, slack_r = 1e-12 * (1.0 + 2.0 * abs(c0) + 2.0 * cols), 1e-12 * (1.0 + 2.0 * abs(r0) + 2.0 * rows)
     kc, kr = _square(c0, dc, t, cols), _square(r0, dr, t, rows)
+    if t >= t_end:  # no stretch left to walk (a ray down to the top just on the coverage's edge): met here or not
+        state, th = _patch_hit(z, kc, kr, c0, r0, dc, dr, oz, dz, t, t)
+        return (state, th) if state != FAR else (FAR, t_end)
     while t < t_end:
         shift = SHIFT * level
         ec, er = _node_exit(kc, shift, c0, inv_c), _node_exit(kr, shift, r0, inv_r)

@@ -24,7 +24,7 @@ from .ray_status import BELOW, FAR, HIT, LOST, UNCOVERED, UP
 # numba's cache notices only a change to this file: the files whose kernels and constants these kernels compile in,
 # each with its digest (tests/test_layers.py keeps them true), so that a change there changes this file too and
 # its cached kernels compile again instead of keeping the old code
-KERNEL_SOURCES = {"heightfield.py": "e5980a2d82fcb59a", "ray_status.py": "4a3d24cecf066434"}
+KERNEL_SOURCES = {"heightfield.py": "5730af0204d48a46", "ray_status.py": "4a3d24cecf066434"}
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division: no zero checks in the loop
 _inline = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")  # the per-step functions, in their callers
