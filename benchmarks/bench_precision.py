@@ -41,7 +41,7 @@ MAX_MEAN_GAP, MAX_SEED_GAP = 1.5, 4.0  # points of R@1 / AP (#39's targets)
 def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool = False,
             holdout: Path | None = None) -> dict:
     """Train and score one (precision, seed), or read its result.json when it is done (scoring it on
-    ``holdout`` too when that is new to it).
+    ``holdout`` too when it was scored on none or on another).
 
     Args:
         dataset: the quick demo's dataset.
@@ -64,7 +64,7 @@ def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool =
     done = folder / "result.json"
     if done.exists():
         row = json.loads(done.read_text())
-        if holdout is not None and "holdout_recall@1" not in row:
+        if holdout is not None and row.get("holdout") != str(holdout):  # scored on none or on other queries
             row.update(_holdout_metrics(holdout, folder))
             write_text_atomic(done, json.dumps(row, indent=2) + "\n")
         return row
@@ -89,7 +89,7 @@ def _holdout_metrics(holdout: Path, folder: Path) -> dict:
     from gtauav_build.evaluate.run import EvalOptions, evaluate
 
     res = evaluate(holdout, folder / "eval-holdout", EvalOptions(), checkpoint=folder / "last.pt", overwrite=True)
-    return {f"holdout_{k}": res["metrics"][k] for k in ("recall@1", "ap", "queries")}
+    return {"holdout": str(holdout), **{f"holdout_{k}": res["metrics"][k] for k in ("recall@1", "ap", "queries")}}
 
 
 def verdict(gaps: dict) -> str:

@@ -114,7 +114,9 @@ def _held_out_queries_are_scored_not_trained(small_dataset, out, configs, recipe
     assert summary["effects"]["sampling=random"]["holdout_ap"]["mean"] == pytest.approx(np.mean(diff))
     scored = json.loads((A.run_dir(out, "baseline", 1) / "eval-holdout" / "metrics.json").read_text())
     assert scored["metrics"]["ap"] == by["baseline", 1]["holdout_ap"]
-    assert f"Scored on the held-out queries ({n_held})" in (out / "summary.md").read_text()
+    text = (out / "summary.md").read_text()
+    assert f"Scored on the held-out queries ({n_held})" in text
+    assert text.count(" m |") == 2 * len(configs)  # Dis@1 in metres in both tables
     monkeypatch.setattr(A, "one_run", lambda *a, **k: pytest.fail("a run scored on these queries was redone"))
     A.run_ablation(small_dataset, out, configs, [0, 1], recipe, holdout=hold)
     monkeypatch.undo()

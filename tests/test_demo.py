@@ -46,3 +46,24 @@ def test_quick_demo_runs_the_pipeline_and_fine_tuning_helps(tmp_path):
     assert len(placed) >= 10 and placed[len(placed) // 2] < 5.0
     assert loc["dis@1_retrieval_m"] == pytest.approx(models["fine_tuned"]["dis@1"])
     assert loc["dis@1_refined_m"] < loc["dis@1_retrieval_m"]
+    _held_out_views_are_other_views_over_the_same_tiles(ds)
+
+
+def _held_out_views_are_other_views_over_the_same_tiles(ds):
+    """benchmarks/holdout_views.py's dataset over the demo's world (pipeline/holdout.py): other poses, all in the
+    test split, the same tiles; built once."""
+    import pyarrow.compute as pc
+
+    from gtauav_build.pipeline.holdout import holdout_views
+
+    held = holdout_views(ds, 40)
+    assert held == ds.parent / "holdout-40" / "dataset"
+    tiles, held_tiles = (pq.read_table(d / "tiles.parquet").sort_by("tile_id") for d in (ds, held))
+    columns = ["tile_id", "zoom", "minx", "maxy"]
+    assert held_tiles.select(columns).equals(tiles.select(columns))
+    queries = pq.read_table(held / "queries.parquet")
+    assert 35 <= queries.num_rows <= 40 and pc.all(pc.equal(queries["split"], "test")).as_py()
+    own = {tuple(p.values()) for p in pq.read_table(ds / "queries.parquet").select(["cam_x", "cam_y"]).to_pylist()}
+    assert not own & {tuple(p.values()) for p in queries.select(["cam_x", "cam_y"]).to_pylist()}
+    stamp = (held / "pairs.parquet").stat().st_mtime_ns
+    assert holdout_views(ds, 40) == held and (held / "pairs.parquet").stat().st_mtime_ns == stamp

@@ -396,7 +396,8 @@ def summarize(out: Path, rows: list[dict], configs: list[str], seeds: list[int],
     write_table(out / RUNS_PARQUET, {k: [r.get(k) for r in rows] for k in keys})
     check_written(out / RUNS_PARQUET)
     by = {(r["config"], r["seed"]): r for r in rows}
-    held = all(HOLDOUT_METRICS[0] in r for r in rows)  # every run scored on the held-out queries
+    # every run scored on the same held-out queries (a grid switched to others part way shows none)
+    held = rows[0].get("holdout_data") is not None and all(r.get("holdout_data") == rows[0]["holdout_data"] for r in rows)
     metrics = METRICS + (HOLDOUT_METRICS if held else ())
     table = {c: {m: np.array([by[c, s][m] for s in seeds], float) for m in metrics} for c in configs}
     effects = {c: {m: effect(table["baseline"][m], table[c][m], m) for m in metrics} for c in configs[1:]}
@@ -415,7 +416,7 @@ def summarize(out: Path, rows: list[dict], configs: list[str], seeds: list[int],
 
 
 def _pm(v: np.ndarray, metric: str) -> str:
-    scale, unit = (1, " m") if metric == "dis@1" else (100, "")
+    scale, unit = (1, " m") if metric.endswith("dis@1") else (100, "")
     std = f" ± {scale * v.std(ddof=1):.1f}" if len(v) > 1 else ""
     return f"{scale * v.mean():.1f}{std}{unit}"
 
