@@ -13,9 +13,9 @@ PREC/runs/<precision>-emulated-s<seed>/): on a CPU without native bf16 or fp16 a
 fp32's time instead of 10x, and the numbers are a GPU's (fp32 accumulation, one rounding) rather than
 those of torch's reference CPU kernel, whose convolution backward rounds along the way.
 
---holdout HOLD scores every run on HOLD's test queries too (benchmarks/holdout_views.py builds more views of the
-demo's world, all in the test split): on the demo's 105 test queries one query is a point of R@1, and seeds' gaps of 8 points
-there came to about 1 on 892 held-out queries.
+--holdout HOLD scores every run on HOLD's test queries too (benchmarks/holdout_views.py builds more views of
+the demo's world, all in the test split): on the demo's 105 test queries one query is a point of R@1, and
+seeds' gaps of 8 points there came to about 1 on 892 held-out queries.
 
 Printed: R@1 and AP per seed; fp32's own spread over seeds (the yardstick); per reduced precision, the
 gap to fp32 paired by seed (fp32 minus it, so positive means fp32 is better) with its standard error,
