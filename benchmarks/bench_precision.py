@@ -39,7 +39,7 @@ MAX_MEAN_GAP, MAX_SEED_GAP = 1.5, 4.0  # points of R@1 / AP (#39's targets)
 
 
 def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool = False,
-            holdout: Path | None = None) -> dict:
+            holdout: tuple[Path, dict] | None = None) -> dict:
     """Train and score one (precision, seed), or read its result.json when it is done (scoring it on
     ``holdout`` too when it was scored on none or on another).
 
@@ -49,10 +49,11 @@ def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool =
         precision: fp32, bf16 or fp16.
         seed: the training's seed.
         emulate: train a reduced precision under learn/emulate.py's fp32 kernels (its own run folder).
-        holdout: the held-out queries' dataset (benchmarks/holdout_views.py), or None.
+        holdout: (the held-out queries' dataset, its pair and query fingerprints), or None.
     """
     import contextlib
 
+    from gtauav_build.bench.ablation import holdout_figures
     from gtauav_build.evaluate.run import EvalOptions, evaluate
     from gtauav_build.learn.emulate import reduced_precision_kernels
     from gtauav_build.learn.train import read_history, train
@@ -64,8 +65,9 @@ def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool =
     done = folder / "result.json"
     if done.exists():
         row = json.loads(done.read_text())
-        if holdout is not None and row.get("holdout") != str(holdout):  # scored on none or on other queries
-            row.update(_holdout_metrics(holdout, folder))
+        if holdout is not None and row.get("holdout_data") != holdout[1]:  # scored on none or on other queries
+            row = {k: v for k, v in row.items() if not k.startswith("holdout")}
+            row.update(holdout_figures(folder, holdout))
             write_text_atomic(done, json.dumps(row, indent=2) + "\n")
         return row
     opts = train_options(QUICK, seed, precision=precision)
@@ -80,16 +82,9 @@ def one_run(dataset: Path, out: Path, precision: str, seed: int, emulate: bool =
            "queries": res["metrics"]["queries"], "train_seconds": sum(h.get("seconds", 0.0) for h in history),
            "final_loss": history[-1]["loss"], "temperature": history[-1]["temperature"]}
     if holdout is not None:
-        row.update(_holdout_metrics(holdout, folder))
+        row.update(holdout_figures(folder, holdout))
     write_text_atomic(done, json.dumps(row, indent=2) + "\n")
     return row
-
-
-def _holdout_metrics(holdout: Path, folder: Path) -> dict:
-    from gtauav_build.evaluate.run import EvalOptions, evaluate
-
-    res = evaluate(holdout, folder / "eval-holdout", EvalOptions(), checkpoint=folder / "last.pt", overwrite=True)
-    return {"holdout": str(holdout), **{f"holdout_{k}": res["metrics"][k] for k in ("recall@1", "ap", "queries")}}
 
 
 def verdict(gaps: dict) -> str:
@@ -151,11 +146,15 @@ def main() -> int:
     configure(0)
     seeds = [int(s) for s in args.seeds.split(",")]
     precisions = [p.strip() for p in args.precisions.split(",")]
-    holdout = args.holdout
+    holdout = None
+    if args.holdout:
+        from gtauav_build.dataset import Dataset
+
+        holdout = (args.holdout, Dataset(args.holdout).fingerprints(("pairs", "queries")))
     rows = {(p, s): one_run(args.dataset, args.out, p, s, args.emulate, holdout) for s in seeds for p in precisions}
     metrics = ["recall@1", "ap"] + (["holdout_recall@1", "holdout_ap"] if holdout else [])
     _print_runs(rows, seeds, precisions, metrics)
-    summary = {"dataset": str(args.dataset), "holdout": str(holdout) if holdout else None, "seeds": seeds,
+    summary = {"dataset": str(args.dataset), "holdout": str(args.holdout) if holdout else None, "seeds": seeds,
                "emulated": args.emulate, "runs": list(rows.values()), "gaps": {}}
     for metric in metrics:
         summary["gaps"].update(_print_gaps(rows, seeds, precisions, metric))

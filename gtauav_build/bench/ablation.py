@@ -146,11 +146,16 @@ def config_settings(config: str) -> dict:
 
 def train_pair_counts(dataset: Path) -> dict[str, int]:
     """Training pairs in the train split: positives only, and positives plus semi-positives."""
+    return pair_counts(dataset, "train")
+
+
+def pair_counts(dataset: Path, split: str) -> dict[str, int]:
+    """Pairs in one split ("train" or "test"): positives only, and positives plus semi-positives."""
     pairs = Dataset(dataset).read("pairs", ["label", "split"])
     labels = np.asarray(pairs.column("label").to_pylist(), dtype=object)
-    train = np.asarray(pairs.column("split").to_pylist(), dtype=object) == "train"
-    pos = int(np.sum(train & (labels == "positive")))
-    return {"positive": pos, "positive+semipositive": int(np.sum(train))}
+    inside = np.asarray(pairs.column("split").to_pylist(), dtype=object) == split
+    pos = int(np.sum(inside & (labels == "positive")))
+    return {"positive": pos, "positive+semipositive": int(np.sum(inside))}
 
 
 @locked("out", reads=("dataset", "holdout"))
@@ -270,10 +275,7 @@ def _holdout_fingerprint(dataset: Path, data: dict, holdout: Path) -> dict:
     if held == data:
         raise UsageError(f"--holdout {holdout}: holds the same pairs and queries as {dataset}; give a dataset of "
                          "other queries (e.g. more views of the same world, docs/ablation.md)")
-    pairs = hds.read("pairs", ["label", "split"])
-    test_pos = np.sum((np.asarray(pairs.column("split").to_pylist(), dtype=object) == "test")
-                      & (np.asarray(pairs.column("label").to_pylist(), dtype=object) == "positive"))
-    if not test_pos:
+    if not pair_counts(holdout, "test")["positive"]:
         raise DatasetError(f"--holdout {holdout}: no positive pair in its test split, so no query of it can be "
                            "scored; pair it with test queries (e.g. `gtauav pair --test-fraction 1`)")
     return held
@@ -310,7 +312,7 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
     folder = run_dir(out, config, seed)
     if (folder / "result.json").exists() and scoring is not None:  # trained and scored: held-out queries only
         row = {k: v for k, v in json.loads((folder / "result.json").read_text()).items() if not k.startswith(HOLDOUT)}
-        row.update(_holdout_row(folder, scoring, None if device == "cpu" else device))
+        row.update(holdout_figures(folder, scoring, None if device == "cpu" else device))
         write_text_atomic(folder / "result.json", json.dumps(row, indent=2) + "\n")
         return row
     settings = config_settings(config)
@@ -337,13 +339,20 @@ def one_run(dataset: Path, out: Path, config: str, seed: int, recipe: Recipe, co
            "wall_seconds": time.perf_counter() - t0,
            "images_per_s": float(np.mean([h["images_per_s"] for h in history if h.get("images_per_s")]))}
     if scoring is not None:
-        row.update(_holdout_row(folder, scoring, opts.device))
+        row.update(holdout_figures(folder, scoring, opts.device))
     write_text_atomic(folder / "result.json", json.dumps(row, indent=2) + "\n")
     return row
 
 
-def _holdout_row(folder: Path, scoring: tuple[Path, dict], device: str | None) -> dict:
-    """A run's scalar figures on the held-out queries (prefixed ``holdout_``) and their fingerprints."""
+def holdout_figures(folder: Path, scoring: tuple[Path, dict], device: str | None = None) -> dict:
+    """A run's scalar figures on held-out queries (prefixed ``holdout_``) and their fingerprints (``holdout_data``:
+    a run scored on other held-out queries is told by them); benchmarks/bench_precision.py scores with it too.
+
+    Args:
+        folder: the run folder (its last.pt; the report goes to eval-holdout/).
+        scoring: (the held-out dataset, its pair and query fingerprints).
+        device: the torch device (None: eval's own choice).
+    """
     holdout, held = scoring
     res = evaluate(holdout, folder / "eval-holdout", EvalOptions(device=device, examples=0),
                    checkpoint=folder / LAST_PT, overwrite=True)
