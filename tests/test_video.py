@@ -226,46 +226,119 @@ def test_track_places_every_frame_of_the_flight_on_the_map(flight):
     assert len(rows) == 30 and max(err) < 5, np.round(err, 1)
 
 
-def test_the_smoothed_track_is_the_batch_least_squares_solution():
-    """The Kalman filter and its RTS smoothing against the closed form: the minimiser of the whole flight's
-    quadratic cost (prior, constant-velocity process with white acceleration, position and velocity
-    measurements), solved at once."""
-    from gtauav_build.locate.track import ACCEL_SIGMA, Kalman
+def _straight_chain(n, step, bias):
+    """A drone flying east at ``step`` metres a frame; its chain, anchored on a fix at frame 0, overestimates the
+    distance flown by ``bias`` (corners above the ground move faster than the ground): raw = truth * (1 + bias)."""
+    from gtauav_build.locate.trajectory import Chain
 
-    rng = np.random.default_rng(3)
-    n, dt = 12, 0.1
-    m0, p0 = np.array([5.0, -2.0, 1.0, 0.5]), np.diag([4.0, 4.0, 1.0, 1.0])
-    meas = []  # (step, rows, z, sigma): positions at a few steps, velocities elsewhere
-    for k in range(n):
-        rows = slice(0, 2) if k % 4 == 0 else slice(2, 4)
-        meas.append((k, rows, rng.normal(size=2) * 3, 1.5 if rows.start == 0 else 0.4))
-    kf = Kalman()
-    kf.x, kf.p = m0.copy(), p0.copy()
-    kf.steps.append([np.eye(4), m0.copy(), p0.copy(), None, None])
-    for k, rows, z, s in meas:
-        if k:
-            kf.predict(dt)
-        kf.update(z, rows, s)
-        kf.close()
-    smoothed = np.array([x for x, _ in kf.smoothed()])
-    f = np.eye(4)
-    f[0, 2] = f[1, 3] = dt
-    one = np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])  # per axis: position, velocity
-    q = ACCEL_SIGMA ** 2 * np.kron(one, np.eye(2))  # ordered x, y, vx, vy
-    a, b = np.zeros((4 * n, 4 * n)), np.zeros(4 * n)
+    truth = np.stack([np.arange(n) * step, np.zeros(n)], -1)
+    return truth, Chain(truth * (1 + bias), np.zeros(n, bool), first=0)
 
-    def add(jac: dict, r: np.ndarray, w: np.ndarray):  # a residual r - sum_j J_j x_j, weight w
-        for i, ji in jac.items():
-            b[4 * i:4 * i + 4] += ji.T @ w @ r
-            for j, jj in jac.items():
-                a[4 * i:4 * i + 4, 4 * j:4 * j + 4] += ji.T @ w @ jj
 
-    add({0: np.eye(4)}, m0, np.linalg.inv(p0))
-    for k in range(1, n):
-        add({k: np.eye(4), k - 1: -f}, np.zeros(4), np.linalg.inv(q))
-    for k, rows, z, s in meas:
-        h = np.zeros((2, 4))
-        h[0, rows.start], h[1, rows.start + 1] = 1, 1
-        add({k: h}, z, np.eye(2) / s ** 2)
-    batch = np.linalg.solve(a, b).reshape(n, 4)
-    np.testing.assert_allclose(smoothed, batch, atol=1e-8)
+def test_a_stretch_is_moved_in_proportion_to_the_distance_flown():
+    """A chain that drifts by a bias (relief): the fix at its end re-solves it exactly, a hand-worked case; a fix
+    confirmed inside the stretch is a knot of its own; frames before the first fix and after the last are not moved."""
+    from gtauav_build.locate.trajectory import corrections
+
+    truth, chain = _straight_chain(21, 10.0, 0.2)  # 200 m flown, the chain says 240 m at frame 20
+    chain.anchors[20] = chain.raw[20].copy()  # the chain's prediction at the fix...
+    chain.raw[20] = truth[20]  # ...re-anchored on it
+    s = chain.distance()
+    assert s[20] == pytest.approx(240.0)  # the chain's own distance: 228 m to frame 19, 12 m on to its prediction
+    fixed = chain.raw + corrections(chain, s)
+    np.testing.assert_allclose(fixed[:21], truth[:21], atol=1e-9)
+    # a knot at frame 10: the correction is 0 at 0, its own at 10, and the fix's at 20, linear in s between
+    _, chain = _straight_chain(21, 10.0, 0.0)
+    chain.knots[10] = np.array([100.0, 6.0])
+    chain.anchors[20] = np.array([200.0, 0.0])
+    chain.raw[20] = np.array([200.0, 10.0])
+    c = corrections(chain, chain.distance())
+    np.testing.assert_allclose(c[5], [0.0, 3.0])
+    np.testing.assert_allclose(c[15], [0.0, 8.0])
+    np.testing.assert_allclose(c[20], [0.0, 0.0])  # re-anchored: the fix itself
+    # the chain lost before a fix (no prediction): the stretch before keeps the last knot's correction
+    chain.anchors[20] = np.full(2, np.nan)
+    np.testing.assert_allclose(corrections(chain, chain.distance())[15], [0.0, 6.0])
+    # frames carried back before the first fix are not moved
+    truth, chain = _straight_chain(10, 10.0, 0.0)
+    chain.first = 4
+    assert not corrections(chain, chain.distance())[:4].any()
+
+
+def test_the_drift_rate_and_the_90_percent_radius():
+    """Observed rates (the disagreement beyond a fix's own radius, per metre flown), their 90% quantile once there
+    are enough of them, and each frame's radius from its nearest bounding fix, by hand."""
+    from gtauav_build.locate import trajectory as tj
+
+    _, chain = _straight_chain(31, 10.0, 0.0)
+    chain.anchors[10] = np.array([100.0, 0.0])  # 100 m flown, off by 13 m: (13 - 3) / 100
+    chain.raw[10] = np.array([100.0, 13.0])
+    chain.raw[11:] += [0.0, 13.0]  # the chain carries on from the fix
+    chain.anchors[30] = chain.raw[30].copy()  # 200 m more, off by 43 m: (43 - 3) / 200
+    chain.raw[30] = chain.raw[30] + [0.0, 43.0]
+    s = chain.distance()
+    obs = tj.drift_observations(chain, s)
+    assert obs == pytest.approx([0.1, 0.2])
+    assert tj.drift_rate(obs) == pytest.approx(max(0.2, tj.DRIFT_PRIOR))
+    assert tj.drift_rate([0.1, 0.2, 0.3, 0.4, 0.5]) == pytest.approx(0.46)  # linear interpolation at 0.9 of 4 gaps
+    assert tj.drift_rate([0.0, 0.01]) == tj.DRIFT_PRIOR  # a few calm observations do not undercut the prior
+    r = tj.radii(chain, s, 0.2)
+    assert r[10] == r[30] == tj.R_FIX
+    assert r[3] == pytest.approx(tj.R_FIX + 0.2 * 30)  # 30 m after the fix at 0, 70 m before the one at 10
+    assert r[18] == pytest.approx(tj.R_FIX + 0.2 * 80)  # nearer the fix at 10 (80 m) than the one at 30 (120 m)
+    chain.raw = np.vstack([chain.raw, chain.raw[30] + [10.0, 0.0]])  # a frame after the last fix
+    chain.predicted = np.append(chain.predicted, True)  # held velocity: its distance counts 3 times
+    assert tj.radii(chain, chain.distance(), 0.2)[31] == pytest.approx(tj.R_FIX + 0.2 * 10 * tj.PREDICTED_WEIGHT)
+
+
+def test_a_flight_in_3d_is_rendered_on_the_dsm_at_a_constant_height_over_its_take_off(tmp_path):
+    """#53 item 1: `synth flight --dsm --dem --sun` draws each frame as `render --dsm` draws a view (the same ray
+    caster and sun), flies at --alt above the take-off ground, writes that height to the SRT and each frame's
+    height above the ground to the truth; too low a flight is refused before anything is written."""
+    import cv2
+    import rasterio
+
+    from gtauav_build.geo.terrain import open_dem
+    from gtauav_build.synth.render import Texture, render_view
+    from gtauav_build.synth.sunlight import Sun
+    from gtauav_build.tiles.source import open_mosaic
+
+    world, dsm, dem = (tmp_path / n for n in ("w.tif", "dsm.tif", "dem.tif"))
+    assert invoke("-q", "synth", "map", world, "--size", 400, "--gsd", 0.5, "--world", 2, "--dsm-out", dsm,
+                  "--dem-out", dem, "--seed", 5, "--relief", 20).exit_code == 0
+    video = tmp_path / "f.mp4"
+    r = invoke("-q", "synth", "flight", "--mosaic", world, "--out", video, "--dsm", dsm, "--dem", dem, "--sun",
+               "135,40", "--alt", 40, "--size", "192x144", "--fps", 5, "--seconds", 2, "--hfov", 60, "--tilt", 10,
+               "--style", "none")
+    assert r.exit_code == 0, r.output
+    truth = csv.read_csv(tmp_path / "f.truth.csv").to_pylist()
+    with rasterio.open(dem) as d:  # the DEM's own cells, sampled here (2 m cells on gentle relief: within 0.5 m)
+        ground = np.array([v[0] for v in d.sample([(t["x"], t["y"]) for t in truth])])
+    cam_z = np.array([t["cam_z"] for t in truth])
+    assert len(truth) == 10 and np.ptp(cam_z) == 0 and abs(cam_z[0] - 40 - ground[0]) < 0.5
+    np.testing.assert_allclose([t["agl"] for t in truth], cam_z - ground, atol=0.5)
+    tel = read_srt(tmp_path / "f.SRT")
+    assert (tel.column("rel_alt") == 40).all() and np.abs(tel.column("abs_alt") - cam_z).max() < 1e-3
+    cap = cv2.VideoCapture(str(video))
+    frames = [cap.read()[1].astype(int) for _ in truth]
+    cap.release()
+    w, h, f = 192, 144, 96 / math.tan(math.radians(30))
+    with open_mosaic(world) as m:
+        tex, bounds, crs = Texture.from_mosaic(m), m.bounds, m.crs_wkt
+    surface, lit, flat = open_dem(dsm, crs, bounds), [], []
+    for t, z, g in zip(truth, cam_z, ground):
+        pose = dict(x=t["x"], y=t["y"], alt=float(z - g), roll=0.0, pitch=t["pitch"], yaw=t["yaw"], fx=f, fy=f,
+                    cx=96.0, cy=72.0, cam_z=float(z))
+        lit.append(render_view(tex, pose, w, h, surface, Sun(135.0, 40.0))[..., ::-1].astype(int))
+        flat.append(render_view(tex, pose, w, h)[..., ::-1].astype(int))
+    k = int(np.argmax([np.abs(a - b).mean() for a, b in zip(lit, flat)]))  # where relief and shadows show most
+    def smooth(a):  # luma, blurred: MP4 keeps it best (its chroma is subsampled, its blocks are small)
+        return cv2.GaussianBlur(cv2.cvtColor(a.astype(np.uint8), cv2.COLOR_BGR2GRAY).astype(np.float32), (0, 0), 2.0)
+
+    near, far = (float(np.abs(smooth(frames[k]) - smooth(v[k])).mean()) for v in (lit, flat))
+    assert near < 0.6 * far, (near, far)  # MP4 alone leaves about 2 grey levels
+    low = invoke("-q", "synth", "flight", "--mosaic", world, "--out", tmp_path / "low.mp4", "--dsm", dsm, "--alt", 3,
+                 "--size", "96x72", "--fps", 5, "--seconds", 2, "--hfov", 60)
+    assert low.exit_code == 1 and "fly higher" in low.output and not (tmp_path / "low.mp4").exists()
+    sunny = invoke("-q", "synth", "flight", "--mosaic", world, "--out", tmp_path / "s.mp4", "--sun", "135,40")
+    assert sunny.exit_code == 2 and "needs --dsm or --dem" in sunny.output

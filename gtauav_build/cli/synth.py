@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .options import overwrite_option, renamed, size_callback
+from .options import overwrite_option, renamed, size_callback, workers_option
 
 
 @click.group()
@@ -140,6 +140,8 @@ def synth_poses(mosaic, n, seed, out, alt, pitch, roll, yaw, hfov, vfov, width, 
 Examples:
   gtauav synth flight --mosaic world.tif --out flight.mp4                     # 2 min, 30 fps, a figure of eight
   gtauav synth flight --mosaic world.tif --out survey.mp4 --path lines --tilt 0 --seconds 60
+  gtauav synth flight --mosaic world.tif --out low.mp4 --dsm dsm.tif --dem dem.tif --sun 135,40 --alt 80 \\
+      --size 320x240 --fps 10                                                 # in 3D: walls, lean, shadows
 \b
 Writes FLIGHT.mp4, FLIGHT.SRT (DJI Mavic 3 Enterprise telemetry, one subtitle a frame) and
 FLIGHT.truth.csv (every frame's pose, unrounded); `gtauav poses from-video FLIGHT.mp4` reads them.
@@ -149,7 +151,9 @@ FLIGHT.truth.csv (every frame's pose, unrounded); `gtauav poses from-video FLIGH
 @click.option("--seconds", type=click.FloatRange(0, 3600, min_open=True), default=120.0, show_default=True)
 @click.option("--fps", type=click.FloatRange(0, 120, min_open=True), default=30.0, show_default=True)
 @click.option("--size", callback=size_callback, default="640x360", show_default=True, help="WIDTHxHEIGHT of the frames.")
-@click.option("--alt", type=click.FloatRange(1, 5000), default=120.0, show_default=True, help="Metres above the ground.")
+@click.option("--alt", type=click.FloatRange(1, 5000), default=120.0, show_default=True,
+              help="Metres above the ground; with --dsm or --dem above the take-off point (the ground under the "
+                   "first frame), held constant as a manual DJI flight holds it.")
 @click.option("--speed", type=click.FloatRange(0, 50, min_open=True), default=8.0, show_default=True,
               help="Ground speed, m/s.")
 @click.option("--tilt", type=click.FloatRange(0, 60), default=20.0, show_default=True,
@@ -159,14 +163,28 @@ FLIGHT.truth.csv (every frame's pose, unrounded); `gtauav poses from-video FLIGH
               help="A figure of eight, or survey lines joined by turns.")
 @click.option("--style", type=click.Choice(["none", "mild", "strong"]), default="mild", show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--dsm", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="A DSM GeoTIFF (terrain with roofs and trees): each pixel's ray meets it, as `gtauav render "
+                   "--dsm` draws a view; --dem, when given, measures the take-off height.")
+@click.option("--dem", type=click.Path(dir_okay=False, exists=True, path_type=Path), default=None,
+              help="A DEM GeoTIFF (bare ground): the take-off height; rays meet it where no --dsm is given.")
+@click.option("--sun", default=None, metavar="AZ,EL|random|none",
+              help="With --dsm or --dem: one sun for the whole flight, at azimuth AZ (degrees clockwise from north) "
+                   "and elevation EL, shading slopes and casting shadows; 'random' (the default) draws it from --seed.")
+@click.option("--area", type=float, nargs=4, default=None, metavar="MINX MINY MAXX MAXY",
+              help="Fly the path inside this box (metres, the mosaic's CRS; kept a view's width inside the mosaic), "
+                   "e.g. over a village. Default: the whole mosaic.")
+@workers_option("threads rendering frames")
 @overwrite_option
-def synth_flight(mosaic, out, seconds, fps, size, alt, speed, tilt, hfov, path_kind, style, seed, overwrite):
+def synth_flight(mosaic, out, seconds, fps, size, alt, speed, tilt, hfov, path_kind, style, seed, dsm, dem, sun, area,
+                 workers, overwrite):
     """A rendered drone video over MOSAIC with its DJI .SRT telemetry and its truth."""
     from ..synth.flight import FlightPlan
     from ..synth.flight import synth_flight as run
 
     plan = FlightPlan(seconds=seconds, fps=fps, size=size, alt=alt, speed=speed, tilt=tilt, hfov=hfov,
-                      path=path_kind, style=style, seed=seed)
+                      path=path_kind, style=style, seed=seed, dsm=dsm, dem=dem, sun=sun, workers=workers,
+                      area=area)
     res = run(mosaic, out, plan, overwrite=overwrite)
     for key in ("video", "srt", "truth"):
         click.echo(str(res[key]))

@@ -28,8 +28,9 @@ Examples:
 \b
 A position for every processed frame (track.csv / track.parquet / track.gpx / track.geojson):
 keyframes placed on the map as `locate` places a photo, the frames between them carried by
-optical flow, both fused by a Kalman filter (docs/video.md). The telemetry's heights, gimbal
-angles and focal length are read; its positions never are.
+optical flow, each stretch between two fixes re-solved at the end, and every frame given a 90%
+radius, uncertainty_m (docs/video.md). The telemetry's heights, gimbal angles and focal length
+are read; its positions never are.
 """
 
 
@@ -49,7 +50,8 @@ angles and focal length are read; its positions never are.
 @click.option("--key-every", type=Finite(0, None, min_open=True), default=2.0, show_default=True,
               help="Seconds between map fixes.")
 @click.option("--drift-bound", type=Finite(0, None, min_open=True), default=6.0, show_default=True,
-              help="Metres of estimated flow drift after which the next frame is matched to the map.")
+              help="Metres of estimated flow drift (the track's 90% radius less a fix's own) past which keyframes "
+                   "come four times as often.")
 @top_k_option("keyframe (near the footprint the track predicts)", "--keyframe-top-k", 6)
 @click.option("--start", callback=lat_lon_callback, default=None, help="LAT,LON of the first frame, when known.")
 @click.option("--near", callback=lat_lon_callback, default=None, help="LAT,LON: the flight is within --radius of it.")

@@ -11,16 +11,21 @@ Per processed frame (``--fps`` of them a second of video; docs/video.md):
    matched against the map as `locate` matches a photo (matching/run.py, the best matcher
    installed): among the tiles around the predicted footprint, or with no prediction yet the
    index's retrieval. A fix re-anchors the chain.
-3. **Filter.** A constant-velocity Kalman filter on the point under the camera: each flow step is a
-   measurement of the velocity (its noise grows with the step), each map fix one of the position,
-   gated (a fix more than 4 sigma from the prediction is refused unless the filter is lost), then
-   smoothed backwards (Rauch-Tung-Striebel) over the whole flight.
+3. **Gate.** A fix is taken when it lies within both 90% radii of the chain's prediction (the track's,
+   which grows with the distance flown since the last fix at the drift rate the flight shows, and the
+   fix's own); a fix beyond them waits for the next keyframe, and is taken (with it) only when that one
+   agrees with it. After ``RELOCALIZE_AFTER`` keyframes in a row without a fix, the next one is matched
+   against the index's retrieval over the whole map (a re-localization); while the track's radius is
+   larger than the view, retrieval among the tiles within it joins the tiles around the prediction.
+4. **Solve.** Every stretch between two fixes is re-solved at the end (locate/trajectory.py): moved by
+   the disagreement found at its end, in proportion to the distance flown (a chain over relief drifts by
+   a bias), and each frame given its 90% radius (``uncertainty_m``).
 
 The telemetry beside the video (DJI .SRT, interop/srt.py) gives each frame's height above the
 take-off point, gimbal attitude and focal length; its latitudes and longitudes are never read
 (``--altitude``, ``--assume-nadir`` and ``--hfov`` stand in for what it lacks). OUT holds
 track.parquet (GeoParquet points) and track.csv (frame, time_s, lat, lon, x, y, heading_deg,
-source map | flow | none, uncertainty_m, jump), track.gpx, track.geojson, keyframes/ and
+source map | flow | none, uncertainty_m (a 90% radius), jump), track.gpx, track.geojson, keyframes/ and
 summary.json (written last).
 """
 
@@ -56,17 +61,17 @@ from ..tables.images import header_size, read_image
 from ..tables.lock import locked, reader_lock
 from ..tables.reports import SUMMARY_JSON, TRACK_CSV, TRACK_GEOJSON, TRACK_GPX, TRACK_PARQUET, TRACK_TABLE, check_written
 from ..tiles.maps import lonlat_wkt
+from . import trajectory
 from .index import open_index, output_beside
 from .run import _Gallery, _model
 
 log = get_logger("track")
 FLOW_SIDE = 480  # pixels of the longer side the flow runs at
 MIN_FLOW = 20  # tracked corners a homography needs
-MAP_SIGMA = 2.0  # metres: a map fix's error, about (benchmarks/bench_track.py measures the track's)
-ACCEL_SIGMA = 1.5  # m/s^1.5: the spectral density of the acceleration noise (a drone's changes of velocity)
-GATE = 4.0  # sigmas: a map fix farther from the prediction is refused (unless the filter is lost)
-LOST = 50.0  # metres of uncertainty past which any map fix is taken
 RETRIEVAL_K = 20  # tiles matched when nothing predicts where the frame is (the first keyframe), as locate
+RELOCALIZE_AFTER = 5  # keyframes in a row without a fix, after which the next one searches the whole map
+PRIOR_RADIUS = 30.0  # metres: how far --start may be from the first frame
+PRIOR_SPEED = 15.0  # m/s: how fast the radius around --start grows until the first fix
 
 
 @dataclass
@@ -112,79 +117,11 @@ class Frame:
     fix: np.ndarray | None = None  # a map fix, when one was taken
     inliers: int = 0
     reason: str | None = None
-    kf_step: int | None = None  # the filter's step that holds this frame
     h: np.ndarray | None = None  # the flow's homography from this frame's pixels to the previous frame's
     back: int = 0  # frames this one was carried back from the first fix (0: not carried back)
-    offset: np.ndarray | None = None  # a re-anchoring's: how far the track before this fix was off
-
-
-class Kalman:
-    """Constant velocity in the plane: state (x, y, vx, vy); flow steps measure the velocity, map fixes the
-    position; every step kept for the backwards (RTS) smoothing."""
-
-    def __init__(self):
-        self.x: np.ndarray | None = None
-        self.p = np.diag([1e6, 1e6, 100.0, 100.0])
-        self.steps: list[tuple] = []  # (F, predicted x, predicted P, filtered x, filtered P)
-        self.starts = [0]  # the first step of each segment (a re-anchoring starts one)
-
-    def predict(self, dt: float) -> None:
-        """Move the state ``dt`` seconds on (a new step)."""
-        f = np.eye(4)
-        f[0, 2] = f[1, 3] = dt
-        # continuous white-noise acceleration, discretised (Bar-Shalom): full rank, so every step is smoothable
-        q = ACCEL_SIGMA ** 2 * np.array([[dt ** 3 / 3, 0, dt ** 2 / 2, 0], [0, dt ** 3 / 3, 0, dt ** 2 / 2],
-                                          [dt ** 2 / 2, 0, dt, 0], [0, dt ** 2 / 2, 0, dt]])
-        xp = f @ self.x
-        pp = f @ self.p @ f.T + q
-        self.steps.append([f, xp, pp, None, None])
-        self.x, self.p = xp, pp
-
-    def update(self, z: np.ndarray, rows: slice, sigma: float) -> None:
-        """Fuse a measurement into the state.
-
-        Args:
-            z: the measured pair.
-            rows: which of the state it measures: slice(0, 2) the position, slice(2, 4) the velocity.
-            sigma: its standard deviation (each of the pair).
-        """
-        h = np.zeros((2, 4))
-        h[0, rows.start], h[1, rows.start + 1] = 1.0, 1.0
-        s = h @ self.p @ h.T + sigma ** 2 * np.eye(2)
-        k = self.p @ h.T @ np.linalg.inv(s)
-        self.x = self.x + k @ (z - h @ self.x)
-        self.p = (np.eye(4) - k @ h) @ self.p
-
-    def gate(self, z: np.ndarray, sigma: float) -> float:
-        """The Mahalanobis distance of a position ``z`` from the prediction."""
-        s = self.p[:2, :2] + sigma ** 2 * np.eye(2)
-        d = z - self.x[:2]
-        return float(math.sqrt(d @ np.linalg.solve(s, d)))
-
-    def close(self) -> None:
-        """Record the filtered state of the current step."""
-        self.steps[-1][3], self.steps[-1][4] = self.x.copy(), self.p.copy()
-
-    def restart(self, xy: np.ndarray) -> None:
-        """Start a new segment at the current step from a position (a re-anchoring): the velocity is kept, the
-        smoothing does not cross the boundary."""
-        self.x = np.array([xy[0], xy[1], self.x[2], self.x[3]])
-        self.p = np.diag([MAP_SIGMA ** 2, MAP_SIGMA ** 2, self.p[2, 2], self.p[3, 3]])
-        self.starts.append(len(self.steps) - 1)
-
-    def smoothed(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(state, covariance) of every step, smoothed backwards (Rauch-Tung-Striebel) within each segment."""
-        out: list = [None] * len(self.steps)
-        ends = self.starts[1:] + [len(self.steps)]
-        for start, end in zip(self.starts, ends):
-            out[end - 1] = (self.steps[end - 1][3], self.steps[end - 1][4])
-            for i in range(end - 2, start - 1, -1):
-                _, _, _, xf, pf = self.steps[i]
-                f, xp, pp = self.steps[i + 1][:3]
-                c = pf @ f.T @ np.linalg.inv(pp)
-                xs, ps = out[i + 1]
-                out[i] = (xf + c @ (xs - xp), pf + c @ (ps - pp) @ c.T)
-        return out
+    predicted: bool = False  # moved by the held velocity (no flow)
+    pred: np.ndarray | None = None  # at a fix that re-anchored the chain: the chain's position before it
+    restart: bool = False  # a fix the chain started again from (it was not the place the first fixes said)
 
 
 @locked("out", reads=("index_path",))
@@ -236,10 +173,14 @@ def _track(index_path, source, out, opts, srt, model, checkpoint, poses) -> dict
         frames_in.close()
         bar.close()
     _backfill(frames)
-    rows = _rows(frames, tracker.kf, opts, tracker.shifts)
+    rows, found = _rows(frames, opts)
     seconds = time.perf_counter() - t0
     summary = _summary(index, source, frames_in.telemetry, rows, opts, seconds, frames_in.duration)
-    summary.update(keyframes=tracker.keyframes, seconds_flow=tracker.seconds["flow"], seconds_map=tracker.seconds["map"],
+    summary.update(keyframes=tracker.keyframes, fixes_refused=tracker.counts["fixes_refused"],
+                   relocalizations=tracker.counts["relocalizations"], restarts=len(tracker.restarts),
+                   drift_rate_m_per_m=found["drift_rate"], drift_observations=found["drift_observations"],
+                   longest_without_fix_s=found["longest_without_fix_s"], uncertainty="90% radius, metres",
+                   seconds_flow=tracker.seconds["flow"], seconds_map=tracker.seconds["map"],
                    seconds_per_keyframe=tracker.seconds["map"] / max(tracker.keyframes, 1))
     (out / SUMMARY_JSON).unlink(missing_ok=True)
     _write(out, rows, gallery)
@@ -344,33 +285,45 @@ def _cameras(source: Path, w: int, h: int, height, roll, pitch, yaw, hfov, opts:
 
 
 class _Tracker:
-    """The frame-to-frame state: the previous frame's grey image and corners, its image-to-ground map, the
-    chain's drift, the Kalman filter, the keyframe schedule."""
+    """The frame-to-frame state: the previous frame's grey image, its image-to-ground map (the chain), the
+    distance flown since the last fix, the fixes and the keyframe schedule."""
 
     def __init__(self, gallery: _Gallery, index, det, cache, opts: TrackOptions, keys: Path, model):
         self.gallery, self.index, self.det, self.cache, self.opts, self.keys = gallery, index, det, cache, opts, keys
         self.model, self._model = None, model
-        self.kf = Kalman()
         self.prev = None  # the previous frame, grey, at the flow's scale
-        self.g = None
-        self.drift = 0.0
+        self.g = None  # the chain: the last frame's image-to-ground map
+        self.velocity = None  # m/s of the point under the camera, from the last flow steps (held without flow)
+        self.flown = 0.0  # metres along the chain since the last fix (a held velocity's steps weighted)
         self.last_key = -math.inf
         self.last_time = None
+        self.last_fix = None  # (time, xy) of the last fix taken
         self.prior = None
-        self._prev_raw = None  # the previous frame's point under the camera, from its map
         self.seconds = {"flow": 0.0, "map": 0.0}
-        self.pending = None  # (time, offset from the track, inliers) of the last keyframe's refused fix
+        self.pending = None  # (frame, time, offset from the chain, inliers, fix) of the last keyframe's refused fix
         self.confirmed = opts.start is not None  # two fixes by retrieval agree (or the user gave the start)
         self.fix_inliers: list[int] = []  # of the accepted map fixes
-        self.shifts: list[tuple] = []  # (first step, end step, offset): segments moved by a re-anchoring
-        self.keyframes = 0
+        self.observed: list[float] = []  # the flight's drift rates so far (trajectory.drift_observations)
+        self.restarts: list[int] = []  # frames the chain started again from
+        self.failed = 0  # keyframes in a row without a fix
+        self.counts = {"keyframes": 0, "fixes_refused": 0, "relocalizations": 0}
+        self.frames: list[Frame] = []
         if opts.start is not None:
             wkt = next(iter(gallery.crs.values()))
             x, y = lonlat_to_dataset(np.array([opts.start[1]]), np.array([opts.start[0]]), wkt, "--start")
             self.prior = np.array([x[0], y[0]])
 
+    @property
+    def keyframes(self) -> int:
+        """Keyframes matched against the map."""
+        return self.counts["keyframes"]
+
+    def radius(self) -> float:
+        """The track's 90% radius now: a fix's, and the drift of the distance flown since the last one."""
+        return trajectory.R_FIX + trajectory.drift_rate(self.observed) * self.flown
+
     def step(self, fr: Frame, image: np.ndarray) -> Frame:
-        """Place one frame: flow from the previous one, a map fix when one is due, the filter."""
+        """Place one frame: flow from the previous one, a map fix when one is due."""
         import cv2
 
         grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
@@ -378,33 +331,38 @@ class _Tracker:
         small = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else grey
         dt = 0.0 if self.last_time is None else fr.time - self.last_time
         t0 = time.perf_counter()
+        before = _under(self.g, fr.camera) if self.g is not None else None
         if self.prev is not None:
             h = fr.h = _flow(self.prev, small, scale)
             if h is not None and self.g is not None:
                 g = self.g @ h
-                moved, before = _under(g, fr.camera), _under(self.g, fr.camera)
-                if moved is not None:
-                    self.drift += 0.02 * (0.0 if before is None else float(np.hypot(*(moved - before)))) + 0.05
+                if (moved := _under(g, fr.camera)) is not None:
                     fr.g, fr.source, fr.raw = g, "flow", moved
+        if fr.g is None and self.g is not None and self.velocity is not None:  # no flow: the velocity held
+            shift = np.eye(3)
+            shift[:2, 2] = self.velocity * dt
+            fr.g, fr.predicted = shift @ self.g, True
+            fr.raw = _under(fr.g, fr.camera)
+        if fr.raw is not None and before is not None:
+            step = float(np.hypot(*(fr.raw - before)))
+            self.flown += step * (trajectory.PREDICTED_WEIGHT if fr.predicted else 1.0)
+            if fr.source == "flow" and dt > 0:
+                v = (fr.raw - before) / dt
+                self.velocity = v if self.velocity is None else 0.7 * self.velocity + 0.3 * v
         self.seconds["flow"] += time.perf_counter() - t0
-        if self.kf.x is not None:
-            self.kf.predict(max(dt, 1e-3))
         since = fr.time - self.last_key
-        need_key = (since >= self.opts.key_every - 1e-6 or self.drift > self.opts.drift_bound
-                    or (fr.g is None and since >= self.opts.key_every / 4 - 1e-6))  # lost: try again soon
+        soon = since >= self.opts.key_every / 4 - 1e-6  # drifting or lost: try again sooner, not at every frame
+        need_key = since >= self.opts.key_every - 1e-6 or (soon and (
+            fr.g is None or self.radius() - trajectory.R_FIX > self.opts.drift_bound))
         if need_key:
             t0 = time.perf_counter()
             self._key(fr, image)
             self.seconds["map"] += time.perf_counter() - t0
-            self.keyframes += 1
-        self._filter(fr, dt)
+            self.counts["keyframes"] += 1
         self.prev, self.last_time = small, fr.time
         if fr.g is not None:
             self.g = fr.g
-        elif self.g is not None and self.kf.x is not None:  # no flow, no fix: the chain moves as the filter predicts
-            shift = np.eye(3)
-            shift[:2, 2] = self.kf.x[2:] * dt
-            self.g = shift @ self.g
+        self.frames.append(fr)
         return fr
 
     def _key(self, fr: Frame, image: np.ndarray) -> None:
@@ -412,7 +370,7 @@ class _Tracker:
 
         path = self.keys / f"{fr.index:06d}.jpg"
         cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
-        rows = self._candidates(fr, path, retrieval=not self.confirmed and self.prior is None)
+        rows = self._candidates(fr, path)
         cam = fr.camera if np.isfinite(fr.camera.yaw) else QueryCamera(**{**asdict(fr.camera), "yaw": 0.0})
         cands = [Candidate(r + 1, self.gallery.paths[g], tuple(float(v) for v in self.gallery.bounds[g]))
                  for r, g in enumerate(rows)]
@@ -420,32 +378,49 @@ class _Tracker:
         self.last_key = fr.time
         if not res.localized:
             fr.reason = res.reason
+            self.failed += 1
             return
         xy = np.array(res.xy)
-        lost = self.kf.x is None or math.sqrt(max(np.linalg.eigvalsh(self.kf.p[:2, :2]))) > LOST
-        if not self.confirmed and self.kf.x is not None:  # a second fix found by retrieval alone: the same place?
-            offset = xy - (fr.raw if fr.raw is not None else self.kf.x[:2])
-            if float(np.hypot(*offset)) < 3.0 + 0.05 * float(np.hypot(*(xy - self.kf.x[:2]))):
-                self.confirmed = True
-            else:  # not the place the first fix said: start again from this one (and move the track before)
-                fr.offset = offset
-                fr.reason = (f"the first fixes disagree by {float(np.hypot(*offset)):.0f} m: the track starts again "
-                             "from this one, confirmed when the next keyframe agrees")
-            lost = True
-        if not lost and (sigmas := self.kf.gate(xy, MAP_SIGMA)) > GATE:
-            offset = xy - (fr.raw if fr.raw is not None else self.kf.x[:2])
-            if not self._agrees(fr, offset, res.inliers):
-                self.pending = (fr.time, offset, res.inliers)
-                fr.reason = f"map fix {sigmas:.1f} sigma from the prediction: refused"
-                return
-            fr.offset = offset  # two fixes in a row agree with each other, not with the track: the track was off
-            fr.reason = (f"re-anchored: this fix and the previous keyframe's agree, {float(np.hypot(*offset)):.0f} m "
-                         "from the track; the track before was moved by as much")
-        self.pending = None
+        if fr.raw is not None and not self._takes(fr, xy, res.inliers):
+            self.failed += 1
+            self.counts["fixes_refused"] += 1
+            return
+        self.failed = 0
         self.fix_inliers.append(res.inliers)
+        fr.pred = fr.raw
         fr.fix, fr.inliers, fr.source, fr.raw = xy, res.inliers, "map", xy
         fr.g = np.asarray(res.image_to_ground, np.float64).reshape(3, 3)
-        self.drift = 0.0
+        self.flown, self.last_fix = 0.0, (fr.time, xy)
+
+    def _takes(self, fr: Frame, xy: np.ndarray, inliers: int) -> bool:
+        """Whether a fix is taken where the chain already places the frame: within both 90% radii of it, or
+        confirming the previous keyframe's refused fix (then that one is taken too); the reason otherwise."""
+        offset = xy - fr.raw
+        far = float(np.hypot(*offset))
+        if not self.confirmed:  # a second fix found by retrieval alone: the same place as the first?
+            if far < trajectory.R_FIX + 0.05 * float(np.hypot(*(xy - self.last_fix[1]))):
+                self.confirmed = True
+                return True
+            fr.restart = True  # not the place the first fix said: start again from this one
+            fr.reason = (f"the first fixes disagree by {far:.0f} m: the track starts again from this one, confirmed "
+                         "when the next keyframe agrees")
+            self.restarts.append(len(self.frames))
+            return True
+        if far <= self.radius() + trajectory.R_FIX:
+            self.pending = None
+            return True
+        if self._agrees(fr, offset, inliers):
+            i, _, _, strength, fix = self.pending
+            self.frames[i].fix, self.frames[i].inliers, self.frames[i].source = fix, strength, "map"
+            self.frames[i].reason = "taken: the next keyframe's fix agrees with it"
+            fr.reason = (f"re-solved: this fix and the previous keyframe's agree, {far:.0f} m from the track; the "
+                         "stretch since the last fix was moved to meet them")
+            self.pending = None
+            return True
+        self.pending = (len(self.frames), fr.time, offset, inliers, xy)
+        fr.reason = (f"map fix {far:.0f} m from the track, beyond its 90% radius {self.radius():.0f} m and the fix's "
+                     f"{trajectory.R_FIX:g} m: refused unless the next keyframe agrees")
+        return False
 
     def _agrees(self, fr: Frame, offset: np.ndarray, inliers: int) -> bool:
         """Whether a refused fix confirms the previous keyframe's refused fix: both off the track by the same
@@ -453,61 +428,49 @@ class _Tracker:
         the track was built on."""
         if self.pending is None:
             return False
-        when, before, strength = self.pending
+        _, when, before, strength, _ = self.pending
         floor = float(np.median(self.fix_inliers)) if self.fix_inliers else 0.0
         return (fr.time - when <= 3 * self.opts.key_every + 1e-6 and min(inliers, strength) >= floor
                 and float(np.hypot(*(offset - before))) < 3.0 + 0.05 * float(np.hypot(*offset)))
 
-    def _candidates(self, fr: Frame, path: Path, retrieval: bool = False) -> np.ndarray:
-        """Tile rows to match: around the predicted footprint, or the index's retrieval with no prediction (or
-        until two fixes confirm where the flight is: a repetitive map can mislead the first)."""
-        centre = None
-        if retrieval:
-            pass
-        elif fr.g is not None:
-            centre = apply(fr.g, np.array([[fr.camera.width / 2, fr.camera.height / 2]]))[0][0]
-        elif self.kf.x is not None:
-            centre = self.kf.x[:2]
-        elif self.prior is not None:
-            centre = self.prior
-        if centre is None or not np.isfinite(centre).all():
-            if self.model is None:
-                self.model = self._model()
-            from ..encode.embed import embed
-
-            emb = embed(self.model, [path], "drone", batch_size=1, device=self.opts.device)
+    def _candidates(self, fr: Frame, path: Path) -> np.ndarray:
+        """Tile rows to match: around the chain's position, with the index's retrieval within the track's radius
+        when that is wider than the view; the retrieval over the whole map with nothing to go by (or until two
+        fixes confirm where the flight is: a repetitive map can mislead the first), or after RELOCALIZE_AFTER
+        keyframes in a row without a fix."""
+        side = math.sqrt(fr.camera.footprint_area) if np.isfinite(fr.camera.footprint_area) else 100.0
+        centre, radius = None, math.inf
+        if fr.raw is not None and self.confirmed:
+            centre, radius = fr.raw, self.radius()
+        elif fr.raw is None and self.prior is not None:
+            centre, radius = self.prior, PRIOR_RADIUS + PRIOR_SPEED * fr.time
+        if self.failed >= RELOCALIZE_AFTER and self.confirmed:
+            self.counts["relocalizations"] += 1
+            self.failed = 0
+            centre, radius = None, math.inf
+        local = np.zeros(0, int)
+        if centre is not None and np.isfinite(centre).all():
+            extent = self.gallery.bounds[:, 2] - self.gallery.bounds[:, 0]
+            dist = np.hypot(*(self.gallery.xy - centre).T)
+            score = dist / extent + np.abs(np.log2(extent / side))
+            score[dist > extent] = np.inf  # the tile must hold the centre (or nearly)
+            order = np.argsort(score, kind="stable")[: self.opts.top_k]
+            local = order[np.isfinite(score[order])]
+            if radius <= side / 2:
+                return local
+            subset = np.flatnonzero(dist <= radius + extent / 2)
+        else:
             subset = None if self.opts.near is None else self.gallery.near_lonlat(*self.opts.near, self.opts.radius)
             if subset is not None and not len(subset):
                 raise UsageError(f"--near {self.opts.near[0]},{self.opts.near[1]} --radius {self.opts.radius:g}: no "
                                  "tile of the index lies there")
-            return self.index.search(emb, max(self.opts.top_k, RETRIEVAL_K), subset)[1][0]
-        side = math.sqrt(fr.camera.footprint_area) if np.isfinite(fr.camera.footprint_area) else 100.0
-        extent = self.gallery.bounds[:, 2] - self.gallery.bounds[:, 0]
-        dist = np.hypot(*(self.gallery.xy - centre).T)
-        score = dist / extent + np.abs(np.log2(extent / side))
-        score[dist > extent] = np.inf  # the tile must hold the centre (or nearly)
-        order = np.argsort(score, kind="stable")[: self.opts.top_k]
-        return order[np.isfinite(score[order])]
+        if self.model is None:
+            self.model = self._model()
+        from ..encode.embed import embed
 
-    def _filter(self, fr: Frame, dt: float) -> None:
-        kf = self.kf
-        if kf.x is None:
-            if fr.raw is None:
-                return
-            kf.x = np.array([fr.raw[0], fr.raw[1], 0.0, 0.0])
-            kf.p = np.diag([MAP_SIGMA ** 2, MAP_SIGMA ** 2, 100.0, 100.0])
-            kf.steps.append([np.eye(4), kf.x.copy(), kf.p.copy(), None, None])
-        elif fr.source == "map" and fr.offset is not None:
-            self.shifts.append((kf.starts[-1], len(kf.steps) - 1, fr.offset))  # the segment so far, moved
-            kf.restart(fr.fix)
-        elif fr.source == "map":
-            kf.update(fr.fix, slice(0, 2), MAP_SIGMA)
-        elif fr.source == "flow" and dt > 0 and self._prev_raw is not None:
-            v = (fr.raw - self._prev_raw) / dt
-            kf.update(v, slice(2, 4), (0.02 * float(np.hypot(*(fr.raw - self._prev_raw))) + 0.05) / dt)
-        kf.close()
-        fr.kf_step = len(kf.steps) - 1
-        self._prev_raw = fr.raw
+        emb = embed(self.model, [path], "drone", batch_size=1, device=self.opts.device)
+        found = self.index.search(emb, max(self.opts.top_k, RETRIEVAL_K), subset)[1][0]
+        return np.concatenate([local, [r for r in found if r >= 0 and r not in set(local)]]).astype(int)
 
 
 def _under(g: np.ndarray, cam: QueryCamera) -> np.ndarray | None:
@@ -541,8 +504,8 @@ def _flow(prev, small: np.ndarray, scale: float) -> np.ndarray | None:
 
 
 def _backfill(frames: list[Frame]) -> None:
-    """Frames before the first map fix, carried back from it by their flow (the filter starts at the fix)."""
-    first = next((i for i, f in enumerate(frames) if f.kf_step is not None), None)
+    """Frames before the first map fix, carried back from it by their flow."""
+    first = next((i for i, f in enumerate(frames) if f.fix is not None), None)
     if first is None:
         return
     g = frames[first].g
@@ -552,45 +515,65 @@ def _backfill(frames: list[Frame]) -> None:
             return
         g = g @ np.linalg.inv(h)
         frames[i].g, frames[i].source, frames[i].back = g, "flow", first - i
+        frames[i].raw, frames[i].predicted = _under(g, frames[i].camera), False
 
 
-def _rows(frames: list[Frame], kf: Kalman, opts: TrackOptions, shifts: list[tuple]) -> list[dict]:
-    """One output row per frame: the smoothed position (moved where a re-anchoring found its segment off), its
-    uncertainty, the source and a jump flag."""
-    smooth = kf.smoothed() if kf.steps else []
+def _chain(frames: list[Frame]) -> tuple[trajectory.Chain, np.ndarray]:
+    """The tracker's record as locate/trajectory.py takes it, and the constant shifts of the stretches a restart
+    overturned (the first fixes were on the wrong place: the flow's shape was right, its anchor not)."""
+    n = len(frames)
+    raw = np.array([f.raw if f.raw is not None else (np.nan, np.nan) for f in frames], np.float64).reshape(n, 2)
+    chain = trajectory.Chain(raw, np.array([f.predicted for f in frames], bool))
+    shift = np.zeros((n, 2))
+    fixes = [i for i, f in enumerate(frames) if f.fix is not None]
+    if fixes:
+        chain.first = fixes[0]
+    start = 0
+    for i in fixes[1:]:
+        fr = frames[i]
+        if fr.restart:  # the stretch since the last restart was off by as much as this fix is from it
+            shift[start:i] += fr.fix - fr.pred
+            chain.anchors[i] = np.full(2, np.nan)
+            start = i
+        elif fr.pred is not None or fr.g is None or np.allclose(fr.raw, fr.fix):
+            chain.anchors[i] = fr.pred if fr.pred is not None else np.full(2, np.nan)
+        else:  # taken later, when the next keyframe agreed: a knot inside its stretch
+            chain.knots[i] = fr.fix
+    return chain, shift
 
-    def moved(step: int) -> np.ndarray:  # frames carried back before the first step belong to the first segment
-        return sum((off for start, end, off in shifts if start <= max(step, 0) < end), np.zeros(2))
 
+def _rows(frames: list[Frame], opts: TrackOptions) -> tuple[list[dict], dict]:
+    """One output row per frame: the re-solved position, its 90% radius, the source and a jump flag; and what
+    the solution found (the drift rate, the longest stretch without a fix)."""
+    chain, shift = _chain(frames)
+    s = chain.distance()
+    observed = trajectory.drift_observations(chain, s)
+    rate = trajectory.drift_rate(observed)
+    xy = chain.raw + trajectory.corrections(chain, s) + shift
+    radius = trajectory.radii(chain, s, rate)
     rows, last = [], None
-    for fr in frames:
-        step = fr.kf_step
-        if step is None and fr.back and (under := _under(fr.g, fr.camera)) is not None:
-            under = under + moved(-1)
-            first = smooth[0][1] if smooth else np.eye(4)
-            sigma = float(math.sqrt(max(np.linalg.eigvalsh(first[:2, :2])))) + 0.1 * fr.back
-            att = attitude_from(fr.g, fr.camera)
-            rows.append({"frame": fr.index, "time_s": fr.time, "x": float(under[0]), "y": float(under[1]),
-                         "heading_deg": None if att is None else att.heading, "source": "flow",
-                         "uncertainty_m": sigma, "inliers": 0, "jump": False, "reason": fr.reason})
-            continue
-        if step is None:
+    for i, fr in enumerate(frames):
+        if not np.isfinite(radius[i]):
             rows.append({"frame": fr.index, "time_s": fr.time, "x": None, "y": None, "heading_deg": None,
                          "source": "none", "uncertainty_m": None, "inliers": fr.inliers, "jump": False,
                          "reason": fr.reason or "nothing placed this frame yet"})
             continue
-        x, p = smooth[step]
-        x = np.concatenate([x[:2] + moved(step), x[2:]])
-        sigma = float(math.sqrt(max(np.linalg.eigvalsh(p[:2, :2]))))
+        x = xy[i]
         att = attitude_from(fr.g, fr.camera) if fr.g is not None else None
-        heading = att.heading if att is not None else (float(math.degrees(math.atan2(x[2], x[3]))) % 360.0)
+        heading = att.heading if att is not None else (None if last is None else float(
+            math.degrees(math.atan2(x[0] - last[1][0], x[1] - last[1][1]))) % 360.0)
         jump = last is not None and math.hypot(x[0] - last[1][0], x[1] - last[1][1]) > opts.max_speed * max(
-            fr.time - last[0], 1e-3) + 3 * sigma
+            fr.time - last[0], 1e-3) + radius[i]
+        source = "map" if fr.fix is not None else ("none" if fr.predicted else "flow")
         rows.append({"frame": fr.index, "time_s": fr.time, "x": float(x[0]), "y": float(x[1]), "heading_deg": heading,
-                     "source": fr.source, "uncertainty_m": sigma, "inliers": fr.inliers, "jump": bool(jump),
+                     "source": source, "uncertainty_m": float(radius[i]), "inliers": fr.inliers, "jump": bool(jump),
                      "reason": fr.reason})
         last = (fr.time, x)
-    return rows
+    fix_times = [fr.time for fr in frames if fr.fix is not None]
+    ends = [frames[0].time, *fix_times, frames[-1].time] if frames else [0.0]
+    found = {"drift_rate": rate, "drift_observations": len(observed), "longest_without_fix_s": float(max(np.diff(ends)))
+             if len(ends) > 1 else 0.0}
+    return rows, found
 
 
 def _summary(index, video, srt, rows, opts, seconds, duration) -> dict:

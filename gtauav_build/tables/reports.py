@@ -123,10 +123,10 @@ TRACK_TABLE = TableFormat(TRACK_PARQUET, (
     Columns("lat, lon", F64, "WGS 84 (null in a local metric frame)"),
     Columns("x, y", F64, "metres in the map's CRS"),
     Columns("heading_deg", F64, "from the frame's image-to-ground map"),
-    Columns("source", STR, "map, flow, or none (only the filter predicted it)"),
-    Columns("uncertainty_m", F64, "the smoothed position's largest standard deviation"),
+    Columns("source", STR, "map, flow, or none (only the held velocity predicted it)"),
+    Columns("uncertainty_m", F64, "the position's 90% radius, metres (locate/trajectory.py)"),
     Columns("inliers", I64, "of a map fix"),
-    Columns("jump", BOOL, "the step moved farther than 40 m/s allows, plus 3 sigma"),
+    Columns("jump", BOOL, "the step moved farther than 40 m/s allows, plus the frame's 90% radius"),
     Columns("reason", STR, "why a keyframe's fix was refused"),
 ), geometry=Columns("position", WKB, "a point in lon/lat (the map's metres in a local frame)"))
 INDEX_TILES_TABLE = TableFormat(INDEX_TILES, (
