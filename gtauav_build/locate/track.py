@@ -164,14 +164,14 @@ def _track(index_path, source, out, opts, srt, model, checkpoint, poses) -> dict
     keys.mkdir(parents=True, exist_ok=True)
     tracker = _Tracker(gallery, index, det, cache, opts, keys, lambda: _model(index, model, checkpoint))
     bar = tqdm(total=frames_in.count, desc="tracking", unit="frame", disable=not progress_enabled(), leave=False)
-    frames: list[Frame] = []
     try:
         for k, when, cam, image in frames_in:
-            frames.append(tracker.step(Frame(k, float(when), cam), image))
+            tracker.step(Frame(k, float(when), cam), image)
             bar.update()
     finally:
         frames_in.close()
         bar.close()
+    frames = tracker.frames
     _backfill(frames)
     rows, found = _rows(frames, opts)
     seconds = time.perf_counter() - t0

@@ -117,7 +117,16 @@ def drift_rate(observed: list[float]) -> float:
 
 
 def radii(chain: Chain, s: np.ndarray, rate: float) -> np.ndarray:
-    """(n,) the 90% radius of every frame, metres; NaN where nothing placed it (module docstring)."""
+    """The 90% radius of every frame (module docstring).
+
+    Args:
+        chain: the tracker's record.
+        s: Chain.distance(): metres flown up to each frame.
+        rate: drift_rate(): metres of drift per metre flown.
+
+    Returns:
+        (n,) metres; NaN where nothing placed the frame.
+    """
     fixes = np.array(_fixes(chain), dtype=int)
     out = np.full(len(chain.raw), np.nan)
     if not len(fixes):

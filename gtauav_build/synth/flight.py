@@ -24,6 +24,8 @@ less than MIN_CLEARANCE metres above the surface refuses the flight. Beside it:
 from __future__ import annotations
 
 import math
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
@@ -33,14 +35,17 @@ import pyarrow as pa
 from pyarrow import csv
 from tqdm import tqdm
 
+from ..cores import default_workers
 from ..errors import InputError, UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..geo.crs import dataset_to_lonlat
+from ..geo.terrain import open_dem
 from ..log import progress_enabled
 from ..tables.atomic import atomic_path, refuse_existing
 from ..tiles.source import open_mosaic
 from .render import Texture, render_view
 from .style import apply_style
+from .sunlight import parse_sun, view_sun
 
 DIAGONAL_35MM = math.hypot(36.0, 24.0)
 MIN_CLEARANCE = 10.0  # metres: a camera closer to the surface than this would fly into it
@@ -82,8 +87,6 @@ class FlightPlan:
 
     def flight_sun(self):
         """The one sun of the whole flight (a Sun, or None: unlit), drawn once from the seed for "random"."""
-        from .sunlight import parse_sun, view_sun
-
         if self.dsm is None and self.dem is None:
             return None
         return view_sun(parse_sun("random" if self.sun is None else self.sun), self.seed, 0)
@@ -212,8 +215,6 @@ def _surfaces(plan: FlightPlan, crs: str, bounds: tuple):
     """The surface rays meet (DSM, else DEM) and the ground heights are measured on (DEM, else DSM), both read over
     the mosaic (geo/terrain.py open_dem: any CRS, refused in one line when they do not cover it); (None, None) on
     flat ground."""
-    from ..geo.terrain import open_dem
-
     if plan.dsm is None and plan.dem is None:
         return None, None
     rays = open_dem(Path(plan.dsm or plan.dem), crs, bounds)
@@ -249,11 +250,6 @@ def _camera_heights(path: dict, plan: FlightPlan, surface, ground) -> dict[str, 
 def _in_order(draw, n: int, workers: int | None):
     """draw(0) .. draw(n - 1) on a pool of threads (the renderer's kernels free the GIL), yielded in order with a
     bounded number of frames ahead."""
-    from collections import deque
-    from concurrent.futures import ThreadPoolExecutor
-
-    from ..cores import default_workers
-
     threads = workers or default_workers()
     if threads <= 1:
         yield from (draw(k) for k in range(n))
