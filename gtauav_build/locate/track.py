@@ -122,6 +122,7 @@ class Frame:
     predicted: bool = False  # moved by the held velocity (no flow)
     pred: np.ndarray | None = None  # at a fix that re-anchored the chain: the chain's position before it
     restart: bool = False  # a fix the chain started again from (it was not the place the first fixes said)
+    late: bool = False  # a fix taken at the next keyframe, when that one agreed: the chain was not re-anchored here
 
 
 @locked("out", reads=("index_path",))
@@ -177,7 +178,7 @@ def _track(index_path, source, out, opts, srt, model, checkpoint, poses) -> dict
     seconds = time.perf_counter() - t0
     summary = _summary(index, source, frames_in.telemetry, rows, opts, seconds, frames_in.duration)
     summary.update(keyframes=tracker.keyframes, fixes_refused=tracker.counts["fixes_refused"],
-                   relocalizations=tracker.counts["relocalizations"], restarts=len(tracker.restarts),
+                   relocalizations=tracker.counts["relocalizations"], restarts=tracker.counts["restarts"],
                    drift_rate_m_per_m=found["drift_rate"], drift_observations=found["drift_observations"],
                    longest_without_fix_s=found["longest_without_fix_s"], uncertainty="90% radius, metres",
                    seconds_flow=tracker.seconds["flow"], seconds_map=tracker.seconds["map"],
@@ -297,16 +298,15 @@ class _Tracker:
         self.flown = 0.0  # metres along the chain since the last fix (a held velocity's steps weighted)
         self.last_key = -math.inf
         self.last_time = None
-        self.last_fix = None  # (time, xy) of the last fix taken
+        self.last_fix = None  # xy of the last fix taken
         self.prior = None
         self.seconds = {"flow": 0.0, "map": 0.0}
         self.pending = None  # (frame, time, offset from the chain, inliers, fix) of the last keyframe's refused fix
         self.confirmed = opts.start is not None  # two fixes by retrieval agree (or the user gave the start)
         self.fix_inliers: list[int] = []  # of the accepted map fixes
         self.observed: list[float] = []  # the flight's drift rates so far (trajectory.drift_observations)
-        self.restarts: list[int] = []  # frames the chain started again from
         self.failed = 0  # keyframes in a row without a fix
-        self.counts = {"keyframes": 0, "fixes_refused": 0, "relocalizations": 0}
+        self.counts = {"keyframes": 0, "fixes_refused": 0, "relocalizations": 0, "restarts": 0}
         self.frames: list[Frame] = []
         if opts.start is not None:
             wkt = next(iter(gallery.crs.values()))
@@ -370,7 +370,11 @@ class _Tracker:
 
         path = self.keys / f"{fr.index:06d}.jpg"
         cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
-        rows = self._candidates(fr, path)
+        whole_map = self.failed >= RELOCALIZE_AFTER and self.confirmed
+        if whole_map:  # lost for too long: a re-localization
+            self.counts["relocalizations"] += 1
+            self.failed = 0
+        rows = self._candidates(fr, path, whole_map)
         cam = fr.camera if np.isfinite(fr.camera.yaw) else QueryCamera(**{**asdict(fr.camera), "yaw": 0.0})
         cands = [Candidate(r + 1, self.gallery.paths[g], tuple(float(v) for v in self.gallery.bounds[g]))
                  for r, g in enumerate(rows)]
@@ -390,7 +394,7 @@ class _Tracker:
         fr.pred = fr.raw
         fr.fix, fr.inliers, fr.source, fr.raw = xy, res.inliers, "map", xy
         fr.g = np.asarray(res.image_to_ground, np.float64).reshape(3, 3)
-        self.flown, self.last_fix = 0.0, (fr.time, xy)
+        self.flown, self.last_fix = 0.0, xy
 
     def _takes(self, fr: Frame, xy: np.ndarray, inliers: int) -> bool:
         """Whether a fix is taken where the chain already places the frame: within both 90% radii of it, or
@@ -398,21 +402,22 @@ class _Tracker:
         offset = xy - fr.raw
         far = float(np.hypot(*offset))
         if not self.confirmed:  # a second fix found by retrieval alone: the same place as the first?
-            if far < trajectory.R_FIX + 0.05 * float(np.hypot(*(xy - self.last_fix[1]))):
+            if far < trajectory.R_FIX + 0.05 * float(np.hypot(*(xy - self.last_fix))):
                 self.confirmed = True
                 return True
             fr.restart = True  # not the place the first fix said: start again from this one
             fr.reason = (f"the first fixes disagree by {far:.0f} m: the track starts again from this one, confirmed "
                          "when the next keyframe agrees")
-            self.restarts.append(len(self.frames))
+            self.counts["restarts"] += 1
             return True
         if far <= self.radius() + trajectory.R_FIX:
             self.pending = None
             return True
         if self._agrees(fr, offset, inliers):
             i, _, _, strength, fix = self.pending
-            self.frames[i].fix, self.frames[i].inliers, self.frames[i].source = fix, strength, "map"
-            self.frames[i].reason = "taken: the next keyframe's fix agrees with it"
+            taken = self.frames[i]
+            taken.fix, taken.inliers, taken.source, taken.late = fix, strength, "map", True
+            taken.reason = "taken: the next keyframe's fix agrees with it"
             fr.reason = (f"re-solved: this fix and the previous keyframe's agree, {far:.0f} m from the track; the "
                          "stretch since the last fix was moved to meet them")
             self.pending = None
@@ -433,20 +438,18 @@ class _Tracker:
         return (fr.time - when <= 3 * self.opts.key_every + 1e-6 and min(inliers, strength) >= floor
                 and float(np.hypot(*(offset - before))) < 3.0 + 0.05 * float(np.hypot(*offset)))
 
-    def _candidates(self, fr: Frame, path: Path) -> np.ndarray:
+    def _candidates(self, fr: Frame, path: Path, whole_map: bool) -> np.ndarray:
         """Tile rows to match: around the chain's position, with the index's retrieval within the track's radius
         when that is wider than the view; the retrieval over the whole map with nothing to go by (or until two
-        fixes confirm where the flight is: a repetitive map can mislead the first), or after RELOCALIZE_AFTER
-        keyframes in a row without a fix."""
+        fixes confirm where the flight is: a repetitive map can mislead the first), or when ``whole_map`` (a
+        re-localization)."""
         side = math.sqrt(fr.camera.footprint_area) if np.isfinite(fr.camera.footprint_area) else 100.0
         centre, radius = None, math.inf
         if fr.raw is not None and self.confirmed:
             centre, radius = fr.raw, self.radius()
         elif fr.raw is None and self.prior is not None:
             centre, radius = self.prior, PRIOR_RADIUS + PRIOR_SPEED * fr.time
-        if self.failed >= RELOCALIZE_AFTER and self.confirmed:
-            self.counts["relocalizations"] += 1
-            self.failed = 0
+        if whole_map:
             centre, radius = None, math.inf
         local = np.zeros(0, int)
         if centre is not None and np.isfinite(centre).all():
@@ -470,7 +473,8 @@ class _Tracker:
 
         emb = embed(self.model, [path], "drone", batch_size=1, device=self.opts.device)
         found = self.index.search(emb, max(self.opts.top_k, RETRIEVAL_K), subset)[1][0]
-        return np.concatenate([local, [r for r in found if r >= 0 and r not in set(local)]]).astype(int)
+        tried = set(local.tolist())
+        return np.concatenate([local, [r for r in found if r >= 0 and r not in tried]]).astype(int)
 
 
 def _under(g: np.ndarray, cam: QueryCamera) -> np.ndarray | None:
@@ -535,10 +539,10 @@ def _chain(frames: list[Frame]) -> tuple[trajectory.Chain, np.ndarray]:
             shift[start:i] += fr.fix - fr.pred
             chain.anchors[i] = np.full(2, np.nan)
             start = i
-        elif fr.pred is not None or fr.g is None or np.allclose(fr.raw, fr.fix):
-            chain.anchors[i] = fr.pred if fr.pred is not None else np.full(2, np.nan)
-        else:  # taken later, when the next keyframe agreed: a knot inside its stretch
+        elif fr.late:  # taken when the next keyframe agreed: a knot inside its stretch
             chain.knots[i] = fr.fix
+        else:  # re-anchored the chain (no prediction: the chain was lost before it)
+            chain.anchors[i] = fr.pred if fr.pred is not None else np.full(2, np.nan)
     return chain, shift
 
 
@@ -564,9 +568,8 @@ def _rows(frames: list[Frame], opts: TrackOptions) -> tuple[list[dict], dict]:
             math.degrees(math.atan2(x[0] - last[1][0], x[1] - last[1][1]))) % 360.0)
         jump = last is not None and math.hypot(x[0] - last[1][0], x[1] - last[1][1]) > opts.max_speed * max(
             fr.time - last[0], 1e-3) + radius[i]
-        source = "map" if fr.fix is not None else ("none" if fr.predicted else "flow")
         rows.append({"frame": fr.index, "time_s": fr.time, "x": float(x[0]), "y": float(x[1]), "heading_deg": heading,
-                     "source": source, "uncertainty_m": float(radius[i]), "inliers": fr.inliers, "jump": bool(jump),
+                     "source": fr.source, "uncertainty_m": float(radius[i]), "inliers": fr.inliers, "jump": bool(jump),
                      "reason": fr.reason})
         last = (fr.time, x)
     fix_times = [fr.time for fr in frames if fr.fix is not None]

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from pathlib import Path
 
@@ -39,11 +39,11 @@ from ..cores import default_workers
 from ..errors import InputError, UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..geo.crs import dataset_to_lonlat
-from ..geo.terrain import open_dem
 from ..log import progress_enabled
 from ..tables.atomic import atomic_path, refuse_existing
 from ..tiles.source import open_mosaic
 from .render import Texture, render_view
+from .render_run import ViewSource
 from .style import apply_style
 from .sunlight import parse_sun, view_sun
 
@@ -167,7 +167,11 @@ def synth_flight(mosaic: Path, out: Path, plan: FlightPlan, overwrite: bool = Fa
         if m.crs_wkt is None:
             raise InputError(f"{mosaic}: no CRS; an SRT needs latitudes and longitudes")
         bounds, crs = m.bounds, m.crs_wkt
-        surface, ground = _surfaces(plan, crs, bounds)  # a refused raster is refused before anything is written
+        # as render draws a view: rays meet the DSM (else the DEM), heights are measured on the DEM (else the DSM);
+        # a raster that is refused is refused here, before anything is written
+        source = replace(ViewSource.of(mosaic, plan.dem, crs, plan.dsm), bounds=tuple(bounds))
+        surface, ground = source.terrain(), source.ground()
+        source.release()  # held by this flight only, not by the process's cache
         tex = Texture.from_mosaic(m)
     ground_width = 2 * plan.alt * math.tan(math.radians(plan.hfov) / 2) / math.cos(math.radians(plan.tilt))
     path = flight_path(plan, bounds, ground_width)
@@ -209,17 +213,6 @@ def synth_flight(mosaic: Path, out: Path, plan: FlightPlan, overwrite: bool = Fa
     with atomic_path(truth) as tmp:
         csv.write_csv(pa.table(cols), tmp)
     return {"video": out, "srt": srt, "truth": truth, "frames": n}
-
-
-def _surfaces(plan: FlightPlan, crs: str, bounds: tuple):
-    """The surface rays meet (DSM, else DEM) and the ground heights are measured on (DEM, else DSM), both read over
-    the mosaic (geo/terrain.py open_dem: any CRS, refused in one line when they do not cover it); (None, None) on
-    flat ground."""
-    if plan.dsm is None and plan.dem is None:
-        return None, None
-    rays = open_dem(Path(plan.dsm or plan.dem), crs, bounds)
-    ground = rays if plan.dem is None or plan.dsm is None else open_dem(Path(plan.dem), crs, bounds)
-    return rays, ground
 
 
 def _camera_heights(path: dict, plan: FlightPlan, surface, ground) -> dict[str, np.ndarray] | None:
