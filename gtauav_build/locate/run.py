@@ -39,6 +39,7 @@ from ..interop.photos import camera, capture_time, find_photos, photo_attitude, 
 from ..learn import EMBED_BATCH
 from ..log import progress_enabled
 from ..matching.estimate import QueryCamera
+from ..matching.evidence import Evidence
 from ..matching.match import Detector, FeatureCache, MatchOptions
 from ..matching.run import Candidate, QueryJob, localize_one
 from ..memory import give_back_freed
@@ -250,6 +251,7 @@ class Fix:
     seconds: float = 0.0
     candidates: list[int] = field(default_factory=list)  # the tile rows tried, in rank order
     image_to_ground: list[float] | None = None  # the chosen match's G (pixel-edge coordinates -> metres)
+    evidence: Evidence | None = None  # what backs the match (matching/evidence.py), a refused one's too
 
 
 def _match(photo: Photo, rows: np.ndarray, gallery: _Gallery, det: Detector, cache: FeatureCache) -> tuple:
@@ -265,7 +267,7 @@ def _match(photo: Photo, rows: np.ndarray, gallery: _Gallery, det: Detector, cac
 def _fix_from(photo: Photo, rows: np.ndarray, res, gallery: _Gallery, search: str) -> Fix:
     if not res.localized:
         return Fix(photo, search=search, reason=res.reason, tile=int(rows[0]) if len(rows) else -1, rank=1,
-                   candidates=[int(r) for r in rows])
+                   candidates=[int(r) for r in rows], evidence=res.evidence)
     g = int(rows[res.chosen])
     att = res.attitude
     x, y = res.xy  # the point under the camera when the photo gives its attitude (metres better, measured)
@@ -275,7 +277,7 @@ def _fix_from(photo: Photo, rows: np.ndarray, res, gallery: _Gallery, search: st
                None if att is None else att.heading, None if att is None else att.roll,
                None if att is None else att.pitch,
                None if att is None or att.position is None else float(att.position[2]), search,
-               candidates=[int(r) for r in rows], image_to_ground=res.image_to_ground)
+               candidates=[int(r) for r in rows], image_to_ground=res.image_to_ground, evidence=res.evidence)
 
 
 @locked("out", reads=("index_path",))
@@ -363,6 +365,8 @@ def _summary(index: GalleryIndex, fixes: list[Fix], opts: LocateOptions, t_embed
                                                        **asdict(opts.match)},
         "photos": len(fixes), "located": len(located),
         "median_inliers": float(np.median([f.inliers for f in located])) if located else None,
+        "by_confidence": {c: sum(f.evidence.confidence == c for f in located if f.evidence) for c in ("confirmed", "distinct")},
+        "refused_as_ambiguous": sum(not f.localized and f.evidence is not None for f in fixes),
         "seconds": {"total": total, "metadata_and_embedding": t_embed,
                     "per_photo": total / max(1, len(fixes)),
                     "matching_median": float(np.median([f.seconds for f in fixes if f.photo.reason is None]))
@@ -390,6 +394,10 @@ def _write_fixes(out: Path, fixes: list[Fix], gallery: _Gallery) -> None:
         "attitude_source": [f.photo.attitude_source for f in fixes],
         "reason": [f.reason for f in fixes],
         "seconds": [f.seconds for f in fixes],
+        "confidence": [f.evidence.confidence if f.localized and f.evidence else None for f in fixes],
+        **{col: [None if f.evidence is None else getattr(f.evidence, field) for f in fixes]
+           for col, field in (("agreeing_tiles", "agreeing"), ("rival_inliers", "rival_inliers"),
+                              ("margin", "margin"), ("inlier_spread", "spread"))},
         "candidates": [[str(gallery.ids[r]) for r in f.candidates] for f in fixes],
         "image_to_ground": [f.image_to_ground for f in fixes],
     }

@@ -378,7 +378,9 @@ class _Tracker:
         cam = fr.camera if np.isfinite(fr.camera.yaw) else QueryCamera(**{**asdict(fr.camera), "yaw": 0.0})
         cands = [Candidate(r + 1, self.gallery.paths[g], tuple(float(v) for v in self.gallery.bounds[g]))
                  for r, g in enumerate(rows)]
-        res = localize_one(QueryJob(0, str(path), cam, cands), self.det, self.cache, "camera")
+        # with nothing to check it against (the first fixes, a re-localization) a fix must carry its own evidence
+        res = localize_one(QueryJob(0, str(path), cam, cands), self.det, self.cache, "camera",
+                           trust=fr.raw is None or whole_map or not self.confirmed)
         self.last_key = fr.time
         if not res.localized:
             fr.reason = res.reason

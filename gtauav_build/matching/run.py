@@ -46,6 +46,7 @@ from ..tables.lock import locked
 from ..tables.reports import LOCALIZED, METRICS_JSON, check_written
 from ..tiles.maps import lonlat_wkt
 from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
+from .evidence import Evidence, Place, footprint_side, inlier_spread, weigh
 from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view, read_gray, rematch, sharpen
 from .pnp import TerrainSource, pnp_estimate
 from .registry import spec_of
@@ -54,6 +55,7 @@ from .report import write_report
 log = get_logger("localize")
 
 ACCURACY_M = (1, 5, 10, 25, 50)
+WRONG_M = 20.0  # a fix farther than this from the truth is a wrong one (the confidence labels' check)
 CAMERA_ACCURACY_M = (1, 2, 5, 10)  # the camera's 3D error (#26: within 2 m with PnP)
 CHUNK = 16  # queries per pool task
 SEEDS = 3  # the first pass's strongest matches of a query that the second pass refines
@@ -118,6 +120,7 @@ class QueryResult:
     method: str = "homography"  # or "pnp": the estimate came from PnP on the DEM
     pnp_inliers: int = 0
     pnp_reason: str | None = None  # with --dem, why PnP gave nothing (the homography's estimate stands)
+    evidence: Evidence | None = None  # what backs the chosen match (matching/evidence.py); on a refusal too
 
 
 @dataclass(frozen=True)
@@ -158,8 +161,10 @@ def match_chunk(chunk: MatchChunk) -> tuple[list[QueryResult], tuple[str, int, i
     return out, (f"{os.getpid()}-{threading.get_ident()}", cache.hits, cache.misses)
 
 
-def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, terrain=None) -> QueryResult:
-    """Match one query against its candidate tiles and keep the accepted match with the most inliers.
+def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, terrain=None,
+                 trust: bool = True) -> QueryResult:
+    """Match one query against its candidate tiles and keep the accepted match with the most inliers, if the
+    evidence backs it (matching/evidence.py: a second tile agreeing, or twice any other place's inliers).
 
     Args:
         job: the query's image, camera and candidates.
@@ -167,6 +172,8 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
         cache: tile features, shared by the queries of one worker.
         where: 'footprint' or 'camera'.
         terrain: a DEM: the chosen match's pixels are lifted onto it and the camera's pose solved (PnP).
+        trust: refuse a match the evidence does not back; False: weigh it but leave the decision to the caller
+            (the tracker, whose candidates lie around a prediction it checks the fix against).
 
     Returns:
         QueryResult: the estimate and the reason when no candidate is accepted.
@@ -190,12 +197,13 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
                        "does not record; use --query-location footprint", "no attitude")
     model_px = cam.ground_pixel()
     view = DroneView(Path(job.image), det, None if model_px is None else model_px * cam.width / size[0], cam)
-    best, reasons = None, []
+    best, reasons, places = None, [], []
     for stage in range(view.stages()):  # the pose's heading; its flip when that matched no tile, or only weakly
         seeds, stage_reasons = _seeds(job, view, cache, size, cam, where, det, stage)
         if view.undecodable:
             return refused(f"drone image {view.path} cannot be decoded", "drone image unreadable")
-        got = _confirmed(seeds, job, view, size, cam, where, det, stage_reasons)
+        places += [Place(i, tuple(est.xy), m.inliers) for i, m, est, _, _ in seeds]
+        got = _confirmed(seeds, job, view, size, cam, where, det, stage_reasons, places)
         reasons = reasons or stage_reasons
         if got is not None and (best is None or got[1].inliers > best[1].inliers):
             best = got
@@ -209,6 +217,12 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
     if best is None:
         return refused("no top-K tile matched: " + "; ".join(reasons), "no tile matched")
     i, m, est, tile_shape, _ = best
+    evidence = weigh(Place(i, tuple(est.xy), m.inliers), inlier_spread(m.src, size), places,
+                     footprint_side(est.image_to_ground, cam.corners()), det.seed_inliers - 1)
+    if trust and evidence.confidence is None:
+        r = refused(f"rank {job.candidates[i].rank}'s match refused: {evidence.reason}", "ambiguous match")
+        r.evidence = evidence
+        return r
     final = det.opts.transform if det.opts.transform != "auto" else "similarity"
     if det.spec.learned or final != "similarity":  # the final geometry (learned keypoints placed by correlation)
         tile_gray = read_gray(Path(job.candidates[i].path))
@@ -226,7 +240,7 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
     return QueryResult(job.index, True, (float(xy[0]), float(xy[1])), i, m.inliers, m.matches, None, None,
                        time.perf_counter() - t0, est.image_to_ground.ravel().tolist(), att,
                        "pnp" if pnp is not None and pnp.xy is not None else "homography",
-                       0 if pnp is None else pnp.inliers, None if pnp is None else pnp.reason)
+                       0 if pnp is None else pnp.inliers, None if pnp is None else pnp.reason, evidence)
 
 
 def _seeds(job: QueryJob, view: DroneView, cache: FeatureCache, size, cam: QueryCamera, where: str, det: Detector,
@@ -255,9 +269,10 @@ def _seeds(job: QueryJob, view: DroneView, cache: FeatureCache, size, cam: Query
 
 
 def _confirmed(seeds: list, job: QueryJob, view: DroneView, size, cam: QueryCamera, where: str, det: Detector,
-               reasons: list[str]) -> tuple | None:
+               reasons: list[str], places: list[Place]) -> tuple | None:
     """The seed with the most inliers after the second pass (the SEEDS strongest refined: each warped by its
-    match into its tile's frame and matched again) that reaches --min-inliers; None when none does."""
+    match into its tile's frame and matched again) that reaches --min-inliers; None when none does. Each
+    refined match's place is added to ``places``."""
     best = None
     for i, m, est, shape, tf in seeds[:SEEDS] if det.opts.second_pass else seeds:
         if det.opts.second_pass:
@@ -267,6 +282,7 @@ def _confirmed(seeds: list, job: QueryJob, view: DroneView, size, cam: QueryCame
                               det.opts.scale_tolerance)
                 if est2.xy is not None:
                     m, est = again, est2
+                    places.append(Place(i, tuple(est.xy), m.inliers))
         if m.inliers < det.opts.min_inliers:
             reasons.append(f"rank {job.candidates[i].rank}: {m.inliers} inliers after the second pass, fewer than "
                            f"--min-inliers {det.opts.min_inliers}")
@@ -526,6 +542,7 @@ def _metrics(ds: Dataset, ranked, results, e: _Estimates, opts: LocalizeOptions,
         "dis@1_m": {"refined": refined_dis1, "retrieval": retrieval_dis1,
                     "ratio": retrieval_dis1 / refined_dis1 if refined_dis1 > 0 else None},
         "by_altitude": by_alt,
+        "confidence": _confidence_summary(results, err),
         "heading": _heading_summary(es.query_ids, e),
         "camera": _camera_summary(results, e, opts),
         "matching": pool_info,
@@ -555,6 +572,18 @@ def _attitude_columns(results: list[QueryResult], e: _Estimates) -> dict:
     }
 
 
+def _evidence_columns(results: list) -> dict:
+    """confidence, agreeing_tiles, rival_inliers, margin, inlier_spread (matching/evidence.py; null where no match
+    was weighed)."""
+    ev = [r.evidence for r in results]
+    return {"confidence": pa.array([None if e is None or not r.localized else e.confidence
+                                    for e, r in zip(ev, results)], type=pa.string()),
+            "agreeing_tiles": pa.array([None if e is None else e.agreeing for e in ev], type=pa.int32()),
+            "rival_inliers": pa.array([None if e is None else e.rival_inliers for e in ev], type=pa.int32()),
+            "margin": pa.array([None if e is None else e.margin for e in ev], type=pa.float64()),
+            "inlier_spread": pa.array([None if e is None else e.spread for e in ev], type=pa.float64())}
+
+
 def _camera_summary(results: list[QueryResult], e: _Estimates, opts: LocalizeOptions) -> dict:
     """The camera's 3D error by how it was solved; with --dem, how many PnP solved and why the others did not."""
     method = np.array([r.method for r in results], dtype=object)
@@ -568,6 +597,19 @@ def _camera_summary(results: list[QueryResult], e: _Estimates, opts: LocalizeOpt
                 refused[key] = refused.get(key, 0) + 1
         out |= {"dem": str(opts.dem), "pnp_solved": int((method == "pnp").sum()), "pnp_refused": refused}
     return out
+
+
+def _confidence_summary(results: list[QueryResult], err: np.ndarray) -> dict:
+    """Per confidence label (matching/evidence.py): localized queries, and how many lie more than 20 m off; and the
+    matches refused as ambiguous, with how many of them would have been more than 20 m off (the refusal's worth)."""
+    out: dict[str, dict] = {}
+    for r, e in zip(results, err):
+        label = r.evidence.confidence if r.localized and r.evidence is not None else None
+        if label is not None:
+            c = out.setdefault(label, {"localized": 0, "over_20m": 0})
+            c["localized"] += 1
+            c["over_20m"] += int(e > WRONG_M)
+    return {"wrong_m": WRONG_M, **out, "refused_as_ambiguous": sum(r.kind == "ambiguous match" for r in results)}
 
 
 def _heading_summary(query_ids, e: _Estimates) -> dict:
@@ -602,6 +644,7 @@ def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates, k:
         "alt": es.query_alt,
         "reason": pa.array([r.reason for r in results], type=pa.string()),
         "seconds": np.array([r.seconds for r in results]),
+        **_evidence_columns(results),
         "image_to_ground": pa.array([r.image_to_ground for r in results], type=pa.list_(pa.float64())),
         **_attitude_columns(results, e),
     }

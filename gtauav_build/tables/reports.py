@@ -63,6 +63,14 @@ PER_QUERY_TABLE = TableFormat(PER_QUERY, (
     Columns("top_is_positive", BOOL_LIST, "whether each is a positive"),
     Columns("top1_distance_m", F64, "metres from the top-1 tile to the query (Dis@1 per query)"),
 ))
+EVIDENCE_COLUMNS = (  # matching/evidence.py: what backs a fix
+    Columns("confidence", STR, "`confirmed` (a second tile agrees) or `distinct` (twice any other place's inliers); "
+                               "null when not localized"),
+    Columns("agreeing_tiles", I32, "other candidate tiles whose match puts the view at the same place"),
+    Columns("rival_inliers", I32, "the most inliers of a match that puts the view elsewhere (0: none)"),
+    Columns("margin", F64, "inliers over max(rival_inliers, a first-pass seed's need - 1); at least 2 for `distinct`"),
+    Columns("inlier_spread", F64, "the share of the view the inliers' convex hull covers (at least 0.10)"),
+)
 LOCALIZED_TABLE = TableFormat(LOCALIZED, (
     Columns("query_id", STR, "the query"),
     Columns("map", STR, "the estimate's map", SEVERAL_MAPS),
@@ -84,6 +92,7 @@ LOCALIZED_TABLE = TableFormat(LOCALIZED, (
     Columns("alt", F64, "the query's altitude"),
     Columns("reason", STR, "why the query was not localized (null when it was)"),
     Columns("seconds", F64, "time spent on the query in its worker"),
+    *EVIDENCE_COLUMNS,
     Columns("image_to_ground", F64_LIST, "G row-major (9 values): camera-model pixel-edge coordinates -> metres"),
     Columns("heading_deg, roll_deg, pitch_deg", F64, "the camera attitude the chosen match implies (roll and "
                                                      "pitch need intrinsics)"),
@@ -113,6 +122,7 @@ FIXES_TABLE = TableFormat(FIXES_PARQUET, (
                                                    "--altitude, ...)"),
     Columns("reason", STR, "why it was not located (null when it was)"),
     Columns("seconds", F64, "time spent on it"),
+    *EVIDENCE_COLUMNS,
     Columns("candidates", STR_LIST, "the tiles tried, in rank order (not in the CSV)"),
     Columns("image_to_ground", F64_LIST, "the chosen match's 3 x 3, row-major (not in the CSV)"),
 ), geometry=Columns("position", WKB, "a point in lon/lat (the map's metres in a local frame), null where not "
