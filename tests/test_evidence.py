@@ -18,8 +18,8 @@ from gtauav_build.geo.camera import Intrinsics, intrinsics_from_fov
 from gtauav_build.geo.footprint import footprints
 from gtauav_build.matching.estimate import QueryCamera
 from gtauav_build.matching.evidence import MARGIN, Place, footprint_side, inlier_spread, weigh
-from gtauav_build.matching.match import Detector, FeatureCache, MatchOptions
-from gtauav_build.matching.run import Candidate, QueryJob, localize_one
+from gtauav_build.matching.match import Detector, FeatureCache, Matching, MatchOptions
+from gtauav_build.matching.run import Candidate, QueryJob, localize_one, localize_query
 from gtauav_build.synth.mosaic import write_mosaic
 from gtauav_build.synth.render import Texture, render_view
 from gtauav_build.tiles.source import open_mosaic
@@ -107,3 +107,15 @@ def test_a_look_alike_place_makes_a_fix_ambiguous_not_wrong(lookalike):
     assert "ambiguous" in both.reason and both.evidence.rival_m == pytest.approx((COPY - SOURCE) * GSD * 2 ** 0.5, abs=3)
     weighed = _localize(lookalike, [lookalike["copy"], lookalike["true"]], trust=False)  # the tracker's call
     assert weighed.localized and weighed.evidence.confidence is None
+
+
+def test_auto_tries_each_matcher_in_turn(lookalike, tmp_path):
+    matching = Matching(MatchOptions(matcher="auto"), threads=1)
+    assert [(d.spec.name, d.opts.min_inliers) for d, _ in matching.stages] == [("sift", 12), ("xfeat-lg", 25)]
+    job = QueryJob(0, str(lookalike["view"]), lookalike["cam"], [lookalike["true"]])
+    placed = localize_query(job, matching, "camera")
+    assert placed.localized and placed.matcher == "sift" and math.dist(placed.xy, lookalike["centre"]) < 2.0
+    gone = Candidate(1, str(tmp_path / "no-such-tile.png"), lookalike["true"].bounds)
+    refused = localize_query(QueryJob(0, str(lookalike["view"]), lookalike["cam"], [gone]), matching, "camera")
+    assert not refused.localized and refused.matcher is None
+    assert refused.reason.startswith("sift: no top-K tile matched") and " | xfeat-lg: no top-K tile matched" in refused.reason

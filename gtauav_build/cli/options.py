@@ -114,7 +114,7 @@ def _matcher_callback(ctx, param, value):
 def matcher_options(default: str):
     """--matcher (a name of matching/features.py's registry), --ground-warp and --second-pass: how localize, locate
     and the benchmarks match a view against a tile (docs/localization.md)."""
-    from ..matching.registry import MATCHERS
+    from ..matching.registry import CASCADES, MATCHERS, names, spec_of
 
     def decorate(f):
         f = click.option("--second-pass/--no-second-pass", default=True, show_default=True,
@@ -123,10 +123,10 @@ def matcher_options(default: str):
         f = click.option("--ground-warp/--no-ground-warp", default=True, show_default=True,
                          help="Warp a view whose pose gives attitude and height onto the ground at the tile's "
                               "resolution, north up, before matching.")(f)
-        names = "; ".join(f"{s.name}: {s.summary}" + (f" (the '{s.extra}' extra)" if s.extra else "")
-                          for s in MATCHERS.values())
+        listed = "; ".join(f"{s.name}: {s.summary}" + (f" (the '{s.extra}' extra)" if s.extra else "")
+                           for s in [*map(spec_of, CASCADES), *MATCHERS.values()])
         return click.option("--matcher", default=default, show_default=True, callback=_matcher_callback,
-                            metavar="|".join(MATCHERS), help=f"Local features and their matcher. {names}.")(f)
+                            metavar="|".join(names()), help=f"Local features and their matcher. {listed}.")(f)
     return decorate
 
 

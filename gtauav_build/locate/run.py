@@ -40,8 +40,8 @@ from ..learn import EMBED_BATCH
 from ..log import progress_enabled
 from ..matching.estimate import QueryCamera
 from ..matching.evidence import Evidence
-from ..matching.match import Detector, FeatureCache, MatchOptions
-from ..matching.run import Candidate, QueryJob, localize_one
+from ..matching.match import Matching, MatchOptions
+from ..matching.run import Candidate, QueryJob, localize_query
 from ..memory import give_back_freed
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
@@ -252,16 +252,17 @@ class Fix:
     candidates: list[int] = field(default_factory=list)  # the tile rows tried, in rank order
     image_to_ground: list[float] | None = None  # the chosen match's G (pixel-edge coordinates -> metres)
     evidence: Evidence | None = None  # what backs the match (matching/evidence.py), a refused one's too
+    matcher: str | None = None  # the matcher that placed it (a cascade's member)
 
 
-def _match(photo: Photo, rows: np.ndarray, gallery: _Gallery, det: Detector, cache: FeatureCache) -> tuple:
+def _match(photo: Photo, rows: np.ndarray, gallery: _Gallery, matching: Matching):
     """localize's matching of one photo against the tiles ``rows`` (in rank order): (result, camera used)."""
     cam = photo.camera
     where = "camera" if np.isfinite([cam.fx, cam.roll, cam.pitch]).all() else "footprint"
     if where == "camera" and not np.isfinite(cam.yaw):  # the point below a camera does not depend on its heading
         cam = QueryCamera(**{**asdict(cam), "yaw": 0.0})
     cands = [Candidate(r + 1, gallery.paths[g], tuple(float(v) for v in gallery.bounds[g])) for r, g in enumerate(rows)]
-    return localize_one(QueryJob(0, str(photo.path), cam, cands), det, cache, where)
+    return localize_query(QueryJob(0, str(photo.path), cam, cands), matching, where)
 
 
 def _fix_from(photo: Photo, rows: np.ndarray, res, gallery: _Gallery, search: str) -> Fix:
@@ -277,7 +278,8 @@ def _fix_from(photo: Photo, rows: np.ndarray, res, gallery: _Gallery, search: st
                None if att is None else att.heading, None if att is None else att.roll,
                None if att is None else att.pitch,
                None if att is None or att.position is None else float(att.position[2]), search,
-               candidates=[int(r) for r in rows], image_to_ground=res.image_to_ground, evidence=res.evidence)
+               candidates=[int(r) for r in rows], image_to_ground=res.image_to_ground, evidence=res.evidence,
+               matcher=res.matcher)
 
 
 @locked("out", reads=("index_path",))
@@ -323,8 +325,7 @@ def _locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions
         emb = _embed(model, usable, opts)
         give_back_freed()  # the embedding's activations: matching starts from the model's own memory
         t_embed = time.perf_counter() - t0
-        det = Detector(opts.match)
-        cache = FeatureCache(det)
+        matching = Matching(opts.match)
         subset = None if opts.near is None else gallery.near_lonlat(*opts.near, opts.radius)
         if subset is not None and not len(subset):
             raise UsageError(f"--near {opts.near[0]},{opts.near[1]} --radius {opts.radius:g}: no tile of the index lies there")
@@ -338,11 +339,11 @@ def _locate(index_path: Path, inputs: list[Path], out: Path, opts: LocateOptions
                 near = gallery.near_xy(previous.map, previous.x, previous.y, opts.radius or DEFAULT_RADIUS)
                 if len(near):
                     rows = index.search(emb[i:i + 1], opts.top_k, near)[1][0]
-                    fix = _fix_from(photo, rows, _match(photo, rows, gallery, det, cache), gallery, "near the previous fix")
+                    fix = _fix_from(photo, rows, _match(photo, rows, gallery, matching), gallery, "near the previous fix")
                     fix = fix if fix.localized else None
             if fix is None:
                 rows = ranked[i]
-                fix = _fix_from(photo, rows, _match(photo, rows, gallery, det, cache), gallery,
+                fix = _fix_from(photo, rows, _match(photo, rows, gallery, matching), gallery,
                                 "near --near" if subset is not None else "whole gallery")
             fix.seconds = time.perf_counter() - t1
             fixes[id(photo)] = previous = fix
@@ -387,6 +388,7 @@ def _write_fixes(out: Path, fixes: list[Fix], gallery: _Gallery) -> None:
         "heading_deg": [f.heading for f in fixes], "roll_deg": [f.roll for f in fixes],
         "pitch_deg": [f.pitch for f in fixes], "height_m": [f.height for f in fixes],
         "inliers": [f.inliers for f in fixes],
+        "matcher": [f.matcher for f in fixes],
         "tile_id": [str(gallery.ids[f.tile]) if f.tile >= 0 else None for f in fixes],
         "tile_rank": [f.rank for f in fixes],
         "search": [f.search for f in fixes],

@@ -52,8 +52,8 @@ from ..interop.srt import read_srt
 from ..interop.video import chosen_frames, interpolate, open_video, read_frames
 from ..log import get_logger, progress_enabled
 from ..matching.estimate import QueryCamera, apply, attitude_from, nadir_pixel
-from ..matching.match import Detector, FeatureCache, MatchOptions
-from ..matching.run import Candidate, QueryJob, localize_one
+from ..matching.match import Matching, MatchOptions
+from ..matching.run import Candidate, QueryJob, localize_query
 from ..pairing.iou import polygon_area
 from ..tables.atomic import atomic_path, write_text_atomic
 from ..tables.geoparquet import write_table
@@ -159,11 +159,10 @@ def _track(index_path, source, out, opts, srt, model, checkpoint, poses) -> dict
     index = open_index(index_path)
     gallery = _Gallery(index)
     frames_in = _folder_frames(source, poses, opts) if source.is_dir() else _video_frames(source, srt, opts)
-    det = Detector(opts.match)
-    cache = FeatureCache(det)
+    matching = Matching(opts.match)
     keys = out / "keyframes"
     keys.mkdir(parents=True, exist_ok=True)
-    tracker = _Tracker(gallery, index, det, cache, opts, keys, lambda: _model(index, model, checkpoint))
+    tracker = _Tracker(gallery, index, matching, opts, keys, lambda: _model(index, model, checkpoint))
     bar = tqdm(total=frames_in.count, desc="tracking", unit="frame", disable=not progress_enabled(), leave=False)
     try:
         for k, when, cam, image in frames_in:
@@ -289,8 +288,8 @@ class _Tracker:
     """The frame-to-frame state: the previous frame's grey image, its image-to-ground map (the chain), the
     distance flown since the last fix, the fixes and the keyframe schedule."""
 
-    def __init__(self, gallery: _Gallery, index, det, cache, opts: TrackOptions, keys: Path, model):
-        self.gallery, self.index, self.det, self.cache, self.opts, self.keys = gallery, index, det, cache, opts, keys
+    def __init__(self, gallery: _Gallery, index, matching: Matching, opts: TrackOptions, keys: Path, model):
+        self.gallery, self.index, self.matching, self.opts, self.keys = gallery, index, matching, opts, keys
         self.model, self._model = None, model
         self.prev = None  # the previous frame, grey, at the flow's scale
         self.g = None  # the chain: the last frame's image-to-ground map
@@ -379,7 +378,7 @@ class _Tracker:
         cands = [Candidate(r + 1, self.gallery.paths[g], tuple(float(v) for v in self.gallery.bounds[g]))
                  for r, g in enumerate(rows)]
         # with nothing to check it against (the first fixes, a re-localization) a fix must carry its own evidence
-        res = localize_one(QueryJob(0, str(path), cam, cands), self.det, self.cache, "camera",
+        res = localize_query(QueryJob(0, str(path), cam, cands), self.matching, "camera",
                            trust=fr.raw is None or whole_map or not self.confirmed)
         self.last_key = fr.time
         if not res.localized:

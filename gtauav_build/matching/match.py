@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -37,7 +37,7 @@ from ..tables.images import check_decodable, header_size, imread_flag, read_imag
 from .estimate import QueryCamera, apply
 from .features import Features, OpenCVExtractor, RatioMatcher, akaze_constructor
 from .ground_view import ground_warp, refine_by_correlation, turn_about_centre, warp_view
-from .registry import DEFAULT_MATCHER, MATCHERS, spec_of
+from .registry import CASCADES, DEFAULT_MATCHER, MATCHERS, members, spec_of
 
 TRANSFORMS = ("auto", "homography", "affine", "similarity")
 LEARNED_FEATURES = 2048  # keypoints a learned extractor keeps per image (mutual nearest neighbours cost their product)
@@ -71,7 +71,11 @@ class MatchOptions:
                 object.__setattr__(self, name, getattr(MATCHERS[self.matcher], name))
 
     def validate(self) -> None:
-        """Refuse option values matching cannot use, with the flag named."""
+        """Refuse option values matching cannot use, with the flag named (a cascade's: each member's)."""
+        if self.matcher in CASCADES:
+            for one in self.each():
+                one.validate()
+            return
         if spec_of(self.matcher).learned:
             from .learned import check_weights  # the packages' files, hashed
 
@@ -89,6 +93,14 @@ class MatchOptions:
             raise UsageError(f"--scale-tolerance {self.scale_tolerance}: must be above 1 (a factor either way)")
         if not self.scale_margin >= 1:
             raise UsageError(f"--scale-margin {self.scale_margin}: must be at least 1")
+
+
+    def each(self) -> list["MatchOptions"]:
+        """The options of each matcher ``matcher`` runs in turn (a cascade's members take their own --min-inliers and
+        --ratio unless these were given)."""
+        if self.matcher not in CASCADES:
+            return [self]
+        return [replace(self, matcher=name) for name in members(self.matcher)]
 
 
 class Detector:
@@ -320,6 +332,27 @@ class DroneView:
     def most_features(self) -> int:
         """The most keypoints found at any attempt so far (-1 before any)."""
         return max((len(f) for f, _ in self._features.values()), default=-1)
+
+
+class Matching:
+    """What one ``--matcher`` matches with: its Detector and tile feature cache, or a cascade's, one per member in
+    the order they are tried (matching/run.py localize_query)."""
+
+    def __init__(self, opts: MatchOptions, threads: int | None = None, cache_tiles: int = 4096):
+        self.name = opts.matcher
+        each = opts.each()
+        self.stages = [(det, FeatureCache(det, cache_tiles, TILE_CACHE_BYTES // len(each)))
+                       for det in (Detector(o, threads) for o in each)]
+
+    @property
+    def hits(self) -> int:
+        """Tile feature cache hits, every member's."""
+        return sum(c.hits for _, c in self.stages)
+
+    @property
+    def misses(self) -> int:
+        """Tile feature cache misses, every member's."""
+        return sum(c.misses for _, c in self.stages)
 
 
 def _step(k: float) -> float:

@@ -56,11 +56,33 @@ DOWNLOAD_ONLY = {
 }
 
 
+# --matcher NAME that tries several in turn, the next only for a view the one before placed nowhere (SIFT holds on
+# relief and shadows where learned features break; learned features match across seasons and blur where SIFT finds
+# too few: docs/localization.md "Fixes that do not lie")
+CASCADES: dict[str, tuple[str, ...]] = {"auto": ("sift", "xfeat-lg")}
+
+
+def members(name: str) -> tuple[str, ...]:
+    """The matchers ``--matcher NAME`` runs, in order: a cascade's, or the one."""
+    return CASCADES.get(name, (name,))
+
+
+def names() -> list[str]:
+    """Every --matcher name: the cascades, then the single matchers."""
+    return [*CASCADES, *MATCHERS]
+
+
 def spec_of(name: str) -> MatcherSpec:
-    """The registry entry of ``--matcher NAME``, or a one-line refusal that says what to use."""
+    """The registry entry of ``--matcher NAME`` (a cascade's: learned when any of its members is), or a one-line
+    refusal that says what to use."""
     if name in DOWNLOAD_ONLY:
         raise UsageError(f"--matcher {name}: {DOWNLOAD_ONLY[name]}, and gtauav never downloads weights; use one of "
-                         f"{', '.join(MATCHERS)}")
+                         f"{', '.join(names())}")
+    if name in CASCADES:
+        parts = [MATCHERS[n] for n in CASCADES[name]]
+        return MatcherSpec(name, "cascade", "cascade", " then ".join(CASCADES[name]) + ", each where the one before "
+                           "placed nothing", learned=any(p.learned for p in parts),
+                           extra=next((p.extra for p in parts if p.extra), None))
     if name not in MATCHERS:
-        raise UsageError(f"--matcher {name!r}: choose one of {', '.join(MATCHERS)}")
+        raise UsageError(f"--matcher {name!r}: choose one of {', '.join(names())}")
     return MATCHERS[name]

@@ -47,7 +47,7 @@ from ..tables.reports import LOCALIZED, METRICS_JSON, check_written
 from ..tiles.maps import lonlat_wkt
 from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
 from .evidence import Evidence, Place, footprint_side, inlier_spread, weigh
-from .match import Detector, DroneView, FeatureCache, MatchOptions, fit_view, read_gray, rematch, sharpen
+from .match import Detector, DroneView, FeatureCache, Matching, MatchOptions, fit_view, read_gray, rematch, sharpen
 from .pnp import TerrainSource, pnp_estimate
 from .registry import spec_of
 from .report import write_report
@@ -121,6 +121,7 @@ class QueryResult:
     pnp_inliers: int = 0
     pnp_reason: str | None = None  # with --dem, why PnP gave nothing (the homography's estimate stands)
     evidence: Evidence | None = None  # what backs the chosen match (matching/evidence.py); on a refusal too
+    matcher: str | None = None  # the matcher that placed it (a cascade's member)
 
 
 @dataclass(frozen=True)
@@ -151,14 +152,35 @@ def match_chunk(chunk: MatchChunk) -> tuple[list[QueryResult], tuple[str, int, i
         (results, (worker id, hits, misses)).
     """
     def start():
-        det = Detector(chunk.match, chunk.threads)
-        return chunk.run, det, FeatureCache(det, chunk.cache_tiles)
+        return chunk.run, Matching(chunk.match, chunk.threads, chunk.cache_tiles)
 
-    # one detector and tile cache per worker thread, replaced when another run's chunk arrives
-    _, det, cache = cached("localize", start, lambda kept: kept[0] == chunk.run)
+    # one set of detectors and tile caches per worker thread, replaced when another run's chunk arrives
+    _, matching = cached("localize", start, lambda kept: kept[0] == chunk.run)
     terrain = None if chunk.terrain is None else chunk.terrain.terrain()
-    out = [localize_one(job, det, cache, chunk.where, terrain) for job in chunk.jobs]
-    return out, (f"{os.getpid()}-{threading.get_ident()}", cache.hits, cache.misses)
+    out = [localize_query(job, matching, chunk.where, terrain) for job in chunk.jobs]
+    return out, (f"{os.getpid()}-{threading.get_ident()}", matching.hits, matching.misses)
+
+
+# the query itself cannot be matched: another matcher of a cascade would not do better
+UNMATCHABLE = ("drone image missing", "drone image unreadable", "no attitude")
+
+
+def localize_query(job: QueryJob, matching: Matching, where: str, terrain=None, trust: bool = True) -> QueryResult:
+    """``localize_one`` with each matcher of ``matching`` in turn (one, or a cascade's members), until one places
+    the query; a refusal names each matcher's reason."""
+    tried = []
+    for det, cache in matching.stages:
+        r = localize_one(job, det, cache, where, terrain, trust)
+        r.seconds += tried[-1].seconds if tried else 0.0  # a refusal's time counts toward the next
+        if r.localized or r.kind in UNMATCHABLE or len(matching.stages) == 1:
+            r.matcher = det.spec.name if r.localized else None
+            return r
+        tried.append(r)
+        r.reason = f"{det.spec.name}: {r.reason}"
+    last = tried[-1]
+    last.reason = " | ".join(t.reason for t in tried)
+    last.evidence = next((t.evidence for t in reversed(tried) if t.evidence is not None), None)
+    return last
 
 
 def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, terrain=None,
@@ -633,6 +655,7 @@ def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates, k:
         "tile_id": es.tile_ids[e.chosen],
         "tile_rank": np.array([r.chosen + 1 if r.localized else 1 for r in results], dtype=np.int32),
         "inliers": np.array([r.inliers for r in results], dtype=np.int32),
+        "matcher": pa.array([r.matcher for r in results], type=pa.string()),
         "method": pa.array([r.method if r.localized else None for r in results], type=pa.string()),
         "pnp_inliers": np.array([r.pnp_inliers for r in results], dtype=np.int32),
         "matches": np.array([r.matches for r in results], dtype=np.int32),

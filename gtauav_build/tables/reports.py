@@ -80,6 +80,8 @@ LOCALIZED_TABLE = TableFormat(LOCALIZED, (
     Columns("tile_id", STR, "the chosen tile (fallback: the top-1)"),
     Columns("tile_rank", I32, "its 1-based retrieval rank"),
     Columns("inliers", I32, "inliers of the fit"),
+    Columns("matcher", STR, "the matcher that placed it: with --matcher auto, the cascade's member (null when not "
+                            "localized)"),
     Columns("method", STR, "`homography` or `pnp` (null when not localized)"),
     Columns("pnp_inliers", I32, "PnP's inliers (0 without --dem)"),
     Columns("matches", I32, "correspondences after the ratio test"),
@@ -115,6 +117,8 @@ FIXES_TABLE = TableFormat(FIXES_PARQUET, (
     Columns("heading_deg, roll_deg, pitch_deg", F64, "the camera's attitude the match implies"),
     Columns("height_m", F64, "the height above the ground it was matched at"),
     Columns("inliers", I64, "inliers of the fit"),
+    Columns("matcher", STR, "the matcher that placed it: with --matcher auto, the cascade's member (null when not "
+                            "located)"),
     Columns("tile_id", STR, "the chosen tile"),
     Columns("tile_rank", I64, "its 1-based retrieval rank"),
     Columns("search", STR, "where it searched: the whole gallery, near --near, near the previous fix"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -68,6 +69,8 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
     dx = left.shape[1] + gap
     inliers = 0
     if row["localized"]:
+        if row.get("matcher"):  # the member of a cascade (--matcher auto) that placed it
+            opts = replace(opts, matcher=row["matcher"])
         det = Detector(opts)  # the match localize made: the photo at the tile's scale
         cam = QueryCamera.from_row(q)
         w = cam.width or drone.shape[1]
