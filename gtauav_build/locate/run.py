@@ -258,9 +258,9 @@ class Fix:
 def _match(photo: Photo, rows: np.ndarray, gallery: _Gallery, matching: Matching):
     """localize's matching of one photo against the tiles ``rows`` (in rank order): (result, camera used)."""
     cam = photo.camera
+    # the point below the camera does not depend on its heading: an unknown yaw stays unknown (NaN), and a learned
+    # matcher tries four headings for it (matching/match.py DroneView.attempts)
     where = "camera" if np.isfinite([cam.fx, cam.roll, cam.pitch]).all() else "footprint"
-    if where == "camera" and not np.isfinite(cam.yaw):  # the point below a camera does not depend on its heading
-        cam = QueryCamera(**{**asdict(cam), "yaw": 0.0})
     cands = [Candidate(r + 1, gallery.paths[g], tuple(float(v) for v in gallery.bounds[g])) for r, g in enumerate(rows)]
     return localize_query(QueryJob(0, str(photo.path), cam, cands), matching, where)
 

@@ -374,7 +374,10 @@ class _Tracker:
             self.counts["relocalizations"] += 1
             self.failed = 0
         rows = self._candidates(fr, path, whole_map)
-        cam = fr.camera if np.isfinite(fr.camera.yaw) else QueryCamera(**{**asdict(fr.camera), "yaw": 0.0})
+        cam = fr.camera
+        if not np.isfinite(cam.yaw) and fr.g is not None:  # no gimbal yaw: the heading the chain carries
+            att = attitude_from(fr.g, cam)
+            cam = cam if att is None else QueryCamera(**{**asdict(cam), "yaw": att.heading})
         cands = [Candidate(r + 1, self.gallery.paths[g], tuple(float(v) for v in self.gallery.bounds[g]))
                  for r, g in enumerate(rows)]
         # with nothing to check it against (the first fixes, a re-localization) a fix must carry its own evidence

@@ -242,7 +242,8 @@ def locate(h: np.ndarray, tile_bounds, tile_shape, drone_shape, cam: QueryCamera
     if where == "footprint":
         xy = ring.mean(axis=0)
     else:
-        p = nadir_pixel(cam.roll, cam.pitch, cam.yaw, cam.fx, cam.fy, cam.cx, cam.cy)
+        # the vertical does not turn with the heading: a photo whose heading is unknown has its point below it too
+        p = nadir_pixel(cam.roll, cam.pitch, cam.yaw if np.isfinite(cam.yaw) else 0.0, cam.fx, cam.fy, cam.cx, cam.cy)
         if p is None:
             return Estimate(None, g, "the point under the camera is not in front of it (pitch at or above 0)")
         pt, pw = apply(g, p[None])

@@ -214,7 +214,7 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
     cam = job.camera
     if not (cam.width > 0 and cam.height > 0):  # imported queries may not record the image size
         cam = QueryCamera(**{**asdict(cam), "width": size[0], "height": size[1]})
-    if where == "camera" and not np.isfinite([cam.fx, cam.fy, cam.cx, cam.cy, cam.roll, cam.pitch, cam.yaw]).all():
+    if where == "camera" and not np.isfinite([cam.fx, cam.fy, cam.cx, cam.cy, cam.roll, cam.pitch]).all():
         return refused("--query-location camera needs the query's attitude and intrinsics, which the dataset "
                        "does not record; use --query-location footprint", "no attitude")
     model_px = cam.ground_pixel()
