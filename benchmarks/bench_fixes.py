@@ -7,14 +7,16 @@ The flights and maps are bench_track.py's 3D cases (built there once and reused 
 flight rendered on the world's DSM under one sun, the map its true ortho under another sun, tiled at zooms 1-4
 and indexed with the packaged tf_efficientnet_lite0. Every ``--every``-th frame (40 of 600) is written as a JPEG
 the way a DJI photo carries its pose: XMP drone-dji RelativeAltitude (the flight's constant height over its
-take-off; the ground under the drone changes) and, but for the "no heading" case, the gimbal's pitch, yaw and
+take-off; the ground under the drone changes) and, but for village-no-heading, the gimbal's pitch, yaw and
 roll. Cases:
 
-- **village, no heading**: the village flight (80 m, 10 degrees off nadir) without gimbal angles:
+- **village-no-heading**: the village flight (80 m, 10 degrees off nadir) without gimbal angles:
   `--assume-nadir --hfov 60` (the issue's case: the SRT of a manual flight has no gimbal yaw). The fix is the point
   under a camera assumed vertical, so a 10-degree tilt alone puts it ~14 m from the truth;
-- **village, gimbal**: the same frames with the gimbal's angles;
-- **mixed, gimbal**: the mixed flight (120 m, 25 degrees off nadir, fields, forest, a village).
+- **village-gimbal**: the same frames with the gimbal's angles;
+- **village-sequence**: those again with `--sequence --radius 150`: after a fix, the next photo (1.5 s on) is
+  searched among the tiles within 150 m of it (the whole gallery when that finds nothing);
+- **mixed-gimbal**: the mixed flight (120 m, 25 degrees off nadir, fields, forest, a village).
 
 `locate INDEX PHOTOS --top-k 10` over the whole gallery (retrieval, no --near). Printed per case and matcher:
 photos, placed, within 5 m and within 20 m of the truth (the camera's ground position), placed more than 20 m
@@ -42,8 +44,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_track import CASES_3D, build_3d, truth_of  # noqa: E402
 
 GTAUAV = [sys.executable, "-m", "gtauav_build.cli", "-q"]
-CASES = {"village, no heading": ("village", False), "village, gimbal": ("village", True),
-         "mixed, gimbal": ("mixed", True)}
+CASES = {"village-no-heading": ("village", False, []), "village-gimbal": ("village", True, []),
+         "village-sequence": ("village", True, ["--sequence", "--radius", 150]), "mixed-gimbal": ("mixed", True, [])}
 
 
 def with_xmp(path: Path, fields: dict) -> None:
@@ -83,8 +85,10 @@ def photos(video: Path, truth: Path, out: Path, every: int, gimbal: bool) -> dic
 
 def measure(index: Path, folder: Path, truth: dict[str, dict], out: Path, matcher: str, extra: list) -> dict:
     t0 = time.perf_counter()
-    subprocess.run([*GTAUAV, "locate", index, folder, "--out", out, "--matcher", matcher, "--top-k", 10,
-                    "--overwrite", *extra], check=True, stdout=subprocess.DEVNULL)
+    args = ["locate", index, folder, "--out", out, "--matcher", matcher, "--top-k", 10, "--overwrite", *extra]
+    done = subprocess.run([*GTAUAV, *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if done.returncode and not (out / "summary.json").exists():  # exit 1 with its fixes written: none was placed
+        raise SystemExit(f"locate failed on {folder} with {matcher} (exit {done.returncode})")
     wall = time.perf_counter() - t0
     fixes = pq.read_table(out / "fixes.parquet").to_pylist()
     placed = [f for f in fixes if f["localized"]]
@@ -109,14 +113,14 @@ def main() -> None:
     print(f"{'case':<20} {'matcher':<10} {'photos':>6} {'placed':>6} {'<=5 m':>6} {'<=20 m':>6} {'>20 m':>6} "
           f"{'share':>6} {'ambig.':>6} {'conf/dist':>9} {'s/photo':>7}  wrong by (m)")
     for case in a.cases.split(","):
-        name, gimbal = CASES[case]
+        name, gimbal, more = CASES[case]
         spec = CASES_3D[name]
         paths = build_3d(a.work / name, spec, a.seconds_3d)
         folder = a.work / name / ("photos-gimbal" if gimbal else "photos-no-heading")
         truth = photos(paths["flight"], truth_of(paths["flight"]), folder, a.every, gimbal)
-        extra = ["--hfov", spec["hfov"]] + ([] if gimbal else ["--assume-nadir"])
+        extra = ["--hfov", spec["hfov"], *more] + ([] if gimbal else ["--assume-nadir"])
         for matcher in a.matchers.split(","):
-            out = a.work / name / "fixes" / f"{folder.name}-{matcher}"
+            out = a.work / name / "fixes" / f"{case}-{matcher}"
             r = measure(paths["index"], folder, truth, out, matcher, extra)
             share = f"{100 * r['wrong'] / r['placed']:.1f}%" if r["placed"] else "-"
             labels = f"{r['labels'].get('confirmed', 0)}/{r['labels'].get('distinct', 0)}"

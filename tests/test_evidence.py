@@ -111,11 +111,14 @@ def test_a_look_alike_place_makes_a_fix_ambiguous_not_wrong(lookalike):
 
 def test_auto_tries_each_matcher_in_turn(lookalike, tmp_path):
     matching = Matching(MatchOptions(matcher="auto"), threads=1)
-    assert [(d.spec.name, d.opts.min_inliers) for d, _ in matching.stages] == [("sift", 12), ("xfeat-lg", 25)]
+    assert [(d.spec.name, d.opts.min_inliers) for d, _ in matching.stages] == [("xfeat", 35), ("sift", 12)]
     job = QueryJob(0, str(lookalike["view"]), lookalike["cam"], [lookalike["true"]])
     placed = localize_query(job, matching, "camera")
-    assert placed.localized and placed.matcher == "sift" and math.dist(placed.xy, lookalike["centre"]) < 2.0
+    assert placed.localized and math.dist(placed.xy, lookalike["centre"]) < 2.0
+    (xfeat, xfeat_cache), _ = matching.stages
+    first = localize_one(job, xfeat, xfeat_cache, "camera")
+    assert placed.matcher == ("xfeat" if first.localized else "sift")  # sift only where xfeat placed nothing
     gone = Candidate(1, str(tmp_path / "no-such-tile.png"), lookalike["true"].bounds)
     refused = localize_query(QueryJob(0, str(lookalike["view"]), lookalike["cam"], [gone]), matching, "camera")
     assert not refused.localized and refused.matcher is None
-    assert refused.reason.startswith("sift: no top-K tile matched") and " | xfeat-lg: no top-K tile matched" in refused.reason
+    assert refused.reason.startswith("xfeat: no top-K tile matched") and " | sift: no top-K tile matched" in refused.reason

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from ..errors import UsageError
 
-DEFAULT_MATCHER = "xfeat"  # measured: benchmarks/bench_matchers.py, docs/localization.md
+DEFAULT_MATCHER = "auto"  # measured: benchmarks/bench_fixes.py, bench_matchers.py, docs/localization.md
 
 
 @dataclass(frozen=True)
@@ -56,10 +56,12 @@ DOWNLOAD_ONLY = {
 }
 
 
-# --matcher NAME that tries several in turn, the next only for a view the one before placed nowhere (SIFT holds on
-# relief and shadows where learned features break; learned features match across seasons and blur where SIFT finds
-# too few: docs/localization.md "Fixes that do not lie")
-CASCADES: dict[str, tuple[str, ...]] = {"auto": ("sift", "xfeat-lg")}
+# --matcher NAME that tries several in turn, the next only for a view the one before placed nowhere: XFeat matches
+# across suns, seasons and blur where SIFT finds too few; SIFT, rotation-invariant, holds on some views of relief
+# and shadows where XFeat breaks. Measured against every order of sift, xfeat and xfeat-lg (docs/localization.md
+# "Fixes that do not lie"): xfeat then sift placed 80 of the quick demo's 105 queries (xfeat 77) and 31 of 40
+# frames of a 3D flight (xfeat 29), none more than 20 m off; xfeat-lg added at most one more at 7-20x the time
+CASCADES: dict[str, tuple[str, ...]] = {"auto": ("xfeat", "sift")}
 
 
 def members(name: str) -> tuple[str, ...]:

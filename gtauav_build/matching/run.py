@@ -167,7 +167,19 @@ UNMATCHABLE = ("drone image missing", "drone image unreadable", "no attitude")
 
 def localize_query(job: QueryJob, matching: Matching, where: str, terrain=None, trust: bool = True) -> QueryResult:
     """``localize_one`` with each matcher of ``matching`` in turn (one, or a cascade's members), until one places
-    the query; a refusal names each matcher's reason."""
+    the query.
+
+    Args:
+        job: the query's image, camera and candidates.
+        matching: the matchers and their tile caches (match.Matching).
+        where: 'footprint' or 'camera'.
+        terrain: a DEM for PnP (localize --dem).
+        trust: refuse a match the evidence does not back (localize_one).
+
+    Returns:
+        The first member's result that places the query (``matcher`` names it); else a refusal naming each
+        member's reason.
+    """
     tried = []
     for det, cache in matching.stages:
         r = localize_one(job, det, cache, where, terrain, trust)
@@ -245,14 +257,7 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
         r = refused(f"rank {job.candidates[i].rank}'s match refused: {evidence.reason}", "ambiguous match")
         r.evidence = evidence
         return r
-    final = det.opts.transform if det.opts.transform != "auto" else "similarity"
-    if det.spec.learned or final != "similarity":  # the final geometry (learned keypoints placed by correlation)
-        tile_gray = read_gray(Path(job.candidates[i].path))
-        fine = m if tile_gray is None else sharpen(view, m, tile_gray, final, det.spec.learned)
-        est_fine = est if fine is m else locate(fine.transform, job.candidates[i].bounds, tile_shape, size[::-1], cam,
-                                                where, det.opts.scale_tolerance)
-        if est_fine.xy is not None:
-            m, est = fine, est_fine
+    m, est = _final_geometry(job.candidates[i], m, est, tile_shape, view, size, cam, where, det)
     xy, att, pnp = est.xy, attitude_from(est.image_to_ground, cam), None
     if terrain is not None:
         pnp = pnp_estimate(m, job.candidates[i].bounds, tile_shape, size[::-1], cam, terrain, det.opts.reproj_px,
@@ -263,6 +268,21 @@ def localize_one(job: QueryJob, det: Detector, cache: FeatureCache, where: str, 
                        time.perf_counter() - t0, est.image_to_ground.ravel().tolist(), att,
                        "pnp" if pnp is not None and pnp.xy is not None else "homography",
                        0 if pnp is None else pnp.inliers, None if pnp is None else pnp.reason, evidence)
+
+
+def _final_geometry(cand: Candidate, m, est, tile_shape, view: DroneView, size, cam: QueryCamera, where: str,
+                    det: Detector) -> tuple:
+    """The chosen match and its estimate after the final fit (learned keypoints placed by correlation first: they
+    sit on whole pixels), or as they were when that fit places the view nowhere."""
+    final = det.opts.transform if det.opts.transform != "auto" else "similarity"
+    if not (det.spec.learned or final != "similarity"):
+        return m, est
+    tile_gray = read_gray(Path(cand.path))
+    fine = m if tile_gray is None else sharpen(view, m, tile_gray, final, det.spec.learned)
+    if fine is m:
+        return m, est
+    est_fine = locate(fine.transform, cand.bounds, tile_shape, size[::-1], cam, where, det.opts.scale_tolerance)
+    return (fine, est_fine) if est_fine.xy is not None else (m, est)
 
 
 def _seeds(job: QueryJob, view: DroneView, cache: FeatureCache, size, cam: QueryCamera, where: str, det: Detector,

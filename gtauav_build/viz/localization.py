@@ -30,6 +30,13 @@ def _row(dataset, localized: Path, query_id: str) -> tuple[dict, dict]:
     return row, metrics
 
 
+def _match_options(settings: dict, row: dict) -> MatchOptions:
+    """The matching options localize ran with, for the matcher that placed the row (a cascade's member, with
+    --matcher auto)."""
+    opts = MatchOptions(**{k: settings[k] for k in MatchOptions.__dataclass_fields__ if k in settings})
+    return replace(opts, matcher=row["matcher"]) if row.get("matcher") else opts
+
+
 @locked(reads=("dataset",))  # no writer replaces what is drawn meanwhile
 def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, height: int = 480) -> dict:
     """`gtauav show localization`: one query's match as a PNG.
@@ -51,7 +58,7 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
     ds = Dataset.of(dataset)
     row, metrics = _row(dataset, localized, query_id)
     settings = metrics["settings"]
-    opts = MatchOptions(**{k: settings[k] for k in MatchOptions.__dataclass_fields__ if k in settings})
+    opts = _match_options(settings, row)
     q = next(r for r in ds.read("queries").to_pylist() if r["query_id"] == query_id)
     t = next(r for r in ds.read("tiles", ["tile_id", "path", "minx", "miny", "maxx", "maxy"]).to_pylist()
              if r["tile_id"] == row["tile_id"])
@@ -69,8 +76,6 @@ def show_localization(dataset: Path, query_id: str, localized: Path, out: Path, 
     dx = left.shape[1] + gap
     inliers = 0
     if row["localized"]:
-        if row.get("matcher"):  # the member of a cascade (--matcher auto) that placed it
-            opts = replace(opts, matcher=row["matcher"])
         det = Detector(opts)  # the match localize made: the photo at the tile's scale
         cam = QueryCamera.from_row(q)
         w = cam.width or drone.shape[1]
