@@ -3,18 +3,19 @@ much of the view its inliers cover.
 
 A learned matcher finds 25-40 consistent "inliers" between a low view over a village and a look-alike block
 of houses hundreds of metres away (walls, leaning roofs and cast shadows under another sun leave the true
-place no better): six such fixes of 40 frames, 110-615 m off (benchmarks/bench_fixes.py). The inlier count
-alone cannot tell them from a weak true fix, so a fix must also be
+place no better): six such fixes of 40 frames, 110-614 m off (docs/localization.md "Fixes that do not lie",
+on benchmarks/bench_fixes.py's village). The inlier count alone cannot tell them from a weak true fix, so a fix
+must also be
 
-- **local-ambiguity free**: its inliers cover at least ``SPREAD_MIN`` of the view (the wrong fixes' covered
+- **spread**: its inliers cover at least ``SPREAD_MIN`` of the view (the wrong fixes' covered
   3-14% of it, on one roof or one row of trees; true ones 13-64%);
 - **confirmed** by a second candidate tile (another zoom or offset over the same ground) whose own match puts
   the view within ``agree_m`` of it, or **distinct**: at least ``MARGIN`` times the inliers of the best match
   that puts the view anywhere else (Lowe's ratio test, on places instead of descriptors: the wrong fixes
   beat their rival by 1.0-1.9x; the one at 2.4x covered 6% of the view).
 
-``confidence`` is the label the fix passed by ("confirmed" or "distinct"); benchmarks/bench_fixes.py reports
-the share of fixes of each label more than 20 m off.
+``confidence`` is the label the fix passed by ("confirmed" or "distinct"); localize's metrics.json counts each
+label's fixes more than 20 m off, and benchmarks/bench_fixes.py the placed ones per matcher.
 """
 
 from __future__ import annotations
