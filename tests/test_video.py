@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 
 import numpy as np
 import pytest
@@ -81,6 +82,39 @@ def test_order_time_and_mixed_files_are_decided_as_documented():
     assert "position jumps" in tel.rows[2]["note"] and len(tel.usable().rows) == 2
     back = MAVIC3.replace("00:00:00,033 --> 00:00:00,066", "00:00:00,000 --> 00:00:00,033")
     assert "time goes back" in parse_srt(back, "back.srt").rows[1]["note"]
+
+
+def _bracketed(i: int, values: str) -> str:
+    return (f"{i}\n00:00:{i:02d},000 --> 00:00:{i:02d},033\n2023-05-10 14:23:{i:02d}.000\n"
+            f"[focal_len: 24.00] [latitude: 46.51823{i}] [longitude: 6.632145] [rel_alt: 85.300 abs_alt: 512.421] {values}\n\n")
+
+
+def test_a_value_is_read_whole_or_its_record_refused():
+    """#54 items 7, 11 and 12: never a number cut at a comma or an exponent, never an impossible camera."""
+    text = (_bracketed(1, "") + _bracketed(2, "").replace("46.518232", "46,518232")
+            + _bracketed(3, "").replace("46.518233", "4.6518233e1")
+            + _bracketed(4, "[gb_yaw: 10.0 gb_pitch: -270.0 gb_roll: 0.0]")
+            + _bracketed(5, "").replace("focal_len: 24.00", "focal_len: 0.00")
+            + _bracketed(6, "").replace("focal_len: 24.00", "focal_len: -24.00")
+            + _bracketed(7, "[gb_yaw: 10.0 gb_pitch: -90.0 gb_roll: 0.0]"))
+    tel = parse_srt(text, "values.srt")
+    assert [r["index"] for r in tel.rows] == [1, 3, 7]
+    assert tel.rows[1]["lat"] == pytest.approx(46.518233)  # the exponent read, not cut to 4.65
+    assert tel.rows[2]["gimbal_pitch"] == -90.0
+    why = dict(tel.refused)
+    assert "a decimal comma" in why[2] and "46.518232" in why[2]
+    assert "gimbal pitch -270" in why[4]
+    assert "focal_len 0 mm is no lens" in why[5] and "focal_len -24 mm is no lens" in why[6]
+
+
+def test_a_long_run_of_letters_is_read_in_linear_time():
+    """#54 item 13: 1 MB of letters inside brackets (and of '<') took about 1.5 h with a regex that tried each
+    letter as a key's start; now a fraction of a second."""
+    junk = "[" + "a" * 1_000_000 + "] " + "<" * 200_000
+    t0 = time.perf_counter()
+    tel = parse_srt(_bracketed(1, junk), "junk.srt")
+    assert time.perf_counter() - t0 < 20  # quadratic: hours
+    assert [r["index"] for r in tel.rows] == [1]
 
 
 def test_from_srt_writes_every_record_and_refuses_files_without_one(tmp_path):

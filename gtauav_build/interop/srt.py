@@ -26,9 +26,11 @@ The time of a record is its time code's start; a file without time codes takes t
 date-time, counted from the first. Read tolerantly: a byte-order mark, Windows or old Mac
 line ends, HTML font tags, missing blank lines between subtitles, and several families in
 one file (firmware changed, or files joined) are all fine. A record cut short (no position,
-no time, a value that is not a number) is refused with its subtitle index and the others
-are kept; flagged records (time going back, a position that jumps faster than a drone
-flies) are kept with a note, and left out where a trajectory is needed.
+no time, a value that is not a number: a decimal comma is refused, not cut at the comma) is
+refused with its subtitle index and the others are kept, as is a record whose camera cannot be
+(a focal length outside 8-1200 mm, a gimbal pitch past -120..+45 degrees); flagged records
+(time going back, a position that jumps faster than a drone flies) are kept with a note, and
+left out where a trajectory is needed.
 """
 
 from __future__ import annotations
@@ -57,10 +59,17 @@ TEXT = {"datetime", "format", "note"}
 
 _TIMECODE = re.compile(r"^\s*(\d+):(\d{2}):(\d{2})[,.](\d{1,3})\s*-->\s*(\d+):(\d{2}):(\d{2})[,.](\d{1,3})")
 _INDEX = re.compile(r"^\s*(\d+)\s*$")
-_TAG = re.compile(r"<[^>]*>")
+_TAG = re.compile(r"<[^<>]*>")  # not [^>]: a long run of '<' would be rescanned from each one (quadratic)
 _NUMBER = r"[-+]?\d+(?:\.\d+)?"
 _BRACKET = re.compile(r"\[([^\[\]]*)\]")
-_KEY_VALUE = re.compile(rf"([A-Za-z_]+)\s*:\s*({_NUMBER}(?:/{_NUMBER})?)")
+# a key starts a word (the lookbehind: a long run of letters is not tried from each of them, which was quadratic);
+# its value is the whole token up to a space, checked by _value: never a number cut short ("46,518234" is not 46)
+_KEY_VALUE = re.compile(r"(?<![A-Za-z_])([A-Za-z_]+)\s*:\s*([^\s\[\]]+)")
+_FLOAT = re.compile(r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?")
+# 35 mm equivalents from a fisheye's 8 mm to past the Zenmuse H20's 23x zoom (556 mm): a lens; 0 or below is none
+FOCAL_MM = (8.0, 1200.0)
+# gimbal pitch, degrees: DJI's gimbals tilt from -90 (Mavic 3: -90 to +35) to -120 (Zenmuse H20: -120 to +30)
+GIMBAL_PITCH = (-120.0, 45.0)
 _DATETIME = re.compile(r"(\d{4})[-./](\d{1,2})[-./](\d{1,2})[ T](\d{1,2}):(\d{2}):(\d{2})(?:[.,](\d{1,6}))?")
 _GPS = re.compile(rf"\bGPS\s*\(\s*({_NUMBER})\s*,\s*({_NUMBER})(?:\s*,\s*({_NUMBER}))?\s*\)")
 _HOME = re.compile(rf"\bHOME\s*\(\s*({_NUMBER})\s*,\s*({_NUMBER})\s*\)")
@@ -195,8 +204,12 @@ def _record(body: str, latitude_first: bool) -> tuple[dict | None, str | None]:
         for group in brackets:
             for key, value in _KEY_VALUE.findall(group):
                 name = _BRACKET_KEYS.get(key.lower())
-                if name is not None and "/" not in value:
-                    row[name] = float(value)
+                if name is None or "/" in value:  # a ratio (shutter 1/1000, fnum) is not a value read here
+                    continue
+                number, why = _value(key, value)
+                if why:
+                    return None, why
+                row[name] = number
         if "focal_len" in row and row["focal_len"] >= 100 and float(row["focal_len"]).is_integer() \
                 and "." not in _raw_value(body, "focal_len"):
             row["focal_len"] /= 10.0  # tenths of a millimetre (Air 2S, Mini 2 firmware)
@@ -213,6 +226,8 @@ def _record(body: str, latitude_first: bool) -> tuple[dict | None, str | None]:
         for who, pattern in _PRY.items():
             if (p := pattern.search(body)) is not None:
                 row[f"{who}_pitch"], row[f"{who}_roll"], row[f"{who}_yaw"] = (float(v) for v in p.groups())
+    if (why := _impossible(row)) is not None:
+        return None, why
     missing = [k for k in ("lat", "lon") if k not in row]
     if missing:
         cut = " (cut short)" if body.rstrip().endswith((":", ",", "(")) or body.count("[") != body.count("]") else ""
@@ -222,6 +237,31 @@ def _record(body: str, latitude_first: bool) -> tuple[dict | None, str | None]:
     if row["lat"] == 0 and row["lon"] == 0:
         return None, "position 0, 0: the drone had no GPS fix yet"
     return row, None
+
+
+def _value(key: str, token: str) -> tuple[float | None, str | None]:
+    """A bracketed value read whole, or why not: a decimal comma or any other trailing text is refused, never cut
+    to the number before it."""
+    if _FLOAT.fullmatch(token):
+        return float(token), None
+    if re.fullmatch(r"[-+]?\d+,\d+", token):
+        return None, f"{key} {token!r}: a decimal comma (write the file's numbers with a point: {token.replace(',', '.')})"
+    return None, f"{key} {token!r} is not a number"
+
+
+def _impossible(row: dict) -> str | None:
+    """Why a record's camera values cannot be a camera's (module constants FOCAL_MM, GIMBAL_PITCH), or None."""
+    f = row.get("focal_len")
+    if f is not None and not FOCAL_MM[0] <= f <= FOCAL_MM[1]:
+        return f"focal_len {f:g} mm is no lens (a 35 mm equivalent lies within {FOCAL_MM[0]:g}-{FOCAL_MM[1]:g} mm): a corrupt record"
+    p = row.get("gimbal_pitch")
+    if p is not None and not GIMBAL_PITCH[0] <= p <= GIMBAL_PITCH[1]:
+        return (f"gimbal pitch {p:g} degrees is past any DJI gimbal's tilt ({GIMBAL_PITCH[0]:g} to "
+                f"{GIMBAL_PITCH[1]:+g}): a corrupt record")
+    for k in ("gimbal_roll", "gimbal_yaw", "drone_pitch", "drone_roll", "drone_yaw"):
+        if row.get(k) is not None and not -360.0 <= row[k] <= 360.0:
+            return f"{k.replace('_', ' ')} {row[k]:g} degrees is not an angle a drone writes"
+    return None
 
 
 def _raw_value(body: str, key: str) -> str:
