@@ -117,6 +117,41 @@ def test_a_long_run_of_letters_is_read_in_linear_time():
     assert [r["index"] for r in tel.rows] == [1]
 
 
+def test_outputs_never_replace_inputs_devices_or_files_of_the_user(tmp_path):
+    """#54 items 1, 2, 3 and 5, each refused in one line with nothing lost (every one was replaced or deleted)."""
+    import os
+    import stat
+
+    from gtauav_build.tables.atomic import remove_stale_temporaries, temporary_path
+
+    srt = tmp_path / "DJI_0001.SRT"
+    srt.write_text(MAVIC3)
+    before = srt.read_bytes()
+    r = invoke("poses", "from-srt", srt, "--out", srt, "--overwrite")  # --out the input itself
+    assert r.exit_code == 1 and "is an input of this command" in r.output and srt.read_bytes() == before
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    r = invoke("poses", "from-srt", srt, "--out", fifo, "--overwrite")  # a FIFO (or /dev/null) stays what it is
+    assert r.exit_code == 1 and "not a regular file" in r.output and stat.S_ISFIFO(os.stat(fifo).st_mode)
+    stale = tmp_path / "t.rejects.csv"  # the user's file under the name the rejects would take
+    stale.write_text("mine\n")
+    r = invoke("poses", "from-srt", srt, "--out", tmp_path / "t.csv")
+    assert r.exit_code == 1 and "t.rejects.csv exists" in r.output and stale.read_text() == "mine\n"
+    assert not (tmp_path / "t.csv").exists()
+    named = tmp_path / "in.rejects.csv"  # an input named like the rejects of --out in.csv
+    named.write_bytes(before)
+    r = invoke("poses", "from-srt", named, "--out", tmp_path / "in.csv", "--overwrite")
+    assert r.exit_code == 1 and "is an input" in r.output and named.read_bytes() == before
+    mosaic = tmp_path / "world.mp4"  # synth flight --out its own --mosaic wrote a 2 KB video over the GeoTIFF
+    mosaic.write_bytes(b"II*\x00" + bytes(64))
+    r = invoke("synth", "flight", "--mosaic", mosaic, "--out", mosaic, "--overwrite")
+    assert r.exit_code == 1 and "is an input" in r.output and mosaic.stat().st_size == 68
+    thesis, ours = tmp_path / "thesis.part-2.txt", temporary_path(tmp_path / "x.csv")
+    thesis.write_text("chapter 2\n")
+    ours.write_text("half-written\n")
+    assert remove_stale_temporaries(tmp_path) == 1 and thesis.exists() and not ours.exists()
+
+
 def test_from_srt_writes_every_record_and_refuses_files_without_one(tmp_path):
     (tmp_path / "m3.SRT").write_bytes(b"\xef\xbb\xbf" + MAVIC3.encode())
     r = invoke("-q", "poses", "from-srt", tmp_path / "m3.SRT", "--out", tmp_path / "t.csv")

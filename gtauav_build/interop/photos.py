@@ -65,7 +65,7 @@ import pyarrow as pa
 from pyarrow import csv
 
 from ..errors import DatasetError, InputError
-from ..tables.atomic import atomic_path, refuse_existing
+from ..tables.atomic import atomic_path, refuse_outputs
 from ..tables.images import check_decodable, require_regular
 from ..tables.lock import writer_lock
 
@@ -500,7 +500,7 @@ def write_poses_from_images(folder: Path, out: Path, overwrite: bool = False, da
     """
     out = Path(out)
     rejects = out.with_name(out.stem + ".rejects.csv")
-    refuse_existing(out, overwrite)
+    refuse_outputs((out, rejects), (), overwrite)
     cols, refused = poses_from_images(folder, **kwargs)
     linked = link_photos(folder, cols["image"], dataset, overwrite) if dataset is not None and cols["image"] else None
     rejects.unlink(missing_ok=True)

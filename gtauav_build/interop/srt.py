@@ -45,7 +45,7 @@ import pyarrow as pa
 from pyarrow import csv
 
 from ..errors import InputError
-from ..tables.atomic import atomic_path, refuse_existing
+from ..tables.atomic import atomic_path, refuse_outputs
 from ..tables.images import require_regular
 
 MAX_SRT_BYTES = 1 << 30  # a 4-hour 60 fps flight writes about 200 MB
@@ -314,14 +314,14 @@ def write_telemetry(tel: Telemetry, out: Path, overwrite: bool = False) -> Path 
         OUT's stem + .rejects.csv (index, reason) when records were refused, else None.
     """
     out = Path(out)
-    refuse_existing(out, overwrite)
+    rejects = out.with_name(out.stem + ".rejects.csv")
+    refuse_outputs((out, rejects), (tel.source,), overwrite)  # a stale rejects file is the user's until --overwrite
     types = {c: pa.string() if c in TEXT else pa.float64() for c in COLUMNS}
     types["index"] = pa.int64()
     table = pa.table({c: pa.array([r.get(c) for r in tel.rows], type=types[c]) for c in COLUMNS})
     with atomic_path(out) as tmp:
         csv.write_csv(table, tmp)
-    rejects = out.with_name(out.stem + ".rejects.csv")
-    rejects.unlink(missing_ok=True)
+    rejects.unlink(missing_ok=True)  # with --overwrite: this run's rejects, or none
     if not tel.refused:
         return None
     with atomic_path(rejects) as tmp:

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from ..errors import InputError, UsageError
 from ..log import get_logger, progress_enabled
-from ..tables.atomic import atomic_path, refuse_existing
+from ..tables.atomic import atomic_path, refuse_outputs
 from ..tables.images import require_regular
 from .photos import link_photos, track_yaws
 from .srt import Telemetry, read_srt, unwrap_degrees, wrap_degrees
@@ -183,8 +183,9 @@ def poses_from_video(video: Path, out: Path, srt: Path | None = None, every: flo
         What was written: rows, refused, the paths.
     """
     out = Path(out)
-    refuse_existing(out, overwrite)
     srt = Path(srt) if srt is not None else _srt_beside(Path(video))
+    rejects = out.with_name(out.stem + ".rejects.csv")
+    refuse_outputs((out, rejects), (video, srt), overwrite)
     tel = read_srt(srt).usable()
     cap, info = open_video(video)
     try:
@@ -196,8 +197,7 @@ def poses_from_video(video: Path, out: Path, srt: Path | None = None, every: flo
     finally:
         cap.release()
     linked = link_photos(folder, [r["image"] for r in rows], dataset, overwrite) if dataset is not None and rows else None
-    rejects = out.with_name(out.stem + ".rejects.csv")
-    rejects.unlink(missing_ok=True)
+    rejects.unlink(missing_ok=True)  # with --overwrite: this run's rejects, or none
     if refused:
         with atomic_path(rejects) as tmp:
             csv.write_csv(pa.table({"frame": [f for f, _ in refused], "reason": [w for _, w in refused]}), tmp)

@@ -40,7 +40,7 @@ from ..errors import InputError, UsageError
 from ..geo.camera import intrinsics_from_fov
 from ..geo.crs import dataset_to_lonlat
 from ..log import progress_enabled
-from ..tables.atomic import atomic_path, refuse_existing
+from ..tables.atomic import atomic_path, refuse_outputs
 from ..tiles.source import open_mosaic
 from .render import Texture, render_view
 from .render_run import ViewSource
@@ -159,8 +159,7 @@ def synth_flight(mosaic: Path, out: Path, plan: FlightPlan, overwrite: bool = Fa
     plan.validate()
     out = Path(out)
     srt, truth = out.with_suffix(".SRT"), out.with_name(out.stem + ".truth.csv")
-    for p in (out, srt, truth):
-        refuse_existing(p, overwrite)
+    refuse_outputs((out, srt, truth), (mosaic, plan.dsm, plan.dem), overwrite)
     w, h = plan.size
     sun = plan.flight_sun()
     with open_mosaic(mosaic) as m:

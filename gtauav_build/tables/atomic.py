@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
+import stat
 import uuid
 from pathlib import Path
 from typing import Iterator
@@ -16,6 +18,9 @@ from typing import Iterator
 from ..errors import DatasetError
 
 TMP_MARK = ".part-"
+# what temporary_path makes: STEM.part-<8 hex digits>SUFFIX; only such a name is ever cleaned up (a user's
+# thesis.part-2.txt in the folder is not ours)
+_TEMPORARY = re.compile(rf"^.+{re.escape(TMP_MARK)}[0-9a-f]{{8}}(\.[^.]+)?$")
 
 
 def temporary_path(target: Path) -> Path:
@@ -58,10 +63,30 @@ def remove_stale_temporaries(folder: Path) -> int:
         return 0
     count = 0
     for entry in os.scandir(folder):
-        if TMP_MARK in entry.name and entry.is_file():
+        if _TEMPORARY.match(entry.name) and entry.is_file(follow_symlinks=False):
             os.unlink(entry.path)
             count += 1
     return count
+
+
+def refuse_outputs(outputs, inputs, overwrite: bool) -> None:
+    """The one-line error for an output that would replace one of the command's inputs, that is not a regular
+    file (a FIFO or a device: replacing /dev/null with a file is never meant), or that exists without
+    ``overwrite``.
+
+    Args:
+        outputs: the paths the command will write.
+        inputs: the files it reads (None entries are skipped).
+        overwrite: --overwrite was given.
+    """
+    ins = [Path(i) for i in inputs if i is not None]
+    for out in map(Path, outputs):
+        for i in ins:
+            if out.exists() and i.exists() and os.path.samefile(out, i) or out.resolve() == i.resolve():
+                raise DatasetError(f"{out} is an input of this command ({i}); write the output somewhere else")
+        if out.exists() and not stat.S_ISREG(os.stat(out).st_mode):
+            raise DatasetError(f"{out} is not a regular file (a FIFO, a device or a folder); give a file path")
+        refuse_existing(out, overwrite)
 
 
 def refuse_existing(path, overwrite: bool) -> None:
