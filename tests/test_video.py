@@ -152,6 +152,20 @@ def test_outputs_never_replace_inputs_devices_or_files_of_the_user(tmp_path):
     assert remove_stale_temporaries(tmp_path) == 1 and thesis.exists() and not ours.exists()
 
 
+def test_a_flight_that_cannot_be_a_video_is_refused_before_anything_is_written(tmp_path):
+    """#54 items 16 and 17: these exited 0 with a 0-frame video, or said "no mp4v encoder"."""
+    from gtauav_build.synth.world_files import write_world
+
+    world = write_world(tmp_path / "w.tif", size=256, gsd=1.0, seed=1)[0]
+    for args, says in ((["--seconds", "0.001"], "makes 0 frame(s)"), (["--size", "1x1"], "--size 1x1"),
+                       (["--size", "100000x100000"], "--size 100000x100000")):
+        r = invoke("synth", "flight", "--mosaic", world, "--out", tmp_path / "f.mp4", *args)
+        assert r.exit_code == 2 and says in r.output, (args, r.output)
+    r = invoke("synth", "flight", "--mosaic", world, "--out", tmp_path / "f.avi")
+    assert r.exit_code == 2 and "ending in .mp4" in r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.tif"]
+
+
 def test_from_srt_writes_every_record_and_refuses_files_without_one(tmp_path):
     (tmp_path / "m3.SRT").write_bytes(b"\xef\xbb\xbf" + MAVIC3.encode())
     r = invoke("-q", "poses", "from-srt", tmp_path / "m3.SRT", "--out", tmp_path / "t.csv")

@@ -52,6 +52,8 @@ MIN_CLEARANCE = 10.0  # metres: a camera closer to the surface than this would f
 START = datetime(2026, 6, 21, 10, 0, 0)  # the flight's clock: a fixed date, so files are reproducible
 
 
+MIN_SIDE, MAX_SIDE = 16, 8192  # pixels a side of a frame the MP4 writer takes
+
 @dataclass
 class FlightPlan:
     """What `synth flight` flies."""
@@ -76,6 +78,13 @@ class FlightPlan:
         """Refuse values that cannot make a flight, naming the option."""
         if not (self.seconds > 0 and self.fps > 0 and self.speed > 0 and self.alt > 0):
             raise UsageError("--seconds, --fps, --speed and --alt must be positive")
+        frames = int(round(self.seconds * self.fps))
+        if frames < 2:  # a 0- or 1-frame MP4 is one OpenCV cannot open again, its SRT and truth empty
+            raise UsageError(f"--seconds {self.seconds:g} at --fps {self.fps:g} makes {frames} frame(s); a flight needs "
+                             f"at least 2: give --seconds {2 / self.fps:g} or more")
+        if not all(MIN_SIDE <= v <= MAX_SIDE for v in self.size):
+            raise UsageError(f"--size {self.size[0]}x{self.size[1]}: each side must lie within {MIN_SIDE}-{MAX_SIDE} "
+                             "pixels (an MP4 frame)")
         if not 0 <= self.tilt <= 60:
             raise UsageError(f"--tilt {self.tilt}: give 0 (nadir) to 60 degrees")
         if self.path not in ("curve", "lines"):
@@ -158,6 +167,8 @@ def synth_flight(mosaic: Path, out: Path, plan: FlightPlan, overwrite: bool = Fa
 
     plan.validate()
     out = Path(out)
+    if out.suffix.lower() != ".mp4":
+        raise UsageError(f"--out {out}: the video is written as MP4; give a name ending in .mp4")
     srt, truth = out.with_suffix(".SRT"), out.with_name(out.stem + ".truth.csv")
     refuse_outputs((out, srt, truth), (mosaic, plan.dsm, plan.dem), overwrite)
     w, h = plan.size
