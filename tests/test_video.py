@@ -166,6 +166,20 @@ def test_a_flight_that_cannot_be_a_video_is_refused_before_anything_is_written(t
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w.tif"]
 
 
+def test_a_track_overwritten_keeps_nothing_of_the_last_one_but_the_users_files(tmp_path):
+    """#54 item 18: a rerun that placed nothing kept the old track.gpx / .geojson and every old keyframe."""
+    from gtauav_build.locate.track import clear_previous
+
+    (tmp_path / "keyframes").mkdir()
+    stale = [tmp_path / "track.gpx", tmp_path / "track.geojson", tmp_path / "keyframes" / "000010.jpg",
+             tmp_path / "keyframes" / "1234567.jpg"]
+    mine = [tmp_path / "keyframes" / "notes.txt", tmp_path / "keyframes" / "best-000010.jpg", tmp_path / "flight.mp4"]
+    for p in stale + mine:
+        p.write_text("x")
+    clear_previous(tmp_path)
+    assert not any(p.exists() for p in stale) and all(p.exists() for p in mine)
+
+
 def test_from_srt_writes_every_record_and_refuses_files_without_one(tmp_path):
     (tmp_path / "m3.SRT").write_bytes(b"\xef\xbb\xbf" + MAVIC3.encode())
     r = invoke("-q", "poses", "from-srt", tmp_path / "m3.SRT", "--out", tmp_path / "t.csv")

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -69,6 +70,8 @@ log = get_logger("track")
 FLOW_SIDE = 480  # pixels of the longer side the flow runs at
 MIN_FLOW = 20  # tracked corners a homography needs
 RETRIEVAL_K = 20  # tiles matched when nothing predicts where the frame is (the first keyframe), as locate
+KEYFRAMES = "keyframes"  # the folder of the keyframes matched to the map, beside track.csv
+_KEYFRAME_NAME = re.compile(r"\d{6,}\.jpg")
 RELOCALIZE_AFTER = 5  # keyframes in a row without a fix, after which the next one searches the whole map
 PRIOR_RADIUS = 30.0  # metres: how far --start may be from the first frame
 PRIOR_SPEED = 15.0  # m/s: how fast the radius around --start grows until the first fix
@@ -154,13 +157,27 @@ def track(index_path: Path, video: Path, out: Path, opts: TrackOptions, srt: Pat
         return _track(index_path, Path(video), out, opts, srt, model, checkpoint, poses)
 
 
+def clear_previous(out: Path) -> None:
+    """Remove what an earlier track in ``out`` wrote that this one may not write again (--overwrite): its GPX and
+    GeoJSON (written only for a track with positions on a georeferenced map) and its keyframe images (only the
+    names the tracker gives them: NNNNNN.jpg)."""
+    for name in (TRACK_GPX, TRACK_GEOJSON):
+        (out / name).unlink(missing_ok=True)
+    keys = out / KEYFRAMES
+    if keys.is_dir():
+        for entry in keys.iterdir():
+            if _KEYFRAME_NAME.fullmatch(entry.name) and entry.is_file():
+                entry.unlink()
+
+
 def _track(index_path, source, out, opts, srt, model, checkpoint, poses) -> dict:
     t0 = time.perf_counter()
     index = open_index(index_path)
     gallery = _Gallery(index)
     frames_in = _folder_frames(source, poses, opts) if source.is_dir() else _video_frames(source, srt, opts)
     matching = Matching(opts.match)
-    keys = out / "keyframes"
+    keys = out / KEYFRAMES
+    clear_previous(out)
     keys.mkdir(parents=True, exist_ok=True)
     tracker = _Tracker(gallery, index, matching, opts, keys, lambda: _model(index, model, checkpoint))
     bar = tqdm(total=frames_in.count, desc="tracking", unit="frame", disable=not progress_enabled(), leave=False)
