@@ -229,10 +229,15 @@ def test_frames_get_the_pose_of_their_time(flight):
         for k in ("roll", "pitch", "yaw", "hfov"):
             assert abs((r[k] - t[k] + 180) % 360 - 180) < 0.1, (k, r[k], t[k])
         assert r["hfov_source"].startswith("srt focal_len") and (flight["tmp"] / "fl_frames" / r["image"]).is_file()
+    first = (flight["tmp"] / "fl_frames" / rows[0]["image"]).stat().st_mtime_ns
+    again = invoke("-q", "poses", "from-video", flight["video"], "--out", flight["tmp"] / "other.csv", "--every", "1")
+    assert again.exit_code == 1 and "already holds frames" in again.output  # #54 item 4: not overwritten unasked
+    assert (flight["tmp"] / "fl_frames" / rows[0]["image"]).stat().st_mtime_ns == first
+    assert not (flight["tmp"] / "other.csv").exists()
     ds = flight["tmp"] / "ds"
     assert invoke("-q", "tile", flight["world"], ds, "--zooms", "1-2").exit_code == 0
     r = invoke("-q", "poses", "from-video", flight["video"], "--out", flight["tmp"] / "f2.csv", "--frames", "5",
-               "--dataset", ds, "--hfov", "70")
+               "--dataset", ds, "--hfov", "70", "--images", flight["tmp"] / "f2_frames")
     assert r.exit_code == 0, r.output
     assert len(list((ds / "drone" / "images").iterdir())) == 5
     r = invoke("-q", "pair", ds, "--poses", flight["tmp"] / "f2.csv")

@@ -27,7 +27,7 @@ import pyarrow as pa
 from pyarrow import csv
 from tqdm import tqdm
 
-from ..errors import InputError, UsageError
+from ..errors import DatasetError, InputError, UsageError
 from ..log import get_logger, progress_enabled
 from ..tables.atomic import atomic_path, refuse_outputs
 from ..tables.images import require_regular
@@ -193,6 +193,11 @@ def poses_from_video(video: Path, out: Path, srt: Path | None = None, every: flo
         values, inside = interpolate(tel, idx / info.fps)
         rows, refused = _pose_rows(info, idx, values, inside, tel, hfov, ground_elevation, assume_nadir)
         folder = Path(images) if images is not None else out.parent / f"{Path(video).stem}_frames"
+        taken = [r["image"] for r in rows if (folder / r["image"]).exists()]
+        if taken and not overwrite:  # DJI names repeat across cards: another video's frames may be there
+            raise DatasetError(f"{folder} already holds frames this run would write ({taken[0]}, {len(taken)} in all), "
+                               "perhaps of another video of the same name; pass --overwrite to replace them, or give "
+                               "--images DIR")
         _write_frames(cap, info, folder, rows)
     finally:
         cap.release()
