@@ -205,6 +205,9 @@ def test_show_map_draws_footprints_where_the_geometry_is(built, tmp_path):
     assert hits / total > 0.8  # a few outlines are crossed by later ones
     r = invoke("show", "map", ds, "--out", tmp_path / "m2.png")
     assert r.exit_code == 0 and (tmp_path / "m2.png").exists()
+    for wrong in ("m.txt", "m.parquet"):  # #54 item 15: a cv2.error traceback before
+        r = invoke("show", "map", ds, "--out", tmp_path / wrong)
+        assert r.exit_code == 2 and "ending in .png" in r.output and not (tmp_path / wrong).exists()
 
 
 def test_show_query_and_stats(built, tmp_path):

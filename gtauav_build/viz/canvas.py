@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from ..dataset import Dataset
-from ..errors import DatasetError
+from ..errors import DatasetError, UsageError
 from ..tables.atomic import atomic_path
 
 
@@ -132,8 +132,11 @@ def legend(canvas: Canvas, entries: list[tuple[str, tuple]]) -> None:
 
 
 def save_png(path: Path, image: np.ndarray) -> None:
-    """Write an RGB image as PNG, atomically."""
+    """Write an RGB image as PNG, atomically (a name of another kind, x.txt or x.parquet, is refused in one line:
+    OpenCV picks its writer by the suffix)."""
     path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise UsageError(f"--out {path}: the picture is written as PNG; give a name ending in .png")
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), image):
