@@ -8,6 +8,7 @@ import re
 import time
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from pyarrow import csv
 
@@ -326,6 +327,18 @@ def test_track_places_every_frame_of_the_flight_on_the_map(flight):
     rows = csv.read_csv(flight["tmp"] / "ftrack" / "track.csv").to_pylist()
     err = [math.hypot(r["x"] - truth[2 * r["frame"]]["x"], r["y"] - truth[2 * r["frame"]]["y"]) for r in rows]
     assert len(rows) == 30 and max(err) < 5, np.round(err, 1)
+    # #54 items 8 and 16: refused in one line, where they were taken and then ignored (or ran backwards)
+    for args, says in ((["--start", "nan,nan"], "latitude within"), (["--start", "91,0"], "latitude within"),
+                       (["--srt", flight["video"].with_suffix(".SRT")], "is a folder of frames")):
+        r = invoke("-q", "track", index, frames, "--poses", poses, "--out", flight["tmp"] / "bad", *args)
+        assert r.exit_code == 2 and says in r.output, (args, r.output)
+    r = invoke("-q", "track", index, flight["video"], "--poses", poses, "--out", flight["tmp"] / "bad")
+    assert r.exit_code == 2 and "is a video" in r.output
+    back = text.drop(["lat", "lon"]).to_pydict()
+    back["time_s"] = back["time_s"][::-1]  # the times reversed against the frames' names
+    csv.write_csv(pa.table(back), flight["tmp"] / "back.csv")
+    r = invoke("-q", "track", index, frames, "--poses", flight["tmp"] / "back.csv", "--out", flight["tmp"] / "bad")
+    assert r.exit_code == 1 and "time_s goes from" in r.output and not (flight["tmp"] / "bad" / "track.csv").exists()
 
 
 def _straight_chain(n, step, bias):

@@ -105,6 +105,10 @@ class TrackOptions:
             raise UsageError(f"--top-k {self.top_k}: must be at least 1")
         if (self.near is None) != (self.radius is None):
             raise UsageError("--near LAT,LON and --radius M go together (metres around it where the flight is)")
+        for flag, point in (("--start", self.start), ("--near", self.near)):  # nan,nan and 91,0 were taken, unused
+            if point is not None and not (abs(point[0]) <= 90 and abs(point[1]) <= 180):
+                raise UsageError(f"{flag} {point[0]},{point[1]}: give LAT,LON in degrees (latitude within +-90, "
+                                 "longitude within +-180)")
 
 
 @dataclass
@@ -174,6 +178,10 @@ def _track(index_path, source, out, opts, srt, model, checkpoint, poses) -> dict
     t0 = time.perf_counter()
     index = open_index(index_path)
     gallery = _Gallery(index)
+    if source.is_dir() and srt is not None:  # each was ignored: say so rather than track without it
+        raise UsageError(f"--srt {srt}: {source} is a folder of frames; their poses come with --poses P.csv")
+    if not source.is_dir() and poses is not None:
+        raise UsageError(f"--poses {poses}: {source} is a video; its telemetry comes with --srt (or the .SRT beside it)")
     frames_in = _folder_frames(source, poses, opts) if source.is_dir() else _video_frames(source, srt, opts)
     matching = Matching(opts.match)
     keys = out / KEYFRAMES
@@ -259,6 +267,10 @@ def _folder_frames(folder: Path, poses: Path | None, opts: TrackOptions) -> _Fra
                 col[k] = np.array([np.nan if row.get(p.name) is None or table[k][row[p.name]] is None
                                    else float(table[k][row[p.name]]) for p in paths])
     times = np.where(np.isfinite(col["time_s"]), col["time_s"], np.arange(n) / opts.fps)
+    if n > 1 and not np.all(np.diff(times) > 0):  # reversed or equal times gave 1 keyframe in 40 and a backward GPX
+        k = int(np.flatnonzero(np.diff(times) <= 0)[0])
+        raise InputError(f"{poses}: time_s goes from {times[k]:g} s at {paths[k].name} to {times[k + 1]:g} s at "
+                         f"{paths[k + 1].name}; the frames are taken in name order, so their times must rise")
     cams = _cameras(folder, w, h, col["alt"], col["roll"], col["pitch"], col["yaw"], col["hfov"], opts)
 
     def items():

@@ -151,6 +151,15 @@ def _lines(s, cx, cy, ax, ay, spacing):
     return np.interp(s * seg[-1], seg, pts[:, 0]), np.interp(s * seg[-1], seg, pts[:, 1])
 
 
+def _outputs(out: Path, mosaic: Path, plan: FlightPlan, overwrite: bool) -> tuple[Path, Path, Path]:
+    """The video, its SRT and its truth table, or the one-line refusal (not .mp4, an input, a device, there)."""
+    if out.suffix.lower() != ".mp4":
+        raise UsageError(f"--out {out}: the video is written as MP4; give a name ending in .mp4")
+    srt, truth = out.with_suffix(".SRT"), out.with_name(out.stem + ".truth.csv")
+    refuse_outputs((out, srt, truth), (mosaic, plan.dsm, plan.dem), overwrite)
+    return out, srt, truth
+
+
 def synth_flight(mosaic: Path, out: Path, plan: FlightPlan, overwrite: bool = False) -> dict:
     """`gtauav synth flight`: the video, its .SRT and its truth table (module docstring).
 
@@ -166,11 +175,7 @@ def synth_flight(mosaic: Path, out: Path, plan: FlightPlan, overwrite: bool = Fa
     import cv2
 
     plan.validate()
-    out = Path(out)
-    if out.suffix.lower() != ".mp4":
-        raise UsageError(f"--out {out}: the video is written as MP4; give a name ending in .mp4")
-    srt, truth = out.with_suffix(".SRT"), out.with_name(out.stem + ".truth.csv")
-    refuse_outputs((out, srt, truth), (mosaic, plan.dsm, plan.dem), overwrite)
+    out, srt, truth = _outputs(Path(out), mosaic, plan, overwrite)
     w, h = plan.size
     sun = plan.flight_sun()
     with open_mosaic(mosaic) as m:
