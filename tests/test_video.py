@@ -261,6 +261,19 @@ def test_videos_and_telemetry_that_cannot_serve(flight, tmp_path, monkeypatch):
     assert [r["frame"] for r in csv.read_csv(tmp_path / "h.csv").to_pylist()] == [0, 10, 20]
     rej = csv.read_csv(tmp_path / "h.rejects.csv").to_pydict()
     assert rej["frame"] == [30, 40, 50] and "outside the telemetry (0.00-2.90 s)" in rej["reason"][0]
+
+    def slowed(block, k):  # its time code k times later: a telemetry of 2.5x the video's length
+        line = block.split("\r\n")[1]
+        a, b = (sum(float(v) * m for v, m in zip(t.replace(",", ".").split(":"), (3600, 60, 1))) for t in line.split(" --> "))
+        code = lambda t: f"00:{int(t // 60):02d}:{t % 60:06.3f}".replace(".", ",")  # noqa: E731
+        return block.replace(line, f"{code(a * k)} --> {code(b * k)}")
+
+    long = tmp_path / "long.SRT"  # #54 item 9: the header's rate is not the video's (OpenCV reads 0 fps as 25)
+    long.write_bytes("\r\n\r\n".join(slowed(b, 2.5) for b in blocks if b.strip()).encode())
+    r = invoke("-q", "poses", "from-video", flight["video"], "--srt", long, "--out", tmp_path / "l.csv",
+               "--images", tmp_path / "lf")
+    assert r.exit_code == 1 and "the header's frame rate is not the video's" in r.output
+    assert not (tmp_path / "l.csv").exists() and not (tmp_path / "lf").exists()
     def shifted(block, dlat):
         m = re.search(r"\[latitude: ([-\d.]+)\]", block)
         return block.replace(m.group(0), f"[latitude: {float(m.group(1)) + dlat:.6f}]")

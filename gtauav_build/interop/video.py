@@ -82,6 +82,19 @@ def open_video(path: Path):
     return cap, VideoInfo(path, float(fps), n, w, h)
 
 
+def check_rate(info: VideoInfo, tel: Telemetry, srt: Path) -> None:
+    """Refuse a video whose telemetry runs well past its end: its header's frame rate is then not the one it was
+    shot at (a header that says 0 fps is read by OpenCV as 25), and every frame's time would be off by the ratio.
+    A telemetry that ends before the video is allowed (the frames past it are refused one by one)."""
+    t = tel.column("time_s")
+    span = float(t.max() - t.min()) if len(t) else 0.0
+    if span > 1.1 * info.duration + 1.0:
+        raise InputError(f"{info.path}: {info.frames} frames at {info.fps:g} fps last {info.duration:.1f} s, but its "
+                         f"telemetry {srt} spans {span:.1f} s: the header's frame rate is not the video's (a rate of 0 "
+                         f"is read as 25); re-mux it with its rate, e.g. ffmpeg -r {info.frames / span:.3g} -i in.mp4 "
+                         "-c copy out.mp4")
+
+
 def chosen_frames(info: VideoInfo, every: float | None = None, count: int | None = None) -> np.ndarray:
     """The frames to take.
 
@@ -189,6 +202,7 @@ def poses_from_video(video: Path, out: Path, srt: Path | None = None, every: flo
     tel = read_srt(srt).usable()
     cap, info = open_video(video)
     try:
+        check_rate(info, tel, srt)
         idx = chosen_frames(info, every, count)
         values, inside = interpolate(tel, idx / info.fps)
         rows, refused = _pose_rows(info, idx, values, inside, tel, hfov, ground_elevation, assume_nadir)

@@ -50,7 +50,7 @@ from ..geo.crs import lonlat_to_dataset
 from ..geo.footprint import footprints
 from ..interop.photos import find_photos
 from ..interop.srt import read_srt
-from ..interop.video import chosen_frames, interpolate, open_video, read_frames
+from ..interop.video import check_rate, chosen_frames, interpolate, open_video, read_frames
 from ..log import get_logger, progress_enabled
 from ..matching.estimate import QueryCamera, apply, attitude_from, nadir_pixel
 from ..matching.match import Matching, MatchOptions
@@ -234,7 +234,9 @@ def _video_frames(video: Path, srt: Path | None, opts: TrackOptions) -> _Frames:
     idx = chosen_frames(info, every=1.0 / opts.fps)
     values = {}
     if srt is not None:
-        values, _ = interpolate(read_srt(srt).usable(), idx / info.fps)
+        tel = read_srt(srt).usable()
+        check_rate(info, tel, srt)
+        values, _ = interpolate(tel, idx / info.fps)
     n = len(idx)
     get = lambda k: values.get(k, np.full(n, np.nan))  # noqa: E731
     height = np.where(np.isfinite(get("rel_alt")), get("rel_alt"), get("altitude"))
