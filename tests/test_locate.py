@@ -305,3 +305,13 @@ def test_photos_and_options_locate_cannot_use(built, tmp_path):
     _one_line_refusal(r, 1, "pipe.jpg: not a regular file (a FIFO, socket or device)")
     r = invoke("-q", "locate", built["index"], built["photos"] / "P1.JPG", "--out", tmp_path / "fx", "--radius", "300")
     _one_line_refusal(r, 2, "--radius 300: metres around --near LAT,LON")
+
+
+def test_a_refused_index_out_leaves_nothing_in_the_folder(built, tmp_path):
+    """#54 item 6: the refusal came after the writer lock, whose file stayed in a folder that was not the index's."""
+    report = tmp_path / "report"
+    report.mkdir()
+    (report / "metrics.json").write_text("{}\n")  # another kind's folder
+    r = invoke("-q", "index", built["ds"], *MODEL, "--out", report)
+    assert r.exit_code == 2 and "holds a report" in r.output
+    assert sorted(p.name for p in report.iterdir()) == ["metrics.json"]

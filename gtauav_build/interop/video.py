@@ -85,7 +85,16 @@ def open_video(path: Path):
 def check_rate(info: VideoInfo, tel: Telemetry, srt: Path) -> None:
     """Refuse a video whose telemetry runs well past its end: its header's frame rate is then not the one it was
     shot at (a header that says 0 fps is read by OpenCV as 25), and every frame's time would be off by the ratio.
-    A telemetry that ends before the video is allowed (the frames past it are refused one by one)."""
+    A telemetry that ends before the video is allowed (the frames past it are refused one by one).
+
+    Args:
+        info: the video's header, as OpenCV reads it.
+        tel: its telemetry.
+        srt: the telemetry's file (named in the refusal).
+
+    Raises:
+        InputError: the telemetry spans more than 10% (and 1 s) past the video's duration.
+    """
     t = tel.column("time_s")
     span = float(t.max() - t.min()) if len(t) else 0.0
     if span > 1.1 * info.duration + 1.0:

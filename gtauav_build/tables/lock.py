@@ -154,6 +154,7 @@ def writer_lock(folder: Path, command: str | None = None) -> Iterator[None]:
         with _reenter(key, "write", folder, command):
             yield
         return
+    new_lock = not (folder / LOCK_NAME).exists()
     fh = _open_lock(folder, create=True)
     _take(fh, folder, "write")
     _name_holder(fh, command)
@@ -161,9 +162,16 @@ def writer_lock(folder: Path, command: str | None = None) -> Iterator[None]:
         (folder / READERS_NAME).unlink()  # no reader holds the folder now: their lines are stale
     _held[key] = [fh, 1, "write"]
     remove_stale_temporaries(folder)  # the sole writer now: any *.part-* here is a dead writer's leftover
+    failed = False
     try:
         yield
+    except BaseException:
+        failed = True
+        raise
     finally:
+        if failed and new_lock and not created:  # a refused command leaves no lock file in a folder it did not own
+            with contextlib.suppress(OSError):
+                (folder / LOCK_NAME).unlink()
         _held.pop(key, None)
         _clear_holder(fh)
         fcntl.flock(fh, fcntl.LOCK_UN)
