@@ -39,7 +39,7 @@ from ..interop.photos import camera, capture_time, find_photos, photo_attitude, 
 from ..learn import EMBED_BATCH
 from ..log import progress_enabled
 from ..matching.estimate import QueryCamera
-from ..matching.evidence import Evidence
+from ..matching.evidence import Evidence, evidence_columns
 from ..matching.match import Matching, MatchOptions
 from ..matching.run import Candidate, QueryJob, localize_query
 from ..memory import give_back_freed
@@ -396,10 +396,7 @@ def _write_fixes(out: Path, fixes: list[Fix], gallery: _Gallery) -> None:
         "attitude_source": [f.photo.attitude_source for f in fixes],
         "reason": [f.reason for f in fixes],
         "seconds": [f.seconds for f in fixes],
-        "confidence": [f.evidence.confidence if f.localized and f.evidence else None for f in fixes],
-        **{col: [None if f.evidence is None else getattr(f.evidence, field) for f in fixes]
-           for col, field in (("agreeing_tiles", "agreeing"), ("rival_inliers", "rival_inliers"),
-                              ("margin", "margin"), ("inlier_spread", "spread"))},
+        **evidence_columns([f.evidence for f in fixes], [f.localized for f in fixes]),
         "candidates": [[str(gallery.ids[r]) for r in f.candidates] for f in fixes],
         "image_to_ground": [f.image_to_ground for f in fixes],
     }

@@ -108,3 +108,15 @@ def weigh(fix: Place, spread: float, places: list[Place], side_m: float, floor: 
         ev.reason = (f"ambiguous: {fix.inliers} inliers, and {other}; a fix needs {MARGIN:g}x the inliers of any other "
                      f"place, or a second tile agreeing within {agree_m:.0f} m")
     return ev
+
+
+def evidence_columns(evidence: list[Evidence | None], localized: list[bool]) -> dict[str, list]:
+    """The evidence columns of localized.parquet and locate's fixes (tables/reports.py EVIDENCE_COLUMNS), as lists:
+    ``confidence`` only for a placed query, the rest for every weighed match, refused ones included (None where
+    no match was weighed)."""
+    def col(get):
+        return [None if e is None else get(e) for e in evidence]
+
+    return {"confidence": [e.confidence if e is not None and ok else None for e, ok in zip(evidence, localized)],
+            "agreeing_tiles": col(lambda e: e.agreeing), "rival_inliers": col(lambda e: e.rival_inliers),
+            "margin": col(lambda e: e.margin), "inlier_spread": col(lambda e: e.spread)}

@@ -43,10 +43,10 @@ from ..tables.folders import refuse_output
 from ..tables.geoparquet import write_table
 from ..tables.images import header_size
 from ..tables.lock import locked
-from ..tables.reports import LOCALIZED, METRICS_JSON, check_written
+from ..tables.reports import LOCALIZED, LOCALIZED_TABLE, METRICS_JSON, check_written
 from ..tiles.maps import lonlat_wkt
 from .estimate import HEADING_TOLERANCE, Attitude, QueryCamera, attitude_from, heading_gap, locate
-from .evidence import Evidence, Place, footprint_side, inlier_spread, weigh
+from .evidence import Evidence, Place, evidence_columns, footprint_side, inlier_spread, weigh
 from .match import Detector, DroneView, FeatureCache, Matching, MatchOptions, fit_view, read_gray, rematch, sharpen
 from .pnp import TerrainSource, pnp_estimate
 from .registry import spec_of
@@ -614,18 +614,6 @@ def _attitude_columns(results: list[QueryResult], e: _Estimates) -> dict:
     }
 
 
-def _evidence_columns(results: list) -> dict:
-    """confidence, agreeing_tiles, rival_inliers, margin, inlier_spread (matching/evidence.py; null where no match
-    was weighed)."""
-    ev = [r.evidence for r in results]
-    return {"confidence": pa.array([None if e is None or not r.localized else e.confidence
-                                    for e, r in zip(ev, results)], type=pa.string()),
-            "agreeing_tiles": pa.array([None if e is None else e.agreeing for e in ev], type=pa.int32()),
-            "rival_inliers": pa.array([None if e is None else e.rival_inliers for e in ev], type=pa.int32()),
-            "margin": pa.array([None if e is None else e.margin for e in ev], type=pa.float64()),
-            "inlier_spread": pa.array([None if e is None else e.spread for e in ev], type=pa.float64())}
-
-
 def _camera_summary(results: list[QueryResult], e: _Estimates, opts: LocalizeOptions) -> dict:
     """The camera's 3D error by how it was solved; with --dem, how many PnP solved and why the others did not."""
     method = np.array([r.method for r in results], dtype=object)
@@ -642,8 +630,8 @@ def _camera_summary(results: list[QueryResult], e: _Estimates, opts: LocalizeOpt
 
 
 def _confidence_summary(results: list[QueryResult], err: np.ndarray) -> dict:
-    """Per confidence label (matching/evidence.py): localized queries, and how many lie more than 20 m off; and the
-    matches refused as ambiguous, with how many of them would have been more than 20 m off (the refusal's worth)."""
+    """Per confidence label (matching/evidence.py): localized queries, and how many lie more than 20 m off; and how
+    many matches were refused as ambiguous (a refused match has no position to measure)."""
     out: dict[str, dict] = {}
     for r, e in zip(results, err):
         label = r.evidence.confidence if r.localized and r.evidence is not None else None
@@ -666,6 +654,8 @@ def _heading_summary(query_ids, e: _Estimates) -> dict:
 def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates, k: int) -> None:
     """localized.parquet: one row per query, a GeoParquet point (lon/lat when there are several maps)."""
     es, multi = ranked.es, ds.is_multi_map
+    types = LOCALIZED_TABLE.fields()
+    evidence = evidence_columns([r.evidence for r in results], [r.localized for r in results])
     cols = {
         "query_id": es.query_ids,
         **({"map": np.asarray(e.map, dtype=str)} if multi else {}),
@@ -687,7 +677,7 @@ def _write_localized(path: Path, ds: Dataset, ranked, results, e: _Estimates, k:
         "alt": es.query_alt,
         "reason": pa.array([r.reason for r in results], type=pa.string()),
         "seconds": np.array([r.seconds for r in results]),
-        **_evidence_columns(results),
+        **{k: pa.array(v, type=types[k].type) for k, v in evidence.items()},
         "image_to_ground": pa.array([r.image_to_ground for r in results], type=pa.list_(pa.float64())),
         **_attitude_columns(results, e),
     }
