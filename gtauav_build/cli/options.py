@@ -369,7 +369,9 @@ def lat_lon_callback(ctx, param, value):
         lat, lon = (float(v) for v in value.split(","))
     except ValueError:
         raise click.BadParameter(f"{value!r}: give LAT,LON in degrees, e.g. 46.52,6.63") from None
-    if not (abs(lat) <= 90 and abs(lon) <= 180):  # nan,nan and 91,0 were taken and then ignored
+    from ..geo.crs import on_earth
+
+    if not on_earth(lat, lon):  # nan,nan and 91,0 were taken and then ignored
         raise click.BadParameter(f"{value!r}: latitude within +-90 and longitude within +-180 degrees, e.g. 46.52,6.63")
     return lat, lon
 

@@ -7,6 +7,11 @@ import numpy as np
 from ..errors import CRSError
 
 
+def on_earth(lat: float, lon: float) -> bool:
+    """Whether (lat, lon) in degrees is a point on the Earth (NaN is not)."""
+    return abs(lat) <= 90 and abs(lon) <= 180
+
+
 def lonlat_to_dataset(lon, lat, crs_wkt: str | None, source: str = "poses"):
     """WGS84 lon/lat to metres of the dataset's CRS (always_xy).
 

@@ -45,6 +45,7 @@ import pyarrow as pa
 from pyarrow import csv
 
 from ..errors import InputError
+from ..geo.crs import on_earth
 from ..tables.atomic import atomic_path, refuse_outputs
 from ..tables.images import require_regular
 
@@ -232,7 +233,7 @@ def _record(body: str, latitude_first: bool) -> tuple[dict | None, str | None]:
     if missing:
         cut = " (cut short)" if body.rstrip().endswith((":", ",", "(")) or body.count("[") != body.count("]") else ""
         return None, f"no {' and no '.join({'lat': 'latitude', 'lon': 'longitude'}[k] for k in missing)}{cut}"
-    if not (abs(row["lat"]) <= 90 and abs(row["lon"]) <= 180):
+    if not on_earth(row["lat"], row["lon"]):
         return None, f"latitude {row['lat']}, longitude {row['lon']} are not on the Earth"
     if row["lat"] == 0 and row["lon"] == 0:
         return None, "position 0, 0: the drone had no GPS fix yet"

@@ -33,7 +33,7 @@ from ..cluster.executor import SERIAL
 from ..encode.source import ModelSource
 from ..errors import DatasetError, InputError, UsageError
 from ..geo.camera import Intrinsics, intrinsics_from_fov
-from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset
+from ..geo.crs import dataset_to_lonlat, lonlat_to_dataset, on_earth
 from ..geo.footprint import footprints
 from ..interop.photos import camera, capture_time, find_photos, photo_attitude, photo_height, read_photo
 from ..learn import EMBED_BATCH
@@ -86,7 +86,7 @@ class LocateOptions:
                              "previous fix; give one of them, or leave --radius out")
         if self.altitude is not None and not self.altitude > 0:
             raise UsageError(f"--altitude {self.altitude}: must be a positive height above the ground (m)")
-        if self.near is not None and not (abs(self.near[0]) <= 90 and abs(self.near[1]) <= 180):
+        if self.near is not None and not on_earth(*self.near):
             raise UsageError(f"--near {self.near[0]},{self.near[1]}: give LAT,LON in degrees")
 
 

@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from ..errors import InputError, UsageError
 from ..geo.camera import Intrinsics, intrinsics_from_fov
-from ..geo.crs import lonlat_to_dataset
+from ..geo.crs import lonlat_to_dataset, on_earth
 from ..geo.footprint import footprints
 from ..interop.photos import find_photos
 from ..interop.srt import read_srt
@@ -106,7 +106,7 @@ class TrackOptions:
         if (self.near is None) != (self.radius is None):
             raise UsageError("--near LAT,LON and --radius M go together (metres around it where the flight is)")
         for flag, point in (("--start", self.start), ("--near", self.near)):  # nan,nan and 91,0 were taken, unused
-            if point is not None and not (abs(point[0]) <= 90 and abs(point[1]) <= 180):
+            if point is not None and not on_earth(*point):
                 raise UsageError(f"{flag} {point[0]},{point[1]}: give LAT,LON in degrees (latitude within +-90, "
                                  "longitude within +-180)")
 
@@ -230,13 +230,16 @@ class _Frames:
 def _video_frames(video: Path, srt: Path | None, opts: TrackOptions) -> _Frames:
     """A video's frames at --fps, each with the camera its telemetry (the .SRT beside it) gives."""
     srt = srt or next((p for p in (video.with_suffix(".SRT"), video.with_suffix(".srt")) if p.is_file()), None)
+    tel = None if srt is None else read_srt(srt).usable()  # read before the video is opened: a refusal leaks nothing
     cap, info = open_video(video)
-    idx = chosen_frames(info, every=1.0 / opts.fps)
-    values = {}
-    if srt is not None:
-        tel = read_srt(srt).usable()
-        check_rate(info, tel, srt)
-        values, _ = interpolate(tel, idx / info.fps)
+    try:
+        idx = chosen_frames(info, every=1.0 / opts.fps)
+        if tel is not None:
+            check_rate(info, tel, srt)
+    except (InputError, UsageError):
+        cap.release()
+        raise
+    values = {} if tel is None else interpolate(tel, idx / info.fps)[0]
     n = len(idx)
     get = lambda k: values.get(k, np.full(n, np.nan))  # noqa: E731
     height = np.where(np.isfinite(get("rel_alt")), get("rel_alt"), get("altitude"))
