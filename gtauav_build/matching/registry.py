@@ -60,7 +60,7 @@ DOWNLOAD_ONLY = {
 # across suns, seasons and blur where SIFT finds too few; SIFT, rotation-invariant, holds on some views of relief
 # and shadows where XFeat breaks. Measured against every order of sift, xfeat and xfeat-lg (docs/localization.md
 # "Fixes that do not lie"): xfeat then sift placed 80 of the quick demo's 105 queries (xfeat 77) and 31 of 40
-# frames of a 3D flight (xfeat 29), none more than 20 m off; xfeat-lg added at most one more at 7-20x the time
+# frames of a 3D flight (xfeat 29), none more than 20 m off; xfeat-lg added 0-3 more at 10-14x XFeat's time
 CASCADES: dict[str, tuple[str, ...]] = {"auto": ("xfeat", "sift")}
 
 
